@@ -1,0 +1,54 @@
+"""vrirl: model-based inverse reinforcement learning with a VR function (Li & Burdick).
+
+A network f(s) = r(s) + gamma V*(s) gives Q*, V* and r in closed form from a known
+transition model, so IRL and RL fit f without solving the MDP inside the loop.
+"""
+
+from vrirl import envs
+from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
+from vrirl.fit import fit_irl, fit_rl, k_schedule
+from vrirl.mdp import ContinuousModel, TabularMDP
+from vrirl.metrics import (
+    expected_value_difference,
+    mean_abs_q_error,
+    nll_per_step,
+    pearson,
+    policy_agreement,
+    q_error,
+    spearman,
+)
+from vrirl.motion import Boltzmann, MaxEnt
+from vrirl.result import FitResult
+from vrirl.solvers import policy_evaluation, soft_value_iteration, value_iteration
+from vrirl.vr import VRFunction, VRModel
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Backup",
+    "Boltzmann",
+    "ContinuousModel",
+    "FitResult",
+    "GeneralizedSoftmax",
+    "LogSumExp",
+    "Max",
+    "MaxEnt",
+    "TabularMDP",
+    "VRFunction",
+    "VRModel",
+    "envs",
+    "expected_value_difference",
+    "fit_irl",
+    "fit_rl",
+    "get_backup",
+    "k_schedule",
+    "mean_abs_q_error",
+    "nll_per_step",
+    "pearson",
+    "policy_agreement",
+    "policy_evaluation",
+    "q_error",
+    "soft_value_iteration",
+    "spearman",
+    "value_iteration",
+]

@@ -1,0 +1,119 @@
+"""Demonstrations: turning (state, action) data into pairs, splits and counts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["DemoPairs", "as_pairs", "split_holdout", "pair_counts"]
+
+
+@dataclass(frozen=True)
+class DemoPairs:
+    """Flat demonstrated pairs: ``states [M]``, ``actions [M]``, ``group [M]``.
+
+    ``group`` is the trajectory (row) each pair came from, so that a hold-out split keeps
+    whole trajectories apart; flat input gives one group per pair.
+    """
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    group: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def take(self, mask: torch.Tensor) -> DemoPairs:
+        """The pairs where ``mask [M]`` is true."""
+        return DemoPairs(self.states[mask], self.actions[mask], self.group[mask])
+
+
+def _int_array(x: Any, name: str) -> np.ndarray:
+    arr = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if arr.dtype.kind not in "iu":
+        if arr.dtype.kind == "f" and arr.size and np.all(np.isfinite(arr)):
+            if np.all(arr == np.round(arr)):
+                return arr.astype(np.int64)
+        raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
+    return arr.astype(np.int64)
+
+
+def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPairs:
+    """Demonstrated pairs from equal-shape arrays or from trajectories.
+
+    Args:
+        states: int ``[M]`` or ``[n, L]`` (same shape as ``actions``), or trajectories
+            ``[n, L+1]`` whose pairs are ``states[:, :-1]`` with ``actions``.
+        actions: int ``[M]`` or ``[n, L]``.
+        n_states, n_actions: S and A, for range checks.
+
+    Raises ``ValueError`` naming the argument, the shape or the first bad index.
+    """
+    s = _int_array(states, "states")
+    a = _int_array(actions, "actions")
+    if s.shape == a.shape:
+        pass
+    elif s.ndim == 2 and a.ndim == 2 and s.shape[0] == a.shape[0] and s.shape[1] == a.shape[1] + 1:
+        s = s[:, :-1]
+    else:
+        raise ValueError(
+            f"states {s.shape} and actions {a.shape}: expected equal shapes, or "
+            "trajectories states [n, L+1] with actions [n, L]"
+        )
+    if s.ndim > 2:
+        raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
+    if s.size == 0:
+        raise ValueError("states: no demonstrated pairs")
+    group = (
+        np.repeat(np.arange(s.shape[0]), s.shape[1]) if s.ndim == 2 else np.arange(s.shape[0])
+    )
+    s, a = s.reshape(-1), a.reshape(-1)
+    for name, arr, n in (("states", s, n_states), ("actions", a, n_actions)):
+        bad = np.flatnonzero((arr < 0) | (arr >= n))
+        if bad.size:
+            raise ValueError(
+                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside "
+                f"[0, {n})"
+            )
+    return DemoPairs(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(group))
+
+
+def split_holdout(pairs: DemoPairs, holdout: float, seed: int) -> tuple[DemoPairs, DemoPairs | None]:
+    """Split off a fraction ``holdout`` of the groups (trajectories) at random.
+
+    Returns ``(train, held_out)``; ``held_out`` is None when ``holdout == 0`` or there is
+    only one group.
+    """
+    if not (0.0 <= holdout < 1.0):
+        raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
+    n_groups = int(pairs.group.max()) + 1
+    n_hold = int(round(holdout * n_groups))
+    if holdout > 0 and n_groups >= 2:
+        n_hold = min(max(n_hold, 1), n_groups - 1)
+    if n_hold == 0:
+        return pairs, None
+    rng = np.random.default_rng(seed)
+    held = np.zeros(n_groups, dtype=bool)
+    held[rng.choice(n_groups, size=n_hold, replace=False)] = True
+    mask = torch.from_numpy(held)[pairs.group]
+    return pairs.take(~mask), pairs.take(mask)
+
+
+def pair_counts(
+    states: torch.Tensor, actions: torch.Tensor, n_states: int, n_actions: int
+) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """Aggregate pairs into counts, so 10^6 pairs cost one gather per step.
+
+    Returns ``(rows, counts)``: ``counts [B, A]`` float32 for the visited states ``rows
+    [B]``, or ``rows = None`` and ``counts [S, A]`` when most states are visited (a full
+    pass is then cheaper than an indexed one).
+    """
+    flat = torch.bincount(states * n_actions + actions, minlength=n_states * n_actions)
+    counts = flat.view(n_states, n_actions).float()
+    visited = torch.nonzero(counts.sum(1) > 0).squeeze(1)
+    if 2 * visited.numel() > n_states:
+        return None, counts
+    return visited, counts.index_select(0, visited)

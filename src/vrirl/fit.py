@@ -1,0 +1,307 @@
+"""Fitting the VR function: IRL by maximum likelihood (Algorithm 2) and RL by least squares
+(Algorithm 1). Both continue from the model's parameters and update it in place.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from vrirl.backups import GeneralizedSoftmax
+from vrirl.demos import as_pairs, pair_counts, split_holdout
+from vrirl.mdp import as_tensor
+from vrirl.motion import get_motion
+from vrirl.result import FitResult
+from vrirl.vr import VRModel
+
+__all__ = ["fit_irl", "fit_rl", "k_schedule"]
+
+Callback = Callable[[dict[str, Any]], None]
+
+
+def _check_positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+    return value
+
+
+def _check_lr(lr: Any) -> float:
+    lr = float(lr)
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
+    return lr
+
+
+def _cosine(optimizer: torch.optim.Optimizer, steps: int, floor: float) -> Any:
+    """Cosine decay from the initial rate to ``floor`` times it over ``steps`` updates."""
+
+    def factor(step: int) -> float:
+        t = min(step / max(steps, 1), 1.0)
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _nll(
+    model: VRModel, rows: torch.Tensor | None, counts: torch.Tensor, n: int, motion: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 11 per pair: ``-(1/n) sum counts[s, a] log P(a | s)`` and the mean of Q."""
+    q = model._q(rows)
+    logp = motion.log_prob(q)
+    return -(counts * logp).sum() / n, q.mean()
+
+
+def fit_irl(
+    model: VRModel,
+    states: Any,
+    actions: Any,
+    *,
+    beta: float = 1.0,
+    motion: str = "boltzmann",
+    steps: int = 3000,
+    lr: float = 1e-2,
+    batch_size: int | None = None,
+    holdout: float = 0.1,
+    tol: float = 1e-4,
+    patience: int = 10,
+    center: float = 1.0,
+    weight_decay: float = 0.0,
+    eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
+    eval_every: int = 50,
+    seed: int = 0,
+    callback: Callback | None = None,
+) -> FitResult:
+    """Fit f by maximum likelihood of demonstrated pairs (Algorithm 2, eqs. 9-13).
+
+    Minimises the negative log-likelihood per pair, ``-(1/M) sum log P(a|s)`` with
+    ``P(a|s) = softmax_a(beta Q*(s, a))`` (eq. 9, 11); autograd supplies eq. 12-13.
+
+    Args:
+        model: the model to fit, updated in place from its current parameters.
+        states, actions: int ``[M]`` or ``[n, L]`` pairs, or trajectories ``[n, L+1]``
+            with actions ``[n, L]`` (pairs ``states[:, :-1]``).
+        beta: the seed's b, the demonstrator's inverse temperature (default 1).
+        motion: ``"boltzmann"`` (eq. 9, default) or ``"maxent"``, which also sets the
+            model's backup to the soft one (LogSumExp at ``beta = 1``) so that
+            ``reward()`` reads r out the MaxEnt way.
+        steps: maximum optimiser updates (default 3000; early stopping usually ends
+            sooner).
+        lr: Adam's learning rate (default 1e-2), cosine-decayed to a tenth over ``steps``.
+        batch_size: pairs per update; None (default) is the full batch, computed on
+            aggregated counts so that 10^6 pairs cost one gather per step.
+        holdout: fraction of trajectories (or pairs, for flat input) held out for early
+            stopping (default 0.1; 0 disables early stopping).
+        tol: an improvement of the held-out loss below ``tol`` nats per pair does not
+            count (default 1e-4).
+        patience: evaluations without improvement before stopping (default 10).
+        center: weight of ``(mean Q)^2`` in the loss (default 1). The likelihood cannot
+            see a constant added to f, and without this Adam lets f drift.
+        weight_decay: Adam's (L2) weight decay (default 0).
+        eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
+        eval_every: steps between history rows (default 50).
+        seed: seeds the hold-out split and minibatch sampling.
+        callback: called with each history row (progress bars live here).
+
+    Returns:
+        ``FitResult``; the model ends with the parameters of the best held-out step.
+    """
+    steps = _check_positive_int(steps, "steps")
+    eval_every = _check_positive_int(eval_every, "eval_every")
+    batch_size = _check_positive_int(batch_size, "batch_size", allow_none=True)
+    lr = _check_lr(lr)
+    mot = get_motion(motion, beta)
+    if getattr(mot, "backup", None) is not None:
+        model.backup = mot.backup
+    mdp = model.mdp
+    n_states, n_actions = mdp.n_states, mdp.n_actions
+    pairs = as_pairs(states, actions, n_states, n_actions)
+    train, held = split_holdout(pairs, holdout, seed)
+    dev = model.device
+    train_s, train_a = train.states.to(dev), train.actions.to(dev)
+    rows, counts = pair_counts(train_s, train_a, n_states, n_actions)
+    if held is not None:
+        h_rows, h_counts = pair_counts(held.states.to(dev), held.actions.to(dev), n_states, n_actions)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    sched = _cosine(opt, steps, 0.1)
+    result = FitResult()
+    best = (math.inf, 0, copy.deepcopy(model.state_dict()))
+    bad_evals = 0
+    t0 = time.perf_counter()
+
+    def evaluate(step: int, loss: float) -> bool:
+        nonlocal best, bad_evals
+        row: dict[str, Any] = {"step": step, "loss": loss}
+        improved = True
+        if held is not None:
+            with torch.no_grad():
+                h_loss = float(_nll(model, h_rows, h_counts, len(held), mot)[0])
+            row["holdout_loss"] = h_loss
+            improved = h_loss < best[0] - tol
+            if h_loss < best[0]:
+                best = (h_loss, step, copy.deepcopy(model.state_dict()))
+        row["seconds"] = time.perf_counter() - t0
+        if eval_fn is not None:
+            with torch.no_grad():
+                row.update(eval_fn(model))
+        result.history.append(row)
+        if callback is not None:
+            callback(row)
+        bad_evals = 0 if improved else bad_evals + 1
+        return held is not None and bad_evals >= patience
+
+    with torch.no_grad():
+        loss0 = float(_nll(model, rows, counts, len(train), mot)[0])
+    evaluate(0, loss0)
+    step = 0
+    for step in range(1, steps + 1):
+        if batch_size is None:
+            b_rows, b_counts, n = rows, counts, len(train)
+        else:
+            idx = torch.randint(len(train), (batch_size,), generator=gen).to(dev)
+            b_s, b_a = train_s.index_select(0, idx), train_a.index_select(0, idx)
+            uniq, inv = torch.unique(b_s, return_inverse=True)
+            b_counts = torch.zeros(uniq.numel(), n_actions, device=dev)
+            b_counts.index_put_((inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True)
+            b_rows, n = uniq, batch_size
+        opt.zero_grad(set_to_none=True)
+        loss, q_mean = _nll(model, b_rows, b_counts, n, mot)
+        (loss + center * q_mean.square()).backward()
+        opt.step()
+        sched.step()
+        if step % eval_every == 0 or step == steps:
+            if evaluate(step, float(loss.detach())):
+                result.stopped_early = True
+                break
+    result.steps = step
+    if held is not None:
+        model.load_state_dict(best[2])
+        result.best_step = best[1]
+    else:
+        result.best_step = step
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def k_schedule(k: float | str | Sequence[float] | Callable[[float], float]) -> Callable[[float], float | None]:
+    """A generalized-softmax level as a function of training progress ``t`` in [0, 1].
+
+    ``k`` may be a number (constant), ``"anneal"`` (geometric from 10 to 1000, then the
+    hard max for the last 10%), a pair ``(k0, k1)`` (geometric from k0 to k1), or a
+    callable ``t -> k``. A returned ``None`` or ``inf`` means the hard max.
+    """
+    if callable(k):
+        return k
+    if isinstance(k, str):
+        if k != "anneal":
+            raise ValueError(f"k: expected a number, 'anneal', (k0, k1) or a callable, got {k!r}")
+        return lambda t: None if t >= 0.9 else 10.0 * 100.0 ** (t / 0.9)
+    if isinstance(k, int | float):
+        if not k > 0:
+            raise ValueError(f"k: expected a positive level, got {k!r}")
+        return lambda t: None if math.isinf(k) else float(k)
+    k0, k1 = (float(x) for x in k)
+    if not (k0 > 0 and k1 > 0):
+        raise ValueError(f"k: expected positive levels, got {k!r}")
+    return lambda t: k0 * (k1 / k0) ** t
+
+
+def fit_rl(
+    model: VRModel,
+    rewards: Any,
+    *,
+    k: float | str | Sequence[float] | Callable[[float], float] = "anneal",
+    steps: int = 5000,
+    lr: float = 1e-2,
+    residual: float = 0.0,
+    states: Any = None,
+    eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
+    eval_every: int = 100,
+    seed: int = 0,
+    callback: Callback | None = None,
+) -> FitResult:
+    """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
+
+    During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
+    differentiable backup); the model's own backup is left as it was.
+
+    Args:
+        model: updated in place from its current parameters.
+        rewards: observed ``R(s)`` ``[S]`` (or ``[B]`` with ``states``).
+        k: generalized-softmax level: a number, ``"anneal"`` (default), ``(k0, k1)`` or a
+            callable of progress ``t`` in [0, 1] (see ``k_schedule``).
+        steps: full-batch Adam updates (default 5000), lr cosine-decayed to 1/100.
+        lr: initial learning rate (default 1e-2).
+        residual: weight ``phi`` in [0, 1] of the gradient through the backup
+            (Baird's residual algorithm). 1 is the plain gradient of the least-squares
+            loss, which is badly conditioned: a constant error in f changes r by only
+            (1 - gamma) of it. 0 (default) treats ``gamma V`` as a target, which
+            preconditions the gradient by ``(I - gamma dV/df)^-1``; the loss and its
+            minimiser are unchanged.
+        states: optional int ``[B]`` states the rewards belong to.
+        eval_fn, eval_every, seed, callback: as in ``fit_irl``.
+
+    Returns:
+        ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``.
+    """
+    steps = _check_positive_int(steps, "steps")
+    eval_every = _check_positive_int(eval_every, "eval_every")
+    lr = _check_lr(lr)
+    if not (0.0 <= residual <= 1.0):
+        raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
+    schedule = k_schedule(k)
+    s = model._states(states)
+    r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
+    n_expected = model.mdp.n_states if s is None else s.numel()
+    if r_obs.numel() != n_expected:
+        raise ValueError(f"rewards: expected {n_expected} values, got {r_obs.numel()}")
+    if not bool(torch.isfinite(r_obs).all()):
+        raise ValueError("rewards: contains non-finite values")
+    rows = torch.arange(model.mdp.n_states, device=model.device) if s is None else s
+    torch.manual_seed(seed)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = _cosine(opt, steps, 0.01)
+    gamma = model.gamma
+    result = FitResult()
+    t0 = time.perf_counter()
+    step = 0
+    for step in range(1, steps + 1):
+        level = schedule((step - 1) / max(steps - 1, 1))
+        q = model._q(s)
+        if level is None or math.isinf(level):
+            v = q.amax(-1)
+        else:
+            v = GeneralizedSoftmax(level)(q)
+        f_s = model.f(rows)
+        if residual < 1.0:
+            v = residual * v + (1.0 - residual) * v.detach()
+        loss = (r_obs - (f_s - gamma * v)).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % eval_every == 0 or step == steps or step == 1:
+            row: dict[str, Any] = {
+                "step": step,
+                "loss": float(loss.detach()),
+                "k": math.inf if level is None else float(level),
+                "seconds": time.perf_counter() - t0,
+            }
+            if eval_fn is not None:
+                with torch.no_grad():
+                    row.update(eval_fn(model))
+            result.history.append(row)
+            if callback is not None:
+                callback(row)
+    result.steps = step
+    result.best_step = step
+    result.seconds = time.perf_counter() - t0
+    return result

@@ -1,0 +1,83 @@
+"""Motion models: the demonstrator's action distribution given action values.
+
+``Boltzmann(beta)`` is the seed's eq. 9, ``P(a|s) = exp(b Q(s,a)) / sum_a' exp(b Q(s,a'))``.
+``MaxEnt`` is ``P(a|s) = exp(Q(s,a) - V(s))`` with ``V = logsumexp Q``: the same likelihood
+at ``b = 1``, but it reads the reward out with the LogSumExp backup.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp
+
+__all__ = ["MotionModel", "Boltzmann", "MaxEnt", "get_motion"]
+
+
+class MotionModel(Protocol):
+    """``log P(a | s)`` from action values ``q [..., A]``."""
+
+    def log_prob(self, q: torch.Tensor) -> torch.Tensor: ...
+
+
+def _check_beta(beta: float) -> float:
+    beta = float(beta)
+    if not (math.isfinite(beta) and beta > 0):
+        raise ValueError(f"beta: expected a finite positive number, got {beta!r}")
+    return beta
+
+
+@dataclass(frozen=True)
+class Boltzmann:
+    """Eq. 9: ``log P(a|s) = b q(s,a) - log sum_a' exp(b q(s,a'))``; ``beta`` is the seed's b."""
+
+    beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "beta", _check_beta(self.beta))
+
+    def log_prob(self, q: torch.Tensor) -> torch.Tensor:
+        """``[..., A]`` log-probabilities of each action."""
+        return torch.log_softmax(q * self.beta, dim=-1)
+
+    @property
+    def backup(self) -> Backup | None:
+        """The backup this model implies for reading out r, or None to keep the model's."""
+        return None
+
+
+@dataclass(frozen=True)
+class MaxEnt:
+    """MaxEnt IRL's ``log P(a|s) = b (Q - V)`` with ``V = (1/b) logsumexp(b Q)``.
+
+    With ``beta = 1`` (the usual MaxEnt) ``V`` is the LogSumExp backup; other temperatures
+    use the generalized softmax at level ``b`` so that ``V`` stays the policy's own value.
+    """
+
+    beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "beta", _check_beta(self.beta))
+
+    def log_prob(self, q: torch.Tensor) -> torch.Tensor:
+        """``[..., A]`` log-probabilities of each action."""
+        return torch.log_softmax(q * self.beta, dim=-1)
+
+    @property
+    def backup(self) -> Backup:
+        """The soft backup that defines V (and so r = f - gamma V) under this model."""
+        return LogSumExp() if self.beta == 1.0 else GeneralizedSoftmax(self.beta)
+
+
+def get_motion(name: str, beta: float) -> Boltzmann | MaxEnt:
+    """``"boltzmann"`` or ``"maxent"`` at inverse temperature ``beta``."""
+    name = str(name).lower()
+    if name == "boltzmann":
+        return Boltzmann(beta)
+    if name == "maxent":
+        return MaxEnt(beta)
+    raise ValueError(f"motion: expected 'boltzmann' or 'maxent', got {name!r}")

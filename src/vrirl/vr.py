@@ -1,0 +1,270 @@
+"""The VR function and the model built on it (the seed's eqs. 5-8).
+
+A network ``f(s) = r(s) + gamma V*(s)`` (eq. 5) on standardised state features gives
+
+    Q*(s, a) = sum_s' P(s'|s, a) f(s')     (eq. 6)
+    V*(s)    = backup_a Q*(s, a)            (eq. 7)
+    r(s)     = f(s) - gamma V*(s)           (eq. 8)
+
+and these satisfy the Bellman optimality equation for every parameter value, so fitting
+never runs value iteration.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from vrirl.backups import Backup, get_backup
+from vrirl.mdp import TabularMDP, as_tensor
+
+__all__ = ["VRFunction", "VRModel", "resolve_device"]
+
+_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``None``/``"auto"`` -> CUDA when available, else CPU; otherwise ``torch.device``."""
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device: 'cuda' was requested but no CUDA device is available")
+    return device
+
+
+class VRFunction(nn.Module):
+    """``f(x)``: standardisation, then a linear map or an MLP to one output.
+
+    Args:
+        n_in: feature dimension d.
+        hidden: hidden layer widths; ``()`` gives a linear f.
+        activation: one of tanh, relu, elu, gelu, silu.
+        mean, std: ``[d]`` standardisation statistics (std entries of 0 are treated as 1).
+    """
+
+    def __init__(
+        self,
+        n_in: int,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "tanh",
+        mean: torch.Tensor | None = None,
+        std: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"activation: expected one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        hidden = tuple(int(h) for h in hidden)
+        if any(h <= 0 for h in hidden):
+            raise ValueError(f"hidden: widths must be positive, got {hidden}")
+        self.hidden = hidden
+        self.activation = activation
+        mean = torch.zeros(n_in) if mean is None else mean.float()
+        std = torch.ones(n_in) if std is None else std.float()
+        std = torch.where(std > 0, std, torch.ones_like(std))
+        self.register_buffer("mean", mean.clone())
+        self.register_buffer("std", std.clone())
+        layers: list[nn.Module] = []
+        width = n_in
+        for h in hidden:
+            layers += [nn.Linear(width, h), _ACTIVATIONS[activation]()]
+            width = h
+        layers.append(nn.Linear(width, 1))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x [..., d]`` -> ``f [...]``."""
+        return self.layers((x - self.mean) / self.std).squeeze(-1)
+
+
+class VRModel(nn.Module):
+    """A VR function on a known transition model, with ``q``, ``value``, ``reward``, ``policy``.
+
+    Args:
+        mdp: a ``TabularMDP`` (full or partial).
+        hidden: hidden widths of f; ``()`` is a linear f. Default ``(64, 64)``: the
+            seed's object-grid reward is not linear in its distance features.
+        activation: nonlinearity of the hidden layers (default ``"tanh"``).
+        backup: ``"max"`` (eq. 7, default), ``"logsumexp"`` or a ``Backup``.
+        device: ``"cpu"``, ``"cuda"``, ``"auto"``/None (CUDA when present); the MDP's
+            tensors follow the model.
+        seed: seed of the parameter initialisation (the global RNG is left untouched).
+
+    All outputs are float32 tensors on the model's device and carry autograd unless
+    called under ``torch.no_grad()``. ``states=None`` means every modelled state.
+    """
+
+    def __init__(
+        self,
+        mdp: TabularMDP,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "tanh",
+        backup: str | Backup = "max",
+        device: str | torch.device | None = "auto",
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if not isinstance(mdp, TabularMDP):
+            raise TypeError(f"mdp: expected a TabularMDP, got {type(mdp).__name__}")
+        dev = resolve_device(device)
+        self.mdp = mdp.to(dev)
+        self.backup = get_backup(backup)
+        self.seed = int(seed)
+        feats = self.mdp.features
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.f_net = VRFunction(
+                feats.shape[1],
+                hidden,
+                activation,
+                mean=feats.mean(0).cpu(),
+                std=feats.std(0, unbiased=False).cpu() if feats.shape[0] > 1 else None,
+            )
+        self.f_net.to(dev)
+
+    # ------------------------------------------------------------------------- basics
+    @property
+    def device(self) -> torch.device:
+        """The device of the parameters and the MDP's tensors."""
+        return self.mdp.device
+
+    @property
+    def gamma(self) -> float:
+        """The MDP's discount factor."""
+        return self.mdp.gamma
+
+    def _states(self, states: Any) -> torch.Tensor | None:
+        if states is None:
+            return None
+        s = as_tensor(states, torch.int64, "states").to(self.device).reshape(-1)
+        if s.numel() and (int(s.min()) < 0 or int(s.max()) >= self.mdp.n_states):
+            raise ValueError(
+                f"states: indices must lie in [0, S={self.mdp.n_states}), got range "
+                f"[{int(s.min())}, {int(s.max())}]"
+            )
+        return s
+
+    def f(self, rows: Any = None) -> torch.Tensor:
+        """Eq. 5's VR function on feature rows: ``[N]`` for None, else ``[B]``."""
+        feats = self.mdp.features
+        if rows is None:
+            return self.f_net(feats)
+        r = as_tensor(rows, torch.int64, "rows").to(self.device).reshape(-1)
+        return self.f_net(feats.index_select(0, r))
+
+    # ------------------------------------------------------------------ eqs. 6 to 8
+    def q(self, states: Any = None) -> torch.Tensor:
+        """Eq. 6: ``Q*(s, a) = sum_k probs[s,a,k] f(successors[s,a,k])`` -> ``[B, A]``."""
+        return self._q(self._states(states))
+
+    def _q(self, s: torch.Tensor | None) -> torch.Tensor:
+        mdp = self.mdp
+        succ = mdp.successors if s is None else mdp.successors.index_select(0, s)
+        probs = mdp.probs if s is None else mdp.probs.index_select(0, s)
+        n_pairs = succ.numel()
+        if s is not None and 2 * n_pairs < mdp.n_rows:
+            # Few states: evaluate f only on the rows their successors reach.
+            rows, inverse = torch.unique(succ.reshape(-1), return_inverse=True)
+            f_succ = self.f(rows).index_select(0, inverse)
+        else:
+            # One pass of f over every row, then a gather: O(S A K + net(N)).
+            # index_select on the flat table is much faster than fancy indexing.
+            f_succ = self.f().index_select(0, succ.reshape(-1))
+        f_succ = f_succ.view(succ.shape)
+        if succ.shape[-1] == 1:
+            return f_succ.squeeze(-1)  # deterministic: probs are all 1
+        return (f_succ * probs).sum(-1)
+
+    def value(self, states: Any = None) -> torch.Tensor:
+        """Eq. 7: ``V*(s) = backup_a Q*(s, a)`` -> ``[B]``."""
+        return self.backup(self.q(states), dim=-1)
+
+    def reward(self, states: Any = None) -> torch.Tensor:
+        """Eq. 8: ``r(s) = f(s) - gamma V*(s)`` -> ``[B]``."""
+        s = self._states(states)
+        f_s = self.f(s) if s is not None else self.f(torch.arange(self.mdp.n_states))
+        return f_s - self.gamma * self.backup(self._q(s), dim=-1)
+
+    def log_policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
+        """Eq. 9 in log form: ``log softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
+        return torch.log_softmax(self.q(states) * float(beta), dim=-1)
+
+    def policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
+        """Eq. 9: the Boltzmann policy ``softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
+        return torch.softmax(self.q(states) * float(beta), dim=-1)
+
+    # ----------------------------------------------------------------- persistence
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments needed to rebuild this model (without the MDP)."""
+        backup = self.backup
+        return {
+            "hidden": list(self.f_net.hidden),
+            "activation": self.f_net.activation,
+            "backup": type(backup).__name__,
+            "backup_k": getattr(backup, "k", None),
+            "seed": self.seed,
+        }
+
+    def save(self, path: str | os.PathLike[str], include_mdp: bool = True) -> None:
+        """Write parameters, configuration and (by default) the MDP, atomically."""
+        from vrirl.report import atomic_torch_save
+
+        payload: dict[str, Any] = {
+            "format": "vrirl.VRModel/1",
+            "config": self.config(),
+            "state_dict": {k: v.cpu() for k, v in self.state_dict().items()},
+        }
+        if include_mdp:
+            mdp = self.mdp
+            payload["mdp"] = {
+                "successors": mdp.successors.cpu(),
+                "probs": mdp.probs.cpu(),
+                "features": mdp.features.cpu(),
+                "gamma": mdp.gamma,
+            }
+        atomic_torch_save(payload, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        mdp: TabularMDP | None = None,
+        device: str | torch.device | None = "cpu",
+    ) -> VRModel:
+        """Rebuild a saved model; ``mdp`` overrides (or supplies) the saved MDP."""
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ValueError(f"{path}: not a readable vrirl model ({exc})") from exc
+        if not isinstance(payload, dict) or payload.get("format") != "vrirl.VRModel/1":
+            raise ValueError(f"{path}: not a vrirl model file")
+        if mdp is None:
+            if "mdp" not in payload:
+                raise ValueError(f"{path}: saved without its MDP; pass mdp=")
+            mdp = TabularMDP(**payload["mdp"])
+        cfg = payload["config"]
+        model = cls(
+            mdp,
+            hidden=tuple(cfg["hidden"]),
+            activation=cfg["activation"],
+            backup=_backup_from_config(cfg),
+            device=device,
+            seed=cfg["seed"],
+        )
+        model.load_state_dict(payload["state_dict"])
+        return model
+
+
+def _backup_from_config(cfg: dict[str, Any]) -> Backup:
+    from vrirl.backups import GeneralizedSoftmax, LogSumExp, Max
+
+    name = cfg["backup"]
+    if name == "GeneralizedSoftmax":
+        return GeneralizedSoftmax(float(cfg["backup_k"]))
+    return {"Max": Max, "LogSumExp": LogSumExp}.get(name, Max)()
