@@ -112,6 +112,14 @@ def fit_irl(
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
+    if not model.is_tabular:  # continuous hook: state vectors, chunked over frames
+        from vrirl.continuous import fit_irl_continuous
+
+        return fit_irl_continuous(
+            model, states, actions, beta=beta, motion=motion, steps=steps, lr=lr,
+            batch_size=batch_size, holdout=holdout, tol=tol, patience=patience,
+            eval_fn=eval_fn, eval_every=eval_every, seed=seed, callback=callback,
+        )  # fmt: skip
     steps = _check_positive_int(steps, "steps")
     eval_every = _check_positive_int(eval_every, "eval_every")
     batch_size = _check_positive_int(batch_size, "batch_size", allow_none=True)

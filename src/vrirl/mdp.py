@@ -258,6 +258,7 @@ class ContinuousModel(Protocol):
     """
 
     n_actions: int
+    state_dim: int
     gamma: float
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

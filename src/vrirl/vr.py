@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from vrirl.backups import Backup, get_backup
-from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
 
 __all__ = ["VRFunction", "VRModel", "resolve_device"]
 
@@ -110,29 +110,40 @@ class VRModel(nn.Module):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        if not isinstance(mdp, TabularMDP):
-            raise TypeError(f"mdp: expected a TabularMDP, got {type(mdp).__name__}")
         dev = resolve_device(device)
-        self.mdp = mdp.to(dev)
         self.backup = get_backup(backup)
         self.seed = int(seed)
-        feats = self.mdp.features
+        if isinstance(mdp, TabularMDP):
+            self.mdp = mdp.to(dev)
+            feats = self.mdp.features
+            n_in = feats.shape[1]
+            mean = feats.mean(0).cpu()
+            std = feats.std(0, unbiased=False).cpu() if feats.shape[0] > 1 else None
+        elif isinstance(mdp, ContinuousModel):
+            # continuous hook: state vectors are the features (vrirl.continuous).
+            self.mdp = mdp.to(dev) if hasattr(mdp, "to") else mdp
+            n_in = int(mdp.state_dim)
+            mean = getattr(mdp, "feature_mean", None)
+            std = getattr(mdp, "feature_std", None)
+        else:
+            raise TypeError(
+                f"mdp: expected a TabularMDP or a ContinuousModel, got {type(mdp).__name__}"
+            )
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
-            self.f_net = VRFunction(
-                feats.shape[1],
-                hidden,
-                activation,
-                mean=feats.mean(0).cpu(),
-                std=feats.std(0, unbiased=False).cpu() if feats.shape[0] > 1 else None,
-            )
+            self.f_net = VRFunction(n_in, hidden, activation, mean=mean, std=std)
         self.f_net.to(dev)
+
+    @property
+    def is_tabular(self) -> bool:
+        """True for a ``TabularMDP``; False for a continuous model (state vectors)."""
+        return isinstance(self.mdp, TabularMDP)
 
     # ------------------------------------------------------------------------- basics
     @property
     def device(self) -> torch.device:
         """The device of the parameters and the MDP's tensors."""
-        return self.mdp.device
+        return self.f_net.mean.device
 
     @property
     def gamma(self) -> float:
@@ -160,7 +171,14 @@ class VRModel(nn.Module):
 
     # ------------------------------------------------------------------ eqs. 6 to 8
     def q(self, states: Any = None) -> torch.Tensor:
-        """Eq. 6: ``Q*(s, a) = sum_k probs[s,a,k] f(successors[s,a,k])`` -> ``[B, A]``."""
+        """Eq. 6: ``Q*(s, a) = sum_k probs[s,a,k] f(successors[s,a,k])`` -> ``[B, A]``.
+
+        ``states``: int ``[B]`` indices (tabular) or float ``[B, d]`` vectors (continuous).
+        """
+        if not self.is_tabular:  # continuous hook
+            from vrirl.continuous import continuous_q
+
+            return continuous_q(self, states)
         return self._q(self._states(states))
 
     def _q(self, s: torch.Tensor | None) -> torch.Tensor:
@@ -187,6 +205,9 @@ class VRModel(nn.Module):
 
     def reward(self, states: Any = None) -> torch.Tensor:
         """Eq. 8: ``r(s) = f(s) - gamma V*(s)`` -> ``[B]``."""
+        if not self.is_tabular:  # continuous hook: f evaluated on the state vectors
+            x = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+            return self.f_net(x) - self.gamma * self.value(x)
         s = self._states(states)
         f_s = self.f(s) if s is not None else self.f(torch.arange(self.mdp.n_states))
         return f_s - self.gamma * self.backup(self._q(s), dim=-1)

@@ -128,7 +128,10 @@ class ObjectGrid:
         if not (math.isfinite(beta) and beta >= 0):
             raise ValueError(f"beta: expected a finite non-negative number, got {beta!r}")
         gen = torch.Generator().manual_seed(seed)
-        policy = torch.softmax(beta * self.q, dim=-1)  # float64 [S, A]
+        # Inverse-CDF sampling on the cumulative policy: one searchsorted per step is far
+        # cheaper than torch.multinomial over [n, A] rows.
+        cdf = torch.softmax(beta * self.q, dim=-1).cumsum(-1)  # float64 [S, A]
+        cdf[:, -1] = 1.0  # guard against round-off below the last draw
         mdp = self._mdp
         n_states = mdp.n_states
         states = torch.empty(n_trajectories, length + 1, dtype=torch.int64)
@@ -136,7 +139,9 @@ class ObjectGrid:
         states[:, 0] = torch.randint(n_states, (n_trajectories,), generator=gen)
         for t in range(length):
             s = states[:, t]
-            a = torch.multinomial(policy.index_select(0, s), 1, generator=gen).squeeze(1)
+            u = torch.rand(n_trajectories, 1, generator=gen, dtype=torch.float64)
+            a = torch.searchsorted(cdf.index_select(0, s), u, right=True).squeeze(1)
+            a = a.clamp_(max=cdf.shape[1] - 1)
             actions[:, t] = a
             succ = mdp.successors[s, a]  # [n, K]
             if succ.shape[1] == 1:

@@ -1,0 +1,585 @@
+"""MaxEnt IRL baselines on the sparse tabular model.
+
+``MaxEntIRL`` is Ziebart et al. (2008), "Maximum Entropy Inverse Reinforcement Learning"
+(AAAI), with a linear reward on standardised state features; ``DeepMaxEntIRL`` is
+Wulfmeier et al. (2016), "Maximum Entropy Deep Inverse Reinforcement Learning"
+(arXiv:1507.04888), the same gradient backpropagated into an MLP reward. Both solve the
+MDP inside every gradient step, which is what the VR function avoids.
+
+The model (one for both, and the one the tests check by brute force)
+---------------------------------------------------------------------
+A demonstration is ``tau = (s_0, a_0, s_1, ..., a_{L-1}, s_L)``. The reward is received on
+arrival, as everywhere in ``vrirl``, and step ``t`` is weighted by ``w_t = gamma^t``
+(``discount=True``, the default) or ``w_t = 1``: the return is
+``R(tau) = sum_t w_t r(s_{t+1})``. The time-indexed soft policy comes from the
+finite-horizon soft Bellman recursion over the demonstrations' horizon ``L``::
+
+    V_L = 0
+    Q_t(s, a) = sum_k probs[s, a, k] (w_t r(s'_k) + V_{t+1}(s'_k)),   s'_k = successors[s, a, k]
+    V_t(s) = log sum_a exp Q_t(s, a),      pi_t(a | s) = exp(Q_t(s, a) - V_t(s)).
+
+With deterministic dynamics ``P(tau | s_0) = prod_t pi_t(a_t | s_t) = exp(R(tau) - V_0(s_0))``,
+exactly Ziebart's ``P(tau) ~ exp(R(tau))``; with stochastic dynamics ``pi`` is the maximum
+causal entropy policy (Ziebart et al. 2010) that matches the weighted visitation. The
+log-likelihood of ``n`` demonstrations, ``l(r) = (1/n) sum_i sum_t log pi_t(a^i_t | s^i_t)``,
+then has the gradient
+
+    dl/dr = mu_D - mu_pi,    mu_D = (1/n) sum_i sum_t w_t e(s^i_{t+1}),
+                             mu_pi = E_pi[sum_t w_t e(s_{t+1}) | s_0 ~ D_0],
+
+the (discounted, with ``w_t = gamma^t``) visitation counts of arrival states, ``D_0`` the
+demonstrations' empirical start distribution. It is exact for deterministic dynamics; for
+stochastic dynamics the two differ by a term of zero mean under the model's transitions
+(the usual MaxEnt estimator: ``mu_D`` counts the states the demonstrations actually
+reached rather than the expected ones).
+
+Why ``w_t r`` rather than ``r + gamma V_{t+1}``: writing ``V_t = gamma^t Vh_t`` turns the
+recursion into the core's ``Qh_t = sum_k probs (r + gamma Vh_{t+1})`` with the soft
+backup taken at inverse temperature ``gamma^t``. Keeping unit temperature at every step
+instead (the core's ``soft_value_iteration`` run for ``L`` steps) makes ``mu_D - mu_pi``
+the gradient of ``sum_t gamma^t log pi_t``, a discounted pseudo-likelihood rather than the
+likelihood of the demonstrations; this choice keeps the reported loss a true likelihood and
+its gradient the visitation difference. ``discount=False`` is Ziebart's undiscounted model.
+
+Everything uses the sparse successor tables (``index_select`` gathers, ``index_add_``
+scatters); no ``S x A x S`` array is built.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.result import FitResult
+
+__all__ = [
+    "DeepMaxEntIRL",
+    "MaxEntIRL",
+    "empirical_visitation",
+    "expected_visitation",
+    "fit_maxent",
+    "soft_backward_pass",
+    "start_distribution",
+    "trajectory_log_likelihood",
+]
+
+Callback = Callable[[dict[str, Any]], None]
+
+
+# ------------------------------------------------------------------------------ validation
+def _int_tensor(x: Any, name: str) -> torch.Tensor:
+    """An int64 tensor from integer (or integral float) input; ValueError naming ``name``."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    else:
+        try:
+            arr = np.asarray(x)
+        except Exception as exc:  # ragged nested lists and the like
+            raise ValueError(f"{name}: expected an integer array ({exc})") from None
+        if arr.dtype == object or arr.dtype.kind not in "biuf":
+            raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+    if t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"{name}: expected integer indices, got dtype {t.dtype}")
+    if t.is_floating_point():
+        # Integral floats (e.g. a float array of indices) are accepted; anything else is a bug.
+        if t.numel() and not bool((torch.isfinite(t) & (t == t.round())).all()):
+            raise ValueError(f"{name}: expected integer indices, got non-integral {t.dtype}")
+    return t.to(torch.int64)
+
+
+def _check_range(t: torch.Tensor, n: int, name: str) -> None:
+    bad = (t < 0) | (t >= n)
+    if bool(bad.any()):
+        flat = int(torch.nonzero(bad.reshape(-1))[0, 0])
+        idx = [int(i) for i in np.unravel_index(flat, tuple(t.shape))]
+        raise ValueError(f"{name}{idx} = {int(t.reshape(-1)[flat])} is outside [0, {n})")
+
+
+def _trajectories(
+    states: Any, actions: Any, n_states: int, n_actions: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validated trajectories: states int64 ``[n, L+1]`` and actions int64 ``[n, L]``."""
+    s = _int_tensor(states, "states")
+    a = _int_tensor(actions, "actions")
+    if s.ndim != 2 or s.shape[1] < 2 or s.shape[0] < 1:
+        raise ValueError(
+            f"states: expected trajectories of shape [n, L+1] with n >= 1, L >= 1, "
+            f"got {tuple(s.shape)}"
+        )
+    if a.shape != (s.shape[0], s.shape[1] - 1):
+        raise ValueError(
+            f"actions: expected shape [n, L] = {[s.shape[0], s.shape[1] - 1]} to match "
+            f"states {tuple(s.shape)}, got {tuple(a.shape)}"
+        )
+    _check_range(s, n_states, "states")
+    _check_range(a, n_actions, "actions")
+    return s.to(device), a.to(device)
+
+
+def _check_horizon(horizon: Any, name: str = "horizon") -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {horizon!r}")
+    return int(horizon)
+
+
+def _reward_vector(mdp: TabularMDP, reward: Any) -> torch.Tensor:
+    """``reward`` as a floating ``[S]`` tensor on the MDP's device, keeping autograd."""
+    if isinstance(reward, torch.Tensor):
+        r = reward if reward.is_floating_point() else reward.float()
+    else:
+        r = as_tensor(reward, torch.float32, "reward")
+    r = r.to(mdp.device).reshape(-1)
+    if r.shape[0] != mdp.n_states:
+        raise ValueError(f"reward: expected shape [S={mdp.n_states}], got {tuple(r.shape)}")
+    if not bool(torch.isfinite(r.detach()).all()):
+        raise ValueError("reward: contains non-finite values")
+    return r
+
+
+def _weights(gamma: float, horizon: int, discount: bool) -> list[float]:
+    """Per-step weights ``w_t``: ``gamma^t`` or 1 (see the module docstring)."""
+    return [gamma**t if discount else 1.0 for t in range(horizon)]
+
+
+# ----------------------------------------------------------------------------- the passes
+class _Tables:
+    """The successor tables flattened once for the passes.
+
+    Zero-probability padding may point at feature rows ``>= S`` even in a full model; it
+    is redirected to row 0 so that gathers over the ``S`` modelled states stay in range
+    (its weight is 0, so the value read there never matters).
+    """
+
+    def __init__(self, mdp: TabularMDP) -> None:
+        mdp.require_full("MaxEnt IRL")
+        succ = mdp.successors
+        succ = torch.where(succ < mdp.n_states, succ, torch.zeros_like(succ))
+        self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
+        self.shape = tuple(succ.shape)
+        self.flat = succ.reshape(-1).contiguous()
+        self.probs = mdp.probs
+        self.deterministic = mdp.n_successors == 1
+
+    def expect(self, values: torch.Tensor) -> torch.Tensor:
+        """``sum_k probs[s, a, k] values[succ[s, a, k]]`` -> ``[S, A]``."""
+        gathered = values.index_select(0, self.flat)
+        if self.deterministic:
+            # K = 1 rows have probability 1 (up to the model's tolerance): skip the product.
+            return gathered.view(self.n_states, self.n_actions)
+        return (gathered.view(self.shape) * self.probs.to(values.dtype)).sum(-1)
+
+    def backward(self, reward: torch.Tensor, weights: Sequence[float]) -> torch.Tensor:
+        horizon = len(weights)
+        log_pi = reward.new_empty(horizon, self.n_states, self.n_actions)
+        v = torch.zeros_like(reward)
+        for t in range(horizon - 1, -1, -1):
+            q = self.expect(weights[t] * reward + v)
+            # torch.logsumexp subtracts the row max first, so large rewards do not overflow.
+            v = torch.logsumexp(q, dim=-1)
+            log_pi[t] = q - v.unsqueeze(-1)
+        return log_pi
+
+    def forward(
+        self, log_pi: torch.Tensor, start: torch.Tensor, weights: Sequence[float]
+    ) -> torch.Tensor:
+        d = start.to(log_pi.dtype)
+        visits = torch.zeros_like(d)
+        probs = self.probs.to(log_pi.dtype)
+        for t in range(log_pi.shape[0]):
+            flow = d.unsqueeze(-1) * log_pi[t].exp()  # [S, A] mass taking a in s at t
+            if self.deterministic:
+                flow = flow.reshape(-1)
+            else:
+                flow = (flow.unsqueeze(-1) * probs).reshape(-1)
+            d = torch.zeros_like(d).index_add_(0, self.flat, flow)
+            visits = visits + weights[t] * d
+        return visits
+
+
+def soft_backward_pass(
+    mdp: TabularMDP, reward: Any, horizon: int, *, discount: bool = True
+) -> torch.Tensor:
+    """The time-indexed soft policy of the finite-horizon MaxEnt model.
+
+    Ziebart et al. (2008), Algorithm 1 (backward pass), in its causal form (Ziebart et al.
+    2010) with the reward on arrival and step weights ``w_t`` (see the module docstring):
+    ``Q_t(s, a) = sum_k probs[s, a, k] (w_t r(s'_k) + V_{t+1}(s'_k))``, ``V_L = 0``,
+    ``V_t = logsumexp_a Q_t``.
+
+    Args:
+        mdp: a full model (``S`` states, ``A`` actions).
+        reward: ``[S]`` reward on arrival. Float tensors keep their dtype and autograd
+            (float64 for exact checks); anything else becomes float32.
+        horizon: ``L >= 1``, the number of decisions.
+        discount: weight step ``t`` by ``gamma^t`` (default) or by 1.
+
+    Returns:
+        ``log_policy [L, S, A]``: ``log pi_t(a | s)`` for ``t = 0..L-1``.
+    """
+    horizon = _check_horizon(horizon)
+    r = _reward_vector(mdp, reward)
+    return _Tables(mdp).backward(r, _weights(mdp.gamma, horizon, discount))
+
+
+def _log_policy(mdp: TabularMDP, log_policy: Any) -> torch.Tensor:
+    lp = (
+        log_policy
+        if isinstance(log_policy, torch.Tensor)
+        else as_tensor(log_policy, torch.float32, "log_policy")
+    )
+    if lp.ndim != 3 or tuple(lp.shape[1:]) != (mdp.n_states, mdp.n_actions) or lp.shape[0] < 1:
+        raise ValueError(
+            f"log_policy: expected shape [L, S={mdp.n_states}, A={mdp.n_actions}], "
+            f"got {tuple(lp.shape)}"
+        )
+    return lp.to(mdp.device)
+
+
+def expected_visitation(
+    mdp: TabularMDP, log_policy: Any, start_dist: Any, *, discount: bool = True
+) -> torch.Tensor:
+    """Expected visitation of arrival states under the time-indexed policy.
+
+    Ziebart et al. (2008), Algorithm 1 (forward pass): ``D_0 = start_dist``,
+    ``D_{t+1}(s') = sum_{s, a, k: s'_k = s'} D_t(s) pi_t(a | s) probs[s, a, k]``, scattered
+    with ``index_add_``; returns ``mu_pi = sum_{t=0}^{L-1} w_t D_{t+1}``, ``w_t = gamma^t``
+    (default) or 1. The start states are not counted: the reward is received on arrival.
+
+    Args:
+        mdp: the model ``log_policy`` was computed on.
+        log_policy: ``[L, S, A]`` from ``soft_backward_pass`` (L is its first dimension).
+        start_dist: ``[S]`` start distribution (e.g. ``start_distribution(states[:, 0])``).
+        discount: must match the backward pass for the gradient to be exact.
+
+    Returns:
+        ``[S]`` in ``log_policy``'s dtype; it sums to ``sum_t w_t`` times the start mass.
+    """
+    lp = _log_policy(mdp, log_policy)
+    d0 = (
+        start_dist
+        if isinstance(start_dist, torch.Tensor)
+        else as_tensor(start_dist, lp.dtype, "start_dist")
+    )
+    d0 = d0.to(mdp.device).reshape(-1)
+    if d0.shape[0] != mdp.n_states:
+        raise ValueError(f"start_dist: expected shape [S={mdp.n_states}], got {tuple(d0.shape)}")
+    return _Tables(mdp).forward(lp, d0, _weights(mdp.gamma, lp.shape[0], discount))
+
+
+def empirical_visitation(
+    states: Any, n_states: int, *, gamma: float = 1.0, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Empirical visitation of arrival states, ``mu_D = (1/n) sum_i sum_t gamma^t e(s^i_{t+1})``.
+
+    Ziebart et al. (2008), the empirical feature counts in state space. Pass
+    ``gamma=mdp.gamma`` to match ``discount=True`` in the passes (default 1: plain counts).
+
+    Args:
+        states: int ``[n, L+1]`` trajectories; ``states[:, 1:]`` are counted.
+        n_states: ``S``.
+
+    Returns:
+        ``[S]`` of ``dtype`` on the states' device.
+    """
+    s = _int_tensor(states, "states")
+    if s.ndim != 2 or s.shape[1] < 2 or s.shape[0] < 1:
+        raise ValueError(f"states: expected shape [n, L+1] with n, L >= 1, got {tuple(s.shape)}")
+    _check_range(s, n_states, "states")
+    arrivals = s[:, 1:]
+    w = torch.tensor(
+        [gamma**t for t in range(arrivals.shape[1])], dtype=dtype, device=s.device
+    ).expand(arrivals.shape)
+    out = torch.zeros(n_states, dtype=dtype, device=s.device)
+    return out.index_add_(0, arrivals.reshape(-1), w.reshape(-1)) / s.shape[0]
+
+
+def start_distribution(
+    start_states: Any, n_states: int, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """The empirical distribution ``[S]`` of start states ``[n]`` (``states[:, 0]``)."""
+    s = _int_tensor(start_states, "start_states").reshape(-1)
+    if s.numel() == 0:
+        raise ValueError("start_states: no start states")
+    _check_range(s, n_states, "start_states")
+    return torch.bincount(s, minlength=n_states).to(dtype) / s.numel()
+
+
+def trajectory_log_likelihood(log_policy: Any, states: Any, actions: Any) -> torch.Tensor:
+    """``log prod_t pi_t(a_t | s_t)`` of each demonstration ``[n]``.
+
+    The reward-dependent part of the trajectory log-probability (the dynamics' factor
+    ``prod_t P(s_{t+1} | s_t, a_t)`` does not depend on the reward); its mean over the
+    demonstrations is the ``l(r)`` whose gradient is ``mu_D - mu_pi`` (module docstring).
+
+    Args:
+        log_policy: ``[H, S, A]`` with ``H >= L``.
+        states, actions: int ``[n, L+1]`` and ``[n, L]`` (only ``states[:, :L]`` are used).
+
+    Returns:
+        ``[n]`` in ``log_policy``'s dtype, differentiable through it.
+    """
+    lp = (
+        log_policy
+        if isinstance(log_policy, torch.Tensor)
+        else as_tensor(log_policy, torch.float32, "log_policy")
+    )
+    if lp.ndim != 3:
+        raise ValueError(f"log_policy: expected shape [L, S, A], got {tuple(lp.shape)}")
+    s, a = _trajectories(states, actions, lp.shape[1], lp.shape[2], lp.device)
+    horizon = a.shape[1]
+    if horizon > lp.shape[0]:
+        raise ValueError(f"actions: {horizon} steps exceed the policy's horizon {lp.shape[0]}")
+    t = torch.arange(horizon, device=lp.device).expand(a.shape)
+    return lp[t, s[:, :-1], a].sum(-1)
+
+
+# ----------------------------------------------------------------------------- the models
+class MaxEntIRL(nn.Module):
+    """MaxEnt IRL's linear reward ``r(s) = w . phi~(s)`` (Ziebart et al. 2008).
+
+    ``phi~`` are the MDP's features of the ``S`` modelled states standardised per column
+    (zero mean, unit variance; constant columns become 0), so one learning rate suits any
+    feature scale. There is no bias: a constant added to ``r`` shifts every return from a
+    given start state equally and leaves the likelihood unchanged. ``w`` starts at 0 (the
+    uniform policy); the problem is concave in ``w``, so the start does not matter.
+
+    Args:
+        mdp: a full model (MaxEnt's passes need transitions for every reachable state).
+        device: where the model and passes live (default: the MDP's device).
+        seed: seeds the parameter initialisation (used by the deep variant).
+    """
+
+    def __init__(
+        self, mdp: TabularMDP, *, device: torch.device | str | None = None, seed: int = 0
+    ) -> None:
+        super().__init__()
+        mdp.require_full(type(self).__name__)
+        dev = mdp.device if device is None else torch.device(device)
+        self.mdp = mdp.to(dev)
+        phi = self.mdp.features[: self.mdp.n_states].double()
+        std = phi.std(0, unbiased=False)
+        std = torch.where(std > 1e-12, std, torch.ones_like(std))
+        self.register_buffer("phi", ((phi - phi.mean(0)) / std).float())
+        self._tables = _Tables(self.mdp)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.net = self._build(self.mdp.n_features).to(dev)
+
+    def _build(self, n_features: int) -> nn.Module:
+        lin = nn.Linear(n_features, 1, bias=False)
+        nn.init.zeros_(lin.weight)
+        return lin
+
+    @property
+    def device(self) -> torch.device:
+        """The device of the parameters and passes."""
+        return self.mdp.device
+
+    @property
+    def weights(self) -> torch.Tensor:
+        """The linear weights ``w [d]`` on the standardised features (MaxEntIRL only)."""
+        return self.net.weight.detach().reshape(-1)
+
+    def reward(self, states: Any = None) -> torch.Tensor:
+        """The reward on arrival, float32.
+
+        Args:
+            states: int indices of any shape into the ``S`` modelled states; None (default)
+                means all of them.
+
+        Returns:
+            ``[S]`` (or ``states``' shape), differentiable in the parameters.
+        """
+        r = self.net(self.phi).squeeze(-1)
+        if states is None:
+            return r
+        s = _int_tensor(states, "states").to(self.device)
+        _check_range(s, self.mdp.n_states, "states")
+        return r[s]
+
+    def log_policy(self, horizon: int, *, discount: bool = True) -> torch.Tensor:
+        """The model's time-indexed soft policy ``[L, S, A]`` (no autograd)."""
+        with torch.no_grad():
+            return self._tables.backward(
+                self.reward(), _weights(self.mdp.gamma, _check_horizon(horizon), discount)
+            )
+
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+class DeepMaxEntIRL(MaxEntIRL):
+    """Deep MaxEnt IRL's MLP reward ``r(s) = MLP(phi~(s))`` (Wulfmeier et al. 2016).
+
+    Same features, passes and gradient as ``MaxEntIRL``; the visitation difference is
+    backpropagated through the network (their eq. 10-11).
+
+    Args:
+        mdp: a full model.
+        hidden: hidden layer widths (default ``(64, 64)``).
+        activation: ``"tanh"`` (default) or ``"relu"``.
+        device: where the model lives (default: the MDP's device).
+        seed: seeds PyTorch's default initialisation of the layers.
+    """
+
+    def __init__(
+        self,
+        mdp: TabularMDP,
+        *,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "tanh",
+        device: torch.device | str | None = None,
+        seed: int = 0,
+    ) -> None:
+        hidden = tuple(hidden)
+        if any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
+            raise ValueError(f"hidden: expected positive layer widths, got {hidden!r}")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"activation: expected one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        self._hidden, self._activation = hidden, activation
+        super().__init__(mdp, device=device, seed=seed)
+
+    def _build(self, n_features: int) -> nn.Module:
+        layers: list[nn.Module] = []
+        width = n_features
+        for h in self._hidden:
+            layers += [nn.Linear(width, h), _ACTIVATIONS[self._activation]()]
+            width = h
+        layers.append(nn.Linear(width, 1))
+        return nn.Sequential(*layers)
+
+
+# ---------------------------------------------------------------------------------- fitting
+def fit_maxent(
+    model: MaxEntIRL,
+    states: Any,
+    actions: Any,
+    *,
+    steps: int = 200,
+    lr: float = 0.05,
+    optimizer: str = "adam",
+    horizon: int | None = None,
+    discount: bool = True,
+    weight_decay: float = 0.0,
+    eval_fn: Callable[[MaxEntIRL], dict[str, Any]] | None = None,
+    eval_every: int = 10,
+    callback: Callback | None = None,
+    seed: int = 0,
+) -> FitResult:
+    """Fit a MaxEnt reward to demonstrated trajectories by maximum likelihood.
+
+    Each step runs the soft backward pass and the forward visitation pass over the
+    demonstrations' horizon (Ziebart et al. 2008, Algorithm 1) and ascends
+    ``dl/dr = mu_D - mu_pi`` through the reward model (Wulfmeier et al. 2016, eq. 11): the
+    surrogate ``-(mu_D - mu_pi) . r`` has exactly that gradient, so autograd differentiates
+    only the reward network, never the passes. Calling convention as ``vrirl.fit_irl``.
+
+    Args:
+        model: ``MaxEntIRL`` or ``DeepMaxEntIRL``, updated in place.
+        states: int ``[n, L+1]`` trajectories (numpy or torch).
+        actions: int ``[n, L]``.
+        steps: optimiser updates (default 200).
+        lr: learning rate (default 0.05, for Adam on the linear model; 1e-2 suits the MLP).
+        optimizer: ``"adam"`` (default) or ``"sgd"``.
+        horizon: use the first ``H <= L`` steps of each demonstration (default: all ``L``).
+        discount: weight step ``t`` by ``gamma^t`` (default) or 1, in both passes and in
+            ``mu_D`` (module docstring).
+        weight_decay: the optimiser's L2 weight decay (default 0).
+        eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
+        eval_every: steps between history rows (default 10); step 0 and the last step
+            always get one.
+        callback: called with each history row.
+        seed: for parity with ``fit_irl``; the full-batch fit is deterministic.
+
+    Returns:
+        ``FitResult``. Rows carry ``step``, ``loss`` (negative log-likelihood per
+        demonstrated step, ``-l(r) / H``, at the parameters the step started from, as in
+        ``fit_irl``), ``trajectory_nll`` (``-l(r)``) and ``seconds``. The model ends
+        with the last step's parameters.
+    """
+    if not isinstance(model, MaxEntIRL):
+        raise ValueError(f"model: expected a MaxEntIRL or DeepMaxEntIRL, got {type(model)!r}")
+    for name, value, least in (("steps", steps, 0), ("eval_every", eval_every, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name}: expected an integer >= {least}, got {value!r}")
+    lr = float(lr)
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
+    mdp, dev = model.mdp, model.device
+    s, a = _trajectories(states, actions, mdp.n_states, mdp.n_actions, dev)
+    if horizon is not None:
+        horizon = _check_horizon(horizon)
+        if horizon > a.shape[1]:
+            raise ValueError(
+                f"horizon: expected at most the demonstrations' L = {a.shape[1]}, got {horizon}"
+            )
+        s, a = s[:, : horizon + 1], a[:, :horizon]
+    horizon = a.shape[1]
+    params = [p for p in model.parameters() if p.requires_grad]
+    if optimizer == "adam":
+        opt: torch.optim.Optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    elif optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=lr, weight_decay=weight_decay)
+    else:
+        raise ValueError(f"optimizer: expected 'adam' or 'sgd', got {optimizer!r}")
+
+    weights = _weights(mdp.gamma, horizon, discount)
+    mu_d = empirical_visitation(s, mdp.n_states, gamma=mdp.gamma if discount else 1.0)
+    d0 = start_distribution(s[:, 0], mdp.n_states)
+    tables = model._tables
+    t_idx = torch.arange(horizon, device=dev).expand(a.shape)
+    s_now = s[:, :-1]
+
+    def nll(log_pi: torch.Tensor) -> float:
+        return -float(log_pi[t_idx, s_now, a].double().sum(-1).mean())
+
+    result = FitResult()
+    t0 = time.perf_counter()
+
+    def record(step: int, traj_nll: float) -> None:
+        row: dict[str, Any] = {
+            "step": step,
+            "loss": traj_nll / horizon,
+            "trajectory_nll": traj_nll,
+            "seconds": time.perf_counter() - t0,
+        }
+        if eval_fn is not None:
+            with torch.no_grad():
+                row.update(eval_fn(model))
+        result.history.append(row)
+        if callback is not None:
+            callback(row)
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        if steps == 0:
+            record(0, nll(model.log_policy(horizon, discount=discount)))
+        for step in range(1, steps + 1):
+            opt.zero_grad(set_to_none=True)
+            r = model.reward()
+            with torch.no_grad():
+                log_pi = tables.backward(r.detach(), weights)
+                mu_pi = tables.forward(log_pi, d0, weights)
+                traj_nll = nll(log_pi)
+            if step == 1:
+                record(0, traj_nll)
+            # d(-l)/dr = -(mu_D - mu_pi); the surrogate carries it into the parameters.
+            surrogate = -torch.dot(mu_d - mu_pi, r)
+            surrogate.backward()
+            opt.step()
+            if step % eval_every == 0 or step == steps:
+                record(step, traj_nll)
+    result.steps = steps
+    result.best_step = steps
+    result.seconds = time.perf_counter() - t0
+    return result

@@ -1,0 +1,59 @@
+"""The ``vrirl`` command line: one module per subcommand, each with ``register(subparsers)``.
+
+Every subcommand takes ``--seed`` and ``--device``, shows progress bars on long work and
+writes a report directory (JSON metrics, arrays, PNG plots) atomically. User errors print
+one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Sequence
+
+from vrirl.cli.common import CliError, Parser
+
+__all__ = ["main"]
+
+# Subcommand modules under vrirl.cli; each defines register(subparsers).
+_COMMANDS = ("grid", "fit", "sweep", "bench", "jigsaws")
+
+
+def build_parser() -> Parser:
+    """The top-level parser with every available subcommand registered."""
+    from vrirl import __version__
+
+    parser = Parser(
+        prog="vrirl",
+        description="Model-based IRL and RL with a VR function f = r + gamma V* (Li & Burdick).",
+    )
+    parser.add_argument("--version", action="version", version=f"vrirl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub.required = True
+    for name in _COMMANDS:
+        try:
+            module = importlib.import_module(f"vrirl.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"vrirl.cli.{name}":
+                continue  # subcommand not installed in this build
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``vrirl`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except CliError as exc:
+        sys.stderr.write(f"vrirl {args.command}: error: {exc}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"vrirl {args.command}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""Shared fixtures: tiny MDPs with hand-derived answers and random stochastic MDPs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import TabularMDP
+
+
+def random_mdp(
+    n_states: int = 30, n_actions: int = 4, k: int = 3, d: int = 5, gamma: float = 0.9,
+    seed: int = 0, n_extra_rows: int = 0,
+) -> TabularMDP:  # fmt: skip
+    """A random stochastic MDP with K successors per (s, a); extra rows make it partial."""
+    rng = np.random.default_rng(seed)
+    n_rows = n_states + n_extra_rows
+    succ = rng.integers(0, n_rows if n_extra_rows else n_states, size=(n_states, n_actions, k))
+    probs = rng.dirichlet(np.ones(k), size=(n_states, n_actions))
+    feats = rng.normal(size=(n_rows, d))
+    return TabularMDP(succ, probs, feats, gamma)
+
+
+@pytest.fixture
+def two_state_mdp() -> TabularMDP:
+    """States {0, 1}; action 0 stays, action 1 switches; one-hot features; gamma 0.9."""
+    succ = np.array([[[0], [1]], [[1], [0]]])
+    probs = np.ones((2, 2, 1))
+    return TabularMDP(succ, probs, np.eye(2), 0.9)
+
+
+@pytest.fixture(autouse=True)
+def _deterministic() -> None:
+    torch.manual_seed(0)

@@ -1,0 +1,134 @@
+"""fit_irl and fit_rl: inputs, likelihood increase, counts == pairs, recovery, RL accuracy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_mdp
+
+from vrirl import VRModel, fit_irl, fit_rl, pearson, q_error, value_iteration
+from vrirl.envs import ObjectGrid
+from vrirl.fit import _nll
+from vrirl.motion import Boltzmann
+
+
+def test_count_aggregation_equals_the_per_pair_loss():
+    mdp = random_mdp(n_states=12, n_actions=4, seed=1)
+    model = VRModel(mdp, hidden=(8,), device="cpu")
+    rng = np.random.default_rng(0)
+    s, a = rng.integers(0, 12, 500), rng.integers(0, 4, 500)
+    from vrirl.demos import pair_counts
+
+    rows, counts = pair_counts(torch.as_tensor(s), torch.as_tensor(a), 12, 4)
+    loss, _ = _nll(model, rows, counts, 500, Boltzmann(2.0))
+    per_pair = -model.log_policy(2.0)[torch.as_tensor(s), torch.as_tensor(a)].mean()
+    assert float(loss.detach()) == pytest.approx(float(per_pair.detach()), rel=1e-5)
+
+
+def test_likelihood_does_not_decrease_on_a_small_problem():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=1)
+    s, a = grid.sample_demos(300, 5, beta=3.0, seed=1)
+    model = VRModel(grid.mdp, hidden=(16,), device="cpu")
+    res = fit_irl(model, s, a, beta=3.0, steps=200, lr=3e-3, holdout=0.0, eval_every=10)
+    losses = res.column("loss")
+    assert losses[-1] < losses[0] - 0.05
+    assert all(b <= a + 1e-4 for a, b in zip(losses, losses[1:], strict=False))
+
+
+def test_trajectory_and_pair_inputs_give_the_same_fit():
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(50, 4, beta=2.0, seed=0)
+    kwargs = dict(beta=2.0, steps=20, holdout=0.0, eval_every=5)
+    m1, m2 = VRModel(grid.mdp, device="cpu"), VRModel(grid.mdp, device="cpu")
+    fit_irl(m1, s, a, **kwargs)
+    fit_irl(m2, s[:, :-1].reshape(-1), a.reshape(-1), **kwargs)
+    with torch.no_grad():
+        assert torch.allclose(m1.f(), m2.f(), atol=1e-6)
+
+
+def test_same_seed_same_result_and_minibatches_run():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=2)
+    s, a = grid.sample_demos(200, 5, beta=3.0, seed=2)
+    outs = []
+    for _ in range(2):
+        m = VRModel(grid.mdp, device="cpu", seed=3)
+        res = fit_irl(m, s, a, beta=3.0, steps=30, batch_size=64, eval_every=10, seed=4)
+        outs.append((m.f().detach(), res.column("holdout_loss")))
+    assert torch.equal(outs[0][0], outs[1][0]) and outs[0][1] == outs[1][1]
+
+
+def test_fit_irl_continues_from_current_parameters_and_centres_f():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=2)
+    s, a = grid.sample_demos(400, 5, beta=3.0, seed=2)
+    m = VRModel(grid.mdp, device="cpu")
+    r1 = fit_irl(m, s, a, beta=3.0, steps=100, holdout=0.0, eval_every=50)
+    r2 = fit_irl(m, s, a, beta=3.0, steps=50, holdout=0.0, eval_every=50)
+    assert r2.history[0]["loss"] == pytest.approx(r1.history[-1]["loss"], abs=2e-3)
+    assert abs(float(m.q().detach().mean())) < 0.2  # the likelihood cannot see the constant
+
+
+def test_maxent_motion_sets_the_soft_backup():
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(50, 4, beta=1.0, seed=0)
+    m = VRModel(grid.mdp, device="cpu")
+    fit_irl(m, s, a, motion="maxent", steps=5)
+    assert type(m.backup).__name__ == "LogSumExp"
+
+
+def test_early_stopping_restores_the_best_held_out_parameters():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=3)
+    s, a = grid.sample_demos(40, 5, beta=1.0, seed=3)  # scarce: overfits
+    m = VRModel(grid.mdp, hidden=(64, 64), device="cpu")
+    res = fit_irl(m, s, a, beta=1.0, steps=3000, lr=3e-2, holdout=0.3, patience=5, eval_every=20)
+    held = res.column("holdout_loss")
+    assert res.stopped_early and res.steps < 3000
+    best = min(held)
+    assert res.history[held.index(best)]["step"] == res.best_step
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(steps=0), "steps: expected a positive integer"),
+        (dict(lr=float("nan")), "lr: expected a finite positive"),
+        (dict(beta=-1.0), "beta: expected a finite positive"),
+        (dict(holdout=1.0), r"holdout: expected a fraction in \[0, 1\)"),
+        (dict(motion="greedy"), "motion: expected 'boltzmann' or 'maxent'"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, message):
+    grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
+    s, a = grid.sample_demos(5, 3, beta=1.0)
+    with pytest.raises(ValueError, match=message):
+        fit_irl(VRModel(grid.mdp, device="cpu"), s, a, **kwargs)
+
+
+def test_bad_demonstrations_are_named():
+    grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
+    m = VRModel(grid.mdp, device="cpu")
+    with pytest.raises(ValueError, match="actions: value 9 at flat index 1 is outside"):
+        fit_irl(m, [0, 1], [0, 9])
+    with pytest.raises(ValueError, match="expected equal shapes, or trajectories"):
+        fit_irl(m, np.zeros((2, 5), int), np.zeros((2, 3), int))
+    with pytest.raises(ValueError, match="states: expected integer indices"):
+        fit_irl(m, [0.5, 1.0], [0, 1])
+
+
+def test_irl_recovers_the_reward_on_a_small_grid():
+    grid = ObjectGrid(dims=2, size=10, n_objects=4, seed=0)
+    s, a = grid.sample_demos(20_000, 10, beta=5.0, seed=0)
+    m = VRModel(grid.mdp, device="cpu")
+    fit_irl(m, s, a, beta=5.0)
+    assert pearson(m.reward(), grid.reward) > 0.9
+
+
+def test_rl_recovers_q_star_on_a_small_grid():
+    grid = ObjectGrid(dims=2, size=8, n_objects=3, seed=1)
+    m = VRModel(grid.mdp, device="cpu")
+    fit_rl(m, rewards=grid.reward, steps=1500)
+    assert q_error(m.q(), grid.q) < 0.02
+    assert type(m.backup).__name__ == "Max"  # fit_rl leaves the model's backup alone
+    with torch.no_grad():
+        v, _ = value_iteration(grid.mdp, m.reward().double())
+    assert q_error(m.value(), v) < 1e-4  # Bellman by construction after fitting too

@@ -1,0 +1,74 @@
+"""TabularMDP: validation with the first offending index, constructors, partial models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+from conftest import random_mdp
+
+from vrirl import TabularMDP
+
+
+def _parts():
+    succ = np.array([[[0, 1], [1, 1]], [[1, 0], [0, 0]]])
+    probs = np.array([[[0.5, 0.5], [1.0, 0.0]], [[0.25, 0.75], [1.0, 0.0]]])
+    return succ, probs, np.eye(2)
+
+
+def test_valid_mdp_has_expected_shapes_and_dtypes():
+    mdp = TabularMDP(*_parts(), gamma=0.5)
+    assert (mdp.n_states, mdp.n_actions, mdp.n_successors, mdp.n_rows) == (2, 2, 2, 2)
+    assert mdp.successors.dtype == torch.int64 and mdp.probs.dtype == torch.float32
+    assert mdp.features.dtype == torch.float32 and mdp.is_full
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda s, p, f: (s[..., :1], p, f), "probs: expected the shape of successors"),
+        (lambda s, p, f: (np.where(s == 1, 7, s), p, f), r"successors\[0, 0, 1\] = 7 is outside"),
+        (lambda s, p, f: (s, p * np.array([1, -1]), f), r"probs\[0, 0, 1\] = -0.5"),
+        (lambda s, p, f: (s, p * 0.9, f), r"probs\[0, 0\] sums to 0.9"),
+        (lambda s, p, f: (s, p, np.array([[1.0, np.nan], [0, 1]])), r"features\[0, 1\]"),
+        (lambda s, p, f: (s, p, f[:1]), "features: need at least S=2 rows"),
+    ],
+)
+def test_validation_names_problem_and_first_index(change, message):
+    with pytest.raises(ValueError, match=message):
+        TabularMDP(*change(*_parts()), gamma=0.9)
+
+
+@pytest.mark.parametrize("gamma", [1.0, -0.1, float("nan")])
+def test_gamma_outside_unit_interval_is_refused(gamma):
+    with pytest.raises(ValueError, match=r"gamma: expected a value in \[0, 1\)"):
+        TabularMDP(*_parts(), gamma=gamma)
+
+
+def test_from_dense_and_from_scipy_agree_with_the_dense_array():
+    rng = np.random.default_rng(1)
+    dense = rng.random((6, 3, 6)) * (rng.random((6, 3, 6)) < 0.4)
+    dense[..., 0] += 1e-3  # every row has a successor
+    dense /= dense.sum(-1, keepdims=True)
+    feats = rng.normal(size=(6, 2))
+    a = TabularMDP.from_dense(dense, feats, 0.8)
+    b = TabularMDP.from_scipy([sp.csr_matrix(dense[:, i, :]) for i in range(3)], feats, 0.8)
+    assert a.n_successors == int((dense > 0).sum(-1).max())
+    for m in (a, b):
+        np.testing.assert_allclose(m.to_dense().numpy(), dense, atol=1e-7)
+
+
+def test_partial_model_is_valid_but_not_full():
+    mdp = random_mdp(n_states=10, n_extra_rows=5, seed=3)
+    assert mdp.n_rows == 15 and mdp.n_states == 10
+    assert not mdp.is_full
+    with pytest.raises(ValueError, match="needs a full model"):
+        mdp.require_full("value_iteration")
+
+
+def test_zero_probability_padding_may_point_outside_modelled_states():
+    succ = np.array([[[0, 2]], [[1, 2]]])  # row 2 exists only as padding target
+    probs = np.array([[[1.0, 0.0]], [[1.0, 0.0]]])
+    mdp = TabularMDP(succ, probs, np.zeros((3, 1)), 0.9)
+    assert mdp.is_full

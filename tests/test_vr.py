@@ -1,0 +1,160 @@
+"""VRModel: hand-derived Q/V/r, Bellman by construction, sparse == dense, gradients."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_mdp
+
+from vrirl import LogSumExp, VRModel, value_iteration
+
+
+def _set_linear(model: VRModel, w: list[float], b: float) -> None:
+    lin = model.f_net.layers[0]
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([w]))
+        lin.bias.fill_(b)
+
+
+def test_two_state_q_v_r_by_hand(two_state_mdp):
+    # Standardised one-hot features are [[1, -1], [-1, 1]]; w = [1, 0], b = 2 gives f = [3, 1].
+    model = VRModel(two_state_mdp, hidden=(), device="cpu")
+    _set_linear(model, [1.0, 0.0], 2.0)
+    assert model.f().tolist() == pytest.approx([3.0, 1.0])
+    # eq. 6: action 0 stays, action 1 switches.
+    np.testing.assert_allclose(model.q().detach(), [[3.0, 1.0], [1.0, 3.0]], rtol=1e-6)
+    assert model.value().tolist() == pytest.approx([3.0, 3.0])  # eq. 7
+    assert model.reward().tolist() == pytest.approx([3 - 2.7, 1 - 2.7])  # eq. 8
+    pi = model.policy(beta=2.0)
+    p_hi = 1 / (1 + np.exp(-4.0))
+    np.testing.assert_allclose(pi.detach(), [[p_hi, 1 - p_hi], [1 - p_hi, p_hi]], rtol=1e-6)
+    np.testing.assert_allclose(model.q(states=[1]).detach(), [[1.0, 3.0]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("hidden", [(), (16, 16)])
+def test_bellman_by_construction(seed, hidden):
+    """Value iteration on model.reward() reproduces model.value() and model.q()."""
+    mdp = random_mdp(n_states=40, n_actions=5, k=3, seed=seed)
+    model = VRModel(mdp, hidden=hidden, device="cpu", seed=seed)
+    with torch.no_grad():  # arbitrary parameters, not just the initial ones
+        for p in model.parameters():
+            p.add_(torch.randn_like(p))
+        r, v, q = model.reward(), model.value(), model.q()
+    v_vi, q_vi = value_iteration(mdp, r.double(), tol=1e-12)
+    assert torch.allclose(v_vi.float(), v, rtol=1e-5, atol=1e-5 * float(v.abs().mean()))
+    rel = float((q_vi - q.double()).abs().max() / q.double().abs().mean())
+    assert rel < 1e-5
+
+
+def test_bellman_by_construction_soft_backup():
+    mdp = random_mdp(seed=7)
+    model = VRModel(mdp, hidden=(8,), backup="logsumexp", device="cpu")
+    with torch.no_grad():
+        r, v = model.reward(), model.value()
+    v_vi, _ = value_iteration(mdp, r.double(), backup=LogSumExp(), tol=1e-12)
+    assert torch.allclose(v_vi.float(), v, rtol=1e-5, atol=1e-5)
+
+
+def test_sparse_gather_equals_dense_reference():
+    mdp = random_mdp(n_states=25, n_actions=3, k=4, seed=2, n_extra_rows=6)
+    model = VRModel(mdp, hidden=(8,), device="cpu")
+    with torch.no_grad():
+        f = model.f().double()
+        q_dense = torch.einsum("san,n->sa", mdp.to_dense(), f)
+        assert torch.allclose(model.q().double(), q_dense, atol=1e-6)
+        # a subset of states, small enough to take the unique-rows path
+        idx = torch.tensor([3, 0, 3])
+        assert torch.allclose(model.q(idx).double(), q_dense[idx], atol=1e-6)
+
+
+def test_irl_gradient_matches_eq_12_13():
+    """d/df of the log-likelihood: b sum_pairs [P(s'|s,a) - sum_a' pi(a'|s) P(s'|s,a')]."""
+    mdp = random_mdp(n_states=6, n_actions=3, k=2, seed=9)
+    model = VRModel(mdp, hidden=(), device="cpu")
+    f_leaf = torch.randn(mdp.n_rows, requires_grad=True)
+    model.f = lambda rows=None: f_leaf if rows is None else f_leaf[torch.as_tensor(rows)]
+    states, actions, beta = torch.tensor([0, 1, 1, 5]), torch.tensor([2, 0, 1, 1]), 1.7
+    logp = model.log_policy(beta)[states, actions].sum()
+    (grad,) = torch.autograd.grad(logp, f_leaf)
+    dense = mdp.to_dense()
+    pi = torch.softmax(beta * (dense @ f_leaf.detach().double()), -1)
+    expected = torch.zeros(mdp.n_rows, dtype=torch.float64)
+    for s, a in zip(states.tolist(), actions.tolist(), strict=True):
+        expected += beta * (dense[s, a] - pi[s] @ dense[s])
+    assert torch.allclose(grad.double(), expected, atol=1e-5)
+
+
+def test_autograd_matches_central_finite_differences():
+    """The gradient of a loss through r = f - gamma max_a Q (eqs. 6-8) in float64."""
+    mdp = random_mdp(n_states=8, n_actions=3, k=2, seed=11)
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    model.f_net.double()
+    object.__setattr__(model.mdp, "features", mdp.features.double())
+    target = torch.randn(mdp.n_states, dtype=torch.float64)
+
+    def loss() -> torch.Tensor:
+        return (model.reward() - target).square().sum() + model.policy(1.3)[:, 0].sum()
+
+    params = list(model.parameters())
+    grads = torch.autograd.grad(loss(), params)
+    rng = np.random.default_rng(0)
+    eps = 1e-6
+    for p, g in zip(params, grads, strict=True):
+        for _ in range(3):
+            i = int(rng.integers(p.numel()))
+            with torch.no_grad():
+                p.view(-1)[i] += eps
+                up = float(loss())
+                p.view(-1)[i] -= 2 * eps
+                down = float(loss())
+                p.view(-1)[i] += eps
+            assert float(g.view(-1)[i]) == pytest.approx((up - down) / (2 * eps), abs=1e-5)
+
+
+def test_outputs_carry_autograd_and_float32(two_state_mdp):
+    model = VRModel(two_state_mdp, device="cpu")
+    for out in (model.q(), model.value(), model.reward(), model.policy(1.0)):
+        assert out.dtype == torch.float32 and out.requires_grad
+    with torch.no_grad():
+        assert not model.q().requires_grad
+
+
+def test_policy_rows_sum_to_one():
+    model = VRModel(random_mdp(seed=3), device="cpu")
+    pi = model.policy(beta=3.0)
+    assert torch.allclose(pi.sum(-1), torch.ones(pi.shape[0]), atol=1e-6)
+
+
+def test_save_and_load_round_trip(tmp_path):
+    mdp = random_mdp(seed=1)
+    model = VRModel(mdp, hidden=(8, 4), activation="relu", backup="logsumexp", device="cpu")
+    model.save(tmp_path / "m.pt")
+    loaded = VRModel.load(tmp_path / "m.pt")
+    with torch.no_grad():
+        assert torch.equal(loaded.q(), model.q())
+        assert torch.equal(loaded.reward(), model.reward())
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.pt: not a readable vrirl model"):
+        VRModel.load(tmp_path / "bad.pt")
+
+
+def test_same_seed_same_initialisation_and_global_rng_untouched():
+    mdp = random_mdp(seed=1)
+    state = torch.random.get_rng_state()
+    a, b = VRModel(mdp, seed=5, device="cpu"), VRModel(mdp, seed=5, device="cpu")
+    assert torch.equal(torch.random.get_rng_state(), state)
+    with torch.no_grad():
+        assert torch.equal(a.f(), b.f())
+        assert not torch.equal(a.f(), VRModel(mdp, seed=6, device="cpu").f())
+
+
+def test_bad_states_and_options_are_refused():
+    model = VRModel(random_mdp(), device="cpu")
+    with pytest.raises(ValueError, match=r"states: indices must lie in \[0, S=30\)"):
+        model.q([0, 30])
+    with pytest.raises(ValueError, match="activation"):
+        VRModel(random_mdp(), activation="sigmoidal")
+    with pytest.raises(ValueError, match="hidden"):
+        VRModel(random_mdp(), hidden=(0,))
