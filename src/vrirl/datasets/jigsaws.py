@@ -1,0 +1,743 @@
+"""Reader and writer for the JIGSAWS surgical-skill dataset, in the layout it is distributed in.
+
+Layout under ``root``::
+
+    <Task>/kinematics/AllGestures/<Task>_<Subject><Trial>.txt   76 columns, one row per frame
+    <Task>/meta_file_<Task>.txt                                  trial, skill, GRS, 6 GRS items
+    <Task>/transcriptions/<Task>_<Subject><Trial>.txt            "start end G<k>", 1-based
+    Experimental_setup/<Task>/{Balanced,unBalanced}/<Setup>/{SuperTrialOut,UserOut}/
+        <k>_Out/itr_1/{Train,Test}.txt                           optional cross-validation folds
+
+Kinematics rows are sampled at ``FRAME_RATE`` = 30 Hz and hold four manipulators in the order
+``MANIPULATORS`` (MTML, MTMR, PSML, PSMR), 19 columns each: position xyz (m), rotation matrix
+(9, row-major), linear velocity (m/s), angular velocity (rad/s) and gripper angle (rad).
+``columns`` turns manipulator and field names into column indices.
+
+API:
+
+- ``load_jigsaws(root, tasks="all", strict=False) -> JigsawsDataset`` with ``trials``
+  (``Trial``: kinematics ``float64 [T, 76]``, per-frame gesture labels ``int [T]``, skill, GRS)
+  and ``skipped`` (``SkippedFile``: path, line or None, reason).
+- ``folds(root_or_dataset, task, scheme="SuperTrialOut") -> list[Fold]`` and
+  ``folds_from_names(names, scheme)``.
+- ``write_jigsaws(root, trials, experimental_setup=True)`` writes the same layout back.
+
+Rules for irregular files (the distributed dataset has all of these). In the default mode the
+offending file is skipped, a ``JigsawsWarning`` is issued and a ``SkippedFile`` is appended to
+``JigsawsDataset.skipped``; with ``strict=True`` the first one raises ``JigsawsFormatError``
+whose message names the file and line, e.g. ``Knot_Tying_B001.txt line 812: expected 76
+columns, got 40``. Nothing is dropped without one of the two.
+
+- Kinematics file that is empty (or only blank lines): skipped, ``"empty file"``.
+- Kinematics row with a column count other than 76: the whole file is skipped. A short final
+  row means the file was truncated; its rows are not trusted either, because a cut file can
+  also be out of step with its transcription, so the trial is skipped rather than shortened.
+  Trailing blank lines are allowed; a blank line between rows is a row with 0 columns.
+- Non-numeric or non-finite (nan, inf) field: the whole file is skipped, naming the column.
+- Kinematics file with no (valid) meta entry: skipped, since skill and GRS are unknown.
+- Malformed meta line (field count other than 9, unknown skill, non-numeric score, duplicate
+  trial): the line is reported against the meta file; its trial then has no meta entry.
+  Blank lines are ignored. Fields are split on whitespace, so runs of tabs are fine.
+- Meta entry whose kinematics file does not exist: reported against the missing path.
+- Transcription that is malformed, overlapping, or reaches past the last frame: the
+  transcription file is reported and the trial still loads, with every frame unlabelled and
+  ``Trial.transcribed`` False. A missing transcription (some trials have none) is not an error:
+  the trial loads unlabelled with ``transcribed`` False and nothing is reported.
+- Missing root, task folder, kinematics folder or meta file: ``FileNotFoundError``.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "FIELDS",
+    "FRAME_RATE",
+    "MANIPULATORS",
+    "N_COLUMNS",
+    "SCHEMES",
+    "SKILLS",
+    "SKILL_BY_SUBJECT",
+    "SUBJECTS",
+    "TASKS",
+    "Fold",
+    "JigsawsDataset",
+    "JigsawsFormatError",
+    "JigsawsWarning",
+    "SkippedFile",
+    "Trial",
+    "columns",
+    "folds",
+    "folds_from_names",
+    "load_jigsaws",
+    "parse_trial_name",
+    "write_jigsaws",
+]
+
+TASKS: tuple[str, ...] = ("Knot_Tying", "Needle_Passing", "Suturing")
+MANIPULATORS: tuple[str, ...] = ("MTML", "MTMR", "PSML", "PSMR")
+FIELDS: dict[str, slice] = {
+    "pos": slice(0, 3),
+    "rot": slice(3, 12),
+    "vel": slice(12, 15),
+    "ang_vel": slice(15, 18),
+    "gripper": slice(18, 19),
+}
+COLUMNS_PER_MANIPULATOR = 19
+N_COLUMNS = COLUMNS_PER_MANIPULATOR * len(MANIPULATORS)
+FRAME_RATE = 30.0
+SUBJECTS: tuple[str, ...] = ("B", "C", "D", "E", "F", "G", "H", "I")
+SKILLS: tuple[str, ...] = ("N", "I", "E")
+# The usual grouping by hours of robotic surgery; the meta files carry each trial's own
+# self-reported level, which is what ``Trial.skill`` holds.
+SKILL_BY_SUBJECT: dict[str, str] = {
+    "D": "E",
+    "E": "E",
+    "C": "I",
+    "F": "I",
+    "B": "N",
+    "G": "N",
+    "H": "N",
+    "I": "N",
+}
+SCHEMES: tuple[str, ...] = ("SuperTrialOut", "UserOut")
+N_GRS_ITEMS = 6
+
+_TRIAL_RE = re.compile(
+    r"(?P<task>Knot_Tying|Needle_Passing|Suturing)_(?P<subject>[A-Z])(?P<trial>\d{3})"
+)
+_SEGMENT_RE = re.compile(r"(?P<trial>.+)_(?P<start>\d+)_(?P<end>\d+)(?:\.txt)?")
+_GESTURE_RE = re.compile(r"G(\d+)")
+_FOLD_RE = re.compile(r"(\d+)_Out")
+# Preferred experimental setup when several are present: the one every setup folder has.
+_PREFERRED_SETUP = ("Balanced", "GestureClassification")
+# Nine significant digits round-trip any float32 exactly and keep rotations orthonormal to ~1e-8.
+_FLOAT_FMT = "%.8e"
+
+
+class JigsawsWarning(UserWarning):
+    """Issued once per file that ``load_jigsaws`` skips in its default (non-strict) mode."""
+
+
+class JigsawsFormatError(ValueError):
+    """A JIGSAWS file breaks the format; ``path``, ``line`` (1-based or None) and ``reason``."""
+
+    def __init__(self, path: str | Path, line: int | None, reason: str) -> None:
+        self.path = Path(path)
+        self.line = line
+        self.reason = reason
+        super().__init__(_location(self.path, line) + ": " + reason)
+
+
+def _location(path: Path, line: int | None) -> str:
+    return f"{path}" if line is None else f"{path} line {line}"
+
+
+@dataclass(frozen=True)
+class SkippedFile:
+    """A file left out of a loaded dataset: its ``path``, the 1-based ``line`` (None when the
+    problem is the whole file) and a human-readable ``reason``."""
+
+    path: Path
+    line: int | None
+    reason: str
+
+    def __str__(self) -> str:
+        return _location(self.path, self.line) + ": " + self.reason
+
+
+def parse_trial_name(name: str) -> tuple[str, str, int]:
+    """``"Knot_Tying_B001"`` -> ``("Knot_Tying", "B", 1)``; ``ValueError`` if not of that form."""
+    m = _TRIAL_RE.fullmatch(name)
+    if m is None:
+        raise ValueError(f"not a JIGSAWS trial name (<Task>_<Subject><3-digit trial>): {name!r}")
+    return m["task"], m["subject"], int(m["trial"])
+
+
+def columns(
+    manipulators: str | Sequence[str] = ("PSML", "PSMR"),
+    fields: str | Sequence[str] = tuple(FIELDS),
+) -> np.ndarray:
+    """Indices into the 76 kinematics columns, manipulator-major then in ``fields`` order.
+
+    ``manipulators`` are names from ``MANIPULATORS``, ``fields`` names from ``FIELDS``; the
+    defaults give the 38 slave-arm (PSML, PSMR) columns 38..75. Returns ``int64 [n]``.
+    """
+    manipulators = (manipulators,) if isinstance(manipulators, str) else tuple(manipulators)
+    fields = (fields,) if isinstance(fields, str) else tuple(fields)
+    out: list[int] = []
+    for m in manipulators:
+        if m not in MANIPULATORS:
+            raise ValueError(f"manipulator: expected one of {MANIPULATORS}, got {m!r}")
+        base = MANIPULATORS.index(m) * COLUMNS_PER_MANIPULATOR
+        for f in fields:
+            if f not in FIELDS:
+                raise ValueError(f"field: expected one of {tuple(FIELDS)}, got {f!r}")
+            s = FIELDS[f]
+            out.extend(range(base + s.start, base + s.stop))
+    return np.asarray(out, dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class Trial:
+    """One JIGSAWS trial.
+
+    ``name`` is ``f"{task}_{subject}{trial:03d}"``; ``skill`` is ``'N'``, ``'I'`` or ``'E'``;
+    ``grs`` the global rating score total and ``grs_items`` its six sub-scores.
+    ``kinematics`` is ``float64 [T, 76]`` at 30 Hz (see ``columns``; metres, m/s, rad/s, rad);
+    ``gestures`` is ``int64 [T]`` with ``k`` for gesture ``G<k>`` and 0 for unlabelled frames.
+    ``transcribed`` is False when the trial has no usable transcription (all frames 0).
+    """
+
+    name: str
+    task: str
+    subject: str
+    trial: int
+    skill: str
+    grs: float
+    grs_items: tuple[float, ...]
+    kinematics: np.ndarray
+    gestures: np.ndarray
+    transcribed: bool = True
+
+    def __post_init__(self) -> None:
+        if (self.task, self.subject, self.trial) != parse_trial_name(self.name):
+            raise ValueError(
+                f"trial {self.name!r} does not match task={self.task!r}, "
+                f"subject={self.subject!r}, trial={self.trial!r}"
+            )
+        if self.skill not in SKILLS:
+            raise ValueError(f"skill: expected one of {SKILLS}, got {self.skill!r}")
+        items = tuple(float(x) for x in self.grs_items)
+        if len(items) != N_GRS_ITEMS:
+            raise ValueError(f"grs_items: expected {N_GRS_ITEMS} scores, got {len(items)}")
+        kin = np.asarray(self.kinematics, dtype=np.float64)
+        if kin.ndim != 2 or kin.shape[1] != N_COLUMNS:
+            raise ValueError(f"kinematics: expected shape [T, {N_COLUMNS}], got {kin.shape}")
+        ges = np.asarray(self.gestures, dtype=np.int64)
+        if ges.shape != (kin.shape[0],):
+            raise ValueError(f"gestures: expected shape [{kin.shape[0]}], got {ges.shape}")
+        if (ges < 0).any():
+            raise ValueError("gestures: labels must be >= 0 (0 = unlabelled)")
+        # Frozen: normalise through object.__setattr__ once, here.
+        object.__setattr__(self, "grs", float(self.grs))
+        object.__setattr__(self, "grs_items", items)
+        object.__setattr__(self, "kinematics", kin)
+        object.__setattr__(self, "gestures", ges)
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames ``T``."""
+        return int(self.kinematics.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Trial length in seconds, ``T / FRAME_RATE``."""
+        return self.n_frames / FRAME_RATE
+
+    def features(
+        self,
+        manipulators: str | Sequence[str] = ("PSML", "PSMR"),
+        fields: str | Sequence[str] = tuple(FIELDS),
+    ) -> np.ndarray:
+        """The selected kinematics columns, ``float64 [T, n]`` (a copy; see ``columns``)."""
+        return self.kinematics[:, columns(manipulators, fields)]
+
+    def segments(self) -> list[tuple[int, int, int]]:
+        """Runs of equal non-zero labels as ``(start, end, k)``, 1-based inclusive frames."""
+        return _segments(self.gestures)
+
+
+def _segments(gestures: np.ndarray) -> list[tuple[int, int, int]]:
+    g = np.asarray(gestures)
+    if g.size == 0:
+        return []
+    change = np.flatnonzero(np.diff(g)) + 1
+    starts = np.concatenate(([0], change))
+    ends = np.concatenate((change, [g.size]))
+    return [(int(s) + 1, int(e), int(g[s])) for s, e in zip(starts, ends, strict=True) if g[s] != 0]
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One cross-validation fold: ``name`` (e.g. ``"3_Out"``) and sorted trial names."""
+
+    name: str
+    train: tuple[str, ...]
+    test: tuple[str, ...]
+
+
+@dataclass
+class JigsawsDataset:
+    """Trials loaded from ``root`` and the files left out (``skipped``), in load order."""
+
+    root: Path
+    trials: list[Trial]
+    skipped: list[SkippedFile] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.trials)
+
+    def __iter__(self) -> Iterator[Trial]:
+        return iter(self.trials)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Trial names in load order."""
+        return tuple(t.name for t in self.trials)
+
+    def trial(self, name: str) -> Trial:
+        """The trial called ``name``; ``KeyError`` if it was not loaded."""
+        for t in self.trials:
+            if t.name == name:
+                return t
+        raise KeyError(f"trial {name!r} is not in the dataset")
+
+    def by_task(self, task: str) -> list[Trial]:
+        """Trials of one task."""
+        _check_task(task)
+        return [t for t in self.trials if t.task == task]
+
+    def by_skill(self, *skills: str) -> list[Trial]:
+        """Trials whose self-reported skill is one of ``skills`` (``'N'``, ``'I'``, ``'E'``)."""
+        for s in skills:
+            if s not in SKILLS:
+                raise ValueError(f"skill: expected one of {SKILLS}, got {s!r}")
+        return [t for t in self.trials if t.skill in skills]
+
+    def by_subject(self, *subjects: str) -> list[Trial]:
+        """Trials of the given subject letters."""
+        return [t for t in self.trials if t.subject in subjects]
+
+
+def _check_task(task: str) -> str:
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
+    return task
+
+
+def _task_list(tasks: str | Iterable[str]) -> tuple[str, ...]:
+    if isinstance(tasks, str):
+        return TASKS if tasks == "all" else (_check_task(tasks),)
+    out = tuple(tasks)
+    for t in out:
+        _check_task(t)
+    return out
+
+
+class _Problem(Exception):
+    """Internal: a format problem at ``line`` (or the whole file when None)."""
+
+    def __init__(self, line: int | None, reason: str) -> None:
+        super().__init__(reason)
+        self.line = line
+        self.reason = reason
+
+
+class _Reporter:
+    """Collects skipped files, or raises at the first one in strict mode."""
+
+    def __init__(self, strict: bool) -> None:
+        self.strict = strict
+        self.skipped: list[SkippedFile] = []
+
+    def __call__(self, path: Path, line: int | None, reason: str) -> None:
+        if self.strict:
+            raise JigsawsFormatError(path, line, reason)
+        entry = SkippedFile(path, line, reason)
+        # stacklevel: warn -> _Reporter.__call__ -> _load_task -> load_jigsaws -> caller.
+        warnings.warn(str(entry), JigsawsWarning, stacklevel=4)
+        self.skipped.append(entry)
+
+
+@dataclass(frozen=True)
+class _MetaEntry:
+    line: int
+    skill: str
+    grs: float
+    items: tuple[float, ...]
+
+
+def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -> str | None:
+    """Why a split meta line is malformed, or None when it is a valid entry."""
+    name = parts[0]
+    try:
+        name_task = parse_trial_name(name)[0]
+    except ValueError:
+        name_task = None
+    if name_task != task:
+        return f"first field {name!r} is not a {task} trial name"
+    if len(parts) != 3 + N_GRS_ITEMS:
+        return (
+            f"expected {3 + N_GRS_ITEMS} fields (trial, skill, GRS, {N_GRS_ITEMS} GRS items),"
+            f" got {len(parts)}"
+        )
+    if parts[1] not in SKILLS:
+        return f"skill must be one of {', '.join(SKILLS)}, got {parts[1]!r}"
+    if name in entries:
+        return f"duplicate entry for {name} (first at line {entries[name].line})"
+    for tok in parts[2:]:
+        try:
+            ok = np.isfinite(float(tok))
+        except ValueError:
+            ok = False
+        if not ok:
+            return f"score {tok!r} is not a finite number"
+    return None
+
+
+def _read_meta(
+    path: Path, task: str, report: _Reporter
+) -> tuple[dict[str, _MetaEntry], dict[str, int]]:
+    """Valid entries by trial name, and the line of each malformed entry whose name is readable."""
+    entries: dict[str, _MetaEntry] = {}
+    bad: dict[str, int] = {}
+    text = path.read_text(encoding="utf-8", errors="replace")
+    for i, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue  # blank lines occur in the distributed files
+        reason = _meta_problem(parts, task, entries)
+        if reason is not None:
+            if _TRIAL_RE.fullmatch(parts[0]) and parts[0] not in entries:
+                bad.setdefault(parts[0], i)
+            report(path, i, reason)
+            continue
+        scores = [float(x) for x in parts[2:]]
+        entries[parts[0]] = _MetaEntry(i, parts[1], scores[0], tuple(scores[1:]))
+    return entries, bad
+
+
+def _read_kinematics(path: Path) -> np.ndarray:
+    """``float64 [T, 76]`` from one kinematics file; raises ``_Problem`` on any irregularity."""
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise _Problem(None, "empty file")
+    tokens: list[str] = []
+    for i, line in enumerate(lines, start=1):
+        parts = line.split()
+        if len(parts) != N_COLUMNS:
+            reason = f"expected {N_COLUMNS} columns, got {len(parts)}"
+            if i == len(lines) and 0 < len(parts) < N_COLUMNS:
+                reason += " (truncated final row)"
+            raise _Problem(i, reason)
+        tokens.extend(parts)
+    try:
+        # One vectorised conversion; the slow per-token search below only runs on failure.
+        values = np.array(tokens, dtype=np.float64)
+    except ValueError:
+        for k, tok in enumerate(tokens):
+            try:
+                float(tok)
+            except ValueError:
+                raise _Problem(
+                    k // N_COLUMNS + 1, f"non-numeric value {tok!r} in column {k % N_COLUMNS + 1}"
+                ) from None
+        raise  # pragma: no cover - numpy rejected a token that float() accepts
+    finite = np.isfinite(values)
+    if not finite.all():
+        k = int(np.flatnonzero(~finite)[0])
+        raise _Problem(
+            k // N_COLUMNS + 1, f"non-finite value {tokens[k]!r} in column {k % N_COLUMNS + 1}"
+        )
+    return values.reshape(-1, N_COLUMNS)
+
+
+def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
+    """``int64 [n_frames]`` gesture labels (0 = unlabelled); raises ``_Problem``."""
+    labels = np.zeros(n_frames, dtype=np.int64)
+    n_segments = 0
+    for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        g = _GESTURE_RE.fullmatch(parts[-1]) if len(parts) == 3 else None
+        if g is None or not (parts[0].isdigit() and parts[1].isdigit()) or int(g[1]) < 1:
+            raise _Problem(i, f"expected 'start end G<k>', got {line.strip()!r}")
+        start, end, k = int(parts[0]), int(parts[1]), int(g[1])
+        if not 1 <= start <= end <= n_frames:
+            raise _Problem(i, f"segment {start}-{end} is outside frames 1-{n_frames}")
+        if labels[start - 1 : end].any():
+            raise _Problem(i, f"segment {start}-{end} overlaps an earlier segment")
+        labels[start - 1 : end] = k
+        n_segments += 1
+    if n_segments == 0:
+        raise _Problem(None, "empty file")
+    return labels
+
+
+def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
+    task_dir = root / task
+    if not task_dir.is_dir():
+        raise FileNotFoundError(f"JIGSAWS task folder not found: {task_dir}")
+    kin_dir = task_dir / "kinematics" / "AllGestures"
+    if not kin_dir.is_dir():
+        raise FileNotFoundError(f"JIGSAWS kinematics folder not found: {kin_dir}")
+    meta_path = task_dir / f"meta_file_{task}.txt"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"JIGSAWS meta file not found: {meta_path}")
+
+    meta, bad_meta = _read_meta(meta_path, task, report)
+    trials: list[Trial] = []
+    seen: set[str] = set()
+    for path in sorted(kin_dir.glob("*.txt")):
+        name = path.stem
+        try:
+            name_task, subject, number = parse_trial_name(name)
+        except ValueError:
+            name_task = None
+        if name_task != task:
+            report(path, None, f"file name is not of the form {task}_<Subject><3-digit trial>")
+            continue
+        seen.add(name)
+        entry = meta.get(name)
+        if entry is None:
+            if name in bad_meta:
+                reason = f"its entry in {meta_path.name} (line {bad_meta[name]}) is malformed"
+            else:
+                reason = f"no entry in {meta_path.name}"
+            report(path, None, reason)
+            continue
+        try:
+            kin = _read_kinematics(path)
+        except _Problem as p:
+            report(path, p.line, p.reason)
+            continue
+        gestures = np.zeros(kin.shape[0], dtype=np.int64)
+        transcribed = False
+        t_path = task_dir / "transcriptions" / path.name
+        if t_path.is_file():
+            try:
+                gestures = _read_transcription(t_path, kin.shape[0])
+                transcribed = True
+            except _Problem as p:
+                report(t_path, p.line, p.reason + "; trial loaded with every frame unlabelled")
+        trials.append(
+            Trial(
+                name=name,
+                task=task,
+                subject=subject,
+                trial=number,
+                skill=entry.skill,
+                grs=entry.grs,
+                grs_items=entry.items,
+                kinematics=kin,
+                gestures=gestures,
+                transcribed=transcribed,
+            )
+        )
+    for name, entry in meta.items():
+        if name not in seen:
+            report(
+                kin_dir / f"{name}.txt",
+                None,
+                f"listed in {meta_path.name} line {entry.line} but the kinematics file is missing",
+            )
+    return trials
+
+
+def load_jigsaws(
+    root: str | Path, tasks: str | Iterable[str] = "all", strict: bool = False
+) -> JigsawsDataset:
+    """Load JIGSAWS trials from ``root`` (the folder holding the task folders).
+
+    ``tasks`` is ``"all"``, one task name or several. In the default mode irregular files are
+    skipped with a ``JigsawsWarning`` and listed in ``skipped``; ``strict=True`` raises
+    ``JigsawsFormatError`` instead (see the module docstring for the rules). Trials come out
+    per task in ``tasks`` order, sorted by name within a task.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"JIGSAWS root folder not found: {root}")
+    report = _Reporter(strict)
+    trials: list[Trial] = []
+    for task in _task_list(tasks):
+        trials.extend(_load_task(root, task, report))
+    return JigsawsDataset(root=root, trials=trials, skipped=report.skipped)
+
+
+def folds_from_names(names: Iterable[str], scheme: str = "SuperTrialOut") -> list[Fold]:
+    """Cross-validation folds derived from trial names (of one task).
+
+    ``"SuperTrialOut"``: fold ``k_Out`` tests on trial number ``k`` of every subject.
+    ``"UserOut"``: one fold per subject, numbered as in the distributed setup files
+    (B = 1_Out ... I = 8_Out). Folds with an empty test set are left out; folds are in
+    numeric order and each trial list is sorted.
+    """
+    _check_scheme(scheme)
+    parsed = {n: parse_trial_name(n) for n in set(names)}
+    if scheme == "SuperTrialOut":
+        keys = {n: p[2] for n, p in parsed.items()}
+    else:
+        # Letter position from A, so that B..I give the distributed 1_Out..8_Out numbering.
+        keys = {n: ord(p[1]) - ord("A") for n, p in parsed.items()}
+    out = []
+    for k in sorted(set(keys.values())):
+        test = tuple(sorted(n for n, v in keys.items() if v == k))
+        train = tuple(sorted(n for n, v in keys.items() if v != k))
+        out.append(Fold(name=f"{k}_Out", train=train, test=test))
+    return out
+
+
+def _check_scheme(scheme: str) -> None:
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme: expected one of {SCHEMES}, got {scheme!r}")
+
+
+def _find_setup_dir(root: Path, task: str, scheme: str) -> Path | None:
+    base = root / "Experimental_setup" / task
+    preferred = base.joinpath(*_PREFERRED_SETUP, scheme)
+    if preferred.is_dir():
+        return preferred
+    for balance in ("Balanced", "unBalanced"):
+        folder = base / balance
+        if not folder.is_dir():
+            continue
+        for setup in sorted(p for p in folder.iterdir() if p.is_dir()):
+            if (setup / scheme).is_dir():
+                return setup / scheme
+    return None
+
+
+def _read_fold_file(path: Path) -> tuple[str, ...]:
+    if not path.is_file():
+        raise FileNotFoundError(f"JIGSAWS fold file not found: {path}")
+    names: set[str] = set()
+    for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        m = _SEGMENT_RE.fullmatch(parts[0])
+        if m is None or _TRIAL_RE.fullmatch(m["trial"]) is None:
+            raise JigsawsFormatError(
+                path, i, f"expected '<trial>_<start>_<end>.txt G<k>', got {line.strip()!r}"
+            )
+        names.add(m["trial"])
+    return tuple(sorted(names))
+
+
+def _read_setup_folds(scheme_dir: Path) -> list[Fold]:
+    numbered = []
+    for d in scheme_dir.iterdir():
+        m = _FOLD_RE.fullmatch(d.name)
+        if d.is_dir() and m is not None:
+            numbered.append((int(m[1]), d))
+    if not numbered:
+        raise JigsawsFormatError(scheme_dir, None, "no <k>_Out fold folders")
+    return [
+        Fold(
+            name=d.name,
+            train=_read_fold_file(d / "itr_1" / "Train.txt"),
+            test=_read_fold_file(d / "itr_1" / "Test.txt"),
+        )
+        for _, d in sorted(numbered)
+    ]
+
+
+def folds(
+    source: str | Path | JigsawsDataset, task: str, scheme: str = "SuperTrialOut"
+) -> list[Fold]:
+    """Cross-validation folds for ``task`` under ``scheme`` (``"SuperTrialOut"`` or ``"UserOut"``).
+
+    ``source`` is a dataset root or a loaded ``JigsawsDataset`` (its ``root`` is used). When
+    ``Experimental_setup/<task>`` has the scheme, folds are read from ``<k>_Out/itr_1/Train.txt``
+    and ``Test.txt`` (Balanced/GestureClassification if present, else the first setup that has
+    the scheme) and each gesture-segment line is collapsed to its trial name; those files list
+    only transcribed trials. Otherwise folds come from ``folds_from_names`` over the dataset's
+    loaded trials of ``task``, or, for a bare root, over the kinematics file names.
+    """
+    _check_task(task)
+    _check_scheme(scheme)
+    root = source.root if isinstance(source, JigsawsDataset) else Path(source)
+    if not root.is_dir():
+        raise FileNotFoundError(f"JIGSAWS root folder not found: {root}")
+    setup_dir = _find_setup_dir(root, task, scheme)
+    if setup_dir is not None:
+        return _read_setup_folds(setup_dir)
+    if isinstance(source, JigsawsDataset):
+        names = [t.name for t in source.by_task(task)]
+    else:
+        kin_dir = root / task / "kinematics" / "AllGestures"
+        if not kin_dir.is_dir():
+            raise FileNotFoundError(f"JIGSAWS kinematics folder not found: {kin_dir}")
+        names = [
+            p.stem
+            for p in kin_dir.glob("*.txt")
+            if (m := _TRIAL_RE.fullmatch(p.stem)) is not None and m["task"] == task
+        ]
+    return folds_from_names(names, scheme)
+
+
+def _fmt_score(x: float) -> str:
+    x = float(x)
+    return str(int(x)) if x.is_integer() else repr(x)
+
+
+def write_jigsaws(
+    root: str | Path, trials: Iterable[Trial], experimental_setup: bool = True
+) -> None:
+    """Write ``trials`` under ``root`` in the distributed layout (see the module docstring).
+
+    Per task: one kinematics file per trial (``%.8e``, space separated), the meta file (fields
+    separated by runs of tabs, as in the distributed files), a transcription per transcribed
+    trial, and with ``experimental_setup`` the Balanced/GestureClassification SuperTrialOut and
+    UserOut folds from ``folds_from_names``, one line per gesture segment. Existing files of the
+    same name are overwritten; the meta file holds only the trials given here, so write a
+    dataset in one call.
+    """
+    root = Path(root)
+    by_task: dict[str, list[Trial]] = {}
+    for t in trials:
+        by_task.setdefault(_check_task(t.task), []).append(t)
+    for task, group in by_task.items():
+        group = sorted(group, key=lambda t: t.name)
+        names = [t.name for t in group]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate trial names in {task}")
+        task_dir = root / task
+        kin_dir = task_dir / "kinematics" / "AllGestures"
+        tr_dir = task_dir / "transcriptions"
+        kin_dir.mkdir(parents=True, exist_ok=True)
+        tr_dir.mkdir(parents=True, exist_ok=True)
+        meta_lines = []
+        for t in group:
+            with open(kin_dir / f"{t.name}.txt", "w", encoding="ascii") as fh:
+                if t.n_frames:
+                    np.savetxt(fh, t.kinematics, fmt=_FLOAT_FMT, delimiter="   ")
+            if t.transcribed:
+                lines = [f"{s} {e} G{k} \n" for s, e, k in t.segments()]
+                (tr_dir / f"{t.name}.txt").write_text("".join(lines), encoding="ascii")
+            # Tab runs with empty fields between them, like the distributed meta files.
+            items = "\t".join(_fmt_score(x) for x in t.grs_items)
+            meta_lines.append(f"{t.name}\t\t{t.skill}\t\t{_fmt_score(t.grs)}\t\t\t{items}\n")
+        (task_dir / f"meta_file_{task}.txt").write_text(
+            "".join(meta_lines) + "\n", encoding="ascii"
+        )
+        if experimental_setup:
+            _write_setup(root / "Experimental_setup" / task, group)
+
+
+def _write_setup(base: Path, group: list[Trial]) -> None:
+    by_name = {t.name: t for t in group}
+
+    def segment_lines(names: tuple[str, ...]) -> str:
+        return "".join(
+            f"{n}_{s:06d}_{e:06d}.txt           G{k}\n"
+            for n in names
+            for s, e, k in by_name[n].segments()
+        )
+
+    for scheme in SCHEMES:
+        for fold in folds_from_names(by_name, scheme):
+            d = base.joinpath(*_PREFERRED_SETUP, scheme, fold.name, "itr_1")
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "Train.txt").write_text(segment_lines(fold.train), encoding="ascii")
+            (d / "Test.txt").write_text(segment_lines(fold.test), encoding="ascii")
