@@ -10,9 +10,14 @@ from vrirl import TabularMDP
 
 
 def random_mdp(
-    n_states: int = 30, n_actions: int = 4, k: int = 3, d: int = 5, gamma: float = 0.9,
-    seed: int = 0, n_extra_rows: int = 0,
-) -> TabularMDP:  # fmt: skip
+    n_states: int = 30,
+    n_actions: int = 4,
+    k: int = 3,
+    d: int = 5,
+    gamma: float = 0.9,
+    seed: int = 0,
+    n_extra_rows: int = 0,
+) -> TabularMDP:
     """A random stochastic MDP with K successors per (s, a); extra rows make it partial."""
     rng = np.random.default_rng(seed)
     n_rows = n_states + n_extra_rows

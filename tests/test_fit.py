@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
-from conftest import random_mdp
 
+from conftest import random_mdp
 from vrirl import VRModel, fit_irl, fit_rl, pearson, q_error, value_iteration
 from vrirl.envs import ObjectGrid
 from vrirl.fit import _nll
@@ -33,7 +35,7 @@ def test_likelihood_does_not_decrease_on_a_small_problem():
     res = fit_irl(model, s, a, beta=3.0, steps=200, lr=3e-3, holdout=0.0, eval_every=10)
     losses = res.column("loss")
     assert losses[-1] < losses[0] - 0.05
-    assert all(b <= a + 1e-4 for a, b in zip(losses, losses[1:], strict=False))
+    assert all(b <= a + 1e-4 for a, b in itertools.pairwise(losses))
 
 
 def test_trajectory_and_pair_inputs_give_the_same_fit():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import torch
-from conftest import random_mdp
 
+from conftest import random_mdp
 from vrirl import TabularMDP
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import random_mdp
 
+from conftest import random_mdp
 from vrirl import TabularMDP, policy_evaluation, soft_value_iteration, value_iteration
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import random_mdp
 
+from conftest import random_mdp
 from vrirl import LogSumExp, VRModel, value_iteration
 
 
@@ -136,7 +136,7 @@ def test_save_and_load_round_trip(tmp_path):
         assert torch.equal(loaded.q(), model.q())
         assert torch.equal(loaded.reward(), model.reward())
     (tmp_path / "bad.pt").write_bytes(b"not a model")
-    with pytest.raises(ValueError, match="bad.pt: not a readable vrirl model"):
+    with pytest.raises(ValueError, match=r"bad\.pt: not a readable vrirl model"):
         VRModel.load(tmp_path / "bad.pt")
 
 

@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["Backup", "Max", "LogSumExp", "GeneralizedSoftmax", "get_backup"]
+__all__ = ["Backup", "GeneralizedSoftmax", "LogSumExp", "Max", "get_backup"]
 
 
 @runtime_checkable

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["DemoPairs", "as_pairs", "split_holdout", "pair_counts"]
+__all__ = ["DemoPairs", "as_pairs", "pair_counts", "split_holdout"]
 
 
 @dataclass(frozen=True)
@@ -67,21 +67,20 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
         raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
     if s.size == 0:
         raise ValueError("states: no demonstrated pairs")
-    group = (
-        np.repeat(np.arange(s.shape[0]), s.shape[1]) if s.ndim == 2 else np.arange(s.shape[0])
-    )
+    group = np.repeat(np.arange(s.shape[0]), s.shape[1]) if s.ndim == 2 else np.arange(s.shape[0])
     s, a = s.reshape(-1), a.reshape(-1)
     for name, arr, n in (("states", s, n_states), ("actions", a, n_actions)):
         bad = np.flatnonzero((arr < 0) | (arr >= n))
         if bad.size:
             raise ValueError(
-                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside "
-                f"[0, {n})"
+                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside [0, {n})"
             )
     return DemoPairs(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(group))
 
 
-def split_holdout(pairs: DemoPairs, holdout: float, seed: int) -> tuple[DemoPairs, DemoPairs | None]:
+def split_holdout(
+    pairs: DemoPairs, holdout: float, seed: int
+) -> tuple[DemoPairs, DemoPairs | None]:
     """Split off a fraction ``holdout`` of the groups (trajectories) at random.
 
     Returns ``(train, held_out)``; ``held_out`` is None when ``holdout == 0`` or there is
@@ -90,7 +89,7 @@ def split_holdout(pairs: DemoPairs, holdout: float, seed: int) -> tuple[DemoPair
     if not (0.0 <= holdout < 1.0):
         raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
     n_groups = int(pairs.group.max()) + 1
-    n_hold = int(round(holdout * n_groups))
+    n_hold = round(holdout * n_groups)
     if holdout > 0 and n_groups >= 2:
         n_hold = min(max(n_hold, 1), n_groups - 1)
     if n_hold == 0:

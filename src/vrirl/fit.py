@@ -116,10 +116,22 @@ def fit_irl(
         from vrirl.continuous import fit_irl_continuous
 
         return fit_irl_continuous(
-            model, states, actions, beta=beta, motion=motion, steps=steps, lr=lr,
-            batch_size=batch_size, holdout=holdout, tol=tol, patience=patience,
-            eval_fn=eval_fn, eval_every=eval_every, seed=seed, callback=callback,
-        )  # fmt: skip
+            model,
+            states,
+            actions,
+            beta=beta,
+            motion=motion,
+            steps=steps,
+            lr=lr,
+            batch_size=batch_size,
+            holdout=holdout,
+            tol=tol,
+            patience=patience,
+            eval_fn=eval_fn,
+            eval_every=eval_every,
+            seed=seed,
+            callback=callback,
+        )
     steps = _check_positive_int(steps, "steps")
     eval_every = _check_positive_int(eval_every, "eval_every")
     batch_size = _check_positive_int(batch_size, "batch_size", allow_none=True)
@@ -135,7 +147,9 @@ def fit_irl(
     train_s, train_a = train.states.to(dev), train.actions.to(dev)
     rows, counts = pair_counts(train_s, train_a, n_states, n_actions)
     if held is not None:
-        h_rows, h_counts = pair_counts(held.states.to(dev), held.actions.to(dev), n_states, n_actions)
+        h_rows, h_counts = pair_counts(
+            held.states.to(dev), held.actions.to(dev), n_states, n_actions
+        )
     gen = torch.Generator(device="cpu").manual_seed(seed)
 
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -178,7 +192,9 @@ def fit_irl(
             b_s, b_a = train_s.index_select(0, idx), train_a.index_select(0, idx)
             uniq, inv = torch.unique(b_s, return_inverse=True)
             b_counts = torch.zeros(uniq.numel(), n_actions, device=dev)
-            b_counts.index_put_((inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True)
+            b_counts.index_put_(
+                (inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True
+            )
             b_rows, n = uniq, batch_size
         opt.zero_grad(set_to_none=True)
         loss, q_mean = _nll(model, b_rows, b_counts, n, mot)
@@ -199,7 +215,9 @@ def fit_irl(
     return result
 
 
-def k_schedule(k: float | str | Sequence[float] | Callable[[float], float]) -> Callable[[float], float | None]:
+def k_schedule(
+    k: float | str | Sequence[float] | Callable[[float], float],
+) -> Callable[[float], float | None]:
     """A generalized-softmax level as a function of training progress ``t`` in [0, 1].
 
     ``k`` may be a number (constant), ``"anneal"`` (geometric from 10 to 1000, then the
@@ -222,15 +240,53 @@ def k_schedule(k: float | str | Sequence[float] | Callable[[float], float]) -> C
     return lambda t: k0 * (k1 / k0) ** t
 
 
+def _neumann(
+    model: VRModel,
+    q: torch.Tensor,
+    e: torch.Tensor,
+    level: float | None,
+    terms: int,
+    greedy: bool = True,
+) -> torch.Tensor:
+    """``sum_{j < terms} (gamma P_pi)^j e``: a truncated ``(I - gamma P_pi)^-1 e``.
+
+    ``P_pi`` is the Jacobian of the backup's value through Q: the greedy policy's
+    transitions for the hard max, the softmax(kQ) policy's for a generalized softmax. So
+    the result is the f-space Newton step for the residual ``e = r - R`` (eq. 8). With
+    ``greedy`` (the default) the greedy policy stands in for the softmax one as well: it
+    costs S K instead of S A K gathers a term, and on the object grids it was as accurate.
+    Successor rows outside the modelled states contribute zero.
+    """
+    mdp = model.mdp
+    gamma = model.gamma
+    n = mdp.n_states
+    if level is None or greedy:
+        a = q.argmax(-1, keepdim=True)  # [S, 1]
+        succ = mdp.successors.gather(1, a[..., None].expand(-1, 1, mdp.n_successors))
+        weight = mdp.probs.gather(1, a[..., None].expand(-1, 1, mdp.n_successors))
+    else:
+        pi = torch.softmax(q * level, dim=-1)  # [S, A]
+        succ, weight = mdp.successors, mdp.probs * pi[..., None]
+    flat, weight = succ.reshape(-1), weight.reshape(n, -1)
+    inside = flat < n
+    flat = torch.where(inside, flat, torch.zeros_like(flat))
+    weight = weight * inside.view(n, -1)
+    delta, term = e.clone(), e
+    for _ in range(terms - 1):
+        term = gamma * (term.index_select(0, flat).view(n, -1) * weight).sum(-1)
+        delta += term
+    return delta
+
+
 def fit_rl(
     model: VRModel,
     rewards: Any,
     *,
     k: float | str | Sequence[float] | Callable[[float], float] = "anneal",
-    steps: int = 5000,
+    steps: int = 3000,
     lr: float = 1e-2,
     residual: float = 0.0,
-    states: Any = None,
+    precondition: int = 10,
     eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
     eval_every: int = 100,
     seed: int = 0,
@@ -239,22 +295,30 @@ def fit_rl(
     """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
 
     During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
-    differentiable backup); the model's own backup is left as it was.
+    differentiable backup, Q from eq. 6); the model's own backup is left as it was.
+
+    The plain gradient of this loss is badly conditioned: a constant error c in f moves
+    r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
+    state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
+    gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
+    direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
+    backup's own gradient weighted by ``residual``. Both vanish where the residual does,
+    so the solution sought is the same; ``residual=1, precondition=0`` is the seed's
+    plain gradient.
 
     Args:
-        model: updated in place from its current parameters.
-        rewards: observed ``R(s)`` ``[S]`` (or ``[B]`` with ``states``).
-        k: generalized-softmax level: a number, ``"anneal"`` (default), ``(k0, k1)`` or a
-            callable of progress ``t`` in [0, 1] (see ``k_schedule``).
-        steps: full-batch Adam updates (default 5000), lr cosine-decayed to 1/100.
+        model: updated in place from its current parameters (full-batch over all S).
+        rewards: observed ``R(s)`` ``[S]``.
+        k: generalized-softmax level: a number, ``"anneal"`` (default: 10 to 1000, then
+            the hard max for the last 10% of steps), ``(k0, k1)``, or a callable of
+            progress ``t`` in [0, 1] (see ``k_schedule``).
+        steps: Adam updates (default 3000), lr cosine-decayed to 1/100 of ``lr``.
         lr: initial learning rate (default 1e-2).
-        residual: weight ``phi`` in [0, 1] of the gradient through the backup
-            (Baird's residual algorithm). 1 is the plain gradient of the least-squares
-            loss, which is badly conditioned: a constant error in f changes r by only
-            (1 - gamma) of it. 0 (default) treats ``gamma V`` as a target, which
-            preconditions the gradient by ``(I - gamma dV/df)^-1``; the loss and its
-            minimiser are unchanged.
-        states: optional int ``[B]`` states the rewards belong to.
+        residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
+            residual algorithm; default 0).
+        precondition: Neumann terms of ``(I - gamma P_pi)^-1`` (default 10; 0 or 1 is
+            no preconditioning). Each term is one sparse gather over the S x K successors
+            of the policy: no network evaluation.
         eval_fn, eval_every, seed, callback: as in ``fit_irl``.
 
     Returns:
@@ -265,35 +329,39 @@ def fit_rl(
     lr = _check_lr(lr)
     if not (0.0 <= residual <= 1.0):
         raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
+    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
+        raise ValueError(f"precondition: expected a non-negative integer, got {precondition!r}")
     schedule = k_schedule(k)
-    s = model._states(states)
+    mdp = model.mdp
     r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
-    n_expected = model.mdp.n_states if s is None else s.numel()
-    if r_obs.numel() != n_expected:
-        raise ValueError(f"rewards: expected {n_expected} values, got {r_obs.numel()}")
+    if r_obs.numel() != mdp.n_states:
+        raise ValueError(f"rewards: expected S={mdp.n_states} values, got {r_obs.numel()}")
     if not bool(torch.isfinite(r_obs).all()):
         raise ValueError("rewards: contains non-finite values")
-    rows = torch.arange(model.mdp.n_states, device=model.device) if s is None else s
     torch.manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = _cosine(opt, steps, 0.01)
-    gamma = model.gamma
+    gamma, n = model.gamma, mdp.n_states
     result = FitResult()
     t0 = time.perf_counter()
     step = 0
     for step in range(1, steps + 1):
         level = schedule((step - 1) / max(steps - 1, 1))
-        q = model._q(s)
-        if level is None or math.isinf(level):
-            v = q.amax(-1)
-        else:
-            v = GeneralizedSoftmax(level)(q)
-        f_s = model.f(rows)
-        if residual < 1.0:
-            v = residual * v + (1.0 - residual) * v.detach()
-        loss = (r_obs - (f_s - gamma * v)).square().mean()
+        if level is not None and math.isinf(level):
+            level = None
+        f_all = model.f()
+        f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
+        q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
+        v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
+        f_s = f_all[:n]
+        e = f_s - gamma * v - r_obs  # r - R, eq. 8
+        loss = e.square().mean()
+        with torch.no_grad():
+            delta = _neumann(model, q, e, level, precondition) if precondition > 1 else e
+        # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
+        surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        (surrogate * (2.0 / n)).backward()
         opt.step()
         sched.step()
         if step % eval_every == 0 or step == steps or step == 1:

@@ -16,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-__all__ = ["TabularMDP", "ContinuousModel", "as_tensor"]
+__all__ = ["ContinuousModel", "TabularMDP", "as_tensor"]
 
 PROB_TOL = 1e-5
 
@@ -88,8 +88,7 @@ class TabularMDP:
             raise ValueError(f"successors: empty shape {tuple(succ.shape)}")
         if n_rows < n_states:
             raise ValueError(
-                f"features: need at least S={n_states} rows (one per modelled state), "
-                f"got {n_rows}"
+                f"features: need at least S={n_states} rows (one per modelled state), got {n_rows}"
             )
         bad = (succ < 0) | (succ >= n_rows)
         if bool(bad.any()):
@@ -192,7 +191,6 @@ class TabularMDP:
         p = as_tensor(transitions, torch.float64, "transitions")
         if p.ndim != 3 or p.shape[0] != p.shape[2]:
             raise ValueError(f"transitions: expected shape [S, A, S], got {tuple(p.shape)}")
-        n_states, n_actions, _ = p.shape
         nnz = (p != 0).sum(-1)
         k = max(int(nnz.max()), 1)
         # Sort each row's probabilities descending: the nonzeros come first.
@@ -203,9 +201,7 @@ class TabularMDP:
         return cls(successors=succ, probs=probs, features=features, gamma=gamma)
 
     @classmethod
-    def from_scipy(
-        cls, transitions: Sequence[Any], features: Any, gamma: float
-    ) -> TabularMDP:
+    def from_scipy(cls, transitions: Sequence[Any], features: Any, gamma: float) -> TabularMDP:
         """Build from one scipy.sparse ``[S, S]`` matrix per action, ``P_a[s, s']``."""
         import scipy.sparse as sp
 

@@ -18,13 +18,13 @@ from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
-    "pearson",
-    "spearman",
-    "q_error",
-    "mean_abs_q_error",
     "expected_value_difference",
-    "policy_agreement",
+    "mean_abs_q_error",
     "nll_per_step",
+    "pearson",
+    "policy_agreement",
+    "q_error",
+    "spearman",
 ]
 
 

@@ -15,7 +15,7 @@ import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp
 
-__all__ = ["MotionModel", "Boltzmann", "MaxEnt", "get_motion"]
+__all__ = ["Boltzmann", "MaxEnt", "MotionModel", "get_motion"]
 
 
 class MotionModel(Protocol):

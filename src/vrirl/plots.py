@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["reward_scatter", "learning_curve", "curves_with_bands"]
+__all__ = ["curves_with_bands", "learning_curve", "reward_scatter"]
 
 
 def _np(x: Any) -> np.ndarray:
@@ -38,9 +38,11 @@ def reward_scatter(true_r: Any, recovered_r: Any, title: str = "") -> Figure:
 
 
 def learning_curve(
-    history: Sequence[dict[str, Any]], keys: Sequence[str] = ("loss", "holdout_loss"),
-    right: str | None = None, title: str = "",
-) -> Figure:  # fmt: skip
+    history: Sequence[dict[str, Any]],
+    keys: Sequence[str] = ("loss", "holdout_loss"),
+    right: str | None = None,
+    title: str = "",
+) -> Figure:
     """Loss columns of a fit's history vs step, and optionally a metric on a right axis."""
     fig = Figure(figsize=(7, 4))
     ax = fig.add_subplot()
@@ -72,9 +74,13 @@ def learning_curve(
 
 
 def curves_with_bands(
-    x: Any, curves: dict[str, Any], xlabel: str, ylabel: str, title: str = "",
+    x: Any,
+    curves: dict[str, Any],
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
     log_y: bool = False,
-) -> Figure:  # fmt: skip
+) -> Figure:
     """One line per label: the mean over seeds of ``curves[label] [n_seeds, T]`` with a
     min-max band, against ``x [T]``."""
     fig = Figure(figsize=(7, 4.5))
@@ -85,8 +91,9 @@ def curves_with_bands(
         mean = np.nanmean(arr, axis=0)
         (line,) = ax.plot(xs, mean, label=label)
         if arr.shape[0] > 1:
-            ax.fill_between(xs, np.nanmin(arr, 0), np.nanmax(arr, 0), alpha=0.2,
-                            color=line.get_color())  # fmt: skip
+            ax.fill_between(
+                xs, np.nanmin(arr, 0), np.nanmax(arr, 0), alpha=0.2, color=line.get_color()
+            )
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if log_y:

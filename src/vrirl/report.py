@@ -19,12 +19,12 @@ from typing import IO, Any
 import numpy as np
 
 __all__ = [
+    "atomic_savefig",
+    "atomic_savez",
+    "atomic_torch_save",
     "atomic_write",
     "atomic_write_json",
     "atomic_write_text",
-    "atomic_savez",
-    "atomic_savefig",
-    "atomic_torch_save",
     "to_jsonable",
 ]
 

@@ -14,7 +14,7 @@ import torch
 from vrirl.backups import Backup, get_backup
 from vrirl.mdp import TabularMDP, as_tensor
 
-__all__ = ["value_iteration", "soft_value_iteration", "policy_evaluation", "greedy_policy"]
+__all__ = ["greedy_policy", "policy_evaluation", "soft_value_iteration", "value_iteration"]
 
 
 def _expect(mdp: TabularMDP, values: torch.Tensor) -> torch.Tensor:

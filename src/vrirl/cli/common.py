@@ -14,18 +14,18 @@ from typing import Any
 __all__ = [
     "CliError",
     "Parser",
-    "positive_int",
-    "nonnegative_int",
-    "finite_float",
-    "positive_float",
-    "fraction",
-    "probability",
-    "int_tuple",
+    "Progress",
     "add_common",
     "default_out",
-    "Progress",
-    "set_threads",
+    "finite_float",
+    "fraction",
+    "int_tuple",
+    "nonnegative_int",
+    "positive_float",
+    "positive_int",
     "print_table",
+    "probability",
+    "set_threads",
 ]
 
 
@@ -156,8 +156,9 @@ class Progress:
     def __init__(self, total: int, desc: str, quiet: bool = False) -> None:
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(total=total, desc=desc, disable=quiet, file=sys.stderr, leave=False,
-                        dynamic_ncols=True)  # fmt: skip
+        self.bar = tqdm(
+            total=total, desc=desc, disable=quiet, file=sys.stderr, leave=False, dynamic_ncols=True
+        )
         self.pos = 0
 
     def update_to(self, step: int, **postfix: Any) -> None:
@@ -165,8 +166,9 @@ class Progress:
             self.bar.update(step - self.pos)
             self.pos = step
         if postfix:
-            self.bar.set_postfix({k: f"{v:.4g}" for k, v in postfix.items() if v is not None},
-                                 refresh=False)  # fmt: skip
+            self.bar.set_postfix(
+                {k: f"{v:.4g}" for k, v in postfix.items() if v is not None}, refresh=False
+            )
 
     def close(self) -> None:
         self.bar.close()

@@ -34,10 +34,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--mdp", type=Path, required=True, help="MDP .npz file")
     p.add_argument("--demos", type=Path, required=True, help="demonstrations .npz file")
-    p.add_argument("--beta", type=positive_float, default=1.0,
-                   help="demonstrator's inverse temperature b (default 1)")
-    p.add_argument("--motion", choices=("boltzmann", "maxent"), default="boltzmann",
-                   help="motion model (default boltzmann)")  # fmt: skip
+    p.add_argument(
+        "--beta",
+        type=positive_float,
+        default=1.0,
+        help="demonstrator's inverse temperature b (default 1)",
+    )
+    p.add_argument(
+        "--motion",
+        choices=("boltzmann", "maxent"),
+        default="boltzmann",
+        help="motion model (default boltzmann)",
+    )
     add_model_args(p)
     add_common(p, "fit")
     p.set_defaults(run=run)
@@ -79,8 +87,9 @@ def run(args: argparse.Namespace) -> int:
     out = default_out(args)
     check_writable(out)
     try:
-        model = VRModel(mdp, hidden=args.hidden, activation=args.activation, device=args.device,
-                        seed=args.seed)  # fmt: skip
+        model = VRModel(
+            mdp, hidden=args.hidden, activation=args.activation, device=args.device, seed=args.seed
+        )
     except ValueError as exc:
         raise CliError(str(exc)) from None
     kwargs: dict[str, Any] = {}
@@ -99,11 +108,19 @@ def run(args: argparse.Namespace) -> int:
     try:
         with bar:
             result = fit_irl(
-                model, demos["states"], demos["actions"], beta=args.beta, motion=args.motion,
-                batch_size=args.batch_size, holdout=args.holdout, eval_fn=eval_fn,
-                eval_every=args.eval_every, seed=args.seed,
-                callback=lambda row: bar.update_to(row["step"], loss=row["loss"]), **kwargs,
-            )  # fmt: skip
+                model,
+                demos["states"],
+                demos["actions"],
+                beta=args.beta,
+                motion=args.motion,
+                batch_size=args.batch_size,
+                holdout=args.holdout,
+                eval_fn=eval_fn,
+                eval_every=args.eval_every,
+                seed=args.seed,
+                callback=lambda row: bar.update_to(row["step"], loss=row["loss"]),
+                **kwargs,
+            )
     except ValueError as exc:
         raise CliError(f"--demos {args.demos}: {exc}") from None
     import torch
@@ -121,11 +138,15 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "n_states": mdp.n_states,
         "n_actions": mdp.n_actions,
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-                   if k not in ("run",)},
-    }  # fmt: skip
-    figures = {"learning_curve": learning_curve(result.history, right="pearson" if eval_fn
-                                                else None)}  # fmt: skip
+        "config": {
+            k: (str(v) if isinstance(v, Path) else v)
+            for k, v in vars(args).items()
+            if k not in ("run",)
+        },
+    }
+    figures = {
+        "learning_curve": learning_curve(result.history, right="pearson" if eval_fn else None)
+    }
     arrays: dict[str, Any] = {"r": r, "v": v, "q": q, "policy": logp.exp()}
     if true_r is not None:
         metrics["pearson"] = pearson(r, true_r)
@@ -137,7 +158,13 @@ def run(args: argparse.Namespace) -> int:
     model.save(out / "model.pt")
     metrics["total_seconds"] = time.perf_counter() - t0
     write_report(out, metrics, arrays, figures, result.history)
-    print_table([(k, metrics[k]) for k in ("nll", "pearson", "spearman", "evd", "steps",
-                                           "fit_seconds") if k in metrics]
-                + [("report", str(out))], args.quiet)  # fmt: skip
+    print_table(
+        [
+            (k, metrics[k])
+            for k in ("nll", "pearson", "spearman", "evd", "steps", "fit_seconds")
+            if k in metrics
+        ]
+        + [("report", str(out))],
+        args.quiet,
+    )
     return 0

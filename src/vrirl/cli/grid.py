@@ -27,7 +27,9 @@ def _k(text: str) -> Any:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number or 'anneal', got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"expected a positive number or 'anneal', got {text!r}"
+        ) from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number or 'anneal', got {text!r}")
     return value
@@ -35,20 +37,42 @@ def _k(text: str) -> Any:
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
     """Options of the VR function and its optimiser, shared with ``vrirl fit``."""
-    p.add_argument("--hidden", type=int_tuple, default=(64, 64),
-                   help="hidden widths of f, comma-separated, or 'linear' (default 64,64)")
-    p.add_argument("--activation", choices=("tanh", "relu", "elu", "gelu", "silu"),
-                   default="tanh", help="hidden nonlinearity (default tanh)")
-    p.add_argument("--steps", type=positive_int, default=None,
-                   help="maximum optimiser updates (default: 3000 for IRL, 5000 for RL)")
-    p.add_argument("--lr", type=positive_float, default=None,
-                   help="Adam learning rate (default 1e-2)")
-    p.add_argument("--batch-size", type=positive_int, default=None,
-                   help="pairs per IRL update (default: full batch over counts)")
-    p.add_argument("--holdout", type=fraction, default=0.1,
-                   help="fraction of trajectories held out for early stopping (default 0.1)")
-    p.add_argument("--eval-every", type=positive_int, default=50,
-                   help="steps between history rows (default 50)")  # fmt: skip
+    p.add_argument(
+        "--hidden",
+        type=int_tuple,
+        default=(64, 64),
+        help="hidden widths of f, comma-separated, or 'linear' (default 64,64)",
+    )
+    p.add_argument(
+        "--activation",
+        choices=("tanh", "relu", "elu", "gelu", "silu"),
+        default="tanh",
+        help="hidden nonlinearity (default tanh)",
+    )
+    p.add_argument(
+        "--steps", type=positive_int, default=None, help="maximum optimiser updates (default: 3000)"
+    )
+    p.add_argument(
+        "--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-2)"
+    )
+    p.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=None,
+        help="pairs per IRL update (default: full batch over counts)",
+    )
+    p.add_argument(
+        "--holdout",
+        type=fraction,
+        default=0.1,
+        help="fraction of trajectories held out for early stopping (default 0.1)",
+    )
+    p.add_argument(
+        "--eval-every",
+        type=positive_int,
+        default=50,
+        help="steps between history rows (default 50)",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,27 +83,52 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Fit a VR function on the seed paper's object grid: IRL from Boltzmann "
         "demonstrations (default) or RL from the true rewards (--mode rl), and write a report.",
     )
-    p.add_argument("--mode", choices=("irl", "rl"), default="irl",
-                   help="irl: Algorithm 2 from demonstrations; rl: Algorithm 1 (default irl)")
+    p.add_argument(
+        "--mode",
+        choices=("irl", "rl"),
+        default="irl",
+        help="irl: Algorithm 2 from demonstrations; rl: Algorithm 1 (default irl)",
+    )
     p.add_argument("--dims", type=positive_int, default=4, help="grid dimensions (default 4)")
     p.add_argument("--size", type=positive_int, default=10, help="cells per dimension (default 10)")
     p.add_argument("--objects", type=positive_int, default=8, help="objects (default 8)")
-    p.add_argument("--slip", type=fraction, default=0.0,
-                   help="probability of staying put instead of moving (default 0)")
-    p.add_argument("--decay", type=positive_float, default=2.0,
-                   help="emission length scale in cells (default 2)")
+    p.add_argument(
+        "--slip",
+        type=fraction,
+        default=0.0,
+        help="probability of staying put instead of moving (default 0)",
+    )
+    p.add_argument(
+        "--decay",
+        type=positive_float,
+        default=2.0,
+        help="emission length scale in cells (default 2)",
+    )
     p.add_argument("--gamma", type=fraction, default=0.9, help="discount (default 0.9)")
-    p.add_argument("--trajectories", type=positive_int, default=200_000,
-                   help="demonstrated trajectories (default 200000)")
-    p.add_argument("--length", type=positive_int, default=10,
-                   help="steps per trajectory (default 10)")
-    p.add_argument("--beta", type=positive_float, default=5.0,
-                   help="demonstrator's inverse temperature b (default 5)")
-    p.add_argument("--k", type=_k, default="anneal",
-                   help="RL generalized-softmax level: a number or 'anneal' (default anneal)")
+    p.add_argument(
+        "--trajectories",
+        type=positive_int,
+        default=200_000,
+        help="demonstrated trajectories (default 200000)",
+    )
+    p.add_argument(
+        "--length", type=positive_int, default=10, help="steps per trajectory (default 10)"
+    )
+    p.add_argument(
+        "--beta",
+        type=positive_float,
+        default=5.0,
+        help="demonstrator's inverse temperature b (default 5)",
+    )
+    p.add_argument(
+        "--k",
+        type=_k,
+        default="anneal",
+        help="RL generalized-softmax level: a number or 'anneal' (default anneal)",
+    )
     add_model_args(p)
     add_common(p, "grid")
-    p.set_defaults(run=run)  # fmt: skip
+    p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,19 +144,34 @@ def run(args: argparse.Namespace) -> int:
     out = default_out(args)
     check_writable(out)
     cfg = GridConfig(
-        mode=args.mode, dims=args.dims, size=args.size, n_objects=args.objects, slip=args.slip,
-        decay=args.decay, gamma=args.gamma, trajectories=args.trajectories, length=args.length,
-        beta=args.beta, hidden=args.hidden, activation=args.activation, steps=args.steps,
-        lr=args.lr, batch_size=args.batch_size, holdout=args.holdout, k=args.k,
-        eval_every=args.eval_every, seed=args.seed, device=args.device,
-    )  # fmt: skip
+        mode=args.mode,
+        dims=args.dims,
+        size=args.size,
+        n_objects=args.objects,
+        slip=args.slip,
+        decay=args.decay,
+        gamma=args.gamma,
+        trajectories=args.trajectories,
+        length=args.length,
+        beta=args.beta,
+        hidden=args.hidden,
+        activation=args.activation,
+        steps=args.steps,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        holdout=args.holdout,
+        k=args.k,
+        eval_every=args.eval_every,
+        seed=args.seed,
+        device=args.device,
+    )
     n_states = args.size**args.dims
     if n_states * 3**args.dims > 5e8:
         raise CliError(
             f"--dims {args.dims} --size {args.size}: {n_states} states x {3**args.dims} actions "
             "is too large for one process"
         )
-    default_steps = 3000 if args.mode == "irl" else 5000
+    default_steps = 3000
     metric = "pearson" if args.mode == "irl" else "q_error"
     bar = Progress(args.steps or default_steps, f"grid {args.mode}", quiet=args.quiet)
 
@@ -126,8 +190,9 @@ def run(args: argparse.Namespace) -> int:
     run_.model.save(out / "model.pt")
     figures = {
         "reward_scatter": reward_scatter(run_.arrays["true_r"], run_.arrays["r"]),
-        "learning_curve": learning_curve(run_.result.history, right=metric,
-                                         title=f"grid {args.mode}"),  # fmt: skip
+        "learning_curve": learning_curve(
+            run_.result.history, right=metric, title=f"grid {args.mode}"
+        ),
     }
     metrics["total_seconds"] = time.perf_counter() - t0
     write_report(out, metrics, run_.arrays, figures, run_.result.history)

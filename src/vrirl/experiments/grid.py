@@ -97,8 +97,9 @@ def run_grid(
     stage("building grid")
     grid = ObjectGrid(cfg.dims, cfg.size, cfg.n_objects, cfg.slip, cfg.decay, cfg.gamma, cfg.seed)
     true_r, true_q = grid.reward, grid.q
-    model = VRModel(grid.mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device,
-                    seed=cfg.seed)  # fmt: skip
+    model = VRModel(
+        grid.mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device, seed=cfg.seed
+    )
     kwargs: dict[str, Any] = dict(cfg.extra)
     if cfg.steps is not None:
         kwargs["steps"] = cfg.steps
@@ -113,9 +114,19 @@ def run_grid(
             return {"pearson": pearson(m.reward(), dev_true_r)}
 
         stage("fitting (IRL)")
-        result = fit_irl(model, states, actions, beta=cfg.beta, batch_size=cfg.batch_size,
-                         holdout=cfg.holdout, eval_fn=eval_fn, eval_every=cfg.eval_every,
-                         seed=cfg.seed, callback=callback, **kwargs)  # fmt: skip
+        result = fit_irl(
+            model,
+            states,
+            actions,
+            beta=cfg.beta,
+            batch_size=cfg.batch_size,
+            holdout=cfg.holdout,
+            eval_fn=eval_fn,
+            eval_every=cfg.eval_every,
+            seed=cfg.seed,
+            callback=callback,
+            **kwargs,
+        )
     elif cfg.mode == "rl":
         q_ref = true_q.to(model.device)
 
@@ -123,9 +134,16 @@ def run_grid(
             return {"q_error": q_error(m.q(), q_ref)}
 
         stage("fitting (RL)")
-        result = fit_rl(model, rewards=true_r, k=cfg.k, eval_fn=eval_fn,
-                        eval_every=cfg.eval_every, seed=cfg.seed, callback=callback,
-                        **kwargs)  # fmt: skip
+        result = fit_rl(
+            model,
+            rewards=true_r,
+            k=cfg.k,
+            eval_fn=eval_fn,
+            eval_every=cfg.eval_every,
+            seed=cfg.seed,
+            callback=callback,
+            **kwargs,
+        )
     else:
         raise ValueError(f"mode: expected 'irl' or 'rl', got {cfg.mode!r}")
     stage("measuring")
@@ -142,8 +160,9 @@ def run_grid(
     }
     if cfg.mode == "irl":
         metrics["nll"] = nll_per_step(torch.log_softmax(cfg.beta * q, -1).cpu(), states, actions)
-        metrics["nll_true"] = nll_per_step(torch.log_softmax(cfg.beta * true_q, -1), states,
-                                           actions)  # fmt: skip
+        metrics["nll_true"] = nll_per_step(
+            torch.log_softmax(cfg.beta * true_q, -1), states, actions
+        )
     else:
         metrics["q_error"] = q_error(q.cpu(), true_q)
         last_k = result.history[-1].get("k") if result.history else None
