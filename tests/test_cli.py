@@ -1,0 +1,194 @@
+"""The `vrirl grid` and `vrirl fit` subcommands on tiny budgets, and their error paths."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vrirl.cli import main
+from vrirl.envs import ObjectGrid
+
+TINY = [
+    "--dims",
+    "2",
+    "--size",
+    "5",
+    "--objects",
+    "3",
+    "--trajectories",
+    "300",
+    "--length",
+    "5",
+    "--steps",
+    "40",
+    "--eval-every",
+    "10",
+    "--quiet",
+    "--device",
+    "cpu",
+]
+
+
+def test_grid_irl_writes_the_report(tmp_path):
+    out = tmp_path / "run"
+    assert main(["grid", *TINY, "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in (
+        "pearson",
+        "spearman",
+        "evd",
+        "nll",
+        "steps",
+        "fit_seconds",
+        "total_seconds",
+        "seed",
+        "config",
+    ):
+        assert key in metrics, key
+    assert metrics["config"]["dims"] == 2 and metrics["seed"] == 0
+    with np.load(out / "arrays.npz") as arrays:
+        assert set(arrays.files) >= {"r", "v", "q", "policy", "true_r"}
+        assert arrays["q"].shape == (25, 9)
+    for name in ("reward_scatter.png", "learning_curve.png", "model.pt", "history.json"):
+        assert (out / name).stat().st_size > 0
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
+
+
+def test_grid_same_seed_same_result(tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        main(["grid", *TINY, "--seed", "3", "--out", str(tmp_path / name)])
+        with np.load(tmp_path / name / "arrays.npz") as arrays:
+            runs.append(arrays["r"])
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_grid_rl_reports_q_error(tmp_path, capsys):
+    out = tmp_path / "rl"
+    argv = [
+        "grid",
+        "--mode",
+        "rl",
+        "--dims",
+        "2",
+        "--size",
+        "4",
+        "--objects",
+        "2",
+        "--steps",
+        "50",
+        "--device",
+        "cpu",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"q_error", "q_error_soft", "pearson"} <= set(metrics)
+    assert "q_error (vs max VI)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["--dims", "0"], "argument --dims: expected a positive integer, got '0'"),
+        (["--beta", "nan"], "argument --beta: expected a finite number, got 'nan'"),
+        (["--slip", "1.5"], "argument --slip: expected a number in [0, 1), got '1.5'"),
+        (["--hidden", "64,-1"], "argument --hidden"),
+        (["--size", "1"], "--size: expected at least 2 cells"),
+    ],
+)
+def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
+    proc = subprocess.run(
+        [sys.executable, "-m", "vrirl.cli", "grid", *args, "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def _write_user_files(tmp_path):
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=4)
+    mdp_file, demo_file = tmp_path / "mdp.npz", tmp_path / "demos.npz"
+    m = grid.mdp
+    np.savez(
+        mdp_file,
+        successors=m.successors.numpy(),
+        probs=m.probs.numpy(),
+        features=m.features.numpy(),
+        gamma=m.gamma,
+        true_reward=grid.reward.numpy(),
+    )
+    s, a = grid.sample_demos(300, 5, beta=3.0, seed=0)
+    np.savez(demo_file, states=s.numpy(), actions=a.numpy())
+    return mdp_file, demo_file
+
+
+def test_fit_on_user_files(tmp_path):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    out = tmp_path / "fit"
+    argv = [
+        "fit",
+        "--mdp",
+        str(mdp_file),
+        "--demos",
+        str(demo_file),
+        "--beta",
+        "3",
+        "--steps",
+        "30",
+        "--quiet",
+        "--device",
+        "cpu",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"nll", "pearson", "evd", "steps"} <= set(metrics)
+
+
+def test_fit_bad_files_name_the_file(tmp_path, capsys):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    bad = tmp_path / "bad.npz"
+    with np.load(mdp_file) as raw:
+        data = dict(raw)
+    data["probs"] = data["probs"] * 0.5
+    np.savez(bad, **data)
+    code = main(["fit", "--mdp", str(bad), "--demos", str(demo_file), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "bad.npz" in err[0] and "sums to 0.5" in err[0]
+    code = main(["fit", "--mdp", str(tmp_path / "missing.npz"), "--demos", str(demo_file)])
+    assert code == 2 and "missing.npz: no such file" in capsys.readouterr().err
+    np.savez(tmp_path / "d.npz", states=np.array([0, 99]), actions=np.array([0, 0]))
+    code = main(
+        [
+            "fit",
+            "--mdp",
+            str(mdp_file),
+            "--demos",
+            str(tmp_path / "d.npz"),
+            "--quiet",
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "d.npz" in err and "value 99" in err
+
+
+def test_help_lists_every_option(capsys):
+    with pytest.raises(SystemExit):
+        main(["grid", "--help"])
+    text = capsys.readouterr().out
+    for option in ("--seed", "--device", "--out", "--mode", "--dims", "--beta", "--slip"):
+        assert option in text

@@ -1,0 +1,51 @@
+"""Metrics on hand-made inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import (
+    expected_value_difference,
+    nll_per_step,
+    pearson,
+    policy_agreement,
+    q_error,
+    spearman,
+)
+from vrirl.envs import ObjectGrid
+
+
+def test_correlations_are_shift_and_scale_invariant():
+    x = np.array([1.0, 2.0, 4.0, 3.0])
+    assert pearson(x, 3 * x - 7) == pytest.approx(1.0)
+    assert pearson(x, -x) == pytest.approx(-1.0)
+    assert spearman(x, x**3) == pytest.approx(1.0)
+    assert spearman([1, 2, 3], [3, 1, 2]) == pytest.approx(-0.5)
+    assert np.isnan(pearson([1, 1, 1], [1, 2, 3]))
+
+
+def test_q_error_and_policy_agreement():
+    q_ref = torch.tensor([[1.0, 2.0], [3.0, -4.0]])
+    assert q_error(q_ref, q_ref) == 0.0
+    assert q_error(q_ref + 0.5, q_ref) == pytest.approx(0.5 / 2.5)
+    assert policy_agreement(torch.tensor([[0.0, 1.0], [0.0, 1.0]]), q_ref) == 0.5
+
+
+def test_evd_is_zero_for_the_true_reward_and_positive_for_its_negation():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=0)
+    assert expected_value_difference(grid.mdp, grid.reward, grid.reward) == pytest.approx(
+        0.0, abs=1e-9
+    )
+    assert expected_value_difference(grid.mdp, grid.reward, 2 * grid.reward + 1) == pytest.approx(
+        0.0, abs=1e-9
+    )
+    assert expected_value_difference(grid.mdp, grid.reward, -grid.reward) > 0.1
+
+
+def test_nll_per_step_by_hand():
+    logp = torch.log(torch.tensor([[0.5, 0.5], [0.9, 0.1]]))
+    assert nll_per_step(logp, [0, 1, 1], [1, 0, 1]) == pytest.approx(
+        -(np.log(0.5) + np.log(0.9) + np.log(0.1)) / 3
+    )
