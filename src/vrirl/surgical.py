@@ -1,0 +1,665 @@
+"""The surgical pipeline: JIGSAWS kinematics as a continuous MDP with known physics.
+
+State ``x``: the slave arms' (PSML, PSMR) positions, rotation matrices, linear and angular
+velocities and grippers, 2 x 19 = 38 numbers as in the seed paper (``StateSpec`` selects
+other columns). Action: the per-frame linear and angular accelerations of both arms,
+
+    a_t = (v_{t+1} - v_t) / dt,    alpha_t = (w_{t+1} - w_t) / dt        (12 numbers),
+
+standardised and clustered with mini-batch k-means into ``n_actions`` centroids over every
+trial's frames; no skill label is used, as the paper builds its dynamics from unlabelled
+data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
+
+    p' = p + v dt + a dt^2 / 2,   v' = v + a dt,   w' = w + alpha dt,
+    R' = R exp([w]x dt)  (the current w, so R' depends on x only),   gripper carried,
+
+so ``Q*(x, a) = f(g(x) + G u_a)`` (eq. 6) takes the factored fast path of
+``vrirl.continuous``. ``SurgicalModel`` bundles the state spec, the action set, the physics
+and the VR function fitted by maximum likelihood (eqs. 9, 11), and scores trials: negative
+log-likelihood per frame beside a state-free baseline (the expert action frequencies),
+top-k hit rates, the distance between predicted and observed accelerations, and per-frame
+alarms where an action is improbable under the expert model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.continuous import AffineModel, fit_irl_continuous, iter_q
+from vrirl.datasets.jigsaws import FIELDS, FRAME_RATE, MANIPULATORS, Trial, columns
+from vrirl.result import FitResult
+from vrirl.vr import VRModel
+
+__all__ = [
+    "DT",
+    "ActionSpace",
+    "StateSpec",
+    "SurgicalConfig",
+    "SurgicalModel",
+    "SurgicalPhysics",
+    "expm_so3",
+    "fit_action_space",
+    "trial_accelerations",
+    "trial_pairs",
+    "trial_states",
+]
+
+DT = 1.0 / FRAME_RATE
+_ACTION_FIELDS = ("vel", "ang_vel")  # the columns differentiated into actions
+_FORMAT = "vrirl.SurgicalModel/1"
+
+
+# ------------------------------------------------------------------------------ state
+@dataclass(frozen=True)
+class StateSpec:
+    """Which kinematics columns form the state: manipulators x fields, in canonical order.
+
+    ``fields`` are names from ``vrirl.datasets.jigsaws.FIELDS`` (pos, rot, vel, ang_vel,
+    gripper); they are put in that order whatever order they are given in. ``vel`` and
+    ``ang_vel`` are required: the actions act on them. Default: the paper's 38 slave-arm
+    columns.
+    """
+
+    manipulators: tuple[str, ...] = ("PSML", "PSMR")
+    fields: tuple[str, ...] = tuple(FIELDS)
+
+    def __post_init__(self) -> None:
+        mans = (self.manipulators,) if isinstance(self.manipulators, str) else self.manipulators
+        flds = (self.fields,) if isinstance(self.fields, str) else self.fields
+        for m in mans:
+            if m not in MANIPULATORS:
+                raise ValueError(f"manipulators: expected names from {MANIPULATORS}, got {m!r}")
+        for f in flds:
+            if f not in FIELDS:
+                raise ValueError(f"fields: expected names from {tuple(FIELDS)}, got {f!r}")
+        for f in _ACTION_FIELDS:
+            if f not in flds:
+                raise ValueError(f"fields: {f!r} is required (the actions change it)")
+        if not mans or len(set(mans)) != len(mans):
+            raise ValueError(f"manipulators: expected distinct names, got {mans!r}")
+        object.__setattr__(self, "manipulators", tuple(mans))
+        object.__setattr__(self, "fields", tuple(f for f in FIELDS if f in flds))
+
+    @property
+    def columns(self) -> np.ndarray:
+        """Indices into the 76 kinematics columns, ``int64 [d]``."""
+        return columns(self.manipulators, self.fields)
+
+    @property
+    def dim(self) -> int:
+        """d, the state dimension (38 for the default)."""
+        return int(self.columns.size)
+
+    def offsets(self, manipulator: int, name: str) -> slice:
+        """Where field ``name`` of the ``manipulator``-th selected arm sits in the state."""
+        per_arm = sum(FIELDS[f].stop - FIELDS[f].start for f in self.fields)
+        start = manipulator * per_arm
+        for f in self.fields:
+            width = FIELDS[f].stop - FIELDS[f].start
+            if f == name:
+                return slice(start, start + width)
+            start += width
+        raise KeyError(name)
+
+    @property
+    def action_dim(self) -> int:
+        """Numbers per action: linear and angular acceleration per arm (12 for two arms)."""
+        return 6 * len(self.manipulators)
+
+
+def trial_states(trial: Trial, spec: StateSpec) -> np.ndarray:
+    """The state of every frame, ``float64 [T, d]``."""
+    return trial.kinematics[:, spec.columns]
+
+
+def trial_accelerations(trial: Trial, spec: StateSpec, dt: float = DT) -> np.ndarray:
+    """Per-frame accelerations ``float64 [T-1, 6 n_arms]`` from velocity differences.
+
+    Row t is ``[a, alpha]`` of each arm in turn, ``(v[t+1] - v[t]) / dt`` and
+    ``(w[t+1] - w[t]) / dt``: the action that takes frame t to frame t+1.
+    """
+    parts = []
+    for m in spec.manipulators:
+        cols = columns(m, _ACTION_FIELDS)
+        parts.append(np.diff(trial.kinematics[:, cols], axis=0) / dt)
+    return np.concatenate(parts, axis=1)
+
+
+def trial_pairs(trial: Trial, spec: StateSpec, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
+    """States ``[T-1, d]`` and accelerations ``[T-1, 6 n_arms]``: frame t and its action."""
+    return trial_states(trial, spec)[:-1], trial_accelerations(trial, spec, dt)
+
+
+# ---------------------------------------------------------------------------- actions
+@dataclass
+class ActionSpace:
+    """Acceleration clusters: ``centroids [A, m]`` in units standardised by ``mean, std [m]``.
+
+    ``accelerations`` gives the centroids in physical units (m/s^2 and rad/s^2).
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    centroids: np.ndarray
+
+    @property
+    def n_actions(self) -> int:
+        """A, the number of actions."""
+        return int(self.centroids.shape[0])
+
+    @property
+    def accelerations(self) -> np.ndarray:
+        """The centroids in physical units, ``float64 [A, m]``."""
+        return self.centroids * self.std + self.mean
+
+    def standardise(self, acc: np.ndarray) -> np.ndarray:
+        """Accelerations ``[N, m]`` in the clustering's standardised units."""
+        return (np.asarray(acc, dtype=np.float64) - self.mean) / self.std
+
+    def assign(self, acc: np.ndarray, batch: int = 8192) -> np.ndarray:
+        """The nearest centroid of each acceleration ``[N, m]`` -> ``int64 [N]``."""
+        z = torch.as_tensor(self.standardise(acc), dtype=torch.float64)
+        cent = torch.as_tensor(self.centroids, dtype=torch.float64)
+        out = [torch.cdist(z[i : i + batch], cent).argmin(1) for i in range(0, len(z), batch)]
+        return torch.cat(out).numpy() if out else np.zeros(0, dtype=np.int64)
+
+
+def fit_action_space(
+    accelerations: Sequence[np.ndarray],
+    n_actions: int = 256,
+    seed: int = 0,
+    batch_size: int = 4096,
+) -> ActionSpace:
+    """Standardise accelerations and cluster them into ``n_actions`` centroids.
+
+    ``accelerations``: one ``[T_i - 1, m]`` array per trial (all trials, unlabelled).
+    Uses scikit-learn's ``MiniBatchKMeans`` (``random_state=seed``), which scales to the
+    paper's 10 000 clusters over a task's ~60 000 frames.
+    """
+    from sklearn.cluster import MiniBatchKMeans
+
+    acc = np.concatenate([np.asarray(a, dtype=np.float64) for a in accelerations])
+    if isinstance(n_actions, bool) or int(n_actions) < 1:
+        raise ValueError(f"n_actions: expected a positive integer, got {n_actions!r}")
+    if acc.shape[0] < n_actions:
+        raise ValueError(
+            f"n_actions: {n_actions} clusters need at least as many frames, got {acc.shape[0]}"
+        )
+    mean = acc.mean(0)
+    std = acc.std(0)
+    std = np.where(std > 0, std, 1.0)
+    z = (acc - mean) / std
+    km = MiniBatchKMeans(
+        n_clusters=int(n_actions),
+        random_state=int(seed),
+        batch_size=int(batch_size),
+        n_init=3,
+        max_no_improvement=20,
+    )
+    km.fit(z)
+    return ActionSpace(mean=mean, std=std, centroids=km.cluster_centers_.astype(np.float64))
+
+
+# ---------------------------------------------------------------------------- physics
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    z = torch.zeros_like(w[..., 0])
+    x, y, c = w[..., 0], w[..., 1], w[..., 2]
+    return torch.stack(
+        [torch.stack([z, -c, y], -1), torch.stack([c, z, -x], -1), torch.stack([-y, x, z], -1)],
+        -2,
+    )
+
+
+def expm_so3(phi: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula: rotation vectors ``[..., 3]`` -> rotation matrices ``[..., 3, 3]``.
+
+    Below 1e-4 rad the coefficients use their series, where the closed form cancels.
+    """
+    theta2 = (phi * phi).sum(-1)
+    theta = theta2.sqrt()
+    small = theta < 1e-4
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(safe)) / (safe * safe))
+    k = _skew(phi)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device).expand_as(k)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+class SurgicalPhysics(AffineModel):
+    """Rigid-body kinematics at ``dt`` per frame, affine in the acceleration action.
+
+    ``drift(x)``: ``p + v dt``, ``R exp([w]x dt)``, and v, w, gripper unchanged; ``G`` adds
+    ``a dt^2 / 2`` to p, ``a dt`` to v and ``alpha dt`` to w. ``u`` holds the action
+    centroids in physical units ``[A, 6 n_arms]``.
+    """
+
+    def __init__(
+        self,
+        spec: StateSpec,
+        accelerations: Any,
+        gamma: float = 0.9,
+        dt: float = DT,
+        feature_mean: Any = None,
+        feature_std: Any = None,
+        max_memory_mb: float | None = None,
+    ) -> None:
+        self.spec = spec
+        self.dt = float(dt)
+        d, m = spec.dim, spec.action_dim
+        g_mat = torch.zeros(d, m, dtype=torch.float64)
+        eye = torch.eye(3, dtype=torch.float64)
+        for arm in range(len(spec.manipulators)):
+            lin, ang = slice(6 * arm, 6 * arm + 3), slice(6 * arm + 3, 6 * arm + 6)
+            if "pos" in spec.fields:
+                g_mat[spec.offsets(arm, "pos"), lin] = 0.5 * self.dt**2 * eye
+            g_mat[spec.offsets(arm, "vel"), lin] = self.dt * eye
+            g_mat[spec.offsets(arm, "ang_vel"), ang] = self.dt * eye
+        super().__init__(
+            None,
+            g_mat,
+            torch.as_tensor(np.asarray(accelerations)),
+            gamma,
+            feature_mean,
+            feature_std,
+            max_memory_mb,
+        )
+
+    def drift(self, x: torch.Tensor) -> torch.Tensor:
+        """Where each state goes with zero acceleration, ``[B, d]`` (eq. 6's g)."""
+        out = x.clone()
+        spec, dt = self.spec, self.dt
+        for arm in range(len(spec.manipulators)):
+            vel = x[:, spec.offsets(arm, "vel")]
+            if "pos" in spec.fields:
+                out[:, spec.offsets(arm, "pos")] += vel * dt
+            if "rot" in spec.fields:
+                rs = spec.offsets(arm, "rot")
+                rot = x[:, rs].reshape(-1, 3, 3)
+                w = x[:, spec.offsets(arm, "ang_vel")]
+                # Body-frame angular velocity: R' = R exp([w]x dt), computed in float64
+                # because the per-frame rotation is ~1e-3 rad.
+                step = expm_so3(w.double() * dt)
+                out[:, rs] = (rot.double() @ step).reshape(-1, 9).to(x.dtype)
+        return out
+
+
+# ------------------------------------------------------------------------------ model
+@dataclass
+class SurgicalConfig:
+    """Settings of the surgical pipeline (defaults follow the paper where it gives them)."""
+
+    manipulators: tuple[str, ...] = ("PSML", "PSMR")
+    """Arms whose kinematics form the state (the paper: the two slave arms)."""
+    fields: tuple[str, ...] = tuple(FIELDS)
+    """Kinematics fields per arm (the paper: all 19, 38 numbers for two arms)."""
+    n_actions: int = 256
+    """Acceleration clusters (the paper: 10 000)."""
+    gamma: float = 0.9
+    """Discount of the VR function f = r + gamma V* (eq. 5)."""
+    beta: float = 1.0
+    """Inverse temperature b of the Boltzmann motion model (eq. 9)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of f."""
+    activation: str = "tanh"
+    """Hidden nonlinearity of f."""
+    epochs: int = 20
+    """Passes over the training frames."""
+    batch_size: int = 128
+    """Frames per update."""
+    lr: float = 3e-3
+    """Adam learning rate (cosine-decayed to a tenth)."""
+    holdout: float = 0.0
+    """Fraction of training trials held out for early stopping (0: fixed epochs)."""
+    max_memory_mb: float = 1024.0
+    """Memory bound of one update (MiB); sets the frames per chunk."""
+    alarm_quantile: float = 0.01
+    """An alarm fires where log P(a|x) is below this quantile of the training frames."""
+    kmeans_batch: int = 4096
+    """Mini-batch size of the k-means clustering."""
+    seed: int = 0
+    """Seeds k-means, the initialisation and the minibatches."""
+    device: str = "auto"
+    """'auto', 'cpu' or 'cuda'."""
+
+    def __post_init__(self) -> None:
+        self.manipulators = tuple(self.manipulators)
+        self.fields = tuple(self.fields)
+        self.hidden = tuple(int(h) for h in self.hidden)
+        for name in ("n_actions", "epochs", "batch_size", "kmeans_batch"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+        if not 0.0 < self.alarm_quantile < 1.0:
+            raise ValueError(
+                f"alarm_quantile: expected a fraction in (0, 1), got {self.alarm_quantile!r}"
+            )
+        StateSpec(self.manipulators, self.fields)  # validates manipulators and fields
+
+    @property
+    def spec(self) -> StateSpec:
+        """The state spec these settings select."""
+        return StateSpec(self.manipulators, self.fields)
+
+
+@dataclass
+class TrialScore:
+    """Per-frame scores of one trial under a model (arrays ``[T-1]``) and their summary.
+
+    ``alarms`` marks frames whose ``logp`` is below the model's ``threshold``.
+    """
+
+    name: str
+    logp: np.ndarray
+    baseline_logp: np.ndarray
+    rank: np.ndarray
+    accel_err_mode: np.ndarray
+    accel_err_mean: np.ndarray
+    accel_err_floor: np.ndarray
+    alarms: np.ndarray
+    threshold: float = -math.inf
+    summary: dict[str, float] = field(default_factory=dict)
+
+
+class SurgicalModel:
+    """State spec, action set, physics and VR function: fit on experts, score anyone.
+
+    Build with ``SurgicalModel.build(config, train_trials, action_space)`` (feature scaling
+    and the state-free baseline from the training trials) or ``SurgicalModel.load(dir)``;
+    ``fit`` runs the IRL, ``score`` evaluates a trial, ``save`` writes a folder. ``vr`` is
+    the ``VRModel`` on ``physics``, so ``vr.reward(x)`` is eq. 8 on state vectors.
+    """
+
+    def __init__(
+        self,
+        config: SurgicalConfig,
+        action_space: ActionSpace,
+        feature_mean: np.ndarray,
+        feature_std: np.ndarray,
+        baseline_counts: np.ndarray,
+        alarm_threshold: float = -math.inf,
+    ) -> None:
+        self.config = config
+        self.spec = config.spec
+        self.action_space = action_space
+        self.feature_mean = np.asarray(feature_mean, dtype=np.float64)
+        self.feature_std = np.asarray(feature_std, dtype=np.float64)
+        self.baseline_counts = np.asarray(baseline_counts, dtype=np.float64)
+        self.alarm_threshold = float(alarm_threshold)
+        self.meta: dict[str, Any] = {}
+        self.physics = SurgicalPhysics(
+            self.spec,
+            action_space.accelerations,
+            gamma=config.gamma,
+            feature_mean=torch.as_tensor(self.feature_mean),
+            feature_std=torch.as_tensor(np.where(self.feature_std > 0, self.feature_std, 1.0)),
+            max_memory_mb=config.max_memory_mb,
+        )
+        self.vr = VRModel(
+            self.physics,
+            hidden=config.hidden,
+            activation=config.activation,
+            device=config.device,
+            seed=config.seed,
+        )
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(
+        cls,
+        config: SurgicalConfig,
+        train_trials: Sequence[Trial],
+        action_space: ActionSpace,
+    ) -> SurgicalModel:
+        """A fresh model whose feature scaling and baseline come from ``train_trials``."""
+        if not train_trials:
+            raise ValueError("train_trials: need at least one training trial")
+        spec = config.spec
+        x = np.concatenate([trial_pairs(t, spec)[0] for t in train_trials])
+        acts = np.concatenate([action_space.assign(trial_pairs(t, spec)[1]) for t in train_trials])
+        counts = np.bincount(acts, minlength=action_space.n_actions).astype(np.float64)
+        return cls(config, action_space, x.mean(0), x.std(0), counts)
+
+    # ---------------------------------------------------------------------- data
+    def pairs(self, trial: Trial) -> tuple[torch.Tensor, torch.Tensor]:
+        """Float32 states ``[T-1, d]`` and action indices ``[T-1]`` of a trial."""
+        x, acc = trial_pairs(trial, self.spec, self.physics.dt)
+        return (
+            torch.as_tensor(x, dtype=torch.float32),
+            torch.as_tensor(self.action_space.assign(acc), dtype=torch.int64),
+        )
+
+    @property
+    def baseline_logp(self) -> np.ndarray:
+        """State-free log-probabilities of each action: expert frequencies, add-one smoothed."""
+        c = self.baseline_counts + 1.0
+        return np.log(c / c.sum())
+
+    # ----------------------------------------------------------------------- fit
+    def fit(
+        self,
+        trials: Sequence[Trial],
+        eval_fn: Callable[[SurgicalModel], dict[str, Any]] | None = None,
+        callback: Callable[[dict[str, Any]], None] | None = None,
+        eval_every_epochs: int = 1,
+    ) -> FitResult:
+        """Maximum-likelihood IRL on the trials' (state, action) pairs (eqs. 9, 11).
+
+        Runs ``config.epochs`` passes of ``config.batch_size`` frames; ``eval_fn(self)`` is
+        merged into a history row every ``eval_every_epochs`` epochs (rows also carry
+        ``epoch``). Afterwards the alarm threshold is set to ``config.alarm_quantile`` of
+        the training frames' log-likelihoods.
+        """
+        cfg = self.config
+        pairs = [self.pairs(t) for t in trials]
+        states = [p[0] for p in pairs if len(p[1])]
+        actions = [p[1] for p in pairs if len(p[1])]
+        n_frames = sum(len(a) for a in actions)
+        if n_frames == 0:
+            raise ValueError("trials: no (state, action) pairs to fit")
+        n_train = n_frames - round(cfg.holdout * n_frames)
+        batch = min(cfg.batch_size, max(n_train, 1))
+        per_epoch = max(1, n_train // batch)
+        wrapped = None if eval_fn is None else (lambda _vr: eval_fn(self))
+        result = fit_irl_continuous(
+            self.vr,
+            states,
+            actions,
+            beta=cfg.beta,
+            steps=cfg.epochs * per_epoch,
+            lr=cfg.lr,
+            batch_size=batch,
+            holdout=cfg.holdout,
+            eval_fn=wrapped,
+            eval_every=per_epoch * max(1, int(eval_every_epochs)),
+            seed=cfg.seed,
+            callback=callback,
+            max_memory_mb=cfg.max_memory_mb,
+        )
+        logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
+        self.alarm_threshold = float(np.quantile(logp.double().numpy(), cfg.alarm_quantile))
+        return result
+
+    # --------------------------------------------------------------------- scoring
+    def log_prob(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Eq. 9 at the taken actions, ``log P(a_t | x_t)`` per frame ``[M]`` (CPU)."""
+        beta = self.config.beta
+        out = []
+        acts = actions.to(self.vr.device)
+        for sl, q in iter_q(self.vr, states, max_memory_mb=self.config.max_memory_mb):
+            logp = torch.log_softmax(q * beta, -1)
+            out.append(logp.gather(1, acts[sl, None]).squeeze(1).cpu())
+        return torch.cat(out) if out else torch.zeros(0)
+
+    def score(self, trial: Trial, ks: Sequence[int] = (1, 10, 100)) -> TrialScore:
+        """Per-frame and summary scores of one trial under this model.
+
+        Summary keys: ``nll`` (eq. 11 per frame), ``baseline_nll`` (state-free expert
+        frequencies), ``nll_gain = baseline_nll - nll`` (nats/frame, > 0: the states help),
+        ``nll_ratio``, ``top<k>`` hit rates (the observed cluster among the k most probable),
+        ``rank_pct`` (mean rank / A; 0.5 is chance), ``accel_err_mode`` / ``accel_err_mean``
+        (distance, in standardised acceleration units, from the observed acceleration to the
+        most probable centroid / to the policy's mean acceleration), ``accel_err_floor``
+        (to the observed frame's own centroid: the quantisation floor), the same for the
+        state-free baseline, ``alarms_per_min`` (runs of alarm frames per minute),
+        ``alarm_frac`` and ``minutes``.
+        """
+        x, a = self.pairs(trial)
+        _, acc = trial_pairs(trial, self.spec, self.physics.dt)
+        z_obs = torch.as_tensor(self.action_space.standardise(acc), dtype=torch.float32)
+        cent = torch.as_tensor(self.action_space.centroids, dtype=torch.float32)
+        n = len(a)
+        logp = torch.zeros(n)
+        rank = torch.zeros(n, dtype=torch.int64)
+        err_mode, err_mean = torch.zeros(n), torch.zeros(n)
+        beta = self.config.beta
+        if n:
+            dev = self.vr.device
+            cent_d = cent.to(dev)
+            for sl, q in iter_q(self.vr, x, max_memory_mb=self.config.max_memory_mb):
+                lp = torch.log_softmax(q * beta, -1)
+                taken = lp.gather(1, a[sl, None].to(dev))
+                logp[sl] = taken.squeeze(1).cpu()
+                # Rank 0 is the most probable action; ties count in the frame's favour.
+                rank[sl] = (lp > taken).sum(1).cpu()
+                z = z_obs[sl].to(dev)
+                err_mode[sl] = (cent_d[lp.argmax(1)] - z).norm(dim=1).cpu()
+                err_mean[sl] = (lp.exp() @ cent_d - z).norm(dim=1).cpu()
+        base = torch.as_tensor(self.baseline_logp, dtype=torch.float32)
+        base_lp = base[a]
+        floor = (cent[a] - z_obs).norm(dim=1)
+        alarms = logp < self.alarm_threshold
+        s = TrialScore(
+            name=trial.name,
+            logp=logp.numpy(),
+            baseline_logp=base_lp.numpy(),
+            rank=rank.numpy(),
+            accel_err_mode=err_mode.numpy(),
+            accel_err_mean=err_mean.numpy(),
+            accel_err_floor=floor.numpy(),
+            alarms=alarms.numpy(),
+            threshold=self.alarm_threshold,
+        )
+        s.summary = self._summarise(s, ks, z_obs, cent, base)
+        return s
+
+    def _summarise(
+        self,
+        s: TrialScore,
+        ks: Sequence[int],
+        z_obs: torch.Tensor,
+        cent: torch.Tensor,
+        base: torch.Tensor,
+    ) -> dict[str, float]:
+        n = len(s.logp)
+        n_actions = self.action_space.n_actions
+        minutes = (n + 1) / FRAME_RATE / 60.0
+        nan = float("nan")
+        out: dict[str, float] = {"frames": float(n), "minutes": minutes}
+        if n == 0:
+            return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan}
+        nll, b_nll = float(-s.logp.mean()), float(-s.baseline_logp.mean())
+        out.update(
+            nll=nll,
+            baseline_nll=b_nll,
+            nll_gain=b_nll - nll,
+            nll_ratio=nll / b_nll if b_nll > 0 else nan,
+        )
+        for k in ks:
+            if k < n_actions:
+                out[f"top{k}"] = float((s.rank < k).mean())
+        out["rank_pct"] = float((s.rank / n_actions).mean())
+        out["accel_err_mode"] = float(s.accel_err_mode.mean())
+        out["accel_err_mean"] = float(s.accel_err_mean.mean())
+        out["accel_err_floor"] = float(s.accel_err_floor.mean())
+        p_base = base.exp()
+        out["baseline_accel_err_mode"] = float((cent[base.argmax()] - z_obs).norm(dim=1).mean())
+        out["baseline_accel_err_mean"] = float((p_base @ cent - z_obs).norm(dim=1).mean())
+        starts = int(np.sum(s.alarms & ~np.concatenate(([False], s.alarms[:-1]))))
+        out["alarms_per_min"] = starts / minutes
+        out["alarm_frac"] = float(s.alarms.mean())
+        return out
+
+    # ---------------------------------------------------------------- persistence
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.pt`` (the VR function), ``pipeline.pt`` and ``pipeline.json``.
+
+        ``self.meta`` (JSON-ready, e.g. the task name) is saved with it.
+        """
+        from vrirl.report import atomic_torch_save, atomic_write_json
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.vr.save(directory / "model.pt", include_mdp=False)
+        payload = {
+            "format": _FORMAT,
+            "config": _config_dict(self.config),
+            "action_mean": torch.as_tensor(self.action_space.mean),
+            "action_std": torch.as_tensor(self.action_space.std),
+            "centroids": torch.as_tensor(self.action_space.centroids),
+            "feature_mean": torch.as_tensor(self.feature_mean),
+            "feature_std": torch.as_tensor(self.feature_std),
+            "baseline_counts": torch.as_tensor(self.baseline_counts),
+            "alarm_threshold": self.alarm_threshold,
+            "meta": json.loads(json.dumps(self.meta)),
+        }
+        atomic_torch_save(payload, directory / "pipeline.pt")
+        info = {
+            "format": _FORMAT,
+            "config": _config_dict(self.config),
+            "state_dim": self.spec.dim,
+            "alarm_threshold": self.alarm_threshold,
+            "meta": self.meta,
+        }
+        atomic_write_json(directory / "pipeline.json", info)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str = "auto") -> SurgicalModel:
+        """Rebuild a model written by ``save`` (``ValueError`` if it is not one)."""
+        directory = Path(directory)
+        path = directory / "pipeline.pt"
+        if not path.is_file() or not (directory / "model.pt").is_file():
+            raise ValueError(
+                f"{directory}: not a saved surgical model (needs pipeline.pt and model.pt)"
+            )
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ValueError(f"{path}: not readable ({exc})") from exc
+        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+            raise ValueError(f"{path}: not a vrirl surgical model")
+        cfg = SurgicalConfig(**(payload["config"] | {"device": device}))
+        space = ActionSpace(
+            mean=payload["action_mean"].numpy(),
+            std=payload["action_std"].numpy(),
+            centroids=payload["centroids"].numpy(),
+        )
+        model = cls(
+            cfg,
+            space,
+            payload["feature_mean"].numpy(),
+            payload["feature_std"].numpy(),
+            payload["baseline_counts"].numpy(),
+            payload["alarm_threshold"],
+        )
+        model.meta = dict(payload.get("meta") or {})
+        state = torch.load(directory / "model.pt", map_location="cpu", weights_only=True)
+        model.vr.load_state_dict(state["state_dict"])
+        return model
+
+
+def _config_dict(cfg: SurgicalConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["manipulators"] = list(cfg.manipulators)
+    d["fields"] = list(cfg.fields)
+    d["hidden"] = list(cfg.hidden)
+    return json.loads(json.dumps(d))

@@ -1,0 +1,133 @@
+"""Smoke tests of ``vrirl jigsaws synth | evaluate | score`` on tiny synthetic data."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import pytest
+import torch
+
+from vrirl.cli import main
+
+TINY = "--n-actions 12 --epochs 2 --hidden 8,8 --batch-size 32 --threads 1 --quiet"
+
+
+def run(args: str, *paths: object) -> int:
+    """``vrirl jigsaws <args>`` with ``{}`` in ``args`` replaced by ``paths``."""
+    return main(["jigsaws", *args.format(*paths).split()])
+
+
+@pytest.fixture(autouse=True)
+def _restore_threads():
+    """--threads sets torch's global thread count; give the rest of the session its own."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the module-scoped fixtures below run before --threads applies
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("jigsaws") / "data"
+    assert run("synth --out {} --scale 0.05 --seed 1 --quiet", out) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, out) == 0
+    return out
+
+
+def _rows(path) -> list[dict[str, str]]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_synth_writes_the_layout(root):
+    for task in ("Knot_Tying", "Needle_Passing", "Suturing"):
+        assert (root / task / f"meta_file_{task}.txt").is_file()
+        assert len(list((root / task / "kinematics" / "AllGestures").glob("*.txt"))) == 40
+
+
+def test_evaluate_writes_the_report(evaluated):
+    metrics = json.loads((evaluated / "metrics.json").read_text())
+    keys = {"tasks", "summary", "published_skill_accuracy", "skipped", "config", "source"}
+    assert keys <= set(metrics)
+    task = metrics["tasks"]["Suturing"]
+    assert set(task["by_skill"]) == {"N", "I", "E"}
+    for key in ("nll", "baseline_nll", "nll_gain", "top1", "rank_pct", "accel_err_mode"):
+        assert key in task["by_skill"]["E"]
+    assert "alarms_per_min" in task["by_skill"]["N"]
+    assert set(task["classification"]) == {"SuperTrialOut", "UserOut"}
+    for c in task["classification"].values():
+        assert 0.0 <= c["micro_accuracy"] <= 1.0 and 0.0 <= c["macro_accuracy"] <= 1.0
+        assert sum(map(sum, c["confusion"])) == 40
+    assert set(task["spearman"]["neg_nll"]) == {"grs", "skill"}
+    assert len(task["curves"]["epoch"]) == 3 and "nll_E" in task["curves"]
+    assert "expert_lt_intermediate_lt_novice" in task["ordering"]
+    rows = _rows(evaluated / "trials.csv")
+    assert len(rows) == 40
+    assert {"trial", "skill", "grs", "nll", "fold", "pred_loso"} <= set(rows[0])
+    for name in ("curves_Suturing.png", "alarms_Suturing.png", "grs_Suturing.png", "summary.md"):
+        assert (evaluated / name).stat().st_size > 0
+    assert (evaluated / "models" / "Suturing" / "pipeline.pt").is_file()
+
+
+def test_score_with_the_saved_model(evaluated, root, tmp_path):
+    out = tmp_path / "scores"
+    assert (
+        run("score --model {} --root {} --out {} --device cpu --quiet", evaluated, root, out) == 0
+    )
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["tasks"]["Suturing"]["n_trials"] == 40
+    assert set(metrics["tasks"]["Suturing"]["by_skill"]) == {"N", "I", "E"}
+    assert len(_rows(out / "scores.csv")) == 40
+    # A task's model folder works as well as the report folder.
+    model = evaluated / "models" / "Suturing"
+    assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0
+
+
+def test_evaluate_synthetic_end_to_end(tmp_path):
+    args = "evaluate --synthetic --scale 0.05 --task Knot_Tying --schemes SuperTrialOut --out {} "
+    assert run(args + TINY, tmp_path / "syn") == 0
+    metrics = json.loads((tmp_path / "syn" / "metrics.json").read_text())
+    assert metrics["source"]["synthetic"] is True
+    assert set(metrics["tasks"]["Knot_Tying"]["classification"]) == {"SuperTrialOut"}
+
+
+def test_skipped_files_are_reported_and_strict_fails(root, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    shutil.copytree(root / "Suturing", bad / "Suturing")
+    victim = bad / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    lines = victim.read_text().splitlines()
+    victim.write_text("\n".join([*lines[:3], "1.0 2.0"]) + "\n")
+    args = "evaluate --root {} --task Suturing --schemes SuperTrialOut --out {} "
+    assert run(args + TINY, bad, tmp_path / "out") == 0
+    skipped = json.loads((tmp_path / "out" / "metrics.json").read_text())["skipped"]
+    assert any("Suturing_B001" in s["path"] and "columns" in s["reason"] for s in skipped)
+    capsys.readouterr()
+    assert run(args + "--strict " + TINY, bad, tmp_path / "o2") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Suturing_B001" in err[0]
+
+
+def _one_line_error(capsys) -> bool:
+    err = capsys.readouterr().err.strip().splitlines()
+    return len(err) == 1 and "error" in err[0]
+
+
+def test_user_errors_exit_2(tmp_path, capsys):
+    assert run("evaluate --root {} --quiet", tmp_path / "missing") == 2
+    assert _one_line_error(capsys)
+    assert run("evaluate --root {} --task Suturing --quiet", tmp_path) == 2  # no task folder
+    assert _one_line_error(capsys)
+    assert run("score --model {} --root {} --quiet", tmp_path / "nope", tmp_path) == 2
+    assert _one_line_error(capsys)
+    with pytest.raises(SystemExit) as exc:
+        run("evaluate --root {} --task Juggling", tmp_path)
+    assert exc.value.code == 2
+    assert _one_line_error(capsys)

@@ -1,0 +1,266 @@
+"""Continuous models: fast Q paths equal slow references, chunked gradients equal full-batch
+ones, the memory bound holds, Bellman by construction, and the fit learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import VRModel, fit_irl
+from vrirl.continuous import (
+    AffineModel,
+    StepModel,
+    continuous_q,
+    factored_q,
+    fit_irl_continuous,
+    log_prob_actions,
+    memory_plan,
+    nll_backward,
+)
+
+D, M, A = 5, 3, 23
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny tensors gain nothing from intra-op threads, and a busy machine makes them slow."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _affine(seed: int = 0, n_actions: int = A) -> AffineModel:
+    gen = torch.Generator().manual_seed(seed)
+    w = torch.randn(D, D, generator=gen) * 0.3
+    g_mat = torch.randn(D, M, generator=gen)
+    u = torch.randn(n_actions, M, generator=gen)
+    mean = torch.randn(D, generator=gen) * 0.1
+    std = torch.rand(D, generator=gen) + 0.5
+    return AffineModel(lambda x: x + torch.tanh(x @ w.T), g_mat, u, 0.9, mean, std)
+
+
+def _model(mdp, hidden=(16, 8), activation="tanh", seed=0) -> VRModel:
+    model = VRModel(mdp, hidden=hidden, activation=activation, device="cpu", seed=seed)
+    with torch.no_grad():  # parameters away from the initialisation, so Q varies over actions
+        for p in model.f_net.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return model
+
+
+def _loop_q(model: VRModel, x: torch.Tensor) -> torch.Tensor:
+    """The slow reference of eq. 6: one action, one successor at a time."""
+    succ, probs = model.mdp.step(x)
+    cols = []
+    for a in range(succ.shape[1]):
+        q_a = sum(probs[:, a, k] * model.f_net(succ[:, a, k]) for k in range(succ.shape[2]))
+        cols.append(q_a)
+    return torch.stack(cols, 1)
+
+
+def _grads(model: VRModel) -> list[torch.Tensor]:
+    return [p.grad.detach().clone() for p in model.parameters()]
+
+
+def _full_batch_grads(model: VRModel, x, a, beta=1.0) -> tuple[float, list[torch.Tensor]]:
+    model.zero_grad()
+    succ, _ = model.mdp.step(x)
+    q = model.f_net(succ).squeeze(-1) if succ.shape[2] == 1 else _loop_q(model, x)
+    loss = -torch.log_softmax(beta * q, -1).gather(1, a[:, None]).mean()
+    loss.backward()
+    return float(loss.detach()), _grads(model)
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("hidden", [(), (16,), (16, 8)])
+def test_factored_q_equals_loop_and_materialised(hidden, activation):
+    mdp = _affine()
+    model = _model(mdp, hidden, activation)
+    x = torch.randn(17, D)
+    ref = _loop_q(model, x)
+    with torch.no_grad():
+        fast = continuous_q(model, x, tile_rows=7)  # tiles split frames and actions
+        mat = continuous_q(model, x, materialise=True)
+    assert fast.shape == (17, A)
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(mat, ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(model.q(x), ref, atol=1e-5, rtol=1e-5)  # the VRModel hook
+
+
+def test_stochastic_step_model_equals_loop():
+    gen = torch.Generator().manual_seed(3)
+    shifts = torch.randn(A, 3, D, generator=gen) * 0.2
+    probs = torch.softmax(torch.randn(A, 3, generator=gen), -1)
+
+    def step(x):
+        return x[:, None, None, :] + shifts[None], probs.expand(x.shape[0], -1, -1)
+
+    mdp = StepModel(step, A, D, 0.8)
+    model = _model(mdp)
+    x = torch.randn(9, D)
+    torch.testing.assert_close(model.q(x), _loop_q(model, x), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("activation", ["tanh", "silu"])
+@pytest.mark.parametrize("materialise", [False, True])
+def test_chunked_gradient_equals_full_batch(activation, materialise):
+    mdp = _affine(1)
+    model = _model(mdp, (16, 8), activation)
+    x, a = torch.randn(29, D), torch.randint(A, (29,))
+    loss_ref, g_ref = _full_batch_grads(model, x, a, beta=1.7)
+    model.zero_grad()
+    plan = memory_plan(model, chunk_frames=4, tile_rows=11, materialise=materialise)
+    sizes: list[int] = []
+    loss, _ = nll_backward(model, x, a, beta=1.7, plan=plan, chunk_log=sizes)
+    assert sizes == [4] * 7 + [1]
+    assert loss == pytest.approx(loss_ref, rel=1e-5)
+    for g, ref in zip(_grads(model), g_ref, strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-6, rtol=1e-4)
+
+
+def test_recomputing_q_backward_equals_autograd():
+    """Gradients through continuous_q's tiled recomputation (any loss of Q) are exact."""
+    mdp = _affine(2)
+    model = _model(mdp)
+    x = torch.randn(13, D)
+    weights = torch.randn(13, A)
+    model.zero_grad()
+    (continuous_q(model, x, tile_rows=5) * weights).sum().backward()
+    fast = _grads(model)
+    model.zero_grad()
+    (continuous_q(model, x, materialise=True) * weights).sum().backward()
+    for g, ref in zip(fast, _grads(model), strict=True):
+        torch.testing.assert_close(g, ref, atol=1e-5, rtol=1e-4)
+
+
+def test_memory_bound_sets_the_chunks():
+    mdp = _affine(0, n_actions=2000)
+    model = _model(mdp, (64, 64))
+    plan = memory_plan(model, max_memory_mb=8.0, tile_rows=512)
+    budget = 8 * 2**20
+    assert plan.chunk_frames >= 1
+    assert plan.workspace_bytes + plan.chunk_frames * plan.bytes_per_frame <= budget
+    x, a = torch.randn(100, D), torch.randint(2000, (100,))
+    sizes: list[int] = []
+    nll_backward(model, x, a, plan=plan, chunk_log=sizes)
+    assert max(sizes) <= plan.chunk_frames and sum(sizes) == 100
+    # The softmax spans every action, so the bound is in frames: more actions, fewer frames.
+    small = memory_plan(
+        _model(_affine(0, n_actions=200), (64, 64)), max_memory_mb=8.0, tile_rows=512
+    )
+    assert small.chunk_frames > plan.chunk_frames
+    with pytest.raises(ValueError, match="max_memory_mb"):
+        memory_plan(model, max_memory_mb=0.01)
+    mat = memory_plan(model, max_memory_mb=64.0, materialise=True)
+    assert mat.chunk_frames * mat.bytes_per_frame <= 64 * 2**20
+
+
+def test_bellman_identity_by_construction():
+    mdp = _affine(4)
+    for backup in ("max", "logsumexp"):
+        model = VRModel(mdp, hidden=(16,), backup=backup, device="cpu", seed=1)
+        x = torch.randn(11, D)
+        with torch.no_grad():
+            q, r, f = model.q(x), model.reward(x), model.f_net(x)
+            v = model.backup(q, dim=-1)
+        torch.testing.assert_close(r, f - mdp.gamma * v)  # eq. 8
+        # eq. 6: Q is f at the successor, so r(x) + gamma V(x) recovers f(x) (eq. 5).
+        torch.testing.assert_close(r + mdp.gamma * v, f, atol=1e-5, rtol=1e-5)
+        succ, _ = mdp.step(x)
+        with torch.no_grad():
+            torch.testing.assert_close(q[:, 5], model.f_net(succ[:, 5, 0]), atol=1e-5, rtol=1e-5)
+
+
+def _servo_demos(n_traj: int, length: int, seed: int):
+    """A 1-D point mass whose demonstrator is Boltzmann in a known VR function.
+
+    ``f*(x') = -5 (p'^2 + v'^2)``, so P(a|x) = softmax_a f*(x'_a) (eqs. 6, 9) and the
+    demonstrations are exactly of the form the fit assumes. Returns the model, per-trajectory
+    states and actions, and the true model's NLL per frame.
+    """
+    rng = np.random.default_rng(seed)
+    accel = np.linspace(-3.0, 3.0, 9)
+    dt = 0.1
+    g = torch.tensor([[1.0, dt], [0.0, 1.0]])
+    mdp = AffineModel(
+        lambda x: x @ g.T, torch.tensor([[0.5 * dt**2], [dt]]), torch.tensor(accel)[:, None], 0.9
+    )
+    states, actions, nll = [], [], []
+    for _ in range(n_traj):
+        s = rng.normal(size=2)
+        xs, acts = [], []
+        for _ in range(length):
+            p_next = s[0] + s[1] * dt + 0.5 * accel * dt**2
+            v_next = s[1] + accel * dt
+            logits = -5.0 * (p_next**2 + v_next**2)
+            logp = logits - logits.max() - np.log(np.exp(logits - logits.max()).sum())
+            a = rng.choice(accel.size, p=np.exp(logp))
+            xs.append(s.copy())
+            acts.append(a)
+            nll.append(-logp[a])
+            s = np.array([p_next[a], v_next[a]]) + rng.normal(size=2) * 0.3
+        states.append(torch.tensor(np.array(xs), dtype=torch.float32))
+        actions.append(torch.tensor(acts))
+    return mdp, states, actions, float(np.mean(nll))
+
+
+def test_fit_learns_and_keeps_q_centred():
+    mdp, states, actions, true_nll = _servo_demos(40, 30, seed=0)
+    model = VRModel(mdp, hidden=(16, 16), device="cpu", seed=0)
+    rows = []
+    result = fit_irl(
+        model,
+        states,
+        actions,
+        steps=200,
+        lr=2e-2,
+        batch_size=256,
+        holdout=0.25,
+        eval_every=25,
+        seed=0,
+        callback=rows.append,
+        eval_fn=lambda m: {"extra": 1.0},
+    )
+    assert rows == result.history
+    first, best = result.history[0], min(r["holdout_loss"] for r in result.history)
+    assert {"step", "epoch", "loss", "holdout_loss", "seconds", "extra"} <= set(first)
+    # From uniform (log 9 = 2.20 nats) to near the demonstrator's own NLL.
+    assert first["holdout_loss"] == pytest.approx(np.log(9), abs=0.05)
+    assert best < true_nll + 0.1
+    x = torch.cat(states)
+    with torch.no_grad():
+        assert abs(float(model.q(x).mean())) < 0.5
+    logp = log_prob_actions(model, x, torch.cat(actions), chunk_frames=37)
+    assert logp.shape == (x.shape[0],) and bool((logp <= 0).all())
+
+
+def test_fit_input_errors():
+    mdp = _affine()
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    x = torch.randn(10, D)
+    with pytest.raises(ValueError, match="actions"):
+        fit_irl_continuous(model, x, torch.full((10,), A), steps=1)
+    with pytest.raises(ValueError, match="states"):
+        fit_irl_continuous(model, torch.randn(10, D + 1), torch.zeros(10, dtype=torch.long))
+    with pytest.raises(ValueError, match="steps"):
+        fit_irl_continuous(model, x, torch.zeros(10, dtype=torch.long), steps=0)
+    with pytest.raises(ValueError, match="actions"):
+        fit_irl_continuous(model, x, torch.zeros(10), steps=1)
+
+
+def test_factored_q_needs_no_successor_tensor():
+    """The fast path never calls step(): a model without it still gives Q."""
+    mdp = _affine()
+
+    class NoStep(AffineModel):
+        def step(self, x):  # pragma: no cover - must not be called
+            raise AssertionError("materialised")
+
+    fast = NoStep(mdp._g, mdp.G, mdp.u, mdp.gamma, mdp.feature_mean, mdp.feature_std)
+    model = _model(fast)
+    x = torch.randn(6, D)
+    with torch.no_grad():
+        assert factored_q(model, x).shape == (6, A)
+    plan = memory_plan(model, chunk_frames=2)
+    nll_backward(model, x, torch.zeros(6, dtype=torch.long), plan=plan)

@@ -1,0 +1,156 @@
+"""The surgical pipeline: state columns, acceleration actions, exact physics on synthetic
+trials, the factored fast path on it, scoring, and save/load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl.continuous import continuous_q
+from vrirl.datasets.jigsaws import columns
+from vrirl.datasets.synthetic import make_synthetic_jigsaws
+from vrirl.surgical import (
+    DT,
+    StateSpec,
+    SurgicalConfig,
+    SurgicalModel,
+    SurgicalPhysics,
+    expm_so3,
+    fit_action_space,
+    trial_accelerations,
+    trial_pairs,
+    trial_states,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny tensors gain nothing from intra-op threads, and a busy machine makes them slow."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def trials():
+    return make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BCD")
+
+
+def test_state_spec_defaults_and_validation():
+    spec = StateSpec()
+    assert spec.dim == 38 and spec.action_dim == 12
+    np.testing.assert_array_equal(spec.columns, np.arange(38, 76))
+    # Fields come out in canonical order whatever order they are given in.
+    spec2 = StateSpec(fields=("gripper", "vel", "ang_vel"))
+    assert spec2.fields == ("vel", "ang_vel", "gripper") and spec2.dim == 14
+    assert spec2.offsets(1, "ang_vel") == slice(10, 13)
+    with pytest.raises(ValueError, match="vel"):
+        StateSpec(fields=("pos", "ang_vel"))
+    with pytest.raises(ValueError, match="manipulators"):
+        StateSpec(manipulators=("PSM1",))
+
+
+def test_accelerations_are_velocity_differences(trials):
+    t = trials[0]
+    acc = trial_accelerations(t, StateSpec())
+    v = t.kinematics[:, columns("PSMR", "vel")]
+    np.testing.assert_allclose(acc[:, 6:9], np.diff(v, axis=0) / DT)
+    assert acc.shape == (t.n_frames - 1, 12)
+
+
+def test_expm_so3_is_the_matrix_exponential():
+    phi = torch.tensor([[0.3, -0.2, 0.5], [1e-6, 0.0, 2e-6], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    k = torch.zeros(3, 3, 3, dtype=torch.float64)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    k = k - k.transpose(1, 2)
+    torch.testing.assert_close(expm_so3(phi), torch.linalg.matrix_exp(k))
+
+
+def test_physics_reproduces_synthetic_trials(trials):
+    """The synthetic generator integrates this physics, so the true accelerations reproduce
+    every next state except the gripper, which the model carries unchanged."""
+    spec = StateSpec()
+    for t in trials[:3]:
+        x, acc = trial_pairs(t, spec)
+        phys = SurgicalPhysics(spec, acc)  # one action per frame: its own acceleration
+        xt = torch.as_tensor(x)
+        pred = phys.drift(xt) + torch.as_tensor(acc) @ phys.G.double().T
+        nxt = trial_states(t, spec)[1:]
+        grip = [spec.offsets(i, "gripper").start for i in range(2)]
+        keep = np.setdiff1d(np.arange(spec.dim), grip)
+        np.testing.assert_allclose(pred.numpy()[:, keep], nxt[:, keep], atol=1e-7)
+
+
+def test_factored_path_on_surgical_physics(trials):
+    spec = StateSpec()
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 12, seed=0)
+    cfg = SurgicalConfig(n_actions=12, hidden=(8, 8), device="cpu")
+    model = SurgicalModel.build(cfg, trials[:2], space)
+    x, _ = model.pairs(trials[0])
+    with torch.no_grad():
+        fast = continuous_q(model.vr, x, tile_rows=50)
+        mat = continuous_q(model.vr, x, materialise=True)
+    torch.testing.assert_close(fast, mat, atol=1e-5, rtol=1e-5)
+
+
+def test_action_space_assigns_nearest_centroid(trials):
+    spec = StateSpec()
+    accs = [trial_accelerations(t, spec) for t in trials]
+    space = fit_action_space(accs, 16, seed=0)
+    assert space.centroids.shape == (16, 12)
+    acc = np.concatenate(accs)
+    idx = space.assign(acc)
+    z = space.standardise(acc)
+    d = ((z[:, None, :] - space.centroids[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(idx, d.argmin(1))
+    np.testing.assert_allclose(space.accelerations, space.centroids * space.std + space.mean)
+    with pytest.raises(ValueError, match="n_actions"):
+        fit_action_space(accs, acc.shape[0] + 1)
+
+
+def test_fit_score_and_round_trip(trials, tmp_path):
+    spec = StateSpec()
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 16, seed=0)
+    cfg = SurgicalConfig(
+        n_actions=16, hidden=(8, 8), epochs=3, batch_size=32, lr=1e-2, device="cpu"
+    )
+    experts = [t for t in trials if t.skill == "E"]
+    model = SurgicalModel.build(cfg, experts, space)
+    rows = []
+    result = model.fit(experts, eval_fn=lambda m: {"probe": 1.0}, callback=rows.append)
+    assert [r["epoch"] for r in rows][-1] == pytest.approx(3.0, abs=0.5)
+    assert all("probe" in r for r in rows) and result.steps > 0
+    assert np.isfinite(model.alarm_threshold)
+    s = model.score(trials[0], ks=(1, 5, 100))
+    n = trials[0].n_frames - 1
+    assert s.logp.shape == (n,) and s.rank.shape == (n,)
+    summ = s.summary
+    for key in (
+        "nll",
+        "baseline_nll",
+        "nll_gain",
+        "top1",
+        "top5",
+        "rank_pct",
+        "accel_err_mode",
+        "accel_err_mean",
+        "accel_err_floor",
+        "alarms_per_min",
+    ):
+        assert np.isfinite(summ[key]), key
+    assert "top100" not in summ  # k >= A is meaningless
+    assert summ["nll"] == pytest.approx(float(-s.logp.mean()))
+    assert summ["top1"] == pytest.approx(float((s.rank == 0).mean()))
+    assert summ["accel_err_floor"] <= summ["accel_err_mode"] + 1e-6
+    base = model.baseline_logp
+    assert np.exp(base).sum() == pytest.approx(1.0)
+    model.meta = {"task": "Suturing"}
+    model.save(tmp_path / "m")
+    back = SurgicalModel.load(tmp_path / "m", device="cpu")
+    assert back.meta == {"task": "Suturing"}
+    assert back.alarm_threshold == pytest.approx(model.alarm_threshold)
+    np.testing.assert_allclose(back.score(trials[0]).logp, s.logp, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="saved surgical model"):
+        SurgicalModel.load(tmp_path)
