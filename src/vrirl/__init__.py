@@ -6,6 +6,7 @@ transition model, so IRL and RL fit f without solving the MDP inside the loop.
 
 from vrirl import envs
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
+from vrirl.continuous import AffineModel, StepModel
 from vrirl.fit import fit_irl, fit_rl, k_schedule
 from vrirl.mdp import ContinuousModel, TabularMDP
 from vrirl.metrics import (
@@ -25,6 +26,7 @@ from vrirl.vr import VRFunction, VRModel
 __version__ = "0.1.0"
 
 __all__ = [
+    "AffineModel",
     "Backup",
     "Boltzmann",
     "ContinuousModel",
@@ -33,6 +35,7 @@ __all__ = [
     "LogSumExp",
     "Max",
     "MaxEnt",
+    "StepModel",
     "TabularMDP",
     "VRFunction",
     "VRModel",

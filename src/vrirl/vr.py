@@ -233,8 +233,14 @@ class VRModel(nn.Module):
         }
 
     def save(self, path: str | os.PathLike[str], include_mdp: bool = True) -> None:
-        """Write parameters, configuration and (by default) the MDP, atomically."""
+        """Write parameters, configuration and (by default) the MDP, atomically.
+
+        A continuous model's dynamics are code, not arrays: only the parameters and the
+        configuration are saved, and ``load`` needs ``mdp=``.
+        """
         from vrirl.report import atomic_torch_save
+
+        include_mdp = include_mdp and self.is_tabular
 
         payload: dict[str, Any] = {
             "format": "vrirl.VRModel/1",
