@@ -6,14 +6,31 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from vrirl.backups import GeneralizedSoftmax
+from vrirl.checkpoint import (
+    load_checkpoint,
+    mdp_fingerprint,
+    pairs_fingerprint,
+    rng_states,
+    save_checkpoint,
+    set_rng_states,
+    vector_fingerprint,
+)
 from vrirl.demos import as_pairs, pair_counts, split_holdout
+from vrirl.distributed import (
+    ShardedObjective,
+    TabularShard,
+    broadcast_module,
+    current,
+)
 from vrirl.mdp import as_tensor
 from vrirl.motion import get_motion
 from vrirl.result import FitResult
@@ -58,6 +75,92 @@ def _nll(
     return -(counts * logp).sum() / n, q.mean()
 
 
+# ------------------------------------------------------------- shards and checkpoints
+def _resolve_shard(
+    model: VRModel, shard: TabularShard | None, chunk_rows: int | None
+) -> TabularShard | None:
+    """The shard a fit runs on: the given one, an even split under a process group of
+    several ranks, a single-rank "shard" when only ``chunk_rows`` asks for the chunked
+    path, else None (the single-process path)."""
+    if shard is not None:
+        return shard
+    info = current()
+    if info.world_size > 1 or chunk_rows is not None:
+        return TabularShard.split(model.mdp, info.rank, info.world_size)
+    return None
+
+
+def _cpu(params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in params.items()}
+
+
+class _Saver:
+    """Writes (rank 0 only) and reads one fit's checkpoint file."""
+
+    def __init__(self, path: str | os.PathLike[str], kind: str, config: dict, every: int):
+        self.path, self.kind, self.config, self.every = Path(path), kind, config, every
+        self.main = current().is_main
+
+    def load(self) -> dict[str, Any] | None:
+        """The saved state when the file exists (checked against this fit), else None."""
+        if not self.path.is_file():
+            return None
+        return load_checkpoint(self.path, self.config, kind=self.kind)
+
+    def save(self, state: dict[str, Any]) -> None:
+        if self.main:
+            save_checkpoint(self.path, {"kind": self.kind, "config": self.config, **state})
+
+
+def _capture(
+    step: int,
+    done: bool,
+    model: VRModel,
+    opt: torch.optim.Optimizer,
+    sched: Any,
+    gen: torch.Generator | None,
+    result: FitResult,
+    seconds: float,
+) -> dict[str, Any]:
+    """The state a fit needs to continue after ``step`` (or, when ``done``, its result)."""
+    return {
+        "step": step,
+        "done": done,
+        "model": _cpu(model.state_dict()),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "rng": rng_states(gen),
+        "history": copy.deepcopy(result.history),
+        "seconds": seconds,
+        "result": {
+            "steps": result.steps,
+            "stopped_early": result.stopped_early,
+            "best_step": result.best_step,
+        },
+    }
+
+
+def _restore(
+    state: dict[str, Any],
+    model: VRModel,
+    opt: torch.optim.Optimizer,
+    sched: Any,
+    gen: torch.Generator | None,
+    result: FitResult,
+) -> tuple[int, float]:
+    """Load what ``_capture`` saved; return the next step and the seconds already spent."""
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    set_rng_states(state["rng"], gen)
+    result.history = list(state["history"])
+    if state["done"]:
+        saved = state["result"]
+        result.steps, result.best_step = saved["steps"], saved["best_step"]
+        result.stopped_early, result.seconds = saved["stopped_early"], state["seconds"]
+    return int(state["step"]) + 1, float(state["seconds"])
+
+
 def fit_irl(
     model: VRModel,
     states: Any,
@@ -77,6 +180,11 @@ def fit_irl(
     eval_every: int = 50,
     seed: int = 0,
     callback: Callback | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    chunk_rows: int | None = None,
+    shard: TabularShard | None = None,
 ) -> FitResult:
     """Fit f by maximum likelihood of demonstrated pairs (Algorithm 2, eqs. 9-13).
 
@@ -108,10 +216,31 @@ def fit_irl(
         eval_every: steps between history rows (default 50).
         seed: seeds the hold-out split and minibatch sampling.
         callback: called with each history row (progress bars live here).
+        checkpoint: a file that receives the fit's whole state (``vrirl.checkpoint``) every
+            ``checkpoint_every`` steps and at the end, atomically; None (default) writes
+            nothing. Under ``torch.distributed`` only rank 0 writes.
+        checkpoint_every: steps between checkpoints (default ``eval_every``).
+        resume: continue from ``checkpoint`` when that file exists (else start afresh).
+            It must come from this fit (same arguments, model configuration, MDP and
+            demonstrations; ``CheckpointError`` otherwise); the result then equals the
+            uninterrupted fit's.
+        chunk_rows: evaluate f on at most this many feature rows at a time (recomputed in
+            the backward pass) and Q on at most this many states, so memory stays bounded
+            for any S; None (default) evaluates everything at once.
+        shard: this rank's part of a bigger MDP (``vrirl.distributed.object_grid_shard``).
+            By default, when a ``torch.distributed`` process group of several ranks is
+            initialised, the model's MDP is split evenly (``TabularShard.split``). Either
+            way ``states``/``actions`` are the global demonstrations, the same on every
+            rank; each rank uses the pairs of its own states, gradients are summed over
+            ranks, and the fit equals the single-process one (to float32 round-off).
 
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
+    if not model.is_tabular and (
+        checkpoint is not None or resume or chunk_rows is not None or shard is not None
+    ):
+        raise ValueError("checkpoint, resume, chunk_rows and shard: tabular models only")
     if not model.is_tabular:  # continuous hook: state vectors, chunked over frames
         from vrirl.continuous import fit_irl_continuous
 
@@ -134,38 +263,128 @@ def fit_irl(
         )
     steps = _check_positive_int(steps, "steps")
     eval_every = _check_positive_int(eval_every, "eval_every")
+    steps = _check_positive_int(steps, "steps")
+    eval_every = _check_positive_int(eval_every, "eval_every")
     batch_size = _check_positive_int(batch_size, "batch_size", allow_none=True)
+    every = _check_positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = _check_positive_int(chunk_rows, "chunk_rows", allow_none=True)
     lr = _check_lr(lr)
     mot = get_motion(motion, beta)
     if getattr(mot, "backup", None) is not None:
         model.backup = mot.backup
     mdp = model.mdp
     n_states, n_actions = mdp.n_states, mdp.n_actions
-    pairs = as_pairs(states, actions, n_states, n_actions)
+    shard = _resolve_shard(model, shard, chunk_rows)
+    pairs = as_pairs(states, actions, n_states if shard is None else shard.n_states, n_actions)
     train, held = split_holdout(pairs, holdout, seed)
     dev = model.device
     train_s, train_a = train.states.to(dev), train.actions.to(dev)
-    rows, counts = pair_counts(train_s, train_a, n_states, n_actions)
-    if held is not None:
-        h_rows, h_counts = pair_counts(
-            held.states.to(dev), held.actions.to(dev), n_states, n_actions
-        )
     gen = torch.Generator(device="cpu").manual_seed(seed)
+
+    if shard is None:
+        rows, counts = pair_counts(train_s, train_a, n_states, n_actions)
+        if held is not None:
+            h_rows, h_counts = pair_counts(
+                held.states.to(dev), held.actions.to(dev), n_states, n_actions
+            )
+
+        def train_step() -> torch.Tensor | float:
+            if batch_size is None:
+                b_rows, b_counts, n = rows, counts, len(train)
+            else:
+                # A CPU generator: CPU and CUDA fits draw the same minibatches.
+                idx = torch.randint(len(train), (batch_size,), generator=gen).to(dev)
+                b_s, b_a = train_s.index_select(0, idx), train_a.index_select(0, idx)
+                uniq, inv = torch.unique(b_s, return_inverse=True)
+                b_counts = torch.zeros(uniq.numel(), n_actions, device=dev)
+                b_counts.index_put_(
+                    (inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True
+                )
+                b_rows, n = uniq, batch_size
+            opt.zero_grad(set_to_none=True)
+            loss, q_mean = _nll(model, b_rows, b_counts, n, mot)
+            (loss + center * q_mean.square()).backward()
+            return loss.detach()
+
+        def train_nll() -> float:
+            with torch.no_grad():
+                return float(_nll(model, rows, counts, len(train), mot)[0])
+
+        def held_nll() -> float:
+            with torch.no_grad():
+                return float(_nll(model, h_rows, h_counts, len(held), mot)[0])
+
+    else:
+        obj = ShardedObjective(model, shard, chunk_rows)
+        broadcast_module(model)  # every rank starts from rank 0's parameters
+        rows, counts, n_center = obj.counts(train_s, train_a)
+        center_w = obj.center_weights(rows) if center else None
+        if held is not None:
+            h_rows, h_counts, _ = obj.counts(held.states.to(dev), held.actions.to(dev))
+
+        def train_step() -> torch.Tensor | float:
+            if batch_size is None:
+                b_rows, b_counts, n, w, n_c = rows, counts, len(train), center_w, n_center
+            else:
+                # The same draw on every rank; each keeps the pairs of its own states.
+                idx = torch.randint(len(train), (batch_size,), generator=gen).to(dev)
+                b_rows, b_counts, n_c = obj.batch_counts(
+                    train_s.index_select(0, idx), train_a.index_select(0, idx)
+                )
+                w = obj.center_weights(b_rows) if center else None
+                n = batch_size
+            opt.zero_grad(set_to_none=True)
+            return obj.loss_backward(b_rows, b_counts, n, mot, center, w, n_c)
+
+        def train_nll() -> float:
+            return obj.nll(rows, counts, len(train), mot)
+
+        def held_nll() -> float:
+            # All-reduced: every rank sees the same held-out loss and stops together.
+            return obj.nll(h_rows, h_counts, len(held), mot)
 
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
     sched = _cosine(opt, steps, 0.1)
     result = FitResult()
     best = (math.inf, 0, copy.deepcopy(model.state_dict()))
     bad_evals = 0
-    t0 = time.perf_counter()
+    start, elapsed = 1, 0.0
+    saver = None
+    if checkpoint is not None:
+        config = {
+            "beta": float(beta),
+            "motion": str(motion).lower(),
+            "steps": steps,
+            "lr": lr,
+            "batch_size": batch_size,
+            "holdout": float(holdout),
+            "tol": float(tol),
+            "patience": int(patience),
+            "center": float(center),
+            "weight_decay": float(weight_decay),
+            "eval_every": eval_every,
+            "seed": int(seed),
+            "model": model.config(),
+            "mdp": mdp_fingerprint(mdp, shard),
+            "demos": pairs_fingerprint(pairs.states, pairs.actions),
+        }
+        saver = _Saver(checkpoint, "fit_irl", config, every or eval_every)
+        state = saver.load() if resume else None
+        if state is not None:
+            es = state["early_stopping"]
+            best = (es["best_loss"], es["best_step"], es["best_params"])
+            bad_evals = es["bad_evals"]
+            start, elapsed = _restore(state, model, opt, sched, gen, result)
+            if state["done"]:
+                return result
+    t0 = time.perf_counter() - elapsed
 
     def evaluate(step: int, loss: float) -> bool:
         nonlocal best, bad_evals
         row: dict[str, Any] = {"step": step, "loss": loss}
         improved = True
         if held is not None:
-            with torch.no_grad():
-                h_loss = float(_nll(model, h_rows, h_counts, len(held), mot)[0])
+            h_loss = held_nll()
             row["holdout_loss"] = h_loss
             improved = h_loss < best[0] - tol
             if h_loss < best[0]:
@@ -180,31 +399,30 @@ def fit_irl(
         bad_evals = 0 if improved else bad_evals + 1
         return held is not None and bad_evals >= patience
 
-    with torch.no_grad():
-        loss0 = float(_nll(model, rows, counts, len(train), mot)[0])
-    evaluate(0, loss0)
-    step = 0
-    for step in range(1, steps + 1):
-        if batch_size is None:
-            b_rows, b_counts, n = rows, counts, len(train)
-        else:
-            idx = torch.randint(len(train), (batch_size,), generator=gen).to(dev)
-            b_s, b_a = train_s.index_select(0, idx), train_a.index_select(0, idx)
-            uniq, inv = torch.unique(b_s, return_inverse=True)
-            b_counts = torch.zeros(uniq.numel(), n_actions, device=dev)
-            b_counts.index_put_(
-                (inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True
-            )
-            b_rows, n = uniq, batch_size
-        opt.zero_grad(set_to_none=True)
-        loss, q_mean = _nll(model, b_rows, b_counts, n, mot)
-        (loss + center * q_mean.square()).backward()
+    def capture(step: int, done: bool) -> dict[str, Any]:
+        return {
+            "early_stopping": {
+                "best_loss": best[0],
+                "best_step": best[1],
+                "best_params": _cpu(best[2]),
+                "bad_evals": bad_evals,
+            },
+            **_capture(step, done, model, opt, sched, gen, result, time.perf_counter() - t0),
+        }
+
+    if start == 1:
+        evaluate(0, train_nll())
+    step = start - 1
+    for step in range(start, steps + 1):
+        loss = train_step()
         opt.step()
         sched.step()
         if step % eval_every == 0 or step == steps:
-            if evaluate(step, float(loss.detach())):
+            if evaluate(step, float(loss)):
                 result.stopped_early = True
                 break
+        if saver is not None and step % saver.every == 0 and step < steps:
+            saver.save(capture(step, done=False))
     result.steps = step
     if held is not None:
         model.load_state_dict(best[2])
@@ -212,6 +430,8 @@ def fit_irl(
     else:
         result.best_step = step
     result.seconds = time.perf_counter() - t0
+    if saver is not None:
+        saver.save(capture(step, done=True))
     return result
 
 
@@ -291,6 +511,11 @@ def fit_rl(
     eval_every: int = 100,
     seed: int = 0,
     callback: Callback | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    chunk_rows: int | None = None,
+    shard: TabularShard | None = None,
 ) -> FitResult:
     """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
 
@@ -308,7 +533,8 @@ def fit_rl(
 
     Args:
         model: updated in place from its current parameters (full-batch over all S).
-        rewards: observed ``R(s)`` ``[S]``.
+        rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
+            own states' ``[S_own]``).
         k: generalized-softmax level: a number, ``"anneal"`` (default: 10 to 1000, then
             the hard max for the last 10% of steps), ``(k0, k1)``, or a callable of
             progress ``t`` in [0, 1] (see ``k_schedule``).
@@ -320,12 +546,16 @@ def fit_rl(
             no preconditioning). Each term is one sparse gather over the S x K successors
             of the policy: no network evaluation.
         eval_fn, eval_every, seed, callback: as in ``fit_irl``.
+        checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
+            several ranks each Neumann term also all-gathers the S-vector.
 
     Returns:
         ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``.
     """
     steps = _check_positive_int(steps, "steps")
     eval_every = _check_positive_int(eval_every, "eval_every")
+    every = _check_positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = _check_positive_int(chunk_rows, "chunk_rows", allow_none=True)
     lr = _check_lr(lr)
     if not (0.0 <= residual <= 1.0):
         raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
@@ -333,41 +563,84 @@ def fit_rl(
         raise ValueError(f"precondition: expected a non-negative integer, got {precondition!r}")
     schedule = k_schedule(k)
     mdp = model.mdp
+    shard = _resolve_shard(model, shard, chunk_rows)
     r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
-    if r_obs.numel() != mdp.n_states:
-        raise ValueError(f"rewards: expected S={mdp.n_states} values, got {r_obs.numel()}")
+    n_expected = mdp.n_states if shard is None else shard.n_states
+    if shard is not None and r_obs.numel() == n_expected:
+        r_obs = r_obs[shard.global_states[0] : shard.global_states[1]]
+    elif shard is not None and r_obs.numel() == shard.n_own:
+        pass
+    elif r_obs.numel() != n_expected:
+        raise ValueError(f"rewards: expected S={n_expected} values, got {r_obs.numel()}")
     if not bool(torch.isfinite(r_obs).all()):
         raise ValueError("rewards: contains non-finite values")
     torch.manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = _cosine(opt, steps, 0.01)
     gamma, n = model.gamma, mdp.n_states
+
+    if shard is None:
+
+        def rl_step(level: float | None) -> torch.Tensor | float:
+            f_all = model.f()
+            f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
+            q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
+            v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
+            f_s = f_all[:n]
+            e = f_s - gamma * v - r_obs  # r - R, eq. 8
+            loss = e.square().mean()
+            with torch.no_grad():
+                delta = _neumann(model, q, e, level, precondition) if precondition > 1 else e
+            # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
+            surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
+            opt.zero_grad(set_to_none=True)
+            (surrogate * (2.0 / n)).backward()
+            return loss.detach()
+
+    else:
+        obj = ShardedObjective(model, shard, chunk_rows)
+        broadcast_module(model)
+
+        def rl_step(level: float | None) -> torch.Tensor | float:
+            opt.zero_grad(set_to_none=True)
+            return obj.rl_backward(r_obs, level, residual, precondition)
+
     result = FitResult()
-    t0 = time.perf_counter()
-    step = 0
-    for step in range(1, steps + 1):
+    start, elapsed = 1, 0.0
+    saver = None
+    if checkpoint is not None:
+        offset = 0 if shard is None else shard.global_states[0]
+        config = {
+            "k": _k_config(k),
+            "steps": steps,
+            "lr": lr,
+            "residual": float(residual),
+            "precondition": int(precondition),
+            "eval_every": eval_every,
+            "seed": int(seed),
+            "model": model.config(),
+            "mdp": mdp_fingerprint(mdp, shard),
+            "rewards": vector_fingerprint(r_obs, offset, reduce=shard is not None),
+        }
+        saver = _Saver(checkpoint, "fit_rl", config, every or eval_every)
+        state = saver.load() if resume else None
+        if state is not None:
+            start, elapsed = _restore(state, model, opt, sched, None, result)
+            if state["done"]:
+                return result
+    t0 = time.perf_counter() - elapsed
+    step = start - 1
+    for step in range(start, steps + 1):
         level = schedule((step - 1) / max(steps - 1, 1))
         if level is not None and math.isinf(level):
             level = None
-        f_all = model.f()
-        f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
-        q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
-        v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
-        f_s = f_all[:n]
-        e = f_s - gamma * v - r_obs  # r - R, eq. 8
-        loss = e.square().mean()
-        with torch.no_grad():
-            delta = _neumann(model, q, e, level, precondition) if precondition > 1 else e
-        # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
-        surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
-        opt.zero_grad(set_to_none=True)
-        (surrogate * (2.0 / n)).backward()
+        loss = rl_step(level)
         opt.step()
         sched.step()
         if step % eval_every == 0 or step == steps or step == 1:
             row: dict[str, Any] = {
                 "step": step,
-                "loss": float(loss.detach()),
+                "loss": float(loss),
                 "k": math.inf if level is None else float(level),
                 "seconds": time.perf_counter() - t0,
             }
@@ -377,7 +650,24 @@ def fit_rl(
             result.history.append(row)
             if callback is not None:
                 callback(row)
+        if saver is not None and step % saver.every == 0 and step < steps:
+            saver.save(_capture(step, False, model, opt, sched, None, result, _since(t0)))
     result.steps = step
     result.best_step = step
     result.seconds = time.perf_counter() - t0
+    if saver is not None:
+        saver.save(_capture(step, True, model, opt, sched, None, result, result.seconds))
     return result
+
+
+def _since(t0: float) -> float:
+    return time.perf_counter() - t0
+
+
+def _k_config(k: Any) -> Any:
+    """A saved form of fit_rl's ``k`` (a callable by its name: it cannot be compared)."""
+    if callable(k):
+        return f"callable {getattr(k, '__qualname__', type(k).__name__)}"
+    if isinstance(k, str | int | float):
+        return k
+    return [float(x) for x in k]

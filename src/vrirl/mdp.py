@@ -101,8 +101,8 @@ class TabularMDP:
         if bool(bad.any()):
             idx = _first_index(bad)
             raise ValueError(f"probs{list(idx)} = {float(probs[idx])} is negative or not finite")
-        sums = probs.double().sum(-1)
-        bad = (sums - 1.0).abs() > PROB_TOL
+        sums = probs.sum(-1, dtype=torch.float64)  # float64 sums without a float64 copy
+        bad = (sums - 1.0).abs_() > PROB_TOL
         if bool(bad.any()):
             idx = _first_index(bad)
             raise ValueError(
@@ -121,8 +121,9 @@ class TabularMDP:
         object.__setattr__(self, "features", feats.contiguous())
         object.__setattr__(self, "gamma", gamma)
         # A successor with zero probability may point anywhere; only reachable rows count.
-        reach = succ[probs > 0]
-        object.__setattr__(self, "_is_full", bool((reach < n_states).all()))
+        # (Elementwise masks, not succ[probs > 0], whose int64 indices cost 24 bytes an entry.)
+        full = bool(((succ < n_states) | (probs <= 0)).all())
+        object.__setattr__(self, "_is_full", full)
 
     # ----------------------------------------------------------------------------- shapes
     @property

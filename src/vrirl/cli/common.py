@@ -15,16 +15,22 @@ __all__ = [
     "CliError",
     "Parser",
     "Progress",
+    "Session",
     "add_common",
+    "add_scale_args",
+    "check_device",
     "default_out",
     "finite_float",
     "fraction",
     "int_tuple",
+    "memory_gate",
     "nonnegative_int",
     "positive_float",
     "positive_int",
     "print_table",
     "probability",
+    "restore_run_config",
+    "save_run_config",
     "set_threads",
 ]
 
@@ -34,11 +40,37 @@ class CliError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are a single line and exit status 2."""
+    """An ArgumentParser whose errors are a single line and exit status 2.
+
+    It also records, in ``args.given_options``, the destinations of the options that were
+    spelled out on the command line, so that ``--resume`` can tell an explicit option
+    (checked against the saved run) from a default (replaced by the saved value).
+    """
 
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Any = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        tokens = list(sys.argv[1:] if args is None else args)
+        ns, rest = super().parse_known_args(tokens, namespace)
+        given = set(getattr(ns, "given_options", ()))
+        for token in tokens:
+            if token == "--":
+                break
+            if not token.startswith("-") or token == "-":
+                continue
+            name = token.split("=", 1)[0]
+            action = self._option_string_actions.get(name)
+            if action is None and self.allow_abbrev and name.startswith("--"):
+                hits = [a for o, a in self._option_string_actions.items() if o.startswith(name)]
+                action = hits[0] if len({id(a) for a in hits}) == 1 else None
+            if action is not None:
+                given.add(action.dest)
+        ns.given_options = given
+        return ns, rest
 
 
 def _typed(name: str, check: Callable[[str], Any]) -> Callable[[str], Any]:
@@ -129,6 +161,215 @@ def add_common(parser: argparse.ArgumentParser, out_name: str) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars or tables")
     parser.set_defaults(out_name=out_name)
+
+
+def add_scale_args(parser: argparse.ArgumentParser) -> None:
+    """Add ``--resume``, ``--checkpoint-every``, ``--chunk-rows`` and ``--max-memory``."""
+    parser.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="continue the run whose --out was DIR from DIR/checkpoint.pt, with its saved "
+        "options (options given here must agree with them)",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="steps between checkpoints in the report directory (default: --eval-every)",
+    )
+    parser.add_argument(
+        "--chunk-rows",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="evaluate f and Q on at most N rows at a time, bounding memory for any S "
+        "(default: all at once)",
+    )
+    parser.add_argument(
+        "--max-memory",
+        type=positive_float,
+        default=None,
+        metavar="GIB",
+        help="refuse to start when the memory plan exceeds GIB per process (default: the "
+        "available RAM divided among this node's ranks)",
+    )
+
+
+# Options a resumed run may change: where and how it runs, not what it computes.
+_RESUME_FREE = {
+    "resume",
+    "out",
+    "quiet",
+    "threads",
+    "device",
+    "checkpoint_every",
+    "chunk_rows",
+    "max_memory",
+}
+_NOT_OPTIONS = {"run", "out_name", "command", "given_options"}
+
+
+def _saved_form(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value.resolve())  # a resumed run may start from another directory
+    if isinstance(value, tuple):
+        return [_saved_form(v) for v in value]
+    return value
+
+
+def save_run_config(out: Path, args: argparse.Namespace) -> None:
+    """Write ``out/config.json``: the subcommand, its options and which are paths/tuples."""
+    from vrirl.report import atomic_write_json
+
+    items = {k: v for k, v in vars(args).items() if k not in _NOT_OPTIONS | {"resume"}}
+    atomic_write_json(
+        out / "config.json",
+        {
+            "command": args.command,
+            "options": {k: _saved_form(v) for k, v in items.items()},
+            "paths": sorted(k for k, v in items.items() if isinstance(v, Path)),
+            "tuples": sorted(k for k, v in items.items() if isinstance(v, tuple)),
+        },
+    )
+
+
+def restore_run_config(args: argparse.Namespace) -> Path:
+    """For ``--resume DIR``: take DIR's saved options; return DIR (the report directory).
+
+    Options not spelled out on this command line take their saved values. Those spelled
+    out must equal the saved ones, except the ones that only change where and how the run
+    goes (``--device``, ``--threads``, ``--quiet``, ``--checkpoint-every``,
+    ``--chunk-rows``, ``--max-memory``). Raises ``CliError``.
+    """
+    import json
+
+    out = Path(args.resume)
+    if args.out is not None and Path(args.out) != out:
+        raise CliError(f"--resume {out}: --out {args.out} names another directory")
+    config_path, ckpt = out / "config.json", out / "checkpoint.pt"
+    if not config_path.is_file() or not ckpt.is_file():
+        missing = config_path if not config_path.is_file() else ckpt
+        raise CliError(f"--resume {out}: no run to continue ({missing.name} is missing)")
+    try:
+        saved = json.loads(config_path.read_text(encoding="utf-8"))
+        options = saved["options"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CliError(f"--resume {out}: {config_path.name} is unreadable ({exc})") from None
+    if saved.get("command") != args.command:
+        raise CliError(
+            f"--resume {out}: the saved run is 'vrirl {saved.get('command')}', "
+            f"not 'vrirl {args.command}'"
+        )
+    given = getattr(args, "given_options", set())
+    for dest, value in options.items():
+        if dest in ("resume", "out") or dest in _NOT_OPTIONS or not hasattr(args, dest):
+            continue
+        current = getattr(args, dest)
+        if dest in given and (dest in _RESUME_FREE or _saved_form(current) == value):
+            continue  # an allowed change, or a repetition of the saved value
+        if dest in given:
+            flag = "--" + dest.replace("_", "-")
+            raise CliError(
+                f"--resume {out}: {flag} {_show(current)} conflicts with the saved run's "
+                f"{flag} {_show(value)}"
+            )
+        if dest in saved.get("tuples", ()) and isinstance(value, list):
+            value = tuple(value)
+        elif dest in saved.get("paths", ()) and isinstance(value, str):
+            value = Path(value)
+        setattr(args, dest, value)
+    args.out = out
+    return out
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value) or "linear"
+    return str(value)
+
+
+def memory_gate(
+    args: argparse.Namespace,
+    plan_for: Callable[[int, int | None], Any],
+    world_size: int,
+    main: bool = True,
+) -> dict[str, Any]:
+    """Print the memory plan (rank 0, unless ``--quiet``) and refuse one that won't fit.
+
+    ``plan_for(world_size, chunk_rows)`` builds a ``vrirl.memory.MemoryPlan``; the
+    available memory is ``--max-memory`` or the node's available RAM shared among its
+    ranks. Returns the plan as stored in ``metrics.json`` under ``memory_plan``.
+    """
+    from vrirl.memory import GIB, check_plan, suggest
+
+    plan = plan_for(world_size, args.chunk_rows)
+    if args.max_memory is not None:
+        plan.available = int(args.max_memory * GIB)
+    if main and not args.quiet:
+        print(plan.format())
+    if not plan.fits:
+
+        def again(w: int, c: int | None) -> Any:
+            other = plan_for(w, c)
+            other.available = plan.available
+            return other
+
+        try:
+            check_plan(plan, suggest(again, plan))
+        except MemoryError as exc:
+            raise CliError(str(exc)) from None
+    return plan.as_dict()
+
+
+def check_device(args: argparse.Namespace) -> None:
+    """Fail early, as a user error, when ``--device cuda`` has no CUDA device."""
+    from vrirl.vr import resolve_device
+
+    try:
+        resolve_device(args.device)
+    except ValueError:
+        raise CliError(f"--device {args.device}: no CUDA device is available") from None
+
+
+class Session:
+    """A subcommand's process-group membership: ``info`` (rank, world size) and ``device``.
+
+    Under ``torchrun`` it joins the process group (gloo on CPU, NCCL on CUDA, one GPU per
+    local rank) and leaves it on exit; every rank but 0 runs quietly, and only rank 0
+    writes files (``main``).
+    """
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        from vrirl.distributed import init_distributed, launched
+
+        check_device(args)
+        self.owned = launched()
+        try:
+            self.info, device = init_distributed(args.device)
+        except ValueError as exc:
+            raise CliError(f"--device {args.device}: {exc}") from None
+        except (RuntimeError, OSError) as exc:
+            raise CliError(f"cannot join the torchrun process group ({exc})") from None
+        self.device = str(device)
+        if not self.info.is_main:
+            args.quiet = True
+
+    @property
+    def main(self) -> bool:
+        """True on the rank that prints and writes (rank 0)."""
+        return self.info.is_main
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.owned:
+            from vrirl.distributed import destroy_distributed
+
+            destroy_distributed()
 
 
 def default_out(args: argparse.Namespace) -> Path:

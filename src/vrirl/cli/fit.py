@@ -12,11 +12,16 @@ import numpy as np
 from vrirl.cli.common import (
     CliError,
     Progress,
+    Session,
     add_common,
+    add_scale_args,
     check_writable,
     default_out,
+    memory_gate,
     positive_float,
     print_table,
+    restore_run_config,
+    save_run_config,
     set_threads,
     write_report,
 )
@@ -32,8 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "given as .npz (successors [S,A,K], probs [S,A,K], features [N,d], gamma; optional "
         "true_reward [S]) and demonstrations as .npz (states, actions).",
     )
-    p.add_argument("--mdp", type=Path, required=True, help="MDP .npz file")
-    p.add_argument("--demos", type=Path, required=True, help="demonstrations .npz file")
+    # Required unless --resume supplies them from the saved run (checked in run()).
+    p.add_argument("--mdp", type=Path, default=None, help="MDP .npz file (required)")
+    p.add_argument("--demos", type=Path, default=None, help="demonstrations .npz file (required)")
     p.add_argument(
         "--beta",
         type=positive_float,
@@ -47,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="motion model (default boltzmann)",
     )
     add_model_args(p)
+    add_scale_args(p)
     add_common(p, "fit")
     p.set_defaults(run=run)
 
@@ -66,15 +73,27 @@ def _load_npz(path: Path, keys: tuple[str, ...], flag: str) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Load the files, fit, and write the report."""
+    """Load the files, fit, and write the report (rank 0 only under torchrun)."""
+    t0 = time.perf_counter()
+    if args.resume is not None:
+        restore_run_config(args)
+    missing = [flag for flag in ("--mdp", "--demos") if getattr(args, flag[2:]) is None]
+    if missing:
+        raise CliError(f"the following arguments are required: {', '.join(missing)}")
+    set_threads(args)
+    with Session(args) as session:
+        return _run(args, session, t0)
+
+
+def _run(args: argparse.Namespace, session: Session, t0: float) -> int:
+    from vrirl.checkpoint import CheckpointError
     from vrirl.fit import fit_irl
     from vrirl.mdp import TabularMDP
+    from vrirl.memory import plan_tabular_irl
     from vrirl.metrics import expected_value_difference, nll_per_step, pearson, spearman
     from vrirl.plots import learning_curve, reward_scatter
     from vrirl.vr import VRModel
 
-    t0 = time.perf_counter()
-    set_threads(args)
     raw = _load_npz(args.mdp, ("successors", "probs", "features", "gamma"), "--mdp")
     try:
         mdp = TabularMDP(raw["successors"], raw["probs"], raw["features"], float(raw["gamma"]))
@@ -85,10 +104,33 @@ def run(args: argparse.Namespace) -> int:
     if true_r is not None and true_r.reshape(-1).shape[0] != mdp.n_states:
         raise CliError(f"--mdp {args.mdp}: true_reward has {true_r.size} values, S={mdp.n_states}")
     out = default_out(args)
-    check_writable(out)
+    if session.main:
+        check_writable(out)
+
+    def plan_for(world_size: int, chunk_rows: int | None) -> Any:
+        return plan_tabular_irl(
+            mdp.n_states,
+            mdp.n_actions,
+            mdp.n_successors,
+            mdp.n_features,
+            args.hidden,
+            n_rows=mdp.n_rows,
+            n_pairs=int(np.asarray(demos["actions"]).size),
+            world_size=world_size,
+            chunk_rows=chunk_rows,
+            batch_size=args.batch_size,
+        )
+
+    plan = memory_gate(args, plan_for, session.info.world_size, session.main)
+    if session.main and args.resume is None:
+        save_run_config(out, args)
     try:
         model = VRModel(
-            mdp, hidden=args.hidden, activation=args.activation, device=args.device, seed=args.seed
+            mdp,
+            hidden=args.hidden,
+            activation=args.activation,
+            device=session.device,
+            seed=args.seed,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -119,10 +161,18 @@ def run(args: argparse.Namespace) -> int:
                 eval_every=args.eval_every,
                 seed=args.seed,
                 callback=lambda row: bar.update_to(row["step"], loss=row["loss"]),
+                checkpoint=out / "checkpoint.pt",
+                checkpoint_every=args.checkpoint_every,
+                resume=args.resume is not None,
+                chunk_rows=args.chunk_rows,
                 **kwargs,
             )
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from None
     except ValueError as exc:
         raise CliError(f"--demos {args.demos}: {exc}") from None
+    if not session.main:
+        return 0
     import torch
 
     with torch.no_grad():
@@ -141,8 +191,11 @@ def run(args: argparse.Namespace) -> int:
         "config": {
             k: (str(v) if isinstance(v, Path) else v)
             for k, v in vars(args).items()
-            if k not in ("run",)
+            if k not in ("run", "given_options")
         },
+        "memory_plan": plan,
+        "world_size": session.info.world_size,
+        "resumed": args.resume is not None,
     }
     figures = {
         "learning_curve": learning_curve(result.history, right="pearson" if eval_fn else None)

@@ -9,6 +9,7 @@ from typing import Any
 from vrirl.cli.common import (
     Progress,
     add_common,
+    add_scale_args,
     check_writable,
     default_out,
     fraction,
@@ -127,50 +128,101 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="RL generalized-softmax level: a number or 'anneal' (default anneal)",
     )
     add_model_args(p)
+    add_scale_args(p)
     add_common(p, "grid")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the grid experiment and write its report."""
-    from vrirl.cli.common import CliError
+    """Run the grid experiment and write its report (rank 0 only under torchrun)."""
+    from vrirl.cli.common import (
+        CliError,
+        Session,
+        memory_gate,
+        restore_run_config,
+        save_run_config,
+    )
     from vrirl.experiments.grid import GridConfig, run_grid
-    from vrirl.plots import learning_curve, reward_scatter
 
     t0 = time.perf_counter()
+    if args.resume is not None:
+        restore_run_config(args)
     if args.size < 2:
         raise CliError(f"argument --size: expected at least 2 cells, got {args.size}")
     set_threads(args)
-    out = default_out(args)
-    check_writable(out)
-    cfg = GridConfig(
-        mode=args.mode,
-        dims=args.dims,
-        size=args.size,
-        n_objects=args.objects,
-        slip=args.slip,
-        decay=args.decay,
-        gamma=args.gamma,
-        trajectories=args.trajectories,
-        length=args.length,
-        beta=args.beta,
-        hidden=args.hidden,
-        activation=args.activation,
-        steps=args.steps,
-        lr=args.lr,
-        batch_size=args.batch_size,
-        holdout=args.holdout,
-        k=args.k,
-        eval_every=args.eval_every,
-        seed=args.seed,
-        device=args.device,
-    )
-    n_states = args.size**args.dims
-    if n_states * 3**args.dims > 5e8:
-        raise CliError(
-            f"--dims {args.dims} --size {args.size}: {n_states} states x {3**args.dims} actions "
-            "is too large for one process"
+    with Session(args) as session:
+        out = default_out(args)
+        if session.main:
+            check_writable(out)
+        n_states = args.size**args.dims
+        if n_states * 3**args.dims > 5e8:
+            raise CliError(
+                f"--dims {args.dims} --size {args.size}: {n_states} states x "
+                f"{3**args.dims} actions is too large for one process"
+            )
+        plan = memory_gate(args, _planner(args), session.info.world_size, session.main)
+        if session.main and args.resume is None:
+            save_run_config(out, args)
+        extra: dict[str, Any] = {
+            "checkpoint": out / "checkpoint.pt",
+            "checkpoint_every": args.checkpoint_every,
+            "resume": args.resume is not None,
+        }
+        if args.chunk_rows is not None:
+            extra["chunk_rows"] = args.chunk_rows
+        cfg = GridConfig(
+            mode=args.mode,
+            dims=args.dims,
+            size=args.size,
+            n_objects=args.objects,
+            slip=args.slip,
+            decay=args.decay,
+            gamma=args.gamma,
+            trajectories=args.trajectories,
+            length=args.length,
+            beta=args.beta,
+            hidden=args.hidden,
+            activation=args.activation,
+            steps=args.steps,
+            lr=args.lr,
+            batch_size=args.batch_size,
+            holdout=args.holdout,
+            k=args.k,
+            eval_every=args.eval_every,
+            seed=args.seed,
+            device=session.device,
+            extra=extra,
         )
+        run_ = _fit(args, cfg, run_grid)
+        if session.main:
+            _report(args, run_, out, plan, session.info.world_size, t0)
+    return 0
+
+
+def _planner(args: argparse.Namespace) -> Any:
+    from vrirl.memory import plan_grid_experiment
+
+    def plan_for(world_size: int, chunk_rows: int | None) -> Any:
+        return plan_grid_experiment(
+            args.dims,
+            args.size,
+            args.objects,
+            args.slip,
+            args.hidden,
+            trajectories=args.trajectories,
+            length=args.length,
+            mode=args.mode,
+            world_size=world_size,
+            chunk_rows=chunk_rows,
+            batch_size=args.batch_size,
+        )
+
+    return plan_for
+
+
+def _fit(args: argparse.Namespace, cfg: Any, run_grid: Any) -> Any:
+    from vrirl.cli.common import CliError
+
     default_steps = 3000
     metric = "pearson" if args.mode == "irl" else "q_error"
     bar = Progress(args.steps or default_steps, f"grid {args.mode}", quiet=args.quiet)
@@ -183,10 +235,26 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         with bar:
-            run_ = run_grid(cfg, callback=callback, on_stage=on_stage)
+            return run_grid(cfg, callback=callback, on_stage=on_stage)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def _report(
+    args: argparse.Namespace,
+    run_: Any,
+    out: Any,
+    plan: dict[str, Any],
+    world_size: int,
+    t0: float,
+) -> None:
+    from vrirl.plots import learning_curve, reward_scatter
+
+    metric = "pearson" if args.mode == "irl" else "q_error"
     metrics = run_.metrics
+    metrics["memory_plan"] = plan
+    metrics["world_size"] = world_size
+    metrics["resumed"] = args.resume is not None
     run_.model.save(out / "model.pt")
     figures = {
         "reward_scatter": reward_scatter(run_.arrays["true_r"], run_.arrays["r"]),
@@ -215,4 +283,3 @@ def run(args: argparse.Namespace) -> int:
         ("report", str(out)),
     ]
     print_table(rows, args.quiet)
-    return 0

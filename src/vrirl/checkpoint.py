@@ -1,0 +1,298 @@
+"""Checkpoints of a fit: everything needed to continue it as if it had never stopped.
+
+A checkpoint holds the parameters, the optimiser's and the scheduler's state, the step,
+every random state (torch's CPU and CUDA generators, numpy's, Python's and the fit's own
+``torch.Generator``), the early-stopping state, the history so far and the fit's
+configuration, including fingerprints of the MDP and the data. It is written atomically
+(``vrirl.report.atomic_torch_save``: a temporary file, then a rename), so a run killed at
+any moment leaves the previous checkpoint or the new one.
+
+Loading checks the format and compares the saved configuration with the caller's, so a
+truncated file, a checkpoint of another grid or of another model is refused with a
+message that names the file and the first differences.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.report import atomic_torch_save
+
+__all__ = [
+    "FORMAT",
+    "CheckpointError",
+    "config_differences",
+    "load_checkpoint",
+    "mdp_fingerprint",
+    "pairs_fingerprint",
+    "plain",
+    "rng_states",
+    "save_checkpoint",
+    "set_rng_states",
+    "vector_fingerprint",
+]
+
+FORMAT = "vrirl.checkpoint/1"
+# Fingerprint sums agree to round-off when computed over shards in another order.
+_REL_TOL = 1e-6
+_BLOCK = 1 << 20  # entries per chunk of a fingerprint: bounded temporaries on any S
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: missing, unreadable or from a different fit."""
+
+
+# --------------------------------------------------------------------------- contents
+def plain(obj: Any) -> Any:
+    """Numpy and tensor scalars to Python numbers, recursively (infinities kept).
+
+    ``torch.load(weights_only=True)`` reads only plain containers, numbers and tensors.
+    """
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(plain(v) for v in obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def rng_states(generator: torch.Generator | None = None) -> dict[str, Any]:
+    """The global random states (torch CPU and CUDA, numpy, Python) and ``generator``'s."""
+    # The legacy global state is what np.random.* callers share, so it is what to save.
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002
+    py_version, py_state, py_gauss = random.getstate()
+    states: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": [py_version, list(py_state), py_gauss],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    if generator is not None:
+        states["generator"] = generator.get_state()
+    return states
+
+
+def set_rng_states(states: dict[str, Any], generator: torch.Generator | None = None) -> None:
+    """Restore what ``rng_states`` returned (the CUDA part only where CUDA is in use)."""
+    torch.set_rng_state(states["torch"])
+    npy = states["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        (
+            npy["kind"],
+            npy["keys"].numpy().astype(np.uint32),
+            npy["pos"],
+            npy["has_gauss"],
+            npy["cached_gaussian"],
+        )
+    )
+    version, state, gauss = states["python"]
+    random.setstate((version, tuple(state), gauss))
+    if "cuda" in states and torch.cuda.is_available() and torch.cuda.is_initialized():
+        cuda = states["cuda"]
+        if len(cuda) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda)
+    if generator is not None and "generator" in states:
+        generator.set_state(states["generator"])
+
+
+# ------------------------------------------------------------------------ fingerprints
+def _weighted_sum(x: torch.Tensor, offset: int = 0) -> tuple[float, float]:
+    """``(sum x, sum x * w)`` in float64, ``w = 1 + (flat index + offset) mod 1009``.
+
+    The weights make the checksum see a reordering, not only a change of values.
+    """
+    flat = x.reshape(-1)
+    total, weighted = 0.0, 0.0
+    for i in range(0, flat.numel(), _BLOCK):
+        part = flat[i : i + _BLOCK].double()
+        idx = torch.arange(i + offset, i + offset + part.numel(), device=part.device)
+        total += float(part.sum())
+        weighted += float((part * (1 + idx % 1009)).sum())
+    return total, weighted
+
+
+def _blocks_of(x: torch.Tensor) -> Iterator[tuple[int, torch.Tensor]]:
+    per_row = max(1, x[0].numel()) if x.shape[0] else 1
+    step = max(1, _BLOCK // per_row)
+    for i in range(0, x.shape[0], step):
+        yield i, x[i : i + step]
+
+
+def mdp_fingerprint(mdp: Any, shard: Any = None) -> dict[str, Any]:
+    """Shapes, gamma and weighted checksums of a tabular MDP's arrays.
+
+    With a ``TabularShard`` each rank sums over its own states and rows (successors in
+    the global numbering) and the sums are all-reduced, so every rank, and a single process
+    over the whole MDP, gets the same fingerprint to round-off.
+    """
+    from vrirl.distributed import all_reduce_sum
+
+    n_actions, k = mdp.n_actions, mdp.n_successors
+    if shard is None:
+        s_lo, s_hi, g_lo, n_states = 0, mdp.n_states, 0, mdp.n_states
+        r_lo, r_hi, row_offset, n_rows = 0, mdp.n_rows, 0, mdp.n_rows
+        local_rows = None
+    else:
+        (s_lo, s_hi), (g_lo, _), n_states = shard.states, shard.global_states, shard.n_states
+        (r_lo, r_hi), n_rows = shard.rows, shard.n_rows
+        row_offset = sum(shard.row_counts[: shard.rank])
+        local_rows = shard.local_rows
+    sums = [0.0] * 6
+    succ, probs = mdp.successors[s_lo:s_hi], mdp.probs[s_lo:s_hi]
+    per_state = n_actions * k
+    for i, block in _blocks_of(succ):
+        glob = block if local_rows is None else local_rows.to(block.device)[block]
+        offset = (g_lo + i) * per_state
+        a, b = _weighted_sum(glob, offset)
+        c, d = _weighted_sum(probs[i : i + block.shape[0]], offset)
+        sums[0] += a
+        sums[1] += b
+        sums[2] += c
+        sums[3] += d
+    feats = mdp.features[r_lo:r_hi]
+    for i, block in _blocks_of(feats):
+        a, b = _weighted_sum(block, (row_offset + i) * mdp.n_features)
+        sums[4] += a
+        sums[5] += b
+    sums = all_reduce_sum(sums, mdp.device) if shard is not None else sums
+    return {
+        "n_states": int(n_states),
+        "n_actions": int(n_actions),
+        "n_successors": int(k),
+        "n_rows": int(n_rows),
+        "n_features": int(mdp.n_features),
+        "gamma": float(mdp.gamma),
+        "successors_sum": sums[0],
+        "successors_checksum": sums[1],
+        "probs_checksum": sums[3],
+        "features_sum": sums[4],
+        "features_checksum": sums[5],
+    }
+
+
+def pairs_fingerprint(states: torch.Tensor, actions: torch.Tensor) -> dict[str, Any]:
+    """The count and weighted checksums of demonstrated pairs."""
+    s_sum, s_w = _weighted_sum(states)
+    a_sum, a_w = _weighted_sum(actions)
+    return {
+        "pairs": int(states.numel()),
+        "states_sum": s_sum,
+        "states_checksum": s_w,
+        "actions_sum": a_sum,
+        "actions_checksum": a_w,
+    }
+
+
+def vector_fingerprint(x: torch.Tensor, offset: int = 0, reduce: bool = False) -> dict[str, Any]:
+    """The length and weighted checksums of a vector (observed rewards, say).
+
+    With ``reduce`` the vector is this rank's part, starting at global index ``offset``,
+    and the sums are all-reduced into the whole vector's fingerprint.
+    """
+    from vrirl.distributed import all_reduce_sum
+
+    sums = [float(x.numel()), *_weighted_sum(x, offset)]
+    if reduce:
+        sums = all_reduce_sum(sums, x.device)
+    return {"n": int(sums[0]), "sum": sums[1], "checksum": sums[2]}
+
+
+# -------------------------------------------------------------------------- comparing
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b or a == b
+    if isinstance(a, float) or isinstance(b, float):
+        if not (isinstance(a, int | float) and isinstance(b, int | float)):
+            return False
+        if math.isinf(a) or math.isinf(b) or math.isnan(a) or math.isnan(b):
+            return a == b or (math.isnan(a) and math.isnan(b))
+        return math.isclose(a, b, rel_tol=_REL_TOL, abs_tol=1e-9)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def config_differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
+    """``"key: saved X, now Y"`` for every leaf where two nested configurations differ."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        out: list[str] = []
+        for key in sorted(set(saved) | set(current), key=str):
+            name = f"{prefix}{key}"
+            if key not in saved:
+                out.append(f"{name}: not saved, now {current[key]!r}")
+            elif key not in current:
+                out.append(f"{name}: saved {saved[key]!r}, now absent")
+            else:
+                out += config_differences(saved[key], current[key], f"{name}.")
+        return out
+    if _same(saved, current):
+        return []
+    return [f"{prefix.rstrip('.')}: saved {saved!r}, now {current!r}"]
+
+
+# ------------------------------------------------------------------------ save / load
+def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> Path:
+    """Write ``state`` (with the format tag) to ``path`` atomically."""
+    return atomic_torch_save({"format": FORMAT, **plain(state)}, path)
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str],
+    config: dict[str, Any] | None = None,
+    kind: str | None = None,
+) -> dict[str, Any]:
+    """Read a checkpoint and check it belongs to this fit.
+
+    Args:
+        path: the file.
+        config: when given, the saved ``config`` must equal it (fingerprints to a relative
+            1e-6).
+        kind: when given, the saved ``kind`` (``"fit_irl"``, ``"fit_rl"``) must equal it.
+
+    Raises ``CheckpointError`` naming the file: missing, truncated or corrupt, not a vrirl
+    checkpoint, or saved for a different fit (with the first differences).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path}: no such file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"checkpoint {path}: unreadable, truncated or corrupt ({reason})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path}: not a vrirl checkpoint ({FORMAT})")
+    if kind is not None and state.get("kind") != kind:
+        raise CheckpointError(
+            f"checkpoint {path}: saved by {state.get('kind')!r}, cannot continue {kind!r}"
+        )
+    if config is not None:
+        diffs = config_differences(state.get("config"), config)
+        if diffs:
+            more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
+            raise CheckpointError(
+                f"checkpoint {path}: saved for a different fit: {'; '.join(diffs[:3])}{more}"
+            )
+    return state

@@ -1,0 +1,197 @@
+"""Checkpoints: a killed run resumes to the uninterrupted result; bad files are refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import VRModel, fit_irl, fit_rl
+from vrirl.checkpoint import CheckpointError, load_checkpoint, rng_states, set_rng_states
+from vrirl.cli import main
+from vrirl.envs import ObjectGrid
+
+
+@pytest.fixture(autouse=True)
+def _keep_threads():
+    # The CLI applies --threads to the whole process; put it back after each test.
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def _params(model: VRModel) -> torch.Tensor:
+    return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
+
+
+class _Stop(Exception):
+    pass
+
+
+def _interrupt_at(step: int):
+    def callback(row):
+        if row["step"] == step:
+            raise _Stop
+
+    return callback
+
+
+def _grid_problem(seed: int = 0):
+    grid = ObjectGrid(dims=2, size=6, n_objects=3, slip=0.1, seed=seed)
+    s, a = grid.sample_demos(200, 5, beta=3.0, seed=0)
+    return grid, s, a
+
+
+IRL = dict(beta=3.0, steps=40, eval_every=5, holdout=0.2, batch_size=64, patience=100)
+
+
+def test_irl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
+    grid, s, a = _grid_problem()
+    ref = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
+    ref_res = fit_irl(ref, s, a, **IRL)
+    path = tmp_path / "ckpt.pt"
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
+    with pytest.raises(_Stop):  # stops after the checkpoint of step 20, before step 25's
+        fit_irl(
+            model, s, a, checkpoint=path, checkpoint_every=10, callback=_interrupt_at(25), **IRL
+        )
+    assert load_checkpoint(path)["step"] == 20
+    fresh = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
+    res = fit_irl(fresh, s, a, checkpoint=path, checkpoint_every=10, resume=True, **IRL)
+    assert torch.equal(_params(fresh), _params(ref))
+    assert [r["loss"] for r in res.history] == [r["loss"] for r in ref_res.history]
+    assert (res.steps, res.best_step) == (ref_res.steps, ref_res.best_step)
+    # A finished run resumes to its result without training.
+    again = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
+    with torch.no_grad():
+        next(again.parameters()).add_(1.0)  # whatever it holds is replaced
+    done = fit_irl(again, s, a, checkpoint=path, resume=True, **IRL)
+    assert torch.equal(_params(again), _params(ref)) and done.steps == ref_res.steps
+
+
+def test_rl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
+    grid, _, _ = _grid_problem()
+    kwargs = dict(steps=30, eval_every=5, k="anneal")
+    ref = VRModel(grid.mdp, hidden=(8,), device="cpu")
+    fit_rl(ref, grid.reward, **kwargs)
+    path = tmp_path / "rl.pt"
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu")
+    with pytest.raises(_Stop):
+        fit_rl(model, grid.reward, checkpoint=path, callback=_interrupt_at(15), **kwargs)
+    fresh = VRModel(grid.mdp, hidden=(8,), device="cpu")
+    fit_rl(fresh, grid.reward, checkpoint=path, resume=True, **kwargs)
+    assert torch.equal(_params(fresh), _params(ref))
+
+
+def test_rng_states_round_trip():
+    gen = torch.Generator().manual_seed(3)
+    saved = rng_states(gen)
+    draws = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(2, generator=gen))  # noqa: NPY002
+    set_rng_states(saved, gen)
+    again = (torch.rand(3), np.random.rand(3), random.random(), torch.rand(2, generator=gen))  # noqa: NPY002
+    assert torch.equal(draws[0], again[0]) and np.array_equal(draws[1], again[1])
+    assert draws[2] == again[2] and torch.equal(draws[3], again[3])
+
+
+def test_truncated_or_foreign_checkpoints_are_refused_naming_the_file(tmp_path):
+    grid, s, a = _grid_problem()
+    path = tmp_path / "ckpt.pt"
+    fit_irl(VRModel(grid.mdp, hidden=(8,), device="cpu"), s, a, steps=5, checkpoint=path)
+    data = path.read_bytes()
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"truncated\.pt: unreadable, truncated or corrupt"):
+        fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=5, checkpoint=bad, resume=True)
+    other, _, _ = _grid_problem(seed=1)  # another grid: other objects, other features
+    with pytest.raises(CheckpointError, match=r"ckpt\.pt: saved for a different fit: .*mdp\."):
+        model = VRModel(other.mdp, hidden=(8,), device="cpu")
+        fit_irl(model, s, a, steps=5, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match=r"model\.hidden: saved \[8\], now \[4\]"):
+        fit_irl(
+            VRModel(grid.mdp, hidden=(4,), device="cpu"),
+            s,
+            a,
+            steps=5,
+            checkpoint=path,
+            resume=True,
+        )
+    with pytest.raises(CheckpointError, match=r"lr: saved 0\.01, now 0\.02"):
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu")
+        fit_irl(model, s, a, steps=5, lr=0.02, checkpoint=path, resume=True)
+    with pytest.raises(CheckpointError, match="saved by 'fit_irl', cannot continue 'fit_rl'"):
+        fit_rl(
+            VRModel(grid.mdp, hidden=(8,), device="cpu"), grid.reward, checkpoint=path, resume=True
+        )
+
+
+GRID_CLI = [
+    "grid",
+    "--dims=3",
+    "--size=6",
+    "--objects=3",
+    "--trajectories=400",
+    "--length=5",
+    "--steps=300",
+    "--eval-every=20",
+    "--checkpoint-every=20",
+    "--hidden=16,16",
+    "--threads=1",
+    "--quiet",
+]
+
+
+def test_sigkilled_grid_run_resumes_to_the_uninterrupted_result(tmp_path):
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vrirl.cli", *GRID_CLI, f"--out={killed}"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (killed / "checkpoint.pt").exists():
+            assert proc.poll() is None, "the run ended before its first checkpoint"
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    step = load_checkpoint(killed / "checkpoint.pt")["step"]
+    assert step < 300 and not (killed / "metrics.json").exists()
+    whole = tmp_path / "whole"
+    assert main([*GRID_CLI, f"--out={whole}"]) == 0
+    assert main(["grid", f"--resume={killed}"]) == 0
+    got = VRModel.load(killed / "model.pt").state_dict()
+    want = VRModel.load(whole / "model.pt").state_dict()
+    for key in want:
+        torch.testing.assert_close(got[key], want[key], rtol=1e-6, atol=1e-7)
+    metrics = json.loads((killed / "metrics.json").read_text())
+    assert (
+        metrics["resumed"] is True
+        and metrics["steps"] == json.loads((whole / "metrics.json").read_text())["steps"]
+    )
+
+
+def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
+    small[2] = "--size=4"
+    assert main([*small, f"--out={out}"]) == 0
+    capsys.readouterr()
+    assert main(["grid", f"--resume={out}", "--size=5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "--resume" in err and "--size 5 conflicts with the saved run's --size 4" in err
+    assert main(["grid", f"--resume={out}", "--size=4", "--threads=1", "--quiet"]) == 0
+    assert main(["grid", f"--resume={tmp_path / 'nothing'}"]) == 2
+    assert "no run to continue" in capsys.readouterr().err
+    assert main(["fit", f"--resume={out}"]) == 2
+    assert "the saved run is 'vrirl grid'" in capsys.readouterr().err

@@ -1,0 +1,188 @@
+"""Data-parallel fits: 2 gloo processes equal one process; shards of the grid equal the grid.
+
+Tolerance: parameters and losses after N steps agree with the single-process fit to 1e-5
+relative (float32 sums taken in another order; measured about 1e-7).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from vrirl import VRModel, fit_irl, fit_rl
+from vrirl.cli import main
+from vrirl.distributed import (
+    TabularShard,
+    current,
+    object_grid_shard,
+    shard_bounds,
+    shard_model,
+)
+from vrirl.envs import ObjectGrid
+
+REL = 1e-5
+GRID = dict(dims=2, size=7, n_objects=3, slip=0.2, seed=0)
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _params(model: VRModel) -> torch.Tensor:
+    return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
+
+
+def _rel(x: torch.Tensor, ref: torch.Tensor) -> float:
+    return float((x - ref).abs().max() / ref.abs().max())
+
+
+def _problem() -> tuple[ObjectGrid, torch.Tensor, torch.Tensor]:
+    grid = ObjectGrid(**GRID)
+    s, a = grid.sample_demos(300, 6, beta=3.0, seed=0)
+    return grid, s, a
+
+
+IRL = dict(beta=3.0, steps=30, eval_every=10, holdout=0.2)
+
+
+def _fits(rank: int, world: int) -> dict[str, object]:
+    """The same fits on every rank (or on one process): IRL three ways, and RL."""
+    grid, s, a = _problem()
+    out: dict[str, object] = {}
+    m = VRModel(grid.mdp, hidden=(16, 16), device="cpu", seed=1)
+    out["h_full"] = fit_irl(m, s, a, **IRL).history
+    out["p_full"] = _params(m)
+    m = VRModel(grid.mdp, hidden=(16, 16), device="cpu", seed=1)
+    fit_irl(m, s, a, batch_size=64, chunk_rows=20, **IRL)
+    out["p_batch"] = _params(m)
+    if world > 1:  # each rank builds only its own part of the grid
+        part = object_grid_shard(**GRID, rank=rank, world_size=world)
+        m = shard_model(part.mdp, part.shard, hidden=(16, 16), device="cpu", seed=1)
+        out["h_built"] = fit_irl(m, s, a, shard=part.shard, chunk_rows=10, **IRL).history
+        out["p_built"] = _params(m)
+    m = VRModel(grid.mdp, hidden=(16,), device="cpu", seed=1)
+    out["h_rl"] = fit_rl(m, grid.reward, steps=20, eval_every=5, residual=0.3).history
+    out["p_rl"] = _params(m)
+    return out
+
+
+def _worker(rank: int, world: int, port: int, path: str) -> None:
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
+    )
+    try:
+        assert current().world_size == world
+        out = _fits(rank, world)
+        if rank == 0:
+            torch.save(out, path)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_gloo_processes_equal_one_process(tmp_path):
+    path = str(tmp_path / "rank0.pt")
+    mp.spawn(_worker, args=(2, _free_port(), path), nprocs=2, join=True)
+    two = torch.load(path, weights_only=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        one = _fits(0, 1)
+    finally:
+        torch.set_num_threads(threads)
+    for key in ("p_full", "p_batch", "p_rl"):
+        assert _rel(two[key], one[key]) < REL, key
+    assert _rel(two["p_built"], one["p_full"]) < REL
+    for h2, h1 in ((two["h_full"], one["h_full"]), (two["h_built"], one["h_full"])):
+        assert [r["step"] for r in h2] == [r["step"] for r in h1]
+        for r2, r1 in zip(h2, h1, strict=True):
+            assert r2["loss"] == pytest.approx(r1["loss"], rel=REL)
+            assert r2["holdout_loss"] == pytest.approx(r1["holdout_loss"], rel=REL)
+    for r2, r1 in zip(two["h_rl"], one["h_rl"], strict=True):
+        assert r2["loss"] == pytest.approx(r1["loss"], rel=1e-4)
+
+
+@pytest.mark.skipif(shutil.which("torchrun") is None, reason="torchrun is not on PATH")
+def test_torchrun_grid_equals_one_process_and_only_rank0_writes(tmp_path):
+    opts = [
+        "grid",
+        "--dims=2",
+        "--size=6",
+        "--objects=3",
+        "--trajectories=200",
+        "--length=5",
+        "--steps=30",
+        "--eval-every=10",
+        "--hidden=16",
+        "--threads=1",
+        "--quiet",
+    ]
+    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}"]
+    cmd += ["-m", "vrirl.cli", *opts, f"--out={tmp_path / 'two'}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "FutureWarning" not in proc.stderr
+    assert proc.stdout == ""  # --quiet on rank 0, and every other rank is quiet
+    threads = torch.get_num_threads()
+    try:
+        assert main([*opts, f"--out={tmp_path / 'one'}"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    m2 = VRModel.load(tmp_path / "two" / "model.pt")
+    m1 = VRModel.load(tmp_path / "one" / "model.pt")
+    assert _rel(_params(m2), _params(m1)) < REL
+    metrics = json.loads((tmp_path / "two" / "metrics.json").read_text())
+    assert metrics["world_size"] == 2 and "memory_plan" in metrics
+    names = sorted(p.name for p in (tmp_path / "two").iterdir())
+    assert not [n for n in names if n.endswith(".tmp")]
+
+
+def test_object_grid_shards_equal_the_whole_grid():
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, slip=0.3, decay=1.5, seed=4)
+    seen = []
+    for rank in range(3):
+        part = object_grid_shard(2, 5, 3, 0.3, 1.5, 0.9, 4, rank=rank, world_size=3)
+        (lo, hi), rows = part.shard.global_states, part.shard.local_rows
+        seen.append((lo, hi))
+        succ_global = rows[part.mdp.successors]
+        assert torch.equal(succ_global, grid.mdp.successors[lo:hi])
+        assert torch.equal(part.mdp.probs, grid.mdp.probs[lo:hi])
+        assert torch.equal(part.mdp.features, grid.mdp.features[rows])
+        assert torch.allclose(part.reward, grid.reward[lo:hi])
+    assert seen == shard_bounds(25, 3)
+
+
+def test_shard_bounds_and_split():
+    assert shard_bounds(10, 3) == [(0, 4), (4, 7), (7, 10)]
+    assert shard_bounds(2, 3) == [(0, 1), (1, 2), (2, 2)]
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    shard = TabularShard.split(grid.mdp, rank=1, world_size=2)
+    assert shard.states == (8, 16) and shard.row_counts == (8, 8) and shard.n_states == 16
+    with pytest.raises(ValueError, match="2 ranks"):
+        fit_irl(VRModel(grid.mdp, device="cpu"), [0, 1], [0, 1], steps=1, shard=shard)
+
+
+def test_chunked_single_process_fit_equals_the_default_path():
+    grid, s, a = _problem()
+    outs = []
+    for chunk in (None, 20):
+        m = VRModel(grid.mdp, hidden=(16, 16), device="cpu", seed=1)
+        res = fit_irl(m, s, a, chunk_rows=chunk, **IRL)
+        outs.append((_params(m), res.column("holdout_loss")))
+    assert _rel(outs[1][0], outs[0][0]) < REL
+    assert outs[1][1] == pytest.approx(outs[0][1], rel=REL)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(pytest.main([__file__, "-q"]))

@@ -1,0 +1,78 @@
+"""Memory plans: what they count, how ranks and chunks shrink them, how the CLI refuses."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from vrirl.cli import main
+from vrirl.memory import (
+    GIB,
+    MemoryPlan,
+    available_memory,
+    check_plan,
+    plan_grid_experiment,
+    plan_tabular_irl,
+    suggest,
+)
+
+BIG = dict(n_states=216**3, n_actions=27, n_successors=1, n_features=8, hidden=(64, 64))
+
+
+@pytest.fixture(autouse=True)
+def _keep_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_available_memory_is_a_positive_number_of_bytes():
+    avail = available_memory()
+    assert avail is None or (isinstance(avail, int) and avail > 0)
+
+
+def test_a_full_batch_step_on_ten_million_states_needs_the_expected_gigabytes():
+    plan = plan_tabular_irl(**BIG, n_pairs=10**7, available=64 * GIB)
+    assert 15 * GIB < plan.total < 26 * GIB and plan.peak_phase == "step"
+    assert plan.items["successors"] == 216**3 * 27 * 8  # int64, as TabularMDP stores them
+    assert plan.fits and "network (forward+backward)" in plan.format()
+
+
+def test_ranks_and_chunks_shrink_the_plan():
+    one = plan_tabular_irl(**BIG, available=16 * GIB)
+    chunked = plan_tabular_irl(**BIG, chunk_rows=1 << 16, available=16 * GIB)
+    sharded = plan_tabular_irl(
+        **BIG, world_size=2, chunk_rows=1 << 16, sharded_tables=True, available=16 * GIB
+    )
+    net = "network (forward+backward)"
+    assert chunked.phases["step"][net] < one.phases["step"][net] / 100
+    assert sharded.items["successors"] == one.items["successors"] / 2
+    assert sharded.total < chunked.total < one.total
+    assert not one.fits
+    advice = suggest(lambda w, c: plan_tabular_irl(**BIG, world_size=w, chunk_rows=c), one)
+    assert advice.startswith("--chunk-rows 65536 would need")
+    with pytest.raises(MemoryError, match=r"needs .* GiB per process but 16\.00 GiB"):
+        check_plan(one, advice)
+
+
+def test_plan_as_dict_is_json_ready():
+    plan = plan_grid_experiment(2, 5, 3, 0.1, (8,), trajectories=10, length=3)
+    assert isinstance(plan, MemoryPlan)
+    data = json.loads(json.dumps(plan.as_dict()))
+    assert data["total_bytes"] == plan.total and data["n_successors"] == 2
+
+
+def test_cli_prints_stores_and_enforces_the_plan(tmp_path, capsys):
+    opts = ["grid", "--dims=2", "--size=4", "--objects=2", "--trajectories=50", "--length=3"]
+    opts += ["--steps=5", "--hidden=8"]
+    assert main([*opts, f"--out={tmp_path / 'ok'}", "--max-memory=4"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("memory plan (1 process):") and "of 4 GiB" in out
+    metrics = json.loads((tmp_path / "ok" / "metrics.json").read_text())
+    assert metrics["memory_plan"]["available_bytes"] == 4 * GIB
+    assert main([*opts, f"--out={tmp_path / 'no'}", "--max-memory=0.00001", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "memory plan: needs" in err and "--max-memory" in err
+    assert not (tmp_path / "no" / "metrics.json").exists()
