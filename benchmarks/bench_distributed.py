@@ -1,10 +1,11 @@
 """Data-parallel IRL on torch.distributed (gloo): throughput and scale.
 
 ``throughput``: the continuous likelihood step (eq. 11) at JIGSAWS scale, 38-dimensional
-kinematic states of two arms and ~1000 acceleration actions on the surgical physics. Each
-rank takes a shard of the batch's frames (``vrirl.continuous.nll_backward`` with the global
-frame count as divisor) and the gradients are summed in one all-reduce
-(``vrirl.distributed.all_reduce_gradients``), then every rank takes the same Adam step. It
+kinematic states of two arms and ~1000 acceleration actions on the surgical physics, timed
+through ``vrirl.continuous.fit_irl_continuous`` at full batch: under a process group each
+rank takes a shard of the batch's frames (``nll_backward`` with the global frame count as
+divisor), the gradients are summed in one all-reduce, and every rank takes the same Adam
+step. It
 compares 1 process x 1 thread, 1 process x 2 threads and 2 processes x 1 thread, each
 configuration in fresh processes, interleaved over rounds (the machine may be shared), and
 reports frames per second and (frame, action) pairs per second.
@@ -114,38 +115,31 @@ def _surgical(args: argparse.Namespace) -> tuple[Any, Any, Any]:
 def _throughput_worker(rank: int, world: int, port: int, args: Any, out: str) -> None:
     import torch
 
-    from vrirl.continuous import memory_plan, nll_backward
-    from vrirl.distributed import all_reduce_gradients, shard_bounds
+    from vrirl.continuous import fit_irl_continuous
 
     _join(rank, world, port, args.threads)
     model, x, a = _surgical(args)
-    lo, hi = shard_bounds(x.shape[0], world)[rank]
-    x_own, a_own = x[lo:hi], a[lo:hi]
-    plan = memory_plan(model, args.max_memory_mb)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    params = list(model.parameters())
-
-    def step() -> float:
-        opt.zero_grad(set_to_none=True)
-        loss, _ = nll_backward(model, x_own, a_own, n_total=x.shape[0], plan=plan)
-        (loss,) = all_reduce_gradients(params, [loss])
-        opt.step()
-        return loss
-
-    step()  # warm-up: thread pool, allocator, the first all-reduce
-    first_grad = [p.grad.clone() for p in params]
-    wall: list[float] = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        loss = step()
-        wall.append(time.perf_counter() - t0)
+    # The library's own fit at full batch: under a process group each rank backpropagates a
+    # shard of the frames and the gradients are summed in one all-reduce. A history row per
+    # step (cheap without a hold-out) times each step; the first step is the warm-up.
+    res = fit_irl_continuous(
+        model,
+        x,
+        a,
+        steps=args.repeats + 1,
+        lr=1e-3,
+        holdout=0.0,
+        eval_every=1,
+        max_memory_mb=args.max_memory_mb,
+    )
+    seconds = [row["seconds"] for row in res.history]
     record = {
         "rank": rank,
         "world_size": world,
         "threads": torch.get_num_threads(),
-        "seconds_per_step": wall,
-        "loss": loss,
-        "grad_norm_first_step": float(torch.cat([g.reshape(-1) for g in first_grad]).norm()),
+        "seconds_per_step": [t1 - t0 for t0, t1 in itertools.pairwise(seconds[1:])],
+        "loss": res.history[-1]["loss"],
+        "loss_first_step": res.history[1]["loss"],
         "peak_rss_gib": _rss_gib(),
     }
     Path(out.format(rank)).write_text(json.dumps(record))
@@ -155,7 +149,7 @@ def _throughput_worker(rank: int, world: int, port: int, args: Any, out: str) ->
 def throughput(args: argparse.Namespace) -> dict[str, Any]:
     configs = [("1x1", 1, 1), ("1x2", 1, 2), ("2x1", 2, 1)]
     rounds: dict[str, list[float]] = {name: [] for name, _, _ in configs}
-    grads: dict[str, float] = {}
+    losses: dict[str, float] = {}
     for r in range(args.rounds):
         for name, world, threads in configs:
             args.threads = threads
@@ -164,7 +158,7 @@ def throughput(args: argparse.Namespace) -> dict[str, Any]:
             steps = zip(*(rec["seconds_per_step"] for rec in recs), strict=True)
             per_step = [max(s) for s in steps]
             rounds[name].append(statistics.median(per_step))
-            grads[name] = recs[0]["grad_norm_first_step"]
+            losses[name] = recs[0]["loss_first_step"]
             fps = args.frames / rounds[name][-1]
             print(f"round {r} {name}: {rounds[name][-1]:.3f} s/step, {fps:.0f} frames/s")
     med = {name: statistics.median(v) for name, v in rounds.items()}
@@ -184,7 +178,7 @@ def throughput(args: argparse.Namespace) -> dict[str, Any]:
         "speedup_2x1_over_1x1": fps["2x1"] / fps["1x1"],
         "speedup_2x1_over_1x2": fps["2x1"] / fps["1x2"],
         "speedup_1x2_over_1x1": fps["1x2"] / fps["1x1"],
-        "first_step_grad_norm": grads,
+        "first_step_loss": losses,
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
     }

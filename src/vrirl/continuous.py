@@ -41,6 +41,13 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from vrirl.distributed import (
+    all_reduce_gradients,
+    all_reduce_sum,
+    broadcast_module,
+    current,
+    shard_bounds,
+)
 from vrirl.motion import Boltzmann, MaxEnt, get_motion
 from vrirl.result import FitResult
 
@@ -807,6 +814,14 @@ def fit_irl_continuous(
             would otherwise let it drift; r moves by c (1 - gamma) only.
         weight_decay: Adam's L2 weight decay (default 0).
 
+    Under a ``torch.distributed`` process group of several ranks (``torchrun``) every rank
+    passes the same demonstrations and draws the same update from the same seeded
+    generator; each rank backpropagates a contiguous share of the update's frames with the
+    update's *global* frame count as divisor, the gradients and losses are summed over
+    ranks (one all-reduce), and every rank takes the same Adam step. The held-out loss is
+    summed the same way, so every rank stops together; the fit equals the single-process
+    one to float32 round-off.
+
     Returns:
         ``FitResult`` whose rows carry ``step``, ``epoch``, ``loss`` (the update's batch),
         ``holdout_loss`` (with a hold-out), ``seconds`` and ``eval_fn``'s keys; the model
@@ -833,7 +848,34 @@ def fit_irl_continuous(
     n_train = int(train.numel())
     batch = n_train if batch_size is None else min(int(batch_size), n_train)
     gen = torch.Generator().manual_seed(seed)
+    info = current()
+    if info.world_size > 1:
+        broadcast_module(model)  # every rank starts from rank 0's parameters
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    n_actions = int(model.mdp.n_actions)
+
+    def reduced_nll(
+        xs: torch.Tensor, acts: torch.Tensor, backward: bool = False
+    ) -> tuple[float, float]:
+        """``nll_backward`` over frames ``xs [n, d]``, ``acts [n]`` of every rank together.
+
+        Each rank takes its contiguous share of the rows; the loss carries the global n, so
+        the sums over ranks of the losses and of the gradients are the full batch's. Returns
+        the loss and the mean of Q, as ``nll_backward``.
+        """
+        if info.world_size == 1:
+            return nll_backward(model, xs, acts, motion=mot, plan=plan, backward=backward)
+        n = int(xs.shape[0])
+        lo, hi = shard_bounds(n, info.world_size)[info.rank]
+        loss, q_mean = nll_backward(
+            model, xs[lo:hi], acts[lo:hi], motion=mot, n_total=n, plan=plan, backward=backward
+        )
+        sums = [loss, q_mean * (hi - lo) * n_actions]  # mean Q -> sum, summed over ranks
+        if backward:
+            loss, q_sum = all_reduce_gradients(list(model.parameters()), sums)
+        else:
+            loss, q_sum = all_reduce_sum(sums, model.device)
+        return loss, q_sum / max(n * n_actions, 1)
 
     def factor(step: int) -> float:
         t = min(step / steps, 1.0)
@@ -853,7 +895,8 @@ def fit_irl_continuous(
         row: dict[str, Any] = {"step": step, "epoch": step * batch / n_train, "loss": loss}
         improved = True
         if held_x is not None:
-            h_loss, _ = nll_backward(model, held_x, held_a, motion=mot, plan=plan, backward=False)
+            # Summed over ranks: every rank sees the same held-out loss and stops together.
+            h_loss, _ = reduced_nll(held_x, held_a)
             row["holdout_loss"] = h_loss
             improved = h_loss < best[0] - tol
             if h_loss < best[0]:
@@ -875,15 +918,13 @@ def fit_irl_continuous(
                 yield perm[i : i + batch]
 
     order = batches()
-    loss0, _ = nll_backward(
-        model, x[train.to(x.device)], a[train.to(x.device)], motion=mot, plan=plan, backward=False
-    )
+    loss0, _ = reduced_nll(x[train.to(x.device)], a[train.to(x.device)])
     evaluate(0, loss0)
     step = 0
     for step in range(1, steps + 1):
         idx = next(order).to(x.device)
         opt.zero_grad(set_to_none=True)
-        loss, q_mean = nll_backward(model, x[idx], a[idx], motion=mot, plan=plan)
+        loss, q_mean = reduced_nll(x[idx], a[idx], backward=True)
         opt.step()
         sched.step()
         if center:

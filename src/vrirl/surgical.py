@@ -32,9 +32,11 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from vrirl.continuous import AffineModel, fit_irl_continuous, iter_q
 from vrirl.datasets.jigsaws import FIELDS, FRAME_RATE, MANIPULATORS, Trial, columns
+from vrirl.distributed import current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -182,7 +184,9 @@ def fit_action_space(
 
     ``accelerations``: one ``[T_i - 1, m]`` array per trial (all trials, unlabelled).
     Uses scikit-learn's ``MiniBatchKMeans`` (``random_state=seed``), which scales to the
-    paper's 10 000 clusters over a task's ~60 000 frames.
+    paper's 10 000 clusters over a task's ~60 000 frames. Under a ``torch.distributed``
+    process group of several ranks (all passing the same accelerations) rank 0 clusters and
+    broadcasts its centroids, so every rank has the same action space.
     """
     from sklearn.cluster import MiniBatchKMeans
 
@@ -197,15 +201,26 @@ def fit_action_space(
     std = acc.std(0)
     std = np.where(std > 0, std, 1.0)
     z = (acc - mean) / std
-    km = MiniBatchKMeans(
-        n_clusters=int(n_actions),
-        random_state=int(seed),
-        batch_size=int(batch_size),
-        n_init=3,
-        max_no_improvement=20,
-    )
-    km.fit(z)
-    return ActionSpace(mean=mean, std=std, centroids=km.cluster_centers_.astype(np.float64))
+    info = current()
+    centroids = np.zeros((int(n_actions), z.shape[1]), dtype=np.float64)
+    if info.is_main:
+        km = MiniBatchKMeans(
+            n_clusters=int(n_actions),
+            random_state=int(seed),
+            batch_size=int(batch_size),
+            n_init=3,
+            max_no_improvement=20,
+        )
+        km.fit(z)
+        centroids = km.cluster_centers_.astype(np.float64)
+    if info.active:
+        # The seed alone need not give equal clusters on every rank (threaded reductions
+        # round differently), and the other ranks would only repeat rank 0's work.
+        dev = torch.device("cuda", torch.cuda.current_device()) if info.backend == "nccl" else None
+        cent = torch.as_tensor(centroids, device=dev or "cpu")
+        dist.broadcast(cent, 0)
+        centroids = cent.cpu().numpy()
+    return ActionSpace(mean=mean, std=std, centroids=centroids)
 
 
 # ---------------------------------------------------------------------------- physics

@@ -22,6 +22,7 @@ from typing import Any
 from vrirl.cli.common import (
     CliError,
     Progress,
+    Session,
     add_common,
     check_writable,
     default_out,
@@ -325,17 +326,28 @@ def _surgical_config(args: argparse.Namespace) -> Any:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    """Run the JIGSAWS evaluation and write its report."""
-    from vrirl.experiments.jigsaws import JigsawsConfig
-
+    """Run the JIGSAWS evaluation and write its report (rank 0 only under torchrun)."""
     t0 = time.perf_counter()
     if args.synthetic and args.threads is None:
         # The reduced problem's tensors are too small to gain from intra-op threads, and on
         # a busy machine a thread pool waiting on a descheduled worker is many times slower.
         args.threads = 1
     set_threads(args)
+    with Session(args) as session:
+        # Every rank runs the whole evaluation (each fit is data-parallel over the ranks);
+        # only rank 0 writes and prints, the others are quiet.
+        if session.info.active:  # each rank on its own GPU ("auto" stays as given on one)
+            args.device = session.device
+        return _run_evaluate(args, session.main, t0)
+
+
+def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
+    from vrirl.distributed import current
+    from vrirl.experiments.jigsaws import JigsawsConfig
+
     out = default_out(args)
-    check_writable(out)
+    if main:
+        check_writable(out)
     schemes = tuple(s for s in args.schemes.replace(" ", "").split(",") if s)
     for s in schemes:
         if s not in ("SuperTrialOut", "UserOut"):
@@ -360,6 +372,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
         run = _evaluate(dataset, tasks, cfg, args)
     run.metrics["source"] = source
     run.metrics["total_seconds"] = time.perf_counter() - t0
+    run.metrics["world_size"] = current().world_size
+    if not main:
+        return 0
     _write_evaluation(out, run)
     rows: list[tuple[str, Any]] = []
     for task, s in run.metrics["summary"].items():
@@ -477,17 +492,27 @@ def _model_dirs(path: Path) -> list[Path]:
 
 
 def run_score(args: argparse.Namespace) -> int:
-    """Score every trial under ``--root`` with saved expert models."""
+    """Score every trial under ``--root`` with saved expert models (rank 0 writes)."""
+    t0 = time.perf_counter()
+    set_threads(args)
+    with Session(args) as session:
+        # Scoring has no fit to share out: every rank scores (the same) trials, and only
+        # rank 0 writes and prints, so the command behaves the same under torchrun.
+        if session.info.active:
+            args.device = session.device
+        return _run_score(args, session.main, t0)
+
+
+def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
     from vrirl.experiments.jigsaws import score_trials
     from vrirl.report import atomic_write_json, atomic_write_text
     from vrirl.surgical import SurgicalModel
 
-    t0 = time.perf_counter()
-    set_threads(args)
     if not args.model.exists():
         raise CliError(f"--model {args.model}: no such file or directory")
     out = default_out(args)
-    check_writable(out)
+    if main:
+        check_writable(out)
     models = []
     for d in _model_dirs(args.model):
         try:
@@ -514,6 +539,8 @@ def run_score(args: argparse.Namespace) -> int:
         metrics["tasks"][task] = summary
     metrics["skipped"] = skipped
     metrics["seconds"] = time.perf_counter() - t0
+    if not main:
+        return 0
     atomic_write_text(out / "scores.csv", _csv(rows))
     atomic_write_json(out / "metrics.json", metrics)
     table: list[tuple[str, Any]] = []
