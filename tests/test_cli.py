@@ -192,3 +192,18 @@ def test_help_lists_every_option(capsys):
     text = capsys.readouterr().out
     for option in ("--seed", "--device", "--out", "--mode", "--dims", "--beta", "--slip"):
         assert option in text
+
+
+def test_atomic_writes_replace_whole_files_with_ordinary_permissions(tmp_path):
+    import os
+
+    from vrirl.report import atomic_write_json
+
+    target = tmp_path / "metrics.json"
+    atomic_write_json(target, {"a": 1.0, "b": float("nan")})
+    atomic_write_json(target, {"a": 2})
+    assert json.loads(target.read_text()) == {"a": 2}
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
