@@ -1,0 +1,171 @@
+"""``vrirl sweep`` and ``vrirl bench`` on tiny budgets: exit status, files, one-line errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from vrirl.cli import main
+from vrirl.experiments.bench import (
+    Trace,
+    fitted_exponent,
+    least_squares_ceiling,
+    vr_step_ops,
+)
+
+TINY_SWEEP = [
+    "--dims",
+    "2",
+    "--size",
+    "5",
+    "--objects",
+    "3",
+    "--trajectories",
+    "200",
+    "--length",
+    "5",
+    "--steps",
+    "4",
+    "--eval-every",
+    "2",
+    "--seeds",
+    "2",
+    "--values",
+    "3,4",
+    "--device",
+    "cpu",
+    "--quiet",
+]
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "error:" in err, err
+    return err
+
+
+def test_sweep_cli_writes_the_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--mode", "rl", "--vary", "depth", *TINY_SWEEP, "--out", str(out)]) == 0
+    for name in ("metrics.json", "table.md", "curves.png", "arrays.npz"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["mode"] == "rl" and metrics["metric"] == "q_error"
+    assert metrics["steps"] == [0, 2, 4]
+    assert [r["hidden"] for r in metrics["table"]] == [[10], [10, 10]]
+    assert len(metrics["curves"]["3 layers"]) == 2  # seeds
+    assert "| 4 layers | (10, 10) |" in (out / "table.md").read_text()
+
+
+def test_sweep_cli_width_irl_quick(tmp_path: Path) -> None:
+    out = tmp_path / "w"
+    args = [
+        "sweep",
+        "--quick",
+        "--mode",
+        "irl",
+        "--vary",
+        "width",
+        "--optimizer",
+        "sgd",
+        *TINY_SWEEP,
+        "--values",
+        "10,20",
+        "--width",
+        "6",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [r["hidden"] for r in metrics["table"]] == [[6, 10], [6, 20]]
+    assert metrics["optimizer"] == "sgd" and metrics["metric"] == "pearson"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["sweep", "--mode", "bc"],
+        ["sweep", "--vary", "height"],
+        ["sweep", "--seeds", "0"],
+        ["sweep", *TINY_SWEEP, "--values", "1"],
+        ["sweep", *TINY_SWEEP, "--size", "1"],
+        ["sweep", "--steps", "-3"],
+        ["bench", "--parts", "everything"],
+        ["bench", "--quick", "--tiny"],
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(
+    args: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        code = main([*args, "--out", str(tmp_path / "x")])
+    except SystemExit as exc:  # argparse errors
+        code = exc.code
+    assert code == 2
+    _one_line_error(capsys)
+
+
+def test_bench_cli_tiny(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    assert main(["bench", "--tiny", "--device", "cpu", "--quiet", "--out", str(out)]) == 0
+    for name in ("metrics.json", "bench.md", "time_to_accuracy.png", "scaling.png", "roofline.png"):
+        assert (out / name).is_file(), name
+    res = json.loads((out / "metrics.json").read_text())
+    assert set(res["compare"]["methods"]) == {"vr", "deep_maxent", "maxent"}
+    for row in res["compare"]["methods"].values():
+        for key in (
+            "seconds_per_step",
+            "seconds_to_target",
+            "best_pearson",
+            "seconds_to_best",
+            "final_pearson",
+            "evd",
+            "peak_rss_mib",
+        ):
+            assert key in row, key
+        assert row["seconds_per_step"] > 0
+    assert "ratio_to_deep_best" in res["compare"]["speedup"]
+    assert 0 < res["compare"]["grid"]["least_squares_linear_pearson"] <= 1
+    assert len(res["scaling"]["states"]) == 2 and len(res["scaling"]["actions"]) == 2
+    assert "exponent_all" in res["scaling"]
+    assert res["roofline"]["copy_bytes_per_second"] > 0
+    assert all(p["roofline_seconds"] > 0 for p in res["roofline"]["points"])
+    assert "## Roofline" in (out / "bench.md").read_text()
+
+
+def test_bench_cli_one_part(tmp_path: Path) -> None:
+    out = tmp_path / "b"
+    assert main(["bench", "--tiny", "--parts", "scaling", "--quiet", "--out", str(out)]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert "scaling" in res and "compare" not in res and "roofline" not in res
+
+
+def test_trace_times_and_exponent() -> None:
+    tr = Trace(steps=[0, 1, 2, 3], seconds=[0.0, 0.1, 0.2, 0.3], pearson=[0.1, 0.5, 0.95, 0.9])
+    assert tr.first_time(0.9) == 0.2 and tr.first_step(0.5) == 1 and tr.first_time(0.99) is None
+    assert tr.best() == (0.95, 0.2, 2)
+    assert fitted_exponent([1, 10, 100], [2, 20, 200]) == pytest.approx(1.0)
+
+
+def test_step_cost_model_counts_the_network_and_the_gather() -> None:
+    ops = vr_step_ops(100, 9, 1, 100, 4, (8,))
+    flops = {name: f for name, f, _ in ops}
+    nbytes = {name: b for name, _, b in ops}
+    assert flops["linear 0 forward"] == 2 * 100 * 4 * 8
+    assert flops["linear 0 backward"] == 2 * 100 * 4 * 8  # no gradient into the input
+    assert flops["linear 1 backward"] == 4 * 100 * 8 * 1
+    assert nbytes["gather f[successors]"] == 12 * 900 + 4 * 100
+    assert "sum_k probs * f" not in flops  # deterministic: no product with probs
+    assert "sum_k probs * f" in {n for n, _, _ in vr_step_ops(10, 3, 2, 10, 2, ())}
+
+
+def test_least_squares_ceiling_of_a_linear_reward_is_one() -> None:
+    from vrirl.envs.grid import ObjectGrid
+
+    grid = ObjectGrid(2, 5, 3, seed=0)
+    assert 0 < least_squares_ceiling(grid) < 1  # exponential emissions are not linear
+    grid._reward = grid.distances @ [1.0, -2.0, 0.5]
+    assert least_squares_ceiling(grid) == pytest.approx(1.0)
