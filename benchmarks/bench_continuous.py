@@ -10,7 +10,7 @@ for each way of computing it:
 - ``recompute``: the factored first layer under autograd, tiles recomputed in the backward
   pass (``continuous_q`` with any loss);
 - ``factored-autograd``: the factored first layer with plain autograd over ``[B, A, H]``
-  (the prototype);
+  (the straightforward split);
 - ``materialised``: every successor state built and passed through f.
 
 Each mode runs in a fresh process; peak memory is the process's resident set (VmHWM from
@@ -84,7 +84,7 @@ def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any]:
 
 
 def _factored_autograd_step(model: Any, x: Any, a: Any, chunk: int) -> None:
-    """The prototype: h1 = W1 g(x) [B, H] + W1 G u [A, H] broadcast, then plain autograd."""
+    """The straightforward split: h1 = W1 g(x) [B, H] + W1 G u [A, H] broadcast, then plain autograd."""
     import torch
 
     net = model.f_net
