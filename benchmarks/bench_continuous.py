@@ -84,7 +84,7 @@ def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any]:
 
 
 def _factored_autograd_step(model: Any, x: Any, a: Any, chunk: int) -> None:
-    """The straightforward split: h1 = W1 g(x) [B, H] + W1 G u [A, H] broadcast, then plain autograd."""
+    """Split first layer, h1 = W1 g(x) [B, H] + W1 G u [A, H] broadcast, then plain autograd."""
     import torch
 
     net = model.f_net
