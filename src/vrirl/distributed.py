@@ -33,6 +33,15 @@ import torch.distributed as dist
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from vrirl.envs.grid import (
+    cell_coords,
+    draw_objects,
+    emission_reward,
+    grid_moves,
+    move_successors,
+    object_distances,
+    with_slip,
+)
 from vrirl.mdp import TabularMDP
 from vrirl.vr import VRModel, resolve_device
 
@@ -700,28 +709,14 @@ def object_grid_shard(
     bounds = shard_bounds(n_states, world_size)
     lo, hi = bounds[rank]
     n_own = hi - lo
-    # The same draws, in the same order, as ObjectGrid.
-    rng = np.random.default_rng(seed)
-    cells = rng.choice(n_states, size=n_objects, replace=n_objects > n_states)
-    weights = rng.uniform(-1.0, 1.0, size=n_objects)
-    shape = (size,) * dims
-    objects = np.stack(np.unravel_index(cells, shape), axis=1).astype(np.float64)
-    moves = np.array(list(itertools.product((-1, 0, 1), repeat=dims)), dtype=np.int64)
-    strides = size ** np.arange(dims - 1, -1, -1)
-    n_actions = moves.shape[0]
+    cells, weights = draw_objects(seed, n_states, n_objects)  # the same as ObjectGrid's
+    objects = cell_coords(cells, size, dims)
+    moves = grid_moves(dims)
 
-    def coords(idx: np.ndarray) -> np.ndarray:
-        return np.stack(np.unravel_index(idx, shape), axis=1).astype(np.int64)
-
-    def distances(idx: np.ndarray) -> np.ndarray:
-        diff = coords(idx)[:, None, :].astype(np.float64) - objects[None]
-        return np.sqrt((diff**2).sum(-1))
-
-    succ = np.empty((n_own, n_actions), dtype=np.int64)
+    succ = np.empty((n_own, moves.shape[0]), dtype=np.int64)
     for b in _blocks(n_own, block):
-        c = coords(np.arange(lo + b.start, lo + b.stop))
-        for a, move in enumerate(moves):
-            succ[b, a] = np.clip(c + move, 0, size - 1) @ strides
+        c = cell_coords(np.arange(lo + b.start, lo + b.stop), size, dims)
+        succ[b] = move_successors(c, moves, size)
     # The halo: the rows outside [lo, hi) that successors reach; for a C-order grid they
     # lie within one step of the slab, so a contiguous range on each side.
     g_min = int(succ.min(initial=lo)) if n_own else lo
@@ -739,18 +734,12 @@ def object_grid_shard(
     feats = np.empty((local_rows.size, n_objects), dtype=np.float32)
     reward = np.empty(n_own, dtype=np.float64)
     for b in _blocks(local_rows.size, block):
-        d = distances(local_rows[b])
+        d = object_distances(cell_coords(local_rows[b], size, dims), objects)
         feats[b] = d
         own = slice(b.start, min(b.stop, n_own))
         if own.start < own.stop:
-            reward[own] = (weights * np.exp(-d[: own.stop - own.start] / decay)).sum(-1)
-    if slip > 0:
-        stay = np.broadcast_to(np.arange(n_own)[:, None], succ.shape)
-        successors = np.stack([succ, stay], axis=-1)
-        probs = np.empty(successors.shape, dtype=np.float32)
-        probs[..., 0], probs[..., 1] = 1.0 - slip, slip
-    else:
-        successors, probs = succ[..., None], np.ones((n_own, n_actions, 1), np.float32)
+            reward[own] = emission_reward(d[: own.stop - own.start], weights, decay)
+    successors, probs = with_slip(succ, np.arange(n_own), slip)
     mdp = TabularMDP(successors, probs, feats, gamma)
     shard = TabularShard(
         states=(0, n_own),

@@ -18,7 +18,79 @@ import torch
 from vrirl.mdp import TabularMDP
 from vrirl.solvers import value_iteration
 
-__all__ = ["ObjectGrid"]
+__all__ = [
+    "ObjectGrid",
+    "cell_coords",
+    "draw_objects",
+    "emission_reward",
+    "grid_moves",
+    "move_successors",
+    "object_distances",
+    "with_slip",
+]
+
+
+def grid_moves(dims: int) -> np.ndarray:
+    """The actions ``{-1, 0, +1} ** dims`` as int64 moves ``[3 ** dims, dims]``."""
+    return np.array(list(itertools.product((-1, 0, 1), repeat=dims)), dtype=np.int64)
+
+
+def cell_coords(states: np.ndarray, size: int, dims: int) -> np.ndarray:
+    """C-order coordinates int64 ``[B, dims]`` of state indices ``[B]``."""
+    return np.stack(np.unravel_index(states, (size,) * dims), axis=1).astype(np.int64)
+
+
+def draw_objects(seed: int, n_states: int, n_objects: int) -> tuple[np.ndarray, np.ndarray]:
+    """The objects' cells (state indices ``[n_objects]``) and weights in [-1, 1].
+
+    One place for the draws, so every builder of the same grid places the same objects.
+    """
+    rng = np.random.default_rng(seed)
+    cells = rng.choice(n_states, size=n_objects, replace=n_objects > n_states)
+    return cells, rng.uniform(-1.0, 1.0, size=n_objects)
+
+
+def object_distances(
+    coords: np.ndarray, object_cells: np.ndarray, block: int = 1 << 16
+) -> np.ndarray:
+    """Euclidean distances float64 ``[B, n_objects]`` from cells ``[B, dims]`` to objects.
+
+    Computed ``block`` cells at a time, so the ``[block, n_objects, dims]`` temporary stays
+    small for any grid.
+    """
+    out = np.empty((coords.shape[0], object_cells.shape[0]), dtype=np.float64)
+    objects = object_cells.astype(np.float64)
+    for start in range(0, coords.shape[0], block):
+        diff = coords[start : start + block, None, :].astype(np.float64) - objects[None]
+        out[start : start + block] = np.sqrt((diff**2).sum(-1))
+    return out
+
+
+def emission_reward(distances: np.ndarray, weights: np.ndarray, decay: float) -> np.ndarray:
+    """The true reward ``sum_o w_o exp(-distance_o / decay)`` ``[B]`` from distances ``[B, O]``."""
+    return (weights * np.exp(-distances / decay)).sum(-1)
+
+
+def move_successors(coords: np.ndarray, moves: np.ndarray, size: int) -> np.ndarray:
+    """The cell each move reaches, clipped at the walls: int64 state indices ``[B, A]``."""
+    strides = size ** np.arange(coords.shape[1] - 1, -1, -1)
+    succ = np.empty((coords.shape[0], moves.shape[0]), dtype=np.int64)
+    # One action at a time keeps the temporary at [B, dims].
+    for a, move in enumerate(moves):
+        succ[:, a] = np.clip(coords + move, 0, size - 1) @ strides
+    return succ
+
+
+def with_slip(succ: np.ndarray, stay: np.ndarray, slip: float) -> tuple[np.ndarray, np.ndarray]:
+    """Successors ``[B, A, K]`` and probabilities: the move, and with ``slip > 0`` also
+    staying at ``stay [B]`` with probability ``slip`` (K = 2); K = 1 otherwise."""
+    if slip > 0:
+        stay_b = np.broadcast_to(stay[:, None], succ.shape)
+        successors = np.stack([succ, stay_b], axis=-1)
+        probs = np.empty(successors.shape, dtype=np.float32)
+        probs[..., 0], probs[..., 1] = 1.0 - slip, slip
+        return successors, probs
+    return succ[..., None], np.ones((*succ.shape, 1), np.float32)
 
 
 class ObjectGrid:
@@ -60,36 +132,16 @@ class ObjectGrid:
         self.dims, self.size, self.n_objects = int(dims), int(size), int(n_objects)
         self.slip, self.decay, self.gamma, self.seed = float(slip), float(decay), float(gamma), seed
         n_states = self.size**self.dims
-        rng = np.random.default_rng(seed)
         # Coordinates in C order, so state = ravel_multi_index(coords).
-        self.coords = np.stack(
-            np.unravel_index(np.arange(n_states), (self.size,) * self.dims), axis=1
-        ).astype(np.int64)
-        self.moves = np.array(list(itertools.product((-1, 0, 1), repeat=self.dims)), dtype=np.int64)
-        cells = rng.choice(n_states, size=self.n_objects, replace=self.n_objects > n_states)
+        self.coords = cell_coords(np.arange(n_states), self.size, self.dims)
+        self.moves = grid_moves(self.dims)
+        cells, self.weights = draw_objects(seed, n_states, self.n_objects)
         self.object_cells = self.coords[cells]
-        self.weights = rng.uniform(-1.0, 1.0, size=self.n_objects)
-        diff = self.coords[:, None, :] - self.object_cells[None, :, :]
-        self.distances = np.sqrt((diff.astype(np.float64) ** 2).sum(-1))  # [S, n_objects]
-        self._reward = (self.weights * np.exp(-self.distances / self.decay)).sum(-1)
-        self._mdp = self._build_mdp()
-
-    def _build_mdp(self) -> TabularMDP:
-        strides = self.size ** np.arange(self.dims - 1, -1, -1)
-        n_states, n_actions = self.coords.shape[0], self.moves.shape[0]
-        succ = np.empty((n_states, n_actions), dtype=np.int64)
-        # One action at a time keeps the temporary at [S, dims].
-        for a, move in enumerate(self.moves):
-            nxt = np.clip(self.coords + move, 0, self.size - 1)
-            succ[:, a] = nxt @ strides
-        if self.slip > 0:
-            stay = np.broadcast_to(np.arange(n_states)[:, None], succ.shape)
-            successors = np.stack([succ, stay], axis=-1)
-            probs = np.empty(successors.shape, dtype=np.float32)
-            probs[..., 0], probs[..., 1] = 1.0 - self.slip, self.slip
-        else:
-            successors, probs = succ[..., None], np.ones((n_states, n_actions, 1), np.float32)
-        return TabularMDP(successors, probs, self.distances.astype(np.float32), self.gamma)
+        self.distances = object_distances(self.coords, self.object_cells)  # [S, n_objects]
+        self._reward = emission_reward(self.distances, self.weights, self.decay)
+        succ = move_successors(self.coords, self.moves, self.size)
+        successors, probs = with_slip(succ, np.arange(n_states), self.slip)
+        self._mdp = TabularMDP(successors, probs, self.distances.astype(np.float32), self.gamma)
 
     @property
     def mdp(self) -> TabularMDP:
