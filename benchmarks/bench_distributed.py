@@ -39,6 +39,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from workloads import surgical_workload
+
 
 def _rss_gib(key: str = "VmHWM") -> float:
     """Peak (``VmHWM``) or current (``VmRSS``) resident memory of this process in GiB."""
@@ -87,29 +89,7 @@ def _leave(world: int) -> None:
 
 # ----------------------------------------------------------------------------- throughput
 def _surgical(args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    import numpy as np
-    import torch
-
-    from vrirl.datasets.synthetic import make_synthetic_jigsaws
-    from vrirl.surgical import StateSpec, SurgicalPhysics, trial_states
-    from vrirl.vr import VRModel
-
-    spec = StateSpec()
-    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BD")
-    frames = np.concatenate([trial_states(t, spec) for t in trials])
-    reps = -(-args.frames // frames.shape[0])
-    x = torch.as_tensor(np.tile(frames, (reps, 1))[: args.frames], dtype=torch.float32)
-    rng = np.random.default_rng(0)
-    accel = rng.normal(size=(args.actions, spec.action_dim)) * frames[:, 12:18].std() * 30
-    phys = SurgicalPhysics(
-        spec,
-        accel,
-        feature_mean=torch.as_tensor(frames.mean(0)),
-        feature_std=torch.as_tensor(frames.std(0) + 1e-6),
-    )
-    model = VRModel(phys, hidden=args.hidden, device="cpu", seed=0)
-    a = torch.as_tensor(rng.integers(0, args.actions, size=args.frames))
-    return model, x, a
+    return surgical_workload(args.frames, args.actions, args.hidden, None)
 
 
 def _throughput_worker(rank: int, world: int, port: int, args: Any, out: str) -> None:
