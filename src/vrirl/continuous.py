@@ -902,12 +902,7 @@ def fit_irl_continuous(
             if h_loss < best[0]:
                 best = (h_loss, step, copy.deepcopy(model.state_dict()))
         row["seconds"] = time.perf_counter() - t0
-        if eval_fn is not None:
-            with torch.no_grad():
-                row.update(eval_fn(model))
-        result.history.append(row)
-        if callback is not None:
-            callback(row)
+        result.record(row, model, eval_fn, callback)
         bad = 0 if improved else bad + 1
         return held_x is not None and bad >= patience
 

@@ -390,12 +390,7 @@ def fit_irl(
             if h_loss < best[0]:
                 best = (h_loss, step, copy.deepcopy(model.state_dict()))
         row["seconds"] = time.perf_counter() - t0
-        if eval_fn is not None:
-            with torch.no_grad():
-                row.update(eval_fn(model))
-        result.history.append(row)
-        if callback is not None:
-            callback(row)
+        result.record(row, model, eval_fn, callback)
         bad_evals = 0 if improved else bad_evals + 1
         return held is not None and bad_evals >= patience
 
@@ -644,12 +639,7 @@ def fit_rl(
                 "k": math.inf if level is None else float(level),
                 "seconds": time.perf_counter() - t0,
             }
-            if eval_fn is not None:
-                with torch.no_grad():
-                    row.update(eval_fn(model))
-            result.history.append(row)
-            if callback is not None:
-                callback(row)
+            result.record(row, model, eval_fn, callback)
         if saver is not None and step % saver.every == 0 and step < steps:
             saver.save(_capture(step, False, model, opt, sched, None, result, _since(t0)))
     result.steps = step

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+import torch
 
 __all__ = ["FitResult"]
 
@@ -28,6 +31,23 @@ class FitResult:
     seconds: float = 0.0
     stopped_early: bool = False
     best_step: int = 0
+
+    def record(
+        self,
+        row: dict[str, Any],
+        model: Any = None,
+        eval_fn: Callable[[Any], dict[str, Any]] | None = None,
+        callback: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
+        """Append a history row: ``eval_fn(model)`` merged in (without autograd), then
+        ``callback(row)``; every fit records its rows this one way."""
+        if eval_fn is not None:
+            with torch.no_grad():
+                row.update(eval_fn(model))
+        self.history.append(row)
+        if callback is not None:
+            callback(row)
+        return row
 
     def column(self, key: str) -> list[Any]:
         """The values of ``key`` over the history (rows without it are skipped)."""

@@ -553,12 +553,7 @@ def fit_maxent(
             "trajectory_nll": traj_nll,
             "seconds": time.perf_counter() - t0,
         }
-        if eval_fn is not None:
-            with torch.no_grad():
-                row.update(eval_fn(model))
-        result.history.append(row)
-        if callback is not None:
-            callback(row)
+        result.record(row, model, eval_fn, callback)
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)

@@ -215,12 +215,7 @@ def _record(
     **extra: Any,
 ) -> None:
     row: Row = {"step": step, "loss": loss, "seconds": time.perf_counter() - t0, **extra}
-    if eval_fn is not None:
-        with torch.no_grad():
-            row.update(eval_fn(model))
-    result.history.append(row)
-    if callback is not None:
-        callback(row)
+    result.record(row, model, eval_fn, callback)
 
 
 def sgd_irl(
