@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from conftest import random_mdp
-from vrirl import VRModel, fit_irl, fit_rl, pearson, q_error, value_iteration
+from vrirl import TabularMDP, VRModel, fit_irl, fit_rl, pearson, q_error, value_iteration
+from vrirl.backups import GeneralizedSoftmax
 from vrirl.envs import ObjectGrid
 from vrirl.fit import _nll
 from vrirl.motion import Boltzmann
@@ -134,3 +135,53 @@ def test_rl_recovers_q_star_on_a_small_grid():
     with torch.no_grad():
         v, _ = value_iteration(grid.mdp, m.reward().double())
     assert q_error(m.value(), v) < 1e-4  # Bellman by construction after fitting too
+
+
+# ------------------------------------------------ Algorithm 1's plain gradient (R, not R/2)
+def _grads(model: VRModel) -> list[torch.Tensor]:
+    return [p.grad.detach().clone() for p in model.parameters()]
+
+
+@pytest.mark.parametrize("level", [None, 20.0])
+def test_plain_rl_gradient_is_autograd_of_the_least_squares_loss(level):
+    from vrirl.backups import GeneralizedSoftmax, Max
+    from vrirl.fit import rl_backward
+
+    mdp = random_mdp(n_states=25, n_actions=4, seed=7)
+    rewards = torch.randn(25, generator=torch.Generator().manual_seed(1))
+    model = VRModel(mdp, hidden=(8,), device="cpu", seed=2)
+    rl_backward(model, rewards, level, residual=1.0, precondition=0)
+    ours = _grads(model)
+    model.zero_grad(set_to_none=True)
+    backup = Max() if level is None else GeneralizedSoftmax(level)
+    r = model.f(torch.arange(25)) - mdp.gamma * backup(model.q(), dim=-1)  # eq. 8
+    (r - rewards).square().mean().backward()
+    for g, ref in zip(ours, _grads(model), strict=True):
+        assert torch.allclose(g, ref, rtol=1e-5, atol=1e-7)
+
+
+def test_plain_rl_fits_r_not_half_of_it():
+    # One-hot features and a linear f can match any R exactly: the slope of r on R is 1.
+    n = 30
+    rng = np.random.default_rng(0)
+    succ = rng.integers(0, n, size=(n, 3, 1))
+    mdp = TabularMDP(succ, np.ones((n, 3, 1)), np.eye(n), 0.9)
+    rewards = torch.as_tensor(rng.normal(size=n), dtype=torch.float32)
+    model = VRModel(mdp, hidden=(), device="cpu")
+    fit_rl(model, rewards, k=20.0, steps=3000, lr=3e-2, residual=1.0, precondition=0)
+    with torch.no_grad():
+        r = (model.f(torch.arange(n)) - 0.9 * GeneralizedSoftmax(20.0)(model.q())).numpy()
+    slope = np.polyfit(rewards.numpy(), r, 1)[0]
+    assert slope == pytest.approx(1.0, abs=0.02)
+
+
+@pytest.mark.parametrize(("residual", "precondition"), [(1.0, 0), (1.0, 1), (0.5, 0), (0.0, 10)])
+def test_single_process_and_chunked_rl_agree_in_every_mode(residual, precondition):
+    mdp = random_mdp(n_states=40, n_actions=4, seed=3)
+    rewards = torch.randn(40, generator=torch.Generator().manual_seed(4))
+    kw = dict(k=20.0, steps=30, residual=residual, precondition=precondition, eval_every=10)
+    m1, m2 = VRModel(mdp, hidden=(8,), device="cpu"), VRModel(mdp, hidden=(8,), device="cpu")
+    fit_rl(m1, rewards, **kw)
+    fit_rl(m2, rewards, chunk_rows=7, **kw)
+    with torch.no_grad():
+        assert torch.allclose(m1.f(), m2.f(), atol=1e-5)

@@ -36,7 +36,7 @@ from vrirl.motion import get_motion
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
-__all__ = ["fit_irl", "fit_rl", "k_schedule"]
+__all__ = ["fit_irl", "fit_rl", "k_schedule", "rl_backward"]
 
 Callback = Callable[[dict[str, Any]], None]
 
@@ -493,6 +493,46 @@ def _neumann(
     return delta
 
 
+def rl_backward(
+    model: VRModel,
+    rewards: torch.Tensor,
+    level: float | None,
+    residual: float = 0.0,
+    precondition: int = 10,
+) -> torch.Tensor:
+    """One Algorithm-1 gradient into the parameters' ``.grad``; returns the detached loss.
+
+    The loss is ``mean_s (r(s) - R(s))^2`` with ``r = f - gamma backup(Q)`` (eq. 8; Q from
+    eq. 6; ``backup`` the hard max for ``level=None``, else ``GeneralizedSoftmax(level)``).
+    With ``e = r - R`` detached, the pushed gradient is
+    ``(2/S) [J_f^T delta - residual gamma J_v^T delta]`` where ``delta`` is ``e`` itself
+    (``precondition`` of 0 or 1) or its truncated Neumann series ``sum_j (gamma P)^j e``.
+    ``residual=1, precondition=0`` is exactly the gradient of the least-squares loss.
+
+    Args:
+        model: a tabular ``VRModel``; gradients accumulate into its parameters.
+        rewards: observed ``R(s)`` float ``[S]`` on the model's device.
+        level, residual, precondition: as in ``fit_rl``.
+    """
+    mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
+    f_all = model.f()
+    f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
+    q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
+    v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
+    f_s = f_all[:n]
+    e = f_s - gamma * v - rewards  # r - R, eq. 8
+    loss = e.square().mean()
+    # The direction is a constant of the surrogate: were the gradient to flow through e as
+    # well, the plain mode would minimise mean(e^2) + mean(R e) and settle at r = R / 2.
+    e_const = e.detach()
+    with torch.no_grad():
+        delta = _neumann(model, q, e_const, level, precondition) if precondition > 1 else e_const
+    # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
+    surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
+    (surrogate * (2.0 / n)).backward()
+    return loss.detach()
+
+
 def fit_rl(
     model: VRModel,
     rewards: Any,
@@ -572,25 +612,12 @@ def fit_rl(
     torch.manual_seed(seed)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     sched = _cosine(opt, steps, 0.01)
-    gamma, n = model.gamma, mdp.n_states
 
     if shard is None:
 
         def rl_step(level: float | None) -> torch.Tensor | float:
-            f_all = model.f()
-            f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
-            q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
-            v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
-            f_s = f_all[:n]
-            e = f_s - gamma * v - r_obs  # r - R, eq. 8
-            loss = e.square().mean()
-            with torch.no_grad():
-                delta = _neumann(model, q, e, level, precondition) if precondition > 1 else e
-            # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
-            surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
             opt.zero_grad(set_to_none=True)
-            (surrogate * (2.0 / n)).backward()
-            return loss.detach()
+            return rl_backward(model, r_obs, level, residual, precondition)
 
     else:
         obj = ShardedObjective(model, shard, chunk_rows)
