@@ -48,3 +48,35 @@ def test_policy_evaluation_of_the_greedy_policy_is_v_star():
 def test_value_iteration_refuses_a_partial_model():
     with pytest.raises(ValueError, match="value_iteration needs a full model"):
         value_iteration(random_mdp(n_extra_rows=3), torch.zeros(30))
+
+
+def _padded_beyond_s() -> tuple[TabularMDP, np.ndarray]:
+    """A full 3-state MDP whose zero-probability padding points at feature rows >= S (the
+    contract allows it: successors index feature rows, and N = 5 > S = 3)."""
+    succ = np.array(
+        [[[1, 4], [2, 3]], [[2, 4], [0, 1]], [[0, 3], [2, 4]]],
+    )
+    probs = np.array(
+        [[[1.0, 0.0], [1.0, 0.0]], [[1.0, 0.0], [0.5, 0.5]], [[1.0, 0.0], [1.0, 0.0]]],
+    )
+    return TabularMDP(succ, probs, np.eye(5), 0.8), succ
+
+
+def test_padding_beyond_s_works_in_value_iteration_and_evd():
+    from vrirl.metrics import expected_value_difference
+
+    mdp, succ = _padded_beyond_s()
+    assert mdp.is_full
+    r = torch.tensor([0.0, 1.0, -0.5], dtype=torch.float64)
+    v, q = value_iteration(mdp, r)
+    assert int(mdp.successors.max()) < mdp.n_states  # padding redirected to row 0
+    assert succ.max() == 4  # the caller's array is left as it was
+    # Dense reference: P [S, A, S] from the nonzero entries only.
+    p = mdp.to_dense()[:, :, :3]
+    v_ref = torch.zeros(3, dtype=torch.float64)
+    for _ in range(500):
+        v_ref = (p @ (r + 0.8 * v_ref)).amax(-1)
+    assert torch.allclose(v, v_ref, atol=1e-9)
+    assert torch.allclose(q, p @ (r + 0.8 * v_ref), atol=1e-9)
+    assert expected_value_difference(mdp, r, r) == pytest.approx(0.0, abs=1e-8)
+    assert policy_evaluation(mdp, r, q.argmax(-1)).allclose(v, atol=1e-9)

@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["Backup", "GeneralizedSoftmax", "LogSumExp", "Max", "get_backup"]
+__all__ = ["Backup", "GeneralizedSoftmax", "LogSumExp", "Max", "at_level", "get_backup"]
 
 
 @runtime_checkable
@@ -54,6 +54,12 @@ class GeneralizedSoftmax:
 
     def __call__(self, q: torch.Tensor, dim: int = -1) -> torch.Tensor:
         return torch.logsumexp(q * self.k, dim=dim) / self.k
+
+
+def at_level(level: float | None) -> Backup:
+    """The smooth max of level ``level`` (``GeneralizedSoftmax``), or the hard max for
+    ``None``: the backups Algorithm 1 anneals through."""
+    return Max() if level is None else GeneralizedSoftmax(level)
 
 
 _NAMES = {"max": Max, "logsumexp": LogSumExp}

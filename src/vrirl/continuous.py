@@ -48,6 +48,7 @@ from vrirl.distributed import (
     current,
     shard_bounds,
 )
+from vrirl.equations import expectation
 from vrirl.motion import Boltzmann, MaxEnt, get_motion
 from vrirl.result import FitResult
 
@@ -578,10 +579,7 @@ def factored_nll(
 def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
     """Eq. 6 from the model's ``step``: ``sum_k p[b, a, k] f(x'[b, a, k])`` -> ``[B, A]``."""
     succ, probs = model.mdp.step(x)
-    f_succ = model.f_net(succ)  # [B, A, K]
-    if f_succ.shape[-1] == 1:
-        return f_succ.squeeze(-1)
-    return (f_succ * probs).sum(-1)
+    return expectation(model.f_net(succ), probs)  # f on [B, A, K] successors
 
 
 def as_state_tensor(model: Any, states: Any) -> torch.Tensor:

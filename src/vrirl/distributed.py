@@ -33,6 +33,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from vrirl.backups import at_level
 from vrirl.envs.grid import (
     cell_coords,
     draw_objects,
@@ -42,6 +43,7 @@ from vrirl.envs.grid import (
     object_distances,
     with_slip,
 )
+from vrirl.equations import expect, expectation, gather
 from vrirl.mdp import TabularMDP
 from vrirl.vr import VRModel, resolve_device
 
@@ -358,13 +360,6 @@ def _blocks(n: int, size: int | None) -> Iterator[slice]:
         yield slice(i, min(i + size, n))
 
 
-def _expect(f_succ: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
-    """Eq. 6's ``sum_k probs f(successor)`` -> ``[B, A]``."""
-    if f_succ.shape[-1] == 1:
-        return f_succ.squeeze(-1)  # deterministic: probs are all 1
-    return (f_succ * probs).sum(-1)
-
-
 class _ChunkedRows(torch.autograd.Function):
     """``f = net(x)`` row-chunk by row-chunk into one buffer; chunks re-run in the backward.
 
@@ -441,7 +436,7 @@ class ShardedObjective:
     def q(self, f: torch.Tensor, block: slice | torch.Tensor) -> torch.Tensor:
         """Eq. 6 for some of this rank's states (a slice or indices into them) -> ``[B, A]``."""
         succ, probs = self._tables(block)
-        return _expect(f.index_select(0, succ.reshape(-1)).view(succ.shape), probs)
+        return expect(f, succ, probs)
 
     def q_backward(
         self, f: torch.Tensor, block: slice | torch.Tensor, loss_of_q: Any, grad: torch.Tensor
@@ -454,8 +449,8 @@ class ShardedObjective:
         """
         succ, probs = self._tables(block)
         flat = succ.reshape(-1)
-        f_succ = f.index_select(0, flat).view(succ.shape).requires_grad_()
-        loss = loss_of_q(_expect(f_succ, probs))
+        f_succ = gather(f, succ).requires_grad_()
+        loss = loss_of_q(expectation(f_succ, probs))
         loss.backward()
         grad.index_add_(0, flat, f_succ.grad.reshape(-1))
         return loss.detach()
@@ -589,9 +584,7 @@ class ShardedObjective:
         with ``delta`` the Neumann-preconditioned residual, whose terms gather the state
         vector from every rank.
         """
-        from vrirl.backups import GeneralizedSoftmax
-
-        backup = (lambda q: q.amax(-1)) if level is None else GeneralizedSoftmax(level)
+        backup = at_level(level)
         gamma, n_states = self.model.gamma, self.shard.n_states
         lo, hi = self.shard.states
         f = self.f_all()

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from vrirl.backups import GeneralizedSoftmax
+from vrirl.backups import at_level
 from vrirl.checkpoint import (
     load_checkpoint,
     mdp_fingerprint,
@@ -31,6 +31,7 @@ from vrirl.distributed import (
     broadcast_module,
     current,
 )
+from vrirl.equations import expect, reward_from_f
 from vrirl.mdp import as_tensor
 from vrirl.motion import get_motion
 from vrirl.result import FitResult
@@ -473,22 +474,20 @@ def _neumann(
     Successor rows outside the modelled states contribute zero.
     """
     mdp = model.mdp
-    gamma = model.gamma
     n = mdp.n_states
     if level is None or greedy:
-        a = q.argmax(-1, keepdim=True)  # [S, 1]
-        succ = mdp.successors.gather(1, a[..., None].expand(-1, 1, mdp.n_successors))
-        weight = mdp.probs.gather(1, a[..., None].expand(-1, 1, mdp.n_successors))
+        a = q.argmax(-1, keepdim=True)[..., None].expand(-1, 1, mdp.n_successors)  # [S,1,K]
+        succ, weight = mdp.successors.gather(1, a), mdp.probs.gather(1, a)
     else:
         pi = torch.softmax(q * level, dim=-1)  # [S, A]
         succ, weight = mdp.successors, mdp.probs * pi[..., None]
-    flat, weight = succ.reshape(-1), weight.reshape(n, -1)
-    inside = flat < n
-    flat = torch.where(inside, flat, torch.zeros_like(flat))
-    weight = weight * inside.view(n, -1)
+    # Flattened to [S, A'K] so one eq.-6 expectation sums over actions and successors.
+    succ, weight = succ.reshape(n, 1, -1), weight.reshape(n, 1, -1)
+    padded = e.new_zeros(mdp.n_rows)  # rows without transitions contribute zero
     delta, term = e.clone(), e
     for _ in range(terms - 1):
-        term = gamma * (term.index_select(0, flat).view(n, -1) * weight).sum(-1)
+        padded[:n] = term
+        term = model.gamma * expect(padded, succ, weight).squeeze(1)
         delta += term
     return delta
 
@@ -516,11 +515,10 @@ def rl_backward(
     """
     mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
     f_all = model.f()
-    f_succ = f_all.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
-    q = f_succ.squeeze(-1) if mdp.n_successors == 1 else (f_succ * mdp.probs).sum(-1)
-    v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
+    q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
+    v = at_level(level)(q, dim=-1)
     f_s = f_all[:n]
-    e = f_s - gamma * v - rewards  # r - R, eq. 8
+    e = reward_from_f(f_s, v, gamma) - rewards  # r - R, eq. 8
     loss = e.square().mean()
     # The direction is a constant of the surrogate: were the gradient to flow through e as
     # well, the plain mode would minimise mean(e^2) + mean(R e) and settle at r = R / 2.

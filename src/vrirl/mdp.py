@@ -49,6 +49,8 @@ class TabularMDP:
 
     Attributes:
         successors: int64 ``[S, A, K]``, row indices into ``features`` in ``[0, N)``.
+            Zero-probability padding that points past the S modelled states is stored as
+            row 0 (it carries no weight), so gathers over ``[S]`` values stay in range.
         probs: float32 ``[S, A, K]``, ``P(successors[s, a, k] | s, a)``; each ``[s, a]`` row
             sums to 1 (padding entries have probability 0).
         features: float32 ``[N, d]`` with ``N >= S``: row ``i`` describes state ``i``.
@@ -116,6 +118,13 @@ class TabularMDP:
         gamma = float(self.gamma)
         if not (0.0 <= gamma < 1.0):
             raise ValueError(f"gamma: expected a value in [0, 1), got {self.gamma!r}")
+        # Zero-probability padding may point at any row; it is redirected to row 0 once,
+        # here, so that every gather over the S modelled states of a full model stays in
+        # range (eq. 6 reads nothing there: its weight is 0). A copy only when needed.
+        stray = (probs <= 0) & (succ >= n_states)
+        if bool(stray.any()):
+            succ = succ.masked_fill(stray, 0)
+        del stray
         object.__setattr__(self, "successors", succ.contiguous())
         object.__setattr__(self, "probs", probs.contiguous())
         object.__setattr__(self, "features", feats.contiguous())

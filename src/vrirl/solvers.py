@@ -12,15 +12,15 @@ from typing import Any
 import torch
 
 from vrirl.backups import Backup, get_backup
+from vrirl.equations import expect
 from vrirl.mdp import TabularMDP, as_tensor
 
 __all__ = ["greedy_policy", "policy_evaluation", "soft_value_iteration", "value_iteration"]
 
 
 def _expect(mdp: TabularMDP, values: torch.Tensor) -> torch.Tensor:
-    """``sum_k probs[s, a, k] * values[successors[s, a, k]]`` -> ``[S, A]`` (float64)."""
-    flat = values.index_select(0, mdp.successors.reshape(-1)).view(mdp.successors.shape)
-    return (flat * mdp.probs.to(values.dtype)).sum(-1)
+    """Eq. 6 over the ``S`` modelled states: ``values [S]`` -> ``[S, A]`` (its dtype)."""
+    return expect(values, mdp.successors, mdp.probs)
 
 
 def _reward(mdp: TabularMDP, reward: Any) -> torch.Tensor:

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from vrirl.backups import Backup, get_backup
+from vrirl.equations import boltzmann_log_prob, expect, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
 
 __all__ = ["VRFunction", "VRModel", "resolve_device"]
@@ -185,19 +186,12 @@ class VRModel(nn.Module):
         mdp = self.mdp
         succ = mdp.successors if s is None else mdp.successors.index_select(0, s)
         probs = mdp.probs if s is None else mdp.probs.index_select(0, s)
-        n_pairs = succ.numel()
-        if s is not None and 2 * n_pairs < mdp.n_rows:
+        if s is not None and 2 * succ.numel() < mdp.n_rows:
             # Few states: evaluate f only on the rows their successors reach.
-            rows, inverse = torch.unique(succ.reshape(-1), return_inverse=True)
-            f_succ = self.f(rows).index_select(0, inverse)
-        else:
-            # One pass of f over every row, then a gather: O(S A K + net(N)).
-            # index_select on the flat table is much faster than fancy indexing.
-            f_succ = self.f().index_select(0, succ.reshape(-1))
-        f_succ = f_succ.view(succ.shape)
-        if succ.shape[-1] == 1:
-            return f_succ.squeeze(-1)  # deterministic: probs are all 1
-        return (f_succ * probs).sum(-1)
+            rows, inverse = torch.unique(succ, return_inverse=True)
+            return expect(self.f(rows), inverse, probs)
+        # One pass of f over every row, then a gather: O(S A K + net(N)).
+        return expect(self.f(), succ, probs)
 
     def value(self, states: Any = None) -> torch.Tensor:
         """Eq. 7: ``V*(s) = backup_a Q*(s, a)`` -> ``[B]``."""
@@ -210,15 +204,15 @@ class VRModel(nn.Module):
             return self.f_net(x) - self.gamma * self.value(x)
         s = self._states(states)
         f_s = self.f(s) if s is not None else self.f(torch.arange(self.mdp.n_states))
-        return f_s - self.gamma * self.backup(self._q(s), dim=-1)
+        return reward_from_f(f_s, self.backup(self._q(s), dim=-1), self.gamma)
 
     def log_policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
         """Eq. 9 in log form: ``log softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
-        return torch.log_softmax(self.q(states) * float(beta), dim=-1)
+        return boltzmann_log_prob(self.q(states), beta)
 
     def policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
         """Eq. 9: the Boltzmann policy ``softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
-        return torch.softmax(self.q(states) * float(beta), dim=-1)
+        return self.log_policy(beta, states).exp()
 
     # ----------------------------------------------------------------- persistence
     def config(self) -> dict[str, Any]:

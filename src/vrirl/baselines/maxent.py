@@ -56,6 +56,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vrirl.equations import expect
 from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.result import FitResult
 
@@ -151,30 +152,23 @@ def _weights(gamma: float, horizon: int, discount: bool) -> list[float]:
 
 # ----------------------------------------------------------------------------- the passes
 class _Tables:
-    """The successor tables flattened once for the passes.
+    """The successor tables of a full model, for the backward and forward passes.
 
-    Zero-probability padding may point at feature rows ``>= S`` even in a full model; it
-    is redirected to row 0 so that gathers over the ``S`` modelled states stay in range
-    (its weight is 0, so the value read there never matters).
+    A full ``TabularMDP`` keeps every successor, padding included, inside the ``S``
+    modelled states, so the passes gather over ``[S]`` vectors directly.
     """
 
     def __init__(self, mdp: TabularMDP) -> None:
         mdp.require_full("MaxEnt IRL")
-        succ = mdp.successors
-        succ = torch.where(succ < mdp.n_states, succ, torch.zeros_like(succ))
         self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
-        self.shape = tuple(succ.shape)
-        self.flat = succ.reshape(-1).contiguous()
+        self.successors = mdp.successors
+        self.flat = mdp.successors.reshape(-1)
         self.probs = mdp.probs
         self.deterministic = mdp.n_successors == 1
 
     def expect(self, values: torch.Tensor) -> torch.Tensor:
-        """``sum_k probs[s, a, k] values[succ[s, a, k]]`` -> ``[S, A]``."""
-        gathered = values.index_select(0, self.flat)
-        if self.deterministic:
-            # K = 1 rows have probability 1 (up to the model's tolerance): skip the product.
-            return gathered.view(self.n_states, self.n_actions)
-        return (gathered.view(self.shape) * self.probs.to(values.dtype)).sum(-1)
+        """Eq. 6 with ``values [S]`` in place of f -> ``[S, A]``."""
+        return expect(values, self.successors, self.probs)
 
     def backward(self, reward: torch.Tensor, weights: Sequence[float]) -> torch.Tensor:
         horizon = len(weights)

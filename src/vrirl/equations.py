@@ -1,0 +1,60 @@
+"""The method's equations as pure tensor functions (the seed's eqs. 6, 8, 9 and 11).
+
+Every tabular consumer — the VR model, the fits, the sharded objective, the solvers, the
+metrics and the baselines — computes the expectation over successors (eq. 6) here, so
+there is one gather to get right. Shapes: ``S`` modelled states, ``A`` actions, ``K``
+successor slots, ``N >= S`` feature rows; ``successors`` index rows.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["boltzmann_log_prob", "expect", "expectation", "gather", "reward_from_f"]
+
+
+def gather(values: torch.Tensor, successors: torch.Tensor) -> torch.Tensor:
+    """``values[successors]``: ``values [N]``, ``successors int [..., K]`` -> ``[..., K]``.
+
+    ``index_select`` on the flat table: much faster than fancy indexing, and autograd
+    flows back into ``values``.
+    """
+    return values.index_select(0, successors.reshape(-1)).view(successors.shape)
+
+
+def expectation(at_successors: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
+    """``sum_k probs[..., k] at_successors[..., k]`` -> ``[...]`` (the reduction of eq. 6).
+
+    With ``K = 1`` the probabilities are all 1 (``TabularMDP`` checks it), so the product
+    is skipped: deterministic models cost one gather.
+    """
+    if at_successors.shape[-1] == 1:
+        return at_successors.squeeze(-1)
+    return (at_successors * probs.to(at_successors.dtype)).sum(-1)
+
+
+def expect(values: torch.Tensor, successors: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
+    """Eq. 6: ``Q(s, a) = sum_k probs[s, a, k] values[successors[s, a, k]]``.
+
+    Args:
+        values: ``[N]`` per feature row — ``f`` for eq. 6, ``r + gamma V`` for value
+            iteration — in any float dtype (the result has it too).
+        successors: int64 ``[B, A, K]`` rows (a ``TabularMDP``'s, or some states' of them).
+        probs: ``[B, A, K]`` their probabilities; zero-probability padding points at row 0
+            (``TabularMDP`` makes it so), so ``values`` needs only as many rows as the
+            reachable successors index: ``S`` for a full model.
+
+    Returns:
+        ``[B, A]``.
+    """
+    return expectation(gather(values, successors), probs)
+
+
+def reward_from_f(f: torch.Tensor, v: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Eq. 8: ``r(s) = f(s) - gamma V*(s)``; ``f, v [B]`` -> ``[B]``."""
+    return f - gamma * v
+
+
+def boltzmann_log_prob(q: torch.Tensor, beta: float) -> torch.Tensor:
+    """Eq. 9 in log form: ``log softmax_a(beta Q(s, a))``; ``q [B, A]`` -> ``[B, A]``."""
+    return torch.log_softmax(q * float(beta), dim=-1)
