@@ -264,3 +264,69 @@ def test_factored_q_needs_no_successor_tensor():
         assert factored_q(model, x).shape == (6, A)
     plan = memory_plan(model, chunk_frames=2)
     nll_backward(model, x, torch.zeros(6, dtype=torch.long), plan=plan)
+
+
+def _short_fit(model, states, actions, **kw):
+    return fit_irl(model, states, actions, steps=40, lr=2e-2, eval_every=10, seed=0, **kw)
+
+
+def test_fit_irl_honours_weight_decay_and_center_on_a_continuous_model():
+    mdp, states, actions, _ = _servo_demos(10, 20, seed=1)
+    x = torch.cat(states)
+
+    def fitted(**kw):
+        model = VRModel(mdp, hidden=(8,), device="cpu", seed=0)
+        with torch.no_grad():
+            model.f_net.layers[-1].bias.fill_(3.0)  # a constant the likelihood cannot see
+        _short_fit(model, states, actions, holdout=0.0, **kw)
+        with torch.no_grad():
+            return model, float(model.q(x).mean())
+
+    base, q_centred = fitted()
+    decayed, _ = fitted(weight_decay=0.5)
+    _, q_loose = fitted(center=0.0)
+    norm = lambda m: sum(float(p.detach().square().sum()) for p in m.f_net.parameters())  # noqa: E731
+    assert norm(decayed) < 0.9 * norm(base)  # weight_decay takes effect
+    assert abs(q_centred) < 0.1 and abs(q_loose) > 1.0  # center takes effect; 0 turns it off
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(checkpoint="x.pt"), "checkpoint"),
+        (dict(checkpoint_every=5), "checkpoint_every"),
+        (dict(resume=True), "resume"),
+        (dict(chunk_rows=4), "chunk_rows"),
+        (dict(center=-1.0), "center"),
+        (dict(weight_decay=float("nan")), "weight_decay"),
+        (dict(patience=0), "patience"),
+    ],
+)
+def test_fit_irl_refuses_what_a_continuous_model_cannot_honour(kwargs, name):
+    mdp = _affine()
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    with pytest.raises(ValueError, match=f"^{name}: "):
+        fit_irl(model, torch.randn(10, D), torch.zeros(10, dtype=torch.long), steps=1, **kwargs)
+
+
+def test_fit_rl_refuses_a_continuous_model():
+    from vrirl import fit_rl
+
+    model = VRModel(_affine(), hidden=(4,), device="cpu")
+    with pytest.raises(ValueError, match="fit_rl needs a tabular model"):
+        fit_rl(model, torch.zeros(10))
+
+
+def test_continuous_and_tabular_fits_hold_out_the_same_trajectories():
+    from vrirl.continuous import _split
+    from vrirl.demos import as_pairs, split_holdout
+
+    group = torch.arange(5).repeat_interleave(4)  # 5 trajectories of 4 frames
+    _, held = _split(group, 0.1, seed=3)
+    assert held is not None and held.numel() == 4  # 0.1 of 5 still holds one out
+    pairs = as_pairs(np.zeros((5, 4), int), np.zeros((5, 4), int), 1, 1)
+    _, held_pairs = split_holdout(pairs, 0.1, seed=3)
+    assert torch.equal(held_pairs.group, group[held])
+    for seed in range(5):
+        t, h = _split(torch.arange(50).repeat_interleave(3), 0.2, seed)
+        assert h.numel() == 30 and t.numel() == 120

@@ -88,6 +88,15 @@ def test_early_stopping_restores_the_best_held_out_parameters():
     assert res.stopped_early and res.steps < 3000
     best = min(held)
     assert res.history[held.index(best)]["step"] == res.best_step
+    assert held[-1] > best + 1e-3  # the last parameters are worse: restoring must matter
+    # The model returned is the best one: its held-out loss, recomputed here, is the best.
+    from vrirl.demos import as_pairs, split_holdout
+    from vrirl.metrics import nll_per_step
+
+    _, h = split_holdout(as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions), 0.3, seed=0)
+    with torch.no_grad():
+        now = nll_per_step(m.log_policy(1.0), h.states, h.actions)
+    assert now == pytest.approx(best, abs=1e-5)
 
 
 @pytest.mark.parametrize(

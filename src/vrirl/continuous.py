@@ -41,6 +41,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from vrirl.checks import nonnegative_float, positive_float, positive_int
+from vrirl.demos import holdout_mask
 from vrirl.distributed import (
     all_reduce_gradients,
     all_reduce_sum,
@@ -754,17 +756,11 @@ def _flatten_demos(
 def _split(
     group: torch.Tensor, holdout: float, seed: int
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Indices of training and held-out frames, holding out whole trajectories."""
-    if not 0.0 <= holdout < 1.0:
-        raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
+    """Indices of training and held-out frames: ``vrirl.demos.holdout_mask``'s draw."""
     idx = torch.arange(group.numel())
-    ids = torch.unique(group)
-    n_held = round(holdout * ids.numel())
-    if holdout == 0.0 or n_held == 0 or n_held >= ids.numel():
+    mask = holdout_mask(group, holdout, seed)
+    if mask is None:
         return idx, None
-    gen = torch.Generator().manual_seed(seed)
-    held_ids = ids[torch.randperm(ids.numel(), generator=gen)[:n_held]]
-    mask = torch.isin(group, held_ids)
     return idx[~mask], idx[mask]
 
 
@@ -787,7 +783,7 @@ def fit_irl_continuous(
     callback: Callable[[dict[str, Any]], None] | None = None,
     max_memory_mb: float | None = None,
     chunk_frames: int | None = None,
-    center: bool = True,
+    center: float = 1.0,
     weight_decay: float = 0.0,
 ) -> FitResult:
     """Algorithm 2 on state vectors: maximise ``sum_t log P(a_t | x_t)`` (eqs. 9, 11).
@@ -807,9 +803,12 @@ def fit_irl_continuous(
         max_memory_mb: the bound (MiB) that sets the frames per chunk (default: the
             model's ``max_memory_mb`` attribute, else 1024).
         chunk_frames: frames per chunk, overriding the estimate from ``max_memory_mb``.
-        center: after each update shift f's output bias so that the mean of Q over the batch
-            is 0. The likelihood cannot see that constant (eq. 9 is shift invariant) and Adam
-            would otherwise let it drift; r moves by c (1 - gamma) only.
+        center: the weight of ``(mean Q)^2``, as in ``fit_irl`` (default 1; 0 turns it
+            off). The likelihood cannot see a constant in f (eq. 9 is shift invariant), so
+            for any positive weight that penalty's minimum lies where mean Q = 0; this fit
+            goes there directly, shifting f's output bias after each update so that the
+            batch's mean Q is 0 (r moves by c (1 - gamma) only). ``True``/``False`` are
+            accepted as 1/0.
         weight_decay: Adam's L2 weight decay (default 0).
 
     Under a ``torch.distributed`` process group of several ranks (``torchrun``) every rank
@@ -826,13 +825,12 @@ def fit_irl_continuous(
         ends with the parameters of the best held-out evaluation.
     """
     for name, value in (("steps", steps), ("eval_every", eval_every), ("patience", patience)):
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise ValueError(f"{name}: expected a positive integer, got {value!r}")
-    if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) <= 0):
-        raise ValueError(f"batch_size: expected a positive integer or None, got {batch_size!r}")
-    lr = float(lr)
-    if not (math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
+        positive_int(value, name)
+    positive_int(batch_size, "batch_size", allow_none=True)
+    lr = positive_float(lr, "lr", "learning rate")
+    tol = nonnegative_float(tol, "tol")
+    center = nonnegative_float(center, "center")
+    weight_decay = nonnegative_float(weight_decay, "weight_decay")
     mot = get_motion(motion, beta)
     if getattr(mot, "backup", None) is not None:
         model.backup = mot.backup
@@ -920,7 +918,7 @@ def fit_irl_continuous(
         loss, q_mean = reduced_nll(x[idx], a[idx], backward=True)
         opt.step()
         sched.step()
-        if center:
+        if center > 0:
             with torch.no_grad():
                 bias -= q_mean
         if step % eval_every == 0 or step == steps:

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["DemoPairs", "as_pairs", "pair_counts", "split_holdout"]
+__all__ = ["DemoPairs", "as_pairs", "holdout_mask", "pair_counts", "split_holdout"]
 
 
 @dataclass(frozen=True)
@@ -78,26 +78,42 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
     return DemoPairs(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(group))
 
 
+def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor | None:
+    """The one hold-out draw: which items are held out, whole groups (trajectories) at once.
+
+    Args:
+        group: int ``[M]``, the group (trajectory) of each item.
+        holdout: fraction of the groups to hold out, in ``[0, 1)``.
+        seed: seeds the draw (``numpy.random.default_rng``).
+
+    Returns:
+        bool ``[M]``, true for held-out items; None when ``holdout == 0`` or there is only
+        one group. With ``holdout > 0`` and two or more groups at least one group is held
+        out and at least one kept, so early stopping never switches itself off.
+    """
+    if not (0.0 <= holdout < 1.0):
+        raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
+    ids = torch.unique(group.cpu())
+    n_groups = int(ids.numel())
+    if holdout == 0 or n_groups < 2:
+        return None
+    n_hold = min(max(round(holdout * n_groups), 1), n_groups - 1)
+    rng = np.random.default_rng(seed)
+    held_ids = ids[torch.from_numpy(rng.choice(n_groups, size=n_hold, replace=False))]
+    return torch.isin(group.cpu(), held_ids)
+
+
 def split_holdout(
     pairs: DemoPairs, holdout: float, seed: int
 ) -> tuple[DemoPairs, DemoPairs | None]:
     """Split off a fraction ``holdout`` of the groups (trajectories) at random.
 
     Returns ``(train, held_out)``; ``held_out`` is None when ``holdout == 0`` or there is
-    only one group.
+    only one group (see ``holdout_mask``, the draw every fit uses).
     """
-    if not (0.0 <= holdout < 1.0):
-        raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
-    n_groups = int(pairs.group.max()) + 1
-    n_hold = round(holdout * n_groups)
-    if holdout > 0 and n_groups >= 2:
-        n_hold = min(max(n_hold, 1), n_groups - 1)
-    if n_hold == 0:
+    mask = holdout_mask(pairs.group, holdout, seed)
+    if mask is None:
         return pairs, None
-    rng = np.random.default_rng(seed)
-    held = np.zeros(n_groups, dtype=bool)
-    held[rng.choice(n_groups, size=n_hold, replace=False)] = True
-    mask = torch.from_numpy(held)[pairs.group]
     return pairs.take(~mask), pairs.take(mask)
 
 

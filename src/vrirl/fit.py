@@ -24,6 +24,7 @@ from vrirl.checkpoint import (
     set_rng_states,
     vector_fingerprint,
 )
+from vrirl.checks import nonnegative_float, positive_float, positive_int
 from vrirl.demos import as_pairs, pair_counts, split_holdout
 from vrirl.distributed import (
     ShardedObjective,
@@ -42,19 +43,13 @@ __all__ = ["fit_irl", "fit_rl", "k_schedule", "rl_backward"]
 Callback = Callable[[dict[str, Any]], None]
 
 
-def _check_positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name}: expected a positive integer, got {value!r}")
-    return value
-
-
-def _check_lr(lr: Any) -> float:
-    lr = float(lr)
-    if not (math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
-    return lr
+def _refuse_tabular_only(**given: bool) -> None:
+    """Refuse, by name, the arguments a continuous model cannot honour."""
+    names = [name for name, is_set in given.items() if is_set]
+    if names:
+        raise ValueError(
+            f"{', '.join(names)}: supported for tabular models only (this model is continuous)"
+        )
 
 
 def _cosine(optimizer: torch.optim.Optimizer, steps: int, floor: float) -> Any:
@@ -238,11 +233,24 @@ def fit_irl(
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
-    if not model.is_tabular and (
-        checkpoint is not None or resume or chunk_rows is not None or shard is not None
-    ):
-        raise ValueError("checkpoint, resume, chunk_rows and shard: tabular models only")
+    steps = positive_int(steps, "steps")
+    eval_every = positive_int(eval_every, "eval_every")
+    patience = positive_int(patience, "patience")
+    batch_size = positive_int(batch_size, "batch_size", allow_none=True)
+    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
+    lr = positive_float(lr, "lr", "learning rate")
+    tol = nonnegative_float(tol, "tol")
+    center = nonnegative_float(center, "center")
+    weight_decay = nonnegative_float(weight_decay, "weight_decay")
     if not model.is_tabular:  # continuous hook: state vectors, chunked over frames
+        _refuse_tabular_only(
+            checkpoint=checkpoint is not None,
+            checkpoint_every=every is not None,
+            resume=resume,
+            chunk_rows=chunk_rows is not None,
+            shard=shard is not None,
+        )
         from vrirl.continuous import fit_irl_continuous
 
         return fit_irl_continuous(
@@ -257,19 +265,13 @@ def fit_irl(
             holdout=holdout,
             tol=tol,
             patience=patience,
+            center=center,
+            weight_decay=weight_decay,
             eval_fn=eval_fn,
             eval_every=eval_every,
             seed=seed,
             callback=callback,
         )
-    steps = _check_positive_int(steps, "steps")
-    eval_every = _check_positive_int(eval_every, "eval_every")
-    steps = _check_positive_int(steps, "steps")
-    eval_every = _check_positive_int(eval_every, "eval_every")
-    batch_size = _check_positive_int(batch_size, "batch_size", allow_none=True)
-    every = _check_positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
-    chunk_rows = _check_positive_int(chunk_rows, "chunk_rows", allow_none=True)
-    lr = _check_lr(lr)
     mot = get_motion(motion, beta)
     if getattr(mot, "backup", None) is not None:
         model.backup = mot.backup
@@ -560,9 +562,17 @@ def fit_rl(
     state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
     gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
     direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
-    backup's own gradient weighted by ``residual``. Both vanish where the residual does,
-    so the solution sought is the same; ``residual=1, precondition=0`` is the seed's
-    plain gradient.
+    backup's own gradient weighted by ``residual``. ``residual=1, precondition=0`` is the
+    seed's plain gradient, the exact gradient of the least-squares loss.
+
+    What the default optimises: both directions vanish where the residual does, so when
+    f can match R exactly (a rich enough network, as on the object grids) they reach the
+    same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
+    point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
+    ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
+    larger squared error (a linear f on 3 features, S = 40: loss 0.935 against the true
+    minimum 0.916). For the least-squares fit of a model that cannot match R, pass
+    ``residual=1, precondition=0``.
 
     Args:
         model: updated in place from its current parameters (full-batch over all S).
@@ -585,11 +595,16 @@ def fit_rl(
     Returns:
         ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``.
     """
-    steps = _check_positive_int(steps, "steps")
-    eval_every = _check_positive_int(eval_every, "eval_every")
-    every = _check_positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
-    chunk_rows = _check_positive_int(chunk_rows, "chunk_rows", allow_none=True)
-    lr = _check_lr(lr)
+    if not model.is_tabular:
+        raise ValueError(
+            "model: fit_rl needs a tabular model (observed rewards R(s) per enumerated "
+            "state); this model is continuous"
+        )
+    steps = positive_int(steps, "steps")
+    eval_every = positive_int(eval_every, "eval_every")
+    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
+    lr = positive_float(lr, "lr", "learning rate")
     if not (0.0 <= residual <= 1.0):
         raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
     if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
