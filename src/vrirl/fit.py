@@ -570,9 +570,9 @@ def fit_rl(
     same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
     point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
     ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
-    larger squared error (a linear f on 3 features, S = 40: loss 0.935 against the true
-    minimum 0.916). For the least-squares fit of a model that cannot match R, pass
-    ``residual=1, precondition=0``.
+    larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
+    mean squared error 0.755 by default against 0.693 by the plain gradient). For the
+    least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
 
     Args:
         model: updated in place from its current parameters (full-batch over all S).
