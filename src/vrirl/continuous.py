@@ -50,7 +50,7 @@ from vrirl.distributed import (
     current,
     shard_bounds,
 )
-from vrirl.equations import expectation
+from vrirl.equations import boltzmann_log_prob, expectation
 from vrirl.motion import Boltzmann, MaxEnt, get_motion
 from vrirl.result import FitResult
 
@@ -501,7 +501,7 @@ def _fused_nll(
                 shape = z1.shape
                 q, hs = _rest_forward(z1.view(-1, shape[-1]), params, _tanh_ if tanh else act)
                 q = q.view(shape[:2])
-                logp = torch.log_softmax(q * beta, -1)
+                logp = boltzmann_log_prob(q, beta)
                 loss -= logp[rows, taken].sum()
                 q_sum += q.sum()
                 if need_grad:
@@ -516,7 +516,7 @@ def _fused_nll(
             z1 = a_t[:, None, :] + c_t[None, :, :]
             q, _ = _rest_forward(z1.reshape(-1, z1.shape[-1]), p_t, act)
             q = q.view(z1.shape[:2])
-            nll = -torch.log_softmax(q * beta, -1)[rows, taken].sum()
+            nll = -boltzmann_log_prob(q, beta)[rows, taken].sum()
             grads = torch.autograd.grad(nll, [a_t, c_t, *p_t])
         loss += nll.detach()
         q_sum += q.detach().sum()
@@ -573,7 +573,7 @@ def factored_nll(
     c = (mdp.offsets() / net.std) @ first.weight.T
     if act is None:
         q = a + c.T
-        logp = torch.log_softmax(q * float(beta), -1).gather(1, actions[:, None])
+        logp = boltzmann_log_prob(q, beta).gather(1, actions[:, None])
         return -logp.sum(), q.detach().sum()
     return _FactoredNLL.apply(a, c, actions, float(beta), int(tile_rows), act, *rest)
 
@@ -662,7 +662,7 @@ def log_prob_actions(
     acts = _actions(actions, int(model.mdp.n_actions), model.device)
     out = torch.empty(acts.shape[0], device=model.device)
     for sl, q in iter_q(model, states, max_memory_mb=max_memory_mb, chunk_frames=chunk_frames):
-        out[sl] = torch.log_softmax(q * float(beta), -1).gather(1, acts[sl, None]).squeeze(1)
+        out[sl] = boltzmann_log_prob(q, beta).gather(1, acts[sl, None]).squeeze(1)
     return out
 
 

@@ -14,6 +14,7 @@ from typing import Protocol
 import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp
+from vrirl.equations import boltzmann_log_prob
 
 __all__ = ["Boltzmann", "MaxEnt", "MotionModel", "get_motion"]
 
@@ -42,7 +43,7 @@ class Boltzmann:
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
         """``[..., A]`` log-probabilities of each action."""
-        return torch.log_softmax(q * self.beta, dim=-1)
+        return boltzmann_log_prob(q, self.beta)
 
     @property
     def backup(self) -> Backup | None:
@@ -65,7 +66,7 @@ class MaxEnt:
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
         """``[..., A]`` log-probabilities of each action."""
-        return torch.log_softmax(q * self.beta, dim=-1)
+        return boltzmann_log_prob(q, self.beta)
 
     @property
     def backup(self) -> Backup:

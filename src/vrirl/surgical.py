@@ -37,6 +37,7 @@ import torch.distributed as dist
 from vrirl.continuous import AffineModel, fit_irl_continuous, iter_q
 from vrirl.datasets.jigsaws import FIELDS, FRAME_RATE, MANIPULATORS, Trial, columns
 from vrirl.distributed import current
+from vrirl.equations import boltzmann_log_prob
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -510,7 +511,7 @@ class SurgicalModel:
         out = []
         acts = actions.to(self.vr.device)
         for sl, q in iter_q(self.vr, states, max_memory_mb=self.config.max_memory_mb):
-            logp = torch.log_softmax(q * beta, -1)
+            logp = boltzmann_log_prob(q, beta)
             out.append(logp.gather(1, acts[sl, None]).squeeze(1).cpu())
         return torch.cat(out) if out else torch.zeros(0)
 
@@ -540,7 +541,7 @@ class SurgicalModel:
             dev = self.vr.device
             cent_d = cent.to(dev)
             for sl, q in iter_q(self.vr, x, max_memory_mb=self.config.max_memory_mb):
-                lp = torch.log_softmax(q * beta, -1)
+                lp = boltzmann_log_prob(q, beta)
                 taken = lp.gather(1, a[sl, None].to(dev))
                 logp[sl] = taken.squeeze(1).cpu()
                 # Rank 0 is the most probable action; ties count in the frame's favour.

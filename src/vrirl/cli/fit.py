@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, session: Session, t0: float) -> int:
     from vrirl.checkpoint import CheckpointError
+    from vrirl.equations import boltzmann_log_prob
     from vrirl.fit import fit_irl
     from vrirl.mdp import TabularMDP
     from vrirl.memory import plan_tabular_irl
@@ -179,7 +180,7 @@ def _run(args: argparse.Namespace, session: Session, t0: float) -> int:
         q = model.q()
         r = model.reward()
         v = model.backup(q, dim=-1)
-        logp = torch.log_softmax(args.beta * q, -1).cpu()
+        logp = boltzmann_log_prob(q, args.beta).cpu()
     metrics: dict[str, Any] = {
         "nll": nll_per_step(logp, demos["states"], demos["actions"]),
         "steps": result.steps,

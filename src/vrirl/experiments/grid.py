@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from vrirl.envs.grid import ObjectGrid
+from vrirl.equations import boltzmann_log_prob
 from vrirl.fit import fit_irl, fit_rl
 from vrirl.metrics import (
     expected_value_difference,
@@ -151,7 +152,8 @@ def run_grid(
         q = model.q()
         v = model.backup(q, dim=-1)
         r = model.reward()
-        policy = torch.softmax(cfg.beta * q, dim=-1)
+        log_policy = boltzmann_log_prob(q, cfg.beta)
+        policy = log_policy.exp()
     metrics: dict[str, Any] = {
         "pearson": pearson(r, true_r),
         "spearman": spearman(r, true_r),
@@ -159,10 +161,8 @@ def run_grid(
         "policy_agreement": policy_agreement(q.cpu(), true_q),
     }
     if cfg.mode == "irl":
-        metrics["nll"] = nll_per_step(torch.log_softmax(cfg.beta * q, -1).cpu(), states, actions)
-        metrics["nll_true"] = nll_per_step(
-            torch.log_softmax(cfg.beta * true_q, -1), states, actions
-        )
+        metrics["nll"] = nll_per_step(log_policy.cpu(), states, actions)
+        metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), states, actions)
     else:
         metrics["q_error"] = q_error(q.cpu(), true_q)
         last_k = result.history[-1].get("k") if result.history else None
