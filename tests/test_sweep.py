@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,18 +14,32 @@ from vrirl import VRModel
 from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.sweep import (
     DEPTHS,
+    FIGURE_BUDGET,
+    FIGURES,
+    MOVING_LR,
+    PAPER_LR,
+    QUICK_FIGURE_BUDGET,
     WIDTHS,
+    FigureSweep,
     SweepConfig,
+    SweepResult,
+    capacity_trend,
     configurations,
     depth_hidden,
+    figure_metrics,
+    figure_sweeps,
+    figure_table,
+    lr_probe,
     markdown_table,
     n_parameters,
     quick_config,
     run_sweep,
+    run_sweeps,
     sgd_irl,
     sgd_rl,
     width_hidden,
 )
+from vrirl.fit import fit_rl
 
 
 def test_depths_are_three_to_eight_layers_counting_input_and_output() -> None:
@@ -57,6 +73,7 @@ def test_default_depth_configurations_and_custom_values() -> None:
         ({"seeds": 0}, "seeds"),
         ({"values": (1,)}, "depth"),
         ({"lr": -1.0}, "lr"),
+        ({"optimizer": "sgd", "fit_defaults": True}, "fit_defaults"),
     ],
 )
 def test_bad_configurations_name_the_field(kwargs: dict, match: str) -> None:
@@ -170,3 +187,95 @@ def test_sgd_rl_lowers_the_squared_error() -> None:
 def test_quick_config_is_small() -> None:
     cfg = quick_config(mode="rl")
     assert cfg.size**cfg.dims <= 1000 and cfg.resolved_steps() <= 500 and cfg.seeds >= 3
+
+
+def test_figures_have_three_variants_on_one_problem() -> None:
+    assert FIGURES == {
+        2: ("rl", "depth"),
+        3: ("rl", "width"),
+        4: ("irl", "depth"),
+        5: ("irl", "width"),
+    }
+    for figure, (mode, vary) in FIGURES.items():
+        sweeps = figure_sweeps(figure, seeds=3)
+        assert [s.name for s in sweeps] == ["sgd-paper-lr", "sgd", "defaults"]
+        paper, moving, defaults = (s.cfg for s in sweeps)
+        assert {(c.mode, c.vary) for c in (paper, moving, defaults)} == {(mode, vary)}
+        assert (paper.optimizer, paper.lr, paper.batch_size) == ("sgd", PAPER_LR, 50)
+        assert (moving.optimizer, moving.lr) == ("sgd", MOVING_LR[mode])
+        assert paper.steps == moving.steps == FIGURE_BUDGET.sgd_steps
+        points = len(range(0, paper.resolved_steps() + 1, paper.resolved_eval_every()))
+        assert 30 <= points <= 61
+        assert defaults.optimizer == "adam" and defaults.fit_defaults and defaults.lr is None
+        assert (paper.dims, paper.size, 3**paper.dims, paper.trajectories) == (4, 10, 81, 200_000)
+        assert len({c.problem() for c in (paper, moving, defaults)}) == 1
+        assert "1e-05" in sweeps[0].title
+    quick = figure_sweeps(4, quick=True)
+    assert quick[0].cfg.dims == 3 and quick[0].cfg.steps == QUICK_FIGURE_BUDGET.sgd_steps
+    with pytest.raises(ValueError, match="lr"):
+        figure_sweeps(2, lr=0.5)
+    with pytest.raises(ValueError, match="figure"):
+        figure_sweeps(6)
+
+
+def test_fit_defaults_caps_the_fits_own_iterations() -> None:
+    cfg = SweepConfig(mode="rl", fit_defaults=True)
+    default = inspect.signature(fit_rl).parameters["steps"].default
+    assert cfg.fit_steps() is None and cfg.resolved_steps() == default
+    assert SweepConfig(mode="rl", fit_defaults=True, steps=10**9).fit_steps() == default
+    assert SweepConfig(mode="irl", fit_defaults=True, steps=7).fit_steps() == 7
+    with pytest.raises(ValueError, match="fit_defaults"):
+        SweepConfig(optimizer="sgd", fit_defaults=True).validate()
+
+
+def test_run_sweeps_shares_the_grid_and_equals_separate_sweeps() -> None:
+    a, b = _tiny(seeds=1, values=(3,)), _tiny(seeds=1, values=(4,), optimizer="sgd")
+    both = run_sweeps([a, b])
+    np.testing.assert_allclose(both[0].curves["3 layers"], run_sweep(a).curves["3 layers"])
+    np.testing.assert_allclose(both[1].curves["4 layers"], run_sweep(b).curves["4 layers"])
+    with pytest.raises(ValueError, match="share"):
+        run_sweeps([a, _tiny(seeds=1, size=4)])
+
+
+@pytest.mark.parametrize("mode", ["irl", "rl"])
+def test_fit_defaults_sweep_records_what_the_fit_records(mode: str) -> None:
+    cfg = _tiny(mode=mode, fit_defaults=True, steps=6, eval_every=None)
+    result = run_sweep(cfg)
+    assert result.steps[0] == 0 and result.steps[-1] <= 6
+    for row in result.rows:
+        assert 1 <= row["iterations_mean"] <= 6 and math.isfinite(row["final_mean"])
+    assert "iterations run" in markdown_table(result, cfg)
+
+
+def test_capacity_trend_signs_the_metric() -> None:
+    def result(metric: str, finals: list[float]) -> SweepResult:
+        rows = [{"label": f"c{i}", "final_mean": f} for i, f in enumerate(finals)]
+        return SweepResult(metric, np.array([0]), {}, rows, {}, [0])
+
+    up = capacity_trend(result("pearson", [0.5, 0.6, 0.8]))
+    assert up["improves"] and up["spearman"] == pytest.approx(1.0)
+    assert up["gain"] == pytest.approx(0.3)
+    down = capacity_trend(result("q_error", [0.5, 0.6, 0.8]))
+    assert not down["improves"] and down["spearman"] == pytest.approx(-1.0)
+    assert down["verdict"] == "worsens"
+    assert capacity_trend(result("q_error", [0.5, 0.2, 0.1]))["improves"]
+    flat = capacity_trend(result("pearson", [0.5, 0.7, 0.4, 0.6]))
+    assert flat["verdict"] == "no clear trend" and not flat["improves"]
+
+
+def test_figure_report_and_lr_probe_on_a_tiny_grid() -> None:
+    tiny = dict(dims=2, size=5, n_objects=3, decay=1.0, trajectories=200, length=5)
+    sweeps = figure_sweeps(4, quick=True, seeds=2, values=(3,), device="cpu", **tiny)
+    sweeps = [FigureSweep(s.name, s.title, replace(s.cfg, steps=4)) for s in sweeps]
+    results = run_sweeps([s.cfg for s in sweeps])
+    metrics = figure_metrics(4, sweeps, results, 1.0)
+    assert metrics["figure"] == 4 and metrics["metric"] == "pearson"
+    assert set(metrics["variants"]) == {"sgd-paper-lr", "sgd", "defaults"}
+    for variant in metrics["variants"].values():
+        assert {"title", "table", "curves", "steps", "config", "trend"} <= set(variant)
+    table = figure_table(4, sweeps, results)
+    assert table.startswith("# Figure 4") and table.count("## ") == 3
+    assert "Capacity: final Pearson" in table
+    probe = lr_probe("rl", lrs=(1e-5, 0.1), steps=5, device="cpu", **tiny)
+    assert probe["chosen"] in (1e-5, 0.1) and set(probe["final"]) == {"1e-05", "0.1"}
+    assert len(probe["final"]["0.1"]) == 4  # two depths and two widths
