@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from vrirl.experiments.bench import (
     least_squares_ceiling,
     vr_step_ops,
 )
+from vrirl.experiments.sweep import MOVING_LR
 
 TINY_SWEEP = [
     "--dims",
@@ -84,9 +86,43 @@ def test_sweep_cli_width_irl_quick(tmp_path: Path) -> None:
     assert metrics["optimizer"] == "sgd" and metrics["metric"] == "pearson"
 
 
+def test_sweep_cli_figure_quick_writes_one_report_with_three_panels(tmp_path: Path) -> None:
+    out = tmp_path / "fig"
+    grid = TINY_SWEEP[: TINY_SWEEP.index("--steps")]
+    args = ["sweep", "--figure", "3", "--quick", *grid, "--seeds", "2", "--values", "10"]
+    assert main([*args, "--device", "cpu", "--quiet", "--out", str(out)]) == 0
+    for name in ("metrics.json", "table.md", "curves.png", "arrays.npz"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["figure"], metrics["mode"], metrics["vary"]) == (3, "rl", "width")
+    assert list(metrics["variants"]) == ["sgd-paper-lr", "sgd", "defaults"]
+    sgd = metrics["variants"]["sgd"]
+    assert sgd["optimizer"] == "sgd" and sgd["config"]["lr"] == MOVING_LR["rl"]
+    assert len(sgd["curves"]["width 10"]) == 2  # seeds
+    assert metrics["variants"]["defaults"]["config"]["fit_defaults"] is True
+    assert (out / "table.md").read_text().count("## ") == 3
+
+
+def test_sweep_paper_script_refuses_unknown_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sweep_paper.py"
+    spec = importlib.util.spec_from_file_location("sweep_paper", path)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    assert script.run(["--figure", "9"]) == 2
+    _one_line_error(capsys)
+    assert script.run(["--figure", "2", "--threads", "0"]) == 2
+    _one_line_error(capsys)
+    assert script.figure_dir(4, quick=False).name == "sweep-fig4-irl-depth"
+
+
 @pytest.mark.parametrize(
     "args",
     [
+        ["sweep", "--figure", "2", "--optimizer", "sgd"],
+        ["sweep", "--figure", "4", "--steps", "10"],
+        ["sweep", "--figure", "7"],
+        ["sweep", "--optimizer", "sgd", "--fit-defaults"],
         ["sweep", "--mode", "bc"],
         ["sweep", "--vary", "height"],
         ["sweep", "--seeds", "0"],

@@ -38,18 +38,30 @@ def register(sub: argparse._SubParsersAction) -> None:
         "output) or widths (10 to 50 nodes in the varied layer) on the object grid, over "
         "several seeds: RL reports the Q error against value iteration, IRL the Pearson "
         "correlation of the recovered reward, both against gradient iterations. Writes "
-        "metrics.json, table.md, arrays.npz and curves.png.",
+        "metrics.json, table.md, arrays.npz and curves.png. --figure N runs the paper's "
+        "Figure N (2-5) in three variants on the same grids, one panel each: SGD at the "
+        "paper's learning rate, SGD at one that moves, and vrirl's default fits.",
+    )
+    p.add_argument(
+        "--figure",
+        type=int,
+        choices=(2, 3, 4, 5),
+        default=None,
+        help="the paper's Figure 2 (RL, depth), 3 (RL, width), 4 (IRL, depth) or 5 (IRL, "
+        "width) with its three variants; it sets --mode, --vary, --optimizer, --lr, --steps, "
+        "--eval-every, --precondition and --fit-defaults itself (default: one sweep as the "
+        "other flags say)",
     )
     p.add_argument(
         "--mode",
         choices=("rl", "irl"),
-        default="irl",
+        default=None,
         help="rl: Algorithm 1 (Figs. 2, 3); irl: Algorithm 2 (Figs. 4, 5) (default irl)",
     )
     p.add_argument(
         "--vary",
         choices=("depth", "width"),
-        default="depth",
+        default=None,
         help="depth: 3..8 layers of --width nodes; width: input, a common hidden "
         "layer of --width nodes, the varied layer, output (default depth)",
     )
@@ -68,8 +80,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--optimizer",
         choices=("adam", "sgd"),
-        default="adam",
+        default=None,
         help="adam: the library's fits (fast); sgd: the paper's plain minibatch SGD (default adam)",
+    )
+    p.add_argument(
+        "--fit-defaults",
+        action="store_true",
+        help="with adam: call fit_irl/fit_rl with all their own defaults (iterations, "
+        "learning rate, eval-every, hold-out early stopping) except the flags given; "
+        "--steps then caps the fit's default iterations",
     )
     p.add_argument(
         "--batch-size",
@@ -123,7 +142,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="a small grid (3 dims x 8 cells, 20000 demonstrations) and short fits: a few minutes",
+        help="a small grid (3 dims x 8 cells, 20000 demonstrations) and short fits: a few "
+        "minutes (with --figure, under a minute)",
     )
     g = p.add_argument_group("grid (defaults: the paper's 4 dims x 10 cells, 8 objects)")
     g.add_argument("--dims", type=positive_int, default=None, help="grid dimensions")
@@ -154,23 +174,27 @@ _GRID_FLAGS = {
 }
 
 
-def build_config(args: argparse.Namespace) -> Any:
-    """The ``SweepConfig`` that the command line describes."""
-    from vrirl.experiments.sweep import SweepConfig, quick_config
+# Flags that a figure sets for each of its variants.
+_FIGURE_OWN = {
+    "mode": "--mode",
+    "vary": "--vary",
+    "optimizer": "--optimizer",
+    "steps": "--steps",
+    "lr": "--lr",
+    "eval_every": "--eval-every",
+    "precondition": "--precondition",
+    "fit_defaults": "--fit-defaults",
+}
 
+
+def _shared_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``SweepConfig`` fields that a single sweep and a figure's variants share."""
     fields: dict[str, Any] = dict(
-        mode=args.mode,
-        vary=args.vary,
         values=tuple(args.values),
         width=args.width,
-        optimizer=args.optimizer,
-        steps=args.steps,
-        lr=args.lr,
         batch_size=args.batch_size,
-        eval_every=args.eval_every,
         activation=args.activation,
         k=args.k,
-        precondition=args.precondition,
         seeds=args.seeds,
         seed=args.seed,
         device=args.device,
@@ -179,10 +203,14 @@ def build_config(args: argparse.Namespace) -> Any:
         value = getattr(args, flag)
         if value is not None:
             fields[name] = value
-    cfg = quick_config(**fields) if args.quick else SweepConfig(**fields)
+    return fields
+
+
+def _check(cfg: Any) -> None:
+    """Command-line errors of one sweep, as one-line ``CliError``s."""
     if cfg.size < 2:
         raise CliError(f"argument --size: expected at least 2 cells, got {cfg.size}")
-    if args.vary == "depth" and any(v < 2 for v in cfg.values):
+    if cfg.vary == "depth" and any(v < 2 for v in cfg.values):
         raise CliError(f"argument --values: depths count input and output, so >= 2: {cfg.values}")
     n_states = cfg.size**cfg.dims
     if n_states * 3**cfg.dims > 5e8:
@@ -194,64 +222,178 @@ def build_config(args: argparse.Namespace) -> Any:
         cfg.validate()
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def build_config(args: argparse.Namespace) -> Any:
+    """The ``SweepConfig`` that the command line describes."""
+    from vrirl.experiments.sweep import SweepConfig, quick_config
+
+    fields: dict[str, Any] = dict(
+        mode=args.mode or "irl",
+        vary=args.vary or "depth",
+        optimizer=args.optimizer or "adam",
+        steps=args.steps,
+        lr=args.lr,
+        eval_every=args.eval_every,
+        precondition=args.precondition,
+        fit_defaults=args.fit_defaults,
+        **_shared_fields(args),
+    )
+    cfg = quick_config(**fields) if args.quick else SweepConfig(**fields)
+    _check(cfg)
     return cfg
 
 
+def build_figure(args: argparse.Namespace) -> list[Any]:
+    """The ``FigureSweep`` variants of ``--figure``."""
+    from vrirl.experiments.sweep import figure_sweeps
+
+    given = [flag for name, flag in _FIGURE_OWN.items() if getattr(args, name) not in (None, False)]
+    if given:
+        raise CliError(f"argument {given[0]}: --figure sets it for each of its variants")
+    sweeps = figure_sweeps(args.figure, quick=args.quick, **_shared_fields(args))
+    for sweep in sweeps:
+        _check(sweep.cfg)
+    return sweeps
+
+
+def _panels(steps: list[Any], curves: list[dict[str, Any]], titles: list[str], **kw: Any) -> Any:
+    """One panel per variant: per configuration the mean over seeds of ``[n_seeds, T]``
+    curves, with a min-max band, against gradient iterations (points where no seed has a
+    value, e.g. after an early stop, are left out)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    n = len(curves)
+    fig = Figure(figsize=(5.4 * n, 4.8), layout="constrained")
+    axes = fig.subplots(1, n, sharey=True, squeeze=False)[0]
+    for ax, x, variant, title in zip(axes, steps, curves, titles, strict=True):
+        xs = np.asarray(x)
+        for label, c in variant.items():
+            arr = np.atleast_2d(np.asarray(c, dtype=float))
+            some = np.isfinite(arr).any(0)
+            arr, at = arr[:, some], xs[some]
+            (line,) = ax.plot(at, np.nanmean(arr, 0), label=label)
+            if arr.shape[0] > 1:
+                lo, hi = np.nanmin(arr, 0), np.nanmax(arr, 0)
+                ax.fill_between(at, lo, hi, alpha=0.2, color=line.get_color())
+        ax.set_title(title, fontsize="medium")
+        ax.set_xlabel("gradient iterations")
+        ax.grid(alpha=0.3)
+        if kw.get("log_y"):
+            ax.set_yscale("log")
+    axes[0].set_ylabel(kw["ylabel"])
+    axes[0].legend(loc="best", fontsize="small")
+    fig.suptitle(kw["title"], fontsize="medium")
+    return fig
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run the sweep and write its report."""
-    from vrirl.experiments.sweep import configurations, markdown_table, run_sweep
-    from vrirl.plots import curves_with_bands
-    from vrirl.report import atomic_write_text
+    """Run the sweep (or the figure's variants) and write its report."""
+    from vrirl.experiments.sweep import configurations, run_sweeps
 
     t0 = time.perf_counter()
-    cfg = build_config(args)
+    sweeps = build_figure(args) if args.figure is not None else None
+    cfgs = [s.cfg for s in sweeps] if sweeps is not None else [build_config(args)]
     set_threads(args)
     out = default_out(args)
     check_writable(out)
-    n_configs = len(configurations(cfg))
-    n_steps = cfg.resolved_steps()
-    bar = Progress(
-        n_configs * cfg.seeds * n_steps, f"sweep {cfg.mode} {cfg.vary}", quiet=args.quiet
-    )
+    cfg = cfgs[0]
+    # Runs in run_sweeps' order (seed, sweep, configuration) and where each one starts.
+    lengths = [
+        c.resolved_steps() for _ in range(cfg.seeds) for c in cfgs for _ in configurations(c)
+    ]
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    desc = f"figure {args.figure}" if sweeps else f"sweep {cfg.mode} {cfg.vary}"
+    bar = Progress(sum(lengths), desc, quiet=args.quiet)
     metric = "pearson" if cfg.mode == "irl" else "q_error"
 
     def on_row(run_index: int, row: dict[str, Any]) -> None:
-        bar.update_to(run_index * n_steps + int(row["step"]), **{metric: row.get(metric)})
+        step = min(int(row["step"]), lengths[run_index])
+        bar.update_to(starts[run_index] + step, **{metric: row.get(metric)})
 
     def on_stage(text: str) -> None:
-        bar.bar.set_description_str(f"sweep {cfg.mode} {cfg.vary}: {text}")
+        bar.bar.set_description_str(f"{desc}: {text}")
 
     try:
         with bar:
-            result = run_sweep(cfg, on_row=on_row, on_stage=on_stage)
+            results = run_sweeps(cfgs, on_row=on_row, on_stage=on_stage)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    ylabel = "Pearson (recovered vs true reward)" if metric == "pearson" else "mean Q error vs VI"
-    fig = curves_with_bands(
-        result.steps,
-        result.curves,
-        "gradient iterations",
-        ylabel,
-        title=f"{cfg.mode.upper()}: varying {cfg.vary} ({cfg.optimizer}, "
-        f"{len(result.seeds)} seeds, min-max band)",
-        log_y=metric == "q_error",
-    )
-    metrics = result.metrics(cfg, time.perf_counter() - t0)
-    arrays: dict[str, Any] = {"steps": result.steps}
-    arrays.update({f"curve_{i}": c for i, c in enumerate(result.curves.values())})
-    table = markdown_table(result, cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "table.md", table)
-    write_report(out, metrics, arrays, {"curves": fig})
-    name = "pearson" if metric == "pearson" else "q error"
-    rows: list[tuple[str, Any]] = [
+    if sweeps is None:
+        _write_sweep(out, cfg, results[0], time.perf_counter() - t0, args.quiet)
+    else:
+        _write_figure(out, args.figure, sweeps, results, time.perf_counter() - t0, args.quiet)
+    return 0
+
+
+def _ylabel(metric: str) -> str:
+    return "Pearson (recovered vs true reward)" if metric == "pearson" else "mean Q error vs VI"
+
+
+def _summary_rows(result: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    name = "pearson" if result.metric == "pearson" else "q error"
+    return [
         (
-            f"{r['label']} {tuple(r['hidden'])}",
+            f"{prefix}{r['label']} {tuple(r['hidden'])}",
             f"final {name} {r['final_mean']:.4f} +- {r['final_std']:.4f}, "
             f"best {r['best_mean']:.4f}",
         )
         for r in result.rows
     ]
+
+
+def _write_sweep(out: Any, cfg: Any, result: Any, seconds: float, quiet: bool) -> None:
+    from vrirl.experiments.sweep import markdown_table
+    from vrirl.plots import curves_with_bands
+    from vrirl.report import atomic_write_text
+
+    fig = curves_with_bands(
+        result.steps,
+        result.curves,
+        "gradient iterations",
+        _ylabel(result.metric),
+        title=f"{cfg.mode.upper()}: varying {cfg.vary} ({cfg.optimizer}, "
+        f"{len(result.seeds)} seeds, min-max band)",
+        log_y=result.metric == "q_error",
+    )
+    metrics = result.metrics(cfg, seconds)
+    arrays: dict[str, Any] = {"steps": result.steps}
+    arrays.update({f"curve_{i}": c for i, c in enumerate(result.curves.values())})
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "table.md", markdown_table(result, cfg))
+    write_report(out, metrics, arrays, {"curves": fig})
+    rows = _summary_rows(result)
     rows += [("total seconds", metrics["total_seconds"]), ("report", str(out))]
-    print_table(rows, args.quiet)
-    return 0
+    print_table(rows, quiet)
+
+
+def _write_figure(
+    out: Any, figure: int, sweeps: list[Any], results: list[Any], seconds: float, quiet: bool
+) -> None:
+    from vrirl.experiments.sweep import figure_metrics, figure_table, figure_title
+    from vrirl.report import atomic_write_text
+
+    metric = results[0].metric
+    fig = _panels(
+        [r.steps for r in results],
+        [r.curves for r in results],
+        [s.title for s in sweeps],
+        ylabel=_ylabel(metric),
+        title=figure_title(figure, sweeps[0].cfg, len(results[0].seeds)),
+        log_y=metric == "q_error",
+    )
+    metrics = figure_metrics(figure, sweeps, results, seconds)
+    arrays: dict[str, Any] = {}
+    for sweep, result in zip(sweeps, results, strict=True):
+        key = sweep.name.replace("-", "_")
+        arrays[f"steps_{key}"] = result.steps
+        arrays.update({f"curve_{key}_{i}": c for i, c in enumerate(result.curves.values())})
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "table.md", figure_table(figure, sweeps, results))
+    write_report(out, metrics, arrays, {"curves": fig})
+    rows = [
+        row for s, r in zip(sweeps, results, strict=True) for row in _summary_rows(r, f"{s.name}: ")
+    ]
+    rows += [("total seconds", seconds), ("report", str(out))]
+    print_table(rows, quiet)
