@@ -194,3 +194,27 @@ def test_single_process_and_chunked_rl_agree_in_every_mode(residual, preconditio
     fit_rl(m2, rewards, chunk_rows=7, **kw)
     with torch.no_grad():
         assert torch.allclose(m1.f(), m2.f(), atol=1e-5)
+
+
+def test_neumann_terms_cover_the_series_to_one_percent():
+    from vrirl.fit import neumann_terms
+
+    assert neumann_terms(0.9) == 44 and 0.9**44 <= 0.01 < 0.9**43
+    assert neumann_terms(0.95) == 90 and 0.95**90 <= 0.01 < 0.95**89
+    assert neumann_terms(0.0) == 1 and neumann_terms(0.9, 7) == 7
+    with pytest.raises(ValueError, match="precondition: expected 'auto' or a non-negative"):
+        neumann_terms(0.9, -1)
+
+
+def test_neumann_series_equals_the_dense_inverse_under_the_greedy_policy():
+    from vrirl.fit import _neumann
+
+    mdp = random_mdp(n_states=15, n_actions=3, seed=2, n_extra_rows=4)  # a partial model
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    with torch.no_grad():
+        q = model.q()
+    e = torch.randn(15, generator=torch.Generator().manual_seed(0))
+    p = mdp.to_dense()[torch.arange(15), q.argmax(-1)][:, :15]  # rows >= S carry no value
+    dense = torch.linalg.solve(torch.eye(15, dtype=torch.float64) - 0.9 * p, e.double())
+    terms = 400
+    assert torch.allclose(_neumann(model, q, e, None, terms).double(), dense, atol=1e-4)

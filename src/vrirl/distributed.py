@@ -575,8 +575,9 @@ class ShardedObjective:
         level: float | None,
         residual: float = 0.0,
         precondition: int = 10,
-    ) -> float:
-        """``vrirl.fit.fit_rl``'s step over this rank's states; returns the global loss.
+    ) -> tuple[float, float | None]:
+        """``vrirl.fit.rl_backward`` over this rank's states: the same global loss and
+        constant Newton shift (``mean delta`` over all S states, None unpreconditioned).
 
         ``rewards [S_own]`` are the observed ``R(s)`` of the own states; ``level`` the
         generalized-softmax level (None: the hard max). The gradient pushed into ``.grad``
@@ -596,8 +597,10 @@ class ShardedObjective:
                 q = self.q(leaf, b)
                 v[b], greedy[b] = backup(q), q.argmax(-1)
         e = leaf[lo:hi] - gamma * v - rewards  # r - R on the own states, eq. 8
-        (sq_sum,) = all_reduce_sum([float(e.double().square().sum())], leaf.device)
         delta = self._neumann(e, greedy, precondition) if precondition > 1 else e
+        sq_sum, delta_sum = all_reduce_sum(
+            [float(e.double().square().sum()), float(delta.double().sum())], leaf.device
+        )
         grad = torch.zeros_like(leaf)
         grad[lo:hi] = delta * (2.0 / n_states)
         if residual:
@@ -610,7 +613,7 @@ class ShardedObjective:
                 self.q_backward(leaf, b, loss_of_q, grad)
         f.backward(grad)
         all_reduce_gradients(list(self.model.parameters()))
-        return sq_sum / n_states
+        return sq_sum / n_states, (delta_sum / n_states if precondition > 1 else None)
 
     def _neumann(self, e: torch.Tensor, greedy: torch.Tensor, terms: int) -> torch.Tensor:
         """``sum_{j < terms} (gamma P_greedy)^j e`` over all ranks' states (fit.py's

@@ -38,9 +38,14 @@ from vrirl.motion import get_motion
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
-__all__ = ["fit_irl", "fit_rl", "k_schedule", "rl_backward"]
+__all__ = ["RL_LR", "RL_STEPS", "fit_irl", "fit_rl", "k_schedule", "neumann_terms", "rl_backward"]
 
 Callback = Callable[[dict[str, Any]], None]
+
+RL_STEPS = 8000
+"""``fit_rl``'s default number of Adam updates."""
+RL_LR = 3e-3
+"""``fit_rl``'s default initial learning rate."""
 
 
 def _refuse_tabular_only(**given: bool) -> None:
@@ -494,14 +499,37 @@ def _neumann(
     return delta
 
 
+def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 0.01) -> int:
+    """The Neumann terms ``fit_rl`` uses: ``precondition`` itself when it is a count, else
+    (``"auto"``) the fewest with ``gamma^terms <= tail``, capped at 1000.
+
+    Ten terms were the old fixed default: at gamma 0.95 they cover only 40% of
+    ``(I - gamma P)^-1`` (0.95^10 = 0.6), and smooth errors in f then survive the fit.
+    """
+    if precondition == "auto":
+        if gamma <= 0:
+            return 1
+        return min(max(math.ceil(math.log(tail) / math.log(gamma)), 1), 1000)
+    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
+        raise ValueError(
+            f"precondition: expected 'auto' or a non-negative integer, got {precondition!r}"
+        )
+    return precondition
+
+
 def rl_backward(
     model: VRModel,
     rewards: torch.Tensor,
     level: float | None,
     residual: float = 0.0,
     precondition: int = 10,
-) -> torch.Tensor:
-    """One Algorithm-1 gradient into the parameters' ``.grad``; returns the detached loss.
+) -> tuple[torch.Tensor, float | None]:
+    """One Algorithm-1 gradient into the parameters' ``.grad``.
+
+    Returns the detached loss and, when preconditioned, ``mean_s delta(s)``: the constant
+    part of the f-space Newton step, which ``fit_rl`` takes exactly by shifting f's output
+    bias (the residual sees a constant c in f only as ``(1 - gamma) c``, so a gradient
+    method would crawl along it); None without preconditioning.
 
     The loss is ``mean_s (r(s) - R(s))^2`` with ``r = f - gamma backup(Q)`` (eq. 8; Q from
     eq. 6; ``backup`` the hard max for ``level=None``, else ``GeneralizedSoftmax(level)``).
@@ -530,7 +558,7 @@ def rl_backward(
     # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
     surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
     (surrogate * (2.0 / n)).backward()
-    return loss.detach()
+    return loss.detach(), (float(delta.mean()) if precondition > 1 else None)
 
 
 def fit_rl(
@@ -538,10 +566,10 @@ def fit_rl(
     rewards: Any,
     *,
     k: float | str | Sequence[float] | Callable[[float], float] = "anneal",
-    steps: int = 3000,
-    lr: float = 1e-2,
+    steps: int = RL_STEPS,
+    lr: float = RL_LR,
     residual: float = 0.0,
-    precondition: int = 10,
+    precondition: int | str = "auto",
     eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
     eval_every: int = 100,
     seed: int = 0,
@@ -562,8 +590,10 @@ def fit_rl(
     state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
     gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
     direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
-    backup's own gradient weighted by ``residual``. ``residual=1, precondition=0`` is the
-    seed's plain gradient, the exact gradient of the least-squares loss.
+    backup's own gradient weighted by ``residual``; along the one direction Adam handles
+    worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
+    output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
+    gradient, the exact gradient of the least-squares loss (no bias step).
 
     What the default optimises: both directions vanish where the residual does, so when
     f can match R exactly (a rich enough network, as on the object grids) they reach the
@@ -581,12 +611,18 @@ def fit_rl(
         k: generalized-softmax level: a number, ``"anneal"`` (default: 10 to 1000, then
             the hard max for the last 10% of steps), ``(k0, k1)``, or a callable of
             progress ``t`` in [0, 1] (see ``k_schedule``).
-        steps: Adam updates (default 3000), lr cosine-decayed to 1/100 of ``lr``.
-        lr: initial learning rate (default 1e-2).
+        steps: Adam updates (default ``RL_STEPS`` = 8000), lr cosine-decayed to 1/100.
+        lr: initial learning rate (default ``RL_LR`` = 3e-3). Both defaults were chosen
+            on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
+            gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
+            Newton-like direction overshoots on some (Q error up to 20%), and fewer
+            steps leave the hard-max phase unconverged.
         residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
             residual algorithm; default 0).
-        precondition: Neumann terms of ``(I - gamma P_pi)^-1`` (default 10; 0 or 1 is
-            no preconditioning). Each term is one sparse gather over the S x K successors
+        precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
+            enough for the series' tail ``gamma^terms`` to fall under 1%
+            (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
+            preconditioning. Each term is one sparse gather over the S x K successors
             of the policy: no network evaluation.
         eval_fn, eval_every, seed, callback: as in ``fit_irl``.
         checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
@@ -607,8 +643,7 @@ def fit_rl(
     lr = positive_float(lr, "lr", "learning rate")
     if not (0.0 <= residual <= 1.0):
         raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
-    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
-        raise ValueError(f"precondition: expected a non-negative integer, got {precondition!r}")
+    precondition = neumann_terms(model.gamma, precondition)
     schedule = k_schedule(k)
     mdp = model.mdp
     shard = _resolve_shard(model, shard, chunk_rows)
@@ -628,7 +663,7 @@ def fit_rl(
 
     if shard is None:
 
-        def rl_step(level: float | None) -> torch.Tensor | float:
+        def rl_step(level: float | None) -> tuple[torch.Tensor | float, float | None]:
             opt.zero_grad(set_to_none=True)
             return rl_backward(model, r_obs, level, residual, precondition)
 
@@ -636,10 +671,11 @@ def fit_rl(
         obj = ShardedObjective(model, shard, chunk_rows)
         broadcast_module(model)
 
-        def rl_step(level: float | None) -> torch.Tensor | float:
+        def rl_step(level: float | None) -> tuple[torch.Tensor | float, float | None]:
             opt.zero_grad(set_to_none=True)
             return obj.rl_backward(r_obs, level, residual, precondition)
 
+    bias = model.f_net.layers[-1].bias
     result = FitResult()
     start, elapsed = 1, 0.0
     saver = None
@@ -669,9 +705,12 @@ def fit_rl(
         level = schedule((step - 1) / max(steps - 1, 1))
         if level is not None and math.isinf(level):
             level = None
-        loss = rl_step(level)
+        loss, shift = rl_step(level)
         opt.step()
         sched.step()
+        if shift is not None:  # the exact Newton step along the constant direction
+            with torch.no_grad():
+                bias -= shift
         if step % eval_every == 0 or step == steps or step == 1:
             row: dict[str, Any] = {
                 "step": step,

@@ -51,10 +51,16 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
         help="hidden nonlinearity (default tanh)",
     )
     p.add_argument(
-        "--steps", type=positive_int, default=None, help="maximum optimiser updates (default: 3000)"
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="maximum optimiser updates (default: 3000 for irl, 8000 for rl)",
     )
     p.add_argument(
-        "--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-2)"
+        "--lr",
+        type=positive_float,
+        default=None,
+        help="Adam learning rate (default 1e-2 for irl, 3e-3 for rl)",
     )
     p.add_argument(
         "--batch-size",
@@ -222,8 +228,9 @@ def _planner(args: argparse.Namespace) -> Any:
 
 def _fit(args: argparse.Namespace, cfg: Any, run_grid: Any) -> Any:
     from vrirl.cli.common import CliError
+    from vrirl.fit import RL_STEPS
 
-    default_steps = 3000
+    default_steps = 3000 if args.mode == "irl" else RL_STEPS
     metric = "pearson" if args.mode == "irl" else "q_error"
     bar = Progress(args.steps or default_steps, f"grid {args.mode}", quiet=args.quiet)
 

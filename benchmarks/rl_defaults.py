@@ -1,0 +1,113 @@
+"""``fit_rl``'s defaults on object grids that no test or README example uses.
+
+Each grid gets a default ``VRModel`` and a default ``fit_rl`` on its true reward; the score
+is the relative Q error against hard-max value iteration, ``mean |Q - Q_VI| / mean |Q_VI|``
+(target: <= 2% on every grid, <= 1% on the paper's grid). The grids span dimensions 2-5,
+sizes, object counts, slip 0-0.2, gamma 0.8-0.95 and several seeds; the last one is the
+paper's (4-D, 10 cells, 8 objects, gamma 0.9).
+
+    python benchmarks/rl_defaults.py [--threads 2] [--only 0,3] [--out DIR]
+
+Writes ``rl_defaults.json`` and ``rl_defaults.md`` under ``benchmarks/results/`` (or --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from vrirl import VRModel, fit_rl, q_error
+from vrirl.envs import ObjectGrid
+from vrirl.report import atomic_write_json, atomic_write_text
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+GRIDS: list[dict[str, Any]] = [
+    dict(dims=2, size=20, n_objects=4, slip=0.0, gamma=0.9, seed=0),
+    dict(dims=2, size=30, n_objects=6, slip=0.1, gamma=0.95, seed=1),
+    dict(dims=2, size=16, n_objects=3, slip=0.2, gamma=0.8, seed=2),
+    dict(dims=3, size=8, n_objects=5, slip=0.0, gamma=0.9, seed=3),
+    dict(dims=3, size=8, n_objects=5, slip=0.0, gamma=0.95, seed=3),
+    dict(dims=3, size=10, n_objects=6, slip=0.2, gamma=0.95, seed=2),
+    dict(dims=3, size=12, n_objects=8, slip=0.1, gamma=0.85, seed=4),
+    dict(dims=4, size=6, n_objects=8, slip=0.0, gamma=0.9, seed=4),
+    dict(dims=4, size=7, n_objects=6, slip=0.1, gamma=0.95, seed=5),
+    dict(dims=4, size=8, n_objects=10, slip=0.2, gamma=0.8, seed=6),
+    dict(dims=5, size=4, n_objects=5, slip=0.0, gamma=0.8, seed=5),
+    dict(dims=5, size=4, n_objects=7, slip=0.1, gamma=0.9, seed=7),
+    dict(dims=4, size=10, n_objects=8, slip=0.0, gamma=0.9, seed=0),  # the paper's grid
+]
+
+
+def run_grid(spec: dict[str, Any]) -> dict[str, Any]:
+    """Fit one grid with the defaults; return its row."""
+    grid = ObjectGrid(**spec)
+    model = VRModel(grid.mdp, device="cpu")
+    t0 = time.perf_counter()
+    result = fit_rl(model, grid.reward)
+    seconds = time.perf_counter() - t0
+    with torch.no_grad():
+        err = q_error(model.q(), grid.q)
+    return {
+        **spec,
+        "states": grid.mdp.n_states,
+        "actions": grid.mdp.n_actions,
+        "steps": result.steps,
+        "q_error": err,
+        "fit_seconds": seconds,
+    }
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The rows as a table, with the median and the worst."""
+    errs = [r["q_error"] for r in rows]
+    lines = [
+        "# fit_rl defaults on object grids",
+        "",
+        "Relative Q error against value iteration, default `VRModel` and `fit_rl`.",
+        f"Median {100 * statistics.median(errs):.2f}%, worst {100 * max(errs):.2f}% "
+        f"over {len(rows)} grids; {sum(e <= 0.02 for e in errs)} of {len(rows)} at <= 2%.",
+        "",
+        "| dims | size | objects | slip | gamma | seed | S | A | steps | Q error | fit s |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['dims']} | {r['size']} | {r['n_objects']} | {r['slip']:g} | {r['gamma']:g} "
+            f"| {r['seed']} | {r['states']} | {r['actions']} | {r['steps']} "
+            f"| {100 * r['q_error']:.2f}% | {r['fit_seconds']:.1f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the options, fit every grid, print and write the table."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default torch's)")
+    p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    picks = [int(i) for i in args.only.split(",") if i] or list(range(len(GRIDS)))
+    rows = []
+    for i in picks:
+        rows.append(run_grid(GRIDS[i]))
+        r = rows[-1]
+        print(f"grid {i}: {r['states']} states, Q error {100 * r['q_error']:.2f}%", flush=True)
+    table = markdown(rows)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "rl_defaults.json", {"grids": rows})
+    atomic_write_text(args.out / "rl_defaults.md", table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
