@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["curves_with_bands", "learning_curve", "reward_scatter"]
+__all__ = ["curve_panels", "curves_with_bands", "learning_curve", "reward_scatter"]
 
 
 def _np(x: Any) -> np.ndarray:
@@ -73,6 +73,24 @@ def learning_curve(
     return fig
 
 
+def _bands(ax: Any, x: Any, curves: dict[str, Any]) -> None:
+    """One line per label on ``ax``: the mean over seeds of ``curves[label] [n_seeds, T]``
+    with a min-max band, against ``x [T]``; points where no seed has a value (after an
+    early stop, say) are left out."""
+    xs = _np(x)
+    for label, c in curves.items():
+        arr = np.atleast_2d(_np(c))
+        some = np.isfinite(arr).any(0)
+        arr, at = arr[:, some], xs[some]
+        (line,) = ax.plot(at, np.nanmean(arr, axis=0), label=label)
+        if arr.shape[0] > 1:
+            ax.fill_between(
+                at, np.nanmin(arr, 0), np.nanmax(arr, 0), alpha=0.2, color=line.get_color()
+            )
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+
+
 def curves_with_bands(
     x: Any,
     curves: dict[str, Any],
@@ -85,20 +103,34 @@ def curves_with_bands(
     min-max band, against ``x [T]``."""
     fig = Figure(figsize=(7, 4.5))
     ax = fig.add_subplot()
-    xs = _np(x)
-    for label, c in curves.items():
-        arr = np.atleast_2d(_np(c))
-        mean = np.nanmean(arr, axis=0)
-        (line,) = ax.plot(xs, mean, label=label)
-        if arr.shape[0] > 1:
-            ax.fill_between(
-                xs, np.nanmin(arr, 0), np.nanmax(arr, 0), alpha=0.2, color=line.get_color()
-            )
+    _bands(ax, x, curves)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if log_y:
         ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
     ax.set_title(title)
+    return fig
+
+
+def curve_panels(
+    xs: Sequence[Any],
+    panels: Sequence[dict[str, Any]],
+    titles: Sequence[str],
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    log_y: bool = False,
+) -> Figure:
+    """``curves_with_bands`` side by side, one panel per ``(xs[i], panels[i], titles[i])``,
+    sharing the y axis (e.g. one panel per optimiser of a sweep)."""
+    fig = Figure(figsize=(5.4 * len(panels), 4.8), layout="constrained")
+    axes = fig.subplots(1, len(panels), sharey=True, squeeze=False)[0]
+    for ax, x, curves, name in zip(axes, xs, panels, titles, strict=True):
+        _bands(ax, x, curves)
+        ax.set_title(name, fontsize="medium")
+        ax.set_xlabel(xlabel)
+        if log_y:
+            ax.set_yscale("log")
+    axes[0].set_ylabel(ylabel)
+    fig.suptitle(title, fontsize="medium")
     return fig

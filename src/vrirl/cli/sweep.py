@@ -257,37 +257,6 @@ def build_figure(args: argparse.Namespace) -> list[Any]:
     return sweeps
 
 
-def _panels(steps: list[Any], curves: list[dict[str, Any]], titles: list[str], **kw: Any) -> Any:
-    """One panel per variant: per configuration the mean over seeds of ``[n_seeds, T]``
-    curves, with a min-max band, against gradient iterations (points where no seed has a
-    value, e.g. after an early stop, are left out)."""
-    import numpy as np
-    from matplotlib.figure import Figure
-
-    n = len(curves)
-    fig = Figure(figsize=(5.4 * n, 4.8), layout="constrained")
-    axes = fig.subplots(1, n, sharey=True, squeeze=False)[0]
-    for ax, x, variant, title in zip(axes, steps, curves, titles, strict=True):
-        xs = np.asarray(x)
-        for label, c in variant.items():
-            arr = np.atleast_2d(np.asarray(c, dtype=float))
-            some = np.isfinite(arr).any(0)
-            arr, at = arr[:, some], xs[some]
-            (line,) = ax.plot(at, np.nanmean(arr, 0), label=label)
-            if arr.shape[0] > 1:
-                lo, hi = np.nanmin(arr, 0), np.nanmax(arr, 0)
-                ax.fill_between(at, lo, hi, alpha=0.2, color=line.get_color())
-        ax.set_title(title, fontsize="medium")
-        ax.set_xlabel("gradient iterations")
-        ax.grid(alpha=0.3)
-        if kw.get("log_y"):
-            ax.set_yscale("log")
-    axes[0].set_ylabel(kw["ylabel"])
-    axes[0].legend(loc="best", fontsize="small")
-    fig.suptitle(kw["title"], fontsize="medium")
-    return fig
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the sweep (or the figure's variants) and write its report."""
     from vrirl.experiments.sweep import configurations, run_sweeps
@@ -372,13 +341,15 @@ def _write_figure(
     out: Any, figure: int, sweeps: list[Any], results: list[Any], seconds: float, quiet: bool
 ) -> None:
     from vrirl.experiments.sweep import figure_metrics, figure_table, figure_title
+    from vrirl.plots import curve_panels
     from vrirl.report import atomic_write_text
 
     metric = results[0].metric
-    fig = _panels(
+    fig = curve_panels(
         [r.steps for r in results],
         [r.curves for r in results],
         [s.title for s in sweeps],
+        xlabel="gradient iterations",
         ylabel=_ylabel(metric),
         title=figure_title(figure, sweeps[0].cfg, len(results[0].seeds)),
         log_y=metric == "q_error",
