@@ -43,9 +43,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.backups import GeneralizedSoftmax
+from vrirl.backups import at_level
 from vrirl.demos import as_pairs
 from vrirl.envs.grid import ObjectGrid
+from vrirl.equations import boltzmann_log_prob, reward_from_f
 from vrirl.fit import fit_irl, fit_rl, k_schedule
 from vrirl.metrics import pearson, q_error, spearman
 from vrirl.result import FitResult
@@ -444,7 +445,7 @@ def sgd_irl(
     t0 = time.perf_counter()
 
     def nll(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        logp = torch.log_softmax(float(beta) * model.q(s), dim=-1)  # eq. 9
+        logp = boltzmann_log_prob(model.q(s), beta)  # eq. 9
         return -logp.gather(1, a[:, None]).mean()  # eq. 11 per pair
 
     with torch.no_grad():
@@ -510,8 +511,8 @@ def sgd_rl(
 
     def loss_on(s: torch.Tensor, level: float | None) -> torch.Tensor:
         q = model.q(s)
-        v = q.amax(-1) if level is None else GeneralizedSoftmax(level)(q)
-        r = model.f(s) - gamma * v  # eq. 8
+        v = at_level(level)(q, dim=-1)
+        r = reward_from_f(model.f(s), v, gamma)  # eq. 8
         return (r_obs.index_select(0, s) - r).square().mean()
 
     with torch.no_grad():
