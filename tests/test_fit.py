@@ -218,3 +218,17 @@ def test_neumann_series_equals_the_dense_inverse_under_the_greedy_policy():
     dense = torch.linalg.solve(torch.eye(15, dtype=torch.float64) - 0.9 * p, e.double())
     terms = 400
     assert torch.allclose(_neumann(model, q, e, None, terms).double(), dense, atol=1e-4)
+
+
+def test_fit_rl_removes_a_constant_in_f_by_its_newton_step():
+    # The residual sees a constant c in f only as (1 - gamma) c; the exact Newton step on
+    # the output bias removes it in a few updates where Adam alone would crawl.
+    grid = ObjectGrid(dims=2, size=6, n_objects=2, gamma=0.95, seed=0)
+    m = VRModel(grid.mdp, hidden=(16,), device="cpu")
+    with torch.no_grad():
+        m.f_net.layers[-1].bias.fill_(100.0)
+    res = fit_rl(m, grid.reward, k=float("inf"), steps=20, eval_every=5)
+    with torch.no_grad():
+        offset = float((m.q() - grid.q).mean())
+    assert abs(offset) < 1.0  # from +100 - (Q* mean) to under 1 in 20 updates
+    assert res.history[-1]["loss"] < 1e-2 * res.history[0]["loss"]
