@@ -232,3 +232,35 @@ def test_fit_rl_removes_a_constant_in_f_by_its_newton_step():
         offset = float((m.q() - grid.q).mean())
     assert abs(offset) < 1.0  # from +100 - (Q* mean) to under 1 in 20 updates
     assert res.history[-1]["loss"] < 1e-2 * res.history[0]["loss"]
+
+
+def test_a_user_motion_model_plugs_in_where_a_name_does():
+    class Tempered:  # a user's class: log_prob and backup, nothing inherited
+        backup = None
+
+        def log_prob(self, q):
+            return torch.log_softmax(2.0 * q, dim=-1)
+
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(50, 4, beta=2.0, seed=0)
+    kw = dict(steps=15, holdout=0.0, eval_every=5)
+    m1, m2 = VRModel(grid.mdp, device="cpu"), VRModel(grid.mdp, device="cpu")
+    fit_irl(m1, s, a, motion=Tempered(), **kw)
+    fit_irl(m2, s, a, motion="boltzmann", beta=2.0, **kw)
+    with torch.no_grad():
+        assert torch.allclose(m1.f(), m2.f(), atol=1e-6)
+    with pytest.raises(ValueError, match="or a MotionModel"):
+        fit_irl(m1, s, a, motion=object(), **kw)
+
+
+def test_a_saved_model_with_an_unknown_backup_is_refused(tmp_path):
+    grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
+
+    class Median:
+        def __call__(self, q, dim=-1):
+            return q.median(dim=dim).values
+
+    path = tmp_path / "m.pt"
+    VRModel(grid.mdp, backup=Median(), device="cpu").save(path)
+    with pytest.raises(ValueError, match="saved with backup 'Median'"):
+        VRModel.load(path)

@@ -51,7 +51,7 @@ from vrirl.distributed import (
     shard_bounds,
 )
 from vrirl.equations import boltzmann_log_prob, expectation
-from vrirl.motion import Boltzmann, MaxEnt, get_motion
+from vrirl.motion import Boltzmann, MaxEnt, MotionModel, get_motion
 from vrirl.result import FitResult
 
 __all__ = [
@@ -770,7 +770,7 @@ def fit_irl_continuous(
     actions: Any,
     *,
     beta: float = 1.0,
-    motion: str = "boltzmann",
+    motion: str | MotionModel = "boltzmann",
     steps: int = 3000,
     lr: float = 1e-2,
     batch_size: int | None = None,
@@ -832,7 +832,7 @@ def fit_irl_continuous(
     center = nonnegative_float(center, "center")
     weight_decay = nonnegative_float(weight_decay, "weight_decay")
     mot = get_motion(motion, beta)
-    if getattr(mot, "backup", None) is not None:
+    if mot.backup is not None:
         model.backup = mot.backup
     x, a, group = _flatten_demos(model, states, actions)
     if x.shape[0] == 0:

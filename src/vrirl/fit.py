@@ -34,7 +34,7 @@ from vrirl.distributed import (
 )
 from vrirl.equations import expect, reward_from_f
 from vrirl.mdp import as_tensor
-from vrirl.motion import get_motion
+from vrirl.motion import MotionModel, get_motion
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -168,7 +168,7 @@ def fit_irl(
     actions: Any,
     *,
     beta: float = 1.0,
-    motion: str = "boltzmann",
+    motion: str | MotionModel = "boltzmann",
     steps: int = 3000,
     lr: float = 1e-2,
     batch_size: int | None = None,
@@ -199,7 +199,8 @@ def fit_irl(
         beta: the seed's b, the demonstrator's inverse temperature (default 1).
         motion: ``"boltzmann"`` (eq. 9, default) or ``"maxent"``, which also sets the
             model's backup to the soft one (LogSumExp at ``beta = 1``) so that
-            ``reward()`` reads r out the MaxEnt way.
+            ``reward()`` reads r out the MaxEnt way; or any ``MotionModel`` object
+            (``log_prob`` and ``backup``), whose own temperature then counts.
         steps: maximum optimiser updates (default 3000; early stopping usually ends
             sooner).
         lr: Adam's learning rate (default 1e-2), cosine-decayed to a tenth over ``steps``.
@@ -278,7 +279,7 @@ def fit_irl(
             callback=callback,
         )
     mot = get_motion(motion, beta)
-    if getattr(mot, "backup", None) is not None:
+    if mot.backup is not None:
         model.backup = mot.backup
     mdp = model.mdp
     n_states, n_actions = mdp.n_states, mdp.n_actions

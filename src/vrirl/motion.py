@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import torch
 
@@ -19,10 +19,19 @@ from vrirl.equations import boltzmann_log_prob
 __all__ = ["Boltzmann", "MaxEnt", "MotionModel", "get_motion"]
 
 
+@runtime_checkable
 class MotionModel(Protocol):
-    """``log P(a | s)`` from action values ``q [..., A]``."""
+    """The demonstrator's action model: ``log P(a | s)`` from action values ``q [..., A]``.
+
+    ``backup`` is the backup the model implies for reading r out (eq. 8), or None to keep
+    the ``VRModel``'s own. Any object with these two members works wherever a motion name
+    does (``fit_irl(motion=...)``).
+    """
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor: ...
+
+    @property
+    def backup(self) -> Backup | None: ...
 
 
 def _check_beta(beta: float) -> float:
@@ -74,11 +83,18 @@ class MaxEnt:
         return LogSumExp() if self.beta == 1.0 else GeneralizedSoftmax(self.beta)
 
 
-def get_motion(name: str, beta: float) -> Boltzmann | MaxEnt:
-    """``"boltzmann"`` or ``"maxent"`` at inverse temperature ``beta``."""
-    name = str(name).lower()
-    if name == "boltzmann":
-        return Boltzmann(beta)
-    if name == "maxent":
-        return MaxEnt(beta)
-    raise ValueError(f"motion: expected 'boltzmann' or 'maxent', got {name!r}")
+def get_motion(spec: str | MotionModel, beta: float = 1.0) -> MotionModel:
+    """A motion model from ``"boltzmann"`` or ``"maxent"`` at inverse temperature ``beta``,
+    or ``spec`` itself when it already is one (its own temperature then counts)."""
+    if isinstance(spec, str):
+        name = spec.lower()
+        if name == "boltzmann":
+            return Boltzmann(beta)
+        if name == "maxent":
+            return MaxEnt(beta)
+    elif isinstance(spec, MotionModel):
+        return spec
+    raise ValueError(
+        f"motion: expected 'boltzmann' or 'maxent' or a MotionModel (log_prob and backup), "
+        f"got {spec!r}"
+    )

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from vrirl.backups import Backup, get_backup
+from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.equations import boltzmann_log_prob, expect, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
 
@@ -274,7 +274,7 @@ class VRModel(nn.Module):
             mdp,
             hidden=tuple(cfg["hidden"]),
             activation=cfg["activation"],
-            backup=_backup_from_config(cfg),
+            backup=_backup_from_config(cfg, path),
             device=device,
             seed=cfg["seed"],
         )
@@ -282,10 +282,15 @@ class VRModel(nn.Module):
         return model
 
 
-def _backup_from_config(cfg: dict[str, Any]) -> Backup:
-    from vrirl.backups import GeneralizedSoftmax, LogSumExp, Max
-
+def _backup_from_config(cfg: dict[str, Any], path: Any) -> Backup:
+    """The backup a saved configuration names; an unknown one is refused, not guessed."""
     name = cfg["backup"]
     if name == "GeneralizedSoftmax":
         return GeneralizedSoftmax(float(cfg["backup_k"]))
-    return {"Max": Max, "LogSumExp": LogSumExp}.get(name, Max)()
+    known = {"Max": Max, "LogSumExp": LogSumExp}
+    if name not in known:
+        raise ValueError(
+            f"{path}: saved with backup {name!r}, which vrirl cannot rebuild (known: Max, "
+            "LogSumExp, GeneralizedSoftmax); load it with VRModel(...) and load_state_dict"
+        )
+    return known[name]()
