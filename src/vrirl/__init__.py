@@ -6,7 +6,7 @@ transition model, so IRL and RL fit f without solving the MDP inside the loop.
 
 from vrirl import envs
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
-from vrirl.continuous import AffineModel, StepModel
+from vrirl.dynamics import AffineModel, StepModel
 from vrirl.fit import fit_irl, fit_rl, k_schedule
 from vrirl.mdp import ContinuousModel, TabularMDP
 from vrirl.metrics import (

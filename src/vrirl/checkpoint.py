@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.distributed import all_reduce_sum
 from vrirl.report import atomic_torch_save
 
 __all__ = [
@@ -145,8 +146,6 @@ def mdp_fingerprint(mdp: Any, shard: Any = None) -> dict[str, Any]:
     the global numbering) and the sums are all-reduced, so every rank, and a single process
     over the whole MDP, gets the same fingerprint to round-off.
     """
-    from vrirl.distributed import all_reduce_sum
-
     n_actions, k = mdp.n_actions, mdp.n_successors
     if shard is None:
         s_lo, s_hi, g_lo, n_states = 0, mdp.n_states, 0, mdp.n_states
@@ -209,8 +208,6 @@ def vector_fingerprint(x: torch.Tensor, offset: int = 0, reduce: bool = False) -
     With ``reduce`` the vector is this rank's part, starting at global index ``offset``,
     and the sums are all-reduced into the whole vector's fingerprint.
     """
-    from vrirl.distributed import all_reduce_sum
-
     sums = [float(x.numel()), *_weighted_sum(x, offset)]
     if reduce:
         sums = all_reduce_sum(sums, x.device)

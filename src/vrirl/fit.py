@@ -25,6 +25,7 @@ from vrirl.checkpoint import (
     vector_fingerprint,
 )
 from vrirl.checks import nonnegative_float, positive_float, positive_int
+from vrirl.continuous import fit_irl_continuous
 from vrirl.demos import as_pairs, pair_counts, split_holdout
 from vrirl.distributed import (
     ShardedObjective,
@@ -257,8 +258,6 @@ def fit_irl(
             chunk_rows=chunk_rows is not None,
             shard=shard is not None,
         )
-        from vrirl.continuous import fit_irl_continuous
-
         return fit_irl_continuous(
             model,
             states,

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from scipy import stats
 
+from vrirl.demos import as_pairs
 from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
@@ -93,8 +94,6 @@ def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
 
     ``log_policy [S, A]``; ``states``/``actions`` as accepted by ``fit_irl``.
     """
-    from vrirl.demos import as_pairs
-
     lp = as_tensor(log_policy, torch.float64, "log_policy")
     pairs = as_pairs(states, actions, lp.shape[0], lp.shape[1])
     return float(-lp.cpu()[pairs.states, pairs.actions].mean())

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from vrirl.backups import Backup, get_backup
+from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.equations import expect
 from vrirl.mdp import TabularMDP, as_tensor
 
@@ -76,8 +76,6 @@ def soft_value_iteration(
 
     ``k = 1`` is MaxEnt's soft value iteration. Returns ``(V [S], Q [S, A])`` float64.
     """
-    from vrirl.backups import GeneralizedSoftmax
-
     return value_iteration(mdp, reward, backup=GeneralizedSoftmax(k), tol=tol)
 
 

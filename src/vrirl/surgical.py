@@ -38,6 +38,7 @@ from vrirl.continuous import AffineModel, fit_irl_continuous, iter_q
 from vrirl.datasets.jigsaws import FIELDS, FRAME_RATE, MANIPULATORS, Trial, columns
 from vrirl.distributed import current
 from vrirl.equations import boltzmann_log_prob
+from vrirl.report import atomic_torch_save, atomic_write_json
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -610,8 +611,6 @@ class SurgicalModel:
 
         ``self.meta`` (JSON-ready, e.g. the task name) is saved with it.
         """
-        from vrirl.report import atomic_torch_save, atomic_write_json
-
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         self.vr.save(directory / "model.pt", include_mdp=False)

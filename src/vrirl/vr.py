@@ -20,8 +20,10 @@ import torch
 from torch import nn
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
+from vrirl.dynamics import continuous_q
 from vrirl.equations import boltzmann_log_prob, expect, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
+from vrirl.report import atomic_torch_save
 
 __all__ = ["VRFunction", "VRModel", "resolve_device"]
 
@@ -176,9 +178,7 @@ class VRModel(nn.Module):
 
         ``states``: int ``[B]`` indices (tabular) or float ``[B, d]`` vectors (continuous).
         """
-        if not self.is_tabular:  # continuous hook
-            from vrirl.continuous import continuous_q
-
+        if not self.is_tabular:  # continuous: memory-bounded chunks (vrirl.dynamics)
             return continuous_q(self, states)
         return self._q(self._states(states))
 
@@ -232,8 +232,6 @@ class VRModel(nn.Module):
         A continuous model's dynamics are code, not arrays: only the parameters and the
         configuration are saved, and ``load`` needs ``mdp=``.
         """
-        from vrirl.report import atomic_torch_save
-
         include_mdp = include_mdp and self.is_tabular
 
         payload: dict[str, Any] = {

@@ -1,0 +1,664 @@
+"""Continuous transition models and their Q* (eq. 6) over state vectors, memory-bounded.
+
+A continuous model maps state vectors ``x [B, d]`` to successors ``x' [B, A, K, d]`` with
+probabilities ``p [B, A, K]``; with the VR function ``f`` (eq. 5)
+
+    Q*(x, a) = sum_k p[x, a, k] f(x'[x, a, k])          (eq. 6)
+
+and ``V*``, ``r`` follow as in ``vrirl.vr`` (eqs. 7-8). The likelihood (eq. 11) is a softmax
+over every action, so its memory is bounded by chunking *frames*, never actions alone
+(``memory_plan``); the fit that does so lives in ``vrirl.continuous``.
+
+Where the dynamics are affine in the action, ``x' = g(x) + G u_a`` (``AffineModel``), the
+first layer of ``f`` is split: ``W1 (x' - mu) / sigma = W1 (g(x) - mu) / sigma + W1 G u_a /
+sigma``, i.e. one ``[B, H]`` product per frame plus one ``[A, H]`` product per step, broadcast
+to ``[B, A, H]``. The rest of the network then runs over tiles of ``(frame, action)`` pairs
+that stay in cache, so memory is ``O(B A)`` for Q itself plus a fixed workspace:
+
+- ``factored_q`` (any loss of Q): a custom autograd function recomputes each tile in the
+  backward pass instead of storing ``[B, A, H]`` activations;
+- ``factored_nll`` (the likelihood, used by the fit): each tile holds whole frames, so the
+  gradient of eq. 11 with respect to Q is known right after the tile's forward pass and the
+  tile is backpropagated at once: one pass instead of forward, recomputation and backward.
+
+The second layer and the tanh over ``[B, A, H]`` dominate the cost once the first layer is
+factored; the hand-written tanh backward works from the saved outputs (``1 - h^2``), in
+place where it can.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+from vrirl.equations import boltzmann_log_prob, expectation
+
+__all__ = [
+    "DEFAULT_MAX_MEMORY_MB",
+    "AffineModel",
+    "MemoryPlan",
+    "StepModel",
+    "as_state_tensor",
+    "continuous_q",
+    "factored_nll",
+    "factored_q",
+    "iter_q",
+    "log_prob_actions",
+    "materialised_q",
+    "memory_plan",
+]
+
+DEFAULT_MAX_MEMORY_MB = 1024.0
+_F32 = 4  # bytes
+
+
+def _tensor(x: Any, name: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.detach().to(dtype)
+    arr = np.asarray(x)
+    if arr.dtype == object:
+        raise TypeError(f"{name}: expected a numeric array, got dtype object")
+    return torch.as_tensor(arr).to(dtype)
+
+
+def _move(obj: Any, device: torch.device) -> Any:
+    """A shallow copy of ``obj`` with every tensor attribute on ``device``."""
+    new = copy.copy(obj)
+    for key, value in vars(obj).items():
+        if isinstance(value, torch.Tensor):
+            setattr(new, key, value.to(device))
+    return new
+
+
+# ---------------------------------------------------------------------------- models
+class StepModel:
+    """A continuous model from any step function (the general, materialised case).
+
+    Args:
+        step: ``step(x [B, d]) -> (x' [B, A, K, d], p [B, A, K])``; probabilities of each
+            ``[b, a]`` row sum to 1.
+        n_actions, state_dim: A and d.
+        gamma: discount factor in [0, 1).
+        feature_mean, feature_std: optional ``[d]`` statistics with which f standardises
+            its input (fit them on the training states).
+        max_memory_mb: optional memory bound (MiB) that ``continuous_q`` and
+            ``fit_irl_continuous`` respect when not given one (default 1024).
+    """
+
+    def __init__(
+        self,
+        step: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+        n_actions: int,
+        state_dim: int,
+        gamma: float,
+        feature_mean: Any = None,
+        feature_std: Any = None,
+        max_memory_mb: float | None = None,
+    ) -> None:
+        self._step = step
+        self.n_actions = int(n_actions)
+        self.state_dim = int(state_dim)
+        self.gamma = _check_gamma(gamma)
+        self.feature_mean = None if feature_mean is None else _tensor(feature_mean, "feature_mean")
+        self.feature_std = None if feature_std is None else _tensor(feature_std, "feature_std")
+        self.max_memory_mb = max_memory_mb
+
+    def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``."""
+        return self._step(x)
+
+    def to(self, device: torch.device | str) -> StepModel:
+        """A copy with its tensors on ``device``."""
+        return _move(self, torch.device(device))
+
+
+class AffineModel:
+    """Deterministic dynamics affine in the action: ``x' = g(x) + G u_a`` (K = 1).
+
+    Args:
+        g: the action-free part ``g(x [B, d]) -> [B, d]``; a subclass may instead override
+            ``drift``.
+        G: ``[d, m]`` action matrix.
+        u: ``[A, m]`` action vectors ``u_a``.
+        gamma, feature_mean, feature_std, max_memory_mb: as in ``StepModel``.
+
+    ``step`` materialises the successors (the reference); ``continuous_q`` uses the factored
+    first layer through ``drift`` and ``offsets`` instead.
+    """
+
+    def __init__(
+        self,
+        g: Callable[[torch.Tensor], torch.Tensor] | None,
+        G: Any,
+        u: Any,
+        gamma: float,
+        feature_mean: Any = None,
+        feature_std: Any = None,
+        max_memory_mb: float | None = None,
+    ) -> None:
+        self._g = g
+        self.G = _tensor(G, "G")
+        self.u = _tensor(u, "u")
+        if self.G.ndim != 2 or self.u.ndim != 2 or self.u.shape[1] != self.G.shape[1]:
+            raise ValueError(
+                f"G {tuple(self.G.shape)} and u {tuple(self.u.shape)}: expected G [d, m] "
+                "and u [A, m]"
+            )
+        self.n_actions = int(self.u.shape[0])
+        self.state_dim = int(self.G.shape[0])
+        self.gamma = _check_gamma(gamma)
+        self.feature_mean = None if feature_mean is None else _tensor(feature_mean, "feature_mean")
+        self.feature_std = None if feature_std is None else _tensor(feature_std, "feature_std")
+        self.max_memory_mb = max_memory_mb
+
+    def drift(self, x: torch.Tensor) -> torch.Tensor:
+        """``g(x)``: where each state goes with a zero action, ``[B, d]``."""
+        if self._g is None:
+            raise NotImplementedError("AffineModel: pass g or override drift()")
+        return self._g(x)
+
+    def offsets(self) -> torch.Tensor:
+        """``G u_a`` for every action, ``[A, d]``."""
+        return self.u @ self.G.T
+
+    def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Materialised successors ``[B, A, 1, d]`` and probabilities (all 1) ``[B, A, 1]``."""
+        succ = self.drift(x)[:, None, :] + self.offsets()[None]
+        return succ[:, :, None, :], torch.ones((*succ.shape[:2], 1), device=succ.device)
+
+    def to(self, device: torch.device | str) -> AffineModel:
+        """A copy with its tensors on ``device``."""
+        return _move(self, torch.device(device))
+
+
+def _check_gamma(gamma: float) -> float:
+    gamma = float(gamma)
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma: expected a value in [0, 1), got {gamma!r}")
+    return gamma
+
+
+def _is_affine(mdp: Any) -> bool:
+    return callable(getattr(mdp, "drift", None)) and callable(getattr(mdp, "offsets", None))
+
+
+# ------------------------------------------------------------------------- memory plan
+@dataclass(frozen=True)
+class MemoryPlan:
+    """How a computation over ``[frames, actions]`` is cut to fit ``max_memory_mb``.
+
+    ``chunk_frames`` frames are processed (and, when fitting, backpropagated) at a time;
+    ``tile_rows`` (frame, action) pairs go through the network at once on the factored
+    path. ``bytes_per_frame`` and ``workspace_bytes`` are the estimates the plan used.
+    """
+
+    chunk_frames: int
+    tile_rows: int
+    bytes_per_frame: int
+    workspace_bytes: int
+    factored: bool
+
+
+def _widths(model: Any) -> list[int]:
+    return [m.out_features for m in model.f_net.layers if isinstance(m, nn.Linear)]
+
+
+def memory_plan(
+    model: Any,
+    max_memory_mb: float | None = None,
+    chunk_frames: int | None = None,
+    tile_rows: int | None = None,
+    materialise: bool = False,
+) -> MemoryPlan:
+    """Frames per chunk (and pairs per tile) that keep a fit step under ``max_memory_mb``.
+
+    The estimate counts float32 tensors: on the factored path Q, its log-softmax and their
+    gradients (~8 values per (frame, action)) plus a tile workspace; on the materialised
+    path every successor's input, each layer's activations and their gradients. An explicit
+    ``chunk_frames`` overrides the estimate. Raises ``ValueError`` when not even one frame
+    fits.
+    """
+    mdp = model.mdp
+    if max_memory_mb is None:
+        max_memory_mb = getattr(mdp, "max_memory_mb", None) or DEFAULT_MAX_MEMORY_MB
+    max_memory_mb = float(max_memory_mb)
+    if not (math.isfinite(max_memory_mb) and max_memory_mb > 0):
+        raise ValueError(f"max_memory_mb: expected a positive number, got {max_memory_mb!r}")
+    budget = int(max_memory_mb * 2**20)
+    widths = _widths(model)
+    factored = _is_affine(mdp) and not materialise
+    n_actions = int(mdp.n_actions)
+    if tile_rows is None:
+        # Cache-sized tiles on CPU, large ones on a GPU; at most half the budget either way.
+        tile_rows = 4096 if model.device.type == "cpu" else 1 << 18
+        row_bytes = (sum(widths) + 2 * max(widths)) * _F32
+        tile_rows = min(tile_rows, max(1, budget // (2 * row_bytes)))
+    tile_rows = max(1, int(tile_rows))
+    if factored:
+        # Live per tile (the fused likelihood holds at least one whole frame): every hidden
+        # activation, plus two gradient temporaries.
+        workspace = max(tile_rows, n_actions) * (sum(widths) + 2 * max(widths)) * _F32
+        per_frame = 8 * n_actions * _F32
+    else:
+        # Per successor: the state and its standardised copies, each layer's saved output
+        # and its gradient temporaries (measured peak RSS is ~0.9 of this). A model may
+        # declare its successors per (x, a) as ``n_successors`` (default 1).
+        workspace = 0
+        k = int(getattr(mdp, "n_successors", 1) or 1)
+        per_frame = n_actions * k * (4 * int(mdp.state_dim) + 6 * sum(widths) + 16) * _F32
+    if chunk_frames is None:
+        if budget < workspace + per_frame:
+            raise ValueError(
+                f"max_memory_mb: {max_memory_mb:g} MiB is below one frame's need "
+                f"({(workspace + per_frame) / 2**20:.3g} MiB for {n_actions} actions)"
+            )
+        chunk_frames = max(1, (budget - workspace) // per_frame)
+    elif isinstance(chunk_frames, bool) or int(chunk_frames) <= 0:
+        raise ValueError(f"chunk_frames: expected a positive integer, got {chunk_frames!r}")
+    return MemoryPlan(int(chunk_frames), tile_rows, int(per_frame), int(workspace), factored)
+
+
+# ------------------------------------------------------------------ factored forward
+def _tile_bounds(n_frames: int, n_actions: int, tile_rows: int) -> Iterator[tuple[slice, slice]]:
+    """Frame-major tiles of at most ``tile_rows`` (frame, action) pairs."""
+    af = min(n_actions, tile_rows)
+    bf = max(1, tile_rows // af)
+    for i in range(0, n_frames, bf):
+        for j in range(0, n_actions, af):
+            yield slice(i, min(i + bf, n_frames)), slice(j, min(j + af, n_actions))
+
+
+def _rest_forward(
+    z1: torch.Tensor, params: Sequence[torch.Tensor], act: Callable[[torch.Tensor], torch.Tensor]
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Layers after the first: ``act``, then (Linear, act)*, then Linear(., 1). In place."""
+    h = act(z1)
+    hs = [h]
+    n_hidden = len(params) // 2 - 1
+    for layer in range(n_hidden):
+        w, b = params[2 * layer], params[2 * layer + 1]
+        h = act(torch.addmm(b, h, w.T))
+        hs.append(h)
+    w_out, b_out = params[-2], params[-1]
+    return torch.addmv(b_out, h, w_out[0]), hs
+
+
+def _tanh_(x: torch.Tensor) -> torch.Tensor:
+    return x.tanh_()
+
+
+class _FactoredMLP(torch.autograd.Function):
+    """``q[b, a] = rest(act(a_frame[b] + c_action[a]))`` over tiles, recomputed in backward.
+
+    Inputs: ``a [B, H1]`` (first layer on g(x), with bias), ``c [A, H1]`` (first layer on
+    ``G u_a``, no bias), the tile size, the activation name, then the remaining layers'
+    weights and biases. Only these inputs are saved; the ``[B, A, H]`` activations never
+    exist beyond one tile.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        a: torch.Tensor,
+        c: torch.Tensor,
+        tile_rows: int,
+        tanh: bool,
+        act: Any,
+        *params: torch.Tensor,
+    ) -> torch.Tensor:
+        ctx.save_for_backward(a, c, *params)
+        ctx.tile_rows, ctx.tanh, ctx.act = tile_rows, tanh, act
+        return _factored_forward(a, c, params, act if not tanh else _tanh_, tile_rows)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, gq: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        a, c, *params = ctx.saved_tensors
+        if ctx.tanh:
+            grads = _tanh_backward(a, c, params, gq, ctx.tile_rows)
+        else:
+            grads = _generic_backward(a, c, params, gq, ctx.tile_rows, ctx.act)
+        ga, gc, *gp = grads
+        return (ga, gc, None, None, None, *gp)
+
+
+def _factored_forward(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    act: Callable[[torch.Tensor], torch.Tensor],
+    tile_rows: int,
+) -> torch.Tensor:
+    n_frames, n_actions = a.shape[0], c.shape[0]
+    q = a.new_empty(n_frames, n_actions)
+    with torch.no_grad():
+        for fs, as_ in _tile_bounds(n_frames, n_actions, tile_rows):
+            z1 = torch.add(a[fs, None, :], c[None, as_, :])
+            shape = z1.shape[:2]
+            q_t, _ = _rest_forward(z1.view(-1, z1.shape[-1]), params, act)
+            q[fs, as_] = q_t.view(shape)
+    return q
+
+
+def _tanh_tile_backward(
+    hs: list[torch.Tensor],
+    params: Sequence[torch.Tensor],
+    g: torch.Tensor,
+    shape: torch.Size,
+    ga: torch.Tensor,
+    gc: torch.Tensor,
+    gp: list[torch.Tensor],
+) -> None:
+    """Backpropagate ``g = dL/dq`` of one tile of ``shape [bf, af, H1]`` through tanh layers.
+
+    ``hs`` are the tile's hidden outputs; ``d tanh = 1 - h^2`` comes from the outputs, so no
+    pre-activation is kept. Accumulates into ``ga [bf, H1]``, ``gc [af, H1]`` and ``gp``.
+    """
+    tanh_bw = torch.ops.aten.tanh_backward
+    n_hidden = len(params) // 2 - 1
+    gp[-2][0].addmv_(hs[-1].T, g)
+    gp[-1] += g.sum()
+    gh = torch.outer(g, params[-2][0])
+    for layer in range(n_hidden - 1, -1, -1):
+        gz = tanh_bw(gh, hs[layer + 1])
+        gp[2 * layer].addmm_(gz.T, hs[layer])
+        gp[2 * layer + 1] += gz.sum(0)
+        gh = gz @ params[2 * layer]
+    gz1 = tanh_bw(gh, hs[0]).view(shape)
+    ga += gz1.sum(1)
+    # One frame per tile (many actions) is the common case: skip the size-1 reduction.
+    gc += gz1[0] if shape[0] == 1 else gz1.sum(0)
+
+
+def _tanh_backward(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    gq: torch.Tensor,
+    tile_rows: int,
+) -> list[torch.Tensor]:
+    """Backward of ``_FactoredMLP`` for tanh: recompute each tile, then backpropagate it."""
+    ga, gc = torch.zeros_like(a), torch.zeros_like(c)
+    gp = [torch.zeros_like(p) for p in params]
+    with torch.no_grad():
+        for fs, as_ in _tile_bounds(a.shape[0], c.shape[0], tile_rows):
+            z1 = torch.add(a[fs, None, :], c[None, as_, :])
+            shape = z1.shape
+            _, hs = _rest_forward(z1.view(-1, shape[-1]), params, _tanh_)
+            _tanh_tile_backward(hs, params, gq[fs, as_].reshape(-1), shape, ga[fs], gc[as_], gp)
+    return [ga, gc, *gp]
+
+
+def _generic_backward(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    gq: torch.Tensor,
+    tile_rows: int,
+    act: Callable[[torch.Tensor], torch.Tensor],
+) -> list[torch.Tensor]:
+    """Any activation: autograd on each recomputed tile, gradients accumulated."""
+    ga, gc = torch.zeros_like(a), torch.zeros_like(c)
+    gp = [torch.zeros_like(p) for p in params]
+    for fs, as_ in _tile_bounds(a.shape[0], c.shape[0], tile_rows):
+        with torch.enable_grad():
+            a_t = a[fs].detach().requires_grad_()
+            c_t = c[as_].detach().requires_grad_()
+            p_t = [p.detach().requires_grad_() for p in params]
+            z1 = a_t[:, None, :] + c_t[None, :, :]
+            shape = z1.shape[:2]
+            q_t, _ = _rest_forward(z1.reshape(-1, z1.shape[-1]), p_t, act)
+            grads = torch.autograd.grad(q_t.view(shape), [a_t, c_t, *p_t], gq[fs, as_])
+        ga[fs] += grads[0]
+        gc[as_] += grads[1]
+        for acc, g in zip(gp, grads[2:], strict=True):
+            acc += g
+    return [ga, gc, *gp]
+
+
+class _FactoredNLL(torch.autograd.Function):
+    """Fused eq. 11 on the factored path: ``sum_t [logsumexp_a(b q[t, a]) - b q[t, a_t]]``.
+
+    The gradient with respect to Q, ``b (softmax(b q) - onehot(a_t))``, is known as soon as
+    a tile of whole frames has its Q, so each tile is forwarded and backpropagated at once
+    and its gradients accumulated in the forward pass (the fused cross-entropy trick):
+    one pass over the ``[B, A, H]`` activations instead of a forward, a recomputed forward
+    and a backward. Returns the loss sum and the sum of Q (for centring, no gradient).
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        a: torch.Tensor,
+        c: torch.Tensor,
+        actions: torch.Tensor,
+        beta: float,
+        tile_rows: int,
+        act: Any,
+        *params: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        need = any(ctx.needs_input_grad[i] for i in (0, 1, *range(6, 6 + len(params))))
+        loss, q_sum, grads = _fused_nll(a, c, actions, beta, params, act, tile_rows, need)
+        ctx.save_for_backward(*grads)
+        ctx.mark_non_differentiable(q_sum)
+        return loss, q_sum
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, g_loss: torch.Tensor, _g_q: torch.Tensor) -> tuple[Any, ...]:
+        ga, gc, *gp = (g * g_loss for g in ctx.saved_tensors)
+        return (ga, gc, None, None, None, None, *gp)
+
+
+def _fused_nll(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    actions: torch.Tensor,
+    beta: float,
+    params: Sequence[torch.Tensor],
+    act: Any,
+    tile_rows: int,
+    need_grad: bool,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    n_frames, n_actions = a.shape[0], c.shape[0]
+    # Whole frames per tile: the softmax of a frame must be complete within its tile.
+    bf = max(1, tile_rows // n_actions)
+    tanh = isinstance(act, nn.Tanh)
+    loss = a.new_zeros(())
+    q_sum = a.new_zeros(())
+    ga, gc = torch.zeros_like(a), torch.zeros_like(c)
+    gp = [torch.zeros_like(p) for p in params]
+    for i in range(0, n_frames, bf):
+        fs = slice(i, min(i + bf, n_frames))
+        rows = torch.arange(fs.stop - fs.start, device=a.device)
+        taken = actions[fs]
+        if tanh or not need_grad:
+            with torch.no_grad():
+                z1 = torch.add(a[fs, None, :], c[None, :, :])
+                shape = z1.shape
+                q, hs = _rest_forward(z1.view(-1, shape[-1]), params, _tanh_ if tanh else act)
+                q = q.view(shape[:2])
+                logp = boltzmann_log_prob(q, beta)
+                loss -= logp[rows, taken].sum()
+                q_sum += q.sum()
+                if need_grad:
+                    gq = logp.exp_().mul_(beta)
+                    gq[rows, taken] -= beta
+                    _tanh_tile_backward(hs, params, gq.view(-1), shape, ga[fs], gc, gp)
+            continue
+        with torch.enable_grad():
+            a_t = a[fs].detach().requires_grad_()
+            c_t = c.detach().requires_grad_()
+            p_t = [p.detach().requires_grad_() for p in params]
+            z1 = a_t[:, None, :] + c_t[None, :, :]
+            q, _ = _rest_forward(z1.reshape(-1, z1.shape[-1]), p_t, act)
+            q = q.view(z1.shape[:2])
+            nll = -boltzmann_log_prob(q, beta)[rows, taken].sum()
+            grads = torch.autograd.grad(nll, [a_t, c_t, *p_t])
+        loss += nll.detach()
+        q_sum += q.detach().sum()
+        ga[fs] += grads[0]
+        gc += grads[1]
+        for acc, g in zip(gp, grads[2:], strict=True):
+            acc += g
+    return loss, q_sum, [ga, gc, *gp]
+
+
+def _split_net(model: Any) -> tuple[nn.Linear, Callable[[torch.Tensor], torch.Tensor], list]:
+    layers = list(model.f_net.layers)
+    first = layers[0]
+    act = layers[1] if len(layers) > 1 else None
+    rest = [p for m in layers[2:] if isinstance(m, nn.Linear) for p in (m.weight, m.bias)]
+    return first, act, rest
+
+
+def factored_q(model: Any, x: torch.Tensor, tile_rows: int = 4096) -> torch.Tensor:
+    """Eq. 6 for affine dynamics without materialising successors -> ``[B, A]``.
+
+    ``h1 = W1 (g(x) - mu)/sigma + b1`` once per frame ``[B, H]`` plus ``W1 (G u_a)/sigma``
+    once per call ``[A, H]``, broadcast to ``[B, A, H]`` one tile of ``tile_rows`` pairs at
+    a time; the backward pass recomputes each tile (``_FactoredMLP``), so memory is the
+    ``[B, A]`` output plus one tile.
+    """
+    mdp, net = model.mdp, model.f_net
+    first, act, rest = _split_net(model)
+    a = first((mdp.drift(x) - net.mean) / net.std)  # [B, H1], bias included
+    c = (mdp.offsets() / net.std) @ first.weight.T  # [A, H1]: the offset carries no bias
+    if act is None:  # linear f: Q is the sum of the two parts
+        return a + c.T
+    is_tanh = isinstance(act, nn.Tanh)
+    return _FactoredMLP.apply(a, c, int(tile_rows), is_tanh, act, *rest)
+
+
+def factored_nll(
+    model: Any,
+    x: torch.Tensor,
+    actions: torch.Tensor,
+    beta: float = 1.0,
+    tile_rows: int = 4096,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 11 summed over frames, ``-sum_t log softmax_a(beta Q)[a_t]``, and ``sum Q``.
+
+    The affine fast path of ``factored_q`` fused with the likelihood (``_FactoredNLL``):
+    every tile holds whole frames, is forwarded and backpropagated once, and its gradient
+    is accumulated during the forward pass. The loss carries autograd to the first layer
+    and the rest of the network; ``sum Q`` is a plain number for centring.
+    """
+    mdp, net = model.mdp, model.f_net
+    first, act, rest = _split_net(model)
+    a = first((mdp.drift(x) - net.mean) / net.std)
+    c = (mdp.offsets() / net.std) @ first.weight.T
+    if act is None:
+        q = a + c.T
+        logp = boltzmann_log_prob(q, beta).gather(1, actions[:, None])
+        return -logp.sum(), q.detach().sum()
+    return _FactoredNLL.apply(a, c, actions, float(beta), int(tile_rows), act, *rest)
+
+
+def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
+    """Eq. 6 from the model's ``step``: ``sum_k p[b, a, k] f(x'[b, a, k])`` -> ``[B, A]``."""
+    succ, probs = model.mdp.step(x)
+    return expectation(model.f_net(succ), probs)  # f on [B, A, K] successors
+
+
+def as_state_tensor(model: Any, states: Any) -> torch.Tensor:
+    """State vectors as float32 ``[B, d]`` on the model's device (checked)."""
+    if states is None:
+        raise ValueError("states: a continuous model needs state vectors [B, d], got None")
+    x = states if isinstance(states, torch.Tensor) else _tensor(states, "states")
+    x = x.to(device=model.device, dtype=torch.float32)
+    d = int(model.mdp.state_dim)
+    if x.ndim == 1 and x.shape[0] == d:
+        x = x[None]
+    if x.ndim != 2 or x.shape[1] != d:
+        raise ValueError(f"states: expected state vectors [B, {d}], got shape {tuple(x.shape)}")
+    return x
+
+
+def continuous_q(
+    model: Any,
+    states: Any,
+    *,
+    max_memory_mb: float | None = None,
+    chunk_frames: int | None = None,
+    tile_rows: int | None = None,
+    materialise: bool = False,
+) -> torch.Tensor:
+    """Eq. 6 on state vectors: ``Q*(x, a) = sum_k p f(x')`` -> float32 ``[B, A]``.
+
+    Affine models (with ``drift`` and ``offsets``) take the factored fast path unless
+    ``materialise``; others call ``mdp.step``. Frames go in chunks from ``memory_plan``;
+    on the factored path memory stays bounded with gradients too, while on the materialised
+    path a graph is kept per chunk, so fit with ``fit_irl_continuous`` (which backpropagates
+    chunk by chunk) to bound it.
+    """
+    x = as_state_tensor(model, states)
+    plan = memory_plan(model, max_memory_mb, chunk_frames, tile_rows, materialise)
+    parts = [_q_chunk(model, x[i : i + plan.chunk_frames], plan) for i in _starts(len(x), plan)]
+    if not parts:
+        return x.new_zeros(0, int(model.mdp.n_actions))
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def _starts(n: int, plan: MemoryPlan) -> range:
+    return range(0, n, plan.chunk_frames)
+
+
+def _q_chunk(model: Any, x: torch.Tensor, plan: MemoryPlan) -> torch.Tensor:
+    if plan.factored:
+        return factored_q(model, x, plan.tile_rows)
+    return materialised_q(model, x)
+
+
+def iter_q(
+    model: Any,
+    states: Any,
+    *,
+    max_memory_mb: float | None = None,
+    chunk_frames: int | None = None,
+) -> Iterator[tuple[slice, torch.Tensor]]:
+    """``(frames, q [b, A])`` per chunk, without gradients: for scoring long recordings."""
+    x = as_state_tensor(model, states)
+    plan = memory_plan(model, max_memory_mb, chunk_frames)
+    with torch.no_grad():
+        for i in _starts(len(x), plan):
+            sl = slice(i, min(i + plan.chunk_frames, len(x)))
+            yield sl, _q_chunk(model, x[sl], plan)
+
+
+def log_prob_actions(
+    model: Any,
+    states: Any,
+    actions: Any,
+    beta: float = 1.0,
+    *,
+    max_memory_mb: float | None = None,
+    chunk_frames: int | None = None,
+) -> torch.Tensor:
+    """Eq. 9 at the taken actions: ``log P(a_t | x_t)`` per frame, float32 ``[M]`` (no grad)."""
+    acts = _actions(actions, int(model.mdp.n_actions), model.device)
+    out = torch.empty(acts.shape[0], device=model.device)
+    for sl, q in iter_q(model, states, max_memory_mb=max_memory_mb, chunk_frames=chunk_frames):
+        out[sl] = boltzmann_log_prob(q, beta).gather(1, acts[sl, None]).squeeze(1)
+    return out
+
+
+def _actions(actions: Any, n_actions: int, device: torch.device) -> torch.Tensor:
+    a = actions if isinstance(actions, torch.Tensor) else torch.as_tensor(np.asarray(actions))
+    if a.dtype.is_floating_point or a.dtype == torch.bool:
+        raise ValueError(f"actions: expected integer indices, got dtype {a.dtype}")
+    a = a.reshape(-1).to(device=device, dtype=torch.int64)
+    if a.numel() and (int(a.min()) < 0 or int(a.max()) >= n_actions):
+        raise ValueError(
+            f"actions: indices must lie in [0, A={n_actions}), got range "
+            f"[{int(a.min())}, {int(a.max())}]"
+        )
+    return a
