@@ -217,7 +217,7 @@ def test_neumann_series_equals_the_dense_inverse_under_the_greedy_policy():
     p = mdp.to_dense()[torch.arange(15), q.argmax(-1)][:, :15]  # rows >= S carry no value
     dense = torch.linalg.solve(torch.eye(15, dtype=torch.float64) - 0.9 * p, e.double())
     terms = 400
-    assert torch.allclose(_neumann(model, q, e, None, terms).double(), dense, atol=1e-4)
+    assert torch.allclose(_neumann(model, q, e, terms).double(), dense, atol=1e-4)
 
 
 def test_fit_rl_removes_a_constant_in_f_by_its_newton_step():

@@ -43,7 +43,7 @@ from vrirl.envs.grid import (
     object_distances,
     with_slip,
 )
-from vrirl.equations import expect, expectation, gather
+from vrirl.equations import expect, expectation, gather, neumann_series
 from vrirl.mdp import TabularMDP
 from vrirl.vr import VRModel, resolve_device
 
@@ -616,24 +616,17 @@ class ShardedObjective:
         return sq_sum / n_states, (delta_sum / n_states if precondition > 1 else None)
 
     def _neumann(self, e: torch.Tensor, greedy: torch.Tensor, terms: int) -> torch.Tensor:
-        """``sum_{j < terms} (gamma P_greedy)^j e`` over all ranks' states (fit.py's
-        ``_neumann``): each term gathers the state vector, then one sparse product."""
+        """``equations.neumann_series`` of the own states' ``e`` under the greedy policy,
+        over all ranks' states: each term all-gathers the state vector."""
         k = self.successors.shape[-1]
         pick = greedy[:, None, None].expand(-1, 1, k)
         succ = self.successors.gather(1, pick).reshape(-1, k)
-        weight = self.probs.gather(1, pick).reshape(-1, k)
+        probs = self.probs.gather(1, pick).reshape(-1, k)
         glob = succ if self.local_rows is None else self.local_rows[succ]
-        inside = glob < self.shard.n_states  # rows without transitions contribute zero
-        glob = torch.where(inside, glob, torch.zeros_like(glob))
-        weight = weight * inside
         counts = [h - lo for lo, h in shard_bounds(self.shard.n_states, self.shard.world_size)]
-        gamma = self.model.gamma
-        delta, term = e.clone(), e
-        for _ in range(terms - 1):
-            full = all_gather_rows(term, counts)
-            term = gamma * (full.index_select(0, glob.reshape(-1)).view_as(weight) * weight).sum(-1)
-            delta += term
-        return delta
+        return neumann_series(
+            e, glob, probs, self.model.gamma, terms, lambda t: all_gather_rows(t, counts)
+        )
 
 
 def sync_standardisation(model: VRModel, shard: TabularShard) -> None:

@@ -8,9 +8,18 @@ successor slots, ``N >= S`` feature rows; ``successors`` index rows.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
-__all__ = ["boltzmann_log_prob", "expect", "expectation", "gather", "reward_from_f"]
+__all__ = [
+    "boltzmann_log_prob",
+    "expect",
+    "expectation",
+    "gather",
+    "neumann_series",
+    "reward_from_f",
+]
 
 
 def gather(values: torch.Tensor, successors: torch.Tensor) -> torch.Tensor:
@@ -58,3 +67,43 @@ def reward_from_f(f: torch.Tensor, v: torch.Tensor, gamma: float) -> torch.Tenso
 def boltzmann_log_prob(q: torch.Tensor, beta: float) -> torch.Tensor:
     """Eq. 9 in log form: ``log softmax_a(beta Q(s, a))``; ``q [B, A]`` -> ``[B, A]``."""
     return torch.log_softmax(q * float(beta), dim=-1)
+
+
+def neumann_series(
+    e: torch.Tensor,
+    successors: torch.Tensor,
+    probs: torch.Tensor,
+    gamma: float,
+    terms: int,
+    gather_all: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """``sum_{j < terms} (gamma P)^j e``, a truncated ``(I - gamma P)^-1 e``.
+
+    ``P`` is one policy's transitions: ``successors`` int ``[B, K]`` and ``probs [B, K]``
+    for the ``B`` states of ``e [B]``. With the greedy policy of Q this is the f-space Newton
+    step for the RL residual ``e = r - R`` (eq. 8). Successors at or beyond the number of
+    states that have a value (rows without transitions) contribute zero.
+
+    Args:
+        e: ``[B]`` the vector to precondition (no gradient is taken).
+        successors, probs: the policy's successor rows and probabilities.
+        gamma: the discount; terms: how many terms (>= 1).
+        gather_all: maps this process's ``[B]`` term to the vector ``[S]`` that
+            ``successors`` index (all ranks' states under ``torch.distributed``); None for
+            the identity (one process, ``S = B``).
+
+    Returns:
+        ``[B]``, the dtype of ``e``.
+    """
+    full = e if gather_all is None else gather_all(e)
+    n_values = int(full.shape[0])
+    # One zero slot after the values: rows without a value point there, once.
+    succ = torch.where(successors < n_values, successors, n_values)[:, None, :]
+    weight = probs[:, None, :]
+    delta, term = e.clone(), e
+    for _ in range(terms - 1):
+        full = term if gather_all is None else gather_all(term)
+        values = torch.cat([full, full.new_zeros(1)])
+        term = gamma * expect(values, succ, weight).squeeze(1)
+        delta += term
+    return delta

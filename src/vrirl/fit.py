@@ -33,7 +33,7 @@ from vrirl.distributed import (
     broadcast_module,
     current,
 )
-from vrirl.equations import expect, reward_from_f
+from vrirl.equations import expect, neumann_series, reward_from_f
 from vrirl.mdp import as_tensor
 from vrirl.motion import MotionModel, get_motion
 from vrirl.result import FitResult
@@ -463,40 +463,18 @@ def k_schedule(
     return lambda t: k0 * (k1 / k0) ** t
 
 
-def _neumann(
-    model: VRModel,
-    q: torch.Tensor,
-    e: torch.Tensor,
-    level: float | None,
-    terms: int,
-    greedy: bool = True,
-) -> torch.Tensor:
-    """``sum_{j < terms} (gamma P_pi)^j e``: a truncated ``(I - gamma P_pi)^-1 e``.
+def _neumann(model: VRModel, q: torch.Tensor, e: torch.Tensor, terms: int) -> torch.Tensor:
+    """``neumann_series`` of ``e [S]`` under the greedy policy of ``q [S, A]``.
 
     ``P_pi`` is the Jacobian of the backup's value through Q: the greedy policy's
-    transitions for the hard max, the softmax(kQ) policy's for a generalized softmax. So
-    the result is the f-space Newton step for the residual ``e = r - R`` (eq. 8). With
-    ``greedy`` (the default) the greedy policy stands in for the softmax one as well: it
-    costs S K instead of S A K gathers a term, and on the object grids it was as accurate.
-    Successor rows outside the modelled states contribute zero.
+    transitions for the hard max. During the generalized-softmax phase the greedy policy
+    stands in for the softmax one: S K gathers a term instead of S A K, and on the object
+    grids it was as accurate.
     """
     mdp = model.mdp
-    n = mdp.n_states
-    if level is None or greedy:
-        a = q.argmax(-1, keepdim=True)[..., None].expand(-1, 1, mdp.n_successors)  # [S,1,K]
-        succ, weight = mdp.successors.gather(1, a), mdp.probs.gather(1, a)
-    else:
-        pi = torch.softmax(q * level, dim=-1)  # [S, A]
-        succ, weight = mdp.successors, mdp.probs * pi[..., None]
-    # Flattened to [S, A'K] so one eq.-6 expectation sums over actions and successors.
-    succ, weight = succ.reshape(n, 1, -1), weight.reshape(n, 1, -1)
-    padded = e.new_zeros(mdp.n_rows)  # rows without transitions contribute zero
-    delta, term = e.clone(), e
-    for _ in range(terms - 1):
-        padded[:n] = term
-        term = model.gamma * expect(padded, succ, weight).squeeze(1)
-        delta += term
-    return delta
+    a = q.argmax(-1, keepdim=True)[..., None].expand(-1, 1, mdp.n_successors)  # [S, 1, K]
+    succ, probs = mdp.successors.gather(1, a).squeeze(1), mdp.probs.gather(1, a).squeeze(1)
+    return neumann_series(e, succ, probs, model.gamma, terms)
 
 
 def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 0.01) -> int:
@@ -554,7 +532,7 @@ def rl_backward(
     # well, the plain mode would minimise mean(e^2) + mean(R e) and settle at r = R / 2.
     e_const = e.detach()
     with torch.no_grad():
-        delta = _neumann(model, q, e_const, level, precondition) if precondition > 1 else e_const
+        delta = _neumann(model, q, e_const, precondition) if precondition > 1 else e_const
     # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
     surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
     (surrogate * (2.0 / n)).backward()
