@@ -43,7 +43,7 @@ from vrirl.envs.grid import (
     object_distances,
     with_slip,
 )
-from vrirl.equations import expect, expectation, gather, neumann_series
+from vrirl.equations import expect, expectation, gather, neumann_series, neumann_terms
 from vrirl.mdp import TabularMDP
 from vrirl.vr import VRModel, resolve_device
 
@@ -574,7 +574,7 @@ class ShardedObjective:
         rewards: torch.Tensor,
         level: float | None,
         residual: float = 0.0,
-        precondition: int = 10,
+        precondition: int | str = "auto",
     ) -> tuple[float, float | None]:
         """``vrirl.fit.rl_backward`` over this rank's states: the same global loss and
         constant Newton shift (``mean delta`` over all S states, None unpreconditioned).
@@ -587,6 +587,7 @@ class ShardedObjective:
         """
         backup = at_level(level)
         gamma, n_states = self.model.gamma, self.shard.n_states
+        precondition = neumann_terms(gamma, precondition)
         lo, hi = self.shard.states
         f = self.f_all()
         leaf = f.detach()

@@ -8,6 +8,7 @@ successor slots, ``N >= S`` feature rows; ``successors`` index rows.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -18,6 +19,7 @@ __all__ = [
     "expectation",
     "gather",
     "neumann_series",
+    "neumann_terms",
     "reward_from_f",
 ]
 
@@ -107,3 +109,21 @@ def neumann_series(
         term = gamma * expect(values, succ, weight).squeeze(1)
         delta += term
     return delta
+
+
+def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 0.01) -> int:
+    """The Neumann terms ``fit_rl`` uses: ``precondition`` itself when it is a count, else
+    (``"auto"``) the fewest with ``gamma^terms <= tail``, capped at 1000.
+
+    Ten terms were the old fixed default: at gamma 0.95 they cover only 40% of
+    ``(I - gamma P)^-1`` (0.95^10 = 0.6), and smooth errors in f then survive the fit.
+    """
+    if precondition == "auto":
+        if gamma <= 0:
+            return 1
+        return min(max(math.ceil(math.log(tail) / math.log(gamma)), 1), 1000)
+    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
+        raise ValueError(
+            f"precondition: expected 'auto' or a non-negative integer, got {precondition!r}"
+        )
+    return precondition

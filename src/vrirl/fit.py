@@ -33,7 +33,7 @@ from vrirl.distributed import (
     broadcast_module,
     current,
 )
-from vrirl.equations import expect, neumann_series, reward_from_f
+from vrirl.equations import expect, neumann_series, neumann_terms, reward_from_f
 from vrirl.mdp import as_tensor
 from vrirl.motion import MotionModel, get_motion
 from vrirl.result import FitResult
@@ -477,30 +477,12 @@ def _neumann(model: VRModel, q: torch.Tensor, e: torch.Tensor, terms: int) -> to
     return neumann_series(e, succ, probs, model.gamma, terms)
 
 
-def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 0.01) -> int:
-    """The Neumann terms ``fit_rl`` uses: ``precondition`` itself when it is a count, else
-    (``"auto"``) the fewest with ``gamma^terms <= tail``, capped at 1000.
-
-    Ten terms were the old fixed default: at gamma 0.95 they cover only 40% of
-    ``(I - gamma P)^-1`` (0.95^10 = 0.6), and smooth errors in f then survive the fit.
-    """
-    if precondition == "auto":
-        if gamma <= 0:
-            return 1
-        return min(max(math.ceil(math.log(tail) / math.log(gamma)), 1), 1000)
-    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
-        raise ValueError(
-            f"precondition: expected 'auto' or a non-negative integer, got {precondition!r}"
-        )
-    return precondition
-
-
 def rl_backward(
     model: VRModel,
     rewards: torch.Tensor,
     level: float | None,
     residual: float = 0.0,
-    precondition: int = 10,
+    precondition: int | str = "auto",
 ) -> tuple[torch.Tensor, float | None]:
     """One Algorithm-1 gradient into the parameters' ``.grad``.
 
@@ -522,6 +504,7 @@ def rl_backward(
         level, residual, precondition: as in ``fit_rl``.
     """
     mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
+    precondition = neumann_terms(gamma, precondition)
     f_all = model.f()
     q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
     v = at_level(level)(q, dim=-1)
