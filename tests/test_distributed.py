@@ -87,6 +87,9 @@ def _worker(rank: int, world: int, port: int, path: str) -> None:
         out = _fits(rank, world)
         if rank == 0:
             torch.save(out, path)
+        # Leave together: a rank that tears gloo down while its peer is still busy can
+        # abort (SIGABRT from a gloo worker thread).
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
