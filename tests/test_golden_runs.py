@@ -1,0 +1,131 @@
+"""Golden test: tiny seeded runs of every subcommand keep their report keys and numbers.
+
+Each run writes ``metrics.json``; the test pins (1) the set of key paths in it and (2) every
+number in it that is not a timing, a memory reading or a host fact, to 1e-6. The pinned
+file is ``tests/golden/runs.json``; a change that adds a key or moves a number on purpose
+updates it with ``VRIRL_UPDATE_GOLDEN=1 python -m pytest tests/test_golden_runs.py``.
+A run whose arithmetic is unchanged reproduces the numbers bit for bit on one machine; the
+tolerance is for a reordered sum.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl.cli import main
+from vrirl.envs import ObjectGrid
+
+GOLDEN = Path(__file__).parent / "golden" / "runs.json"
+
+GRID = "--dims 2 --size 5 --objects 3 --trajectories 200 --length 5 --eval-every 10"
+JIGSAWS = "--n-actions 12 --epochs 2 --hidden 8,8 --batch-size 32 --threads 1"
+SUBCOMMANDS: dict[str, str] = {
+    "grid irl": f"grid {GRID} --steps 30 --seed 3",
+    "grid rl": f"grid --mode rl {GRID} --steps 30 --seed 2",
+    "fit": "fit --mdp {mdp} --demos {demos} --beta 3 --steps 25 --seed 4",
+    "sweep": f"sweep --mode rl --vary depth {GRID} --steps 20 --seeds 1 --values 2,3",
+    "sweep sgd": f"sweep --mode irl --vary width --optimizer sgd {GRID} --steps 20 "
+    "--seeds 1 --values 4,8",
+    "bench": "bench --tiny",
+    "jigsaws evaluate": f"jigsaws evaluate --root {{root}} --task Suturing {JIGSAWS}",
+    "jigsaws score": "jigsaws score --model {evaluate} --root {root}",
+}
+
+# Key paths whose numbers depend on the machine, not on the arithmetic.
+UNPINNED = re.compile(
+    r"second|time|_ms|rss|mib|bytes|flop|per_s|throughput|threads|cores|cpu|memory|host|"
+    r"version|loadavg|machine|speedup|ratio|exponent|roofline|fraction_of_bound|out$|root$|path"
+)
+
+
+def _flatten(value: object, path: str, keys: set[str], numbers: dict[str, float]) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(v, f"{path}.{k}" if path else str(k), keys, numbers)
+        return
+    keys.add(path)
+    if isinstance(value, list):
+        for i, v in enumerate(value):
+            _flatten(v, f"{path}[{i}]", set(), numbers)
+    elif isinstance(value, int | float) and not isinstance(value, bool):
+        if not UNPINNED.search(path.lower()):
+            numbers[path] = float(value)
+
+
+def _summary(metrics: dict) -> dict:
+    keys: set[str] = set()
+    numbers: dict[str, float] = {}
+    _flatten(metrics, "", keys, numbers)
+    return {"keys": sorted(keys), "numbers": numbers}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, dict]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("golden")
+    root = base / "jigsaws_data"
+    assert main(["jigsaws", "synth", "--out", str(root), "--scale", "0.05", "--seed", "1"]) == 0
+    mdp, demos = base / "mdp.npz", base / "demos.npz"
+    _write_user_files(mdp, demos)
+    paths = {"root": root, "mdp": mdp, "demos": demos, "evaluate": base / "jigsaws_evaluate"}
+    out = {}
+    try:
+        for name, args in SUBCOMMANDS.items():
+            folder = base / name.replace(" ", "_")
+            argv = args.format(**paths).split() + ["--quiet", "--out", str(folder)]
+            if name != "jigsaws evaluate":
+                argv += ["--device", "cpu"]
+            assert main(argv) == 0, name
+            out[name] = _summary(json.loads((folder / "metrics.json").read_text()))
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def _write_user_files(mdp_file: Path, demo_file: Path) -> None:
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=1)
+    m = grid.mdp
+    np.savez(
+        mdp_file,
+        successors=m.successors.numpy(),
+        probs=m.probs.numpy(),
+        features=m.features.numpy(),
+        gamma=m.gamma,
+        true_reward=grid.reward.numpy(),
+    )
+    s, a = grid.sample_demos(200, 5, beta=3.0, seed=0)
+    np.savez(demo_file, states=s.numpy(), actions=a.numpy())
+
+
+def _same(now: float, pinned: float) -> bool:
+    if math.isnan(pinned):
+        return math.isnan(now)
+    return math.isclose(now, pinned, rel_tol=1e-6, abs_tol=1e-6)
+
+
+def test_every_subcommand_keeps_its_report_keys_and_numbers(runs):
+    if os.environ.get("VRIRL_UPDATE_GOLDEN"):
+        GOLDEN.write_text(json.dumps(runs, indent=1, sort_keys=True) + "\n")
+    pinned = json.loads(GOLDEN.read_text())
+    assert set(runs) == set(pinned)
+    for name, want in pinned.items():
+        got = runs[name]
+        missing = set(want["keys"]) - set(got["keys"])
+        assert not missing, f"vrirl {name}: metrics.json lost keys {sorted(missing)}"
+        added = set(got["keys"]) - set(want["keys"])
+        assert not added, f"vrirl {name}: metrics.json has new keys {sorted(added)}; update"
+        moved = {
+            path: (value, got["numbers"].get(path))
+            for path, value in want["numbers"].items()
+            if path not in got["numbers"] or not _same(got["numbers"][path], value)
+        }
+        assert not moved, f"vrirl {name}: numbers moved (pinned, now): {moved}"
