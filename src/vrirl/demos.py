@@ -30,6 +30,10 @@ class DemoPairs:
         """The pairs where ``mask [M]`` is true."""
         return DemoPairs(self.states[mask], self.actions[mask], self.group[mask])
 
+    def to(self, device: torch.device | str) -> DemoPairs:
+        """The pairs on ``device``."""
+        return DemoPairs(self.states.to(device), self.actions.to(device), self.group.to(device))
+
 
 def _int_array(x: Any, name: str) -> np.ndarray:
     arr = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)

@@ -44,7 +44,7 @@ from vrirl.equations import boltzmann_log_prob, expectation
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
     "AffineModel",
-    "MemoryPlan",
+    "ChunkPlan",
     "StepModel",
     "as_state_tensor",
     "continuous_q",
@@ -192,7 +192,7 @@ def _is_affine(mdp: Any) -> bool:
 
 # ------------------------------------------------------------------------- memory plan
 @dataclass(frozen=True)
-class MemoryPlan:
+class ChunkPlan:
     """How a computation over ``[frames, actions]`` is cut to fit ``max_memory_mb``.
 
     ``chunk_frames`` frames are processed (and, when fitting, backpropagated) at a time;
@@ -217,7 +217,7 @@ def memory_plan(
     chunk_frames: int | None = None,
     tile_rows: int | None = None,
     materialise: bool = False,
-) -> MemoryPlan:
+) -> ChunkPlan:
     """Frames per chunk (and pairs per tile) that keep a fit step under ``max_memory_mb``.
 
     The estimate counts float32 tensors: on the factored path Q, its log-softmax and their
@@ -263,7 +263,7 @@ def memory_plan(
         chunk_frames = max(1, (budget - workspace) // per_frame)
     elif isinstance(chunk_frames, bool) or int(chunk_frames) <= 0:
         raise ValueError(f"chunk_frames: expected a positive integer, got {chunk_frames!r}")
-    return MemoryPlan(int(chunk_frames), tile_rows, int(per_frame), int(workspace), factored)
+    return ChunkPlan(int(chunk_frames), tile_rows, int(per_frame), int(workspace), factored)
 
 
 # ------------------------------------------------------------------ factored forward
@@ -608,11 +608,11 @@ def continuous_q(
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-def _starts(n: int, plan: MemoryPlan) -> range:
+def _starts(n: int, plan: ChunkPlan) -> range:
     return range(0, n, plan.chunk_frames)
 
 
-def _q_chunk(model: Any, x: torch.Tensor, plan: MemoryPlan) -> torch.Tensor:
+def _q_chunk(model: Any, x: torch.Tensor, plan: ChunkPlan) -> torch.Tensor:
     if plan.factored:
         return factored_q(model, x, plan.tile_rows)
     return materialised_q(model, x)

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
+from vrirl.device import resolve_device
 from vrirl.dynamics import continuous_q
 from vrirl.equations import boltzmann_log_prob, expect, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
@@ -28,16 +29,6 @@ from vrirl.report import atomic_torch_save
 __all__ = ["VRFunction", "VRModel", "resolve_device"]
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
-
-
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    """``None``/``"auto"`` -> CUDA when available, else CPU; otherwise ``torch.device``."""
-    if device is None or str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device: 'cuda' was requested but no CUDA device is available")
-    return device
 
 
 class VRFunction(nn.Module):

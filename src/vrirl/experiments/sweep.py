@@ -43,11 +43,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.backups import at_level
-from vrirl.demos import as_pairs
 from vrirl.envs.grid import ObjectGrid
-from vrirl.equations import boltzmann_log_prob, reward_from_f
-from vrirl.fit import fit_irl, fit_rl, k_schedule
+from vrirl.fit import fit_irl, fit_rl
+from vrirl.fit.sgd import PAPER_BATCH, SGD_LR, sgd_irl, sgd_rl
 from vrirl.metrics import pearson, q_error, spearman
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
@@ -89,11 +87,6 @@ DEPTHS: tuple[int, ...] = (3, 4, 5, 6, 7, 8)
 """Network depths of the depth sweep, counting the input and output layers."""
 WIDTHS: tuple[int, ...] = (10, 20, 30, 40, 50)
 """Widths of the varied layer in the width sweep."""
-PAPER_BATCH = 50
-"""The seed's minibatch size for stochastic gradient descent."""
-SGD_LR = 0.1
-"""Step size of the ``"sgd"`` optimiser (plain SGD, no momentum, no schedule): the best of
-{0.01, 0.1, 0.3} on the quick grid for both RL and IRL; pass ``lr`` to use another."""
 PAPER_LR = 1e-5
 """The seed's SGD learning rate."""
 PROBE_LRS: tuple[float, ...] = (1e-5, 1e-4, 1e-3, 1e-2, 0.1, 0.3, 1.0)
@@ -387,158 +380,6 @@ def figure_sweeps(figure: int, quick: bool = False, **overrides: Any) -> list[Fi
             ),
         ),
     ]
-
-
-# ------------------------------------------------------------------------ the SGD loops
-def _record(
-    result: FitResult,
-    step: int,
-    loss: float,
-    t0: float,
-    eval_fn: Callable[[VRModel], Row] | None,
-    model: VRModel,
-    callback: Callable[[Row], None] | None,
-    **extra: Any,
-) -> None:
-    row: Row = {"step": step, "loss": loss, "seconds": time.perf_counter() - t0, **extra}
-    result.record(row, model, eval_fn, callback)
-
-
-def sgd_irl(
-    model: VRModel,
-    states: Any,
-    actions: Any,
-    *,
-    beta: float,
-    steps: int,
-    lr: float = SGD_LR,
-    batch_size: int = PAPER_BATCH,
-    eval_fn: Callable[[VRModel], Row] | None = None,
-    eval_every: int = 100,
-    seed: int = 0,
-    callback: Callable[[Row], None] | None = None,
-) -> FitResult:
-    """Algorithm 2 by plain minibatch SGD: the seed's optimiser.
-
-    Each update draws ``batch_size`` demonstrated pairs uniformly with replacement and
-    descends ``-(1/B) sum_b log softmax_a(beta Q*(s_b, .))[a_b]`` (eqs. 9, 11), with Q* from
-    eq. 6 evaluated only on the batch's successors. No centring term and no schedule: the
-    likelihood cannot see a constant in f, so f may drift slowly; Pearson does not either.
-
-    Args:
-        model: updated in place.
-        states, actions: as ``fit_irl`` accepts them (pairs or trajectories).
-        beta: the demonstrator's inverse temperature b.
-        steps: updates; lr: SGD step size; batch_size: pairs per update.
-        eval_fn, eval_every, seed, callback: as in ``fit_irl`` (rows at step 0, every
-            ``eval_every`` and the last step).
-
-    Returns:
-        ``FitResult`` with the last step's parameters in the model.
-    """
-    mdp = model.mdp
-    pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
-    s_all, a_all = pairs.states.to(model.device), pairs.actions.to(model.device)
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    opt = torch.optim.SGD(model.parameters(), lr=lr)
-    result = FitResult()
-    t0 = time.perf_counter()
-
-    def nll(s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        logp = boltzmann_log_prob(model.q(s), beta)  # eq. 9
-        return -logp.gather(1, a[:, None]).mean()  # eq. 11 per pair
-
-    with torch.no_grad():
-        probe = torch.randint(len(pairs), (min(len(pairs), 20_000),), generator=gen)
-        loss0 = float(nll(s_all[probe], a_all[probe]))
-    _record(result, 0, loss0, t0, eval_fn, model, callback)
-    for step in range(1, steps + 1):
-        idx = torch.randint(len(pairs), (batch_size,), generator=gen).to(model.device)
-        loss = nll(s_all.index_select(0, idx), a_all.index_select(0, idx))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % eval_every == 0 or step == steps:
-            _record(result, step, float(loss.detach()), t0, eval_fn, model, callback)
-    result.steps = result.best_step = steps
-    result.seconds = time.perf_counter() - t0
-    return result
-
-
-def sgd_rl(
-    model: VRModel,
-    rewards: Any,
-    *,
-    steps: int,
-    k: Any = "anneal",
-    lr: float = SGD_LR,
-    batch_size: int = PAPER_BATCH,
-    eval_fn: Callable[[VRModel], Row] | None = None,
-    eval_every: int = 100,
-    seed: int = 0,
-    callback: Callable[[Row], None] | None = None,
-) -> FitResult:
-    """Algorithm 1 by plain minibatch SGD: the seed's optimiser.
-
-    Each update draws ``batch_size`` states uniformly and descends the plain gradient of
-    ``(1/B) sum_b (R(s_b) - r(s_b))^2`` with ``r = f - gamma GeneralizedSoftmax(k)(Q*)``
-    (eq. 8 with a differentiable backup; Q* from eq. 6), the level ``k`` following
-    ``vrirl.fit.k_schedule`` over training progress. Unlike ``fit_rl`` there is no
-    preconditioning: this is the gradient the seed follows.
-
-    Args:
-        model: updated in place. rewards: observed ``R(s)`` ``[S]``.
-        steps, k, lr, batch_size, eval_fn, eval_every, seed, callback: as in ``sgd_irl``
-            and ``fit_rl``.
-
-    Returns:
-        ``FitResult`` whose rows also carry ``k`` (inf for the hard max).
-    """
-    mdp = model.mdp
-    r_obs = torch.as_tensor(rewards, dtype=torch.float32).to(model.device).reshape(-1)
-    if r_obs.numel() != mdp.n_states:
-        raise ValueError(f"rewards: expected S={mdp.n_states} values, got {r_obs.numel()}")
-    schedule = k_schedule(k)
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    opt = torch.optim.SGD(model.parameters(), lr=lr)
-    gamma = model.gamma
-    result = FitResult()
-    t0 = time.perf_counter()
-
-    def level_at(step: int) -> float | None:
-        level = schedule(max(step - 1, 0) / max(steps - 1, 1))
-        return None if level is None or math.isinf(level) else float(level)
-
-    def loss_on(s: torch.Tensor, level: float | None) -> torch.Tensor:
-        q = model.q(s)
-        v = at_level(level)(q, dim=-1)
-        r = reward_from_f(model.f(s), v, gamma)  # eq. 8
-        return (r_obs.index_select(0, s) - r).square().mean()
-
-    with torch.no_grad():
-        loss0 = float(loss_on(torch.arange(mdp.n_states, device=model.device), level_at(0)))
-    _record(result, 0, loss0, t0, eval_fn, model, callback, k=level_at(0) or math.inf)
-    for step in range(1, steps + 1):
-        level = level_at(step)
-        idx = torch.randint(mdp.n_states, (batch_size,), generator=gen).to(model.device)
-        loss = loss_on(idx, level)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % eval_every == 0 or step == steps:
-            _record(
-                result,
-                step,
-                float(loss.detach()),
-                t0,
-                eval_fn,
-                model,
-                callback,
-                k=math.inf if level is None else level,
-            )
-    result.steps = result.best_step = steps
-    result.seconds = time.perf_counter() - t0
-    return result
 
 
 # ----------------------------------------------------------------------------- the sweep

@@ -1,0 +1,37 @@
+"""Fitting the VR function: one training loop and the objectives it runs.
+
+- ``loop``: the loop (optimiser, schedule, history rows, early stopping, checkpoints);
+- ``irl``: tabular IRL by maximum likelihood (Algorithm 2), ``fit_irl``;
+- ``rl``: tabular RL by least squares (Algorithm 1), ``fit_rl``, ``rl_backward``;
+- ``continuous``: IRL over state vectors, chunked over frames, ``fit_irl_continuous``;
+- ``sharded``: the IRL and RL objectives over one rank's states (``torch.distributed``);
+- ``sgd``: the seed's plain minibatch SGD for both algorithms (``sgd_irl``, ``sgd_rl``).
+
+Every fit continues from the model's parameters and updates it in place.
+"""
+
+from __future__ import annotations
+
+from vrirl.equations import neumann_terms
+from vrirl.fit.continuous import fit_irl_continuous
+from vrirl.fit.irl import _nll, fit_irl  # noqa: F401  (_nll: the first release's name)
+from vrirl.fit.loop import LoopConfig, Objective, Update, train
+from vrirl.fit.rl import RL_LR, RL_STEPS, _neumann, fit_rl, k_schedule, rl_backward  # noqa: F401
+from vrirl.fit.sgd import sgd_irl, sgd_rl
+
+__all__ = [
+    "RL_LR",
+    "RL_STEPS",
+    "LoopConfig",
+    "Objective",
+    "Update",
+    "fit_irl",
+    "fit_irl_continuous",
+    "fit_rl",
+    "k_schedule",
+    "neumann_terms",
+    "rl_backward",
+    "sgd_irl",
+    "sgd_rl",
+    "train",
+]

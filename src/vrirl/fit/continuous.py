@@ -1,0 +1,295 @@
+"""Continuous IRL (Algorithm 2 on state vectors): the chunked likelihood and its fit.
+
+``nll_backward`` backpropagates each chunk of frames on its own and accumulates the
+gradient, which is exact because the loss (eq. 11) is a sum over frames; under several
+ranks each takes a share of every update's frames (``ContinuousNLL``). The fit itself is
+the one training loop (``vrirl.fit.loop.train``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+
+from vrirl.checks import nonnegative_float, positive_float, positive_int
+from vrirl.demos import holdout_mask
+from vrirl.dynamics import (
+    ChunkPlan,
+    _actions,
+    _q_chunk,
+    as_state_tensor,
+    factored_nll,
+    memory_plan,
+)
+from vrirl.fit.loop import LoopConfig, Update, train
+from vrirl.motion import Boltzmann, MaxEnt, MotionModel, get_motion
+from vrirl.parallel import (
+    all_reduce_gradients,
+    all_reduce_sum,
+    broadcast_module,
+    current,
+    shard_bounds,
+)
+from vrirl.result import FitResult
+
+__all__ = ["ContinuousNLL", "fit_irl_continuous", "nll_backward"]
+
+
+def nll_backward(
+    model: Any,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    beta: float = 1.0,
+    motion: Any = None,
+    n_total: int | None = None,
+    plan: ChunkPlan | None = None,
+    backward: bool = True,
+    chunk_log: list[int] | None = None,
+) -> tuple[float, float]:
+    """Eq. 11 per frame, ``-(1/n) sum_t log P(a_t | x_t)``, backpropagated chunk by chunk.
+
+    Each chunk of ``plan.chunk_frames`` frames is forwarded and (with ``backward``)
+    backpropagated on its own, so gradients accumulate in ``.grad`` exactly as one
+    full-batch backward would put them, with the memory of one chunk. ``n_total`` is the
+    divisor (default: the number of frames here). ``chunk_log`` collects the chunk sizes.
+
+    Returns the loss and the mean of Q over all (frame, action) pairs (both floats).
+    """
+    mot = motion if motion is not None else get_motion("boltzmann", beta)
+    plan = plan if plan is not None else memory_plan(model)
+    n = int(states.shape[0])
+    n_total = n if n_total is None else int(n_total)
+    # Both motion models are log_softmax(beta Q) (eq. 9), which the fused kernel computes.
+    fused = plan.factored and isinstance(mot, Boltzmann | MaxEnt)
+    loss_sum, q_sum = 0.0, 0.0
+    for i in range(0, n, plan.chunk_frames):
+        x, a = states[i : i + plan.chunk_frames], actions[i : i + plan.chunk_frames]
+        if chunk_log is not None:
+            chunk_log.append(int(x.shape[0]))
+        with torch.set_grad_enabled(backward):
+            if fused:
+                nll, q_chunk_sum = factored_nll(model, x, a, mot.beta, plan.tile_rows)
+            else:
+                q = _q_chunk(model, x, plan)
+                nll = -mot.log_prob(q).gather(1, a[:, None]).sum()
+                q_chunk_sum = q.detach().sum()
+            loss = nll / n_total
+        if backward:
+            loss.backward()
+        loss_sum += float(loss.detach())
+        q_sum += float(q_chunk_sum)
+    return loss_sum, q_sum / max(n * int(model.mdp.n_actions), 1)
+
+
+def _flatten_demos(
+    model: Any, states: Any, actions: Any
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Frames ``[M, d]``, actions ``[M]`` and the trajectory of each frame ``[M]``."""
+    if isinstance(states, list | tuple):
+        if not isinstance(actions, list | tuple) or len(actions) != len(states):
+            raise ValueError("states, actions: pass two sequences of equal length (trajectories)")
+        xs = [as_state_tensor(model, s) for s in states]
+        acts = [_actions(a, int(model.mdp.n_actions), model.device) for a in actions]
+        for i, (x, a) in enumerate(zip(xs, acts, strict=True)):
+            if x.shape[0] != a.shape[0]:
+                raise ValueError(
+                    f"trajectory {i}: {x.shape[0]} states but {a.shape[0]} actions "
+                    "(one action per state)"
+                )
+        group = torch.cat(
+            [torch.full((x.shape[0],), i, dtype=torch.int64) for i, x in enumerate(xs)]
+        )
+        return torch.cat(xs), torch.cat(acts), group
+    x = as_state_tensor(model, states)
+    a = _actions(actions, int(model.mdp.n_actions), model.device)
+    if x.shape[0] != a.shape[0]:
+        raise ValueError(f"states [{x.shape[0]}, d] and actions [{a.shape[0]}]: counts differ")
+    return x, a, torch.arange(x.shape[0])
+
+
+def _split(
+    group: torch.Tensor, holdout: float, seed: int
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Indices of training and held-out frames: ``vrirl.demos.holdout_mask``'s draw."""
+    idx = torch.arange(group.numel())
+    mask = holdout_mask(group, holdout, seed)
+    if mask is None:
+        return idx, None
+    return idx[~mask], idx[mask]
+
+
+class ContinuousNLL:
+    """Eq. 11 over frames for the loop: shuffled minibatches (epochs), chunked exact
+    gradients, and, with ``center``, the exact shift of f's bias to a zero mean Q.
+
+    Under several ranks every rank draws the same update from the same seeded generator
+    and backpropagates a contiguous share of its frames with the update's *global* frame
+    count as divisor; gradients and losses are summed over ranks (one all-reduce).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        x: torch.Tensor,
+        a: torch.Tensor,
+        train: torch.Tensor,
+        held: torch.Tensor | None,
+        motion: Any,
+        plan: ChunkPlan,
+        batch_size: int | None,
+        center: float,
+        seed: int,
+    ) -> None:
+        self.model, self.x, self.a, self.train, self.motion, self.plan = (
+            model,
+            x,
+            a,
+            train,
+            motion,
+            plan,
+        )
+        self.center = center
+        self.n_train = int(train.numel())
+        self.batch = self.n_train if batch_size is None else min(int(batch_size), self.n_train)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.info = current()
+        if self.info.world_size > 1:
+            broadcast_module(model)  # every rank starts from rank 0's parameters
+        self.held = None
+        if held is not None:
+            self.held = (x[held.to(x.device)], a[held.to(x.device)])
+        self.order = self._batches()
+
+    def _batches(self) -> Iterator[torch.Tensor]:
+        while True:
+            perm = self.train[torch.randperm(self.n_train, generator=self.gen)]
+            for i in range(0, self.n_train - self.batch + 1, self.batch):
+                yield perm[i : i + self.batch]
+
+    def reduced_nll(
+        self, xs: torch.Tensor, acts: torch.Tensor, backward: bool = False
+    ) -> tuple[float, float]:
+        """``nll_backward`` over frames ``xs [n, d]``, ``acts [n]`` of every rank together.
+
+        Each rank takes its contiguous share of the rows; the loss carries the global n, so
+        the sums over ranks of the losses and of the gradients are the full batch's. Returns
+        the loss and the mean of Q, as ``nll_backward``.
+        """
+        model, mot, plan, info = self.model, self.motion, self.plan, self.info
+        if info.world_size == 1:
+            return nll_backward(model, xs, acts, motion=mot, plan=plan, backward=backward)
+        n, n_actions = int(xs.shape[0]), int(model.mdp.n_actions)
+        lo, hi = shard_bounds(n, info.world_size)[info.rank]
+        loss, q_mean = nll_backward(
+            model, xs[lo:hi], acts[lo:hi], motion=mot, n_total=n, plan=plan, backward=backward
+        )
+        sums = [loss, q_mean * (hi - lo) * n_actions]  # mean Q -> sum, summed over ranks
+        if backward:
+            loss, q_sum = all_reduce_gradients(list(model.parameters()), sums)
+        else:
+            loss, q_sum = all_reduce_sum(sums, model.device)
+        return loss, q_sum / max(n * n_actions, 1)
+
+    def start(self) -> Update:
+        idx = self.train.to(self.x.device)
+        return Update(self.reduced_nll(self.x[idx], self.a[idx])[0], {"epoch": 0.0})
+
+    def backward(self, step: int) -> Update:
+        idx = next(self.order).to(self.x.device)
+        loss, q_mean = self.reduced_nll(self.x[idx], self.a[idx], backward=True)
+        # The likelihood cannot see a constant in f; the centring penalty's minimum is
+        # where the batch's mean Q is 0, so go there exactly.
+        shift = q_mean if self.center > 0 else None
+        return Update(loss, {"epoch": step * self.batch / self.n_train}, shift)
+
+    def holdout_loss(self) -> float | None:
+        # Summed over ranks: every rank sees the same held-out loss and stops together.
+        return None if self.held is None else self.reduced_nll(*self.held)[0]
+
+
+def fit_irl_continuous(
+    model: Any,
+    states: Any,
+    actions: Any,
+    *,
+    beta: float = 1.0,
+    motion: str | MotionModel = "boltzmann",
+    steps: int = 3000,
+    lr: float = 1e-2,
+    batch_size: int | None = None,
+    holdout: float = 0.1,
+    tol: float = 1e-4,
+    patience: int = 10,
+    eval_fn: Callable[[Any], dict[str, Any]] | None = None,
+    eval_every: int = 50,
+    seed: int = 0,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    max_memory_mb: float | None = None,
+    chunk_frames: int | None = None,
+    center: float = 1.0,
+    weight_decay: float = 0.0,
+) -> FitResult:
+    """Algorithm 2 on state vectors: maximise ``sum_t log P(a_t | x_t)`` (eqs. 9, 11).
+
+    Each update draws ``batch_size`` frames (an epoch is a shuffled pass; None = all
+    training frames every update) and accumulates the exact gradient chunk by chunk
+    (``nll_backward``), so memory stays under ``max_memory_mb`` for any A.
+
+    Args:
+        model: a ``VRModel`` on a continuous model, updated in place.
+        states: float ``[M, d]`` frames, or a sequence of ``[T_i, d]`` trajectories (then the
+            hold-out keeps whole trajectories apart).
+        actions: int ``[M]`` (or a sequence of ``[T_i]``), the action taken in each frame.
+        beta, motion, steps, lr, holdout, tol, patience, eval_fn, eval_every, seed,
+            callback: as in ``vrirl.fit.fit_irl``; lr is cosine-decayed to a tenth.
+        batch_size: frames per update (default None: the full batch).
+        max_memory_mb: the bound (MiB) that sets the frames per chunk (default: the
+            model's ``max_memory_mb`` attribute, else 1024).
+        chunk_frames: frames per chunk, overriding the estimate from ``max_memory_mb``.
+        center: the weight of ``(mean Q)^2``, as in ``fit_irl`` (default 1; 0 turns it
+            off). The likelihood cannot see a constant in f (eq. 9 is shift invariant), so
+            for any positive weight that penalty's minimum lies where mean Q = 0; this fit
+            goes there directly, shifting f's output bias after each update so that the
+            batch's mean Q is 0 (r moves by c (1 - gamma) only). ``True``/``False`` are
+            accepted as 1/0.
+        weight_decay: Adam's L2 weight decay (default 0).
+
+    Under a ``torch.distributed`` process group of several ranks (``torchrun``) every rank
+    passes the same demonstrations and draws the same update from the same seeded
+    generator; each rank backpropagates a contiguous share of the update's frames with the
+    update's *global* frame count as divisor, the gradients and losses are summed over
+    ranks (one all-reduce), and every rank takes the same Adam step. The held-out loss is
+    summed the same way, so every rank stops together; the fit equals the single-process
+    one to float32 round-off.
+
+    Returns:
+        ``FitResult`` whose rows carry ``step``, ``epoch``, ``loss`` (the update's batch),
+        ``holdout_loss`` (with a hold-out), ``seconds`` and ``eval_fn``'s keys; the model
+        ends with the parameters of the best held-out evaluation.
+    """
+    cfg = LoopConfig(
+        steps=positive_int(steps, "steps"),
+        lr=positive_float(lr, "lr", "learning rate"),
+        weight_decay=nonnegative_float(weight_decay, "weight_decay"),
+        floor=0.1,
+        eval_every=positive_int(eval_every, "eval_every"),
+        tol=nonnegative_float(tol, "tol"),
+        patience=positive_int(patience, "patience"),
+    )
+    positive_int(batch_size, "batch_size", allow_none=True)
+    center = nonnegative_float(center, "center")
+    mot = get_motion(motion, beta)
+    if mot.backup is not None:
+        model.backup = mot.backup
+    x, a, group = _flatten_demos(model, states, actions)
+    if x.shape[0] == 0:
+        raise ValueError("states: no demonstrated frames")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("states: contains non-finite values")
+    train_idx, held_idx = _split(group, holdout, seed)
+    plan = memory_plan(model, max_memory_mb, chunk_frames)
+    objective = ContinuousNLL(model, x, a, train_idx, held_idx, mot, plan, batch_size, center, seed)
+    return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)

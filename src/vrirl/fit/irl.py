@@ -1,0 +1,335 @@
+"""Tabular IRL (Algorithm 2): the likelihood objectives and ``fit_irl``.
+
+``fit_irl`` validates its arguments, picks the objective (single process, or one rank's
+shard under ``torch.distributed`` / ``chunk_rows``; state vectors go to the continuous
+fit) and hands it to the one training loop (``vrirl.fit.loop.train``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from vrirl.checkpoint import mdp_fingerprint, pairs_fingerprint
+from vrirl.checks import nonnegative_float, positive_float, positive_int
+from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
+from vrirl.fit.continuous import fit_irl_continuous
+from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
+from vrirl.fit.sharded import ShardedObjective
+from vrirl.motion import MotionModel, get_motion
+from vrirl.parallel import TabularShard, broadcast_module, current
+from vrirl.result import FitResult
+from vrirl.vr import VRModel
+
+__all__ = ["ShardedNLL", "TabularNLL", "fit_irl", "resolve_shard"]
+
+
+def _nll(
+    model: VRModel, rows: torch.Tensor | None, counts: torch.Tensor, n: int, motion: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 11 per pair: ``-(1/n) sum counts[s, a] log P(a | s)`` and the mean of Q."""
+    q = model._q(rows)
+    logp = motion.log_prob(q)
+    return -(counts * logp).sum() / n, q.mean()
+
+
+def _batch(
+    pairs: DemoPairs, batch_size: int, gen: torch.Generator, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``batch_size`` pairs drawn with replacement by a CPU generator: CPU and CUDA fits
+    draw the same minibatches."""
+    idx = torch.randint(len(pairs), (batch_size,), generator=gen).to(device)
+    return pairs.states.index_select(0, idx), pairs.actions.index_select(0, idx)
+
+
+class TabularNLL:
+    """Eq. 11 over aggregated counts, plus ``center (mean Q)^2``, in one process.
+
+    The full batch is one gather per step however many pairs there are; a minibatch is
+    aggregated the same way over its distinct states.
+    """
+
+    def __init__(
+        self,
+        model: VRModel,
+        train: DemoPairs,
+        held: DemoPairs | None,
+        motion: Any,
+        center: float,
+        batch_size: int | None,
+        gen: torch.Generator,
+    ) -> None:
+        self.model, self.train, self.motion, self.center = model, train, motion, center
+        self.batch_size, self.gen = batch_size, gen
+        n_states, n_actions = model.mdp.n_states, model.mdp.n_actions
+        self.rows, self.counts = pair_counts(train.states, train.actions, n_states, n_actions)
+        self.held = None
+        if held is not None:
+            self.held = (*pair_counts(held.states, held.actions, n_states, n_actions), len(held))
+
+    def start(self) -> Update:
+        with torch.no_grad():
+            return Update(_nll(self.model, self.rows, self.counts, len(self.train), self.motion)[0])
+
+    def backward(self, step: int) -> Update:
+        if self.batch_size is None:
+            rows, counts, n = self.rows, self.counts, len(self.train)
+        else:
+            b_s, b_a = _batch(self.train, self.batch_size, self.gen, self.model.device)
+            rows, inv = torch.unique(b_s, return_inverse=True)
+            counts = torch.zeros(rows.numel(), self.model.mdp.n_actions, device=b_s.device)
+            counts.index_put_(
+                (inv, b_a), torch.ones_like(inv, dtype=torch.float32), accumulate=True
+            )
+            n = self.batch_size
+        loss, q_mean = _nll(self.model, rows, counts, n, self.motion)
+        (loss + self.center * q_mean.square()).backward()
+        return Update(loss.detach())
+
+    def holdout_loss(self) -> float | None:
+        if self.held is None:
+            return None
+        with torch.no_grad():
+            return float(_nll(self.model, *self.held, self.motion)[0])
+
+
+class ShardedNLL:
+    """``TabularNLL`` over this rank's shard (``ShardedObjective``): the same loss, every
+    collective inside; every rank draws the same minibatch and keeps its own states'."""
+
+    def __init__(
+        self,
+        model: VRModel,
+        shard: TabularShard,
+        chunk_rows: int | None,
+        train: DemoPairs,
+        held: DemoPairs | None,
+        motion: Any,
+        center: float,
+        batch_size: int | None,
+        gen: torch.Generator,
+    ) -> None:
+        self.obj = obj = ShardedObjective(model, shard, chunk_rows)
+        broadcast_module(model)  # every rank starts from rank 0's parameters
+        self.model, self.train, self.motion, self.center = model, train, motion, center
+        self.batch_size, self.gen = batch_size, gen
+        self.rows, self.counts, self.n_center = obj.counts(train.states, train.actions)
+        self.center_w = obj.center_weights(self.rows) if center else None
+        self.held = None
+        if held is not None:
+            self.held = (*obj.counts(held.states, held.actions)[:2], len(held))
+
+    def start(self) -> Update:
+        return Update(self.obj.nll(self.rows, self.counts, len(self.train), self.motion))
+
+    def backward(self, step: int) -> Update:
+        obj = self.obj
+        if self.batch_size is None:
+            rows, counts, n, w, n_c = (
+                self.rows,
+                self.counts,
+                len(self.train),
+                self.center_w,
+                self.n_center,
+            )
+        else:
+            b_s, b_a = _batch(self.train, self.batch_size, self.gen, self.model.device)
+            rows, counts, n_c = obj.batch_counts(b_s, b_a)
+            w = obj.center_weights(rows) if self.center else None
+            n = self.batch_size
+        return Update(obj.loss_backward(rows, counts, n, self.motion, self.center, w, n_c))
+
+    def holdout_loss(self) -> float | None:
+        # All-reduced: every rank sees the same held-out loss and stops together.
+        return None if self.held is None else self.obj.nll(*self.held, self.motion)
+
+
+def resolve_shard(
+    model: VRModel, shard: TabularShard | None, chunk_rows: int | None
+) -> TabularShard | None:
+    """The shard a fit runs on: the given one, an even split under a process group of
+    several ranks, a single-rank "shard" when only ``chunk_rows`` asks for the chunked
+    path, else None (the single-process path)."""
+    if shard is not None:
+        return shard
+    info = current()
+    if info.world_size > 1 or chunk_rows is not None:
+        return TabularShard.split(model.mdp, info.rank, info.world_size)
+    return None
+
+
+def _refuse_tabular_only(**given: bool) -> None:
+    """Refuse, by name, the arguments a continuous model cannot honour."""
+    names = [name for name, is_set in given.items() if is_set]
+    if names:
+        raise ValueError(
+            f"{', '.join(names)}: supported for tabular models only (this model is continuous)"
+        )
+
+
+def fit_irl(
+    model: VRModel,
+    states: Any,
+    actions: Any,
+    *,
+    beta: float = 1.0,
+    motion: str | MotionModel = "boltzmann",
+    steps: int = 3000,
+    lr: float = 1e-2,
+    batch_size: int | None = None,
+    holdout: float = 0.1,
+    tol: float = 1e-4,
+    patience: int = 10,
+    center: float = 1.0,
+    weight_decay: float = 0.0,
+    eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
+    eval_every: int = 50,
+    seed: int = 0,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    chunk_rows: int | None = None,
+    shard: TabularShard | None = None,
+) -> FitResult:
+    """Fit f by maximum likelihood of demonstrated pairs (Algorithm 2, eqs. 9-13).
+
+    Minimises the negative log-likelihood per pair, ``-(1/M) sum log P(a|s)`` with
+    ``P(a|s) = softmax_a(beta Q*(s, a))`` (eq. 9, 11); autograd supplies eq. 12-13.
+
+    Args:
+        model: the model to fit, updated in place from its current parameters.
+        states, actions: int ``[M]`` or ``[n, L]`` pairs, or trajectories ``[n, L+1]``
+            with actions ``[n, L]`` (pairs ``states[:, :-1]``).
+        beta: the seed's b, the demonstrator's inverse temperature (default 1).
+        motion: ``"boltzmann"`` (eq. 9, default) or ``"maxent"``, which also sets the
+            model's backup to the soft one (LogSumExp at ``beta = 1``) so that
+            ``reward()`` reads r out the MaxEnt way; or any ``MotionModel`` object
+            (``log_prob`` and ``backup``), whose own temperature then counts.
+        steps: maximum optimiser updates (default 3000; early stopping usually ends
+            sooner).
+        lr: Adam's learning rate (default 1e-2), cosine-decayed to a tenth over ``steps``.
+        batch_size: pairs per update; None (default) is the full batch, computed on
+            aggregated counts so that 10^6 pairs cost one gather per step.
+        holdout: fraction of trajectories (or pairs, for flat input) held out for early
+            stopping (default 0.1; 0 disables early stopping).
+        tol: an improvement of the held-out loss below ``tol`` nats per pair does not
+            count (default 1e-4).
+        patience: evaluations without improvement before stopping (default 10).
+        center: weight of ``(mean Q)^2`` in the loss (default 1). The likelihood cannot
+            see a constant added to f, and without this Adam lets f drift.
+        weight_decay: Adam's (L2) weight decay (default 0).
+        eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
+        eval_every: steps between history rows (default 50).
+        seed: seeds the hold-out split and minibatch sampling.
+        callback: called with each history row (progress bars live here).
+        checkpoint: a file that receives the fit's whole state (``vrirl.checkpoint``) every
+            ``checkpoint_every`` steps and at the end, atomically; None (default) writes
+            nothing. Under ``torch.distributed`` only rank 0 writes.
+        checkpoint_every: steps between checkpoints (default ``eval_every``).
+        resume: continue from ``checkpoint`` when that file exists (else start afresh).
+            It must come from this fit (same arguments, model configuration, MDP and
+            demonstrations; ``CheckpointError`` otherwise); the result then equals the
+            uninterrupted fit's.
+        chunk_rows: evaluate f on at most this many feature rows at a time (recomputed in
+            the backward pass) and Q on at most this many states, so memory stays bounded
+            for any S; None (default) evaluates everything at once.
+        shard: this rank's part of a bigger MDP (``vrirl.envs.shard.object_grid_shard``).
+            By default, when a ``torch.distributed`` process group of several ranks is
+            initialised, the model's MDP is split evenly (``TabularShard.split``). Either
+            way ``states``/``actions`` are the global demonstrations, the same on every
+            rank; each rank uses the pairs of its own states, gradients are summed over
+            ranks, and the fit equals the single-process one (to float32 round-off).
+
+    Returns:
+        ``FitResult``; the model ends with the parameters of the best held-out step.
+    """
+    cfg = LoopConfig(
+        steps=positive_int(steps, "steps"),
+        lr=positive_float(lr, "lr", "learning rate"),
+        weight_decay=nonnegative_float(weight_decay, "weight_decay"),
+        floor=0.1,
+        eval_every=positive_int(eval_every, "eval_every"),
+        tol=nonnegative_float(tol, "tol"),
+        patience=positive_int(patience, "patience"),
+    )
+    batch_size = positive_int(batch_size, "batch_size", allow_none=True)
+    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
+    center = nonnegative_float(center, "center")
+    if not model.is_tabular:  # state vectors, chunked over frames
+        _refuse_tabular_only(
+            checkpoint=checkpoint is not None,
+            checkpoint_every=every is not None,
+            resume=resume,
+            chunk_rows=chunk_rows is not None,
+            shard=shard is not None,
+        )
+        return fit_irl_continuous(
+            model,
+            states,
+            actions,
+            beta=beta,
+            motion=motion,
+            steps=cfg.steps,
+            lr=cfg.lr,
+            batch_size=batch_size,
+            holdout=holdout,
+            tol=cfg.tol,
+            patience=cfg.patience,
+            center=center,
+            weight_decay=cfg.weight_decay,
+            eval_fn=eval_fn,
+            eval_every=cfg.eval_every,
+            seed=seed,
+            callback=callback,
+        )
+    mot = get_motion(motion, beta)
+    if mot.backup is not None:
+        model.backup = mot.backup
+    mdp = model.mdp
+    shard = resolve_shard(model, shard, chunk_rows)
+    n_states = mdp.n_states if shard is None else shard.n_states
+    pairs = as_pairs(states, actions, n_states, mdp.n_actions)
+    train_pairs, held = split_holdout(pairs, holdout, seed)
+    train_pairs = train_pairs.to(model.device)
+    held = None if held is None else held.to(model.device)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    if shard is None:
+        objective: Any = TabularNLL(model, train_pairs, held, mot, center, batch_size, gen)
+    else:
+        objective = ShardedNLL(
+            model, shard, chunk_rows, train_pairs, held, mot, center, batch_size, gen
+        )
+    saver = None
+    if checkpoint is not None:
+        config = {
+            "beta": float(beta),
+            "motion": str(motion).lower(),
+            "steps": cfg.steps,
+            "lr": cfg.lr,
+            "batch_size": batch_size,
+            "holdout": float(holdout),
+            "tol": float(cfg.tol),
+            "patience": int(cfg.patience),
+            "center": float(center),
+            "weight_decay": float(cfg.weight_decay),
+            "eval_every": cfg.eval_every,
+            "seed": int(seed),
+            "model": model.config(),
+            "mdp": mdp_fingerprint(mdp, shard),
+            "demos": pairs_fingerprint(pairs.states, pairs.actions),
+        }
+        saver = Checkpoint(checkpoint, "fit_irl", config, every or cfg.eval_every, resume)
+    return train(
+        model,
+        objective,
+        cfg,
+        eval_fn=eval_fn,
+        callback=callback,
+        checkpoint=saver,
+        generator=gen,
+    )

@@ -1,0 +1,294 @@
+"""Tabular RL (Algorithm 1): the least-squares step and ``fit_rl``.
+
+``rl_backward`` is the one Algorithm-1 gradient (the sharded objective computes the same
+over one rank's states); ``fit_rl`` wraps it, or its sharded twin, in an objective for
+the one training loop (``vrirl.fit.loop.train``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from vrirl.backups import at_level
+from vrirl.checkpoint import mdp_fingerprint, vector_fingerprint
+from vrirl.checks import positive_float, positive_int
+from vrirl.equations import expect, neumann_series, neumann_terms, reward_from_f
+from vrirl.fit.irl import resolve_shard
+from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
+from vrirl.fit.sharded import ShardedObjective
+from vrirl.mdp import as_tensor
+from vrirl.parallel import TabularShard, broadcast_module
+from vrirl.result import FitResult
+from vrirl.vr import VRModel
+
+__all__ = ["RL_LR", "RL_STEPS", "RLObjective", "fit_rl", "k_schedule", "level_at", "rl_backward"]
+
+RL_STEPS = 8000
+"""``fit_rl``'s default number of Adam updates."""
+RL_LR = 3e-3
+"""``fit_rl``'s default initial learning rate."""
+
+Schedule = Callable[[float], "float | None"]
+
+
+def k_schedule(
+    k: float | str | Sequence[float] | Callable[[float], float],
+) -> Callable[[float], float | None]:
+    """A generalized-softmax level as a function of training progress ``t`` in [0, 1].
+
+    ``k`` may be a number (constant), ``"anneal"`` (geometric from 10 to 1000, then the
+    hard max for the last 10%), a pair ``(k0, k1)`` (geometric from k0 to k1), or a
+    callable ``t -> k``. A returned ``None`` or ``inf`` means the hard max.
+    """
+    if callable(k):
+        return k
+    if isinstance(k, str):
+        if k != "anneal":
+            raise ValueError(f"k: expected a number, 'anneal', (k0, k1) or a callable, got {k!r}")
+        return lambda t: None if t >= 0.9 else 10.0 * 100.0 ** (t / 0.9)
+    if isinstance(k, int | float):
+        if not k > 0:
+            raise ValueError(f"k: expected a positive level, got {k!r}")
+        return lambda t: None if math.isinf(k) else float(k)
+    k0, k1 = (float(x) for x in k)
+    if not (k0 > 0 and k1 > 0):
+        raise ValueError(f"k: expected positive levels, got {k!r}")
+    return lambda t: k0 * (k1 / k0) ** t
+
+
+def _neumann(model: VRModel, q: torch.Tensor, e: torch.Tensor, terms: int) -> torch.Tensor:
+    """``neumann_series`` of ``e [S]`` under the greedy policy of ``q [S, A]``.
+
+    ``P_pi`` is the Jacobian of the backup's value through Q: the greedy policy's
+    transitions for the hard max. During the generalized-softmax phase the greedy policy
+    stands in for the softmax one: S K gathers a term instead of S A K, and on the object
+    grids it was as accurate.
+    """
+    mdp = model.mdp
+    a = q.argmax(-1, keepdim=True)[..., None].expand(-1, 1, mdp.n_successors)  # [S, 1, K]
+    succ, probs = mdp.successors.gather(1, a).squeeze(1), mdp.probs.gather(1, a).squeeze(1)
+    return neumann_series(e, succ, probs, model.gamma, terms)
+
+
+def rl_backward(
+    model: VRModel,
+    rewards: torch.Tensor,
+    level: float | None,
+    residual: float = 0.0,
+    precondition: int | str = "auto",
+) -> tuple[torch.Tensor, float | None]:
+    """One Algorithm-1 gradient into the parameters' ``.grad``.
+
+    Returns the detached loss and, when preconditioned, ``mean_s delta(s)``: the constant
+    part of the f-space Newton step, which ``fit_rl`` takes exactly by shifting f's output
+    bias (the residual sees a constant c in f only as ``(1 - gamma) c``, so a gradient
+    method would crawl along it); None without preconditioning.
+
+    The loss is ``mean_s (r(s) - R(s))^2`` with ``r = f - gamma backup(Q)`` (eq. 8; Q from
+    eq. 6; ``backup`` the hard max for ``level=None``, else ``GeneralizedSoftmax(level)``).
+    With ``e = r - R`` detached, the pushed gradient is
+    ``(2/S) [J_f^T delta - residual gamma J_v^T delta]`` where ``delta`` is ``e`` itself
+    (``precondition`` of 0 or 1) or its truncated Neumann series ``sum_j (gamma P)^j e``.
+    ``residual=1, precondition=0`` is exactly the gradient of the least-squares loss.
+
+    Args:
+        model: a tabular ``VRModel``; gradients accumulate into its parameters.
+        rewards: observed ``R(s)`` float ``[S]`` on the model's device.
+        level, residual, precondition: as in ``fit_rl``.
+    """
+    mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
+    precondition = neumann_terms(gamma, precondition)
+    f_all = model.f()
+    q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
+    v = at_level(level)(q, dim=-1)
+    f_s = f_all[:n]
+    e = reward_from_f(f_s, v, gamma) - rewards  # r - R, eq. 8
+    loss = e.square().mean()
+    # The direction is a constant of the surrogate: were the gradient to flow through e as
+    # well, the plain mode would minimise mean(e^2) + mean(R e) and settle at r = R / 2.
+    e_const = e.detach()
+    with torch.no_grad():
+        delta = _neumann(model, q, e_const, precondition) if precondition > 1 else e_const
+    # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
+    surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
+    (surrogate * (2.0 / n)).backward()
+    return loss.detach(), (float(delta.mean()) if precondition > 1 else None)
+
+
+def level_at(schedule: Schedule, step: int, steps: int) -> float | None:
+    """The generalized-softmax level of update ``step`` (1-based) of ``steps``: the
+    schedule at progress ``(step - 1) / (steps - 1)``; None for the hard max."""
+    level = schedule(max(step - 1, 0) / max(steps - 1, 1))
+    return None if level is None or math.isinf(level) else float(level)
+
+
+class RLObjective:
+    """Algorithm 1's step for the loop: ``rl_backward`` (or its sharded twin) at the
+    schedule's level, handing back the exact Newton shift of f's output bias."""
+
+    def __init__(
+        self,
+        model: VRModel,
+        rewards: torch.Tensor,
+        schedule: Schedule,
+        steps: int,
+        residual: float,
+        precondition: int,
+        shard: TabularShard | None = None,
+        chunk_rows: int | None = None,
+    ) -> None:
+        self.model, self.rewards, self.schedule, self.steps = model, rewards, schedule, steps
+        self.residual, self.precondition = residual, precondition
+        self.sharded = None
+        if shard is not None:
+            self.sharded = ShardedObjective(model, shard, chunk_rows)
+            broadcast_module(model)
+
+    def start(self) -> None:
+        return None  # RL's first row is after its first update
+
+    def backward(self, step: int) -> Update:
+        level = level_at(self.schedule, step, self.steps)
+        args = (self.rewards, level, self.residual, self.precondition)
+        if self.sharded is None:
+            loss, shift = rl_backward(self.model, *args)
+        else:
+            loss, shift = self.sharded.rl_backward(*args)
+        return Update(loss, {"k": math.inf if level is None else float(level)}, shift)
+
+    def holdout_loss(self) -> None:
+        return None
+
+
+def fit_rl(
+    model: VRModel,
+    rewards: Any,
+    *,
+    k: float | str | Sequence[float] | Callable[[float], float] = "anneal",
+    steps: int = RL_STEPS,
+    lr: float = RL_LR,
+    residual: float = 0.0,
+    precondition: int | str = "auto",
+    eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
+    eval_every: int = 100,
+    seed: int = 0,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    chunk_rows: int | None = None,
+    shard: TabularShard | None = None,
+) -> FitResult:
+    """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
+
+    During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
+    differentiable backup, Q from eq. 6); the model's own backup is left as it was.
+
+    The plain gradient of this loss is badly conditioned: a constant error c in f moves
+    r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
+    state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
+    gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
+    direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
+    backup's own gradient weighted by ``residual``; along the one direction Adam handles
+    worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
+    output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
+    gradient, the exact gradient of the least-squares loss (no bias step).
+
+    What the default optimises: both directions vanish where the residual does, so when
+    f can match R exactly (a rich enough network, as on the object grids) they reach the
+    same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
+    point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
+    ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
+    larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
+    mean squared error 0.755 by default against 0.693 by the plain gradient). For the
+    least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
+
+    Args:
+        model: updated in place from its current parameters (full-batch over all S).
+        rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
+            own states' ``[S_own]``).
+        k: generalized-softmax level: a number, ``"anneal"`` (default: 10 to 1000, then
+            the hard max for the last 10% of steps), ``(k0, k1)``, or a callable of
+            progress ``t`` in [0, 1] (see ``k_schedule``).
+        steps: Adam updates (default ``RL_STEPS`` = 8000), lr cosine-decayed to 1/100.
+        lr: initial learning rate (default ``RL_LR`` = 3e-3). Both defaults were chosen
+            on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
+            gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
+            Newton-like direction overshoots on some (Q error up to 20%), and fewer
+            steps leave the hard-max phase unconverged.
+        residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
+            residual algorithm; default 0).
+        precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
+            enough for the series' tail ``gamma^terms`` to fall under 1%
+            (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
+            preconditioning. Each term is one sparse gather over the S x K successors
+            of the policy: no network evaluation.
+        eval_fn, eval_every, seed, callback: as in ``fit_irl``.
+        checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
+            several ranks each Neumann term also all-gathers the S-vector.
+
+    Returns:
+        ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``.
+    """
+    if not model.is_tabular:
+        raise ValueError(
+            "model: fit_rl needs a tabular model (observed rewards R(s) per enumerated "
+            "state); this model is continuous"
+        )
+    steps = positive_int(steps, "steps")
+    eval_every = positive_int(eval_every, "eval_every")
+    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
+    lr = positive_float(lr, "lr", "learning rate")
+    if not (0.0 <= residual <= 1.0):
+        raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
+    precondition = neumann_terms(model.gamma, precondition)
+    schedule = k_schedule(k)
+    mdp = model.mdp
+    shard = resolve_shard(model, shard, chunk_rows)
+    r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
+    n_expected = mdp.n_states if shard is None else shard.n_states
+    if shard is not None and r_obs.numel() == n_expected:
+        r_obs = r_obs[shard.global_states[0] : shard.global_states[1]]
+    elif shard is not None and r_obs.numel() == shard.n_own:
+        pass
+    elif r_obs.numel() != n_expected:
+        raise ValueError(f"rewards: expected S={n_expected} values, got {r_obs.numel()}")
+    if not bool(torch.isfinite(r_obs).all()):
+        raise ValueError("rewards: contains non-finite values")
+    torch.manual_seed(seed)
+    objective = RLObjective(
+        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows
+    )
+    saver = None
+    if checkpoint is not None:
+        offset = 0 if shard is None else shard.global_states[0]
+        config = {
+            "k": _k_config(k),
+            "steps": steps,
+            "lr": lr,
+            "residual": float(residual),
+            "precondition": int(precondition),
+            "eval_every": eval_every,
+            "seed": int(seed),
+            "model": model.config(),
+            "mdp": mdp_fingerprint(mdp, shard),
+            "rewards": vector_fingerprint(r_obs, offset, reduce=shard is not None),
+        }
+        saver = Checkpoint(checkpoint, "fit_rl", config, every or eval_every, resume)
+    cfg = LoopConfig(steps=steps, lr=lr, floor=0.01, eval_every=eval_every, first_step_row=True)
+    return train(model, objective, cfg, eval_fn=eval_fn, callback=callback, checkpoint=saver)
+
+
+def _k_config(k: Any) -> Any:
+    """A saved form of fit_rl's ``k`` (a callable by its name: it cannot be compared)."""
+    if callable(k):
+        return f"callable {getattr(k, '__qualname__', type(k).__name__)}"
+    if isinstance(k, str | int | float):
+        return k
+    return [float(x) for x in k]

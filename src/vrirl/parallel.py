@@ -1,0 +1,338 @@
+"""Process groups, collectives and shards on ``torch.distributed`` (the parallel layer).
+
+Under ``torchrun`` every rank runs the same fit. This module holds what the fits need to
+take part: where this process stands (``current``), the process group's set-up and
+teardown, the few collectives the fits use (sums of floats and of gradients, broadcasts,
+an autograd-aware all-gather of f's rows), and ``TabularShard``, the description of one
+rank's contiguous part of a tabular problem. The maths of a sharded fit lives in
+``vrirl.fit.sharded``; the object grid's sharded builder in ``vrirl.envs.shard``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import warnings
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from vrirl.device import resolve_device
+from vrirl.mdp import TabularMDP
+
+__all__ = [
+    "DistInfo",
+    "TabularShard",
+    "all_gather_rows",
+    "all_reduce_gradients",
+    "all_reduce_sum",
+    "barrier",
+    "blocks",
+    "broadcast_module",
+    "current",
+    "destroy_distributed",
+    "distributed",
+    "gather_rows",
+    "init_distributed",
+    "launched",
+    "shard_bounds",
+]
+
+# The variables torchrun (and torch.distributed.launch) set for every worker.
+_LAUNCH_VARS = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+
+
+# ----------------------------------------------------------------------- process groups
+@dataclass(frozen=True)
+class DistInfo:
+    """Where this process stands: ``rank`` of ``world_size``, ``local_rank`` on its node."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    local_world_size: int = 1
+    backend: str | None = None
+
+    @property
+    def is_main(self) -> bool:
+        """True on rank 0, the rank that prints and writes files."""
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        """True when more than one rank takes part."""
+        return self.world_size > 1
+
+
+def launched() -> bool:
+    """True when the environment variables of ``torchrun`` are set (a launched worker)."""
+    return all(name in os.environ for name in _LAUNCH_VARS)
+
+
+def current() -> DistInfo:
+    """The initialised process group's view of this process (a single rank if none)."""
+    if not (dist.is_available() and dist.is_initialized()):
+        return DistInfo()
+    world = dist.get_world_size()
+    return DistInfo(
+        rank=dist.get_rank(),
+        world_size=world,
+        local_rank=int(os.environ.get("LOCAL_RANK", 0)),
+        local_world_size=int(os.environ.get("LOCAL_WORLD_SIZE", world)),
+        backend=str(dist.get_backend()),
+    )
+
+
+def init_distributed(
+    device: str | torch.device | None = "auto", timeout_s: float = 1800.0
+) -> tuple[DistInfo, torch.device]:
+    """Join the process group ``torchrun`` describes; return this rank and its device.
+
+    Outside a launcher this is a no-op that returns a single rank and ``resolve_device``'s
+    device. On CUDA each rank takes GPU ``LOCAL_RANK`` and the NCCL backend; on CPU the
+    gloo backend. Raises ``ValueError`` when CUDA is asked for but missing, or when a node
+    has fewer GPUs than ranks.
+    """
+    dev = resolve_device(device)
+    if not launched() or (dist.is_available() and dist.is_initialized()):
+        info = current()
+        if dev.type == "cuda" and info.active:
+            dev = torch.device("cuda", info.local_rank)
+        return info, dev
+    if not dist.is_available():  # pragma: no cover - every supported build has it
+        raise ValueError("torch.distributed is not available in this build of PyTorch")
+    local_rank = int(os.environ.get("LOCAL_RANK", 0))
+    kwargs: dict[str, Any] = {"timeout": timedelta(seconds=timeout_s)}
+    if dev.type == "cuda":
+        n_gpus = torch.cuda.device_count()
+        if local_rank >= n_gpus:
+            raise ValueError(
+                f"device: rank {local_rank} on this node has no GPU of its own "
+                f"({n_gpus} visible); start at most {n_gpus} ranks per node"
+            )
+        dev = torch.device("cuda", local_rank)
+        torch.cuda.set_device(dev)
+        kwargs["backend"] = "nccl"
+        kwargs["device_id"] = dev  # binds the communicator to this rank's GPU up front
+    else:
+        kwargs["backend"] = "gloo"
+    dist.init_process_group(**kwargs)
+    return current(), dev
+
+
+def destroy_distributed() -> None:
+    """Leave the process group (no-op when none is initialised)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+@contextmanager
+def distributed(
+    device: str | torch.device | None = "auto",
+) -> Iterator[tuple[DistInfo, torch.device]]:
+    """``with distributed("auto") as (info, device):`` init under torchrun, destroy after."""
+    owned = launched() and not (dist.is_available() and dist.is_initialized())
+    info, dev = init_distributed(device)
+    try:
+        yield info, dev
+    finally:
+        if owned:
+            destroy_distributed()
+
+
+# -------------------------------------------------------------------------- collectives
+def _world() -> int:
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def barrier() -> None:
+    """Wait for every rank (no-op on one)."""
+    if _world() > 1:
+        dist.barrier()
+
+
+def all_reduce_sum(values: Sequence[float], device: torch.device | str = "cpu") -> list[float]:
+    """The sums over ranks of a few numbers, in float64 (identity on one rank)."""
+    if _world() == 1:
+        return [float(v) for v in values]
+    t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return t.tolist()
+
+
+def broadcast_module(module: nn.Module, src: int = 0) -> None:
+    """Copy rank ``src``'s parameters and buffers to every rank (in place)."""
+    if _world() == 1:
+        return
+    with torch.no_grad():
+        for t in itertools.chain(module.parameters(), module.buffers()):
+            dist.broadcast(t.data, src)
+
+
+def all_reduce_gradients(
+    params: Sequence[torch.Tensor], extra: Sequence[float] = ()
+) -> list[float]:
+    """Sum every parameter's ``.grad`` over ranks in one flat all-reduce, in place.
+
+    ``extra`` numbers (a loss, say) ride along in the same message; their sums are
+    returned. A missing gradient counts as zero. Summing is right because every rank's
+    loss carries the global normalisation.
+    """
+    extra = [float(v) for v in extra]
+    if _world() == 1:
+        return extra
+    params = list(params)
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    ref = params[0].grad
+    flat = torch.cat(
+        [p.grad.reshape(-1) for p in params] + [torch.tensor(extra, dtype=ref.dtype).to(ref)]
+    )
+    dist.all_reduce(flat)
+    offset = 0
+    for p in params:
+        n = p.grad.numel()
+        p.grad.copy_(flat[offset : offset + n].view_as(p.grad))
+        offset += n
+    return flat[offset:].double().tolist()
+
+
+def shard_bounds(n: int, world_size: int) -> list[tuple[int, int]]:
+    """A split of ``range(n)`` into ``world_size`` contiguous, near-equal ``(lo, hi)``."""
+    if world_size < 1:
+        raise ValueError(f"world_size: expected a positive integer, got {world_size!r}")
+    base, extra = divmod(int(n), int(world_size))
+    bounds, lo = [], 0
+    for r in range(world_size):
+        hi = lo + base + (1 if r < extra else 0)
+        bounds.append((lo, hi))
+        lo = hi
+    return bounds
+
+
+def gather_rows(f_own: torch.Tensor, counts: Sequence[int]) -> torch.Tensor:
+    """Concatenate every rank's ``f_own [counts[r]]`` -> ``[sum(counts)]``, with autograd.
+
+    The backward pass sends each rank the summed gradient of its own rows (the all-gather's
+    adjoint, a reduce-scatter). Rows are padded to the longest shard, as all-gather needs
+    equal sizes.
+    """
+    if _world() == 1:
+        return f_own
+    from torch.distributed.nn.functional import all_gather
+
+    width = max(counts)
+    padded = nn.functional.pad(f_own, (0, width - f_own.shape[0]))
+    with warnings.catch_warnings():
+        # Newer torch marks it deprecated in favour of functional collectives, whose
+        # backward needs reduce-scatter, which gloo lacks; this one works on gloo and NCCL.
+        warnings.simplefilter("ignore", FutureWarning)
+        parts = all_gather(padded)
+    return torch.cat([p[:c] for p, c in zip(parts, counts, strict=True)])
+
+
+def all_gather_rows(x_own: torch.Tensor, counts: Sequence[int]) -> torch.Tensor:
+    """``gather_rows`` without autograd, for vectors that need no gradient."""
+    if _world() == 1:
+        return x_own
+    width = max(counts)
+    padded = x_own.new_zeros(width)
+    padded[: x_own.shape[0]] = x_own
+    parts = [torch.empty_like(padded) for _ in counts]
+    dist.all_gather(parts, padded)
+    return torch.cat([p[:c] for p, c in zip(parts, counts, strict=True)])
+
+
+# ------------------------------------------------------------------------------- shards
+
+
+def blocks(n: int, size: int | None) -> Iterator[slice]:
+    """Consecutive slices of ``range(n)`` of ``size`` (None: one slice of all ``n``)."""
+    size = n if size is None else max(1, int(size))
+    for i in range(0, n, max(size, 1)):
+        yield slice(i, min(i + size, n))
+
+
+@dataclass(frozen=True, eq=False)
+class TabularShard:
+    """One rank's part of a tabular fit, in the numbering of the model's own MDP.
+
+    Attributes:
+        states: ``(lo, hi)``: the model MDP's states this rank fits.
+        global_states: the same states in the global numbering of the demonstrations.
+        n_states: S of the whole problem (all ranks).
+        rows: ``(lo, hi)``: the model MDP's feature rows on which this rank evaluates f.
+        row_counts: the rows every rank evaluates, in rank order; their concatenation is f
+            on every global row, in order.
+        local_rows: None when the model's MDP is the global one; else int64 ``[N_local]``,
+            the global row of each of the model MDP's rows (a rank's own shard of a bigger
+            MDP, as ``object_grid_shard`` builds).
+        rank, world_size: this rank and the number of ranks.
+    """
+
+    states: tuple[int, int]
+    global_states: tuple[int, int]
+    n_states: int
+    rows: tuple[int, int]
+    row_counts: tuple[int, ...]
+    local_rows: torch.Tensor | None = None
+    rank: int = 0
+    world_size: int = 1
+
+    @classmethod
+    def split(cls, mdp: TabularMDP, rank: int = 0, world_size: int = 1) -> TabularShard:
+        """Rank ``rank``'s contiguous share of the states and rows of a whole MDP."""
+        s_lo, s_hi = shard_bounds(mdp.n_states, world_size)[rank]
+        row_bounds = shard_bounds(mdp.n_rows, world_size)
+        return cls(
+            states=(s_lo, s_hi),
+            global_states=(s_lo, s_hi),
+            n_states=mdp.n_states,
+            rows=row_bounds[rank],
+            row_counts=tuple(hi - lo for lo, hi in row_bounds),
+            rank=rank,
+            world_size=world_size,
+        )
+
+    @property
+    def n_own(self) -> int:
+        """The number of states this rank fits."""
+        return self.states[1] - self.states[0]
+
+    @property
+    def n_rows(self) -> int:
+        """N of the whole problem: the length of the gathered f."""
+        return int(sum(self.row_counts))
+
+    def check(self, mdp: TabularMDP) -> None:
+        """Raise ``ValueError`` when this shard does not describe ``mdp``."""
+        lo, hi = self.states
+        if not (0 <= lo <= hi <= mdp.n_states):
+            raise ValueError(f"shard: states {self.states} outside the MDP's S={mdp.n_states}")
+        r_lo, r_hi = self.rows
+        if not (0 <= r_lo <= r_hi <= mdp.n_rows):
+            raise ValueError(f"shard: rows {self.rows} outside the MDP's N={mdp.n_rows}")
+        if r_hi - r_lo != self.row_counts[self.rank]:
+            raise ValueError("shard: rows and row_counts disagree for this rank")
+        expect = mdp.n_rows if self.local_rows is None else int(self.local_rows.numel())
+        if self.local_rows is None and self.n_rows != expect:
+            raise ValueError(f"shard: row_counts sum to {self.n_rows}, the MDP has N={expect}")
+        if self.local_rows is not None and expect != mdp.n_rows:
+            raise ValueError(
+                f"shard: local_rows has {expect} entries, the MDP has N={mdp.n_rows} rows"
+            )
+        if len(self.row_counts) != self.world_size:
+            raise ValueError(
+                f"shard: {len(self.row_counts)} row counts for {self.world_size} ranks"
+            )
+        if self.world_size != _world():
+            raise ValueError(
+                f"shard: made for {self.world_size} ranks, the process group has {_world()}"
+            )
