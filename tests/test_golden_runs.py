@@ -81,7 +81,7 @@ def runs(tmp_path_factory) -> dict[str, dict]:
     try:
         for name, args in SUBCOMMANDS.items():
             folder = base / name.replace(" ", "_")
-            argv = args.format(**paths).split() + ["--quiet", "--out", str(folder)]
+            argv = [*args.format(**paths).split(), "--quiet", "--out", str(folder)]
             if name != "jigsaws evaluate":
                 argv += ["--device", "cpu"]
             assert main(argv) == 0, name

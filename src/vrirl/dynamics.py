@@ -54,6 +54,7 @@ __all__ = [
     "log_prob_actions",
     "materialised_q",
     "memory_plan",
+    "state_vectors",
 ]
 
 DEFAULT_MAX_MEMORY_MB = 1024.0
@@ -571,11 +572,16 @@ def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
 
 def as_state_tensor(model: Any, states: Any) -> torch.Tensor:
     """State vectors as float32 ``[B, d]`` on the model's device (checked)."""
+    return state_vectors(states, int(model.mdp.state_dim), model.device)
+
+
+def state_vectors(states: Any, state_dim: int, device: torch.device) -> torch.Tensor:
+    """``states`` as float32 ``[B, d]`` on ``device``; one vector ``[d]`` becomes ``[1, d]``."""
     if states is None:
         raise ValueError("states: a continuous model needs state vectors [B, d], got None")
     x = states if isinstance(states, torch.Tensor) else _tensor(states, "states")
-    x = x.to(device=model.device, dtype=torch.float32)
-    d = int(model.mdp.state_dim)
+    x = x.to(device=device, dtype=torch.float32)
+    d = state_dim
     if x.ndim == 1 and x.shape[0] == d:
         x = x[None]
     if x.ndim != 2 or x.shape[1] != d:

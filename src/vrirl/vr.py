@@ -21,10 +21,10 @@ from torch import nn
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.device import resolve_device
-from vrirl.dynamics import continuous_q
-from vrirl.equations import boltzmann_log_prob, expect, reward_from_f
-from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
+from vrirl.equations import boltzmann_log_prob, reward_from_f
+from vrirl.mdp import ContinuousModel, TabularMDP
 from vrirl.report import atomic_torch_save
+from vrirl.transitions import Transitions, transitions_for
 
 __all__ = ["VRFunction", "VRModel", "resolve_device"]
 
@@ -81,7 +81,9 @@ class VRModel(nn.Module):
     """A VR function on a known transition model, with ``q``, ``value``, ``reward``, ``policy``.
 
     Args:
-        mdp: a ``TabularMDP`` (full or partial).
+        mdp: the known transition model: a ``TabularMDP`` (full or partial), a continuous
+            model (``vrirl.dynamics.StepModel``, ``AffineModel`` or any
+            ``ContinuousModel``), or a user's ``vrirl.transitions.Transitions``.
         hidden: hidden widths of f; ``()`` is a linear f. Default ``(64, 64)``: the
             seed's object-grid reward is not linear in its distance features.
         activation: nonlinearity of the hidden layers (default ``"tanh"``).
@@ -96,7 +98,7 @@ class VRModel(nn.Module):
 
     def __init__(
         self,
-        mdp: TabularMDP,
+        mdp: TabularMDP | ContinuousModel | Transitions,
         hidden: Sequence[int] = (64, 64),
         activation: str = "tanh",
         backup: str | Backup = "max",
@@ -107,22 +109,10 @@ class VRModel(nn.Module):
         dev = resolve_device(device)
         self.backup = get_backup(backup)
         self.seed = int(seed)
-        if isinstance(mdp, TabularMDP):
-            self.mdp = mdp.to(dev)
-            feats = self.mdp.features
-            n_in = feats.shape[1]
-            mean = feats.mean(0).cpu()
-            std = feats.std(0, unbiased=False).cpu() if feats.shape[0] > 1 else None
-        elif isinstance(mdp, ContinuousModel):
-            # continuous hook: state vectors are the features (vrirl.continuous).
-            self.mdp = mdp.to(dev) if hasattr(mdp, "to") else mdp
-            n_in = int(mdp.state_dim)
-            mean = getattr(mdp, "feature_mean", None)
-            std = getattr(mdp, "feature_std", None)
-        else:
-            raise TypeError(
-                f"mdp: expected a TabularMDP or a ContinuousModel, got {type(mdp).__name__}"
-            )
+        # The one question this model asks of its transition model; a plug-in answers it.
+        self.transitions = transitions_for(mdp).to(dev)
+        self.mdp = self.transitions.mdp
+        n_in, mean, std = self.transitions.inputs()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             self.f_net = VRFunction(n_in, hidden, activation, mean=mean, std=std)
@@ -130,8 +120,9 @@ class VRModel(nn.Module):
 
     @property
     def is_tabular(self) -> bool:
-        """True for a ``TabularMDP``; False for a continuous model (state vectors)."""
-        return isinstance(self.mdp, TabularMDP)
+        """True when states are indices of enumerated states (a ``TabularMDP``); False for
+        state vectors (a continuous model)."""
+        return bool(self.transitions.is_tabular)
 
     # ------------------------------------------------------------------------- basics
     @property
@@ -145,23 +136,12 @@ class VRModel(nn.Module):
         return self.mdp.gamma
 
     def _states(self, states: Any) -> torch.Tensor | None:
-        if states is None:
-            return None
-        s = as_tensor(states, torch.int64, "states").to(self.device).reshape(-1)
-        if s.numel() and (int(s.min()) < 0 or int(s.max()) >= self.mdp.n_states):
-            raise ValueError(
-                f"states: indices must lie in [0, S={self.mdp.n_states}), got range "
-                f"[{int(s.min())}, {int(s.max())}]"
-            )
-        return s
+        return self.transitions.states(states)
 
     def f(self, rows: Any = None) -> torch.Tensor:
-        """Eq. 5's VR function on feature rows: ``[N]`` for None, else ``[B]``."""
-        feats = self.mdp.features
-        if rows is None:
-            return self.f_net(feats)
-        r = as_tensor(rows, torch.int64, "rows").to(self.device).reshape(-1)
-        return self.f_net(feats.index_select(0, r))
+        """Eq. 5's VR function: on feature rows (tabular; ``[N]`` for None, else ``[B]``)
+        or on state vectors ``[B, d]`` (continuous) -> ``[B]``."""
+        return self.transitions.f(self.f_net, rows)
 
     # ------------------------------------------------------------------ eqs. 6 to 8
     def q(self, states: Any = None) -> torch.Tensor:
@@ -169,20 +149,11 @@ class VRModel(nn.Module):
 
         ``states``: int ``[B]`` indices (tabular) or float ``[B, d]`` vectors (continuous).
         """
-        if not self.is_tabular:  # continuous: memory-bounded chunks (vrirl.dynamics)
-            return continuous_q(self, states)
         return self._q(self._states(states))
 
     def _q(self, s: torch.Tensor | None) -> torch.Tensor:
-        mdp = self.mdp
-        succ = mdp.successors if s is None else mdp.successors.index_select(0, s)
-        probs = mdp.probs if s is None else mdp.probs.index_select(0, s)
-        if s is not None and 2 * succ.numel() < mdp.n_rows:
-            # Few states: evaluate f only on the rows their successors reach.
-            rows, inverse = torch.unique(succ, return_inverse=True)
-            return expect(self.f(rows), inverse, probs)
-        # One pass of f over every row, then a gather: O(S A K + net(N)).
-        return expect(self.f(), succ, probs)
+        """Eq. 6 for already checked states (the fits' inner loop)."""
+        return self.transitions.q(self, s)
 
     def value(self, states: Any = None) -> torch.Tensor:
         """Eq. 7: ``V*(s) = backup_a Q*(s, a)`` -> ``[B]``."""
@@ -190,11 +161,8 @@ class VRModel(nn.Module):
 
     def reward(self, states: Any = None) -> torch.Tensor:
         """Eq. 8: ``r(s) = f(s) - gamma V*(s)`` -> ``[B]``."""
-        if not self.is_tabular:  # continuous hook: f evaluated on the state vectors
-            x = torch.as_tensor(states, dtype=torch.float32, device=self.device)
-            return self.f_net(x) - self.gamma * self.value(x)
         s = self._states(states)
-        f_s = self.f(s) if s is not None else self.f(torch.arange(self.mdp.n_states))
+        f_s = self.transitions.f_at(self.f_net, s)
         return reward_from_f(f_s, self.backup(self._q(s), dim=-1), self.gamma)
 
     def log_policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
@@ -223,21 +191,14 @@ class VRModel(nn.Module):
         A continuous model's dynamics are code, not arrays: only the parameters and the
         configuration are saved, and ``load`` needs ``mdp=``.
         """
-        include_mdp = include_mdp and self.is_tabular
-
+        mdp_arrays = self.transitions.payload() if include_mdp else None
         payload: dict[str, Any] = {
             "format": "vrirl.VRModel/1",
             "config": self.config(),
             "state_dict": {k: v.cpu() for k, v in self.state_dict().items()},
         }
-        if include_mdp:
-            mdp = self.mdp
-            payload["mdp"] = {
-                "successors": mdp.successors.cpu(),
-                "probs": mdp.probs.cpu(),
-                "features": mdp.features.cpu(),
-                "gamma": mdp.gamma,
-            }
+        if mdp_arrays is not None:
+            payload["mdp"] = mdp_arrays
         atomic_torch_save(payload, path)
 
     @classmethod
