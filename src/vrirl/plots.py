@@ -2,13 +2,32 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["curve_panels", "curves_with_bands", "learning_curve", "reward_scatter"]
+from vrirl.datasets.jigsaws import SKILLS
+
+__all__ = [
+    "SKILL_NAMES",
+    "alarm_figure",
+    "bench_figures",
+    "curve_panels",
+    "curves_figure",
+    "curves_with_bands",
+    "grs_figure",
+    "learning_curve",
+    "reward_scatter",
+    "roofline_figure",
+    "scaling_figure",
+    "time_to_accuracy_figure",
+]
+
+SKILL_NAMES = {"N": "novice", "I": "intermediate", "E": "expert"}
+_SKILL_COLOURS = {"N": "tab:red", "I": "tab:orange", "E": "tab:blue"}
 
 
 def _np(x: Any) -> np.ndarray:
@@ -133,4 +152,181 @@ def curve_panels(
             ax.set_yscale("log")
     axes[0].set_ylabel(ylabel)
     fig.suptitle(title, fontsize="medium")
+    return fig
+
+
+# ------------------------------------------------------------------------ vrirl bench
+def time_to_accuracy_figure(methods: dict[str, dict[str, Any]], ceiling: float) -> Figure:
+    """Pearson against fit seconds, one line per method, on a log time axis.
+
+    ``methods[key]`` holds ``method`` (the label) and ``trace`` with ``seconds [T]`` and
+    ``pearson [T]`` (None where not evaluated); ``ceiling`` is the Pearson of the best
+    linear reward, drawn as a dotted line.
+    """
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.add_subplot()
+    for row in methods.values():
+        tr = row["trace"]
+        # A log axis drops times <= 0, and the first rows' fit-only time can round to 0.
+        sec = np.maximum(np.array(tr["seconds"], float), 1e-4)
+        ax.plot(sec, np.array(tr["pearson"], float), label=row["method"])
+    ax.axhline(ceiling, color="k", ls=":", lw=1, label="best linear reward (least squares)")
+    ax.set_xscale("log")
+    ax.set_xlabel("fit seconds (evaluations subtracted)")
+    ax.set_ylabel("Pearson (recovered vs true reward)")
+    ax.set_title("time to accuracy, same grid and demonstrations")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize="small")
+    return fig
+
+
+def _step_cost_axes(ax: Any) -> None:
+    """Log-log axes of seconds per VR step against S*A*K (scaling and roofline alike)."""
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("S * A * K")
+    ax.set_ylabel("seconds per VR step")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small")
+
+
+def scaling_figure(scaling: dict[str, Any]) -> Figure:
+    """Seconds per VR step against S*A*K for the ``states`` and ``actions`` series.
+
+    ``scaling`` is ``vrirl.experiments.bench.scaling``'s result: rows with ``sak`` and
+    ``seconds_per_step`` per series, and ``exponent_states`` / ``exponent_actions``. A
+    dotted line linear in S*A*K runs through the last point.
+    """
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.add_subplot()
+    for name, marker in (("states", "o"), ("actions", "s")):
+        rows = scaling[name]
+        if rows:
+            x = [r["sak"] for r in rows]
+            y = [r["seconds_per_step"] for r in rows]
+            label = f"vary {name} (slope {scaling[f'exponent_{name}']:.2f})"
+            ax.plot(x, y, marker=marker, label=label)
+    every = scaling["states"] + scaling["actions"]
+    if every:
+        x = np.array([r["sak"] for r in every], float)
+        y0 = every[-1]["seconds_per_step"] / every[-1]["sak"]
+        xs = np.array([x.min(), x.max()])
+        ax.plot(xs, y0 * xs, color="k", ls=":", lw=1, label="linear in S*A*K")
+    _step_cost_axes(ax)
+    return fig
+
+
+def roofline_figure(points: Sequence[dict[str, Any]]) -> Figure:
+    """Measured seconds per VR step and the roofline time, against S*A*K.
+
+    ``points`` are ``vrirl.experiments.bench.roofline``'s rows (``sak``,
+    ``measured_seconds``, ``roofline_seconds``).
+    """
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.add_subplot()
+    x = [p["sak"] for p in points]
+    ax.scatter(x, [p["measured_seconds"] for p in points], label="measured step")
+    ax.scatter(
+        x,
+        [p["roofline_seconds"] for p in points],
+        marker="_",
+        s=200,
+        label="roofline (bytes / copy BW, FLOPs / matmul rate)",
+    )
+    _step_cost_axes(ax)
+    return fig
+
+
+def bench_figures(results: dict[str, Any]) -> dict[str, Figure]:
+    """``time_to_accuracy``, ``scaling`` and ``roofline`` figures of a ``run_bench`` result
+    (those whose parts it holds)."""
+    out: dict[str, Figure] = {}
+    cmp_ = results.get("compare")
+    if cmp_:
+        ceiling = cmp_["grid"]["least_squares_linear_pearson"]
+        out["time_to_accuracy"] = time_to_accuracy_figure(cmp_["methods"], ceiling)
+    sc = results.get("scaling")
+    if sc:
+        out["scaling"] = scaling_figure(sc)
+    rf = results.get("roofline")
+    if rf:
+        out["roofline"] = roofline_figure(rf["points"])
+    return out
+
+
+# ---------------------------------------------------------------------- vrirl jigsaws
+def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
+    """NLL per frame by skill level vs training epoch (the seed paper's Figures 7-9).
+
+    ``curves`` holds ``epoch [T]``, ``nll_<skill> [T]`` for the skills present and
+    ``baseline_nll_<skill>`` (a float, drawn dotted where finite).
+    """
+    fig = Figure(figsize=(6, 4))
+    ax = fig.add_subplot()
+    for skill in SKILLS:
+        key = f"nll_{skill}"
+        if key not in curves:
+            continue
+        ax.plot(
+            curves["epoch"],
+            curves[key],
+            marker="o",
+            ms=3,
+            color=_SKILL_COLOURS[skill],
+            label=SKILL_NAMES[skill],
+        )
+        base = curves.get(f"baseline_{key}")
+        if base is not None and math.isfinite(base):
+            ax.axhline(base, color=_SKILL_COLOURS[skill], ls=":", lw=1)
+    ax.set_xlabel("training epoch")
+    ax.set_ylabel("NLL per frame (nats)")
+    ax.set_title(f"{task}: held-out NLL by skill (dotted: state-free baseline)")
+    ax.legend()
+    return fig
+
+
+def alarm_figure(task: str, trace: dict[str, Any], fps: float) -> Figure:
+    """One trial's log P(a|x) over time, the alarm threshold and the alarm frames.
+
+    ``trace`` holds ``logp [T]``, ``alarms`` (bool ``[T]``), ``threshold`` (not drawn if
+    not finite), ``trial`` and ``skill``; ``fps`` converts frames to seconds.
+    """
+    threshold = float(trace["threshold"])
+    fig = Figure(figsize=(8, 3.5))
+    ax = fig.add_subplot()
+    logp = np.asarray(trace["logp"])
+    t = np.arange(logp.size) / fps
+    ax.plot(t, logp, lw=0.8, color="tab:gray", label="log P(a|x), expert model")
+    alarms = np.asarray(trace["alarms"], dtype=bool)
+    ax.scatter(t[alarms], logp[alarms], s=8, color="tab:red", label="alarm", zorder=3)
+    if math.isfinite(threshold):
+        ax.axhline(threshold, color="tab:red", ls="--", lw=1, label="threshold")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("log-likelihood (nats)")
+    ax.set_title(f"{task}: alarms in {trace['trial']} ({SKILL_NAMES[trace['skill']]})")
+    ax.legend(loc="lower left", fontsize=8)
+    return fig
+
+
+def grs_figure(task: str, rows: Sequence[dict[str, Any]]) -> Figure:
+    """Per-trial NLL per frame against GRS, coloured by skill level.
+
+    ``rows`` are per-trial dicts with ``skill``, ``grs`` and ``nll``.
+    """
+    fig = Figure(figsize=(5, 4))
+    ax = fig.add_subplot()
+    for skill in SKILLS:
+        group = [r for r in rows if r["skill"] == skill]
+        if group:
+            ax.scatter(
+                [r["grs"] for r in group],
+                [r["nll"] for r in group],
+                s=14,
+                color=_SKILL_COLOURS[skill],
+                label=SKILL_NAMES[skill],
+            )
+    ax.set_xlabel("GRS")
+    ax.set_ylabel("NLL per frame (nats)")
+    ax.set_title(f"{task}: score vs GRS")
+    ax.legend()
     return fig

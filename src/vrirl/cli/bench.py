@@ -109,7 +109,8 @@ def build_config(args: argparse.Namespace) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and write its report."""
-    from vrirl.experiments.bench import figures, markdown_report, million_in_subprocess, run_bench
+    from vrirl.experiments.bench import markdown_report, million_in_subprocess, run_bench
+    from vrirl.plots import bench_figures
     from vrirl.report import atomic_write_text
 
     t0 = time.perf_counter()
@@ -138,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     table = markdown_report(results)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "bench.md", table)
-    write_report(out, results, figures=figures(results))
+    write_report(out, results, figures=bench_figures(results))
     rows: list[tuple[str, Any]] = []
     cmp_ = results.get("compare")
     if cmp_:

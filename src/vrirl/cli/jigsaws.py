@@ -420,7 +420,7 @@ def _evaluate(dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace
 
 def _write_evaluation(out: Path, run: Any) -> None:
     from vrirl.datasets.jigsaws import FRAME_RATE
-    from vrirl.experiments.jigsaws import alarm_figure, curves_figure, grs_figure
+    from vrirl.plots import alarm_figure, curves_figure, grs_figure
     from vrirl.report import atomic_savefig, atomic_write_json, atomic_write_text
 
     for task, r in run.tasks.items():

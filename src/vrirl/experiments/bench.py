@@ -45,6 +45,7 @@ from vrirl.envs.grid import ObjectGrid
 from vrirl.fit import fit_irl
 from vrirl.mdp import TabularMDP
 from vrirl.metrics import pearson
+from vrirl.plots import bench_figures as figures  # moved to vrirl.plots; re-exported
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 from vrirl.vr import VRModel
 
@@ -55,6 +56,7 @@ __all__ = [
     "Trace",
     "compare",
     "copy_bandwidth",
+    "figures",
     "fitted_exponent",
     "least_squares_ceiling",
     "machine_info",
@@ -1210,83 +1212,6 @@ def markdown_report(results: Row) -> str:
             "",
         ]
     return "\n".join(lines)
-
-
-# ------------------------------------------------------------------------------- plots
-def figures(results: Row) -> dict[str, Any]:
-    """``time_to_accuracy``, ``scaling`` and ``roofline`` figures (those whose data exist)."""
-    from matplotlib.figure import Figure
-
-    out: dict[str, Any] = {}
-    cmp_ = results.get("compare")
-    if cmp_:
-        fig = Figure(figsize=(7, 4.5))
-        ax = fig.add_subplot()
-        for row in cmp_["methods"].values():
-            tr = row["trace"]
-            sec = np.maximum(np.array(tr["seconds"], float), 1e-4)
-            ax.plot(sec, np.array(tr["pearson"], float), label=row["method"])
-        ax.axhline(
-            cmp_["grid"]["least_squares_linear_pearson"],
-            color="k",
-            ls=":",
-            lw=1,
-            label="best linear reward (least squares)",
-        )
-        ax.set_xscale("log")
-        ax.set_xlabel("fit seconds (evaluations subtracted)")
-        ax.set_ylabel("Pearson (recovered vs true reward)")
-        ax.set_title("time to accuracy, same grid and demonstrations")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize="small")
-        out["time_to_accuracy"] = fig
-    sc = results.get("scaling")
-    if sc:
-        fig = Figure(figsize=(7, 4.5))
-        ax = fig.add_subplot()
-        for name, marker in (("states", "o"), ("actions", "s")):
-            rows = sc[name]
-            if rows:
-                x = [r["sak"] for r in rows]
-                y = [r["seconds_per_step"] for r in rows]
-                ax.plot(
-                    x, y, marker=marker, label=f"vary {name} (slope {sc[f'exponent_{name}']:.2f})"
-                )
-        every = sc["states"] + sc["actions"]
-        if every:
-            x = np.array([r["sak"] for r in every], float)
-            y0 = every[-1]["seconds_per_step"] / every[-1]["sak"]
-            xs = np.array([x.min(), x.max()])
-            ax.plot(xs, y0 * xs, color="k", ls=":", lw=1, label="linear in S*A*K")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("S * A * K")
-        ax.set_ylabel("seconds per VR step")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize="small")
-        out["scaling"] = fig
-    rf = results.get("roofline")
-    if rf:
-        fig = Figure(figsize=(7, 4.5))
-        ax = fig.add_subplot()
-        pts = rf["points"]
-        x = [p["sak"] for p in pts]
-        ax.scatter(x, [p["measured_seconds"] for p in pts], label="measured step")
-        ax.scatter(
-            x,
-            [p["roofline_seconds"] for p in pts],
-            marker="_",
-            s=200,
-            label="roofline (bytes / copy BW, FLOPs / matmul rate)",
-        )
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("S * A * K")
-        ax.set_ylabel("seconds per VR step")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize="small")
-        out["roofline"] = fig
-    return out
 
 
 @contextlib.contextmanager

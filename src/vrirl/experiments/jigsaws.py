@@ -28,10 +28,11 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.metrics import spearman
+from vrirl.plots import SKILL_NAMES as SKILL_NAMES  # moved with the figures, still importable
+from vrirl.plots import alarm_figure, curves_figure, grs_figure  # re-exported (see __all__)
 from vrirl.surgical import (
     ActionSpace,
     SurgicalConfig,
@@ -57,8 +58,6 @@ __all__ = [
 ]
 
 SKILL_LEVEL = {"N": 0, "I": 1, "E": 2}
-SKILL_NAMES = {"N": "novice", "I": "intermediate", "E": "expert"}
-_COLOURS = {"N": "tab:red", "I": "tab:orange", "E": "tab:blue"}
 
 # Per-trial scores the skill classifier reads.
 CLASSIFIER_FEATURES = ("nll", "baseline_nll", "nll_gain", "rank_pct", "alarms_per_min")
@@ -531,70 +530,3 @@ def _strip_predictions(m: dict[str, Any]) -> dict[str, Any]:
 
 def _skipped(s: SkippedFile) -> dict[str, Any]:
     return {"path": str(s.path), "line": s.line, "reason": s.reason}
-
-
-# ------------------------------------------------------------------------------ plots
-def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
-    """NLL per frame by skill level vs training epoch (the paper's Figures 7-9)."""
-    fig = Figure(figsize=(6, 4))
-    ax = fig.add_subplot()
-    for skill in SKILLS:
-        key = f"nll_{skill}"
-        if key not in curves:
-            continue
-        ax.plot(
-            curves["epoch"],
-            curves[key],
-            marker="o",
-            ms=3,
-            color=_COLOURS[skill],
-            label=SKILL_NAMES[skill],
-        )
-        base = curves.get(f"baseline_{key}")
-        if base is not None and math.isfinite(base):
-            ax.axhline(base, color=_COLOURS[skill], ls=":", lw=1)
-    ax.set_xlabel("training epoch")
-    ax.set_ylabel("NLL per frame (nats)")
-    ax.set_title(f"{task}: held-out NLL by skill (dotted: state-free baseline)")
-    ax.legend()
-    return fig
-
-
-def alarm_figure(task: str, trace: dict[str, Any], fps: float) -> Figure:
-    """One trial's log P(a|x) over time, the alarm threshold and the alarm frames."""
-    threshold = float(trace["threshold"])
-    fig = Figure(figsize=(8, 3.5))
-    ax = fig.add_subplot()
-    logp = np.asarray(trace["logp"])
-    t = np.arange(logp.size) / fps
-    ax.plot(t, logp, lw=0.8, color="tab:gray", label="log P(a|x), expert model")
-    alarms = np.asarray(trace["alarms"], dtype=bool)
-    ax.scatter(t[alarms], logp[alarms], s=8, color="tab:red", label="alarm", zorder=3)
-    if math.isfinite(threshold):
-        ax.axhline(threshold, color="tab:red", ls="--", lw=1, label="threshold")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("log-likelihood (nats)")
-    ax.set_title(f"{task}: alarms in {trace['trial']} ({SKILL_NAMES[trace['skill']]})")
-    ax.legend(loc="lower left", fontsize=8)
-    return fig
-
-
-def grs_figure(task: str, rows: Sequence[dict[str, Any]]) -> Figure:
-    """Per-trial NLL per frame against GRS, coloured by skill level."""
-    fig = Figure(figsize=(5, 4))
-    ax = fig.add_subplot()
-    for skill in SKILLS:
-        group = [r for r in rows if r["skill"] == skill]
-        if group:
-            ax.scatter(
-                [r["grs"] for r in group],
-                [r["nll"] for r in group],
-                s=14,
-                color=_COLOURS[skill],
-                label=SKILL_NAMES[skill],
-            )
-    ax.set_xlabel("GRS")
-    ax.set_ylabel("NLL per frame (nats)")
-    ax.set_title(f"{task}: score vs GRS")
-    ax.legend()
-    return fig
