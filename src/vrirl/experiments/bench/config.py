@@ -1,0 +1,133 @@
+"""What the benchmark runs: ``BenchConfig``, its quick and tiny presets, and the row types
+every part of ``vrirl bench`` returns."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["BenchConfig", "Row", "Stage", "quick_config", "tiny_config"]
+
+Row = dict[str, Any]
+"""A JSON-ready result row."""
+Stage = Callable[[str], None]
+"""Progress callback: called with a short description of the stage starting."""
+
+
+@dataclass
+class BenchConfig:
+    """What the benchmark runs (defaults: the full benchmark on the paper's grid)."""
+
+    dims: int = 4
+    """Comparison grid: dimensions (the paper's 4)."""
+    size: int = 10
+    """Comparison grid: cells per dimension (the paper's 10)."""
+    n_objects: int = 8
+    """Comparison grid: objects (the paper's 8)."""
+    decay: float = 2.0
+    """Comparison grid: emission length scale in cells."""
+    gamma: float = 0.9
+    """Discount factor."""
+    trajectories: int = 200_000
+    """Demonstrated trajectories (the paper's 200 000)."""
+    length: int = 10
+    """Steps per trajectory (the paper's 10)."""
+    beta: float = 5.0
+    """Demonstrator's inverse temperature b: its policy is softmax(b Q*)."""
+    target: float = 0.9
+    """Pearson level for the time-to-accuracy figure."""
+    vr_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the VR function (VRModel's default)."""
+    vr_steps: int = 600
+    """VR updates (fit_irl, full batch, Adam, no early stopping)."""
+    vr_lrs: tuple[float | None, ...] = (None, 3e-2)
+    """VR learning rates tried (None: fit_irl's default)."""
+    deep_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the Deep MaxEnt reward network (the same as the VR function's)."""
+    deep_steps: int = 400
+    """Deep MaxEnt updates per tuning configuration."""
+    deep_lrs: tuple[float, ...] = (3e-3, 1e-2, 3e-2, 1e-1)
+    """Deep MaxEnt Adam learning rates tried."""
+    deep_scales: tuple[float, ...] = (1.0, -1.0)
+    """Deep MaxEnt reward temperatures tried; -1 stands for beta."""
+    linear_steps: int = 200
+    """Linear MaxEnt updates per tuning configuration."""
+    linear_lrs: tuple[float, ...] = (0.05, 0.2, 1.0)
+    """Linear MaxEnt Adam learning rates tried."""
+    scaling_sizes: tuple[int, ...] = (10, 22, 46, 100)
+    """Sides of the 3-D grids of the |S| series (10^3 to 10^6 states)."""
+    scaling_dims: tuple[int, ...] = (2, 3, 4, 5, 6)
+    """Dimensions of the |A| series (3^d actions), each with S near ``scaling_states``."""
+    scaling_states: int = 10_000
+    """S of the |A| series."""
+    scaling_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths in the scaling and roofline series."""
+    timing_steps: int = 12
+    """Timed VR steps per point (median of per-step times after one warm-up step)."""
+    roofline_mib: int = 256
+    """Array size of the copy-bandwidth microbenchmark."""
+    evd: bool = True
+    """Compute the expected value difference of each method's final reward."""
+    seed: int = 0
+    """Seeds the grid, the demonstrations and every initialisation."""
+    device: str = "cpu"
+    """'cpu', 'cuda' or 'auto'."""
+
+    def scales(self) -> list[float]:
+        """``deep_scales`` with -1 replaced by ``beta``, without repeats."""
+        out: list[float] = []
+        for s in self.deep_scales:
+            value = self.beta if s < 0 else float(s)
+            if value not in out:
+                out.append(value)
+        return out
+
+
+def quick_config(**overrides: Any) -> BenchConfig:
+    """About two minutes on two cores: the paper's grid with 50 000 demonstrations, a
+    smaller tuning grid and shorter fits, scaling up to 10^5 states and 243 actions."""
+    base: dict[str, Any] = dict(
+        trajectories=50_000,
+        vr_steps=200,
+        deep_steps=60,
+        deep_lrs=(3e-2,),
+        deep_scales=(1.0, -1.0),
+        linear_steps=30,
+        linear_lrs=(0.2, 1.0),
+        scaling_sizes=(10, 22, 46),
+        scaling_dims=(2, 3, 4, 5),
+        timing_steps=6,
+        roofline_mib=64,
+    )
+    base.update(overrides)
+    return BenchConfig(**base)
+
+
+def tiny_config(**overrides: Any) -> BenchConfig:
+    """Seconds: a 2-D grid of 6 cells, a few steps of everything (for tests)."""
+    base: dict[str, Any] = dict(
+        dims=2,
+        size=6,
+        n_objects=3,
+        decay=1.2,
+        trajectories=300,
+        length=5,
+        vr_steps=8,
+        vr_lrs=(None,),
+        vr_hidden=(8,),
+        deep_hidden=(8,),
+        deep_steps=4,
+        deep_lrs=(1e-2,),
+        deep_scales=(-1.0,),
+        linear_steps=3,
+        linear_lrs=(0.05,),
+        scaling_sizes=(4, 6),
+        scaling_dims=(2, 3),
+        scaling_states=40,
+        scaling_hidden=(8,),
+        timing_steps=3,
+        roofline_mib=1,
+    )
+    base.update(overrides)
+    return BenchConfig(**base)

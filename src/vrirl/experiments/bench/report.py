@@ -1,0 +1,181 @@
+"""The benchmark's results as GitHub markdown tables (``bench.md``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from vrirl.experiments.bench.config import Row
+
+__all__ = ["markdown_report"]
+
+
+def _load(load: Any) -> str:
+    return "n/a" if not load else "/".join(f"{x:.1f}" for x in load)
+
+
+def _fmt(x: Any, digits: int = 3) -> str:
+    if x is None:
+        return "never"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.3e}"
+    return str(x)
+
+
+def _ratio_line(sp: Row, name: str, what: str) -> str:
+    return (
+        f"- to {what} ({sp[f'level_{name}']:.4f}): Deep MaxEnt "
+        f"{_fmt(sp[f'deep_seconds_to_{name}'])} s "
+        f"(step {_fmt(sp[f'deep_steps_to_{name}'])}), VR-IRL {_fmt(sp[f'vr_seconds_to_{name}'])} s "
+        f"(step {_fmt(sp[f'vr_steps_to_{name}'])}): **{_fmt(sp[f'ratio_to_{name}'])}x** measured, "
+        f"{_fmt(sp[f'modelled_ratio_to_{name}'])}x as steps x probed s/step"
+    )
+
+
+def _compare_md(cmp_: Row) -> list[str]:
+    g = cmp_["grid"]
+    target = cmp_["methods"]["vr"]["target"]
+    lines = [
+        "## Time to accuracy",
+        "",
+        f"{g['dims']}-D grid of {g['size']} cells ({g['n_states']} states, {g['n_actions']} "
+        f"actions), {g['n_objects']} objects, {g['trajectories']} trajectories of length "
+        f"{g['length']}, beta {g['beta']:g}; all methods on the same demonstrations, one after "
+        "the other in one process. Fit seconds exclude the per-step evaluations; s / step is "
+        "the median of short fits of the three methods timed in turn. Each method is its "
+        "best configuration (highest Pearson ever reached) of the tuning table below.",
+        "",
+        f"| method | configuration | s / step | s to Pearson {target:g} (step) "
+        "| best Pearson (s, step) | final Pearson | EVD | peak RSS MiB (+ during fit) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in cmp_["methods"].values():
+        conf = ", ".join(f"{k} {v}" for k, v in row["config"].items())
+        lines.append(
+            f"| {row['method']} | {conf} | {_fmt(row['seconds_per_step'])} "
+            f"| {_fmt(row['seconds_to_target'])} ({_fmt(row['steps_to_target'])}) "
+            f"| {row['best_pearson']:.4f} ({_fmt(row['seconds_to_best'])} s, "
+            f"{row['step_of_best']}) | {row['final_pearson']:.4f} | {_fmt(row.get('evd'))} "
+            f"| {row['peak_rss_mib']:.0f} (+{row['peak_extra_mib']:.0f}) |"
+        )
+    sp = cmp_["speedup"]
+    lines += [
+        "",
+        f"Least-squares linear reward on the features: Pearson "
+        f"{g['least_squares_linear_pearson']:.4f} (the ceiling of linear MaxEnt).",
+        "",
+        f"Deep MaxEnt IRL's best Pearson is {sp['deep_best_pearson']:.4f}; a Deep MaxEnt step "
+        f"costs {_fmt(sp['step_cost_ratio'])}x a VR step.",
+        "",
+        _ratio_line(sp, "best", "Deep MaxEnt's best Pearson"),
+        _ratio_line(sp, "99", "99% of it"),
+    ]
+    d = sp.get("vr_default_lr")
+    if d:
+        lines.append(
+            f"- VR-IRL at fit_irl's default learning rate: {_fmt(d['ratio_to_best'])}x "
+            f"(modelled {_fmt(d['modelled_ratio_to_best'])}x) to the best, "
+            f"{_fmt(d['ratio_to_99'])}x (modelled {_fmt(d['modelled_ratio_to_99'])}x) to 99%"
+        )
+    lines += [
+        "",
+        "### Tuning (every configuration tried)",
+        "",
+        "| method | lr | reward scale | best Pearson | at s (step) | final Pearson "
+        f"| s to {target:g} | traced s / step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key in ("vr", "deep_maxent", "maxent"):
+        for row in cmp_["tuning"].get(key, []):
+            c = row["config"]
+            lr = c["lr"] if isinstance(c["lr"], str) else f"{c['lr']:g}"
+            lines.append(
+                f"| {row['method']} | {lr} | {c.get('scale', '-')} "
+                f"| {row['best_pearson']:.4f} | {_fmt(row['seconds_to_best'])} "
+                f"({row['step_of_best']}) | {row['final_pearson']:.4f} "
+                f"| {_fmt(row['seconds_to_target'])} | {_fmt(row['traced_seconds_per_step'])} |"
+            )
+    lines.append("")
+    return lines
+
+
+def markdown_report(results: Row) -> str:
+    """The benchmark's tables as GitHub markdown."""
+    lines: list[str] = ["# vrirl bench", ""]
+    m = results.get("machine", {})
+    lines.append(
+        f"torch {m.get('torch')}, {m.get('threads')} thread(s), {m.get('cpu_count')} "
+        f"CPUs, load average at start {_load(m.get('loadavg'))}, at end "
+        f"{_load(m.get('loadavg_end'))} (the machine was shared with other jobs)."
+    )
+    lines.append("")
+    cmp_ = results.get("compare")
+    if cmp_:
+        lines += _compare_md(cmp_)
+    sc = results.get("scaling")
+    if sc:
+        lines += [
+            "## Seconds per VR step",
+            "",
+            "| series | dims | side | S | A | S*A*K | s / step |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for name in ("states", "actions"):
+            for r in sc[name]:
+                lines.append(
+                    f"| {name} | {r['dims']} | {r['size']} | {r['n_states']} "
+                    f"| {r['n_actions']} | {r['sak']} | {_fmt(r['seconds_per_step'])} |"
+                )
+        lines += [
+            "",
+            f"Fitted exponent of s/step in S*A*K: states series "
+            f"{sc['exponent_states']:.3f}, actions series {sc['exponent_actions']:.3f}, "
+            f"all points {sc['exponent_all']:.3f}; states series from 10^4 states: "
+            f"{_fmt(sc['exponent_states_ge_1e4'])}. Slopes between neighbouring points: "
+            f"states {[round(x, 2) for x in sc['local_exponents_states']]}, actions "
+            f"{[round(x, 2) for x in sc['local_exponents_actions']]}.",
+            "",
+        ]
+    rf = results.get("roofline")
+    if rf:
+        mm = rf["matmul_flops_per_second"]
+        lines += [
+            "## Roofline",
+            "",
+            "Each pass of a step (``vr_step_ops``) at max(FLOPs / matmul rate, bytes / copy "
+            "bandwidth), summed; the matmul rate is the better of the two shapes measured.",
+            "",
+            f"Copy bandwidth {rf['copy_bytes_per_second'] / 1e9:.2f} GB/s; matmul "
+            f"{mm['square'] / 1e9:.1f} GFLOP/s (square), {mm['thin'] / 1e9:.1f} GFLOP/s "
+            f"([rows, 64] @ [64, 64]); network {tuple(rf['hidden'])}.",
+            "",
+            "| dims | side | S | A | GFLOP | MB | roofline s | measured s | measured / roofline "
+            "| roofline s at the thin-GEMM rate |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in rf["points"]:
+            lines.append(
+                f"| {r['dims']} | {r['size']} | {r['n_states']} | {r['n_actions']} "
+                f"| {r['flops'] / 1e9:.3g} | {r['bytes'] / 1e6:.4g} "
+                f"| {_fmt(r['roofline_seconds'])} | {_fmt(r['measured_seconds'])} "
+                f"| {r['ratio']:.2f} | {_fmt(r.get('roofline_thin_seconds'))} |"
+            )
+        lines.append("")
+    mi = results.get("million")
+    if mi:
+        lines += [
+            "## Tabular IRL at scale",
+            "",
+            f"{mi['dims']}-D grid of {mi['size']} cells ({mi['n_states']} states, "
+            f"{mi['n_actions']} actions), {mi['trajectories']} trajectories of length "
+            f"{mi['length']}, network {tuple(mi['hidden'])}, {mi['threads']} thread(s).",
+            "",
+            "| setup s | s / step | s to Pearson "
+            f"{mi['target']:g} (step) | best Pearson | peak RSS MiB (process / fit) |",
+            "|---:|---:|---:|---:|---:|",
+            f"| {mi['setup_seconds']:.0f} | {_fmt(mi['seconds_per_step'])} "
+            f"| {_fmt(mi['seconds_to_target'])} ({_fmt(mi['steps_to_target'])}) "
+            f"| {mi['best_pearson']:.4f} | {mi['process_peak_rss_mib']:.0f} / "
+            f"{mi['fit_peak_rss_mib']:.0f} |",
+            "",
+        ]
+    return "\n".join(lines)

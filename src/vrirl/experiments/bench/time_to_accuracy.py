@@ -1,0 +1,350 @@
+"""The time-to-accuracy comparison: VR-IRL against linear and Deep MaxEnt IRL on one grid
+and one set of demonstrations.
+
+``compare`` fits, one after the other in one process, VR-IRL (Algorithm 2, ``fit_irl``),
+linear MaxEnt IRL (Ziebart et al. 2008) and Deep MaxEnt IRL (Wulfmeier et al. 2016), both
+through ``fit_maxent``. The Pearson correlation of the recovered reward with the true one is
+recorded after every gradient step against wall time *spent in the fit* (the evaluations
+are timed and subtracted), so time-to-accuracy compares optimisation alone. The baselines
+are tuned: a learning-rate grid, and for Deep MaxEnt the reward's temperature (see
+``ScaledDeepMaxEnt``); the best configuration is reported beside the whole grid.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from vrirl.baselines.maxent import MaxEntIRL, fit_maxent
+from vrirl.envs.grid import ObjectGrid
+from vrirl.experiments.bench.baselines import ScaledDeepMaxEntIRL
+from vrirl.experiments.bench.config import BenchConfig, Row, Stage
+from vrirl.experiments.bench.probes import PeakMemory
+from vrirl.experiments.bench.tracing import Trace, Tracer, step_seconds
+from vrirl.fit import fit_irl
+from vrirl.metrics import pearson
+from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
+from vrirl.vr import VRModel
+
+__all__ = ["Fit", "compare", "least_squares_ceiling"]
+
+
+def least_squares_ceiling(grid: ObjectGrid) -> float:
+    """Pearson of the best linear reward: least squares of the true reward on the
+    (distance) features with an intercept. Linear MaxEnt cannot exceed it."""
+    phi = grid.mdp.features[: grid.mdp.n_states].double().cpu().numpy()
+    x = np.column_stack([phi, np.ones(len(phi))])
+    y = grid.reward.numpy()
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    return pearson(x @ coef, y)
+
+
+def _evd(grid: ObjectGrid, reward: torch.Tensor) -> float:
+    """Expected value difference (vrirl.metrics), with the optimal value read once from
+    the grid: ``mean_s V*(s) - V^{greedy(r)}(s)`` under the true reward."""
+    mdp = grid.mdp
+    _, q_rec = value_iteration(mdp, reward.detach().double().cpu())
+    v_pi = policy_evaluation(mdp, grid.reward, greedy_policy(q_rec))
+    return float((grid.v - v_pi).mean())
+
+
+def _demos(cfg: BenchConfig) -> tuple[ObjectGrid, torch.Tensor, torch.Tensor]:
+    grid = ObjectGrid(cfg.dims, cfg.size, cfg.n_objects, 0.0, cfg.decay, cfg.gamma, cfg.seed)
+    states, actions = grid.sample_demos(cfg.trajectories, cfg.length, cfg.beta, seed=cfg.seed)
+    return grid, states, actions
+
+
+Fit = tuple[Row, torch.Tensor, Trace]
+
+
+def _fit_vr(
+    cfg: BenchConfig,
+    grid: ObjectGrid,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    lr: float | None,
+    on_row: Callable[[Row], None] | None,
+) -> Fit:
+    """VR-IRL traced at every step: ``fit_irl`` full batch, no hold-out, ``cfg.vr_steps``."""
+    model = VRModel(grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed)
+    tracer = Tracer(grid.reward.to(model.device), on_row)
+    kwargs = {} if lr is None else {"lr": lr}
+    with PeakMemory() as mem:
+        t0 = time.perf_counter()
+        fit_irl(
+            model,
+            states,
+            actions,
+            beta=cfg.beta,
+            steps=cfg.vr_steps,
+            holdout=0.0,
+            eval_fn=tracer.eval_fn,
+            eval_every=1,
+            seed=cfg.seed,
+            callback=tracer.callback,
+            **kwargs,
+        )
+        call_seconds = time.perf_counter() - t0
+    with torch.no_grad():
+        r = model.reward().detach().cpu()
+    config = {
+        "hidden": list(cfg.vr_hidden),
+        "lr": "default (1e-2)" if lr is None else lr,
+        "steps": cfg.vr_steps,
+    }
+    row: Row = {
+        "method": "VR-IRL",
+        "config": config,
+        "fit_call_seconds": call_seconds - tracer.overhead,
+        **mem.as_dict(),
+    }
+    return row, r, tracer.trace
+
+
+def _maxent_model(cfg: BenchConfig, grid: ObjectGrid, deep: bool, scale: float) -> MaxEntIRL:
+    if deep:
+        return ScaledDeepMaxEntIRL(
+            grid.mdp, hidden=cfg.deep_hidden, scale=scale, device=cfg.device, seed=cfg.seed
+        )
+    return MaxEntIRL(grid.mdp, device=cfg.device, seed=cfg.seed)
+
+
+def _fit_maxent(
+    cfg: BenchConfig,
+    grid: ObjectGrid,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    deep: bool,
+    lr: float,
+    scale: float,
+    on_row: Callable[[Row], None] | None,
+) -> Fit:
+    """(Deep) MaxEnt IRL traced at every step through ``fit_maxent`` (Adam)."""
+    model = _maxent_model(cfg, grid, deep, scale)
+    tracer = Tracer(grid.reward.to(model.device), on_row)
+    steps = cfg.deep_steps if deep else cfg.linear_steps
+    with PeakMemory() as mem:
+        t0 = time.perf_counter()
+        fit_maxent(
+            model,
+            states,
+            actions,
+            steps=steps,
+            lr=lr,
+            eval_fn=tracer.eval_fn,
+            eval_every=1,
+            callback=tracer.callback,
+            seed=cfg.seed,
+        )
+        call_seconds = time.perf_counter() - t0
+    with torch.no_grad():
+        r = model.reward().detach().cpu()
+    config: Row = {"lr": lr, "scale": scale if deep else "learned (linear w)", "steps": steps}
+    if deep:
+        config["hidden"] = list(cfg.deep_hidden)
+    row: Row = {
+        "method": "Deep MaxEnt IRL" if deep else "MaxEnt IRL",
+        "config": config,
+        "fit_call_seconds": call_seconds - tracer.overhead,
+        **mem.as_dict(),
+    }
+    return row, r, tracer.trace
+
+
+def _summarise(row: Row, trace: Trace, target: float) -> Row:
+    """Add the trace's figures to ``row``: best Pearson (when, at which step), final
+    Pearson, time and step to ``target``, and the traced seconds per step."""
+    best, t_best, s_best = trace.best()
+    row.update(
+        {
+            "best_pearson": best,
+            "seconds_to_best": t_best,
+            "step_of_best": s_best,
+            "final_pearson": trace.pearson[-1],
+            "seconds_to_target": trace.first_time(target),
+            "steps_to_target": trace.first_step(target),
+            "target": target,
+            "traced_seconds_per_step": trace.seconds[-1] / max(trace.steps[-1], 1),
+        }
+    )
+    return row
+
+
+def _tune(
+    runs: Sequence[Callable[[], Fit]], target: float, stage: Stage, labels: Sequence[str]
+) -> tuple[Fit, list[Row], list[Fit]]:
+    """Run every configuration; keep the one with the highest Pearson ever reached.
+
+    Returns ``(best fit, table of every configuration, every fit)``.
+    """
+    fits: list[Fit] = []
+    for run, label in zip(runs, labels, strict=True):
+        stage(label)
+        row, r, trace = run()
+        _summarise(row, trace, target)
+        fits.append((row, r, trace))
+    table = [{k: v for k, v in f[0].items() if k != "trace"} for f in fits]
+    best = max(fits, key=lambda f: f[0]["best_pearson"])
+    return best, table, fits
+
+
+def _probe_costs(
+    cfg: BenchConfig,
+    grid: ObjectGrid,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    chosen: dict[str, Row],
+    rounds: int = 3,
+) -> dict[str, float]:
+    """Seconds per gradient step of each chosen configuration, without evaluations.
+
+    The three methods are timed in turn, ``rounds`` times over, so that a change in the
+    machine's load touches all of them alike; each figure is the median over rounds of
+    the median per-step time of a short fit (its first step skipped).
+    """
+    n_vr = max(3, min(2 * cfg.timing_steps, cfg.vr_steps))
+    n_me = max(3, min(cfg.timing_steps, cfg.deep_steps))
+    samples: dict[str, list[float]] = {k: [] for k in chosen}
+    for _ in range(rounds):
+        for key, row in chosen.items():
+            c = row["config"]
+            if key == "vr":
+                model = VRModel(grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed)
+                kw = {} if isinstance(c["lr"], str) else {"lr": c["lr"]}
+                res = fit_irl(
+                    model,
+                    states,
+                    actions,
+                    beta=cfg.beta,
+                    steps=n_vr,
+                    holdout=0.0,
+                    eval_every=1,
+                    seed=cfg.seed,
+                    **kw,
+                )
+            else:
+                deep = key == "deep_maxent"
+                model = _maxent_model(cfg, grid, deep, c["scale"] if deep else 1.0)
+                res = fit_maxent(model, states, actions, steps=n_me, lr=c["lr"], eval_every=1)
+            samples[key].append(step_seconds(res.history))
+    return {k: float(np.median(v)) for k, v in samples.items()}
+
+
+def _speedup(vr: Fit, deep: Fit, cost: dict[str, float]) -> Row:
+    """VR's time to Deep MaxEnt's best Pearson against Deep MaxEnt's own, measured on the
+    traces and modelled as steps x (probed seconds per step)."""
+    vr_tr, deep_tr = vr[2], deep[2]
+    deep_best, _, deep_s = deep_tr.best()
+    out: Row = {
+        "deep_best_pearson": deep_best,
+        "deep_step_of_best": deep_s,
+        "step_cost_ratio": cost["deep_maxent"] / cost["vr"],
+    }
+    for name, level in (("best", deep_best), ("99", 0.99 * deep_best)):
+        d_t, v_t = deep_tr.first_time(level), vr_tr.first_time(level)
+        d_s, v_s = deep_tr.first_step(level), vr_tr.first_step(level)
+        out[f"level_{name}"] = level
+        out[f"deep_seconds_to_{name}"] = d_t
+        out[f"vr_seconds_to_{name}"] = v_t
+        out[f"deep_steps_to_{name}"] = d_s
+        out[f"vr_steps_to_{name}"] = v_s
+        out[f"ratio_to_{name}"] = d_t / v_t if (d_t is not None and v_t) else None
+        out[f"modelled_ratio_to_{name}"] = (
+            (d_s * cost["deep_maxent"]) / (v_s * cost["vr"]) if (d_s and v_s) else None
+        )
+    out["ratio_to_deep_best"] = out["ratio_to_best"]
+    return out
+
+
+def compare(
+    cfg: BenchConfig, on_stage: Stage | None = None, on_row: Callable[[Row], None] | None = None
+) -> Row:
+    """VR-IRL vs MaxEnt vs Deep MaxEnt on one grid and one set of demonstrations.
+
+    Every configuration of every method (``vr_lrs``; ``deep_lrs`` x ``scales()``;
+    ``linear_lrs``) is fitted in turn and traced at every step; each method is represented
+    by its configuration with the highest Pearson ever reached (an oracle choice that
+    favours the baselines, whose Pearson peaks and then falls).
+
+    Returns a dict with ``grid`` (sizes, the least-squares ceiling of a linear reward),
+    ``methods`` (per chosen configuration: probed seconds per step, fit seconds to the
+    target and to the best Pearson, best and final Pearson, EVD, peak RSS, the trace),
+    ``tuning`` (every configuration tried) and ``speedup`` (VR's time to Deep MaxEnt's
+    best Pearson against Deep MaxEnt's own; also for VR at its default learning rate).
+    """
+    stage = on_stage or (lambda _t: None)
+    stage("compare: grid, value iteration, demonstrations")
+    t0 = time.perf_counter()
+    grid, states, actions = _demos(cfg)
+    _ = grid.v  # value iteration once, outside every timed fit
+    info: Row = {
+        "dims": cfg.dims,
+        "size": cfg.size,
+        "n_objects": cfg.n_objects,
+        "decay": cfg.decay,
+        "gamma": cfg.gamma,
+        "n_states": grid.mdp.n_states,
+        "n_actions": grid.mdp.n_actions,
+        "trajectories": cfg.trajectories,
+        "length": cfg.length,
+        "beta": cfg.beta,
+        "setup_seconds": time.perf_counter() - t0,
+        "least_squares_linear_pearson": least_squares_ceiling(grid),
+    }
+
+    def vr_run(lr: float | None) -> Callable[[], Fit]:
+        return lambda: _fit_vr(cfg, grid, states, actions, lr, on_row)
+
+    def me_run(deep: bool, lr: float, scale: float) -> Callable[[], Fit]:
+        return lambda: _fit_maxent(cfg, grid, states, actions, deep, lr, scale, on_row)
+
+    vr_lrs = list(cfg.vr_lrs)
+    vr_runs = [vr_run(lr) for lr in vr_lrs]
+    vr_labels = [f"compare: VR-IRL lr {'default' if lr is None else f'{lr:g}'}" for lr in vr_lrs]
+    deep_grid = [(lr, sc) for sc in cfg.scales() for lr in cfg.deep_lrs]
+    fits: dict[str, Fit] = {}
+    tuning: dict[str, list[Row]] = {}
+    fits["vr"], tuning["vr"], vr_fits = _tune(vr_runs, cfg.target, stage, vr_labels)
+    # The default-rate run, for the speed-up at fit_irl's own settings.
+    vr_default = vr_fits[vr_lrs.index(None)] if None in vr_lrs and len(vr_lrs) > 1 else None
+    fits["deep_maxent"], tuning["deep_maxent"], _ = _tune(
+        [me_run(True, lr, sc) for lr, sc in deep_grid],
+        cfg.target,
+        stage,
+        [f"compare: Deep MaxEnt lr {lr:g} scale {sc:g}" for lr, sc in deep_grid],
+    )
+    fits["maxent"], tuning["maxent"], _ = _tune(
+        [me_run(False, lr, 1.0) for lr in cfg.linear_lrs],
+        cfg.target,
+        stage,
+        [f"compare: MaxEnt lr {lr:g}" for lr in cfg.linear_lrs],
+    )
+    stage("compare: seconds per step, interleaved")
+    chosen = {k: f[0] for k, f in fits.items()}
+    cost = _probe_costs(cfg, grid, states, actions, chosen)
+    methods: dict[str, Row] = {}
+    for key, (row, r, trace) in fits.items():
+        row["seconds_per_step"] = cost[key]
+        row["trace"] = trace.as_dict()
+        if cfg.evd:
+            stage(f"compare: expected value difference ({row['method']})")
+            row["evd"] = _evd(grid, r)
+        methods[key] = row
+    speedup = _speedup(fits["vr"], fits["deep_maxent"], cost)
+    if vr_default is not None:
+        default = _speedup(vr_default, fits["deep_maxent"], cost)
+        speedup["vr_default_lr"] = {
+            k: default[k]
+            for k in (
+                "vr_seconds_to_best",
+                "vr_steps_to_best",
+                "ratio_to_best",
+                "ratio_to_99",
+                "modelled_ratio_to_best",
+                "modelled_ratio_to_99",
+            )
+        }
+    return {"grid": info, "methods": methods, "tuning": tuning, "speedup": speedup}
