@@ -8,6 +8,7 @@ import torch
 
 from conftest import random_mdp
 from vrirl import LogSumExp, VRModel, value_iteration
+from vrirl.transitions import TabularTransitions, Transitions
 
 
 def _set_linear(model: VRModel, w: list[float], b: float) -> None:
@@ -158,3 +159,61 @@ def test_bad_states_and_options_are_refused():
         VRModel(random_mdp(), activation="sigmoidal")
     with pytest.raises(ValueError, match="hidden"):
         VRModel(random_mdp(), hidden=(0,))
+
+
+class _Wrapped:
+    """A user's transition model: not a TabularMDP, only the ``Transitions`` members."""
+
+    is_tabular = True
+
+    def __init__(self, mdp):
+        self.inner = TabularTransitions(mdp)
+        self.mdp, self.gamma, self.asked = mdp, mdp.gamma, 0
+
+    def inputs(self):
+        return self.inner.inputs()
+
+    def states(self, states):
+        return self.inner.states(states)
+
+    def f(self, net, inputs=None):
+        return self.inner.f(net, inputs)
+
+    def f_at(self, net, states):
+        return self.inner.f_at(net, states)
+
+    def q(self, model, states):
+        self.asked += 1
+        return self.inner.q(model, states)
+
+    def to(self, device):
+        return self
+
+    def payload(self):
+        return self.inner.payload()
+
+
+def test_a_users_transitions_plug_in_and_are_asked_for_q():
+    mdp = random_mdp(n_states=7, n_actions=3, k=2, seed=4)
+    plugged = _Wrapped(mdp)
+    assert isinstance(plugged, Transitions)
+    a, b = VRModel(mdp, hidden=(5,), device="cpu"), VRModel(plugged, hidden=(5,), device="cpu")
+    assert b.transitions is plugged
+    for name in ("q", "value", "reward"):
+        assert torch.equal(getattr(a, name)(), getattr(b, name)()), name
+    assert torch.equal(a.q([1, 6]), b.q([1, 6]))
+    assert plugged.asked == 4  # q, value, reward and q([1, 6]) each asked it once
+    with pytest.raises(TypeError, match="mdp: expected a TabularMDP"):
+        VRModel(object(), device="cpu")
+
+
+def test_a_users_backup_works_wherever_a_name_does():
+    class Mean:
+        def __call__(self, q, dim=-1):
+            return q.mean(dim)
+
+    mdp = random_mdp(n_states=5, n_actions=4, k=1, seed=2)
+    model = VRModel(mdp, hidden=(), backup=Mean(), device="cpu")
+    q = model.q()
+    assert torch.allclose(model.value(), q.mean(-1))
+    assert torch.allclose(model.reward(), model.f()[:5] - mdp.gamma * q.mean(-1))
