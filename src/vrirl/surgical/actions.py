@@ -1,0 +1,100 @@
+"""The action set: per-frame accelerations standardised and clustered by mini-batch k-means.
+
+Every trial's frames are clustered (no skill label is used: the paper builds its dynamics
+from unlabelled data) into ``n_actions`` centroids; a frame's action is its nearest
+centroid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from sklearn.cluster import MiniBatchKMeans
+
+from vrirl.distributed import current
+
+__all__ = ["ActionSpace", "fit_action_space"]
+
+
+@dataclass
+class ActionSpace:
+    """Acceleration clusters: ``centroids [A, m]`` in units standardised by ``mean, std [m]``.
+
+    ``accelerations`` gives the centroids in physical units (m/s^2 and rad/s^2).
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    centroids: np.ndarray
+
+    @property
+    def n_actions(self) -> int:
+        """A, the number of actions."""
+        return int(self.centroids.shape[0])
+
+    @property
+    def accelerations(self) -> np.ndarray:
+        """The centroids in physical units, ``float64 [A, m]``."""
+        return self.centroids * self.std + self.mean
+
+    def standardise(self, acc: np.ndarray) -> np.ndarray:
+        """Accelerations ``[N, m]`` in the clustering's standardised units."""
+        return (np.asarray(acc, dtype=np.float64) - self.mean) / self.std
+
+    def assign(self, acc: np.ndarray, batch: int = 8192) -> np.ndarray:
+        """The nearest centroid of each acceleration ``[N, m]`` -> ``int64 [N]``."""
+        z = torch.as_tensor(self.standardise(acc), dtype=torch.float64)
+        cent = torch.as_tensor(self.centroids, dtype=torch.float64)
+        out = [torch.cdist(z[i : i + batch], cent).argmin(1) for i in range(0, len(z), batch)]
+        return torch.cat(out).numpy() if out else np.zeros(0, dtype=np.int64)
+
+
+def fit_action_space(
+    accelerations: Sequence[np.ndarray],
+    n_actions: int = 256,
+    seed: int = 0,
+    batch_size: int = 4096,
+) -> ActionSpace:
+    """Standardise accelerations and cluster them into ``n_actions`` centroids.
+
+    ``accelerations``: one ``[T_i - 1, m]`` array per trial (all trials, unlabelled).
+    Uses scikit-learn's ``MiniBatchKMeans`` (``random_state=seed``), which scales to the
+    paper's 10 000 clusters over a task's ~60 000 frames. Under a ``torch.distributed``
+    process group of several ranks (all passing the same accelerations) rank 0 clusters and
+    broadcasts its centroids, so every rank has the same action space.
+    """
+    acc = np.concatenate([np.asarray(a, dtype=np.float64) for a in accelerations])
+    if isinstance(n_actions, bool) or int(n_actions) < 1:
+        raise ValueError(f"n_actions: expected a positive integer, got {n_actions!r}")
+    if acc.shape[0] < n_actions:
+        raise ValueError(
+            f"n_actions: {n_actions} clusters need at least as many frames, got {acc.shape[0]}"
+        )
+    mean = acc.mean(0)
+    std = acc.std(0)
+    std = np.where(std > 0, std, 1.0)
+    z = (acc - mean) / std
+    info = current()
+    centroids = np.zeros((int(n_actions), z.shape[1]), dtype=np.float64)
+    if info.is_main:
+        km = MiniBatchKMeans(
+            n_clusters=int(n_actions),
+            random_state=int(seed),
+            batch_size=int(batch_size),
+            n_init=3,
+            max_no_improvement=20,
+        )
+        km.fit(z)
+        centroids = km.cluster_centers_.astype(np.float64)
+    if info.active:
+        # The seed alone need not give equal clusters on every rank (threaded reductions
+        # round differently), and the other ranks would only repeat rank 0's work.
+        dev = torch.device("cuda", torch.cuda.current_device()) if info.backend == "nccl" else None
+        cent = torch.as_tensor(centroids, device=dev or "cpu")
+        dist.broadcast(cent, 0)
+        centroids = cent.cpu().numpy()
+    return ActionSpace(mean=mean, std=std, centroids=centroids)
