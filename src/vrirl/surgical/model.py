@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,42 +33,28 @@ import numpy as np
 import torch
 
 from vrirl.continuous import fit_irl_continuous
-from vrirl.datasets.jigsaws import FRAME_RATE, Trial
-from vrirl.dynamics import iter_q
-from vrirl.equations import boltzmann_log_prob
+from vrirl.datasets.jigsaws import Trial
 from vrirl.report import atomic_torch_save, atomic_write_json
 from vrirl.result import FitResult
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig, config_dict
 from vrirl.surgical.physics import SurgicalPhysics
+from vrirl.surgical.scoring import (
+    TrialScore,
+    alarm_threshold,
+    baseline_log_prob,
+    score_frames,
+    taken_log_prob,
+)
 from vrirl.surgical.state import trial_pairs
 from vrirl.vr import VRModel
 
-__all__ = ["SurgicalModel", "TrialScore"]
+__all__ = ["SurgicalModel"]
 
 _FORMAT = "vrirl.SurgicalModel/1"
 
 
 # ------------------------------------------------------------------------------ model
-@dataclass
-class TrialScore:
-    """Per-frame scores of one trial under a model (arrays ``[T-1]``) and their summary.
-
-    ``alarms`` marks frames whose ``logp`` is below the model's ``threshold``.
-    """
-
-    name: str
-    logp: np.ndarray
-    baseline_logp: np.ndarray
-    rank: np.ndarray
-    accel_err_mode: np.ndarray
-    accel_err_mean: np.ndarray
-    accel_err_floor: np.ndarray
-    alarms: np.ndarray
-    threshold: float = -math.inf
-    summary: dict[str, float] = field(default_factory=dict)
-
-
 class SurgicalModel:
     """State spec, action set, physics and VR function: fit on experts, score anyone.
 
@@ -141,8 +126,7 @@ class SurgicalModel:
     @property
     def baseline_logp(self) -> np.ndarray:
         """State-free log-probabilities of each action: expert frequencies, add-one smoothed."""
-        c = self.baseline_counts + 1.0
-        return np.log(c / c.sum())
+        return baseline_log_prob(self.baseline_counts)
 
     # ----------------------------------------------------------------------- fit
     def fit(
@@ -186,108 +170,36 @@ class SurgicalModel:
             max_memory_mb=cfg.max_memory_mb,
         )
         logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
-        self.alarm_threshold = float(np.quantile(logp.double().numpy(), cfg.alarm_quantile))
+        self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
         return result
 
     # --------------------------------------------------------------------- scoring
     def log_prob(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Eq. 9 at the taken actions, ``log P(a_t | x_t)`` per frame ``[M]`` (CPU)."""
-        beta = self.config.beta
-        out = []
-        acts = actions.to(self.vr.device)
-        for sl, q in iter_q(self.vr, states, max_memory_mb=self.config.max_memory_mb):
-            logp = boltzmann_log_prob(q, beta)
-            out.append(logp.gather(1, acts[sl, None]).squeeze(1).cpu())
-        return torch.cat(out) if out else torch.zeros(0)
+        return taken_log_prob(self.vr, states, actions, self.config.beta, self.config.max_memory_mb)
 
     def score(self, trial: Trial, ks: Sequence[int] = (1, 10, 100)) -> TrialScore:
         """Per-frame and summary scores of one trial under this model.
 
-        Summary keys: ``nll`` (eq. 11 per frame), ``baseline_nll`` (state-free expert
-        frequencies), ``nll_gain = baseline_nll - nll`` (nats/frame, > 0: the states help),
-        ``nll_ratio``, ``top<k>`` hit rates (the observed cluster among the k most probable),
-        ``rank_pct`` (mean rank / A; 0.5 is chance), ``accel_err_mode`` / ``accel_err_mean``
-        (distance, in standardised acceleration units, from the observed acceleration to the
-        most probable centroid / to the policy's mean acceleration), ``accel_err_floor``
-        (to the observed frame's own centroid: the quantisation floor), the same for the
-        state-free baseline, ``alarms_per_min`` (runs of alarm frames per minute),
-        ``alarm_frac`` and ``minutes``.
+        The summary's keys (NLL and its state-free baseline, ``top<k>`` hit rates for the
+        ``ks`` below A, rank, acceleration errors, alarms) are listed in
+        ``vrirl.surgical.scoring.summarise``.
         """
         x, a = self.pairs(trial)
         _, acc = trial_pairs(trial, self.spec, self.physics.dt)
-        z_obs = torch.as_tensor(self.action_space.standardise(acc), dtype=torch.float32)
-        cent = torch.as_tensor(self.action_space.centroids, dtype=torch.float32)
-        n = len(a)
-        logp = torch.zeros(n)
-        rank = torch.zeros(n, dtype=torch.int64)
-        err_mode, err_mean = torch.zeros(n), torch.zeros(n)
-        beta = self.config.beta
-        if n:
-            dev = self.vr.device
-            cent_d = cent.to(dev)
-            for sl, q in iter_q(self.vr, x, max_memory_mb=self.config.max_memory_mb):
-                lp = boltzmann_log_prob(q, beta)
-                taken = lp.gather(1, a[sl, None].to(dev))
-                logp[sl] = taken.squeeze(1).cpu()
-                # Rank 0 is the most probable action; ties count in the frame's favour.
-                rank[sl] = (lp > taken).sum(1).cpu()
-                z = z_obs[sl].to(dev)
-                err_mode[sl] = (cent_d[lp.argmax(1)] - z).norm(dim=1).cpu()
-                err_mean[sl] = (lp.exp() @ cent_d - z).norm(dim=1).cpu()
-        base = torch.as_tensor(self.baseline_logp, dtype=torch.float32)
-        base_lp = base[a]
-        floor = (cent[a] - z_obs).norm(dim=1)
-        alarms = logp < self.alarm_threshold
-        s = TrialScore(
-            name=trial.name,
-            logp=logp.numpy(),
-            baseline_logp=base_lp.numpy(),
-            rank=rank.numpy(),
-            accel_err_mode=err_mode.numpy(),
-            accel_err_mean=err_mean.numpy(),
-            accel_err_floor=floor.numpy(),
-            alarms=alarms.numpy(),
+        return score_frames(
+            self.vr,
+            self.action_space,
+            x,
+            a,
+            acc,
+            self.baseline_logp,
+            beta=self.config.beta,
             threshold=self.alarm_threshold,
+            max_memory_mb=self.config.max_memory_mb,
+            name=trial.name,
+            ks=ks,
         )
-        s.summary = self._summarise(s, ks, z_obs, cent, base)
-        return s
-
-    def _summarise(
-        self,
-        s: TrialScore,
-        ks: Sequence[int],
-        z_obs: torch.Tensor,
-        cent: torch.Tensor,
-        base: torch.Tensor,
-    ) -> dict[str, float]:
-        n = len(s.logp)
-        n_actions = self.action_space.n_actions
-        minutes = (n + 1) / FRAME_RATE / 60.0
-        nan = float("nan")
-        out: dict[str, float] = {"frames": float(n), "minutes": minutes}
-        if n == 0:
-            return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan}
-        nll, b_nll = float(-s.logp.mean()), float(-s.baseline_logp.mean())
-        out.update(
-            nll=nll,
-            baseline_nll=b_nll,
-            nll_gain=b_nll - nll,
-            nll_ratio=nll / b_nll if b_nll > 0 else nan,
-        )
-        for k in ks:
-            if k < n_actions:
-                out[f"top{k}"] = float((s.rank < k).mean())
-        out["rank_pct"] = float((s.rank / n_actions).mean())
-        out["accel_err_mode"] = float(s.accel_err_mode.mean())
-        out["accel_err_mean"] = float(s.accel_err_mean.mean())
-        out["accel_err_floor"] = float(s.accel_err_floor.mean())
-        p_base = base.exp()
-        out["baseline_accel_err_mode"] = float((cent[base.argmax()] - z_obs).norm(dim=1).mean())
-        out["baseline_accel_err_mean"] = float((p_base @ cent - z_obs).norm(dim=1).mean())
-        starts = int(np.sum(s.alarms & ~np.concatenate(([False], s.alarms[:-1]))))
-        out["alarms_per_min"] = starts / minutes
-        out["alarm_frac"] = float(s.alarms.mean())
-        return out
 
     # ---------------------------------------------------------------- persistence
     def save(self, directory: str | Path) -> Path:
