@@ -1,10 +1,41 @@
-"""The surgical pipeline: JIGSAWS kinematics as a continuous MDP with known physics."""
+"""The surgical pipeline: JIGSAWS kinematics as a continuous MDP with known physics.
+
+State ``x``: the slave arms' (PSML, PSMR) positions, rotation matrices, linear and angular
+velocities and grippers, 2 x 19 = 38 numbers as in the seed paper (``StateSpec`` selects
+other columns). Action: the per-frame linear and angular accelerations of both arms,
+
+    a_t = (v_{t+1} - v_t) / dt,    alpha_t = (w_{t+1} - w_t) / dt        (12 numbers),
+
+standardised and clustered with mini-batch k-means into ``n_actions`` centroids over every
+trial's frames; no skill label is used, as the paper builds its dynamics from unlabelled
+data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
+
+    p' = p + v dt + a dt^2 / 2,   v' = v + a dt,   w' = w + alpha dt,
+    R' = R exp([w]x dt)  (the current w, so R' depends on x only),   gripper carried,
+
+so ``Q*(x, a) = f(g(x) + G u_a)`` (eq. 6) takes the factored fast path of
+``vrirl.dynamics``. ``SurgicalModel`` bundles the state spec, the action set, the physics
+and the VR function fitted by maximum likelihood (eqs. 9, 11), and scores trials: negative
+log-likelihood per frame beside a state-free baseline (the expert action frequencies),
+top-k hit rates, the distance between predicted and observed accelerations, and per-frame
+alarms where an action is improbable under the expert model.
+
+Modules, each importing only those above it:
+
+    state.py        StateSpec, DT; a trial's states and accelerations
+    actions.py      ActionSpace; fit_action_space (k-means over accelerations)
+    physics.py      expm_so3; SurgicalPhysics (the affine transition model)
+    config.py       SurgicalConfig; its JSON form
+    scoring.py      TrialScore; per-trial scoring and its summary
+    persistence.py  save / load of a pipeline folder
+    model.py        SurgicalModel: build, fit, and the calls into scoring and persistence
+"""
 
 from vrirl.surgical.actions import ActionSpace, fit_action_space
 from vrirl.surgical.config import SurgicalConfig
 from vrirl.surgical.config import config_dict as _config_dict  # noqa: F401
-from vrirl.surgical.model import _FORMAT as _FORMAT
 from vrirl.surgical.model import SurgicalModel
+from vrirl.surgical.persistence import FORMAT as _FORMAT  # noqa: F401
 from vrirl.surgical.physics import SurgicalPhysics, expm_so3
 from vrirl.surgical.physics import _skew as _skew
 from vrirl.surgical.scoring import TrialScore

@@ -1,29 +1,13 @@
-"""The surgical pipeline: JIGSAWS kinematics as a continuous MDP with known physics.
+"""The surgical estimator: ``SurgicalModel`` builds, fits and delegates scoring and saving.
 
-State ``x``: the slave arms' (PSML, PSMR) positions, rotation matrices, linear and angular
-velocities and grippers, 2 x 19 = 38 numbers as in the seed paper (``StateSpec`` selects
-other columns). Action: the per-frame linear and angular accelerations of both arms,
-
-    a_t = (v_{t+1} - v_t) / dt,    alpha_t = (w_{t+1} - w_t) / dt        (12 numbers),
-
-standardised and clustered with mini-batch k-means into ``n_actions`` centroids over every
-trial's frames; no skill label is used, as the paper builds its dynamics from unlabelled
-data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
-
-    p' = p + v dt + a dt^2 / 2,   v' = v + a dt,   w' = w + alpha dt,
-    R' = R exp([w]x dt)  (the current w, so R' depends on x only),   gripper carried,
-
-so ``Q*(x, a) = f(g(x) + G u_a)`` (eq. 6) takes the factored fast path of
-``vrirl.continuous``. ``SurgicalModel`` bundles the state spec, the action set, the physics
-and the VR function fitted by maximum likelihood (eqs. 9, 11), and scores trials: negative
-log-likelihood per frame beside a state-free baseline (the expert action frequencies),
-top-k hit rates, the distance between predicted and observed accelerations, and per-frame
-alarms where an action is improbable under the expert model.
+It bundles the state spec, the action set, the physics and the VR function, which it fits
+by maximum likelihood on expert trials (eqs. 9, 11, through ``fit_irl_continuous``).
+Scoring is ``vrirl.surgical.scoring``'s and saving ``vrirl.surgical.persistence``'s; the
+class holds the pieces and passes them on.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -34,10 +18,10 @@ import torch
 
 from vrirl.continuous import fit_irl_continuous
 from vrirl.datasets.jigsaws import Trial
-from vrirl.report import atomic_torch_save, atomic_write_json
 from vrirl.result import FitResult
 from vrirl.surgical.actions import ActionSpace
-from vrirl.surgical.config import SurgicalConfig, config_dict
+from vrirl.surgical.config import SurgicalConfig
+from vrirl.surgical.persistence import SavedPipeline, load_pipeline, save_pipeline
 from vrirl.surgical.physics import SurgicalPhysics
 from vrirl.surgical.scoring import (
     TrialScore,
@@ -49,12 +33,9 @@ from vrirl.surgical.scoring import (
 from vrirl.surgical.state import trial_pairs
 from vrirl.vr import VRModel
 
-__all__ = ["SurgicalModel"]
-
-_FORMAT = "vrirl.SurgicalModel/1"
+__all__ = ["SurgicalModel", "epoch_schedule"]
 
 
-# ------------------------------------------------------------------------------ model
 class SurgicalModel:
     """State spec, action set, physics and VR function: fit on experts, score anyone.
 
@@ -144,15 +125,8 @@ class SurgicalModel:
         the training frames' log-likelihoods.
         """
         cfg = self.config
-        pairs = [self.pairs(t) for t in trials]
-        states = [p[0] for p in pairs if len(p[1])]
-        actions = [p[1] for p in pairs if len(p[1])]
-        n_frames = sum(len(a) for a in actions)
-        if n_frames == 0:
-            raise ValueError("trials: no (state, action) pairs to fit")
-        n_train = n_frames - round(cfg.holdout * n_frames)
-        batch = min(cfg.batch_size, max(n_train, 1))
-        per_epoch = max(1, n_train // batch)
+        states, actions = self._training_pairs(trials)
+        batch, per_epoch = epoch_schedule(sum(len(a) for a in actions), cfg.holdout, cfg.batch_size)
         wrapped = None if eval_fn is None else (lambda _vr: eval_fn(self))
         result = fit_irl_continuous(
             self.vr,
@@ -172,6 +146,17 @@ class SurgicalModel:
         logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
         self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
         return result
+
+    def _training_pairs(
+        self, trials: Sequence[Trial]
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """States ``[T_i-1, d]`` and actions ``[T_i-1]`` of the trials that have frames."""
+        pairs = [self.pairs(t) for t in trials]
+        states = [p[0] for p in pairs if len(p[1])]
+        actions = [p[1] for p in pairs if len(p[1])]
+        if not actions:
+            raise ValueError("trials: no (state, action) pairs to fit")
+        return states, actions
 
     # --------------------------------------------------------------------- scoring
     def log_prob(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -207,62 +192,37 @@ class SurgicalModel:
 
         ``self.meta`` (JSON-ready, e.g. the task name) is saved with it.
         """
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        self.vr.save(directory / "model.pt", include_mdp=False)
-        payload = {
-            "format": _FORMAT,
-            "config": config_dict(self.config),
-            "action_mean": torch.as_tensor(self.action_space.mean),
-            "action_std": torch.as_tensor(self.action_space.std),
-            "centroids": torch.as_tensor(self.action_space.centroids),
-            "feature_mean": torch.as_tensor(self.feature_mean),
-            "feature_std": torch.as_tensor(self.feature_std),
-            "baseline_counts": torch.as_tensor(self.baseline_counts),
-            "alarm_threshold": self.alarm_threshold,
-            "meta": json.loads(json.dumps(self.meta)),
-        }
-        atomic_torch_save(payload, directory / "pipeline.pt")
-        info = {
-            "format": _FORMAT,
-            "config": config_dict(self.config),
-            "state_dim": self.spec.dim,
-            "alarm_threshold": self.alarm_threshold,
-            "meta": self.meta,
-        }
-        atomic_write_json(directory / "pipeline.json", info)
-        return directory
+        saved = SavedPipeline(
+            self.config,
+            self.action_space,
+            self.feature_mean,
+            self.feature_std,
+            self.baseline_counts,
+            self.alarm_threshold,
+            self.meta,
+        )
+        return save_pipeline(directory, saved, self.vr)
 
     @classmethod
     def load(cls, directory: str | Path, device: str = "auto") -> SurgicalModel:
         """Rebuild a model written by ``save`` (``ValueError`` if it is not one)."""
-        directory = Path(directory)
-        path = directory / "pipeline.pt"
-        if not path.is_file() or not (directory / "model.pt").is_file():
-            raise ValueError(
-                f"{directory}: not a saved surgical model (needs pipeline.pt and model.pt)"
-            )
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise ValueError(f"{path}: not readable ({exc})") from exc
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise ValueError(f"{path}: not a vrirl surgical model")
-        cfg = SurgicalConfig(**(payload["config"] | {"device": device}))
-        space = ActionSpace(
-            mean=payload["action_mean"].numpy(),
-            std=payload["action_std"].numpy(),
-            centroids=payload["centroids"].numpy(),
-        )
+        saved, f_state = load_pipeline(directory, device)
         model = cls(
-            cfg,
-            space,
-            payload["feature_mean"].numpy(),
-            payload["feature_std"].numpy(),
-            payload["baseline_counts"].numpy(),
-            payload["alarm_threshold"],
+            saved.config,
+            saved.action_space,
+            saved.feature_mean,
+            saved.feature_std,
+            saved.baseline_counts,
+            saved.alarm_threshold,
         )
-        model.meta = dict(payload.get("meta") or {})
-        state = torch.load(directory / "model.pt", map_location="cpu", weights_only=True)
-        model.vr.load_state_dict(state["state_dict"])
+        model.meta = saved.meta
+        model.vr.load_state_dict(f_state)
         return model
+
+
+def epoch_schedule(n_frames: int, holdout: float, batch_size: int) -> tuple[int, int]:
+    """Frames per update and updates per epoch for ``n_frames`` frames of which ``holdout``
+    (a fraction) is held out: ``batch_size``, or fewer if fewer frames are left to train on."""
+    n_train = n_frames - round(holdout * n_frames)
+    batch = min(batch_size, max(n_train, 1))
+    return batch, max(1, n_train // batch)

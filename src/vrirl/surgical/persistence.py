@@ -1,0 +1,110 @@
+"""Saving and loading a surgical pipeline: one folder of plain tensors, numbers and JSON.
+
+The folder holds ``model.pt`` (the VR function's parameters, ``vrirl.VRModel/1``),
+``pipeline.pt`` (format ``vrirl.SurgicalModel/1``: the settings, the action set, the
+feature scaling, the baseline counts, the alarm threshold and ``meta``) and
+``pipeline.json`` (the same settings, readable). Both ``.pt`` files hold plain containers,
+numbers and tensors only and are read with ``weights_only=True``: no class path is stored,
+so moving a class cannot break a saved model.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.report import atomic_torch_save, atomic_write_json
+from vrirl.surgical.actions import ActionSpace
+from vrirl.surgical.config import SurgicalConfig, config_dict
+from vrirl.vr import VRModel
+
+__all__ = ["FORMAT", "SavedPipeline", "load_pipeline", "save_pipeline"]
+
+FORMAT = "vrirl.SurgicalModel/1"
+
+
+@dataclass
+class SavedPipeline:
+    """What a ``SurgicalModel`` is rebuilt from, besides its VR function's parameters.
+
+    ``feature_mean, feature_std [d]`` scale the states, ``baseline_counts [A]`` are the
+    expert action counts; ``meta`` is JSON-ready (e.g. the task name).
+    """
+
+    config: SurgicalConfig
+    action_space: ActionSpace
+    feature_mean: np.ndarray
+    feature_std: np.ndarray
+    baseline_counts: np.ndarray
+    alarm_threshold: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def save_pipeline(directory: str | Path, saved: SavedPipeline, vr: VRModel) -> Path:
+    """Write ``model.pt`` (``vr``'s parameters), ``pipeline.pt`` and ``pipeline.json``."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    vr.save(directory / "model.pt", include_mdp=False)
+    space = saved.action_space
+    payload = {
+        "format": FORMAT,
+        "config": config_dict(saved.config),
+        "action_mean": torch.as_tensor(space.mean),
+        "action_std": torch.as_tensor(space.std),
+        "centroids": torch.as_tensor(space.centroids),
+        "feature_mean": torch.as_tensor(saved.feature_mean),
+        "feature_std": torch.as_tensor(saved.feature_std),
+        "baseline_counts": torch.as_tensor(saved.baseline_counts),
+        "alarm_threshold": saved.alarm_threshold,
+        "meta": json.loads(json.dumps(saved.meta)),
+    }
+    atomic_torch_save(payload, directory / "pipeline.pt")
+    info = {
+        "format": FORMAT,
+        "config": config_dict(saved.config),
+        "state_dim": saved.config.spec.dim,
+        "alarm_threshold": saved.alarm_threshold,
+        "meta": saved.meta,
+    }
+    atomic_write_json(directory / "pipeline.json", info)
+    return directory
+
+
+def load_pipeline(
+    directory: str | Path, device: str = "auto"
+) -> tuple[SavedPipeline, dict[str, torch.Tensor]]:
+    """Read a folder written by ``save_pipeline``: the pipeline and the VR function's
+    ``state_dict``. ``device`` replaces the saved ``config.device``; ``ValueError`` if the
+    folder is not a saved surgical model."""
+    directory = Path(directory)
+    path = directory / "pipeline.pt"
+    if not path.is_file() or not (directory / "model.pt").is_file():
+        raise ValueError(
+            f"{directory}: not a saved surgical model (needs pipeline.pt and model.pt)"
+        )
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path}: not readable ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a vrirl surgical model")
+    saved = SavedPipeline(
+        config=SurgicalConfig(**(payload["config"] | {"device": device})),
+        action_space=ActionSpace(
+            mean=payload["action_mean"].numpy(),
+            std=payload["action_std"].numpy(),
+            centroids=payload["centroids"].numpy(),
+        ),
+        feature_mean=payload["feature_mean"].numpy(),
+        feature_std=payload["feature_std"].numpy(),
+        baseline_counts=payload["baseline_counts"].numpy(),
+        alarm_threshold=payload["alarm_threshold"],
+        meta=dict(payload.get("meta") or {}),
+    )
+    state = torch.load(directory / "model.pt", map_location="cpu", weights_only=True)
+    return saved, state["state_dict"]
