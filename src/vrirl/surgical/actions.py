@@ -78,6 +78,12 @@ def fit_action_space(
     std = acc.std(0)
     std = np.where(std > 0, std, 1.0)
     z = (acc - mean) / std
+    return ActionSpace(mean=mean, std=std, centroids=_rank0_kmeans(z, n_actions, seed, batch_size))
+
+
+def _rank0_kmeans(z: np.ndarray, n_actions: int, seed: int, batch_size: int) -> np.ndarray:
+    """``n_actions`` centroids ``[A, m]`` of the standardised ``z [N, m]``, clustered on
+    rank 0 and broadcast to the other ranks of an active process group."""
     info = current()
     centroids = np.zeros((int(n_actions), z.shape[1]), dtype=np.float64)
     if info.is_main:
@@ -97,4 +103,4 @@ def fit_action_space(
         cent = torch.as_tensor(centroids, device=dev or "cpu")
         dist.broadcast(cent, 0)
         centroids = cent.cpu().numpy()
-    return ActionSpace(mean=mean, std=std, centroids=centroids)
+    return centroids
