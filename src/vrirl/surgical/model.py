@@ -1,0 +1,228 @@
+"""The surgical estimator: ``SurgicalModel`` builds, fits and delegates scoring and saving.
+
+It bundles the state spec, the action set, the physics and the VR function, which it fits
+by maximum likelihood on expert trials (eqs. 9, 11, through ``fit_irl_continuous``).
+Scoring is ``vrirl.surgical.scoring``'s and saving ``vrirl.surgical.persistence``'s; the
+class holds the pieces and passes them on.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.continuous import fit_irl_continuous
+from vrirl.datasets.jigsaws import Trial
+from vrirl.result import FitResult
+from vrirl.surgical.actions import ActionSpace
+from vrirl.surgical.config import SurgicalConfig
+from vrirl.surgical.persistence import SavedPipeline, load_pipeline, save_pipeline
+from vrirl.surgical.physics import SurgicalPhysics
+from vrirl.surgical.scoring import (
+    TrialScore,
+    alarm_threshold,
+    baseline_log_prob,
+    score_frames,
+    taken_log_prob,
+)
+from vrirl.surgical.state import trial_pairs
+from vrirl.vr import VRModel
+
+__all__ = ["SurgicalModel", "epoch_schedule"]
+
+
+class SurgicalModel:
+    """State spec, action set, physics and VR function: fit on experts, score anyone.
+
+    Build with ``SurgicalModel.build(config, train_trials, action_space)`` (feature scaling
+    and the state-free baseline from the training trials) or ``SurgicalModel.load(dir)``;
+    ``fit`` runs the IRL, ``score`` evaluates a trial, ``save`` writes a folder. ``vr`` is
+    the ``VRModel`` on ``physics``, so ``vr.reward(x)`` is eq. 8 on state vectors.
+    """
+
+    def __init__(
+        self,
+        config: SurgicalConfig,
+        action_space: ActionSpace,
+        feature_mean: np.ndarray,
+        feature_std: np.ndarray,
+        baseline_counts: np.ndarray,
+        alarm_threshold: float = -math.inf,
+    ) -> None:
+        self.config = config
+        self.spec = config.spec
+        self.action_space = action_space
+        self.feature_mean = np.asarray(feature_mean, dtype=np.float64)
+        self.feature_std = np.asarray(feature_std, dtype=np.float64)
+        self.baseline_counts = np.asarray(baseline_counts, dtype=np.float64)
+        self.alarm_threshold = float(alarm_threshold)
+        self.meta: dict[str, Any] = {}
+        self.physics = SurgicalPhysics(
+            self.spec,
+            action_space.accelerations,
+            gamma=config.gamma,
+            feature_mean=torch.as_tensor(self.feature_mean),
+            feature_std=torch.as_tensor(np.where(self.feature_std > 0, self.feature_std, 1.0)),
+            max_memory_mb=config.max_memory_mb,
+        )
+        self.vr = VRModel(
+            self.physics,
+            hidden=config.hidden,
+            activation=config.activation,
+            device=config.device,
+            seed=config.seed,
+        )
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(
+        cls,
+        config: SurgicalConfig,
+        train_trials: Sequence[Trial],
+        action_space: ActionSpace,
+    ) -> SurgicalModel:
+        """A fresh model whose feature scaling and baseline come from ``train_trials``."""
+        if not train_trials:
+            raise ValueError("train_trials: need at least one training trial")
+        spec = config.spec
+        x = np.concatenate([trial_pairs(t, spec)[0] for t in train_trials])
+        acts = np.concatenate([action_space.assign(trial_pairs(t, spec)[1]) for t in train_trials])
+        counts = np.bincount(acts, minlength=action_space.n_actions).astype(np.float64)
+        return cls(config, action_space, x.mean(0), x.std(0), counts)
+
+    # ---------------------------------------------------------------------- data
+    def pairs(self, trial: Trial) -> tuple[torch.Tensor, torch.Tensor]:
+        """Float32 states ``[T-1, d]`` and action indices ``[T-1]`` of a trial."""
+        x, acc = trial_pairs(trial, self.spec, self.physics.dt)
+        return (
+            torch.as_tensor(x, dtype=torch.float32),
+            torch.as_tensor(self.action_space.assign(acc), dtype=torch.int64),
+        )
+
+    @property
+    def baseline_logp(self) -> np.ndarray:
+        """State-free log-probabilities of each action: expert frequencies, add-one smoothed."""
+        return baseline_log_prob(self.baseline_counts)
+
+    # ----------------------------------------------------------------------- fit
+    def fit(
+        self,
+        trials: Sequence[Trial],
+        eval_fn: Callable[[SurgicalModel], dict[str, Any]] | None = None,
+        callback: Callable[[dict[str, Any]], None] | None = None,
+        eval_every_epochs: int = 1,
+    ) -> FitResult:
+        """Maximum-likelihood IRL on the trials' (state, action) pairs (eqs. 9, 11).
+
+        Runs ``config.epochs`` passes of ``config.batch_size`` frames; ``eval_fn(self)`` is
+        merged into a history row every ``eval_every_epochs`` epochs (rows also carry
+        ``epoch``). Afterwards the alarm threshold is set to ``config.alarm_quantile`` of
+        the training frames' log-likelihoods.
+        """
+        cfg = self.config
+        states, actions = self._training_pairs(trials)
+        batch, per_epoch = epoch_schedule(sum(len(a) for a in actions), cfg.holdout, cfg.batch_size)
+        wrapped = None if eval_fn is None else (lambda _vr: eval_fn(self))
+        result = fit_irl_continuous(
+            self.vr,
+            states,
+            actions,
+            beta=cfg.beta,
+            steps=cfg.epochs * per_epoch,
+            lr=cfg.lr,
+            batch_size=batch,
+            holdout=cfg.holdout,
+            eval_fn=wrapped,
+            eval_every=per_epoch * max(1, int(eval_every_epochs)),
+            seed=cfg.seed,
+            callback=callback,
+            max_memory_mb=cfg.max_memory_mb,
+        )
+        logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
+        self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
+        return result
+
+    def _training_pairs(
+        self, trials: Sequence[Trial]
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """States ``[T_i-1, d]`` and actions ``[T_i-1]`` of the trials that have frames."""
+        pairs = [self.pairs(t) for t in trials]
+        states = [p[0] for p in pairs if len(p[1])]
+        actions = [p[1] for p in pairs if len(p[1])]
+        if not actions:
+            raise ValueError("trials: no (state, action) pairs to fit")
+        return states, actions
+
+    # --------------------------------------------------------------------- scoring
+    def log_prob(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Eq. 9 at the taken actions, ``log P(a_t | x_t)`` per frame ``[M]`` (CPU)."""
+        return taken_log_prob(self.vr, states, actions, self.config.beta, self.config.max_memory_mb)
+
+    def score(self, trial: Trial, ks: Sequence[int] = (1, 10, 100)) -> TrialScore:
+        """Per-frame and summary scores of one trial under this model.
+
+        The summary's keys (NLL and its state-free baseline, ``top<k>`` hit rates for the
+        ``ks`` below A, rank, acceleration errors, alarms) are listed in
+        ``vrirl.surgical.scoring.summarise``.
+        """
+        x, a = self.pairs(trial)
+        _, acc = trial_pairs(trial, self.spec, self.physics.dt)
+        return score_frames(
+            self.vr,
+            self.action_space,
+            x,
+            a,
+            acc,
+            self.baseline_logp,
+            beta=self.config.beta,
+            threshold=self.alarm_threshold,
+            max_memory_mb=self.config.max_memory_mb,
+            name=trial.name,
+            ks=ks,
+        )
+
+    # ---------------------------------------------------------------- persistence
+    def save(self, directory: str | Path) -> Path:
+        """Write ``model.pt`` (the VR function), ``pipeline.pt`` and ``pipeline.json``.
+
+        ``self.meta`` (JSON-ready, e.g. the task name) is saved with it.
+        """
+        saved = SavedPipeline(
+            self.config,
+            self.action_space,
+            self.feature_mean,
+            self.feature_std,
+            self.baseline_counts,
+            self.alarm_threshold,
+            self.meta,
+        )
+        return save_pipeline(directory, saved, self.vr)
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str = "auto") -> SurgicalModel:
+        """Rebuild a model written by ``save`` (``ValueError`` if it is not one)."""
+        saved, f_state = load_pipeline(directory, device)
+        model = cls(
+            saved.config,
+            saved.action_space,
+            saved.feature_mean,
+            saved.feature_std,
+            saved.baseline_counts,
+            saved.alarm_threshold,
+        )
+        model.meta = saved.meta
+        model.vr.load_state_dict(f_state)
+        return model
+
+
+def epoch_schedule(n_frames: int, holdout: float, batch_size: int) -> tuple[int, int]:
+    """Frames per update and updates per epoch for ``n_frames`` frames of which ``holdout``
+    (a fraction) is held out: ``batch_size``, or fewer if fewer frames are left to train on."""
+    n_train = n_frames - round(holdout * n_frames)
+    batch = min(batch_size, max(n_train, 1))
+    return batch, max(1, n_train // batch)
