@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.distributed import all_reduce_sum
+from vrirl.parallel import all_reduce_sum
 from vrirl.report import atomic_torch_save
 
 __all__ = [

@@ -213,7 +213,7 @@ class TabularMDP:
     @classmethod
     def from_scipy(cls, transitions: Sequence[Any], features: Any, gamma: float) -> TabularMDP:
         """Build from one scipy.sparse ``[S, S]`` matrix per action, ``P_a[s, s']``."""
-        import scipy.sparse as sp
+        import scipy.sparse as sp  # an optional converter: 0.15 s of import for every user
 
         mats = [sp.csr_matrix(m) for m in transitions]
         if not mats:

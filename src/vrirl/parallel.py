@@ -22,6 +22,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.distributed.nn.functional import all_gather
 
 from vrirl.device import resolve_device
 from vrirl.mdp import TabularMDP
@@ -226,8 +227,6 @@ def gather_rows(f_own: torch.Tensor, counts: Sequence[int]) -> torch.Tensor:
     """
     if _world() == 1:
         return f_own
-    from torch.distributed.nn.functional import all_gather
-
     width = max(counts)
     padded = nn.functional.pad(f_own, (0, width - f_own.shape[0]))
     with warnings.catch_warnings():

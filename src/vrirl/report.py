@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import torch
 
 __all__ = [
     "atomic_savefig",
@@ -106,8 +107,6 @@ def atomic_savefig(path: str | os.PathLike[str], fig: Any, dpi: int = 120) -> Pa
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save`` atomically."""
-    import torch
-
     buf = io.BytesIO()
     torch.save(obj, buf)
     return atomic_write(path, lambda fh: fh.write(buf.getvalue()))

@@ -48,7 +48,6 @@ scatters); no ``S x A x S`` array is built.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -57,6 +56,7 @@ import torch
 from torch import nn
 
 from vrirl.equations import expect
+from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.result import FitResult
 
@@ -519,56 +519,50 @@ def fit_maxent(
             )
         s, a = s[:, : horizon + 1], a[:, :horizon]
     horizon = a.shape[1]
-    params = [p for p in model.parameters() if p.requires_grad]
-    if optimizer == "adam":
-        opt: torch.optim.Optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    elif optimizer == "sgd":
-        opt = torch.optim.SGD(params, lr=lr, weight_decay=weight_decay)
-    else:
-        raise ValueError(f"optimizer: expected 'adam' or 'sgd', got {optimizer!r}")
-
-    weights = _weights(mdp.gamma, horizon, discount)
-    mu_d = empirical_visitation(s, mdp.n_states, gamma=mdp.gamma if discount else 1.0)
-    d0 = start_distribution(s[:, 0], mdp.n_states)
-    tables = model._tables
-    t_idx = torch.arange(horizon, device=dev).expand(a.shape)
-    s_now = s[:, :-1]
-
-    def nll(log_pi: torch.Tensor) -> float:
-        return -float(log_pi[t_idx, s_now, a].double().sum(-1).mean())
-
-    result = FitResult()
-    t0 = time.perf_counter()
-
-    def record(step: int, traj_nll: float) -> None:
-        row: dict[str, Any] = {
-            "step": step,
-            "loss": traj_nll / horizon,
-            "trajectory_nll": traj_nll,
-            "seconds": time.perf_counter() - t0,
-        }
-        result.record(row, model, eval_fn, callback)
-
+    cfg = LoopConfig(
+        steps=steps,
+        lr=lr,
+        optimizer=optimizer,
+        weight_decay=weight_decay,
+        floor=None,
+        eval_every=eval_every,
+    )
+    objective = _MaxEntObjective(model, s, a, discount)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        if steps == 0:
-            record(0, nll(model.log_policy(horizon, discount=discount)))
-        for step in range(1, steps + 1):
-            opt.zero_grad(set_to_none=True)
-            r = model.reward()
-            with torch.no_grad():
-                log_pi = tables.backward(r.detach(), weights)
-                mu_pi = tables.forward(log_pi, d0, weights)
-                traj_nll = nll(log_pi)
-            if step == 1:
-                record(0, traj_nll)
-            # d(-l)/dr = -(mu_D - mu_pi); the surrogate carries it into the parameters.
-            surrogate = -torch.dot(mu_d - mu_pi, r)
-            surrogate.backward()
-            opt.step()
-            if step % eval_every == 0 or step == steps:
-                record(step, traj_nll)
-    result.steps = steps
-    result.best_step = steps
-    result.seconds = time.perf_counter() - t0
-    return result
+        return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)
+
+
+class _MaxEntObjective:
+    """The MaxEnt likelihood for the loop: one soft backward pass and one forward
+    visitation pass per update; the row's loss is at the parameters the step started from."""
+
+    def __init__(self, model: MaxEntIRL, s: torch.Tensor, a: torch.Tensor, discount: bool):
+        mdp, horizon = model.mdp, a.shape[1]
+        self.model, self.discount, self.horizon = model, discount, horizon
+        self.weights = _weights(mdp.gamma, horizon, discount)
+        self.mu_d = empirical_visitation(s, mdp.n_states, gamma=mdp.gamma if discount else 1.0)
+        self.d0 = start_distribution(s[:, 0], mdp.n_states)
+        self.t_idx = torch.arange(horizon, device=model.device).expand(a.shape)
+        self.s_now, self.a = s[:, :-1], a
+
+    def _update(self, log_pi: torch.Tensor) -> Update:
+        traj_nll = -float(log_pi[self.t_idx, self.s_now, self.a].double().sum(-1).mean())
+        return Update(traj_nll / self.horizon, {"trajectory_nll": traj_nll})
+
+    def start(self) -> Update:
+        return self._update(self.model.log_policy(self.horizon, discount=self.discount))
+
+    def backward(self, step: int) -> Update:
+        tables = self.model._tables
+        r = self.model.reward()
+        with torch.no_grad():
+            log_pi = tables.backward(r.detach(), self.weights)
+            mu_pi = tables.forward(log_pi, self.d0, self.weights)
+        # d(-l)/dr = -(mu_D - mu_pi); the surrogate carries it into the parameters.
+        surrogate = -torch.dot(self.mu_d - mu_pi, r)
+        surrogate.backward()
+        return self._update(log_pi)
+
+    def holdout_loss(self) -> None:
+        return None

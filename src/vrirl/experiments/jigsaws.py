@@ -20,6 +20,7 @@ Beyond the paper:
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import math
 import time
@@ -28,11 +29,12 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.metrics import spearman
-from vrirl.plots import SKILL_NAMES as SKILL_NAMES  # moved with the figures, still importable
-from vrirl.plots import alarm_figure, curves_figure, grs_figure  # re-exported (see __all__)
 from vrirl.surgical import (
     ActionSpace,
     SurgicalConfig,
@@ -48,10 +50,7 @@ __all__ = [
     "JigsawsConfig",
     "JigsawsRun",
     "TaskRun",
-    "alarm_figure",
     "classify_skill",
-    "curves_figure",
-    "grs_figure",
     "run_jigsaws",
     "run_task",
     "score_trials",
@@ -359,9 +358,6 @@ def classify_skill(rows: Sequence[dict[str, Any]], group_key: str) -> dict[str, 
     per class), the confusion matrix (rows true N, I, E; columns predicted) and the
     predictions by trial name.
     """
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
 
     x = np.array([[float(r.get(k, np.nan)) for k in CLASSIFIER_FEATURES] for r in rows])
     x = np.where(np.isfinite(x), x, 0.0)
@@ -530,3 +526,14 @@ def _strip_predictions(m: dict[str, Any]) -> dict[str, Any]:
 
 def _skipped(s: SkippedFile) -> dict[str, Any]:
     return {"path": str(s.path), "line": s.line, "reason": s.reason}
+
+
+_MOVED_TO_PLOTS = ("SKILL_NAMES", "alarm_figure", "curves_figure", "grs_figure")
+
+
+def __getattr__(name: str) -> Any:
+    """The figures' old names here: they live in ``vrirl.plots``, loaded on first use so
+    that an experiment (no figures) does not load matplotlib."""
+    if name in _MOVED_TO_PLOTS:
+        return getattr(importlib.import_module("vrirl.plots"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -213,7 +213,6 @@ def train(
     """
     opt = _optimizer(model, cfg)
     sched = cosine(opt, cfg.steps, cfg.floor) if cfg.floor is not None else None
-    bias = model.f_net.layers[-1].bias
     result = FitResult()
     stopper = EarlyStopping(model, cfg.tol, cfg.patience)
     start, elapsed = 1, 0.0
@@ -247,9 +246,9 @@ def train(
         opt.step()
         if sched is not None:
             sched.step()
-        if update.shift is not None:
+        if update.shift is not None:  # only VR models ask for it: f's output bias
             with torch.no_grad():
-                bias -= update.shift
+                model.f_net.layers[-1].bias.sub_(update.shift)
         on_row = step % cfg.eval_every == 0 or step == cfg.steps
         if on_row or (cfg.first_step_row and step == 1):
             if evaluate(step, update):

@@ -15,7 +15,7 @@ import torch
 import torch.distributed as dist
 from sklearn.cluster import MiniBatchKMeans
 
-from vrirl.distributed import current
+from vrirl.parallel import current
 
 __all__ = ["ActionSpace", "fit_action_space"]
 

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.continuous import fit_irl_continuous
 from vrirl.datasets.jigsaws import Trial
+from vrirl.fit import fit_irl_continuous
 from vrirl.result import FitResult
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig
