@@ -40,6 +40,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from vrirl.equations import boltzmann_log_prob, expectation
+from vrirl.mdp import AffineDynamics
 
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
@@ -188,7 +189,7 @@ def _check_gamma(gamma: float) -> float:
 
 
 def _is_affine(mdp: Any) -> bool:
-    return callable(getattr(mdp, "drift", None)) and callable(getattr(mdp, "offsets", None))
+    return isinstance(mdp, AffineDynamics)
 
 
 # ------------------------------------------------------------------------- memory plan

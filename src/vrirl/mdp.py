@@ -16,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-__all__ = ["ContinuousModel", "TabularMDP", "as_tensor"]
+__all__ = ["AffineDynamics", "ContinuousModel", "TabularMDP", "as_tensor"]
 
 PROB_TOL = 1e-5
 
@@ -261,6 +261,12 @@ class ContinuousModel(Protocol):
     ``step(x)`` maps state vectors ``x`` float ``[B, d]`` to successor vectors
     ``[B, A, K, d]`` and their probabilities ``[B, A, K]`` (K = 1 for deterministic
     physics).
+
+    Optional members, each read in one place: ``feature_mean``/``feature_std`` (``[d]``,
+    f's input standardisation; ``vrirl.transitions``), ``to(device)`` (a copy on the
+    device), ``max_memory_mb`` and ``n_successors`` (the chunk plan's bound and K;
+    ``vrirl.dynamics.memory_plan``). A model that is also ``AffineDynamics`` gets the
+    factored first layer.
     """
 
     n_actions: int
@@ -269,4 +275,18 @@ class ContinuousModel(Protocol):
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``."""
+        ...
+
+
+@runtime_checkable
+class AffineDynamics(ContinuousModel, Protocol):
+    """A continuous model whose dynamics are affine in the action, ``x' = g(x) + G u_a``
+    (K = 1): the first layer of f is then applied to ``g(x)`` and ``G u_a`` apart."""
+
+    def drift(self, x: torch.Tensor) -> torch.Tensor:
+        """``g(x)``: where each state goes with a zero action, ``[B, d]``."""
+        ...
+
+    def offsets(self) -> torch.Tensor:
+        """``G u_a`` for every action, ``[A, d]``."""
         ...

@@ -26,6 +26,10 @@ class MotionModel(Protocol):
     ``backup`` is the backup the model implies for reading r out (eq. 8), or None to keep
     the ``VRModel``'s own. Any object with these two members works wherever a motion name
     does (``fit_irl(motion=...)``).
+
+    Optional: ``softmax_beta``, a float b when ``log_prob(q)`` is exactly
+    ``log_softmax(b q)`` (eq. 9); the continuous fit then uses its fused, memory-bounded
+    kernel (``vrirl.dynamics.factored_nll``) instead of materialising Q.
     """
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor: ...
@@ -55,6 +59,11 @@ class Boltzmann:
         return boltzmann_log_prob(q, self.beta)
 
     @property
+    def softmax_beta(self) -> float:
+        """b: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
+        return self.beta
+
+    @property
     def backup(self) -> Backup | None:
         """The backup this model implies for reading out r, or None to keep the model's."""
         return None
@@ -76,6 +85,11 @@ class MaxEnt:
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
         """``[..., A]`` log-probabilities of each action."""
         return boltzmann_log_prob(q, self.beta)
+
+    @property
+    def softmax_beta(self) -> float:
+        """b: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
+        return self.beta
 
     @property
     def backup(self) -> Backup:

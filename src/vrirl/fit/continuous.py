@@ -24,7 +24,7 @@ from vrirl.dynamics import (
     memory_plan,
 )
 from vrirl.fit.loop import LoopConfig, Update, train
-from vrirl.motion import Boltzmann, MaxEnt, MotionModel, get_motion
+from vrirl.motion import MotionModel, get_motion
 from vrirl.parallel import (
     all_reduce_gradients,
     all_reduce_sum,
@@ -62,8 +62,9 @@ def nll_backward(
     plan = plan if plan is not None else memory_plan(model)
     n = int(states.shape[0])
     n_total = n if n_total is None else int(n_total)
-    # Both motion models are log_softmax(beta Q) (eq. 9), which the fused kernel computes.
-    fused = plan.factored and isinstance(mot, Boltzmann | MaxEnt)
+    # A motion model that is log_softmax(b Q) (eq. 9) says so; the fused kernel computes it.
+    softmax_beta = getattr(mot, "softmax_beta", None)
+    fused = plan.factored and softmax_beta is not None
     loss_sum, q_sum = 0.0, 0.0
     for i in range(0, n, plan.chunk_frames):
         x, a = states[i : i + plan.chunk_frames], actions[i : i + plan.chunk_frames]
@@ -71,7 +72,7 @@ def nll_backward(
             chunk_log.append(int(x.shape[0]))
         with torch.set_grad_enabled(backward):
             if fused:
-                nll, q_chunk_sum = factored_nll(model, x, a, mot.beta, plan.tile_rows)
+                nll, q_chunk_sum = factored_nll(model, x, a, softmax_beta, plan.tile_rows)
             else:
                 q = _q_chunk(model, x, plan)
                 nll = -mot.log_prob(q).gather(1, a[:, None]).sum()
