@@ -7,8 +7,8 @@ transition model, so IRL and RL fit f without solving the MDP inside the loop.
 from vrirl import envs
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.dynamics import AffineModel, StepModel
-from vrirl.fit import fit_irl, fit_rl, k_schedule
-from vrirl.mdp import ContinuousModel, TabularMDP
+from vrirl.fit import fit_irl, fit_irl_continuous, fit_rl, k_schedule
+from vrirl.mdp import AffineDynamics, ContinuousModel, TabularMDP
 from vrirl.metrics import (
     expected_value_difference,
     mean_abs_q_error,
@@ -18,14 +18,16 @@ from vrirl.metrics import (
     q_error,
     spearman,
 )
-from vrirl.motion import Boltzmann, MaxEnt
+from vrirl.motion import Boltzmann, MaxEnt, MotionModel
 from vrirl.result import FitResult
 from vrirl.solvers import policy_evaluation, soft_value_iteration, value_iteration
+from vrirl.transitions import Transitions
 from vrirl.vr import VRFunction, VRModel
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "AffineDynamics",
     "AffineModel",
     "Backup",
     "Boltzmann",
@@ -35,13 +37,16 @@ __all__ = [
     "LogSumExp",
     "Max",
     "MaxEnt",
+    "MotionModel",
     "StepModel",
     "TabularMDP",
+    "Transitions",
     "VRFunction",
     "VRModel",
     "envs",
     "expected_value_difference",
     "fit_irl",
+    "fit_irl_continuous",
     "fit_rl",
     "get_backup",
     "k_schedule",
