@@ -46,8 +46,8 @@ def _check_beta(beta: float) -> float:
 
 
 @dataclass(frozen=True)
-class Boltzmann:
-    """Eq. 9: ``log P(a|s) = b q(s,a) - log sum_a' exp(b q(s,a'))``; ``beta`` is the seed's b."""
+class _Softmax:
+    """``log P(a|s) = log_softmax_a(b q(s, a))`` (eq. 9) at a checked temperature b."""
 
     beta: float = 1.0
 
@@ -62,6 +62,11 @@ class Boltzmann:
     def softmax_beta(self) -> float:
         """b: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
         return self.beta
+
+
+@dataclass(frozen=True)
+class Boltzmann(_Softmax):
+    """Eq. 9: ``log P(a|s) = b q(s,a) - log sum_a' exp(b q(s,a'))``; ``beta`` is the seed's b."""
 
     @property
     def backup(self) -> Backup | None:
@@ -70,26 +75,13 @@ class Boltzmann:
 
 
 @dataclass(frozen=True)
-class MaxEnt:
+class MaxEnt(_Softmax):
     """MaxEnt IRL's ``log P(a|s) = b (Q - V)`` with ``V = (1/b) logsumexp(b Q)``.
 
     With ``beta = 1`` (the usual MaxEnt) ``V`` is the LogSumExp backup; other temperatures
     use the generalized softmax at level ``b`` so that ``V`` stays the policy's own value.
+    The likelihood is Boltzmann's; only the read-out of r differs.
     """
-
-    beta: float = 1.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "beta", _check_beta(self.beta))
-
-    def log_prob(self, q: torch.Tensor) -> torch.Tensor:
-        """``[..., A]`` log-probabilities of each action."""
-        return boltzmann_log_prob(q, self.beta)
-
-    @property
-    def softmax_beta(self) -> float:
-        """b: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
-        return self.beta
 
     @property
     def backup(self) -> Backup:
