@@ -1,29 +1,42 @@
-"""Shared pieces of the ``vrirl`` subcommands: argument types, errors, progress, output."""
+"""Shared pieces of the ``vrirl`` subcommands: argument types, the run and output flags,
+errors, progress, output."""
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from vrirl.cli.options import add_options, argument_type
+from vrirl.cli.options import dest as option_dest
+from vrirl.experiments import config
+from vrirl.experiments.config import option
+from vrirl.memory import GIB
+
 __all__ = [
     "CliError",
+    "Output",
     "Parser",
     "Progress",
+    "Scale",
     "Session",
     "add_common",
+    "add_output",
     "add_scale_args",
     "check_device",
+    "check_grid",
+    "checkpoint_options",
     "default_out",
     "finite_float",
     "fraction",
     "int_tuple",
     "memory_gate",
+    "memory_limit",
     "nonnegative_int",
     "positive_float",
     "positive_int",
@@ -73,142 +86,140 @@ class Parser(argparse.ArgumentParser):
         return ns, rest
 
 
-def _typed(name: str, check: Callable[[str], Any]) -> Callable[[str], Any]:
-    def parse(text: str) -> Any:
-        try:
-            return check(text)
-        except (ValueError, TypeError) as exc:
-            raise argparse.ArgumentTypeError(f"{exc}, got {text!r}") from None
-
-    parse.__name__ = name
-    return parse
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise ValueError("expected a positive integer")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise ValueError("expected a non-negative integer")
-    return value
-
-
-def _finite(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError("expected a finite number")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = _finite(text)
-    if value <= 0:
-        raise ValueError("expected a finite positive number")
-    return value
-
-
-def _fraction(text: str) -> float:
-    value = _finite(text)
-    if not 0 <= value < 1:
-        raise ValueError("expected a number in [0, 1)")
-    return value
-
-
-def _int_tuple(text: str) -> tuple[int, ...]:
-    text = text.strip()
-    if text in ("", "none", "linear", "()"):
-        return ()
-    values = tuple(int(t) for t in text.replace(" ", "").split(","))
-    if any(v <= 0 for v in values):
-        raise ValueError("expected comma-separated positive widths (or 'linear')")
-    return values
-
-
-positive_int = _typed("positive integer", _positive_int)
-nonnegative_int = _typed("non-negative integer", _nonnegative_int)
-finite_float = _typed("finite number", _finite)
-positive_float = _typed("positive number", _positive_float)
-fraction = _typed("fraction", _fraction)
+# The parsers of vrirl.experiments.config as argparse types, for flags still declared by
+# hand (add_argument).
+positive_int = argument_type(config.positive_int)
+nonnegative_int = argument_type(config.nonnegative_int)
+finite_float = argument_type(config.finite_float)
+positive_float = argument_type(config.positive_float)
+fraction = argument_type(config.fraction)
 probability = fraction
-int_tuple = _typed("widths", _int_tuple)
+int_tuple = argument_type(config.int_tuple)
+
+
+@dataclass
+class Output:
+    """Where a subcommand writes its report, and how it runs and prints."""
+
+    out: Path | None = field(
+        default=None,
+        metadata=option("report directory (default runs/{out_name}-<date>-<time>)", parse=Path),
+    )
+    threads: int | None = field(
+        default=None,
+        metadata=option(
+            "CPU threads for torch (default: torch's own choice)", parse=config.positive_int
+        ),
+    )
+    quiet: bool = field(default=False, metadata=option("no progress bars or tables"))
+
+
+@dataclass
+class Scale:
+    """Long runs: resuming, checkpoints, evaluation in chunks and the memory gate."""
+
+    resume: Path | None = field(
+        default=None,
+        metadata=option(
+            "continue the run whose --out was DIR from DIR/checkpoint.pt, with its saved "
+            "options (options given here must agree with them)",
+            parse=Path,
+            metavar="DIR",
+        ),
+    )
+    checkpoint_every: int | None = field(
+        default=None,
+        metadata=option(
+            "steps between checkpoints in the report directory (default: --eval-every)",
+            parse=config.positive_int,
+            metavar="N",
+        ),
+    )
+    chunk_rows: int | None = field(
+        default=None,
+        metadata=option(
+            "evaluate f and Q on at most N rows at a time, bounding memory for any S "
+            "(default: all at once)",
+            parse=config.positive_int,
+            metavar="N",
+        ),
+    )
+    max_memory: float | None = field(
+        default=None,
+        metadata=option(
+            "refuse to start when the memory plan exceeds GIB per process (default: the "
+            "available RAM divided among this node's ranks)",
+            parse=config.positive_float,
+            metavar="GIB",
+        ),
+    )
 
 
 def add_common(parser: argparse.ArgumentParser, out_name: str) -> None:
-    """Add ``--seed``, ``--device``, ``--out``, ``--threads`` and ``--quiet``."""
-    parser.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
-    parser.add_argument(
-        "--device",
-        choices=("auto", "cpu", "cuda"),
-        default="auto",
-        help="where tensors live: auto = CUDA when present (default auto)",
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help=f"report directory (default runs/{out_name}-<date>-<time>)",
-    )
-    parser.add_argument(
-        "--threads",
-        type=positive_int,
-        default=None,
-        help="CPU threads for torch (default: torch's own choice)",
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bars or tables")
+    """Add ``--seed``, ``--device`` (``vrirl.experiments.config.Run``) and ``--out``, ``--threads``,
+    ``--quiet`` (``Output``); the report directory defaults to ``runs/<out_name>-...``."""
+    add_options(parser, config.Run)
+    add_output(parser, out_name)
+
+
+def add_output(parser: argparse.ArgumentParser, out_name: str) -> None:
+    """Add ``--out``, ``--threads`` and ``--quiet`` (for a parser whose config has
+    ``--seed`` and ``--device`` already)."""
+    add_options(parser, Output, context={"out_name": out_name})
     parser.set_defaults(out_name=out_name)
 
 
 def add_scale_args(parser: argparse.ArgumentParser) -> None:
     """Add ``--resume``, ``--checkpoint-every``, ``--chunk-rows`` and ``--max-memory``."""
-    parser.add_argument(
-        "--resume",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="continue the run whose --out was DIR from DIR/checkpoint.pt, with its saved "
-        "options (options given here must agree with them)",
-    )
-    parser.add_argument(
-        "--checkpoint-every",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="steps between checkpoints in the report directory (default: --eval-every)",
-    )
-    parser.add_argument(
-        "--chunk-rows",
-        type=positive_int,
-        default=None,
-        metavar="N",
-        help="evaluate f and Q on at most N rows at a time, bounding memory for any S "
-        "(default: all at once)",
-    )
-    parser.add_argument(
-        "--max-memory",
-        type=positive_float,
-        default=None,
-        metavar="GIB",
-        help="refuse to start when the memory plan exceeds GIB per process (default: the "
-        "available RAM divided among this node's ranks)",
-    )
+    add_options(parser, Scale)
 
 
-# Options a resumed run may change: where and how it runs, not what it computes.
-_RESUME_FREE = {
-    "resume",
-    "out",
-    "quiet",
-    "threads",
-    "device",
-    "checkpoint_every",
-    "chunk_rows",
-    "max_memory",
-}
+MIB = 1024**2
+
+# The memory bounds that users' scripts spell, with their units: --max-memory GIB (grid,
+# fit) and --max-memory-mb MIB (jigsaws). memory_limit is the one place that converts them.
+_MEMORY_FLAGS = (("max_memory", GIB), ("max_memory_mb", MIB))
+
+
+def memory_limit(args: argparse.Namespace) -> int | None:
+    """The memory bound given on the command line, in bytes (None: none given)."""
+    for name, unit in _MEMORY_FLAGS:
+        value = getattr(args, name, None)
+        if value is not None:
+            return int(value * unit)
+    return None
+
+
+def checkpoint_options(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """The checkpoint and chunking keywords of a fit (``fit_irl``/``fit_rl``) that the
+    ``Scale`` flags ask for, checkpointing into the report directory ``out``."""
+    extra: dict[str, Any] = {
+        "checkpoint": out / "checkpoint.pt",
+        "checkpoint_every": args.checkpoint_every,
+        "resume": args.resume is not None,
+    }
+    if args.chunk_rows is not None:
+        extra["chunk_rows"] = args.chunk_rows
+    return extra
+
+
+def check_grid(problem: config.GridProblem) -> None:
+    """Refuse, as user errors, a grid of one cell per dimension, or one too large for a
+    process (more than 5e8 state-action pairs)."""
+    if problem.size < 2:
+        raise CliError(f"argument --size: expected at least 2 cells, got {problem.size}")
+    n_states = problem.size**problem.dims
+    if n_states * 3**problem.dims > 5e8:
+        raise CliError(
+            f"--dims {problem.dims} --size {problem.size}: {n_states} states x "
+            f"{3**problem.dims} actions is too large for one process"
+        )
+
+
+# Options a resumed run may change: where and how it runs (Output, Scale, --device), not
+# what it computes.
+_RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in fields(group)}
+_RESUME_FREE.add(option_dest(config.Run, "device"))
 _NOT_OPTIONS = {"run", "out_name", "command", "given_options"}
 
 
@@ -300,14 +311,15 @@ def memory_gate(
     """Print the memory plan (rank 0, unless ``--quiet``) and refuse one that won't fit.
 
     ``plan_for(world_size, chunk_rows)`` builds a ``vrirl.memory.MemoryPlan``; the
-    available memory is ``--max-memory`` or the node's available RAM shared among its
-    ranks. Returns the plan as stored in ``metrics.json`` under ``memory_plan``.
+    available memory is ``--max-memory`` (``memory_limit``) or the node's available RAM
+    shared among its ranks. Returns the plan as stored in ``metrics.json`` under ``memory_plan``.
     """
-    from vrirl.memory import GIB, check_plan, suggest
+    from vrirl.memory import check_plan, suggest
 
     plan = plan_for(world_size, args.chunk_rows)
-    if args.max_memory is not None:
-        plan.available = int(args.max_memory * GIB)
+    limit = memory_limit(args)
+    if limit is not None:
+        plan.available = limit
     if main and not args.quiet:
         print(plan.format())
     if not plan.fits:
