@@ -4,33 +4,86 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
     CliError,
     Progress,
-    add_common,
+    add_output,
+    check_grid,
     check_writable,
     default_out,
-    fraction,
-    int_tuple,
-    nonnegative_int,
-    positive_float,
-    positive_int,
     print_table,
     set_threads,
     write_report,
 )
+from vrirl.cli.options import add_options, flag, option_values
+from vrirl.experiments.config import GridProblem, option
+from vrirl.experiments.sweep import (
+    FIGURES,
+    FigureSweep,
+    SweepConfig,
+    SweepResult,
+    configurations,
+    figure_metrics,
+    figure_sweeps,
+    figure_table,
+    figure_title,
+    markdown_table,
+    quick_config,
+    run_sweeps,
+)
+from vrirl.report import atomic_write_text
 
 
-def _k(text: str) -> Any:
-    from vrirl.cli.grid import _k as grid_k
+@dataclass
+class SweepCommand:
+    """The flags of ``vrirl sweep`` that choose what to run rather than configure a sweep."""
 
-    return grid_k(text)
+    figure: int | None = field(
+        default=None,
+        metadata=option(
+            "the paper's Figure 2 (RL, depth), 3 (RL, width), 4 (IRL, depth) or 5 (IRL, "
+            "width) with its three variants; it sets --mode, --vary, --optimizer, --lr, --steps, "
+            "--eval-every, --precondition and --fit-defaults itself (default: one sweep as the "
+            "other flags say)",
+            parse=int,
+            choices=tuple(FIGURES),
+        ),
+    )
+    quick: bool = field(
+        default=False,
+        metadata=option(
+            "a small grid (3 dims x 8 cells, 20000 demonstrations) and short fits: a few "
+            "minutes (with --figure, under a minute)"
+        ),
+    )
+
+
+_GRID = tuple(f.name for f in fields(GridProblem))
+
+# Left at None unless given, so that --quick's grid (quick_config) and --figure's variants
+# can tell a flag given from a default.
+_UNSET = ("mode", "vary", "optimizer", *_GRID)
+
+# The fields that a figure sets for each of its variants, in the order they are reported.
+_FIGURE_OWN = (
+    "mode",
+    "vary",
+    "optimizer",
+    "steps",
+    "lr",
+    "eval_every",
+    "precondition",
+    "fit_defaults",
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the ``sweep`` subcommand."""
+    """Add the ``sweep`` subcommand: a flag per ``SweepConfig`` field, ``--figure``,
+    ``--quick`` and the run flags."""
     p = sub.add_parser(
         "sweep",
         help="the paper's network depth and width sweeps (RL and IRL)",
@@ -42,216 +95,46 @@ def register(sub: argparse._SubParsersAction) -> None:
         "Figure N (2-5) in three variants on the same grids, one panel each: SGD at the "
         "paper's learning rate, SGD at one that moves, and vrirl's default fits.",
     )
-    p.add_argument(
-        "--figure",
-        type=int,
-        choices=(2, 3, 4, 5),
-        default=None,
-        help="the paper's Figure 2 (RL, depth), 3 (RL, width), 4 (IRL, depth) or 5 (IRL, "
-        "width) with its three variants; it sets --mode, --vary, --optimizer, --lr, --steps, "
-        "--eval-every, --precondition and --fit-defaults itself (default: one sweep as the "
-        "other flags say)",
+    add_options(p, SweepCommand)
+    add_options(p, SweepConfig, skip=_GRID, unset=_UNSET)
+    q = quick_config()
+    grid = p.add_argument_group(
+        f"grid (defaults: the paper's; --quick: {q.dims} dims x {q.size} cells, {q.n_objects} "
+        f"objects, decay {q.decay:g}, {q.trajectories} trajectories)"
     )
-    p.add_argument(
-        "--mode",
-        choices=("rl", "irl"),
-        default=None,
-        help="rl: Algorithm 1 (Figs. 2, 3); irl: Algorithm 2 (Figs. 4, 5) (default irl)",
-    )
-    p.add_argument(
-        "--vary",
-        choices=("depth", "width"),
-        default=None,
-        help="depth: 3..8 layers of --width nodes; width: input, a common hidden "
-        "layer of --width nodes, the varied layer, output (default depth)",
-    )
-    p.add_argument(
-        "--values",
-        type=int_tuple,
-        default=(),
-        help="depths or widths, comma-separated (default 3..8 or 10,20,..,50)",
-    )
-    p.add_argument(
-        "--width",
-        type=positive_int,
-        default=10,
-        help="hidden width of the depth sweep / the common layer of the width sweep (default 10)",
-    )
-    p.add_argument(
-        "--optimizer",
-        choices=("adam", "sgd"),
-        default=None,
-        help="adam: the library's fits (fast); sgd: the paper's plain minibatch SGD (default adam)",
-    )
-    p.add_argument(
-        "--fit-defaults",
-        action="store_true",
-        help="with adam: call fit_irl/fit_rl with all their own defaults (iterations, "
-        "learning rate, eval-every, hold-out early stopping) except the flags given; "
-        "--steps then caps the fit's default iterations",
-    )
-    p.add_argument(
-        "--batch-size",
-        type=positive_int,
-        default=50,
-        help="pairs (IRL) or states (RL) per SGD update (default 50)",
-    )
-    p.add_argument(
-        "--steps",
-        type=positive_int,
-        default=None,
-        help="gradient iterations per fit (default: 1500 IRL / 2000 RL with adam, "
-        "20000 with sgd; --quick: 300 / 400 / 2000)",
-    )
-    p.add_argument(
-        "--lr",
-        type=positive_float,
-        default=None,
-        help="learning rate (default: the fit's own for adam, 0.1 for sgd)",
-    )
-    p.add_argument(
-        "--eval-every",
-        type=positive_int,
-        default=None,
-        help="iterations between curve points (default steps/60)",
-    )
-    p.add_argument(
-        "--activation",
-        choices=("tanh", "relu", "elu", "gelu", "silu"),
-        default="tanh",
-        help="hidden nonlinearity (default tanh)",
-    )
-    p.add_argument(
-        "--k",
-        type=_k,
-        default="anneal",
-        help="RL generalized-softmax level: a number or 'anneal' (default anneal)",
-    )
-    p.add_argument(
-        "--precondition",
-        type=nonnegative_int,
-        default=None,
-        help="RL with adam: Neumann terms of fit_rl's preconditioner (default: fit_rl's own)",
-    )
-    p.add_argument(
-        "--seeds",
-        type=positive_int,
-        default=3,
-        help="seeds (grid, demonstrations, initialisation): --seed, --seed+1, ... (default 3)",
-    )
-    p.add_argument(
-        "--quick",
-        action="store_true",
-        help="a small grid (3 dims x 8 cells, 20000 demonstrations) and short fits: a few "
-        "minutes (with --figure, under a minute)",
-    )
-    g = p.add_argument_group("grid (defaults: the paper's 4 dims x 10 cells, 8 objects)")
-    g.add_argument("--dims", type=positive_int, default=None, help="grid dimensions")
-    g.add_argument("--size", type=positive_int, default=None, help="cells per dimension")
-    g.add_argument("--objects", type=positive_int, default=None, help="objects")
-    g.add_argument("--decay", type=positive_float, default=None, help="emission length scale")
-    g.add_argument("--gamma", type=fraction, default=None, help="discount")
-    g.add_argument(
-        "--trajectories", type=positive_int, default=None, help="demonstrated trajectories (IRL)"
-    )
-    g.add_argument("--length", type=positive_int, default=None, help="steps per trajectory")
-    g.add_argument(
-        "--beta", type=positive_float, default=None, help="demonstrator's inverse temperature b"
-    )
-    add_common(p, "sweep")
+    add_options(grid, SweepConfig, only=_GRID, unset=_UNSET)
+    add_output(p, "sweep")
     p.set_defaults(run=run)
 
 
-_GRID_FLAGS = {
-    "dims": "dims",
-    "size": "size",
-    "objects": "n_objects",
-    "decay": "decay",
-    "gamma": "gamma",
-    "trajectories": "trajectories",
-    "length": "length",
-    "beta": "beta",
-}
-
-
-# Flags that a figure sets for each of its variants.
-_FIGURE_OWN = {
-    "mode": "--mode",
-    "vary": "--vary",
-    "optimizer": "--optimizer",
-    "steps": "--steps",
-    "lr": "--lr",
-    "eval_every": "--eval-every",
-    "precondition": "--precondition",
-    "fit_defaults": "--fit-defaults",
-}
-
-
-def _shared_fields(args: argparse.Namespace) -> dict[str, Any]:
-    """The ``SweepConfig`` fields that a single sweep and a figure's variants share."""
-    fields: dict[str, Any] = dict(
-        values=tuple(args.values),
-        width=args.width,
-        batch_size=args.batch_size,
-        activation=args.activation,
-        k=args.k,
-        seeds=args.seeds,
-        seed=args.seed,
-        device=args.device,
-    )
-    for flag, name in _GRID_FLAGS.items():
-        value = getattr(args, flag)
-        if value is not None:
-            fields[name] = value
-    return fields
-
-
-def _check(cfg: Any) -> None:
+def _check(cfg: SweepConfig) -> None:
     """Command-line errors of one sweep, as one-line ``CliError``s."""
-    if cfg.size < 2:
-        raise CliError(f"argument --size: expected at least 2 cells, got {cfg.size}")
+    check_grid(cfg)
     if cfg.vary == "depth" and any(v < 2 for v in cfg.values):
         raise CliError(f"argument --values: depths count input and output, so >= 2: {cfg.values}")
-    n_states = cfg.size**cfg.dims
-    if n_states * 3**cfg.dims > 5e8:
-        raise CliError(
-            f"--dims {cfg.dims} --size {cfg.size}: {n_states} states x {3**cfg.dims} actions "
-            "is too large for one process"
-        )
     try:
         cfg.validate()
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
 
-def build_config(args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace) -> SweepConfig:
     """The ``SweepConfig`` that the command line describes."""
-    from vrirl.experiments.sweep import SweepConfig, quick_config
-
-    fields: dict[str, Any] = dict(
-        mode=args.mode or "irl",
-        vary=args.vary or "depth",
-        optimizer=args.optimizer or "adam",
-        steps=args.steps,
-        lr=args.lr,
-        eval_every=args.eval_every,
-        precondition=args.precondition,
-        fit_defaults=args.fit_defaults,
-        **_shared_fields(args),
-    )
-    cfg = quick_config(**fields) if args.quick else SweepConfig(**fields)
+    fields_ = option_values(SweepConfig, args)
+    cfg = quick_config(**fields_) if args.quick else SweepConfig(**fields_)
     _check(cfg)
     return cfg
 
 
-def build_figure(args: argparse.Namespace) -> list[Any]:
+def build_figure(args: argparse.Namespace) -> list[FigureSweep]:
     """The ``FigureSweep`` variants of ``--figure``."""
-    from vrirl.experiments.sweep import figure_sweeps
-
-    given = [flag for name, flag in _FIGURE_OWN.items() if getattr(args, name) not in (None, False)]
+    given = [name for name in _FIGURE_OWN if getattr(args, name) not in (None, False)]
     if given:
-        raise CliError(f"argument {given[0]}: --figure sets it for each of its variants")
-    sweeps = figure_sweeps(args.figure, quick=args.quick, **_shared_fields(args))
+        raise CliError(
+            f"argument {flag(SweepConfig, given[0])}: --figure sets it for each of its variants"
+        )
+    shared = option_values(SweepConfig, args, skip=_FIGURE_OWN)
+    sweeps = figure_sweeps(args.figure, quick=args.quick, **shared)
     for sweep in sweeps:
         _check(sweep.cfg)
     return sweeps
@@ -259,8 +142,6 @@ def build_figure(args: argparse.Namespace) -> list[Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the sweep (or the figure's variants) and write its report."""
-    from vrirl.experiments.sweep import configurations, run_sweeps
-
     t0 = time.perf_counter()
     sweeps = build_figure(args) if args.figure is not None else None
     cfgs = [s.cfg for s in sweeps] if sweeps is not None else [build_config(args)]
@@ -300,7 +181,7 @@ def _ylabel(metric: str) -> str:
     return "Pearson (recovered vs true reward)" if metric == "pearson" else "mean Q error vs VI"
 
 
-def _summary_rows(result: Any, prefix: str = "") -> list[tuple[str, Any]]:
+def _summary_rows(result: SweepResult, prefix: str = "") -> list[tuple[str, Any]]:
     name = "pearson" if result.metric == "pearson" else "q error"
     return [
         (
@@ -312,10 +193,10 @@ def _summary_rows(result: Any, prefix: str = "") -> list[tuple[str, Any]]:
     ]
 
 
-def _write_sweep(out: Any, cfg: Any, result: Any, seconds: float, quiet: bool) -> None:
-    from vrirl.experiments.sweep import markdown_table
+def _write_sweep(
+    out: Path, cfg: SweepConfig, result: SweepResult, seconds: float, quiet: bool
+) -> None:
     from vrirl.plots import curves_with_bands
-    from vrirl.report import atomic_write_text
 
     fig = curves_with_bands(
         result.steps,
@@ -338,11 +219,14 @@ def _write_sweep(out: Any, cfg: Any, result: Any, seconds: float, quiet: bool) -
 
 
 def _write_figure(
-    out: Any, figure: int, sweeps: list[Any], results: list[Any], seconds: float, quiet: bool
+    out: Path,
+    figure: int,
+    sweeps: list[FigureSweep],
+    results: list[SweepResult],
+    seconds: float,
+    quiet: bool,
 ) -> None:
-    from vrirl.experiments.sweep import figure_metrics, figure_table, figure_title
     from vrirl.plots import curve_panels
-    from vrirl.report import atomic_write_text
 
     metric = results[0].metric
     fig = curve_panels(

@@ -37,13 +37,24 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
 from vrirl.envs.grid import ObjectGrid
+from vrirl.experiments.config import (
+    Activation,
+    GridProblem,
+    Run,
+    SoftmaxLevel,
+    int_tuple,
+    nonnegative_int,
+    option,
+    positive_float,
+    positive_int,
+)
 from vrirl.fit import fit_irl, fit_rl
 from vrirl.fit.sgd import PAPER_BATCH, SGD_LR, sgd_irl, sgd_rl
 from vrirl.metrics import pearson, q_error, spearman
@@ -136,59 +147,96 @@ def n_parameters(n_in: int, hidden: Sequence[int]) -> int:
 
 
 @dataclass
-class SweepConfig:
-    """One sweep: the grid, the configurations, the optimiser and the seeds."""
+class SweepConfig(Run, SoftmaxLevel, Activation, GridProblem):
+    """One sweep: the grid (``GridProblem``, with no slip), the configurations, the
+    optimiser and the seeds (``vrirl sweep`` offers each field as a flag)."""
 
-    mode: str = "irl"
-    """'rl' (Algorithm 1, Q error vs VI) or 'irl' (Algorithm 2, Pearson of the reward)."""
-    vary: str = "depth"
-    """'depth' (3..8 layers counting input and output) or 'width' (varied layer 10..50)."""
-    values: tuple[int, ...] = ()
-    """Depths or widths to run; () means DEPTHS or WIDTHS."""
-    width: int = 10
-    """Hidden width of the depth sweep, and the common hidden layer of the width sweep."""
-    optimizer: str = "adam"
-    """'adam': the library's fits (fast default); 'sgd': the paper's minibatch SGD."""
-    steps: int | None = None
-    """Gradient iterations per fit (None: 1500 IRL / 2000 RL for adam, 20000 for sgd)."""
-    lr: float | None = None
-    """Learning rate (None: the fit's default for adam, SGD_LR for sgd)."""
-    batch_size: int = PAPER_BATCH
-    """Pairs (IRL) or states (RL) per SGD update; ignored by adam (full batch)."""
-    eval_every: int | None = None
-    """Iterations between recorded points (None: steps / 60, at least 1)."""
-    activation: str = "tanh"
-    """Hidden nonlinearity."""
-    k: Any = "anneal"
-    """RL generalized-softmax level: a number or 'anneal' (see vrirl.fit.k_schedule)."""
-    precondition: int | None = None
-    """Neumann terms of fit_rl's preconditioner (RL with adam; None: fit_rl's default)."""
-    fit_defaults: bool = False
-    """With adam: call fit_irl/fit_rl with their own defaults (iterations, learning rate,
-    schedule, eval_every, hold-out early stopping) for every field left None here; steps,
-    when set, caps the fit's default number of iterations."""
-    dims: int = 4
-    """Grid dimensions."""
-    size: int = 10
-    """Cells per dimension."""
-    n_objects: int = 8
-    """Reward-emitting objects."""
-    decay: float = 2.0
-    """Emission length scale, in cells."""
-    gamma: float = 0.9
-    """Discount factor."""
-    trajectories: int = 200_000
-    """Demonstrated trajectories (IRL)."""
-    length: int = 10
-    """Steps per trajectory (IRL)."""
-    beta: float = 5.0
-    """Demonstrator's inverse temperature b (IRL)."""
-    seeds: int = 3
-    """Seeds: each one a new grid, demonstrations and initialisation."""
-    seed: int = 0
-    """Base seed; the seeds are seed, seed + 1, ..."""
-    device: str = "auto"
-    """'auto', 'cpu' or 'cuda'."""
+    mode: str = field(
+        default="irl",
+        metadata=option(
+            "rl: Algorithm 1, Q error vs value iteration (Figs. 2, 3); irl: Algorithm 2, Pearson "
+            "of the recovered reward (Figs. 4, 5)",
+            choices=("rl", "irl"),
+        ),
+    )
+    vary: str = field(
+        default="depth",
+        metadata=option(
+            "depth: 3..8 layers (counting input and output) of --width nodes; width: input, a "
+            "common hidden layer of --width nodes, the varied layer (10..50), output",
+            choices=("depth", "width"),
+        ),
+    )
+    values: tuple[int, ...] = field(
+        default=(),
+        metadata=option(
+            "depths or widths, comma-separated (default 3..8 or 10,20,..,50)", parse=int_tuple
+        ),
+    )
+    width: int = field(
+        default=10,
+        metadata=option(
+            "hidden width of the depth sweep / the common layer of the width sweep",
+            parse=positive_int,
+        ),
+    )
+    optimizer: str = field(
+        default="adam",
+        metadata=option(
+            "adam: the library's fits (fast); sgd: the paper's plain minibatch SGD",
+            choices=("adam", "sgd"),
+        ),
+    )
+    steps: int | None = field(
+        default=None,
+        metadata=option(
+            "gradient iterations per fit (default: 1500 IRL / 2000 RL with adam, 20000 with sgd; "
+            "quick_config, --quick: 300 / 400 / 2000)",
+            parse=positive_int,
+        ),
+    )
+    lr: float | None = field(
+        default=None,
+        metadata=option(
+            f"learning rate (default: the fit's own for adam, {SGD_LR:g} for sgd)",
+            parse=positive_float,
+        ),
+    )
+    batch_size: int = field(
+        default=PAPER_BATCH,
+        metadata=option(
+            "pairs (IRL) or states (RL) per SGD update; adam ignores it (full batch)",
+            parse=positive_int,
+        ),
+    )
+    eval_every: int | None = field(
+        default=None,
+        metadata=option(
+            "iterations between curve points (default steps/60, at least 1)", parse=positive_int
+        ),
+    )
+    precondition: int | None = field(
+        default=None,
+        metadata=option(
+            "RL with adam: Neumann terms of fit_rl's preconditioner (default: fit_rl's own)",
+            parse=nonnegative_int,
+        ),
+    )
+    fit_defaults: bool = field(
+        default=False,
+        metadata=option(
+            "with adam: call fit_irl/fit_rl with all their own defaults (iterations, learning "
+            "rate, schedule, eval-every, hold-out early stopping) except the flags given; "
+            "--steps then caps the fit's default iterations"
+        ),
+    )
+    seeds: int = field(
+        default=3,
+        metadata=option(
+            "seeds, each a new grid, demonstrations and initialisation: --seed, --seed+1, ...",
+            parse=positive_int,
+        ),
+    )
 
     def fit_default(self, name: str) -> Any:
         """The default of ``fit_irl``'s or ``fit_rl``'s argument ``name``, as fit.py says."""
