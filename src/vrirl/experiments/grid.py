@@ -12,7 +12,17 @@ import torch
 
 from vrirl.envs.grid import ObjectGrid
 from vrirl.equations import boltzmann_log_prob
+from vrirl.experiments.config import (
+    GridProblem,
+    Network,
+    Run,
+    SoftmaxLevel,
+    Training,
+    fraction,
+    option,
+)
 from vrirl.fit import fit_irl, fit_rl
+from vrirl.memory import MemoryPlan, plan_grid_experiment
 from vrirl.metrics import (
     expected_value_difference,
     nll_per_step,
@@ -25,55 +35,30 @@ from vrirl.result import FitResult
 from vrirl.solvers import soft_value_iteration
 from vrirl.vr import VRModel
 
-__all__ = ["GridConfig", "GridRun", "run_grid"]
+__all__ = ["GridConfig", "GridRun", "plan_grid", "run_grid"]
 
 
 @dataclass
-class GridConfig:
-    """Configuration of one grid run (the defaults are the paper's IRL experiment)."""
+class GridConfig(Run, Training, Network, SoftmaxLevel, GridProblem):
+    """Configuration of one grid run (the defaults are the paper's IRL experiment).
 
-    mode: str = "irl"
-    """'irl' (Algorithm 2, from demonstrations) or 'rl' (Algorithm 1, from true rewards)."""
-    dims: int = 4
-    """Grid dimensions."""
-    size: int = 10
-    """Cells per dimension."""
-    n_objects: int = 8
-    """Reward-emitting objects."""
-    slip: float = 0.0
-    """Probability of staying put instead of moving."""
-    decay: float = 2.0
-    """Emission length scale, in cells."""
-    gamma: float = 0.9
-    """Discount factor."""
-    trajectories: int = 200_000
-    """Demonstrated trajectories (IRL)."""
-    length: int = 10
-    """Steps per trajectory (IRL)."""
-    beta: float = 5.0
-    """Demonstrator's inverse temperature b (IRL)."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the VR function; () is linear."""
-    activation: str = "tanh"
-    """Hidden nonlinearity."""
-    steps: int | None = None
-    """Optimiser updates (None: the fit's default)."""
-    lr: float | None = None
-    """Learning rate (None: the fit's default)."""
-    batch_size: int | None = None
-    """Pairs per IRL update (None: full batch over counts)."""
-    holdout: float = 0.1
-    """Fraction of trajectories held out for early stopping (IRL)."""
-    k: Any = "anneal"
-    """Generalized-softmax level of the RL fit: a number or 'anneal'."""
-    eval_every: int = 50
-    """Steps between history rows."""
-    seed: int = 0
-    """Seeds the grid, the demonstrations, the initialisation and the fit."""
-    device: str = "auto"
-    """'auto', 'cpu' or 'cuda'."""
+    The grid and its demonstrations (``GridProblem``), the VR function (``Network``), the
+    fit (``Training``; ``k`` from ``SoftmaxLevel`` for RL) and the seed and device
+    (``Run``), with these fields of its own; ``vrirl grid`` offers each field as a flag.
+    """
+
+    mode: str = field(
+        default="irl",
+        metadata=option(
+            "irl: Algorithm 2 from demonstrations; rl: Algorithm 1 from the true rewards",
+            choices=("irl", "rl"),
+        ),
+    )
+    slip: float = field(
+        default=0.0, metadata=option("probability of staying put instead of moving", parse=fraction)
+    )
     extra: dict[str, Any] = field(default_factory=dict)
-    """Further keyword arguments for the fit."""
+    """Further keyword arguments for the fit (not a flag)."""
 
 
 @dataclass
@@ -85,6 +70,23 @@ class GridRun:
     model: VRModel
     result: FitResult
     grid: ObjectGrid
+
+
+def plan_grid(cfg: GridConfig, world_size: int = 1, chunk_rows: int | None = None) -> MemoryPlan:
+    """The per-process memory plan of ``run_grid(cfg)`` on ``world_size`` ranks."""
+    return plan_grid_experiment(
+        cfg.dims,
+        cfg.size,
+        cfg.n_objects,
+        cfg.slip,
+        cfg.hidden,
+        trajectories=cfg.trajectories,
+        length=cfg.length,
+        mode=cfg.mode,
+        world_size=world_size,
+        chunk_rows=chunk_rows,
+        batch_size=cfg.batch_size,
+    )
 
 
 def run_grid(

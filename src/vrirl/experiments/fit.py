@@ -1,0 +1,230 @@
+"""IRL on a user's own tabular MDP and demonstrations: load the ``.npz`` files, fit the VR
+function by maximum likelihood (Algorithm 2), and measure it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.checkpoint import CheckpointError
+from vrirl.equations import boltzmann_log_prob
+from vrirl.experiments.config import Network, Run, Training, option, positive_float
+from vrirl.fit import fit_irl
+from vrirl.mdp import TabularMDP
+from vrirl.memory import MemoryPlan, plan_tabular_irl
+from vrirl.metrics import expected_value_difference, nll_per_step, pearson, spearman
+from vrirl.result import FitResult
+from vrirl.vr import VRModel
+
+__all__ = [
+    "FitConfig",
+    "FitProblem",
+    "FitRun",
+    "InputError",
+    "load_problem",
+    "plan_fit",
+    "run_fit",
+]
+
+
+@dataclass
+class FitConfig(Run, Training, Network):
+    """Configuration of one fit on a user's files (``vrirl fit`` offers each field as a
+    flag): the files, the demonstrator's motion model, and as in ``GridConfig`` the VR
+    function (``Network``), the fit (``Training``) and the seed and device (``Run``)."""
+
+    # None: not given. load_problem needs both; a command line may take them from --resume.
+    mdp: Path | None = field(
+        default=None,
+        metadata=option(
+            "MDP .npz file: successors [S,A,K], probs [S,A,K], features [N,d], gamma; optional "
+            "true_reward [S] (required)",
+            parse=Path,
+        ),
+    )
+    demos: Path | None = field(
+        default=None,
+        metadata=option("demonstrations .npz file: states, actions (required)", parse=Path),
+    )
+    beta: float = field(
+        default=1.0, metadata=option("demonstrator's inverse temperature b", parse=positive_float)
+    )
+    motion: str = field(
+        default="boltzmann", metadata=option("motion model", choices=("boltzmann", "maxent"))
+    )
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Further keyword arguments for ``fit_irl`` (checkpointing, chunking; not a flag)."""
+
+
+class InputError(ValueError):
+    """A file, or its contents, that the fit cannot use.
+
+    ``field`` names the ``FitConfig`` field (``"mdp"`` or ``"demos"``); the message starts
+    with the file's path.
+    """
+
+    def __init__(self, field_name: str, path: Path | None, message: str) -> None:
+        super().__init__(message if path is None else f"{path}: {message}")
+        self.field = field_name
+
+
+@dataclass
+class FitProblem:
+    """The loaded files: the MDP, the demonstrated pairs and, if given, the true reward."""
+
+    mdp: TabularMDP
+    states: np.ndarray
+    actions: np.ndarray
+    true_reward: np.ndarray | None = None
+
+
+@dataclass
+class FitRun:
+    """What ``run_fit`` produced: metrics (JSON-ready), arrays, the model and the fit."""
+
+    metrics: dict[str, Any]
+    arrays: dict[str, Any]
+    model: VRModel
+    result: FitResult
+
+
+def _load_npz(path: Path | None, keys: tuple[str, ...], name: str) -> dict[str, Any]:
+    if path is None:
+        raise InputError(name, None, f"{name}: no file given")
+    if not path.is_file():
+        raise InputError(name, path, "no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            found = {k: data[k] for k in data.files}
+    except Exception as exc:  # numpy raises many kinds for a file that is not an .npz
+        raise InputError(name, path, f"not a readable .npz file ({exc})") from None
+    missing = [k for k in keys if k not in found]
+    if missing:
+        raise InputError(name, path, f"missing array(s) {', '.join(missing)}")
+    return found
+
+
+def load_problem(cfg: FitConfig) -> FitProblem:
+    """Read ``cfg.mdp`` (arrays ``successors``, ``probs``, ``features``, ``gamma``; optional
+    ``true_reward``) and ``cfg.demos`` (``states``, ``actions``).
+
+    Raises:
+        InputError: naming the file that is not given, missing, unreadable or inconsistent.
+    """
+    raw = _load_npz(cfg.mdp, ("successors", "probs", "features", "gamma"), "mdp")
+    try:
+        mdp = TabularMDP(raw["successors"], raw["probs"], raw["features"], float(raw["gamma"]))
+    except (ValueError, TypeError) as exc:
+        raise InputError("mdp", cfg.mdp, str(exc)) from None
+    true_r = raw.get("true_reward")
+    if true_r is not None and true_r.reshape(-1).shape[0] != mdp.n_states:
+        raise InputError("mdp", cfg.mdp, f"true_reward has {true_r.size} values, S={mdp.n_states}")
+    demos = _load_npz(cfg.demos, ("states", "actions"), "demos")
+    return FitProblem(mdp, demos["states"], demos["actions"], true_r)
+
+
+def plan_fit(
+    cfg: FitConfig, problem: FitProblem, world_size: int = 1, chunk_rows: int | None = None
+) -> MemoryPlan:
+    """The per-process memory plan of ``run_fit(cfg, problem)`` on ``world_size`` ranks."""
+    mdp = problem.mdp
+    return plan_tabular_irl(
+        mdp.n_states,
+        mdp.n_actions,
+        mdp.n_successors,
+        mdp.n_features,
+        cfg.hidden,
+        n_rows=mdp.n_rows,
+        n_pairs=int(np.asarray(problem.actions).size),
+        world_size=world_size,
+        chunk_rows=chunk_rows,
+        batch_size=cfg.batch_size,
+    )
+
+
+def run_fit(
+    cfg: FitConfig,
+    problem: FitProblem,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> FitRun:
+    """Fit a VR function to ``problem``'s demonstrations and measure it.
+
+    Args:
+        cfg: the fit; ``cfg.extra`` goes to ``fit_irl`` as keywords.
+        problem: from ``load_problem``; with a true reward, the fit's history records the
+            recovered reward's Pearson correlation and the metrics compare the two.
+        callback: called with each history row (for progress).
+
+    Returns:
+        ``FitRun``: ``metrics`` (``nll`` per step of the demonstrations, steps, seconds,
+        and with a true reward ``pearson``, ``spearman`` and, on a full MDP, ``evd``),
+        ``arrays`` (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
+
+    Raises:
+        InputError: for the demonstrations, when ``fit_irl`` refuses them.
+        ValueError: for a network the MDP cannot take, or an unusable checkpoint
+            (``vrirl.checkpoint.CheckpointError``).
+    """
+    mdp, true_r = problem.mdp, problem.true_reward
+    model = VRModel(
+        mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device, seed=cfg.seed
+    )
+    kwargs: dict[str, Any] = dict(cfg.extra)
+    if cfg.steps:
+        kwargs["steps"] = cfg.steps
+    if cfg.lr:
+        kwargs["lr"] = cfg.lr
+    eval_fn = None
+    if true_r is not None:
+        r_dev = torch.as_tensor(true_r, dtype=torch.float64)
+
+        def eval_fn(m: VRModel) -> dict[str, Any]:
+            return {"pearson": pearson(m.reward(), r_dev)}
+
+    try:
+        result = fit_irl(
+            model,
+            problem.states,
+            problem.actions,
+            beta=cfg.beta,
+            motion=cfg.motion,
+            batch_size=cfg.batch_size,
+            holdout=cfg.holdout,
+            eval_fn=eval_fn,
+            eval_every=cfg.eval_every,
+            seed=cfg.seed,
+            callback=callback,
+            **kwargs,
+        )
+    except CheckpointError:
+        raise
+    except ValueError as exc:
+        raise InputError("demos", cfg.demos, str(exc)) from None
+    with torch.no_grad():
+        q = model.q()
+        r = model.reward()
+        v = model.backup(q, dim=-1)
+        logp = boltzmann_log_prob(q, cfg.beta).cpu()
+    metrics: dict[str, Any] = {
+        "nll": nll_per_step(logp, problem.states, problem.actions),
+        "steps": result.steps,
+        "best_step": result.best_step,
+        "fit_seconds": result.seconds,
+        "seed": cfg.seed,
+        "n_states": mdp.n_states,
+        "n_actions": mdp.n_actions,
+        "config": asdict(cfg),
+    }
+    arrays: dict[str, Any] = {"r": r, "v": v, "q": q, "policy": logp.exp()}
+    if true_r is not None:
+        metrics["pearson"] = pearson(r, true_r)
+        metrics["spearman"] = spearman(r, true_r)
+        if mdp.is_full:
+            metrics["evd"] = expected_value_difference(mdp, true_r, r.double().cpu())
+        arrays["true_r"] = true_r
+    return FitRun(metrics, arrays, model, result)
