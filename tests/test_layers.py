@@ -20,6 +20,7 @@ ROOT = Path(vrirl.__file__).parent
 # surgical application, experiments, figures, the command line.
 LAYERS: dict[str, int] = {
     "vrirl.equations": 0,
+    "vrirl.config": 0,
     "vrirl.checks": 0,
     "vrirl.device": 0,
     "vrirl.result": 0,

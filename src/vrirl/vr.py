@@ -26,9 +26,11 @@ from vrirl.mdp import ContinuousModel, TabularMDP
 from vrirl.report import atomic_torch_save
 from vrirl.transitions import Transitions, transitions_for
 
-__all__ = ["VRFunction", "VRModel", "resolve_device"]
+__all__ = ["ACTIVATIONS", "VRFunction", "VRModel", "resolve_device"]
 
 _ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
+ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
+"""The hidden nonlinearities ``VRFunction`` accepts (every config offers exactly these)."""
 
 
 class VRFunction(nn.Module):

@@ -24,7 +24,7 @@ import inspect
 from collections.abc import Callable, Collection, Mapping
 from typing import Any, TypeVar
 
-from vrirl.experiments.config import OPTION, Option
+from vrirl.config import OPTION, Option
 
 __all__ = ["add_options", "argument_type", "dest", "flag", "from_args", "option_values"]
 

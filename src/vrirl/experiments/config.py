@@ -1,37 +1,29 @@
-"""Config fields that describe their own command-line option, and the field groups that
-several experiments share.
+"""The field groups that several experiments' configs share (``vrirl.config`` fields).
 
-A config is a dataclass; a field whose ``metadata`` is ``option(help, ...)`` keeps there
-what a command line needs to offer it as a flag: the help text, and where needed the
-flag's spelling, a parser for the word typed, choices and a metavar. So a default and its
-help are written once, in the config, and ``vrirl.cli.options`` builds the argparse flags
-(and the config back from the parsed namespace) from them::
-
-    @dataclass
-    class Demo:
-        dims: int = field(default=4, metadata=option("grid dimensions", parse=positive_int))
-        hidden: tuple[int, ...] = field(
-            default=(64, 64), metadata=option("hidden widths", parse=int_tuple)
-        )
-        mode: str = field(default="irl", metadata=option("what to fit", choices=("irl", "rl")))
-        quick: bool = field(default=False, metadata=option("a small problem"))  # store_true
-
-The parsers here turn one command-line word into a value or raise ``ValueError`` saying
-what was expected (the CLI adds the flag and the word). The groups (``Run``,
-``GridProblem``, ``Activation``, ``Network``, ``Training``, ``SoftmaxLevel``) are inherited
-by the experiments' configs, so that e.g. the grid's fields are declared once for
-``GridConfig`` and ``SweepConfig``; inheritance, not nesting, keeps ``asdict(config)``
-flat, as the reports have always saved it.
+The groups (``Run``, ``GridProblem``, ``Activation``, ``Network``, ``Training``,
+``SoftmaxLevel``) are inherited by the experiments' configs, so that e.g. the grid's fields
+are declared once for ``GridConfig`` and ``SweepConfig``; inheritance, not nesting, keeps
+``asdict(config)`` flat, as the reports have always saved it. The option mechanism and the
+parsers of one word live in ``vrirl.config`` and are re-exported here.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
-from vrirl.vr import _ACTIVATIONS
+from vrirl.config import (
+    OPTION,
+    Option,
+    finite_float,
+    fraction,
+    int_tuple,
+    nonnegative_int,
+    option,
+    positive_float,
+    positive_int,
+    softmax_level,
+)
+from vrirl.vr import ACTIVATIONS
 
 __all__ = [
     "ACTIVATIONS",
@@ -52,122 +44,6 @@ __all__ = [
     "positive_int",
     "softmax_level",
 ]
-
-OPTION = "vrirl.option"
-"""The ``dataclasses.field`` metadata key under which a field keeps its ``Option``."""
-
-# VRFunction's own table of nonlinearities is the one list; vr.py keeps it private, so it is
-# read here once and every config offers exactly what the model accepts.
-ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
-"""The hidden nonlinearities ``VRModel`` accepts, in the order the help lists them."""
-
-
-@dataclass(frozen=True)
-class Option:
-    """How a config field appears on a command line (``option`` makes the metadata)."""
-
-    help: str
-    """One line of ``--help``. Unless it states its own default, the field's default is
-    appended as ``(default X)``."""
-    flag: str | None = None
-    """The flag's spelling; None: ``--`` and the field name with ``-`` for ``_``."""
-    parse: Callable[[str], Any] | None = None
-    """The typed word to the value: a type (``int``, ``Path``), whose errors argparse words
-    itself, or a function raising ``ValueError`` with what it expected; None: the word."""
-    choices: tuple[Any, ...] | None = None
-    """The values allowed, if only a few are."""
-    metavar: str | None = None
-    """The value's name in ``--help``; None: argparse's own (the flag in capitals)."""
-
-
-def option(
-    help: str,
-    *,
-    flag: str | None = None,
-    parse: Callable[[str], Any] | None = None,
-    choices: tuple[Any, ...] | None = None,
-    metavar: str | None = None,
-) -> dict[str, Option]:
-    """The ``metadata`` of a dataclass field that is also a command-line option:
-    ``field(default=4, metadata=option("grid dimensions", parse=positive_int))``.
-
-    Args:
-        help: the option's help text.
-        flag, parse, choices, metavar: as in ``Option``.
-
-    The flag's default is the field's (``False``: a ``store_true`` flag, which takes no
-    ``parse``, ``choices`` or ``metavar``; none: a required flag).
-    """
-    if not help:
-        raise ValueError("help: expected the option's help text")
-    return {OPTION: Option(help, flag, parse, choices, metavar)}
-
-
-# ------------------------------------------------------------------- parsers of one word
-def positive_int(text: str) -> int:
-    """An integer > 0."""
-    value = int(text)
-    if value <= 0:
-        raise ValueError("expected a positive integer")
-    return value
-
-
-def nonnegative_int(text: str) -> int:
-    """An integer >= 0."""
-    value = int(text)
-    if value < 0:
-        raise ValueError("expected a non-negative integer")
-    return value
-
-
-def finite_float(text: str) -> float:
-    """A finite number."""
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError("expected a finite number")
-    return value
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0."""
-    value = finite_float(text)
-    if value <= 0:
-        raise ValueError("expected a finite positive number")
-    return value
-
-
-def fraction(text: str) -> float:
-    """A number in [0, 1)."""
-    value = finite_float(text)
-    if not 0 <= value < 1:
-        raise ValueError("expected a number in [0, 1)")
-    return value
-
-
-def int_tuple(text: str) -> tuple[int, ...]:
-    """Comma-separated positive widths such as ``64,64``; ``linear``, ``none`` or ``()``
-    (or nothing) for no hidden layer."""
-    text = text.strip()
-    if text in ("", "none", "linear", "()"):
-        return ()
-    values = tuple(int(t) for t in text.replace(" ", "").split(","))
-    if any(v <= 0 for v in values):
-        raise ValueError("expected comma-separated positive widths (or 'linear')")
-    return values
-
-
-def softmax_level(text: str) -> float | str:
-    """The RL generalized-softmax level: a positive number, or ``anneal``
-    (``vrirl.fit.k_schedule``)."""
-    if text == "anneal":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError("expected a positive number or 'anneal'") from None
-    if not value > 0:
-        raise ValueError("expected a positive number or 'anneal'")
-    return value
 
 
 # ---------------------------------------------------------------------- shared groups
