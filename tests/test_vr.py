@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from conftest import random_mdp
 from vrirl import LogSumExp, VRModel, value_iteration
+from vrirl.equations import counts_nll, taken_log_prob
 from vrirl.transitions import TabularTransitions, Transitions
 
 
@@ -217,3 +220,13 @@ def test_a_users_backup_works_wherever_a_name_does():
     q = model.q()
     assert torch.allclose(model.value(), q.mean(-1))
     assert torch.allclose(model.reward(), model.f()[:5] - mdp.gamma * q.mean(-1))
+
+
+def test_eq_11_helpers_by_hand():
+    logp = torch.log(torch.tensor([[0.5, 0.25, 0.25], [0.1, 0.2, 0.7]]))
+    assert torch.allclose(
+        taken_log_prob(logp, torch.tensor([0, 2])), torch.log(torch.tensor([0.5, 0.7]))
+    )
+    counts = torch.tensor([[2.0, 0.0, 1.0], [0.0, 0.0, 1.0]])  # 4 pairs
+    expected = -(2 * math.log(0.5) + math.log(0.25) + math.log(0.7)) / 4
+    assert counts_nll(logp, counts, 4).item() == pytest.approx(expected, rel=1e-6)

@@ -39,7 +39,7 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from vrirl.equations import boltzmann_log_prob, expectation
+from vrirl.equations import boltzmann_log_prob, expectation, taken_log_prob
 from vrirl.mdp import AffineDynamics
 
 __all__ = [
@@ -560,7 +560,7 @@ def factored_nll(
     c = (mdp.offsets() / net.std) @ first.weight.T
     if act is None:
         q = a + c.T
-        logp = boltzmann_log_prob(q, beta).gather(1, actions[:, None])
+        logp = taken_log_prob(boltzmann_log_prob(q, beta), actions)
         return -logp.sum(), q.detach().sum()
     return _FactoredNLL.apply(a, c, actions, float(beta), int(tile_rows), act, *rest)
 
@@ -654,7 +654,7 @@ def log_prob_actions(
     acts = _actions(actions, int(model.mdp.n_actions), model.device)
     out = torch.empty(acts.shape[0], device=model.device)
     for sl, q in iter_q(model, states, max_memory_mb=max_memory_mb, chunk_frames=chunk_frames):
-        out[sl] = boltzmann_log_prob(q, beta).gather(1, acts[sl, None]).squeeze(1)
+        out[sl] = taken_log_prob(boltzmann_log_prob(q, beta), acts[sl])
     return out
 
 

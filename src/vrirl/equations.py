@@ -15,12 +15,14 @@ import torch
 
 __all__ = [
     "boltzmann_log_prob",
+    "counts_nll",
     "expect",
     "expectation",
     "gather",
     "neumann_series",
     "neumann_terms",
     "reward_from_f",
+    "taken_log_prob",
 ]
 
 
@@ -69,6 +71,23 @@ def reward_from_f(f: torch.Tensor, v: torch.Tensor, gamma: float) -> torch.Tenso
 def boltzmann_log_prob(q: torch.Tensor, beta: float) -> torch.Tensor:
     """Eq. 9 in log form: ``log softmax_a(beta Q(s, a))``; ``q [B, A]`` -> ``[B, A]``."""
     return torch.log_softmax(q * float(beta), dim=-1)
+
+
+def taken_log_prob(log_prob: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """``log P(a_t | s_t)`` at the taken actions: ``log_prob [B, A]``, ``actions [B]`` -> ``[B]``.
+
+    Eq. 11's summands, one per demonstrated pair.
+    """
+    return log_prob.gather(1, actions[:, None]).squeeze(1)
+
+
+def counts_nll(log_prob: torch.Tensor, counts: torch.Tensor, n: int | float) -> torch.Tensor:
+    """Eq. 11 per pair over aggregated pairs: ``-(1/n) sum_{s,a} counts[s, a] log P(a|s)``.
+
+    ``log_prob, counts [B, A]`` (``counts[s, a]`` the demonstrations of a in s) -> ``[]``;
+    one term per visited (state, action) instead of one per pair.
+    """
+    return -(counts * log_prob).sum() / n
 
 
 def neumann_series(

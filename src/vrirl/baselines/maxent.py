@@ -55,6 +55,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vrirl.backups import LogSumExp
 from vrirl.equations import expect
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
@@ -176,8 +177,8 @@ class _Tables:
         v = torch.zeros_like(reward)
         for t in range(horizon - 1, -1, -1):
             q = self.expect(weights[t] * reward + v)
-            # torch.logsumexp subtracts the row max first, so large rewards do not overflow.
-            v = torch.logsumexp(q, dim=-1)
+            # The soft backup subtracts the row max first, so large rewards do not overflow.
+            v = LogSumExp()(q, dim=-1)
             log_pi[t] = q - v.unsqueeze(-1)
         return log_pi
 

@@ -23,6 +23,7 @@ from vrirl.dynamics import (
     factored_nll,
     memory_plan,
 )
+from vrirl.equations import taken_log_prob
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.motion import MotionModel, get_motion
 from vrirl.parallel import (
@@ -75,7 +76,7 @@ def nll_backward(
                 nll, q_chunk_sum = factored_nll(model, x, a, softmax_beta, plan.tile_rows)
             else:
                 q = _q_chunk(model, x, plan)
-                nll = -mot.log_prob(q).gather(1, a[:, None]).sum()
+                nll = -taken_log_prob(mot.log_prob(q), a).sum()
                 q_chunk_sum = q.detach().sum()
             loss = nll / n_total
         if backward:

@@ -16,6 +16,7 @@ import torch
 from vrirl.checkpoint import mdp_fingerprint, pairs_fingerprint
 from vrirl.checks import nonnegative_float, positive_float, positive_int
 from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
+from vrirl.equations import counts_nll
 from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
@@ -33,7 +34,7 @@ def _nll(
     """Eq. 11 per pair: ``-(1/n) sum counts[s, a] log P(a | s)`` and the mean of Q."""
     q = model._q(rows)
     logp = motion.log_prob(q)
-    return -(counts * logp).sum() / n, q.mean()
+    return counts_nll(logp, counts, n), q.mean()
 
 
 def _batch(

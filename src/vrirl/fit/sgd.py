@@ -14,7 +14,7 @@ import torch
 
 from vrirl.backups import at_level
 from vrirl.demos import as_pairs
-from vrirl.equations import boltzmann_log_prob, reward_from_f
+from vrirl.equations import boltzmann_log_prob, reward_from_f, taken_log_prob
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.fit.rl import k_schedule, level_at
 from vrirl.result import FitResult
@@ -47,7 +47,7 @@ class SGDNLL:
 
     def _nll(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         logp = boltzmann_log_prob(self.model.q(s), self.beta)  # eq. 9
-        return -logp.gather(1, a[:, None]).mean()  # eq. 11 per pair
+        return -taken_log_prob(logp, a).mean()  # eq. 11 per pair
 
     def start(self) -> Update:
         with torch.no_grad():

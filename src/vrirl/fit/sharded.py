@@ -24,7 +24,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from vrirl.backups import at_level
-from vrirl.equations import expect, expectation, gather, neumann_series, neumann_terms
+from vrirl.equations import counts_nll, expect, expectation, gather, neumann_series, neumann_terms
 from vrirl.mdp import TabularMDP
 from vrirl.parallel import (
     TabularShard,
@@ -226,7 +226,7 @@ class ShardedObjective:
         for block, cnt in self._pieces(rows, counts):
 
             def loss_of_q(q: torch.Tensor, cnt: torch.Tensor = cnt) -> torch.Tensor:
-                return -(cnt * motion.log_prob(q)).sum() / n
+                return counts_nll(motion.log_prob(q), cnt, n)
 
             nll += self.q_backward(leaf, block, loss_of_q, grad)
         if center and center_w is not None:
@@ -244,7 +244,7 @@ class ShardedObjective:
         f = self.f_all()
         total = 0.0
         for block, cnt in self._pieces(rows, counts):
-            total += float(-(cnt * motion.log_prob(self.q(f, block))).sum() / n)
+            total += float(counts_nll(motion.log_prob(self.q(f, block)), cnt, n))
         (total,) = all_reduce_sum([total], f.device)
         return total
 
