@@ -261,6 +261,8 @@ def fit_irl(
     every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
     chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
     center = nonnegative_float(center, "center")
+    shared = {"beta": beta, "motion": motion, "batch_size": batch_size, "holdout": holdout}
+    shared |= {"center": center, "seed": seed}
     if not model.is_tabular:  # state vectors, chunked over frames
         _refuse_tabular_only(
             checkpoint=checkpoint is not None,
@@ -269,32 +271,23 @@ def fit_irl(
             chunk_rows=chunk_rows is not None,
             shard=shard is not None,
         )
+        loop = {k: getattr(cfg, k) for k in ("steps", "lr", "tol", "patience", "eval_every")}
         return fit_irl_continuous(
             model,
             states,
             actions,
-            beta=beta,
-            motion=motion,
-            steps=cfg.steps,
-            lr=cfg.lr,
-            batch_size=batch_size,
-            holdout=holdout,
-            tol=cfg.tol,
-            patience=cfg.patience,
-            center=center,
             weight_decay=cfg.weight_decay,
             eval_fn=eval_fn,
-            eval_every=cfg.eval_every,
-            seed=seed,
             callback=callback,
+            **loop,
+            **shared,
         )
     mot = get_motion(motion, beta)
     if mot.backup is not None:
         model.backup = mot.backup
-    mdp = model.mdp
     shard = resolve_shard(model, shard, chunk_rows)
-    n_states = mdp.n_states if shard is None else shard.n_states
-    pairs = as_pairs(states, actions, n_states, mdp.n_actions)
+    n_states = model.mdp.n_states if shard is None else shard.n_states
+    pairs = as_pairs(states, actions, n_states, model.mdp.n_actions)
     train_pairs, held = split_holdout(pairs, holdout, seed)
     train_pairs = train_pairs.to(model.device)
     held = None if held is None else held.to(model.device)
@@ -307,30 +300,41 @@ def fit_irl(
         )
     saver = None
     if checkpoint is not None:
-        config = {
-            "beta": float(beta),
-            "motion": str(motion).lower(),
-            "steps": cfg.steps,
-            "lr": cfg.lr,
-            "batch_size": batch_size,
-            "holdout": float(holdout),
-            "tol": float(cfg.tol),
-            "patience": int(cfg.patience),
-            "center": float(center),
-            "weight_decay": float(cfg.weight_decay),
-            "eval_every": cfg.eval_every,
-            "seed": int(seed),
-            "model": model.config(),
-            "mdp": mdp_fingerprint(mdp, shard),
-            "demos": pairs_fingerprint(pairs.states, pairs.actions),
-        }
+        config = _checkpoint_config(cfg, model, shard, pairs, **shared)
         saver = Checkpoint(checkpoint, "fit_irl", config, every or cfg.eval_every, resume)
     return train(
-        model,
-        objective,
-        cfg,
-        eval_fn=eval_fn,
-        callback=callback,
-        checkpoint=saver,
-        generator=gen,
+        model, objective, cfg, eval_fn=eval_fn, callback=callback, checkpoint=saver, generator=gen
     )
+
+
+def _checkpoint_config(
+    cfg: LoopConfig,
+    model: VRModel,
+    shard: TabularShard | None,
+    pairs: DemoPairs,
+    *,
+    beta: float,
+    motion: Any,
+    batch_size: int | None,
+    holdout: float,
+    center: float,
+    seed: int,
+) -> dict[str, Any]:
+    """Everything a ``fit_irl`` result depends on: a resume checks it against the file."""
+    return {
+        "beta": float(beta),
+        "motion": str(motion).lower(),
+        "steps": cfg.steps,
+        "lr": cfg.lr,
+        "batch_size": batch_size,
+        "holdout": float(holdout),
+        "tol": float(cfg.tol),
+        "patience": int(cfg.patience),
+        "center": float(center),
+        "weight_decay": float(cfg.weight_decay),
+        "eval_every": cfg.eval_every,
+        "seed": int(seed),
+        "model": model.config(),
+        "mdp": mdp_fingerprint(model.mdp, shard),
+        "demos": pairs_fingerprint(pairs.states, pairs.actions),
+    }
