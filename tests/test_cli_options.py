@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from vrirl.cli.common import Parser
-from vrirl.cli.options import add_options, dest, flag, from_args, option_values
+from vrirl.cli.options import add_options, dest, flag, from_args, option_values, spelled
 from vrirl.envs import ObjectGrid
 from vrirl.experiments.config import (
     ACTIVATIONS,
@@ -127,6 +127,45 @@ def test_unset_fields_default_to_none_and_leave_the_dataclass_default() -> None:
     }
     assert from_args(Toy, args) == Toy(hidden=(4,))
     assert "cells (default 3)" in parser.format_help()  # the dataclass's, not None
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(t for t in text.split(",") if t)
+
+
+@dataclass
+class Schemes:
+    """A tuple field whose flag's default, as scripts know it, is the typed word."""
+
+    schemes: tuple[str, ...] = field(default=("a", "b"), metadata=option("schemes", parse=_names))
+
+
+def test_as_typed_defaults_to_the_word_and_parses_it_like_a_typed_one() -> None:
+    parser = _parser(Schemes, as_typed=("schemes",))
+    (action,) = [a for a in parser._actions if a.dest == "schemes"]
+    assert action.default == "a,b"  # what a script reading the parser's defaults sees
+    assert parser.parse_args([]).schemes == ("a", "b")  # the namespace holds the value
+    assert parser.parse_args(["--schemes", "c"]).schemes == ("c",)
+    assert from_args(Schemes, parser.parse_args([])) == Schemes()
+    assert "schemes (default a,b)" in parser.format_help()
+    # A word that its parse does not read back as the default is refused when declared.
+    with pytest.raises(TypeError, match=r"Toy\.mode: its parse does not read 'irl'"):
+        _parser(Toy, as_typed=("mode",))  # no parse at all
+
+    @dataclass
+    class Misread:
+        size: int = field(default=3, metadata=option("cells", parse=lambda t: int(t) + 1))
+
+    with pytest.raises(TypeError, match="does not read '3' as its default"):
+        _parser(Misread, as_typed=("size",))
+
+
+def test_spelled_writes_field_values_as_their_flags() -> None:
+    assert spelled(Toy, {"size": 4, "hidden": (8, 2), "n_things": 1}) == (
+        "--size 4 --hidden 8,2 --things 1"
+    )
+    assert spelled(Toy, {"hidden": ()}) == "--hidden ()"
+    assert spelled(Toy, {}) == ""
 
 
 def test_only_skip_groups_and_nested_subcommands() -> None:

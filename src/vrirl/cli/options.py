@@ -1,6 +1,6 @@
 """Argparse flags generated from config dataclasses, and configs built back from the flags.
 
-Each field whose metadata is ``vrirl.experiments.config.option(...)`` becomes one flag:
+Each field whose metadata is ``vrirl.config.option(...)`` becomes one flag:
 ``--`` and the field name with ``-`` for ``_`` (or its ``flag``), the field's default
 (``False``: a ``store_true`` flag; none: a required flag), its ``choices`` and
 ``metavar``, its ``parse`` as the argparse type, and its help with ``(default X)``
@@ -13,7 +13,12 @@ appended. The namespace destination is argparse's own for that flag (``--objects
 
 ``unset`` names fields whose flag defaults to None instead ("not given"): ``from_args``
 then leaves them out, so the dataclass's default, or a preset's, applies; their help still
-shows the dataclass's default.
+shows the dataclass's default. ``as_typed`` names fields whose flag defaults to the word
+that would be typed for the dataclass's default (``SuperTrialOut,UserOut``), where scripts
+know the default as that word; argparse parses it like a typed one. ``spelled`` writes
+field values as flags, for help texts that describe a preset::
+
+    spelled(GridConfig, {"dims": 3, "hidden": (8, 8)})  # "--dims 3 --hidden 8,8"
 """
 
 from __future__ import annotations
@@ -26,7 +31,15 @@ from typing import Any, TypeVar
 
 from vrirl.config import OPTION, Option
 
-__all__ = ["add_options", "argument_type", "dest", "flag", "from_args", "option_values"]
+__all__ = [
+    "add_options",
+    "argument_type",
+    "dest",
+    "flag",
+    "from_args",
+    "option_values",
+    "spelled",
+]
 
 T = TypeVar("T")
 
@@ -80,6 +93,7 @@ def _default(f: dataclasses.Field[Any]) -> Any:
 
 
 def _shown(value: Any) -> str:
+    """``value`` as a command line would spell it (``(64, 64)`` -> ``64,64``)."""
     if isinstance(value, tuple | list):
         return ",".join(str(v) for v in value) or "()"
     if isinstance(value, float):
@@ -103,6 +117,7 @@ def add_options(
     only: Collection[str] | None = None,
     skip: Collection[str] = (),
     unset: Collection[str] = (),
+    as_typed: Collection[str] = (),
     context: Mapping[str, Any] | None = None,
 ) -> None:
     """Add one flag per ``option`` field of the dataclass ``cls``, in field order, the
@@ -114,6 +129,8 @@ def add_options(
         only: add just these fields (default: all).
         skip: leave these fields out.
         unset: these fields' flags default to None, "not given" (see ``from_args``).
+        as_typed: these fields' flags default to their default as typed (a string that
+            the field's ``parse`` turns back into the default).
         context: values for ``{name}`` placeholders in these fields' help texts.
     """
     for f, opt in _options(cls):
@@ -134,8 +151,12 @@ def add_options(
         else:
             if default is dataclasses.MISSING:
                 kwargs["required"] = True
+            elif f.name in unset:
+                kwargs["default"] = None
+            elif f.name in as_typed:
+                kwargs["default"] = _typed_default(cls, f.name, opt, default)
             else:
-                kwargs["default"] = None if f.name in unset else default
+                kwargs["default"] = default
             if opt.parse is not None:
                 # A type (int, Path) keeps argparse's own message; a parser gets ours.
                 is_type = isinstance(opt.parse, type)
@@ -145,6 +166,21 @@ def add_options(
             if opt.metavar is not None:
                 kwargs["metavar"] = opt.metavar
         parser.add_argument(flag(cls, f.name), **kwargs)
+
+
+def _typed_default(cls: type, name: str, opt: Option, default: Any) -> str:
+    """The word for ``default`` that ``opt.parse`` reads back as ``default``: argparse parses
+    a string default like a typed word, so the namespace holds the value either way."""
+    word = _shown(default)
+    if opt.parse is None or opt.parse(word) != default:
+        raise TypeError(f"{cls.__name__}.{name}: its parse does not read {word!r} as its default")
+    return word
+
+
+def spelled(cls: type, values: Mapping[str, Any]) -> str:
+    """The flags of ``cls`` that set these field values, as typed: ``--dims 3 --hidden 8,8``
+    (for help texts that say what a preset sets)."""
+    return " ".join(f"{flag(cls, name)} {_shown(value)}" for name, value in values.items())
 
 
 def option_values(
