@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 from vrirl.cli.common import (
@@ -12,27 +13,57 @@ from vrirl.cli.common import (
     add_common,
     check_writable,
     default_out,
-    positive_int,
     print_table,
     set_threads,
     write_report,
 )
+from vrirl.cli.options import add_options, option_values, spelled
+from vrirl.experiments.bench import BenchConfig, quick_config, tiny_config
+from vrirl.experiments.config import option
 
 PARTS = ("compare", "scaling", "roofline")
 
 
 def _parts(text: str) -> tuple[str, ...]:
+    """A comma-separated subset of ``PARTS``, in the order typed."""
     parts = tuple(p for p in text.replace(" ", "").split(",") if p)
-    bad = [p for p in parts if p not in PARTS]
-    if bad or not parts:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma-separated subset of {','.join(PARTS)}, got {text!r}"
-        )
+    if not parts or any(p not in PARTS for p in parts):
+        raise ValueError(f"expected a comma-separated subset of {','.join(PARTS)}")
     return parts
 
 
+@dataclass
+class BenchCommand:
+    """The flags of ``vrirl bench`` that choose what runs rather than configure it: the
+    presets (``quick_config``, ``tiny_config``), the parts and the 10^6-state fit."""
+
+    quick: bool = field(
+        default=False, metadata=option("fewer demonstrations, steps and points: ~2 minutes")
+    )
+    tiny: bool = field(
+        default=False, metadata=option("a 2-D toy grid and a few steps: seconds (smoke test)")
+    )
+    parts: tuple[str, ...] = field(
+        default=PARTS, metadata=option("which parts to run, comma-separated", parse=_parts)
+    )
+    million: bool = field(
+        default=False,
+        metadata=option(
+            "also fit a 10^6-state IRL (3-D grid of 100 cells) in its own process: ~5 min"
+        ),
+    )
+
+
+_PRESETS = ("quick", "tiny")
+
+# The BenchConfig fields offered as flags. They stay None unless given, so that a preset's
+# value applies where the flag is not given.
+_FLAGS = ("trajectories", "deep_steps", "vr_steps")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the ``bench`` subcommand."""
+    """Add the ``bench`` subcommand: ``BenchCommand``'s flags, the ``BenchConfig`` fields
+    that are flags, and the run flags."""
     p = sub.add_parser(
         "bench",
         help="benchmark VR-IRL against MaxEnt and Deep MaxEnt; scaling; roofline",
@@ -41,70 +72,37 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and of actions; compare a VR step with its roofline on this machine. Writes "
         "metrics.json, bench.md and PNG plots.",
     )
-    mode = p.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--quick", action="store_true", help="fewer demonstrations, steps and points: ~2 minutes"
+    add_options(p.add_mutually_exclusive_group(), BenchCommand, only=_PRESETS)
+    add_options(p, BenchCommand, skip=_PRESETS)
+    presets = {"--quick": quick_config(), "--tiny": tiny_config()}
+    comparison = p.add_argument_group(
+        "comparison",
+        "The full benchmark's by default; "
+        + "; ".join(
+            f"{name}: {spelled(BenchConfig, {f: getattr(cfg, f) for f in _FLAGS})}"
+            for name, cfg in presets.items()
+        )
+        + " (a flag given wins over its preset).",
     )
-    mode.add_argument(
-        "--tiny", action="store_true", help="a 2-D toy grid and a few steps: seconds (smoke test)"
-    )
-    p.add_argument(
-        "--parts",
-        type=_parts,
-        default=PARTS,
-        help=f"which parts to run, comma-separated (default {','.join(PARTS)})",
-    )
-    p.add_argument(
-        "--million",
-        action="store_true",
-        help="also fit a 10^6-state IRL (3-D grid of 100 cells) in its own process: ~5 min",
-    )
-    p.add_argument(
-        "--trajectories",
-        type=positive_int,
-        default=None,
-        help="demonstrated trajectories of the comparison (default 200000; --quick 50000)",
-    )
-    p.add_argument(
-        "--deep-steps",
-        type=positive_int,
-        default=None,
-        help="Deep MaxEnt updates per tuning configuration (default 400; --quick 60)",
-    )
-    p.add_argument(
-        "--vr-steps", type=positive_int, default=None, help="VR-IRL updates (default 600)"
-    )
+    add_options(comparison, BenchConfig, only=_FLAGS, unset=_FLAGS)
     add_common(p, "bench")
     p.set_defaults(run=run)
 
 
-def build_config(args: argparse.Namespace) -> Any:
+def build_config(args: argparse.Namespace) -> BenchConfig:
     """The ``BenchConfig`` that the command line describes."""
-    from vrirl.experiments.bench import BenchConfig, quick_config, tiny_config
-
-    fields: dict[str, Any] = {"seed": args.seed, "device": args.device}
-    for flag, name in (
-        ("trajectories", "trajectories"),
-        ("deep_steps", "deep_steps"),
-        ("vr_steps", "vr_steps"),
-    ):
-        value = getattr(args, flag)
-        if value is not None:
-            fields[name] = value
-    if args.device == "auto":
+    device = args.device
+    if device == "auto":
         import torch
 
-        fields["device"] = "cuda" if torch.cuda.is_available() else "cpu"
-    elif args.device == "cuda":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    elif device == "cuda":
         import torch
 
         if not torch.cuda.is_available():
             raise CliError("argument --device: 'cuda' was requested but no CUDA device exists")
-    if args.tiny:
-        return tiny_config(**fields)
-    if args.quick:
-        return quick_config(**fields)
-    return BenchConfig(**fields)
+    preset = tiny_config if args.tiny else quick_config if args.quick else BenchConfig
+    return preset(**option_values(BenchConfig, args), seed=args.seed, device=device)
 
 
 def run(args: argparse.Namespace) -> int:

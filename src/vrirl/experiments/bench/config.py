@@ -4,8 +4,10 @@ every part of ``vrirl bench`` returns."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
+
+from vrirl.experiments.config import GridProblem, option, positive_int
 
 __all__ = ["BenchConfig", "Row", "Stage", "quick_config", "tiny_config"]
 
@@ -16,37 +18,33 @@ Stage = Callable[[str], None]
 
 
 @dataclass
-class BenchConfig:
-    """What the benchmark runs (defaults: the full benchmark on the paper's grid)."""
+class BenchConfig(GridProblem):
+    """What the benchmark runs (defaults: the full benchmark on the paper's grid).
 
-    dims: int = 4
-    """Comparison grid: dimensions (the paper's 4)."""
-    size: int = 10
-    """Comparison grid: cells per dimension (the paper's 10)."""
-    n_objects: int = 8
-    """Comparison grid: objects (the paper's 8)."""
-    decay: float = 2.0
-    """Comparison grid: emission length scale in cells."""
-    gamma: float = 0.9
-    """Discount factor."""
-    trajectories: int = 200_000
-    """Demonstrated trajectories (the paper's 200 000)."""
-    length: int = 10
-    """Steps per trajectory (the paper's 10)."""
-    beta: float = 5.0
-    """Demonstrator's inverse temperature b: its policy is softmax(b Q*)."""
+    The comparison's grid and its Boltzmann demonstrations are ``GridProblem``'s (the
+    paper's), followed by the fits, the tuning grids and the scaling and roofline series.
+    ``vrirl bench`` offers ``trajectories``, ``vr_steps`` and ``deep_steps`` as flags; the
+    other fields are set by its presets (``quick_config``, ``tiny_config``).
+    """
+
     target: float = 0.9
     """Pearson level for the time-to-accuracy figure."""
     vr_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of the VR function (VRModel's default)."""
-    vr_steps: int = 600
-    """VR updates (fit_irl, full batch, Adam, no early stopping)."""
+    vr_steps: int = field(
+        default=600,
+        metadata=option(
+            "VR-IRL updates: fit_irl, full batch, Adam, no early stopping", parse=positive_int
+        ),
+    )
     vr_lrs: tuple[float | None, ...] = (None, 3e-2)
     """VR learning rates tried (None: fit_irl's default)."""
     deep_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of the Deep MaxEnt reward network (the same as the VR function's)."""
-    deep_steps: int = 400
-    """Deep MaxEnt updates per tuning configuration."""
+    deep_steps: int = field(
+        default=400,
+        metadata=option("Deep MaxEnt updates per tuning configuration", parse=positive_int),
+    )
     deep_lrs: tuple[float, ...] = (3e-3, 1e-2, 3e-2, 1e-1)
     """Deep MaxEnt Adam learning rates tried."""
     deep_scales: tuple[float, ...] = (1.0, -1.0)
