@@ -16,53 +16,98 @@ import io
 import tempfile
 import time
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
     CliError,
+    Parser,
     Progress,
     Session,
     add_common,
     check_writable,
     default_out,
-    fraction,
-    int_tuple,
-    positive_float,
-    positive_int,
     print_table,
     set_threads,
 )
+from vrirl.cli.options import add_options, from_args, option_values, spelled
+from vrirl.config import option, positive_float
 from vrirl.datasets.jigsaws import TASKS
+from vrirl.experiments.jigsaws import JigsawsConfig
+from vrirl.surgical import SurgicalConfig
 
-# The full-size defaults, and the reduced ones of --synthetic (each used unless given).
-_DEFAULTS = {"n_actions": 256, "epochs": 20, "hidden": (64, 64), "batch_size": 128, "lr": 3e-3}
-_SYNTHETIC = {
-    "n_actions": 64,
-    "epochs": 15,
-    "hidden": (32, 32),
-    "batch_size": 64,
-    "lr": 1e-2,
-    "scale": 0.2,
-}
+# The reduced problem of --synthetic: these SurgicalConfig fields, each used unless given
+# (the full-size defaults are SurgicalConfig's), and the trial length multiplier.
+_SYNTHETIC = {"n_actions": 64, "epochs": 15, "hidden": (32, 32), "batch_size": 64, "lr": 1e-2}
+_SYNTHETIC_SCALE = 0.2
 
 
-def _task_choice(text: str) -> str:
+def _task(text: str) -> str:
+    """A JIGSAWS task, or ``all``."""
     if text != "all" and text not in TASKS:
-        raise argparse.ArgumentTypeError(
-            f"expected one of {', '.join(TASKS)} or 'all', got {text!r}"
-        )
+        raise ValueError(f"expected one of {', '.join(TASKS)} or 'all'")
     return text
 
 
-def _fields(text: str) -> tuple[str, ...]:
-    return tuple(t for t in text.replace(" ", "").split(",") if t)
+@dataclass
+class SynthCommand:
+    """The flags of ``vrirl jigsaws synth`` besides the run flags."""
+
+    scale: float = field(
+        default=1.0,
+        metadata=option("trial length multiplier: 1 gives ~1000-4000 frames", parse=positive_float),
+    )
+
+
+@dataclass
+class EvaluateCommand:
+    """The flags of ``vrirl jigsaws evaluate`` that choose its data, not its settings
+    (``JigsawsConfig``, ``SurgicalConfig``)."""
+
+    root: Path | None = field(
+        default=None, metadata=option("JIGSAWS root (the folder holding the tasks)", parse=Path)
+    )
+    synthetic: bool = field(
+        default=False,
+        metadata=option(
+            "generate reduced synthetic data in a temporary folder and use it (one torch "
+            "thread unless --threads)"
+        ),
+    )
+    task: str = field(
+        default="all", metadata=option(f"one of {', '.join(TASKS)}, or all", parse=_task)
+    )
+    strict: bool = field(
+        default=False,
+        metadata=option("fail on the first irregular data file instead of skipping it"),
+    )
+    scale: float | None = field(
+        default=None,
+        metadata=option(
+            f"--synthetic trial length multiplier (default {_SYNTHETIC_SCALE:g})",
+            parse=positive_float,
+        ),
+    )
+
+
+@dataclass
+class ScoreCommand:
+    """The flags of ``vrirl jigsaws score`` besides the run flags."""
+
+    model: Path = field(metadata=option("saved model folder", parse=Path))
+    root: Path = field(metadata=option("JIGSAWS root to score", parse=Path))
+    task: str | None = field(
+        default=None, metadata=option("task to score (default: the model's own)", parse=_task)
+    )
+    strict: bool = field(default=False, metadata=option("fail on irregular data files"))
+
+
+_SOURCE = ("root", "synthetic")  # exactly one of them, in a required exclusive group
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``jigsaws`` subcommand and its ``synth``, ``evaluate`` and ``score``."""
-    from vrirl.cli.common import Parser
-
     p = sub.add_parser(
         "jigsaws",
         help="surgical skill from JIGSAWS kinematics (the paper's Figures 7-9 and beyond)",
@@ -77,12 +122,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="write synthetic JIGSAWS data",
         description="Write synthetic trials (known reward) in the JIGSAWS layout.",
     )
-    s.add_argument(
-        "--scale",
-        type=positive_float,
-        default=1.0,
-        help="trial length multiplier: 1 gives ~1000-4000 frames (default 1)",
-    )
+    add_options(s, SynthCommand)
     add_common(s, "jigsaws-synth")
     s.set_defaults(run=run_synth)
 
@@ -92,44 +132,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Leave-one-supertrial-out expert models, NLL by skill per "
         "epoch, skill classification, alarms, and correlations with GRS.",
     )
-    src = e.add_mutually_exclusive_group(required=True)
-    src.add_argument("--root", type=Path, help="JIGSAWS root (the folder holding the tasks)")
-    src.add_argument(
-        "--synthetic",
-        action="store_true",
-        help="generate reduced synthetic data in a temporary folder and use it (one torch "
-        "thread unless --threads)",
+    add_options(e.add_mutually_exclusive_group(required=True), EvaluateCommand, only=_SOURCE)
+    add_options(e, EvaluateCommand, skip=_SOURCE)
+    model = e.add_argument_group(
+        "model",
+        f"The full-size problem's by default; --synthetic: {spelled(SurgicalConfig, _SYNTHETIC)}"
+        " (a flag given wins over its preset).",
     )
-    e.add_argument(
-        "--task",
-        type=_task_choice,
-        default="all",
-        help=f"one of {', '.join(TASKS)}, or all (default all)",
-    )
-    e.add_argument(
-        "--strict",
-        action="store_true",
-        help="fail on the first irregular data file instead of skipping it",
-    )
-    e.add_argument(
-        "--scale",
-        type=positive_float,
-        default=None,
-        help=f"--synthetic trial length multiplier (default {_SYNTHETIC['scale']})",
-    )
-    _add_model_args(e)
-    e.add_argument(
-        "--schemes",
-        default="SuperTrialOut,UserOut",
-        help="classifier cross-validation: SuperTrialOut, UserOut or both "
-        "(default both; UserOut adds one fit per expert)",
-    )
-    e.add_argument(
-        "--eval-every-epochs",
-        type=positive_int,
-        default=1,
-        help="epochs between learning-curve points (default 1)",
-    )
+    add_options(model, SurgicalConfig, unset=tuple(_SYNTHETIC))
+    # --schemes keeps the default that scripts know, the word SuperTrialOut,UserOut.
+    add_options(e, JigsawsConfig, as_typed=("schemes",))
     add_common(e, "jigsaws")
     e.set_defaults(run=run_evaluate)
 
@@ -139,87 +151,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Score every trial under --root with a model written by "
         "'vrirl jigsaws evaluate' (its models/<task> folder, or models/).",
     )
-    c.add_argument("--model", type=Path, required=True, help="saved model folder")
-    c.add_argument("--root", type=Path, required=True, help="JIGSAWS root to score")
-    c.add_argument(
-        "--task", type=_task_choice, default=None, help="task to score (default: the model's own)"
-    )
-    c.add_argument("--strict", action="store_true", help="fail on irregular data files")
+    add_options(c, ScoreCommand)
     add_common(c, "jigsaws-score")
     c.set_defaults(run=run_score)
-
-
-def _add_model_args(p: argparse.ArgumentParser) -> None:
-    d = _DEFAULTS
-    p.add_argument(
-        "--n-actions",
-        type=positive_int,
-        default=None,
-        help=f"acceleration clusters (the paper: 10000; default {d['n_actions']}, "
-        f"{_SYNTHETIC['n_actions']} with --synthetic)",
-    )
-    p.add_argument(
-        "--epochs",
-        type=positive_int,
-        default=None,
-        help=f"training epochs (default {d['epochs']}, {_SYNTHETIC['epochs']} with --synthetic)",
-    )
-    p.add_argument(
-        "--hidden",
-        type=int_tuple,
-        default=None,
-        help="hidden widths of f, comma-separated (default 64,64; 32,32 with --synthetic)",
-    )
-    p.add_argument(
-        "--activation",
-        choices=("tanh", "relu", "elu", "gelu", "silu"),
-        default="tanh",
-        help="hidden nonlinearity (default tanh)",
-    )
-    p.add_argument(
-        "--batch-size",
-        type=positive_int,
-        default=None,
-        help=f"frames per update (default {d['batch_size']}, "
-        f"{_SYNTHETIC['batch_size']} with --synthetic)",
-    )
-    p.add_argument(
-        "--lr",
-        type=positive_float,
-        default=None,
-        help=f"Adam learning rate (default {d['lr']:g}, {_SYNTHETIC['lr']:g} with --synthetic)",
-    )
-    p.add_argument(
-        "--beta",
-        type=positive_float,
-        default=1.0,
-        help="inverse temperature b of the Boltzmann model (default 1)",
-    )
-    p.add_argument("--gamma", type=fraction, default=0.9, help="discount (default 0.9)")
-    p.add_argument(
-        "--holdout",
-        type=fraction,
-        default=0.0,
-        help="fraction of training trials for early stopping (default 0)",
-    )
-    p.add_argument(
-        "--fields",
-        type=_fields,
-        default=("pos", "rot", "vel", "ang_vel", "gripper"),
-        help="state fields per slave arm (default pos,rot,vel,ang_vel,gripper: 38 numbers)",
-    )
-    p.add_argument(
-        "--max-memory-mb",
-        type=positive_float,
-        default=1024.0,
-        help="memory bound of one update in MiB (default 1024)",
-    )
-    p.add_argument(
-        "--alarm-quantile",
-        type=fraction,
-        default=0.01,
-        help="alarm below this quantile of the experts' log-likelihood (default 0.01)",
-    )
 
 
 def _load(root: Path, tasks: Any, strict: bool) -> Any:
@@ -295,31 +229,13 @@ def run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _surgical_config(args: argparse.Namespace) -> Any:
-    from vrirl.surgical import SurgicalConfig
-
-    preset = _SYNTHETIC if args.synthetic else _DEFAULTS
-
-    def pick(name: str) -> Any:
-        value = getattr(args, name)
-        return preset[name] if value is None else value
-
+def _surgical_config(args: argparse.Namespace) -> SurgicalConfig:
+    """The ``SurgicalConfig`` that the command line describes: its flags given, else
+    ``--synthetic``'s reduced problem where it has a value, else the dataclass's defaults."""
+    preset = _SYNTHETIC if args.synthetic else {}
     try:
         return SurgicalConfig(
-            fields=args.fields,
-            n_actions=pick("n_actions"),
-            gamma=args.gamma,
-            beta=args.beta,
-            hidden=pick("hidden"),
-            activation=args.activation,
-            epochs=pick("epochs"),
-            batch_size=pick("batch_size"),
-            lr=pick("lr"),
-            holdout=args.holdout,
-            max_memory_mb=args.max_memory_mb,
-            alarm_quantile=args.alarm_quantile,
-            seed=args.seed,
-            device=args.device,
+            **(preset | option_values(SurgicalConfig, args)), seed=args.seed, device=args.device
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -343,25 +259,21 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
     from vrirl.distributed import current
-    from vrirl.experiments.jigsaws import JigsawsConfig
 
     out = default_out(args)
     if main:
         check_writable(out)
-    schemes = tuple(s for s in args.schemes.replace(" ", "").split(",") if s)
-    for s in schemes:
+    for s in args.schemes:
         if s not in ("SuperTrialOut", "UserOut"):
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
     if args.scale is not None and not args.synthetic:
         raise CliError("--scale: only meaningful with --synthetic")
-    cfg = JigsawsConfig(
-        surgical=_surgical_config(args), schemes=schemes, eval_every_epochs=args.eval_every_epochs
-    )
+    cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args))
     tasks = list(TASKS) if args.task == "all" else [args.task]
     if args.synthetic:
         from vrirl.datasets.synthetic import write_synthetic_jigsaws
 
-        scale = args.scale if args.scale is not None else _SYNTHETIC["scale"]
+        scale = args.scale if args.scale is not None else _SYNTHETIC_SCALE
         with tempfile.TemporaryDirectory(prefix="vrirl-jigsaws-") as tmp:
             dataset = write_synthetic_jigsaws(tmp, scale=scale, seed=args.seed, tasks=tasks)
             source = {"synthetic": True, "scale": scale, "seed": args.seed}

@@ -33,6 +33,7 @@ from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from vrirl.config import option, positive_int
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.metrics import spearman
 from vrirl.surgical import (
@@ -43,6 +44,7 @@ from vrirl.surgical import (
     fit_action_space,
     trial_accelerations,
 )
+from vrirl.surgical.config import name_tuple
 
 __all__ = [
     "CLASSIFIER_FEATURES",
@@ -73,14 +75,22 @@ Progress = Callable[..., None]
 
 @dataclass
 class JigsawsConfig:
-    """Settings of the evaluation; ``surgical`` holds the model's own."""
+    """Settings of the evaluation; ``surgical`` holds the model's own (``vrirl jigsaws
+    evaluate`` offers the fields of both that carry an ``option`` as flags)."""
 
     surgical: SurgicalConfig = field(default_factory=SurgicalConfig)
     """State, actions, network and optimiser (see ``SurgicalConfig``)."""
-    schemes: tuple[str, ...] = ("SuperTrialOut", "UserOut")
-    """Cross-validation schemes of the skill classifier (UserOut adds one fit per expert)."""
-    eval_every_epochs: int = 1
-    """Epochs between points of the learning curves."""
+    schemes: tuple[str, ...] = field(
+        default=("SuperTrialOut", "UserOut"),
+        metadata=option(
+            "classifier cross-validation: SuperTrialOut, UserOut or both "
+            "(default both; UserOut adds one fit per expert)",
+            parse=name_tuple,
+        ),
+    )
+    eval_every_epochs: int = field(
+        default=1, metadata=option("epochs between learning-curve points", parse=positive_int)
+    )
     ks: tuple[int, ...] = (1, 10, 100)
     """Top-k hit rates to report (k below the number of actions)."""
 

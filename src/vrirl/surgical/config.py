@@ -1,15 +1,27 @@
-"""The settings of the surgical pipeline (``SurgicalConfig``) and their JSON form."""
+"""The settings of the surgical pipeline (``SurgicalConfig``) and their JSON form.
+
+The settings a command line offers carry their flag's help and parser (``vrirl.config``'s
+``option``), from which ``vrirl jigsaws`` generates its model flags.
+"""
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from vrirl.config import fraction, int_tuple, option, positive_float, positive_int
 from vrirl.datasets.jigsaws import FIELDS
 from vrirl.surgical.state import StateSpec
+from vrirl.vr import ACTIVATIONS
 
-__all__ = ["SurgicalConfig", "config_dict"]
+__all__ = ["SurgicalConfig", "config_dict", "name_tuple"]
+
+
+def name_tuple(text: str) -> tuple[str, ...]:
+    """Comma-separated names such as ``pos,vel`` (spaces dropped, empty names skipped);
+    which names are allowed is for the config that takes them to check."""
+    return tuple(t for t in text.replace(" ", "").split(",") if t)
 
 
 @dataclass
@@ -18,29 +30,54 @@ class SurgicalConfig:
 
     manipulators: tuple[str, ...] = ("PSML", "PSMR")
     """Arms whose kinematics form the state (the paper: the two slave arms)."""
-    fields: tuple[str, ...] = tuple(FIELDS)
+    fields: tuple[str, ...] = field(
+        default=tuple(FIELDS),
+        metadata=option(
+            "kinematics fields per arm, comma-separated (the paper: all, 19 numbers per arm)",
+            parse=name_tuple,
+        ),
+    )
     """Kinematics fields per arm (the paper: all 19, 38 numbers for two arms)."""
-    n_actions: int = 256
+    n_actions: int = field(
+        default=256,
+        metadata=option("acceleration clusters (the paper: 10000)", parse=positive_int),
+    )
     """Acceleration clusters (the paper: 10 000)."""
-    gamma: float = 0.9
+    gamma: float = field(default=0.9, metadata=option("discount", parse=fraction))
     """Discount of the VR function f = r + gamma V* (eq. 5)."""
-    beta: float = 1.0
+    beta: float = field(
+        default=1.0,
+        metadata=option("inverse temperature b of the Boltzmann model", parse=positive_float),
+    )
     """Inverse temperature b of the Boltzmann motion model (eq. 9)."""
-    hidden: tuple[int, ...] = (64, 64)
+    hidden: tuple[int, ...] = field(
+        default=(64, 64), metadata=option("hidden widths of f, comma-separated", parse=int_tuple)
+    )
     """Hidden widths of f."""
-    activation: str = "tanh"
+    activation: str = field(
+        default="tanh", metadata=option("hidden nonlinearity", choices=ACTIVATIONS)
+    )
     """Hidden nonlinearity of f."""
-    epochs: int = 20
+    epochs: int = field(default=20, metadata=option("training epochs", parse=positive_int))
     """Passes over the training frames."""
-    batch_size: int = 128
+    batch_size: int = field(default=128, metadata=option("frames per update", parse=positive_int))
     """Frames per update."""
-    lr: float = 3e-3
+    lr: float = field(default=3e-3, metadata=option("Adam learning rate", parse=positive_float))
     """Adam learning rate (cosine-decayed to a tenth)."""
-    holdout: float = 0.0
+    holdout: float = field(
+        default=0.0,
+        metadata=option("fraction of training trials for early stopping", parse=fraction),
+    )
     """Fraction of training trials held out for early stopping (0: fixed epochs)."""
-    max_memory_mb: float = 1024.0
+    max_memory_mb: float = field(
+        default=1024.0,
+        metadata=option("memory bound of one update in MiB", parse=positive_float),
+    )
     """Memory bound of one update (MiB); sets the frames per chunk."""
-    alarm_quantile: float = 0.01
+    alarm_quantile: float = field(
+        default=0.01,
+        metadata=option("alarm below this quantile of the experts' log-likelihood", parse=fraction),
+    )
     """An alarm fires where log P(a|x) is below this quantile of the training frames."""
     kmeans_batch: int = 4096
     """Mini-batch size of the k-means clustering."""
