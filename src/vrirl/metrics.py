@@ -2,12 +2,14 @@
 
 A VR function is identifiable only up to a constant c (r shifts by c (1 - gamma)) and
 the Boltzmann likelihood only up to the scale that beta absorbs, so rewards are compared
-with shift- and scale-invariant metrics (Pearson, Spearman) and through the policies they
-induce (expected value difference, policy agreement).
+with shift- and scale-invariant metrics (Pearson, Spearman, and EPIC, which is invariant to
+potential shaping as well) and through the policies they induce (expected value difference,
+policy agreement).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -15,16 +17,21 @@ import torch
 from scipy import stats
 
 from vrirl.demos import as_pairs
-from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.equations import expect, gather
+from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
+    "TransitionReward",
+    "canonicalize_reward",
+    "epic",
     "expected_value_difference",
     "mean_abs_q_error",
     "nll_per_step",
     "pearson",
     "policy_agreement",
     "q_error",
+    "shaped",
     "spearman",
 ]
 
@@ -97,3 +104,292 @@ def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
     lp = as_tensor(log_policy, torch.float64, "log_policy")
     pairs = as_pairs(states, actions, lp.shape[0], lp.shape[1])
     return float(-lp.cpu()[pairs.states, pairs.actions].mean())
+
+
+# ----------------------------------------------------------------------------------- EPIC
+# Relative spread under which a canonical reward counts as constant (float64 round-off).
+_CONSTANT = 1e-12
+
+
+@dataclass(frozen=True)
+class TransitionReward:
+    """A reward of the transition ``(s, a, s')`` in a form EPIC canonicalises in O(S·A·K):
+
+        R(s, a, s') = departure[s] + action[s, a] + arrival[s']
+
+    Any of the three parts may be None (zero). It covers a reward received in the state
+    left (``departure [S]``), one of the state and action (``action [S, A]``), vrirl's
+    reward received on arrival (``arrival [S]``), and each of these after potential
+    shaping ``gamma Phi(s') - Phi(s)`` (``shaped``), without a dense ``[S, A, S]`` array.
+    """
+
+    departure: Any = None
+    action: Any = None
+    arrival: Any = None
+
+
+def shaped(reward: Any, potential: Any, gamma: float) -> TransitionReward | torch.Tensor:
+    """``R(s, a, s') + gamma Phi(s') - Phi(s)`` (Ng et al. 1999): the same optimal policies.
+
+    Args:
+        reward: ``[S]`` (received on arrival), ``[S, A]``, a ``TransitionReward``, or a
+            dense ``[S, A, S]`` reward.
+        potential: ``Phi [S]``.
+        gamma: the discount of the shaping term.
+
+    Returns:
+        A ``TransitionReward`` with float64 parts; a dense float64 ``[S, A, S]`` for a
+        dense reward.
+    """
+    phi = as_tensor(potential, torch.float64, "potential").reshape(-1)
+    gamma = float(gamma)
+    if isinstance(reward, TransitionReward):
+        base = reward
+    else:
+        r = as_tensor(reward, torch.float64, "reward")
+        if r.ndim == 1:
+            base = TransitionReward(arrival=r)
+        elif r.ndim == 2:
+            base = TransitionReward(action=r)
+        elif r.ndim == 3:
+            return r + gamma * phi[None, None, :] - phi[:, None, None]
+        else:
+            raise ValueError(
+                "reward: expected [S], [S, A], [S, A, S] or a TransitionReward, "
+                f"got shape {tuple(r.shape)}"
+            )
+
+    def plus(part: Any, extra: torch.Tensor) -> torch.Tensor:
+        if part is None:
+            return extra
+        return as_tensor(part, torch.float64, "reward") + extra
+
+    return TransitionReward(
+        departure=plus(base.departure, -phi),
+        action=base.action,
+        arrival=plus(base.arrival, gamma * phi),
+    )
+
+
+def _distribution(p: Any, shape: tuple[int, ...], name: str, device: torch.device) -> torch.Tensor:
+    """A probability vector of ``shape`` (uniform for None), checked, float64 on ``device``."""
+    if p is None:
+        return torch.full(shape, 1.0 / shape[-1], dtype=torch.float64, device=device)
+    d = as_tensor(p, torch.float64, name).to(device)
+    if tuple(d.shape) != shape:
+        raise ValueError(f"{name}: expected shape {list(shape)}, got {list(d.shape)}")
+    if not bool(torch.isfinite(d).all()) or bool((d < 0).any()):
+        raise ValueError(f"{name}: expected non-negative finite probabilities")
+    if bool(((d.sum(-1) - 1.0).abs() > PROB_TOL).any()):
+        raise ValueError(f"{name}: the probabilities do not sum to 1")
+    return d
+
+
+@dataclass(frozen=True)
+class _Canonical:
+    """A canonical reward ``C(s, a, s') = u[s, a] + v[s'] (+ z[s, a, k])`` and its scale.
+
+    ``z`` (at the successor slots) only for a dense reward; ``scale`` is the largest
+    ``|R|`` of the reward it came from, to tell round-off from spread.
+    """
+
+    u: torch.Tensor
+    v: torch.Tensor
+    z: torch.Tensor | None
+    scale: float
+
+    def at_slots(self, successors: torch.Tensor) -> torch.Tensor:
+        """``C`` at every ``(s, a, successors[s, a, k])`` -> ``[S, A, K]``."""
+        c = self.u[..., None] + gather(self.v, successors)
+        return c if self.z is None else c + self.z
+
+
+def _parts(reward: Any, mdp: TabularMDP, name: str) -> tuple[torch.Tensor, Any, Any]:
+    """``R(s, a, s') = x[s, a] + y[s'] (+ dense[s, a, s'])`` from any accepted form:
+    ``(x [S, A], y [S] or None, dense [S, A, S] or None)``, float64 on the MDP's device."""
+    n_states, n_actions, dev = mdp.n_states, mdp.n_actions, mdp.device
+    zeros = torch.zeros(n_states, n_actions, dtype=torch.float64, device=dev)
+    if not isinstance(reward, TransitionReward):
+        r = as_tensor(reward, torch.float64, name).to(dev)
+        if r.ndim == 3:
+            if tuple(r.shape) != (n_states, n_actions, n_states):
+                raise ValueError(
+                    f"{name}: a dense reward must have shape [S, A, S] = "
+                    f"{[n_states, n_actions, n_states]}, got {list(r.shape)}"
+                )
+            if not bool(torch.isfinite(r).all()):
+                raise ValueError(f"{name}: contains non-finite values")
+            return zeros, None, r
+        if r.ndim not in (1, 2):
+            raise ValueError(
+                f"{name}: expected [S], [S, A], [S, A, S] or a TransitionReward, "
+                f"got shape {list(r.shape)}"
+            )
+        reward = TransitionReward(arrival=r) if r.ndim == 1 else TransitionReward(action=r)
+    parts = {}
+    for part, shape in (
+        ("departure", (n_states,)),
+        ("action", (n_states, n_actions)),
+        ("arrival", (n_states,)),
+    ):
+        value = getattr(reward, part)
+        if value is None:
+            continue
+        t = as_tensor(value, torch.float64, f"{name}.{part}").to(dev)
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name}.{part}: expected shape {list(shape)}, got {list(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}.{part}: contains non-finite values")
+        parts[part] = t
+    x = zeros
+    if "departure" in parts:
+        x = x + parts["departure"][:, None]
+    if "action" in parts:
+        x = x + parts["action"]
+    return x, parts.get("arrival"), None
+
+
+def _canonical(
+    reward: Any, mdp: TabularMDP, d_s: torch.Tensor, d_a: torch.Tensor, name: str
+) -> _Canonical:
+    """Definition 4.1 with ``m(x) = E_{A ~ D_A, S' ~ D_S} R(x, A, S')``:
+    ``C = R(s, a, s') + gamma m(s') - m(s) - gamma E_{D_S} m``.
+
+    For ``R = x(s, a) + y(s')``, ``m = mean_a x + E_{D_S} y`` costs O(S·A) and
+    ``C = [x - m(s) - gamma E m] + [y + gamma m](s')``; a dense ``R`` costs O(S·A·S).
+    """
+    x, y, dense = _parts(reward, mdp, name)
+    gamma = mdp.gamma
+    succ = mdp.successors
+    if dense is None:
+        m = (x * d_a).sum(-1)
+        scale = float(x.abs().max())
+        if y is not None:
+            m = m + (d_s * y).sum()
+            scale += float(y.abs().max())
+        v = gamma * m if y is None else y + gamma * m
+        u = x - (m + gamma * (d_s * m).sum())[:, None]
+        return _Canonical(u, v, None, scale)
+    m = ((dense @ d_s) * d_a).sum(-1)
+    # R at the slots through the one gather, on the flattened [S * A * S] table.
+    rows = torch.arange(mdp.n_states * mdp.n_actions, device=mdp.device)
+    flat = rows.view(mdp.n_states, mdp.n_actions, 1) * mdp.n_states + succ
+    z = gather(dense.reshape(-1), flat)
+    u = -(m + gamma * (d_s * m).sum())[:, None].expand(mdp.n_states, mdp.n_actions)
+    return _Canonical(u, gamma * m, z, float(dense.abs().max()))
+
+
+def _action_dist(action_dist: Any, mdp: TabularMDP) -> torch.Tensor:
+    if action_dist is not None and as_tensor(action_dist, torch.float64, "action_dist").ndim == 2:
+        shape: tuple[int, ...] = (mdp.n_states, mdp.n_actions)
+    else:
+        shape = (mdp.n_actions,)
+    return _distribution(action_dist, shape, "action_dist", mdp.device)
+
+
+def canonicalize_reward(
+    reward: Any,
+    mdp: TabularMDP,
+    state_dist: Any = None,
+    action_dist: Any = None,
+) -> torch.Tensor:
+    """EPIC's canonically shaped reward at the model's successor slots.
+
+    Gleave et al. 2021, "Quantifying Differences in Reward Functions", Definition 4.1:
+
+        C(R)(s, a, s') = R(s, a, s') + E[gamma R(s', A, S') - R(s, A, S') - gamma R(S, A, S')]
+
+    with ``S, S' ~ D_S`` and ``A ~ D_A`` independent. ``C(R)`` is the same for every
+    potential shaping of ``R`` (``shaped``), so EPIC compares rewards up to shaping. With
+    ``m(x) = E_{A, S'} R(x, A, S')`` this is ``R(s, a, s') + gamma m(s') - m(s) -
+    gamma E_S m(S)``, evaluated here at every ``(s, a, successors[s, a, k])``.
+
+    Args:
+        reward: ``[S]`` vrirl's reward received on arrival (``R(s, a, s') = r(s')``),
+            ``[S, A]`` a reward ``R(s, a)``, a ``TransitionReward`` (any of these plus
+            shaping), or a dense ``[S, A, S]`` ``R(s, a, s')`` (tiny models only: computing
+            ``m`` costs O(S·A·S)).
+        mdp: a full ``TabularMDP`` (every successor is a modelled state).
+        state_dist: ``D_S [S]``; None for uniform.
+        action_dist: ``D_A [A]``, or ``D_A(a | s)`` ``[S, A]``; None for uniform.
+
+    Returns:
+        float64 ``[S, A, K]``; zero-probability padding slots hold values that carry no
+        weight. Cost O(S·A·K) for all but the dense form.
+    """
+    mdp.require_full("canonicalize_reward")
+    d_s = _distribution(state_dist, (mdp.n_states,), "state_dist", mdp.device)
+    d_a = _action_dist(action_dist, mdp)
+    return _canonical(reward, mdp, d_s, d_a, "reward").at_slots(mdp.successors)
+
+
+def epic(
+    r1: Any,
+    r2: Any,
+    mdp: TabularMDP,
+    state_dist: Any = None,
+    action_dist: Any = None,
+) -> float:
+    """EPIC distance between two rewards (Gleave et al. 2021), in ``[0, 1]``.
+
+    Both rewards are canonicalised (``canonicalize_reward``, Definition 4.1) and compared
+    with the Pearson distance ``sqrt((1 - rho) / 2)`` (their eq. 2) over the coverage
+    distribution of the model's own transitions, ``D(s, a, s') = D_S(s) D_A(a | s)
+    P(s' | s, a)``: the sparse successors. Cost O(S·A·K) (five eq.-6 expectations of
+    ``[S]`` vectors; no ``[S, A, K]`` float64 table) for all but dense rewards, so it runs
+    at 10^6 states.
+
+    0 means equivalent up to potential shaping and a positive scale (the same optimal
+    policies under every dynamics); the distance is symmetric and a pseudometric. nan when
+    either canonical reward is constant on the coverage distribution (as ``pearson``).
+
+    Args:
+        r1, r2: each ``[S]`` (received on arrival, vrirl's convention), ``[S, A]``, a
+            ``TransitionReward``, or a dense ``[S, A, S]`` reward (tiny models).
+        mdp: a full ``TabularMDP``.
+        state_dist: ``D_S [S]``, for the canonicalisation and the coverage; None: uniform.
+        action_dist: ``D_A [A]`` or ``[S, A]``; None: uniform.
+    """
+    mdp.require_full("epic")
+    d_s = _distribution(state_dist, (mdp.n_states,), "state_dist", mdp.device)
+    d_a = _action_dist(action_dist, mdp)
+    c1 = _canonical(r1, mdp, d_s, d_a, "r1")
+    c2 = _canonical(r2, mdp, d_s, d_a, "r2")
+    succ, probs = mdp.successors, mdp.probs
+    # Coverage weight of each (s, a); each slot k adds P(s'|s, a). The stored float32
+    # probabilities sum to 1 only to round-off, so the weights are normalised by their
+    # float64 total: every moment below is then exact for the stored model.
+    w = d_s[:, None] * d_a.expand(mdp.n_states, mdp.n_actions)
+    probs = probs.double()  # once, not in each expectation
+    p_sum = probs.sum(-1)
+    w = w / (w * p_sum).sum()
+    if c1.z is None and c2.z is None:
+        # C_i = u_i(s, a) + v_i(s'): the moments are expectations (eq. 6) of [S] vectors,
+        # E_P v_i and E_P v_i v_j, with each half centred on the coverage first.
+        u1, u2 = c1.u - (w * p_sum * c1.u).sum(), c2.u - (w * p_sum * c2.u).sum()
+        ev1, ev2 = expect(c1.v, succ, probs), expect(c2.v, succ, probs)
+        mean1, mean2 = (w * ev1).sum(), (w * ev2).sum()
+        v1, v2 = c1.v - mean1, c2.v - mean2
+        ev1, ev2 = ev1 - mean1 * p_sum, ev2 - mean2 * p_sum
+
+        def moment(ua, ea, va, ub, eb, vb) -> float:
+            cross = p_sum * ua * ub + ua * eb + ub * ea + expect(va * vb, succ, probs)
+            return float((w * cross).sum())
+
+        var1 = moment(u1, ev1, v1, u1, ev1, v1)
+        var2 = moment(u2, ev2, v2, u2, ev2, v2)
+        cov = moment(u1, ev1, v1, u2, ev2, v2)
+    else:  # a dense reward: a tiny model, so its [S, A, K] table is small
+
+        def mean(t: torch.Tensor) -> torch.Tensor:
+            return (w * (t * probs).sum(-1)).sum()
+
+        t1, t2 = c1.at_slots(succ), c2.at_slots(succ)
+        t1, t2 = t1 - mean(t1), t2 - mean(t2)
+        var1, var2, cov = float(mean(t1 * t1)), float(mean(t2 * t2)), float(mean(t1 * t2))
+    std1, std2 = max(var1, 0.0) ** 0.5, max(var2, 0.0) ** 0.5
+    # A reward equivalent to a constant leaves only round-off in its canonical form.
+    if std1 <= _CONSTANT * c1.scale or std2 <= _CONSTANT * c2.scale:
+        return float("nan")
+    rho = min(max(cov / (std1 * std2), -1.0), 1.0)
+    return float(np.sqrt((1.0 - rho) / 2.0))

@@ -17,7 +17,7 @@ from vrirl.experiments.config import Network, Run, Training, option, positive_fl
 from vrirl.fit import fit_irl
 from vrirl.mdp import TabularMDP
 from vrirl.memory import MemoryPlan, plan_tabular_irl
-from vrirl.metrics import expected_value_difference, nll_per_step, pearson, spearman
+from vrirl.metrics import epic, expected_value_difference, nll_per_step, pearson, spearman
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -162,8 +162,8 @@ def run_fit(
 
     Returns:
         ``FitRun``: ``metrics`` (``nll`` per step of the demonstrations, steps, seconds,
-        and with a true reward ``pearson``, ``spearman`` and, on a full MDP, ``evd``),
-        ``arrays`` (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
+        and with a true reward ``pearson``, ``spearman`` and, on a full MDP, ``evd`` and
+        ``epic``), ``arrays`` (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
 
     Raises:
         InputError: for the demonstrations, when ``fit_irl`` refuses them.
@@ -226,5 +226,6 @@ def run_fit(
         metrics["spearman"] = spearman(r, true_r)
         if mdp.is_full:
             metrics["evd"] = expected_value_difference(mdp, true_r, r.double().cpu())
+            metrics["epic"] = epic(r.double().cpu(), true_r, mdp)
         arrays["true_r"] = true_r
     return FitRun(metrics, arrays, model, result)

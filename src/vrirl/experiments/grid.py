@@ -24,6 +24,7 @@ from vrirl.experiments.config import (
 from vrirl.fit import fit_irl, fit_rl
 from vrirl.memory import MemoryPlan, plan_grid_experiment
 from vrirl.metrics import (
+    epic,
     expected_value_difference,
     nll_per_step,
     pearson,
@@ -163,6 +164,7 @@ def run_grid(
         "policy_agreement": policy_agreement(q.cpu(), true_q),
     }
     if cfg.mode == "irl":
+        metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
         metrics["nll"] = nll_per_step(log_policy.cpu(), states, actions)
         metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), states, actions)
     else:
