@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["DemoPairs", "as_pairs", "holdout_mask", "pair_counts", "split_holdout"]
+__all__ = ["PAD", "DemoPairs", "as_pairs", "holdout_mask", "pair_counts", "split_holdout"]
 
 
 @dataclass(frozen=True)
@@ -45,33 +45,110 @@ def _int_array(x: Any, name: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
+PAD = -1
+"""The padding value after the end of a shorter trajectory in ``[n, L]`` arrays."""
+
+
+def _is_trajectory_list(x: Any) -> bool:
+    """True for a list or tuple of per-trajectory 1-D arrays (not a flat list of indices)."""
+    if not isinstance(x, list | tuple) or not x:
+        return False
+    return all(
+        isinstance(t, np.ndarray | torch.Tensor | list | tuple) and np.ndim(t) == 1 for t in x
+    )
+
+
+def _from_trajectory_list(states: Any, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
+    length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``."""
+    if not _is_trajectory_list(actions) or len(actions) != len(states):
+        raise ValueError(
+            f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
+        )
+    s_parts, a_parts, g_parts = [], [], []
+    for i, (s_i, a_i) in enumerate(zip(states, actions, strict=True)):
+        # An empty list has dtype float64 in numpy: read it as no indices.
+        s_i = _int_array(s_i, f"states[{i}]") if len(s_i) else np.zeros(0, np.int64)
+        a_i = _int_array(a_i, f"actions[{i}]") if len(a_i) else np.zeros(0, np.int64)
+        if s_i.shape[0] == a_i.shape[0] + 1:
+            s_i = s_i[:-1]
+        elif s_i.shape[0] != a_i.shape[0]:
+            raise ValueError(
+                f"states[{i}] has {s_i.shape[0]} entries and actions[{i}] {a_i.shape[0]}: "
+                "expected L + 1 states (or L) for L actions"
+            )
+        s_parts.append(s_i)
+        a_parts.append(a_i)
+        g_parts.append(np.full(a_i.shape[0], i, dtype=np.int64))
+    return np.concatenate(s_parts), np.concatenate(a_parts), np.concatenate(g_parts)
+
+
+def _unpad(s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs of ``[n, L]`` arrays before each row's padding ``-1``, with row ids."""
+    pad = a == PAD
+    after = np.cumsum(pad, axis=1) > 0
+    bad = np.argwhere(after & ~pad)
+    if bad.size:
+        i, t = (int(v) for v in bad[0])
+        raise ValueError(
+            f"actions[{i}, {t}] = {int(a[i, t])} follows the padding -1: padding goes "
+            "after the end of a trajectory"
+        )
+    bad = np.argwhere(~pad & (s == PAD))
+    if bad.size:
+        i, t = (int(v) for v in bad[0])
+        raise ValueError(
+            f"states[{i}, {t}] is the padding -1 but actions[{i}, {t}] = {int(a[i, t])} is not"
+        )
+    rows = np.broadcast_to(np.arange(s.shape[0])[:, None], s.shape)
+    keep = ~pad
+    return s[keep], a[keep], rows[keep]
+
+
 def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPairs:
     """Demonstrated pairs from equal-shape arrays or from trajectories.
 
     Args:
         states: int ``[M]`` or ``[n, L]`` (same shape as ``actions``), or trajectories
-            ``[n, L+1]`` whose pairs are ``states[:, :-1]`` with ``actions``.
-        actions: int ``[M]`` or ``[n, L]``.
+            ``[n, L+1]`` whose pairs are ``states[:, :-1]`` with ``actions``; in ``[n, L]``
+            and ``[n, L+1]`` arrays, trajectories shorter than ``L`` end with ``-1``
+            padding (in ``actions``, and in ``states`` from the same step or the one after).
+            Or a list of per-trajectory int arrays, ``[L_i + 1]`` or ``[L_i]`` each, of
+            any lengths.
+        actions: int ``[M]`` or ``[n, L]``; or a list of ``[L_i]`` arrays with such states.
         n_states, n_actions: S and A, for range checks.
+
+    Each trajectory (row, or list entry) is one group for the hold-out split.
 
     Raises ``ValueError`` naming the argument, the shape or the first bad index.
     """
-    s = _int_array(states, "states")
-    a = _int_array(actions, "actions")
-    if s.shape == a.shape:
-        pass
-    elif s.ndim == 2 and a.ndim == 2 and s.shape[0] == a.shape[0] and s.shape[1] == a.shape[1] + 1:
-        s = s[:, :-1]
+    if _is_trajectory_list(states):
+        s, a, group = _from_trajectory_list(states, actions)
     else:
-        raise ValueError(
-            f"states {s.shape} and actions {a.shape}: expected equal shapes, or "
-            "trajectories states [n, L+1] with actions [n, L]"
-        )
-    if s.ndim > 2:
-        raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
+        s = _int_array(states, "states")
+        a = _int_array(actions, "actions")
+        if s.shape == a.shape:
+            pass
+        elif (
+            s.ndim == 2
+            and a.ndim == 2
+            and s.shape[0] == a.shape[0]
+            and s.shape[1] == a.shape[1] + 1
+        ):
+            s = s[:, :-1]
+        else:
+            raise ValueError(
+                f"states {s.shape} and actions {a.shape}: expected equal shapes, or "
+                "trajectories states [n, L+1] with actions [n, L]"
+            )
+        if s.ndim > 2:
+            raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
+        if s.ndim == 2:
+            s, a, group = _unpad(s, a)
+        else:
+            group = np.arange(s.shape[0])
     if s.size == 0:
         raise ValueError("states: no demonstrated pairs")
-    group = np.repeat(np.arange(s.shape[0]), s.shape[1]) if s.ndim == 2 else np.arange(s.shape[0])
     s, a = s.reshape(-1), a.reshape(-1)
     for name, arr, n in (("states", s, n_states), ("actions", a, n_actions)):
         bad = np.flatnonzero((arr < 0) | (arr >= n))
@@ -79,7 +156,11 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             raise ValueError(
                 f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside [0, {n})"
             )
-    return DemoPairs(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(group))
+    return DemoPairs(
+        torch.from_numpy(np.ascontiguousarray(s)),
+        torch.from_numpy(np.ascontiguousarray(a)),
+        torch.from_numpy(np.ascontiguousarray(group, dtype=np.int64)),
+    )
 
 
 def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor | None:

@@ -1,0 +1,115 @@
+"""Demonstrations of different lengths: lists of per-trajectory arrays and -1 padding give
+the same pairs, and the hold-out keeps each trajectory whole."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import VRModel, fit_irl
+from vrirl.demos import PAD, as_pairs, split_holdout
+from vrirl.envs import ObjectGrid
+
+STATES = [np.array([0, 1, 2, 3]), np.array([4, 5]), np.array([6]), np.array([7, 8, 9])]
+ACTIONS = [np.array([1, 1, 0]), np.array([2]), np.array([], dtype=np.int64), np.array([0, 2])]
+
+
+def _padded() -> tuple[np.ndarray, np.ndarray]:
+    s = np.full((4, 4), PAD)
+    a = np.full((4, 3), PAD)
+    for i, (s_i, a_i) in enumerate(zip(STATES, ACTIONS, strict=True)):
+        s[i, : len(s_i)] = s_i
+        a[i, : len(a_i)] = a_i
+    return s, a
+
+
+def test_a_list_of_trajectories_gives_their_pairs_and_one_group_each():
+    pairs = as_pairs(STATES, ACTIONS, 10, 3)
+    assert pairs.states.tolist() == [0, 1, 2, 4, 7, 8]
+    assert pairs.actions.tolist() == [1, 1, 0, 2, 0, 2]
+    assert pairs.group.tolist() == [0, 0, 0, 1, 3, 3]  # the empty trajectory has no pairs
+    # States without the final one (L each) give the same pairs.
+    same = as_pairs([s[:-1] for s in STATES], ACTIONS, 10, 3)
+    for got, want in zip(
+        (same.states, same.actions, same.group),
+        (pairs.states, pairs.actions, pairs.group),
+        strict=True,
+    ):
+        assert torch.equal(got, want)
+    # Tensors and lists are accepted as entries.
+    mixed = as_pairs([torch.as_tensor(s) for s in STATES], [list(a) for a in ACTIONS], 10, 3)
+    assert torch.equal(mixed.states, pairs.states)
+
+
+def test_padding_with_minus_one_gives_the_same_pairs_as_the_list():
+    s, a = _padded()
+    lists = as_pairs(STATES, ACTIONS, 10, 3)
+    for states in (s, s[:, :-1]):  # [n, L+1] trajectories, or [n, L] beside the actions
+        padded = as_pairs(states, a, 10, 3)
+        assert torch.equal(padded.states, lists.states)
+        assert torch.equal(padded.actions, lists.actions)
+        assert torch.equal(padded.group, lists.group)
+
+
+def test_unpadded_arrays_and_flat_lists_keep_their_meaning():
+    s = np.arange(6).reshape(2, 3)
+    a = np.ones((2, 2), dtype=np.int64)
+    pairs = as_pairs(s, a, 6, 2)
+    assert pairs.states.tolist() == [0, 1, 3, 4]
+    assert pairs.group.tolist() == [0, 0, 1, 1]
+    flat = as_pairs([0, 1, 2], [1, 0, 1], 3, 2)  # a flat list of indices, one group per pair
+    assert flat.group.tolist() == [0, 1, 2]
+    nested = as_pairs([[0, 1, 2], [3, 4, 5]], [[1, 1], [1, 1]], 6, 2)
+    assert torch.equal(nested.states, pairs.states) and torch.equal(nested.group, pairs.group)
+
+
+def test_the_holdout_keeps_variable_length_trajectories_whole():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(1, 12, size=40)
+    states = [rng.integers(0, 20, size=n + 1) for n in lengths]
+    actions = [rng.integers(0, 3, size=n) for n in lengths]
+    train, held = split_holdout(as_pairs(states, actions, 20, 3), 0.25, seed=1)
+    assert held is not None
+    assert not set(train.group.tolist()) & set(held.group.tolist())
+    for g in set(held.group.tolist()):
+        assert int((held.group == g).sum()) == lengths[g]
+    assert len(train) + len(held) == int(lengths.sum())
+
+
+@pytest.mark.parametrize(
+    ("states", "actions", "match"),
+    [
+        (STATES, ACTIONS[:3], "actions: expected a list of 4 per-trajectory arrays"),
+        (STATES, np.zeros(3, dtype=np.int64), "actions: expected a list of 4"),
+        ([np.array([0, 1, 2, 3])], [np.array([1])], r"states\[0\] has 4 entries and actions"),
+        ([np.array([0, 1])], [np.array([0.5])], r"actions\[0\]: expected integer indices"),
+        (np.array([[0, 1, 2]]), np.array([[1, -1, 1]]), r"actions\[0, 2\] = 1 follows the padding"),
+        (np.array([[0, -1, 2]]), np.array([[1, 1]]), r"states\[0, 1\] is the padding -1"),
+        (np.array([[-1, -1]]), np.array([[-1, -1]]), "no demonstrated pairs"),
+        (np.array([0, -1]), np.array([1, 1]), r"states: value -1 at flat index 1 is outside"),
+        (np.array([[0, 1]]), np.array([[-2, 0]]), r"actions: value -2 at flat index 0"),
+    ],
+)
+def test_bad_trajectories_are_refused_by_name(states, actions, match):
+    with pytest.raises(ValueError, match=match):
+        as_pairs(states, actions, 10, 3)
+
+
+def test_fit_irl_on_a_list_equals_the_fit_on_padded_arrays():
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=1)
+    s, a = grid.sample_demos(30, 6, beta=3.0, seed=0)
+    lengths = np.random.default_rng(0).integers(1, 7, size=30)
+    states = [s[i, : n + 1] for i, n in enumerate(lengths)]
+    actions = [a[i, :n] for i, n in enumerate(lengths)]
+    s_pad, a_pad = s.clone(), a.clone()
+    for i, n in enumerate(lengths):
+        s_pad[i, n + 1 :] = PAD
+        a_pad[i, n:] = PAD
+    kwargs = dict(beta=3.0, steps=15, eval_every=5, holdout=0.2, seed=0)
+    m1, m2 = VRModel(grid.mdp, hidden=(8,), seed=0), VRModel(grid.mdp, hidden=(8,), seed=0)
+    r1 = fit_irl(m1, states, actions, **kwargs)
+    r2 = fit_irl(m2, s_pad, a_pad, **kwargs)
+    assert [row["loss"] for row in r1.history] == [row["loss"] for row in r2.history]
+    for p1, p2 in zip(m1.parameters(), m2.parameters(), strict=True):
+        assert torch.equal(p1, p2)
