@@ -41,6 +41,10 @@ LAYERS: dict[str, int] = {
     "vrirl.baselines": 3,
     "vrirl.envs": 3,
     "vrirl.datasets": 3,
+    # gymnasium, seals, imitation and Minari adapters: models, demonstrations and rewards in
+    # and out. Their libraries are optional extras, imported when an adapter is called by
+    # vrirl.interop._extras.require (importlib, so no import statement hides in a function).
+    "vrirl.interop": 3,
     "vrirl.continuous": 3,  # the first release's import paths, re-exported
     "vrirl.distributed": 3,
     "vrirl.surgical": 4,

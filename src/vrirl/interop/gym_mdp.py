@@ -1,0 +1,284 @@
+"""Known models of gymnasium and seals environments as ``TabularMDP``s, and back.
+
+Gymnasium's toy-text environments (FrozenLake, Taxi, CliffWalking) expose their model as
+``env.unwrapped.P[s][a] = [(prob, next_state, reward, done), ...]``; seals' tabular model
+environments hold a dense ``transition_matrix [S, A, S]``. Either becomes a sparse
+``TabularMDP`` (K = the most distinct successors of any (s, a)) with what a
+``TabularMDP`` does not hold yet: the terminal states, the rewards and the start
+distribution (``GymMDP``).
+
+Terminal states. ``TabularMDP`` has no terminal mask yet, so a terminal state is made
+*absorbing*: every action from it returns to it with probability 1. The mask comes
+alongside (``GymMDP.terminal``). Under vrirl's convention (the reward is received on
+arrival, ``Q(s, a) = sum P(s'|s, a) [r(s') + gamma V(s')]``) an absorbing state pays its
+reward again at every step, ``r(t) / (1 - gamma)`` in all; ``GymMDP.episodic_reward()``
+scales the terminal entries by ``1 - gamma`` so that arrival pays ``r(t)`` once, and then
+Q* and V* of every non-terminal state equal the episode's (where V = 0 after the end).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from vrirl.interop._extras import require
+from vrirl.mdp import TabularMDP, as_tensor
+
+__all__ = ["GymMDP", "from_gymnasium", "from_seals", "register_envs", "tabular_env"]
+
+# Rewards of the transitions into one state that differ by less than this are one reward.
+_SAME_REWARD = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class GymMDP:
+    """An environment's known model in vrirl's terms.
+
+    Attributes:
+        mdp: the ``TabularMDP``; terminal states are absorbing (every action loops back
+            with probability 1).
+        terminal: bool ``[S]``, the states whose arrival ends an episode.
+        reward: float64 ``[S]``, the reward received on arrival in each state (vrirl's
+            convention), where the environment's rewards depend on the arrival state alone
+            (FrozenLake); None where they depend on the state or action left (Taxi,
+            CliffWalking). States that no transition reaches get 0.
+        reward_sa: float64 ``[S, A]``, the expected reward of taking ``a`` in ``s``,
+            ``sum_s' P(s'|s, a) R(s, a, s')``; 0 on terminal states, whose episode is over.
+            Always defined, and an input of ``vrirl.metrics.epic``.
+        start: float64 ``[S]``, the initial-state distribution, or None if not known.
+        horizon: the episode length of a fixed-horizon environment (seals), or None.
+    """
+
+    mdp: TabularMDP
+    terminal: torch.Tensor
+    reward: torch.Tensor | None
+    reward_sa: torch.Tensor
+    start: torch.Tensor | None = None
+    horizon: int | None = None
+
+    def episodic_reward(self) -> torch.Tensor:
+        """``reward`` with each terminal state's entry times ``1 - gamma``, float64 ``[S]``.
+
+        In the absorbing model, arriving in a terminal state ``t`` then pays ``(1 - gamma)
+        r(t)`` at every step, ``r(t)`` in all: Q* and V* of every non-terminal state are the
+        episode's, so ``vrirl.value_iteration(g.mdp, g.episodic_reward())`` solves the
+        episodic problem.
+
+        Raises:
+            ValueError: when the rewards are not a function of the arrival state.
+        """
+        if self.reward is None:
+            raise ValueError(
+                "episodic_reward: the environment's rewards depend on the state or action "
+                "left, not on the arrival state alone; use reward_sa"
+            )
+        return torch.where(self.terminal, self.reward * (1.0 - self.mdp.gamma), self.reward)
+
+
+def _features(features: Any, n_states: int) -> torch.Tensor:
+    """One-hot ``[S, S]`` for None, else the given ``[N, d]`` with ``N >= S`` rows."""
+    if features is None:
+        return torch.eye(n_states)
+    feats = as_tensor(features, torch.float32, "features")
+    if feats.ndim == 1:
+        feats = feats[:, None]
+    if feats.ndim != 2 or feats.shape[0] < n_states:
+        raise ValueError(
+            f"features: expected [S, d] with S = {n_states} rows, got {list(feats.shape)}"
+        )
+    return feats
+
+
+def _discrete_size(space: Any, spaces: Any, name: str) -> int:
+    if not isinstance(space, spaces.Discrete):
+        raise ValueError(f"env.{name}: expected a Discrete space, got {space}")
+    if int(getattr(space, "start", 0)) != 0:
+        raise ValueError(f"env.{name}: expected a Discrete space starting at 0, got {space}")
+    return int(space.n)
+
+
+def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
+    """A discrete gymnasium environment's own model ``env.unwrapped.P`` as a ``TabularMDP``.
+
+    ``P[s][a]`` lists ``(prob, next_state, reward, done)``; the entries of one ``(s, a)``
+    that reach the same state are merged (slippery FrozenLake lists a wall bump twice), so
+    K is the most distinct successors of any ``(s, a)``. A state reached by a transition
+    flagged ``done`` is terminal and made absorbing (see the module's docstring): gymnasium
+    flags transitions, ``TabularMDP`` will flag states, and in Taxi the four states where
+    the passenger has arrived are reached with ``done`` by the drop-off and without it
+    only from states no episode visits.
+
+    Args:
+        env: a gymnasium environment (wrapped or not) with ``Discrete`` observation and
+            action spaces whose unwrapped environment has ``P`` (FrozenLake-v1, Taxi-v3,
+            CliffWalking-v0).
+        gamma: the discount of the ``TabularMDP`` (the environments state none).
+        features: ``[S, d]`` state features; None for one-hot ``[S, S]``.
+
+    Returns:
+        ``GymMDP``: the model, the terminal mask, the rewards and the start distribution
+        (``initial_state_distrib`` where the environment has one).
+
+    Raises:
+        ValueError: naming what the environment lacks (``P``, Discrete spaces, an entry).
+        ImportError: without gymnasium (``pip install "vrirl[gym]"``).
+    """
+    spaces = require("gymnasium.spaces", "from_gymnasium")
+    base = getattr(env, "unwrapped", env)
+    table = getattr(base, "P", None)
+    if not isinstance(table, Mapping | list):
+        raise ValueError(
+            f"env: expected a discrete environment that exposes its model as "
+            f"env.unwrapped.P (FrozenLake, Taxi, CliffWalking); {type(base).__name__} has no P"
+        )
+    n_states = _discrete_size(base.observation_space, spaces, "observation_space")
+    n_actions = _discrete_size(base.action_space, spaces, "action_space")
+    rows: list[list[dict[int, float]]] = []
+    reward_sa = np.zeros((n_states, n_actions))
+    terminal = np.zeros(n_states, dtype=bool)
+    arrivals: list[tuple[int, int, float]] = []  # (source, arrival, reward) with prob > 0
+    for s in range(n_states):
+        row = []
+        for a in range(n_actions):
+            try:
+                entries = table[s][a]
+            except (KeyError, IndexError, TypeError):
+                raise ValueError(f"env.unwrapped.P[{s}][{a}]: missing") from None
+            merged: dict[int, float] = {}
+            for entry in entries:
+                try:
+                    prob, nxt, rew, done = entry
+                except (TypeError, ValueError):
+                    raise ValueError(
+                        f"env.unwrapped.P[{s}][{a}]: expected (prob, next_state, reward, "
+                        f"done) tuples, got {entry!r}"
+                    ) from None
+                prob, nxt = float(prob), int(nxt)
+                if not 0 <= nxt < n_states:
+                    raise ValueError(
+                        f"env.unwrapped.P[{s}][{a}]: next state {nxt} is outside [0, {n_states})"
+                    )
+                if prob <= 0:
+                    continue
+                merged[nxt] = merged.get(nxt, 0.0) + prob
+                reward_sa[s, a] += prob * float(rew)
+                terminal[nxt] |= bool(done)
+                arrivals.append((s, nxt, float(rew)))
+            row.append(merged)
+        rows.append(row)
+    # Terminal states are absorbing, and their episode is over: no reward there.
+    for t in np.flatnonzero(terminal):
+        rows[t] = [{int(t): 1.0} for _ in range(n_actions)]
+        reward_sa[t] = 0.0
+    k = max(len(m) for row in rows for m in row)
+    succ = np.zeros((n_states, n_actions, k), dtype=np.int64)
+    probs = np.zeros((n_states, n_actions, k))
+    for s, row in enumerate(rows):
+        for a, merged in enumerate(row):
+            for slot, (nxt, prob) in enumerate(merged.items()):
+                succ[s, a, slot], probs[s, a, slot] = nxt, prob
+    mdp = TabularMDP(succ, probs, _features(features, n_states), gamma)
+    start = getattr(base, "initial_state_distrib", None)
+    return GymMDP(
+        mdp=mdp,
+        terminal=torch.from_numpy(terminal),
+        reward=_arrival_reward(arrivals, terminal, n_states),
+        reward_sa=torch.from_numpy(reward_sa),
+        start=None if start is None else torch.as_tensor(np.asarray(start, dtype=np.float64)),
+    )
+
+
+def _arrival_reward(
+    arrivals: list[tuple[int, int, float]], terminal: np.ndarray, n_states: int
+) -> torch.Tensor | None:
+    """``r(s')`` when every transition into ``s'`` (from a non-terminal state: a terminal
+    state's own transitions are replaced) pays the same reward; None otherwise."""
+    reward = np.zeros(n_states)
+    seen = np.zeros(n_states, dtype=bool)
+    for s, nxt, rew in arrivals:
+        if terminal[s]:
+            continue
+        if seen[nxt] and abs(reward[nxt] - rew) > _SAME_REWARD:
+            return None
+        reward[nxt], seen[nxt] = rew, True
+    return torch.from_numpy(reward)
+
+
+def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
+    """A seals tabular model environment (``seals.base_envs.BaseTabularModelPOMDP``:
+    ``TabularModelPOMDP`` and ``TabularModelMDP``) as a ``TabularMDP``.
+
+    seals pays ``R(s)`` (a 1-D ``reward_matrix``) in the state *left*; used as vrirl's
+    reward received on arrival it gives the same optimal policies: ``gamma R(s') = R(s) +
+    [gamma R(s') - R(s)]`` is the seals reward plus a potential shaping (``Phi = R``),
+    scaled by gamma, so their EPIC distance is 0 and the Boltzmann demonstrator of inverse
+    temperature ``b`` under seals' Q* is the one of ``b gamma`` under vrirl's. ``GymMDP.reward``
+    is that ``R``; ``reward_sa`` holds seals' rewards exactly as ``[S, A]``.
+
+    Args:
+        env: the environment (wrapped or not).
+        gamma: the discount of the ``TabularMDP`` (seals' environments are fixed-horizon).
+        features: ``[S, d]``; None for the environment's observations (a
+            ``TabularModelPOMDP``'s ``observation_matrix``) or one-hot (an MDP).
+
+    Returns:
+        ``GymMDP`` with no terminal states (episodes end at ``horizon``), ``start`` the
+        environment's ``initial_state_dist``.
+    """
+    base_envs = require("seals.base_envs", "from_seals")
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, base_envs.BaseTabularModelPOMDP):
+        raise ValueError(
+            "env: expected a seals tabular model environment (seals.base_envs."
+            f"BaseTabularModelPOMDP), got {type(base).__name__}"
+        )
+    transitions = np.asarray(base.transition_matrix, dtype=np.float64)
+    n_states, n_actions = transitions.shape[:2]
+    if features is None:
+        features = getattr(base, "observation_matrix", None)
+    mdp = TabularMDP.from_dense(transitions, _features(features, n_states), gamma)
+    r = np.asarray(base.reward_matrix, dtype=np.float64)
+    if r.ndim == 1:
+        reward_sa = np.broadcast_to(r[:, None], (n_states, n_actions)).copy()
+    elif r.ndim == 2:
+        reward_sa = r
+    else:
+        reward_sa = (transitions * r).sum(-1)
+    return GymMDP(
+        mdp=mdp,
+        terminal=torch.zeros(n_states, dtype=torch.bool),
+        reward=torch.from_numpy(r.copy()) if r.ndim == 1 else None,
+        reward_sa=torch.from_numpy(np.ascontiguousarray(reward_sa)),
+        start=torch.as_tensor(np.asarray(base.initial_state_dist, dtype=np.float64)),
+        horizon=base.horizon,
+    )
+
+
+def register_envs() -> tuple[str, ...]:
+    """Register vrirl's gymnasium environments (``vrirl/ObjectGrid-v0``); returns their ids.
+
+    ``gymnasium.make("vrirl/ObjectGrid-v0", dims=2, size=5)`` then builds an ``ObjectGrid``
+    behind the standard API. Equivalently, without calling this,
+    ``gymnasium.make("vrirl.interop.gym_env:vrirl/ObjectGrid-v0")``.
+    """
+    require("gymnasium", "register_envs")  # the one-line error names this function
+    return require("vrirl.interop.gym_env", "register_envs").ENV_IDS
+
+
+def tabular_env(mdp: TabularMDP, reward: Any, start: Any = None, terminal: Any = None) -> Any:
+    """Any full ``TabularMDP`` as a gymnasium environment (``vrirl.interop.gym_env.
+    TabularEnv``): ``reset``/``step`` on ``Discrete`` spaces, the reward received on arrival.
+
+    Args:
+        mdp: a full model.
+        reward: ``[S]``, paid on arrival in each state.
+        start: ``[S]`` initial-state distribution; None for uniform.
+        terminal: bool ``[S]``; arriving in one ends the episode (``terminated``).
+    """
+    require("gymnasium", "tabular_env")
+    module = require("vrirl.interop.gym_env", "tabular_env")
+    return module.TabularEnv(mdp, reward, start=start, terminal=terminal)

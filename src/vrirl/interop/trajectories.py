@@ -1,0 +1,176 @@
+"""Demonstrations in: imitation ``Trajectory`` sequences and Minari datasets on local disk.
+
+Both become vrirl's variable-length form, a list of per-trajectory state arrays
+``[L_i + 1]`` and a list of action arrays ``[L_i]`` (``vrirl.demos.as_pairs`` accepts it
+wherever ``states``/``actions`` are taken, and the hold-out keeps each trajectory whole).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vrirl.interop._extras import require
+
+__all__ = ["from_imitation", "from_minari", "state_indices"]
+
+Demos = tuple[list[np.ndarray], list[np.ndarray]]
+
+
+def state_indices(obs: Any, observations: Any = None, name: str = "obs") -> np.ndarray:
+    """State indices int64 ``[L]`` of a trajectory's observations.
+
+    Args:
+        obs: ``[L]`` (or ``[L, 1]``) integer states of a ``Discrete`` space, or ``[L, d]``
+            observation vectors.
+        observations: how vectors map to states: an ``[S, d]`` table whose row ``s`` is
+            state ``s``'s observation (seals' ``observation_matrix``, one-hot rows, ...),
+            matched exactly; or a callable ``obs [L, ...] -> int [L]``; None for integer
+            observations.
+        name: names ``obs`` in errors.
+
+    Raises:
+        ValueError: naming ``name``, for non-integer observations without a table, or
+            the first observation that matches no row of the table.
+    """
+    arr = np.asarray(obs)
+    if callable(observations):
+        return _integers(np.asarray(observations(arr)).reshape(-1), name)
+    if observations is None:
+        if arr.ndim == 2 and arr.shape[1] == 1:
+            arr = arr[:, 0]
+        if arr.ndim != 1:
+            raise ValueError(
+                f"{name}: observations of shape {list(arr.shape)} are not state indices; "
+                "pass observations= (an [S, d] table or a callable)"
+            )
+        return _integers(arr, name)
+    table = np.asarray(observations)
+    if table.ndim != 2:
+        raise ValueError(f"observations: expected an [S, d] table, got shape {list(table.shape)}")
+    rows = {row.tobytes(): s for s, row in enumerate(table)}
+    if len(rows) != table.shape[0]:
+        raise ValueError("observations: two states share one observation, so it names neither")
+    if arr.ndim != 2 or arr.shape[1] != table.shape[1]:
+        raise ValueError(
+            f"{name}: expected [L, {table.shape[1]}] observations (the table's width), "
+            f"got shape {list(arr.shape)}"
+        )
+    out = np.empty(arr.shape[0], dtype=np.int64)
+    for t, row in enumerate(arr.astype(table.dtype, copy=False)):
+        s = rows.get(row.tobytes())
+        if s is None:
+            raise ValueError(f"{name}[{t}] = {row.tolist()} is no row of observations")
+        out[t] = s
+    return out
+
+
+def _integers(arr: np.ndarray, name: str) -> np.ndarray:
+    if arr.dtype.kind in "iu":
+        return arr.astype(np.int64)
+    if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+        return arr.astype(np.int64)
+    raise ValueError(f"{name}: expected integer states or actions, got dtype {arr.dtype}")
+
+
+def _actions(acts: Any, name: str) -> np.ndarray:
+    arr = np.asarray(acts)
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.ndim != 1:
+        raise ValueError(
+            f"{name}: expected Discrete actions [L], got shape {list(arr.shape)} "
+            "(vrirl's models have enumerated actions)"
+        )
+    return _integers(arr, name)
+
+
+def from_imitation(
+    trajectories: Iterable[Any], observations: Any | Callable[[np.ndarray], Any] = None
+) -> Demos:
+    """imitation's ``Trajectory`` / ``TrajectoryWithRew`` sequence as vrirl trajectories.
+
+    Args:
+        trajectories: ``imitation.data.types.Trajectory`` objects (``obs [L_i + 1, ...]``,
+            ``acts [L_i]``), e.g. from ``imitation.data.rollout`` or a saved dataset.
+        observations: see ``state_indices`` (None for ``Discrete`` observations).
+
+    Returns:
+        ``(states, actions)``: lists of int64 ``[L_i + 1]`` and ``[L_i]`` arrays, for
+        ``fit_irl(model, states, actions)``.
+
+    Raises:
+        TypeError: for an entry that is not a ``Trajectory``.
+        ValueError: for dict observations, non-discrete actions or unmatched observations.
+    """
+    types = require("imitation.data.types", "from_imitation")
+    states, actions = [], []
+    for i, traj in enumerate(trajectories):
+        if not isinstance(traj, types.Trajectory):
+            raise TypeError(
+                f"trajectories[{i}]: expected an imitation Trajectory, got {type(traj).__name__}"
+            )
+        if isinstance(traj.obs, types.DictObs):
+            raise ValueError(f"trajectories[{i}].obs: dict observations name no tabular state")
+        states.append(state_indices(traj.obs, observations, f"trajectories[{i}].obs"))
+        actions.append(_actions(traj.acts, f"trajectories[{i}].acts"))
+    if not states:
+        raise ValueError("trajectories: none given")
+    return states, actions
+
+
+def _open_minari(dataset: Any, minari: Any) -> Any:
+    """A ``MinariDataset`` from itself, a dataset directory (or its ``data`` folder), or
+    the id of a dataset on local disk (never downloaded)."""
+    if isinstance(dataset, minari.MinariDataset):
+        return dataset
+    if not isinstance(dataset, str | os.PathLike):
+        raise TypeError(
+            f"dataset: expected a MinariDataset, a directory or a dataset id, got "
+            f"{type(dataset).__name__}"
+        )
+    path = Path(dataset)
+    if path.is_dir():
+        data = path / "data" if (path / "data").is_dir() else path
+        return minari.MinariDataset(data)
+    try:
+        return minari.load_dataset(str(dataset), download=False)
+    except FileNotFoundError:
+        raise ValueError(
+            f"dataset: {str(dataset)!r} is neither a directory nor a Minari dataset on local "
+            "disk (MINARI_DATASETS_PATH); vrirl does not download datasets"
+        ) from None
+
+
+def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = None) -> Demos:
+    """A Minari dataset's episodes as vrirl trajectories (discrete spaces).
+
+    Args:
+        dataset: a ``minari.MinariDataset``, the path of a dataset directory (the one
+            holding ``data/``, or ``data/`` itself), or the id of a dataset on local disk.
+        observations: see ``state_indices`` (None for ``Discrete`` observations).
+
+    Returns:
+        ``(states, actions)``: lists of int64 ``[L_i + 1]`` and ``[L_i]`` arrays.
+
+    Raises:
+        ValueError: for a non-``Discrete`` action space, or a dataset not on local disk.
+        ImportError: without minari (``pip install "vrirl[minari]"``).
+    """
+    minari = require("minari", "from_minari")
+    spaces = require("gymnasium.spaces", "from_minari")
+    ds = _open_minari(dataset, minari)
+    if not isinstance(ds.action_space, spaces.Discrete):
+        raise ValueError(f"dataset: expected a Discrete action space, got {ds.action_space}")
+    states, actions = [], []
+    for episode in ds.iterate_episodes():
+        name = f"episode {episode.id}"
+        states.append(state_indices(episode.observations, observations, f"{name} observations"))
+        actions.append(_actions(episode.actions, f"{name} actions"))
+    if not states:
+        raise ValueError("dataset: no episodes")
+    return states, actions

@@ -1,0 +1,121 @@
+"""Minari datasets on local disk, written with minari's own API, read back as vrirl
+trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+minari = pytest.importorskip("minari", reason="the minari extra is not installed")
+pytest.importorskip("h5py", reason="minari's hdf5 storage (the minari extra) is not installed")
+
+from minari.data_collector import EpisodeBuffer  # noqa: E402
+
+from vrirl.demos import as_pairs  # noqa: E402
+from vrirl.interop import from_minari  # noqa: E402
+
+DATASET_ID = "vrirl/frozenlake/random-v0"
+
+
+@pytest.fixture
+def dataset(tmp_path, monkeypatch):
+    """Five random FrozenLake episodes (at most 8 steps) in a dataset under ``tmp_path``,
+    and the episodes as recorded."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    env = gym.make("FrozenLake-v1", is_slippery=True)
+    rng = np.random.default_rng(0)
+    buffers, recorded = [], []
+    for ep in range(5):
+        obs, _ = env.reset(seed=ep)
+        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+        for t in range(8):
+            a = int(rng.integers(4))
+            obs, rew, terminated, truncated, _ = env.step(a)
+            observations.append(obs)
+            actions.append(a)
+            rewards.append(rew)
+            terms.append(terminated)
+            truncs.append(truncated or (t == 7 and not terminated))
+            if terminated:
+                break
+        buffers.append(
+            EpisodeBuffer(
+                id=ep,
+                observations=observations,
+                actions=actions,
+                rewards=rewards,
+                terminations=terms,
+                truncations=truncs,
+                infos={},
+            )
+        )
+        recorded.append((observations, actions))
+    ds = minari.create_dataset_from_buffers(
+        DATASET_ID,
+        buffers,
+        env=env,
+        eval_env=env.spec,
+        algorithm_name="uniform random",
+        author="vrirl tests",
+        author_email="tests@example.invalid",
+        code_permalink="https://example.invalid/vrirl",
+        description="random FrozenLake episodes for vrirl's interop tests",
+        ref_min_score=0.0,
+        ref_max_score=1.0,
+    )
+    return ds, recorded, tmp_path / DATASET_ID
+
+
+def test_a_local_minari_dataset_reads_as_its_episodes(dataset):
+    ds, recorded, folder = dataset
+    for source in (ds, folder, folder / "data", DATASET_ID):
+        states, actions = from_minari(source)
+        assert [s.tolist() for s in states] == [list(map(int, o)) for o, _ in recorded]
+        assert [a.tolist() for a in actions] == [a for _, a in recorded]
+    pairs = as_pairs(states, actions, 16, 4)
+    assert len(pairs) == sum(len(a) for _, a in recorded)
+    assert pairs.group.unique().numel() == 5
+
+
+def test_a_dataset_that_is_not_on_disk_is_refused(dataset, tmp_path):
+    with pytest.raises(ValueError, match="vrirl does not download datasets"):
+        from_minari("vrirl/frozenlake/absent-v0")
+    with pytest.raises(TypeError, match="dataset: expected a MinariDataset"):
+        from_minari(3)
+
+
+def test_continuous_actions_are_refused(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=0)
+    observations, actions = [obs], []
+    for _ in range(3):
+        a = env.action_space.sample()
+        obs, *_ = env.step(a)
+        observations.append(obs)
+        actions.append(a)
+    buffer = EpisodeBuffer(
+        id=0,
+        observations=np.array(observations),
+        actions=np.array(actions),
+        rewards=[0.0] * 3,
+        terminations=[False] * 3,
+        truncations=[False, False, True],
+        infos={},
+    )
+    ds = minari.create_dataset_from_buffers(
+        "vrirl/pendulum/three-steps-v0",
+        [buffer],
+        env=env,
+        eval_env=env.spec,
+        algorithm_name="random",
+        author="vrirl tests",
+        author_email="tests@example.invalid",
+        code_permalink="https://example.invalid/vrirl",
+        description="three steps",
+        ref_min_score=0.0,
+        ref_max_score=1.0,
+    )
+    with pytest.raises(ValueError, match="expected a Discrete action space"):
+        from_minari(ds)

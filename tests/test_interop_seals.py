@@ -1,0 +1,84 @@
+"""seals' tabular model environments as TabularMDPs, with the real library."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+seals = pytest.importorskip("seals", reason="the seals extra is not installed")
+gym = pytest.importorskip("gymnasium", reason="the gym extra is not installed")
+
+from seals.diagnostics.random_trans import RandomTransitionEnv  # noqa: E402
+
+from vrirl import value_iteration  # noqa: E402
+from vrirl.interop import from_seals  # noqa: E402
+from vrirl.metrics import epic  # noqa: E402
+
+
+def _random_env(random_obs: bool = True) -> RandomTransitionEnv:
+    return RandomTransitionEnv(
+        n_states=12,
+        n_actions=3,
+        branch_factor=3,
+        horizon=20,
+        random_obs=random_obs,
+        obs_dim=5 if random_obs else None,
+        generator_seed=0,
+    )
+
+
+def test_a_random_transition_pomdp_in_numbers():
+    env = _random_env()
+    g = from_seals(env, gamma=0.9)
+    np.testing.assert_allclose(g.mdp.to_dense().numpy(), env.transition_matrix, atol=1e-7)
+    assert g.mdp.n_successors <= 3  # branch_factor: sparse, not S
+    np.testing.assert_allclose(g.mdp.features.numpy(), env.observation_matrix, rtol=1e-6)
+    np.testing.assert_allclose(g.reward.numpy(), env.reward_matrix)
+    np.testing.assert_allclose(g.reward_sa.numpy(), np.repeat(env.reward_matrix[:, None], 3, 1))
+    np.testing.assert_allclose(g.start.numpy(), env.initial_state_dist)
+    assert g.horizon == 20 and not bool(g.terminal.any())
+
+
+def test_the_departure_reward_as_arrival_reward_keeps_the_optimal_policy():
+    """seals pays R(s) in the state left: ``Q_seals(s, a) = R(s) + gamma Q_vrirl(s, a)``,
+    and the two rewards are EPIC-equivalent (a potential shaping and the scale gamma)."""
+    env = _random_env()
+    gamma = 0.9
+    g = from_seals(env, gamma=gamma)
+    t, r = env.transition_matrix.astype(np.float64), env.reward_matrix
+    v = np.zeros(len(r))
+    for _ in range(2000):  # seals' own semantics, infinitely discounted
+        q_seals = r[:, None] + gamma * (t * v[None, None, :]).sum(-1)
+        v = q_seals.max(-1)
+    _, q_vrirl = value_iteration(g.mdp, g.reward)
+    np.testing.assert_allclose(q_seals, r[:, None] + gamma * q_vrirl.numpy(), rtol=1e-6)
+    assert np.array_equal(q_seals.argmax(-1), q_vrirl.argmax(-1).numpy())
+    assert epic(g.reward, g.reward_sa, g.mdp) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_registered_seals_environments():
+    cliff = gym.make("seals/CliffWorld7x4-v0")
+    g = from_seals(cliff)
+    base = cliff.unwrapped
+    np.testing.assert_allclose(g.mdp.to_dense().numpy(), base.transition_matrix, atol=1e-7)
+    assert g.mdp.n_states == 28 and g.mdp.n_actions == 4
+    assert torch.equal(g.mdp.features, torch.as_tensor(base.observation_matrix).float())
+    risky = from_seals(gym.make("seals/RiskyPath-v0"))  # a TabularModelMDP: one-hot features
+    assert torch.equal(risky.mdp.features, torch.eye(4))
+    with pytest.raises(ValueError, match="expected a seals tabular model environment"):
+        from_seals(gym.make("FrozenLake-v1"))
+
+
+def test_a_two_dimensional_reward_is_kept_as_state_action_reward():
+    env = _random_env(random_obs=False)
+    rng = np.random.default_rng(0)
+    env.reward_matrix = rng.normal(size=(12, 3))
+    g = from_seals(env)
+    assert g.reward is None
+    np.testing.assert_allclose(g.reward_sa.numpy(), env.reward_matrix)
+    assert torch.equal(g.mdp.features, torch.eye(12))  # one-hot observations
+    env.reward_matrix = rng.normal(size=(12, 3, 12))
+    g = from_seals(env)
+    t = env.transition_matrix.astype(np.float64)
+    np.testing.assert_allclose(g.reward_sa.numpy(), (t * env.reward_matrix).sum(-1))
