@@ -89,6 +89,9 @@ def test_vector_observations_map_to_states_through_a_table():
         from_imitation([traj])
     with pytest.raises(ValueError, match=r"obs\[0\] = \[9\.0, 9\.0, 9\.0\] is no row"):
         state_indices(np.full((1, 3), 9.0), env.observation_matrix)
+    # Observations rounded to float32 on the way still name their states.
+    rounded = np.array(obs_list, dtype=np.float32)
+    assert state_indices(rounded, env.observation_matrix).tolist() == true_states
     # A callable works as well.
     assert state_indices(np.array([[1], [3]]), lambda o: o[:, 0]).tolist() == [1, 3]
 

@@ -336,8 +336,7 @@ def epic(
     with the Pearson distance ``sqrt((1 - rho) / 2)`` (their eq. 2) over the coverage
     distribution of the model's own transitions, ``D(s, a, s') = D_S(s) D_A(a | s)
     P(s' | s, a)``: the sparse successors. Cost O(S·A·K) (five eq.-6 expectations of
-    ``[S]`` vectors; no ``[S, A, K]`` float64 table) for all but dense rewards, so it runs
-    at 10^6 states.
+    ``[S]`` vectors) for all but dense rewards, so it runs at 10^6 states.
 
     0 means equivalent up to potential shaping and a positive scale (the same optimal
     policies under every dynamics); the distance is symmetric and a pseudometric. nan when

@@ -20,6 +20,9 @@ __all__ = ["from_imitation", "from_minari", "state_indices"]
 
 Demos = tuple[list[np.ndarray], list[np.ndarray]]
 
+# Relative distance under which an observation is a table row (float32 round-off).
+_MATCH = 1e-6
+
 
 def state_indices(obs: Any, observations: Any = None, name: str = "obs") -> np.ndarray:
     """State indices int64 ``[L]`` of a trajectory's observations.
@@ -29,8 +32,8 @@ def state_indices(obs: Any, observations: Any = None, name: str = "obs") -> np.n
             observation vectors.
         observations: how vectors map to states: an ``[S, d]`` table whose row ``s`` is
             state ``s``'s observation (seals' ``observation_matrix``, one-hot rows, ...),
-            matched exactly; or a callable ``obs [L, ...] -> int [L]``; None for integer
-            observations.
+            matched exactly or to float32 round-off; or a callable ``obs [L, ...] -> int
+            [L]``; None for integer observations.
         name: names ``obs`` in errors.
 
     Raises:
@@ -61,10 +64,16 @@ def state_indices(obs: Any, observations: Any = None, name: str = "obs") -> np.n
             f"got shape {list(arr.shape)}"
         )
     out = np.empty(arr.shape[0], dtype=np.int64)
+    tol = _MATCH * (1.0 + float(np.abs(table).max(initial=0.0)))
     for t, row in enumerate(arr.astype(table.dtype, copy=False)):
         s = rows.get(row.tobytes())
         if s is None:
-            raise ValueError(f"{name}[{t}] = {row.tolist()} is no row of observations")
+            # Observations that went through float32 (a vector env, a saved dataset) miss
+            # the exact bytes: the nearest row, if it is that close.
+            gap = np.abs(table - row).max(-1)
+            s = int(gap.argmin())
+            if gap[s] > tol:
+                raise ValueError(f"{name}[{t}] = {row.tolist()} is no row of observations")
         out[t] = s
     return out
 
