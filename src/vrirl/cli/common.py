@@ -4,6 +4,7 @@ errors, progress, output."""
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -20,12 +21,15 @@ from vrirl.memory import GIB
 
 __all__ = [
     "CliError",
+    "Logging",
     "Output",
     "Parser",
     "Progress",
     "Scale",
     "Session",
+    "TensorBoard",
     "add_common",
+    "add_logging",
     "add_output",
     "add_scale_args",
     "check_device",
@@ -112,6 +116,76 @@ class Output:
         ),
     )
     quiet: bool = field(default=False, metadata=option("no progress bars or tables"))
+
+
+@dataclass
+class Logging:
+    """Where a training subcommand logs its history for TensorBoard."""
+
+    tensorboard: Path | None = field(
+        default=None,
+        metadata=option(
+            "log each history row (loss, held-out loss, Pearson or Q error, seconds per "
+            "step) as TensorBoard scalars under DIR (the 'tensorboard' extra)",
+            parse=Path,
+            metavar="DIR",
+        ),
+    )
+
+
+class TensorBoard:
+    """History rows as TensorBoard scalars through torch's ``SummaryWriter``.
+
+    A no-op without a directory, and on every rank but 0 under ``torchrun``. Each numeric
+    entry of a row becomes the scalar ``<prefix><key>`` at the row's step, plus
+    ``<prefix>seconds_per_step`` between consecutive rows of one prefix.
+    """
+
+    def __init__(self, log_dir: Path | None, main: bool = True) -> None:
+        self.writer: Any = None
+        self.last: dict[str, tuple[int, float]] = {}
+        if log_dir is None or not main:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise CliError(
+                '--tensorboard: needs the tensorboard package: pip install "vrirl[tensorboard]"'
+            ) from None
+        self.writer = SummaryWriter(str(log_dir))
+
+    def log(self, row: dict[str, Any], prefix: str = "", step: int | None = None) -> None:
+        """Write ``row``'s numbers at ``step`` (default ``row["step"]``)."""
+        if self.writer is None:
+            return
+        step = int(row["step"]) if step is None else int(step)
+        for key, value in row.items():
+            if key == "step" or isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            if math.isfinite(value):
+                self.writer.add_scalar(f"{prefix}{key}", value, step)
+        seconds = row.get("seconds")
+        if isinstance(seconds, int | float):
+            before = self.last.get(prefix)
+            if before is not None and step > before[0]:
+                rate = (seconds - before[1]) / (step - before[0])
+                self.writer.add_scalar(f"{prefix}seconds_per_step", rate, step)
+            self.last[prefix] = (step, float(seconds))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+    def __enter__(self) -> TensorBoard:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def add_logging(parser: argparse.ArgumentParser) -> None:
+    """``--tensorboard DIR`` (``Logging``) on a training subcommand."""
+    add_options(parser, Logging)
 
 
 @dataclass
@@ -338,7 +412,7 @@ def memory_gate(
 
 def check_device(args: argparse.Namespace) -> None:
     """Fail early, as a user error, when ``--device cuda`` has no CUDA device."""
-    from vrirl.vr import resolve_device
+    from vrirl.device import resolve_device
 
     try:
         resolve_device(args.device)
@@ -355,7 +429,7 @@ class Session:
     """
 
     def __init__(self, args: argparse.Namespace) -> None:
-        from vrirl.distributed import init_distributed, launched
+        from vrirl.parallel import init_distributed, launched
 
         check_device(args)
         self.owned = launched()
@@ -379,7 +453,7 @@ class Session:
 
     def __exit__(self, *exc: object) -> None:
         if self.owned:
-            from vrirl.distributed import destroy_distributed
+            from vrirl.parallel import destroy_distributed
 
             destroy_distributed()
 

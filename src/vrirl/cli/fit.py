@@ -11,6 +11,8 @@ from vrirl.cli.common import (
     CliError,
     Progress,
     Session,
+    TensorBoard,
+    add_logging,
     add_output,
     add_scale_args,
     check_writable,
@@ -42,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_options(p, FitConfig)
     add_scale_args(p)
     add_output(p, "fit")
+    add_logging(p)
     p.set_defaults(run=run)
 
 
@@ -74,11 +77,15 @@ def run(args: argparse.Namespace) -> int:
         if session.main and args.resume is None:
             save_run_config(out, args)
         bar = Progress(cfg.steps or 3000, "fit irl", quiet=args.quiet)
+        board = TensorBoard(args.tensorboard, session.main)
+
+        def callback(row: dict[str, Any]) -> None:
+            bar.update_to(row["step"], loss=row["loss"])
+            board.log(row)
+
         try:
-            with bar:
-                run_ = run_fit(
-                    cfg, problem, lambda row: bar.update_to(row["step"], loss=row["loss"])
-                )
+            with bar, board:
+                run_ = run_fit(cfg, problem, callback)
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
         except ValueError as exc:  # the network, or a checkpoint that cannot be used

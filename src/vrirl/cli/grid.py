@@ -11,6 +11,8 @@ from vrirl.cli.common import (
     CliError,
     Progress,
     Session,
+    TensorBoard,
+    add_logging,
     add_output,
     add_scale_args,
     check_grid,
@@ -27,6 +29,7 @@ from vrirl.cli.common import (
 from vrirl.cli.options import add_options, from_args
 from vrirl.experiments.grid import GridConfig, GridRun, plan_grid, run_grid
 from vrirl.fit import RL_STEPS
+from vrirl.parallel import current
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_options(p, GridConfig)
     add_scale_args(p)
     add_output(p, "grid")
+    add_logging(p)
     p.set_defaults(run=run)
 
 
@@ -72,15 +76,17 @@ def _fit(args: argparse.Namespace, cfg: GridConfig) -> GridRun:
     default_steps = 3000 if cfg.mode == "irl" else RL_STEPS
     metric = "pearson" if cfg.mode == "irl" else "q_error"
     bar = Progress(cfg.steps or default_steps, f"grid {cfg.mode}", quiet=args.quiet)
+    board = TensorBoard(args.tensorboard, current().is_main)
 
     def callback(row: dict[str, Any]) -> None:
         bar.update_to(row["step"], loss=row["loss"], **{metric: row.get(metric)})
+        board.log(row)
 
     def on_stage(name: str) -> None:
         bar.bar.set_description_str(f"grid {cfg.mode}: {name}")
 
     try:
-        with bar:
+        with bar, board:
             return run_grid(cfg, callback=callback, on_stage=on_stage)
     except ValueError as exc:
         raise CliError(str(exc)) from None

@@ -25,7 +25,9 @@ from vrirl.cli.common import (
     Parser,
     Progress,
     Session,
+    TensorBoard,
     add_common,
+    add_logging,
     check_writable,
     default_out,
     print_table,
@@ -35,6 +37,7 @@ from vrirl.cli.options import add_options, from_args, option_values, spelled
 from vrirl.config import option, positive_float
 from vrirl.datasets.jigsaws import TASKS
 from vrirl.experiments.jigsaws import JigsawsConfig
+from vrirl.parallel import current
 from vrirl.surgical import SurgicalConfig
 
 # The reduced problem of --synthetic: these SurgicalConfig fields, each used unless given
@@ -143,6 +146,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     # --schemes keeps the default that scripts know, the word SuperTrialOut,UserOut.
     add_options(e, JigsawsConfig, as_typed=("schemes",))
     add_common(e, "jigsaws")
+    add_logging(e)
     e.set_defaults(run=run_evaluate)
 
     c = jsub.add_parser(
@@ -191,6 +195,7 @@ def _fmt(v: Any) -> Any:
 
 def _progress(args: argparse.Namespace) -> tuple[Any, Any]:
     state: dict[str, Any] = {"bar": None}
+    board = TensorBoard(getattr(args, "tensorboard", None), current().is_main)
 
     def progress(done: int, total: int, desc: str, **postfix: Any) -> None:
         if state["bar"] is None:
@@ -198,10 +203,12 @@ def _progress(args: argparse.Namespace) -> tuple[Any, Any]:
         bar = state["bar"]
         bar.bar.set_description_str(desc, refresh=False)
         bar.update_to(done, **postfix)
+        board.log(postfix, prefix="jigsaws/", step=done)  # steps: epochs over all fits
 
     def close() -> None:
         if state["bar"] is not None:
             state["bar"].close()
+        board.close()
 
     return progress, close
 
@@ -258,7 +265,6 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
-    from vrirl.distributed import current
 
     out = default_out(args)
     if main:

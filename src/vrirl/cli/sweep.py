@@ -11,6 +11,8 @@ from typing import Any
 from vrirl.cli.common import (
     CliError,
     Progress,
+    TensorBoard,
+    add_logging,
     add_output,
     check_grid,
     check_writable,
@@ -104,6 +106,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_options(grid, SweepConfig, only=_GRID, unset=_UNSET)
     add_output(p, "sweep")
+    add_logging(p)
     p.set_defaults(run=run)
 
 
@@ -158,15 +161,18 @@ def run(args: argparse.Namespace) -> int:
     bar = Progress(sum(lengths), desc, quiet=args.quiet)
     metric = "pearson" if cfg.mode == "irl" else "q_error"
 
+    board = TensorBoard(args.tensorboard)
+
     def on_row(run_index: int, row: dict[str, Any]) -> None:
         step = min(int(row["step"]), lengths[run_index])
         bar.update_to(starts[run_index] + step, **{metric: row.get(metric)})
+        board.log(row, prefix=f"run {run_index}/")  # one curve per (seed, configuration)
 
     def on_stage(text: str) -> None:
         bar.bar.set_description_str(f"{desc}: {text}")
 
     try:
-        with bar:
+        with bar, board:
             results = run_sweeps(cfgs, on_row=on_row, on_stage=on_stage)
     except ValueError as exc:
         raise CliError(str(exc)) from None
