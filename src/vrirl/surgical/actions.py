@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from sklearn.cluster import MiniBatchKMeans
+from threadpoolctl import threadpool_limits
 
 from vrirl.parallel import current
 
@@ -94,7 +95,11 @@ def _rank0_kmeans(z: np.ndarray, n_actions: int, seed: int, batch_size: int) -> 
             n_init=3,
             max_no_improvement=20,
         )
-        km.fit(z)
+        # As many BLAS / OpenMP threads as torch's intra-op pool (``--threads``), so that
+        # one setting bounds the process: with more threads than free cores k-means++'s
+        # small products wait on descheduled threads (about 20x slower on 2 busy cores).
+        with threadpool_limits(limits=torch.get_num_threads()):
+            km.fit(z)
         centroids = km.cluster_centers_.astype(np.float64)
     if info.active:
         # The seed alone need not give equal clusters on every rank (threaded reductions
