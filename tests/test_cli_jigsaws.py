@@ -68,10 +68,22 @@ def test_evaluate_writes_the_report(evaluated):
         assert sum(map(sum, c["confusion"])) == 40
     assert set(task["spearman"]["neg_nll"]) == {"grs", "skill"}
     assert len(task["curves"]["epoch"]) == 3 and "nll_E" in task["curves"]
+    # The same curves for the user-out models, each operator held out.
+    user_out = task["curves"]["UserOut"]
+    assert len(user_out["epoch"]) == 3
+    assert {"nll_N", "nll_I", "nll_E", "baseline_nll_E"} <= set(user_out)
+    for scheme, c in task["classification"].items():
+        assert c["protocol"].startswith("Leave-one-") and "Nested" in c["protocol"], scheme
+        assert c["test_rows"] == 40 and c["training_rows"] > 0 and c["dropped_rows"] == 0
+    # Two expert users: with one held out, the other's rows use the supertrial fallback.
+    assert task["classification"]["UserOut"]["fallback_rows"] == 10
+    assert task["classification"]["SuperTrialOut"]["fallback_rows"] == 0
+    assert task["ordering"]["nll_user_out"].keys() == {"N", "I", "E"}
     assert "expert_lt_intermediate_lt_novice" in task["ordering"]
     rows = _rows(evaluated / "trials.csv")
     assert len(rows) == 40
     assert {"trial", "skill", "grs", "nll", "fold", "pred_loso"} <= set(rows[0])
+    assert {"pred_louo", "fold_louo", "nll_louo", "nll_gain_louo"} <= set(rows[0])
     for name in ("curves_Suturing.png", "alarms_Suturing.png", "grs_Suturing.png", "summary.md"):
         assert (evaluated / name).stat().st_size > 0
     assert (evaluated / "models" / "Suturing" / "pipeline.pt").is_file()

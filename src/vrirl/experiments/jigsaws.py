@@ -1,18 +1,46 @@
 """The seed paper's JIGSAWS evaluation (its Figures 7-9), and three analyses beyond it.
 
-Per task: acceleration clusters from every trial (unlabelled), then an expert model
-(``vrirl.surgical.SurgicalModel``) per leave-one-supertrial-out fold, trained on the expert
-trials outside the fold. A fold's model scores its held-out expert trials and every other
-operator's trial of the same supertrial, so each trial is scored by exactly one model that
-never saw that supertrial; learning curves of NLL per frame by skill level are recorded
-per epoch. A model on all experts is kept (saved by the CLI) and scores non-experts whose
-supertrial has no expert fold.
+Per task, an expert model (``vrirl.surgical.SurgicalModel``) per held-out group, scored on
+every trial of that group, under two cross-validation schemes: leave-one-supertrial-out
+(the paper's; groups are supertrials) and leave-one-user-out (groups are operators, so
+that a held-out expert is never scored by a model that knows the surgeon). Learning curves
+of NLL per frame by skill level are recorded per epoch for both. A model on all experts is
+kept (saved by the CLI).
+
+The protocol, leak-free and label-blind (``run_task``):
+
+- a scoring model is fit on expert trials alone, all of it: its action vocabulary
+  (k-means over the accelerations, and their standardisation), state scaling, state-free
+  baseline and VR function. It is a function of its training trials (``FitSpec``), and
+  uses with equal training trials share one fit;
+- outer fold g (scikit-learn's ``LeaveOneGroupOut``): the model on the experts outside g
+  scores every trial of g, whatever its label, so a trial's features never depend on its
+  own label;
+- nested: the skill classifier for g (a ``Pipeline`` of ``StandardScaler`` and
+  ``LogisticRegression``, fit per outer fold) is trained on the trials outside g, each
+  trial of group h scored by the model on the experts outside both g and h (an inner
+  ``LeaveOneGroupOut`` over the outer fold's training trials). Neither the test rows nor
+  the classifier's training rows come from a model that saw g, and the training rows are
+  out-of-group as the test rows are. Where h holds no expert, that model is g's outer
+  model itself;
+- fallback: where no expert is left outside g and h (user-out with two expert users: outer
+  D, inner E), h's trials are scored by the model on the experts outside g and outside
+  the trial's own supertrial. It still never saw g, but it saw the row's operator, which
+  makes the expert-class training rows look more expert than a held-out expert will: a
+  conservative bias, counted in ``fallback_rows``. A row left with no expert at all is
+  dropped from the classifier's training set (``dropped_rows``).
+
+``run_task``'s ``vocabulary`` chooses the trials the action vocabulary is fit on:
+``"experts"`` (the default, above), ``"train"`` (every trial outside the outer fold's test
+group, every skill, labels unused: the paper's unlabelled clustering within the fold; the
+inner models share their outer fold's) or ``"all"`` (every trial once, test trials
+included: the paper's choice and this module's earlier protocol, kept to measure the
+difference). With ``"experts"``, ``n_actions`` must not exceed the frames of the smallest
+expert training set.
 
 Beyond the paper:
 
-- skill classification (N / I / E) from each trial's out-of-fold scores, cross-validated
-  leave-one-supertrial-out and leave-one-user-out (for the latter, expert trials are
-  re-scored by models trained without their user);
+- skill classification (N / I / E) from the out-of-group scores under both schemes;
 - per-frame alarms where ``log P(a|x)`` falls below a low quantile of the expert training
   frames, as alarms per minute;
 - Spearman correlations of the scores with GRS and with the skill level.
@@ -30,8 +58,10 @@ from typing import Any
 
 import numpy as np
 from sklearn.linear_model import LogisticRegression
-from sklearn.pipeline import make_pipeline
+from sklearn.model_selection import LeaveOneGroupOut
+from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.metrics import spearman
@@ -47,8 +77,13 @@ from vrirl.surgical import (
 __all__ = [
     "CLASSIFIER_FEATURES",
     "PUBLISHED_SKILL_ACCURACY",
+    "SCHEME_GROUPS",
+    "VOCABULARIES",
+    "CrossValidation",
+    "FitSpec",
     "JigsawsConfig",
     "JigsawsRun",
+    "ScoredRow",
     "TaskRun",
     "classify_skill",
     "run_jigsaws",
@@ -60,6 +95,12 @@ SKILL_LEVEL = {"N": 0, "I": 1, "E": 2}
 
 # Per-trial scores the skill classifier reads.
 CLASSIFIER_FEATURES = ("nll", "baseline_nll", "nll_gain", "rank_pct", "alarms_per_min")
+
+# Cross-validation schemes and the row key (a trial's supertrial or operator) they group by.
+SCHEME_GROUPS = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
+
+# Which trials a model's action vocabulary is fit on (see the module docstring).
+VOCABULARIES = ("experts", "train", "all")
 
 # Published skill-classification accuracies from kinematics only, for comparison.
 PUBLISHED_SKILL_ACCURACY = [
@@ -85,9 +126,69 @@ class JigsawsConfig:
     """Top-k hit rates to report (k below the number of actions)."""
 
 
+@dataclass(frozen=True)
+class FitSpec:
+    """What one scoring model was fit on, as sorted trial names: its identity.
+
+    ``vocabulary``: the trials whose accelerations the action clusters and their
+    standardisation were fit on (``train`` itself by default; see ``VOCABULARIES``);
+    ``train``: the expert trials the state scaling, the state-free baseline and the VR
+    function were fit on. Two uses with equal specs share one fit.
+    """
+
+    vocabulary: tuple[str, ...]
+    train: tuple[str, ...]
+
+    def saw(self) -> frozenset[str]:
+        """Every trial this model's fit read (its vocabulary's and its training trials)."""
+        return frozenset(self.vocabulary) | frozenset(self.train)
+
+
+@dataclass
+class ScoredRow:
+    """One trial's feature row (``_row``'s keys) and the model that scored it.
+
+    ``fallback``: scored by the supertrial fallback of a nested fold (module docstring).
+    """
+
+    row: dict[str, Any]
+    fit: FitSpec
+    fallback: bool = False
+
+
+@dataclass
+class CrossValidation:
+    """One scheme's out-of-group features, per outer group (see the module docstring).
+
+    ``test[trial]``: the trial's row scored by its outer fold's model, trained without the
+    trial's group; ``train[g]``: the classifier's training rows for outer group ``g``
+    (empty unless nested), each scored by a model trained without ``g`` and without the
+    row's own group (or, ``fallback``, its supertrial); ``dropped[g]``: outer-training
+    trials that no model could score (no expert left); ``curves``: NLL per frame by skill
+    per epoch of the outer models on their held-out groups (``_curves``).
+    """
+
+    scheme: str
+    group_key: str
+    test: dict[str, ScoredRow]
+    train: dict[Any, list[ScoredRow]]
+    dropped: dict[Any, list[str]]
+    curves: dict[str, Any]
+
+    def fits(self) -> set[FitSpec]:
+        """The distinct models behind this scheme's rows."""
+        return {r.fit for r in self.test.values()} | {
+            r.fit for rows in self.train.values() for r in rows
+        }
+
+
 @dataclass
 class TaskRun:
-    """One task's results: JSON-ready ``metrics``, per-trial ``rows``, curves and models."""
+    """One task's results: JSON-ready ``metrics``, per-trial ``rows``, curves and models.
+
+    ``cv`` holds each scheme's ``CrossValidation``: which model (``FitSpec``: the trials it
+    saw) scored which row.
+    """
 
     task: str
     metrics: dict[str, Any]
@@ -96,6 +197,7 @@ class TaskRun:
     alarm_trace: dict[str, Any] | None
     model: SurgicalModel
     skipped: list[dict[str, Any]]
+    cv: dict[str, CrossValidation] = field(default_factory=dict)
 
 
 @dataclass
@@ -113,25 +215,241 @@ def _mean(values: Sequence[float]) -> float:
 
 
 def _eval_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any]]:
-    """Mean NLL per frame of each skill group's trials (a trial weighs one)."""
+    """NLL per frame of each trial, as ``nll:<trial name>`` (the curves average them).
+
+    Eq. 9 at the taken actions only (``SurgicalModel.log_prob``): a full ``score`` per
+    trial per epoch would also rank every action.
+    """
 
     def fn(model: SurgicalModel) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for skill in SKILLS:
-            group = [t for t in trials if t.skill == skill]
-            if group:
-                out[f"nll_{skill}"] = _mean([model.score(t).summary["nll"] for t in group])
+        out = {}
+        for t in trials:
+            logp = model.log_prob(*model.pairs(t))
+            out[f"nll:{t.name}"] = float(-logp.double().mean()) if len(logp) else math.nan
         return out
 
     return fn
 
 
-def _fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig) -> int:
+def _group(trial: Trial, key: str) -> Any:
+    """The trial's group under a scheme's ``key`` (``SCHEME_GROUPS``' values)."""
+    return trial.trial if key == "supertrial" else trial.subject
+
+
+def _logo(groups: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Leave-one-group-out ``(train, test)`` index pairs over ``groups [n]``; a single
+    group is one test fold with nothing to train on."""
+    if len(np.unique(groups)) < 2:
+        return [(np.zeros(0, dtype=np.int64), np.arange(len(groups)))]
+    dummy = np.zeros((len(groups), 1))
+    return list(LeaveOneGroupOut().split(dummy, groups=groups))
+
+
+def _experts(trials: Sequence[Trial], idx: Sequence[int]) -> tuple[str, ...]:
+    return tuple(sorted(trials[i].name for i in idx if trials[i].skill == "E"))
+
+
+@dataclass
+class _Fold:
+    """One outer fold's plan: the held-out group, its trials and their model (None: no
+    expert outside the group), and each classifier training row's (trial, model, fallback)."""
+
+    group: Any
+    test: list[str]
+    outer: FitSpec | None
+    inner: list[tuple[str, FitSpec | None, bool]]
+
+
+def _plan(trials: Sequence[Trial], key: str, nested: bool, vocabulary: str) -> list[_Fold]:
+    """The folds of one scheme (grouped by ``key``): which model scores which row.
+
+    Labels choose only whose trials a model trains on (the experts outside the excluded
+    groups); which model scores a trial depends on the trial's group, never its label.
+    """
+    groups = np.array([_group(t, key) for t in trials])
+    every = tuple(sorted(t.name for t in trials))
+    folds = []
+    for tr, te in _logo(groups):
+        outside = tuple(sorted(trials[i].name for i in tr))
+        fold_vocab = {"train": outside, "all": every}.get(vocabulary, ())
+
+        def spec(train: tuple[str, ...], fold_vocab: tuple[str, ...] = fold_vocab) -> FitSpec:
+            return FitSpec(train if vocabulary == "experts" else fold_vocab, train)
+
+        train = _experts(trials, tr)
+        outer = spec(train) if train else None
+        inner: list[tuple[str, FitSpec | None, bool]] = []
+        if nested and outer is not None:
+            for itr, ite in _logo(groups[tr]):
+                both_out = _experts(trials, tr[itr])
+                for i in tr[ite]:
+                    if both_out:
+                        inner.append((trials[i].name, spec(both_out), False))
+                        continue
+                    # No expert outside g and h: leave out the row's supertrial instead.
+                    same = trials[i].trial
+                    rest = _experts(trials, [j for j in tr if trials[j].trial != same])
+                    inner.append((trials[i].name, spec(rest) if rest else None, True))
+        folds.append(_Fold(_group(trials[te[0]], key), [trials[i].name for i in te], outer, inner))
+    return folds
+
+
+def _task_plans(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str) -> dict[str, Any]:
+    """Each scheme's folds and the all-experts model's spec, for trials with frames.
+
+    Supertrial-out always runs (its rows are the paper's evaluation), nested when it is one
+    of ``cfg.schemes``; user-out runs when asked for and there are two expert users.
+    """
     experts = [t for t in trials if t.skill == "E"]
-    n = len({t.trial for t in experts}) + 1
+    plans: dict[str, Any] = {
+        "SuperTrialOut": _plan(trials, "supertrial", "SuperTrialOut" in cfg.schemes, vocabulary)
+    }
     if "UserOut" in cfg.schemes and len({t.subject for t in experts}) > 1:
-        n += len({t.subject for t in experts})
-    return n
+        plans["UserOut"] = _plan(trials, "subject", True, vocabulary)
+    names = tuple(sorted(t.name for t in experts))
+    vocab = names if vocabulary == "experts" else tuple(sorted(t.name for t in trials))
+    final = FitSpec(vocab, names)
+    return {"folds": plans, "final": final}
+
+
+def _specs(plans: dict[str, Any]) -> list[FitSpec]:
+    """Every distinct model the plans need, in the order they are first needed."""
+    out: dict[FitSpec, None] = {}
+    for folds in plans["folds"].values():
+        for f in folds:
+            if f.outer is not None:
+                out[f.outer] = None
+            for _, spec, _ in f.inner:
+                if spec is not None:
+                    out[spec] = None
+    out[plans["final"]] = None
+    return list(out)
+
+
+def _fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts") -> int:
+    """The number of distinct models ``run_task`` fits for these trials (progress total)."""
+    usable = [t for t in trials if t.n_frames >= 2]
+    if not any(t.skill == "E" for t in usable):
+        return 0
+    return len(_specs(_task_plans(usable, cfg, vocabulary)))
+
+
+class _Fits:
+    """Action vocabularies, expert models and scores, each computed once.
+
+    Vocabularies are keyed by their trials, models by ``FitSpec``, scores by (spec, trial);
+    ``evals[spec]`` are the trials a model's learning curve follows.
+    """
+
+    def __init__(
+        self,
+        trials: Sequence[Trial],
+        cfg: JigsawsConfig,
+        evals: dict[FitSpec, list[str]],
+        report: Callable[..., None],
+        step: dict[str, int],
+    ) -> None:
+        self.cfg = cfg
+        self.by_name = {t.name: t for t in trials}
+        self.evals = evals
+        self.report = report
+        self.step = step
+        self.accelerations: dict[str, np.ndarray] = {}
+        self.spaces: dict[tuple[str, ...], ActionSpace] = {}
+        self.models: dict[FitSpec, SurgicalModel] = {}
+        self.histories: dict[FitSpec, list[dict[str, Any]]] = {}
+        self.scores: dict[tuple[FitSpec, str], TrialScore] = {}
+        self.kmeans_seconds = 0.0
+
+    def space(self, names: tuple[str, ...], desc: str) -> ActionSpace:
+        """The action vocabulary of these trials (k-means, ``cfg.surgical``'s settings)."""
+        if names not in self.spaces:
+            scfg = self.cfg.surgical
+            self.report(f"{desc}: clustering actions")
+            for n in names:
+                if n not in self.accelerations:
+                    self.accelerations[n] = trial_accelerations(self.by_name[n], scfg.spec)
+            t0 = time.perf_counter()
+            self.spaces[names] = fit_action_space(
+                [self.accelerations[n] for n in names],
+                scfg.n_actions,
+                seed=scfg.seed,
+                batch_size=scfg.kmeans_batch,
+            )
+            self.kmeans_seconds += time.perf_counter() - t0
+        return self.spaces[names]
+
+    def model(self, spec: FitSpec, desc: str) -> SurgicalModel:
+        """The expert model of ``spec``, fit on first use (progress in epochs)."""
+        if spec in self.models:
+            return self.models[spec]
+        scfg = self.cfg.surgical
+        space = self.space(spec.vocabulary, desc)
+        train = [self.by_name[n] for n in spec.train]
+        model = SurgicalModel.build(scfg, train, space)
+        base = self.step["done"]
+        evals = [self.by_name[n] for n in self.evals.get(spec, ())]
+
+        def callback(row: dict[str, Any]) -> None:
+            self.step["done"] = base + min(round(row["epoch"]), scfg.epochs)
+            self.report(desc, loss=row["loss"])
+
+        result = model.fit(
+            train,
+            eval_fn=_eval_fn(evals) if evals else None,
+            callback=callback,
+            eval_every_epochs=self.cfg.eval_every_epochs,
+        )
+        self.step["done"] = base + scfg.epochs
+        self.models[spec] = model
+        self.histories[spec] = result.history
+        return model
+
+    def score(self, spec: FitSpec, trial: str, desc: str) -> TrialScore:
+        """``spec``'s model's ``TrialScore`` of a trial."""
+        key = (spec, trial)
+        if key not in self.scores:
+            self.scores[key] = self.model(spec, desc).score(self.by_name[trial], self.cfg.ks)
+        return self.scores[key]
+
+
+def _fold_name(scheme: str, group: Any) -> str:
+    return f"{group}_Out" if scheme == "SuperTrialOut" else f"user_{group}_out"
+
+
+def _cross_validate(task: str, scheme: str, folds: list[_Fold], fits: _Fits) -> CrossValidation:
+    """Fit and score one scheme's plan (``_plan``)."""
+    key = SCHEME_GROUPS[scheme]
+    what = "supertrial" if scheme == "SuperTrialOut" else "user"
+    test: dict[str, ScoredRow] = {}
+    train: dict[Any, list[ScoredRow]] = {}
+    dropped: dict[Any, list[str]] = {}
+    for f in folds:
+        if f.outer is None:
+            continue
+        desc = f"{task}: {what} {f.group} out"
+        for n in f.test:
+            s = fits.score(f.outer, n, desc)
+            test[n] = ScoredRow(_row(fits.by_name[n], _fold_name(scheme, f.group), s), f.outer)
+        rows = []
+        for n, spec, fallback in f.inner:
+            if spec is None:
+                dropped.setdefault(f.group, []).append(n)
+                continue
+            trial = fits.by_name[n]
+            s = fits.score(spec, n, f"{desc}, inner")
+            inner = _fold_name(scheme, _group(trial, key))
+            rows.append(
+                ScoredRow(_row(trial, f"{_fold_name(scheme, f.group)}/{inner}", s), spec, fallback)
+            )
+        train[f.group] = rows
+    curve_folds = [
+        (fits.histories[f.outer], [fits.by_name[n] for n in f.test])
+        for f in folds
+        if f.outer is not None
+    ]
+    curves = _curves(curve_folds, [r.row for r in test.values()])
+    return CrossValidation(scheme, key, test, train, dropped, curves)
 
 
 def _row(trial: Trial, fold: str, scores: TrialScore) -> dict[str, Any]:
@@ -156,99 +474,75 @@ def run_task(
     progress: Progress | None = None,
     done: int = 0,
     total: int = 0,
+    vocabulary: str = "experts",
 ) -> TaskRun:
-    """Evaluate one task (see the module docstring); ``progress(done, total, desc, **kw)``."""
-    scfg = cfg.surgical
+    """Evaluate one task (see the module docstring); ``progress(done, total, desc, **kw)``.
+
+    ``vocabulary`` (``VOCABULARIES``): which trials each model's action vocabulary is fit
+    on, ``"experts"`` (its own training trials), ``"train"`` (the outer fold's training
+    trials, every skill) or ``"all"`` (every trial; leaks the test trials' accelerations,
+    unlabelled). ``rows`` (one per trial) are the supertrial-out scores, with the user-out
+    fold, NLL and gain beside them when that scheme runs; ``cv`` says which model scored
+    which row.
+    """
+    if vocabulary not in VOCABULARIES:
+        raise ValueError(f"vocabulary: expected one of {VOCABULARIES}, got {vocabulary!r}")
     skipped = [
         {"path": t.name, "reason": "fewer than 2 frames (no action)"}
         for t in trials
         if t.n_frames < 2
     ]
     trials = [t for t in trials if t.n_frames >= 2]
-    experts = [t for t in trials if t.skill == "E"]
-    if not experts:
+    if not any(t.skill == "E" for t in trials):
         raise ValueError(f"{task}: no expert trials to learn from")
-    epochs = scfg.epochs
     step = {"done": done}
 
     def report(desc: str, **kw: Any) -> None:
         if progress is not None:
             progress(step["done"], total, desc, **kw)
 
-    report(f"{task}: clustering actions")
-    t0 = time.perf_counter()
-    space = fit_action_space(
-        [trial_accelerations(t, scfg.spec) for t in trials],
-        scfg.n_actions,
-        seed=scfg.seed,
-        batch_size=scfg.kmeans_batch,
-    )
-    kmeans_s = time.perf_counter() - t0
+    plans = _task_plans(trials, cfg, vocabulary)
+    evals: dict[FitSpec, list[str]] = {}
+    for folds in plans["folds"].values():
+        for f in folds:
+            if f.outer is not None:
+                evals.setdefault(f.outer, []).extend(f.test)
+    fits = _Fits(trials, cfg, evals, report, step)
+    cvs = {
+        scheme: _cross_validate(task, scheme, folds, fits)
+        for scheme, folds in plans["folds"].items()
+    }
+    final_spec = plans["final"]
+    final = fits.model(final_spec, f"{task}: all experts")
 
-    def fit(
-        train: Sequence[Trial], desc: str, evals: Sequence[Trial] = ()
-    ) -> tuple[SurgicalModel, list[dict[str, Any]]]:
-        model = SurgicalModel.build(scfg, train, space)
-        base = step["done"]
-
-        def callback(row: dict[str, Any]) -> None:
-            step["done"] = base + min(round(row["epoch"]), epochs)
-            report(desc, loss=row["loss"])
-
-        result = model.fit(
-            train,
-            eval_fn=_eval_fn(evals) if evals else None,
-            callback=callback,
-            eval_every_epochs=cfg.eval_every_epochs,
-        )
-        step["done"] = base + epochs
-        return model, result.history
-
-    # Leave-one-supertrial-out expert models: the paper's evaluation and the learning curves.
-    loso: dict[str, dict[str, Any]] = {}
-    scores: dict[str, TrialScore] = {}
-    histories: list[list[dict[str, Any]]] = []
-    supertrials = sorted({t.trial for t in experts})
-    for k in supertrials:
-        train = [t for t in experts if t.trial != k]
-        evals = [t for t in trials if t.trial == k]
-        if not train:
-            continue
-        model, history = fit(train, f"{task}: supertrial {k} out", evals)
-        histories.append(history)
-        for t in evals:
-            s = model.score(t, cfg.ks)
-            scores[t.name] = s
-            loso[t.name] = _row(t, f"{k}_Out", s)
-    final, _ = fit(experts, f"{task}: all experts")
+    # The paper's rows: supertrial-out scores; a supertrial with no expert outside it can
+    # only be scored by the all-experts model (fold "all_experts", not classified).
+    sto = cvs["SuperTrialOut"]
+    rows, scores = [], {}
     for t in trials:
-        if t.name not in loso:  # no expert fold for this supertrial (or a single supertrial)
-            s = final.score(t, cfg.ks)
-            scores[t.name] = s
-            loso[t.name] = _row(t, "all_experts", s)
-
-    # Leave-one-user-out scores: experts re-scored without their own user.
-    louo: dict[str, dict[str, Any]] = {}
-    expert_users = sorted({t.subject for t in experts})
-    if "UserOut" in cfg.schemes and len(expert_users) > 1:
-        for u in expert_users:
-            model, _ = fit([t for t in experts if t.subject != u], f"{task}: user {u} out")
-            for t in experts:
-                if t.subject == u:
-                    louo[t.name] = _row(t, f"user_{u}_out", model.score(t, cfg.ks))
-        for t in trials:
-            if t.name not in louo:
-                louo[t.name] = (
-                    loso[t.name]
-                    if t.skill != "E"
-                    else _row(t, "all_experts", final.score(t, cfg.ks))
-                )
-
-    rows = [loso[t.name] for t in trials]
-    metrics = _task_metrics(task, trials, rows, louo, cfg, space)
-    metrics["kmeans_seconds"] = kmeans_s
+        if t.name in sto.test:
+            rows.append(sto.test[t.name].row)
+            scores[t.name] = fits.scores[(sto.test[t.name].fit, t.name)]
+        else:
+            scores[t.name] = fits.score(final_spec, t.name, f"{task}: all experts")
+            rows.append(_row(t, "all_experts", scores[t.name]))
+    louo = cvs.get("UserOut")
+    if louo is not None:
+        for row in rows:
+            r = louo.test.get(row["trial"])
+            if r is not None:
+                row["fold_louo"] = r.row["fold"]
+                row["nll_louo"] = r.row["nll"]
+                row["nll_gain_louo"] = r.row["nll_gain"]
+    metrics = _task_metrics(task, trials, rows, cvs, cfg, final.action_space, vocabulary)
+    metrics["kmeans_seconds"] = fits.kmeans_seconds
     metrics["alarm_threshold"] = final.alarm_threshold
-    curves = _curves(histories, rows)
+    metrics["vocabulary"] = vocabulary
+    metrics["fits"] = len(fits.models)
+    metrics["action_vocabularies"] = len(fits.spaces)
+    curves = dict(sto.curves)
+    if louo is not None:
+        curves["UserOut"] = louo.curves
     metrics["curves"] = curves
     trace = _alarm_trace(trials, scores, rows)
     for row in rows:
@@ -261,16 +555,39 @@ def run_task(
         row["pred_louo"] = (
             metrics["classification"].get("UserOut", {}).get("predictions", {}).get(row["trial"])
         )
-    return TaskRun(task, metrics, rows, curves, trace, final, skipped)
+    return TaskRun(task, metrics, rows, curves, trace, final, skipped, cvs)
+
+
+def _protocol(cv: CrossValidation, vocabulary: str) -> str:
+    """Two sentences on how the scheme's features and classifier were fit."""
+    group = "supertrial" if cv.scheme == "SuperTrialOut" else "operator"
+    vocab = {
+        "experts": "action vocabulary included",
+        "train": "action vocabulary on every trial outside it, labels unused",
+        "all": "action vocabulary on every trial, test trials included",
+    }[vocabulary]
+    text = (
+        f"Leave-one-{group}-out: each trial is scored by an expert model fit on the experts "
+        f"outside its {group} ({vocab}), whatever the trial's label. Nested: "
+        f"the classifier for a held-out {group} is trained on the other trials, each scored "
+        f"by a model trained on the experts outside both its own {group} and the held-out one."
+    )
+    if any(r.fallback for rows in cv.train.values() for r in rows):
+        text += (
+            f" Where no expert is left outside both, a row's model excludes its supertrial "
+            f"instead ({group} seen: conservative)."
+        )
+    return text
 
 
 def _task_metrics(
     task: str,
     trials: Sequence[Trial],
     rows: list[dict[str, Any]],
-    louo: dict[str, dict[str, Any]],
+    cvs: dict[str, CrossValidation],
     cfg: JigsawsConfig,
     space: ActionSpace,
+    vocabulary: str,
 ) -> dict[str, Any]:
     by_skill: dict[str, dict[str, Any]] = {}
     keys = (
@@ -303,17 +620,63 @@ def _task_metrics(
     present = [s for s in ("E", "I", "N") if by_skill[s]["trials"]]
     ordered = all(nll[a] < nll[b] for a, b in itertools.pairwise(present))
     gain = {s: by_skill[s]["nll_gain"] for s in SKILLS}
+    ordering: dict[str, Any] = {
+        "nll": nll,
+        "expert_lt_intermediate_lt_novice": bool(ordered),
+        "nll_gain": gain,
+    }
     classification: dict[str, Any] = {}
     for scheme in cfg.schemes:
-        source = (
-            rows
-            if scheme == "SuperTrialOut"
-            else [louo[r["trial"]] for r in rows if r["trial"] in louo]
-        )
-        if not source:
+        cv = cvs.get(scheme)
+        if cv is None or not cv.test:
             continue
-        group_key = "supertrial" if scheme == "SuperTrialOut" else "subject"
-        classification[scheme] = classify_skill(source, group_key)
+        test = [cv.test[t.name].row for t in trials if t.name in cv.test]
+        train_rows = {g: [r.row for r in rs] for g, rs in cv.train.items()}
+        c = classify_skill(test, cv.group_key, train_rows=train_rows)
+        c["protocol"] = _protocol(cv, vocabulary)
+        c["fits"] = len(cv.fits())
+        c["training_rows"] = sum(len(rs) for rs in cv.train.values())
+        c["fallback_rows"] = sum(r.fallback for rs in cv.train.values() for r in rs)
+        c["dropped_rows"] = sum(len(d) for d in cv.dropped.values())
+        c["test_rows"] = len(test)
+        classification[scheme] = c
+    out = {
+        "task": task,
+        "n_trials": len(trials),
+        "n_frames": int(sum(t.n_frames for t in trials)),
+        "n_actions": space.n_actions,
+        "by_skill": by_skill,
+        "held_out_expert_nll": _mean([r["nll"] for r in held_experts]),
+        "ordering": ordering,
+        "classification": classification,
+        "spearman": _correlations(rows),
+    }
+    louo = cvs.get("UserOut")
+    if louo is not None:
+        # The same by operator: held-out experts scored without their own surgeon.
+        urows = [r.row for r in louo.test.values()]
+        out["by_skill_user_out"] = {
+            s: {
+                "trials": sum(r["skill"] == s for r in urows),
+                **{
+                    k: _mean([r[k] for r in urows if r["skill"] == s])
+                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min")
+                },
+            }
+            for s in SKILLS
+        }
+        unll = {s: out["by_skill_user_out"][s]["nll"] for s in SKILLS}
+        upresent = [s for s in ("E", "I", "N") if out["by_skill_user_out"][s]["trials"]]
+        ordering["nll_user_out"] = unll
+        ordering["expert_lt_intermediate_lt_novice_user_out"] = bool(
+            all(unll[a] < unll[b] for a, b in itertools.pairwise(upresent))
+        )
+        out["spearman_user_out"] = _correlations(urows)
+    return out
+
+
+def _correlations(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Spearman correlations of the per-trial scores with GRS and the skill level."""
     grs = np.array([r["grs"] for r in rows], dtype=float)
     level = np.array([SKILL_LEVEL[r["skill"]] for r in rows], dtype=float)
     corr: dict[str, Any] = {}
@@ -325,21 +688,7 @@ def _task_metrics(
     ):
         v = sign * np.array([r[key] for r in rows], dtype=float)
         corr[name] = {"grs": _safe_spearman(v, grs), "skill": _safe_spearman(v, level)}
-    return {
-        "task": task,
-        "n_trials": len(trials),
-        "n_frames": int(sum(t.n_frames for t in trials)),
-        "n_actions": space.n_actions,
-        "by_skill": by_skill,
-        "held_out_expert_nll": _mean([r["nll"] for r in held_experts]),
-        "ordering": {
-            "nll": nll,
-            "expert_lt_intermediate_lt_novice": bool(ordered),
-            "nll_gain": gain,
-        },
-        "classification": classification,
-        "spearman": corr,
-    }
+    return corr
 
 
 def _safe_spearman(x: np.ndarray, y: np.ndarray) -> float:
@@ -349,30 +698,48 @@ def _safe_spearman(x: np.ndarray, y: np.ndarray) -> float:
     return spearman(x[ok], y[ok])
 
 
-def classify_skill(rows: Sequence[dict[str, Any]], group_key: str) -> dict[str, Any]:
+def classify_skill(
+    rows: Sequence[dict[str, Any]],
+    group_key: str,
+    train_rows: dict[Any, Sequence[dict[str, Any]]] | None = None,
+) -> dict[str, Any]:
     """Cross-validated N / I / E classification from per-trial scores.
 
-    A standardised multinomial logistic regression on ``CLASSIFIER_FEATURES`` is trained on
-    every group (supertrial or subject, ``group_key``) but one and predicts the held-out
-    group. Returns micro accuracy (fraction of trials right), macro accuracy (mean recall
-    per class), the confusion matrix (rows true N, I, E; columns predicted) and the
+    A ``Pipeline`` of ``StandardScaler`` and multinomial ``LogisticRegression`` on
+    ``CLASSIFIER_FEATURES`` is fit per held-out group (supertrial or subject,
+    ``group_key``; ``LeaveOneGroupOut`` over ``rows``) and predicts that group's rows.
+    It is trained on ``train_rows[g]`` for held-out group ``g`` where given (nested
+    cross-validation: rows scored without ``g``, see ``run_task``), else on the rows of the
+    other groups. Returns micro accuracy (fraction of trials right), macro accuracy (mean
+    recall per class), the confusion matrix (rows true N, I, E; columns predicted) and the
     predictions by trial name.
     """
 
-    x = np.array([[float(r.get(k, np.nan)) for k in CLASSIFIER_FEATURES] for r in rows])
-    x = np.where(np.isfinite(x), x, 0.0)
+    def features(rs: Sequence[dict[str, Any]]) -> np.ndarray:
+        x = np.array([[float(r.get(k, np.nan)) for k in CLASSIFIER_FEATURES] for r in rs])
+        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(CLASSIFIER_FEATURES))
+
+    x = features(rows)
     y = np.array([r["skill"] for r in rows])
     groups = np.array([r[group_key] for r in rows])
     pred = np.empty_like(y)
-    for g in np.unique(groups):
-        test = groups == g
-        train_y = y[~test]
+    for tr, te in _logo(groups):
+        if train_rows is None:
+            train_x, train_y = x[tr], y[tr]
+        else:
+            fold = train_rows.get(rows[te[0]][group_key], [])
+            train_x, train_y = features(fold), np.array([r["skill"] for r in fold])
         if len(np.unique(train_y)) < 2:
-            pred[test] = train_y[0] if train_y.size else "E"
+            pred[te] = train_y[0] if train_y.size else "E"
             continue
-        clf = make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=5000))
-        clf.fit(x[~test], train_y)
-        pred[test] = clf.predict(x[test])
+        clf = Pipeline(
+            [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
+        )
+        # One thread: a five-feature regression gains nothing from BLAS threads, and on
+        # busy cores their hand-offs cost more than the fit.
+        with threadpool_limits(limits=1):
+            clf.fit(train_x, train_y)
+            pred[te] = clf.predict(x[te])
     labels = [s for s in ("N", "I", "E") if s in set(y)]
     confusion = [
         [int(np.sum((y == t) & (pred == p))) for p in ("N", "I", "E")] for t in ("N", "I", "E")
@@ -388,20 +755,34 @@ def classify_skill(rows: Sequence[dict[str, Any]], group_key: str) -> dict[str, 
     }
 
 
-def _curves(histories: list[list[dict[str, Any]]], rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean over folds of each skill's NLL per frame at each evaluated epoch."""
+def _curves(
+    folds: Sequence[tuple[list[dict[str, Any]], Sequence[Trial]]], rows: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """Mean over folds of each skill's NLL per frame at each evaluated epoch.
+
+    ``folds``: per outer fold, its model's history (rows with ``nll:<trial>``) and its
+    held-out trials; a fold's point is the mean over its trials of the skill, and the curve
+    the mean over the folds that hold the skill. ``baseline_nll_<skill>``: the mean over
+    ``rows`` of the skill (the state-free baseline, one number).
+    """
     out: dict[str, Any] = {"epoch": []}
-    if not histories:
+    folds = [(h, ts) for h, ts in folds if h]
+    if not folds:
         return out
-    n = min(len(h) for h in histories)
-    out["epoch"] = [float(np.mean([h[i]["epoch"] for h in histories])) for i in range(n)]
+    n = min(len(h) for h, _ in folds)
+    out["epoch"] = [float(np.mean([h[i]["epoch"] for h, _ in folds])) for i in range(n)]
     for skill in SKILLS:
-        key = f"nll_{skill}"
-        series = []
-        for i in range(n):
-            series.append(_mean([h[i][key] for h in histories if key in h[i]]))
+        series = [
+            _mean(
+                [
+                    _mean([h[i].get(f"nll:{t.name}", math.nan) for t in ts if t.skill == skill])
+                    for h, ts in folds
+                ]
+            )
+            for i in range(n)
+        ]
         if any(math.isfinite(v) for v in series):
-            out[key] = series
+            out[f"nll_{skill}"] = series
             out[f"baseline_nll_{skill}"] = _mean(
                 [r["baseline_nll"] for r in rows if r["skill"] == skill]
             )
@@ -470,20 +851,23 @@ def run_jigsaws(
     tasks: Sequence[str],
     cfg: JigsawsConfig,
     progress: Progress | None = None,
+    vocabulary: str = "experts",
 ) -> JigsawsRun:
-    """Evaluate each task of ``dataset`` (see the module docstring)."""
+    """Evaluate each task of ``dataset`` (see the module docstring; ``vocabulary`` as in
+    ``run_task``)."""
     t0 = time.perf_counter()
     per_task = {task: dataset.by_task(task) for task in tasks}
     for task, trials in per_task.items():
         if not trials:
             raise ValueError(f"{task}: no trials loaded")
-    total = sum(_fits_per_task(t, cfg) for t in per_task.values()) * cfg.surgical.epochs
+    fits = {task: _fits_per_task(t, cfg, vocabulary) for task, t in per_task.items()}
+    total = sum(fits.values()) * cfg.surgical.epochs
     done = 0
     runs: dict[str, TaskRun] = {}
     rows: list[dict[str, Any]] = []
     for task, trials in per_task.items():
-        run = run_task(task, trials, cfg, progress, done, total)
-        done += _fits_per_task(trials, cfg) * cfg.surgical.epochs
+        run = run_task(task, trials, cfg, progress, done, total, vocabulary=vocabulary)
+        done += fits[task] * cfg.surgical.epochs
         runs[task] = run
         rows.extend(run.rows)
     skipped = [_skipped(s) for s in dataset.skipped]
@@ -510,6 +894,7 @@ def run_jigsaws(
         "published_skill_accuracy": PUBLISHED_SKILL_ACCURACY,
         "skipped": skipped,
         "config": asdict(cfg),
+        "vocabulary": vocabulary,
         "seconds": time.perf_counter() - t0,
     }
     return JigsawsRun(metrics, rows, runs)
