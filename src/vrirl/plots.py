@@ -259,10 +259,26 @@ def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
     """NLL per frame by skill level vs training epoch (the seed paper's Figures 7-9).
 
     ``curves`` holds ``epoch [T]``, ``nll_<skill> [T]`` for the skills present and
-    ``baseline_nll_<skill>`` (a float, drawn dotted where finite).
+    ``baseline_nll_<skill>`` (a float, drawn dotted where finite): the leave-one-supertrial-
+    out models on their held-out supertrials. Where it also holds ``UserOut`` (the same
+    keys, leave-one-user-out models on their held-out operators) that is a second panel,
+    in which no operator is scored by a model that saw the operator's own trials.
     """
-    fig = Figure(figsize=(6, 4))
-    ax = fig.add_subplot()
+    panels = [("leave one supertrial out", curves)]
+    if curves.get("UserOut", {}).get("epoch"):
+        panels.append(("leave one user out", curves["UserOut"]))
+    fig = Figure(figsize=(6 * len(panels), 4), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)[0]
+    for ax, (scheme, c) in zip(axes, panels, strict=True):
+        _skill_curves(ax, c)
+        ax.set_title(f"{task}: held-out NLL, {scheme}", fontsize=10)
+    axes[0].set_ylabel("NLL per frame (nats)")
+    fig.suptitle("dotted: state-free baseline", fontsize=9)
+    return fig
+
+
+def _skill_curves(ax: Any, curves: dict[str, Any]) -> None:
+    """One line per skill level of ``curves`` (``curves_figure``'s keys) on ``ax``."""
     for skill in SKILLS:
         key = f"nll_{skill}"
         if key not in curves:
@@ -279,10 +295,7 @@ def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
         if base is not None and math.isfinite(base):
             ax.axhline(base, color=_SKILL_COLOURS[skill], ls=":", lw=1)
     ax.set_xlabel("training epoch")
-    ax.set_ylabel("NLL per frame (nats)")
-    ax.set_title(f"{task}: held-out NLL by skill (dotted: state-free baseline)")
     ax.legend()
-    return fig
 
 
 def alarm_figure(task: str, trace: dict[str, Any], fps: float) -> Figure:
