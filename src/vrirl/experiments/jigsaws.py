@@ -560,7 +560,7 @@ def run_task(
 
 def _protocol(cv: CrossValidation, vocabulary: str) -> str:
     """Two sentences on how the scheme's features and classifier were fit."""
-    group = "supertrial" if cv.scheme == "SuperTrialOut" else "operator"
+    group = "supertrial" if cv.scheme == "SuperTrialOut" else "user"
     vocab = {
         "experts": "action vocabulary included",
         "train": "action vocabulary on every trial outside it, labels unused",
@@ -575,7 +575,7 @@ def _protocol(cv: CrossValidation, vocabulary: str) -> str:
     if any(r.fallback for rows in cv.train.values() for r in rows):
         text += (
             f" Where no expert is left outside both, a row's model excludes its supertrial "
-            f"instead ({group} seen: conservative)."
+            f"instead (its {group} seen: a conservative bias)."
         )
     return text
 
