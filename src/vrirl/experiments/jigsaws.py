@@ -124,8 +124,8 @@ class JigsawsConfig:
     schemes: tuple[str, ...] = field(
         default=("SuperTrialOut", "UserOut"),
         metadata=option(
-            "classifier cross-validation: SuperTrialOut, UserOut or both "
-            "(default both; UserOut adds one fit per expert)",
+            "classifier cross-validation: SuperTrialOut, UserOut or both (default both; "
+            "each is nested, one fit per distinct set of expert training trials)",
             parse=name_tuple,
         ),
     )
