@@ -9,6 +9,7 @@ format of a full one (``N == S``). No dense ``S x A x S`` array is ever built.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -24,23 +25,108 @@ PROB_TOL = 1e-5
 def as_tensor(x: Any, dtype: torch.dtype, name: str) -> torch.Tensor:
     """Convert a numpy array, tensor or nested sequence to a tensor of ``dtype``.
 
-    Raises ``TypeError`` naming ``name`` when the value is not array-like.
+    Raises ``TypeError`` naming ``name`` when the value is not an array of real numbers
+    (or, for an integer ``dtype``, is boolean), and ``ValueError`` naming the first
+    offending index when a value does not survive the conversion: a fraction, infinity
+    or NaN where an integer index is expected, or a number beyond ``dtype``'s range.
     """
     if isinstance(x, torch.Tensor):
-        return x.detach().to(dtype)
-    try:
-        arr = np.asarray(x)
-    except Exception as exc:  # pragma: no cover - numpy raises many kinds
-        raise TypeError(f"{name}: expected an array, got {type(x).__name__}") from exc
-    if arr.dtype == object:
-        raise TypeError(f"{name}: expected a numeric array, got dtype object")
-    return torch.as_tensor(arr).to(dtype)
+        t = x.detach()
+    else:
+        try:
+            arr = np.asarray(x)
+        except Exception as exc:  # numpy raises many kinds (ragged nesting among them)
+            raise TypeError(f"{name}: expected an array, got {type(x).__name__}") from exc
+        if arr.dtype.kind not in "biufc":
+            raise TypeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+        if not arr.dtype.isnative:  # e.g. an .npz written on a big-endian machine
+            arr = arr.astype(arr.dtype.newbyteorder("="))
+        if arr.dtype.kind == "u":
+            # torch supports few operations on uint16..uint64, and uint64 beyond int64
+            # would wrap to a negative number in the conversion.
+            big = arr > np.iinfo(np.int64).max
+            if big.any():
+                idx = np.unravel_index(int(np.flatnonzero(big)[0]), arr.shape)
+                raise ValueError(f"{_at(name, idx)} = {arr[idx]} overflows int64")
+            arr = arr.astype(np.int64)
+        t = torch.as_tensor(arr)
+    if t.is_complex():
+        raise TypeError(f"{name}: expected real numbers, got dtype {t.dtype}")
+    if dtype.is_floating_point:
+        out = t.to(dtype)
+        if t.is_floating_point() and torch.finfo(t.dtype).max > torch.finfo(dtype).max:
+            # A finite float64 beyond float32's range would otherwise become inf here and
+            # be reported as "not finite", a value the caller never passed.
+            if bool(torch.isinf(out).any()):
+                over = torch.isinf(out) & torch.isfinite(t)
+                if bool(over.any()):
+                    idx = _first_index(over)
+                    raise ValueError(
+                        f"{_at(name, idx)} = {float(t[idx]):g} overflows {_dtype_name(dtype)}"
+                    )
+        return out
+    if t.dtype == torch.bool:
+        raise TypeError(f"{name}: expected integer indices, got dtype bool")
+    if t.is_floating_point():
+        # Indices stored as floats are accepted when they are whole numbers; a cast would
+        # silently truncate 1.7 to 1 and turn inf or 1e30 into an arbitrary integer.
+        bad = ~torch.isfinite(t) | (t != t.round()) | (t.abs() >= 2.0**63)
+        if bool(bad.any()):
+            idx = _first_index(bad)
+            raise ValueError(f"{_at(name, idx)} = {float(t[idx])!r} is not an integer index")
+    return t.to(dtype)
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).removeprefix("torch.")
+
+
+def _at(name: str, idx: tuple[int, ...]) -> str:
+    """``name[i, j]`` for an element of an array (``name`` alone for a 0-d one)."""
+    return f"{name}{[int(i) for i in idx]}" if idx else name
 
 
 def _first_index(mask: torch.Tensor) -> tuple[int, ...]:
     """The first index (in row-major order) where ``mask`` is true."""
     flat = int(torch.nonzero(mask.reshape(-1))[0, 0])
     return tuple(int(i) for i in np.unravel_index(flat, tuple(mask.shape)))
+
+
+def _check_distributions(p: torch.Tensor, name: str) -> None:
+    """Raise ``ValueError`` unless every ``p[..., :]`` row is a probability distribution.
+
+    The message names ``name``, the first offending entry (negative, NaN or inf) or the
+    first row whose sum is off 1 by more than ``PROB_TOL``.
+    """
+    bad = ~torch.isfinite(p) | (p < 0)
+    if bool(bad.any()):
+        idx = _first_index(bad)
+        raise ValueError(f"{_at(name, idx)} = {float(p[idx])} is negative or not finite")
+    del bad
+    sums = p.sum(-1, dtype=torch.float64)  # float64 sums without a float64 copy
+    bad = (sums - 1.0).abs_() > PROB_TOL
+    if bool(bad.any()):
+        idx = _first_index(bad)
+        raise ValueError(
+            f"{_at(name, idx)} sums to {float(sums[idx]):.6g}, expected 1 (tolerance {PROB_TOL:g})"
+        )
+
+
+def _discount(value: Any) -> float:
+    """``gamma`` as a float in ``[0, 1)``: a real number, or an array holding exactly one."""
+    if isinstance(value, np.ndarray | torch.Tensor):
+        if int(np.prod(value.shape)) != 1:
+            raise ValueError(
+                f"gamma: expected a value in [0, 1), got an array of shape {tuple(value.shape)}"
+            )
+        value = value.reshape(-1)[0].item()
+    # bool and str convert to float, but neither is a discount factor someone meant.
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise TypeError(f"gamma: expected a value in [0, 1), got {value!r}")
+    gamma = float(value)
+    if not (0.0 <= gamma < 1.0):
+        raise ValueError(f"gamma: expected a value in [0, 1), got {value!r}")
+    return gamma
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,6 +174,10 @@ class TabularMDP:
         n_states, n_rows = succ.shape[0], feats.shape[0]
         if n_states == 0 or succ.shape[1] == 0 or succ.shape[2] == 0:
             raise ValueError(f"successors: empty shape {tuple(succ.shape)}")
+        if feats.shape[1] == 0:
+            raise ValueError(
+                f"features: expected at least one column, got shape {tuple(feats.shape)}"
+            )
         if n_rows < n_states:
             raise ValueError(
                 f"features: need at least S={n_states} rows (one per modelled state), got {n_rows}"
@@ -99,25 +189,12 @@ class TabularMDP:
                 f"successors{list(idx)} = {int(succ[idx])} is outside [0, {n_rows}) "
                 "(the rows of features)"
             )
-        bad = ~torch.isfinite(probs) | (probs < 0)
-        if bool(bad.any()):
-            idx = _first_index(bad)
-            raise ValueError(f"probs{list(idx)} = {float(probs[idx])} is negative or not finite")
-        sums = probs.sum(-1, dtype=torch.float64)  # float64 sums without a float64 copy
-        bad = (sums - 1.0).abs_() > PROB_TOL
-        if bool(bad.any()):
-            idx = _first_index(bad)
-            raise ValueError(
-                f"probs{list(idx)} sums to {float(sums[idx]):.6g}, expected 1 "
-                f"(tolerance {PROB_TOL:g})"
-            )
+        _check_distributions(probs, "probs")
         bad = ~torch.isfinite(feats)
         if bool(bad.any()):
             idx = _first_index(bad)
             raise ValueError(f"features{list(idx)} = {float(feats[idx])} is not finite")
-        gamma = float(self.gamma)
-        if not (0.0 <= gamma < 1.0):
-            raise ValueError(f"gamma: expected a value in [0, 1), got {self.gamma!r}")
+        gamma = _discount(self.gamma)
         # Zero-probability padding may point at any row; it is redirected to row 0 once,
         # here, so that every gather over the S modelled states of a full model stays in
         # range (eq. 6 reads nothing there: its weight is 0). A copy only when needed.
@@ -196,11 +273,17 @@ class TabularMDP:
         """Build from a dense ``[S, A, S]`` array ``P(s' | s, a)`` (small problems only).
 
         K is the largest number of nonzero successors of any (s, a); shorter rows are
-        padded with successor 0 at probability 0.
+        padded with successor 0 at probability 0. Errors name ``transitions[s, a, s']``
+        (or the row ``transitions[s, a]``), the array the caller passed.
         """
         p = as_tensor(transitions, torch.float64, "transitions")
         if p.ndim != 3 or p.shape[0] != p.shape[2]:
             raise ValueError(f"transitions: expected shape [S, A, S], got {tuple(p.shape)}")
+        if p.numel() == 0:
+            raise ValueError(f"transitions: empty shape {tuple(p.shape)}")
+        # Checked here, not by the constructor: its messages would name the compressed
+        # successor slots, which the caller never saw.
+        _check_distributions(p, "transitions")
         nnz = (p != 0).sum(-1)
         k = max(int(nnz.max()), 1)
         # Sort each row's probabilities descending: the nonzeros come first.
@@ -212,20 +295,37 @@ class TabularMDP:
 
     @classmethod
     def from_scipy(cls, transitions: Sequence[Any], features: Any, gamma: float) -> TabularMDP:
-        """Build from one scipy.sparse ``[S, S]`` matrix per action, ``P_a[s, s']``."""
+        """Build from one scipy.sparse ``[S, S]`` matrix per action, ``P_a[s, s']``.
+
+        The matrices are copied, never modified. Errors name ``transitions[a]`` and the
+        entry ``[s, s']`` or row ``s`` at fault.
+        """
         import scipy.sparse as sp  # an optional converter: 0.15 s of import for every user
 
-        mats = [sp.csr_matrix(m) for m in transitions]
-        if not mats:
+        if sp.issparse(transitions) or isinstance(transitions, str | bytes):
+            raise TypeError(
+                "transitions: expected a sequence of sparse [S, S] matrices (one per action), "
+                f"got a single {type(transitions).__name__}"
+            )
+        try:
+            items = list(transitions)
+        except TypeError:
+            raise TypeError(
+                "transitions: expected a sequence of sparse [S, S] matrices (one per action), "
+                f"got {type(transitions).__name__}"
+            ) from None
+        if not items:
             raise ValueError("transitions: expected one sparse matrix per action, got none")
+        mats = [_csr(sp, m, f"transitions[{a}]") for a, m in enumerate(items)]
         n_states = mats[0].shape[0]
         for a, m in enumerate(mats):
             if m.shape != (n_states, n_states):
                 raise ValueError(
                     f"transitions[{a}]: expected shape ({n_states}, {n_states}), got {m.shape}"
                 )
-            m.eliminate_zeros()
-            m.sort_indices()
+            if n_states == 0:
+                raise ValueError(f"transitions[{a}]: empty shape {m.shape}")
+            _check_sparse_rows(m, f"transitions[{a}]")
         k = max(max(int(np.diff(m.indptr).max(initial=0)) for m in mats), 1)
         succ = np.zeros((n_states, len(mats), k), dtype=np.int64)
         probs = np.zeros((n_states, len(mats), k), dtype=np.float64)
@@ -251,6 +351,48 @@ class TabularMDP:
             probs=self.probs.cpu().numpy(),
             features=self.features.cpu().numpy(),
             gamma=np.float64(self.gamma),
+        )
+
+
+def _csr(sp: Any, m: Any, name: str) -> Any:
+    """A float64 CSR copy of one action's matrix, duplicates summed and zeros removed.
+
+    A copy, because ``sum_duplicates`` and ``eliminate_zeros`` work in place and would
+    otherwise rewrite the caller's matrix (a CSR input shares its arrays with the result).
+    """
+    try:
+        # scipy reads a 1-D array as one row; that is never one action's [S, S] matrix.
+        if not sp.issparse(m) and np.ndim(m) != 2:
+            raise ValueError(f"got {np.ndim(m)} dimensions")
+        out = sp.csr_matrix(m, copy=True)
+    except (TypeError, ValueError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TypeError(f"{name}: expected a 2-D sparse matrix or array ({reason})") from None
+    if out.dtype.kind not in "biuf":
+        raise TypeError(f"{name}: expected real probabilities, got dtype {out.dtype}")
+    out = out.astype(np.float64, copy=False)
+    out.sum_duplicates()
+    out.eliminate_zeros()
+    out.sort_indices()
+    return out
+
+
+def _check_sparse_rows(m: Any, name: str) -> None:
+    """Raise ``ValueError`` naming ``name[s, s']`` or row ``s`` unless every row of the CSR
+    matrix ``m`` is a probability distribution (entries finite and >= 0, sum 1)."""
+    bad = ~np.isfinite(m.data) | (m.data < 0)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        row = int(np.searchsorted(m.indptr, j, side="right")) - 1
+        raise ValueError(
+            f"{name}[{row}, {int(m.indices[j])}] = {float(m.data[j])} is negative or not finite"
+        )
+    sums = np.asarray(m.sum(axis=1), dtype=np.float64).reshape(-1)
+    bad = np.abs(sums - 1.0) > PROB_TOL
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{name} row {row} sums to {float(sums[row]):.6g}, expected 1 (tolerance {PROB_TOL:g})"
         )
 
 
