@@ -36,10 +36,37 @@ class DemoPairs:
 
 
 def _int_array(x: Any, name: str) -> np.ndarray:
-    arr = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    """``x`` as int64 indices; ``ValueError`` naming ``name`` for anything that is not.
+
+    Floats are accepted when every value is a whole number within int64 (a cast would
+    truncate 1.7 to 1, and turn inf or 1e30 into an arbitrary integer).
+    """
+    if isinstance(x, torch.Tensor):
+        t = x.detach().cpu()
+        # numpy has no bfloat16: floats go through float64, which holds them exactly.
+        arr = (t.double() if t.is_floating_point() else t).numpy()
+    else:
+        try:
+            arr = np.asarray(x)
+        except ValueError:  # ragged nesting: numpy refuses an inhomogeneous shape
+            raise ValueError(
+                f"{name}: expected an array of integer indices, got sequences of different "
+                "lengths (pass variable-length trajectories as flat pairs [M])"
+            ) from None
+    if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:
+        bad = np.flatnonzero(arr.reshape(-1) > np.iinfo(np.int64).max)
+        raise ValueError(
+            f"{name}: value {arr.reshape(-1)[bad[0]]} at flat index {int(bad[0])} overflows int64"
+        )
     if arr.dtype.kind not in "iu":
         if arr.dtype.kind == "f" and arr.size and np.all(np.isfinite(arr)):
             if np.all(arr == np.round(arr)):
+                big = np.flatnonzero(np.abs(arr.reshape(-1)) >= 2.0**63)
+                if big.size:
+                    raise ValueError(
+                        f"{name}: value {arr.reshape(-1)[big[0]]:g} at flat index "
+                        f"{int(big[0])} overflows int64"
+                    )
                 return arr.astype(np.int64)
         raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
     return arr.astype(np.int64)
@@ -67,17 +94,25 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             f"states {s.shape} and actions {a.shape}: expected equal shapes, or "
             "trajectories states [n, L+1] with actions [n, L]"
         )
-    if s.ndim > 2:
+    if s.ndim not in (1, 2):
         raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
     if s.size == 0:
         raise ValueError("states: no demonstrated pairs")
-    group = np.repeat(np.arange(s.shape[0]), s.shape[1]) if s.ndim == 2 else np.arange(s.shape[0])
+    two_d = s.ndim == 2
+    group = np.repeat(np.arange(s.shape[0]), s.shape[1]) if two_d else np.arange(s.shape[0])
     s, a = s.reshape(-1), a.reshape(-1)
     for name, arr, n in (("states", s, n_states), ("actions", a, n_actions)):
         bad = np.flatnonzero((arr < 0) | (arr >= n))
         if bad.size:
+            # A negative index in a 2-D array is most often padding of shorter trajectories.
+            hint = (
+                " (padded trajectories are not supported: pass the pairs flat, [M])"
+                if arr[bad[0]] < 0 and two_d
+                else ""
+            )
             raise ValueError(
-                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside [0, {n})"
+                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside "
+                f"[0, {n}){hint}"
             )
     return DemoPairs(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(group))
 
