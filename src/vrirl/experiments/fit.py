@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from vrirl.checkpoint import CheckpointError
+from vrirl.demos import as_pairs
 from vrirl.equations import boltzmann_log_prob
 from vrirl.experiments.config import Network, Run, Training, option, positive_float
 from vrirl.fit import fit_irl
@@ -93,38 +94,112 @@ class FitRun:
     result: FitResult
 
 
+def _first_line(exc: BaseException) -> str:
+    """An exception's message as one line (the CLI prints errors on one line)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def _load_npz(path: Path | None, keys: tuple[str, ...], name: str) -> dict[str, Any]:
+    """Every array of the ``.npz`` file ``path``, which must hold ``keys``.
+
+    Loaded with ``allow_pickle=False``: a file may come from someone else, and unpickling
+    runs arbitrary code, so an object array is refused, by name.
+    """
     if path is None:
         raise InputError(name, None, f"{name}: no file given")
     if not path.is_file():
         raise InputError(name, path, "no such file")
+    # The file is opened here, not by np.load: np.load leaves its own handle open when
+    # the zip archive turns out to be corrupt.
     try:
-        with np.load(path, allow_pickle=False) as data:
-            found = {k: data[k] for k in data.files}
-    except Exception as exc:  # numpy raises many kinds for a file that is not an .npz
-        raise InputError(name, path, f"not a readable .npz file ({exc})") from None
+        fh = open(path, "rb")  # closed by the with block below
+    except OSError as exc:
+        raise InputError(name, path, f"cannot be read ({exc.strerror or exc})") from None
+    with fh:
+        try:
+            data = np.load(fh, allow_pickle=False)
+        except Exception as exc:  # numpy raises many kinds for a file that is not an .npz
+            if "allow_pickle" in str(exc):  # numpy's answer to any file that is neither
+                raise InputError(
+                    name,
+                    path,
+                    "not an .npz file: neither a zip archive nor .npy data (pickled data is "
+                    "refused)",
+                ) from None
+            raise InputError(name, path, f"not a readable .npz file ({_first_line(exc)})") from None
+        if not isinstance(data, np.lib.npyio.NpzFile):  # np.load reads .npy as one array
+            raise InputError(name, path, "an .npy array, not an .npz archive of named arrays")
+        found: dict[str, Any] = {}
+        with data:
+            for k in data.files:
+                try:
+                    found[k] = data[k]
+                except Exception as exc:  # a pickled, truncated or corrupt member
+                    if "allow_pickle" in str(exc):
+                        reason = (
+                            "holds pickled Python objects, which are refused (save numeric arrays)"
+                        )
+                    else:
+                        reason = f"is unreadable ({_first_line(exc)})"
+                    raise InputError(name, path, f"array {k!r} {reason}") from None
     missing = [k for k in keys if k not in found]
     if missing:
         raise InputError(name, path, f"missing array(s) {', '.join(missing)}")
+    for k in keys:
+        # A member that is not .npy data comes back as raw bytes.
+        if not isinstance(found[k], np.ndarray):
+            raise InputError(name, path, f"{k!r} is not a numpy array")
     return found
+
+
+def _gamma(value: np.ndarray, path: Path | None) -> float:
+    """The ``gamma`` array of an MDP file as a float (the constructor checks its range)."""
+    if value.size != 1 or value.dtype.kind not in "iuf":
+        what = f"shape {value.shape}" if value.size != 1 else f"dtype {value.dtype}"
+        raise InputError("mdp", path, f"gamma: expected one number in [0, 1), got {what}")
+    return float(value.reshape(-1)[0])
+
+
+def _true_reward(value: np.ndarray, n_states: int, path: Path | None) -> np.ndarray:
+    """The optional ``true_reward`` as finite float64 ``[S]``."""
+    if value.dtype.kind not in "iuf":
+        raise InputError("mdp", path, f"true_reward: expected numbers, got dtype {value.dtype}")
+    if value.size != n_states:
+        raise InputError("mdp", path, f"true_reward has {value.size} values, S={n_states}")
+    r = value.astype(np.float64).reshape(-1)
+    bad = np.flatnonzero(~np.isfinite(r))
+    if bad.size:
+        raise InputError("mdp", path, f"true_reward[{int(bad[0])}] = {r[bad[0]]} is not finite")
+    return r
 
 
 def load_problem(cfg: FitConfig) -> FitProblem:
     """Read ``cfg.mdp`` (arrays ``successors``, ``probs``, ``features``, ``gamma``; optional
     ``true_reward``) and ``cfg.demos`` (``states``, ``actions``).
 
+    Both files are checked here, before anything is planned or written: the MDP by
+    ``TabularMDP``, the demonstrations against its S and A by ``vrirl.demos.as_pairs``.
+
     Raises:
         InputError: naming the file that is not given, missing, unreadable or inconsistent.
     """
     raw = _load_npz(cfg.mdp, ("successors", "probs", "features", "gamma"), "mdp")
+    gamma = _gamma(raw["gamma"], cfg.mdp)
     try:
-        mdp = TabularMDP(raw["successors"], raw["probs"], raw["features"], float(raw["gamma"]))
+        mdp = TabularMDP(raw["successors"], raw["probs"], raw["features"], gamma)
     except (ValueError, TypeError) as exc:
-        raise InputError("mdp", cfg.mdp, str(exc)) from None
+        raise InputError("mdp", cfg.mdp, _first_line(exc)) from None
     true_r = raw.get("true_reward")
-    if true_r is not None and true_r.reshape(-1).shape[0] != mdp.n_states:
-        raise InputError("mdp", cfg.mdp, f"true_reward has {true_r.size} values, S={mdp.n_states}")
+    if true_r is not None:
+        if not isinstance(true_r, np.ndarray):
+            raise InputError("mdp", cfg.mdp, "'true_reward' is not a numpy array")
+        true_r = _true_reward(true_r, mdp.n_states, cfg.mdp)
     demos = _load_npz(cfg.demos, ("states", "actions"), "demos")
+    try:
+        as_pairs(demos["states"], demos["actions"], mdp.n_states, mdp.n_actions)
+    except (ValueError, TypeError) as exc:
+        raise InputError("demos", cfg.demos, _first_line(exc)) from None
     return FitProblem(mdp, demos["states"], demos["actions"], true_r)
 
 
