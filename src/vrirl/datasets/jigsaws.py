@@ -28,6 +28,9 @@ offending file is skipped, a ``JigsawsWarning`` is issued and a ``SkippedFile`` 
 whose message names the file and line, e.g. ``Knot_Tying_B001.txt line 812: expected 76
 columns, got 40``. Nothing is dropped without one of the two.
 
+- Every text file is read as UTF-8, with or without a byte-order mark (undecodable bytes
+  become U+FFFD, so a field holding one is non-numeric); lines end in LF, CRLF or CR, and
+  the line numbers in messages count those, as an editor does.
 - Kinematics file that is empty (or only blank lines): skipped, ``"empty file"``.
 - Kinematics row with a column count other than 76: the whole file is skipped. A short final
   row means the file was truncated; its rows are not trusted either, because a cut file can
@@ -109,12 +112,18 @@ SKILL_BY_SUBJECT: dict[str, str] = {
 SCHEMES: tuple[str, ...] = ("SuperTrialOut", "UserOut")
 N_GRS_ITEMS = 6
 
+# ASCII digits only: \d also matches other scripts' digits (and str.isdigit superscripts,
+# which int() refuses); bounded lengths keep int() under Python's 4300-digit limit.
 _TRIAL_RE = re.compile(
-    r"(?P<task>Knot_Tying|Needle_Passing|Suturing)_(?P<subject>[A-Z])(?P<trial>\d{3})"
+    r"(?P<task>Knot_Tying|Needle_Passing|Suturing)_(?P<subject>[A-Z])(?P<trial>[0-9]{3})"
 )
-_SEGMENT_RE = re.compile(r"(?P<trial>.+)_(?P<start>\d+)_(?P<end>\d+)(?:\.txt)?")
-_GESTURE_RE = re.compile(r"G(\d+)")
-_FOLD_RE = re.compile(r"(\d+)_Out")
+_SEGMENT_RE = re.compile(r"(?P<trial>.+)_(?P<start>[0-9]+)_(?P<end>[0-9]+)(?:\.txt)?")
+_GESTURE_RE = re.compile(r"G([0-9]{1,9})")
+_FRAME_RE = re.compile(r"[0-9]{1,18}")
+_FOLD_RE = re.compile(r"([0-9]{1,9})_Out")
+# Line ends as an editor counts them, so that "line k" in a message is the editor's line k
+# (str.splitlines also breaks at form feeds, \x1c-\x1e, \x85 and U+2028/2029).
+_LINE_END_RE = re.compile(r"\r\n|\r|\n")
 # Preferred experimental setup when several are present: the one every setup folder has.
 _PREFERRED_SETUP = ("Balanced", "GestureClassification")
 # Nine significant digits round-trip any float32 exactly and keep rotations orthonormal to ~1e-8.
@@ -316,6 +325,22 @@ class JigsawsDataset:
         return [t for t in self.trials if t.subject in subjects]
 
 
+def _shown(text: str, limit: int = 60) -> str:
+    """``repr(text)``, cut to about ``limit`` characters: a message quotes the offending
+    field or line, which in a damaged file can be megabytes long."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"... ({len(text)} chars)"
+
+
+def _read_lines(path: Path) -> list[str]:
+    """The lines of a text file: UTF-8 with or without a byte-order mark (as Windows
+    editors write it), undecodable bytes replaced, split at LF, CRLF or CR only."""
+    text = path.read_text(encoding="utf-8-sig", errors="replace")
+    lines = _LINE_END_RE.split(text)
+    if lines and lines[-1] == "":
+        lines.pop()  # the final line end ends the last line; it does not start another
+    return lines
+
+
 def _check_task(task: str) -> str:
     if task not in TASKS:
         raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
@@ -372,14 +397,14 @@ def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -
     except ValueError:
         name_task = None
     if name_task != task:
-        return f"first field {name!r} is not a {task} trial name"
+        return f"first field {_shown(name)} is not a {task} trial name"
     if len(parts) != 3 + N_GRS_ITEMS:
         return (
             f"expected {3 + N_GRS_ITEMS} fields (trial, skill, GRS, {N_GRS_ITEMS} GRS items),"
             f" got {len(parts)}"
         )
     if parts[1] not in SKILLS:
-        return f"skill must be one of {', '.join(SKILLS)}, got {parts[1]!r}"
+        return f"skill must be one of {', '.join(SKILLS)}, got {_shown(parts[1])}"
     if name in entries:
         return f"duplicate entry for {name} (first at line {entries[name].line})"
     for tok in parts[2:]:
@@ -388,7 +413,7 @@ def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -
         except ValueError:
             ok = False
         if not ok:
-            return f"score {tok!r} is not a finite number"
+            return f"score {_shown(tok)} is not a finite number"
     return None
 
 
@@ -398,8 +423,7 @@ def _read_meta(
     """Valid entries by trial name, and the line of each malformed entry whose name is readable."""
     entries: dict[str, _MetaEntry] = {}
     bad: dict[str, int] = {}
-    text = path.read_text(encoding="utf-8", errors="replace")
-    for i, line in enumerate(text.splitlines(), start=1):
+    for i, line in enumerate(_read_lines(path), start=1):
         parts = line.split()
         if not parts:
             continue  # blank lines occur in the distributed files
@@ -416,7 +440,7 @@ def _read_meta(
 
 def _read_kinematics(path: Path) -> np.ndarray:
     """``float64 [T, 76]`` from one kinematics file; raises ``_Problem`` on any irregularity."""
-    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    lines = _read_lines(path)
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -433,20 +457,23 @@ def _read_kinematics(path: Path) -> np.ndarray:
     try:
         # One vectorised conversion; the slow per-token search below only runs on failure.
         values = np.array(tokens, dtype=np.float64)
-    except ValueError:
+    except ValueError as exc:
         for k, tok in enumerate(tokens):
             try:
-                float(tok)
+                np.float64(tok)
             except ValueError:
                 raise _Problem(
-                    k // N_COLUMNS + 1, f"non-numeric value {tok!r} in column {k % N_COLUMNS + 1}"
+                    k // N_COLUMNS + 1,
+                    f"non-numeric value {_shown(tok)} in column {k % N_COLUMNS + 1}",
                 ) from None
-        raise  # pragma: no cover - numpy rejected a token that float() accepts
+        # numpy refused the whole but no token alone: still the file's fault, not a crash.
+        raise _Problem(None, f"non-numeric values ({exc})") from None  # pragma: no cover
     finite = np.isfinite(values)
     if not finite.all():
         k = int(np.flatnonzero(~finite)[0])
         raise _Problem(
-            k // N_COLUMNS + 1, f"non-finite value {tokens[k]!r} in column {k % N_COLUMNS + 1}"
+            k // N_COLUMNS + 1,
+            f"non-finite value {_shown(tokens[k])} in column {k % N_COLUMNS + 1}",
         )
     return values.reshape(-1, N_COLUMNS)
 
@@ -455,13 +482,14 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
     """``int64 [n_frames]`` gesture labels (0 = unlabelled); raises ``_Problem``."""
     labels = np.zeros(n_frames, dtype=np.int64)
     n_segments = 0
-    for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+    for i, line in enumerate(_read_lines(path), 1):
         parts = line.split()
         if not parts:
             continue
         g = _GESTURE_RE.fullmatch(parts[-1]) if len(parts) == 3 else None
-        if g is None or not (parts[0].isdigit() and parts[1].isdigit()) or int(g[1]) < 1:
-            raise _Problem(i, f"expected 'start end G<k>', got {line.strip()!r}")
+        frames = g is not None and all(_FRAME_RE.fullmatch(p) for p in parts[:2])
+        if g is None or not frames or int(g[1]) < 1:
+            raise _Problem(i, f"expected 'start end G<k>', got {_shown(line.strip())}")
         start, end, k = int(parts[0]), int(parts[1]), int(g[1])
         if not 1 <= start <= end <= n_frames:
             raise _Problem(i, f"segment {start}-{end} is outside frames 1-{n_frames}")
@@ -611,14 +639,14 @@ def _read_fold_file(path: Path) -> tuple[str, ...]:
     if not path.is_file():
         raise FileNotFoundError(f"JIGSAWS fold file not found: {path}")
     names: set[str] = set()
-    for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+    for i, line in enumerate(_read_lines(path), 1):
         parts = line.split()
         if not parts:
             continue
         m = _SEGMENT_RE.fullmatch(parts[0])
         if m is None or _TRIAL_RE.fullmatch(m["trial"]) is None:
             raise JigsawsFormatError(
-                path, i, f"expected '<trial>_<start>_<end>.txt G<k>', got {line.strip()!r}"
+                path, i, f"expected '<trial>_<start>_<end>.txt G<k>', got {_shown(line.strip())}"
             )
         names.add(m["trial"])
     return tuple(sorted(names))
