@@ -7,17 +7,21 @@ configuration, including fingerprints of the MDP and the data. It is written ato
 (``vrirl.report.atomic_torch_save``: a temporary file, then a rename), so a run killed at
 any moment leaves the previous checkpoint or the new one.
 
-Loading checks the format and compares the saved configuration with the caller's, so a
-truncated file, a checkpoint of another grid or of another model is refused with a
-message that names the file and the first differences.
+Loading checks the format, the SHA-256 digest of the contents saved with them
+(``content_digest``) and the saved configuration against the caller's, so a truncated or
+corrupted file, a checkpoint of another grid or of another model is refused with a
+message that names the file and the first differences. It reads with
+``torch.load(weights_only=True)``: tensors and plain containers, never pickled code.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import random
-from collections.abc import Iterator
+import struct
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +35,7 @@ __all__ = [
     "FORMAT",
     "CheckpointError",
     "config_differences",
+    "content_digest",
     "load_checkpoint",
     "mdp_fingerprint",
     "pairs_fingerprint",
@@ -68,6 +73,50 @@ def plain(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+def _feed(h: Any, obj: Any) -> None:
+    """Feed ``obj`` (what ``plain`` returns) to the hash ``h``: type, size and content of
+    every leaf, so that two different states never feed the same bytes."""
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().reshape(-1)
+        if t.numel() and t.stride(0) != 1:  # a lone element may carry any stride
+            t = t.clone(memory_format=torch.contiguous_format)
+        h.update(f"T{t.dtype}{tuple(obj.shape)}:".encode())
+        h.update(t.view(torch.uint8).numpy())  # the buffer itself, no copy
+    elif isinstance(obj, Mapping):
+        h.update(f"D{len(obj)}:".encode())
+        for k, v in obj.items():  # insertion order, which saving and loading keep
+            _feed(h, k)
+            _feed(h, v)
+    elif isinstance(obj, list | tuple):
+        h.update(f"{'L' if isinstance(obj, list) else 'U'}{len(obj)}:".encode())
+        for v in obj:
+            _feed(h, v)
+    elif isinstance(obj, bool) or obj is None:
+        h.update(f"B{obj}:".encode())
+    elif isinstance(obj, int):
+        h.update(f"I{obj}:".encode())
+    elif isinstance(obj, float):
+        h.update(b"F" + struct.pack("<d", obj))
+    elif isinstance(obj, str):
+        data = obj.encode("utf-8", "surrogatepass")
+        h.update(f"S{len(data)}:".encode() + data)
+    else:  # what else weights_only can read (a dtype, a device, bytes): by its repr
+        text = repr(obj).encode("utf-8", "surrogatepass")
+        h.update(f"R{type(obj).__name__}{len(text)}:".encode() + text)
+
+
+def content_digest(state: Mapping[str, Any]) -> str:
+    """SHA-256 of a checkpoint's contents (without its ``digest`` entry).
+
+    ``torch.load`` does not verify the checksums of a zip archive's records, so a flipped
+    bit in a tensor loads silently as a different number; the digest, saved with the state
+    and compared on loading, turns that into a refusal.
+    """
+    h = hashlib.sha256()
+    _feed(h, {k: v for k, v in state.items() if k != "digest"})
+    return h.hexdigest()
 
 
 def rng_states(generator: torch.Generator | None = None) -> dict[str, Any]:
@@ -216,6 +265,8 @@ def vector_fingerprint(x: torch.Tensor, offset: int = 0, reduce: bool = False) -
 
 # -------------------------------------------------------------------------- comparing
 def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):  # `==` is elementwise
+        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and torch.equal(a, b)
     if isinstance(a, bool) or isinstance(b, bool):
         return a is b or a == b
     if isinstance(a, float) or isinstance(b, float):
@@ -236,21 +287,31 @@ def config_differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
         for key in sorted(set(saved) | set(current), key=str):
             name = f"{prefix}{key}"
             if key not in saved:
-                out.append(f"{name}: not saved, now {current[key]!r}")
+                out.append(f"{name}: not saved, now {_short(current[key])}")
             elif key not in current:
-                out.append(f"{name}: saved {saved[key]!r}, now absent")
+                out.append(f"{name}: saved {_short(saved[key])}, now absent")
             else:
                 out += config_differences(saved[key], current[key], f"{name}.")
         return out
     if _same(saved, current):
         return []
-    return [f"{prefix.rstrip('.')}: saved {saved!r}, now {current!r}"]
+    return [f"{prefix.rstrip('.')}: saved {_short(saved)}, now {_short(current)}"]
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` on one line of at most ``limit`` characters: a file may hold a
+    tensor or a long list where a number was expected, and errors are one line."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # ------------------------------------------------------------------------ save / load
 def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> Path:
-    """Write ``state`` (with the format tag) to ``path`` atomically."""
-    return atomic_torch_save({"format": FORMAT, **plain(state)}, path)
+    """Write ``state`` (with the format tag and its ``content_digest``) to ``path``
+    atomically."""
+    payload = {"format": FORMAT, **plain(state)}
+    payload["digest"] = content_digest(payload)
+    return atomic_torch_save(payload, path)
 
 
 def load_checkpoint(
@@ -281,6 +342,17 @@ def load_checkpoint(
         ) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a vrirl checkpoint ({FORMAT})")
+    # Checkpoints written before the digest existed have none; they load as before.
+    digest = state.pop("digest", None)
+    try:
+        intact = digest is None or digest == content_digest(state)
+    except Exception:  # e.g. a tensor whose stored shape or strides were damaged
+        intact = False
+    if not intact:
+        raise CheckpointError(
+            f"checkpoint {path}: unreadable, truncated or corrupt (its contents do not match "
+            "the digest saved with them)"
+        )
     if kind is not None and state.get("kind") != kind:
         raise CheckpointError(
             f"checkpoint {path}: saved by {state.get('kind')!r}, cannot continue {kind!r}"
