@@ -210,27 +210,68 @@ class VRModel(nn.Module):
         mdp: TabularMDP | None = None,
         device: str | torch.device | None = "cpu",
     ) -> VRModel:
-        """Rebuild a saved model; ``mdp`` overrides (or supplies) the saved MDP."""
+        """Rebuild a saved model; ``mdp`` overrides (or supplies) the saved MDP.
+
+        Read with ``weights_only=True`` (a model file may come from someone else; no code
+        is unpickled). Raises ``ValueError`` naming ``path`` for a file that is unreadable,
+        truncated, not a vrirl model, or whose parameters do not fit the MDP.
+        """
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:
-            raise ValueError(f"{path}: not a readable vrirl model ({exc})") from exc
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"{path}: not a readable vrirl model ({reason})") from exc
         if not isinstance(payload, dict) or payload.get("format") != "vrirl.VRModel/1":
             raise ValueError(f"{path}: not a vrirl model file")
+        cfg, state = payload.get("config"), payload.get("state_dict")
+        if not isinstance(cfg, dict) or not isinstance(state, dict):
+            raise ValueError(f"{path}: not a vrirl model file (no config or parameters)")
         if mdp is None:
             if "mdp" not in payload:
                 raise ValueError(f"{path}: saved without its MDP; pass mdp=")
-            mdp = TabularMDP(**payload["mdp"])
-        cfg = payload["config"]
-        model = cls(
-            mdp,
-            hidden=tuple(cfg["hidden"]),
-            activation=cfg["activation"],
-            backup=_backup_from_config(cfg, path),
-            device=device,
-            seed=cfg["seed"],
-        )
-        model.load_state_dict(payload["state_dict"])
+            arrays = payload["mdp"]
+            try:
+                if not isinstance(arrays, dict):
+                    raise TypeError(f"expected arrays, got {type(arrays).__name__}")
+                mdp = TabularMDP(**arrays)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: its saved MDP is invalid ({exc})") from None
+        try:
+            model = cls(
+                mdp,
+                hidden=tuple(cfg["hidden"]),
+                activation=cfg["activation"],
+                backup=_backup_from_config(cfg, path),
+                device=device,
+                seed=cfg["seed"],
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith(f"{path}:"):
+                raise
+            what = f"missing {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise ValueError(f"{path}: its configuration cannot be rebuilt ({what})") from None
+        # load_state_dict's own error spans several lines and names no file; the usual
+        # cause is a model saved for an MDP with other features.
+        own = model.state_dict()
+        for key, value in own.items():
+            param = state.get(key)
+            if not isinstance(param, torch.Tensor) or param.shape != value.shape:
+                if param is None:
+                    got = "missing"
+                elif isinstance(param, torch.Tensor):
+                    got = f"of shape {tuple(param.shape)}"
+                else:
+                    got = f"a {type(param).__name__}"
+                raise ValueError(
+                    f"{path}: parameter {key} is {got}, this model needs shape "
+                    f"{tuple(value.shape)} (saved for another MDP or network?)"
+                )
+            if param.is_floating_point() and not bool(torch.isfinite(param).all()):
+                raise ValueError(f"{path}: parameter {key} holds NaN or inf")
+        extra = sorted(set(state) - set(own), key=str)
+        if extra:
+            raise ValueError(f"{path}: unexpected parameter {extra[0]}")
+        model.load_state_dict(state)
         return model
 
 
