@@ -36,10 +36,38 @@ class DemoPairs:
 
 
 def _int_array(x: Any, name: str) -> np.ndarray:
-    arr = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    """``x`` as int64 indices; ``ValueError`` naming ``name`` for anything that is not.
+
+    Floats are accepted when every value is a whole number within int64 (a cast would
+    truncate 1.7 to 1, and turn inf or 1e30 into an arbitrary integer).
+    """
+    if isinstance(x, torch.Tensor):
+        t = x.detach().cpu()
+        # numpy has no bfloat16: floats go through float64, which holds them exactly.
+        arr = (t.double() if t.is_floating_point() else t).numpy()
+    else:
+        try:
+            arr = np.asarray(x)
+        except ValueError:  # ragged nesting: numpy refuses an inhomogeneous shape
+            raise ValueError(
+                f"{name}: expected an array of integer indices, got sequences of different "
+                "lengths (pass variable-length trajectories as a list of 1-D arrays, or padded "
+                "with -1)"
+            ) from None
+    if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:
+        bad = np.flatnonzero(arr.reshape(-1) > np.iinfo(np.int64).max)
+        raise ValueError(
+            f"{name}: value {arr.reshape(-1)[bad[0]]} at flat index {int(bad[0])} overflows int64"
+        )
     if arr.dtype.kind not in "iu":
         if arr.dtype.kind == "f" and arr.size and np.all(np.isfinite(arr)):
             if np.all(arr == np.round(arr)):
+                big = np.flatnonzero(np.abs(arr.reshape(-1)) >= 2.0**63)
+                if big.size:
+                    raise ValueError(
+                        f"{name}: value {arr.reshape(-1)[big[0]]:g} at flat index "
+                        f"{int(big[0])} overflows int64"
+                    )
                 return arr.astype(np.int64)
         raise ValueError(f"{name}: expected integer indices, got dtype {arr.dtype}")
     return arr.astype(np.int64)
@@ -122,7 +150,10 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
 
     Raises ``ValueError`` naming the argument, the shape or the first bad index.
     """
-    if _is_trajectory_list(states):
+    # A list of per-trajectory arrays; but equal-length lists beside an array are an
+    # array written as lists (the same pairs either way).
+    rectangular = _is_trajectory_list(states) and len({len(t) for t in states}) == 1
+    if _is_trajectory_list(states) and not (rectangular and not isinstance(actions, list | tuple)):
         s, a, group = _from_trajectory_list(states, actions)
     else:
         s = _int_array(states, "states")
@@ -141,7 +172,7 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
                 f"states {s.shape} and actions {a.shape}: expected equal shapes, or "
                 "trajectories states [n, L+1] with actions [n, L]"
             )
-        if s.ndim > 2:
+        if s.ndim not in (1, 2):
             raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
         if s.ndim == 2:
             s, a, group = _unpad(s, a)
