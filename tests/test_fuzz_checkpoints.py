@@ -338,13 +338,6 @@ DAMAGE = {
 }
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=(RuntimeError, KeyError, AssertionError),
-    reason="vrirl.surgical.persistence.load_pipeline (read here, not changed): model.pt is "
-    "read without a guard (torch's RuntimeError), pipeline.pt's keys without a check "
-    "(KeyError), and torch's multi-line errors are quoted whole",
-)
 @pytest.mark.parametrize("damage", sorted(DAMAGE))
 def test_every_damaged_surgical_model_is_refused_on_one_line(damage: str) -> None:
     with tempfile.TemporaryDirectory() as tmp:

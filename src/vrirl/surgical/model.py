@@ -216,7 +216,13 @@ class SurgicalModel:
             saved.alarm_threshold,
         )
         model.meta = saved.meta
-        model.vr.load_state_dict(f_state)
+        try:
+            model.vr.load_state_dict(f_state)
+        except RuntimeError:  # torch's message runs over many lines
+            raise ValueError(
+                f"{Path(directory) / 'model.pt'}: parameters of another model (they do not fit "
+                "this pipeline's VR function)"
+            ) from None
         return model
 
 

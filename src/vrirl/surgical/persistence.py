@@ -87,14 +87,19 @@ def load_pipeline(
         raise ValueError(
             f"{directory}: not a saved surgical model (needs pipeline.pt and model.pt)"
         )
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path}: not readable ({exc})") from exc
+    payload = _read(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a vrirl surgical model")
+    missing = sorted(_KEYS - set(payload))
+    if missing or not isinstance(payload["config"], dict):
+        what = f"lacks {', '.join(missing)}" if missing else "has no readable config"
+        raise ValueError(f"{path}: not a complete vrirl surgical model ({what})")
+    try:
+        config = SurgicalConfig(**(payload["config"] | {"device": device}))
+    except TypeError as exc:  # fields this version does not know, or lacks
+        raise ValueError(f"{path}: a surgical config this version cannot read ({exc})") from exc
     saved = SavedPipeline(
-        config=SurgicalConfig(**(payload["config"] | {"device": device})),
+        config=config,
         action_space=ActionSpace(
             mean=payload["action_mean"].numpy(),
             std=payload["action_std"].numpy(),
@@ -106,5 +111,28 @@ def load_pipeline(
         alarm_threshold=payload["alarm_threshold"],
         meta=dict(payload.get("meta") or {}),
     )
-    state = torch.load(directory / "model.pt", map_location="cpu", weights_only=True)
+    state = _read(directory / "model.pt")
+    if not isinstance(state, dict) or not isinstance(state.get("state_dict"), dict):
+        raise ValueError(f"{directory / 'model.pt'}: not a vrirl model file")
     return saved, state["state_dict"]
+
+
+_KEYS = {
+    "config",
+    "action_mean",
+    "action_std",
+    "centroids",
+    "feature_mean",
+    "feature_std",
+    "baseline_counts",
+    "alarm_threshold",
+}
+
+
+def _read(path: Path) -> Any:
+    """``torch.load`` without unpickling code; a one-line ``ValueError`` naming ``path``."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not readable ({reason})") from exc
