@@ -21,6 +21,8 @@ __all__ = [
     "gather",
     "neumann_series",
     "neumann_terms",
+    "rationality_mle",
+    "rationality_nll",
     "reward_from_f",
     "taken_log_prob",
 ]
@@ -79,6 +81,96 @@ def taken_log_prob(log_prob: torch.Tensor, actions: torch.Tensor) -> torch.Tenso
     Eq. 11's summands, one per demonstrated pair.
     """
     return log_prob.gather(1, actions[:, None]).squeeze(1)
+
+
+def rationality_nll(q: torch.Tensor, actions: torch.Tensor, beta: float) -> tuple[float, float]:
+    """Eq. 11 summed over pairs as a function of ``beta`` with Q fixed, and its derivative.
+
+    ``q [B, A]``, taken ``actions int64 [B]``. Returns ``(nll, d nll / d beta)`` with
+    ``nll = -sum_t log softmax_a(beta Q(x_t, a))[a_t]`` and
+    ``d nll / d beta = sum_t (E_{pi_beta}[Q(x_t, .)] - Q(x_t, a_t))``.
+    """
+    log_prob = boltzmann_log_prob(q, beta)
+    nll = -taken_log_prob(log_prob, actions).sum()
+    return float(nll), _rationality_grad(q, actions, log_prob)
+
+
+def _rationality_grad(q: torch.Tensor, actions: torch.Tensor, log_prob: torch.Tensor) -> float:
+    # sum_t sum_a pi(a|x_t) (Q(x_t, a) - Q(x_t, a_t)), not E[Q] - Q(a_t): the difference of
+    # two near-equal numbers would round a tiny negative slope (near-deterministic data at
+    # large beta) to zero, and the bracket would stop short of the cap.
+    q_taken = q.gather(1, actions[:, None])
+    return float((log_prob.exp() * (q - q_taken)).sum())
+
+
+def rationality_mle(
+    q: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    beta_max: float = 1e3,
+    tol: float = 1e-10,
+    max_iter: int = 200,
+) -> float:
+    """The inverse temperature ``beta_hat >= 0`` maximising ``sum_t log P_beta(a_t | x_t)``.
+
+    ``q [B, A]`` (the fitted Q, held fixed), taken ``actions int64 [B]`` -> a float in
+    ``[0, beta_max]``. The NLL is convex in ``beta`` (a sum of log-sum-exps of linear
+    functions minus a linear term); its derivative ``g`` (``rationality_nll``) is
+    increasing, with second derivative ``sum_t Var_{pi_beta}[Q(x_t, .)] >= 0``. So:
+    ``beta_hat = 0`` when ``g(0) >= 0`` (the taken actions are no better than uniform on
+    average), ``beta_max`` when ``g(beta_max) <= 0`` (deterministic-looking data: the
+    likelihood still rises at the cap), else the root of ``g`` in between, by Newton's
+    method safeguarded by a bisection bracket. Computed in float64. An empty trial, or one
+    whose Q is constant over actions (no information about ``beta``), gives NaN.
+    """
+    if len(actions) == 0:
+        return math.nan
+    q = q.double()
+    # Shifting each row by a constant changes no softmax; centring keeps exp() tame.
+    q = q - q.mean(1, keepdim=True)
+    if float(q.abs().max()) == 0.0:
+        return math.nan
+    actions = actions.to(q.device)
+    n = len(actions)
+
+    def grad_hess(beta: float) -> tuple[float, float]:
+        log_prob = boltzmann_log_prob(q, beta)
+        p = log_prob.exp()
+        mean = (p * q).sum(1, keepdim=True)
+        return _rationality_grad(q, actions, log_prob), float((p * (q - mean) ** 2).sum())
+
+    g0, _ = grad_hess(0.0)
+    if g0 >= 0.0:
+        return 0.0
+    # Bracket the root by doubling: the likelihood's curvature is largest near 0, so the
+    # bracket is found in a few steps and Newton starts inside it.
+    lo, hi = 0.0, 1.0
+    while True:
+        g_hi, _ = grad_hess(hi)
+        # g = 0 exactly here is the slope underflowing (every other action's probability
+        # below float64's range): the likelihood is still rising, so keep doubling.
+        if g_hi > 0.0:
+            break
+        lo = hi
+        if hi >= beta_max:
+            return float(beta_max)
+        hi = min(2.0 * hi, beta_max)
+    beta = 0.5 * (lo + hi)
+    for _ in range(max_iter):
+        g, h = grad_hess(beta)
+        # |g| per pair below tol: the derivative of the mean log-likelihood is zero.
+        if abs(g) <= tol * n:
+            break
+        if g < 0.0:
+            lo = beta
+        else:
+            hi = beta
+        step = beta - g / h if h > 0.0 else math.nan
+        # Newton where it stays inside the bracket; bisection where it would leave it.
+        beta = step if lo < step < hi else 0.5 * (lo + hi)
+        if hi - lo <= tol * max(1.0, hi):
+            break
+    return float(beta)
 
 
 def counts_nll(log_prob: torch.Tensor, counts: torch.Tensor, n: int | float) -> torch.Tensor:
