@@ -62,6 +62,11 @@ def test_evaluate_writes_the_report(evaluated):
     for key in ("nll", "baseline_nll", "nll_gain", "top1", "rank_pct", "accel_err_mode"):
         assert key in task["by_skill"]["E"]
     assert "alarms_per_min" in task["by_skill"]["N"]
+    # The per-trial rationality: a mean per skill level and its rank correlations.
+    for skill in ("N", "I", "E"):
+        assert task["by_skill"][skill]["beta_hat"] >= 0.0
+    assert set(task["spearman"]["beta_hat"]) == {"grs", "skill"}
+    assert "beta_hat" in task["classification"]["UserOut"]["features"]
     assert set(task["classification"]) == {"SuperTrialOut", "UserOut"}
     for c in task["classification"].values():
         assert 0.0 <= c["micro_accuracy"] <= 1.0 and 0.0 <= c["macro_accuracy"] <= 1.0
@@ -84,7 +89,9 @@ def test_evaluate_writes_the_report(evaluated):
     assert len(rows) == 40
     assert {"trial", "skill", "grs", "nll", "fold", "pred_loso"} <= set(rows[0])
     assert {"pred_louo", "fold_louo", "nll_louo", "nll_gain_louo"} <= set(rows[0])
-    for name in ("curves_Suturing.png", "alarms_Suturing.png", "grs_Suturing.png", "summary.md"):
+    assert all(float(r["beta_hat"]) >= 0.0 for r in rows)
+    names = ("curves_Suturing.png", "alarms_Suturing.png", "grs_Suturing.png")
+    for name in (*names, "rationality_Suturing.png", "summary.md"):
         assert (evaluated / name).stat().st_size > 0
     assert (evaluated / "models" / "Suturing" / "pipeline.pt").is_file()
 
@@ -97,7 +104,9 @@ def test_score_with_the_saved_model(evaluated, root, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["tasks"]["Suturing"]["n_trials"] == 40
     assert set(metrics["tasks"]["Suturing"]["by_skill"]) == {"N", "I", "E"}
-    assert len(_rows(out / "scores.csv")) == 40
+    scores = _rows(out / "scores.csv")
+    assert len(scores) == 40 and all(float(r["beta_hat"]) >= 0.0 for r in scores)
+    assert "beta_hat" in metrics["tasks"]["Suturing"]["by_skill"]["E"]
     # A task's model folder works as well as the report folder.
     model = evaluated / "models" / "Suturing"
     assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0

@@ -20,6 +20,7 @@ __all__ = [
     "curves_with_bands",
     "grs_figure",
     "learning_curve",
+    "rationality_figure",
     "reward_scatter",
     "roofline_figure",
     "scaling_figure",
@@ -342,4 +343,34 @@ def grs_figure(task: str, rows: Sequence[dict[str, Any]]) -> Figure:
     ax.set_ylabel("NLL per frame (nats)")
     ax.set_title(f"{task}: score vs GRS")
     ax.legend()
+    return fig
+
+
+def rationality_figure(task: str, rows: Sequence[dict[str, Any]]) -> Figure:
+    """Per-trial rationality ``beta_hat`` by skill level: a box per level, trials as points.
+
+    ``rows`` are per-trial dicts with ``skill`` and ``beta_hat``; non-finite values (trials
+    without frames) are left out. The points are jittered sideways, deterministically, so
+    that equal values stay visible.
+    """
+    fig = Figure(figsize=(5, 4))
+    ax = fig.add_subplot()
+    rng = np.random.default_rng(0)
+    data, positions, labels = [], [], []
+    for i, skill in enumerate(SKILLS):
+        v = np.array([r.get("beta_hat", np.nan) for r in rows if r["skill"] == skill], float)
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            continue
+        data.append(v)
+        positions.append(i)
+        labels.append(SKILL_NAMES[skill])
+        x = i + rng.uniform(-0.15, 0.15, size=v.size)
+        ax.scatter(x, v, s=14, color=_SKILL_COLOURS[skill], zorder=3)
+    if data:
+        ax.boxplot(data, positions=positions, widths=0.5, showfliers=False)
+        ax.set_xticks(positions, labels)
+    ax.set_xlabel("skill level")
+    ax.set_ylabel(r"$\hat\beta$ (inverse temperature on the experts' Q)")
+    ax.set_title(f"{task}: rationality per trial")
     return fig

@@ -338,7 +338,7 @@ def _evaluate(dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace
 
 def _write_evaluation(out: Path, run: Any) -> None:
     from vrirl.datasets.jigsaws import FRAME_RATE
-    from vrirl.plots import alarm_figure, curves_figure, grs_figure
+    from vrirl.plots import alarm_figure, curves_figure, grs_figure, rationality_figure
     from vrirl.report import atomic_savefig, atomic_write_json, atomic_write_text
 
     for task, r in run.tasks.items():
@@ -346,6 +346,7 @@ def _write_evaluation(out: Path, run: Any) -> None:
         r.model.save(out / "models" / task)
         atomic_savefig(out / f"curves_{task}.png", curves_figure(task, r.curves))
         atomic_savefig(out / f"grs_{task}.png", grs_figure(task, r.rows))
+        atomic_savefig(out / f"rationality_{task}.png", rationality_figure(task, r.rows))
         if r.alarm_trace is not None:
             fig = alarm_figure(task, r.alarm_trace, FRAME_RATE)
             atomic_savefig(out / f"alarms_{task}.png", fig)

@@ -96,7 +96,16 @@ __all__ = [
 SKILL_LEVEL = {"N": 0, "I": 1, "E": 2}
 
 # Per-trial scores the skill classifier reads.
-CLASSIFIER_FEATURES = ("nll", "baseline_nll", "nll_gain", "rank_pct", "alarms_per_min")
+# beta_hat (the trial's rationality under the experts' Q) sits beside the NLL: it says how
+# sharply the trial follows Q's ranking, which a per-frame likelihood averages away.
+CLASSIFIER_FEATURES = (
+    "nll",
+    "baseline_nll",
+    "nll_gain",
+    "rank_pct",
+    "alarms_per_min",
+    "beta_hat",
+)
 
 # Cross-validation schemes and the row key (a trial's supertrial or operator) they group by.
 SCHEME_GROUPS = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
@@ -612,6 +621,7 @@ def _task_metrics(
         "baseline_accel_err_mode",
         "alarms_per_min",
         "alarm_frac",
+        "beta_hat",
     )
     for skill in SKILLS:
         group = [r for r in rows if r["skill"] == skill]
@@ -670,7 +680,7 @@ def _task_metrics(
                 "trials": sum(r["skill"] == s for r in urows),
                 **{
                     k: _mean([r[k] for r in urows if r["skill"] == s])
-                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min")
+                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min", "beta_hat")
                 },
             }
             for s in SKILLS
@@ -695,8 +705,9 @@ def _correlations(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         ("nll_gain", 1, "nll_gain"),
         ("neg_alarms_per_min", -1, "alarms_per_min"),
         ("neg_baseline_nll", -1, "baseline_nll"),
+        ("beta_hat", 1, "beta_hat"),
     ):
-        v = sign * np.array([r[key] for r in rows], dtype=float)
+        v = sign * np.array([r.get(key, np.nan) for r in rows], dtype=float)
         corr[name] = {"grs": _safe_spearman(v, grs), "skill": _safe_spearman(v, level)}
     return corr
 
@@ -745,7 +756,7 @@ def classify_skill(
         clf = Pipeline(
             [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
         )
-        # One thread: a five-feature regression gains nothing from BLAS threads, and on
+        # One thread: a six-feature regression gains nothing from BLAS threads, and on
         # busy cores their hand-offs cost more than the fit.
         with threadpool_limits(limits=1):
             clf.fit(train_x, train_y)
@@ -839,18 +850,30 @@ def score_trials(
                 "trials": len(group),
                 **{
                     k: _mean([r[k] for r in group])
-                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min", "rank_pct")
+                    for k in (
+                        "nll",
+                        "baseline_nll",
+                        "nll_gain",
+                        "alarms_per_min",
+                        "rank_pct",
+                        "beta_hat",
+                    )
                 },
             }
     grs = np.array([r["grs"] for r in rows], dtype=float)
     nll = np.array([r["nll"] for r in rows], dtype=float)
     level = np.array([SKILL_LEVEL[r["skill"]] for r in rows], dtype=float)
+    beta_hat = np.array([r.get("beta_hat", np.nan) for r in rows], dtype=float)
     summary = {
         "n_trials": len(rows),
         "by_skill": by_skill,
         "spearman_neg_nll": {
             "grs": _safe_spearman(-nll, grs),
             "skill": _safe_spearman(-nll, level),
+        },
+        "spearman_beta_hat": {
+            "grs": _safe_spearman(beta_hat, grs),
+            "skill": _safe_spearman(beta_hat, level),
         },
     }
     return rows, summary

@@ -4,6 +4,8 @@ Per frame: the log-likelihood of the observed action under the Boltzmann policy 
 beside a state-free baseline (the expert action frequencies); the observed action's rank;
 the distance from the observed acceleration to the most probable centroid and to the
 policy's mean acceleration; alarms where the action is improbable under the expert model.
+Per trial: the rationality ``beta_hat``, the inverse temperature that best explains the
+trial's actions with the expert model's Q held fixed (``vrirl.equations.rationality_mle``).
 Shapes: ``M`` frames, ``A`` actions, ``m`` acceleration numbers, ``d`` state numbers.
 """
 
@@ -18,7 +20,7 @@ import torch
 
 from vrirl.datasets.jigsaws import FRAME_RATE
 from vrirl.dynamics import iter_q, log_prob_actions
-from vrirl.equations import boltzmann_log_prob, gather
+from vrirl.equations import boltzmann_log_prob, gather, rationality_mle
 from vrirl.surgical.actions import ActionSpace
 from vrirl.vr import VRModel
 
@@ -37,7 +39,8 @@ __all__ = [
 class TrialScore:
     """Per-frame scores of one trial under a model (arrays ``[T-1]``) and their summary.
 
-    ``alarms`` marks frames whose ``logp`` is below the model's ``threshold``.
+    ``alarms`` marks frames whose ``logp`` is below the model's ``threshold``;
+    ``beta_hat`` is the trial's maximum-likelihood inverse temperature (NaN without frames).
     """
 
     name: str
@@ -49,6 +52,7 @@ class TrialScore:
     accel_err_floor: np.ndarray
     alarms: np.ndarray
     threshold: float = -math.inf
+    beta_hat: float = math.nan
     summary: dict[str, float] = field(default_factory=dict)
 
 
@@ -83,23 +87,28 @@ def policy_frames(
     centroids: torch.Tensor,
     beta: float,
     max_memory_mb: float | None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, float]:
     """Per-frame scores under the Boltzmann policy (eq. 9), in one pass over Q's chunks.
 
     ``states [M, d]``, taken ``actions int64 [M]``, observed accelerations ``z_obs [M, m]``
     and ``centroids [A, m]`` (both standardised). Returns, on the CPU, ``logp [M]`` (of the
     taken action), ``rank int64 [M]`` (0: the most probable action), and the distances from
-    ``z_obs`` to the most probable centroid and to the policy's mean centroid, ``[M]`` each.
+    ``z_obs`` to the most probable centroid and to the policy's mean centroid, ``[M]`` each,
+    and the trial's ``beta_hat`` (``rationality_mle`` on the same Q; NaN when ``M = 0``).
     """
     n = len(actions)
     logp = torch.zeros(n)
     rank = torch.zeros(n, dtype=torch.int64)
     err_mode, err_mean = torch.zeros(n), torch.zeros(n)
     if n == 0:
-        return logp, rank, err_mode, err_mean
+        return logp, rank, err_mode, err_mean, math.nan
     dev = vr.device
     cent_d = centroids.to(dev)
+    # The trial's Q [M, A] kept on the CPU for beta_hat: its Newton iterations need every
+    # frame at each step, and M * A float64 is small beside the chunks' working memory.
+    qs: list[torch.Tensor] = []
     for sl, q in iter_q(vr, states, max_memory_mb=max_memory_mb):
+        qs.append(q.detach().double().cpu())
         lp = boltzmann_log_prob(q, beta)
         taken = lp.gather(1, actions[sl, None].to(dev))
         logp[sl] = taken.squeeze(1).cpu()
@@ -110,7 +119,8 @@ def policy_frames(
         # The policy's mean centroid as one matmul: equations.expectation's broadcast
         # product would hold [chunk, m, A] at once.
         err_mean[sl] = (lp.exp() @ cent_d - z).norm(dim=1).cpu()
-    return logp, rank, err_mode, err_mean
+    beta_hat = rationality_mle(torch.cat(qs), actions.cpu())
+    return logp, rank, err_mode, err_mean, beta_hat
 
 
 def score_frames(
@@ -135,7 +145,7 @@ def score_frames(
     """
     z_obs = torch.as_tensor(space.standardise(accelerations), dtype=torch.float32)
     cent = torch.as_tensor(space.centroids, dtype=torch.float32)
-    logp, rank, err_mode, err_mean = policy_frames(
+    logp, rank, err_mode, err_mean, beta_hat = policy_frames(
         vr, states, actions, z_obs, cent, beta, max_memory_mb
     )
     base = torch.as_tensor(baseline_logp, dtype=torch.float32)
@@ -149,6 +159,7 @@ def score_frames(
         accel_err_floor=(cent[actions] - z_obs).norm(dim=1).numpy(),
         alarms=(logp < threshold).numpy(),
         threshold=threshold,
+        beta_hat=beta_hat,
     )
     s.summary = summarise(s, ks, z_obs, cent, base)
     return s
@@ -172,19 +183,22 @@ def summarise(
     acceleration to the most probable centroid / to the policy's mean acceleration),
     ``accel_err_floor`` (to the observed frame's own centroid: the quantisation floor), the
     same two for the state-free baseline, ``alarms_per_min`` (runs of alarm frames per
-    minute) and ``alarm_frac``. A trial without frames gets ``frames``, ``minutes`` and NaN
-    ``nll``, ``baseline_nll``, ``nll_gain`` only.
+    minute), ``alarm_frac`` and ``beta_hat`` (the trial's rationality: larger acts more
+    consistently on the experts' Q; compare with the model's own ``beta``). A trial without
+    frames gets ``frames``, ``minutes`` and NaN ``nll``, ``baseline_nll``, ``nll_gain``,
+    ``beta_hat`` only.
     """
     n = len(s.logp)
     minutes = (n + 1) / FRAME_RATE / 60.0
     out: dict[str, float] = {"frames": float(n), "minutes": minutes}
     if n == 0:
         nan = float("nan")
-        return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan}
+        return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan, "beta_hat": nan}
     out |= _nll_summary(s)
     out |= _rank_summary(s.rank, ks, int(centroids.shape[0]))
     out |= _accel_summary(s, z_obs, centroids, baseline_logp)
     out |= _alarm_summary(s.alarms, minutes)
+    out["beta_hat"] = float(s.beta_hat)
     return out
 
 
