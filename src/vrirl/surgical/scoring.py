@@ -185,15 +185,15 @@ def summarise(
     same two for the state-free baseline, ``alarms_per_min`` (runs of alarm frames per
     minute), ``alarm_frac`` and ``beta_hat`` (the trial's rationality: larger acts more
     consistently on the experts' Q; compare with the model's own ``beta``). A trial without
-    frames gets ``frames``, ``minutes`` and NaN ``nll``, ``baseline_nll``, ``nll_gain``,
-    ``beta_hat`` only.
+    frames gets ``frames``, ``minutes`` and NaN ``nll``, ``baseline_nll``, ``nll_gain``
+    only (as before: readers of the summary take a missing ``beta_hat`` as NaN).
     """
     n = len(s.logp)
     minutes = (n + 1) / FRAME_RATE / 60.0
     out: dict[str, float] = {"frames": float(n), "minutes": minutes}
     if n == 0:
         nan = float("nan")
-        return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan, "beta_hat": nan}
+        return out | {"nll": nan, "baseline_nll": nan, "nll_gain": nan}
     out |= _nll_summary(s)
     out |= _rank_summary(s.rank, ks, int(centroids.shape[0]))
     out |= _accel_summary(s, z_obs, centroids, baseline_logp)
