@@ -483,6 +483,9 @@ def _row(trial: Trial, fold: str, scores: TrialScore) -> dict[str, Any]:
         "fold": fold,
     }
     row.update(scores.summary)
+    # The trial's rationality (larger: acts more consistently on the experts' Q; the
+    # model's own beta is the experts' scale); NaN for a trial without pairs.
+    row["beta_hat"] = float(scores.beta_hat)
     return row
 
 

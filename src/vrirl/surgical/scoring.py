@@ -183,10 +183,9 @@ def summarise(
     acceleration to the most probable centroid / to the policy's mean acceleration),
     ``accel_err_floor`` (to the observed frame's own centroid: the quantisation floor), the
     same two for the state-free baseline, ``alarms_per_min`` (runs of alarm frames per
-    minute), ``alarm_frac`` and ``beta_hat`` (the trial's rationality: larger acts more
-    consistently on the experts' Q; compare with the model's own ``beta``). A trial without
-    frames gets ``frames``, ``minutes`` and NaN ``nll``, ``baseline_nll``, ``nll_gain``
-    only (as before: readers of the summary take a missing ``beta_hat`` as NaN).
+    minute) and ``alarm_frac``. A trial without frames gets ``frames``, ``minutes`` and NaN
+    ``nll``, ``baseline_nll``, ``nll_gain`` only. The rationality is ``s.beta_hat``, not a
+    summary key: saved models' summaries keep their keys (``tests/test_surgical_saved.py``).
     """
     n = len(s.logp)
     minutes = (n + 1) / FRAME_RATE / 60.0
@@ -198,7 +197,6 @@ def summarise(
     out |= _rank_summary(s.rank, ks, int(centroids.shape[0]))
     out |= _accel_summary(s, z_obs, centroids, baseline_logp)
     out |= _alarm_summary(s.alarms, minutes)
-    out["beta_hat"] = float(s.beta_hat)
     return out
 
 
