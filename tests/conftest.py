@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vrirl import TabularMDP
+from vrirl.envs import ObjectGrid
 
 
 def random_mdp(
@@ -38,3 +39,20 @@ def two_state_mdp() -> TabularMDP:
 @pytest.fixture(autouse=True)
 def _deterministic() -> None:
     torch.manual_seed(0)
+
+
+def write_grid_files(mdp_file, demo_file, size: int, n_objects: int, seed: int, n_demos: int):
+    """A 2-D object grid and its demonstrations as the ``.npz`` files ``vrirl fit`` reads."""
+    grid = ObjectGrid(dims=2, size=size, n_objects=n_objects, seed=seed)
+    m = grid.mdp
+    np.savez(
+        mdp_file,
+        successors=m.successors.numpy(),
+        probs=m.probs.numpy(),
+        features=m.features.numpy(),
+        gamma=m.gamma,
+        true_reward=grid.reward.numpy(),
+    )
+    s, a = grid.sample_demos(n_demos, 5, beta=3.0, seed=0)
+    np.savez(demo_file, states=s.numpy(), actions=a.numpy())
+    return mdp_file, demo_file

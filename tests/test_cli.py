@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import write_grid_files
 from vrirl.cli import main
-from vrirl.envs import ObjectGrid
 
 TINY = [
     "--dims",
@@ -116,20 +116,7 @@ def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
 
 
 def _write_user_files(tmp_path):
-    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=4)
-    mdp_file, demo_file = tmp_path / "mdp.npz", tmp_path / "demos.npz"
-    m = grid.mdp
-    np.savez(
-        mdp_file,
-        successors=m.successors.numpy(),
-        probs=m.probs.numpy(),
-        features=m.features.numpy(),
-        gamma=m.gamma,
-        true_reward=grid.reward.numpy(),
-    )
-    s, a = grid.sample_demos(300, 5, beta=3.0, seed=0)
-    np.savez(demo_file, states=s.numpy(), actions=a.numpy())
-    return mdp_file, demo_file
+    return write_grid_files(tmp_path / "mdp.npz", tmp_path / "demos.npz", 5, 3, 4, 300)
 
 
 def test_fit_on_user_files(tmp_path):

@@ -16,12 +16,11 @@ import os
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
+from conftest import write_grid_files
 from vrirl.cli import main
-from vrirl.envs import ObjectGrid
 
 GOLDEN = Path(__file__).parent / "golden" / "runs.json"
 
@@ -75,7 +74,7 @@ def runs(tmp_path_factory) -> dict[str, dict]:
     root = base / "jigsaws_data"
     assert main(["jigsaws", "synth", "--out", str(root), "--scale", "0.05", "--seed", "1"]) == 0
     mdp, demos = base / "mdp.npz", base / "demos.npz"
-    _write_user_files(mdp, demos)
+    write_grid_files(mdp, demos, 4, 2, 1, 200)
     paths = {"root": root, "mdp": mdp, "demos": demos, "evaluate": base / "jigsaws_evaluate"}
     out = {}
     try:
@@ -89,21 +88,6 @@ def runs(tmp_path_factory) -> dict[str, dict]:
     finally:
         torch.set_num_threads(threads)
     return out
-
-
-def _write_user_files(mdp_file: Path, demo_file: Path) -> None:
-    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=1)
-    m = grid.mdp
-    np.savez(
-        mdp_file,
-        successors=m.successors.numpy(),
-        probs=m.probs.numpy(),
-        features=m.features.numpy(),
-        gamma=m.gamma,
-        true_reward=grid.reward.numpy(),
-    )
-    s, a = grid.sample_demos(200, 5, beta=3.0, seed=0)
-    np.savez(demo_file, states=s.numpy(), actions=a.numpy())
 
 
 def _same(now: float, pinned: float) -> bool:
