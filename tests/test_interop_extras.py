@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import vrirl.interop as interop
-from vrirl.interop._extras import require
+from vrirl.extras import require
 
 
 def test_importing_interop_loads_no_optional_library():

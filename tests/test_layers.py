@@ -29,6 +29,7 @@ LAYERS: dict[str, int] = {
     "vrirl.mdp": 0,
     "vrirl.demos": 0,
     "vrirl.memory": 0,
+    "vrirl.extras": 0,
     "vrirl.motion": 1,
     "vrirl.solvers": 1,
     "vrirl.metrics": 1,
@@ -44,7 +45,7 @@ LAYERS: dict[str, int] = {
     "vrirl.datasets": 3,
     # gymnasium, seals, imitation and Minari adapters: models, demonstrations and rewards in
     # and out. Their libraries are optional extras, imported when an adapter is called by
-    # vrirl.interop._extras.require (importlib, so no import statement hides in a function).
+    # vrirl.extras.require (importlib, so no import statement hides in a function).
     "vrirl.interop": 3,
     "vrirl.continuous": 3,  # the first release's import paths, re-exported
     "vrirl.distributed": 3,

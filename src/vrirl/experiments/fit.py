@@ -25,9 +25,9 @@ from vrirl.experiments.config import (
     option,
     positive_float,
 )
+from vrirl.extras import require
 from vrirl.fit import fit_irl
 from vrirl.interop import from_gymnasium, from_imitation, from_minari
-from vrirl.interop._extras import require
 from vrirl.mdp import TabularMDP
 from vrirl.memory import MemoryPlan, plan_tabular_irl
 from vrirl.metrics import epic, expected_value_difference, nll_per_step, pearson, spearman

@@ -1,6 +1,6 @@
 """Meet users where they are: gymnasium, seals, imitation and Minari.
 
-Every adapter imports its library when it is called (``vrirl.interop._extras.require``), so
+Every adapter imports its library when it is called (``vrirl.extras.require``), so
 this package imports none of them; without one, the call fails with a one-line error
 naming the extra to install (``pip install "vrirl[gym]"``, ``"vrirl[seals]"``,
 ``"vrirl[imitation]"``, ``"vrirl[minari]"``, or all of them: ``"vrirl[interop]"``).

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from vrirl.envs.grid import ObjectGrid
-from vrirl.interop._extras import require
+from vrirl.extras import require
 from vrirl.mdp import TabularMDP, as_tensor
 
 gym = require("gymnasium", "vrirl.interop.gym_env")

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.interop._extras import require
+from vrirl.extras import require
 from vrirl.mdp import TabularMDP, as_tensor
 
 __all__ = [

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from vrirl.interop._extras import require
+from vrirl.extras import require
 from vrirl.mdp import as_tensor
 from vrirl.vr import VRModel
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from vrirl.interop._extras import require
+from vrirl.extras import require
 
 __all__ = ["reward_net"]
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from vrirl.interop._extras import require
+from vrirl.extras import require
 
 __all__ = ["from_imitation", "from_minari", "state_indices", "to_imitation"]
 

@@ -26,7 +26,7 @@ import torch
 
 from vrirl.experiments.bench.config import Row
 from vrirl.experiments.bench.tracing import Trace, Tracer
-from vrirl.interop._extras import require
+from vrirl.extras import require
 
 _WHAT = "vrirl bench's MCE IRL peer"
 mce_irl = require("imitation.algorithms.mce_irl", _WHAT, extra="peers")

@@ -26,8 +26,8 @@ from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.bench.config import BenchConfig, Row, Stage
 from vrirl.experiments.bench.probes import MIB, PeakMemory
 from vrirl.experiments.bench.time_to_accuracy import Extra, Fit, compare, tune
+from vrirl.extras import require
 from vrirl.interop import dense_bytes, to_imitation, to_seals
-from vrirl.interop._extras import require
 
 __all__ = ["mce_bytes", "peer_size", "peers", "require_peers"]
 
