@@ -299,6 +299,33 @@ def test_write_then_load_round_trips(tmp_path: Path) -> None:
         data.trial("Needle_Passing_B005")
 
 
+def test_a_failed_write_leaves_the_previous_dataset(tmp_path: Path, monkeypatch) -> None:
+    """The writes are one atomic group: a disk that fills half-way through a new dataset
+    leaves every file of the old one byte for byte, and no temporary."""
+    import os
+
+    write_jigsaws(tmp_path, _make_trials("Suturing", subjects="BD", n_trials=2))
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    real, calls = os.fdopen, {"n": 0}
+
+    def fdopen(fd, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third file: two kinematics files are already written
+            os.close(fd)
+            raise OSError(28, "No space left on device")
+        return real(fd, *args, **kwargs)
+
+    monkeypatch.setattr(os, "fdopen", fdopen)
+    changed = _make_trials("Suturing", subjects="BD", n_trials=2)
+    for t in changed:
+        t.kinematics[:] += 1.0
+    with pytest.raises(OSError, match="cannot write"):
+        write_jigsaws(tmp_path, changed)
+    monkeypatch.undo()
+    assert calls["n"] == 3
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
 @pytest.mark.parametrize("scheme", ["SuperTrialOut", "UserOut"])
 def test_folds_from_names_equal_folds_read_from_written_setup(tmp_path: Path, scheme: str) -> None:
     trials = _make_trials(TASK)

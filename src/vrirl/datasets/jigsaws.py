@@ -55,9 +55,13 @@ import re
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
+from typing import IO
 
 import numpy as np
+
+from vrirl.report import atomic_group, atomic_write, atomic_write_text
 
 __all__ = [
     "FIELDS",
@@ -718,39 +722,48 @@ def write_jigsaws(
     separated by runs of tabs, as in the distributed files), a transcription per transcribed
     trial, and with ``experimental_setup`` the Balanced/GestureClassification SuperTrialOut and
     UserOut folds from ``folds_from_names``, one line per gesture segment. Existing files of the
-    same name are overwritten; the meta file holds only the trials given here, so write a
-    dataset in one call.
+    same name are overwritten, all of them atomically as one group (``vrirl.report``); the meta
+    file holds only the trials given here, so write a dataset in one call.
     """
     root = Path(root)
     by_task: dict[str, list[Trial]] = {}
     for t in trials:
         by_task.setdefault(_check_task(t.task), []).append(t)
-    for task, group in by_task.items():
-        group = sorted(group, key=lambda t: t.name)
-        names = [t.name for t in group]
-        if len(set(names)) != len(names):
-            raise ValueError(f"duplicate trial names in {task}")
-        task_dir = root / task
-        kin_dir = task_dir / "kinematics" / "AllGestures"
-        tr_dir = task_dir / "transcriptions"
-        kin_dir.mkdir(parents=True, exist_ok=True)
-        tr_dir.mkdir(parents=True, exist_ok=True)
-        meta_lines = []
-        for t in group:
-            with open(kin_dir / f"{t.name}.txt", "w", encoding="ascii") as fh:
-                if t.n_frames:
-                    np.savetxt(fh, t.kinematics, fmt=_FLOAT_FMT, delimiter="   ")
-            if t.transcribed:
-                lines = [f"{s} {e} G{k} \n" for s, e, k in t.segments()]
-                (tr_dir / f"{t.name}.txt").write_text("".join(lines), encoding="ascii")
-            # Tab runs with empty fields between them, like the distributed meta files.
-            items = "\t".join(_fmt_score(x) for x in t.grs_items)
-            meta_lines.append(f"{t.name}\t\t{t.skill}\t\t{_fmt_score(t.grs)}\t\t\t{items}\n")
-        (task_dir / f"meta_file_{task}.txt").write_text(
-            "".join(meta_lines) + "\n", encoding="ascii"
-        )
-        if experimental_setup:
-            _write_setup(root / "Experimental_setup" / task, group)
+    # One atomic group: an interrupted or failed write leaves the previous files, never a
+    # dataset half old and half new (or a torn kinematics file the reader would skip).
+    with atomic_group():
+        for task, group in by_task.items():
+            _write_task(root, task, group, experimental_setup)
+
+
+def _write_task(root: Path, task: str, group: list[Trial], experimental_setup: bool) -> None:
+    """``write_jigsaws`` for one task's trials."""
+    group = sorted(group, key=lambda t: t.name)
+    names = [t.name for t in group]
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate trial names in {task}")
+    task_dir = root / task
+    kin_dir = task_dir / "kinematics" / "AllGestures"
+    tr_dir = task_dir / "transcriptions"
+    meta_lines = []
+    for t in group:
+        atomic_write(kin_dir / f"{t.name}.txt", partial(_write_kinematics, t.kinematics))
+        if t.transcribed:
+            lines = [f"{s} {e} G{k} \n" for s, e, k in t.segments()]
+            atomic_write_text(tr_dir / f"{t.name}.txt", "".join(lines))
+        # Tab runs with empty fields between them, like the distributed meta files.
+        items = "\t".join(_fmt_score(x) for x in t.grs_items)
+        meta_lines.append(f"{t.name}\t\t{t.skill}\t\t{_fmt_score(t.grs)}\t\t\t{items}\n")
+    atomic_write_text(task_dir / f"meta_file_{task}.txt", "".join(meta_lines) + "\n")
+    if experimental_setup:
+        _write_setup(root / "Experimental_setup" / task, group)
+
+
+def _write_kinematics(kinematics: np.ndarray, fh: IO[bytes]) -> None:
+    """One trial's kinematics rows, ``%.8e`` separated by three spaces (the distributed
+    files' layout); an empty trial is an empty file."""
+    if kinematics.shape[0]:
+        np.savetxt(fh, kinematics, fmt=_FLOAT_FMT, delimiter="   ")
 
 
 def _write_setup(base: Path, group: list[Trial]) -> None:
@@ -767,5 +780,5 @@ def _write_setup(base: Path, group: list[Trial]) -> None:
         for fold in folds_from_names(by_name, scheme):
             d = base.joinpath(*_PREFERRED_SETUP, scheme, fold.name, "itr_1")
             d.mkdir(parents=True, exist_ok=True)
-            (d / "Train.txt").write_text(segment_lines(fold.train), encoding="ascii")
-            (d / "Test.txt").write_text(segment_lines(fold.test), encoding="ascii")
+            atomic_write_text(d / "Train.txt", segment_lines(fold.train))
+            atomic_write_text(d / "Test.txt", segment_lines(fold.test))
