@@ -165,39 +165,6 @@ def throughput(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------- scale
-def _lookahead_demos(args: argparse.Namespace, reward: Any) -> tuple[Any, Any]:
-    """Trajectories of a Boltzmann policy on ``r(s')`` (one-step lookahead).
-
-    ``reward [S]`` is the true reward of every state (all-gathered from the ranks' parts);
-    trajectories are drawn ``block`` at a time to bound the temporaries.
-    """
-    import numpy as np
-
-    dims, size = args.dims, args.size
-    n_states = size**dims
-    shape = (size,) * dims
-    moves = np.array(list(itertools.product((-1, 0, 1), repeat=dims)), dtype=np.int64)
-    strides = size ** np.arange(dims - 1, -1, -1)
-    gen = np.random.default_rng(args.seed + 1)
-    n, length, block = args.trajectories, args.length, 1 << 16
-    states = np.empty((n, length + 1), dtype=np.int64)
-    actions = np.empty((n, length), dtype=np.int64)
-    states[:, 0] = gen.integers(0, n_states, n)
-    for t in range(length):
-        for lo in range(0, n, block):
-            rows = slice(lo, min(lo + block, n))
-            c = np.stack(np.unravel_index(states[rows, t], shape), axis=1)
-            nxt = np.clip(c[:, None, :] + moves[None], 0, size - 1) @ strides  # [b, A]
-            logits = args.beta * reward[nxt]
-            p = np.exp(logits - logits.max(1, keepdims=True))
-            cdf = np.cumsum(p / p.sum(1, keepdims=True), axis=1)
-            u = gen.random((nxt.shape[0], 1))
-            a = (cdf < u).sum(1).clip(max=moves.shape[0] - 1)
-            actions[rows, t] = a
-            states[rows, t + 1] = nxt[np.arange(nxt.shape[0]), a]
-    return states, actions
-
-
 def _reset_peak() -> bool:
     """Reset VmHWM to the current RSS (Linux ``clear_refs`` 5); False where not allowed."""
     try:
@@ -207,80 +174,130 @@ def _reset_peak() -> bool:
         return False
 
 
+class _Done(Exception):
+    """Raised from the fit's callback at the Pearson target or the time budget."""
+
+
 def _scale_worker(rank: int, world: int, port: int, args: Any, out: str) -> None:
     import torch
 
-    from vrirl.distributed import all_gather_rows, object_grid_shard, shard_bounds, shard_model
+    from vrirl.envs.shard import object_grid_demos, object_grid_shard
+    from vrirl.experiments.bench.tracing import Tracer
     from vrirl.fit import fit_irl
+    from vrirl.fit.sharded import ShardedObjective, shard_model
     from vrirl.memory import plan_tabular_irl
+    from vrirl.metrics import pearson_sharded
+    from vrirl.parallel import all_gather_rows, all_reduce_max, shard_bounds
+    from vrirl.solvers import value_iteration_sharded
 
     _join(rank, world, port, args.threads)
-    stamps: dict[str, Any] = {"start_rss_gib": _rss_gib("VmRSS"), "start_peak_gib": _rss_gib()}
-    _reset_peak()  # the peak of building the part, not of starting the interpreter
-    t0 = time.perf_counter()
-    part = object_grid_shard(
-        args.dims, args.size, args.objects, 0.0, args.decay, 0.9, args.seed, rank, world
-    )
-    stamps["build_seconds"] = time.perf_counter() - t0
-    stamps["build_peak_rss_gib"] = _rss_gib()
-    stamps["after_build_rss_gib"] = _rss_gib("VmRSS")
-    t0 = time.perf_counter()
-    counts = [h - lo for lo, h in shard_bounds(args.size**args.dims, world)]
-    reward = all_gather_rows(part.reward, counts).numpy()
-    states, actions = _lookahead_demos(args, reward)
-    del reward
-    stamps["demos_seconds"] = time.perf_counter() - t0
-    stamps["after_demos_rss_gib"] = _rss_gib("VmRSS")
-    stamps["peak_reset"] = _reset_peak()
     n_states, n_actions = args.size**args.dims, 3**args.dims
-    kwargs = dict(n_pairs=states[:, :-1].size)
+    stamps: dict[str, Any] = {"start_rss_gib": _rss_gib("VmRSS"), "start_peak_gib": _rss_gib()}
+    _reset_peak()  # the peak of the set-up, not of starting the interpreter
+    t_setup, c_setup = time.perf_counter(), time.process_time()
+    part = object_grid_shard(
+        args.dims, args.size, args.objects, args.slip, args.decay, args.gamma, args.seed,
+        rank, world,
+    )  # fmt: skip
+    stamps["build_seconds"] = time.perf_counter() - t_setup
+    stamps["after_build_rss_gib"] = _rss_gib("VmRSS")
+    # The demonstrator: V* by value iteration over the ranks' states, then Boltzmann
+    # trajectories on Q*(s, a) = E[f*(s')] with f* = r + gamma V* (eqs. 5, 6, 9).
+    t0 = time.perf_counter()
+    v_own = value_iteration_sharded(
+        part.mdp, part.shard, part.reward, tol=args.vi_tol, chunk_rows=args.chunk_rows
+    )
+    stamps["value_iteration_seconds"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    counts = [h - lo for lo, h in shard_bounds(n_states, world)]
+    f_star = all_gather_rows(part.reward + args.gamma * v_own, counts)
+    del v_own
+    states, actions = object_grid_demos(
+        args.dims, args.size, args.slip, f_star, args.trajectories, args.length, args.beta,
+        seed=args.seed + 1,
+    )  # fmt: skip
+    del f_star
+    stamps["demos_seconds"] = time.perf_counter() - t0
+    stamps["setup_seconds"] = time.perf_counter() - t_setup
+    stamps["setup_cpu_seconds"] = time.process_time() - c_setup
+    stamps["setup_peak_rss_gib"] = _rss_gib()
+    stamps["after_setup_rss_gib"] = _rss_gib("VmRSS")
+    stamps["peak_reset"] = _reset_peak()
+    kwargs = dict(n_pairs=states[:, :-1].numel())
     plans = {
         "sharded": plan_tabular_irl(
-            n_states,
-            n_actions,
-            1,
-            args.objects,
-            args.hidden,
-            world_size=world,
-            chunk_rows=args.chunk_rows,
-            sharded_tables=True,
-            **kwargs,
+            n_states, n_actions, 1 + (args.slip > 0), args.objects, args.hidden,
+            world_size=world, chunk_rows=args.chunk_rows, sharded_tables=True, **kwargs,
         ),
         "one_process_full_batch": plan_tabular_irl(
-            n_states, n_actions, 1, args.objects, args.hidden, **kwargs
+            n_states, n_actions, 1 + (args.slip > 0), args.objects, args.hidden, **kwargs
         ),
-    }
+    }  # fmt: skip
     if rank == 0:
-        print(plans["sharded"].format(True))
-        print(plans["one_process_full_batch"].format(True))
+        print(plans["sharded"].format(True), flush=True)
+        print(plans["one_process_full_batch"].format(True), flush=True)
     model = shard_model(part.mdp, part.shard, hidden=args.hidden, device="cpu", seed=0)
-    t0 = time.perf_counter()
-    res = fit_irl(
-        model,
-        states,
-        actions,
-        beta=args.beta,
-        steps=args.steps,
-        eval_every=1,
-        holdout=0.0,  # no held-out pass between steps: the rows time the steps alone
-        shard=part.shard,
-        chunk_rows=args.chunk_rows,
-        seed=args.seed,
-    )
-    fit_seconds = time.perf_counter() - t0
-    secs = [r["seconds"] for r in res.history]
-    per_step = [b - a for a, b in itertools.pairwise(secs)]
+    # The accuracy: Pearson of the learned r = f - gamma V (eq. 8) of every state with the
+    # true reward, from each rank's own states (sharded sums); its time is subtracted.
+    own = ShardedObjective(model, part.shard, args.chunk_rows)
+    true_r = part.reward
+
+    class ShardTracer(Tracer):
+        def eval_fn(self, model: Any) -> dict[str, Any]:
+            c0, t0 = time.process_time(), time.perf_counter()
+            p = pearson_sharded(own.reward(), true_r)
+            self._t_eval = time.perf_counter() - t0
+            self._c_eval = time.process_time() - c0
+            return {"pearson": p}
+
+    tracer = ShardTracer(true_r)
+
+    def callback(row: dict[str, Any]) -> None:
+        tracer.callback(row)
+        trace = tracer.trace
+        (elapsed,) = all_reduce_max([trace.seconds[-1]])  # every rank stops together
+        if rank == 0:
+            print(
+                f"step {row['step']} loss {row['loss']:.4f} pearson {row['pearson']:.4f} "
+                f"fit {elapsed:.1f} s",
+                flush=True,
+            )
+        if row["pearson"] >= args.target or elapsed > args.budget:
+            raise _Done
+
+    options = {} if args.optimizer is None else {"optimizer": args.optimizer}
+    options |= {} if args.lr is None else {"lr": args.lr}
+    try:
+        fit_irl(
+            model,
+            states,
+            actions,
+            beta=args.beta,
+            steps=args.steps,
+            eval_every=args.eval_every,
+            holdout=0.0,  # no held-out pass between steps: the trace times the steps alone
+            shard=part.shard,
+            chunk_rows=args.chunk_rows,
+            seed=args.seed,
+            eval_fn=tracer.eval_fn,
+            callback=callback,
+            **options,
+        )
+    except _Done:
+        pass
+    trace = tracer.trace
     record = {
         "rank": rank,
         "world_size": world,
         "own_states": part.shard.n_own,
         "local_rows": int(part.mdp.n_rows),
         "threads": torch.get_num_threads(),
-        "seconds_per_step": per_step,
-        "fit_seconds_including_setup": fit_seconds,
-        "loss": res.column("loss"),
-        "peak_rss_gib": max(_rss_gib(), stamps["build_peak_rss_gib"]),
+        "trace": trace.as_dict(),
+        "fit_seconds": trace.seconds[-1],
+        "fit_cpu_seconds": trace.cpu_seconds[-1],
+        "steps": trace.steps[-1],
         "fit_peak_rss_gib": _rss_gib(),
+        "peak_rss_gib": max(_rss_gib(), stamps["setup_peak_rss_gib"]),
         **stamps,
         "memory_plans": {k: v.as_dict() for k, v in plans.items()},
     }
@@ -289,8 +306,17 @@ def _scale_worker(rank: int, world: int, port: int, args: Any, out: str) -> None
 
 
 def scale(args: argparse.Namespace) -> dict[str, Any]:
+    if args.decay is None:
+        args.decay = 0.2 * args.size
     recs = _spawn(_scale_worker, args.nproc, args)
-    per_step = [max(s) for s in zip(*(r["seconds_per_step"] for r in recs), strict=True)]
+    # The ranks step together; the slower rank's clock is the fit's.
+    slow = max(recs, key=lambda r: r["fit_seconds"])
+    trace = slow["trace"]
+    pearsons = [p for p in trace["pearson"] if p is not None]
+    rows = list(zip(trace["steps"], trace["seconds"], trace["pearson"], strict=True))
+    hit = [t for _, t, p in rows if p >= args.target]
+    steps_hit = [s for s, _, p in rows if p >= args.target]
+    setup = max(r["setup_seconds"] for r in recs)
     return {
         "workload": {
             "states": args.size**args.dims,
@@ -298,15 +324,38 @@ def scale(args: argparse.Namespace) -> dict[str, Any]:
             "dims": args.dims,
             "size": args.size,
             "objects": args.objects,
+            "decay": args.decay,
+            "slip": args.slip,
+            "gamma": args.gamma,
+            "beta": args.beta,
             "hidden": list(args.hidden),
+            "trajectories": args.trajectories,
+            "length": args.length,
             "pairs": args.trajectories * args.length,
             "chunk_rows": args.chunk_rows,
+            "value_iteration_tol": args.vi_tol,
+            "optimizer": args.optimizer or "fit_irl's default",
+            "lr": args.lr,
             "ranks": args.nproc,
             "threads_per_rank": args.threads,
         },
-        "seconds_per_step": per_step,
-        "seconds_per_step_median": statistics.median(per_step),
+        "target_pearson": args.target,
+        "seconds_to_target": hit[0] if hit else None,
+        "steps_to_target": steps_hit[0] if steps_hit else None,
+        "best_pearson": max(pearsons),
+        "fit_seconds": slow["fit_seconds"],
+        "steps": slow["steps"],
+        "seconds_per_step": slow["fit_seconds"] / max(slow["steps"], 1),
+        "setup_seconds": setup,
+        "setup_seconds_by_stage": {
+            k: max(r[k] for r in recs)
+            for k in ("build_seconds", "value_iteration_seconds", "demos_seconds")
+        },
+        "seconds_to_target_including_setup": None if not hit else hit[0] + setup,
         "peak_rss_gib_by_rank": [r["peak_rss_gib"] for r in recs],
+        "setup_peak_rss_gib_by_rank": [r["setup_peak_rss_gib"] for r in recs],
+        "fit_peak_rss_gib_by_rank": [r["fit_peak_rss_gib"] for r in recs],
+        "trace": trace,
         "ranks": recs,
         "cpu_count": os.cpu_count(),
         "load_average": os.getloadavg(),
@@ -322,15 +371,23 @@ def main() -> None:
     t.add_argument("--repeats", type=int, default=5, help="timed steps per run (default 5)")
     t.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     t.add_argument("--max-memory-mb", type=float, default=512.0)
-    s = sub.add_parser("scale", help="a sharded tabular IRL of 1e7 states")
+    s = sub.add_parser("scale", help="a sharded tabular IRL of 1e7 states to a Pearson target")
     s.add_argument("--dims", type=int, default=3)
-    s.add_argument("--size", type=int, default=216)
+    s.add_argument("--size", type=int, default=216, help="cells a side (default 216: 1.0e7)")
     s.add_argument("--objects", type=int, default=8)
-    s.add_argument("--decay", type=float, default=2.0)
+    s.add_argument("--decay", type=float, default=None, help="emission length (default 0.2 * size)")
+    s.add_argument("--slip", type=float, default=0.0, help="ObjectGrid's (default 0)")
+    s.add_argument("--gamma", type=float, default=0.9, help="ObjectGrid's (default 0.9)")
     s.add_argument("--beta", type=float, default=5.0)
     s.add_argument("--trajectories", type=int, default=1_000_000)
     s.add_argument("--length", type=int, default=10)
-    s.add_argument("--steps", type=int, default=5)
+    s.add_argument("--steps", type=int, default=400, help="maximum updates (default 400)")
+    s.add_argument("--eval-every", type=int, default=5, help="steps between Pearson reads")
+    s.add_argument("--target", type=float, default=0.9, help="stop at this Pearson")
+    s.add_argument("--budget", type=float, default=600.0, help="fit seconds (default 600)")
+    s.add_argument("--vi-tol", type=float, default=1e-8, help="value iteration's sup-norm tol")
+    s.add_argument("--optimizer", default=None, help="fit_irl's optimizer (default its own)")
+    s.add_argument("--lr", type=float, default=None, help="fit_irl's lr (default its own)")
     s.add_argument("--chunk-rows", type=int, default=1 << 16)
     s.add_argument("--nproc", type=int, default=2)
     s.add_argument("--threads", type=int, default=1, help="threads per rank (default 1)")

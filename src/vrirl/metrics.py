@@ -19,6 +19,7 @@ from scipy import stats
 from vrirl.demos import as_pairs
 from vrirl.equations import continuation, expect, gather
 from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
+from vrirl.parallel import all_reduce_sum
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
@@ -30,6 +31,7 @@ __all__ = [
     "mean_total_variation",
     "nll_per_step",
     "pearson",
+    "pearson_sharded",
     "policy_agreement",
     "q_error",
     "shaped",
@@ -52,6 +54,28 @@ def pearson(x: Any, y: Any) -> float:
     a, b = a - a.mean(), b - b.mean()
     denom = np.sqrt((a * a).sum() * (b * b).sum())
     return float((a * b).sum() / denom) if denom > 0 else float("nan")
+
+
+def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
+    """``pearson`` of two vectors split over the ranks of a process group: ``x, y [n_own]``
+    are this rank's parts (any lengths, rank order irrelevant); every rank gets the same
+    value, that of the concatenated vectors (to float64 round-off).
+
+    Two all-reduces of three float64 sums, means first and then centred moments, so no
+    rank holds the whole vectors and the sums do not cancel. Every rank must call it.
+    """
+    a, b = x.detach().double().reshape(-1), y.detach().double().reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"pearson_sharded: shapes differ, {tuple(a.shape)} vs {tuple(b.shape)}")
+    n, sa, sb = all_reduce_sum([a.numel(), float(a.sum()), float(b.sum())], a.device)
+    if n == 0:
+        return float("nan")
+    a, b = a - sa / n, b - sb / n
+    saa, sbb, sab = all_reduce_sum(
+        [float(a.square().sum()), float(b.square().sum()), float((a * b).sum())], a.device
+    )
+    denom = (saa * sbb) ** 0.5
+    return sab / denom if denom > 0 else float("nan")
 
 
 def spearman(x: Any, y: Any) -> float:

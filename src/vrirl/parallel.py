@@ -32,6 +32,7 @@ __all__ = [
     "TabularShard",
     "all_gather_rows",
     "all_reduce_gradients",
+    "all_reduce_max",
     "all_reduce_mod64",
     "all_reduce_sum",
     "barrier",
@@ -165,6 +166,15 @@ def all_reduce_sum(values: Sequence[float], device: torch.device | str = "cpu") 
         return [float(v) for v in values]
     t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
     dist.all_reduce(t)
+    return t.tolist()
+
+
+def all_reduce_max(values: Sequence[float], device: torch.device | str = "cpu") -> list[float]:
+    """The maxima over ranks of a few numbers, in float64 (identity on one rank)."""
+    if _world() == 1:
+        return [float(v) for v in values]
+    t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
     return t.tolist()
 
 

@@ -5,6 +5,8 @@ Convention (the seed's): the reward is received on arrival,
 on a terminal state of the MDP (``TabularMDP.terminal``) the episode is over, ``V(s) = 0``
 (``vrirl.equations.continuation``), so arriving there pays ``r(s)`` and nothing after.
 Everything runs in float64 on the MDP's device with the sparse successor tables.
+``value_iteration_sharded`` is value iteration with the states split over the ranks of a
+``torch.distributed`` process group, for models too big for one process.
 """
 
 from __future__ import annotations
@@ -16,8 +18,15 @@ import torch
 from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.equations import continuation, expect
 from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
 
-__all__ = ["greedy_policy", "policy_evaluation", "soft_value_iteration", "value_iteration"]
+__all__ = [
+    "greedy_policy",
+    "policy_evaluation",
+    "soft_value_iteration",
+    "value_iteration",
+    "value_iteration_sharded",
+]
 
 
 def _expect(mdp: TabularMDP, values: torch.Tensor) -> torch.Tensor:
@@ -70,6 +79,70 @@ def value_iteration(
         raise RuntimeError(f"value_iteration did not converge in {max_iter} iterations")
     q = _expect(mdp, r + mdp.gamma * v)
     return continuation(op(q, dim=-1), mdp.terminal), q
+
+
+def value_iteration_sharded(
+    mdp: TabularMDP,
+    shard: TabularShard,
+    reward: Any,
+    backup: str | Backup = "max",
+    tol: float = 1e-10,
+    max_iter: int = 100_000,
+    chunk_rows: int | None = 1 << 16,
+) -> torch.Tensor:
+    """``value_iteration`` over one rank's states: V* ``[S_own]`` (float64) of the own states.
+
+    Args:
+        mdp: the whole model (``TabularShard.split``), or this rank's part of a bigger one
+            (``vrirl.envs.shard.object_grid_shard``: the own states, then the rows their
+            successors reach, whose global states are ``shard.local_rows``).
+        shard: which states are this rank's.
+        reward: ``[S_own]`` the reward received on arriving in each own state.
+        backup, tol, max_iter: as ``value_iteration``'s.
+        chunk_rows: own states backed up at a time (None: all), bounding Q's temporaries
+            to ``[chunk_rows, A]``; Q is never held whole.
+
+    Each sweep all-gathers ``r + gamma V`` of every state (float64 ``[S]``) and backs up
+    the own states; the sup-norm change is the maximum over ranks, so every rank stops at
+    the sweep where ``value_iteration`` on the whole MDP stops, and V equals its V bit for
+    bit (the same float64 operations on every state). Q* of any state is then eq. 6 on
+    ``f* = r + gamma V*`` (eq. 5). Every rank must call it (collectives).
+    """
+    op = get_backup(backup)
+    lo, hi = shard.states
+    if shard.local_rows is None:
+        mdp.require_full("value_iteration_sharded")
+    r = as_tensor(reward, torch.float64, "reward").to(mdp.device).reshape(-1)
+    if r.shape[0] != hi - lo:
+        raise ValueError(f"reward: expected shape [S_own={hi - lo}], got {tuple(r.shape)}")
+    if not bool(torch.isfinite(r).all()):
+        raise ValueError("reward: contains non-finite values")
+    succ, probs = mdp.successors[lo:hi], mdp.probs[lo:hi]
+    ends = None if mdp.terminal is None else mdp.terminal[lo:hi]
+    counts = [b - a for a, b in shard_bounds(shard.n_states, shard.world_size)]
+    rows = None if shard.local_rows is None else shard.local_rows.to(mdp.device)
+
+    def sweep(v: torch.Tensor) -> torch.Tensor:
+        u = all_gather_rows(r + mdp.gamma * v, counts)  # r + gamma V of every state [S]
+        if rows is not None:
+            u = u.index_select(0, rows)
+        out = torch.empty_like(v)
+        for b in blocks(hi - lo, chunk_rows):
+            q = expect(u, succ[b], probs[b])
+            out[b] = continuation(op(q, dim=-1), None if ends is None else ends[b])
+        return out
+
+    v = torch.zeros_like(r)
+    for _ in range(max_iter):
+        v_new = sweep(v)
+        local = float((v_new - v).abs().max()) if v.numel() else 0.0
+        (delta,) = all_reduce_max([local], mdp.device)
+        v = v_new
+        if delta < tol:
+            break
+    else:  # pragma: no cover - only for pathological gamma near 1
+        raise RuntimeError(f"value_iteration_sharded did not converge in {max_iter} iterations")
+    return sweep(v)
 
 
 def soft_value_iteration(

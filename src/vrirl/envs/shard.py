@@ -2,6 +2,8 @@
 
 ``object_grid_shard`` builds the states of a contiguous split and the feature rows their
 successors reach, block by block, so S grows with the number of ranks (``torchrun``).
+``object_grid_demos`` draws the Boltzmann demonstrations of the true Q* from the true VR
+function ``f* = r + gamma V*`` alone (eq. 6 on the fly), so no ``[S, A]`` table exists.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ from vrirl.envs.grid import (
     object_distances,
     with_slip,
 )
+from vrirl.equations import expect
 from vrirl.mdp import TabularMDP
 from vrirl.parallel import TabularShard, blocks, shard_bounds
 
-__all__ = ["GridShard", "object_grid_shard"]
+__all__ = ["GridShard", "object_grid_demos", "object_grid_shard"]
 
 
 @dataclass
@@ -107,3 +110,66 @@ def object_grid_shard(
         world_size=world_size,
     )
     return GridShard(mdp, shard, torch.from_numpy(reward))
+
+
+def object_grid_demos(
+    dims: int,
+    size: int,
+    slip: float,
+    f_star: torch.Tensor,
+    n_trajectories: int,
+    length: int,
+    beta: float,
+    seed: int = 0,
+    block: int = 1 << 16,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``boltzmann_demos`` on ``ObjectGrid(dims, size, ..., slip)`` from ``f* [S]`` alone.
+
+    ``f_star`` float64 ``[S]`` is the true VR function ``r + gamma V*`` (eq. 5) of every
+    state, e.g. all-gathered from ``vrirl.solvers.value_iteration_sharded``. Each step
+    computes Q* (eq. 6) of the current states only, ``block`` at a time, from successors
+    built on the fly, so memory is ``O(S + n length)`` where ``ObjectGrid.sample_demos``
+    holds ``[S, A]`` tables. The generator is drawn in ``boltzmann_demos``' order, so with
+    the same ``f*`` and seed the trajectories are the same. Returns ``(states [n,
+    length+1], actions [n, length])`` int64.
+    """
+    if n_trajectories < 1 or length < 1:
+        raise ValueError("n_trajectories and length must be positive")
+    if not (np.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta: expected a finite non-negative number, got {beta!r}")
+    n_states = int(size) ** int(dims)
+    if f_star.shape != (n_states,):
+        raise ValueError(f"f_star: expected shape [S={n_states}], got {tuple(f_star.shape)}")
+    moves = grid_moves(dims)
+    n_act = moves.shape[0]
+    gen = torch.Generator().manual_seed(seed)
+    n = n_trajectories
+    states = torch.empty(n, length + 1, dtype=torch.int64)
+    actions = torch.empty(n, length, dtype=torch.int64)
+    states[:, 0] = torch.randint(n_states, (n,), generator=gen)
+    for t in range(length):
+        s = states[:, t]
+        u = torch.rand(n, 1, generator=gen, dtype=torch.float64)
+        nxt, nxt_p = None, None
+        for b in blocks(n, block):
+            s_b = s[b].numpy()
+            succ, probs = with_slip(move_successors(cell_coords(s_b, size, dims), moves, size),
+                                    s_b, slip)  # fmt: skip
+            succ, probs = torch.from_numpy(succ), torch.from_numpy(probs)
+            # The Boltzmann policy's inverse CDF (eq. 9), as boltzmann_demos builds it.
+            cdf = torch.softmax(beta * expect(f_star, succ, probs), dim=-1).cumsum(-1)
+            cdf[:, -1] = 1.0
+            a = torch.searchsorted(cdf, u[b], right=True).squeeze(1).clamp_(max=n_act - 1)
+            actions[b, t] = a
+            pick = a[:, None, None].expand(-1, 1, succ.shape[-1])
+            if nxt is None:
+                nxt = torch.empty(n, succ.shape[-1], dtype=torch.int64)
+                nxt_p = torch.empty(n, succ.shape[-1], dtype=torch.float64)
+            nxt[b] = succ.gather(1, pick).squeeze(1)
+            nxt_p[b] = probs.gather(1, pick).squeeze(1).double()
+        if nxt.shape[1] == 1:
+            states[:, t + 1] = nxt[:, 0]
+        else:
+            k = torch.multinomial(nxt_p, 1, generator=gen).squeeze(1)
+            states[:, t + 1] = nxt.gather(1, k[:, None]).squeeze(1)
+    return states, actions

@@ -49,16 +49,25 @@ from vrirl.vr import VRModel
 __all__ = ["ShardedObjective", "shard_model", "sync_standardisation"]
 
 
+NET_ROWS = 8192
+"""The most rows ``_ChunkedRows`` passes through f's network at once, whatever the chunk:
+a block's ``[rows, hidden]`` activations then stay in the CPU's cache. Measured on one
+thread (8 features, hidden 32, 32; 5e5 rows): forward and backward 1.4x faster than in
+blocks of 65 536 rows, and no faster below 8192."""
+
+
 class _ChunkedRows(torch.autograd.Function):
     """``f = net(x)`` row-chunk by row-chunk into one buffer; chunks re-run in the backward.
 
     Memory is one chunk's activations however many rows there are. Writing every chunk
     into a preallocated output (rather than concatenating per-chunk outputs) also keeps
     the allocator from fragmenting: each chunk's temporaries reuse the last chunk's.
+    Chunks are at most ``NET_ROWS`` rows (the cache, not the memory bound, sets that).
     """
 
     @staticmethod
     def forward(ctx: Any, net: nn.Module, x: torch.Tensor, chunk: int, *params: Any) -> Any:
+        chunk = min(chunk, NET_ROWS)
         ctx.net, ctx.chunk = net, chunk
         ctx.save_for_backward(x)
         out = x.new_empty(x.shape[0])
@@ -133,15 +142,17 @@ class ShardedObjective:
         """Backpropagate ``loss_of_q(Q(block))`` into the f-gradient ``grad [N]`` (in place).
 
         The gathered ``f(successors)`` is the leaf, and its gradient is scattered into
-        ``grad`` with one index_add: O(block) work, where autograd through ``index_select``
-        would zero an ``[N]`` buffer for every block. Returns the (detached) loss.
+        ``grad`` with one scatter_add: O(block) work, where autograd through
+        ``index_select`` would zero an ``[N]`` buffer for every block (``scatter_add_``
+        adds in the same order as ``index_add_``, bit for bit, and measured 1.2x faster
+        on one thread). Returns the (detached) loss.
         """
         succ, probs = self._tables(block)
         flat = succ.reshape(-1)
         f_succ = gather(f, succ).requires_grad_()
         loss = loss_of_q(expectation(f_succ, probs))
         loss.backward()
-        grad.index_add_(0, flat, f_succ.grad.reshape(-1))
+        grad.scatter_add_(0, flat, f_succ.grad.reshape(-1))
         return loss.detach()
 
     def _pieces(
@@ -150,6 +161,18 @@ class ShardedObjective:
         n = self.shard.n_own if rows is None else int(rows.numel())
         for b in blocks(n, self.chunk_rows):
             yield (b if rows is None else rows[b]), counts[b]
+
+    @torch.no_grad()
+    def reward(self) -> torch.Tensor:
+        """Eq. 8 on this rank's states: ``r = f - gamma (1 - T) backup_a Q`` ``[S_own]``,
+        with the model's backup (``VRModel.reward`` of the own states). Every rank must
+        call it (f is all-gathered)."""
+        f = self.f_all()
+        lo, hi = self.shard.states
+        v = f.new_empty(hi - lo)
+        for b in blocks(hi - lo, self.chunk_rows):
+            v[b] = self.model.backup(self.q(f, b), dim=-1)
+        return reward_from_f(f[lo:hi], v, self.model.gamma, self._terminal())
 
     # ------------------------------------------------------------------ demonstrations
     def own_pairs(
