@@ -11,17 +11,28 @@ configuration in fresh processes, interleaved over rounds (the machine may be sh
 reports frames per second and (frame, action) pairs per second.
 
 ``scale``: a tabular IRL of ``size ** dims`` states (default 216^3 = 1.0e7 states, 27
-actions) with its states sharded over the ranks: each rank builds only its own part of the
-object grid (``object_grid_shard``), evaluates f in chunks of ``--chunk-rows`` rows and
-all-gathers it (``ShardedObjective``). Demonstrations follow a Boltzmann policy on the
-one-step lookahead of the true reward (the true Q* would need value iteration over the
-whole grid); every rank draws the same ones from the all-gathered reward. Reports the
-memory plans (sharded, and one process at full batch), each rank's peak resident memory
-(while building its part, and while fitting) and the seconds per step.
+actions) with its states sharded over the ranks, trained to a Pearson target. Each rank
+builds only its own part of the object grid (``object_grid_shard``; ``ObjectGrid``'s
+defaults: slip 0, gamma 0.9; 8 objects, emission decay 0.2 * size cells, the paper's 2 cells
+per 10 scaled to the grid). The demonstrator is the true Q*: value iteration over the
+ranks' states (``vrirl.solvers.value_iteration_sharded``, each sweep all-gathers
+``r + gamma V`` in float64), then Boltzmann trajectories at beta 5 on
+``Q*(s, a) = E[f*(s')]``, ``f* = r + gamma V*`` (``object_grid_demos``; every rank draws the
+same ones from the all-gathered f*, Q* of the current states only). The fit is ``fit_irl``
+at full batch (no hold-out) with its default optimiser unless ``--optimizer``/``--lr``
+say otherwise; every ``--eval-every`` steps each rank computes the learned reward
+``r = f - gamma V`` (eq. 8) of its own states and the Pearson with the true reward comes
+from all-reduced sums (``pearson_sharded``). Evaluation time is subtracted from the fit's
+(``Tracer``); the fit stops at ``--target`` or after ``--budget`` fit seconds. Reports
+seconds and steps to the target, the best Pearson, the set-up's seconds by stage
+(separately, and added), the memory plans and each rank's peak resident memory (set-up
+and fit), and CPU seconds beside the wall seconds (the machine may be shared).
 
     python benchmarks/bench_distributed.py throughput \
         --out benchmarks/results/distributed_throughput.json
     python benchmarks/bench_distributed.py scale --out benchmarks/results/distributed_scale.json
+    python benchmarks/bench_distributed.py scale --size 100 --trajectories 100000 \
+        --out benchmarks/results/distributed_scale_1e6.json
 """
 
 from __future__ import annotations
@@ -306,6 +317,10 @@ def _scale_worker(rank: int, world: int, port: int, args: Any, out: str) -> None
 
 
 def scale(args: argparse.Namespace) -> dict[str, Any]:
+    from vrirl.fit.irl import IRL_LR, IRL_OPTIMIZER
+
+    optimizer = args.optimizer or IRL_OPTIMIZER  # what fit_irl resolves them to
+    lr = IRL_LR[optimizer] if args.lr is None else args.lr
     if args.decay is None:
         args.decay = 0.2 * args.size
     recs = _spawn(_scale_worker, args.nproc, args)
@@ -313,9 +328,8 @@ def scale(args: argparse.Namespace) -> dict[str, Any]:
     slow = max(recs, key=lambda r: r["fit_seconds"])
     trace = slow["trace"]
     pearsons = [p for p in trace["pearson"] if p is not None]
-    rows = list(zip(trace["steps"], trace["seconds"], trace["pearson"], strict=True))
-    hit = [t for _, t, p in rows if p >= args.target]
-    steps_hit = [s for s, _, p in rows if p >= args.target]
+    # Every rank records every row, so row i is the same step on each.
+    i = next((i for i, p in enumerate(trace["pearson"]) if p >= args.target), None)
     setup = max(r["setup_seconds"] for r in recs)
     return {
         "workload": {
@@ -334,16 +348,20 @@ def scale(args: argparse.Namespace) -> dict[str, Any]:
             "pairs": args.trajectories * args.length,
             "chunk_rows": args.chunk_rows,
             "value_iteration_tol": args.vi_tol,
-            "optimizer": args.optimizer or "fit_irl's default",
-            "lr": args.lr,
+            "optimizer": optimizer,
+            "lr": lr,
             "ranks": args.nproc,
             "threads_per_rank": args.threads,
         },
         "target_pearson": args.target,
-        "seconds_to_target": hit[0] if hit else None,
-        "steps_to_target": steps_hit[0] if steps_hit else None,
+        "seconds_to_target": None if i is None else trace["seconds"][i],
+        "steps_to_target": None if i is None else trace["steps"][i],
+        "cpu_seconds_to_target": (
+            None if i is None else max(r["trace"]["cpu_seconds"][i] for r in recs)
+        ),
         "best_pearson": max(pearsons),
         "fit_seconds": slow["fit_seconds"],
+        "fit_cpu_seconds_by_rank": [r["fit_cpu_seconds"] for r in recs],
         "steps": slow["steps"],
         "seconds_per_step": slow["fit_seconds"] / max(slow["steps"], 1),
         "setup_seconds": setup,
@@ -351,7 +369,8 @@ def scale(args: argparse.Namespace) -> dict[str, Any]:
             k: max(r[k] for r in recs)
             for k in ("build_seconds", "value_iteration_seconds", "demos_seconds")
         },
-        "seconds_to_target_including_setup": None if not hit else hit[0] + setup,
+        "setup_cpu_seconds_by_rank": [r["setup_cpu_seconds"] for r in recs],
+        "seconds_to_target_including_setup": None if i is None else trace["seconds"][i] + setup,
         "peak_rss_gib_by_rank": [r["peak_rss_gib"] for r in recs],
         "setup_peak_rss_gib_by_rank": [r["setup_peak_rss_gib"] for r in recs],
         "fit_peak_rss_gib_by_rank": [r["fit_peak_rss_gib"] for r in recs],
@@ -392,9 +411,12 @@ def main() -> None:
     s.add_argument("--nproc", type=int, default=2)
     s.add_argument("--threads", type=int, default=1, help="threads per rank (default 1)")
     s.add_argument("--seed", type=int, default=0)
-    for q in (t, s):
+    for q, hidden in ((t, (64, 64)), (s, (32, 32))):
         q.add_argument(
-            "--hidden", type=lambda x: tuple(int(v) for v in x.split(",")), default=(64, 64)
+            "--hidden",
+            type=lambda x: tuple(int(v) for v in x.split(",")),
+            default=hidden,
+            help=f"f's hidden widths (default {','.join(map(str, hidden))})",
         )
         q.add_argument("--out", type=Path, default=None, help="write the JSON record here")
     args = p.parse_args()
