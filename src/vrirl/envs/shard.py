@@ -141,33 +141,30 @@ def object_grid_demos(
     if f_star.shape != (n_states,):
         raise ValueError(f"f_star: expected shape [S={n_states}], got {tuple(f_star.shape)}")
     moves = grid_moves(dims)
-    n_act = moves.shape[0]
+    n_act, n_slots = moves.shape[0], 2 if slip > 0 else 1  # with_slip's K
     gen = torch.Generator().manual_seed(seed)
     n = n_trajectories
     states = torch.empty(n, length + 1, dtype=torch.int64)
     actions = torch.empty(n, length, dtype=torch.int64)
+    nxt = torch.empty(n, n_slots, dtype=torch.int64)  # the taken action's successors
+    nxt_p = torch.empty(n, n_slots, dtype=torch.float64)  # and their probabilities
     states[:, 0] = torch.randint(n_states, (n,), generator=gen)
     for t in range(length):
         s = states[:, t]
         u = torch.rand(n, 1, generator=gen, dtype=torch.float64)
-        nxt, nxt_p = None, None
         for b in blocks(n, block):
             s_b = s[b].numpy()
-            succ, probs = with_slip(move_successors(cell_coords(s_b, size, dims), moves, size),
-                                    s_b, slip)  # fmt: skip
-            succ, probs = torch.from_numpy(succ), torch.from_numpy(probs)
+            succ_b = move_successors(cell_coords(s_b, size, dims), moves, size)
+            succ, probs = (torch.from_numpy(x) for x in with_slip(succ_b, s_b, slip))
             # The Boltzmann policy's inverse CDF (eq. 9), as boltzmann_demos builds it.
             cdf = torch.softmax(beta * expect(f_star, succ, probs), dim=-1).cumsum(-1)
             cdf[:, -1] = 1.0
             a = torch.searchsorted(cdf, u[b], right=True).squeeze(1).clamp_(max=n_act - 1)
             actions[b, t] = a
-            pick = a[:, None, None].expand(-1, 1, succ.shape[-1])
-            if nxt is None:
-                nxt = torch.empty(n, succ.shape[-1], dtype=torch.int64)
-                nxt_p = torch.empty(n, succ.shape[-1], dtype=torch.float64)
+            pick = a[:, None, None].expand(-1, 1, n_slots)
             nxt[b] = succ.gather(1, pick).squeeze(1)
             nxt_p[b] = probs.gather(1, pick).squeeze(1).double()
-        if nxt.shape[1] == 1:
+        if n_slots == 1:
             states[:, t + 1] = nxt[:, 0]
         else:
             k = torch.multinomial(nxt_p, 1, generator=gen).squeeze(1)
