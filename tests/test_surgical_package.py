@@ -16,7 +16,17 @@ from vrirl.datasets.jigsaws import Trial
 from vrirl.surgical import actions, config, model, persistence, physics, scoring, state
 
 # Each module may import only the ones before it.
-LAYERS = ("state", "actions", "physics", "config", "scoring", "persistence", "model", "residual")
+LAYERS = (
+    "state",
+    "actions",
+    "physics",
+    "config",
+    "scoring",
+    "persistence",
+    "gestures",
+    "model",
+    "residual",
+)
 PUBLIC = {
     "DT": state,
     "StateSpec": state,

@@ -20,6 +20,7 @@ __all__ = [
     "curves_figure",
     "curves_with_bands",
     "em_figure",
+    "gestures_figure",
     "grs_figure",
     "intention_scatter",
     "intention_selection_figure",
@@ -397,6 +398,55 @@ def rationality_figure(task: str, rows: Sequence[dict[str, Any]]) -> Figure:
     ax.set_xlabel("skill level")
     ax.set_ylabel(r"$\hat\beta$ (inverse temperature on the experts' Q)")
     ax.set_title(f"{task}: rationality per trial")
+    return fig
+
+
+def gestures_figure(task: str, gestures: dict[str, Any]) -> Figure:
+    """Rewards per gesture: what each gesture's reward adds, and its gain over ``pi0``.
+
+    ``gestures`` is a task's ``metrics["gestures"]`` (``vrirl.experiments.
+    jigsaws_gestures.gesture_metrics``). Left: per gesture, the held-out NLL per frame of
+    the single reward minus that of the gesture's own (nats per frame, > 0: the gesture's
+    reward explains its frames better; hatched: a gesture without its own VR function,
+    scored by the shared one). Right: per gesture and skill level, the gain of the
+    per-gesture model over the state-free ``pi0`` (nats per frame).
+    """
+    names = list(gestures.get("by_gesture", {}))
+    entries = [gestures["by_gesture"][n] for n in names]
+    x = np.arange(len(names))
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    left, right = fig.subplots(1, 2)
+    for i, e in enumerate(entries):
+        own = bool(e.get("own_reward"))
+        left.bar(
+            x[i],
+            e.get("nll_gain_single", np.nan),
+            0.6,
+            color="tab:green" if own else "white",
+            edgecolor="tab:green",
+            hatch=None if own else "//",
+        )
+    left.axhline(0.0, color="k", lw=0.8)
+    left.set_xticks(x, names)
+    left.set_ylabel("single-reward NLL - per-gesture NLL (nats/frame)")
+    left.set_title(f"{task}: what a reward per gesture adds (held out)", fontsize=10)
+    skills = [s for s in SKILLS if any(s in e.get("by_skill", {}) for e in entries)]
+    ws = 0.8 / max(len(skills), 1)
+    for j, skill in enumerate(skills):
+        gains = [e.get("by_skill", {}).get(skill, {}).get("nll_gain", np.nan) for e in entries]
+        right.bar(
+            x - 0.4 + ws * (j + 0.5),
+            gains,
+            ws,
+            color=_SKILL_COLOURS[skill],
+            label=SKILL_NAMES[skill],
+        )
+    right.axhline(0.0, color="k", lw=0.8)
+    right.set_xticks(x, names)
+    right.set_ylabel(r"gain over $\pi_0$ (nats per frame)")
+    right.set_title(f"{task}: per-gesture gain by skill (held out)", fontsize=10)
+    if skills:
+        right.legend(fontsize=8)
     return fig
 
 

@@ -331,6 +331,21 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
                         f"{s[f'{scheme}_micro']:.3f} / {s[f'{scheme}_macro']:.3f}",
                     )
                 )
+            if f"{scheme}_gesture_micro" in s:
+                rows.append(
+                    (
+                        f"{task} skill accuracy {scheme}, per-gesture features (micro/macro)",
+                        f"{s[f'{scheme}_gesture_micro']:.3f} / {s[f'{scheme}_gesture_macro']:.3f}",
+                    )
+                )
+        held = run.metrics["tasks"][task].get("gestures", {}).get("held_out")
+        if held is not None:
+            rows.append(
+                (
+                    f"{task} held-out NLL/frame per gesture vs single reward",
+                    f"{held['nll']:.3f} vs {held['nll_single']:.3f}",
+                )
+            )
     rows += [
         ("skipped files", len(run.metrics["skipped"])),
         ("seconds", run.metrics["total_seconds"]),
@@ -366,7 +381,13 @@ def _evaluate(dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace
 def _write_evaluation(out: Path, run: Any) -> None:
     from vrirl.datasets.jigsaws import FRAME_RATE
     from vrirl.experiments.jigsaws_html import FIGURES, render_report
-    from vrirl.plots import alarm_figure, curves_figure, grs_figure, rationality_figure
+    from vrirl.plots import (
+        alarm_figure,
+        curves_figure,
+        gestures_figure,
+        grs_figure,
+        rationality_figure,
+    )
     from vrirl.report import (
         atomic_group,
         atomic_write,
@@ -388,6 +409,8 @@ def _write_evaluation(out: Path, run: Any) -> None:
             }
             if r.alarm_trace is not None:
                 figures["alarms"] = alarm_figure(task, r.alarm_trace, FRAME_RATE)
+            if "gestures" in r.metrics:
+                figures["gestures"] = gestures_figure(task, r.metrics["gestures"])
             pngs = {name: png_bytes(fig) for name, fig in figures.items()}
             for name, data in pngs.items():
                 atomic_write(out / f"{name}_{task}.png", lambda fh, d=data: fh.write(d))
@@ -426,6 +449,7 @@ def _summary_md(m: dict[str, Any]) -> str:
             )
         for name, c in tm["spearman"].items():
             lines.append(f"- Spearman {name}: GRS {_num(c['grs'])}, skill {_num(c['skill'])}")
+        lines += _gestures_md(tm)
         lines.append("")
     lines += ["## Published kinematics-only skill classification", ""]
     for p in m["published_skill_accuracy"]:
@@ -440,6 +464,39 @@ def _summary_md(m: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _gestures_md(tm: dict[str, Any]) -> list[str]:
+    """The rewards-per-gesture lines of a task's summary (none without them)."""
+    g = tm.get("gestures")
+    if not g:
+        return []
+    held = g["held_out"]
+    lines = [
+        "",
+        f"Rewards per gesture ({', '.join(g['vocabulary'])}): held-out NLL/frame "
+        f"{_num(held['nll'])} vs {_num(held['nll_single'])} for the single reward",
+        "",
+        "| gesture | own reward | frames | NLL/frame | single-reward NLL | gain E | gain N |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, e in g["by_gesture"].items():
+        per = e["by_skill"]
+        lines.append(
+            f"| {name} | {'yes' if e['own_reward'] else 'shared'} | {int(e['frames'])} "
+            f"| {_num(e['nll'])} | {_num(e['nll_single'])} "
+            f"| {_num(per.get('E', {}).get('nll_gain'))} "
+            f"| {_num(per.get('N', {}).get('nll_gain'))} |"
+        )
+    lines.append("")
+    for scheme, c in tm["classification"].items():
+        if "gesture_features" in c:
+            gf = c["gesture_features"]
+            lines.append(
+                f"- skill classification {scheme} with per-gesture scores: micro "
+                f"{gf['micro_accuracy']:.3f}, macro {gf['macro_accuracy']:.3f}"
+            )
+    return lines
+
+
 def _num(v: Any) -> str:
     return "n/a" if v is None or v != v else f"{v:.3f}"
 
@@ -452,6 +509,18 @@ def _model_dirs(path: Path) -> list[Path]:
         if found:
             return found
     raise CliError(f"--model {path}: no saved surgical model (pipeline.pt) found")
+
+
+def _require_transcriptions(root: Path, trials: Any) -> None:
+    """A model with rewards per gesture scores a trial by its gestures: a trial without a
+    usable transcription is an error naming the file."""
+    for t in trials:
+        if t.n_frames >= 2 and not t.transcribed:
+            path = root / t.task / "transcriptions" / f"{t.name}.txt"
+            raise CliError(
+                f"{path}: missing or unreadable; the model rewards per gesture (--per-gesture) "
+                "and needs each scored trial's transcription"
+            )
 
 
 def run_score(args: argparse.Namespace) -> int:
@@ -494,6 +563,8 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
         if task is None:
             raise CliError(f"--model {args.model}: the model does not name its task; pass --task")
         dataset = _load(args.root, task, args.strict)
+        if model.config.per_gesture:
+            _require_transcriptions(args.root, dataset.by_task(task))
         skipped += [
             {"path": str(s.path), "line": s.line, "reason": s.reason} for s in dataset.skipped
         ]

@@ -57,12 +57,17 @@ def _sha256(path: Path) -> str:
 def fingerprint(trials: Sequence[Trial], tasks: Sequence[str], config: Any) -> dict[str, Any]:
     """What every fold depends on: ``config`` (a dataclass; its ``device`` fields left out,
     as a resumed run may move) and a SHA-256 over the trials' names, labels and
-    kinematics, in order, with the tasks."""
+    kinematics, in order, with the tasks; with rewards per gesture (``per_gesture``) the
+    gesture labels too (the hash of a run without them is unchanged)."""
+    per_gesture = bool(getattr(getattr(config, "surgical", None), "per_gesture", False))
     h = hashlib.sha256()
     for t in trials:
         labels = [t.name, t.task, t.subject, t.trial, t.skill, t.grs, list(t.grs_items)]
         h.update(json.dumps(labels).encode() + str(t.kinematics.shape).encode())
         h.update(t.kinematics.astype("<f8", copy=False).tobytes())
+        if per_gesture:
+            h.update(json.dumps(t.transcribed).encode())
+            h.update(t.gestures.astype("<i8", copy=False).tobytes())
     settings = asdict(config)
     settings.get("surgical", {}).pop("device", None)
     settings.pop("device", None)
@@ -139,7 +144,9 @@ class FoldCache:
             return
         folder = self._dir(key)
         model.save(folder / "model")
-        names = ("model/model.pt", "model/pipeline.pt", "model/pipeline.json")
+        names = ["model/model.pt", "model/pipeline.pt", "model/pipeline.json"]
+        if (folder / "model" / "gestures.pt").is_file():  # rewards per gesture
+            names.append("model/gestures.pt")
         files = {n: _sha256(folder / n) for n in names}
         save_checkpoint(
             folder / "fold.pt",

@@ -43,7 +43,14 @@ Beyond the paper:
 - skill classification (N / I / E) from the out-of-group scores under both schemes;
 - per-frame alarms where ``log P(a|x)`` falls below a low quantile of the expert training
   frames, as alarms per minute;
-- Spearman correlations of the scores with GRS and with the skill level.
+- Spearman correlations of the scores with GRS and with the skill level;
+- with ``SurgicalConfig.per_gesture``, rewards per gesture of the transcriptions: every
+  model also fits one VR function per gesture of its own training trials, each frame is
+  scored under its gesture's, the held-out NLL is reported beside the single reward's, per
+  gesture (``metrics["gestures"]``, ``vrirl.experiments.jigsaws_gestures``), and a second
+  classifier reads per-gesture scores too (``classification[scheme]["gesture_features"]``).
+  Trials without a usable transcription are then left out of the evaluation and listed
+  in ``skipped``; the learning curves follow the shared f (the heads start from it).
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ from threadpoolctl import threadpool_limits
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.experiments import fold_cache
 from vrirl.experiments.jigsaws_config import VOCABULARIES, JigsawsConfig
+from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
 from vrirl.metrics import spearman
 from vrirl.surgical import (
     ActionSpace,
@@ -216,14 +224,14 @@ def _mean(values: Sequence[float]) -> float:
 def _eval_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any]]:
     """NLL per frame of each trial, as ``nll:<trial name>`` (the curves average them).
 
-    Eq. 9 at the taken actions only (``SurgicalModel.log_prob``): a full ``score`` per
-    trial per epoch would also rank every action.
+    Eq. 9 at the taken actions only (``SurgicalModel.trial_log_prob``): a full ``score``
+    per trial per epoch would also rank every action.
     """
 
     def fn(model: SurgicalModel) -> dict[str, Any]:
         out = {}
         for t in trials:
-            logp = model.log_prob(*model.pairs(t))
+            logp = model.trial_log_prob(t)
             out[f"nll:{t.name}"] = float(-logp.double().mean()) if len(logp) else math.nan
         return out
 
@@ -503,6 +511,18 @@ def run_task(
         if t.n_frames < 2
     ]
     trials = [t for t in trials if t.n_frames >= 2]
+    per_gesture = cfg.surgical.per_gesture
+    if per_gesture:
+        # A per-gesture model needs each trial's gestures: the untranscribed are listed.
+        skipped += [
+            {
+                "path": t.name,
+                "reason": "no usable transcription (rewards per gesture need the gestures)",
+            }
+            for t in trials
+            if not t.transcribed
+        ]
+        trials = [t for t in trials if t.transcribed]
     if not any(t.skill == "E" for t in trials):
         raise ValueError(f"{task}: no expert trials to learn from")
     step = {"done": done}
@@ -544,7 +564,14 @@ def run_task(
                 row["fold_louo"] = r.row["fold"]
                 row["nll_louo"] = r.row["nll"]
                 row["nll_gain_louo"] = r.row["nll_gain"]
-    metrics = _task_metrics(task, trials, rows, cvs, cfg, final.action_space, vocabulary)
+    columns = None
+    if per_gesture:
+        columns = {s: gesture_columns(fits.models[f] for f in cv.fits()) for s, cv in cvs.items()}
+    metrics = _task_metrics(
+        task, trials, rows, cvs, cfg, final.action_space, vocabulary, gesture_features=columns
+    )
+    if per_gesture:
+        metrics["gestures"] = gesture_metrics(rows, final.gesture_vocabulary)
     if cfg.physics_residual:
         metrics["physics_residual"] = physics_residual(final, trials, [t.trial for t in trials])
     metrics["kmeans_seconds"] = fits.kmeans_seconds
@@ -600,7 +627,10 @@ def _task_metrics(
     cfg: JigsawsConfig,
     space: ActionSpace,
     vocabulary: str,
+    gesture_features: dict[str, tuple[str, ...]] | None = None,
 ) -> dict[str, Any]:
+    """The task's metrics from its rows; ``gesture_features[scheme]`` (rewards per
+    gesture): per-gesture columns of a second classifier, read beside the usual ones."""
     by_skill: dict[str, dict[str, Any]] = {}
     keys = (
         "nll",
@@ -650,6 +680,11 @@ def _task_metrics(
             test, cv.group_key, train_rows=train_rows, features=STATE_FREE_FEATURES
         )
         c["state_free"] = {k: free[k] for k in ("micro_accuracy", "macro_accuracy", "features")}
+        if gesture_features is not None:
+            both = (*CLASSIFIER_FEATURES, *gesture_features.get(scheme, ()))
+            g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
+            keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
+            c["gesture_features"] = {k: g[k] for k in keep}
         c["protocol"] = _protocol(cv, vocabulary)
         c["fits"] = len(cv.fits())
         c["training_rows"] = sum(len(rs) for rs in cv.train.values())
@@ -844,6 +879,8 @@ def score_trials(
             continue
         rows.append(_row(t, "scored", model.score(t, ks)))
     by_skill = {}
+    # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
+    single = ("nll_single", "nll_gain_single") if any("nll_single" in r for r in rows) else ()
     for skill in SKILLS:
         group = [r for r in rows if r["skill"] == skill]
         if group:
@@ -858,6 +895,7 @@ def score_trials(
                         "alarms_per_min",
                         "rank_pct",
                         "beta_hat",
+                        *single,
                     )
                 },
             }
@@ -919,6 +957,12 @@ def run_jigsaws(
             **{
                 f"{scheme}_macro": c["macro_accuracy"]
                 for scheme, c in r.metrics["classification"].items()
+            },
+            **{
+                f"{scheme}_gesture_{kind}": c["gesture_features"][f"{kind}_accuracy"]
+                for scheme, c in r.metrics["classification"].items()
+                if "gesture_features" in c
+                for kind in ("micro", "macro")
             },
         }
         for task, r in runs.items()

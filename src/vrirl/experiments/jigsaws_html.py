@@ -2,8 +2,10 @@
 
 Per task: the skill table (held-out NLL per frame, its state-free baseline and the gain, the
 rationality, alarms), the classification under each scheme beside its state-free control,
-the Spearman correlations with GRS, the figures (learning curves, alarm timeline, GRS
-scatter, rationality), the skipped files and the protocol. Figures are embedded as base64
+the Spearman correlations with GRS, with rewards per gesture their section (held-out NLL
+per gesture beside the single reward's, gains and rationality by skill, the classifier
+with per-gesture scores), the figures (learning curves, alarm timeline, GRS scatter,
+rationality, per gesture), the skipped files and the protocol. Figures are embedded as base64
 ``data:`` URIs and there is no script or link, so the page opens anywhere without a
 network. Built with the standard library only (``html.escape`` and string templates), from
 ``metrics.json``'s dictionary and the PNG bytes the caller already wrote.
@@ -26,6 +28,7 @@ FIGURES = (
     ("alarms", "Alarm timeline of the least skilled operator's trial with the most alarms"),
     ("grs", "Per-trial score against GRS"),
     ("rationality", "Per-trial rationality beta_hat by skill"),
+    ("gestures", "Rewards per gesture: what each adds to the held-out NLL, and gain by skill"),
 )
 
 _PAGE = Template(
@@ -69,6 +72,7 @@ $skill_user_out
 $classification
 <h3>Spearman correlation with GRS</h3>
 $spearman
+$gestures
 <h3>Figures</h3>
 $figures
 <h3>Skipped files</h3>
@@ -148,6 +152,62 @@ def _classification_table(classification: Mapping[str, Mapping[str, Any]]) -> st
     return _table(header, rows)
 
 
+def _gestures_section(tm: Mapping[str, Any]) -> str:
+    """The rewards-per-gesture section (``metrics["gestures"]``); empty without it."""
+    g = tm.get("gestures")
+    if not g:
+        return ""
+    held = g.get("held_out", {})
+    lead = (
+        f"<p>One VR function per gesture ({html.escape(', '.join(g.get('vocabulary', [])))}"
+        "; other frames: the shared one). Held-out NLL per frame "
+        f"{_num(held.get('nll'))} against {_num(held.get('nll_single'))} for the single "
+        f"reward (gain {_num(held.get('nll_gain_single'))} nats/frame).</p>"
+    )
+    skills = ("E", "I", "N")
+    rows = []
+    for name, e in g.get("by_gesture", {}).items():
+        per = e.get("by_skill", {})
+        rows.append(
+            [
+                name,
+                "yes" if e.get("own_reward") else "shared",
+                int(e.get("frames", 0)),
+                e.get("nll"),
+                e.get("nll_single"),
+                *(per.get(s, {}).get("nll_gain", math.nan) for s in skills),
+                *(per.get(s, {}).get("beta_hat", math.nan) for s in skills),
+            ]
+        )
+    header = [
+        "gesture",
+        "own reward",
+        "frames",
+        "NLL/frame",
+        "single-reward NLL",
+        *(f"gain {s}" for s in skills),
+        *(f"beta_hat {s}" for s in skills),
+    ]
+    accuracy = [
+        [
+            scheme,
+            c["gesture_features"].get("micro_accuracy"),
+            c["gesture_features"].get("macro_accuracy"),
+            len(c["gesture_features"].get("features", [])),
+        ]
+        for scheme, c in tm.get("classification", {}).items()
+        if "gesture_features" in c
+    ]
+    return (
+        "<h3>Rewards per gesture (held out)</h3>\n"
+        + lead
+        + "\n"
+        + _table(header, rows)
+        + "\n<p>Skill classification with the per-gesture scores added:</p>\n"
+        + _table(["scheme", "micro accuracy", "macro accuracy", "features"], accuracy)
+    )
+
+
 def _spearman_table(tm: Mapping[str, Any]) -> str:
     sto = tm.get("spearman", {})
     uo = tm.get("spearman_user_out", {})
@@ -210,6 +270,7 @@ def _task_section(
         skill_user_out=skill_uo,
         classification=_classification_table(tm.get("classification", {})),
         spearman=_spearman_table(tm),
+        gestures=_gestures_section(tm),
         figures=figures or "<p>No figures.</p>",
         skipped=_skipped_table(skipped),
     )

@@ -28,6 +28,7 @@ Modules, each importing only those above it:
     config.py       SurgicalConfig; its JSON form
     scoring.py      TrialScore; per-trial scoring and its summary
     persistence.py  save / load of a pipeline folder
+    gestures.py     one VR function per gesture of the transcriptions; scores per gesture
     model.py        SurgicalModel: build, fit, and the calls into scoring and persistence
     residual.py     physics_residual: the physics with a learned correction, held-out NLL
 """

@@ -104,6 +104,19 @@ class SurgicalConfig:
         metadata=option("alarm below this quantile of the experts' log-likelihood", parse=fraction),
     )
     """An alarm fires where log P(a|x) is below this quantile of the training frames."""
+    per_gesture: bool = field(
+        default=False,
+        metadata=option(
+            "one VR function per gesture of the transcriptions (each frame rewarded by its "
+            "gesture's; unlabelled frames and rare gestures by the shared one) and the scores "
+            "per gesture; every trial then needs its transcription"
+        ),
+    )
+    """Fit one VR function per gesture (``vrirl.surgical.gestures``) beside the shared one,
+    and score each frame under its gesture's. A trial scored then needs its transcription."""
+    gesture_min_frames: int = 100
+    """A gesture gets its own VR function when the training trials hold at least this many
+    of its (state, action) pairs; rarer gestures fall back to the shared one."""
     kmeans_batch: int = 4096
     """Mini-batch size of the k-means clustering."""
     seed: int = 0
@@ -115,13 +128,14 @@ class SurgicalConfig:
         self.manipulators = tuple(self.manipulators)
         self.fields = tuple(self.fields)
         self.hidden = tuple(int(h) for h in self.hidden)
-        for name in ("n_actions", "epochs", "batch_size", "kmeans_batch"):
+        for name in ("n_actions", "epochs", "batch_size", "kmeans_batch", "gesture_min_frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name}: expected a positive integer, got {value!r}")
         if self.motion not in SURGICAL_MOTIONS:
             raise ValueError(f"motion: expected one of {SURGICAL_MOTIONS}, got {self.motion!r}")
         self.fixed_beta = bool(self.fixed_beta)
+        self.per_gesture = bool(self.per_gesture)
         if not 0.0 < self.alarm_quantile < 1.0:
             raise ValueError(
                 f"alarm_quantile: expected a fraction in (0, 1), got {self.alarm_quantile!r}"
@@ -139,9 +153,18 @@ class SurgicalConfig:
         return StateSpec(self.manipulators, self.fields)
 
 
+_PER_GESTURE = ("per_gesture", "gesture_min_frames")
+
+
 def config_dict(cfg: SurgicalConfig) -> dict[str, Any]:
-    """The settings as plain JSON values (tuples as lists), as saved beside a model."""
+    """The settings as plain JSON values (tuples as lists), as saved beside a model.
+
+    The per-gesture settings are written only when ``per_gesture`` is on: a pipeline saved
+    without them is the file an earlier version wrote, and reads there."""
     d = asdict(cfg)
+    if not cfg.per_gesture:
+        for name in _PER_GESTURE:
+            d.pop(name)
     d["manipulators"] = list(cfg.manipulators)
     d["fields"] = list(cfg.fields)
     d["hidden"] = list(cfg.hidden)

@@ -3,7 +3,9 @@
 It bundles the state spec, the action set, the physics and the VR function, which it fits
 by maximum likelihood on expert trials (eqs. 9, 11, through ``fit_irl_continuous``).
 Scoring is ``vrirl.surgical.scoring``'s and saving ``vrirl.surgical.persistence``'s; the
-class holds the pieces and passes them on.
+class holds the pieces and passes them on. With ``config.per_gesture`` it also holds one VR
+function per gesture of the transcriptions (``vrirl.surgical.gestures``), fit after the
+shared one and starting from it.
 """
 
 from __future__ import annotations
@@ -22,6 +24,18 @@ from vrirl.motion import Boltzmann, MotionModel, Reference
 from vrirl.result import FitResult
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig
+from vrirl.surgical.gestures import (
+    SHARED,
+    Head,
+    gesture_vocabulary,
+    head_keys,
+    head_log_prob,
+    load_heads,
+    pair_gestures,
+    require_transcription,
+    save_heads,
+    score_by_gesture,
+)
 from vrirl.surgical.persistence import SavedPipeline, load_pipeline, save_pipeline
 from vrirl.surgical.physics import SurgicalPhysics
 from vrirl.surgical.scoring import (
@@ -44,6 +58,12 @@ class SurgicalModel:
     and the state-free baseline from the training trials) or ``SurgicalModel.load(dir)``;
     ``fit`` runs the IRL, ``score`` evaluates a trial, ``save`` writes a folder. ``vr`` is
     the ``VRModel`` on ``physics``, so ``vr.reward(x)`` is eq. 8 on state vectors.
+
+    With ``config.per_gesture``, ``gesture_vr[k]`` (a ``VRModel`` on the same physics) and
+    ``gesture_beta[k]`` are gesture k's VR function and b, for the gestures of the training
+    vocabulary (``gesture_vocabulary``); ``vr`` is the shared one, for unlabelled frames
+    and rare gestures. Before ``fit`` (or without the option) there are no heads and every
+    frame is the shared f's.
     """
 
     def __init__(
@@ -81,6 +101,19 @@ class SurgicalModel:
             device=config.device,
             seed=config.seed,
         )
+        self.gesture_vr: dict[int, VRModel] = {}
+        self.gesture_beta: dict[int, float] = {}
+
+    def _new_vr(self) -> VRModel:
+        """A VR function on this model's physics with the config's network."""
+        cfg = self.config
+        return VRModel(
+            self.physics,
+            hidden=cfg.hidden,
+            activation=cfg.activation,
+            device=cfg.device,
+            seed=cfg.seed,
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -113,19 +146,40 @@ class SurgicalModel:
         """State-free log-probabilities of each action: expert frequencies, add-one smoothed."""
         return baseline_log_prob(self.baseline_counts)
 
-    def motion(self, fit: bool = False) -> MotionModel:
-        """The motion model at this model's b: eq. 9 (``"boltzmann"``), or eq. 9 against
-        ``pi0`` = the training experts' action frequencies (``"reference"``; ``pi0`` is
-        ``baseline_logp``, fit on the training trials only). ``fit``: the one to train
-        with, which learns b when ``config.learn_beta``."""
+    def motion(self, fit: bool = False, beta: float | None = None) -> MotionModel:
+        """The motion model at this model's b (or ``beta``): eq. 9 (``"boltzmann"``), or
+        eq. 9 against ``pi0`` = the training experts' action frequencies (``"reference"``;
+        ``pi0`` is ``baseline_logp``, fit on the training trials only). ``fit``: the one to
+        train with, which learns b when ``config.learn_beta``."""
         learn = fit and self.config.learn_beta
+        b = self.beta if beta is None else float(beta)
         if self.config.motion == "reference":
             log_pi0 = torch.as_tensor(self.baseline_logp, dtype=torch.float32)
-            return Reference(self.beta, learn_beta=learn, log_pi0=log_pi0).to(self.vr.device)
+            return Reference(b, learn_beta=learn, log_pi0=log_pi0).to(self.vr.device)
         if learn:  # uniform pi0: eq. 9 with a learned b
             uniform = torch.zeros(self.action_space.n_actions)
-            return Reference(self.beta, learn_beta=True, log_pi0=uniform).to(self.vr.device)
-        return Boltzmann(self.beta)
+            return Reference(b, learn_beta=True, log_pi0=uniform).to(self.vr.device)
+        return Boltzmann(b)
+
+    def heads(self) -> dict[int, Head]:
+        """Every VR function by key: ``SHARED`` (0) and each gesture's, with its motion."""
+        out = {SHARED: Head(self.vr, self.beta, self.motion())}
+        for k, vr in self.gesture_vr.items():
+            b = self.gesture_beta[k]
+            out[k] = Head(vr, b, self.motion(beta=b))
+        return out
+
+    @property
+    def gesture_vocabulary(self) -> tuple[int, ...]:
+        """The gestures with their own VR function (empty without ``per_gesture``)."""
+        return tuple(sorted(self.gesture_vr))
+
+    def trial_gestures(self, trial: Trial) -> np.ndarray:
+        """The gesture of each pair of ``trial``, ``int64 [T-1]`` (``pair_gestures``);
+        ``ValueError`` naming the trial when a per-gesture model meets no transcription."""
+        if self.config.per_gesture:
+            require_transcription(trial)
+        return pair_gestures(trial)
 
     # ----------------------------------------------------------------------- fit
     def fit(
@@ -145,8 +199,15 @@ class SurgicalModel:
         """
         cfg = self.config
         states, actions = self._training_pairs(trials)
+        gestures = self._training_gestures(trials) if cfg.per_gesture else []
         batch, per_epoch = epoch_schedule(sum(len(a) for a in actions), cfg.holdout, cfg.batch_size)
         wrapped = None if eval_fn is None else (lambda _vr: eval_fn(self))
+        self.gesture_vr, self.gesture_beta = {}, {}
+        vocabulary = gesture_vocabulary(gestures, cfg.gesture_min_frames)
+        # Progress in epochs of the whole work (frames x epochs), the heads' included.
+        n_all = sum(len(a) for a in actions)
+        n_heads = {k: sum(int((g == k).sum()) for g in gestures) for k in vocabulary}
+        total = n_all + sum(n_heads.values())
         result = fit_irl_continuous(
             self.vr,
             states,
@@ -159,14 +220,62 @@ class SurgicalModel:
             eval_fn=wrapped,
             eval_every=per_epoch * max(1, int(eval_every_epochs)),
             seed=cfg.seed,
-            callback=callback,
+            callback=_scaled(callback, 0.0, n_all / total),
             max_memory_mb=cfg.max_memory_mb,
         )
         if cfg.learn_beta:
             self.beta = float(result.motion.beta)
-        logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
+        done = n_all
+        for k in vocabulary:
+            step = _scaled(callback, cfg.epochs * done / total, n_heads[k] / total)
+            self._fit_gesture(k, states, actions, gestures, step)
+            done += n_heads[k]
+        labels = gestures if cfg.per_gesture else [None] * len(actions)
+        logp = torch.cat(
+            [self.log_prob(x, a, g) for x, a, g in zip(states, actions, labels, strict=True)]
+        )
         self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
         return result
+
+    def _fit_gesture(
+        self,
+        k: int,
+        states: list[torch.Tensor],
+        actions: list[torch.Tensor],
+        gestures: list[np.ndarray],
+        callback: Callable[[dict[str, Any]], None] | None,
+    ) -> FitResult:
+        """Gesture k's VR function: eqs. 9, 11 on the pairs labelled k (one sequence per
+        trial, so a hold-out keeps trials apart), starting from the shared f and b."""
+        cfg = self.config
+        sel = [torch.as_tensor(g == k) for g in gestures]
+        xs = [x[m] for x, m in zip(states, sel, strict=True) if bool(m.any())]
+        acts = [a[m] for a, m in zip(actions, sel, strict=True) if bool(m.any())]
+        head = self._new_vr()
+        head.load_state_dict(self.vr.state_dict())
+        batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), cfg.holdout, cfg.batch_size)
+        result = fit_irl_continuous(
+            head,
+            xs,
+            acts,
+            motion=self.motion(fit=True),
+            steps=cfg.epochs * per_epoch,
+            lr=cfg.lr,
+            batch_size=batch,
+            holdout=cfg.holdout,
+            eval_every=per_epoch,
+            seed=cfg.seed,
+            callback=callback,
+            max_memory_mb=cfg.max_memory_mb,
+        )
+        self.gesture_vr[k] = head
+        self.gesture_beta[k] = float(result.motion.beta) if cfg.learn_beta else self.beta
+        return result
+
+    def _training_gestures(self, trials: Sequence[Trial]) -> list[np.ndarray]:
+        """The gesture of each pair ``[T_i-1]`` of the trials that have frames, in
+        ``_training_pairs``' order; untranscribed trials' pairs are all unlabelled."""
+        return [pair_gestures(t) for t in trials if t.n_frames >= 2]
 
     def _training_pairs(
         self, trials: Sequence[Trial]
@@ -180,21 +289,55 @@ class SurgicalModel:
         return states, actions
 
     # --------------------------------------------------------------------- scoring
-    def log_prob(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The motion model at the taken actions, ``log P(a_t | x_t)`` per frame ``[M]`` (CPU)."""
-        return taken_log_prob(
-            self.vr, states, actions, self.beta, self.config.max_memory_mb, self.motion()
-        )
+    def log_prob(
+        self, states: torch.Tensor, actions: torch.Tensor, gestures: np.ndarray | None = None
+    ) -> torch.Tensor:
+        """The motion model at the taken actions, ``log P(a_t | x_t)`` per frame ``[M]`` (CPU).
+
+        ``gestures [M]`` (each pair's label): each pair under its gesture's VR function
+        where it has one (``head_keys``); None: the shared f for every pair.
+        """
+        mem = self.config.max_memory_mb
+        if gestures is None or not self.gesture_vr:
+            return taken_log_prob(self.vr, states, actions, self.beta, mem, self.motion())
+        keys = head_keys(gestures, self.gesture_vocabulary)
+        return head_log_prob(self.heads(), keys, states, actions, mem)
+
+    def trial_log_prob(self, trial: Trial) -> torch.Tensor:
+        """``log P(a_t | x_t)`` per pair of ``trial`` ``[T-1]``, under its gestures' VR
+        functions with ``per_gesture`` (``trial_gestures``), else the shared f's."""
+        x, a = self.pairs(trial)
+        return self.log_prob(x, a, self.trial_gestures(trial) if self.config.per_gesture else None)
 
     def score(self, trial: Trial, ks: Sequence[int] = (1, 10, 100)) -> TrialScore:
         """Per-frame and summary scores of one trial under this model.
 
         The summary's keys (NLL and its state-free baseline, ``top<k>`` hit rates for the
         ``ks`` below A, rank, acceleration errors, alarms) are listed in
-        ``vrirl.surgical.scoring.summarise``.
+        ``vrirl.surgical.scoring.summarise``. With ``per_gesture`` each pair is scored
+        under its gesture's VR function and the per-gesture keys of
+        ``vrirl.surgical.gestures.gesture_summary`` are added; the trial then needs its
+        transcription (``ValueError`` naming it otherwise).
         """
         x, a = self.pairs(trial)
         _, acc = trial_pairs(trial, self.spec, self.physics.dt)
+        if self.config.per_gesture:
+            gestures = self.trial_gestures(trial)
+            return score_by_gesture(
+                self.heads(),
+                head_keys(gestures, self.gesture_vocabulary),
+                gestures,
+                self.action_space,
+                x,
+                a,
+                acc,
+                self.baseline_logp,
+                self.log_prob(x, a),
+                threshold=self.alarm_threshold,
+                max_memory_mb=self.config.max_memory_mb,
+                name=trial.name,
+                ks=ks,
+            )
         return score_frames(
             self.vr,
             self.action_space,
@@ -212,7 +355,8 @@ class SurgicalModel:
 
     # ---------------------------------------------------------------- persistence
     def save(self, directory: str | Path) -> Path:
-        """Write ``model.pt`` (the VR function), ``pipeline.pt`` and ``pipeline.json``.
+        """Write ``model.pt`` (the VR function), ``pipeline.pt`` and ``pipeline.json``, and
+        with ``per_gesture`` ``gestures.pt`` (each gesture's VR function and b).
 
         ``self.meta`` (JSON-ready, e.g. the task name) is saved with it.
         """
@@ -227,7 +371,10 @@ class SurgicalModel:
             # A fitted b is saved; a fixed one is the config's (the v1 format unchanged).
             self.beta if self.config.learn_beta else None,
         )
-        return save_pipeline(directory, saved, self.vr)
+        out = save_pipeline(directory, saved, self.vr)
+        if self.config.per_gesture:
+            save_heads(out, self.gesture_beta, self.gesture_vr)
+        return out
 
     @classmethod
     def load(cls, directory: str | Path, device: str = "auto") -> SurgicalModel:
@@ -250,7 +397,28 @@ class SurgicalModel:
                 f"{Path(directory) / 'model.pt'}: parameters of another model (they do not fit "
                 "this pipeline's VR function)"
             ) from None
+        if saved.config.per_gesture:
+            for k, (beta, state) in load_heads(directory).items():
+                head = model._new_vr()
+                try:
+                    head.load_state_dict(state)
+                except RuntimeError:
+                    raise ValueError(
+                        f"{Path(directory) / 'gestures.pt'}: gesture {k}'s parameters do not "
+                        "fit this pipeline's VR function"
+                    ) from None
+                model.gesture_vr[k], model.gesture_beta[k] = head, beta
         return model
+
+
+def _scaled(
+    callback: Callable[[dict[str, Any]], None] | None, offset: float, weight: float
+) -> Callable[[dict[str, Any]], None] | None:
+    """``callback`` seeing one fit's ``epoch`` as ``offset + weight * epoch``: its share of
+    a fit in several parts (the shared f, then each gesture's), in epochs of the whole."""
+    if callback is None:
+        return None
+    return lambda row: callback(row | {"epoch": offset + weight * row["epoch"]})
 
 
 def epoch_schedule(n_frames: int, holdout: float, batch_size: int) -> tuple[int, int]:

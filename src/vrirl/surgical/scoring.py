@@ -93,6 +93,7 @@ def policy_frames(
     beta: float,
     max_memory_mb: float | None,
     motion: Any = None,
+    q_out: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, float]:
     """Per-frame scores under the Boltzmann policy (eq. 9), in one pass over Q's chunks.
 
@@ -105,6 +106,7 @@ def policy_frames(
     taken action), ``rank int64 [M]`` (0: the most probable action), and the distances from
     ``z_obs`` to the most probable centroid and to the policy's mean centroid, ``[M]`` each,
     and the trial's ``beta_hat`` (``rationality_mle`` on the same Q; NaN when ``M = 0``).
+    ``q_out`` (a list) receives that Q, float64 ``[M, A]`` on the CPU.
     """
     n = len(actions)
     logp = torch.zeros(n)
@@ -131,6 +133,8 @@ def policy_frames(
         err_mean[sl] = (lp.exp() @ cent_d - z).norm(dim=1).cpu()
     log_pi0 = getattr(motion, "log_pi0", None)
     log_pi0 = None if log_pi0 is None else log_pi0.cpu()
+    if q_out is not None:
+        q_out.append(torch.cat(qs))
     beta_hat = rationality_mle(torch.cat(qs), actions.cpu(), log_pi0=log_pi0)
     return logp, rank, err_mode, err_mean, beta_hat
 
