@@ -34,7 +34,7 @@ from vrirl.surgical import SurgicalConfig, SurgicalModel, fit_action_space, tria
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-RECOVERY_MARGIN = 0.1  # nats per frame; measured 0.18-0.30 over seeds 0-2
+RECOVERY_MARGIN = 0.2  # nats per frame; measured 0.45-0.68 over seeds 0-2
 DT = 1.0 / 30.0
 FIELDS = ("pos", "vel", "ang_vel")
 
@@ -105,7 +105,15 @@ def tiny() -> tuple[SurgicalModel, list[Trial]]:
         g = t.gestures.copy()
         g[50:54] = 3  # four pairs per trial: under gesture_min_frames
         relabelled.append(dataclasses.replace(t, gestures=g))
-    model = _fit(relabelled, True, epochs=2, n_actions=6, hidden=(4,), gesture_min_frames=30)
+    model = _fit(
+        relabelled,
+        True,
+        epochs=2,
+        n_actions=6,
+        hidden=(4,),
+        gesture_min_frames=30,
+        gesture_holdout=0.0,
+    )
     return model, relabelled
 
 
@@ -169,8 +177,8 @@ def test_per_gesture_nll_equals_brute_force(tiny):
 
 
 def test_rewards_per_gesture_beat_a_single_reward_held_out():
-    trials = gesture_trials(6, seed=1)
-    train, test = trials[:4], trials[4:]
+    trials = gesture_trials(10, seed=1)
+    train, test = trials[:8], trials[8:]
     per = _fit(train, True, epochs=8, hidden=(16, 16), gesture_min_frames=50)
     single = _fit(train, False, epochs=16, hidden=(16, 16))
     nll_per = -torch.cat([per.trial_log_prob(t) for t in test]).mean().item()

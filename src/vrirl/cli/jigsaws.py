@@ -7,7 +7,9 @@
   reduced synthetic data to a temporary folder and runs end to end in a few minutes.
   Each finished fold is saved under ``folds/``; ``--resume DIR`` continues a killed
   evaluation from them (``vrirl.experiments.fold_cache``).
-- ``vrirl jigsaws score --model DIR --root DIR`` scores trials with a saved expert model.
+- ``vrirl jigsaws score --model DIR --root DIR`` scores trials with a saved expert model;
+  a model fit with ``--per-gesture`` (rewards per gesture) needs every scored trial's
+  transcription, and names the file that is missing.
 """
 
 from __future__ import annotations

@@ -117,6 +117,10 @@ class SurgicalConfig:
     gesture_min_frames: int = 100
     """A gesture gets its own VR function when the training trials hold at least this many
     of its (state, action) pairs; rarer gestures fall back to the shared one."""
+    gesture_holdout: float = 0.25
+    """Fraction of a gesture's training trials held out to early-stop its VR function, which
+    starts from the shared one: it ends at its best held-out point, the start included
+    (0: fixed epochs)."""
     kmeans_batch: int = 4096
     """Mini-batch size of the k-means clustering."""
     seed: int = 0
@@ -136,6 +140,10 @@ class SurgicalConfig:
             raise ValueError(f"motion: expected one of {SURGICAL_MOTIONS}, got {self.motion!r}")
         self.fixed_beta = bool(self.fixed_beta)
         self.per_gesture = bool(self.per_gesture)
+        if not 0.0 <= self.gesture_holdout < 1.0:
+            raise ValueError(
+                f"gesture_holdout: expected a fraction in [0, 1), got {self.gesture_holdout!r}"
+            )
         if not 0.0 < self.alarm_quantile < 1.0:
             raise ValueError(
                 f"alarm_quantile: expected a fraction in (0, 1), got {self.alarm_quantile!r}"
@@ -153,7 +161,7 @@ class SurgicalConfig:
         return StateSpec(self.manipulators, self.fields)
 
 
-_PER_GESTURE = ("per_gesture", "gesture_min_frames")
+_PER_GESTURE = ("per_gesture", "gesture_min_frames", "gesture_holdout")
 
 
 def config_dict(cfg: SurgicalConfig) -> dict[str, Any]:

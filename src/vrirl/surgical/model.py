@@ -246,14 +246,19 @@ class SurgicalModel:
         callback: Callable[[dict[str, Any]], None] | None,
     ) -> FitResult:
         """Gesture k's VR function: eqs. 9, 11 on the pairs labelled k (one sequence per
-        trial, so a hold-out keeps trials apart), starting from the shared f and b."""
+        trial, so a hold-out keeps trials apart), starting from the shared f and b and
+        early-stopped on ``config.gesture_holdout`` of those trials: it keeps the best
+        held-out parameters, the shared f's included (which saw those trials, so the
+        choice leans toward the shared f)."""
         cfg = self.config
         sel = [torch.as_tensor(g == k) for g in gestures]
         xs = [x[m] for x, m in zip(states, sel, strict=True) if bool(m.any())]
         acts = [a[m] for a, m in zip(actions, sel, strict=True) if bool(m.any())]
         head = self._new_vr()
         head.load_state_dict(self.vr.state_dict())
-        batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), cfg.holdout, cfg.batch_size)
+        # A hold-out needs two trials at least (one to fit, one to judge).
+        holdout = cfg.gesture_holdout if len(acts) > 1 else 0.0
+        batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), holdout, cfg.batch_size)
         result = fit_irl_continuous(
             head,
             xs,
@@ -262,7 +267,7 @@ class SurgicalModel:
             steps=cfg.epochs * per_epoch,
             lr=cfg.lr,
             batch_size=batch,
-            holdout=cfg.holdout,
+            holdout=holdout,
             eval_every=per_epoch,
             seed=cfg.seed,
             callback=callback,
