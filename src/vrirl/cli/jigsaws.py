@@ -340,12 +340,12 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
                         f"{s[f'{scheme}_gesture_micro']:.3f} / {s[f'{scheme}_gesture_macro']:.3f}",
                     )
                 )
-        held = run.metrics["tasks"][task].get("gestures", {}).get("held_out")
-        if held is not None:
+        experts = run.metrics["tasks"][task].get("gestures", {}).get("by_skill", {}).get("E")
+        if experts is not None:
             rows.append(
                 (
-                    f"{task} held-out NLL/frame per gesture vs single reward",
-                    f"{held['nll']:.3f} vs {held['nll_single']:.3f}",
+                    f"{task} held-out experts' NLL/frame, per gesture vs single reward",
+                    f"{experts['nll']:.3f} vs {experts['nll_single']:.3f}",
                 )
             )
     rows += [
@@ -471,11 +471,12 @@ def _gestures_md(tm: dict[str, Any]) -> list[str]:
     g = tm.get("gestures")
     if not g:
         return []
-    held = g["held_out"]
+    held, experts = g["held_out"], g["by_skill"].get("E", {})
     lines = [
         "",
-        f"Rewards per gesture ({', '.join(g['vocabulary'])}): held-out NLL/frame "
-        f"{_num(held['nll'])} vs {_num(held['nll_single'])} for the single reward",
+        f"Rewards per gesture ({', '.join(g['vocabulary'])}): held-out experts' NLL/frame "
+        f"{_num(experts.get('nll'))} vs {_num(experts.get('nll_single'))} for the single "
+        f"reward; every held-out trial {_num(held['nll'])} vs {_num(held['nll_single'])}",
         "",
         "| gesture | own reward | frames | NLL/frame | single-reward NLL | gain E | gain N |",
         "|---|---|---|---|---|---|---|",

@@ -158,11 +158,13 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
     if not g:
         return ""
     held = g.get("held_out", {})
+    experts = g.get("by_skill", {}).get("E", {})
     lead = (
         f"<p>One VR function per gesture ({html.escape(', '.join(g.get('vocabulary', [])))}"
-        "; other frames: the shared one). Held-out NLL per frame "
-        f"{_num(held.get('nll'))} against {_num(held.get('nll_single'))} for the single "
-        f"reward (gain {_num(held.get('nll_gain_single'))} nats/frame).</p>"
+        "; other frames: the shared one). Held-out experts' NLL per frame "
+        f"{_num(experts.get('nll'))} against {_num(experts.get('nll_single'))} for the single "
+        f"reward (gain {_num(experts.get('nll_gain_single'))} nats/frame); every held-out "
+        f"trial: {_num(held.get('nll'))} against {_num(held.get('nll_single'))}.</p>"
     )
     skills = ("E", "I", "N")
     rows = []
