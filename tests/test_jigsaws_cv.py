@@ -200,12 +200,15 @@ def test_features_do_not_depend_on_the_trials_own_label(trials, monkeypatch):
 # Macro accuracy (mean recall over N, I, E) of a classifier whose predictions do not depend
 # on the labels is 1/3 in expectation whatever the class sizes (the recalls sum to one);
 # leave-one-user-out's known negative bias under the null (holding out a user thins its
-# class in training) pulls it lower. The band: the mean over the permutations at most
-# CHANCE + 0.1, none above 0.5; the true labels (the control) at least CONTROL. On the
-# synthetic data, where skill is goal-directedness alone (matched action frequencies), the
-# tiny problem here (scale 0.05, 12 actions, 4 epochs) gives the control 0.50 against a
-# null of 0.13-0.20; at the --synthetic preset the control is 0.60-0.90.
+# class in training) pulls it lower, and a leak would push it up. The band: every
+# permutation at most NULL_MAX, their mean at most CHANCE; the true labels (the control) at
+# least CONTROL, above every null value the band accepts, so that a pipeline that cannot
+# classify fails the control instead of passing the null trivially. On the synthetic data,
+# where skill is goal-directedness alone (matched action frequencies), the tiny problem
+# here (scale 0.05, 12 actions, 4 epochs) gives the control 0.53 against a null of 0.12,
+# 0.17, 0.20 and 0.22; at the --synthetic preset the control is 0.63-0.93.
 CONTROL = 0.45
+NULL_MAX = 0.40
 CHANCE = 1.0 / 3.0
 N_PERMUTATIONS = 4
 
@@ -236,5 +239,5 @@ def test_user_out_accuracy_falls_to_chance_with_labels_permuted_among_users():
     control = macro(skills)
     null = [macro(p) for p in _permutations(users, skills, N_PERMUTATIONS, seed=0)]
     assert control >= CONTROL, (control, null)
-    assert np.mean(null) <= CHANCE + 0.1, null
-    assert max(null) <= 0.5, null
+    assert max(null) <= NULL_MAX, null
+    assert np.mean(null) <= CHANCE, null

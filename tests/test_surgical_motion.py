@@ -18,6 +18,7 @@ import torch
 import vrirl.experiments.jigsaws as jig
 import vrirl.surgical.model as surgical_model
 from vrirl.datasets.synthetic import make_synthetic_jigsaws
+from vrirl.demos import holdout_mask
 from vrirl.equations import frequency_log_prob
 from vrirl.surgical import SurgicalConfig, SurgicalModel
 
@@ -93,3 +94,41 @@ def test_learned_beta_is_saved_and_scores_are_reproduced(trials, tmp_path):
     after = loaded.score(novice, ks=(1,))
     np.testing.assert_allclose(after.logp, before.logp, rtol=1e-5, atol=1e-5)
     assert after.beta_hat == pytest.approx(before.beta_hat, rel=1e-4)
+
+
+def _experts_model(trials: list, **kw: Any) -> tuple[SurgicalModel, list]:
+    experts = [t for t in trials if t.skill == "E"]
+    space = jig.fit_action_space(
+        [jig.trial_accelerations(t, _config().spec) for t in experts], 12, seed=0
+    )
+    return SurgicalModel.build(_config(**kw), experts, space), experts
+
+
+def test_learning_curve_points_are_scored_at_the_b_being_fit(trials):
+    # The curves' last point and the fitted model's own NLL are the same parameters and b;
+    # scored at the starting b = 1 instead (the defect this pins) they differ (by 3 nats per
+    # frame for novices at the --synthetic preset).
+    model, experts = _experts_model(trials, epochs=2)
+    novice = next(t for t in trials if t.skill == "N")
+    result = model.fit(experts, eval_fn=jig._eval_fn([novice]))
+    assert model.beta != pytest.approx(1.0, rel=0.05)
+    last = result.history[-1][f"nll:{novice.name}"]
+    assert last == pytest.approx(float(-model.log_prob(*model.pairs(novice)).mean()), rel=1e-5)
+
+
+def test_with_a_holdout_b_is_the_held_out_trials_maximum_likelihood(trials):
+    model, experts = _experts_model(trials, epochs=2, holdout=0.5)
+    model.fit(experts)
+    mask = holdout_mask(torch.arange(len(experts)), 0.5, 0).tolist()
+    held = [t for t, h in zip(experts, mask, strict=True) if h]
+    assert 0 < len(held) < len(experts)
+    pairs = [model.pairs(t) for t in held]
+
+    def nll(beta: float) -> float:
+        model.beta = beta
+        return float(torch.cat([-model.log_prob(x, a) for x, a in pairs]).mean())
+
+    b = model.beta
+    assert b > 0
+    # A 1-D convex optimum: moving b either way raises the held-out trials' NLL.
+    assert nll(b) < nll(0.8 * b) and nll(b) < nll(1.25 * b)

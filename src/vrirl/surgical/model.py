@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from vrirl.datasets.jigsaws import Trial
+from vrirl.demos import holdout_mask
 from vrirl.fit import fit_irl_continuous
 from vrirl.motion import Boltzmann, MotionModel, Reference
 from vrirl.result import FitResult
@@ -28,6 +29,7 @@ from vrirl.surgical.scoring import (
     TrialScore,
     alarm_threshold,
     baseline_log_prob,
+    pooled_rationality,
     score_frames,
     taken_log_prob,
 )
@@ -35,6 +37,8 @@ from vrirl.surgical.state import trial_pairs
 from vrirl.vr import VRModel
 
 __all__ = ["SurgicalModel", "epoch_schedule"]
+
+_BETA_FLOOR = 1e-6
 
 
 class SurgicalModel:
@@ -139,24 +143,35 @@ class SurgicalModel:
 
         Runs ``config.epochs`` passes of ``config.batch_size`` frames under ``motion(fit=
         True)``; ``eval_fn(self)`` is merged into a history row every ``eval_every_epochs``
-        epochs (rows also carry ``epoch``). With ``config.learn_beta`` the fitted b becomes
-        ``self.beta``. Afterwards the alarm threshold is set to ``config.alarm_quantile`` of
-        the training frames' log-likelihoods.
+        epochs (rows also carry ``epoch``), at the b being fit. With ``config.learn_beta`` the
+        fitted b becomes ``self.beta``; with a hold-out (``config.holdout``) b is then re-fit
+        on the held-out trials alone, Q fixed (``_calibrate_beta``). Afterwards the alarm
+        threshold is set to ``config.alarm_quantile`` of the training frames'
+        log-likelihoods.
         """
         cfg = self.config
         states, actions = self._training_pairs(trials)
         batch, per_epoch = epoch_schedule(sum(len(a) for a in actions), cfg.holdout, cfg.batch_size)
-        wrapped = None if eval_fn is None else (lambda _vr: eval_fn(self))
+        motion = self.motion(fit=True)
+
+        def wrapped(_vr: VRModel) -> dict[str, Any]:
+            # Evaluate at the b being fit now (self.beta is the starting one until the end).
+            start, self.beta = self.beta, float(getattr(motion, "beta", self.beta))
+            try:
+                return eval_fn(self) if eval_fn is not None else {}
+            finally:
+                self.beta = start
+
         result = fit_irl_continuous(
             self.vr,
             states,
             actions,
-            motion=self.motion(fit=True),
+            motion=motion,
             steps=cfg.epochs * per_epoch,
             lr=cfg.lr,
             batch_size=batch,
             holdout=cfg.holdout,
-            eval_fn=wrapped,
+            eval_fn=None if eval_fn is None else wrapped,
             eval_every=per_epoch * max(1, int(eval_every_epochs)),
             seed=cfg.seed,
             callback=callback,
@@ -164,9 +179,33 @@ class SurgicalModel:
         )
         if cfg.learn_beta:
             self.beta = float(result.motion.beta)
+            self._calibrate_beta(states, actions)
         logp = torch.cat([self.log_prob(x, a) for x, a in zip(states, actions, strict=True)])
         self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
         return result
+
+    def _calibrate_beta(self, states: list[torch.Tensor], actions: list[torch.Tensor]) -> None:
+        """With a hold-out, b re-fit on the held-out trajectories with Q fixed
+        (``pooled_rationality``): the b that trials f never saw support. The training
+        frames' b is larger, since f partly memorises its own trials, and it is the
+        unseen operators' trials that the model scores. The fit's own draw of held-out
+        trajectories (``vrirl.demos.holdout_mask``, one group per trajectory)."""
+        mask = holdout_mask(torch.arange(len(actions)), self.config.holdout, self.config.seed)
+        if mask is None:
+            return
+        held = [i for i, h in enumerate(mask.tolist()) if h]
+        log_pi0 = getattr(self.motion(), "log_pi0", None)
+        beta = pooled_rationality(
+            self.vr,
+            [states[i] for i in held],
+            [actions[i] for i in held],
+            self.config.max_memory_mb,
+            log_pi0,
+        )
+        if math.isfinite(beta):
+            # b = 0 (Q explains no held-out action beyond pi0) is kept just above 0, where
+            # the motion model is pi0 itself to float precision.
+            self.beta = max(beta, _BETA_FLOOR)
 
     def _training_pairs(
         self, trials: Sequence[Trial]

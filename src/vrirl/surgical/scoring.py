@@ -30,6 +30,7 @@ __all__ = [
     "alarm_threshold",
     "baseline_log_prob",
     "policy_frames",
+    "pooled_rationality",
     "score_frames",
     "summarise",
     "taken_log_prob",
@@ -77,6 +78,26 @@ def taken_log_prob(
     return log_prob_actions(
         vr, states, actions, beta, max_memory_mb=max_memory_mb, motion=motion
     ).cpu()
+
+
+def pooled_rationality(
+    vr: VRModel,
+    states: Sequence[torch.Tensor],
+    actions: Sequence[torch.Tensor],
+    max_memory_mb: float | None,
+    log_pi0: torch.Tensor | None = None,
+) -> float:
+    """One inverse temperature for several trajectories: ``rationality_mle`` on their
+    pooled Q (``states[i] [T_i, d]``, ``actions[i] int64 [T_i]``), with the reference
+    measure ``log_pi0 [A]`` where given. NaN without frames."""
+    qs, acts = [], []
+    for x, a in zip(states, actions, strict=True):
+        qs += [q.detach().double().cpu() for _, q in iter_q(vr, x, max_memory_mb=max_memory_mb)]
+        acts.append(a.cpu())
+    if not qs:
+        return math.nan
+    prior = None if log_pi0 is None else log_pi0.cpu()
+    return rationality_mle(torch.cat(qs), torch.cat(acts), log_pi0=prior)
 
 
 def alarm_threshold(logp: torch.Tensor, quantile: float) -> float:
