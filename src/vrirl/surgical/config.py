@@ -91,9 +91,14 @@ class SurgicalConfig:
     """Adam learning rate (cosine-decayed to a tenth)."""
     holdout: float = field(
         default=0.0,
-        metadata=option("fraction of training trials for early stopping", parse=fraction),
+        metadata=option(
+            "fraction of training trials held out for early stopping and, with a learned b, "
+            "to re-fit b on",
+            parse=fraction,
+        ),
     )
-    """Fraction of training trials held out for early stopping (0: fixed epochs)."""
+    """Fraction of training trials held out for early stopping (0: fixed epochs); with a
+    learned b, b is then re-fit on them with Q fixed (``SurgicalModel.fit``)."""
     max_memory_mb: float = field(
         default=1024.0,
         metadata=option("memory bound of one update in MiB", parse=positive_float),
