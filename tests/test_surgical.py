@@ -147,3 +147,19 @@ def test_fit_score_and_round_trip(trials, tmp_path):
     np.testing.assert_allclose(back.score(trials[0]).logp, s.logp, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="saved surgical model"):
         SurgicalModel.load(tmp_path)
+    # A changed number in either file (here the alarm threshold, then a weight), saved
+    # without a new digest, is refused by name rather than loaded as a different model.
+    for name, key in (("pipeline.pt", "alarm_threshold"), ("model.pt", "state_dict")):
+        path = tmp_path / "m" / name
+        intact = path.read_bytes()
+        payload = torch.load(path, weights_only=True)
+        if key == "state_dict":
+            first = next(iter(payload[key]))
+            payload[key][first] = payload[key][first] + 1e-3
+        else:
+            payload[key] += 1.0
+        torch.save(payload, path)
+        with pytest.raises(ValueError, match=f"{name}: truncated or corrupt"):
+            SurgicalModel.load(tmp_path / "m", device="cpu")
+        path.write_bytes(intact)
+    SurgicalModel.load(tmp_path / "m", device="cpu")

@@ -79,7 +79,8 @@ def test_v1_model_saves_back_in_the_same_format(tmp_path):
     model.save(tmp_path / "again")
     old = torch.load(SAVED / "pipeline.pt", map_location="cpu", weights_only=True)
     new = torch.load(tmp_path / "again" / "pipeline.pt", map_location="cpu", weights_only=True)
-    assert list(new) == list(old)
+    # The same keys, plus the digest of the contents that files now carry.
+    assert list(new) == [*old, "digest"]
     # The config now also names the motion settings the file was fit with (read as eq. 9
     # at a fixed b); nothing else changes.
     implied = {"motion": "boltzmann", "fixed_beta": True}

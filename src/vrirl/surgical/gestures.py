@@ -38,9 +38,8 @@ import torch
 
 from vrirl.datasets.jigsaws import Trial
 from vrirl.equations import gather, rationality_mle
-from vrirl.report import atomic_torch_save
 from vrirl.surgical.actions import ActionSpace
-from vrirl.surgical.persistence import _read
+from vrirl.surgical.persistence import read_payload, write_payload
 from vrirl.surgical.scoring import TrialScore, policy_frames, summarise, taken_log_prob
 from vrirl.vr import VRModel
 
@@ -235,7 +234,7 @@ def save_heads(directory: str | Path, betas: Mapping[int, float], heads: Mapping
             {n: t.detach().cpu() for n, t in heads[k].state_dict().items()} for k in order
         ],
     }
-    atomic_torch_save(payload, Path(directory) / FILE)
+    write_payload(payload, Path(directory) / FILE)
 
 
 def load_heads(directory: str | Path) -> dict[int, tuple[float, dict[str, torch.Tensor]]]:
@@ -244,7 +243,7 @@ def load_heads(directory: str | Path) -> dict[int, tuple[float, dict[str, torch.
     path = Path(directory) / FILE
     if not path.is_file():
         raise ValueError(f"{path}: missing (the pipeline was saved with per_gesture on)")
-    payload = _read(path)
+    payload = read_payload(path)
     keys = ("gestures", "beta", "state_dicts")
     if (
         not isinstance(payload, dict)

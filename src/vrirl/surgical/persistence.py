@@ -5,7 +5,10 @@ The folder holds ``model.pt`` (the VR function's parameters, ``vrirl.VRModel/1``
 feature scaling, the baseline counts, the alarm threshold and ``meta``) and
 ``pipeline.json`` (the same settings, readable). Both ``.pt`` files hold plain containers,
 numbers and tensors only and are read with ``weights_only=True``: no class path is stored,
-so moving a class cannot break a saved model.
+so moving a class cannot break a saved model. Each ``.pt`` file carries the SHA-256 digest of
+its contents (``vrirl.checkpoint.content_digest``), checked on reading, so a flipped bit
+or a truncated tensor is an error naming the file rather than a silently different model
+(folders saved before digests existed have none and still load).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.checkpoint import content_digest, digest_intact
 from vrirl.report import atomic_torch_save, atomic_write_json
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig, config_dict
@@ -67,7 +71,7 @@ def save_pipeline(directory: str | Path, saved: SavedPipeline, vr: VRModel) -> P
     }
     if saved.beta is not None:
         payload["beta"] = float(saved.beta)
-    atomic_torch_save(payload, directory / "pipeline.pt")
+    write_payload(payload, directory / "pipeline.pt")
     info = {
         "format": FORMAT,
         "config": config_dict(saved.config),
@@ -93,7 +97,7 @@ def load_pipeline(
         raise ValueError(
             f"{directory}: not a saved surgical model (needs pipeline.pt and model.pt)"
         )
-    payload = _read(path)
+    payload = read_payload(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a vrirl surgical model")
     missing = sorted(_KEYS - set(payload))
@@ -120,7 +124,7 @@ def load_pipeline(
         meta=dict(payload.get("meta") or {}),
         beta=None if payload.get("beta") is None else float(payload["beta"]),
     )
-    state = _read(directory / "model.pt")
+    state = read_payload(directory / "model.pt")
     if not isinstance(state, dict) or not isinstance(state.get("state_dict"), dict):
         raise ValueError(f"{directory / 'model.pt'}: not a vrirl model file")
     return saved, state["state_dict"]
@@ -138,10 +142,22 @@ _KEYS = {
 }
 
 
-def _read(path: Path) -> Any:
-    """``torch.load`` without unpickling code; a one-line ``ValueError`` naming ``path``."""
+def write_payload(payload: dict[str, Any], path: Path) -> None:
+    """Save ``payload`` (plain containers, numbers, tensors) atomically at ``path``, with
+    the digest of its contents under ``"digest"``."""
+    atomic_torch_save(payload | {"digest": content_digest(payload)}, path)
+
+
+def read_payload(path: Path) -> Any:
+    """``torch.load`` without unpickling code, its digest checked (and removed) when it has
+    one; a one-line ``ValueError`` naming ``path`` for an unreadable or corrupt file."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not readable ({reason})") from exc
+    if isinstance(payload, dict) and not digest_intact(payload):
+        raise ValueError(
+            f"{path}: truncated or corrupt (its contents do not match the digest saved with them)"
+        )
+    return payload
