@@ -113,6 +113,39 @@ def test_chunked_gradient_equals_full_batch(activation, materialise):
         torch.testing.assert_close(g, ref, atol=1e-6, rtol=1e-4)
 
 
+@pytest.mark.parametrize("activation", ["tanh", "silu"])
+@pytest.mark.parametrize(("hidden", "tile_rows"), [((16, 8), 11), ((16, 8), 100), ((12,), 23)])
+def test_fused_reference_with_learned_beta_equals_autograd(activation, hidden, tile_rows):
+    """The fused kernel under pi0 exp(b Q) (eq. 9 against a reference measure), b learned:
+    its loss, mean Q, mean Q^2 and gradients (f's and log b's) equal the materialised
+    likelihood's under autograd, whether tiles split a frame's actions (11 < A) or hold
+    several frames (100 > A)."""
+    from vrirl.motion import Reference
+
+    mdp = _affine(4)
+    x, a = torch.randn(19, D), torch.randint(A, (19,))
+    counts = torch.bincount(a, minlength=A)
+    start = _model(mdp, hidden, activation).state_dict()
+    out = []
+    for materialise in (False, True):
+        model = _model(mdp, hidden, activation)
+        model.load_state_dict(start)
+        mot = Reference.from_counts(counts, beta=1.3, learn_beta=True)
+        plan = memory_plan(model, chunk_frames=6, tile_rows=tile_rows, materialise=materialise)
+        assert plan.factored is not materialise
+        q_sq: list[float] = []
+        loss, q_mean = nll_backward(model, x, a, motion=mot, plan=plan, q_sq=q_sq)
+        out.append((loss, q_mean, q_sq[0], _grads(model), mot.log_beta.grad.clone()))
+    (loss, q_mean, q_sq, grads, g_beta), ref = out
+    assert loss == pytest.approx(ref[0], rel=1e-5)
+    assert q_mean == pytest.approx(ref[1], rel=1e-4, abs=1e-6)
+    assert q_sq == pytest.approx(ref[2], rel=1e-5)
+    assert abs(float(g_beta)) > 1e-4  # b's gradient is not trivially zero here
+    torch.testing.assert_close(g_beta, ref[4], atol=1e-6, rtol=1e-4)
+    for g, r in zip(grads, ref[3], strict=True):
+        torch.testing.assert_close(g, r, atol=1e-6, rtol=1e-4)
+
+
 def test_recomputing_q_backward_equals_autograd():
     """Gradients through continuous_q's tiled recomputation (any loss of Q) are exact."""
     mdp = _affine(2)

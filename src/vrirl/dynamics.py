@@ -39,7 +39,12 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from vrirl.equations import boltzmann_log_prob, expectation, taken_log_prob
+from vrirl.equations import (
+    boltzmann_log_prob,
+    expectation,
+    reference_log_prob,
+    taken_log_prob,
+)
 from vrirl.mdp import AffineDynamics
 
 __all__ = [
@@ -49,6 +54,7 @@ __all__ = [
     "StepModel",
     "as_state_tensor",
     "continuous_q",
+    "drifts",
     "factored_nll",
     "factored_q",
     "iter_q",
@@ -240,7 +246,7 @@ def memory_plan(
     n_actions = int(mdp.n_actions)
     if tile_rows is None:
         # Cache-sized tiles on CPU, large ones on a GPU; at most half the budget either way.
-        tile_rows = 4096 if model.device.type == "cpu" else 1 << 18
+        tile_rows = 2048 if model.device.type == "cpu" else 1 << 18
         row_bytes = (sum(widths) + 2 * max(widths)) * _F32
         tile_rows = min(tile_rows, max(1, budget // (2 * row_bytes)))
     tile_rows = max(1, int(tile_rows))
@@ -427,13 +433,16 @@ def _generic_backward(
 
 
 class _FactoredNLL(torch.autograd.Function):
-    """Fused eq. 11 on the factored path: ``sum_t [logsumexp_a(b q[t, a]) - b q[t, a_t]]``.
+    """Fused eq. 11 on the factored path: ``sum_t [logsumexp_a(b q[t, a] + log pi0[a]) -
+    b q[t, a_t] - log pi0[a_t]]`` (``log pi0 = 0``: eq. 9 itself).
 
-    The gradient with respect to Q, ``b (softmax(b q) - onehot(a_t))``, is known as soon as
-    a tile of whole frames has its Q, so each tile is forwarded and backpropagated at once
-    and its gradients accumulated in the forward pass (the fused cross-entropy trick):
-    one pass over the ``[B, A, H]`` activations instead of a forward, a recomputed forward
-    and a backward. Returns the loss sum and the sum of Q (for centring, no gradient).
+    The gradient with respect to Q, ``b (softmax(b q + log pi0) - onehot(a_t))``, is known
+    as soon as a block of whole frames has its Q, so each block is forwarded and
+    backpropagated at once and its gradients accumulated in the forward pass (the fused
+    cross-entropy trick): one pass over the ``[B, A, H]`` activations instead of a forward,
+    a recomputed forward and a backward. The gradient with respect to b, ``sum_t (E_p[q_t]
+    - q[t, a_t])``, comes from the same softmax. Returns the loss sum, and the sums of Q
+    and Q^2 (for centring and Q's spread, no gradient).
     """
 
     @staticmethod
@@ -442,76 +451,172 @@ class _FactoredNLL(torch.autograd.Function):
         a: torch.Tensor,
         c: torch.Tensor,
         actions: torch.Tensor,
-        beta: float,
+        beta: torch.Tensor,
+        log_pi0: torch.Tensor | None,
         tile_rows: int,
         act: Any,
         *params: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        need = any(ctx.needs_input_grad[i] for i in (0, 1, *range(6, 6 + len(params))))
-        loss, q_sum, grads = _fused_nll(a, c, actions, beta, params, act, tile_rows, need)
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        need = any(ctx.needs_input_grad[i] for i in (0, 1, 3, *range(7, 7 + len(params))))
+        loss, q_sum, q2_sum, grads = _fused_nll(
+            a, c, actions, beta.detach(), log_pi0, params, act, tile_rows, need
+        )
         ctx.save_for_backward(*grads)
-        ctx.mark_non_differentiable(q_sum)
-        return loss, q_sum
+        ctx.mark_non_differentiable(q_sum, q2_sum)
+        return loss, q_sum, q2_sum
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, g_loss: torch.Tensor, _g_q: torch.Tensor) -> tuple[Any, ...]:
-        ga, gc, *gp = (g * g_loss for g in ctx.saved_tensors)
-        return (ga, gc, None, None, None, None, *gp)
+    def backward(ctx: Any, g_loss: torch.Tensor, *_: torch.Tensor) -> tuple[Any, ...]:
+        ga, gc, g_beta, *gp = (g * g_loss for g in ctx.saved_tensors)
+        return (ga, gc, None, g_beta, None, None, None, *gp)
 
 
 def _fused_nll(
     a: torch.Tensor,
     c: torch.Tensor,
     actions: torch.Tensor,
-    beta: float,
+    beta: torch.Tensor,
+    log_pi0: torch.Tensor | None,
     params: Sequence[torch.Tensor],
     act: Any,
     tile_rows: int,
     need_grad: bool,
-) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    n_frames, n_actions = a.shape[0], c.shape[0]
-    # Whole frames per tile: the softmax of a frame must be complete within its tile.
-    bf = max(1, tile_rows // n_actions)
-    tanh = isinstance(act, nn.Tanh)
-    loss = a.new_zeros(())
-    q_sum = a.new_zeros(())
-    ga, gc = torch.zeros_like(a), torch.zeros_like(c)
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The loop of ``_FactoredNLL``: blocks of whole frames, their Q, softmax and gradients.
+
+    Returns the loss, the sums of Q and Q^2, and the gradients ``[ga, gc, g_beta, *gp]``.
+    """
+    if isinstance(act, nn.Tanh):
+        return _fused_tanh_nll(a, c, actions, beta, log_pi0, params, tile_rows, need_grad)
+    n_frames = a.shape[0]
+    # Whole frames per block: the softmax of a frame must be complete within its block.
+    bf = max(1, tile_rows // c.shape[0])
+    loss, q_sum, q2_sum = a.new_zeros(()), a.new_zeros(()), a.new_zeros((), dtype=torch.float64)
+    ga, gc, g_beta = torch.zeros_like(a), torch.zeros_like(c), torch.zeros_like(beta)
     gp = [torch.zeros_like(p) for p in params]
     for i in range(0, n_frames, bf):
         fs = slice(i, min(i + bf, n_frames))
         rows = torch.arange(fs.stop - fs.start, device=a.device)
-        taken = actions[fs]
-        if tanh or not need_grad:
-            with torch.no_grad():
-                z1 = torch.add(a[fs, None, :], c[None, :, :])
-                shape = z1.shape
-                q, hs = _rest_forward(z1.view(-1, shape[-1]), params, _tanh_ if tanh else act)
-                q = q.view(shape[:2])
-                logp = boltzmann_log_prob(q, beta)
-                loss -= logp[rows, taken].sum()
-                q_sum += q.sum()
-                if need_grad:
-                    gq = logp.exp_().mul_(beta)
-                    gq[rows, taken] -= beta
-                    _tanh_tile_backward(hs, params, gq.view(-1), shape, ga[fs], gc, gp)
-            continue
         with torch.enable_grad():
-            a_t = a[fs].detach().requires_grad_()
-            c_t = c.detach().requires_grad_()
-            p_t = [p.detach().requires_grad_() for p in params]
+            a_t = a[fs].detach().requires_grad_(need_grad)
+            c_t = c.detach().requires_grad_(need_grad)
+            b_t = beta.detach().requires_grad_(need_grad)
+            p_t = [p.detach().requires_grad_(need_grad) for p in params]
             z1 = a_t[:, None, :] + c_t[None, :, :]
             q, _ = _rest_forward(z1.reshape(-1, z1.shape[-1]), p_t, act)
             q = q.view(z1.shape[:2])
-            nll = -boltzmann_log_prob(q, beta)[rows, taken].sum()
-            grads = torch.autograd.grad(nll, [a_t, c_t, *p_t])
+            nll = -reference_log_prob(q, b_t, log_pi0)[rows, actions[fs]].sum()
+            if need_grad:
+                grads = torch.autograd.grad(nll, [a_t, c_t, b_t, *p_t])
+                ga[fs] += grads[0]
+                gc += grads[1]
+                g_beta += grads[2]
+                for acc, g in zip(gp, grads[3:], strict=True):
+                    acc += g
         loss += nll.detach()
-        q_sum += q.detach().sum()
-        ga[fs] += grads[0]
-        gc += grads[1]
-        for acc, g in zip(gp, grads[2:], strict=True):
-            acc += g
-    return loss, q_sum, [ga, gc, *gp]
+        q = q.detach()
+        q_sum += q.sum()
+        q2_sum += q.double().square().sum()
+    return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
+
+
+def _fused_tanh_nll(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    actions: torch.Tensor,
+    beta: torch.Tensor,
+    log_pi0: torch.Tensor | None,
+    params: Sequence[torch.Tensor],
+    tile_rows: int,
+    need_grad: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """``_fused_nll`` for tanh networks by hand, in preallocated buffers.
+
+    A block is as many whole frames as fit ``tile_rows`` (pairs), or one frame of many
+    actions; it goes through the network in tiles of at most ``tile_rows`` pairs whose
+    hidden outputs are kept in the block's buffers (``[pairs, H]`` per layer), then the
+    block's softmax gives ``dL/dQ`` and the same tiles are backpropagated from the kept
+    outputs (``d tanh = 1 - h^2``). Every product writes into a buffer (``out=``) and every
+    elementwise step runs in place on a tile small enough to stay in cache: the tile loop
+    then costs little beyond its three matrix products per pair (the second layer forward,
+    its input gradient and its weight gradient).
+    """
+    n_frames, n_actions = a.shape[0], c.shape[0]
+    bf = max(1, tile_rows // n_actions)  # frames per block
+    af = n_actions if bf > 1 else min(n_actions, tile_rows)  # actions per tile
+    n_hidden = len(params) // 2 - 1
+    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    block = min(bf, n_frames) * n_actions
+    hs = [a.new_empty(block, w) for w in widths]
+    tile = min(block, bf * af)
+    gh = [a.new_empty(tile * max(widths)) for _ in range(2)]  # gradient workspaces
+    q_blk = a.new_empty(block)
+    tanh_bw = torch.ops.aten.tanh_backward.grad_input
+    # Q^2 is summed in float64 across blocks: Q's spread is a difference of two means.
+    loss, q_sum, q2_sum = a.new_zeros(()), a.new_zeros(()), a.new_zeros((), dtype=torch.float64)
+    ga, gc, g_beta = torch.zeros_like(a), torch.zeros_like(c), torch.zeros_like(beta)
+    gp = [torch.zeros_like(p) for p in params]
+    w_out, b_out = params[-2][0], params[-1]
+    with torch.no_grad():
+        for i in range(0, n_frames, bf):
+            fs = slice(i, min(i + bf, n_frames))
+            nf = fs.stop - fs.start
+            tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
+            # Forward: each tile's hidden outputs into the block's buffers, Q into q_blk.
+            for as_ in tiles:
+                rows = as_ if nf == 1 else slice(0, nf * n_actions)
+                na = as_.stop - as_.start
+                z1 = hs[0][rows]
+                torch.add(a[fs, None, :], c[None, as_, :], out=z1.view(nf, na, -1))
+                z1.tanh_()
+                for k in range(n_hidden):
+                    h_next = hs[k + 1][rows]
+                    torch.addmm(params[2 * k + 1], hs[k][rows], params[2 * k].T, out=h_next)
+                    h_next.tanh_()
+                # Q while the tile's last hidden output is still in cache.
+                torch.addmv(b_out, hs[-1][rows], w_out, out=q_blk[rows])
+            n_rows = nf * n_actions
+            q_flat = q_blk[:n_rows]
+            q = q_flat.view(nf, n_actions)
+            logp = reference_log_prob(q, beta, log_pi0)
+            rows_idx = torch.arange(nf, device=a.device)
+            taken = actions[fs]
+            loss -= logp[rows_idx, taken].sum()
+            q_sum += q.sum()
+            q2_sum += torch.dot(q_flat, q_flat)
+            if not need_grad:
+                continue
+            p = logp.exp_()
+            q_taken = q[rows_idx, taken]
+            # d/db of eq. 11: sum_t (E_p[q_t] - q[t, a_t]).
+            g_beta += torch.dot(p.view(-1), q_flat) - q_taken.sum()
+            gq = p.mul_(beta)
+            gq[rows_idx, taken] -= beta
+            gq_flat = gq.view(-1)
+            gp[-1] += gq_flat.sum()
+            # Backward, tile by tile, from the kept outputs.
+            for as_ in tiles:
+                rows = as_ if nf == 1 else slice(0, n_rows)
+                na = as_.stop - as_.start
+                g = gq_flat[rows]
+                n = g.shape[0]
+                gp[-2][0].addmv_(hs[-1][rows].T, g)
+                gz = gh[0][: n * widths[-1]].view(n, -1)
+                torch.outer(g, w_out, out=gz)
+                tanh_bw(gz, hs[-1][rows], grad_input=gz)
+                for k in range(n_hidden - 1, -1, -1):
+                    gp[2 * k].addmm_(gz.T, hs[k][rows])
+                    gp[2 * k + 1] += gz.sum(0)
+                    g_prev = gh[(n_hidden - k) % 2][: n * widths[k]].view(n, -1)
+                    torch.mm(gz, params[2 * k], out=g_prev)
+                    tanh_bw(g_prev, hs[k][rows], grad_input=g_prev)
+                    gz = g_prev
+                gz1 = gz.view(nf, na, -1)
+                ga[fs] += gz1.sum(1)
+                # One frame per block (many actions) is the common case: no reduction.
+                gc[as_] += gz1[0] if nf == 1 else gz1.sum(0)
+    return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
 
 
 def _split_net(model: Any) -> tuple[nn.Linear, Callable[[torch.Tensor], torch.Tensor], list]:
@@ -522,17 +627,21 @@ def _split_net(model: Any) -> tuple[nn.Linear, Callable[[torch.Tensor], torch.Te
     return first, act, rest
 
 
-def factored_q(model: Any, x: torch.Tensor, tile_rows: int = 4096) -> torch.Tensor:
+def factored_q(
+    model: Any, x: torch.Tensor, tile_rows: int = 4096, *, drift: torch.Tensor | None = None
+) -> torch.Tensor:
     """Eq. 6 for affine dynamics without materialising successors -> ``[B, A]``.
 
     ``h1 = W1 (g(x) - mu)/sigma + b1`` once per frame ``[B, H]`` plus ``W1 (G u_a)/sigma``
     once per call ``[A, H]``, broadcast to ``[B, A, H]`` one tile of ``tile_rows`` pairs at
     a time; the backward pass recomputes each tile (``_FactoredMLP``), so memory is the
-    ``[B, A]`` output plus one tile.
+    ``[B, A]`` output plus one tile. ``drift``: ``g(x) [B, d]`` when the caller has it
+    (a fit computes it once per frame, not once per update).
     """
     mdp, net = model.mdp, model.f_net
     first, act, rest = _split_net(model)
-    a = first((mdp.drift(x) - net.mean) / net.std)  # [B, H1], bias included
+    g = mdp.drift(x) if drift is None else drift
+    a = first((g - net.mean) / net.std)  # [B, H1], bias included
     c = (mdp.offsets() / net.std) @ first.weight.T  # [A, H1]: the offset carries no bias
     if act is None:  # linear f: Q is the sum of the two parts
         return a + c.T
@@ -544,25 +653,39 @@ def factored_nll(
     model: Any,
     x: torch.Tensor,
     actions: torch.Tensor,
-    beta: float = 1.0,
+    beta: float | torch.Tensor = 1.0,
     tile_rows: int = 4096,
+    *,
+    log_pi0: torch.Tensor | None = None,
+    q_sq: list[float] | None = None,
+    drift: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eq. 11 summed over frames, ``-sum_t log softmax_a(beta Q)[a_t]``, and ``sum Q``.
+    """Eq. 11 summed over frames, ``-sum_t log softmax_a(beta Q + log pi0)[a_t]``, and ``sum Q``.
 
     The affine fast path of ``factored_q`` fused with the likelihood (``_FactoredNLL``):
-    every tile holds whole frames, is forwarded and backpropagated once, and its gradient
-    is accumulated during the forward pass. The loss carries autograd to the first layer
-    and the rest of the network; ``sum Q`` is a plain number for centring.
+    every block holds whole frames, is forwarded and backpropagated once, and its gradient
+    is accumulated during the forward pass. The loss carries autograd to the first layer,
+    the rest of the network and ``beta`` when it is a tensor that requires grad (a learned
+    b); ``sum Q`` is a plain number for centring. ``log_pi0 [A]``: a reference measure
+    (``vrirl.equations.reference_log_prob``; None: eq. 9). ``q_sq`` receives ``sum Q^2``;
+    ``drift``: ``g(x) [B, d]`` when the caller has it (as in ``factored_q``).
     """
     mdp, net = model.mdp, model.f_net
     first, act, rest = _split_net(model)
-    a = first((mdp.drift(x) - net.mean) / net.std)
+    g = mdp.drift(x) if drift is None else drift
+    a = first((g - net.mean) / net.std)
     c = (mdp.offsets() / net.std) @ first.weight.T
+    b = beta if isinstance(beta, torch.Tensor) else torch.tensor(float(beta), device=a.device)
+    pi0 = None if log_pi0 is None else log_pi0.to(device=a.device, dtype=a.dtype)
     if act is None:
         q = a + c.T
-        logp = taken_log_prob(boltzmann_log_prob(q, beta), actions)
-        return -logp.sum(), q.detach().sum()
-    return _FactoredNLL.apply(a, c, actions, float(beta), int(tile_rows), act, *rest)
+        logp = taken_log_prob(reference_log_prob(q, b, pi0), actions)
+        loss, q_sum, q2_sum = -logp.sum(), q.detach().sum(), q.detach().square().sum()
+    else:
+        loss, q_sum, q2_sum = _FactoredNLL.apply(a, c, actions, b, pi0, int(tile_rows), act, *rest)
+    if q_sq is not None:
+        q_sq.append(float(q2_sum))
+    return loss, q_sum
 
 
 def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
@@ -619,10 +742,22 @@ def _starts(n: int, plan: ChunkPlan) -> range:
     return range(0, n, plan.chunk_frames)
 
 
-def _q_chunk(model: Any, x: torch.Tensor, plan: ChunkPlan) -> torch.Tensor:
+def _q_chunk(
+    model: Any, x: torch.Tensor, plan: ChunkPlan, drift: torch.Tensor | None = None
+) -> torch.Tensor:
     if plan.factored:
-        return factored_q(model, x, plan.tile_rows)
+        return factored_q(model, x, plan.tile_rows, drift=drift)
     return materialised_q(model, x)
+
+
+def drifts(model: Any, x: torch.Tensor, plan: ChunkPlan) -> torch.Tensor | None:
+    """``g(x) [M, d]`` of every frame on the factored path (chunk by chunk, no graph), for
+    a fit to compute once instead of once per update; None on the materialised path."""
+    if not plan.factored:
+        return None
+    with torch.no_grad():
+        parts = [model.mdp.drift(x[i : i + plan.chunk_frames]) for i in _starts(len(x), plan)]
+    return torch.cat(parts) if parts else x.new_zeros(x.shape)
 
 
 def iter_q(

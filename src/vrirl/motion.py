@@ -44,7 +44,9 @@ class MotionModel(Protocol):
     does (``fit_irl(motion=...)``).
 
     Optional: ``softmax_beta``, a float b when ``log_prob(q)`` is exactly
-    ``log_softmax(b q)`` (eq. 9); the continuous fit then uses its fused, memory-bounded
+    ``log_softmax(b q)`` (eq. 9); ``softmax_logits``, ``(b, log_pi0)`` when it is exactly
+    ``log_softmax(b q + log_pi0)`` (b a float or a 0-d tensor that autograd reaches,
+    ``log_pi0 [A]`` or None); the continuous fit then uses its fused, memory-bounded
     kernel (``vrirl.dynamics.factored_nll``) instead of materialising Q.
     ``bind(actions, n_actions)``: the model to fit with, given the training fold's taken
     actions (``Reference`` reads its ``pi0`` there; see ``bind``). ``learns_beta``: True
@@ -81,6 +83,11 @@ class _Softmax:
     def softmax_beta(self) -> float:
         """b: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
         return self.beta
+
+    @property
+    def softmax_logits(self) -> tuple[float, None]:
+        """``(b, None)``: ``log_prob`` is ``log_softmax(b q)`` (eq. 9)."""
+        return self.beta, None
 
 
 @dataclass(frozen=True)
@@ -166,6 +173,14 @@ class Reference(torch.nn.Module):
         if q.shape[-1] != self.log_pi0.shape[0]:
             raise ValueError(f"q: {q.shape[-1]} actions, but pi0 has {self.log_pi0.shape[0]}")
         return reference_log_prob(q, self.log_beta.exp(), self.log_pi0)
+
+    @property
+    def softmax_logits(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(b, log pi0)``: ``log_prob`` is ``log_softmax(b q + log pi0)``, b a 0-d tensor
+        that autograd reaches (``log_beta.exp()``); None before ``pi0`` is bound."""
+        if self.log_pi0 is None:
+            return None
+        return self.log_beta.exp(), self.log_pi0
 
     @property
     def backup(self) -> Backup | None:

@@ -21,6 +21,7 @@ from vrirl.dynamics import (
     _actions,
     _q_chunk,
     as_state_tensor,
+    drifts,
     factored_nll,
     memory_plan,
 )
@@ -51,6 +52,7 @@ def nll_backward(
     backward: bool = True,
     chunk_log: list[int] | None = None,
     q_sq: list[float] | None = None,
+    drift: torch.Tensor | None = None,
 ) -> tuple[float, float]:
     """Eq. 11 per frame, ``-(1/n) sum_t log P(a_t | x_t)``, backpropagated chunk by chunk.
 
@@ -58,8 +60,8 @@ def nll_backward(
     backpropagated on its own, so gradients accumulate in ``.grad`` exactly as one
     full-batch backward would put them, with the memory of one chunk. ``n_total`` is the
     divisor (default: the number of frames here). ``chunk_log`` collects the chunk sizes;
-    ``q_sq`` receives the mean of Q^2 over all (frame, action) pairs (materialised Q only:
-    NaN on the fused path).
+    ``q_sq`` receives the mean of Q^2 over all (frame, action) pairs; ``drift``: the
+    frames' ``g(x) [n, d]`` on the factored path (``vrirl.dynamics.drifts``), else None.
 
     Returns the loss and the mean of Q over all (frame, action) pairs (both floats).
     """
@@ -67,19 +69,26 @@ def nll_backward(
     plan = plan if plan is not None else memory_plan(model)
     n = int(states.shape[0])
     n_total = n if n_total is None else int(n_total)
-    # A motion model that is log_softmax(b Q) (eq. 9) says so; the fused kernel computes it.
-    softmax_beta = getattr(mot, "softmax_beta", None)
-    fused = plan.factored and softmax_beta is not None
-    loss_sum, q_sum, q2_sum = 0.0, 0.0, 0.0 if not fused else math.nan
+    # A motion model that is log_softmax(b Q + log pi0) (eq. 9, or against a reference
+    # measure) says so; the fused kernel computes it, the gradient of a learned b included.
+    fused = plan.factored and getattr(mot, "softmax_logits", None) is not None
+    loss_sum, q_sum, q2_sum = 0.0, 0.0, 0.0
     for i in range(0, n, plan.chunk_frames):
         x, a = states[i : i + plan.chunk_frames], actions[i : i + plan.chunk_frames]
+        g = None if drift is None else drift[i : i + plan.chunk_frames]
         if chunk_log is not None:
             chunk_log.append(int(x.shape[0]))
         with torch.set_grad_enabled(backward):
             if fused:
-                nll, q_chunk_sum = factored_nll(model, x, a, softmax_beta, plan.tile_rows)
+                # Per chunk: a learned b's graph (exp of log b) is freed by each backward.
+                b, log_pi0 = mot.softmax_logits
+                q2: list[float] = []
+                nll, q_chunk_sum = factored_nll(
+                    model, x, a, b, plan.tile_rows, log_pi0=log_pi0, q_sq=q2, drift=g
+                )
+                q2_sum += q2[0]
             else:
-                q = _q_chunk(model, x, plan)
+                q = _q_chunk(model, x, plan, g)
                 nll = -taken_log_prob(mot.log_prob(q), a).sum()
                 q_chunk_sum = q.detach().sum()
                 q2_sum += float(q.detach().double().square().sum())
@@ -172,9 +181,13 @@ class ContinuousNLL:
         self.info = current()
         if self.info.world_size > 1:
             broadcast_module(model)  # every rank starts from rank 0's parameters
+        # g(x) of every frame once: it does not depend on f, and an update would otherwise
+        # recompute it for its batch (on the surgical physics, a rotation per frame and arm).
+        self.g = drifts(model, x, plan)
         self.held = None
         if held is not None:
-            self.held = (x[held.to(x.device)], a[held.to(x.device)])
+            h = held.to(x.device)
+            self.held = (x[h], a[h], None if self.g is None else self.g[h])
         self.order = self._batches()
 
     def _batches(self) -> Iterator[torch.Tensor]:
@@ -189,8 +202,10 @@ class ContinuousNLL:
         acts: torch.Tensor,
         backward: bool = False,
         q_sq: list[float] | None = None,
+        drift: torch.Tensor | None = None,
     ) -> tuple[float, float]:
-        """``nll_backward`` over frames ``xs [n, d]``, ``acts [n]`` of every rank together.
+        """``nll_backward`` over frames ``xs [n, d]``, ``acts [n]`` (and their ``drift``, see
+        ``nll_backward``) of every rank together.
 
         Each rank takes its contiguous share of the rows; the loss carries the global n, so
         the sums over ranks of the losses and of the gradients are the full batch's. Returns
@@ -199,7 +214,7 @@ class ContinuousNLL:
         model, mot, plan, info = self.model, self.motion, self.plan, self.info
         if info.world_size == 1:
             return nll_backward(
-                model, xs, acts, motion=mot, plan=plan, backward=backward, q_sq=q_sq
+                model, xs, acts, motion=mot, plan=plan, backward=backward, q_sq=q_sq, drift=drift
             )
         n, n_actions = int(xs.shape[0]), int(model.mdp.n_actions)
         lo, hi = shard_bounds(n, info.world_size)[info.rank]
@@ -213,6 +228,7 @@ class ContinuousNLL:
             plan=plan,
             backward=backward,
             q_sq=mine,
+            drift=None if drift is None else drift[lo:hi],
         )
         pairs = (hi - lo) * n_actions
         # Means -> sums, summed over ranks.
@@ -228,12 +244,19 @@ class ContinuousNLL:
 
     def start(self) -> Update:
         idx = self.train.to(self.x.device)
-        return Update(self.reduced_nll(self.x[idx], self.a[idx])[0], {"epoch": 0.0})
+        return Update(
+            self.reduced_nll(self.x[idx], self.a[idx], drift=self._drift(idx))[0], {"epoch": 0.0}
+        )
+
+    def _drift(self, idx: torch.Tensor) -> torch.Tensor | None:
+        return None if self.g is None else self.g[idx]
 
     def backward(self, step: int) -> Update:
         idx = next(self.order).to(self.x.device)
         q_sq: list[float] = []
-        loss, q_mean = self.reduced_nll(self.x[idx], self.a[idx], backward=True, q_sq=q_sq)
+        loss, q_mean = self.reduced_nll(
+            self.x[idx], self.a[idx], backward=True, q_sq=q_sq, drift=self._drift(idx)
+        )
         # The likelihood cannot see a constant in f; the centring penalty's minimum is
         # where the batch's mean Q is 0, so go there exactly.
         shift = q_mean if self.center > 0 else None
@@ -243,7 +266,10 @@ class ContinuousNLL:
 
     def holdout_loss(self) -> float | None:
         # Summed over ranks: every rank sees the same held-out loss and stops together.
-        return None if self.held is None else self.reduced_nll(*self.held)[0]
+        if self.held is None:
+            return None
+        xs, acts, g = self.held
+        return self.reduced_nll(xs, acts, drift=g)[0]
 
 
 def fit_irl_continuous(
