@@ -13,6 +13,12 @@ for each way of computing it:
   (the straightforward split);
 - ``materialised``: every successor state built and passed through f.
 
+Beside each time it prints the roofline: once the first layer is factored, every (frame,
+action) pair still costs three products through each later hidden layer (forward, input
+gradient, weight gradient: ``6 h_i h_{i+1}`` FLOPs per pair), priced at this process's own
+float32 matmul rate on tiles of that shape, spread over ``--threads`` cores; ``x floor`` is
+the epoch's wall time over that floor (the CPU-second columns count every thread).
+
 Each mode runs in a fresh process; peak memory is the process's resident set (VmHWM from
 /proc, or ru_maxrss), which counts torch's allocations, unlike tracemalloc. Writes JSON and
 prints a table:
@@ -23,7 +29,9 @@ prints a table:
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import os
 import resource
 import subprocess
@@ -128,6 +136,9 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
             continuous_q(model, x[i : i + plan.chunk_frames], materialise=mode == "materialised")
         fwd = time.process_time() - c0
     peak = _rss_mb("VmHWM")
+    floor = _matmul_floor(args.hidden, plan.tile_rows, args.epoch_frames * args.actions)
+    # The floor on this many cores, perfectly parallel: what the wall time is held to.
+    floor["floor_wall_seconds"] = floor["floor_seconds"] / torch.get_num_threads()
     return {
         "mode": mode,
         "threads": torch.get_num_threads(),
@@ -140,6 +151,7 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
         "pairs_per_s": pairs / med,
         "forward_pairs_per_s": pairs / fwd,
         "epoch_seconds": args.epoch_frames * args.actions / (pairs / med),
+        "epoch_wall_seconds": wall[len(wall) // 2] * args.epoch_frames / x.shape[0],
         "chunk_frames": plan.chunk_frames if mode != "factored-autograd" else args.autograd_chunk,
         "max_chunk_used": max(chunks) if chunks else args.autograd_chunk,
         "max_memory_mb": args.max_memory_mb,
@@ -147,6 +159,35 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
         "rss_peak_mb": peak,
         "rss_peak_increment_mb": peak - base if peak_reset else None,
         "peak_reset": peak_reset,
+        **floor,
+    }
+
+
+def _matmul_floor(hidden: tuple[int, ...], rows: int, epoch_pairs: int) -> dict[str, float]:
+    """The epoch's three products per pair through each later layer at this machine's
+    measured float32 rate on ``[rows, h_i] @ [h_i, h_{i+1}]`` tiles (CPU seconds)."""
+    import torch
+
+    flops_per_pair = sum(6 * h0 * h1 for h0, h1 in itertools.pairwise(hidden))
+    if flops_per_pair == 0:
+        return {"matmul_flops_per_pair": 0, "matmul_gflops": math.nan, "floor_seconds": 0.0}
+    rates = []
+    for h0, h1 in itertools.pairwise(hidden):
+        h, w, out = torch.rand(rows, h0), torch.randn(h0, h1), torch.empty(rows, h1)
+        for _ in range(5):
+            torch.mm(h, w, out=out)
+        best = math.inf
+        for _ in range(5):
+            c0 = time.process_time()
+            for _ in range(20):
+                torch.mm(h, w, out=out)
+            best = min(best, (time.process_time() - c0) / 20)
+        rates.append(2 * rows * h0 * h1 / max(best, 1e-9))
+    rate = min(rates)
+    return {
+        "matmul_flops_per_pair": flops_per_pair,
+        "matmul_gflops": rate / 1e9,
+        "floor_seconds": epoch_pairs * flops_per_pair / rate,
     }
 
 
@@ -236,8 +277,9 @@ def main() -> None:
         if mat is not None:
             r["speedup_vs_materialised"] = r["pairs_per_s"] / mat["pairs_per_s"]
     header = (
-        f"{'mode':18s} {'Mpairs/s':>9s} {'fwd Mp/s':>9s} {'epoch (s)':>10s} "
-        f"{'chunk':>6s} {'peak RSS MB':>12s} {'+MB':>7s} {'vs mat':>7s}"
+        f"{'mode':18s} {'Mpairs/s':>9s} {'fwd Mp/s':>9s} {'epoch CPU s':>10s} "
+        f"{'wall (s)':>9s} {'floor (s)':>10s} {'x floor':>8s} {'chunk':>6s} "
+        f"{'peak RSS MB':>12s} {'+MB':>7s} {'vs mat':>7s}"
     )
     print(
         f"A={args.actions}, {args.frames} frames timed, epoch={args.epoch_frames} frames, "
@@ -250,7 +292,10 @@ def main() -> None:
         sp = r["speedup_vs_materialised"]
         print(
             f"{r['mode']:18s} {r['pairs_per_s'] / 1e6:9.3f} {r['forward_pairs_per_s'] / 1e6:9.3f} "
-            f"{r['epoch_seconds']:10.0f} {r['max_chunk_used']:6d} {r['rss_peak_mb']:12.0f} "
+            f"{r['epoch_seconds']:10.0f} {r['epoch_wall_seconds']:9.0f} "
+            f"{r['floor_wall_seconds']:10.0f} "
+            f"{r['epoch_wall_seconds'] / max(r['floor_wall_seconds'], 1e-9):8.2f} "
+            f"{r['max_chunk_used']:6d} {r['rss_peak_mb']:12.0f} "
             f"{'n/a' if inc is None else f'{inc:.0f}':>7s} "
             f"{'n/a' if sp is None else f'{sp:.2f}x':>7s}"
         )

@@ -238,3 +238,23 @@ def test_user_out_accuracy_falls_to_chance_with_labels_permuted_among_users():
     assert control >= CONTROL, (control, null)
     assert np.mean(null) <= CHANCE + 0.1, null
     assert max(null) <= 0.5, null
+
+
+def test_fits_in_worker_processes_equal_the_fits_in_this_one(trials):
+    """``workers=2`` fits each distinct model in a separate process from its spec and seed
+    alone, so every feature row, model and fit count equals the one-process run (whose
+    models the audits above trace), to the bit."""
+    cfg = _cfg(epochs=1, schemes=("SuperTrialOut",))
+    one = jig.run_task("Suturing", trials, cfg)
+    two = jig.run_task("Suturing", trials, dataclasses.replace(cfg, workers=2))
+    assert two.metrics["fits"] == one.metrics["fits"] > 2
+    assert [r["trial"] for r in two.rows] == [r["trial"] for r in one.rows]
+    for a, b in zip(one.rows, two.rows, strict=True):
+        assert a.keys() == b.keys()
+        for k, v in a.items():
+            assert v == b[k] or (isinstance(v, float) and np.isnan(v) and np.isnan(b[k])), k
+    for scheme, cv in one.cv.items():
+        other = two.cv[scheme]
+        assert {n: r.fit for n, r in cv.test.items()} == {n: r.fit for n, r in other.test.items()}
+        for g, rows in cv.train.items():
+            assert [r.row for r in rows] == [r.row for r in other.train[g]]

@@ -681,6 +681,11 @@ def factored_nll(
         q = a + c.T
         logp = taken_log_prob(reference_log_prob(q, b, pi0), actions)
         loss, q_sum, q2_sum = -logp.sum(), q.detach().sum(), q.detach().square().sum()
+    elif not torch.is_grad_enabled():
+        # No gradient wanted (an evaluation): the forward tiles alone, no backward pass.
+        loss, q_sum, q2_sum, _ = _fused_nll(
+            a, c, actions, b.detach(), pi0, rest, act, int(tile_rows), need_grad=False
+        )
     else:
         loss, q_sum, q2_sum = _FactoredNLL.apply(a, c, actions, b, pi0, int(tile_rows), act, *rest)
     if q_sq is not None:

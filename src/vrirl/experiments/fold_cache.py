@@ -33,7 +33,7 @@ from vrirl.parallel import current
 from vrirl.report import atomic_write_json
 from vrirl.surgical import SurgicalModel
 
-__all__ = ["FORMAT", "FoldCache", "FoldCacheError", "fingerprint", "fit_once"]
+__all__ = ["FORMAT", "FoldCache", "FoldCacheError", "fingerprint", "fit_once", "saved", "store"]
 
 FORMAT = "vrirl.jigsaws-folds/1"
 _KIND = "jigsaws_fold"
@@ -55,9 +55,9 @@ def _sha256(path: Path) -> str:
 
 
 def fingerprint(trials: Sequence[Trial], tasks: Sequence[str], config: Any) -> dict[str, Any]:
-    """What every fold depends on: ``config`` (a dataclass; its ``device`` fields left out,
-    as a resumed run may move) and a SHA-256 over the trials' names, labels and
-    kinematics, in order, with the tasks."""
+    """What every fold depends on: ``config`` (a dataclass; its ``device`` and ``workers``
+    fields left out, as a resumed run may move or fit in more processes) and a SHA-256
+    over the trials' names, labels and kinematics, in order, with the tasks."""
     h = hashlib.sha256()
     for t in trials:
         labels = [t.name, t.task, t.subject, t.trial, t.skill, t.grs, list(t.grs_items)]
@@ -66,6 +66,7 @@ def fingerprint(trials: Sequence[Trial], tasks: Sequence[str], config: Any) -> d
     settings = asdict(config)
     settings.get("surgical", {}).pop("device", None)
     settings.pop("device", None)
+    settings.pop("workers", None)  # how many processes fit the folds changes none of them
     return {
         "settings": json.loads(json.dumps(settings, default=str)),
         "tasks": list(tasks),
@@ -150,15 +151,25 @@ class FoldCache:
         return {"fingerprint": self.fingerprint, "key": json.loads(json.dumps(key, default=list))}
 
 
+def saved(key: Any, device: str) -> Fold | None:
+    """What the active ``FoldCache`` saved of fold ``key``; None without one or unfinished."""
+    cache = _ACTIVE.get()
+    return None if cache is None else cache.load(key, device)
+
+
+def store(key: Any, model: SurgicalModel, history: list[dict[str, Any]]) -> None:
+    """Save a finished fold in the active ``FoldCache`` (nothing without one)."""
+    cache = _ACTIVE.get()
+    if cache is not None:
+        cache.store(key, model, history)
+
+
 def fit_once(key: Any, fit: Callable[[], Fold], device: str) -> Fold:
     """``fit()`` (a fold's model and history), or what the active ``FoldCache`` saved of
     it; the result of a fit is saved there. Without an active cache, just ``fit()``."""
-    cache = _ACTIVE.get()
-    if cache is None:
-        return fit()
-    saved = cache.load(key, device)
-    if saved is not None:
-        return saved
+    done = saved(key, device)
+    if done is not None:
+        return done
     model, history = fit()
-    cache.store(key, model, history)
+    store(key, model, history)
     return model, history

@@ -51,12 +51,15 @@ from __future__ import annotations
 import importlib
 import itertools
 import math
+import multiprocessing
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import LeaveOneGroupOut
 from sklearn.pipeline import Pipeline
@@ -67,6 +70,7 @@ from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.experiments import fold_cache
 from vrirl.experiments.jigsaws_config import VOCABULARIES, JigsawsConfig
 from vrirl.metrics import spearman
+from vrirl.parallel import current
 from vrirl.surgical import (
     ActionSpace,
     SurgicalModel,
@@ -220,10 +224,20 @@ def _eval_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any
     trial per epoch would also rank every action.
     """
 
+    # A fit's model keeps its state spec and action vocabulary, so each trial's (state,
+    # action) pairs are built once (the nearest-centroid search included), not per epoch.
+    pairs: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    owner: list[SurgicalModel] = []
+
     def fn(model: SurgicalModel) -> dict[str, Any]:
+        if not owner or owner[0] is not model:
+            owner[:] = [model]
+            pairs.clear()
         out = {}
         for t in trials:
-            logp = model.log_prob(*model.pairs(t))
+            if t.name not in pairs:
+                pairs[t.name] = model.pairs(t)
+            logp = model.log_prob(*pairs[t.name])
             out[f"nll:{t.name}"] = float(-logp.double().mean()) if len(logp) else math.nan
         return out
 
@@ -378,18 +392,64 @@ class _Fits:
             self.kmeans_seconds += time.perf_counter() - t0
         return self.spaces[names]
 
+    def _key(self, spec: FitSpec) -> tuple[Any, ...]:
+        """The fold cache's key of ``spec``'s model: its trials and its curve's trials."""
+        return (spec.vocabulary, spec.train, tuple(self.evals.get(spec, ())))
+
+    def _keep(self, spec: FitSpec, model: SurgicalModel, history: list[dict[str, Any]]) -> None:
+        self.spaces.setdefault(spec.vocabulary, model.action_space)
+        self.models[spec], self.histories[spec] = model, history
+
     def model(self, spec: FitSpec, desc: str) -> SurgicalModel:
         """The expert model of ``spec``, fit on first use (progress in epochs), or loaded
         from the active ``fold_cache.FoldCache`` when an interrupted run finished it."""
         if spec not in self.models:
-            base, evals = self.step["done"], tuple(self.evals.get(spec, ()))
-            key = (spec.vocabulary, spec.train, evals)
+            base = self.step["done"]
             device = self.cfg.surgical.device
-            model, history = fold_cache.fit_once(key, lambda: self._fit(spec, desc), device)
-            self.spaces.setdefault(spec.vocabulary, model.action_space)
+            fit = lambda: self._fit(spec, desc)  # noqa: E731
+            model, history = fold_cache.fit_once(self._key(spec), fit, device)
             self.step["done"] = base + self.cfg.surgical.epochs
-            self.models[spec], self.histories[spec] = model, history
+            self._keep(spec, model, history)
         return self.models[spec]
+
+    def prefit(self, specs: Sequence[FitSpec], workers: int, desc: str) -> None:
+        """Fit the models of ``specs`` in ``workers`` processes at once (one torch thread
+        each), so that ``model`` finds them; a no-op for one worker, under torchrun or on
+        a GPU. Each model is a function of its spec and the seed alone (``_fit`` in a
+        fresh process builds the same model as here), so which process fits it, and in
+        which order, changes no result; what the fold cache holds is loaded, not refit.
+        """
+        todo = []
+        for spec in dict.fromkeys(specs):
+            if spec in self.models:
+                continue
+            done = fold_cache.saved(self._key(spec), self.cfg.surgical.device)
+            if done is not None:
+                self._keep(spec, *done)
+                self.step["done"] += self.cfg.surgical.epochs
+            else:
+                todo.append(spec)
+        on_gpu = self.cfg.surgical.device != "cpu" and torch.cuda.is_available()
+        if workers < 2 or len(todo) < 2 or current().active or on_gpu:
+            return
+        self.report(f"{desc}: fitting {len(todo)} models in {workers} processes")
+        trials = list(self.by_name.values())
+        context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
+        with ProcessPoolExecutor(
+            min(workers, len(todo)),
+            mp_context=context,
+            initializer=_start_worker,
+            initargs=(trials, self.cfg, self.evals),
+        ) as pool:
+            jobs = {pool.submit(_fit_in_worker, spec): spec for spec in todo}
+            for job in as_completed(jobs):
+                spec = jobs[job]
+                model, history, kmeans_seconds = job.result()
+                fold_cache.store(self._key(spec), model, history)
+                self._keep(spec, model, history)
+                self.kmeans_seconds += kmeans_seconds
+                self.step["done"] += self.cfg.surgical.epochs
+                self.report(f"{desc}: {len(self.models)} models fit")
 
     def _fit(self, spec: FitSpec, desc: str) -> tuple[SurgicalModel, list[dict[str, Any]]]:
         scfg = self.cfg.surgical
@@ -417,6 +477,23 @@ class _Fits:
         if key not in self.scores:
             self.scores[key] = self.model(spec, desc).score(self.by_name[trial], self.cfg.ks)
         return self.scores[key]
+
+
+# A worker process's own ``_Fits`` (``_start_worker``), which fits one spec per job.
+_WORKER: dict[str, _Fits] = {}
+
+
+def _start_worker(trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]) -> None:
+    torch.set_num_threads(1)
+    _WORKER["fits"] = _Fits(trials, cfg, evals, lambda *a, **k: None, {"done": 0})
+
+
+def _fit_in_worker(spec: FitSpec) -> tuple[SurgicalModel, list[dict[str, Any]], float]:
+    """``spec``'s model and history (``_Fits._fit``) and the k-means seconds it took."""
+    fits = _WORKER["fits"]
+    before = fits.kmeans_seconds
+    model, history = fits._fit(spec, "worker")
+    return model, history, fits.kmeans_seconds - before
 
 
 def _fold_name(scheme: str, group: Any) -> str:
@@ -518,6 +595,7 @@ def run_task(
             if f.outer is not None:
                 evals.setdefault(f.outer, []).extend(f.test)
     fits = _Fits(trials, cfg, evals, report, step)
+    fits.prefit(_specs(plans), cfg.workers, task)
     cvs = {
         scheme: _cross_validate(task, scheme, folds, fits)
         for scheme, folds in plans["folds"].items()

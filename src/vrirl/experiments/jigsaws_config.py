@@ -47,6 +47,15 @@ class JigsawsConfig:
         ),
     )
     """Which trials each model's action vocabulary is fit on (``VOCABULARIES``)."""
+    workers: int = field(
+        default=1,
+        metadata=option(
+            "expert models fit at once, each in its own process of one torch thread (the "
+            "fits are independent and seeded, so the results do not depend on it)",
+            parse=positive_int,
+        ),
+    )
+    """Processes that fit the distinct models of a task side by side (1: in this one)."""
     physics_residual: bool = field(
         default=False,
         metadata=option(
