@@ -164,14 +164,17 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _matmul_floor(hidden: tuple[int, ...], rows: int, epoch_pairs: int) -> dict[str, float]:
-    """The epoch's three products per pair through each later layer at this machine's
-    measured float32 rate on ``[rows, h_i] @ [h_i, h_{i+1}]`` tiles (CPU seconds)."""
+    """The epoch's three products per pair through each later layer at one core's measured
+    float32 rate on ``[rows, h_i] @ [h_i, h_{i+1}]`` tiles (CPU seconds of one core)."""
     import torch
 
     flops_per_pair = sum(6 * h0 * h1 for h0, h1 in itertools.pairwise(hidden))
     if flops_per_pair == 0:
         return {"matmul_flops_per_pair": 0, "matmul_gflops": math.nan, "floor_seconds": 0.0}
     rates = []
+    # One core's rate: the floor on n cores is this over n (``floor_wall_seconds``).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     for h0, h1 in itertools.pairwise(hidden):
         h, w, out = torch.rand(rows, h0), torch.randn(h0, h1), torch.empty(rows, h1)
         for _ in range(5):
@@ -183,6 +186,7 @@ def _matmul_floor(hidden: tuple[int, ...], rows: int, epoch_pairs: int) -> dict[
                 torch.mm(h, w, out=out)
             best = min(best, (time.process_time() - c0) / 20)
         rates.append(2 * rows * h0 * h1 / max(best, 1e-9))
+    torch.set_num_threads(threads)
     rate = min(rates)
     return {
         "matmul_flops_per_pair": flops_per_pair,

@@ -245,8 +245,10 @@ def memory_plan(
     factored = _is_affine(mdp) and not materialise
     n_actions = int(mdp.n_actions)
     if tile_rows is None:
-        # Cache-sized tiles on CPU, large ones on a GPU; at most half the budget either way.
-        tile_rows = 2048 if model.device.type == "cpu" else 1 << 18
+        # Cache-sized tiles on CPU (a 2048-pair share for each intra-op thread), large ones
+        # on a GPU; at most half the budget either way.
+        cpu_rows = 2048 * min(max(1, torch.get_num_threads()), 8)
+        tile_rows = cpu_rows if model.device.type == "cpu" else 1 << 18
         row_bytes = (sum(widths) + 2 * max(widths)) * _F32
         tile_rows = min(tile_rows, max(1, budget // (2 * row_bytes)))
     tile_rows = max(1, int(tile_rows))
