@@ -47,14 +47,25 @@ LENGTH = 10
 
 
 def parse_optimizer(word: str) -> dict[str, Any]:
-    """``adam`` or ``adam@0.03`` -> the fit's keyword arguments."""
+    """``adam`` (the fit's default recipe), ``adam@0.03`` (that rate, no warm-up) or
+    ``adam@0.01:3000`` (and that many most steps, the schedule's horizon) -> the fit's
+    keyword arguments."""
+    word, _, steps = word.partition(":")
     name, _, lr = word.partition("@")
-    return {"optimizer": name, **({"lr": float(lr)} if lr else {})}
+    return {
+        "optimizer": name,
+        **({"lr": float(lr)} if lr else {}),
+        **({"steps": int(steps)} if steps else {}),
+    }
 
 
 def label(kwargs: dict[str, Any]) -> str:
-    lr = kwargs.get("lr")
-    return kwargs["optimizer"] + ("" if lr is None else f"@{lr:g}")
+    lr, steps = kwargs.get("lr"), kwargs.get("steps")
+    return (
+        kwargs["optimizer"]
+        + ("" if lr is None else f"@{lr:g}")
+        + ("" if steps is None else f":{steps}")
+    )
 
 
 def reached(value: float, mode: str) -> bool:
@@ -165,8 +176,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=("irl", "rl"), default="irl")
     p.add_argument(
         "--optimizers",
-        default="adam@0.01,kfac,lbfgs",
-        help="comma-separated name[@lr]; the first is the baseline of the ratios",
+        default="adam@0.01:3000,adam,kfac",
+        help="comma-separated name[@lr][:steps] (adam@0.01:3000: the recipe before the "
+        "default, adam; no @lr: the fit's default recipe); the first is the baseline of "
+        "the ratios",
     )
     p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
     p.add_argument("--eval-every", type=int, default=10)

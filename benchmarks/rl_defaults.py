@@ -7,6 +7,12 @@ sizes, object counts, slip 0-0.2, gamma 0.8-0.95 and several seeds; the last one
 paper's (4-D, 10 cells, 8 objects, gamma 0.9).
 
     python benchmarks/rl_defaults.py [--threads 2] [--only 0,3] [--out DIR]
+    python benchmarks/rl_defaults.py --only 12 --threads 1 --compare   # the step's cost
+
+``--compare`` also fits each grid as the step was computed before ``fit_rl`` left the
+backup out of autograd at ``residual=0`` (the same fit with ``residual=1e-12``: the
+backward pass then runs through eq. 6's gather and the backup again, at a weight that
+moves nothing), alternating, and reports both fit times and their ratio.
 
 Writes ``rl_defaults.json`` and ``rl_defaults.md`` under ``benchmarks/results/`` (or --out).
 """
@@ -45,15 +51,28 @@ GRIDS: list[dict[str, Any]] = [
 ]
 
 
-def run_grid(spec: dict[str, Any]) -> dict[str, Any]:
-    """Fit one grid with the defaults; return its row."""
+def run_grid(spec: dict[str, Any], compare: bool = False) -> dict[str, Any]:
+    """Fit one grid with the defaults (and, with ``compare``, at the former step's cost);
+    return its row."""
     grid = ObjectGrid(**spec)
+    extra: dict[str, Any] = {}
+    if compare:
+        model = VRModel(grid.mdp, device="cpu")
+        t0, c0 = time.perf_counter(), time.process_time()
+        fit_rl(model, grid.reward, residual=1e-12)
+        extra["former_fit_seconds"] = time.perf_counter() - t0
+        extra["former_fit_cpu_seconds"] = time.process_time() - c0
+        with torch.no_grad():
+            extra["former_q_error"] = q_error(model.q(), grid.q)
     model = VRModel(grid.mdp, device="cpu")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = fit_rl(model, grid.reward)
     seconds = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     with torch.no_grad():
         err = q_error(model.q(), grid.q)
+    if compare:
+        extra["cpu_ratio"] = extra["former_fit_cpu_seconds"] / cpu
     return {
         **spec,
         "states": grid.mdp.n_states,
@@ -61,6 +80,8 @@ def run_grid(spec: dict[str, Any]) -> dict[str, Any]:
         "steps": result.steps,
         "q_error": err,
         "fit_seconds": seconds,
+        "fit_cpu_seconds": cpu,
+        **extra,
     }
 
 
@@ -92,15 +113,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default torch's)")
     p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument(
+        "--compare", action="store_true", help="also time the former step (residual=1e-12)"
+    )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     picks = [int(i) for i in args.only.split(",") if i] or list(range(len(GRIDS)))
     rows = []
     for i in picks:
-        rows.append(run_grid(GRIDS[i]))
+        rows.append(run_grid(GRIDS[i], args.compare))
         r = rows[-1]
         print(f"grid {i}: {r['states']} states, Q error {100 * r['q_error']:.2f}%", flush=True)
+        if args.compare:
+            print(
+                f"  CPU s {r['fit_cpu_seconds']:.1f} against {r['former_fit_cpu_seconds']:.1f} "
+                f"before ({r['cpu_ratio']:.2f}x)",
+                flush=True,
+            )
     table = markdown(rows)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)

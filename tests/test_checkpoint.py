@@ -133,7 +133,7 @@ def test_truncated_or_foreign_checkpoints_are_refused_naming_the_file(tmp_path):
             checkpoint=path,
             resume=True,
         )
-    with pytest.raises(CheckpointError, match=r"lr: saved 0\.01, now 0\.02"):
+    with pytest.raises(CheckpointError, match=r"lr: saved 0\.05, now 0\.02"):
         model = VRModel(grid.mdp, hidden=(8,), device="cpu")
         fit_irl(model, s, a, steps=5, lr=0.02, checkpoint=path, resume=True)
     with pytest.raises(CheckpointError, match="saved by 'fit_irl', cannot continue 'fit_rl'"):

@@ -161,3 +161,49 @@ def test_optimizer_arguments_are_checked(problem):
         fit_rl(model, grid.reward, optimizer="lbfgs")
     with pytest.raises(ValueError, match="warmup"):
         fit_irl(model, s, a, warmup=-1)
+
+
+def test_default_recipe_warms_up_only_with_its_own_rate(tmp_path, problem):
+    """fit_irl's default Adam recipe: rate IRL_LR after a warm-up of IRL_WARMUP steps, at
+    most a tenth of ``steps``; a rate given explicitly starts without one. Read back from
+    the checkpoint's config, which records what the fit ran with."""
+    from vrirl.fit.irl import IRL_LR, IRL_WARMUP
+
+    grid, s, a = problem
+    runs = {"default": {}, "given": {"lr": 0.01}, "both": {"lr": 0.01, "warmup": 3}}
+    saved = {}
+    for name, kwargs in runs.items():
+        path = tmp_path / f"{name}.pt"
+        model = VRModel(grid.mdp, device="cpu", seed=0)
+        fit_irl(model, s, a, beta=3.0, steps=40, eval_every=20, checkpoint=path, **kwargs)
+        saved[name] = torch.load(path, weights_only=False)["config"]
+    assert saved["default"]["lr"] == IRL_LR["adam"]
+    assert saved["default"]["warmup"] == min(IRL_WARMUP["adam"], 40 // 10) == 4
+    assert "warmup" not in saved["given"] and saved["given"]["lr"] == 0.01
+    assert saved["both"]["warmup"] == 3
+
+
+def test_rl_step_without_residual_equals_the_full_backward(problem):
+    """At residual 0 the backup is left out of autograd; the gradient is that of the full
+    backward pass through eq. 6 and the backup at a weight that moves nothing (1e-12)."""
+    from vrirl.fit.rl import rl_backward
+
+    grid = problem[0]
+    grads = []
+    for residual in (0.0, 1e-12):
+        model = VRModel(grid.mdp, device="cpu", seed=1)
+        rl_backward(model, grid.reward.float(), 10.0, residual=residual)
+        grads.append(torch.cat([p.grad.reshape(-1) for p in model.parameters()]))
+    assert torch.allclose(grads[0], grads[1], rtol=1e-6, atol=1e-9)
+    assert grads[0].abs().max() > 0
+
+
+def test_grid_irl_fit_takes_the_configured_optimizer(tmp_path, problem):
+    """``vrirl grid --optimizer`` reaches the IRL fit (``fit_grid_irl``), not only RL's."""
+    from vrirl.experiments.grid import GridConfig, fit_grid_irl
+
+    grid, s, a = problem
+    cfg = GridConfig(beta=3.0, steps=10, eval_every=5, optimizer="sgd", device="cpu")
+    path = tmp_path / "grid.pt"
+    fit_grid_irl(VRModel(grid.mdp, device="cpu"), s, a, cfg, checkpoint=path)
+    assert torch.load(path, weights_only=False)["config"]["optimizer"] == "sgd"

@@ -27,6 +27,7 @@ from vrirl.cli.common import (
 )
 from vrirl.cli.options import add_options, flag, from_args
 from vrirl.experiments.fit import FitConfig, FitRun, InputError, load_problem, plan_fit, run_fit
+from vrirl.fit import IRL_STEPS
 
 # Namespace entries that are argparse's bookkeeping, not options.
 _NOT_OPTIONS = ("run", "given_options")
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         )
         if session.main and args.resume is None:
             save_run_config(out, args)
-        bar = Progress(cfg.steps or 3000, "fit irl", quiet=args.quiet)
+        bar = Progress(cfg.steps or IRL_STEPS, "fit irl", quiet=args.quiet)
         board = TensorBoard(args.tensorboard, session.main)
 
         def callback(row: dict[str, Any]) -> None:

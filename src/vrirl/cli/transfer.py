@@ -22,6 +22,7 @@ from vrirl.cli.common import (
 from vrirl.cli.options import add_options, flag, from_args
 from vrirl.experiments.fit import InputError
 from vrirl.experiments.transfer import METHODS, TARGET_CHANGE, TransferConfig, run_transfer
+from vrirl.fit import IRL_STEPS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 
         def callback(fit: str, row: dict[str, Any]) -> None:
             if fit not in bars:
-                total = cfg.baseline_steps if fit != "vr_irl" else (cfg.steps or 3000)
+                total = cfg.baseline_steps if fit != "vr_irl" else (cfg.steps or IRL_STEPS)
                 bars[fit] = Progress(total, f"fit {fit}", quiet=args.quiet)
             bars[fit].update_to(row["step"], loss=row["loss"])
 

@@ -120,7 +120,7 @@ class Training:
     steps: int | None = field(
         default=None,
         metadata=option(
-            "maximum optimiser updates (default: 3000 for irl, 8000 for rl)", parse=positive_int
+            "maximum optimiser updates (default: 1000 for irl, 8000 for rl)", parse=positive_int
         ),
     )
     optimizer: str | None = field(
@@ -135,8 +135,8 @@ class Training:
     lr: float | None = field(
         default=None,
         metadata=option(
-            "learning rate (default: the optimizer's own; adam 1e-2 for irl, 3e-3 for rl; "
-            "lbfgs and kfac 1)",
+            "learning rate (default: the optimizer's own; adam 0.05 after a 100-step warm-up "
+            "for irl, 3e-3 for rl; lbfgs and kfac 1)",
             parse=positive_float,
         ),
     )

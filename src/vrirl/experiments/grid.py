@@ -137,7 +137,8 @@ def fit_grid_irl(
 ) -> FitResult:
     """The IRL fit of ``run_grid`` (Algorithm 2, ``fit_irl``) with ``cfg``'s settings;
     ``more``: further keywords of ``fit_irl`` (evaluation, callback, checkpoints)."""
-    opts = {k: v for k, v in (("steps", cfg.steps), ("lr", cfg.lr)) if v is not None}
+    given = (("steps", cfg.steps), ("lr", cfg.lr), ("optimizer", cfg.optimizer))
+    opts = {k: v for k, v in given if v is not None}
     return fit_irl(
         model,
         states,

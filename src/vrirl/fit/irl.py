@@ -25,14 +25,31 @@ from vrirl.parallel import TabularShard, broadcast_module, current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
-__all__ = ["IRL_LR", "IRL_OPTIMIZER", "ShardedNLL", "TabularNLL", "fit_irl", "resolve_shard"]
+__all__ = [
+    "IRL_LR",
+    "IRL_OPTIMIZER",
+    "IRL_STEPS",
+    "IRL_WARMUP",
+    "ShardedNLL",
+    "TabularNLL",
+    "fit_irl",
+    "resolve_shard",
+]
 
 IRL_OPTIMIZER = "adam"
 """``fit_irl``'s default optimiser (``vrirl.fit.loop.OPTIMIZERS``)."""
-IRL_LR: dict[str, float] = {"adam": 1e-2, "sgd": 1e-2, "lbfgs": 1.0, "kfac": 1.0}
-"""``fit_irl``'s default initial learning rate per optimiser."""
-IRL_WARMUP: dict[str, int] = {"adam": 0, "sgd": 0, "lbfgs": 0, "kfac": 0}
-"""``fit_irl``'s default warm-up steps per optimiser."""
+IRL_STEPS = 1000
+"""``fit_irl``'s default most updates: the horizon of its cosine schedule, which has
+decayed the rate to a tenth by then (early stopping usually ends sooner)."""
+IRL_LR: dict[str, float] = {"adam": 0.05, "sgd": 1e-2, "lbfgs": 1.0, "kfac": 1.0}
+"""``fit_irl``'s default initial learning rate per optimiser (tabular models; a continuous
+model's Adam keeps 1e-2, ``_CONTINUOUS_LR``)."""
+IRL_WARMUP: dict[str, int] = {"adam": 100, "sgd": 0, "lbfgs": 0, "kfac": 0}
+"""``fit_irl``'s default warm-up steps per optimiser (at most a tenth of ``steps``), taken
+with its default rate (``IRL_LR``): a rate given explicitly starts without warm-up unless
+``warmup`` says."""
+_CONTINUOUS_LR = 1e-2
+"""A continuous model's default Adam rate (``fit_irl_continuous``'s own)."""
 
 
 def _nll(
@@ -114,8 +131,10 @@ class TabularNLL:
         loss, q = _nll_q(self.model, rows, counts, n, self.motion)
         value = loss + self.center * q.mean().square()
         value.backward()
-        # Q's root mean square deviation, for pinning f's scale when b is learned.
-        rms = float((q.detach() - q.detach().mean()).square().mean().sqrt())
+        rms = None
+        if getattr(self.motion, "learns_beta", False):
+            # Q's root mean square deviation, for pinning f's scale when b is learned.
+            rms = float((q.detach() - q.detach().mean()).square().mean().sqrt())
         return Update(loss.detach(), value=value.detach(), scale=rms)
 
     def fisher(self) -> None:
@@ -224,7 +243,7 @@ def fit_irl(
     *,
     beta: float = 1.0,
     motion: str | MotionModel = "boltzmann",
-    steps: int = 3000,
+    steps: int = IRL_STEPS,
     lr: float | None = None,
     optimizer: str = IRL_OPTIMIZER,
     warmup: int | None = None,
@@ -264,17 +283,30 @@ def fit_irl(
             ``backup``), whose own temperature then counts. A ``Reference(learn_beta=True)``
             fits ``log b`` with f, pinning f's scale (``vrirl.motion``); the fitted model is
             ``FitResult.motion``. Single-process fits only for ``Reference``.
-        steps: maximum optimiser updates (default 3000; early stopping usually ends
-            sooner).
+        steps: maximum optimiser updates (default ``IRL_STEPS`` = 1000), and the horizon
+            of the cosine schedule; early stopping may end sooner.
         lr: the initial learning rate, cosine-decayed to a tenth over ``steps``; None
-            (default) takes the optimiser's own (``IRL_LR``: 1e-2 for Adam and SGD, 1 for
-            L-BFGS and K-FAC, whose steps are already scaled).
+            (default) takes the optimiser's own (``IRL_LR``: 0.05 for Adam, after a linear
+            warm-up over ``IRL_WARMUP`` = 100 steps (at most a tenth of ``steps``); 1e-2
+            for SGD and for a continuous model's Adam; 1 for L-BFGS and K-FAC, whose steps
+            are already scaled). The default recipe was chosen on the 13 object grids of
+            ``benchmarks/optimizers.py`` (against Adam at 1e-2 without warm-up, the
+            recipe before it). What it does about the directions the likelihood cannot
+            see: a constant in f moves no policy, so its gradient is the ``center``
+            term's alone and Adam's per-parameter normalisation moves f's output bias at
+            the rate like any other parameter, pulling mean Q to 0; the scale of f is
+            identified by the given ``beta`` (with a learned b, ``Reference``, the loop
+            pins it, ``vrirl.fit.loop``). The warm-up keeps Adam's first updates, whose
+            second moments rest on a few gradients, small; at a peak rate of 0.1 the fit
+            of one grid (4-D, 6 cells) jumped out of its basin when the warm-up ended and
+            stayed at Pearson 0.83.
         optimizer: one of ``vrirl.fit.loop.OPTIMIZERS``: ``"adam"`` (default), ``"sgd"``,
             ``"lbfgs"`` (full batch only; history rows count its line search's function
             evaluations under ``evaluations``) or ``"kfac"`` (the natural gradient on
             eq. 11's Fisher, ``vrirl.fit.kfac``; full batch, single process).
         warmup: steps of linear warm-up of the rate; None (default): the optimiser's own
-            (``IRL_WARMUP``).
+            (``IRL_WARMUP``, at most a tenth of ``steps``) with its default rate, none
+            with a rate given as ``lr``.
         batch_size: pairs per update; None (default) is the full batch, computed on
             aggregated counts so that 10^6 pairs cost one gather per step.
         holdout: fraction of trajectories (or pairs, for flat input) held out for early
@@ -316,8 +348,10 @@ def fit_irl(
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
     optimizer = choice(optimizer, "optimizer", OPTIMIZERS)
-    lr = IRL_LR[optimizer] if lr is None else lr
-    warmup = IRL_WARMUP[optimizer] if warmup is None else warmup
+    if warmup is None:  # the default recipe's warm-up goes with its default rate
+        warmup = min(IRL_WARMUP[optimizer], int(steps) // 10) if lr is None else 0
+    if lr is None:
+        lr = IRL_LR[optimizer] if model.is_tabular else _CONTINUOUS_LR
     cfg = LoopConfig(
         steps=positive_int(steps, "steps"),
         lr=positive_float(lr, "lr", "learning rate"),

@@ -120,8 +120,12 @@ def rl_backward(
     mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
     precondition = neumann_terms(gamma, precondition)
     f_all = model.f()
-    q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
-    v = at_level(level)(q, dim=-1)
+    # Without the residual term no gradient flows through the backup: Q and V are then
+    # computed outside autograd (the step's backward is the network's alone, about half
+    # the cost of one through eq. 6's gather and the backup; the gradient is the same).
+    with torch.set_grad_enabled(torch.is_grad_enabled() and residual != 0.0):
+        q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
+        v = at_level(level)(q, dim=-1)
     f_s = f_all[:n]
     e = reward_from_f(f_s, v, gamma, mdp.terminal) - rewards  # r - R, eq. 8
     v = continuation(v, mdp.terminal)  # what r reads of V; no gradient where the episode ends
@@ -132,7 +136,9 @@ def rl_backward(
     with torch.no_grad():
         delta = _neumann(model, q, e_const, precondition) if precondition > 1 else e_const
     # A surrogate whose gradient is (2/n) [J_f^T delta - phi gamma J_v^T delta].
-    surrogate = (f_s * delta).sum() - residual * gamma * (v * delta).sum()
+    surrogate = (f_s * delta).sum()
+    if residual != 0.0:
+        surrogate = surrogate - residual * gamma * (v * delta).sum()
     (surrogate * (2.0 / n)).backward()
     return loss.detach(), (float(delta.mean()) if precondition > 1 else None)
 
