@@ -286,20 +286,22 @@ def fit_irl(
         steps: maximum optimiser updates (default ``IRL_STEPS`` = 1000), and the horizon
             of the cosine schedule; early stopping may end sooner.
         lr: the initial learning rate, cosine-decayed to a tenth over ``steps``; None
-            (default) takes the optimiser's own (``IRL_LR``: 0.05 for Adam, after a linear
-            warm-up over ``IRL_WARMUP`` = 100 steps (at most a tenth of ``steps``); 1e-2
-            for SGD and for a continuous model's Adam; 1 for L-BFGS and K-FAC, whose steps
-            are already scaled). The default recipe was chosen on the 13 object grids of
-            ``benchmarks/optimizers.py`` (against Adam at 1e-2 without warm-up, the
-            recipe before it). What it does about the directions the likelihood cannot
-            see: a constant in f moves no policy, so its gradient is the ``center``
-            term's alone and Adam's per-parameter normalisation moves f's output bias at
-            the rate like any other parameter, pulling mean Q to 0; the scale of f is
-            identified by the given ``beta`` (with a learned b, ``Reference``, the loop
-            pins it, ``vrirl.fit.loop``). The warm-up keeps Adam's first updates, whose
-            second moments rest on a few gradients, small; at a peak rate of 0.1 the fit
-            of one grid (4-D, 6 cells) jumped out of its basin when the warm-up ended and
-            stayed at Pearson 0.83.
+            (default) takes the optimiser's own (``IRL_LR``: 0.05 for Adam, after a
+            linear warm-up over ``IRL_WARMUP`` = 100 steps (at most a tenth of
+            ``steps``); 1e-2 for SGD and for a continuous model's Adam; 1 for L-BFGS and
+            K-FAC, whose steps are already scaled). The default recipe was chosen from
+            screening fits on the paper's grid and a 4-D grid of 6 cells
+            (``benchmarks/results/optimizers_screen.md``) and compared with the recipe
+            before it (Adam at 1e-2, no warm-up, 3000 steps) on the 13 object grids of
+            ``benchmarks/optimizers.py``. What it does about the directions the
+            likelihood cannot see: a constant in f moves no policy, so its gradient is
+            the ``center`` term's alone, and Adam's per-parameter normalisation moves
+            f's output bias at the full rate like any other parameter, pulling mean Q to
+            0; the scale of f is identified by the given ``beta`` (with a learned b,
+            ``Reference``, the loop pins it, ``vrirl.fit.loop``). The warm-up keeps
+            Adam's first updates, whose second moments rest on a few gradients, small;
+            at a peak rate of 0.1 the fit of one grid (4-D, 6 cells) jumped out of its
+            basin when the warm-up ended and stayed at Pearson 0.83.
         optimizer: one of ``vrirl.fit.loop.OPTIMIZERS``: ``"adam"`` (default), ``"sgd"``,
             ``"lbfgs"`` (full batch only; history rows count its line search's function
             evaluations under ``evaluations``) or ``"kfac"`` (the natural gradient on
