@@ -51,6 +51,7 @@ def _summary(metrics: dict) -> dict:
         "em_iterations",
         "em_converged",
         "em_log_likelihood",
+        "start",
         "intention_selection",
         "fit_seconds",
         "total_seconds",

@@ -18,12 +18,15 @@ from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.mixture import default_split, intention_demos, match_intentions
 from vrirl.fit.irl import TabularNLL
 from vrirl.fit.mixture import (
+    _compact,
     e_step,
     kmeans,
+    linear_start,
     trajectory_log_likelihoods,
     trajectory_scores,
 )
 from vrirl.motion import Boltzmann
+from vrirl.solvers import value_iteration
 
 # EM is a chain of fits: one thread keeps its float32 round-off, and so its path, the
 # same on every machine (and spares a busy one).
@@ -203,6 +206,64 @@ def test_em_recovers_two_intentions_on_a_small_grid():
     assert ari >= 0.9
     assert min(corr[i, j] for i, j in enumerate(match)) >= 0.9
     assert sorted(res.weights.tolist()) == pytest.approx([0.3, 0.7], abs=0.05)
+
+
+def _bayes_ari(grid: ObjectGrid, rewards: torch.Tensor, s, a, labels, beta: float) -> float:
+    """The ARI of the best possible assignment: each trajectory's posterior under the true
+    Q* and the true mixing weights (what no fit can beat, in expectation)."""
+    pairs, n = _compact(as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions))
+    log_lik = torch.zeros(n, rewards.shape[0], dtype=torch.float64)
+    for j in range(rewards.shape[0]):
+        _, q = value_iteration(grid.mdp, rewards[j])
+        logp = torch.log_softmax(beta * q, -1)
+        log_lik[:, j].index_add_(0, pairs.group, logp[pairs.states, pairs.actions])
+    weights = torch.bincount(labels).double() / len(labels)
+    return adjusted_rand_score(labels.numpy(), e_step(log_lik, weights)[0].argmax(1).numpy())
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_em_recovers_two_intentions_from_its_own_start(seed):
+    # These seeds' k-means starts (scores clustered) led EM to the wrong split (ARI 0.66 and
+    # 0.24, one reward at Pearson 0.25 / 0.71); the linear mixture's restarts find the
+    # right one. Their trajectories are ambiguous (the best possible assignment, under the
+    # true rewards, has ARI 0.79 and 0.52), so the ARI is measured against that.
+    grid, rewards, s, a, labels = _two_intentions(2000, seed)
+    models = [VRModel(grid.mdp, hidden=(32,), device="cpu", seed=j) for j in range(2)]
+    res = fit_irl_mixture(models, s, a, beta=5.0, iterations=10, first_steps=600, steps=150)
+    ari = adjusted_rand_score(labels.numpy(), res.assignments.numpy())
+    corr = np.array([[pearson(m.reward(), rewards[j]) for j in range(2)] for m in models])
+    match = match_intentions(corr)
+    assert ari >= _bayes_ari(grid, rewards, s, a, labels, 5.0) - 0.1
+    assert min(corr[i, j] for i, j in enumerate(match)) >= 0.85
+    assert sorted(res.weights.tolist()) == pytest.approx([0.3, 0.7], abs=0.05)
+    assert res.start is not None and res.start.chosen == int(np.argmax(res.start.log_likelihoods))
+
+
+def test_the_start_sees_the_demonstrations_alone():
+    # The start is chosen by training likelihood: the same trajectories give the same
+    # start whatever their true intentions are said to be (eval_fn reads the labels) ...
+    grid, _, s, a, labels = _two_intentions(400, seed=1)
+    starts = []
+    for told in (labels, 1 - labels, torch.zeros_like(labels)):
+        models = [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in range(2)]
+
+        def eval_fn(_models, res, told=told):
+            return {"ari": adjusted_rand_score(told.numpy(), res.assignments.numpy())}
+
+        res = fit_irl_mixture(
+            models, s, a, beta=5.0, iterations=1, first_steps=5, restarts=3, eval_fn=eval_fn
+        )
+        starts.append(res.start)
+    for other in starts[1:]:
+        assert torch.equal(other.responsibilities, starts[0].responsibilities)
+        assert other.log_likelihoods == starts[0].log_likelihoods
+    # ... and it is the restart of highest likelihood, as linear_start finds on its own.
+    pairs, n = _compact(as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions))
+    alone = linear_start(pairs, n, grid.mdp, 2, restarts=3, seed=0)
+    assert alone.log_likelihoods == starts[0].log_likelihoods
+    assert alone.chosen == int(np.argmax(alone.log_likelihoods))
+    assert torch.equal(alone.responsibilities, starts[0].responsibilities)
+    assert alone.responsibilities.sum(1).sub(1).abs().max() < 1e-12
 
 
 def _select(n_intentions: int, k_values: tuple[int, ...]):

@@ -224,6 +224,14 @@ class Intentions:
     em_iterations: int = field(
         default=20, metadata=option("the most EM iterations of a mixture", parse=positive_int)
     )
+    em_restarts: int = field(
+        default=8,
+        metadata=option(
+            "EM restarts of the cheap mixture (VR functions linear in the features) that "
+            "chooses the start, by training likelihood",
+            parse=positive_int,
+        ),
+    )
     em_steps: int = field(
         default=300,
         metadata=option(

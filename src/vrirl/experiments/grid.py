@@ -57,7 +57,14 @@ MODE_ONLY: dict[str, tuple[str, ...]] = {
     "irl": (
         *("trajectories", "length", "batch_size", "holdout"),
         *("intentions", "fit_intentions", "max_intentions", "intention_split"),
-        *("em_iterations", "em_steps", "learn_model", "model_fallback", "model_alpha"),
+        *(
+            "em_iterations",
+            "em_restarts",
+            "em_steps",
+            "learn_model",
+            "model_fallback",
+            "model_alpha",
+        ),
     ),
     "rl": ("k",),
 }

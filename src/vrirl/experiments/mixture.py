@@ -162,6 +162,7 @@ def run_grid_mixture(
     options["eval_every"] = cfg.eval_every
     mixture: dict[str, Any] = {
         "iterations": cfg.em_iterations,
+        "restarts": cfg.em_restarts,
         "steps": cfg.em_steps,
         "holdout": cfg.holdout,
         "fit_options": options,
@@ -253,6 +254,15 @@ def run_grid_mixture(
         "em_converged": result.converged,
         "m_steps": [row["m_steps"] for row in result.history],
     }
+    if result.start is not None:
+        metrics["start"] = {
+            "log_likelihoods": result.start.log_likelihoods,
+            "iterations": result.start.iterations,
+            "chosen": result.start.chosen,
+            "seconds": result.start.seconds,
+            "rule": "EM restarts of a mixture of VR functions linear in the features "
+            "(restart 0 from k-means on the scores); the highest training log-likelihood",
+        }
     if selection is not None:
         metrics["intention_selection"] = {
             "k": selection.k_values,

@@ -23,11 +23,16 @@ M-step does not decrease its own term ``sum_i g_ik log p(tau_i | k)``; a compone
 fit would decrease it is put back, so the recorded ``l`` is non-decreasing from the
 second iteration on.
 
-Initialisation: k-means++ (``kmeans``: D^2 seeding, Lloyd's iterations, the best of four
-seedings) on each trajectory's score (``trajectory_scores``: the log-likelihood gradient
-of a VR function linear in the features, at the uniform policy — which way in feature
-space the trajectory pulls the reward); each trajectory starts with responsibility 1 for
-its cluster. An explicit ``[n, K]`` array may be given instead.
+Initialisation (``linear_start``): EM on a cheap model first, a mixture of VR functions
+linear in the features (``f_k = theta_k . phi``: each M-step a concave multinomial logit,
+one Newton step over ``d`` parameters), restarted — restart 0 from k-means++ (``kmeans``)
+on each trajectory's score (``trajectory_scores``: that model's log-likelihood gradient
+at the uniform policy, which way in feature space the trajectory pulls the reward), the
+others from random responsibilities — and the restart of highest training
+log-likelihood gives the start. The score clusters alone (``init="kmeans"``) are a
+first-order view: with uneven intentions they find the large one and split the rest
+wrongly, a local optimum the neural EM then keeps. An explicit ``[n, K]`` array may be
+given instead.
 
 The number of intentions, when not known: ``select_intentions`` fits each K on a
 training part of the trajectories and scores the held-out trajectories' log-likelihood
@@ -64,12 +69,15 @@ from vrirl.vr import VRModel
 
 __all__ = [
     "IntentionSelection",
+    "LinearStart",
     "MixtureResult",
     "e_step",
     "fit_irl_mixture",
     "kmeans",
     "kmeans_responsibilities",
+    "linear_start",
     "select_intentions",
+    "successor_features",
     "trajectory_log_likelihoods",
     "trajectory_scores",
 ]
@@ -93,6 +101,8 @@ class MixtureResult:
         iterations: EM iterations run.
         converged: True when ``l`` improved by less than ``tol`` per trajectory.
         seconds: wall time.
+        start: the ``LinearStart`` that chose the initial responsibilities (None when
+            ``init`` was ``"kmeans"`` or an array).
     """
 
     weights: torch.Tensor
@@ -103,6 +113,7 @@ class MixtureResult:
     iterations: int = 0
     converged: bool = False
     seconds: float = 0.0
+    start: LinearStart | None = None
 
     @property
     def assignments(self) -> torch.Tensor:
@@ -154,12 +165,28 @@ def e_step(log_lik: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, 
     return (joint - marginal[:, None]).exp(), marginal
 
 
+def successor_features(rows: torch.Tensor, mdp: Any, block: int = 4096) -> torch.Tensor:
+    """``phi_bar(s, a) - mean_b phi_bar(s, b)`` on the states ``rows [B]`` -> float64
+    ``[B, A, d]``, with ``phi_bar(s, a) = sum_k P(s_k | s, a) phi(s_k)`` the expected
+    successor features (eq. 6 for a VR function linear in the features). Centring over
+    actions drops what every action shares, which no Boltzmann policy sees. Computed
+    ``block`` states at a time."""
+    succ, probs = mdp.successors.cpu(), mdp.probs.cpu().double()
+    phi = mdp.features.cpu().double()
+    out = torch.empty(rows.numel(), mdp.n_actions, phi.shape[1], dtype=torch.float64)
+    for start in range(0, rows.numel(), block):
+        r = rows[start : start + block]
+        bar = (phi[succ[r]] * probs[r][..., None]).sum(2)  # [b, A, d]
+        out[start : start + block] = bar - bar.mean(1, keepdim=True)
+    return out
+
+
 def trajectory_scores(
     pairs: DemoPairs, n_trajectories: int, mdp: Any, block: int = 4096
 ) -> torch.Tensor:
     """Per trajectory, ``sum_t (phi_bar(s_t, a_t) - mean_b phi_bar(s_t, b))`` -> float64
     ``[n, d]``, with ``phi_bar(s, a) = sum_k P(s_k | s, a) phi(s_k)`` the expected
-    successor features.
+    successor features (``successor_features``).
 
     This is, up to ``beta``, the gradient of ``log p(tau | theta)`` for a VR function
     linear in the features, ``f = theta . phi``, at ``theta = 0`` (the uniform policy;
@@ -167,15 +194,9 @@ def trajectory_scores(
     ``block`` visited states at a time.
     """
     rows, inv = torch.unique(pairs.states.cpu(), return_inverse=True)
-    succ, probs = mdp.successors.cpu(), mdp.probs.cpu().double()
-    phi = mdp.features.cpu().double()
-    per_state = torch.empty(rows.numel(), mdp.n_actions, phi.shape[1], dtype=torch.float64)
-    for start in range(0, rows.numel(), block):
-        r = rows[start : start + block]
-        bar = (phi[succ[r]] * probs[r][..., None]).sum(2)  # [b, A, d]
-        per_state[start : start + block] = bar - bar.mean(1, keepdim=True)
+    per_state = successor_features(rows, mdp, block)
     per_pair = per_state[inv, pairs.actions.cpu()]
-    out = torch.zeros(n_trajectories, phi.shape[1], dtype=torch.float64)
+    out = torch.zeros(n_trajectories, per_state.shape[2], dtype=torch.float64)
     return out.index_add_(0, pairs.group.cpu(), per_pair)
 
 
@@ -237,6 +258,151 @@ def kmeans_responsibilities(
     return torch.nn.functional.one_hot(labels, k).double()
 
 
+@dataclass
+class LinearStart:
+    """What ``linear_start`` found: the chosen start and every restart's outcome.
+
+    Attributes:
+        responsibilities: float64 ``[n, K]``, the last E-step posteriors of the restart
+            with the highest training log-likelihood.
+        log_likelihoods: each restart's final observed-data log-likelihood (nats, summed
+            over trajectories) under the linear mixture; restart 0 starts from k-means.
+        iterations: the EM iterations each restart ran.
+        chosen: the index of the chosen restart.
+        seconds: wall time.
+    """
+
+    responsibilities: torch.Tensor
+    log_likelihoods: list[float]
+    iterations: list[int]
+    chosen: int
+    seconds: float = 0.0
+
+
+def _random_responsibilities(n: int, k: int, gen: torch.Generator) -> torch.Tensor:
+    """Each trajectory leaning to one random intention: rows ``(onehot + 1/k) / 2``."""
+    labels = torch.randint(k, (n,), generator=gen)
+    return 0.5 * torch.nn.functional.one_hot(labels, k).double() + 0.5 / k
+
+
+def _newton_logit(
+    x: torch.Tensor, counts: torch.Tensor, theta: torch.Tensor, ridge: float
+) -> torch.Tensor:
+    """One damped Newton step on ``sum_{s,a} c(s,a) log softmax_a(x theta)(s, a) -
+    ridge/2 |theta|^2`` (concave): ``x [B, A, d]``, ``counts [B, A]``, ``theta [d]``."""
+    d = x.shape[2]
+    n_s = counts.sum(1)
+
+    def objective(t: torch.Tensor) -> float:
+        logp = torch.log_softmax(x @ t, 1)
+        return float((counts * logp).sum()) - 0.5 * ridge * float(t @ t)
+
+    p = torch.softmax(x @ theta, 1)  # [B, A]
+    mean = torch.bmm(p[:, None, :], x).squeeze(1)  # E_pi phi_bar [B, d]
+    flat = x.reshape(-1, d)
+    grad = counts.reshape(-1) @ flat - n_s @ mean - ridge * theta
+    hess = (flat * (n_s[:, None] * p).reshape(-1, 1)).T @ flat - (mean * n_s[:, None]).T @ mean
+    step = torch.linalg.solve(hess + ridge * torch.eye(d, dtype=x.dtype), grad)
+    # Backtracking keeps the step an ascent one (generalised EM).
+    start, t = objective(theta), 1.0
+    while t >= 1e-3:
+        if objective(theta + t * step) >= start:
+            return theta + t * step
+        t /= 2
+    return theta
+
+
+def linear_start(
+    pairs: DemoPairs,
+    n_trajectories: int,
+    mdp: Any,
+    k: int,
+    *,
+    restarts: int = 8,
+    iterations: int = 50,
+    ridge: float = 1e-6,
+    tol: float = 1e-4,
+    seed: int = 0,
+) -> LinearStart:
+    """Initial responsibilities from EM on a cheap model: a mixture of VR functions linear
+    in the features, restarted, the best training likelihood kept.
+
+    Intention k's VR function is ``f_k = theta_k . phi`` (``phi`` the MDP's features), so
+    ``Q_k(s, a) = theta_k . phi_bar(s, a)`` (eq. 6) and its Boltzmann policy (eq. 9, the
+    temperature absorbed into ``theta_k``) is a multinomial logit: each M-step maximises a
+    concave objective (the responsibility-weighted counts' log-likelihood, with a ridge of
+    ``ridge`` times the component's mass on ``|theta|^2``), one Newton step per EM
+    iteration, warm-started, over ``d`` parameters. EM's local optima are then those of the
+    assignment alone, and restarts escape them: restart 0 starts from
+    ``kmeans_responsibilities`` (the same model's score at ``theta = 0``), the others from
+    random responsibilities (each trajectory leaning to one random intention); each runs
+    at most ``iterations`` EM iterations, stopping when the log-likelihood gains less than
+    ``tol`` nats per trajectory. The restart with the highest training log-likelihood
+    wins: the choice sees the demonstrations alone, never a label. The start's policy is
+    Boltzmann whatever the fit's motion model; it only chooses the responsibilities.
+
+    Args:
+        pairs: the demonstrated pairs, ``group`` numbering trajectories ``0..n-1``.
+        n_trajectories: n.
+        mdp: the tabular MDP (successors, probabilities, features ``[S, d]``).
+        k: the number of intentions.
+        restarts: EM runs (default 8; at least 1).
+        iterations: the most EM iterations per run (default 50).
+        ridge: the ridge per unit of responsibility mass (features standardised).
+        tol: the stopping threshold (nats per trajectory).
+        seed: seeds k-means and the random starts.
+
+    Returns:
+        ``LinearStart``.
+    """
+    restarts = positive_int(restarts, "restarts")
+    iterations = positive_int(iterations, "iterations")
+    t0 = time.perf_counter()
+    n = n_trajectories
+    if k == 1:
+        return LinearStart(torch.ones(n, 1, dtype=torch.float64), [0.0], [0], 0)
+    rows, inv = torch.unique(pairs.states.cpu(), return_inverse=True)
+    x = successor_features(rows, mdp)  # [B, A, d], centred over actions
+    x = x / x.reshape(-1, x.shape[2]).std(0).clamp(min=1e-12)  # a scale-free ridge
+    n_actions = x.shape[1]
+    cell = inv * n_actions + pairs.actions.cpu()  # each pair's (visited state, action)
+    group = pairs.group.cpu()
+    n_cells = x.shape[0] * n_actions
+    gen = torch.Generator().manual_seed(int(seed))
+    found: list[tuple[float, int, torch.Tensor]] = []
+    for run in range(restarts):
+        if run == 0:
+            resp = kmeans_responsibilities(pairs, n, mdp, k, seed)
+        else:
+            resp = _random_responsibilities(n, k, gen)
+        theta = torch.zeros(k, x.shape[2], dtype=torch.float64)
+        ll, done = -math.inf, 0
+        while done < iterations:
+            done += 1
+            weights = resp.mean(0)
+            counts = torch.zeros(n_cells, k, dtype=torch.float64).index_add_(0, cell, resp[group])
+            counts = counts.T.reshape(k, -1, n_actions)  # each component's weighted counts
+            for j in range(k):
+                mass = float(counts[j].sum())
+                if mass > 1e-9 * n:
+                    theta[j] = _newton_logit(x, counts[j], theta[j], ridge * mass)
+            logp = torch.log_softmax(x @ theta.T, 1).reshape(-1, k)  # [B * A, K]
+            log_lik = torch.zeros(n, k, dtype=torch.float64).index_add_(0, group, logp[cell])
+            resp, marginal = e_step(log_lik, weights)
+            previous, ll = ll, float(marginal.sum())
+            if ll - previous < tol * n:
+                break
+        found.append((ll, done, resp))
+    chosen = max(range(restarts), key=lambda i: found[i][0])
+    return LinearStart(
+        found[chosen][2],
+        [f[0] for f in found],
+        [f[1] for f in found],
+        chosen,
+        time.perf_counter() - t0,
+    )
+
+
 def _check_models(models: Sequence[VRModel]) -> list[VRModel]:
     models = list(models)
     if not models:
@@ -260,7 +426,8 @@ def fit_irl_mixture(
     motion: str | MotionModel = "boltzmann",
     iterations: int = 20,
     tol: float = 1e-3,
-    init: str | Any = "kmeans",
+    init: str | Any = "linear",
+    restarts: int = 8,
     first_steps: int = 3000,
     steps: int = 300,
     warm_lr: float | None = None,
@@ -286,8 +453,11 @@ def fit_irl_mixture(
         iterations: the most EM iterations (one M-step and one E-step each; default 20).
         tol: stop when ``l`` improves by less than ``tol`` nats per trajectory
             (default 1e-3).
-        init: ``"kmeans"`` (default; ``kmeans_responsibilities``) or float ``[n, K]``
-            initial responsibilities (rows summing to one).
+        init: ``"linear"`` (default; ``linear_start``: EM restarts on a mixture of VR
+            functions linear in the features, the best training likelihood kept),
+            ``"kmeans"`` (``kmeans_responsibilities``, that model's score clustered) or
+            float ``[n, K]`` initial responsibilities (rows summing to one).
+        restarts: ``linear_start``'s EM runs (default 8).
         first_steps: the most optimiser updates of the first M-step (default 3000: the
             models usually start untrained), early-stopped as in ``fit_irl``.
         steps: the most updates of each later, warm-started M-step (default 300).
@@ -320,10 +490,15 @@ def fit_irl_mixture(
         pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
     pairs, n = _compact(pairs)
     t0 = time.perf_counter()
+    start: LinearStart | None = None
     if isinstance(init, str):
-        if init != "kmeans":
-            raise ValueError(f"init: expected 'kmeans' or an [n, K] array, got {init!r}")
-        resp = kmeans_responsibilities(pairs, n, mdp, k, seed)
+        if init == "linear":
+            start = linear_start(pairs, n, mdp, k, restarts=restarts, seed=seed)
+            resp = start.responsibilities
+        elif init == "kmeans":
+            resp = kmeans_responsibilities(pairs, n, mdp, k, seed)
+        else:
+            raise ValueError(f"init: expected 'linear', 'kmeans' or an [n, K] array, got {init!r}")
     else:
         resp = torch.as_tensor(np.asarray(init, dtype=np.float64))
         if resp.shape != (n, k):
@@ -335,7 +510,7 @@ def fit_irl_mixture(
     first_lr = float(options.pop("lr", 1e-2))
     warm_lr = first_lr if warm_lr is None else float(warm_lr)
     weights = resp.mean(0)
-    result = MixtureResult(weights, resp, -math.inf)
+    result = MixtureResult(weights, resp, -math.inf, start=start)
     log_lik: torch.Tensor | None = None  # log p(tau_i | k) of the current parameters
     fits: list[FitResult] = [FitResult() for _ in models]
     for it in range(1, iterations + 1):
