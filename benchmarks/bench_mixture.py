@@ -15,8 +15,11 @@ every Pearson >= 0.9, ARI >= 0.9, K = 3 chosen. Writes ``benchmarks/results/mixt
     python benchmarks/bench_mixture.py                          # the target: 200 000 trajectories
     python benchmarks/bench_mixture.py --trajectories 50000 --parts known_k
 
-The full run is long on 2 busy cores (the K = 1..5 selection fits 15 VR functions); the
-``--parts`` and ``--trajectories`` options measure a part of it.
+EM starts from the best of ``--em-restarts`` EM runs of a cheap mixture (VR functions
+linear in the features; ``vrirl.fit.mixture.linear_start``). The full run is long on 2
+busy cores (the K = 1..5 selection fits 15 VR functions); the ``--parts`` and
+``--trajectories`` options measure a part of it, and ``--em-iterations`` /
+``--em-restarts`` shorten the K scan.
 """
 
 from __future__ import annotations
@@ -70,6 +73,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--em-iterations", type=int, default=20)
     p.add_argument("--steps", type=int, default=None, help="the first M-step's most updates")
     p.add_argument("--em-steps", type=int, default=300, help="each later M-step's most updates")
+    p.add_argument(
+        "--em-restarts", type=int, default=8, help="EM restarts of the linear mixture (the start)"
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=RESULTS / "mixture.json")
@@ -84,6 +90,7 @@ def main(argv: list[str]) -> int:
         trajectories=args.trajectories,
         em_iterations=args.em_iterations,
         em_steps=args.em_steps,
+        em_restarts=args.em_restarts,
         steps=args.steps,
         max_intentions=args.max_intentions,
         seed=args.seed,
@@ -104,6 +111,13 @@ def main(argv: list[str]) -> int:
             )
 
         run = run_grid_mixture(cfg, callback=progress)
+        if "start" in run.metrics:
+            st = run.metrics["start"]
+            print(
+                f"[{part}] start: restart {st['chosen']} of log-likelihoods "
+                f"{[round(v) for v in st['log_likelihoods']]} ({st['seconds']:.0f} s)",
+                file=sys.stderr,
+            )
         report[part] = _summary(run.metrics) | {
             "wall_seconds": time.perf_counter() - t0,
             "cpu_seconds": time.process_time() - c0,
