@@ -462,9 +462,9 @@ def fit_irl_mixture(
             models usually start untrained), early-stopped as in ``fit_irl``.
         steps: the most updates of each later, warm-started M-step (default 300).
         warm_lr: Adam's learning rate in those M-steps; None (default) for the first
-            M-step's (``fit_options["lr"]``, else ``fit_irl``'s 1e-2). Each M-step starts
-            a fresh Adam; early stopping keeps the old parameters when no step improves
-            the held-out weighted likelihood.
+            M-step's (``fit_options["lr"]``, else 1e-2: a given rate, so Adam without
+            ``fit_irl``'s warm-up). Each M-step starts a fresh Adam; early stopping keeps
+            the old parameters when no step improves the held-out weighted likelihood.
         holdout: the fraction of trajectories each M-step holds out for early stopping
             (``fit_irl``'s, by trajectory; default 0.1).
         seed: seeds k-means, the hold-out draw and ``fit_irl``.
