@@ -37,10 +37,10 @@ import numpy as np
 import torch
 
 from vrirl.datasets.jigsaws import Trial
-from vrirl.equations import gather, rationality_mle
+from vrirl.equations import rationality_mle
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.persistence import read_payload, write_payload
-from vrirl.surgical.scoring import TrialScore, policy_frames, summarise, taken_log_prob
+from vrirl.surgical.scoring import TrialScore, policy_frames, taken_log_prob, trial_score
 from vrirl.vr import VRModel
 
 __all__ = [
@@ -166,20 +166,9 @@ def score_by_gesture(
         )
         logp[idx], rank[idx], err_mode[idx], err_mean[idx], q[idx] = lp, rk, em, en, qs[0]
     log_pi0 = _log_pi0(heads[SHARED])
-    base = torch.as_tensor(baseline_logp, dtype=torch.float32)
-    s = TrialScore(
-        name=name,
-        logp=logp.numpy(),
-        baseline_logp=gather(base, actions).numpy(),
-        rank=rank.numpy(),
-        accel_err_mode=err_mode.numpy(),
-        accel_err_mean=err_mean.numpy(),
-        accel_err_floor=(cent[actions] - z_obs).norm(dim=1).numpy(),
-        alarms=(logp < threshold).numpy(),
-        threshold=threshold,
-        beta_hat=rationality_mle(q, actions, log_pi0=log_pi0) if n else math.nan,
-    )
-    s.summary = summarise(s, ks, z_obs, cent, base)
+    beta_hat = rationality_mle(q, actions, log_pi0=log_pi0) if n else math.nan
+    frames = (logp, rank, err_mode, err_mean)
+    s = trial_score(name, frames, actions, z_obs, cent, baseline_logp, threshold, beta_hat, ks)
     if n:
         s.summary |= gesture_summary(s, gestures, q, actions, log_pi0, single_logp.numpy())
     return s

@@ -34,6 +34,7 @@ __all__ = [
     "score_frames",
     "summarise",
     "taken_log_prob",
+    "trial_score",
 ]
 
 
@@ -187,6 +188,27 @@ def score_frames(
     logp, rank, err_mode, err_mean, beta_hat = policy_frames(
         vr, states, actions, z_obs, cent, beta, max_memory_mb, motion
     )
+    frames = (logp, rank, err_mode, err_mean)
+    return trial_score(name, frames, actions, z_obs, cent, baseline_logp, threshold, beta_hat, ks)
+
+
+def trial_score(
+    name: str,
+    frames: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    actions: torch.Tensor,
+    z_obs: torch.Tensor,
+    cent: torch.Tensor,
+    baseline_logp: np.ndarray,
+    threshold: float,
+    beta_hat: float,
+    ks: Sequence[int],
+) -> TrialScore:
+    """A ``TrialScore`` and its ``summary`` from the per-frame scores ``frames`` (``logp``,
+    ``rank``, ``accel_err_mode``, ``accel_err_mean``, each ``[M]``, as ``policy_frames``
+    gives them), the taken ``actions [M]``, the standardised observed accelerations
+    ``z_obs [M, m]``, the centroids ``cent [A, m]`` and the state-free ``baseline_logp
+    [A]``."""
+    logp, rank, err_mode, err_mean = frames
     base = torch.as_tensor(baseline_logp, dtype=torch.float32)
     s = TrialScore(
         name=name,
