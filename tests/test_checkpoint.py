@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from conftest import random_mdp
+from interrupt import Stop, interrupt_at, params
 from vrirl import TabularMDP, VRModel, fit_irl, fit_rl
 from vrirl.checkpoint import (
     CheckpointError,
@@ -38,22 +39,6 @@ def _keep_threads():
     torch.set_num_threads(threads)
 
 
-def _params(model: VRModel) -> torch.Tensor:
-    return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
-
-
-class _Stop(Exception):
-    pass
-
-
-def _interrupt_at(step: int):
-    def callback(row):
-        if row["step"] == step:
-            raise _Stop
-
-    return callback
-
-
 def _grid_problem(seed: int = 0):
     grid = ObjectGrid(dims=2, size=6, n_objects=3, slip=0.1, seed=seed)
     s, a = grid.sample_demos(200, 5, beta=3.0, seed=0)
@@ -69,14 +54,12 @@ def test_irl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
     ref_res = fit_irl(ref, s, a, **IRL)
     path = tmp_path / "ckpt.pt"
     model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
-    with pytest.raises(_Stop):  # stops after the checkpoint of step 20, before step 25's
-        fit_irl(
-            model, s, a, checkpoint=path, checkpoint_every=10, callback=_interrupt_at(25), **IRL
-        )
+    with pytest.raises(Stop):  # stops after the checkpoint of step 20, before step 25's
+        fit_irl(model, s, a, checkpoint=path, checkpoint_every=10, callback=interrupt_at(25), **IRL)
     assert load_checkpoint(path)["step"] == 20
     fresh = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
     res = fit_irl(fresh, s, a, checkpoint=path, checkpoint_every=10, resume=True, **IRL)
-    assert torch.equal(_params(fresh), _params(ref))
+    assert torch.equal(params(fresh), params(ref))
     assert [r["loss"] for r in res.history] == [r["loss"] for r in ref_res.history]
     assert (res.steps, res.best_step) == (ref_res.steps, ref_res.best_step)
     # A finished run resumes to its result without training.
@@ -84,7 +67,7 @@ def test_irl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
     with torch.no_grad():
         next(again.parameters()).add_(1.0)  # whatever it holds is replaced
     done = fit_irl(again, s, a, checkpoint=path, resume=True, **IRL)
-    assert torch.equal(_params(again), _params(ref)) and done.steps == ref_res.steps
+    assert torch.equal(params(again), params(ref)) and done.steps == ref_res.steps
 
 
 def test_rl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
@@ -94,11 +77,11 @@ def test_rl_resume_mid_run_is_bitwise_the_uninterrupted_fit(tmp_path):
     fit_rl(ref, grid.reward, **kwargs)
     path = tmp_path / "rl.pt"
     model = VRModel(grid.mdp, hidden=(8,), device="cpu")
-    with pytest.raises(_Stop):
-        fit_rl(model, grid.reward, checkpoint=path, callback=_interrupt_at(15), **kwargs)
+    with pytest.raises(Stop):
+        fit_rl(model, grid.reward, checkpoint=path, callback=interrupt_at(15), **kwargs)
     fresh = VRModel(grid.mdp, hidden=(8,), device="cpu")
     fit_rl(fresh, grid.reward, checkpoint=path, resume=True, **kwargs)
-    assert torch.equal(_params(fresh), _params(ref))
+    assert torch.equal(params(fresh), params(ref))
 
 
 def test_rng_states_round_trip():

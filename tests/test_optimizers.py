@@ -7,27 +7,12 @@ import math
 import pytest
 import torch
 
+from interrupt import Stop, interrupt_at, params
 from vrirl import VRModel, fit_irl, fit_rl, pearson
 from vrirl.checkpoint import load_checkpoint
 from vrirl.envs import ObjectGrid
 from vrirl.fit.kfac import KFAC
 from vrirl.fit.loop import OPTIMIZERS, _Closure
-
-
-def _params(model: VRModel) -> torch.Tensor:
-    return torch.cat([p.detach().reshape(-1) for p in model.parameters()])
-
-
-class _Stop(Exception):
-    pass
-
-
-def _interrupt_at(step: int):
-    def callback(row):
-        if row["step"] == step:
-            raise _Stop
-
-    return callback
 
 
 @pytest.fixture(scope="module")
@@ -48,12 +33,12 @@ def test_irl_resume_is_bitwise_the_uninterrupted_fit_per_optimizer(tmp_path, pro
     ref_res = fit_irl(ref, s, a, **kw)
     path = tmp_path / "ckpt.pt"
     model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
-    with pytest.raises(_Stop):  # after the checkpoint of step 10, before step 15's row
-        fit_irl(model, s, a, checkpoint=path, checkpoint_every=10, callback=_interrupt_at(15), **kw)
+    with pytest.raises(Stop):  # after the checkpoint of step 10, before step 15's row
+        fit_irl(model, s, a, checkpoint=path, checkpoint_every=10, callback=interrupt_at(15), **kw)
     assert load_checkpoint(path)["step"] == 10
     fresh = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
     res = fit_irl(fresh, s, a, checkpoint=path, checkpoint_every=10, resume=True, **kw)
-    assert torch.equal(_params(fresh), _params(ref))
+    assert torch.equal(params(fresh), params(ref))
     keys = ("loss", "holdout_loss", "evaluations")
     assert [[r[k] for k in keys] for r in res.history] == [
         [r[k] for k in keys] for r in ref_res.history
@@ -73,12 +58,12 @@ def test_rl_refuses_kfac_and_resumes_bitwise_with_lbfgs(tmp_path):
     ref = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
     ref_res = fit_rl(ref, grid.reward, **kw)
     path = tmp_path / "rl.pt"
-    with pytest.raises(_Stop):
+    with pytest.raises(Stop):
         fit_rl(model, grid.reward, checkpoint=path, checkpoint_every=10,
-               callback=_interrupt_at(15), **kw)  # fmt: skip
+               callback=interrupt_at(15), **kw)  # fmt: skip
     fresh = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
     res = fit_rl(fresh, grid.reward, checkpoint=path, resume=True, **kw)
-    assert torch.equal(_params(fresh), _params(ref))
+    assert torch.equal(params(fresh), params(ref))
     assert res.column("evaluations") == ref_res.column("evaluations")
     assert res.history[-1]["loss"] < ref_res.history[0]["loss"]
 
