@@ -40,6 +40,54 @@ def test_validation_names_problem_and_first_index(change, message):
         TabularMDP(*change(*_parts()), gamma=0.9)
 
 
+def _broken(kind: str, at: tuple[int, int, int]):
+    """A valid 9-state model with one defect of ``kind`` at entry ``at``."""
+    rng = np.random.default_rng(0)
+    succ = rng.integers(0, 9, size=(9, 4, 3))
+    probs = np.full((9, 4, 3), 1 / 3)
+    if kind == "range":
+        succ[at] = 11
+    elif kind == "negative":
+        probs[at] = -1.0
+    else:  # a row off one
+        probs[at] *= 0.5
+    return succ, probs, np.zeros((9, 2))
+
+
+@pytest.mark.parametrize("kind", ["range", "negative", "sum"])
+@pytest.mark.parametrize("at", [(0, 0, 0), (4, 2, 1), (8, 3, 2)])
+def test_blocked_checks_name_the_same_first_entry_as_one_pass(monkeypatch, kind, at):
+    """The constructor checks in row blocks (CHECK_BLOCK entries) to bound its masks'
+    memory; the message must still name the first offending entry of the whole array."""
+    import vrirl.mdp as mdp_module
+
+    with pytest.raises(ValueError) as whole:
+        TabularMDP(*_broken(kind, at), gamma=0.9)
+    for block in (1, 5, 12, 13):  # smaller than a row, a row and a bit, exact rows
+        monkeypatch.setattr(mdp_module, "CHECK_BLOCK", block)
+        with pytest.raises(ValueError) as blocked:
+            TabularMDP(*_broken(kind, at), gamma=0.9)
+        assert str(blocked.value) == str(whole.value)
+    expected = list(at) if kind != "sum" else list(at[:2])
+    assert str(expected) in str(whole.value)
+
+
+def test_blocked_stray_padding_and_fullness_match_the_whole_array(monkeypatch):
+    """Zero-probability successors beyond S are redirected to row 0 block by block."""
+    import vrirl.mdp as mdp_module
+
+    succ = np.array([[[0, 5], [1, 2]], [[3, 1], [0, 4]], [[2, 2], [1, 0]]])
+    probs = np.array([[[1.0, 0.0], [0.5, 0.5]], [[0.0, 1.0], [1.0, 0.0]], [[0.5, 0.5], [1, 0]]])
+    feats = np.zeros((6, 1))
+    monkeypatch.setattr(mdp_module, "CHECK_BLOCK", 2)
+    m = TabularMDP(succ, probs, feats, gamma=0.5)
+    want = np.where((probs <= 0) & (succ >= 3), 0, succ)
+    np.testing.assert_array_equal(m.successors.numpy(), want)
+    assert m.is_full
+    partial = TabularMDP(np.where(succ == 2, 4, succ), probs, feats, gamma=0.5)
+    assert not partial.is_full
+
+
 @pytest.mark.parametrize("gamma", [1.0, -0.1, float("nan")])
 def test_gamma_outside_unit_interval_is_refused(gamma):
     with pytest.raises(ValueError, match=r"gamma: expected a value in \[0, 1\)"):

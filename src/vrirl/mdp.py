@@ -10,7 +10,7 @@ format of a full one (``N == S``). No dense ``S x A x S`` array is ever built.
 from __future__ import annotations
 
 import numbers
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -20,6 +20,9 @@ import torch
 __all__ = ["AffineDynamics", "ContinuousModel", "TabularMDP", "as_tensor"]
 
 PROB_TOL = 1e-5
+# Entries per block of the constructor's checks. Each check builds elementwise masks; in
+# blocks they cost a few times 16 MiB, not a few times S*A*K bytes (2.5 GiB at 10^7 states).
+CHECK_BLOCK = 1 << 24
 
 
 def as_tensor(x: Any, dtype: torch.dtype, name: str) -> torch.Tensor:
@@ -90,10 +93,44 @@ def _at(name: str, idx: tuple[int, ...]) -> str:
     return f"{name}{[int(i) for i in idx]}" if idx else name
 
 
-def _first_index(mask: torch.Tensor) -> tuple[int, ...]:
-    """The first index (in row-major order) where ``mask`` is true."""
+def _first_index(mask: torch.Tensor, row0: int = 0) -> tuple[int, ...]:
+    """The first index (in row-major order) where ``mask`` is true.
+
+    ``row0``: the first row of the block ``mask`` was computed on (added to index 0).
+    """
     flat = int(torch.nonzero(mask.reshape(-1))[0, 0])
-    return tuple(int(i) for i in np.unravel_index(flat, tuple(mask.shape)))
+    idx = [int(i) for i in np.unravel_index(flat, tuple(mask.shape))]
+    if idx:
+        idx[0] += row0
+    return tuple(idx)
+
+
+def _row_blocks(*ts: torch.Tensor) -> Iterator[tuple[int, tuple[torch.Tensor, ...]]]:
+    """``(first row, (t[rows] for t in ts))`` over dim 0, about ``CHECK_BLOCK`` entries each.
+
+    The tensors share their leading dimension; a 0-d or 1-d tensor is one block (its checks
+    reduce over its last dimension).
+    """
+    t = ts[0]
+    if t.ndim < 2 or t.shape[0] == 0:
+        yield 0, ts
+        return
+    step = max(1, CHECK_BLOCK // max(1, t[0].numel()))
+    for lo in range(0, t.shape[0], step):
+        yield lo, tuple(x[lo : lo + step] for x in ts)
+
+
+def _first_where(test: Callable[..., torch.Tensor], *ts: torch.Tensor) -> tuple[int, ...] | None:
+    """The first index (row-major) where the elementwise ``test(*blocks)`` holds, or None.
+
+    Evaluated block by block over the rows of ``ts`` (``_row_blocks``), so that its masks
+    cost ``CHECK_BLOCK`` bytes, not the tensors' size.
+    """
+    for lo, blocks in _row_blocks(*ts):
+        mask = test(*blocks)
+        if bool(mask.any()):
+            return _first_index(mask, lo)
+    return None
 
 
 def _check_distributions(p: torch.Tensor, name: str) -> None:
@@ -102,17 +139,19 @@ def _check_distributions(p: torch.Tensor, name: str) -> None:
     The message names ``name``, the first offending entry (negative, NaN or inf) or the
     first row whose sum is off 1 by more than ``PROB_TOL``.
     """
-    bad = ~torch.isfinite(p) | (p < 0)
-    if bool(bad.any()):
-        idx = _first_index(bad)
+    idx = _first_where(lambda b: ~torch.isfinite(b) | (b < 0), p)
+    if idx is not None:
         raise ValueError(f"{_at(name, idx)} = {float(p[idx])} is negative or not finite")
-    del bad
-    sums = p.sum(-1, dtype=torch.float64)  # float64 sums without a float64 copy
-    bad = (sums - 1.0).abs_() > PROB_TOL
-    if bool(bad.any()):
-        idx = _first_index(bad)
+
+    def off_one(block: torch.Tensor) -> torch.Tensor:
+        # float64 sums without a float64 copy
+        return (block.sum(-1, dtype=torch.float64) - 1.0).abs_() > PROB_TOL
+
+    idx = _first_where(off_one, p)
+    if idx is not None:
+        total = float(p[idx].sum(dtype=torch.float64))
         raise ValueError(
-            f"{_at(name, idx)} sums to {float(sums[idx]):.6g}, expected 1 (tolerance {PROB_TOL:g})"
+            f"{_at(name, idx)} sums to {total:.6g}, expected 1 (tolerance {PROB_TOL:g})"
         )
 
 
@@ -192,9 +231,8 @@ class TabularMDP:
             raise ValueError(
                 f"features: need at least S={n_states} rows (one per modelled state), got {n_rows}"
             )
-        bad = (succ < 0) | (succ >= n_rows)
-        if bool(bad.any()):
-            idx = _first_index(bad)
+        idx = _first_where(lambda b: (b < 0) | (b >= n_rows), succ)
+        if idx is not None:
             raise ValueError(
                 f"successors{list(idx)} = {int(succ[idx])} is outside [0, {n_rows}) "
                 "(the rows of features)"
@@ -206,13 +244,17 @@ class TabularMDP:
             raise ValueError(f"features{list(idx)} = {float(feats[idx])} is not finite")
         gamma = _discount(self.gamma)
         terminal = _terminal(self.terminal, n_states, succ.device)
+
         # Zero-probability padding may point at any row; it is redirected to row 0 once,
         # here, so that every gather over the S modelled states of a full model stays in
         # range (eq. 6 reads nothing there: its weight is 0). A copy only when needed.
-        stray = (probs <= 0) & (succ >= n_states)
-        if bool(stray.any()):
-            succ = succ.masked_fill(stray, 0)
-        del stray
+        def stray(s: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+            return (p <= 0) & (s >= n_states)
+
+        if _first_where(stray, succ, probs) is not None:
+            succ = succ.clone()
+            for _, (s_block, p_block) in _row_blocks(succ, probs):
+                s_block.masked_fill_(stray(s_block, p_block), 0)
         object.__setattr__(self, "successors", succ.contiguous())
         object.__setattr__(self, "probs", probs.contiguous())
         object.__setattr__(self, "features", feats.contiguous())
@@ -220,7 +262,7 @@ class TabularMDP:
         object.__setattr__(self, "terminal", terminal)
         # A successor with zero probability may point anywhere; only reachable rows count.
         # (Elementwise masks, not succ[probs > 0], whose int64 indices cost 24 bytes an entry.)
-        full = bool(((succ < n_states) | (probs <= 0)).all())
+        full = _first_where(lambda s, p: (s >= n_states) & (p > 0), succ, probs) is None
         object.__setattr__(self, "_is_full", full)
 
     # ----------------------------------------------------------------------------- shapes
