@@ -155,20 +155,7 @@ def run_grid_mixture(
             for j in range(k)
         ]
 
-    options: dict[str, Any] = dict(cfg.extra)
-    for name in ("lr", "batch_size"):
-        if getattr(cfg, name) is not None:
-            options[name] = getattr(cfg, name)
-    options["eval_every"] = cfg.eval_every
-    mixture: dict[str, Any] = {
-        "iterations": cfg.em_iterations,
-        "restarts": cfg.em_restarts,
-        "steps": cfg.em_steps,
-        "holdout": cfg.holdout,
-        "fit_options": options,
-    }
-    if cfg.steps is not None:
-        mixture["first_steps"] = cfg.steps
+    mixture = _em_options(cfg)
     dev_r = true_r.to(resolve_device(cfg.device)).float()
 
     def eval_fn(models: list[VRModel], res: MixtureResult) -> dict[str, Any]:
@@ -219,13 +206,66 @@ def run_grid_mixture(
         )
     fit_seconds = time.perf_counter() - t_fit
     stage("measuring")
+    metrics, arrays = _measure(
+        grid, models, result, selection, states, actions, labels, true_r, cfg.beta
+    )
+    metrics.update(
+        {
+            "fit_seconds": fit_seconds,
+            "total_seconds": time.perf_counter() - t_start,
+            "n_states": grid.mdp.n_states,
+            "n_actions": grid.mdp.n_actions,
+            "n_trajectories": len(labels),
+            "device": str(models[0].device),
+            "seed": cfg.seed,
+            "config": asdict(cfg),
+        }
+    )
+    return MixtureRun(metrics, arrays, models, result, selection, grid)
+
+
+def _em_options(cfg: GridConfig) -> dict[str, Any]:
+    """``fit_irl_mixture``'s EM options from the config; its M-steps' ``fit_irl`` options
+    (``lr``, ``batch_size``, ``eval_every`` and the config's extras) as ``fit_options``."""
+    options: dict[str, Any] = dict(cfg.extra)
+    for name in ("lr", "batch_size"):
+        if getattr(cfg, name) is not None:
+            options[name] = getattr(cfg, name)
+    options["eval_every"] = cfg.eval_every
+    mixture: dict[str, Any] = {
+        "iterations": cfg.em_iterations,
+        "restarts": cfg.em_restarts,
+        "steps": cfg.em_steps,
+        "holdout": cfg.holdout,
+        "fit_options": options,
+    }
+    if cfg.steps is not None:
+        mixture["first_steps"] = cfg.steps
+    return mixture
+
+
+def _measure(
+    grid: ObjectGrid,
+    models: list[VRModel],
+    result: MixtureResult,
+    selection: IntentionSelection | None,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    labels: torch.Tensor,
+    true_r: torch.Tensor,
+    beta: float,
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The fitted mixture's metrics against the true intentions, and its arrays.
+
+    ``labels``: long ``[n]``, each trajectory's true intention; ``true_r``: ``[K_true, S]``;
+    ``beta``: the Boltzmann model's b (eq. 9) under which trajectories are assigned.
+    """
+    k_true, k_fit = true_r.shape[0], len(models)
     # Every trajectory's posterior under the final mixture (the chosen K was fitted on a
     # training part only: its held-out trajectories are assigned here too).
     mdp = grid.mdp
     pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
-    log_lik = trajectory_log_likelihoods(
-        models, pairs, len(labels), get_motion("boltzmann", cfg.beta)
-    )
+    log_lik = trajectory_log_likelihoods(models, pairs, len(labels), get_motion("boltzmann", beta))
     resp, marginal = e_step(log_lik, result.weights)
     assign = resp.argmax(1)
     with torch.no_grad():
@@ -274,18 +314,6 @@ def run_grid_mixture(
             "rule": "smallest K within 2 standard errors of the best held-out log-likelihood, "
             "among the K whose fitted rewards are distinct (pairwise Pearson <= 0.9)",
         }
-    metrics.update(
-        {
-            "fit_seconds": fit_seconds,
-            "total_seconds": time.perf_counter() - t_start,
-            "n_states": mdp.n_states,
-            "n_actions": mdp.n_actions,
-            "n_trajectories": len(labels),
-            "device": str(models[0].device),
-            "seed": cfg.seed,
-            "config": asdict(cfg),
-        }
-    )
     arrays = {
         "r": r,
         "true_r": true_r,
@@ -293,4 +321,4 @@ def run_grid_mixture(
         "labels": labels,
         "assignments": assign,
     }
-    return MixtureRun(metrics, arrays, models, result, selection, grid)
+    return metrics, arrays
