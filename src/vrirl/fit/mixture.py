@@ -417,6 +417,27 @@ def _check_models(models: Sequence[VRModel]) -> list[VRModel]:
     return models
 
 
+def _initial_responsibilities(
+    init: str | Any, pairs: DemoPairs, n: int, mdp: Any, k: int, restarts: int, seed: int
+) -> tuple[torch.Tensor, LinearStart | None]:
+    """EM's starting responsibilities, float64 ``[n, K]`` (rows sum to one), and the
+    ``LinearStart`` that chose them (None unless ``init="linear"``); ``init`` as in
+    ``fit_irl_mixture``."""
+    if isinstance(init, str):
+        if init == "linear":
+            start = linear_start(pairs, n, mdp, k, restarts=restarts, seed=seed)
+            return start.responsibilities, start
+        if init == "kmeans":
+            return kmeans_responsibilities(pairs, n, mdp, k, seed), None
+        raise ValueError(f"init: expected 'linear', 'kmeans' or an [n, K] array, got {init!r}")
+    resp = torch.as_tensor(np.asarray(init, dtype=np.float64))
+    if resp.shape != (n, k):
+        raise ValueError(f"init: expected shape ({n}, {k}), got {tuple(resp.shape)}")
+    if not bool(torch.isfinite(resp).all()) or bool((resp < 0).any()):
+        raise ValueError("init: expected finite non-negative responsibilities")
+    return resp / resp.sum(1, keepdim=True).clamp(min=1e-300), None
+
+
 def fit_irl_mixture(
     models: Sequence[VRModel],
     states: Any,
@@ -490,22 +511,7 @@ def fit_irl_mixture(
         pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
     pairs, n = _compact(pairs)
     t0 = time.perf_counter()
-    start: LinearStart | None = None
-    if isinstance(init, str):
-        if init == "linear":
-            start = linear_start(pairs, n, mdp, k, restarts=restarts, seed=seed)
-            resp = start.responsibilities
-        elif init == "kmeans":
-            resp = kmeans_responsibilities(pairs, n, mdp, k, seed)
-        else:
-            raise ValueError(f"init: expected 'linear', 'kmeans' or an [n, K] array, got {init!r}")
-    else:
-        resp = torch.as_tensor(np.asarray(init, dtype=np.float64))
-        if resp.shape != (n, k):
-            raise ValueError(f"init: expected shape ({n}, {k}), got {tuple(resp.shape)}")
-        if not bool(torch.isfinite(resp).all()) or bool((resp < 0).any()):
-            raise ValueError("init: expected finite non-negative responsibilities")
-        resp = resp / resp.sum(1, keepdim=True).clamp(min=1e-300)
+    resp, start = _initial_responsibilities(init, pairs, n, mdp, k, restarts, seed)
     options = dict(fit_options or {})
     first_lr = float(options.pop("lr", 1e-2))
     warm_lr = first_lr if warm_lr is None else float(warm_lr)
