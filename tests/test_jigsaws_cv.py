@@ -2,15 +2,20 @@
 
 An audit that does not trust the experiment's own bookkeeping: ``SurgicalModel.build``,
 ``fit`` and ``score``, ``fit_action_space`` and ``classify_skill`` are wrapped so that the
-test records which trials each scoring model (and its action vocabulary) was fit on, which
-model scored each feature row, and which rows the classifier of each outer fold was trained
-on and tested on. Then:
+test records which trials each scoring model (and its action vocabulary) was fit on, every
+score each model gave each trial, and which rows the classifier of each outer fold was
+trained on and tested on. The models behind a feature row are found from the numbers
+alone: the one set of recorded scores of the row's trial whose mean is the row (a matched
+user-out row averages one model per expert user). Then:
 
 - no feature row of a fold's test group, nor of its classifier's training rows, comes from
   a model (or vocabulary) that saw the test group;
-- a classifier training row of group h comes from a model that did not see h (nested
-  cross-validation), except where no expert outside both groups is left, where it excludes
-  the row's own supertrial (the documented fallback);
+- a classifier training row of group h comes from models that did not see h (nested
+  cross-validation), except where no expert outside both groups is left, where they
+  exclude the row's own supertrial (the documented fallback);
+- matched user-out: every row is scored by one model per expert user outside the excluded
+  users, each fit on all of that user's trials (on that user's trials outside the row's
+  supertrial in the fallback);
 - a trial's feature rows do not change when only its label changes;
 - with skill labels permuted among users, user-out accuracy falls to chance.
 """
@@ -18,6 +23,7 @@ on and tested on. Then:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Sequence
 from typing import Any
 
@@ -32,7 +38,9 @@ from vrirl.surgical import SurgicalConfig, SurgicalModel
 SCHEME_GROUP = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
 # The rows' group keys as ``Trial`` attributes.
 TRIAL_ATTR = {"supertrial": "trial", "subject": "subject"}
-_TAG = "_audit_model"
+# The scores by which a row is traced to its models, and the most models one row averages.
+_MATCH = ("nll", "baseline_nll", "nll_gain", "rank_pct", "beta_hat")
+_MAX_SCORERS = 3
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -62,6 +70,8 @@ class Audit:
         self.model_vocab: dict[int, set[str]] = {}  # id(model) -> its vocabulary's trials
         self.model_train: dict[int, set[str]] = {}  # id(model) -> trials it was fit on
         self.calls: list[tuple[list[dict], str, dict | None]] = []
+        # trial -> (model, its features of the trial) for every score given
+        self.given: dict[str, list[tuple[int, np.ndarray]]] = {}
         accelerations, fit_space = jig.trial_accelerations, jig.fit_action_space
         build, fit, score = SurgicalModel.build, SurgicalModel.fit, SurgicalModel.score
         classify = jig.classify_skill
@@ -91,7 +101,8 @@ class Audit:
 
         def score_(self: SurgicalModel, trial: Trial, *args: Any, **kw: Any) -> Any:
             s = score(self, trial, *args, **kw)
-            s.summary[_TAG] = id(self)  # rows copy the summary, so the tag reaches them
+            feats = [s.beta_hat if k == "beta_hat" else s.summary[k] for k in _MATCH]
+            audit.given.setdefault(trial.name, []).append((id(self), np.array(feats)))
             return s
 
         def classify_skill(rows: Sequence[dict], group_key: str, *args: Any, **kw: Any) -> Any:
@@ -106,10 +117,27 @@ class Audit:
         monkeypatch.setattr(SurgicalModel, "score", score_)
         monkeypatch.setattr(jig, "classify_skill", classify_skill)
 
+    def scorers(self, row: dict) -> list[int]:
+        """The models whose scores ``row`` holds: the one set of this trial's recorded
+        scores (at most ``_MAX_SCORERS``) whose mean equals the row's features."""
+        given = self.given[row["trial"]]
+        x = np.array([float(row[k]) for k in _MATCH])
+        found = [
+            [m for m, _ in subset]
+            for n in range(1, _MAX_SCORERS + 1)
+            for subset in itertools.combinations(given, n)
+            if np.allclose(np.mean([f for _, f in subset], axis=0), x, rtol=1e-12, atol=1e-12)
+        ]
+        assert len(found) == 1, (row["trial"], row["fold"], len(found))
+        return found[0]
+
     def seen(self, row: dict) -> set[str]:
-        """Every trial the model that scored ``row`` saw: its vocabulary and its fit."""
-        model = row[_TAG]
-        return self.model_vocab[model] | self.model_train[model]
+        """Every trial the models that scored ``row`` saw: their vocabularies and fits."""
+        return {n for m in self.scorers(row) for n in self.model_vocab[m] | self.model_train[m]}
+
+    def trained(self, row: dict) -> list[set[str]]:
+        """The training trials of each model that scored ``row``."""
+        return [self.model_train[m] for m in self.scorers(row)]
 
     def folds(self) -> dict[str, dict[Any, tuple[list[dict], list[dict]]]]:
         """Per scheme, per outer group: the classifier's (test rows, training rows)."""
@@ -162,20 +190,71 @@ def test_no_feature_row_comes_from_a_model_that_saw_the_test_group(trials, monke
                 leaked = audit.seen(r) & group
                 assert not leaked, f"{scheme} fold {g}: {r['trial']} scored by a model on {leaked}"
             for r in train:
-                # Nested: a training row's model did not see the row's own group either,
-                # unless no expert outside both groups is left; then it excludes the row's
+                # Nested: a training row's models did not see the row's own group either,
+                # unless no expert outside both groups is left; then they exclude the row's
                 # supertrial (and so the row itself).
                 h = r[key]
                 own = {t.name for t in trials if group_of(t) == h}
                 left = [t for t in trials if t.skill == "E" and group_of(t) not in (g, h)]
-                if left:
-                    assert not audit.model_train[r[_TAG]] & own, (scheme, g, r["trial"])
-                else:
+                if not left:
                     st = by_name[r["trial"]].trial
-                    same = {t.name for t in trials if t.trial == st}
-                    assert not audit.model_train[r[_TAG]] & same, (scheme, g, r["trial"])
+                    own = {t.name for t in trials if t.trial == st}
+                for fit in audit.trained(r):
+                    assert not fit & own, (scheme, g, r["trial"])
             # The vocabulary of every model in the fold was fit without the test group.
-            assert not any(audit.model_vocab[r[_TAG]] & group for r in [*test, *train])
+            vocab = [audit.model_vocab[m] for r in [*test, *train] for m in audit.scorers(r)]
+            assert not any(v & group for v in vocab)
+
+
+def _expert_users(trials: Sequence[Trial], excluded: set[str]) -> dict[str, set[str]]:
+    """Each expert user outside ``excluded`` and the names of its expert trials."""
+    out: dict[str, set[str]] = {}
+    for t in trials:
+        if t.skill == "E" and t.subject not in excluded:
+            out.setdefault(t.subject, set()).add(t.name)
+    return out
+
+
+def test_matched_user_out_scores_every_row_by_one_model_per_other_expert_user(trials, monkeypatch):
+    """Which models scored which user-out row: for a test row of user g, one model per
+    expert user outside g, each on all of that user's trials (so a held-out novice gets
+    the mean of model(D) and model(E), and a held-out expert D model(E) alone); for a
+    training row of user h, one per expert user outside g and h; where none is left (g and
+    h the two experts), the model on the experts outside g less the row's supertrial, and
+    the row is counted as a fallback row. Pooled, each row has one model instead."""
+    audit = Audit(monkeypatch)
+    run = jig.run_task("Suturing", trials, _cfg(schemes=("UserOut",)))
+    by_name = {t.name: t for t in trials}
+    per = audit.folds()["UserOut"]
+    singles, doubles, fallbacks = 0, 0, 0
+    for g, (test, train) in per.items():
+        for role, rows in (("test", test), ("train", train)):
+            for r in rows:
+                t = by_name[r["trial"]]
+                excluded = {g} if role == "test" else {g, t.subject}
+                expect = list(_expert_users(trials, excluded).values())
+                if not expect:  # the fallback: the row's supertrial left out instead
+                    expect = [
+                        {n for n in names if by_name[n].trial != t.trial}
+                        for names in _expert_users(trials, {g}).values()
+                    ]
+                    fallbacks += 1
+                got = audit.trained(r)
+                assert sorted(map(sorted, got)) == sorted(map(sorted, expect)), (g, role, r)
+                singles += len(got) == 1
+                doubles += len(got) == 2
+    c = run.metrics["classification"]["UserOut"]
+    assert fallbacks == c["fallback_rows"] == 10  # D's rows with E out, and E's with D out
+    assert singles and doubles  # experts' rows by one model, the others' by two
+    assert "matched" in c["protocol"]
+    assert c["fits"] == len(run.cv["UserOut"].fits()) == 12  # model(D), (E), 5 + 5 fallbacks
+
+    with monkeypatch.context() as m:
+        pooled = Audit(m)
+        cfg = dataclasses.replace(_cfg(schemes=("UserOut",)), user_out="pooled")
+        jig.run_task("Suturing", trials, cfg)
+    for test, train in pooled.folds()["UserOut"].values():
+        assert all(len(pooled.scorers(r)) == 1 for r in [*test, *train])
 
 
 def test_features_do_not_depend_on_the_trials_own_label(trials, monkeypatch):
@@ -204,9 +283,11 @@ def test_features_do_not_depend_on_the_trials_own_label(trials, monkeypatch):
 # permutation at most NULL_MAX, their mean at most CHANCE; the true labels (the control) at
 # least CONTROL, above every null value the band accepts, so that a pipeline that cannot
 # classify fails the control instead of passing the null trivially. On the synthetic data,
-# where skill is goal-directedness alone (matched action frequencies), the tiny problem
-# here (scale 0.05, 12 actions, 4 epochs) gives the control 0.53 against a null of 0.12,
-# 0.17, 0.20 and 0.22; at the --synthetic preset the control is 0.63-0.93.
+# where skill is goal-directedness alone (matched action frequencies), the small problem
+# here (scale 0.1, 12 actions, 6 epochs; the matched user-out protocol's models are of one
+# operator each, so scale 0.05 at 4 epochs leaves them too weak for a control of 0.45)
+# gives the control 0.68 against a null of 0.13, 0.17, 0.20 and 0.22; at the --synthetic
+# preset the control is 0.80-0.93.
 CONTROL = 0.45
 NULL_MAX = 0.40
 CHANCE = 1.0 / 3.0
@@ -225,10 +306,10 @@ def _permutations(users: list[str], skills: list[str], n: int, seed: int) -> lis
 
 
 def test_user_out_accuracy_falls_to_chance_with_labels_permuted_among_users():
-    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing")
+    trials = make_synthetic_jigsaws(scale=0.1, seed=0, tasks="Suturing")
     users = sorted({t.subject for t in trials})
     skills = [next(t.skill for t in trials if t.subject == u) for u in users]
-    cfg = _cfg(epochs=4, schemes=("UserOut",))
+    cfg = _cfg(epochs=6, schemes=("UserOut",))
 
     def macro(labels: list[str]) -> float:
         by_user = dict(zip(users, labels, strict=True))

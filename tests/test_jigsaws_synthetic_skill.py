@@ -2,8 +2,8 @@
 
 The generator gives experts and novices matched action marginals that differ only in how
 actions depend on the state (``vrirl.datasets.synthetic``). At the ``--synthetic`` preset
-(scale 0.2, 64 actions, 15 epochs, the reference-measure motion model with a learned b),
-leave-one-user-out on Knot_Tying:
+(scale 0.2, 64 actions, 8 epochs, the reference-measure motion model with a learned b),
+leave-one-user-out (matched: one model per expert user) on Knot_Tying:
 
 - held-out experts' NLL gain over ``pi0`` (their frequencies under the other experts'
   model) is above ``GAIN_MARGIN`` nats per frame, and intermediates' and novices' NLL are
@@ -11,7 +11,7 @@ leave-one-user-out on Knot_Tying:
 - skill macro accuracy is at least 0.8, while the state-free control (the classifier on the
   frequencies' NLL alone) stays within ``CHANCE_BAND`` of chance (1/3).
 
-About 35 CPU seconds: marked slow (``-m slow``).
+About 25 CPU seconds: marked slow (``-m slow``).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def test_user_out_skill_from_the_state_where_frequencies_stay_at_chance():
     torch.set_num_threads(1)
     trials = make_synthetic_jigsaws(scale=0.2, seed=0, tasks="Knot_Tying")
     surgical = SurgicalConfig(
-        n_actions=64, epochs=15, hidden=(32, 32), batch_size=64, lr=1e-2, device="cpu"
+        n_actions=64, epochs=8, hidden=(32, 32), batch_size=64, lr=1e-2, device="cpu"
     )
     cfg = jig.JigsawsConfig(surgical=surgical, schemes=("UserOut",))
     m = jig.run_task("Knot_Tying", trials, cfg).metrics

@@ -48,7 +48,7 @@ from vrirl.surgical.config import SurgicalConfig
 
 # The reduced problem of --synthetic: these SurgicalConfig fields, each used unless given
 # (the full-size defaults are SurgicalConfig's), and the trial length multiplier.
-_SYNTHETIC = {"n_actions": 64, "epochs": 15, "hidden": (32, 32), "batch_size": 64, "lr": 1e-2}
+_SYNTHETIC = {"n_actions": 64, "epochs": 8, "hidden": (32, 32), "batch_size": 64, "lr": 1e-2}
 _SYNTHETIC_SCALE = 0.2
 
 

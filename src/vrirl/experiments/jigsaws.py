@@ -23,12 +23,25 @@ The protocol, leak-free and label-blind (``run_task``):
   the classifier's training rows come from a model that saw g, and the training rows are
   out-of-group as the test rows are. Where h holds no expert, that model is g's outer
   model itself;
+- matched user-out (``JigsawsConfig.user_out``, the default): a user-out row is scored
+  not by one model on all the experts outside the excluded users but by one model per
+  expert user outside them, each fit on that user's trials alone, the row's features the
+  mean over those models (``ScoredRow.fits``). With JIGSAWS' two expert users D and E, a
+  held-out novice or intermediate is scored by the mean of model(D) and model(E), a
+  held-out expert by the other expert's model; a training row of user h for held-out g by
+  the models of the expert users outside g and h. Every row, test or training, of every
+  skill, is then scored by models of one operator each that never saw the row's operator,
+  instead of experts by a model on five trials and the others by a sharper one on ten.
+  Which models score a row depends on the users it and the fold exclude (the expert
+  users are read from the other users' labels), never on the row's own label;
 - fallback: where no expert is left outside g and h (user-out with two expert users: outer
-  D, inner E), h's trials are scored by the model on the experts outside g and outside
+  D, inner E), h's trials are scored by the model(s) on the experts outside g and outside
   the trial's own supertrial. It still never saw g, but it saw the row's operator, which
   makes the expert-class training rows look more expert than a held-out expert will: a
-  conservative bias, counted in ``fallback_rows``. A row left with no expert at all is
-  dropped from the classifier's training set (``dropped_rows``).
+  conservative bias, counted in ``fallback_rows``. With two expert users no model can
+  score those rows that saw neither g nor the row's operator, and without them the
+  classifier of an expert-held-out fold has no expert row to learn from. A row left with
+  no expert at all is dropped from the classifier's training set (``dropped_rows``).
 
 ``run_task``'s ``vocabulary`` chooses the trials the action vocabulary is fit on:
 ``"experts"`` (the default, above), ``"train"`` (every trial outside the outer fold's test
@@ -75,7 +88,7 @@ from threadpoolctl import threadpool_limits
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.experiments import fold_cache
-from vrirl.experiments.jigsaws_config import VOCABULARIES, JigsawsConfig
+from vrirl.experiments.jigsaws_config import USER_OUT_SCORERS, VOCABULARIES, JigsawsConfig
 from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
 from vrirl.metrics import spearman
 from vrirl.parallel import current
@@ -93,6 +106,7 @@ __all__ = [
     "PUBLISHED_SKILL_ACCURACY",
     "SCHEME_GROUPS",
     "STATE_FREE_FEATURES",
+    "USER_OUT_SCORERS",
     "VOCABULARIES",
     "CrossValidation",
     "FitSpec",
@@ -160,11 +174,19 @@ class ScoredRow:
     """One trial's feature row (``_row``'s keys) and the model that scored it.
 
     ``fallback``: scored by the supertrial fallback of a nested fold (module docstring).
+    ``fits``: where the row is the mean of the rows of several models (the matched
+    user-out scorers, one model per expert user), all of them, ``fit`` the first; empty
+    where ``fit`` alone scored it.
     """
 
     row: dict[str, Any]
     fit: FitSpec
     fallback: bool = False
+    fits: tuple[FitSpec, ...] = ()
+
+    def specs(self) -> tuple[FitSpec, ...]:
+        """Every model whose scores the row holds."""
+        return self.fits or (self.fit,)
 
 
 @dataclass
@@ -188,9 +210,8 @@ class CrossValidation:
 
     def fits(self) -> set[FitSpec]:
         """The distinct models behind this scheme's rows."""
-        return {r.fit for r in self.test.values()} | {
-            r.fit for rows in self.train.values() for r in rows
-        }
+        rows = [*self.test.values(), *(r for rs in self.train.values() for r in rs)]
+        return {spec for r in rows for spec in r.specs()}
 
 
 @dataclass
@@ -273,20 +294,26 @@ def _experts(trials: Sequence[Trial], idx: Sequence[int]) -> tuple[str, ...]:
 
 @dataclass
 class _Fold:
-    """One outer fold's plan: the held-out group, its trials and their model (None: no
-    expert outside the group), and each classifier training row's (trial, model, fallback)."""
+    """One outer fold's plan: the held-out group, its trials and the models whose mean
+    features score them (empty: no expert outside the group), and each classifier training
+    row's (trial, models, fallback)."""
 
     group: Any
     test: list[str]
-    outer: FitSpec | None
-    inner: list[tuple[str, FitSpec | None, bool]]
+    outer: tuple[FitSpec, ...]
+    inner: list[tuple[str, tuple[FitSpec, ...], bool]]
 
 
-def _plan(trials: Sequence[Trial], key: str, nested: bool, vocabulary: str) -> list[_Fold]:
-    """The folds of one scheme (grouped by ``key``): which model scores which row.
+def _plan(
+    trials: Sequence[Trial], key: str, nested: bool, vocabulary: str, matched: bool = False
+) -> list[_Fold]:
+    """The folds of one scheme (grouped by ``key``): which models score which row.
 
     Labels choose only whose trials a model trains on (the experts outside the excluded
-    groups); which model scores a trial depends on the trial's group, never its label.
+    groups); which models score a trial depend on the trial's group, never its label.
+    ``matched``: a row is scored by one model per expert user outside the excluded groups
+    (its features the mean over them), not by one model on all of those users' trials, so
+    that every row, test or training, is scored by models of one operator each.
     """
     groups = np.array([_group(t, key) for t in trials])
     every = tuple(sorted(t.name for t in trials))
@@ -298,20 +325,29 @@ def _plan(trials: Sequence[Trial], key: str, nested: bool, vocabulary: str) -> l
         def spec(train: tuple[str, ...], fold_vocab: tuple[str, ...] = fold_vocab) -> FitSpec:
             return FitSpec(train if vocabulary == "experts" else fold_vocab, train)
 
-        train = _experts(trials, tr)
-        outer = spec(train) if train else None
-        inner: list[tuple[str, FitSpec | None, bool]] = []
-        if nested and outer is not None:
+        def scorers(idx: Sequence[int]) -> tuple[FitSpec, ...]:
+            """The models on the expert trials among ``idx``: one, or one per operator."""
+            if not matched:
+                train = _experts(trials, idx)
+                return (spec(train),) if train else ()
+            users = sorted({trials[i].subject for i in idx if trials[i].skill == "E"})
+            return tuple(
+                spec(_experts(trials, [i for i in idx if trials[i].subject == u])) for u in users
+            )
+
+        outer = scorers(tr)
+        inner: list[tuple[str, tuple[FitSpec, ...], bool]] = []
+        if nested and outer:
             for itr, ite in _logo(groups[tr]):
-                both_out = _experts(trials, tr[itr])
+                both_out = scorers(tr[itr])
                 for i in tr[ite]:
                     if both_out:
-                        inner.append((trials[i].name, spec(both_out), False))
+                        inner.append((trials[i].name, both_out, False))
                         continue
                     # No expert outside g and h: leave out the row's supertrial instead.
                     same = trials[i].trial
-                    rest = _experts(trials, [j for j in tr if trials[j].trial != same])
-                    inner.append((trials[i].name, spec(rest) if rest else None, True))
+                    rest = scorers([j for j in tr if trials[j].trial != same])
+                    inner.append((trials[i].name, rest, True))
         folds.append(_Fold(_group(trials[te[0]], key), [trials[i].name for i in te], outer, inner))
     return folds
 
@@ -327,7 +363,8 @@ def _task_plans(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str) ->
         "SuperTrialOut": _plan(trials, "supertrial", "SuperTrialOut" in cfg.schemes, vocabulary)
     }
     if "UserOut" in cfg.schemes and len({t.subject for t in experts}) > 1:
-        plans["UserOut"] = _plan(trials, "subject", True, vocabulary)
+        matched = cfg.user_out == "matched"
+        plans["UserOut"] = _plan(trials, "subject", True, vocabulary, matched=matched)
     names = tuple(sorted(t.name for t in experts))
     vocab = names if vocabulary == "experts" else tuple(sorted(t.name for t in trials))
     final = FitSpec(vocab, names)
@@ -339,11 +376,9 @@ def _specs(plans: dict[str, Any]) -> list[FitSpec]:
     out: dict[FitSpec, None] = {}
     for folds in plans["folds"].values():
         for f in folds:
-            if f.outer is not None:
-                out[f.outer] = None
-            for _, spec, _ in f.inner:
-                if spec is not None:
-                    out[spec] = None
+            out.update(dict.fromkeys(f.outer))
+            for _, specs, _ in f.inner:
+                out.update(dict.fromkeys(specs))
     out[plans["final"]] = None
     return list(out)
 
@@ -516,32 +551,71 @@ def _cross_validate(task: str, scheme: str, folds: list[_Fold], fits: _Fits) -> 
     test: dict[str, ScoredRow] = {}
     train: dict[Any, list[ScoredRow]] = {}
     dropped: dict[Any, list[str]] = {}
+
+    def scored(
+        n: str, fold: str, specs: tuple[FitSpec, ...], desc: str, fallback: bool
+    ) -> ScoredRow:
+        trial = fits.by_name[n]
+        row = _mean_row(trial, fold, [fits.score(spec, n, desc) for spec in specs])
+        return ScoredRow(row, specs[0], fallback, specs if len(specs) > 1 else ())
+
     for f in folds:
-        if f.outer is None:
+        if not f.outer:
             continue
         desc = f"{task}: {what} {f.group} out"
+        name = _fold_name(scheme, f.group)
         for n in f.test:
-            s = fits.score(f.outer, n, desc)
-            test[n] = ScoredRow(_row(fits.by_name[n], _fold_name(scheme, f.group), s), f.outer)
+            test[n] = scored(n, name, f.outer, desc, False)
         rows = []
-        for n, spec, fallback in f.inner:
-            if spec is None:
+        for n, specs, fallback in f.inner:
+            if not specs:
                 dropped.setdefault(f.group, []).append(n)
                 continue
-            trial = fits.by_name[n]
-            s = fits.score(spec, n, f"{desc}, inner")
-            inner = _fold_name(scheme, _group(trial, key))
-            rows.append(
-                ScoredRow(_row(trial, f"{_fold_name(scheme, f.group)}/{inner}", s), spec, fallback)
-            )
+            inner = _fold_name(scheme, _group(fits.by_name[n], key))
+            rows.append(scored(n, f"{name}/{inner}", specs, f"{desc}, inner", fallback))
         train[f.group] = rows
     curve_folds = [
-        (fits.histories[f.outer], [fits.by_name[n] for n in f.test])
+        (
+            _mean_history([fits.histories[spec] for spec in f.outer]),
+            [fits.by_name[n] for n in f.test],
+        )
         for f in folds
-        if f.outer is not None
+        if f.outer
     ]
     curves = _curves(curve_folds, [r.row for r in test.values()])
     return CrossValidation(scheme, key, test, train, dropped, curves)
+
+
+def _mean_history(histories: Sequence[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """The learning curve of a row's scorers: per evaluated epoch, the mean over the models
+    of the epoch and of each ``nll:<trial>`` (one model: its own history)."""
+    if len(histories) == 1:
+        return histories[0]
+    n = min(len(h) for h in histories)
+    out = []
+    for i in range(n):
+        keys = dict.fromkeys(
+            k for h in histories for k in h[i] if k == "epoch" or k.startswith("nll:")
+        )
+        out.append({k: _mean([h[i][k] for h in histories if k in h[i]]) for k in keys})
+    return out
+
+
+def _mean_row(trial: Trial, fold: str, scores: Sequence[TrialScore]) -> dict[str, Any]:
+    """The trial's row (``_row``) under several models: each score the mean over the
+    models that give it (NaN where one model's is NaN); the trial's own keys as they are.
+    The matched user-out rows' features (one model per expert user)."""
+    rows = [_row(trial, fold, s) for s in scores]
+    if len(rows) == 1:
+        return rows[0]
+    out: dict[str, Any] = {}
+    for k in dict.fromkeys(k for r in rows for k in r):
+        vals = [r[k] for r in rows if k in r]
+        if all(isinstance(v, float) for v in vals):
+            out[k] = float(np.mean(vals))
+        elif all(v == vals[0] for v in vals):
+            out[k] = vals[0]
+    return out
 
 
 def _row(trial: Trial, fold: str, scores: TrialScore) -> dict[str, Any]:
@@ -583,6 +657,8 @@ def run_task(
     vocabulary = cfg.vocabulary if vocabulary is None else vocabulary
     if vocabulary not in VOCABULARIES:
         raise ValueError(f"vocabulary: expected one of {VOCABULARIES}, got {vocabulary!r}")
+    if cfg.user_out not in USER_OUT_SCORERS:
+        raise ValueError(f"user_out: expected one of {USER_OUT_SCORERS}, got {cfg.user_out!r}")
     skipped = [
         {"path": t.name, "reason": "fewer than 2 frames (no action)"}
         for t in trials
@@ -613,8 +689,8 @@ def run_task(
     evals: dict[FitSpec, list[str]] = {}
     for folds in plans["folds"].values():
         for f in folds:
-            if f.outer is not None:
-                evals.setdefault(f.outer, []).extend(f.test)
+            for spec in f.outer:
+                evals.setdefault(spec, []).extend(f.test)
     fits = _Fits(trials, cfg, evals, report, step)
     fits.prefit(_specs(plans), cfg.workers, task)
     cvs = {
@@ -676,23 +752,34 @@ def run_task(
     return TaskRun(task, metrics, rows, curves, trace, final, skipped, cvs)
 
 
-def _protocol(cv: CrossValidation, vocabulary: str) -> str:
-    """Two sentences on how the scheme's features and classifier were fit."""
+def _protocol(cv: CrossValidation, vocabulary: str, matched: bool = False) -> str:
+    """Two sentences on how the scheme's features and classifier were fit (``matched``:
+    the user-out rows' one model per expert user)."""
     group = "supertrial" if cv.scheme == "SuperTrialOut" else "user"
     vocab = {
         "experts": "action vocabulary included",
         "train": "action vocabulary on every trial outside it, labels unused",
         "all": "action vocabulary on every trial, test trials included",
     }[vocabulary]
-    text = (
-        f"Leave-one-{group}-out: each trial is scored by an expert model fit on the experts "
-        f"outside its {group} ({vocab}), whatever the trial's label. Nested: "
-        f"the classifier for a held-out {group} is trained on the other trials, each scored "
-        f"by a model trained on the experts outside both its own {group} and the held-out one."
-    )
+    if matched and cv.scheme == "UserOut":
+        text = (
+            f"Leave-one-user-out, matched: each trial is scored by one expert model per expert "
+            f"user outside its user, each fit on that user's trials alone ({vocab}), its "
+            f"features the mean over them, whatever the trial's label. Nested: the classifier "
+            f"for a held-out user is trained on the other trials, each scored in the same way "
+            f"by the models of the expert users outside both its own user and the held-out one."
+        )
+    else:
+        text = (
+            f"Leave-one-{group}-out: each trial is scored by an expert model fit on the experts "
+            f"outside its {group} ({vocab}), whatever the trial's label. Nested: "
+            f"the classifier for a held-out {group} is trained on the other trials, each "
+            f"scored by a model trained on the experts outside both its own {group} and the "
+            f"held-out one."
+        )
     if any(r.fallback for rows in cv.train.values() for r in rows):
         text += (
-            f" Where no expert is left outside both, a row's model excludes its supertrial "
+            f" Where no expert is left outside both, a row's models exclude its supertrial "
             f"instead (its {group} seen: a conservative bias)."
         )
     return text
@@ -764,7 +851,7 @@ def _task_metrics(
             g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
             keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
             c["gesture_features"] = {k: g[k] for k in keep}
-        c["protocol"] = _protocol(cv, vocabulary)
+        c["protocol"] = _protocol(cv, vocabulary, matched=cfg.user_out == "matched")
         c["fits"] = len(cv.fits())
         c["training_rows"] = sum(len(rs) for rs in cv.train.values())
         c["fallback_rows"] = sum(r.fallback for rs in cv.train.values() for r in rs)

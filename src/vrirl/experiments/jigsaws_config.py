@@ -11,10 +11,14 @@ from dataclasses import dataclass, field
 from vrirl.config import option, positive_int
 from vrirl.surgical.config import SurgicalConfig, name_tuple
 
-__all__ = ["VOCABULARIES", "JigsawsConfig"]
+__all__ = ["USER_OUT_SCORERS", "VOCABULARIES", "JigsawsConfig"]
 
 # Which trials a model's action vocabulary is fit on (see ``vrirl.experiments.jigsaws``).
 VOCABULARIES = ("experts", "train", "all")
+
+# Which models score a leave-one-user-out row (see ``vrirl.experiments.jigsaws``): one per
+# expert user outside the excluded users, features averaged, or one on all of them.
+USER_OUT_SCORERS = ("matched", "pooled")
 
 
 @dataclass
@@ -47,6 +51,15 @@ class JigsawsConfig:
         ),
     )
     """Which trials each model's action vocabulary is fit on (``VOCABULARIES``)."""
+    user_out: str = field(
+        default="matched",
+        metadata=option(
+            "models that score a user-out row: matched (one per expert user outside the "
+            "excluded users, their features averaged) or pooled (one on all of them)",
+            choices=USER_OUT_SCORERS,
+        ),
+    )
+    """Which models score a leave-one-user-out row (``USER_OUT_SCORERS``)."""
     workers: int = field(
         default=1,
         metadata=option(
