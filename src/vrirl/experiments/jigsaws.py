@@ -37,8 +37,7 @@ The protocol, leak-free and label-blind (``run_task``):
 - fallback: where no expert is left outside g and h (user-out with two expert users: outer
   D, inner E), h's trials are scored by the model(s) on the experts outside g and outside
   the trial's own supertrial. It still never saw g, but it saw the row's operator, which
-  makes the expert-class training rows look more expert than a held-out expert will: a
-  conservative bias, counted in ``fallback_rows``. With two expert users no model can
+  no test row's model has (counted in ``fallback_rows``). With two expert users no model can
   score those rows that saw neither g nor the row's operator, and without them the
   classifier of an expert-held-out fold has no expert row to learn from. A row left with
   no expert at all is dropped from the classifier's training set (``dropped_rows``).
@@ -780,7 +779,7 @@ def _protocol(cv: CrossValidation, vocabulary: str, matched: bool = False) -> st
     if any(r.fallback for rows in cv.train.values() for r in rows):
         text += (
             f" Where no expert is left outside both, a row's models exclude its supertrial "
-            f"instead (its {group} seen: a conservative bias)."
+            f"instead (its {group} seen, which no test row's model has)."
         )
     return text
 
