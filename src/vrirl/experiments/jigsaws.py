@@ -30,7 +30,8 @@ The protocol, leak-free and label-blind (``run_task``):
   held-out novice or intermediate is scored by the mean of model(D) and model(E), a
   held-out expert by the other expert's model; a training row of user h for held-out g by
   the models of the expert users outside g and h. Every row, test or training, of every
-  skill, is then scored by models of one operator each that never saw the row's operator,
+  skill, is then scored by models of one operator each that never saw the row's operator
+  (the fallback rows below excepted),
   instead of experts by a model on five trials and the others by a sharper one on ten.
   Which models score a row depends on the users it and the fold exclude (the expert
   users are read from the other users' labels), never on the row's own label;
@@ -192,9 +193,9 @@ class ScoredRow:
 class CrossValidation:
     """One scheme's out-of-group features, per outer group (see the module docstring).
 
-    ``test[trial]``: the trial's row scored by its outer fold's model, trained without the
-    trial's group; ``train[g]``: the classifier's training rows for outer group ``g``
-    (empty unless nested), each scored by a model trained without ``g`` and without the
+    ``test[trial]``: the trial's row scored by its outer fold's model(s), trained without
+    the trial's group; ``train[g]``: the classifier's training rows for outer group ``g``
+    (empty unless nested), each scored by models trained without ``g`` and without the
     row's own group (or, ``fallback``, its supertrial); ``dropped[g]``: outer-training
     trials that no model could score (no expert left); ``curves``: NLL per frame by skill
     per epoch of the outer models on their held-out groups (``_curves``).
