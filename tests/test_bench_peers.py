@@ -80,6 +80,11 @@ def test_ratio_and_dominance_read_off_the_traces():
     # Budgets 0, 0.5, 1, 2 s: behind at 0.5 and 1 s on the line (0.5, 0.8 vs 0.85), and
     # at 2 s too against the peer's best so far (0.8 vs 0.85, though its line is at 0.7).
     assert d["current"]["violations"] == 2 and d["current"]["worst_at_seconds"] == 0.5
+    assert (d["current"]["first_violation_seconds"], d["current"]["last_violation_seconds"]) == (
+        0.5,
+        1.0,
+    )
+    assert d["best"]["last_violation_seconds"] == 2.0
     assert d["best"]["violations"] == 3 and d["best"]["worst_margin"] == pytest.approx(-0.35)
     assert peer_ratio(vr2, peer2)["ratio_to_best"] is None  # VR never reaches 0.85
 
@@ -88,7 +93,11 @@ seals_envs = pytest.importorskip("seals.base_envs")
 mce_irl = pytest.importorskip("imitation.algorithms.mce_irl")
 imit_logger = pytest.importorskip("imitation.util.logger")
 
-from vrirl.experiments.bench.mce_peer import ScaledBasicRewardNet, fit_mce_irl  # noqa: E402
+from vrirl.experiments.bench.mce_peer import (  # noqa: E402
+    ScaledBasicRewardNet,
+    demo_occupancy,
+    fit_mce_irl,
+)
 from vrirl.interop import from_imitation, from_seals, to_imitation, to_seals  # noqa: E402
 
 
@@ -144,6 +153,8 @@ def test_to_imitation_round_trips_and_gives_mceirls_occupancy(tmp_path):
     for row in states.numpy():
         np.add.at(expect, row, w)
     np.testing.assert_allclose(algo.demo_state_om, expect / 40)
+    # The benchmark's occupancy without Trajectory objects: the same vector.
+    np.testing.assert_allclose(demo_occupancy(states, 25, 0.9), algo.demo_state_om, rtol=1e-12)
     with pytest.raises(ValueError, match=r"states\[0\], actions\[0\]"):
         to_imitation(states[:, :3], actions)
 
@@ -177,6 +188,19 @@ def test_the_traced_loop_is_imitations_train(tmp_path):
     with torch.no_grad():
         ref = mce_irl.squeeze_r(net(obs, None, None, None)).double()
     torch.testing.assert_close(r, ref)
+    # Given the occupancy measure instead of the trajectories: the same fit.
+    _, r_om, _ = fit_mce_irl(
+        env,
+        demo_occupancy(states, 25, 0.9),
+        g.reward,
+        hidden=(8,),
+        lr=0.05,
+        scale=1.0,
+        steps=5,
+        discount=0.9,
+        seed=4,
+    )
+    torch.testing.assert_close(r_om, ref)
     assert trace.steps == [0, 1, 2, 3, 4, 5] and row["config"]["lr"] == 0.05
     assert all(b >= a for a, b in zip(trace.seconds, trace.seconds[1:], strict=False))
 

@@ -176,6 +176,12 @@ def time_to_accuracy_figure(
     ``methods[key]`` holds ``method`` (the label) and ``trace`` with ``seconds [T]``,
     ``pearson [T]`` (None where not evaluated) and optionally ``cpu_seconds [T]``;
     ``ceiling`` is the Pearson of the best linear reward, drawn as a dotted line.
+
+    Each line is a step function (a fit's reward holds from one row until the next), the
+    ``current`` reading of ``vrirl.experiments.bench.dominance``; the dashed line of the
+    same colour is its best so far, the ``best`` reading. Straight segments between rows
+    would show a method whose steps take seconds (MCE IRL) climbing long before its first
+    update lands.
     """
     clocks = [("seconds", "fit seconds (evaluations subtracted)")]
     if all(row["trace"].get("cpu_seconds") for row in methods.values()):
@@ -187,8 +193,21 @@ def time_to_accuracy_figure(
             tr = row["trace"]
             # A log axis drops times <= 0, and the first rows' fit-only time can round to 0.
             sec = np.maximum(np.array(tr[clock], float), 1e-4)
-            ax.plot(sec, np.array(tr["pearson"], float), label=row["method"])
+            p = np.array([math.nan if x is None else x for x in tr["pearson"]], float)
+            read = ~np.isnan(p)  # unread rows (a constant reward): the line starts after
+            sec, p = sec[read], p[read]
+            (line,) = ax.plot(sec, p, drawstyle="steps-post", label=row["method"])
+            ax.plot(
+                sec,
+                np.maximum.accumulate(p),
+                drawstyle="steps-post",
+                ls="--",
+                lw=0.8,
+                color=line.get_color(),
+                alpha=0.6,
+            )
         ax.axhline(ceiling, color="k", ls=":", lw=1, label="best linear reward (least squares)")
+        ax.plot([], [], color="gray", ls="--", lw=0.8, label="dashed: best so far")
         ax.set_xscale("log")
         ax.set_xlabel(label)
         ax.set_ylabel("Pearson (recovered vs true reward)")

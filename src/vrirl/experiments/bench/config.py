@@ -37,8 +37,10 @@ class BenchConfig(GridProblem):
             "VR-IRL updates: fit_irl, full batch, no early stopping", parse=positive_int
         ),
     )
-    vr_lrs: tuple[float | None, ...] = (None, 3e-2)
-    """VR learning rates tried with fit_irl's default optimiser, Adam (None: its default)."""
+    vr_lrs: tuple[float | None, ...] = (None, 1e-2, 3e-2, 1e-1)
+    """VR learning rates tried with fit_irl's default optimiser, Adam: None is fit_irl's
+    default recipe (0.05 after a linear warm-up, ``IRL_WARMUP``), a number that rate from
+    the first step (no warm-up); both cosine-decayed to a tenth over ``vr_steps``."""
     vr_optimizers: tuple[str, ...] = ("kfac",)
     """Further fit_irl optimisers tried, each at its own default rate (``IRL_LR``)."""
     deep_hidden: tuple[int, ...] = (64, 64)

@@ -11,7 +11,17 @@ on the dense ``[S, A, S]`` ``transition_matrix``, then one optimiser step on
 ``(D_pi - D_demo) . r``) with imitation's own reward network (``BasicRewardNet``) on the
 observations the environment carries. The loop is ``MCEIRL.train``'s without its
 termination tests and logging, so that Pearson can be read after every step; the steps
-are the same calls.
+are the same calls. imitation's step plans with ``mce_partition_fh`` at its default
+discount 1 (``mce_occupancy_measures`` is not handed ``discount`` for the backward pass),
+so MCE IRL's soft policy is finite-horizon and undiscounted while both occupancy measures
+are discounted by ``discount``; that is imitation's algorithm as it ships, and it runs here
+unchanged.
+
+The demonstrations reach ``MCEIRL`` as the discounted state occupancy measure it would
+compute from imitation ``Trajectory`` objects (``demo_occupancy``, the same numbers): on the
+7-cell grid, 200 000 ``Trajectory`` objects took 11 s and 0.3 GiB to build and
+``MCEIRL`` a Python loop over their 2.2 million observations for every configuration, all
+set-up that no fit's time counts.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.baselines.maxent import empirical_visitation, start_distribution
 from vrirl.experiments.bench.config import Row
 from vrirl.experiments.bench.tracing import Trace, Tracer
 from vrirl.extras import require
@@ -33,7 +44,21 @@ mce_irl = require("imitation.algorithms.mce_irl", _WHAT, extra="peers")
 reward_nets = require("imitation.rewards.reward_nets", _WHAT, extra="peers")
 imit_logger = require("imitation.util.logger", _WHAT, extra="peers")
 
-__all__ = ["ScaledBasicRewardNet", "fit_mce_irl"]
+__all__ = ["ScaledBasicRewardNet", "demo_occupancy", "fit_mce_irl"]
+
+
+def demo_occupancy(states: torch.Tensor, n_states: int, discount: float) -> np.ndarray:
+    """imitation's discounted state occupancy measure of trajectories ``states [n, L+1]``:
+    ``D(s) = (1/n) sum_i sum_{t=0}^{L} discount^t [s^i_t = s]``, float64 ``[S]``.
+
+    What ``MCEIRL._set_demo_from_trajectories`` computes from ``Trajectory`` objects (it
+    counts every observation, the start state included, and no episode ends early), here
+    from the start states' distribution and ``empirical_visitation`` of the arrivals:
+    ``D = D_0 + discount * mu_D``.
+    """
+    start = start_distribution(states[:, 0], n_states, torch.float64)
+    arrivals = empirical_visitation(states, n_states, gamma=discount, dtype=torch.float64)
+    return (start + discount * arrivals).numpy()
 
 
 class ScaledBasicRewardNet(reward_nets.BasicRewardNet):
@@ -78,7 +103,7 @@ class _Reward:
 
 def fit_mce_irl(
     env: Any,
-    trajectories: Sequence[Any],
+    trajectories: Sequence[Any] | np.ndarray,
     true_r: torch.Tensor,
     *,
     hidden: Sequence[int],
@@ -94,8 +119,9 @@ def fit_mce_irl(
     Args:
         env: a seals ``TabularModelPOMDP`` (``vrirl.interop.to_seals``) whose horizon is
             the demonstrations' length.
-        trajectories: imitation ``Trajectory`` objects (``vrirl.interop.to_imitation``);
-            MCEIRL turns them into its discounted state occupancy measure itself.
+        trajectories: imitation ``Trajectory`` objects (``vrirl.interop.to_imitation``),
+            which MCEIRL turns into its discounted state occupancy measure itself, or that
+            measure, float64 ``[S]`` (``demo_occupancy``).
         true_r: ``[S]``, the reward Pearson is measured against.
         hidden, scale: of ``ScaledBasicRewardNet``.
         discount: MCEIRL's ``discount`` (the problem's gamma).

@@ -27,7 +27,7 @@ from vrirl.experiments.bench.config import BenchConfig, Row, Stage
 from vrirl.experiments.bench.probes import MIB, PeakMemory
 from vrirl.experiments.bench.time_to_accuracy import Extra, Fit, compare, tune
 from vrirl.extras import require
-from vrirl.interop import dense_bytes, to_imitation, to_seals
+from vrirl.interop import dense_bytes, to_seals
 
 __all__ = ["mce_bytes", "peer_size", "peers", "require_peers"]
 
@@ -70,19 +70,20 @@ def _mce(cfg: BenchConfig, memory: Row) -> Extra:
         on_row: Callable[[Row], None] | None,
     ) -> dict[str, tuple[Fit, list[Row]]]:
         peer = require("vrirl.experiments.bench.mce_peer", "vrirl bench --parts peers")
-        stage("peers: seals environment (dense S x A x S) and imitation trajectories")
+        stage("peers: seals environment (dense S x A x S), the demonstrations' occupancy")
         with PeakMemory() as mem:
             t0 = time.perf_counter()
             start = start_distribution(states[:, 0], grid.mdp.n_states, torch.float64)
             env = to_seals(grid.mdp, grid.reward, horizon=cfg.length, start=start)
-            trajectories = to_imitation(states, actions)
+            # What MCEIRL would count from imitation Trajectory objects, built once.
+            occupancy = peer.demo_occupancy(states, grid.mdp.n_states, cfg.gamma)
             setup = time.perf_counter() - t0
             grid_cfg = [(lr, sc) for sc in cfg.scales(cfg.mce_scales) for lr in cfg.mce_lrs]
             runs = [
                 (
                     lambda lr=lr, sc=sc: peer.fit_mce_irl(
                         env,
-                        trajectories,
+                        occupancy,
                         grid.reward,
                         hidden=cfg.deep_hidden,
                         lr=lr,

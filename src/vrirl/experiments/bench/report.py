@@ -46,7 +46,8 @@ def _versus_md(cmp_: Row) -> list[str]:
             if d["holds"]:
                 return "yes"
             worst, at = _fmt(d["worst_margin"]), _fmt(d["worst_at_seconds"])
-            return f"no ({d['violations']}, worst {worst} at {at} s)"
+            until = _fmt(d.get("last_violation_seconds"))
+            return f"no ({d['violations']}, worst {worst} at {at} s, last at {until} s)"
 
         lines.append(
             f"| {v['method']} | {v['level_best']:.4f} ({v['peer_step_of_best']}) "

@@ -320,7 +320,8 @@ def dominance(vr: Trace, peer: Trace, cpu: bool = False) -> Row:
     latest row within the budget (the plotted line), and ``best``, the best Pearson within
     it (the method stopped at its best step so far). ``holds`` is true when VR's is ``>=``
     the peer's at every budget; ``worst_margin`` is the least VR-minus-peer difference (and
-    ``worst_at_seconds`` its budget).
+    ``worst_at_seconds`` its budget); VR is behind at budgets from
+    ``first_violation_seconds`` to ``last_violation_seconds`` (None where it never is).
     """
     vr_t, peer_t = (vr.cpu_seconds, peer.cpu_seconds) if cpu else (vr.seconds, peer.seconds)
     start = max(vr_t[0], peer_t[0]) if vr_t and peer_t else math.inf
@@ -342,6 +343,7 @@ def dominance(vr: Trace, peer: Trace, cpu: bool = False) -> Row:
             "worst_margin": worst if math.isfinite(worst) else None,
             "worst_at_seconds": at,
             "first_violation_seconds": next((b for m, b in margins if m < 0), None),
+            "last_violation_seconds": max((b for m, b in margins if m < 0), default=None),
         }
     return out
 
