@@ -78,8 +78,9 @@ class BenchConfig(GridProblem):
     )
     """imitation's default is 1e-2. On the 4-D grid of 5 cells (20 000 trajectories) 1e-2,
     3e-2 and 1e-1 at reward scale 1 and b, 30 steps, and 1e-1 and 3e-1 at scale 1, 60
-    steps, peaked at 1e-1 and scale 1; 1e-2, b and 3e-1 were each worse, and a step on the
-    7-cell grid costs about 8 CPU seconds."""
+    steps, peaked at 1e-1 and scale 1; 1e-2, b and 3e-1 were each worse. On the 7-cell grid
+    (6-8 CPU seconds a step) 1e-1 peaked at its first step and then swung between Pearson
+    0.03 and 0.69, while 3e-2 was still climbing at step 30 (0.83)."""
     mce_scales: tuple[float, ...] = (1.0,)
     """MCE IRL reward temperatures tried; -1 stands for beta (see ``scales``)."""
     scaling_sizes: tuple[int, ...] = (10, 22, 46, 100)
