@@ -37,8 +37,10 @@ class BenchConfig(GridProblem):
             "VR-IRL updates: fit_irl, full batch, no early stopping", parse=positive_int
         ),
     )
-    vr_lrs: tuple[float | None, ...] = (None, 3e-2)
-    """VR learning rates tried with fit_irl's default optimiser, Adam (None: its default)."""
+    vr_lrs: tuple[float | None, ...] = (None, 1e-2, 3e-2, 1e-1)
+    """VR learning rates tried with fit_irl's default optimiser, Adam: None is fit_irl's
+    default recipe (0.05 after a linear warm-up, ``IRL_WARMUP``), a number that rate from
+    the first step (no warm-up); both cosine-decayed to a tenth over ``vr_steps``."""
     vr_optimizers: tuple[str, ...] = ("kfac",)
     """Further fit_irl optimisers tried, each at its own default rate (``IRL_LR``)."""
     deep_hidden: tuple[int, ...] = (64, 64)
@@ -76,8 +78,9 @@ class BenchConfig(GridProblem):
     )
     """imitation's default is 1e-2. On the 4-D grid of 5 cells (20 000 trajectories) 1e-2,
     3e-2 and 1e-1 at reward scale 1 and b, 30 steps, and 1e-1 and 3e-1 at scale 1, 60
-    steps, peaked at 1e-1 and scale 1; 1e-2, b and 3e-1 were each worse, and a step on the
-    7-cell grid costs about 8 CPU seconds."""
+    steps, peaked at 1e-1 and scale 1; 1e-2, b and 3e-1 were each worse. On the 7-cell grid
+    (6-8 CPU seconds a step) 1e-1 peaked at its first step and then swung between Pearson
+    0.03 and 0.69, while 3e-2 was still climbing at step 30 (0.83)."""
     mce_scales: tuple[float, ...] = (1.0,)
     """MCE IRL reward temperatures tried; -1 stands for beta (see ``scales``)."""
     scaling_sizes: tuple[int, ...] = (10, 22, 46, 100)
