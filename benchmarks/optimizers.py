@@ -15,7 +15,7 @@ patience kept at fit_irl's 500 steps whatever ``--eval-every``).
     python benchmarks/optimizers.py                         # IRL, every grid, ~25 min
     python benchmarks/optimizers.py --only 12               # the paper's grid
     python benchmarks/optimizers.py --mode rl --only 12     # RL on the paper's grid
-    python benchmarks/optimizers.py --optimizers adam@0.01,kfac,lbfgs
+    python benchmarks/optimizers.py --optimizers adam@0.01:3000~1,adam,adam~1
 
 Writes ``optimizers_<mode>.json`` and ``optimizers_<mode>.md`` under
 ``benchmarks/results/`` (or ``--out``) and prints the table.
@@ -37,6 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from rl_defaults import GRIDS
 from vrirl import VRModel, fit_irl, fit_rl, q_error
 from vrirl.envs import ObjectGrid
+from vrirl.fit import IRL_OUT_SCALE
 from vrirl.metrics import pearson
 from vrirl.report import atomic_write_json, atomic_write_text
 
@@ -47,24 +48,29 @@ LENGTH = 10
 
 
 def parse_optimizer(word: str) -> dict[str, Any]:
-    """``adam`` (the fit's default recipe), ``adam@0.03`` (that rate, no warm-up) or
-    ``adam@0.01:3000`` (and that many most steps, the schedule's horizon) -> the fit's
-    keyword arguments."""
+    """``adam`` (the fit's default recipe), ``adam@0.03`` (that rate, no warm-up),
+    ``adam@0.01:3000`` (and that many most steps, the schedule's horizon), and a suffix
+    ``~1`` for the initial scale of f's output layer (``VRModel(out_scale=...)``; without
+    it IRL starts at ``IRL_OUT_SCALE``, RL at 1) -> the fit's keyword arguments, with
+    ``out_scale`` for the model."""
+    word, _, scale = word.partition("~")
     word, _, steps = word.partition(":")
     name, _, lr = word.partition("@")
     return {
         "optimizer": name,
         **({"lr": float(lr)} if lr else {}),
         **({"steps": int(steps)} if steps else {}),
+        **({"out_scale": float(scale)} if scale else {}),
     }
 
 
 def label(kwargs: dict[str, Any]) -> str:
-    lr, steps = kwargs.get("lr"), kwargs.get("steps")
+    lr, steps, scale = kwargs.get("lr"), kwargs.get("steps"), kwargs.get("out_scale")
     return (
         kwargs["optimizer"]
         + ("" if lr is None else f"@{lr:g}")
         + ("" if steps is None else f":{steps}")
+        + ("" if scale is None else f"~{scale:g}")
     )
 
 
@@ -76,7 +82,9 @@ def fit_one(
     grid: ObjectGrid, demos: Any, mode: str, kwargs: dict[str, Any], eval_every: int
 ) -> dict[str, Any]:
     """One traced fit; the row of ``label(kwargs)`` on this grid."""
-    model = VRModel(grid.mdp, device="cpu", seed=0)
+    name = label(kwargs)
+    scale = kwargs.pop("out_scale", IRL_OUT_SCALE if mode == "irl" else 1.0)
+    model = VRModel(grid.mdp, device="cpu", seed=0, out_scale=scale)
     true_r, true_q = grid.reward, grid.q
     traced = [0.0, 0.0]  # CPU and wall seconds spent tracing
     cpu0 = time.process_time()
@@ -99,7 +107,7 @@ def fit_one(
         final = pearson(model.reward(), true_r) if mode == "irl" else q_error(model.q(), true_q)
     first = next((r for r in result.history if reached(r["value"], mode)), None)
     row: dict[str, Any] = {
-        "optimizer": label(kwargs),
+        "optimizer": name,
         "steps": result.steps,
         "best_step": result.best_step,
         "evaluations": result.history[-1]["evaluations"],
@@ -176,10 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=("irl", "rl"), default="irl")
     p.add_argument(
         "--optimizers",
-        default="adam@0.01:3000,adam,kfac",
-        help="comma-separated name[@lr][:steps] (adam@0.01:3000: the recipe before the "
-        "default, adam; no @lr: the fit's default recipe); the first is the baseline of "
-        "the ratios",
+        default="adam@0.01:3000~1,adam,kfac",
+        help="comma-separated name[@lr][:steps][~out_scale] (adam@0.01:3000~1: the recipe "
+        "before the default, from f's default initialisation; no @lr: the fit's default "
+        "recipe; no ~: IRL starts at IRL_OUT_SCALE); the first is the baseline of the ratios",
     )
     p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
     p.add_argument("--eval-every", type=int, default=10)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vrirl import (
+    VRModel,
     expected_value_difference,
     nll_per_step,
     pearson,
@@ -42,6 +43,23 @@ def test_evd_is_zero_for_the_true_reward_and_positive_for_its_negation():
         0.0, abs=1e-9
     )
     assert expected_value_difference(grid.mdp, grid.reward, -grid.reward) > 0.1
+
+
+def test_evd_from_a_known_v_and_a_vr_models_own_q_equals_the_solved_one():
+    # A VR model's Q satisfies the Bellman optimality equation of its own reward (eqs. 6-8),
+    # so it stands in for the recovered reward's value iteration; V* for the true one's.
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=0)
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=3)
+    with torch.no_grad():
+        r, q = model.reward().double(), model.q()
+    solved = expected_value_difference(grid.mdp, grid.reward, r)
+    assert solved > 0.05  # a random f: far from optimal, so the check is not vacuous
+    given = expected_value_difference(grid.mdp, grid.reward, r, v_opt=grid.v, q_recovered=q)
+    assert given == pytest.approx(solved, abs=1e-9)
+    with pytest.raises(ValueError, match="q_recovered: expected shape"):
+        expected_value_difference(grid.mdp, grid.reward, r, q_recovered=q[:, :2])
+    with pytest.raises(ValueError, match="v_opt: expected shape"):
+        expected_value_difference(grid.mdp, grid.reward, r, v_opt=grid.v[:3])
 
 
 def test_nll_per_step_by_hand():

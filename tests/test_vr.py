@@ -154,6 +154,29 @@ def test_same_seed_same_initialisation_and_global_rng_untouched():
         assert not torch.equal(a.f(), VRModel(mdp, seed=6, device="cpu").f())
 
 
+def test_out_scale_scales_only_the_output_layer_and_survives_save_and_load(tmp_path):
+    mdp = random_mdp(seed=1)
+    one = VRModel(mdp, hidden=(8, 4), seed=5, device="cpu")
+    small = VRModel(mdp, hidden=(8, 4), seed=5, device="cpu", out_scale=0.1)
+    flat = VRModel(mdp, hidden=(8, 4), seed=5, device="cpu", out_scale=0.0)
+    a, b = dict(one.named_parameters()), dict(small.named_parameters())
+    last = {"f_net.layers.4.weight", "f_net.layers.4.bias"}
+    for name in a:  # the hidden layers are the default model's, the output layer a tenth
+        want = 0.1 * a[name] if name in last else a[name]
+        assert torch.allclose(b[name], want, rtol=1e-6, atol=0), name
+    with torch.no_grad():
+        # f is affine in the output layer: a tenth of f, and exactly 0 at scale 0.
+        assert torch.allclose(small.f(), 0.1 * one.f(), rtol=1e-5, atol=1e-7)
+        assert torch.equal(flat.f(), torch.zeros(mdp.n_states))
+        uniform = torch.full((mdp.n_states, mdp.n_actions), 1 / mdp.n_actions)
+        assert torch.allclose(flat.policy(), uniform)
+    assert "out_scale" not in one.config() and small.config()["out_scale"] == 0.1
+    small.save(tmp_path / "m.pt")
+    assert VRModel.load(tmp_path / "m.pt").out_scale == 0.1
+    with pytest.raises(ValueError, match="out_scale: expected a finite number >= 0"):
+        VRModel(mdp, device="cpu", out_scale=-1.0)
+
+
 def test_bad_states_and_options_are_refused():
     model = VRModel(random_mdp(), device="cpu")
     with pytest.raises(ValueError, match=r"states: indices must lie in \[0, S=30\)"):

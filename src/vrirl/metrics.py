@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy import stats
 
 from vrirl.demos import as_pairs
 from vrirl.equations import continuation, expect, gather
@@ -83,6 +82,8 @@ def spearman(x: Any, y: Any) -> float:
     a, b = _np(x), _np(y)
     if a.shape != b.shape:
         raise ValueError(f"spearman: shapes differ, {a.shape} vs {b.shape}")
+    from scipy import stats  # about 1 CPU s to import: only when ranks are asked for
+
     return pearson(stats.rankdata(a), stats.rankdata(b))
 
 
@@ -99,17 +100,47 @@ def q_error(q: Any, q_ref: Any) -> float:
 
 
 def expected_value_difference(
-    mdp: TabularMDP, true_reward: Any, recovered_reward: Any, backup: str = "max"
+    mdp: TabularMDP,
+    true_reward: Any,
+    recovered_reward: Any,
+    backup: str = "max",
+    *,
+    v_opt: Any = None,
+    q_recovered: Any = None,
 ) -> float:
     """EVD: value of the optimal policy minus that of the recovered reward's greedy policy.
 
     Both values are under the true reward, averaged over a uniform start distribution;
     0 means the recovered reward induces optimal behaviour. Needs a full model.
+
+    Args:
+        mdp: the full model.
+        true_reward, recovered_reward: ``[S]`` rewards received on arrival.
+        backup: the backup of both value iterations (eq. 7's max by default).
+        v_opt: the true reward's optimal ``V* [S]`` when already known (an
+            ``ObjectGrid``'s ``v``); None (default) solves for it by value iteration.
+        q_recovered: the recovered reward's optimal ``Q [S, A]`` when already known; for
+            a VR model's own reward (eq. 8) that is the model's ``q()`` (eq. 6), which
+            satisfies the Bellman optimality equation of ``r = f - gamma V`` for every
+            parameter value; None (default) solves for it by value iteration.
     """
     r_true = as_tensor(true_reward, torch.float64, "true_reward").to(mdp.device)
-    v_opt, _ = value_iteration(mdp, r_true, backup=backup)
-    _, q_rec = value_iteration(mdp, recovered_reward, backup=backup)
-    v_pi = policy_evaluation(mdp, r_true, greedy_policy(q_rec))
+    if v_opt is None:
+        v_opt, _ = value_iteration(mdp, r_true, backup=backup)
+    else:
+        v_opt = as_tensor(v_opt, torch.float64, "v_opt").to(mdp.device).reshape(-1)
+        if v_opt.shape != r_true.reshape(-1).shape:
+            raise ValueError(f"v_opt: expected shape [S={mdp.n_states}], got {tuple(v_opt.shape)}")
+    if q_recovered is None:
+        _, q_recovered = value_iteration(mdp, recovered_reward, backup=backup)
+    else:
+        q_recovered = as_tensor(q_recovered, torch.float64, "q_recovered").to(mdp.device)
+        if q_recovered.shape != (mdp.n_states, mdp.n_actions):
+            raise ValueError(
+                f"q_recovered: expected shape [S={mdp.n_states}, A={mdp.n_actions}], "
+                f"got {tuple(q_recovered.shape)}"
+            )
+    v_pi = policy_evaluation(mdp, r_true, greedy_policy(q_recovered))
     return float((v_opt - v_pi).mean())
 
 

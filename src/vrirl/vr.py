@@ -13,6 +13,7 @@ never runs value iteration.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -95,6 +96,12 @@ class VRModel(nn.Module):
         device: ``"cpu"``, ``"cuda"``, ``"auto"``/None (CUDA when present); the MDP's
             tensors follow the model.
         seed: seed of the parameter initialisation (the global RNG is left untouched).
+        out_scale: multiplies the initial weights and bias of f's output layer (default
+            1: PyTorch's own initialisation). Below 1, f starts nearly flat, so Q* and the
+            Boltzmann policy (eq. 9) start nearly uniform, as a MaxEnt reward does from
+            zero, and the first updates follow the likelihood's gradient (eq. 11) rather
+            than undo a random f; 0 makes f exactly 0. ``IRL_OUT_SCALE`` is the IRL
+            experiments' choice (``vrirl.fit.irl``).
 
     All outputs are float32 tensors on the model's device and carry autograd unless
     called under ``torch.no_grad()``. ``states=None`` means every modelled state.
@@ -108,11 +115,15 @@ class VRModel(nn.Module):
         backup: str | Backup = "max",
         device: str | torch.device | None = "auto",
         seed: int = 0,
+        out_scale: float = 1.0,
     ) -> None:
         super().__init__()
         dev = resolve_device(device)
         self.backup = get_backup(backup)
         self.seed = int(seed)
+        self.out_scale = float(out_scale)
+        if not (math.isfinite(self.out_scale) and self.out_scale >= 0):
+            raise ValueError(f"out_scale: expected a finite number >= 0, got {out_scale!r}")
         # The one question this model asks of its transition model; a plug-in answers it.
         self.transitions = transitions_for(mdp).to(dev)
         self.mdp = self.transitions.mdp
@@ -120,6 +131,10 @@ class VRModel(nn.Module):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             self.f_net = VRFunction(n_in, hidden, activation, mean=mean, std=std)
+        if self.out_scale != 1.0:
+            with torch.no_grad():
+                for p in self.f_net.layers[-1].parameters():
+                    p.mul_(self.out_scale)
         self.f_net.to(dev)
 
     @property
@@ -194,6 +209,8 @@ class VRModel(nn.Module):
             "backup": type(backup).__name__,
             "backup_k": getattr(backup, "k", None),
             "seed": self.seed,
+            # Only the start of a fit depends on it: recorded when it is not the default.
+            **({} if self.out_scale == 1.0 else {"out_scale": self.out_scale}),
         }
 
     def save(self, path: str | os.PathLike[str], include_mdp: bool = True) -> None:
@@ -262,6 +279,7 @@ class VRModel(nn.Module):
                 backup=_backup_from_config(cfg, path),
                 device=device,
                 seed=cfg["seed"],
+                out_scale=cfg.get("out_scale", 1.0),
             )
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, ValueError) and str(exc).startswith(f"{path}:"):

@@ -27,7 +27,14 @@ from vrirl.cli.common import (
     write_report,
 )
 from vrirl.cli.options import add_options, dest, flag, from_args
-from vrirl.experiments.grid import MODE_ONLY, GridConfig, GridRun, plan_grid, run_grid
+from vrirl.experiments.grid import (
+    MODE_ONLY,
+    GridConfig,
+    GridRun,
+    is_mixture,
+    plan_grid,
+    run_grid,
+)
 from vrirl.fit import IRL_STEPS, RL_STEPS
 from vrirl.parallel import current
 
@@ -62,8 +69,6 @@ def run(args: argparse.Namespace) -> int:
         cfg = from_args(
             GridConfig, args, device=session.device, extra=checkpoint_options(args, out)
         )
-        from vrirl.experiments.mixture import is_mixture  # scikit-learn: on use only
-
         if is_mixture(cfg):
             return _run_mixture(args, from_args(GridConfig, args, device=session.device), out, t0)
         plan = memory_gate(

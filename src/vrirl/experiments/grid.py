@@ -10,6 +10,8 @@ from typing import Any
 
 import torch
 
+from vrirl.backups import Max
+from vrirl.demos import as_pairs
 from vrirl.envs.grid import ObjectGrid
 from vrirl.equations import boltzmann_log_prob
 from vrirl.estimate import FALLBACKS, TabularEstimate, estimate_tabular, transition_triples
@@ -24,7 +26,7 @@ from vrirl.experiments.config import (
     option,
     prior_mass,
 )
-from vrirl.fit import fit_irl, fit_rl
+from vrirl.fit import IRL_OUT_SCALE, fit_irl, fit_rl
 from vrirl.mdp import TabularMDP
 from vrirl.memory import MemoryPlan, plan_grid_experiment
 from vrirl.metrics import (
@@ -48,6 +50,7 @@ __all__ = [
     "GridRun",
     "fit_grid_irl",
     "grid_model",
+    "is_mixture",
     "learn_grid_model",
     "plan_grid",
     "run_grid",
@@ -129,13 +132,25 @@ class GridRun:
     grid: ObjectGrid
 
 
+def is_mixture(cfg: GridConfig) -> bool:
+    """True when ``cfg`` asks for several intentions (generated or fitted): the run is
+    ``vrirl.experiments.mixture``'s, not ``run_grid``'s."""
+    return cfg.intentions > 1 or cfg.fit_intentions is not None
+
+
 _CHECKPOINT_KEYS = ("checkpoint", "checkpoint_every", "resume")
 
 
 def grid_model(mdp: TabularMDP, cfg: GridConfig) -> VRModel:
-    """A fresh VR model of ``cfg``'s network on ``mdp`` (the known or a learned model)."""
+    """A fresh VR model of ``cfg``'s network on ``mdp`` (the known or a learned model);
+    for IRL its output layer starts at ``IRL_OUT_SCALE`` (f nearly flat)."""
     return VRModel(
-        mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device, seed=cfg.seed
+        mdp,
+        hidden=cfg.hidden,
+        activation=cfg.activation,
+        device=cfg.device,
+        seed=cfg.seed,
+        out_scale=IRL_OUT_SCALE if cfg.mode == "irl" else 1.0,
     )
 
 
@@ -283,16 +298,26 @@ def run_grid(
         r = model.reward()
         log_policy = boltzmann_log_prob(q, cfg.beta)
         policy = log_policy.exp()
+    # The grid's V* is solved once (``grid.v``); on the grid's own model with the hard max,
+    # the recovered reward's Q* is the model's Q (eqs. 6-8 hold for every parameter value),
+    # so EVD runs no value iteration of its own.
+    known_max = not cfg.learn_model and isinstance(model.backup, Max)
+    own_q = q.cpu() if known_max else None
     metrics: dict[str, Any] = {
         "pearson": pearson(r, true_r),
         "spearman": spearman(r, true_r),
-        "evd": expected_value_difference(grid.mdp, true_r, r.double().cpu()),
+        "evd": expected_value_difference(
+            grid.mdp, true_r, r.double().cpu(), v_opt=grid.v, q_recovered=own_q
+        ),
         "policy_agreement": policy_agreement(q.cpu(), true_q),
     }
     if cfg.mode == "irl":
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
-        metrics["nll"] = nll_per_step(log_policy.cpu(), states, actions)
-        metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), states, actions)
+        # The trajectories' pairs once (2 * 10^6 on the paper's grid), for both scores.
+        pairs = as_pairs(states, actions, grid.mdp.n_states, grid.mdp.n_actions)
+        s_, a_ = pairs.states, pairs.actions
+        metrics["nll"] = nll_per_step(log_policy.cpu(), s_, a_)
+        metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), s_, a_)
     else:
         metrics["q_error"] = q_error(q.cpu(), true_q)
         last_k = result.history[-1].get("k") if result.history else None

@@ -18,7 +18,7 @@ from sklearn.metrics import adjusted_rand_score
 from vrirl.demos import as_pairs
 from vrirl.device import resolve_device
 from vrirl.envs.grid import ObjectGrid, boltzmann_demos
-from vrirl.experiments.grid import GridConfig
+from vrirl.experiments.grid import GridConfig, is_mixture
 from vrirl.fit.mixture import (
     IntentionSelection,
     MixtureResult,
@@ -53,11 +53,6 @@ class MixtureRun:
     result: MixtureResult
     selection: IntentionSelection | None
     grid: ObjectGrid
-
-
-def is_mixture(cfg: GridConfig) -> bool:
-    """True when ``cfg`` asks for several intentions (generated or fitted)."""
-    return cfg.intentions > 1 or cfg.fit_intentions is not None
 
 
 def default_split(k: int) -> tuple[float, ...]:

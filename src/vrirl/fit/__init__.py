@@ -16,13 +16,19 @@ from __future__ import annotations
 
 from vrirl.equations import neumann_terms
 from vrirl.fit.continuous import fit_irl_continuous
-from vrirl.fit.irl import IRL_STEPS, _nll, fit_irl  # noqa: F401  (_nll: the first release's name)
+from vrirl.fit.irl import (  # noqa: F401  (_nll: the first release's name)
+    IRL_OUT_SCALE,
+    IRL_STEPS,
+    _nll,
+    fit_irl,
+)
 from vrirl.fit.loop import LoopConfig, Objective, Update, train
 from vrirl.fit.mixture import IntentionSelection, MixtureResult, fit_irl_mixture, select_intentions
 from vrirl.fit.rl import RL_LR, RL_STEPS, _neumann, fit_rl, k_schedule, rl_backward  # noqa: F401
 from vrirl.fit.sgd import sgd_irl, sgd_rl
 
 __all__ = [
+    "IRL_OUT_SCALE",
     "IRL_STEPS",
     "RL_LR",
     "RL_STEPS",

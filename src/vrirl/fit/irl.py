@@ -28,6 +28,7 @@ from vrirl.vr import VRModel
 __all__ = [
     "IRL_LR",
     "IRL_OPTIMIZER",
+    "IRL_OUT_SCALE",
     "IRL_STEPS",
     "IRL_WARMUP",
     "ShardedNLL",
@@ -48,6 +49,10 @@ IRL_WARMUP: dict[str, int] = {"adam": 100, "sgd": 0, "lbfgs": 0, "kfac": 0}
 """``fit_irl``'s default warm-up steps per optimiser (at most a tenth of ``steps``), taken
 with its default rate (``IRL_LR``): a rate given explicitly starts without warm-up unless
 ``warmup`` says."""
+IRL_OUT_SCALE = 0.1
+"""The initial scale of f's output layer (``VRModel(out_scale=...)``) the IRL experiments
+build their models with (``vrirl grid``, ``benchmarks/optimizers.py``): f starts nearly
+flat, so the policy starts nearly uniform. ``fit_irl`` fits whatever model it is given."""
 _CONTINUOUS_LR = 1e-2
 """A continuous model's default Adam rate (``fit_irl_continuous``'s own)."""
 
