@@ -144,9 +144,22 @@ def test_building_the_command_line_loads_no_learning_toolkit():
     assert out.stdout.strip() == "[]"
 
 
+def test_the_grid_command_loads_neither_scipy_nor_sklearn(tmp_path):
+    # A plain IRL run needs neither (several intentions' matching does): about 2 CPU s.
+    code = (
+        "import sys; from vrirl.cli import main; "
+        f"main(['grid', '--dims', '2', '--size', '4', '--objects', '2', '--trajectories', "
+        f"'50', '--length', '3', '--steps', '2', '--quiet', '--out', {str(tmp_path)!r}]); "
+        "print(sorted(m for m in ('scipy', 'sklearn') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
 def test_importing_the_library_loads_no_plotting_or_learning_toolkits():
     code = (
-        "import sys, vrirl; print(sorted(m for m in ('matplotlib', 'sklearn') if m in sys.modules))"
+        "import sys, vrirl; "
+        "print(sorted(m for m in ('matplotlib', 'sklearn', 'scipy') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -27,6 +27,19 @@ def test_correlations_are_shift_and_scale_invariant():
     assert np.isnan(pearson([1, 1, 1], [1, 2, 3]))
 
 
+def test_spearman_equals_scipys_average_ranks_with_ties():
+    from scipy import stats
+
+    gen = np.random.default_rng(0)
+    for _ in range(20):
+        x = gen.integers(0, 6, size=40).astype(float)  # many ties
+        y = x + gen.integers(0, 4, size=40)
+        want = float(np.corrcoef(stats.rankdata(x), stats.rankdata(y))[0, 1])
+        assert spearman(x, y) == pytest.approx(want, abs=1e-12)
+    assert spearman([1.0, 1.0, 2.0], [3.0, 1.0, 2.0]) == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(spearman([1.0, np.nan, 2.0], [3.0, 1.0, 2.0]))
+
+
 def test_q_error_and_policy_agreement():
     q_ref = torch.tensor([[1.0, 2.0], [3.0, -4.0]])
     assert q_error(q_ref, q_ref) == 0.0

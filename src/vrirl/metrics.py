@@ -82,9 +82,23 @@ def spearman(x: Any, y: Any) -> float:
     a, b = _np(x), _np(y)
     if a.shape != b.shape:
         raise ValueError(f"spearman: shapes differ, {a.shape} vs {b.shape}")
-    from scipy import stats  # about 1 CPU s to import: only when ranks are asked for
+    return pearson(_ranks(a), _ranks(b))
 
-    return pearson(stats.rankdata(a), stats.rankdata(b))
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``x [n]``, ties sharing their average rank (``scipy.stats.rankdata``'s
+    default, without importing scipy.stats, about 1 CPU s); all NaN when ``x`` has a NaN."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if np.isnan(x).any():
+        return np.full(x.shape, np.nan)
+    order = np.argsort(x, kind="stable")
+    sorted_x = x[order]
+    first = np.r_[True, sorted_x[1:] != sorted_x[:-1]]  # where each run of ties starts
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], x.size]
+    ranks = np.empty(x.size)
+    ranks[order] = ((starts + ends + 1) / 2.0)[np.cumsum(first) - 1]
+    return ranks
 
 
 def mean_abs_q_error(q: Any, q_ref: Any) -> float:
