@@ -275,7 +275,8 @@ def fit_irl(
     ``P(a|s) = softmax_a(beta Q*(s, a))`` (eq. 9, 11); autograd supplies eq. 12-13.
 
     Args:
-        model: the model to fit, updated in place from its current parameters.
+        model: the model to fit, updated in place from its current parameters (the IRL
+            experiments build it with ``VRModel(out_scale=IRL_OUT_SCALE)``: f nearly flat).
         states, actions: int ``[M]`` or ``[n, L]`` pairs, or trajectories ``[n, L+1]``
             with actions ``[n, L]`` (pairs ``states[:, :-1]``).
         beta: the seed's b, the demonstrator's inverse temperature (default 1).
