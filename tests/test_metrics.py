@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vrirl import (
+    VRModel,
     expected_value_difference,
     nll_per_step,
     pearson,
@@ -26,6 +27,19 @@ def test_correlations_are_shift_and_scale_invariant():
     assert np.isnan(pearson([1, 1, 1], [1, 2, 3]))
 
 
+def test_spearman_equals_scipys_average_ranks_with_ties():
+    from scipy import stats
+
+    gen = np.random.default_rng(0)
+    for _ in range(20):
+        x = gen.integers(0, 6, size=40).astype(float)  # many ties
+        y = x + gen.integers(0, 4, size=40)
+        want = float(np.corrcoef(stats.rankdata(x), stats.rankdata(y))[0, 1])
+        assert spearman(x, y) == pytest.approx(want, abs=1e-12)
+    assert spearman([1.0, 1.0, 2.0], [3.0, 1.0, 2.0]) == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(spearman([1.0, np.nan, 2.0], [3.0, 1.0, 2.0]))
+
+
 def test_q_error_and_policy_agreement():
     q_ref = torch.tensor([[1.0, 2.0], [3.0, -4.0]])
     assert q_error(q_ref, q_ref) == 0.0
@@ -42,6 +56,23 @@ def test_evd_is_zero_for_the_true_reward_and_positive_for_its_negation():
         0.0, abs=1e-9
     )
     assert expected_value_difference(grid.mdp, grid.reward, -grid.reward) > 0.1
+
+
+def test_evd_from_a_known_v_and_a_vr_models_own_q_equals_the_solved_one():
+    # A VR model's Q satisfies the Bellman optimality equation of its own reward (eqs. 6-8),
+    # so it stands in for the recovered reward's value iteration; V* for the true one's.
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=0)
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=3)
+    with torch.no_grad():
+        r, q = model.reward().double(), model.q()
+    solved = expected_value_difference(grid.mdp, grid.reward, r)
+    assert solved > 0.05  # a random f: far from optimal, so the check is not vacuous
+    given = expected_value_difference(grid.mdp, grid.reward, r, v_opt=grid.v, q_recovered=q)
+    assert given == pytest.approx(solved, abs=1e-9)
+    with pytest.raises(ValueError, match="q_recovered: expected shape"):
+        expected_value_difference(grid.mdp, grid.reward, r, q_recovered=q[:, :2])
+    with pytest.raises(ValueError, match="v_opt: expected shape"):
+        expected_value_difference(grid.mdp, grid.reward, r, v_opt=grid.v[:3])
 
 
 def test_nll_per_step_by_hand():
