@@ -11,6 +11,7 @@ fallback rows left out of the classifier's training, and the CPU seconds.
     python benchmarks/synthetic_user_out.py                       # the defaults, 3 tasks
     python benchmarks/synthetic_user_out.py --user-out pooled     # one model per fold
     python benchmarks/synthetic_user_out.py --epochs 5 --holdout 0.2 --tasks Suturing
+    python benchmarks/synthetic_user_out.py --data-seed 1 --epochs 15   # another cohort
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ from vrirl.surgical import SurgicalConfig
 PRESET = {"n_actions": 64, "epochs": 8, "hidden": (32, 32), "batch_size": 64, "lr": 1e-2}
 
 
-def _task(task: str, cfg: jig.JigsawsConfig) -> dict:
-    trials = make_synthetic_jigsaws(scale=0.2, seed=0, tasks=task)
+def _task(task: str, cfg: jig.JigsawsConfig, data_seed: int = 0) -> dict:
+    trials = make_synthetic_jigsaws(scale=0.2, seed=data_seed, tasks=task)
     t0 = time.process_time()
     run = jig.run_task(task, trials, cfg)
     seconds = time.process_time() - t0
@@ -62,6 +63,13 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=PRESET["epochs"])
     p.add_argument("--holdout", type=float, default=0.0)
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument(
+        "--data-seed",
+        type=int,
+        default=0,
+        help="the generator's seed: another seed is another cohort of synthetic operators "
+        "(seed 1 is the validation cohort on which the preset's epochs were chosen)",
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the results as JSON")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -71,7 +79,7 @@ def main() -> None:
     cfg = jig.JigsawsConfig(surgical=surgical, schemes=("UserOut",), user_out=args.user_out)
     res = {}
     for task in args.tasks:
-        r = res[task] = _task(task, dataclasses.replace(cfg))
+        r = res[task] = _task(task, dataclasses.replace(cfg), args.data_seed)
         print(
             f"{task}: user-out micro {r['micro']:.2f} macro {r['macro']:.2f} "
             f"(confusion {r['confusion']}), state-free macro {r['state_free_macro']:.2f}, "

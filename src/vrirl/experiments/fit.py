@@ -26,7 +26,7 @@ from vrirl.experiments.config import (
     positive_float,
 )
 from vrirl.extras import require
-from vrirl.fit import fit_irl
+from vrirl.fit import IRL_OUT_SCALE, fit_irl
 from vrirl.interop import from_gymnasium, from_imitation, from_minari
 from vrirl.mdp import TabularMDP
 from vrirl.memory import MemoryPlan, plan_tabular_irl
@@ -398,7 +398,12 @@ def run_fit(
     """
     mdp, true_r = problem.mdp, problem.true_reward
     model = VRModel(
-        mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device, seed=cfg.seed
+        mdp,
+        hidden=cfg.hidden,
+        activation=cfg.activation,
+        device=cfg.device,
+        seed=cfg.seed,
+        out_scale=IRL_OUT_SCALE,
     )
     kwargs: dict[str, Any] = dict(cfg.extra)
     if cfg.steps:

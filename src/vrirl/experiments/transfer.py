@@ -42,7 +42,7 @@ from vrirl.experiments.config import (
     positive_int,
 )
 from vrirl.experiments.fit import InputError, load_demos, load_mdp
-from vrirl.fit import fit_irl
+from vrirl.fit import IRL_OUT_SCALE, fit_irl
 from vrirl.mdp import TabularMDP
 from vrirl.metrics import epic, pearson
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
@@ -338,7 +338,12 @@ def _fit_vr(
     cfg: TransferConfig, source: _Source, callback: Callable[[dict[str, Any]], None] | None
 ) -> tuple[VRModel, dict[str, Any]]:
     model = VRModel(
-        source.mdp, hidden=cfg.hidden, activation=cfg.activation, device=cfg.device, seed=cfg.seed
+        source.mdp,
+        hidden=cfg.hidden,
+        activation=cfg.activation,
+        device=cfg.device,
+        seed=cfg.seed,
+        out_scale=IRL_OUT_SCALE,
     )
     kwargs: dict[str, Any] = {}
     if cfg.steps is not None:

@@ -25,7 +25,7 @@ from vrirl.experiments.bench.baselines import ScaledDeepMaxEntIRL
 from vrirl.experiments.bench.config import BenchConfig, Row, Stage
 from vrirl.experiments.bench.probes import PeakMemory
 from vrirl.experiments.bench.tracing import Trace, Tracer, step_seconds
-from vrirl.fit import fit_irl
+from vrirl.fit import IRL_OUT_SCALE, fit_irl
 from vrirl.fit.irl import IRL_LR, IRL_OPTIMIZER
 from vrirl.metrics import pearson
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
@@ -62,13 +62,21 @@ def _demos(cfg: BenchConfig) -> tuple[ObjectGrid, torch.Tensor, torch.Tensor]:
 Fit = tuple[Row, torch.Tensor, Trace]
 
 
+def _vr_model(cfg: BenchConfig, grid: ObjectGrid) -> VRModel:
+    """VR-IRL's fresh network as the IRL experiments build it (output layer at
+    ``IRL_OUT_SCALE``)."""
+    return VRModel(
+        grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed, out_scale=IRL_OUT_SCALE
+    )
+
+
 def _warm_up(
     cfg: BenchConfig, grid: ObjectGrid, states: torch.Tensor, actions: torch.Tensor
 ) -> None:
     """Two untimed steps of VR-IRL and of Deep MaxEnt: the first fit in a process pays
     one-time costs (lazy initialisation, the allocator's first growth; about 1.7 CPU
     seconds seen on a 16-state grid) that no method's time should carry."""
-    model = VRModel(grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed)
+    model = _vr_model(cfg, grid)
     fit_irl(model, states, actions, beta=cfg.beta, steps=2, holdout=0.0, seed=cfg.seed)
     deep = _maxent_model(cfg, grid, True, cfg.beta)
     fit_maxent(deep, states, actions, steps=2, lr=cfg.deep_lrs[0], seed=cfg.seed)
@@ -93,7 +101,7 @@ def _fit_vr(
 ) -> Fit:
     """VR-IRL traced at every step: ``fit_irl`` full batch, no hold-out, ``cfg.vr_steps``,
     ``optimizer`` at ``lr`` (None: its default, ``IRL_LR``)."""
-    model = VRModel(grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed)
+    model = _vr_model(cfg, grid)
     tracer = Tracer(grid.reward.to(model.device), on_row)
     kwargs = {} if lr is None else {"lr": lr}
     with PeakMemory() as mem:
@@ -239,7 +247,7 @@ def _probe_costs(
         for key, row in chosen.items():
             c = row["config"]
             if key == "vr":
-                model = VRModel(grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed)
+                model = _vr_model(cfg, grid)
                 kw = {} if isinstance(c["lr"], str) else {"lr": c["lr"]}
                 res = fit_irl(
                     model,
