@@ -358,36 +358,6 @@ def _factored_forward(
     return q
 
 
-def _tanh_tile_backward(
-    hs: list[torch.Tensor],
-    params: Sequence[torch.Tensor],
-    g: torch.Tensor,
-    shape: torch.Size,
-    ga: torch.Tensor,
-    gc: torch.Tensor,
-    gp: list[torch.Tensor],
-) -> None:
-    """Backpropagate ``g = dL/dq`` of one tile of ``shape [bf, af, H1]`` through tanh layers.
-
-    ``hs`` are the tile's hidden outputs; ``d tanh = 1 - h^2`` comes from the outputs, so no
-    pre-activation is kept. Accumulates into ``ga [bf, H1]``, ``gc [af, H1]`` and ``gp``.
-    """
-    tanh_bw = torch.ops.aten.tanh_backward
-    n_hidden = len(params) // 2 - 1
-    gp[-2][0].addmv_(hs[-1].T, g)
-    gp[-1] += g.sum()
-    gh = torch.outer(g, params[-2][0])
-    for layer in range(n_hidden - 1, -1, -1):
-        gz = tanh_bw(gh, hs[layer + 1])
-        gp[2 * layer].addmm_(gz.T, hs[layer])
-        gp[2 * layer + 1] += gz.sum(0)
-        gh = gz @ params[2 * layer]
-    gz1 = tanh_bw(gh, hs[0]).view(shape)
-    ga += gz1.sum(1)
-    # One frame per tile (many actions) is the common case: skip the size-1 reduction.
-    gc += gz1[0] if shape[0] == 1 else gz1.sum(0)
-
-
 def _tanh_backward(
     a: torch.Tensor,
     c: torch.Tensor,
@@ -395,15 +365,23 @@ def _tanh_backward(
     gq: torch.Tensor,
     tile_rows: int,
 ) -> list[torch.Tensor]:
-    """Backward of ``_FactoredMLP`` for tanh: recompute each tile, then backpropagate it."""
+    """Backward of ``_FactoredMLP`` for tanh: recompute each tile, then backpropagate it
+    from its outputs (``_tanh_tile_grads``)."""
     ga, gc = torch.zeros_like(a), torch.zeros_like(c)
     gp = [torch.zeros_like(p) for p in params]
+    rows = min(tile_rows, a.shape[0] * c.shape[0])
+    widths = [a.shape[1], *(params[2 * k].shape[0] for k in range(len(params) // 2 - 1))]
+    bufs = [a.new_empty(rows * max(widths)) for _ in range(2)]
     with torch.no_grad():
         for fs, as_ in _tile_bounds(a.shape[0], c.shape[0], tile_rows):
             z1 = torch.add(a[fs, None, :], c[None, as_, :])
             shape = z1.shape
             _, hs = _rest_forward(z1.view(-1, shape[-1]), params, _tanh_)
-            _tanh_tile_backward(hs, params, gq[fs, as_].reshape(-1), shape, ga[fs], gc[as_], gp)
+            g = gq[fs, as_].reshape(-1)
+            gz1 = _tanh_tile_grads(g, hs, params, bufs, gp).view(shape)
+            ga[fs] += gz1.sum(1)
+            # One frame per tile (many actions) is the common case: no size-1 reduction.
+            gc[as_] += gz1[0] if shape[0] == 1 else gz1.sum(0)
     return [ga, gc, *gp]
 
 
@@ -539,10 +517,9 @@ def _fused_tanh_nll(
     actions; it goes through the network in tiles of at most ``tile_rows`` pairs whose
     hidden outputs are kept in the block's buffers (``[pairs, H]`` per layer), then the
     block's softmax gives ``dL/dQ`` and the same tiles are backpropagated from the kept
-    outputs (``d tanh = 1 - h^2``). Every product writes into a buffer (``out=``) and every
-    elementwise step runs in place on a tile small enough to stay in cache: the tile loop
-    then costs little beyond its three matrix products per pair (the second layer forward,
-    its input gradient and its weight gradient).
+    outputs (``_tanh_tile_grads``). Where a frame's actions span several tiles and the
+    offsets carry no gradient, ``factored_nll`` takes ``_online_tanh_nll`` instead, which
+    keeps no ``[A, H]`` block.
     """
     n_frames, n_actions = a.shape[0], c.shape[0]
     bf = max(1, tile_rows // n_actions)  # frames per block
@@ -550,11 +527,9 @@ def _fused_tanh_nll(
     n_hidden = len(params) // 2 - 1
     widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
     block = min(bf, n_frames) * n_actions
-    hs = [a.new_empty(block, w) for w in widths]
-    tile = min(block, bf * af)
-    gh = [a.new_empty(tile * max(widths)) for _ in range(2)]  # gradient workspaces
+    hs_buf = [a.new_empty(block, w) for w in widths]
+    bufs = [a.new_empty(min(block, bf * af) * max(widths)) for _ in range(2)]
     q_blk = a.new_empty(block)
-    tanh_bw = torch.ops.aten.tanh_backward.grad_input
     # Q^2 is summed in float64 across blocks: Q's spread is a difference of two means.
     loss, q_sum, q2_sum = a.new_zeros(()), a.new_zeros(()), a.new_zeros((), dtype=torch.float64)
     ga, gc, g_beta = torch.zeros_like(a), torch.zeros_like(c), torch.zeros_like(beta)
@@ -564,21 +539,15 @@ def _fused_tanh_nll(
         for i in range(0, n_frames, bf):
             fs = slice(i, min(i + bf, n_frames))
             nf = fs.stop - fs.start
+            n_rows = nf * n_actions
             tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
             # Forward: each tile's hidden outputs into the block's buffers, Q into q_blk.
             for as_ in tiles:
-                rows = as_ if nf == 1 else slice(0, nf * n_actions)
-                na = as_.stop - as_.start
-                z1 = hs[0][rows]
-                torch.add(a[fs, None, :], c[None, as_, :], out=z1.view(nf, na, -1))
-                z1.tanh_()
-                for k in range(n_hidden):
-                    h_next = hs[k + 1][rows]
-                    torch.addmm(params[2 * k + 1], hs[k][rows], params[2 * k].T, out=h_next)
-                    h_next.tanh_()
+                rows = as_ if nf == 1 else slice(0, n_rows)
+                hs = [h[rows] for h in hs_buf]
+                torch.add(a[fs, None, :], c[None, as_, :], out=hs[0].view(nf, -1, hs[0].shape[1]))
                 # Q while the tile's last hidden output is still in cache.
-                torch.addmv(b_out, hs[-1][rows], w_out, out=q_blk[rows])
-            n_rows = nf * n_actions
+                torch.addmv(b_out, _tanh_layers(hs[0], hs, params), w_out, out=q_blk[rows])
             q_flat = q_blk[:n_rows]
             q = q_flat.view(nf, n_actions)
             logp = reference_log_prob(q, beta, log_pi0)
@@ -596,29 +565,211 @@ def _fused_tanh_nll(
             gq = p.mul_(beta)
             gq[rows_idx, taken] -= beta
             gq_flat = gq.view(-1)
-            gp[-1] += gq_flat.sum()
             # Backward, tile by tile, from the kept outputs.
             for as_ in tiles:
                 rows = as_ if nf == 1 else slice(0, n_rows)
-                na = as_.stop - as_.start
-                g = gq_flat[rows]
-                n = g.shape[0]
-                gp[-2][0].addmv_(hs[-1][rows].T, g)
-                gz = gh[0][: n * widths[-1]].view(n, -1)
-                torch.outer(g, w_out, out=gz)
-                tanh_bw(gz, hs[-1][rows], grad_input=gz)
-                for k in range(n_hidden - 1, -1, -1):
-                    gp[2 * k].addmm_(gz.T, hs[k][rows])
-                    gp[2 * k + 1] += gz.sum(0)
-                    g_prev = gh[(n_hidden - k) % 2][: n * widths[k]].view(n, -1)
-                    torch.mm(gz, params[2 * k], out=g_prev)
-                    tanh_bw(g_prev, hs[k][rows], grad_input=g_prev)
-                    gz = g_prev
-                gz1 = gz.view(nf, na, -1)
+                hs = [h[rows] for h in hs_buf]
+                gz1 = _tanh_tile_grads(gq_flat[rows], hs, params, bufs, gp)
+                gz1 = gz1.view(nf, -1, gz1.shape[1])
                 ga[fs] += gz1.sum(1)
                 # One frame per block (many actions) is the common case: no reduction.
                 gc[as_] += gz1[0] if nf == 1 else gz1.sum(0)
     return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
+
+
+class _OnlineNLL(torch.autograd.Function):
+    """Fused eq. 11 when a frame's actions span several tiles, with no ``[A, H]`` kept.
+
+    Inputs: ``a [B, H1]`` (first layer on g(x)), the offsets ``G u_a / sigma = u gt`` as
+    ``u [A, m]`` and ``gt [m, d]`` (no gradient; ``gt`` None: ``u`` is the offsets
+    themselves), ``w1 [H1, d]`` (so ``c = u gt w1^T``), the actions, b, ``log pi0``, the
+    tile size, then the later layers' weights and biases. The gradient of ``c`` is only
+    wanted through ``w1``, so it is accumulated as ``gz1^T u`` per tile (``m`` columns,
+    6 on the surgical physics) and no ``[A, H1]`` buffer is written per frame. Returns the
+    loss sum and the sums of Q and Q^2.
+    """
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        a: torch.Tensor,
+        u: torch.Tensor,
+        gt: torch.Tensor | None,
+        w1: torch.Tensor,
+        actions: torch.Tensor,
+        beta: torch.Tensor,
+        log_pi0: torch.Tensor | None,
+        tile_rows: int,
+        *params: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        need = any(ctx.needs_input_grad[i] for i in (0, 3, 5, *range(8, 8 + len(params))))
+        loss, q_sum, q2_sum, grads = _online_tanh_nll(
+            a, u, gt, w1.detach(), actions, beta.detach(), log_pi0, params, tile_rows, need
+        )
+        ctx.save_for_backward(*grads)
+        ctx.mark_non_differentiable(q_sum, q2_sum)
+        return loss, q_sum, q2_sum
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, g_loss: torch.Tensor, *_: torch.Tensor) -> tuple[Any, ...]:
+        ga, gw1, g_beta, *gp = (g * g_loss for g in ctx.saved_tensors)
+        return (ga, None, None, gw1, None, g_beta, None, None, *gp)
+
+
+def _tanh_layers(
+    z1: torch.Tensor, hs: list[torch.Tensor], params: Sequence[torch.Tensor]
+) -> torch.Tensor:
+    """``tanh`` layers over one tile in the buffers ``hs`` (``z1`` is ``hs[0]``, in place).
+
+    Returns the last hidden output ``[n, H]``; every product writes into a buffer.
+    """
+    z1.tanh_()
+    for k in range(len(hs) - 1):
+        torch.addmm(params[2 * k + 1], hs[k], params[2 * k].T, out=hs[k + 1])
+        hs[k + 1].tanh_()
+    return hs[-1]
+
+
+def _tanh_tile_grads(
+    g: torch.Tensor,
+    hs: list[torch.Tensor],
+    params: Sequence[torch.Tensor],
+    bufs: list[torch.Tensor],
+    gp: list[torch.Tensor],
+) -> torch.Tensor:
+    """Backpropagate ``g = dL/dq [n]`` of one tile from its kept outputs ``hs``.
+
+    ``d tanh = 1 - h^2`` from the outputs; accumulates the later layers' gradients into
+    ``gp`` and returns ``dL/dz1 [n, H1]`` (in one of the workspaces ``bufs``).
+    """
+    tanh_bw = torch.ops.aten.tanh_backward.grad_input
+    n_hidden = len(hs) - 1
+    n = g.shape[0]
+    gp[-2][0].addmv_(hs[-1].T, g)
+    gp[-1] += g.sum()
+    gz = bufs[0][: n * hs[-1].shape[1]].view(n, -1)
+    torch.mul(g[:, None], params[-2][0], out=gz)
+    tanh_bw(gz, hs[-1], grad_input=gz)
+    for k in range(n_hidden - 1, -1, -1):
+        gp[2 * k].addmm_(gz.T, hs[k])
+        gp[2 * k + 1] += gz.sum(0)
+        g_prev = bufs[(n_hidden - k) % 2][: n * hs[k].shape[1]].view(n, -1)
+        torch.mm(gz, params[2 * k], out=g_prev)
+        tanh_bw(g_prev, hs[k], grad_input=g_prev)
+        gz = g_prev
+    return gz
+
+
+def _online_tanh_nll(
+    a: torch.Tensor,
+    u: torch.Tensor,
+    gt: torch.Tensor | None,
+    w1: torch.Tensor,
+    actions: torch.Tensor,
+    beta: torch.Tensor,
+    log_pi0: torch.Tensor | None,
+    params: Sequence[torch.Tensor],
+    tile_rows: int,
+    need_grad: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The loop of ``_OnlineNLL``: one frame at a time, its actions in tiles, one pass.
+
+    ``dL/dq[a] = b (p[a] - onehot(a_t))`` with ``p = exp(s - lse)``, ``s = b q + log pi0``.
+    The softmax term is backpropagated tile by tile as soon as the tile's Q is known, with
+    the weights ``exp(s - m)`` against the running maximum ``m`` of the frame's ``s`` (the
+    online softmax): the frame's accumulators are rescaled by ``exp(m_old - m)`` when ``m``
+    grows and divided by ``sum exp(s - m)`` at the frame's end, which is exact. The
+    ``-b onehot(a_t)`` term is one batch of the taken pairs after the loop. So each tile is
+    forwarded and backpropagated while it is in cache, and nothing of size ``[A, H]``
+    lives beyond a tile. Returns the loss, the sums of Q and Q^2, and the gradients
+    ``[ga, gw1, g_beta, *gp]``.
+    """
+    n_frames, n_actions = a.shape[0], u.shape[0]
+    n_tiles = -(-n_actions // max(1, tile_rows))
+    af = -(-n_actions // n_tiles)  # even tiles: no short last tile
+    tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
+    n_hidden = len(params) // 2 - 1
+    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    hs_buf = [a.new_empty(af, w) for w in widths]
+    bufs = [a.new_empty(af * max(widths)) for _ in range(2)]
+    w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
+    c = u @ w1u  # [A, H1]
+    gw1 = a.new_zeros(w1u.shape[1], u.shape[1])  # dL/d(w1 gt^T), [H1, m]
+    q = a.new_empty(n_actions)  # one frame's Q
+    s = a.new_empty(n_actions)  # and its logits b q + log pi0
+    ga = torch.zeros_like(a)
+    # One frame's softmax-weighted gradients, in one flat buffer so that a rescale is one op.
+    sizes = [p.numel() for p in params] + [a.shape[1], gw1.numel()]
+    acc_flat = a.new_zeros(sum(sizes))
+    acc = [v.view_as(p) for v, p in zip(acc_flat.split(sizes), [*params, a[0], gw1], strict=True)]
+    acc_p, acc_a, acc_w1 = acc[: len(params)], acc[-2], acc[-1]
+    gp_flat = a.new_zeros(sum(sizes[: len(params)]))
+    gp = [v.view_as(p) for v, p in zip(gp_flat.split(sizes[: len(params)]), params, strict=True)]
+    loss, q_sum, g_beta = a.new_zeros(()), a.new_zeros(()), torch.zeros_like(beta)
+    q2_sum = a.new_zeros((), dtype=torch.float64)
+    neg_inf = a.new_full((), -math.inf)
+    with torch.no_grad():
+        for f in range(n_frames):
+            m = neg_inf
+            acc_flat.zero_()
+            for as_ in tiles:
+                hs = [h[: as_.stop - as_.start] for h in hs_buf]
+                torch.add(a[f], c[as_], out=hs[0])
+                h_last = _tanh_layers(hs[0], hs, params)
+                torch.addmv(params[-1], h_last, params[-2][0], out=q[as_])
+                if not need_grad:
+                    continue
+                s_t = torch.mul(q[as_], beta, out=s[as_])
+                if log_pi0 is not None:
+                    s_t += log_pi0[as_]
+                m_new = torch.maximum(m, s_t.max())
+                acc_flat.mul_(torch.exp(m - m_new))  # exp(-inf) = 0 on the first tile
+                m = m_new
+                g = torch.sub(s_t, m).exp_().mul_(beta)  # b exp(s - m), unnormalised
+                gz1 = _tanh_tile_grads(g, hs, params, bufs, acc_p)
+                acc_a += gz1.sum(0)
+                acc_w1.addmm_(gz1.T, u[as_])
+            taken = actions[f]
+            if need_grad:
+                e = torch.sub(s, m).exp_()  # under the final m
+                z = e.sum()
+                inv = 1.0 / z
+                loss += m + z.log() - s[taken]
+                gp_flat.add_(acc_flat[: gp_flat.numel()] * inv)
+                ga[f] += acc_a * inv
+                gw1.add_(acc_w1 * inv)
+                # d/db of eq. 11: E_p[q_t] - q[t, a_t].
+                g_beta += torch.dot(e, q) * inv - q[taken]
+            else:
+                s_f = q * beta if log_pi0 is None else q * beta + log_pi0
+                loss += torch.logsumexp(s_f, 0) - s_f[taken]
+            q_sum += q.sum()
+            q2_sum += torch.dot(q, q)
+        if need_grad:
+            # The -b onehot(a_t) term: the taken pairs as tiles of their own.
+            for i in range(0, n_frames, af):
+                fs = slice(i, min(i + af, n_frames))
+                hs = [h[: fs.stop - fs.start] for h in hs_buf]
+                torch.add(a[fs], c[actions[fs]], out=hs[0])
+                _tanh_layers(hs[0], hs, params)
+                g = (-beta).expand(fs.stop - fs.start).contiguous()
+                gz1 = _tanh_tile_grads(g, hs, params, bufs, gp)
+                ga[fs] += gz1
+                gw1.addmm_(gz1.T, u[actions[fs]])
+    if gt is not None:
+        gw1 = gw1 @ gt  # back to [H1, d]
+    return loss, q_sum, q2_sum, [ga, gw1, g_beta, *gp]
+
+
+def _offset_factors(mdp: Any, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The scaled offsets ``G u_a / sigma [A, d]`` as ``u [A, m]`` and ``gt [m, d]`` when
+    ``AffineModel``'s own ``G`` and ``u`` give them with fewer columns (``m < d``), else
+    ``(offsets / sigma, None)``."""
+    own = type(mdp).offsets is AffineModel.offsets and isinstance(mdp, AffineModel)
+    if own and mdp.u.shape[1] < mdp.G.shape[0]:
+        return mdp.u, mdp.G.T / std
+    return mdp.offsets() / std, None
 
 
 def _split_net(model: Any) -> tuple[nn.Linear, Callable[[torch.Tensor], torch.Tensor], list]:
@@ -676,9 +827,19 @@ def factored_nll(
     first, act, rest = _split_net(model)
     g = mdp.drift(x) if drift is None else drift
     a = first((g - net.mean) / net.std)
-    c = (mdp.offsets() / net.std) @ first.weight.T
+    u, gt = _offset_factors(mdp, net.std)
     b = beta if isinstance(beta, torch.Tensor) else torch.tensor(float(beta), device=a.device)
     pi0 = None if log_pi0 is None else log_pi0.to(device=a.device, dtype=a.dtype)
+    fixed = not (u.requires_grad or (gt is not None and gt.requires_grad))
+    if isinstance(act, nn.Tanh) and u.shape[0] > tile_rows and fixed:
+        # A frame's actions span several tiles: the one-pass online kernel (_OnlineNLL).
+        loss, q_sum, q2_sum = _OnlineNLL.apply(
+            a, u, gt, first.weight, actions, b, pi0, int(tile_rows), *rest
+        )
+        if q_sq is not None:
+            q_sq.append(float(q2_sum))
+        return loss, q_sum
+    c = (u if gt is None else u @ gt) @ first.weight.T
     if act is None:
         q = a + c.T
         logp = taken_log_prob(reference_log_prob(q, b, pi0), actions)
