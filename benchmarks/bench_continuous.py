@@ -6,7 +6,9 @@ This script times a subset of frames on the surgical physics and extrapolates to
 for each way of computing it:
 
 - ``fused``: the factored first layer with the likelihood fused into the tile loop (the
-  default of ``fit_irl_continuous``);
+  default of ``fit_irl_continuous``); where a frame's actions span several tiles (10 000
+  actions in CPU tiles) each tile is forwarded and backpropagated at once against the
+  online softmax's running maximum, so no ``[A, H]`` activations are kept per frame;
 - ``recompute``: the factored first layer under autograd, tiles recomputed in the backward
   pass (``continuous_q`` with any loss);
 - ``factored-autograd``: the factored first layer with plain autograd over ``[B, A, H]``
