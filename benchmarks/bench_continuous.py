@@ -21,6 +21,10 @@ gradient, weight gradient: ``6 h_i h_{i+1}`` FLOPs per pair), priced at this pro
 float32 matmul rate on tiles of that shape, spread over ``--threads`` cores; ``x floor`` is
 the epoch's wall time over that floor (the CPU-second columns count every thread).
 
+``--omp-wait-policy passive`` sets ``OMP_WAIT_POLICY`` for the timed processes: with two
+intra-op threads on cores that other processes share, spinning threads wait on a
+descheduled partner at every barrier, and sleeping ones do not.
+
 Each mode runs in a fresh process; peak memory is the process's resident set (VmHWM from
 /proc, or ru_maxrss), which counts torch's allocations, unlike tracemalloc. Writes JSON and
 prints a table:
@@ -212,6 +216,9 @@ def _run_child(args: argparse.Namespace, mode: str) -> dict[str, Any] | None:
     for k, v in flags.items():
         cmd += [k, str(v)]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    if args.omp_wait_policy != "inherit":
+        # Read by OpenMP when torch loads: whether idle intra-op threads spin or sleep.
+        env["OMP_WAIT_POLICY"] = args.omp_wait_policy.upper()
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if res.returncode != 0:
         print(f"{mode}: failed\n{res.stderr}", file=sys.stderr)
@@ -251,6 +258,14 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3, help="processes per mode, interleaved")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--modes", default=",".join(MODES), help="comma-separated subset of modes")
+    p.add_argument(
+        "--omp-wait-policy",
+        choices=("inherit", "active", "passive"),
+        default="inherit",
+        help="OMP_WAIT_POLICY of the timed processes (default: this environment's); "
+        "passive keeps two threads from spinning on each other where other work shares "
+        "the cores",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/bench_continuous.json"))
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -290,7 +305,7 @@ def main() -> None:
     print(
         f"A={args.actions}, {args.frames} frames timed, epoch={args.epoch_frames} frames, "
         f"hidden={args.hidden}, threads={args.threads}, bound={args.max_memory_mb} MiB, "
-        f"median of {args.rounds} interleaved rounds"
+        f"OMP wait policy {args.omp_wait_policy}, median of {args.rounds} interleaved rounds"
     )
     print(header)
     for r in records:

@@ -839,7 +839,7 @@ def factored_nll(
         if q_sq is not None:
             q_sq.append(float(q2_sum))
         return loss, q_sum
-    c = (u if gt is None else u @ gt) @ first.weight.T
+    c = (mdp.offsets() / net.std) @ first.weight.T
     if act is None:
         q = a + c.T
         logp = taken_log_prob(reference_log_prob(q, b, pi0), actions)
