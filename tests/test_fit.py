@@ -189,6 +189,7 @@ def test_single_process_and_chunked_rl_agree_in_every_mode(residual, preconditio
     mdp = random_mdp(n_states=40, n_actions=4, seed=3)
     rewards = torch.randn(40, generator=torch.Generator().manual_seed(4))
     kw = dict(k=20.0, steps=30, residual=residual, precondition=precondition, eval_every=10)
+    kw["optimizer"] = "adam"  # the chunked path's optimiser
     m1, m2 = VRModel(mdp, hidden=(8,), device="cpu"), VRModel(mdp, hidden=(8,), device="cpu")
     fit_rl(m1, rewards, **kw)
     fit_rl(m2, rewards, chunk_rows=7, **kw)

@@ -137,7 +137,7 @@ def test_kfac_factors_are_the_sampled_fisher_in_expectation():
 def test_optimizer_arguments_are_checked(problem):
     grid, s, a = problem
     model = VRModel(grid.mdp, hidden=(8,), device="cpu")
-    assert OPTIMIZERS == ("adam", "sgd", "lbfgs", "kfac")
+    assert OPTIMIZERS == ("adam", "sgd", "lbfgs", "kfac", "gn")
     with pytest.raises(ValueError, match="optimizer: expected one of"):
         fit_irl(model, s, a, optimizer="newton")
     with pytest.raises(ValueError, match="batch_size"):

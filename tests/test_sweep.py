@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import replace
 
@@ -39,7 +38,7 @@ from vrirl.experiments.sweep import (
     sgd_rl,
     width_hidden,
 )
-from vrirl.fit import fit_rl
+from vrirl.fit import RL_STEPS
 
 
 def test_depths_are_three_to_eight_layers_counting_input_and_output() -> None:
@@ -220,7 +219,7 @@ def test_figures_have_three_variants_on_one_problem() -> None:
 
 def test_fit_defaults_caps_the_fits_own_iterations() -> None:
     cfg = SweepConfig(mode="rl", fit_defaults=True)
-    default = inspect.signature(fit_rl).parameters["steps"].default
+    default = RL_STEPS  # fit_rl's own for Adam, the optimiser the sweep runs
     assert cfg.fit_steps() is None and cfg.resolved_steps() == default
     assert SweepConfig(mode="rl", fit_defaults=True, steps=10**9).fit_steps() == default
     assert SweepConfig(mode="irl", fit_defaults=True, steps=7).fit_steps() == 7

@@ -93,7 +93,8 @@ def test_the_vr_models_reward_is_f_on_terminal_states():
 
 def test_fit_rl_recovers_the_episodic_q_on_the_chain():
     model = VRModel(_chain(), hidden=(16,), device="cpu", seed=0)
-    fit_rl(model, REWARD, steps=1500, eval_every=500)
+    res = fit_rl(model, REWARD, tol=1e-4)  # Gauss-Newton, stopped on its Newton step
+    assert res.stopped_early and res.steps < 100
     with torch.no_grad():
         np.testing.assert_allclose(
             model.q().numpy(), [[0.35, 0.7], [0.7, 1.0], [1.0, 1.0]], atol=2e-3
@@ -281,7 +282,7 @@ def test_the_chunked_rl_step_honours_the_mask_as_the_single_process_one():
     out = []
     for chunk in (None, 5):
         model = VRModel(mdp, hidden=(8,), device="cpu", seed=0)
-        fit_rl(model, r, steps=25, eval_every=5, chunk_rows=chunk)
+        fit_rl(model, r, steps=25, eval_every=5, chunk_rows=chunk, optimizer="adam")
         with torch.no_grad():
             out.append(model.reward())
     assert torch.allclose(out[0], out[1], atol=1e-5)

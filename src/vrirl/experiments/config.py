@@ -120,15 +120,17 @@ class Training:
     steps: int | None = field(
         default=None,
         metadata=option(
-            "maximum optimiser updates (default: 1000 for irl, 8000 for rl)", parse=positive_int
+            "maximum optimiser updates (default: 1000 for irl; for rl 100 with gn, 8000 otherwise)",
+            parse=positive_int,
         ),
     )
     optimizer: str | None = field(
         default=None,
         metadata=option(
             "adam; sgd; lbfgs (L-BFGS, strong-Wolfe line search; irl, or rl's plain "
-            "gradient); kfac (K-FAC natural gradient on the likelihood's Fisher / the RL "
-            "Gauss-Newton matrix). Default: the fit's own",
+            "gradient); kfac (irl: K-FAC natural gradient on the likelihood's Fisher); gn "
+            "(rl: Gauss-Newton, Levenberg-Marquardt, on the f-space Newton step). Default: "
+            "the fit's own (adam for irl, gn for rl)",
             choices=OPTIMIZERS,
         ),
     )
@@ -136,7 +138,7 @@ class Training:
         default=None,
         metadata=option(
             "learning rate (default: the optimizer's own; adam 0.05 after a 100-step warm-up "
-            "for irl, 3e-3 for rl; lbfgs and kfac 1)",
+            "for irl, 3e-3 for rl; lbfgs and kfac 1; gn 0.5, its fraction of the Newton step)",
             parse=positive_float,
         ),
     )
@@ -161,9 +163,13 @@ class Training:
 class SoftmaxLevel:
     """The level k of the RL fit's generalized-softmax backup."""
 
-    k: float | str = field(
-        default="anneal",
-        metadata=option("RL generalized-softmax level: a number or 'anneal'", parse=softmax_level),
+    k: float | str | None = field(
+        default=None,
+        metadata=option(
+            "RL generalized-softmax level: a number or 'anneal' (default: the fit's own, "
+            "'anneal' for the gradient optimisers, the hard max for gn)",
+            parse=softmax_level,
+        ),
     )
 
 

@@ -55,7 +55,7 @@ from vrirl.experiments.config import (
     positive_float,
     positive_int,
 )
-from vrirl.fit import fit_irl, fit_rl
+from vrirl.fit import RL_STEPS, fit_irl, fit_rl
 from vrirl.fit.sgd import PAPER_BATCH, SGD_LR, sgd_irl, sgd_rl
 from vrirl.metrics import pearson, q_error, spearman
 from vrirl.result import FitResult
@@ -241,7 +241,10 @@ class SweepConfig(Run, SoftmaxLevel, Activation, GridProblem):
     def fit_default(self, name: str) -> Any:
         """The default of ``fit_irl``'s or ``fit_rl``'s argument ``name``, as fit.py says."""
         fit = fit_irl if self.mode == "irl" else fit_rl
-        return inspect.signature(fit).parameters[name].default
+        default = inspect.signature(fit).parameters[name].default
+        if self.mode == "rl" and name == "steps" and default is None:
+            return RL_STEPS  # the sweep's RL fits run Adam: fit_rl's steps for it
+        return default
 
     def fit_steps(self) -> int | None:
         """With ``fit_defaults``: the ``steps`` to pass (``None``: leave the fit's own)."""
@@ -553,13 +556,15 @@ def _fit(
         if not cfg.fit_defaults:
             common["holdout"] = 0.0
         return fit_irl(model, *demos, beta=cfg.beta, **common)
+    k = "anneal" if cfg.k is None else cfg.k  # the gradient fits' level
     if cfg.optimizer == "sgd":
-        return sgd_rl(model, rewards, k=cfg.k, batch_size=cfg.batch_size, **common)
+        return sgd_rl(model, rewards, k=k, batch_size=cfg.batch_size, **common)
     if cfg.precondition is not None:
         common["precondition"] = cfg.precondition
     with torch.no_grad():
         start = {"step": 0, **eval_fn(model)}
-    result = fit_rl(model, rewards, k=cfg.k, **common)
+    # The sweep compares Adam's recipe with the seed's SGD: fit_rl runs Adam here.
+    result = fit_rl(model, rewards, k=k, optimizer="adam", **common)
     result.history.insert(0, start)
     return result
 

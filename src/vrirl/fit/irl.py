@@ -18,7 +18,7 @@ from vrirl.checks import choice, nonnegative_float, nonnegative_int, positive_fl
 from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
 from vrirl.equations import counts_nll
 from vrirl.fit.continuous import fit_irl_continuous
-from vrirl.fit.loop import OPTIMIZERS, Checkpoint, LoopConfig, Update, train
+from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
 from vrirl.motion import MotionModel, Reference, bind, get_motion
 from vrirl.parallel import TabularShard, broadcast_module, current
@@ -349,7 +349,7 @@ def fit_irl(
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
-    optimizer = choice(optimizer, "optimizer", OPTIMIZERS)
+    optimizer = choice(optimizer, "optimizer", tuple(IRL_LR))  # gn is RL's alone
     if warmup is None:  # the default recipe's warm-up goes with its default rate
         warmup = min(IRL_WARMUP[optimizer], int(steps) // 10) if lr is None else 0
     if lr is None:

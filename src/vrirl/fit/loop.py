@@ -4,11 +4,13 @@ Every fit in vrirl (tabular IRL and RL, single-process or sharded, continuous IR
 seed's plain SGD) is an ``Objective`` handed to ``train``. The objective owns the maths of
 one update (its loss and gradient); the loop owns everything around it, in this one place:
 
-- the optimiser (``OPTIMIZERS``: Adam, SGD, L-BFGS with a closure, or the K-FAC natural
-  gradient) and the warm-up and cosine decay of its rate;
+- the optimiser (``OPTIMIZERS``: Adam, SGD, L-BFGS with a closure, the K-FAC natural
+  gradient, or Gauss-Newton on the objective's least-squares surrogate) and the warm-up
+  and cosine decay of its rate;
 - the history rows (``step``, ``loss``, the objective's own keys, ``holdout_loss``,
   ``evaluations``, ``seconds``, then ``eval_fn``'s keys; ``FitResult.record``);
-- early stopping on the held-out loss, restoring the best parameters at the end;
+- early stopping on the held-out loss, restoring the best parameters at the end, and on
+  the objective's own convergence test (``Update.stop``);
 - the exact shift of f's output bias that some objectives ask for after an update, and the
   exact rescaling of f's output layer into a learned inverse temperature (``Update.scale``);
 - a motion model's own parameters (a learned ``log b``), optimised with f's;
@@ -30,6 +32,7 @@ from typing import Any, Protocol
 import torch
 
 from vrirl.checkpoint import load_checkpoint, rng_states, save_checkpoint, set_rng_states
+from vrirl.fit.gauss_newton import GaussNewton
 from vrirl.fit.kfac import KFAC
 from vrirl.parallel import current
 from vrirl.result import FitResult
@@ -47,10 +50,12 @@ __all__ = [
     "train",
 ]
 
-OPTIMIZERS: tuple[str, ...] = ("adam", "sgd", "lbfgs", "kfac")
+OPTIMIZERS: tuple[str, ...] = ("adam", "sgd", "lbfgs", "kfac", "gn")
 """The loop's optimisers: Adam; plain SGD (no momentum, the seed's); ``torch.optim.LBFGS``
-with a strong-Wolfe line search, driven by a closure; and ``vrirl.fit.kfac.KFAC``, the
-Kronecker-factored natural gradient on the objective's own Fisher (``Objective.fisher``)."""
+with a strong-Wolfe line search, driven by a closure; ``vrirl.fit.kfac.KFAC``, the
+Kronecker-factored natural gradient on the objective's own Fisher (``Objective.fisher``);
+and ``vrirl.fit.gauss_newton.GaussNewton``, matrix-free Levenberg-Marquardt on the
+objective's least-squares surrogate (``Objective.least_squares``)."""
 
 Row = dict[str, Any]
 Callback = Callable[[Row], None]
@@ -73,6 +78,8 @@ class Update:
             learns its b, the loop divides f's output layer by it and multiplies b by it
             (``vrirl.motion.Reference.rescale``: the likelihood is unchanged and f's scale
             pinned, so b is identified); None for none.
+        stop: the objective's own convergence test passed at the current parameters: the
+            loop records this step's row and ends the fit without moving them.
     """
 
     loss: torch.Tensor | float
@@ -80,6 +87,7 @@ class Update:
     shift: torch.Tensor | float | None = None
     value: torch.Tensor | float | None = None
     scale: float | None = None
+    stop: bool = False
 
 
 class Objective(Protocol):
@@ -88,6 +96,9 @@ class Objective(Protocol):
     An objective that K-FAC can precondition also has ``fisher()``: it backpropagates,
     with ``torch.autograd.grad`` (leaving ``.grad`` alone), a sampled loss whose gradient
     ``g`` has ``E[g g^T]`` equal to the objective's Fisher or Gauss-Newton matrix.
+    An objective that Gauss-Newton can step has ``least_squares()``: the last
+    ``backward``'s ``vrirl.fit.gauss_newton.LeastSquares`` surrogate (its ``backward`` then
+    need not fill ``.grad``).
     """
 
     def start(self) -> Update | None:
@@ -112,7 +123,8 @@ class LoopConfig:
         lr: the initial learning rate.
         optimizer: one of ``OPTIMIZERS``: ``"adam"``, ``"sgd"`` (plain, no momentum: the
             seed's optimiser), ``"lbfgs"`` (one L-BFGS iteration with its strong-Wolfe line
-            search per step) or ``"kfac"`` (``vrirl.fit.kfac.KFAC``).
+            search per step), ``"kfac"`` (``vrirl.fit.kfac.KFAC``) or ``"gn"``
+            (``vrirl.fit.gauss_newton.GaussNewton``; ``lr`` is its fraction of the step).
         weight_decay: the optimiser's L2 weight decay.
         floor: the cosine schedule decays the rate to ``floor`` times its initial value
             over ``steps``; None keeps it constant.
@@ -239,6 +251,10 @@ def _optimizer(model: Any, cfg: LoopConfig) -> torch.optim.Optimizer:
         if not hasattr(model, "f_net"):  # K-FAC's factors are f's layers' alone
             raise ValueError("optimizer: kfac does not fit a learned b (use adam)")
         return KFAC(model.f_net, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "gn":
+        if not hasattr(model, "f_net") or cfg.weight_decay:  # its rows are f's alone
+            raise ValueError("optimizer: gn fits f alone, without weight decay (use adam)")
+        return GaussNewton(list(model.f_net.parameters()), lr=cfg.lr)
     raise ValueError(f"optimizer: expected one of {', '.join(OPTIMIZERS)}, got {cfg.optimizer!r}")
 
 
@@ -370,6 +386,9 @@ def train(
     fisher = getattr(objective, "fisher", None)
     if isinstance(opt, KFAC) and fisher is None:
         raise ValueError("optimizer: kfac needs an objective with a Fisher (this fit's has none)")
+    surrogate = getattr(objective, "least_squares", None)
+    if isinstance(opt, GaussNewton) and surrogate is None:
+        raise ValueError("optimizer: gn needs a least-squares objective (this fit's is not)")
     closure = _Closure(fitted, objective) if isinstance(opt, torch.optim.LBFGS) else None
     result = FitResult()
     stopper = EarlyStopping(fitted, cfg.tol, cfg.patience)
@@ -421,7 +440,16 @@ def train(
             update = objective.backward(step)
             check_finite(step, update.loss, fitted)
             evaluations += 1
-            opt.step()
+            if update.stop:  # converged here: the row, and no further move
+                evaluate(step, update)
+                result.stopped_early = True
+                break
+            if isinstance(opt, GaussNewton):
+                assert surrogate is not None
+                opt.step(surrogate())
+                evaluations += opt.trials
+            else:
+                opt.step()
         if sched is not None:
             sched.step()
         if update.shift is not None:  # only VR models ask for it: f's output bias

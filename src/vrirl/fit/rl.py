@@ -1,8 +1,10 @@
 """Tabular RL (Algorithm 1): the least-squares step and ``fit_rl``.
 
+``rl_residual`` is the one evaluation of eq. 8's residual and its f-space Newton step;
 ``rl_backward`` is the one Algorithm-1 gradient (the sharded objective computes the same
 over one rank's states); ``fit_rl`` wraps it, or its sharded twin, in an objective for
-the one training loop (``vrirl.fit.loop.train``).
+the one training loop (``vrirl.fit.loop.train``), or hands the Newton step to
+Gauss-Newton (``vrirl.fit.gauss_newton``) as a least-squares surrogate.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from vrirl.backups import at_level
 from vrirl.checkpoint import mdp_fingerprint, vector_fingerprint
 from vrirl.checks import choice, nonnegative_int, positive_float, positive_int
 from vrirl.equations import continuation, expect, neumann_series, neumann_terms, reward_from_f
+from vrirl.fit.gauss_newton import LeastSquares, module_outputs
 from vrirl.fit.irl import resolve_shard
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
@@ -31,34 +34,45 @@ __all__ = [
     "RL_LRS",
     "RL_OPTIMIZER",
     "RL_STEPS",
+    "RL_TOL",
     "RLObjective",
     "fit_rl",
     "k_schedule",
     "level_at",
     "rl_backward",
+    "rl_residual",
 ]
 
 RL_STEPS = 8000
-"""``fit_rl``'s default number of Adam updates."""
+"""``fit_rl``'s default number of updates for the gradient optimisers (Adam's recipe)."""
+RL_GN_STEPS = 100
+"""``fit_rl``'s default cap on Gauss-Newton steps (``RL_TOL`` usually stops it sooner)."""
 RL_LR = 3e-3
 """``fit_rl``'s default initial learning rate (Adam's)."""
-RL_OPTIMIZER = "adam"
+RL_OPTIMIZER = "gn"
 """``fit_rl``'s default optimiser (``vrirl.fit.loop.OPTIMIZERS``)."""
-RL_LRS: dict[str, float] = {"adam": RL_LR, "sgd": RL_LR, "lbfgs": 1.0}
-"""``fit_rl``'s default initial learning rate per optimiser."""
+RL_LRS: dict[str, float] = {"adam": RL_LR, "sgd": RL_LR, "lbfgs": 1.0, "gn": 0.5}
+"""``fit_rl``'s default initial learning rate per optimiser (for ``gn``, the fraction of
+the f-space Newton step its rows are asked to take)."""
+RL_TOL = 1e-2
+"""``fit_rl``'s default convergence test for ``gn``: stop at the hard max once the
+f-space Newton step's root mean square is under this fraction of ``mean |f|``."""
 
 Schedule = Callable[[float], "float | None"]
 
 
 def k_schedule(
-    k: float | str | Sequence[float] | Callable[[float], float],
+    k: float | str | Sequence[float] | Callable[[float], float] | None,
 ) -> Callable[[float], float | None]:
     """A generalized-softmax level as a function of training progress ``t`` in [0, 1].
 
     ``k`` may be a number (constant), ``"anneal"`` (geometric from 10 to 1000, then the
-    hard max for the last 10%), a pair ``(k0, k1)`` (geometric from k0 to k1), or a
-    callable ``t -> k``. A returned ``None`` or ``inf`` means the hard max.
+    hard max for the last 10%; also None, the gradient fits' default), a pair
+    ``(k0, k1)`` (geometric from k0 to k1), or a callable ``t -> k``. A returned ``None``
+    or ``inf`` means the hard max.
     """
+    if k is None:
+        k = "anneal"
     if callable(k):
         return k
     if isinstance(k, str):
@@ -87,6 +101,26 @@ def _neumann(model: VRModel, q: torch.Tensor, e: torch.Tensor, terms: int) -> to
     a = q.argmax(-1, keepdim=True)[..., None].expand(-1, 1, mdp.n_successors)  # [S, 1, K]
     succ, probs = mdp.successors.gather(1, a).squeeze(1), mdp.probs.gather(1, a).squeeze(1)
     return neumann_series(e, succ, probs, model.gamma, terms, terminal=mdp.terminal)
+
+
+def rl_residual(
+    model: VRModel, rewards: torch.Tensor, level: float | None, through_backup: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. 8's residual at the current parameters: ``(f [N], q [S, A], v [S], e [S])``.
+
+    ``q`` by eq. 6, ``v = backup(q)`` (the hard max for ``level=None``, else
+    ``GeneralizedSoftmax(level)``), ``e = r - R = f - gamma (1 - T) v - R`` on the S
+    modelled states. Under grad mode ``f`` and ``e`` carry autograd; ``q`` and ``v`` only
+    with ``through_backup`` (without it the backward pass is the network's alone, about
+    half the cost of one through eq. 6's gather and the backup).
+    """
+    mdp = model.mdp
+    f_all = model.f()
+    with torch.set_grad_enabled(torch.is_grad_enabled() and through_backup):
+        q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
+        v = at_level(level)(q, dim=-1)
+    e = reward_from_f(f_all[: mdp.n_states], v, model.gamma, mdp.terminal) - rewards  # eq. 8
+    return f_all, q, v, e
 
 
 def rl_backward(
@@ -119,15 +153,9 @@ def rl_backward(
     """
     mdp, gamma, n = model.mdp, model.gamma, model.mdp.n_states
     precondition = neumann_terms(gamma, precondition)
-    f_all = model.f()
-    # Without the residual term no gradient flows through the backup: Q and V are then
-    # computed outside autograd (the step's backward is the network's alone, about half
-    # the cost of one through eq. 6's gather and the backup; the gradient is the same).
-    with torch.set_grad_enabled(torch.is_grad_enabled() and residual != 0.0):
-        q = expect(f_all, mdp.successors, mdp.probs)  # eq. 6
-        v = at_level(level)(q, dim=-1)
+    # Without the residual term no gradient flows through the backup (the same gradient).
+    f_all, q, v, e = rl_residual(model, rewards, level, through_backup=residual != 0.0)
     f_s = f_all[:n]
-    e = reward_from_f(f_s, v, gamma, mdp.terminal) - rewards  # r - R, eq. 8
     v = continuation(v, mdp.terminal)  # what r reads of V; no gradient where the episode ends
     loss = e.square().mean()
     # The direction is a constant of the surrogate: were the gradient to flow through e as
@@ -152,7 +180,9 @@ def level_at(schedule: Schedule, step: int, steps: int) -> float | None:
 
 class RLObjective:
     """Algorithm 1's step for the loop: ``rl_backward`` (or its sharded twin) at the
-    schedule's level, handing back the exact Newton shift of f's output bias."""
+    schedule's level, handing back the exact Newton shift of f's output bias; or, with
+    ``gauss_newton``, the f-space Newton step as ``least_squares()`` (the optimiser fits
+    f's rows to it, the output bias included) and the convergence test ``tol``."""
 
     def __init__(
         self,
@@ -164,9 +194,13 @@ class RLObjective:
         precondition: int,
         shard: TabularShard | None = None,
         chunk_rows: int | None = None,
+        gauss_newton: bool = False,
+        tol: float | None = None,
     ) -> None:
         self.model, self.rewards, self.schedule, self.steps = model, rewards, schedule, steps
         self.residual, self.precondition = residual, precondition
+        self.gauss_newton, self.tol = gauss_newton, tol
+        self._delta: torch.Tensor | None = None
         self.sharded = None
         if shard is not None:
             self.sharded = ShardedObjective(model, shard, chunk_rows)
@@ -177,6 +211,8 @@ class RLObjective:
 
     def backward(self, step: int) -> Update:
         level = level_at(self.schedule, step, self.steps)
+        if self.gauss_newton:
+            return self._newton_step(level)
         args = (self.rewards, level, self.residual, self.precondition)
         if self.sharded is None:
             loss, shift = rl_backward(self.model, *args)
@@ -186,6 +222,25 @@ class RLObjective:
         value = loss if self.residual == 1.0 and self.precondition <= 1 else None
         return Update(loss, {"k": math.inf if level is None else float(level)}, shift, value)
 
+    def _newton_step(self, level: float | None) -> Update:
+        """The f-space Newton step ``delta`` of the residual (no ``.grad``) and the row."""
+        with torch.no_grad():
+            f_all, q, _, e = rl_residual(self.model, self.rewards, level)
+            p = self.precondition
+            self._delta = _neumann(self.model, q, e, p) if p > 1 else e
+            # delta estimates f's error (f - delta solves eq. 8 under the greedy policy):
+            # its size relative to f's is what the convergence test reads.
+            size = float(self._delta.square().mean().sqrt() / f_all[: e.numel()].abs().mean())
+        stop = self.tol is not None and level is None and size <= self.tol
+        row = {"k": math.inf if level is None else float(level), "newton_step": size}
+        return Update(e.square().mean(), row, stop=stop)
+
+    def least_squares(self) -> LeastSquares:
+        """The last step's surrogate: f on the modelled states should fall by ``delta``."""
+        assert self._delta is not None
+        x = self.model.mdp.features[: self.model.mdp.n_states]
+        return LeastSquares(module_outputs(self.model.f_net, x), self._delta)
+
     def holdout_loss(self) -> None:
         return None
 
@@ -194,13 +249,14 @@ def fit_rl(
     model: VRModel,
     rewards: Any,
     *,
-    k: float | str | Sequence[float] | Callable[[float], float] = "anneal",
-    steps: int = RL_STEPS,
+    k: float | str | Sequence[float] | Callable[[float], float] | None = None,
+    steps: int | None = None,
     lr: float | None = None,
-    optimizer: str = RL_OPTIMIZER,
+    optimizer: str | None = None,
     warmup: int = 0,
     residual: float = 0.0,
     precondition: int | str = "auto",
+    tol: float | None = None,
     eval_fn: Callable[[VRModel], dict[str, Any]] | None = None,
     eval_every: int = 100,
     seed: int = 0,
@@ -213,72 +269,104 @@ def fit_rl(
 ) -> FitResult:
     """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
 
-    During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
-    differentiable backup, Q from eq. 6); the model's own backup is left as it was.
+       During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
+       differentiable backup, Q from eq. 6); the model's own backup is left as it was.
 
-    The plain gradient of this loss is badly conditioned: a constant error c in f moves
-    r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
-    state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
-    gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
-    direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
-    backup's own gradient weighted by ``residual``; along the one direction Adam handles
-    worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
-    output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
-    gradient, the exact gradient of the least-squares loss (no bias step).
+       The plain gradient of this loss is badly conditioned: a constant error c in f moves
+       r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
+       state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
+       gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
+       direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
+       backup's own gradient weighted by ``residual``; along the one direction Adam handles
+       worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
+       output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
+       gradient, the exact gradient of the least-squares loss (no bias step).
 
-    What the default optimises: both directions vanish where the residual does, so when
-    f can match R exactly (a rich enough network, as on the object grids) they reach the
-    same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
-    point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
-    ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
-    larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
-    mean squared error 0.755 by default against 0.693 by the plain gradient). For the
-    least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
+       The default optimiser, Gauss-Newton (``"gn"``), uses that structure fully: the f-space
+       Newton step ``delta = (I - gamma P_pi)^-1 e`` at the hard max is policy iteration's
+       (``f - delta`` solves eq. 8 under the greedy policy), so each step fits f's rows to
+       ``f - lr delta`` by one Levenberg-Marquardt solve of the network's Gauss-Newton
+       system (``vrirl.fit.gauss_newton``; the output bias is one of its directions, so no
+       separate bias step), and stops once ``rms(delta) <= tol mean |f|``: the training
+       residual's own estimate of f's error, never the true Q. Half the Newton step
+       (``lr`` 0.5) is taken because a full one, through an approximate f, can switch the
+       greedy policy back and forth.
 
-    Args:
-        model: updated in place from its current parameters (full-batch over all S).
-        rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
-            own states' ``[S_own]``).
-        k: generalized-softmax level: a number, ``"anneal"`` (default: 10 to 1000, then
-            the hard max for the last 10% of steps), ``(k0, k1)``, or a callable of
-            progress ``t`` in [0, 1] (see ``k_schedule``).
-        steps: Adam updates (default ``RL_STEPS`` = 8000), lr cosine-decayed to 1/100.
-        lr: initial learning rate; None (default) takes the optimiser's own (``RL_LRS``:
-            ``RL_LR`` = 3e-3 for Adam, 1 for L-BFGS). Adam's defaults were chosen
-            on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
-            gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
-            Newton-like direction overshoots on some (Q error up to 20%), and fewer
-            steps leave the hard-max phase unconverged.
-        optimizer: ``"adam"`` (default) or ``"sgd"``; ``"lbfgs"`` only with
-            ``residual=1, precondition=0``, the one setting whose direction is a loss's
-            gradient. ``"kfac"`` is refused: preconditioning the f-space direction by the
-            Gauss-Newton matrix ``J_f^T J_f`` (with the exact shift of f's constant)
-            stalled at 30-60% Q error on a 64-state grid where Adam reaches 1%.
-        warmup: steps of linear warm-up of the rate (default 0).
-        residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
-            residual algorithm; default 0).
-        precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
-            enough for the series' tail ``gamma^terms`` to fall under 1%
-            (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
-            preconditioning. Each term is one sparse gather over the S x K successors
-            of the policy: no network evaluation.
-        eval_fn, eval_every, seed, callback: as in ``fit_irl``.
-        checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
-            several ranks each Neumann term also all-gathers the S-vector.
+       What the default optimises: both directions vanish where the residual does, so when
+       f can match R exactly (a rich enough network, as on the object grids) they reach the
+       same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
+       point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
+       ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
+       larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
+       mean squared error 0.755 by default against 0.693 by the plain gradient). For the
+       least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
 
-    Returns:
-        ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``.
+       Args:
+           model: updated in place from its current parameters (full-batch over all S).
+           rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
+               own states' ``[S_own]``).
+           k: generalized-softmax level: a number, ``"anneal"`` (10 to 1000, then the hard
+               max for the last 10% of steps), ``(k0, k1)``, or a callable of progress ``t``
+               in [0, 1] (see ``k_schedule``); None (default): the hard max for ``gn``,
+               ``"anneal"`` for the gradient optimisers.
+           steps: updates; None (default): at most ``RL_GN_STEPS`` = 100 for ``gn``, else
+               ``RL_STEPS`` = 8000 (the rate cosine-decayed to 1/100; ``gn``'s is constant).
+           lr: initial learning rate; None (default) takes the optimiser's own (``RL_LRS``:
+               0.5 of the Newton step for ``gn``, ``RL_LR`` = 3e-3 for Adam, 1 for
+               L-BFGS). Adam's defaults were chosen
+               on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
+               gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
+               Newton-like direction overshoots on some (Q error up to 20%), and fewer
+               steps leave the hard-max phase unconverged.
+           optimizer: None (default): ``"gn"`` where it runs (one process, no
+               ``chunk_rows``, ``residual=0``), else ``"adam"``; ``"sgd"``; ``"lbfgs"`` only
+               with ``residual=1, precondition=0``, the one setting whose direction is a
+               loss's gradient. ``"kfac"`` is refused: preconditioning the f-space direction
+               by its Kronecker-factored Gauss-Newton matrix ``J_f^T J_f`` (with the exact
+               shift of f's constant) stalled at 30-60% Q error on a 64-state grid where
+               Adam reaches 1%; ``"gn"`` solves with the exact ``J_f^T J_f`` instead.
+           warmup: steps of linear warm-up of the rate (default 0).
+           residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
+               residual algorithm; default 0).
+           precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
+               enough for the series' tail ``gamma^terms`` to fall under 1%
+               (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
+               preconditioning. Each term is one sparse gather over the S x K successors
+               of the policy: no network evaluation.
+           tol: ``gn``'s convergence test (None: ``RL_TOL`` = 0.01): it stops, at the hard
+               max, once ``rms(delta) <= tol mean |f|`` (the rows' ``newton_step``).
+    eval_every, seed, callback: as in ``fit_irl``.
+           checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
+               several ranks each Neumann term also all-gathers the S-vector.
+
+       Returns:
+           ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``
+           (with ``gn`` also ``newton_step``, ``rms(delta) / mean |f|``).
     """
     if not model.is_tabular:
         raise ValueError(
             "model: fit_rl needs a tabular model (observed rewards R(s) per enumerated "
             "state); this model is continuous"
         )
+    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
+    shard = resolve_shard(model, shard, chunk_rows)
+    if optimizer is None:  # gn where it runs: one process, the Newton direction alone
+        optimizer = RL_OPTIMIZER if shard is None and residual == 0.0 else "adam"
+    optimizer = choice(optimizer, "optimizer", tuple(RL_LRS))
+    gauss_newton = optimizer == "gn"
+    if steps is None:
+        steps = RL_GN_STEPS if gauss_newton else RL_STEPS
     steps = positive_int(steps, "steps")
+    if k is None:  # Gauss-Newton's Newton step is policy iteration's: the hard max
+        k = math.inf if gauss_newton else "anneal"
+    if tol is None and gauss_newton:
+        tol = RL_TOL
+    elif tol is not None and not gauss_newton:
+        raise ValueError("tol: the convergence test is gn's (optimizer='gn')")
+    if tol is not None:
+        tol = positive_float(tol, "tol", "convergence test")
     eval_every = positive_int(eval_every, "eval_every")
     every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
-    chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
-    optimizer = choice(optimizer, "optimizer", tuple(RL_LRS))
     lr = positive_float(RL_LRS[optimizer] if lr is None else lr, "lr", "learning rate")
     warmup = nonnegative_int(warmup, "warmup")
     if not (0.0 <= residual <= 1.0):
@@ -289,9 +377,14 @@ def fit_rl(
             "optimizer: lbfgs needs the least-squares gradient (residual=1, precondition=0); "
             "fit_rl's default direction is no loss's gradient"
         )
+    if gauss_newton and residual != 0.0:
+        raise ValueError("residual: gn fits f to the f-space Newton step; it needs residual=0")
     schedule = k_schedule(k)
     mdp = model.mdp
-    shard = resolve_shard(model, shard, chunk_rows)
+    if gauss_newton and shard is not None:
+        raise ValueError(
+            "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
+        )
     r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
     n_expected = mdp.n_states if shard is None else shard.n_states
     if shard is not None and r_obs.numel() == n_expected:
@@ -304,8 +397,9 @@ def fit_rl(
         raise ValueError("rewards: contains non-finite values")
     torch.manual_seed(seed)
     objective = RLObjective(
-        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows
-    )
+        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
+        gauss_newton=gauss_newton, tol=tol,
+    )  # fmt: skip
     saver = None
     if checkpoint is not None:
         offset = 0 if shard is None else shard.global_states[0]
@@ -317,6 +411,7 @@ def fit_rl(
             **({"warmup": warmup} if warmup else {}),
             "residual": float(residual),
             "precondition": int(precondition),
+            **({} if tol is None else {"tol": tol}),
             "eval_every": eval_every,
             "seed": int(seed),
             "model": model.config(),
@@ -328,7 +423,7 @@ def fit_rl(
         steps=steps,
         lr=lr,
         optimizer=optimizer,
-        floor=0.01,
+        floor=None if gauss_newton else 0.01,  # gn's rate is a fraction of Newton's step
         warmup=warmup,
         eval_every=eval_every,
         first_step_row=True,
