@@ -28,7 +28,7 @@ from vrirl.cli.common import (
 )
 from vrirl.cli.options import add_options, dest, flag, from_args
 from vrirl.experiments.grid import MODE_ONLY, GridConfig, GridRun, plan_grid, run_grid
-from vrirl.fit import IRL_STEPS, RL_STEPS
+from vrirl.fit import IRL_STEPS, RL_GN_STEPS, RL_STEPS
 from vrirl.parallel import current
 
 
@@ -92,7 +92,8 @@ def _refuse_unused(args: argparse.Namespace) -> None:
 
 
 def _fit(args: argparse.Namespace, cfg: GridConfig) -> GridRun:
-    default_steps = IRL_STEPS if cfg.mode == "irl" else RL_STEPS
+    rl_steps = RL_GN_STEPS if cfg.optimizer in (None, "gn") else RL_STEPS  # gn: fit_rl's own
+    default_steps = IRL_STEPS if cfg.mode == "irl" else rl_steps
     metric = "pearson" if cfg.mode == "irl" else "q_error"
     bar = Progress(cfg.steps or default_steps, f"grid {cfg.mode}", quiet=args.quiet)
     board = TensorBoard(args.tensorboard, current().is_main)

@@ -19,11 +19,20 @@ from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.irl import IRL_STEPS, _nll, fit_irl  # noqa: F401  (_nll: the first release's name)
 from vrirl.fit.loop import LoopConfig, Objective, Update, train
 from vrirl.fit.mixture import IntentionSelection, MixtureResult, fit_irl_mixture, select_intentions
-from vrirl.fit.rl import RL_LR, RL_STEPS, _neumann, fit_rl, k_schedule, rl_backward  # noqa: F401
+from vrirl.fit.rl import (  # noqa: F401
+    RL_GN_STEPS,
+    RL_LR,
+    RL_STEPS,
+    _neumann,
+    fit_rl,
+    k_schedule,
+    rl_backward,
+)
 from vrirl.fit.sgd import sgd_irl, sgd_rl
 
 __all__ = [
     "IRL_STEPS",
+    "RL_GN_STEPS",
     "RL_LR",
     "RL_STEPS",
     "IntentionSelection",

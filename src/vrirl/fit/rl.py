@@ -30,6 +30,7 @@ from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
 __all__ = [
+    "RL_GN_STEPS",
     "RL_LR",
     "RL_LRS",
     "RL_OPTIMIZER",
