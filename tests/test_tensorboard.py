@@ -38,5 +38,6 @@ def test_rl_logs_the_q_error_and_level(tmp_path):
     logs = tmp_path / "tb"
     grid = GRID.replace(" --trajectories 200 --length 5", "")  # RL takes no demonstrations
     argv = ["grid", "--mode", "rl", *grid.split(), "--steps", "20", "--quiet", "--device", "cpu"]
+    argv += ["--optimizer", "adam"]  # the annealed level (gn's is the hard max throughout)
     assert main([*argv, "--out", str(tmp_path / "run"), "--tensorboard", str(logs)]) == 0
     assert {"loss", "q_error", "k"} <= set(_scalars(logs))
