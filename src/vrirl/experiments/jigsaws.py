@@ -373,14 +373,23 @@ def _task_plans(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str) ->
 
 def _specs(plans: dict[str, Any]) -> list[FitSpec]:
     """Every distinct model the plans need, in the order they are first needed."""
-    out: dict[FitSpec, None] = {}
+    return list(dict.fromkeys([*_scored_by(plans), plans["final"]]))
+
+
+def _scored_by(plans: dict[str, Any]) -> dict[FitSpec, list[str]]:
+    """The trials each model of the plans scores (``_cross_validate``'s requests): every
+    outer model its fold's test trials, every inner model its training rows."""
+    need: dict[FitSpec, list[str]] = {}
     for folds in plans["folds"].values():
         for f in folds:
-            out.update(dict.fromkeys(f.outer))
-            for _, specs, _ in f.inner:
-                out.update(dict.fromkeys(specs))
-    out[plans["final"]] = None
-    return list(out)
+            if not f.outer:
+                continue
+            for spec in f.outer:
+                need.setdefault(spec, []).extend(f.test)
+            for n, specs, _ in f.inner:
+                for spec in specs:
+                    need.setdefault(spec, []).append(n)
+    return need
 
 
 def _fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts") -> int:
@@ -456,12 +465,21 @@ class _Fits:
             self._keep(spec, model, history)
         return self.models[spec]
 
-    def prefit(self, specs: Sequence[FitSpec], workers: int, desc: str) -> None:
+    def prefit(
+        self,
+        specs: Sequence[FitSpec],
+        workers: int,
+        desc: str,
+        need: dict[FitSpec, list[str]] | None = None,
+    ) -> None:
         """Fit the models of ``specs`` in ``workers`` processes at once (one torch thread
         each), so that ``model`` finds them; a no-op for one worker, under torchrun or on
         a GPU. Each model is a function of its spec and the seed alone (``_fit`` in a
         fresh process builds the same model as here), so which process fits it, and in
         which order, changes no result; what the fold cache holds is loaded, not refit.
+        ``need[spec]``: the trials the plan will score with that model; the worker that
+        fits it scores them too (a score is a function of the model and the trial alone),
+        so that scoring runs in the workers, not after them in this process.
         """
         todo = []
         for spec in dict.fromkeys(specs):
@@ -485,10 +503,13 @@ class _Fits:
             initializer=_start_worker,
             initargs=(trials, self.cfg, self.evals),
         ) as pool:
-            jobs = {pool.submit(_fit_in_worker, spec): spec for spec in todo}
+            need = need or {}
+            jobs = {pool.submit(_fit_in_worker, spec, need.get(spec, [])): spec for spec in todo}
             for job in as_completed(jobs):
                 spec = jobs[job]
-                model, history, kmeans_seconds = job.result()
+                model, history, kmeans_seconds, scores = job.result()
+                for trial, score in scores.items():
+                    self.scores[(spec, trial)] = score
                 fold_cache.store(self._key(spec), model, history)
                 self._keep(spec, model, history)
                 self.kmeans_seconds += kmeans_seconds
@@ -532,12 +553,16 @@ def _start_worker(trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, 
     _WORKER["fits"] = _Fits(trials, cfg, evals, lambda *a, **k: None, {"done": 0})
 
 
-def _fit_in_worker(spec: FitSpec) -> tuple[SurgicalModel, list[dict[str, Any]], float]:
-    """``spec``'s model and history (``_Fits._fit``) and the k-means seconds it took."""
+def _fit_in_worker(
+    spec: FitSpec, score: Sequence[str] = ()
+) -> tuple[SurgicalModel, list[dict[str, Any]], float, dict[str, TrialScore]]:
+    """``spec``'s model and history (``_Fits._fit``), the k-means seconds it took, and its
+    ``TrialScore`` of each trial named in ``score``."""
     fits = _WORKER["fits"]
     before = fits.kmeans_seconds
     model, history = fits._fit(spec, "worker")
-    return model, history, fits.kmeans_seconds - before
+    scores = {n: model.score(fits.by_name[n], fits.cfg.ks) for n in dict.fromkeys(score)}
+    return model, history, fits.kmeans_seconds - before, scores
 
 
 def _fold_name(scheme: str, group: Any) -> str:
@@ -692,7 +717,7 @@ def run_task(
             for spec in f.outer:
                 evals.setdefault(spec, []).extend(f.test)
     fits = _Fits(trials, cfg, evals, report, step)
-    fits.prefit(_specs(plans), cfg.workers, task)
+    fits.prefit(_specs(plans), cfg.workers, task, _scored_by(plans))
     cvs = {
         scheme: _cross_validate(task, scheme, folds, fits)
         for scheme, folds in plans["folds"].items()
