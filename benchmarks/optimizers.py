@@ -24,6 +24,7 @@ Writes ``optimizers_<mode>.json`` and ``optimizers_<mode>.md`` under
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import statistics
 import sys
@@ -49,10 +50,12 @@ LENGTH = 10
 
 def parse_optimizer(word: str) -> dict[str, Any]:
     """``adam`` (the fit's default recipe), ``adam@0.03`` (that rate, no warm-up),
-    ``adam@0.01:3000`` (and that many most steps, the schedule's horizon), and a suffix
+    ``adam@0.01:3000`` (and that many most steps, the schedule's horizon), a suffix
     ``~1`` for the initial scale of f's output layer (``VRModel(out_scale=...)``; without
-    it IRL starts at ``IRL_OUT_SCALE``, RL at 1) -> the fit's keyword arguments, with
-    ``out_scale`` for the model."""
+    it IRL starts at ``IRL_OUT_SCALE``, RL at 1) and a last suffix ``^0.999`` for Adam's
+    second-moment decay (IRL; without it ``ADAM_BETAS``) -> the fit's keyword arguments,
+    with ``out_scale`` for the model."""
+    word, _, beta2 = word.partition("^")
     word, _, scale = word.partition("~")
     word, _, steps = word.partition(":")
     name, _, lr = word.partition("@")
@@ -61,16 +64,19 @@ def parse_optimizer(word: str) -> dict[str, Any]:
         **({"lr": float(lr)} if lr else {}),
         **({"steps": int(steps)} if steps else {}),
         **({"out_scale": float(scale)} if scale else {}),
+        **({"betas": (0.9, float(beta2))} if beta2 else {}),
     }
 
 
 def label(kwargs: dict[str, Any]) -> str:
     lr, steps, scale = kwargs.get("lr"), kwargs.get("steps"), kwargs.get("out_scale")
+    betas = kwargs.get("betas")
     return (
         kwargs["optimizer"]
         + ("" if lr is None else f"@{lr:g}")
         + ("" if steps is None else f":{steps}")
         + ("" if scale is None else f"~{scale:g}")
+        + ("" if betas is None else f"^{betas[1]:g}")
     )
 
 
@@ -185,9 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--optimizers",
         default="adam@0.01:3000~1,adam,kfac",
-        help="comma-separated name[@lr][:steps][~out_scale] (adam@0.01:3000~1: the recipe "
-        "before the default, from f's default initialisation; no @lr: the fit's default "
-        "recipe; no ~: IRL starts at IRL_OUT_SCALE); the first is the baseline of the ratios",
+        help="comma-separated name[@lr][:steps][~out_scale][^beta2] (adam@0.01:3000~1: the "
+        "recipe before the default, from f's default initialisation; no @lr: the fit's "
+        "default recipe; no ~: IRL starts at IRL_OUT_SCALE; ^0.95: Adam's second-moment "
+        "decay, IRL only, else ADAM_BETAS); the first is the baseline of the ratios",
     )
     p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
     p.add_argument("--eval-every", type=int, default=10)
@@ -195,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    # The first torch.optim optimiser imports torch._dynamo (about a CPU second): import it
+    # here, untimed, so that no fit of the table pays it.
+    importlib.import_module("torch._dynamo")
     picks = [int(i) for i in args.only.split(",") if i] or list(range(len(GRIDS)))
     optimizers = [parse_optimizer(w) for w in args.optimizers.split(",") if w]
     meta = {"threads": args.threads, "loadavg_start": round(os.getloadavg()[0], 2)}

@@ -168,6 +168,32 @@ def test_default_recipe_warms_up_only_with_its_own_rate(tmp_path, problem):
     assert saved["both"]["warmup"] == 3
 
 
+def test_adam_betas_reach_the_optimiser(tmp_path, problem):
+    """``betas`` are what Adam runs with (torch's by default), read back from the
+    checkpoint's optimiser state; the checkpoint's config records them when not the
+    default, so a resume with other betas is refused. Bad betas are refused by name."""
+    from vrirl.checkpoint import CheckpointError
+    from vrirl.fit.irl import ADAM_BETAS
+
+    grid, s, a = problem
+    ran = {}
+    for name, kwargs in {"default": {}, "given": {"betas": (0.8, 0.95)}}.items():
+        path = tmp_path / f"{name}.pt"
+        model = VRModel(grid.mdp, device="cpu", seed=0)
+        fit_irl(model, s, a, beta=3.0, steps=10, eval_every=5, checkpoint=path, **kwargs)
+        saved = torch.load(path, weights_only=False)
+        ran[name] = tuple(saved["optimizer"]["param_groups"][0]["betas"])
+        assert saved["config"].get("betas", list(ADAM_BETAS)) == list(ran[name])
+    assert ran == {"default": (0.9, 0.999), "given": (0.8, 0.95)} and ADAM_BETAS == (0.9, 0.999)
+    model = VRModel(grid.mdp, device="cpu", seed=0)
+    with pytest.raises(CheckpointError):
+        fit_irl(model, s, a, beta=3.0, steps=10, eval_every=5, checkpoint=tmp_path / "given.pt",
+                resume=True)  # fmt: skip
+    for bad in ((0.9, 1.0), (0.9,), "x"):
+        with pytest.raises(ValueError, match="betas"):
+            fit_irl(model, s, a, steps=2, betas=bad)
+
+
 def test_rl_step_without_residual_equals_the_full_backward(problem):
     """At residual 0 the backup is left out of autograd; the gradient is that of the full
     backward pass through eq. 6 and the backup at a weight that moves nothing (1e-12)."""

@@ -155,10 +155,11 @@ def grid_model(mdp: TabularMDP, cfg: GridConfig) -> VRModel:
 
 
 def fit_grid_irl(
-    model: VRModel, states: torch.Tensor, actions: torch.Tensor, cfg: GridConfig, **more: Any
+    model: VRModel, states: Any, actions: Any, cfg: GridConfig, **more: Any
 ) -> FitResult:
     """The IRL fit of ``run_grid`` (Algorithm 2, ``fit_irl``) with ``cfg``'s settings;
-    ``more``: further keywords of ``fit_irl`` (evaluation, callback, checkpoints)."""
+    ``states, actions``: as ``fit_irl`` takes them (trajectories, or ``DemoPairs`` and
+    None); ``more``: further keywords of ``fit_irl`` (evaluation, callback, checkpoints)."""
     given = (("steps", cfg.steps), ("lr", cfg.lr), ("optimizer", cfg.optimizer))
     opts = {k: v for k, v in given if v is not None}
     return fit_irl(
@@ -253,6 +254,9 @@ def run_grid(
     if cfg.mode == "irl":
         stage("sampling demonstrations")
         states, actions = grid.sample_demos(cfg.trajectories, cfg.length, cfg.beta, seed=cfg.seed)
+        # The trajectories' pairs once (2 * 10^6 on the paper's grid): the fits and the
+        # scores below all read them.
+        pairs = as_pairs(states, actions, grid.mdp.n_states, grid.mdp.n_actions)
 
         def eval_fn(m: VRModel) -> dict[str, Any]:
             return {"pearson": pearson(m.reward(), dev_true_r)}
@@ -262,7 +266,7 @@ def run_grid(
             stage("fitting (IRL) on the known model")
             known = grid_model(grid.mdp, cfg)
             plain = {k: v for k, v in cfg.extra.items() if k not in _CHECKPOINT_KEYS}
-            known_result = fit_grid_irl(known, states, actions, cfg, eval_fn=eval_fn, **plain)
+            known_result = fit_grid_irl(known, pairs, None, cfg, eval_fn=eval_fn, **plain)
             stage("estimating the transition model")
             estimate, learned = learn_grid_model(grid, states, actions, cfg)
             learned["pearson_known_model"] = pearson(known.reward(), dev_true_r)
@@ -270,7 +274,7 @@ def run_grid(
             model = grid_model(estimate.mdp, cfg)
         stage("fitting (IRL)")
         result = fit_grid_irl(
-            model, states, actions, cfg, eval_fn=eval_fn, callback=callback, **cfg.extra
+            model, pairs, None, cfg, eval_fn=eval_fn, callback=callback, **cfg.extra
         )
     elif cfg.mode == "rl":
         q_ref = true_q.to(model.device)
@@ -313,8 +317,6 @@ def run_grid(
     }
     if cfg.mode == "irl":
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
-        # The trajectories' pairs once (2 * 10^6 on the paper's grid), for both scores.
-        pairs = as_pairs(states, actions, grid.mdp.n_states, grid.mdp.n_actions)
         s_, a_ = pairs.states, pairs.actions
         metrics["nll"] = nll_per_step(log_policy.cpu(), s_, a_)
         metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), s_, a_)

@@ -26,6 +26,7 @@ from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
 __all__ = [
+    "ADAM_BETAS",
     "IRL_LR",
     "IRL_OPTIMIZER",
     "IRL_OUT_SCALE",
@@ -49,6 +50,11 @@ IRL_WARMUP: dict[str, int] = {"adam": 100, "sgd": 0, "lbfgs": 0, "kfac": 0}
 """``fit_irl``'s default warm-up steps per optimiser (at most a tenth of ``steps``), taken
 with its default rate (``IRL_LR``): a rate given explicitly starts without warm-up unless
 ``warmup`` says."""
+ADAM_BETAS = (0.9, 0.999)
+"""Adam's moment decay rates in ``fit_irl`` unless ``betas`` says: torch's own. A shorter
+second-moment memory suits the exact full-batch gradient on the paper's grid (0.95:
+Pearson 0.972 against 0.967 after 1 000 steps) but not the 12 other grids of
+``benchmarks/optimizers.py``, where it ends lower on 11 (median -0.005; README)."""
 IRL_OUT_SCALE = 0.1
 """The initial scale of f's output layer (``VRModel(out_scale=...)``) the IRL experiments
 build their models with (``vrirl grid``, ``benchmarks/optimizers.py``): f starts nearly
@@ -252,6 +258,7 @@ def fit_irl(
     lr: float | None = None,
     optimizer: str = IRL_OPTIMIZER,
     warmup: int | None = None,
+    betas: tuple[float, float] = ADAM_BETAS,
     batch_size: int | None = None,
     holdout: float = 0.1,
     tol: float = 1e-4,
@@ -315,6 +322,8 @@ def fit_irl(
         warmup: steps of linear warm-up of the rate; None (default): the optimiser's own
             (``IRL_WARMUP``, at most a tenth of ``steps``) with its default rate, none
             with a rate given as ``lr``.
+        betas: Adam's ``(beta1, beta2)`` for tabular models (default ``ADAM_BETAS``,
+            torch's (0.9, 0.999)).
         batch_size: pairs per update; None (default) is the full batch, computed on
             aggregated counts so that 10^6 pairs cost one gather per step.
         holdout: fraction of trajectories (or pairs, for flat input) held out for early
@@ -365,6 +374,7 @@ def fit_irl(
         lr=positive_float(lr, "lr", "learning rate"),
         optimizer=optimizer,
         weight_decay=nonnegative_float(weight_decay, "weight_decay"),
+        betas=_betas(betas),
         floor=0.1,
         warmup=nonnegative_int(warmup, "warmup"),
         eval_every=positive_int(eval_every, "eval_every"),
@@ -383,6 +393,7 @@ def fit_irl(
         if optimizer != "adam":
             raise ValueError(f"optimizer: continuous models fit with adam, not {optimizer!r}")
         _refuse_tabular_only(
+            betas=tuple(cfg.betas) != ADAM_BETAS,
             checkpoint=checkpoint is not None,
             checkpoint_every=every is not None,
             resume=resume,
@@ -451,6 +462,17 @@ def fit_irl(
     return result
 
 
+def _betas(betas: Any) -> tuple[float, float]:
+    """``betas`` checked: two decay rates in [0, 1)."""
+    try:
+        b1, b2 = (float(b) for b in betas)
+    except (TypeError, ValueError):
+        raise ValueError(f"betas: expected two numbers (beta1, beta2), got {betas!r}") from None
+    if not (0.0 <= b1 < 1.0 and 0.0 <= b2 < 1.0):
+        raise ValueError(f"betas: each must lie in [0, 1), got ({b1:g}, {b2:g})")
+    return b1, b2
+
+
 def _checkpoint_config(
     cfg: LoopConfig,
     model: VRModel,
@@ -472,6 +494,7 @@ def _checkpoint_config(
         "lr": cfg.lr,
         **({} if cfg.optimizer == "adam" else {"optimizer": cfg.optimizer}),
         **({"warmup": cfg.warmup} if cfg.warmup else {}),
+        **({"betas": list(cfg.betas)} if tuple(cfg.betas) != ADAM_BETAS else {}),
         "batch_size": batch_size,
         "holdout": float(holdout),
         "tol": float(cfg.tol),

@@ -126,6 +126,8 @@ class LoopConfig:
             search per step), ``"kfac"`` (``vrirl.fit.kfac.KFAC``) or ``"gn"``
             (``vrirl.fit.gauss_newton.GaussNewton``; ``lr`` is its fraction of the step).
         weight_decay: the optimiser's L2 weight decay.
+        betas: Adam's decay rates of its first and second moments (torch's defaults,
+            ``(0.9, 0.999)``, unless a fit says otherwise).
         floor: the cosine schedule decays the rate to ``floor`` times its initial value
             over ``steps``; None keeps it constant.
         warmup: the rate rises linearly over the first ``warmup`` steps (0: none).
@@ -139,6 +141,7 @@ class LoopConfig:
     lr: float
     optimizer: str = "adam"
     weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
     floor: float | None = 0.1
     warmup: int = 0
     eval_every: int = 50
@@ -238,7 +241,7 @@ def _optimizer(model: Any, cfg: LoopConfig) -> torch.optim.Optimizer:
     ``ModuleDict`` of it and a motion model that learns its b)."""
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return torch.optim.Adam(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if cfg.optimizer == "lbfgs":
