@@ -364,23 +364,10 @@ def fit_irl(
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
-    optimizer = choice(optimizer, "optimizer", tuple(IRL_LR))  # gn is RL's alone
-    if warmup is None:  # the default recipe's warm-up goes with its default rate
-        warmup = min(IRL_WARMUP[optimizer], int(steps) // 10) if lr is None else 0
-    if lr is None:
-        lr = IRL_LR[optimizer] if model.is_tabular else _CONTINUOUS_LR
-    cfg = LoopConfig(
-        steps=positive_int(steps, "steps"),
-        lr=positive_float(lr, "lr", "learning rate"),
-        optimizer=optimizer,
-        weight_decay=nonnegative_float(weight_decay, "weight_decay"),
-        betas=_betas(betas),
-        floor=0.1,
-        warmup=nonnegative_int(warmup, "warmup"),
-        eval_every=positive_int(eval_every, "eval_every"),
-        tol=nonnegative_float(tol, "tol"),
-        patience=positive_int(patience, "patience"),
-    )
+    recipe = dict(steps=steps, lr=lr, optimizer=optimizer, warmup=warmup, betas=betas)
+    cfg = _loop_config(model, **recipe, weight_decay=weight_decay, eval_every=eval_every,
+                       tol=tol, patience=patience)  # fmt: skip
+    optimizer = cfg.optimizer
     batch_size = positive_int(batch_size, "batch_size", allow_none=True)
     every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
     chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
@@ -460,6 +447,40 @@ def fit_irl(
     )
     result.motion = mot
     return result
+
+
+def _loop_config(
+    model: VRModel,
+    *,
+    steps: int,
+    lr: float | None,
+    optimizer: str,
+    warmup: int | None,
+    betas: Any,
+    weight_decay: float,
+    eval_every: int,
+    tol: float,
+    patience: int,
+) -> LoopConfig:
+    """``fit_irl``'s loop settings, checked, with the optimiser's default recipe filled in
+    (``IRL_LR``, ``IRL_WARMUP``; a continuous model's rate ``_CONTINUOUS_LR``)."""
+    optimizer = choice(optimizer, "optimizer", tuple(IRL_LR))  # gn is RL's alone
+    if warmup is None:  # the default recipe's warm-up goes with its default rate
+        warmup = min(IRL_WARMUP[optimizer], int(steps) // 10) if lr is None else 0
+    if lr is None:
+        lr = IRL_LR[optimizer] if model.is_tabular else _CONTINUOUS_LR
+    return LoopConfig(
+        steps=positive_int(steps, "steps"),
+        lr=positive_float(lr, "lr", "learning rate"),
+        optimizer=optimizer,
+        weight_decay=nonnegative_float(weight_decay, "weight_decay"),
+        betas=_betas(betas),
+        floor=0.1,
+        warmup=nonnegative_int(warmup, "warmup"),
+        eval_every=positive_int(eval_every, "eval_every"),
+        tol=nonnegative_float(tol, "tol"),
+        patience=positive_int(patience, "patience"),
+    )
 
 
 def _betas(betas: Any) -> tuple[float, float]:
