@@ -54,7 +54,7 @@ ADAM_BETAS = (0.9, 0.999)
 """Adam's moment decay rates in ``fit_irl`` unless ``betas`` says: torch's own. A shorter
 second-moment memory suits the exact full-batch gradient on the paper's grid (0.95:
 Pearson 0.972 against 0.967 after 1 000 steps) but not the 12 other grids of
-``benchmarks/optimizers.py``, where it ends lower on 11 (median -0.005; README)."""
+``benchmarks/optimizers.py``, where it ends lower on 11 (median -0.007; README)."""
 IRL_OUT_SCALE = 0.1
 """The initial scale of f's output layer (``VRModel(out_scale=...)``) the IRL experiments
 build their models with (``vrirl grid``, ``benchmarks/optimizers.py``): f starts nearly
