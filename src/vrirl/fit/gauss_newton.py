@@ -21,6 +21,8 @@ so they are left nearly alone rather than blown up by an inverse.
 
 from __future__ import annotations
 
+import functools
+import importlib
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -29,11 +31,17 @@ import torch
 from torch import nn
 from torch.func import functional_call, jvp, vjp
 
-# Forward-mode AD loads torch's jvp decompositions on its first use, through the
-# deprecated torch.jit.script; load them here, once, without that warning.
-with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", "`torch.jit.script` is deprecated", DeprecationWarning)
-    from torch._decomp import decompositions_for_jvp  # noqa: F401
+
+@functools.cache
+def _load_jvp_decompositions() -> None:
+    """Forward-mode AD loads torch's jvp decompositions on its first use, through the
+    deprecated ``torch.jit.script``: load them once, without that warning, when the first
+    ``GaussNewton`` is built (not on import: they take a few tenths of a second to load,
+    which a fit that never steps Gauss-Newton should not pay)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "`torch.jit.script` is deprecated", DeprecationWarning)
+        importlib.import_module("torch._decomp.decompositions_for_jvp")
+
 
 __all__ = ["GaussNewton", "LeastSquares", "conjugate_gradient", "module_outputs"]
 
@@ -125,6 +133,7 @@ class GaussNewton(torch.optim.Optimizer):
                         min_damping=min_damping, tries=tries)  # fmt: skip
         super().__init__(list(params), defaults)
         self.products, self.trials = 0, 0
+        _load_jvp_decompositions()
 
     @torch.no_grad()
     def step(self, problem: LeastSquares) -> None:  # type: ignore[override]
