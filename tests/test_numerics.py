@@ -104,6 +104,14 @@ def test_check_finite_names_the_step_and_the_quantity():
     with pytest.raises(DivergenceError, match=r"step 9: the gradient of w became inf") as info:
         check_finite(9, 0.5, model)
     assert info.value.value == math.inf
+    # +inf and -inf sum to nan, NaN among finite values too: both caught.
+    for bad in ([float("inf"), float("-inf"), 0.0], [1.0, float("nan"), -1.0]):
+        model.w.grad = torch.tensor(bad)
+        with pytest.raises(DivergenceError, match="gradient of w"):
+            check_finite(10, 0.5, model)
+    # Finite elements whose float32 sum overflows are finite: no divergence.
+    model.w.grad = torch.tensor([3e38, 3e38, 1.0])
+    check_finite(11, 0.5, model)
 
 
 def test_a_diverging_fit_stops_at_the_first_non_finite_step():

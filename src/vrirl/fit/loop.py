@@ -278,11 +278,15 @@ class DivergenceError(FloatingPointError):
 
 def check_finite(step: int, loss: torch.Tensor | float, model: torch.nn.Module) -> None:
     """Raise ``DivergenceError`` when update ``step``'s loss or a parameter's gradient
-    holds NaN or inf; one device synchronisation when all is finite."""
+    holds NaN or inf; one device synchronisation when all is finite.
+
+    The quick test reads one sum per gradient: a NaN or inf element makes its sum
+    non-finite, so a finite sum clears the whole tensor; only a non-finite one (or a
+    finite sum that overflowed) looks at the elements."""
     grads = [(name, p.grad) for name, p in model.named_parameters() if p.grad is not None]
-    flags = [torch.isfinite(torch.as_tensor(loss)).all()]
-    flags += [torch.isfinite(g).all().to(flags[0].device) for _, g in grads]
-    if bool(torch.stack(flags).all()):
+    first = torch.as_tensor(loss).detach().reshape(-1)
+    sums = [first] + [g.sum().reshape(1).to(first) for _, g in grads]
+    if bool(torch.isfinite(torch.cat(sums)).all()):
         return
     if not math.isfinite(float(loss)):
         raise DivergenceError(step, "loss", float(loss))
