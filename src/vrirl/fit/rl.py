@@ -381,11 +381,38 @@ def fit_rl(
     if gauss_newton and residual != 0.0:
         raise ValueError("residual: gn fits f to the f-space Newton step; it needs residual=0")
     schedule = k_schedule(k)
-    mdp = model.mdp
     if gauss_newton and shard is not None:
         raise ValueError(
             "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
         )
+    r_obs = _observed_rewards(model, rewards, shard)
+    torch.manual_seed(seed)
+    objective = RLObjective(
+        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
+        gauss_newton=gauss_newton, tol=tol,
+    )  # fmt: skip
+    saver = None
+    cfg = LoopConfig(
+        steps=steps,
+        lr=lr,
+        optimizer=optimizer,
+        floor=None if gauss_newton else 0.01,  # gn's rate is a fraction of Newton's step
+        warmup=warmup,
+        eval_every=eval_every,
+        first_step_row=True,
+    )
+    if checkpoint is not None:
+        settings = {"k": _k_config(k), "residual": float(residual)}
+        settings |= {"precondition": int(precondition), "tol": tol, "seed": int(seed)}
+        config = _checkpoint_config(cfg, model, shard, r_obs, **settings)
+        saver = Checkpoint(checkpoint, "fit_rl", config, every or eval_every, resume)
+    return train(model, objective, cfg, eval_fn=eval_fn, callback=callback, checkpoint=saver)
+
+
+def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) -> torch.Tensor:
+    """The observed rewards ``R(s)`` as float32 ``[S]`` on the model's device, checked;
+    under a shard, this rank's own ``[S_own]`` (the global vector, or already its part)."""
+    mdp = model.mdp
     r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
     n_expected = mdp.n_states if shard is None else shard.n_states
     if shard is not None and r_obs.numel() == n_expected:
@@ -396,40 +423,38 @@ def fit_rl(
         raise ValueError(f"rewards: expected S={n_expected} values, got {r_obs.numel()}")
     if not bool(torch.isfinite(r_obs).all()):
         raise ValueError("rewards: contains non-finite values")
-    torch.manual_seed(seed)
-    objective = RLObjective(
-        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
-        gauss_newton=gauss_newton, tol=tol,
-    )  # fmt: skip
-    saver = None
-    if checkpoint is not None:
-        offset = 0 if shard is None else shard.global_states[0]
-        config = {
-            "k": _k_config(k),
-            "steps": steps,
-            "lr": lr,
-            **({} if optimizer == "adam" else {"optimizer": optimizer}),
-            **({"warmup": warmup} if warmup else {}),
-            "residual": float(residual),
-            "precondition": int(precondition),
-            **({} if tol is None else {"tol": tol}),
-            "eval_every": eval_every,
-            "seed": int(seed),
-            "model": model.config(),
-            "mdp": mdp_fingerprint(mdp, shard),
-            "rewards": vector_fingerprint(r_obs, offset, reduce=shard is not None),
-        }
-        saver = Checkpoint(checkpoint, "fit_rl", config, every or eval_every, resume)
-    cfg = LoopConfig(
-        steps=steps,
-        lr=lr,
-        optimizer=optimizer,
-        floor=None if gauss_newton else 0.01,  # gn's rate is a fraction of Newton's step
-        warmup=warmup,
-        eval_every=eval_every,
-        first_step_row=True,
-    )
-    return train(model, objective, cfg, eval_fn=eval_fn, callback=callback, checkpoint=saver)
+    return r_obs
+
+
+def _checkpoint_config(
+    cfg: LoopConfig,
+    model: VRModel,
+    shard: TabularShard | None,
+    r_obs: torch.Tensor,
+    *,
+    k: Any,
+    residual: float,
+    precondition: int,
+    tol: float | None,
+    seed: int,
+) -> dict[str, Any]:
+    """Everything a ``fit_rl`` result depends on: a resume checks it against the file."""
+    offset = 0 if shard is None else shard.global_states[0]
+    return {
+        "k": k,
+        "steps": cfg.steps,
+        "lr": cfg.lr,
+        **({} if cfg.optimizer == "adam" else {"optimizer": cfg.optimizer}),
+        **({"warmup": cfg.warmup} if cfg.warmup else {}),
+        "residual": residual,
+        "precondition": precondition,
+        **({} if tol is None else {"tol": tol}),
+        "eval_every": cfg.eval_every,
+        "seed": seed,
+        "model": model.config(),
+        "mdp": mdp_fingerprint(model.mdp, shard),
+        "rewards": vector_fingerprint(r_obs, offset, reduce=shard is not None),
+    }
 
 
 def _k_config(k: Any) -> Any:
