@@ -80,3 +80,74 @@ def test_online_kernel_equals_the_materialised_likelihood(monkeypatch, cls, refe
     torch.testing.assert_close(fast[4], ref[4], atol=1e-6, rtol=1e-4)
     for g, r in zip(fast[3], ref[3], strict=True):
         torch.testing.assert_close(g, r, atol=1e-6, rtol=1e-4)
+
+
+def _kernel_inputs(n_frames: int = 11, n_actions: int = A):
+    gen = torch.Generator().manual_seed(3)
+    h1, h2, m, d = 16, 8, M, D
+    a = torch.randn(n_frames, h1, generator=gen)
+    u = torch.randn(n_actions, m, generator=gen)
+    gt = torch.randn(m, d, generator=gen)
+    w1 = torch.randn(h1, d, generator=gen) * 0.3
+    params = [
+        torch.randn(h2, h1, generator=gen) * 0.4,
+        torch.randn(h2, generator=gen) * 0.1,
+        torch.randn(1, h2, generator=gen),
+        torch.randn(1, generator=gen),
+    ]
+    actions = torch.randint(n_actions, (n_frames,), generator=gen)
+    log_pi0 = torch.log_softmax(torch.randn(n_actions, generator=gen), 0)
+    return a, u, gt, w1, actions, torch.tensor(1.3), log_pi0, params
+
+
+@pytest.mark.parametrize("workers", [2, 3, 11, 40])
+def test_frame_shares_on_threads_equal_one_thread(workers):
+    """Shares of frames run on threads of their own (tiles of tile_rows / workers pairs)
+    give the single thread's loss, sums and gradients to float32 rounding (rtol 1e-5: the
+    same sums in another order; atol 1e-5 for the output bias's zero), and the intra-op
+    thread count is restored afterwards."""
+    args = _kernel_inputs()
+    one = dynamics._online_tanh_nll(*args[:7], args[7], 16, True, workers=1)
+    threads = torch.get_num_threads()
+    many = dynamics._online_tanh_nll(*args[:7], args[7], 16, True, workers=workers)
+    assert torch.get_num_threads() == threads
+    for x, y in zip(one[:3], many[:3], strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+    assert len(one[3]) == len(many[3]) == 7
+    for x, y in zip(one[3], many[3], strict=True):
+        assert x.shape == y.shape
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+    # Every block carries signal but the output bias's: a shift of every Q leaves the
+    # softmax unchanged, so its gradient sum_t b (sum_a p - 1) is zero.
+    assert all(float(g.abs().max()) > 1e-3 for g in one[3][:-1])
+    assert float(one[3][-1].abs().max()) < 1e-4
+
+
+def test_threads_default_to_the_intra_op_count_and_match_the_materialised_likelihood(
+    monkeypatch,
+):
+    """With two intra-op threads the fit's call splits the frames over two threads by
+    default, and the result still equals the materialised likelihood (the first test's
+    tolerances)."""
+    shares: list[int] = []
+    frames = dynamics._online_frames
+
+    def counted(a, *rest):
+        shares.append(int(a.shape[0]))
+        return frames(a, *rest)
+
+    monkeypatch.setattr(dynamics, "_online_frames", counted)
+    log_pi0 = torch.zeros(A)
+    torch.set_num_threads(2)
+    try:
+        fast = _run(_mdp(), False, log_pi0, shares)
+    finally:
+        torch.set_num_threads(1)
+    assert sorted(set(shares)) == [1, 2, 3], "chunks of 5, 5 and 3 frames, each cut in two"
+    ref = _run(_mdp(), True, log_pi0, [])
+    assert fast[0] == pytest.approx(ref[0], rel=1e-5)
+    assert fast[5] == pytest.approx(ref[5], rel=1e-5)
+    assert fast[2] == pytest.approx(ref[2], rel=1e-5)
+    torch.testing.assert_close(fast[4], ref[4], atol=1e-6, rtol=1e-4)
+    for g, r in zip(fast[3], ref[3], strict=True):
+        torch.testing.assert_close(g, r, atol=1e-6, rtol=1e-4)

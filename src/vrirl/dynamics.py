@@ -672,8 +672,10 @@ def _online_tanh_nll(
     params: Sequence[torch.Tensor],
     tile_rows: int,
     need_grad: bool,
+    *,
+    workers: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    """The loop of ``_OnlineNLL``: one frame at a time, its actions in tiles, one pass.
+    """The loop of ``_OnlineNLL``: frames in shares, a frame's actions in tiles, one pass.
 
     ``dL/dq[a] = b (p[a] - onehot(a_t))`` with ``p = exp(s - lse)``, ``s = b q + log pi0``.
     The softmax term is backpropagated tile by tile as soon as the tile's Q is known, with
@@ -682,10 +684,80 @@ def _online_tanh_nll(
     grows and divided by ``sum exp(s - m)`` at the frame's end, which is exact. The
     ``-b onehot(a_t)`` term is one batch of the taken pairs after the loop. So each tile is
     forwarded and backpropagated while it is in cache, and nothing of size ``[A, H]``
-    lives beyond a tile. Returns the loss, the sums of Q and Q^2, and the gradients
+    lives beyond a tile.
+
+    On the CPU with several intra-op threads (``workers``, default
+    ``torch.get_num_threads()``) the frames are cut into that many contiguous shares, each
+    run by one thread with one intra-op thread of its own and its own tiles of
+    ``tile_rows / workers`` pairs (the plan's tile is one cache-sized share per thread), so
+    the tile's small products and elementwise passes need no barrier between cores; the
+    shares' sums are added in share order, so the result does not depend on the threads'
+    timing. Returns the loss, the sums of Q and Q^2, and the gradients
     ``[ga, gw1, g_beta, *gp]``.
     """
-    n_frames, n_actions = a.shape[0], u.shape[0]
+    n_frames = a.shape[0]
+    w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
+    c = u @ w1u  # [A, H1]
+    # The offsets with a column of ones: one product per tile gives dL/d(w1 gt^T) and the
+    # frame's dL/da together.
+    u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], 1)
+    if workers is None:
+        workers = torch.get_num_threads() if a.device.type == "cpu" else 1
+    k = max(1, min(int(workers), n_frames))
+    shares = [slice(i * n_frames // k, (i + 1) * n_frames // k) for i in range(k)]
+
+    rows = max(1, tile_rows // k)
+
+    def run(fs: slice) -> tuple[Any, ...]:
+        return _online_frames(a[fs], u1, c, actions[fs], beta, log_pi0, params, rows, need_grad)
+
+    if k == 1:
+        outs = [run(shares[0])]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        threads = torch.get_num_threads()
+
+        def run_alone(fs: slice) -> tuple[Any, ...]:
+            torch.set_num_threads(1)  # this thread's own OpenMP team and MKL setting
+            return run(fs)
+
+        try:
+            with ThreadPoolExecutor(k - 1) as pool:
+                futures = [pool.submit(run_alone, fs) for fs in shares[1:]]
+                first = run_alone(shares[0])
+                outs = [first, *(f.result() for f in futures)]
+        finally:
+            torch.set_num_threads(threads)
+    loss, q_sum, q2_sum, _, gw1, g_beta, _ = outs[0]
+    for o in outs[1:]:
+        loss, q_sum, q2_sum = loss + o[0], q_sum + o[1], q2_sum + o[2]
+        gw1, g_beta = gw1 + o[4], g_beta + o[5]
+    ga = torch.cat([o[3] for o in outs]) if k > 1 else outs[0][3]
+    gp = [sum(ps[1:], ps[0]) for ps in zip(*(o[6] for o in outs), strict=True)]
+    gw1 = gw1[:, :-1]
+    if gt is not None:
+        gw1 = gw1 @ gt  # back to [H1, d]
+    return loss, q_sum, q2_sum, [ga, gw1, g_beta, *gp]
+
+
+def _online_frames(
+    a: torch.Tensor,
+    u1: torch.Tensor,
+    c: torch.Tensor,
+    actions: torch.Tensor,
+    beta: torch.Tensor,
+    log_pi0: torch.Tensor | None,
+    params: Sequence[torch.Tensor],
+    tile_rows: int,
+    need_grad: bool,
+) -> tuple[Any, ...]:
+    """``_online_tanh_nll`` over one share of frames, with ``u1 = [u, 1]`` and ``c [A, H1]``.
+
+    Returns the loss, the sums of Q and Q^2, ``ga``, ``dL/d(w1 gt^T)`` with a spare last
+    column (``[H1, m + 1]``, the product with the ones of ``u1``), ``g_beta`` and ``gp``.
+    """
+    n_frames, n_actions = a.shape[0], c.shape[0]
     n_tiles = -(-n_actions // max(1, tile_rows))
     af = -(-n_actions // n_tiles)  # even tiles: no short last tile
     tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
@@ -693,17 +765,16 @@ def _online_tanh_nll(
     widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
     hs_buf = [a.new_empty(af, w) for w in widths]
     bufs = [a.new_empty(af * max(widths)) for _ in range(2)]
-    w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
-    c = u @ w1u  # [A, H1]
-    gw1 = a.new_zeros(w1u.shape[1], u.shape[1])  # dL/d(w1 gt^T), [H1, m]
+    gw1 = a.new_zeros(c.shape[1], u1.shape[1])  # dL/d(w1 gt^T) and a spare column, [H1, m+1]
     q = a.new_empty(n_actions)  # one frame's Q
     s = a.new_empty(n_actions)  # and its logits b q + log pi0
     ga = torch.zeros_like(a)
-    # One frame's softmax-weighted gradients, in one flat buffer so that a rescale is one op.
-    sizes = [p.numel() for p in params] + [a.shape[1], gw1.numel()]
+    # One frame's softmax-weighted gradients, in one flat buffer so that a rescale is one op;
+    # the last block is [dL/d(w1 gt^T), dL/da] for the frame.
+    sizes = [p.numel() for p in params] + [gw1.numel()]
     acc_flat = a.new_zeros(sum(sizes))
-    acc = [v.view_as(p) for v, p in zip(acc_flat.split(sizes), [*params, a[0], gw1], strict=True)]
-    acc_p, acc_a, acc_w1 = acc[: len(params)], acc[-2], acc[-1]
+    acc = [v.view_as(p) for v, p in zip(acc_flat.split(sizes), [*params, gw1], strict=True)]
+    acc_p, acc_w1 = acc[: len(params)], acc[-1]
     gp_flat = a.new_zeros(sum(sizes[: len(params)]))
     gp = [v.view_as(p) for v, p in zip(gp_flat.split(sizes[: len(params)]), params, strict=True)]
     loss, q_sum, g_beta = a.new_zeros(()), a.new_zeros(()), torch.zeros_like(beta)
@@ -728,8 +799,7 @@ def _online_tanh_nll(
                 m = m_new
                 g = torch.sub(s_t, m).exp_().mul_(beta)  # b exp(s - m), unnormalised
                 gz1 = _tanh_tile_grads(g, hs, params, bufs, acc_p)
-                acc_a += gz1.sum(0)
-                acc_w1.addmm_(gz1.T, u[as_])
+                acc_w1.addmm_(gz1.T, u1[as_])
             taken = actions[f]
             if need_grad:
                 e = torch.sub(s, m).exp_()  # under the final m
@@ -737,7 +807,7 @@ def _online_tanh_nll(
                 inv = 1.0 / z
                 loss += m + z.log() - s[taken]
                 gp_flat.add_(acc_flat[: gp_flat.numel()] * inv)
-                ga[f] += acc_a * inv
+                ga[f] += acc_w1[:, -1] * inv
                 gw1.add_(acc_w1 * inv)
                 # d/db of eq. 11: E_p[q_t] - q[t, a_t].
                 g_beta += torch.dot(e, q) * inv - q[taken]
@@ -756,10 +826,8 @@ def _online_tanh_nll(
                 g = (-beta).expand(fs.stop - fs.start).contiguous()
                 gz1 = _tanh_tile_grads(g, hs, params, bufs, gp)
                 ga[fs] += gz1
-                gw1.addmm_(gz1.T, u[actions[fs]])
-    if gt is not None:
-        gw1 = gw1 @ gt  # back to [H1, d]
-    return loss, q_sum, q2_sum, [ga, gw1, g_beta, *gp]
+                gw1.addmm_(gz1.T, u1[actions[fs]])
+    return loss, q_sum, q2_sum, ga, gw1, g_beta, gp
 
 
 def _offset_factors(mdp: Any, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
