@@ -698,9 +698,10 @@ def _online_tanh_nll(
     n_frames = a.shape[0]
     w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
     c = u @ w1u  # [A, H1]
-    # The offsets with a column of ones: one product per tile gives dL/d(w1 gt^T) and the
-    # frame's dL/da together.
-    u1 = torch.cat([u, u.new_ones(u.shape[0], 1)], 1)
+    # The offsets with a row of ones, action-major: one product per tile gives
+    # dL/d(w1 gt^T) and the frame's dL/da together, and ``[m + 1, n] @ [n, H1]`` runs about
+    # three times as fast as ``[H1, n] @ [n, m + 1]`` at these shapes.
+    u1t = torch.cat([u.T, u.new_ones(1, u.shape[0])]).contiguous()  # [m + 1, A]
     if workers is None:
         workers = torch.get_num_threads() if a.device.type == "cpu" else 1
     k = max(1, min(int(workers), n_frames))
@@ -709,7 +710,7 @@ def _online_tanh_nll(
     rows = max(1, tile_rows // k)
 
     def run(fs: slice) -> tuple[Any, ...]:
-        return _online_frames(a[fs], u1, c, actions[fs], beta, log_pi0, params, rows, need_grad)
+        return _online_frames(a[fs], u1t, c, actions[fs], beta, log_pi0, params, rows, need_grad)
 
     if k == 1:
         outs = [run(shares[0])]
@@ -735,7 +736,7 @@ def _online_tanh_nll(
         gw1, g_beta = gw1 + o[4], g_beta + o[5]
     ga = torch.cat([o[3] for o in outs]) if k > 1 else outs[0][3]
     gp = [sum(ps[1:], ps[0]) for ps in zip(*(o[6] for o in outs), strict=True)]
-    gw1 = gw1[:, :-1]
+    gw1 = gw1[:-1].T  # [H1, m]
     if gt is not None:
         gw1 = gw1 @ gt  # back to [H1, d]
     return loss, q_sum, q2_sum, [ga, gw1, g_beta, *gp]
@@ -743,7 +744,7 @@ def _online_tanh_nll(
 
 def _online_frames(
     a: torch.Tensor,
-    u1: torch.Tensor,
+    u1t: torch.Tensor,
     c: torch.Tensor,
     actions: torch.Tensor,
     beta: torch.Tensor,
@@ -752,10 +753,11 @@ def _online_frames(
     tile_rows: int,
     need_grad: bool,
 ) -> tuple[Any, ...]:
-    """``_online_tanh_nll`` over one share of frames, with ``u1 = [u, 1]`` and ``c [A, H1]``.
+    """``_online_tanh_nll`` over one share of frames, with ``u1t = [u, 1]^T [m + 1, A]`` and
+    ``c [A, H1]``.
 
-    Returns the loss, the sums of Q and Q^2, ``ga``, ``dL/d(w1 gt^T)`` with a spare last
-    column (``[H1, m + 1]``, the product with the ones of ``u1``), ``g_beta`` and ``gp``.
+    Returns the loss, the sums of Q and Q^2, ``ga``, ``(dL/d(w1 gt^T))^T`` with a spare last
+    row (``[m + 1, H1]``, the product with the ones of ``u1t``), ``g_beta`` and ``gp``.
     """
     n_frames, n_actions = a.shape[0], c.shape[0]
     n_tiles = -(-n_actions // max(1, tile_rows))
@@ -765,12 +767,13 @@ def _online_frames(
     widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
     hs_buf = [a.new_empty(af, w) for w in widths]
     bufs = [a.new_empty(af * max(widths)) for _ in range(2)]
-    gw1 = a.new_zeros(c.shape[1], u1.shape[1])  # dL/d(w1 gt^T) and a spare column, [H1, m+1]
+    tile_hs = [[h[: t.stop - t.start] for h in hs_buf] for t in tiles]
+    gw1 = a.new_zeros(u1t.shape[0], c.shape[1])  # (dL/d(w1 gt^T))^T and a spare row
     q = a.new_empty(n_actions)  # one frame's Q
     s = a.new_empty(n_actions)  # and its logits b q + log pi0
     ga = torch.zeros_like(a)
     # One frame's softmax-weighted gradients, in one flat buffer so that a rescale is one op;
-    # the last block is [dL/d(w1 gt^T), dL/da] for the frame.
+    # the last block is [dL/d(w1 gt^T), dL/da]^T for the frame.
     sizes = [p.numel() for p in params] + [gw1.numel()]
     acc_flat = a.new_zeros(sum(sizes))
     acc = [v.view_as(p) for v, p in zip(acc_flat.split(sizes), [*params, gw1], strict=True)]
@@ -779,13 +782,11 @@ def _online_frames(
     gp = [v.view_as(p) for v, p in zip(gp_flat.split(sizes[: len(params)]), params, strict=True)]
     loss, q_sum, g_beta = a.new_zeros(()), a.new_zeros(()), torch.zeros_like(beta)
     q2_sum = a.new_zeros((), dtype=torch.float64)
-    neg_inf = a.new_full((), -math.inf)
     with torch.no_grad():
         for f in range(n_frames):
-            m = neg_inf
+            m = -math.inf  # a Python number: the max is one item per tile, no tensor ops
             acc_flat.zero_()
-            for as_ in tiles:
-                hs = [h[: as_.stop - as_.start] for h in hs_buf]
+            for as_, hs in zip(tiles, tile_hs, strict=True):
                 torch.add(a[f], c[as_], out=hs[0])
                 h_last = _tanh_layers(hs[0], hs, params)
                 torch.addmv(params[-1], h_last, params[-2][0], out=q[as_])
@@ -794,21 +795,23 @@ def _online_frames(
                 s_t = torch.mul(q[as_], beta, out=s[as_])
                 if log_pi0 is not None:
                     s_t += log_pi0[as_]
-                m_new = torch.maximum(m, s_t.max())
-                acc_flat.mul_(torch.exp(m - m_new))  # exp(-inf) = 0 on the first tile
-                m = m_new
+                m_t = float(s_t.max())
+                if not m_t <= m:  # a new maximum (or NaN, which then propagates)
+                    if m > -math.inf:  # the first tile's accumulators are still zero
+                        acc_flat.mul_(math.exp(m - m_t))
+                    m = m_t
                 g = torch.sub(s_t, m).exp_().mul_(beta)  # b exp(s - m), unnormalised
                 gz1 = _tanh_tile_grads(g, hs, params, bufs, acc_p)
-                acc_w1.addmm_(gz1.T, u1[as_])
+                acc_w1.addmm_(u1t[:, as_], gz1)
             taken = actions[f]
             if need_grad:
                 e = torch.sub(s, m).exp_()  # under the final m
-                z = e.sum()
+                z = float(e.sum())
                 inv = 1.0 / z
-                loss += m + z.log() - s[taken]
-                gp_flat.add_(acc_flat[: gp_flat.numel()] * inv)
-                ga[f] += acc_w1[:, -1] * inv
-                gw1.add_(acc_w1 * inv)
+                loss += m + math.log(z) - s[taken]
+                gp_flat.add_(acc_flat[: gp_flat.numel()], alpha=inv)
+                ga[f].add_(acc_w1[-1], alpha=inv)
+                gw1.add_(acc_w1, alpha=inv)
                 # d/db of eq. 11: E_p[q_t] - q[t, a_t].
                 g_beta += torch.dot(e, q) * inv - q[taken]
             else:
@@ -826,7 +829,7 @@ def _online_frames(
                 g = (-beta).expand(fs.stop - fs.start).contiguous()
                 gz1 = _tanh_tile_grads(g, hs, params, bufs, gp)
                 ga[fs] += gz1
-                gw1.addmm_(gz1.T, u1[actions[fs]])
+                gw1.addmm_(u1t[:, actions[fs]], gz1)
     return loss, q_sum, q2_sum, ga, gw1, g_beta, gp
 
 
