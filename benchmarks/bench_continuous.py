@@ -8,7 +8,9 @@ for each way of computing it:
 - ``fused``: the factored first layer with the likelihood fused into the tile loop (the
   default of ``fit_irl_continuous``); where a frame's actions span several tiles (10 000
   actions in CPU tiles) each tile is forwarded and backpropagated at once against the
-  online softmax's running maximum, so no ``[A, H]`` activations are kept per frame;
+  online softmax's running maximum, so no ``[A, H]`` activations are kept per frame, and
+  with ``--threads n`` the frames are cut into ``n`` shares, each on a thread of its own
+  with one intra-op thread;
 - ``recompute``: the factored first layer under autograd, tiles recomputed in the backward
   pass (``continuous_q`` with any loss);
 - ``factored-autograd``: the factored first layer with plain autograd over ``[B, A, H]``
@@ -20,6 +22,11 @@ action) pair still costs three products through each later hidden layer (forward
 gradient, weight gradient: ``6 h_i h_{i+1}`` FLOPs per pair), priced at this process's own
 float32 matmul rate on tiles of that shape, spread over ``--threads`` cores; ``x floor`` is
 the epoch's wall time over that floor (the CPU-second columns count every thread).
+
+``--profile`` adds, per mode, where one step's time goes at one thread (torch.profiler,
+each op's own time): the products (``mm``/``addmm``/``addmv``), tanh and its derivative,
+the other elementwise and reduction ops, and the rest (Python and dispatch: the step's
+time outside any op), as shares of the step.
 
 ``--omp-wait-policy passive`` sets ``OMP_WAIT_POLICY`` for the timed processes: with two
 intra-op threads on cores that other processes share, spinning threads wait on a
@@ -142,6 +149,7 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
             continuous_q(model, x[i : i + plan.chunk_frames], materialise=mode == "materialised")
         fwd = time.process_time() - c0
     peak = _rss_mb("VmHWM")
+    split = _profile_split(once) if args.profile else None
     floor = _matmul_floor(args.hidden, plan.tile_rows, args.epoch_frames * args.actions)
     # The floor on this many cores, perfectly parallel: what the wall time is held to.
     floor["floor_wall_seconds"] = floor["floor_seconds"] / torch.get_num_threads()
@@ -165,8 +173,40 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
         "rss_peak_mb": peak,
         "rss_peak_increment_mb": peak - base if peak_reset else None,
         "peak_reset": peak_reset,
+        "profile_split": split,
         **floor,
     }
+
+
+_PRODUCTS = ("aten::mm", "aten::addmm", "aten::addmm_", "aten::addmv", "aten::addmv_", "aten::bmm")
+_TANH = ("aten::tanh", "aten::tanh_", "aten::tanh_backward")
+
+
+def _profile_split(step: Any) -> dict[str, float]:
+    """Shares of one ``step`` at one thread: products, tanh, other ops, Python/dispatch."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        step()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()  # the step alone, not the profiler's start and stop
+            step()
+            total_us = (time.perf_counter() - t0) * 1e6
+    finally:
+        torch.set_num_threads(threads)
+    parts = {"products": 0.0, "tanh": 0.0, "other_ops": 0.0}
+    for ev in prof.key_averages():
+        if not ev.key.startswith("aten::"):
+            continue
+        part = "products" if ev.key in _PRODUCTS else "tanh" if ev.key in _TANH else "other_ops"
+        parts[part] += ev.self_cpu_time_total
+    ops_us = sum(parts.values())
+    split = {k: v / total_us for k, v in parts.items()}
+    split["python_dispatch"] = max(0.0, 1.0 - ops_us / total_us)
+    return split
 
 
 def _matmul_floor(hidden: tuple[int, ...], rows: int, epoch_pairs: int) -> dict[str, float]:
@@ -212,7 +252,7 @@ def _run_child(args: argparse.Namespace, mode: str) -> dict[str, Any] | None:
         "--threads": args.threads,
         "--autograd-chunk": args.autograd_chunk,
     }
-    cmd = [sys.executable, __file__, "--child", mode]
+    cmd = [sys.executable, __file__, "--child", mode] + (["--profile"] if args.profile else [])
     for k, v in flags.items():
         cmd += [k, str(v)]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
@@ -265,6 +305,11 @@ def main() -> None:
         help="OMP_WAIT_POLICY of the timed processes (default: this environment's); "
         "passive keeps two threads from spinning on each other where other work shares "
         "the cores",
+    )
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print where one step's time goes at one thread (torch.profiler)",
     )
     p.add_argument("--out", type=Path, default=Path("runs/bench_continuous.json"))
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -320,6 +365,10 @@ def main() -> None:
             f"{'n/a' if inc is None else f'{inc:.0f}':>7s} "
             f"{'n/a' if sp is None else f'{sp:.2f}x':>7s}"
         )
+    for r in records:
+        if r.get("profile_split"):
+            shares = ", ".join(f"{k} {v:.0%}" for k, v in r["profile_split"].items())
+            print(f"{r['mode']}: one step at one thread: {shares}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "records": records,
