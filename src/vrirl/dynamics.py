@@ -31,6 +31,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -715,8 +716,6 @@ def _online_tanh_nll(
     if k == 1:
         outs = [run(shares[0])]
     else:
-        from concurrent.futures import ThreadPoolExecutor
-
         threads = torch.get_num_threads()
 
         def run_alone(fs: slice) -> tuple[Any, ...]:
