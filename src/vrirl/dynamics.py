@@ -349,12 +349,43 @@ def _factored_forward(
 ) -> torch.Tensor:
     n_frames, n_actions = a.shape[0], c.shape[0]
     q = a.new_empty(n_frames, n_actions)
+    if act is _tanh_:
+        return _tanh_forward(a, c, params, tile_rows, q)
     with torch.no_grad():
         for fs, as_ in _tile_bounds(n_frames, n_actions, tile_rows):
             z1 = torch.add(a[fs, None, :], c[None, as_, :])
             shape = z1.shape[:2]
             q_t, _ = _rest_forward(z1.view(-1, z1.shape[-1]), params, act)
             q[fs, as_] = q_t.view(shape)
+    return q
+
+
+def _tanh_forward(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    params: Sequence[torch.Tensor],
+    tile_rows: int,
+    q: torch.Tensor,
+) -> torch.Tensor:
+    """``_factored_forward`` for tanh networks into ``q [B, A]``: each tile's layers in
+    buffers allocated once (``_tanh_layers``), Q written in place where the tile holds
+    whole frames (the evaluation's case: no allocation and no copy per tile)."""
+    n_frames, n_actions = a.shape[0], c.shape[0]
+    rows = min(tile_rows, n_frames * n_actions)
+    af = min(n_actions, tile_rows)
+    widths = [a.shape[1], *(params[2 * k].shape[0] for k in range(len(params) // 2 - 1))]
+    hs_buf = [a.new_empty(max(rows, af), w) for w in widths]
+    w_out, b_out = params[-2][0], params[-1]
+    with torch.no_grad():
+        for fs, as_ in _tile_bounds(n_frames, n_actions, tile_rows):
+            nf, na = fs.stop - fs.start, as_.stop - as_.start
+            hs = [h[: nf * na] for h in hs_buf]
+            torch.add(a[fs, None, :], c[None, as_, :], out=hs[0].view(nf, na, -1))
+            h_last = _tanh_layers(hs[0], hs, params)
+            if na == n_actions:
+                torch.addmv(b_out, h_last, w_out, out=q[fs].view(-1))
+            else:
+                q[fs, as_] = torch.addmv(b_out, h_last, w_out).view(nf, na)
     return q
 
 
@@ -522,6 +553,8 @@ def _fused_tanh_nll(
     keeps no ``[A, H]`` block.
     """
     n_frames, n_actions = a.shape[0], c.shape[0]
+    if n_actions <= tile_rows:
+        return _kept_tanh_nll(a, c, actions, beta, log_pi0, params, tile_rows, need_grad)
     bf = max(1, tile_rows // n_actions)  # frames per block
     af = n_actions if bf > 1 else min(n_actions, tile_rows)  # actions per tile
     n_hidden = len(params) // 2 - 1
@@ -574,6 +607,74 @@ def _fused_tanh_nll(
                 ga[fs] += gz1.sum(1)
                 # One frame per block (many actions) is the common case: no reduction.
                 gc[as_] += gz1[0] if nf == 1 else gz1.sum(0)
+    return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
+
+
+def _kept_tanh_nll(
+    a: torch.Tensor,
+    c: torch.Tensor,
+    actions: torch.Tensor,
+    beta: torch.Tensor,
+    log_pi0: torch.Tensor | None,
+    params: Sequence[torch.Tensor],
+    tile_rows: int,
+    need_grad: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """``_fused_tanh_nll`` where a frame's actions fit one tile: blocks of whole frames.
+
+    A block of ``tile_rows // A`` frames is one ``[frames * A, H]`` tile: forwarded into
+    buffers allocated once, its softmax (eq. 9 against ``pi0``, ``reference_log_prob``)
+    gives ``dL/dQ = b (p - onehot(a_t))`` and the tile is backpropagated from its kept
+    outputs (``_tanh_tile_grads``) while it is in cache. Per block only what the backward
+    pass needs is computed; the loss, ``sum Q``, ``sum Q^2`` and b's gradient
+    ``sum_t (E_p[q_t] - q[t, a_t])`` come once per call from the ``[B, A]`` Q and
+    log-probabilities the blocks wrote, so the per-block work is a few large operations.
+    """
+    n_frames, n_actions = a.shape[0], c.shape[0]
+    bf = max(1, tile_rows // n_actions)  # frames per block
+    n_hidden = len(params) // 2 - 1
+    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    block = min(bf, n_frames) * n_actions
+    hs_buf = [a.new_empty(block, w) for w in widths]
+    bufs = [a.new_empty(block * max(widths)) for _ in range(2)]
+    q = a.new_empty(n_frames, n_actions)
+    logp = torch.empty_like(q)
+    ga, gc, g_beta = torch.zeros_like(a), torch.zeros_like(c), torch.zeros_like(beta)
+    gp = [torch.zeros_like(p) for p in params]
+    w_out, b_out = params[-2][0], params[-1]
+    # Each taken pair's place in its block's flat [frames * A] gradient (blocks start at
+    # multiples of bf), and -b for each, to subtract b onehot(a_t) in one indexed add.
+    where = (torch.arange(n_frames, device=a.device) % bf) * n_actions + actions
+    minus_b = (-beta).expand(min(bf, n_frames))
+    with torch.no_grad():
+        for i in range(0, n_frames, bf):
+            fs = slice(i, min(i + bf, n_frames))
+            nf = fs.stop - fs.start
+            hs = [h[: nf * n_actions] for h in hs_buf]
+            torch.add(a[fs, None, :], c[None], out=hs[0].view(nf, n_actions, -1))
+            h_last = _tanh_layers(hs[0], hs, params)
+            torch.addmv(b_out, h_last, w_out, out=q[fs].view(-1))
+            if not need_grad:
+                continue
+            lp = reference_log_prob(q[fs], beta, log_pi0)
+            logp[fs] = lp
+            g = lp.exp_().mul_(beta).view(-1)
+            g.index_put_((where[fs],), minus_b[:nf], accumulate=True)
+            gz1 = _tanh_tile_grads(g, hs, params, bufs, gp).view(nf, n_actions, -1)
+            torch.sum(gz1, 1, out=ga[fs])  # each frame lies in one block only
+            gc += gz1[0] if nf == 1 else gz1.sum(0)
+        if not need_grad:
+            logp = reference_log_prob(q, beta, log_pi0)
+        rows = torch.arange(n_frames, device=a.device)
+        q_taken = q[rows, actions]
+        loss = -logp[rows, actions].sum()
+        q_sum = q.sum()
+        # Q^2 in float64: Q's spread is a difference of two means.
+        q64 = q.double().view(-1)
+        q2_sum = torch.dot(q64, q64)
+        if need_grad:
+            # d/db of eq. 11: sum_t (E_p[q_t] - q[t, a_t]).
+            g_beta += torch.dot(logp.exp_().view(-1), q.view(-1)) - q_taken.sum()
     return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
 
 

@@ -496,6 +496,10 @@ class _Fits:
             return
         self.report(f"{desc}: fitting {len(todo)} models in {workers} processes")
         trials = list(self.by_name.values())
+        need = need or {}
+        # Longest first (each job's frame-passes, ``_cost``), so that no process is left
+        # with a long fit while the others idle at the end; the order changes no result.
+        todo.sort(key=lambda spec: -self._cost(spec, need.get(spec, [])))
         context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
         with ProcessPoolExecutor(
             min(workers, len(todo)),
@@ -503,7 +507,6 @@ class _Fits:
             initializer=_start_worker,
             initargs=(trials, self.cfg, self.evals),
         ) as pool:
-            need = need or {}
             jobs = {pool.submit(_fit_in_worker, spec, need.get(spec, [])): spec for spec in todo}
             for job in as_completed(jobs):
                 spec = jobs[job]
@@ -515,6 +518,19 @@ class _Fits:
                 self.kmeans_seconds += kmeans_seconds
                 self.step["done"] += self.cfg.surgical.epochs
                 self.report(f"{desc}: {len(self.models)} models fit")
+
+    def _cost(self, spec: FitSpec, scored: Sequence[str]) -> float:
+        """A fit job's work in frame-passes through f over every action: a training frame
+        costs about three (forward, and the backward's two products) per epoch, a
+        learning-curve frame one per evaluation, a scored frame one."""
+        epochs = self.cfg.surgical.epochs
+        evals = -(-epochs // max(1, self.cfg.eval_every_epochs)) + 1
+
+        def frames(names: Sequence[str]) -> int:
+            return sum(self.by_name[n].n_frames for n in dict.fromkeys(names))
+
+        curve = frames(self.evals.get(spec, ())) * evals
+        return 3.0 * epochs * frames(spec.train) + curve + frames(scored)
 
     def _fit(self, spec: FitSpec, desc: str) -> tuple[SurgicalModel, list[dict[str, Any]]]:
         scfg = self.cfg.surgical
