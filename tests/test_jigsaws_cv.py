@@ -22,6 +22,7 @@ user-out row averages one model per expert user). Then:
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import itertools
 from collections.abc import Sequence
@@ -342,3 +343,61 @@ def test_fits_in_worker_processes_equal_the_fits_in_this_one(trials):
         assert {n: r.fit for n, r in cv.test.items()} == {n: r.fit for n, r in other.test.items()}
         for g, rows in cv.train.items():
             assert [r.row for r in rows] == [r.row for r in other.train[g]]
+
+
+def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
+    """The worker pool receives the fit jobs in decreasing order of their work: 3 passes
+    per epoch over the training frames, one per evaluation over the learning curve's
+    frames, one over the scored frames (counted here from the rows each model scored), so
+    that no process is left with a long fit while the other idles; the plan's own order
+    is not that one."""
+    submitted: list[jig.FitSpec] = []
+
+    class InlinePool:
+        """Runs each job here, at submission, and records the order."""
+
+        def __init__(self, workers, mp_context, initializer, initargs):
+            initializer(*initargs)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, spec, names):
+            submitted.append(spec)
+            done: concurrent.futures.Future = concurrent.futures.Future()
+            done.set_result(fn(spec, names))
+            return done
+
+    monkeypatch.setattr(jig, "ProcessPoolExecutor", InlinePool)
+    epochs = 1
+    cfg = dataclasses.replace(_cfg(epochs=epochs), workers=2)
+    run = jig.run_task("Suturing", trials, cfg)
+    by_name = {t.name: t for t in trials}
+
+    def frames(names) -> int:
+        return sum(by_name[n].n_frames for n in set(names))
+
+    curve: dict[jig.FitSpec, set[str]] = {}
+    scored: dict[jig.FitSpec, set[str]] = {}
+    for cv in run.cv.values():
+        for n, r in cv.test.items():
+            for spec in r.specs():
+                curve.setdefault(spec, set()).add(n)
+                scored.setdefault(spec, set()).add(n)
+        for rows in cv.train.values():
+            for r in rows:
+                for spec in r.specs():
+                    scored.setdefault(spec, set()).add(r.row["trial"])
+
+    def cost(spec: jig.FitSpec) -> int:
+        passes = 3 * epochs * frames(spec.train) + (epochs + 1) * frames(curve.get(spec, ()))
+        return passes + frames(scored.get(spec, ()))
+
+    costs = [cost(s) for s in submitted]
+    assert len(submitted) == run.metrics["fits"] > 2
+    assert costs == sorted(costs, reverse=True) and len(set(costs)) > 2
+    plan = [cost(s) for s in jig._specs(jig._task_plans(trials, cfg, cfg.vocabulary))]
+    assert plan != sorted(plan, reverse=True)
