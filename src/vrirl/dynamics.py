@@ -544,8 +544,9 @@ def _fused_tanh_nll(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """``_fused_nll`` for tanh networks by hand, in preallocated buffers.
 
-    A block is as many whole frames as fit ``tile_rows`` (pairs), or one frame of many
-    actions; it goes through the network in tiles of at most ``tile_rows`` pairs whose
+    Where a frame's actions fit one tile, blocks of whole frames (``_kept_tanh_nll``).
+    Otherwise a block is one frame of many actions; it goes through the network in tiles
+    of at most ``tile_rows`` pairs whose
     hidden outputs are kept in the block's buffers (``[pairs, H]`` per layer), then the
     block's softmax gives ``dL/dQ`` and the same tiles are backpropagated from the kept
     outputs (``_tanh_tile_grads``). Where a frame's actions span several tiles and the
