@@ -357,3 +357,36 @@ def test_continuous_and_tabular_fits_hold_out_the_same_trajectories():
     for seed in range(5):
         t, h = _split(torch.arange(50).repeat_interleave(3), 0.2, seed)
         assert h.numel() == 30 and t.numel() == 120
+
+
+@pytest.mark.parametrize("tile_rows", [7, 23, 100])
+def test_fused_tanh_with_learned_offsets_equals_autograd(tile_rows):
+    """Offsets that carry a gradient (u learned) keep the fused tanh kernel on its kept
+    blocks, whether a frame's actions span several tiles (7 < A), fill one (23 = A) or a
+    tile holds several frames (100 > A): the loss and the gradients of f and of u equal
+    the materialised likelihood's under autograd (eq. 9, 11)."""
+    from vrirl.dynamics import factored_nll, materialised_q
+    from vrirl.equations import boltzmann_log_prob, taken_log_prob
+
+    x, a = torch.randn(13, D), torch.randint(A, (13,))
+    start = _model(_affine(2), (16, 8), "tanh").state_dict()
+    out = []
+    for fused in (True, False):
+        mdp = _affine(2)
+        mdp.u.requires_grad_(True)
+        model = _model(mdp, (16, 8), "tanh")
+        model.load_state_dict(start)
+        if fused:
+            loss, _ = factored_nll(model, x, a, 1.4, tile_rows=tile_rows)
+        else:
+            logp = boltzmann_log_prob(materialised_q(model, x), 1.4)
+            loss = -taken_log_prob(logp, a).sum()
+        loss.backward()
+        out.append((float(loss.detach()), _grads(model), mdp.u.grad.clone()))
+    (loss, grads, g_u), ref = out
+    assert loss == pytest.approx(ref[0], rel=1e-5)
+    assert g_u.abs().max() > 1e-3  # the offsets' gradient is not trivially zero
+    torch.testing.assert_close(g_u, ref[2], atol=1e-5, rtol=1e-4)
+    # The loss sums 13 frames; the output bias's gradient is 0 up to round-off.
+    for g, r in zip(grads, ref[1], strict=True):
+        torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)

@@ -546,69 +546,52 @@ def _fused_tanh_nll(
     """``_fused_nll`` for tanh networks by hand, in preallocated buffers.
 
     Where a frame's actions fit one tile, blocks of whole frames (``_kept_tanh_nll``).
-    Otherwise a block is one frame of many actions; it goes through the network in tiles
-    of at most ``tile_rows`` pairs whose
-    hidden outputs are kept in the block's buffers (``[pairs, H]`` per layer), then the
-    block's softmax gives ``dL/dQ`` and the same tiles are backpropagated from the kept
-    outputs (``_tanh_tile_grads``). Where a frame's actions span several tiles and the
-    offsets carry no gradient, ``factored_nll`` takes ``_online_tanh_nll`` instead, which
-    keeps no ``[A, H]`` block.
+    Otherwise a block is one frame: its actions go through the network in tiles of at
+    most ``tile_rows`` pairs whose hidden outputs are kept in the frame's buffers
+    (``[A, H]`` per layer), then the frame's softmax gives ``dL/dQ`` and the same tiles are
+    backpropagated from the kept outputs (``_tanh_tile_grads``). That is the path of
+    offsets that carry a gradient; without one, ``factored_nll`` takes
+    ``_online_tanh_nll`` instead, which keeps no ``[A, H]`` block.
     """
     n_frames, n_actions = a.shape[0], c.shape[0]
     if n_actions <= tile_rows:
         return _kept_tanh_nll(a, c, actions, beta, log_pi0, params, tile_rows, need_grad)
-    bf = max(1, tile_rows // n_actions)  # frames per block
-    af = n_actions if bf > 1 else min(n_actions, tile_rows)  # actions per tile
+    tiles = [slice(j, min(j + tile_rows, n_actions)) for j in range(0, n_actions, tile_rows)]
     n_hidden = len(params) // 2 - 1
     widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
-    block = min(bf, n_frames) * n_actions
-    hs_buf = [a.new_empty(block, w) for w in widths]
-    bufs = [a.new_empty(min(block, bf * af) * max(widths)) for _ in range(2)]
-    q_blk = a.new_empty(block)
-    # Q^2 is summed in float64 across blocks: Q's spread is a difference of two means.
+    hs_frame = [a.new_empty(n_actions, w) for w in widths]
+    tile_hs = [[h[as_] for h in hs_frame] for as_ in tiles]
+    bufs = [a.new_empty(tile_rows * max(widths)) for _ in range(2)]
+    q = a.new_empty(1, n_actions)  # one frame's Q
+    # Q^2 is summed in float64 across frames: Q's spread is a difference of two means.
     loss, q_sum, q2_sum = a.new_zeros(()), a.new_zeros(()), a.new_zeros((), dtype=torch.float64)
     ga, gc, g_beta = torch.zeros_like(a), torch.zeros_like(c), torch.zeros_like(beta)
     gp = [torch.zeros_like(p) for p in params]
     w_out, b_out = params[-2][0], params[-1]
     with torch.no_grad():
-        for i in range(0, n_frames, bf):
-            fs = slice(i, min(i + bf, n_frames))
-            nf = fs.stop - fs.start
-            n_rows = nf * n_actions
-            tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
-            # Forward: each tile's hidden outputs into the block's buffers, Q into q_blk.
-            for as_ in tiles:
-                rows = as_ if nf == 1 else slice(0, n_rows)
-                hs = [h[rows] for h in hs_buf]
-                torch.add(a[fs, None, :], c[None, as_, :], out=hs[0].view(nf, -1, hs[0].shape[1]))
+        for f in range(n_frames):
+            # Forward: each tile's hidden outputs into the frame's buffers, Q into q.
+            for as_, hs in zip(tiles, tile_hs, strict=True):
+                torch.add(a[f], c[as_], out=hs[0])
                 # Q while the tile's last hidden output is still in cache.
-                torch.addmv(b_out, _tanh_layers(hs[0], hs, params), w_out, out=q_blk[rows])
-            q_flat = q_blk[:n_rows]
-            q = q_flat.view(nf, n_actions)
-            logp = reference_log_prob(q, beta, log_pi0)
-            rows_idx = torch.arange(nf, device=a.device)
-            taken = actions[fs]
-            loss -= logp[rows_idx, taken].sum()
+                torch.addmv(b_out, _tanh_layers(hs[0], hs, params), w_out, out=q[0, as_])
+            logp = reference_log_prob(q, beta, log_pi0)[0]
+            taken = int(actions[f])
+            loss -= logp[taken]
             q_sum += q.sum()
-            q2_sum += torch.dot(q_flat, q_flat)
+            q2_sum += torch.dot(q[0], q[0])
             if not need_grad:
                 continue
             p = logp.exp_()
-            q_taken = q[rows_idx, taken]
-            # d/db of eq. 11: sum_t (E_p[q_t] - q[t, a_t]).
-            g_beta += torch.dot(p.view(-1), q_flat) - q_taken.sum()
+            # d/db of eq. 11: E_p[q_t] - q[t, a_t].
+            g_beta += torch.dot(p, q[0]) - q[0, taken]
             gq = p.mul_(beta)
-            gq[rows_idx, taken] -= beta
-            gq_flat = gq.view(-1)
+            gq[taken] -= beta
             # Backward, tile by tile, from the kept outputs.
-            for as_ in tiles:
-                rows = as_ if nf == 1 else slice(0, n_rows)
-                hs = [h[rows] for h in hs_buf]
-                gz1 = _tanh_tile_grads(gq_flat[rows], hs, params, bufs, gp)
-                gz1 = gz1.view(nf, -1, gz1.shape[1])
-                ga[fs] += gz1.sum(1)
-                # One frame per block (many actions) is the common case: no reduction.
-                gc[as_] += gz1[0] if nf == 1 else gz1.sum(0)
+            for as_, hs in zip(tiles, tile_hs, strict=True):
+                gz1 = _tanh_tile_grads(gq[as_], hs, params, bufs, gp)
+                ga[f] += gz1.sum(0)
+                gc[as_] += gz1
     return loss, q_sum, q2_sum, [ga, gc, g_beta, *gp]
 
 
