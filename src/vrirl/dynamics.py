@@ -220,6 +220,13 @@ def _widths(model: Any) -> list[int]:
     return [m.out_features for m in model.f_net.layers if isinstance(m, nn.Linear)]
 
 
+def _hidden_widths(a: torch.Tensor, params: Sequence[torch.Tensor]) -> list[int]:
+    """The widths of the hidden outputs a tile keeps: the first layer's (``a [B, H1]``),
+    then each later hidden layer's (``params``: the layers after the first, weights and
+    biases in turn, the output layer last)."""
+    return [a.shape[1], *(params[2 * k].shape[0] for k in range(len(params) // 2 - 1))]
+
+
 def memory_plan(
     model: Any,
     max_memory_mb: float | None = None,
@@ -374,7 +381,7 @@ def _tanh_forward(
     n_frames, n_actions = a.shape[0], c.shape[0]
     rows = min(tile_rows, n_frames * n_actions)
     af = min(n_actions, tile_rows)
-    widths = [a.shape[1], *(params[2 * k].shape[0] for k in range(len(params) // 2 - 1))]
+    widths = _hidden_widths(a, params)
     hs_buf = [a.new_empty(max(rows, af), w) for w in widths]
     w_out, b_out = params[-2][0], params[-1]
     with torch.no_grad():
@@ -402,7 +409,7 @@ def _tanh_backward(
     ga, gc = torch.zeros_like(a), torch.zeros_like(c)
     gp = [torch.zeros_like(p) for p in params]
     rows = min(tile_rows, a.shape[0] * c.shape[0])
-    widths = [a.shape[1], *(params[2 * k].shape[0] for k in range(len(params) // 2 - 1))]
+    widths = _hidden_widths(a, params)
     bufs = [a.new_empty(rows * max(widths)) for _ in range(2)]
     with torch.no_grad():
         for fs, as_ in _tile_bounds(a.shape[0], c.shape[0], tile_rows):
@@ -557,8 +564,7 @@ def _fused_tanh_nll(
     if n_actions <= tile_rows:
         return _kept_tanh_nll(a, c, actions, beta, log_pi0, params, tile_rows, need_grad)
     tiles = [slice(j, min(j + tile_rows, n_actions)) for j in range(0, n_actions, tile_rows)]
-    n_hidden = len(params) // 2 - 1
-    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    widths = _hidden_widths(a, params)
     hs_frame = [a.new_empty(n_actions, w) for w in widths]
     tile_hs = [[h[as_] for h in hs_frame] for as_ in tiles]
     bufs = [a.new_empty(tile_rows * max(widths)) for _ in range(2)]
@@ -617,8 +623,7 @@ def _kept_tanh_nll(
     """
     n_frames, n_actions = a.shape[0], c.shape[0]
     bf = max(1, tile_rows // n_actions)  # frames per block
-    n_hidden = len(params) // 2 - 1
-    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    widths = _hidden_widths(a, params)
     block = min(bf, n_frames) * n_actions
     hs_buf = [a.new_empty(block, w) for w in widths]
     bufs = [a.new_empty(block * max(widths)) for _ in range(2)]
@@ -847,8 +852,7 @@ def _online_frames(
     n_tiles = -(-n_actions // max(1, tile_rows))
     af = -(-n_actions // n_tiles)  # even tiles: no short last tile
     tiles = [slice(j, min(j + af, n_actions)) for j in range(0, n_actions, af)]
-    n_hidden = len(params) // 2 - 1
-    widths = [a.shape[1]] + [params[2 * k].shape[0] for k in range(n_hidden)]
+    widths = _hidden_widths(a, params)
     hs_buf = [a.new_empty(af, w) for w in widths]
     bufs = [a.new_empty(af * max(widths)) for _ in range(2)]
     tile_hs = [[h[: t.stop - t.start] for h in hs_buf] for t in tiles]
