@@ -20,13 +20,15 @@ from vrirl.dynamics import StepModel
 from vrirl.envs.grid import ObjectGrid
 from vrirl.equations import (
     boltzmann_log_prob,
+    counts_nll,
     frequency_log_prob,
     rationality_mle,
     reference_log_prob,
+    softmax_counts_nll,
 )
 from vrirl.fit import fit_irl_continuous
 from vrirl.fit.continuous import _split
-from vrirl.motion import Reference, get_motion
+from vrirl.motion import Boltzmann, Reference, counts_nll_of, get_motion
 
 
 def test_reference_log_prob_by_hand():
@@ -155,3 +157,58 @@ def test_continuous_fit_reads_pi0_from_the_training_frames_only():
     torch.testing.assert_close(res.motion.log_pi0, want)
     every = frequency_log_prob(torch.bincount(a, minlength=2)).float()
     assert not torch.allclose(res.motion.log_pi0, every)
+
+
+def _composed(q, counts, n, beta, log_pi0):
+    return counts_nll(reference_log_prob(q, beta, log_pi0), counts, n), q.mean()
+
+
+@pytest.mark.parametrize("pi0_shape", [None, "actions", "rows"])
+@pytest.mark.parametrize("learn_beta", [False, True])
+def test_softmax_counts_nll_matches_the_composition_and_its_gradients(pi0_shape, learn_beta):
+    # The closed-form backward against autograd through log_softmax, in double precision:
+    # Q's, b's and pi0's gradients, through both outputs (the centre term weights the mean).
+    gen = torch.Generator().manual_seed(3)
+    q = torch.randn(7, 5, generator=gen, dtype=torch.float64)
+    counts = torch.randint(0, 4, (7, 5), generator=gen).double()
+    counts[2] = 0  # a state without demonstrations
+    shapes = {None: None, "actions": (5,), "rows": (7, 5)}
+    pi0 = None
+    if pi0_shape is not None:
+        pi0 = torch.randn(shapes[pi0_shape], generator=gen, dtype=torch.float64)
+        pi0 = pi0.log_softmax(-1).requires_grad_()
+    inputs = [q.requires_grad_()] + ([pi0] if pi0 is not None else [])
+    beta = torch.tensor(1.7, dtype=torch.float64, requires_grad=True) if learn_beta else 1.7
+    if learn_beta:
+        inputs.append(beta)
+    got = softmax_counts_nll(q, counts, 11.0, beta, pi0)
+    want = _composed(q, counts, 11.0, beta, pi0)
+    torch.testing.assert_close(got, want)
+    grads = [torch.autograd.grad(out[0] + 0.3 * out[1].square(), inputs) for out in (got, want)]
+    for g, w in zip(*grads, strict=True):
+        torch.testing.assert_close(g, w)
+    b = torch.tensor(1.7, dtype=torch.float64, requires_grad=learn_beta)
+    assert torch.autograd.gradcheck(
+        lambda q, b: softmax_counts_nll(q, counts, 11.0, b, pi0), (q, b)
+    )
+
+
+def test_counts_nll_of_by_hand_and_for_a_plug_in_model():
+    # Two actions, Q = [0, log 3] at b = 1: P = [1/4, 3/4]; counts [1, 2] over n = 3 pairs.
+    q = torch.tensor([[0.0, math.log(3.0)]])
+    counts = torch.tensor([[1.0, 2.0]])
+    expected = -(math.log(0.25) + 2 * math.log(0.75)) / 3
+    nll, mean = counts_nll_of(Boltzmann(1.0), q, counts, 3)
+    assert nll.item() == pytest.approx(expected, rel=1e-6)
+    assert mean.item() == pytest.approx(math.log(3.0) / 2, rel=1e-6)
+
+    class Plugin:  # a motion model without softmax_logits: log_prob composed with eq. 11
+        backup = None
+
+        def log_prob(self, q):
+            return torch.log_softmax(q, -1)
+
+    nll, _ = counts_nll_of(Plugin(), q, counts, 3)
+    assert nll.item() == pytest.approx(expected, rel=1e-6)
+    with pytest.raises(ValueError, match="pi0 has 3"):
+        counts_nll_of(Reference(1.0, log_pi0=torch.zeros(3)), q, counts, 3)

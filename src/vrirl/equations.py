@@ -45,6 +45,7 @@ __all__ = [
     "rationality_nll",
     "reference_log_prob",
     "reward_from_f",
+    "softmax_counts_nll",
     "taken_log_prob",
 ]
 
@@ -256,6 +257,67 @@ def counts_nll(log_prob: torch.Tensor, counts: torch.Tensor, n: int | float) -> 
     one term per visited (state, action) instead of one per pair.
     """
     return -(counts * log_prob).sum() / n
+
+
+class _SoftmaxCountsNLL(torch.autograd.Function):
+    """``softmax_counts_nll``'s forward and its closed-form backward (the docstring there)."""
+
+    @staticmethod
+    def forward(ctx, q, beta, log_pi0, counts, n):  # type: ignore[override]
+        logits = q * beta
+        if log_pi0 is not None:
+            logits = logits + log_pi0.to(logits.dtype)
+        log_p = torch.log_softmax(logits, dim=-1)
+        ctx.save_for_backward(q, beta, log_pi0, counts, log_p)
+        ctx.n = n
+        nll = -torch.dot(counts.reshape(-1), log_p.reshape(-1)) / n
+        return nll, q.mean()
+
+    @staticmethod
+    def backward(ctx, g_nll, g_mean):  # type: ignore[override]
+        q, beta, log_pi0, counts, log_p = ctx.saved_tensors
+        need_q, need_beta, need_pi0 = ctx.needs_input_grad[:3]
+        c = g_nll / ctx.n
+        # d nll / d logits = c (n_s softmax - counts), n_s = sum_a counts[s, a]; the mean's
+        # gradient is the constant g_mean / (B A). b is folded into the per-row factor
+        # and the counts' scalar, so Q's gradient costs exp and two fused passes.
+        # Without b's or pi0's gradient, b goes into the scalars too (Q's needs no product).
+        scale = c if need_beta or need_pi0 else c * beta
+        rows = counts.sum(-1, keepdim=True) * scale
+        g = torch.exp(log_p).mul_(rows).addcmul_(counts, scale, value=-1)
+        g_q = g_beta = g_pi0 = None
+        if need_beta:
+            g_beta = torch.dot(g.reshape(-1), q.reshape(-1)).reshape(beta.shape)
+        if need_pi0:
+            g_pi0 = g.sum_to_size(log_pi0.shape)
+        if need_q:
+            # In-place passes with 0-d operands: a broadcast 0-d input is the slow path.
+            g_q = g * beta if need_beta or need_pi0 else g  # g may be pi0's gradient
+            g_q.add_(g_mean / q.numel())
+        return g_q, g_beta, g_pi0, None, None
+
+
+def softmax_counts_nll(
+    q: torch.Tensor,
+    counts: torch.Tensor,
+    n: int | float,
+    beta: float | torch.Tensor,
+    log_pi0: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 11 over counts for eq. 9's softmax (against ``pi0``), and the mean of Q.
+
+    Returns ``counts_nll(reference_log_prob(q, beta, log_pi0), counts, n)`` and
+    ``q.mean()`` (both ``[]``, both differentiable) from ``q, counts [B, A]``, ``beta`` a
+    float or a 0-d tensor, ``log_pi0 [A]`` or ``[B, A]`` or None (uniform: eq. 9).
+
+    The same numbers as the composition, with a closed-form backward,
+    ``d nll / d Q = (b / n) (n_s P(.|s) - counts)`` plus the mean's constant. That is
+    fewer passes over ``[B, A]`` than autograd's (no gradient of the product by b, of the
+    product with the counts, or of the mean), and the step of every full-batch tabular fit
+    is made of such passes.
+    """
+    beta_t = torch.as_tensor(beta, dtype=q.dtype, device=q.device)
+    return _SoftmaxCountsNLL.apply(q, beta_t, log_pi0, counts.to(q.dtype), n)
 
 
 def neumann_series(

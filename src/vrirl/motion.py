@@ -27,9 +27,24 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp
-from vrirl.equations import boltzmann_log_prob, frequency_log_prob, reference_log_prob
+from vrirl.equations import (
+    boltzmann_log_prob,
+    counts_nll,
+    frequency_log_prob,
+    reference_log_prob,
+    softmax_counts_nll,
+)
 
-__all__ = ["MOTIONS", "Boltzmann", "MaxEnt", "MotionModel", "Reference", "bind", "get_motion"]
+__all__ = [
+    "MOTIONS",
+    "Boltzmann",
+    "MaxEnt",
+    "MotionModel",
+    "Reference",
+    "bind",
+    "counts_nll_of",
+    "get_motion",
+]
 
 MOTIONS = ("boltzmann", "maxent", "reference")
 """The motion models ``get_motion`` builds by name."""
@@ -200,6 +215,26 @@ class Reference(torch.nn.Module):
     def extra_repr(self) -> str:
         n = None if self.log_pi0 is None else int(self.log_pi0.shape[0])
         return f"beta={self.beta:.6g}, learn_beta={self.learns_beta}, actions={n}"
+
+
+def counts_nll_of(
+    motion: MotionModel, q: torch.Tensor, counts: torch.Tensor, n: int | float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 11 over counts under ``motion``, and the mean of Q: ``q, counts [B, A]`` ->
+    ``(-(1/n) sum counts log P(a|s), q.mean())``, both ``[]`` and differentiable.
+
+    A softmax model (``softmax_logits``) takes ``equations.softmax_counts_nll``'s
+    closed-form backward; any other model composes ``log_prob`` with ``counts_nll``.
+    """
+    logits = getattr(motion, "softmax_logits", None)
+    if logits is None:
+        return counts_nll(motion.log_prob(q), counts, n), q.mean()
+    if q.shape[-1] != counts.shape[-1]:
+        raise ValueError(f"q: {q.shape[-1]} actions, but the counts have {counts.shape[-1]}")
+    beta, log_pi0 = logits
+    if log_pi0 is not None and log_pi0.shape[-1] != q.shape[-1]:
+        raise ValueError(f"q: {q.shape[-1]} actions, but pi0 has {log_pi0.shape[-1]}")
+    return softmax_counts_nll(q, counts, n, beta, log_pi0)
 
 
 def bind(motion: MotionModel, actions: torch.Tensor, n_actions: int) -> MotionModel:

@@ -7,13 +7,14 @@ one line and exit with status 2.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import sys
 from collections.abc import Sequence
 
 from vrirl.cli.common import Parser, run_command
 
-__all__ = ["main"]
+__all__ = ["console", "main"]
 
 # Subcommand modules under vrirl.cli; each defines register(subparsers).
 _COMMANDS = ("grid", "fit", "transfer", "sweep", "bench", "jigsaws")
@@ -48,5 +49,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_command(args)
 
 
+def console() -> None:
+    """The ``vrirl`` console script (and ``python -m vrirl``): ``main``, then exit with its
+    status.
+
+    Every report is written and closed when ``main`` returns. ``gc.freeze()`` then puts the
+    live objects out of the cyclic collector's reach, so that the interpreter's exit does
+    not walk torch's tens of thousands of objects once more: about half a second of every
+    command, freeing nothing the process's end does not.
+    """
+    status = main()
+    gc.freeze()
+    sys.exit(status)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console()

@@ -16,11 +16,10 @@ import torch
 from vrirl.checkpoint import mdp_fingerprint, pairs_fingerprint, vector_fingerprint
 from vrirl.checks import choice, nonnegative_float, nonnegative_int, positive_float, positive_int
 from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
-from vrirl.equations import counts_nll
 from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
-from vrirl.motion import MotionModel, Reference, bind, get_motion
+from vrirl.motion import MotionModel, Reference, bind, counts_nll_of, get_motion
 from vrirl.parallel import TabularShard, broadcast_module, current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
@@ -67,16 +66,15 @@ def _nll(
     model: VRModel, rows: torch.Tensor | None, counts: torch.Tensor, n: int, motion: Any
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 11 per pair: ``-(1/n) sum counts[s, a] log P(a | s)`` and the mean of Q."""
-    loss, q = _nll_q(model, rows, counts, n, motion)
-    return loss, q.mean()
+    return _nll_q(model, rows, counts, n, motion)[:2]
 
 
 def _nll_q(
     model: VRModel, rows: torch.Tensor | None, counts: torch.Tensor, n: int, motion: Any
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``_nll``'s loss and Q itself ``[B, A]`` (with autograd)."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``_nll``'s loss and mean of Q, and Q itself ``[B, A]`` (with autograd)."""
     q = model._q(rows)
-    return counts_nll(motion.log_prob(q), counts, n), q
+    return (*counts_nll_of(motion, q, counts, n), q)
 
 
 def _draw(pairs: DemoPairs, batch_size: int, gen: torch.Generator) -> torch.Tensor:
@@ -139,8 +137,8 @@ class TabularNLL:
             ones = torch.ones_like(inv, dtype=torch.float32) if w is None else w[idx]
             counts.index_put_((inv, b_a), ones, accumulate=True)
             n = self.batch_size if w is None else max(float(ones.sum()), 1e-12)
-        loss, q = _nll_q(self.model, rows, counts, n, self.motion)
-        value = loss + self.center * q.mean().square()
+        loss, q_mean, q = _nll_q(self.model, rows, counts, n, self.motion)
+        value = loss + self.center * q_mean.square()
         value.backward()
         rms = None
         if getattr(self.motion, "learns_beta", False):

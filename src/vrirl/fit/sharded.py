@@ -26,7 +26,6 @@ from torch.autograd.function import once_differentiable
 from vrirl.backups import at_level
 from vrirl.equations import (
     continuation,
-    counts_nll,
     expect,
     expectation,
     gather,
@@ -35,6 +34,7 @@ from vrirl.equations import (
     reward_from_f,
 )
 from vrirl.mdp import TabularMDP
+from vrirl.motion import counts_nll_of
 from vrirl.parallel import (
     TabularShard,
     all_gather_rows,
@@ -258,7 +258,7 @@ class ShardedObjective:
         for block, cnt in self._pieces(rows, counts):
 
             def loss_of_q(q: torch.Tensor, cnt: torch.Tensor = cnt) -> torch.Tensor:
-                return counts_nll(motion.log_prob(q), cnt, n)
+                return counts_nll_of(motion, q, cnt, n)[0]
 
             nll += self.q_backward(leaf, block, loss_of_q, grad)
         if center and center_w is not None:
@@ -276,7 +276,7 @@ class ShardedObjective:
         f = self.f_all()
         total = 0.0
         for block, cnt in self._pieces(rows, counts):
-            total += float(counts_nll(motion.log_prob(self.q(f, block)), cnt, n))
+            total += float(counts_nll_of(motion, self.q(f, block), cnt, n)[0])
         (total,) = all_reduce_sum([total], f.device)
         return total
 
