@@ -113,3 +113,18 @@ def test_fit_irl_on_a_list_equals_the_fit_on_padded_arrays():
     assert [row["loss"] for row in r1.history] == [row["loss"] for row in r2.history]
     for p1, p2 in zip(m1.parameters(), m2.parameters(), strict=True):
         assert torch.equal(p1, p2)
+
+
+def test_the_first_pair_after_padding_is_the_one_named():
+    # Against the definition: the first (row, step), row-major, of a pair after a -1.
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        a = rng.integers(-1, 3, size=(4, 6))
+        s = np.zeros((4, 6), dtype=np.int64)
+        late = [(i, t) for i in range(4) for t in range(6) if a[i, t] != -1 and -1 in a[i, :t]]
+        if not late:
+            as_pairs(s, a, 1, 3)
+            continue
+        i, t = late[0]
+        with pytest.raises(ValueError, match=rf"actions\[{i}, {t}\] = {a[i, t]} follows"):
+            as_pairs(s, a, 1, 3)

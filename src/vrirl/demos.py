@@ -140,10 +140,11 @@ def _from_trajectory_list(states: Any, actions: Any) -> tuple[np.ndarray, np.nda
 def _unpad(s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pairs of ``[n, L]`` arrays before each row's padding ``-1``, with row ids."""
     pad = a == PAD
-    after = np.cumsum(pad, axis=1) > 0
-    bad = np.argwhere(after & ~pad)
+    # A pair after the padding began shows as a padded step followed by a pair (the first
+    # such step of a row is where its first late pair is); one pass, no running count.
+    bad = np.argwhere(pad[:, :-1] & ~pad[:, 1:])
     if bad.size:
-        i, t = (int(v) for v in bad[0])
+        i, t = int(bad[0][0]), int(bad[0][1]) + 1
         raise ValueError(
             f"actions[{i}, {t}] = {int(a[i, t])} follows the padding -1: padding goes "
             "after the end of a trajectory"
