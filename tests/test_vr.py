@@ -10,7 +10,8 @@ import torch
 
 from conftest import random_mdp
 from vrirl import LogSumExp, VRModel, value_iteration
-from vrirl.equations import counts_nll, taken_log_prob
+from vrirl.equations import counts_nll, gather, taken_log_prob
+from vrirl.fit.gauss_newton import _load_jvp_decompositions
 from vrirl.transitions import TabularTransitions, Transitions
 
 
@@ -253,3 +254,24 @@ def test_eq_11_helpers_by_hand():
     counts = torch.tensor([[2.0, 0.0, 1.0], [0.0, 0.0, 1.0]])  # 4 pairs
     expected = -(2 * math.log(0.5) + math.log(0.25) + math.log(0.7)) / 4
     assert counts_nll(logp, counts, 4).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_gather_gradients_equal_index_selects_bit_for_bit():
+    # The custom backward (one scatter_add) against index_select's own (index_add_), with
+    # repeated indices; and forward-mode AD (torch.func.jvp) through it.
+    gen = torch.Generator().manual_seed(0)
+    values = torch.randn(50, generator=gen, requires_grad=True)
+    successors = torch.randint(0, 50, (30, 7, 2), generator=gen)
+    weights = torch.randn(30, 7, 2, generator=gen)
+    (got,) = torch.autograd.grad((gather(values, successors) * weights).sum(), values)
+    ref = values.index_select(0, successors.reshape(-1)).view(successors.shape)
+    (want,) = torch.autograd.grad((ref * weights).sum(), values)
+    assert torch.equal(got, want)
+    tangent = torch.randn(50, generator=gen)
+    _load_jvp_decompositions()  # torch's first forward-mode use warns of torch.jit.script
+    _, jv = torch.func.jvp(lambda v: gather(v, successors), (values.detach(),), (tangent,))
+    assert torch.equal(jv, tangent[successors])
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(values, tangent)
+        jv = torch.autograd.forward_ad.unpack_dual(gather(dual, successors)).tangent
+    assert torch.equal(jv, tangent[successors])
