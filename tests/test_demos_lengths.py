@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vrirl import VRModel, fit_irl
-from vrirl.demos import PAD, as_pairs, split_holdout
+from vrirl.demos import PAD, as_pairs, holdout_mask, split_holdout
 from vrirl.envs import ObjectGrid
 
 STATES = [np.array([0, 1, 2, 3]), np.array([4, 5]), np.array([6]), np.array([7, 8, 9])]
@@ -128,3 +128,20 @@ def test_the_first_pair_after_padding_is_the_one_named():
         i, t = late[0]
         with pytest.raises(ValueError, match=rf"actions\[{i}, {t}\] = {a[i, t]} follows"):
             as_pairs(s, a, 1, 3)
+
+
+@pytest.mark.parametrize(
+    "group",
+    [
+        torch.arange(40).repeat_interleave(3),  # trajectory ids, each of 3 pairs
+        torch.tensor([5, 5, 9, 2, 2, 2, 7, 9, 11, 0]),  # ids with gaps, unordered
+        torch.tensor([10**12, 3, 3, -4, 10**12, 8]),  # ids a count table cannot hold
+    ],
+)
+def test_holdout_mask_is_the_draw_over_sorted_unique_ids(group):
+    # The definition: sorted unique ids, a seeded choice of round(h n) of them, membership.
+    for seed in range(5):
+        ids = torch.unique(group)
+        n_hold = min(max(round(0.3 * len(ids)), 1), len(ids) - 1)
+        held = ids[np.random.default_rng(seed).choice(len(ids), size=n_hold, replace=False)]
+        assert torch.equal(holdout_mask(group, 0.3, seed), torch.isin(group, held))

@@ -252,14 +252,22 @@ def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor
     """
     if not (0.0 <= holdout < 1.0):
         raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
-    ids = torch.unique(group.cpu())
+    group = group.cpu()
+    # Trajectory ids are small non-negative integers: a count per id and a lookup table
+    # find the same sorted ids and the same mask as unique and isin, without their sorts.
+    dense = group.numel() > 0 and int(group.min()) >= 0 and int(group.max()) < 2 * group.numel()
+    ids = torch.bincount(group).nonzero().squeeze(1) if dense else torch.unique(group)
     n_groups = int(ids.numel())
     if holdout == 0 or n_groups < 2:
         return None
     n_hold = min(max(round(holdout * n_groups), 1), n_groups - 1)
     rng = np.random.default_rng(seed)
     held_ids = ids[torch.from_numpy(rng.choice(n_groups, size=n_hold, replace=False))]
-    return torch.isin(group.cpu(), held_ids)
+    if not dense:
+        return torch.isin(group, held_ids)
+    held = torch.zeros(int(ids[-1]) + 1, dtype=torch.bool)
+    held[held_ids] = True
+    return held[group]
 
 
 def split_holdout(
