@@ -413,22 +413,10 @@ def fit_irl(
         if shard is not None:
             raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
-    train_pairs, held = split_holdout(pairs, holdout, seed)
-    if held is not None and not held.total > 0:  # weighted: no weight held out, no signal
-        held = None
-    # pi0 of a reference measure comes from the training pairs only (leak-free).
-    mot = bind(mot, train_pairs.actions, model.mdp.n_actions)
-    if isinstance(mot, torch.nn.Module):
-        mot.to(model.device)
-    train_pairs = train_pairs.to(model.device)
-    held = None if held is None else held.to(model.device)
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    if shard is None:
-        objective: Any = TabularNLL(model, train_pairs, held, mot, center, batch_size, gen)
-    else:
-        objective = ShardedNLL(
-            model, shard, chunk_rows, train_pairs, held, mot, center, batch_size, gen
-        )
+    objective, mot = _tabular_objective(
+        model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
+    )
     saver = None
     if checkpoint is not None:
         config = _checkpoint_config(cfg, model, shard, pairs, **shared)
@@ -445,6 +433,37 @@ def fit_irl(
     )
     result.motion = mot
     return result
+
+
+def _tabular_objective(
+    model: VRModel,
+    pairs: DemoPairs,
+    motion: MotionModel,
+    shard: TabularShard | None,
+    chunk_rows: int | None,
+    holdout: float,
+    seed: int,
+    center: float,
+    batch_size: int | None,
+    gen: torch.Generator,
+) -> tuple[TabularNLL | ShardedNLL, MotionModel]:
+    """The hold-out split of ``pairs``, the motion model bound to the training fold, and
+    the objective over them: one process's (``TabularNLL``) or this rank's shard's."""
+    train_pairs, held = split_holdout(pairs, holdout, seed)
+    if held is not None and not held.total > 0:  # weighted: no weight held out, no signal
+        held = None
+    # pi0 of a reference measure comes from the training pairs only (leak-free).
+    motion = bind(motion, train_pairs.actions, model.mdp.n_actions)
+    if isinstance(motion, torch.nn.Module):
+        motion.to(model.device)
+    train_pairs = train_pairs.to(model.device)
+    held = None if held is None else held.to(model.device)
+    if shard is None:
+        return TabularNLL(model, train_pairs, held, motion, center, batch_size, gen), motion
+    objective = ShardedNLL(
+        model, shard, chunk_rows, train_pairs, held, motion, center, batch_size, gen
+    )
+    return objective, motion
 
 
 def _loop_config(
