@@ -15,7 +15,11 @@ for each way of computing it:
   pass (``continuous_q`` with any loss);
 - ``factored-autograd``: the factored first layer with plain autograd over ``[B, A, H]``
   (the straightforward split);
-- ``materialised``: every successor state built and passed through f.
+- ``materialised``: every successor state built and passed through f;
+- ``fused-native`` (``--native``): ``fused`` with ``VRIRL_NATIVE=1``, the online loop
+  compiled (``vrirl.native``, built once before the timed processes), the shares on
+  threads of their own without the GIL; ``--native`` adds it beside ``fused``, so the two
+  alternate in the same rounds.
 
 Beside each time it prints the roofline: once the first layer is factored, every (frame,
 action) pair still costs three products through each later hidden layer (forward, input
@@ -56,6 +60,7 @@ from typing import Any
 from workloads import surgical_workload
 
 MODES = ("fused", "recompute", "factored-autograd", "materialised")
+NATIVE = "fused-native"  # fused, with the compiled online loop (VRIRL_NATIVE=1)
 
 
 def _rss_mb(key: str) -> float:
@@ -110,7 +115,7 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
     from vrirl.continuous import continuous_q, memory_plan, nll_backward
 
     model, x, a = _setup(args)
-    mode = args.child
+    mode = "fused" if args.child == NATIVE else args.child
     plan = memory_plan(model, args.max_memory_mb, materialise=mode == "materialised")
     chunks: list[int] = []
 
@@ -154,7 +159,7 @@ def child(args: argparse.Namespace) -> dict[str, Any]:
     # The floor on this many cores, perfectly parallel: what the wall time is held to.
     floor["floor_wall_seconds"] = floor["floor_seconds"] / torch.get_num_threads()
     return {
-        "mode": mode,
+        "mode": args.child,
         "threads": torch.get_num_threads(),
         "frames": int(x.shape[0]),
         "actions": args.actions,
@@ -241,6 +246,15 @@ def _matmul_floor(hidden: tuple[int, ...], rows: int, epoch_pairs: int) -> dict[
     }
 
 
+def _build_native() -> None:
+    """Compile (or load) the native kernel once here, so no timed process compiles."""
+    from vrirl import native
+
+    module, why = native.build()
+    if module is None:
+        sys.exit(f"{NATIVE}: the compiled kernel could not be built: {why}")
+
+
 def _run_child(args: argparse.Namespace, mode: str) -> dict[str, Any] | None:
     flags = {
         "--actions": args.actions,
@@ -256,6 +270,7 @@ def _run_child(args: argparse.Namespace, mode: str) -> dict[str, Any] | None:
     for k, v in flags.items():
         cmd += [k, str(v)]
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    env["VRIRL_NATIVE"] = "1" if mode == NATIVE else "0"
     if args.omp_wait_policy != "inherit":
         # Read by OpenMP when torch loads: whether idle intra-op threads spin or sleep.
         env["OMP_WAIT_POLICY"] = args.omp_wait_policy.upper()
@@ -299,6 +314,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--modes", default=",".join(MODES), help="comma-separated subset of modes")
     p.add_argument(
+        "--native",
+        action="store_true",
+        help=f"also time {NATIVE} (the compiled online loop) beside the modes, alternating",
+    )
+    p.add_argument(
         "--omp-wait-policy",
         choices=("inherit", "active", "passive"),
         default="inherit",
@@ -318,6 +338,10 @@ def main() -> None:
         print(json.dumps(child(args)))
         return
     modes = args.modes.split(",")
+    if args.native and NATIVE not in modes:
+        modes.append(NATIVE)
+    if NATIVE in modes:
+        _build_native()
     runs: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
     # Rounds alternate the modes so that a change in the machine's load hits them alike.
     for _ in range(args.rounds):

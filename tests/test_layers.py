@@ -30,6 +30,7 @@ LAYERS: dict[str, int] = {
     "vrirl.demos": 0,
     "vrirl.memory": 0,
     "vrirl.extras": 0,
+    "vrirl.native": 0,
     "vrirl.motion": 1,
     "vrirl.solvers": 1,
     "vrirl.metrics": 1,

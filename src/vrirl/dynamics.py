@@ -47,6 +47,7 @@ from vrirl.equations import (
     taken_log_prob,
 )
 from vrirl.mdp import AffineDynamics
+from vrirl.native import online_kernel
 
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
@@ -803,7 +804,14 @@ def _online_tanh_nll(
     def run(fs: slice) -> tuple[Any, ...]:
         return _online_frames(a[fs], u1t, c, actions[fs], beta, log_pi0, params, rows, need_grad)
 
-    if k == 1:
+    native = online_kernel() if a.device.type == "cpu" and a.dtype == torch.float32 else None
+    if native is not None:
+        # VRIRL_NATIVE=1: the same loop and shares in C++ (vrirl.native), sums in share order.
+        pi0 = None if log_pi0 is None else log_pi0.detach()
+        outs = [
+            native.online_nll(a, u1t, c, w1u, actions, beta, pi0, list(params), rows, need_grad, k)
+        ]
+    elif k == 1:
         outs = [run(shares[0])]
     else:
         threads = torch.get_num_threads()
@@ -823,7 +831,7 @@ def _online_tanh_nll(
     for o in outs[1:]:
         loss, q_sum, q2_sum = loss + o[0], q_sum + o[1], q2_sum + o[2]
         gw1, g_beta = gw1 + o[4], g_beta + o[5]
-    ga = torch.cat([o[3] for o in outs]) if k > 1 else outs[0][3]
+    ga = torch.cat([o[3] for o in outs]) if len(outs) > 1 else outs[0][3]
     gp = [sum(ps[1:], ps[0]) for ps in zip(*(o[6] for o in outs), strict=True)]
     gw1 = gw1[:-1].T  # [H1, m]
     if gt is not None:
