@@ -784,8 +784,9 @@ def _online_tanh_nll(
     ``tile_rows / workers`` pairs (the plan's tile is one cache-sized share per thread), so
     the tile's small products and elementwise passes need no barrier between cores; the
     shares' sums are added in share order, so the result does not depend on the threads'
-    timing. Returns the loss, the sums of Q and Q^2, and the gradients
-    ``[ga, gw1, g_beta, *gp]``.
+    timing. With ``VRIRL_NATIVE=1`` the same loop and shares run compiled
+    (``vrirl.native``), with no Python between the ops. Returns the loss, the sums of Q and
+    Q^2, and the gradients ``[ga, gw1, g_beta, *gp]``.
     """
     n_frames = a.shape[0]
     w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
