@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vrirl.envs import ObjectGrid
+from vrirl.envs.grid import _inverse_cdf
 
 
 def test_actions_moves_and_walls():
@@ -83,3 +84,19 @@ def test_demos_are_reproducible_with_the_seed():
 def test_bad_grid_arguments(kwargs, message):
     with pytest.raises(ValueError, match=message):
         ObjectGrid(**kwargs)
+
+
+@pytest.mark.parametrize("spread", ["uniform", "one state"])
+def test_inverse_cdf_draws_equal_the_gathered_rows(spread):
+    # Both branches (the grouped table and, when it would be larger, the gathered rows)
+    # against searchsorted on each draw's own CDF row, including draws at the row ends.
+    gen = torch.Generator().manual_seed(4)
+    cdf = torch.rand(50, 7, generator=gen, dtype=torch.float64).softmax(-1).cumsum(-1)
+    cdf[:, -1] = 1.0
+    n = 400
+    s = torch.randint(50, (n,), generator=gen) if spread == "uniform" else torch.full((n,), 3)
+    u = torch.rand(n, generator=gen, dtype=torch.float64)
+    u[:5] = cdf[s[:5], 2]  # ties: right=True takes the next action
+    u[5] = 0.0
+    want = torch.searchsorted(cdf[s], u[:, None], right=True).squeeze(1)
+    assert torch.equal(_inverse_cdf(cdf, s, u), want)
