@@ -31,7 +31,6 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
-from torch.autograd.function import once_differentiable
 
 __all__ = [
     "boltzmann_log_prob",
@@ -307,7 +306,6 @@ class _SoftmaxCountsNLL(torch.autograd.Function):
         return nll, q.mean()
 
     @staticmethod
-    @once_differentiable  # its saved log-probabilities carry no graph of their own
     def backward(ctx, g_nll, g_mean):  # type: ignore[override]
         q, beta, log_pi0, counts, log_p = ctx.saved_tensors
         need_q, need_beta, need_pi0 = ctx.needs_input_grad[:3]
