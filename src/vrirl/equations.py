@@ -346,7 +346,7 @@ def softmax_counts_nll(
     ``d nll / d Q = (b / n) (n_s P(.|s) - counts)`` plus the mean's constant. That is
     fewer passes over ``[B, A]`` than autograd's (no gradient of the product by b, of the
     product with the counts, or of the mean), and the step of every full-batch tabular fit
-    is made of such passes.
+    is made of such passes. First derivatives only: the backward is not itself recorded.
     """
     beta_t = torch.as_tensor(beta, dtype=q.dtype, device=q.device)
     return _SoftmaxCountsNLL.apply(q, beta_t, log_pi0, counts.to(q.dtype), n)
