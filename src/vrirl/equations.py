@@ -311,9 +311,9 @@ class _SoftmaxCountsNLL(torch.autograd.Function):
         need_q, need_beta, need_pi0 = ctx.needs_input_grad[:3]
         c = g_nll / ctx.n
         # d nll / d logits = c (n_s softmax - counts), n_s = sum_a counts[s, a]; the mean's
-        # gradient is the constant g_mean / (B A). b is folded into the per-row factor
-        # and the counts' scalar, so Q's gradient costs exp and two fused passes.
-        # Without b's or pi0's gradient, b goes into the scalars too (Q's needs no product).
+        # gradient is the constant g_mean / (B A). Unless b's or pi0's gradient needs the
+        # logits' own, b goes into the two scalars, so Q's gradient costs exp and three
+        # in-place passes.
         scale = c if need_beta or need_pi0 else c * beta
         rows = counts.sum(-1, keepdim=True) * scale
         g = torch.exp(log_p).mul_(rows).addcmul_(counts, scale, value=-1)
