@@ -11,10 +11,13 @@ and k-means, beside the frames each phase covers.
 
 ``--against SRC`` (another checkout's ``src`` folder) runs every job under both trees,
 alternating job by job, and prints the CPU ratio per job: a before/after measured side by
-side on the same machine state.
+side on the same machine state. ``--native`` does the same for this tree's eager kernels
+against the compiled ones (``VRIRL_NATIVE=1``, ``vrirl.native``, built once before the
+timed jobs and loaded before each job's clock starts).
 
     python benchmarks/bench_jigsaws_fits.py --task Suturing --jobs 0,10,15,27
     python benchmarks/bench_jigsaws_fits.py --against ../main/src --jobs 0,15
+    python benchmarks/bench_jigsaws_fits.py --native --jobs 0,15
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
+    from vrirl import native
     from vrirl.datasets.jigsaws import load_jigsaws
     from vrirl.experiments import jigsaws as jig
     from vrirl.fit import continuous
@@ -78,6 +82,7 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     def frames(names: Any) -> int:
         return sum(by_name[n].n_frames for n in dict.fromkeys(names))
 
+    native.online_kernel()  # VRIRL_NATIVE=1: loaded (the build checked) before the clock
     t0 = time.process_time()
     jig._fit_in_worker(spec, need.get(spec, []))
     total = time.process_time() - t0
@@ -92,8 +97,8 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     }
 
 
-def _run(src: Path, root: str, task: str, index: int) -> dict[str, Any]:
-    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1")
+def _run(src: Path, root: str, task: str, index: int, native: bool = False) -> dict[str, Any]:
+    env = dict(os.environ, PYTHONPATH=str(src), OMP_NUM_THREADS="1", VRIRL_NATIVE=str(int(native)))
     cmd = [sys.executable, __file__, "--job", str(index), "--data", root, "--task", task]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -105,6 +110,9 @@ def main() -> None:
     ap.add_argument("--task", default="Suturing")
     ap.add_argument("--jobs", default="0,10,15,27", help="job indices in the plan's order")
     ap.add_argument("--against", default=None, help="another tree's src folder (before)")
+    ap.add_argument(
+        "--native", action="store_true", help="eager against VRIRL_NATIVE=1, job by job"
+    )
     ap.add_argument("--job", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--out", default=None, help="JSON file for the rows")
     args = ap.parse_args()
@@ -115,11 +123,20 @@ def main() -> None:
         env = dict(os.environ, PYTHONPATH=str(SRC))
         synth = [sys.executable, "-m", "vrirl", "jigsaws", "synth", "--scale", "1"]
         subprocess.run([*synth, "--out", args.data], env=env, check=True)
-    trees = {"this": SRC} if args.against is None else {"before": Path(args.against), "this": SRC}
+    # (name, src, native): the variants each job runs under, alternating; the ratio is the
+    # first's CPU over the last's.
+    variants = [("this", SRC, False)]
+    if args.against is not None:
+        variants.insert(0, ("before", Path(args.against), False))
+    if args.native:
+        env = dict(os.environ, PYTHONPATH=str(SRC), VRIRL_NATIVE="1")
+        build = "from vrirl import native; m, why = native.build(); assert m is not None, why"
+        subprocess.run([sys.executable, "-c", build], env=env, check=True)
+        variants.append(("native", SRC, True))
     rows = []
     for index in (int(j) for j in args.jobs.split(",")):
-        for name, src in trees.items():
-            row = _run(src, args.data, args.task, index) | {"tree": name}
+        for name, src, native in variants:
+            row = _run(src, args.data, args.task, index, native) | {"tree": name}
             rows.append(row)
             print(
                 f"job {index:2d} {name:6s} cpu {row['cpu_s']:6.1f} s  training "
@@ -128,9 +145,11 @@ def main() -> None:
                 f"{row['scoring']:4.1f} ({row['scored_frames']})  k-means {row['kmeans']:4.1f}",
                 flush=True,
             )
-        if args.against is not None:
-            before, this = rows[-2]["cpu_s"], rows[-1]["cpu_s"]
-            print(f"job {index:2d} before/this CPU ratio {before / this:.2f}", flush=True)
+        if len(variants) > 1:
+            first, last = rows[-len(variants)], rows[-1]
+            ratio = first["cpu_s"] / last["cpu_s"]
+            pair = f"{first['tree']}/{last['tree']}"
+            print(f"job {index:2d} {pair} CPU ratio {ratio:.2f}", flush=True)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     print(f"load average {load}")
     if args.out:

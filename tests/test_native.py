@@ -1,6 +1,7 @@
-"""The compiled online kernel (``VRIRL_NATIVE=1``, ``vrirl.native``) equals the eager one
-(``vrirl.dynamics._online_tanh_nll``): loss, the sums of Q and Q^2 and every gradient, on
-small shapes whose frames span several tiles, in 1, 2 and 3 shares.
+"""The compiled kernels (``VRIRL_NATIVE=1``, ``vrirl.native``) equal the eager ones: the
+fused likelihood (``vrirl.dynamics._online_tanh_nll``: loss, the sums of Q and Q^2 and every
+gradient) on small shapes whose frames span several tiles and on tiles of whole frames, in
+1, 2 and 3 shares, and Q's forward pass (``factored_q``).
 
 Slow (the first build compiles for about a minute) and skipped without a C++ compiler."""
 
@@ -20,6 +21,8 @@ pytestmark = [
 ]
 
 D, M, A, FRAMES, TILE = 6, 2, 37, 5, 7
+# A share's tile of two whole frames and a few rows over: blocks of frames, not tiles of actions.
+KEPT = 2 * A + 3
 
 
 @pytest.fixture(scope="module")
@@ -56,12 +59,14 @@ def _inputs(hidden: tuple[int, ...], reference: bool, gt: bool):
     return a, u_f, gt_f, first.weight.detach(), acts, beta, log_pi0, params
 
 
-def _run(monkeypatch, on: bool, inputs, workers: int, need_grad: bool):
+def _run(monkeypatch, on: bool, inputs, workers: int, need_grad: bool, rows: int = TILE):
+    """``_online_tanh_nll`` with ``rows`` pairs per share's tile (the eager kernel runs a
+    frame's actions in one tile where they fit, so its softmax is exact there)."""
     monkeypatch.setenv(native.ENV, "1" if on else "0")
     a, u, gt, w1, acts, beta, log_pi0, params = inputs
     with torch.no_grad():
         return dynamics._online_tanh_nll(
-            a, u, gt, w1, acts, beta, log_pi0, params, TILE * workers, need_grad, workers=workers
+            a, u, gt, w1, acts, beta, log_pi0, params, rows * workers, need_grad, workers=workers
         )
 
 
@@ -71,18 +76,20 @@ def _close(x: torch.Tensor, y: torch.Tensor) -> None:
     torch.testing.assert_close(x, y, rtol=1e-5, atol=max(1e-5 * float(y.abs().max()), 1e-6))
 
 
+@pytest.mark.parametrize("rows", [TILE, KEPT])
 @pytest.mark.parametrize("workers", [1, 2, 3])
 @pytest.mark.parametrize("hidden", [(16,), (16, 8), (16, 8, 12)])
 @pytest.mark.parametrize("reference", [False, True])
-def test_native_equals_eager(monkeypatch, kernel, workers, hidden, reference):
+def test_native_equals_eager(monkeypatch, kernel, workers, hidden, reference, rows):
     inputs = _inputs(hidden, reference, gt=workers != 3)
-    # The running maximum moves after a frame's first tile in some frames, so the
-    # accumulators' rescaling is exercised, not only the first tile's.
+    # TILE: the running maximum moves after a frame's first tile in some frames, so the
+    # accumulators' rescaling is exercised, not only the first tile's. KEPT: blocks of two
+    # whole frames and a short last block in each share.
     calls: list[int] = []
     monkeypatch.setattr(kernel, "online_nll", _counted(kernel.online_nll, calls), raising=False)
-    fast = _run(monkeypatch, True, inputs, workers, need_grad=True)
+    fast = _run(monkeypatch, True, inputs, workers, need_grad=True, rows=rows)
     assert calls, "VRIRL_NATIVE=1: the compiled kernel runs"
-    ref = _run(monkeypatch, False, inputs, workers, need_grad=True)
+    ref = _run(monkeypatch, False, inputs, workers, need_grad=True, rows=rows)
     assert len(calls) == 1, "VRIRL_NATIVE=0: the eager kernel runs"
     for x, y in zip(fast[:3], ref[:3], strict=True):
         assert float(x) == pytest.approx(float(y), rel=1e-5)
@@ -97,8 +104,8 @@ def test_native_equals_eager(monkeypatch, kernel, workers, hidden, reference):
         assert x.shape == y.shape
         _close(x, y)
     # Without a gradient: the same loss and sums.
-    plain = _run(monkeypatch, True, inputs, workers, need_grad=False)
-    rplain = _run(monkeypatch, False, inputs, workers, need_grad=False)
+    plain = _run(monkeypatch, True, inputs, workers, need_grad=False, rows=rows)
+    rplain = _run(monkeypatch, False, inputs, workers, need_grad=False, rows=rows)
     for x, y in zip(plain[:3], rplain[:3], strict=True):
         assert float(x) == pytest.approx(float(y), rel=1e-5)
     assert float(plain[0]) == pytest.approx(float(ref[0]), rel=1e-5)
@@ -112,28 +119,35 @@ def _counted(fn, calls: list[int]):
     return counted
 
 
-def test_native_factored_nll_trains_like_eager(monkeypatch, kernel):
+def _model(hidden: tuple[int, ...] = (16, 8)) -> tuple[VRModel, torch.Tensor]:
+    """A VR model on a random affine model, and frames for it."""
+    gen = torch.Generator().manual_seed(3)
+    g_mat = torch.randn(D, M, generator=gen)
+    mdp = dynamics.AffineModel(
+        lambda x: torch.tanh(x),
+        g_mat,
+        torch.randn(A, M, generator=gen),
+        0.9,
+        torch.zeros(D),
+        torch.ones(D),
+    )
+    model = VRModel(mdp, hidden=hidden, device="cpu", seed=0)
+    return model, torch.randn(FRAMES, D, generator=gen)
+
+
+@pytest.mark.parametrize("tile_rows", [TILE, KEPT])
+def test_native_factored_nll_trains_like_eager(monkeypatch, kernel, tile_rows):
     """Through ``factored_nll``: the loss and every parameter's gradient, a learned b's
-    included, with ``VRIRL_NATIVE=1`` and without."""
+    included, with ``VRIRL_NATIVE=1`` and without (``KEPT``: against the eager kept-block
+    path, ``_FactoredNLL``)."""
     results = []
     for on in (True, False):
         monkeypatch.setenv(native.ENV, "1" if on else "0")
         *_, acts, _, log_pi0, _ = _inputs((16, 8), True, gt=True)
-        gen = torch.Generator().manual_seed(3)
-        g_mat = torch.randn(D, M, generator=gen)
-        mdp = dynamics.AffineModel(
-            lambda x: torch.tanh(x),
-            g_mat,
-            torch.randn(A, M, generator=gen),
-            0.9,
-            torch.zeros(D),
-            torch.ones(D),
-        )
-        model = VRModel(mdp, hidden=(16, 8), device="cpu", seed=0)
-        x = torch.randn(FRAMES, D, generator=gen)
+        model, x = _model()
         log_b = torch.tensor(0.3, requires_grad=True)
         loss, q_sum = dynamics.factored_nll(
-            model, x, acts, log_b.exp(), tile_rows=TILE, log_pi0=log_pi0
+            model, x, acts, log_b.exp(), tile_rows=tile_rows, log_pi0=log_pi0
         )
         loss.backward()
         results.append((loss.detach(), q_sum, log_b.grad, [p.grad for p in model.parameters()]))
@@ -143,6 +157,38 @@ def test_native_factored_nll_trains_like_eager(monkeypatch, kernel):
     _close(b1, b2)
     for x, y in zip(g1, g2, strict=True):
         _close(x, y)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("tile_rows", [TILE, A, KEPT, 1000])
+@pytest.mark.parametrize("hidden", [(16,), (16, 8, 12)])
+def test_native_q_equals_eager(monkeypatch, kernel, threads, tile_rows, hidden):
+    """``factored_q`` without a gradient, and eq. 9 at the taken actions through it
+    (``log_prob_actions``), with ``VRIRL_NATIVE=1`` and without: tiles of actions within a
+    frame, one frame's actions, blocks of whole frames, all frames in one tile."""
+    model, x = _model(hidden)
+    acts = torch.randint(A, (FRAMES,), generator=torch.Generator().manual_seed(5))
+    calls: list[int] = []
+    monkeypatch.setattr(kernel, "forward_q", _counted(kernel.forward_q, calls), raising=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        outs = []
+        for on in (True, False):
+            monkeypatch.setenv(native.ENV, "1" if on else "0")
+            with torch.no_grad():
+                q = dynamics.factored_q(model, x, tile_rows)
+            logp = dynamics.log_prob_actions(model, x, acts, 1.7, chunk_frames=3)
+            outs.append((q, logp))
+            # One call for factored_q and one per chunk of 3 frames; none without the variable.
+            assert len(calls) == 1 + -(-FRAMES // 3), "the compiled forward runs when asked"
+    finally:
+        torch.set_num_threads(before)
+    (q, logp), (rq, rlogp) = outs
+    assert q.shape == rq.shape == (FRAMES, A)
+    assert float(rq.std()) > 0
+    _close(q, rq)
+    _close(logp, rlogp)
 
 
 def test_a_failed_build_warns_once_and_the_eager_path_runs(monkeypatch):

@@ -357,9 +357,14 @@ def _factored_forward(
     tile_rows: int,
 ) -> torch.Tensor:
     n_frames, n_actions = a.shape[0], c.shape[0]
-    q = a.new_empty(n_frames, n_actions)
     if act is _tanh_:
-        return _tanh_forward(a, c, params, tile_rows, q)
+        native = _native_kernel(a)
+        if native is not None:
+            # VRIRL_NATIVE=1: the same tiles compiled, frames in one share per thread.
+            k = _shares(a)
+            return native.forward_q(a, c, [p.detach() for p in params], max(1, tile_rows // k), k)
+        return _tanh_forward(a, c, params, tile_rows, a.new_empty(n_frames, n_actions))
+    q = a.new_empty(n_frames, n_actions)
     with torch.no_grad():
         for fs, as_ in _tile_bounds(n_frames, n_actions, tile_rows):
             z1 = torch.add(a[fs, None, :], c[None, as_, :])
@@ -753,6 +758,17 @@ def _tanh_tile_grads(
     return gz
 
 
+def _shares(a: torch.Tensor) -> int:
+    """Shares of the frames for the tile loops: one per intra-op thread on the CPU."""
+    return torch.get_num_threads() if a.device.type == "cpu" else 1
+
+
+def _native_kernel(a: torch.Tensor) -> Any | None:
+    """The compiled kernels (``vrirl.native``) where ``VRIRL_NATIVE=1`` asks for them and
+    ``a`` is a float32 CPU tensor, else None."""
+    return online_kernel() if a.device.type == "cpu" and a.dtype == torch.float32 else None
+
+
 def _online_tanh_nll(
     a: torch.Tensor,
     u: torch.Tensor,
@@ -795,9 +811,7 @@ def _online_tanh_nll(
     # dL/d(w1 gt^T) and the frame's dL/da together, and ``[m + 1, n] @ [n, H1]`` runs about
     # three times as fast as ``[H1, n] @ [n, m + 1]`` at these shapes.
     u1t = torch.cat([u.T, u.new_ones(1, u.shape[0])]).contiguous()  # [m + 1, A]
-    if workers is None:
-        workers = torch.get_num_threads() if a.device.type == "cpu" else 1
-    k = max(1, min(int(workers), n_frames))
+    k = max(1, min(_shares(a) if workers is None else int(workers), n_frames))
     shares = [slice(i * n_frames // k, (i + 1) * n_frames // k) for i in range(k)]
 
     rows = max(1, tile_rows // k)
@@ -805,9 +819,11 @@ def _online_tanh_nll(
     def run(fs: slice) -> tuple[Any, ...]:
         return _online_frames(a[fs], u1t, c, actions[fs], beta, log_pi0, params, rows, need_grad)
 
-    native = online_kernel() if a.device.type == "cpu" and a.dtype == torch.float32 else None
+    native = _native_kernel(a)
     if native is not None:
-        # VRIRL_NATIVE=1: the same loop and shares in C++ (vrirl.native), sums in share order.
+        # VRIRL_NATIVE=1: the same loop and shares in C++ (vrirl.native), sums in share order;
+        # where a frame's actions fit one share's tile, blocks of whole frames as in
+        # ``_kept_tanh_nll``.
         pi0 = None if log_pi0 is None else log_pi0.detach()
         outs = [
             native.online_nll(a, u1t, c, w1u, actions, beta, pi0, list(params), rows, need_grad, k)
@@ -999,8 +1015,10 @@ def factored_nll(
     b = beta if isinstance(beta, torch.Tensor) else torch.tensor(float(beta), device=a.device)
     pi0 = None if log_pi0 is None else log_pi0.to(device=a.device, dtype=a.dtype)
     fixed = not (u.requires_grad or (gt is not None and gt.requires_grad))
-    if isinstance(act, nn.Tanh) and u.shape[0] > tile_rows and fixed:
-        # A frame's actions span several tiles: the one-pass online kernel (_OnlineNLL).
+    online = u.shape[0] > tile_rows or _native_kernel(a) is not None
+    if isinstance(act, nn.Tanh) and online and fixed:
+        # A frame's actions span several tiles: the one-pass online kernel (_OnlineNLL); the
+        # compiled one (VRIRL_NATIVE=1) also takes blocks of whole frames.
         loss, q_sum, q2_sum = _OnlineNLL.apply(
             a, u, gt, first.weight, actions, b, pi0, int(tile_rows), *rest
         )

@@ -1,13 +1,21 @@
-"""The optional compiled kernel of the online fused likelihood (eq. 11), opt-in.
+"""The optional compiled kernels of the fused likelihood (eq. 11) and Q's forward pass, opt-in.
 
-With the environment variable ``VRIRL_NATIVE=1`` the online path of ``factored_nll``
-(``vrirl.dynamics._online_tanh_nll``: 10^4 actions, a frame's actions in several tiles)
-runs its loop in C++ (``csrc/online_nll.cpp``): the same tiles, tanh layers, online
-softmax and taken pairs' term, with no Python between the ops and the frames' shares on
-threads of their own without the GIL. It is compiled on first use with
-``torch.utils.cpp_extension`` (a C++ compiler and ninja needed; about a minute once,
-cached in ``TORCH_EXTENSIONS_DIR`` afterwards). Where it cannot be built, a warning says
-why, once, and the eager path runs; the eager path is the reference either way.
+With the environment variable ``VRIRL_NATIVE=1`` the tanh network's tile loops on the
+factored path run in C++ (``csrc/online_nll.cpp``), with no Python between the ops and the
+frames' shares on threads of their own without the GIL:
+
+- the online path of ``factored_nll`` (``vrirl.dynamics._online_tanh_nll``: 10^4 actions,
+  a frame's actions in several tiles): the same tiles, tanh layers, online softmax and
+  taken pairs' term;
+- ``factored_nll`` where a frame's actions fit one tile (256 actions, ``vrirl jigsaws
+  evaluate``; eager: ``_kept_tanh_nll``): blocks of whole frames, each backpropagated at
+  once from its exact softmax;
+- Q's forward pass without a gradient (``factored_q``: scoring, learning curves).
+
+They are compiled on first use with ``torch.utils.cpp_extension`` (a C++ compiler and
+ninja needed; about a minute once, cached in ``TORCH_EXTENSIONS_DIR`` afterwards). Where
+they cannot be built, a warning says why, once, and the eager path runs; the eager path is
+the reference either way.
 """
 
 from __future__ import annotations

@@ -1,15 +1,20 @@
-// The online fused likelihood (eq. 11) of a tanh network on the factored affine path, in C++.
+// The fused likelihood (eq. 11) and Q's forward pass of a tanh network on the factored
+// affine path, in C++.
 //
-// The same algorithm as vrirl.dynamics._online_frames, share by share: a frame's actions go
-// through the network in tiles; each tile is forwarded, its logits s = b q + log pi0 are
-// weighed by exp(s - m) against the running maximum m of the frame's logits (the online
-// softmax: the frame's accumulators are rescaled by exp(m_old - m) when m grows and divided
-// by sum exp(s - m) at the frame's end) and backpropagated at once; the -b onehot(a_t) term
-// is one batch of the taken pairs after the frames. The products are ATen calls on buffers
-// allocated once per share; tanh, its derivative, the output layer's gradient and the bias
-// sums are fused loops over the tile while it is in cache. The shares run on threads of
-// their own, one intra-op thread each, with the GIL released for the whole call; their sums
-// are added in share order, so the result does not depend on the threads' timing.
+// online_nll: the same algorithm as vrirl.dynamics._online_frames, share by share: a frame's
+// actions go through the network in tiles; each tile is forwarded, its logits
+// s = b q + log pi0 are weighed by exp(s - m) against the running maximum m of the frame's
+// logits (the online softmax: the frame's accumulators are rescaled by exp(m_old - m) when m
+// grows and divided by sum exp(s - m) at the frame's end) and backpropagated at once; the
+// -b onehot(a_t) term is one batch of the taken pairs after the frames. Where a frame's
+// actions fit one share's tile (256 actions: vrirl jigsaws evaluate), blocks of whole frames
+// instead, as in vrirl.dynamics._kept_tanh_nll: each frame's softmax is exact within its
+// block and the block is backpropagated at once. forward_q: Q alone, in the tiles of
+// vrirl.dynamics._tile_bounds. The products are ATen calls on buffers allocated once per
+// share; tanh, its derivative, the output layer's gradient and the bias sums are fused loops
+// over the tile while it is in cache. The shares run on threads of their own, one intra-op
+// thread each, with the GIL released for the whole call; their sums are added in share
+// order, so the result does not depend on the threads' timing.
 #include <torch/extension.h>
 
 #include <algorithm>
@@ -380,6 +385,180 @@ void run_share(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOut& ou
   out.gp = gp;
 }
 
+
+// One share of frames [f0, f1) when a frame's actions fit one tile (n_actions <= rows): the
+// loop of vrirl.dynamics._kept_tanh_nll. Blocks of rows / n_actions whole frames go through
+// the network as one tile, so the products run on rows * H and each frame's softmax is
+// exact within its block (no running maximum); the block is backpropagated at once from
+// dL/dq = b (p - onehot(a_t)). dL/dc is summed over the share's frames per action and
+// multiplied by u1t once at the end. Writes ga's rows of the share.
+void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOut& out) {
+  at::NoGradGuard no_grad;
+  const auto& p = in.params;
+  const int64_t n_actions = in.c.size(0), h1 = in.c.size(1);
+  const int64_t bf = std::max<int64_t>(1, in.rows / n_actions);  // frames per block
+  const int64_t block = std::max<int64_t>(1, std::min(bf, f1 - f0)) * n_actions;
+  std::vector<int64_t> widths{h1};
+  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
+  const int64_t max_w = *std::max_element(widths.begin(), widths.end());
+  const auto opts = in.a.options();
+  std::vector<Tensor> hs_buf;
+  for (int64_t w : widths) hs_buf.push_back(at::empty({block, w}, opts));
+  std::vector<Tensor> bufs{at::empty({block * max_w}, opts), at::empty({block * max_w}, opts)};
+  Tensor q = at::empty({block}, opts), g_buf = at::empty({block}, opts);
+  int64_t p_numel = 0;
+  for (const auto& t : p) p_numel += t.numel();
+  Tensor gp_flat = at::zeros({p_numel}, opts);
+  std::vector<Tensor> gp = views_of(gp_flat, p);
+  Tensor gc = at::zeros({n_actions, h1}, opts);  // dL/dc, summed over the share's frames
+  const float beta = in.beta_t.item<float>();
+  const float* pi0 = in.log_pi0.has_value() ? in.log_pi0->data_ptr<float>() : nullptr;
+  const float* a_ptr = in.a.data_ptr<float>();
+  const float* c_ptr = in.c.data_ptr<float>();
+  const int64_t* act = in.actions.data_ptr<int64_t>();
+  float* q_ptr = q.data_ptr<float>();
+  float* g_ptr = g_buf.data_ptr<float>();
+  float* gc_ptr = gc.data_ptr<float>();
+  float* ga_ptr = ga.data_ptr<float>();
+  const float inf = std::numeric_limits<float>::infinity();
+  std::vector<float> ms(bf);
+  for (int64_t b0 = f0; b0 < f1; b0 += bf) {
+    const int64_t nf = std::min(bf, f1 - b0), n = nf * n_actions;
+    std::vector<Tensor> hs;
+    for (auto& h : hs_buf) hs.push_back(h.narrow(0, 0, n));
+    float* h0 = hs[0].data_ptr<float>();
+    for (int64_t f = 0; f < nf; ++f)
+      for (int64_t j = 0; j < n_actions; ++j)
+        add_tanh_row(a_ptr + (b0 + f) * h1, c_ptr + j * h1, h0 + (f * n_actions + j) * h1, h1);
+    tanh_layers(hs, p, q_ptr);
+    // Each frame's logits s = b q + log pi0 and their maximum m; s - m into g's buffer.
+    for (int64_t f = 0; f < nf; ++f) {
+      const float* qf = q_ptr + f * n_actions;
+      float* gf = g_ptr + f * n_actions;
+      float m = -inf;
+      bool nan = false;
+      for (int64_t j = 0; j < n_actions; ++j) {
+        const float v = qf[j] * beta + (pi0 != nullptr ? pi0[j] : 0.0f);
+        gf[j] = v;
+        m = std::max(m, v);
+        nan |= v != v;
+      }
+      ms[f] = nan ? std::numeric_limits<float>::quiet_NaN() : m;
+      for (int64_t j = 0; j < n_actions; ++j) gf[j] -= ms[f];
+    }
+    Tensor g = g_buf.narrow(0, 0, n);
+    g.exp_();  // exp(s - m): each frame's unnormalised softmax
+    for (int64_t f = 0; f < nf; ++f) {
+      const float* qf = q_ptr + f * n_actions;
+      float* gf = g_ptr + f * n_actions;
+      const int64_t taken = act[b0 + f];
+      double z = 0.0, eq = 0.0, qs = 0.0, q2 = 0.0;
+      for (int64_t j = 0; j < n_actions; ++j) {
+        z += gf[j];
+        eq += static_cast<double>(gf[j]) * qf[j];
+        qs += qf[j];
+        q2 += static_cast<double>(qf[j]) * qf[j];
+      }
+      const float s_taken = qf[taken] * beta + (pi0 != nullptr ? pi0[taken] : 0.0f);
+      out.loss += ms[f] + std::log(z) - s_taken;
+      out.q_sum += qs;
+      out.q2_sum += q2;
+      if (!in.need_grad) continue;
+      const double inv = 1.0 / z;
+      // d/db of eq. 11: E_p[q_t] - q[t, a_t].
+      out.g_beta += eq * inv - qf[taken];
+      const float scale = static_cast<float>(beta * inv);
+      for (int64_t j = 0; j < n_actions; ++j) gf[j] *= scale;  // b p
+      gf[taken] -= beta;                                       // - b onehot(a_t)
+    }
+    if (!in.need_grad) continue;
+    Tensor gz1 = tile_grads(g, hs, p, bufs, gp);
+    const float* gz = gz1.data_ptr<float>();
+    // ga[f] is the sum over the frame's actions, gc[j] over the frames: one pass.
+    for (int64_t f = 0; f < nf; ++f) {
+      float* gaf = ga_ptr + (b0 - f0 + f) * h1;
+      for (int64_t j = 0; j < n_actions; ++j) {
+        const float* row = gz + (f * n_actions + j) * h1;
+        float* gcj = gc_ptr + j * h1;
+        for (int64_t k = 0; k < h1; ++k) {
+          gaf[k] += row[k];
+          gcj[k] += row[k];
+        }
+      }
+    }
+  }
+  // (dL/d(w1 gt^T))^T with its spare ones row, as run_share returns it.
+  out.gw1 = at::mm(in.u1t, gc);
+  out.gp = gp;
+}
+
+// One share of Q's forward pass (no likelihood): q[f, j] for frames [f0, f1), in tiles of
+// at most ``rows`` pairs cut as vrirl.dynamics._tile_bounds cuts them (whole frames per
+// tile where a frame's actions fit one).
+void run_share_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& p, int64_t rows,
+                 int64_t f0, int64_t f1, Tensor q) {
+  at::NoGradGuard no_grad;
+  const int64_t n_actions = c.size(0), h1 = c.size(1);
+  const int64_t af = std::min(n_actions, std::max<int64_t>(1, rows));
+  const int64_t bf = std::max<int64_t>(1, rows / af);
+  const int64_t block = std::max<int64_t>(1, std::min(bf, f1 - f0)) * af;
+  std::vector<int64_t> widths{h1};
+  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
+  const auto opts = a.options();
+  std::vector<Tensor> hs_buf;
+  for (int64_t w : widths) hs_buf.push_back(at::empty({block, w}, opts));
+  Tensor q_tile = at::empty({block}, opts);
+  const float* a_ptr = a.data_ptr<float>();
+  const float* c_ptr = c.data_ptr<float>();
+  float* q_ptr = q.data_ptr<float>();
+  float* qt = q_tile.data_ptr<float>();
+  for (int64_t b0 = f0; b0 < f1; b0 += bf) {
+    const int64_t nf = std::min(bf, f1 - b0);
+    for (int64_t j0 = 0; j0 < n_actions; j0 += af) {
+      const int64_t na = std::min(af, n_actions - j0), n = nf * na;
+      std::vector<Tensor> hs;
+      for (auto& h : hs_buf) hs.push_back(h.narrow(0, 0, n));
+      float* h0 = hs[0].data_ptr<float>();
+      for (int64_t f = 0; f < nf; ++f)
+        for (int64_t j = 0; j < na; ++j)
+          add_tanh_row(a_ptr + (b0 + f) * h1, c_ptr + (j0 + j) * h1, h0 + (f * na + j) * h1, h1);
+      tanh_layers(hs, p, qt);
+      for (int64_t f = 0; f < nf; ++f)
+        std::copy(qt + f * na, qt + (f + 1) * na, q_ptr + (b0 + f) * n_actions + j0);
+    }
+  }
+}
+
+// share(i, f0, f1) over ``k`` contiguous shares of ``n_frames`` frames, each on a thread of
+// its own with one intra-op thread (the first on the calling thread); the first error any
+// share raised is rethrown once all have finished.
+template <typename Share>
+void in_shares(int64_t n_frames, int64_t k, const Share& share) {
+  std::vector<int64_t> bounds;
+  for (int64_t i = 0; i <= k; ++i) bounds.push_back(i * n_frames / k);
+  if (k == 1) {
+    share(0, bounds[0], bounds[1]);
+    return;
+  }
+  const int threads = at::get_num_threads();
+  std::vector<std::exception_ptr> errors(k);
+  std::vector<std::thread> pool;
+  auto alone = [&](int64_t i) {
+    try {
+      at::set_num_threads(1);  // this thread's own OpenMP team and MKL setting
+      share(i, bounds[i], bounds[i + 1]);
+    } catch (...) {
+      errors[i] = std::current_exception();
+    }
+  };
+  for (int64_t i = 1; i < k; ++i) pool.emplace_back(alone, i);
+  alone(0);
+  for (auto& t : pool) t.join();
+  at::set_num_threads(threads);
+  for (auto& err : errors)
+    if (err) std::rethrow_exception(err);
+}
+
 }  // namespace
 
 // The whole of _online_tanh_nll's loop over ``workers`` shares of the frames. Returns the
@@ -405,33 +584,15 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, std::vector<Tensor>> 
   const int64_t k = std::max<int64_t>(1, std::min(workers, n_frames));
   Tensor ga = at::zeros_like(in.a);
   std::vector<ShareOut> outs(k);
-  std::vector<int64_t> bounds;
-  for (int64_t i = 0; i <= k; ++i) bounds.push_back(i * n_frames / k);
-  auto share = [&](int64_t i) {
-    run_share(in, bounds[i], bounds[i + 1], ga.narrow(0, bounds[i], bounds[i + 1] - bounds[i]),
-              outs[i]);
-  };
-  if (k == 1) {
-    share(0);
-  } else {
-    const int threads = at::get_num_threads();
-    std::vector<std::exception_ptr> errors(k);
-    std::vector<std::thread> pool;
-    auto alone = [&](int64_t i) {
-      try {
-        at::set_num_threads(1);  // this thread's own OpenMP team and MKL setting
-        share(i);
-      } catch (...) {
-        errors[i] = std::current_exception();
-      }
-    };
-    for (int64_t i = 1; i < k; ++i) pool.emplace_back(alone, i);
-    alone(0);
-    for (auto& t : pool) t.join();
-    at::set_num_threads(threads);
-    for (auto& err : errors)
-      if (err) std::rethrow_exception(err);
-  }
+  // Whole frames per tile where a frame's actions fit one; else the online softmax.
+  const bool kept = in.c.size(0) <= std::max<int64_t>(1, rows);
+  in_shares(n_frames, k, [&](int64_t i, int64_t f0, int64_t f1) {
+    Tensor ga_i = ga.narrow(0, f0, f1 - f0);
+    if (kept)
+      run_share_kept(in, f0, f1, ga_i, outs[i]);
+    else
+      run_share(in, f0, f1, ga_i, outs[i]);
+  });
   double loss = 0.0, q_sum = 0.0, q2_sum = 0.0, g_beta = 0.0;
   Tensor gw1 = outs[0].gw1;
   std::vector<Tensor> gp = outs[0].gp;
@@ -451,7 +612,27 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, std::vector<Tensor>> 
           at::scalar_tensor(g_beta, beta.options()), gp};
 }
 
+// Q [B, A] of a tanh network on the factored path, q[f, j] = rest(tanh(a[f] + c[j])), in
+// ``workers`` shares of the frames, each in tiles of at most ``rows`` pairs (no gradient).
+Tensor forward_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& params,
+                 int64_t rows, int64_t workers) {
+  TORCH_CHECK(a.device().is_cpu() && a.scalar_type() == at::kFloat, "float32 CPU tensors only");
+  const Tensor a_c = a.contiguous(), c_c = c.contiguous();
+  std::vector<Tensor> p;
+  for (const auto& t : params) p.push_back(t.detach().contiguous());
+  const int64_t n_frames = a.size(0);
+  Tensor q = at::empty({n_frames, c.size(0)}, a.options());
+  if (n_frames == 0) return q;
+  const int64_t k = std::max<int64_t>(1, std::min(workers, n_frames));
+  in_shares(n_frames, k, [&](int64_t, int64_t f0, int64_t f1) {
+    run_share_q(a_c, c_c, p, rows, f0, f1, q);
+  });
+  return q;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("online_nll", &online_nll, "eq. 11 of a tanh network, online over action tiles",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("forward_q", &forward_q, "Q of a tanh network on the factored path, no gradient",
         py::call_guard<py::gil_scoped_release>());
 }
