@@ -22,6 +22,7 @@
 #include <limits>
 #include <thread>
 #include <tuple>
+#include <utility>
 #include <vector>
 
 #if defined(__AVX512F__)
@@ -187,6 +188,33 @@ std::vector<Tensor> views_of(const Tensor& flat, const std::vector<Tensor>& like
   return out;
 }
 
+// A tile's workspaces for ``rows`` pairs: each hidden layer's outputs [rows, width] (the
+// first layer's width h1, then the later layers' weights' rows) and, with ``grads``, two
+// flat gradient buffers of rows * the widest layer.
+struct Workspace {
+  std::vector<Tensor> hs, bufs;
+};
+
+Workspace workspace(const at::TensorOptions& opts, int64_t h1, const std::vector<Tensor>& p,
+                    int64_t rows, bool grads) {
+  std::vector<int64_t> widths{h1};
+  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
+  const int64_t max_w = *std::max_element(widths.begin(), widths.end());
+  Workspace ws;
+  for (int64_t w : widths) ws.hs.push_back(at::empty({rows, w}, opts));
+  if (grads) ws.bufs = {at::empty({rows * max_w}, opts), at::empty({rows * max_w}, opts)};
+  return ws;
+}
+
+// Zeros shaped like ``p`` as views of one flat buffer: (flat, views).
+std::pair<Tensor, std::vector<Tensor>> flat_zeros(const std::vector<Tensor>& p,
+                                                  const at::TensorOptions& opts) {
+  int64_t numel = 0;
+  for (const auto& t : p) numel += t.numel();
+  Tensor flat = at::zeros({numel}, opts);
+  return {flat, views_of(flat, p)};
+}
+
 // The later layers over one tile: hs[0] holds tanh(z1); hs[k + 1] = tanh(hs[k] W_k^T + b_k),
 // the bias added in the tanh's pass; then q = h_last w_out + b_out, row by row while the
 // row is in cache.
@@ -241,27 +269,20 @@ void run_share(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOut& ou
   const int64_t n_tiles = (n_actions + std::max<int64_t>(1, in.rows) - 1) /
                           std::max<int64_t>(1, in.rows);
   const int64_t af = (n_actions + n_tiles - 1) / n_tiles;  // even tiles: no short last one
-  std::vector<int64_t> widths{h1};
-  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
-  const int64_t max_w = *std::max_element(widths.begin(), widths.end());
   const auto opts = in.a.options();
-  std::vector<Tensor> hs_buf;
-  for (int64_t w : widths) hs_buf.push_back(at::empty({af, w}, opts));
-  std::vector<Tensor> bufs{at::empty({af * max_w}, opts), at::empty({af * max_w}, opts)};
+  Workspace ws = workspace(opts, h1, p, af, true);
+  std::vector<Tensor>& hs_buf = ws.hs;
+  std::vector<Tensor>& bufs = ws.bufs;
   Tensor gw1 = at::zeros({m1, h1}, opts);
   Tensor q = at::empty({n_actions}, opts), s = at::empty({n_actions}, opts);
   Tensor e = at::empty({n_actions}, opts), g_buf = at::empty({af}, opts);
   std::vector<Tensor> like(p.begin(), p.end());
-  int64_t p_numel = 0;
-  for (const auto& t : p) p_numel += t.numel();
   like.push_back(gw1);
-  Tensor acc_flat = at::zeros({p_numel + gw1.numel()}, opts);
-  std::vector<Tensor> acc = views_of(acc_flat, like);
+  auto [acc_flat, acc] = flat_zeros(like, opts);
   Tensor acc_w1 = acc.back();
   std::vector<Tensor> acc_p(acc.begin(), acc.end() - 1);
-  Tensor gp_flat = at::zeros({p_numel}, opts);
-  std::vector<Tensor> gp = views_of(gp_flat, p);
-  Tensor gp_head = acc_flat.narrow(0, 0, p_numel);
+  auto [gp_flat, gp] = flat_zeros(p, opts);
+  Tensor gp_head = acc_flat.narrow(0, 0, gp_flat.numel());
   float* acc_ptr = acc_flat.data_ptr<float>();
   const int64_t acc_numel = acc_flat.numel();
   const float beta = in.beta_t.item<float>();
@@ -398,18 +419,10 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
   const int64_t n_actions = in.c.size(0), h1 = in.c.size(1);
   const int64_t bf = std::max<int64_t>(1, in.rows / n_actions);  // frames per block
   const int64_t block = std::max<int64_t>(1, std::min(bf, f1 - f0)) * n_actions;
-  std::vector<int64_t> widths{h1};
-  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
-  const int64_t max_w = *std::max_element(widths.begin(), widths.end());
   const auto opts = in.a.options();
-  std::vector<Tensor> hs_buf;
-  for (int64_t w : widths) hs_buf.push_back(at::empty({block, w}, opts));
-  std::vector<Tensor> bufs{at::empty({block * max_w}, opts), at::empty({block * max_w}, opts)};
+  Workspace ws = workspace(opts, h1, p, block, in.need_grad);
   Tensor q = at::empty({block}, opts), g_buf = at::empty({block}, opts);
-  int64_t p_numel = 0;
-  for (const auto& t : p) p_numel += t.numel();
-  Tensor gp_flat = at::zeros({p_numel}, opts);
-  std::vector<Tensor> gp = views_of(gp_flat, p);
+  auto [gp_flat, gp] = flat_zeros(p, opts);
   Tensor gc = at::zeros({n_actions, h1}, opts);  // dL/dc, summed over the share's frames
   const float beta = in.beta_t.item<float>();
   const float* pi0 = in.log_pi0.has_value() ? in.log_pi0->data_ptr<float>() : nullptr;
@@ -425,7 +438,7 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
   for (int64_t b0 = f0; b0 < f1; b0 += bf) {
     const int64_t nf = std::min(bf, f1 - b0), n = nf * n_actions;
     std::vector<Tensor> hs;
-    for (auto& h : hs_buf) hs.push_back(h.narrow(0, 0, n));
+    for (auto& h : ws.hs) hs.push_back(h.narrow(0, 0, n));
     float* h0 = hs[0].data_ptr<float>();
     for (int64_t f = 0; f < nf; ++f)
       for (int64_t j = 0; j < n_actions; ++j)
@@ -472,7 +485,7 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
       gf[taken] -= beta;                                       // - b onehot(a_t)
     }
     if (!in.need_grad) continue;
-    Tensor gz1 = tile_grads(g, hs, p, bufs, gp);
+    Tensor gz1 = tile_grads(g, hs, p, ws.bufs, gp);
     const float* gz = gz1.data_ptr<float>();
     // ga[f] is the sum over the frame's actions, gc[j] over the frames: one pass.
     for (int64_t f = 0; f < nf; ++f) {
@@ -502,11 +515,8 @@ void run_share_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& p,
   const int64_t af = std::min(n_actions, std::max<int64_t>(1, rows));
   const int64_t bf = std::max<int64_t>(1, rows / af);
   const int64_t block = std::max<int64_t>(1, std::min(bf, f1 - f0)) * af;
-  std::vector<int64_t> widths{h1};
-  for (size_t k = 0; k + 1 < p.size() / 2; ++k) widths.push_back(p[2 * k].size(0));
   const auto opts = a.options();
-  std::vector<Tensor> hs_buf;
-  for (int64_t w : widths) hs_buf.push_back(at::empty({block, w}, opts));
+  Workspace ws = workspace(opts, h1, p, block, false);
   Tensor q_tile = at::empty({block}, opts);
   const float* a_ptr = a.data_ptr<float>();
   const float* c_ptr = c.data_ptr<float>();
@@ -517,7 +527,7 @@ void run_share_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& p,
     for (int64_t j0 = 0; j0 < n_actions; j0 += af) {
       const int64_t na = std::min(af, n_actions - j0), n = nf * na;
       std::vector<Tensor> hs;
-      for (auto& h : hs_buf) hs.push_back(h.narrow(0, 0, n));
+      for (auto& h : ws.hs) hs.push_back(h.narrow(0, 0, n));
       float* h0 = hs[0].data_ptr<float>();
       for (int64_t f = 0; f < nf; ++f)
         for (int64_t j = 0; j < na; ++j)
