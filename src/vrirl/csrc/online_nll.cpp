@@ -236,6 +236,39 @@ void tanh_layers(std::vector<Tensor>& hs, const std::vector<Tensor>& p, float* q
   for (int64_t i = 0; i < n; ++i) q[i] = dot_row(h + i * w, w_out, w) + b_out;
 }
 
+// The tile of frames [b0, b0 + nf) x actions [j0, j0 + na) from the first layer's two
+// parts: tanh(a[f] + c[j]) and the later layers in the workspace's first nf * na rows, Q
+// into q (row-major [nf, na]). Returns the tile's views of the layers' outputs.
+std::vector<Tensor> forward_tile(Workspace& ws, const float* a, const float* c, int64_t h1,
+                                 const std::vector<Tensor>& p, int64_t b0, int64_t nf,
+                                 int64_t j0, int64_t na, float* q) {
+  std::vector<Tensor> hs;
+  for (auto& h : ws.hs) hs.push_back(h.narrow(0, 0, nf * na));
+  float* h0 = hs[0].data_ptr<float>();
+  for (int64_t f = 0; f < nf; ++f)
+    for (int64_t j = 0; j < na; ++j)
+      add_tanh_row(a + (b0 + f) * h1, c + (j0 + j) * h1, h0 + (f * na + j) * h1, h1);
+  tanh_layers(hs, p, q);
+  return hs;
+}
+
+// A frame's sums over its n actions, in double, from its softmax weights e = exp(s - m)
+// and its Q: z = sum e (the normaliser), sum e q (for E_p[q]), sum q and sum q^2.
+struct FrameSums {
+  double z = 0.0, eq = 0.0, q = 0.0, q2 = 0.0;
+};
+
+FrameSums frame_sums(const float* e, const float* q, int64_t n) {
+  FrameSums out;
+  for (int64_t i = 0; i < n; ++i) {
+    out.z += e[i];
+    out.eq += static_cast<double>(e[i]) * q[i];
+    out.q += q[i];
+    out.q2 += static_cast<double>(q[i]) * q[i];
+  }
+  return out;
+}
+
 // Backpropagate g = dL/dq [n] of one tile from its kept outputs hs, accumulating the later
 // layers' gradients into gp; returns dL/dz1 [n, H1] (in one of the workspaces bufs).
 Tensor tile_grads(const Tensor& g, const std::vector<Tensor>& hs, const std::vector<Tensor>& p,
@@ -362,23 +395,17 @@ void run_share(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOut& ou
     float* e_w = e.data_ptr<float>();
     for (int64_t i = 0; i < n_actions; ++i) e_w[i] = s_ptr[i] - m;
     e.exp_();  // under the final m
-    double z = 0.0, eq = 0.0, qs = 0.0, q2 = 0.0;
-    for (int64_t i = 0; i < n_actions; ++i) {
-      z += e_ptr[i];
-      eq += static_cast<double>(e_ptr[i]) * q_ptr[i];
-      qs += q_ptr[i];
-      q2 += static_cast<double>(q_ptr[i]) * q_ptr[i];
-    }
-    out.loss += m + std::log(z) - s_ptr[taken];
-    out.q_sum += qs;
-    out.q2_sum += q2;
+    const FrameSums sums = frame_sums(e_ptr, q_ptr, n_actions);
+    out.loss += m + std::log(sums.z) - s_ptr[taken];
+    out.q_sum += sums.q;
+    out.q2_sum += sums.q2;
     if (in.need_grad) {
-      const double inv = 1.0 / z;
+      const double inv = 1.0 / sums.z;
       gp_flat.add_(gp_head, inv);
       ga.select(0, f - f0).add_(acc_w1.select(0, m1 - 1), inv);
       gw1.add_(acc_w1, inv);
       // d/db of eq. 11: E_p[q_t] - q[t, a_t].
-      out.g_beta += eq * inv - q_ptr[taken];
+      out.g_beta += sums.eq * inv - q_ptr[taken];
     }
   }
   if (in.need_grad) {
@@ -437,13 +464,7 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
   std::vector<float> ms(bf);
   for (int64_t b0 = f0; b0 < f1; b0 += bf) {
     const int64_t nf = std::min(bf, f1 - b0), n = nf * n_actions;
-    std::vector<Tensor> hs;
-    for (auto& h : ws.hs) hs.push_back(h.narrow(0, 0, n));
-    float* h0 = hs[0].data_ptr<float>();
-    for (int64_t f = 0; f < nf; ++f)
-      for (int64_t j = 0; j < n_actions; ++j)
-        add_tanh_row(a_ptr + (b0 + f) * h1, c_ptr + j * h1, h0 + (f * n_actions + j) * h1, h1);
-    tanh_layers(hs, p, q_ptr);
+    std::vector<Tensor> hs = forward_tile(ws, a_ptr, c_ptr, h1, p, b0, nf, 0, n_actions, q_ptr);
     // Each frame's logits s = b q + log pi0 and their maximum m; s - m into g's buffer.
     for (int64_t f = 0; f < nf; ++f) {
       const float* qf = q_ptr + f * n_actions;
@@ -465,21 +486,15 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
       const float* qf = q_ptr + f * n_actions;
       float* gf = g_ptr + f * n_actions;
       const int64_t taken = act[b0 + f];
-      double z = 0.0, eq = 0.0, qs = 0.0, q2 = 0.0;
-      for (int64_t j = 0; j < n_actions; ++j) {
-        z += gf[j];
-        eq += static_cast<double>(gf[j]) * qf[j];
-        qs += qf[j];
-        q2 += static_cast<double>(qf[j]) * qf[j];
-      }
+      const FrameSums sums = frame_sums(gf, qf, n_actions);
       const float s_taken = qf[taken] * beta + (pi0 != nullptr ? pi0[taken] : 0.0f);
-      out.loss += ms[f] + std::log(z) - s_taken;
-      out.q_sum += qs;
-      out.q2_sum += q2;
+      out.loss += ms[f] + std::log(sums.z) - s_taken;
+      out.q_sum += sums.q;
+      out.q2_sum += sums.q2;
       if (!in.need_grad) continue;
-      const double inv = 1.0 / z;
+      const double inv = 1.0 / sums.z;
       // d/db of eq. 11: E_p[q_t] - q[t, a_t].
-      out.g_beta += eq * inv - qf[taken];
+      out.g_beta += sums.eq * inv - qf[taken];
       const float scale = static_cast<float>(beta * inv);
       for (int64_t j = 0; j < n_actions; ++j) gf[j] *= scale;  // b p
       gf[taken] -= beta;                                       // - b onehot(a_t)
@@ -525,14 +540,8 @@ void run_share_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& p,
   for (int64_t b0 = f0; b0 < f1; b0 += bf) {
     const int64_t nf = std::min(bf, f1 - b0);
     for (int64_t j0 = 0; j0 < n_actions; j0 += af) {
-      const int64_t na = std::min(af, n_actions - j0), n = nf * na;
-      std::vector<Tensor> hs;
-      for (auto& h : ws.hs) hs.push_back(h.narrow(0, 0, n));
-      float* h0 = hs[0].data_ptr<float>();
-      for (int64_t f = 0; f < nf; ++f)
-        for (int64_t j = 0; j < na; ++j)
-          add_tanh_row(a_ptr + (b0 + f) * h1, c_ptr + (j0 + j) * h1, h0 + (f * na + j) * h1, h1);
-      tanh_layers(hs, p, qt);
+      const int64_t na = std::min(af, n_actions - j0);
+      forward_tile(ws, a_ptr, c_ptr, h1, p, b0, nf, j0, na, qt);
       for (int64_t f = 0; f < nf; ++f)
         std::copy(qt + f * na, qt + (f + 1) * na, q_ptr + (b0 + f) * n_actions + j0);
     }
