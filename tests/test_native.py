@@ -191,6 +191,18 @@ def test_native_q_equals_eager(monkeypatch, kernel, threads, tile_rows, hidden):
     _close(logp, rlogp)
 
 
+def test_native_refuses_actions_out_of_range(monkeypatch, kernel):
+    """The compiled loops index Q by the taken actions: an out-of-range index is an error
+    naming the range, as the eager kernel's indexing raises one."""
+    a, u, gt, w1, acts, beta, log_pi0, params = _inputs((16,), True, gt=True)
+    for bad in (A, -1):
+        wrong = acts.clone()
+        wrong[2] = bad
+        for rows in (TILE, KEPT):
+            with pytest.raises(RuntimeError, match=r"actions: indices must lie in \[0, A=37\)"):
+                _run(monkeypatch, True, (a, u, gt, w1, wrong, beta, log_pi0, params), 1, True, rows)
+
+
 def test_a_failed_build_warns_once_and_the_eager_path_runs(monkeypatch):
     monkeypatch.setenv(native.ENV, "1")
     monkeypatch.setattr(native, "build", lambda: (None, "no compiler here"))

@@ -594,6 +594,14 @@ std::tuple<Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, std::vector<Tensor>> 
   in.c = c.contiguous();
   in.w1u = w1u.contiguous();
   in.actions = actions.to(at::kLong).contiguous();
+  // The loops index Q by the taken actions: an index out of [0, A) must not reach them.
+  TORCH_CHECK(in.actions.numel() == a.size(0), "actions: expected one per frame (", a.size(0),
+              "), got ", in.actions.numel());
+  if (in.actions.numel() > 0) {
+    const int64_t lo = in.actions.min().item<int64_t>(), hi = in.actions.max().item<int64_t>();
+    TORCH_CHECK(lo >= 0 && hi < c.size(0), "actions: indices must lie in [0, A=", c.size(0),
+                "), got range [", lo, ", ", hi, "]");
+  }
   in.beta_t = beta;
   if (log_pi0.has_value()) in.log_pi0 = log_pi0->to(at::kFloat).contiguous();
   for (const auto& t : params) in.params.push_back(t.detach().contiguous());
