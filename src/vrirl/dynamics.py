@@ -675,7 +675,8 @@ def _kept_tanh_nll(
 
 
 class _OnlineNLL(torch.autograd.Function):
-    """Fused eq. 11 when a frame's actions span several tiles, with no ``[A, H]`` kept.
+    """Fused eq. 11 when a frame's actions span several tiles, with no ``[A, H]`` kept (and,
+    with ``VRIRL_NATIVE=1``, also where they fit one: the compiled blocks of whole frames).
 
     Inputs: ``a [B, H1]`` (first layer on g(x)), the offsets ``G u_a / sigma = u gt`` as
     ``u [A, m]`` and ``gt [m, d]`` (no gradient; ``gt`` None: ``u`` is the offsets
@@ -801,8 +802,10 @@ def _online_tanh_nll(
     the tile's small products and elementwise passes need no barrier between cores; the
     shares' sums are added in share order, so the result does not depend on the threads'
     timing. With ``VRIRL_NATIVE=1`` the same loop and shares run compiled
-    (``vrirl.native``), with no Python between the ops. Returns the loss, the sums of Q and
-    Q^2, and the gradients ``[ga, gw1, g_beta, *gp]``.
+    (``vrirl.native``), with no Python between the ops; where a frame's actions fit a
+    share's tile (``A <= tile_rows / workers``) the compiled loop takes blocks of whole
+    frames instead, as ``_kept_tanh_nll`` does. Returns the loss, the sums of Q and Q^2,
+    and the gradients ``[ga, gw1, g_beta, *gp]``.
     """
     n_frames = a.shape[0]
     w1u = w1.T if gt is None else gt @ w1.T  # [m, H1]
