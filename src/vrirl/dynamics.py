@@ -362,7 +362,7 @@ def _factored_forward(
         if native is not None:
             # VRIRL_NATIVE=1: the same tiles compiled, frames in one share per thread.
             k = _shares(a)
-            return native.forward_q(a, c, [p.detach() for p in params], max(1, tile_rows // k), k)
+            return native.forward_q(a, c, list(params), max(1, tile_rows // k), k)
         return _tanh_forward(a, c, params, tile_rows, a.new_empty(n_frames, n_actions))
     q = a.new_empty(n_frames, n_actions)
     with torch.no_grad():
