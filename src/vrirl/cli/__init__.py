@@ -44,21 +44,25 @@ def build_parser() -> Parser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vrirl`` console script; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    return run_command(args)
+    return run_command(build_parser().parse_args(argv))
 
 
 def console() -> None:
     """The ``vrirl`` console script (and ``python -m vrirl``): ``main``, then exit with its
     status.
 
-    Every report is written and closed when ``main`` returns. ``gc.freeze()`` then puts the
-    live objects out of the cyclic collector's reach, so that the interpreter's exit does
-    not walk torch's tens of thousands of objects once more: about half a second of every
-    command, freeing nothing the process's end does not.
+    ``gc.freeze()`` puts the objects alive once the subcommands are imported (torch's
+    hundreds of thousands of functions, modules and types, which live until the process
+    ends) out of the cyclic collector's reach: the collections during the command then
+    walk only what the command makes (on ``vrirl grid``, 0.24-0.36 s of collection during
+    the command instead of 0.60-0.67 s), and, frozen again after ``main``, the
+    interpreter's exit does not walk them once more (about half a second of every
+    command). Reference counting frees
+    everything as before; frozen objects are only never searched for cycles.
     """
-    status = main()
+    parser = build_parser()
+    gc.freeze()
+    status = run_command(parser.parse_args())
     gc.freeze()
     sys.exit(status)
 
