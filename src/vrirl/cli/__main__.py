@@ -1,7 +1,5 @@
 """``python -m vrirl.cli``: the same as the ``vrirl`` console script."""
 
-import sys
+from vrirl.cli import console
 
-from vrirl.cli import main
-
-sys.exit(main())
+console()
