@@ -73,11 +73,23 @@ def _vr_model(cfg: BenchConfig, grid: ObjectGrid) -> VRModel:
 def _warm_up(
     cfg: BenchConfig, grid: ObjectGrid, states: torch.Tensor, actions: torch.Tensor
 ) -> None:
-    """Two untimed steps of VR-IRL and of Deep MaxEnt: the first fit in a process pays
-    one-time costs (lazy initialisation, the allocator's first growth; about 1.7 CPU
-    seconds seen on a 16-state grid) that no method's time should carry."""
-    model = _vr_model(cfg, grid)
-    fit_irl(model, states, actions, beta=cfg.beta, steps=2, holdout=0.0, seed=cfg.seed)
+    """Two untimed steps of VR-IRL with each of its optimisers and of Deep MaxEnt: the
+    first fit in a process pays one-time costs (lazy initialisation, the allocator's first
+    growth; about 1.7 CPU seconds seen on a 16-state grid; K-FAC's first factor pass and
+    inverses: 20 ms for the first fit's second step against 14 ms in the next fit's, on
+    the peers' grid) that no method's time should carry."""
+    for optimizer in dict.fromkeys((IRL_OPTIMIZER, *cfg.vr_optimizers)):
+        model = _vr_model(cfg, grid)
+        fit_irl(
+            model,
+            states,
+            actions,
+            beta=cfg.beta,
+            steps=2,
+            holdout=0.0,
+            seed=cfg.seed,
+            optimizer=optimizer,
+        )
     deep = _maxent_model(cfg, grid, True, cfg.beta)
     fit_maxent(deep, states, actions, steps=2, lr=cfg.deep_lrs[0], seed=cfg.seed)
 
