@@ -25,6 +25,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import itertools
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -401,3 +402,29 @@ def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
     assert costs == sorted(costs, reverse=True) and len(set(costs)) > 2
     plan = [cost(s) for s in jig._specs(jig._task_plans(trials, cfg, cfg.vocabulary))]
     assert plan != sorted(plan, reverse=True)
+
+
+def test_experts_the_all_experts_model_was_fit_on_are_in_no_statistic():
+    # The experts (D, E) have trials in supertrial 1 alone: no expert is left outside it,
+    # so its trials are scored by the all-experts model, which was fit on D001 and E001.
+    trials = [
+        t
+        for t in make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BCDEF")
+        if t.skill != "E" or t.trial == 1
+    ]
+    run = jig.run_task("Suturing", trials, _cfg(epochs=1, schemes=("SuperTrialOut",)))
+    rows = {r["trial"]: r for r in run.rows}
+    own = {"Suturing_D001", "Suturing_E001"}
+    assert {n for n, r in rows.items() if not r["held_out"]} == own
+    assert all(rows[n]["fold"] == "all_experts" for n in own)
+    # The other trials of supertrial 1 were never trained on: held out, and counted.
+    assert rows["Suturing_B001"]["fold"] == "all_experts" and rows["Suturing_B001"]["held_out"]
+    m = run.metrics
+    assert sorted(m["not_held_out"]) == sorted(own)
+    assert m["by_skill"]["E"]["trials"] == 0 and math.isnan(m["by_skill"]["E"]["nll"])
+    assert math.isnan(m["held_out_expert_nll"])
+    held = [r for r in run.rows if r["held_out"]]
+    for skill in ("I", "N"):
+        nll = [r["nll"] for r in held if r["skill"] == skill]
+        assert m["by_skill"][skill]["trials"] == len(nll) > 0
+        assert m["by_skill"][skill]["nll"] == pytest.approx(float(np.mean(nll)))

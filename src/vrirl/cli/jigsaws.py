@@ -404,10 +404,11 @@ def _write_evaluation(out: Path, run: Any) -> None:
         for task, r in run.tasks.items():
             r.model.meta = {"task": task}
             r.model.save(out / "models" / task)
+            held = [row for row in r.rows if row.get("held_out", True)]  # as the metrics
             figures = {
                 "curves": curves_figure(task, r.curves),
-                "grs": grs_figure(task, r.rows),
-                "rationality": rationality_figure(task, r.rows),
+                "grs": grs_figure(task, held),
+                "rationality": rationality_figure(task, held),
             }
             if r.alarm_trace is not None:
                 figures["alarms"] = alarm_figure(task, r.alarm_trace, FRAME_RATE)
@@ -444,6 +445,13 @@ def _summary_md(m: dict[str, Any]) -> str:
             f"Ordering E < I < N: {tm['ordering']['expert_lt_intermediate_lt_novice']}",
             "",
         ]
+        if tm.get("not_held_out"):
+            lines += [
+                "Not held out, left out of the table and every statistic (experts of a "
+                "supertrial with no expert outside it, scored by the all-experts model that "
+                f"was fit on them): {', '.join(tm['not_held_out'])}.",
+                "",
+            ]
         for scheme, c in tm["classification"].items():
             lines.append(
                 f"- skill classification {scheme}: micro {c['micro_accuracy']:.3f}, "

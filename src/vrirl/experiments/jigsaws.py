@@ -742,16 +742,18 @@ def run_task(
     final = fits.model(final_spec, f"{task}: all experts")
 
     # The paper's rows: supertrial-out scores; a supertrial with no expert outside it can
-    # only be scored by the all-experts model (fold "all_experts", not classified).
+    # only be scored by the all-experts model (fold "all_experts", not classified), which
+    # was fit on that supertrial's experts: their rows are listed but not held out.
     sto = cvs["SuperTrialOut"]
     rows, scores = [], {}
     for t in trials:
         if t.name in sto.test:
-            rows.append(sto.test[t.name].row)
+            rows.append({**sto.test[t.name].row, "held_out": True})
             scores[t.name] = fits.scores[(sto.test[t.name].fit, t.name)]
         else:
             scores[t.name] = fits.score(final_spec, t.name, f"{task}: all experts")
-            rows.append(_row(t, "all_experts", scores[t.name]))
+            row = _row(t, "all_experts", scores[t.name])
+            rows.append({**row, "held_out": t.name not in final_spec.train})
     louo = cvs.get("UserOut")
     if louo is not None:
         for row in rows:
@@ -837,7 +839,15 @@ def _task_metrics(
     gesture_features: dict[str, tuple[str, ...]] | None = None,
 ) -> dict[str, Any]:
     """The task's metrics from its rows; ``gesture_features[scheme]`` (rewards per
-    gesture): per-gesture columns of a second classifier, read beside the usual ones."""
+    gesture): per-gesture columns of a second classifier, read beside the usual ones.
+
+    Every statistic of the rows (``by_skill``, ``ordering``, ``spearman``) reads the rows
+    that are held out (``row["held_out"]``: scored by a model not fit on the trial); the
+    others, experts of a supertrial with no expert outside it, are named in
+    ``not_held_out``.
+    """
+    not_held = [r["trial"] for r in rows if not r.get("held_out", True)]
+    rows = [r for r in rows if r.get("held_out", True)]
     by_skill: dict[str, dict[str, Any]] = {}
     keys = (
         "nll",
@@ -865,7 +875,7 @@ def _task_metrics(
             if f"top{k}" in (group[0] if group else {}):
                 entry[f"top{k}"] = _mean([r[f"top{k}"] for r in group])
         by_skill[skill] = entry
-    held_experts = [r for r in rows if r["skill"] == "E" and r["fold"] != "all_experts"]
+    held_experts = [r for r in rows if r["skill"] == "E"]
     nll = {s: by_skill[s]["nll"] for s in SKILLS}
     present = [s for s in ("E", "I", "N") if by_skill[s]["trials"]]
     ordered = all(nll[a] < nll[b] for a, b in itertools.pairwise(present))
@@ -906,6 +916,7 @@ def _task_metrics(
         "n_actions": space.n_actions,
         "by_skill": by_skill,
         "held_out_expert_nll": _mean([r["nll"] for r in held_experts]),
+        "not_held_out": not_held,
         "ordering": ordering,
         "classification": classification,
         "spearman": _correlations(rows),
