@@ -428,3 +428,12 @@ def test_experts_the_all_experts_model_was_fit_on_are_in_no_statistic():
         nll = [r["nll"] for r in held if r["skill"] == skill]
         assert m["by_skill"][skill]["trials"] == len(nll) > 0
         assert m["by_skill"][skill]["nll"] == pytest.approx(float(np.mean(nll)))
+
+
+def test_a_scheme_that_cannot_run_says_why():
+    # One expert user (D): user-out has no expert outside a held-out D.
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BCD")
+    m = jig.run_task("Suturing", trials, _cfg(epochs=1)).metrics
+    assert set(m["classification"]) == {"SuperTrialOut"}
+    assert set(m["schemes_not_run"]) == {"UserOut"}
+    assert m["schemes_not_run"]["UserOut"].endswith("the experts here are in 1 user: D")

@@ -445,6 +445,8 @@ def _summary_md(m: dict[str, Any]) -> str:
             f"Ordering E < I < N: {tm['ordering']['expert_lt_intermediate_lt_novice']}",
             "",
         ]
+        for scheme, why in tm.get("schemes_not_run", {}).items():
+            lines += [f"{scheme} not run: {why}.", ""]
         if tm.get("not_held_out"):
             lines += [
                 "Not held out, left out of the table and every statistic (experts of a "

@@ -886,9 +886,11 @@ def _task_metrics(
         "nll_gain": gain,
     }
     classification: dict[str, Any] = {}
+    not_run: dict[str, str] = {}
     for scheme in cfg.schemes:
         cv = cvs.get(scheme)
         if cv is None or not cv.test:
+            not_run[scheme] = _not_run(scheme, trials)
             continue
         test = [cv.test[t.name].row for t in trials if t.name in cv.test]
         train_rows = {g: [r.row for r in rs] for g, rs in cv.train.items()}
@@ -919,6 +921,7 @@ def _task_metrics(
         "not_held_out": not_held,
         "ordering": ordering,
         "classification": classification,
+        "schemes_not_run": not_run,
         "spearman": _correlations(rows),
     }
     louo = cvs.get("UserOut")
@@ -943,6 +946,19 @@ def _task_metrics(
         )
         out["spearman_user_out"] = _correlations(urows)
     return out
+
+
+def _not_run(scheme: str, trials: Sequence[Trial]) -> str:
+    """Why ``scheme`` classified no trial: what its folds lack in ``trials``."""
+    key = SCHEME_GROUPS[scheme]
+    groups = sorted({str(_group(t, key)) for t in trials if t.skill == "E"})
+    what = "users" if scheme == "UserOut" else "supertrials"
+    return (
+        f"{scheme} needs experts in at least two {what} (a held-out group's model learns "
+        f"from the experts outside it); the experts here are in {len(groups)} "
+        f"{what if len(groups) != 1 else what[:-1]}: "
+        f"{', '.join(groups) or 'none'}"
+    )
 
 
 def _correlations(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
