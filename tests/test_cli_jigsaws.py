@@ -190,6 +190,27 @@ def test_skipped_files_are_reported_and_strict_fails(root, tmp_path, capsys):
     assert len(err) == 1 and "Suturing_B001" in err[0]
 
 
+def test_a_report_folder_reused_holds_one_run_alone(root, tmp_path):
+    # The report of an earlier Suturing run in the folder, then a run refused for its input,
+    # then a run of another task: the folder is always one run's report, whole.
+    out = tmp_path / "out"
+    args = "evaluate --root {} --task {} --schemes SuperTrialOut --out {} "
+    assert run(args + TINY, root, "Suturing", out) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    bad = tmp_path / "bad"
+    shutil.copytree(root / "Suturing", bad / "Suturing")
+    victim = bad / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
+    victim.write_text(victim.read_text().replace(" ", "  x ", 1))
+    assert run(args + "--strict --epochs 3 " + TINY, bad, "Suturing", out) == 2
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after == before  # config.json included
+    assert run(args + TINY, root, "Knot_Tying", out) == 0
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["Knot_Tying"]
+    assert not list(out.glob("*_Suturing.png")) and list(out.glob("*_Knot_Tying.png"))
+    saved = json.loads((out / "config.json").read_text())["options"]
+    assert saved["task"] == "Knot_Tying"
+
+
 def _one_line_error(capsys) -> bool:
     err = capsys.readouterr().err.strip().splitlines()
     return len(err) == 1 and "error" in err[0]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import shutil
 import tempfile
 import time
 import warnings
@@ -289,8 +290,6 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
     out = default_out(args)
     if main:
         check_writable(out)
-        if args.resume is None:
-            save_run_config(out, args)
     for s in args.schemes:
         if s not in ("SuperTrialOut", "UserOut"):
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
@@ -305,11 +304,11 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
         with tempfile.TemporaryDirectory(prefix="vrirl-jigsaws-") as tmp:
             dataset = write_synthetic_jigsaws(tmp, scale=scale, seed=args.seed, tasks=tasks)
             source = {"synthetic": True, "scale": scale, "seed": args.seed}
-            run = _evaluate(dataset, tasks, cfg, args, out)
+            run = _evaluate(dataset, tasks, cfg, args, out, main)
     else:
         dataset = _load(args.root, tasks, args.strict)
         source = {"synthetic": False, "root": str(args.root)}
-        run = _evaluate(dataset, tasks, cfg, args, out)
+        run = _evaluate(dataset, tasks, cfg, args, out, main)
     run.metrics["source"] = source
     run.metrics["total_seconds"] = time.perf_counter() - t0
     run.metrics["world_size"] = current().world_size
@@ -357,7 +356,9 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
     return 0
 
 
-def _evaluate(dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace, out: Path) -> Any:
+def _evaluate(
+    dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace, out: Path, main: bool
+) -> Any:
     from vrirl.experiments.fold_cache import FoldCache, FoldCacheError, fingerprint
     from vrirl.experiments.jigsaws import run_jigsaws
 
@@ -365,6 +366,10 @@ def _evaluate(dataset: Any, tasks: list[str], cfg: Any, args: argparse.Namespace
     missing = [t for t in tasks if t not in loaded]
     if missing:
         raise CliError(f"no usable trials for {', '.join(missing)} under {dataset.root}")
+    if main and args.resume is None:
+        # Once the input is read and checked: a run refused for its input leaves the
+        # report of the folder's earlier run as it was, config.json included.
+        save_run_config(out, args)
     progress, close = _progress(args)
     folds = out / "folds"
     try:
@@ -399,6 +404,7 @@ def _write_evaluation(out: Path, run: Any) -> None:
     )
 
     images: dict[str, dict[str, bytes]] = {}
+    written: set[str] = set()
     # One group: a write that fails (a full disk) leaves the whole previous report.
     with atomic_group():
         for task, r in run.tasks.items():
@@ -417,12 +423,29 @@ def _write_evaluation(out: Path, run: Any) -> None:
             pngs = {name: png_bytes(fig) for name, fig in figures.items()}
             for name, data in pngs.items():
                 atomic_write(out / f"{name}_{task}.png", lambda fh, d=data: fh.write(d))
+                written.add(f"{name}_{task}.png")
             # The page embeds the same PNGs: one file a reader can open anywhere.
             images[task] = {name: pngs[name] for name, _ in FIGURES if name in pngs}
         atomic_write_text(out / "trials.csv", _csv(run.rows))
         atomic_write_text(out / "summary.md", _summary_md(run.metrics))
         atomic_write_text(out / "report.html", render_report(run.metrics, images))
         atomic_write_json(out / "metrics.json", run.metrics)  # last: its report is complete
+    _remove_stale(out, run.tasks, written)
+
+
+def _remove_stale(out: Path, tasks: Any, written: set[str]) -> None:
+    """Remove what an earlier evaluation's report in ``out`` wrote and this one did not
+    (the models and figures of other tasks; a figure this run has no data for), once this
+    report is complete: the folder is then this report alone, and ``vrirl jigsaws score
+    --model out`` reads no other run's model."""
+    from vrirl.experiments.jigsaws_html import FIGURES
+
+    for task in TASKS:
+        if task not in tasks:
+            shutil.rmtree(out / "models" / task, ignore_errors=True)
+        for name, _ in FIGURES:
+            if f"{name}_{task}.png" not in written:
+                (out / f"{name}_{task}.png").unlink(missing_ok=True)
 
 
 def _summary_md(m: dict[str, Any]) -> str:
