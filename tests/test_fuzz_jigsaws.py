@@ -162,7 +162,16 @@ def meta_lines(draw: st.DrawFn) -> tuple[list[str], Problem | None, bool]:
     fields = META_LINE.format(name=FUZZED, skill="N", grs=13).split("\t")
     kind = draw(
         st.sampled_from(
-            ["valid", "valid", "missing field", "extra field", "skill", "score", "duplicate"]
+            [
+                "valid",
+                "valid",
+                "missing field",
+                "extra field",
+                "skill",
+                "score",
+                "repeat",
+                "disagreement",
+            ]
         )
     )
     values = [f for f in fields if f]
@@ -177,9 +186,13 @@ def meta_lines(draw: st.DrawFn) -> tuple[list[str], Problem | None, bool]:
     line = draw(st.sampled_from(["\t\t", "\t", " "])).join(values)
     if kind == "valid":
         return [good, line], None, True
-    if kind == "duplicate":
-        reason = f"duplicate entry for {FUZZED} (first at line 2)"
+    if kind == "repeat":  # the same entry again: reported, the entry kept
+        reason = f"repeated entry for {FUZZED} (first at line 2)"
         return [good, line, line], Problem("meta", 3, reason), True
+    if kind == "disagreement":  # another skill or GRS: neither entry stands
+        other = META_LINE.format(name=FUZZED, skill="I", grs=draw(st.integers(5, 30)))
+        reason = f"entry for {FUZZED} disagrees with line 2"
+        return [good, line, other], Problem("meta", 3, reason), False
     reason = {
         "missing field": "expected 9 fields",
         "extra field": "expected 9 fields",
@@ -190,11 +203,10 @@ def meta_lines(draw: st.DrawFn) -> tuple[list[str], Problem | None, bool]:
 
 
 # Superscript and Arabic-Indic digits (str.isdigit accepts the first, int() only the
-# second), gesture 0, wrong field counts, and numbers beyond int()'s 4300-digit limit.
+# second), wrong field counts, and numbers beyond int()'s 4300-digit limit.
 BAD_TRANSCRIPTIONS = [
     "\u00b9 1 G1",
     "\u0661 1 G1",
-    "1 1 G0",
     "1 1 G\u00b2",
     "1 1",
     "a b G1",
@@ -206,7 +218,7 @@ BAD_TRANSCRIPTIONS = [
 
 @st.composite
 def transcriptions(draw: st.DrawFn, n_frames: int) -> tuple[bytes | None, Problem | None]:
-    kind = draw(st.sampled_from(["none", "valid", "malformed", "outside", "overlap"]))
+    kind = draw(st.sampled_from(["none", "valid", "malformed", "outside", "overlap", "gesture"]))
     if kind == "none":
         return None, None
     if kind == "valid":
@@ -216,6 +228,9 @@ def transcriptions(draw: st.DrawFn, n_frames: int) -> tuple[bytes | None, Proble
         return text.encode(), Problem("transcription", 1, "is outside frames")
     if kind == "overlap":
         return b"1 1 G1\n1 1 G2\n", Problem("transcription", 2, "overlaps an earlier segment")
+    if kind == "gesture":  # outside the dataset's G1-G15
+        k = draw(st.sampled_from([0, 16, 99, 10**8]))
+        return f"1 1 G{k}\n".encode(), Problem("transcription", 1, "is not one of G1-G15")
     bad = draw(st.sampled_from(BAD_TRANSCRIPTIONS))
     return (bad + "\n").encode(), Problem("transcription", 1, "expected 'start end G<k>'")
 

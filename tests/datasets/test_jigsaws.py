@@ -193,6 +193,17 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         t.good("Knot_Tying_C001")
         t.entry("Knot_Tying_C001")
         t.transcription("Knot_Tying_C001", "1 4 G1\n3 6 G2\n")
+    elif problem == "unknown-gesture":
+        t.good("Knot_Tying_C001")
+        t.entry("Knot_Tying_C001")
+        t.transcription("Knot_Tying_C001", "1 4 G1\n5 6 G16\n")
+    elif problem == "non-ascii-number":
+        rows = _kin_text(_kin_values(6, 1)).splitlines()
+        fields = rows[4].split()
+        fields[2] = "1_000"
+        rows[4] = " ".join(fields)
+        t.kin("Knot_Tying_C001", "\n".join(rows) + "\n")
+        t.entry("Knot_Tying_C001")
     return t.finish()
 
 
@@ -206,6 +217,8 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         # The malformed line, then the kinematics file it leaves without an entry.
         ("bad-meta", "meta_file_Knot_Tying.txt line 2: expected 9 fields", 2),
         ("bad-transcription", "Knot_Tying_C001.txt line 2: segment 3-6 overlaps", 1),
+        ("unknown-gesture", "Knot_Tying_C001.txt line 2: gesture 'G16' is not one of G1-G15", 1),
+        ("non-ascii-number", "Knot_Tying_C001.txt line 5: non-numeric value '1_000'", 1),
     ],
 )
 def test_strict_mode_raises_naming_file_and_line(
@@ -215,11 +228,13 @@ def test_strict_mode_raises_naming_file_and_line(
     with pytest.raises(JigsawsFormatError, match=re.escape(message)) as info:
         load_jigsaws(root, tasks=TASK, strict=True)
     assert isinstance(info.value, ValueError)
+    assert "loaded" not in str(info.value)  # strict mode loads nothing further
     # The default mode keeps the good trial and lists exactly the one problem.
     data, messages = _load(root, tasks=TASK)
     assert len(data.skipped) == n_skipped and len(messages) == n_skipped
     assert message in messages[0]
-    expected = ["Knot_Tying_B001"] + (["Knot_Tying_C001"] if "transcription" in problem else [])
+    loads = problem in ("bad-transcription", "unknown-gesture")  # unlabelled
+    expected = ["Knot_Tying_B001"] + (["Knot_Tying_C001"] if loads else [])
     assert list(data.names) == expected
 
 
@@ -410,16 +425,21 @@ def test_malformed_meta_lines_are_reported_line_by_line(tmp_path: Path) -> None:
     t = Tree(tmp_path)
     t.good("Knot_Tying_B001")
     t.entry("Knot_Tying_B001")
-    t.entry("Knot_Tying_B001", grs=14)  # duplicate: the first entry stands
+    t.entry("Knot_Tying_B001")  # the same entry again: reported, kept
     t.good("Knot_Tying_C001")
     t.meta_line("Knot_Tying_C001\tI\tabc\t2\t2\t2\t2\t3\t2")
     t.meta_line("Suturing_B001\tN\t13\t2\t2\t2\t2\t3\t2")
+    t.good("Knot_Tying_D001")
+    t.entry("Knot_Tying_D001", skill="I")
+    t.entry("Knot_Tying_D001", skill="E")  # disagrees: neither stands
     root = t.finish()
     data, _ = _load(root, tasks=[TASK])
     assert data.names == ("Knot_Tying_B001",) and data.trial("Knot_Tying_B001").grs == 13.0
     assert [(s.line, s.reason) for s in data.skipped] == [
-        (2, "duplicate entry for Knot_Tying_B001 (first at line 1)"),
+        (2, "repeated entry for Knot_Tying_B001 (first at line 1)"),
         (3, "score 'abc' is not a finite number"),
         (4, "first field 'Suturing_B001' is not a Knot_Tying trial name"),
+        (6, "entry for Knot_Tying_D001 disagrees with line 5"),
         (None, "its entry in meta_file_Knot_Tying.txt (line 3) is malformed"),
+        (None, "its entry in meta_file_Knot_Tying.txt (line 5) is malformed"),
     ]

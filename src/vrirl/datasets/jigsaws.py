@@ -37,15 +37,20 @@ columns, got 40``. Nothing is dropped without one of the two.
   also be out of step with its transcription, so the trial is skipped rather than shortened.
   Trailing blank lines are allowed; a blank line between rows is a row with 0 columns.
 - Non-numeric or non-finite (nan, inf) field: the whole file is skipped, naming the column.
+  A number is ASCII digits with an optional sign, point and exponent (Python's ``float``
+  also reads ``1_000`` and other scripts' digits; the files never hold them).
 - Kinematics file with no (valid) meta entry: skipped, since skill and GRS are unknown.
-- Malformed meta line (field count other than 9, unknown skill, non-numeric score, duplicate
-  trial): the line is reported against the meta file; its trial then has no meta entry.
+- Malformed meta line (field count other than 9, unknown skill, non-numeric score, a
+  second entry for a trial that disagrees with its first): the line is reported against
+  the meta file; its trial then has no meta entry. A repeat of the same entry is reported
+  and the entry kept.
   Blank lines are ignored. Fields are split on whitespace, so runs of tabs are fine.
 - Meta entry whose kinematics file does not exist: reported against the missing path.
-- Transcription that is malformed, overlapping, or reaches past the last frame: the
-  transcription file is reported and the trial still loads, with every frame unlabelled and
-  ``Trial.transcribed`` False. A missing transcription (some trials have none) is not an error:
-  the trial loads unlabelled with ``transcribed`` False and nothing is reported.
+- Transcription that is malformed, overlapping, names a gesture outside G1-G15, or
+  reaches past the last frame: the transcription file is reported and the trial still
+  loads, with every frame unlabelled and ``Trial.transcribed`` False. A missing
+  transcription (some trials have none) is not an error: the trial loads unlabelled with
+  ``transcribed`` False and nothing is reported.
 - Missing root, task folder, kinematics folder or meta file: ``FileNotFoundError``.
 """
 
@@ -115,6 +120,8 @@ SKILL_BY_SUBJECT: dict[str, str] = {
 }
 SCHEMES: tuple[str, ...] = ("SuperTrialOut", "UserOut")
 N_GRS_ITEMS = 6
+N_GESTURES = 15
+"""The dataset's gesture vocabulary is G1 to G15."""
 
 # ASCII digits only: \d also matches other scripts' digits (and str.isdigit superscripts,
 # which int() refuses); bounded lengths keep int() under Python's 4300-digit limit.
@@ -376,10 +383,12 @@ class _Reporter:
         self.strict = strict
         self.skipped: list[SkippedFile] = []
 
-    def __call__(self, path: Path, line: int | None, reason: str) -> None:
+    def __call__(self, path: Path, line: int | None, reason: str, then: str = "") -> None:
+        """Report ``reason`` at ``path`` (and ``line``); ``then``: what loading does about
+        it, told only where loading goes on (not in strict mode)."""
         if self.strict:
             raise JigsawsFormatError(path, line, reason)
-        entry = SkippedFile(path, line, reason)
+        entry = SkippedFile(path, line, f"{reason}; {then}" if then else reason)
         # stacklevel: warn -> _Reporter.__call__ -> _load_task -> load_jigsaws -> caller.
         warnings.warn(str(entry), JigsawsWarning, stacklevel=4)
         self.skipped.append(entry)
@@ -394,7 +403,8 @@ class _MetaEntry:
 
 
 def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -> str | None:
-    """Why a split meta line is malformed, or None when it is a valid entry."""
+    """Why a split meta line is malformed, or None when it is a valid entry (a line equal to
+    its trial's earlier entry included: ``_read_meta`` reports it as a repeat)."""
     name = parts[0]
     try:
         name_task = parse_trial_name(name)[0]
@@ -409,16 +419,23 @@ def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -
         )
     if parts[1] not in SKILLS:
         return f"skill must be one of {', '.join(SKILLS)}, got {_shown(parts[1])}"
-    if name in entries:
-        return f"duplicate entry for {name} (first at line {entries[name].line})"
     for tok in parts[2:]:
-        try:
-            ok = np.isfinite(float(tok))
-        except ValueError:
-            ok = False
-        if not ok:
+        if not _number(tok):
             return f"score {_shown(tok)} is not a finite number"
     return None
+
+
+# A decimal number as the dataset writes them: ASCII digits, optional sign, point and
+# exponent (float() also takes "1_000", "١٢" and other scripts' digits, and "nan").
+_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+_NOT_NUMERIC_RE = re.compile(r"[^0-9+\-.eE]")
+
+
+def _number(tok: str) -> bool:
+    """True when ``tok`` is a finite number written as ``_NUMBER_RE`` reads it."""
+    return _NUMBER_RE.fullmatch(tok) is not None and bool(np.isfinite(float(tok)))
 
 
 def _read_meta(
@@ -431,14 +448,30 @@ def _read_meta(
         parts = line.split()
         if not parts:
             continue  # blank lines occur in the distributed files
+        name = parts[0]
         reason = _meta_problem(parts, task, entries)
+        if reason is None and (name in entries or name in bad):
+            first = entries[name] if name in entries else None
+            scores = tuple(float(x) for x in parts[2:])
+            same = first is not None and (first.skill, first.grs, *first.items) == (
+                parts[1],
+                *scores,
+            )
+            line_1 = first.line if first is not None else bad[name]
+            if same:  # a repeat of the same entry: reported, the entry kept
+                report(path, i, f"repeated entry for {name} (first at line {line_1})")
+                continue
+            # Two entries that disagree: neither can be trusted.
+            entries.pop(name, None)
+            bad.setdefault(name, line_1)
+            reason = f"entry for {name} disagrees with line {line_1}"
         if reason is not None:
-            if _TRIAL_RE.fullmatch(parts[0]) and parts[0] not in entries:
-                bad.setdefault(parts[0], i)
+            if _TRIAL_RE.fullmatch(name) and name not in entries:
+                bad.setdefault(name, i)
             report(path, i, reason)
             continue
-        scores = [float(x) for x in parts[2:]]
-        entries[parts[0]] = _MetaEntry(i, parts[1], scores[0], tuple(scores[1:]))
+        scores_ = [float(x) for x in parts[2:]]
+        entries[name] = _MetaEntry(i, parts[1], scores_[0], tuple(scores_[1:]))
     return entries, bad
 
 
@@ -479,6 +512,12 @@ def _read_kinematics(path: Path) -> np.ndarray:
             k // N_COLUMNS + 1,
             f"non-finite value {_shown(tokens[k])} in column {k % N_COLUMNS + 1}",
         )
+    if _NOT_NUMERIC_RE.search("".join(tokens)):  # numpy reads "1_000" and "١٢" too
+        k = next(k for k, tok in enumerate(tokens) if _NUMBER_RE.fullmatch(tok) is None)
+        raise _Problem(
+            k // N_COLUMNS + 1,
+            f"non-numeric value {_shown(tokens[k])} in column {k % N_COLUMNS + 1}",
+        )
     return values.reshape(-1, N_COLUMNS)
 
 
@@ -492,9 +531,11 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
             continue
         g = _GESTURE_RE.fullmatch(parts[-1]) if len(parts) == 3 else None
         frames = g is not None and all(_FRAME_RE.fullmatch(p) for p in parts[:2])
-        if g is None or not frames or int(g[1]) < 1:
+        if g is None or not frames:
             raise _Problem(i, f"expected 'start end G<k>', got {_shown(line.strip())}")
         start, end, k = int(parts[0]), int(parts[1]), int(g[1])
+        if not 1 <= k <= N_GESTURES:
+            raise _Problem(i, f"gesture {_shown(parts[-1])} is not one of G1-G{N_GESTURES}")
         if not 1 <= start <= end <= n_frames:
             raise _Problem(i, f"segment {start}-{end} is outside frames 1-{n_frames}")
         if labels[start - 1 : end].any():
@@ -551,7 +592,7 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
                 gestures = _read_transcription(t_path, kin.shape[0])
                 transcribed = True
             except _Problem as p:
-                report(t_path, p.line, p.reason + "; trial loaded with every frame unlabelled")
+                report(t_path, p.line, p.reason, "trial loaded with every frame unlabelled")
         trials.append(
             Trial(
                 name=name,
