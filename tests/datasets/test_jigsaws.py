@@ -443,3 +443,23 @@ def test_malformed_meta_lines_are_reported_line_by_line(tmp_path: Path) -> None:
         (None, "its entry in meta_file_Knot_Tying.txt (line 3) is malformed"),
         (None, "its entry in meta_file_Knot_Tying.txt (line 5) is malformed"),
     ]
+
+
+def test_a_file_name_that_differs_in_case_is_named_as_such(tmp_path: Path) -> None:
+    t = Tree(tmp_path)
+    t.good("Knot_Tying_B001")
+    t.entry("Knot_Tying_B001")
+    t.good("Knot_Tying_C001")
+    t.entry("Knot_Tying_C001")
+    t.good("knot_tying_d001")
+    t.entry("Knot_Tying_D001")
+    root = t.finish()
+    kin = root / TASK / "kinematics" / "AllGestures"
+    (kin / "Knot_Tying_C001.txt").rename(kin / "Knot_Tying_C001.TXT")
+    data, _ = _load(root, tasks=[TASK])
+    assert data.names == ("Knot_Tying_B001",)
+    reasons = {s.path.name: s.reason for s in data.skipped}
+    assert "its case differs from Knot_Tying_C001.txt" in reasons["Knot_Tying_C001.TXT"]
+    assert "its case differs from Knot_Tying_D001.txt" in reasons["knot_tying_d001.txt"]
+    assert reasons["Knot_Tying_C001.txt"].endswith("(Knot_Tying_C001.TXT differs in case)")
+    assert reasons["Knot_Tying_D001.txt"].endswith("(knot_tying_d001.txt differs in case)")

@@ -561,14 +561,21 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
     meta, bad_meta = _read_meta(meta_path, task, report)
     trials: list[Trial] = []
     seen: set[str] = set()
-    for path in sorted(kin_dir.glob("*.txt")):
+    # The dataset's names are case-exact; a name that differs only in case is named as such.
+    listed = {n.casefold(): n for n in (*meta, *bad_meta)}
+    miscased: dict[str, str] = {}
+    for path in sorted(p for p in kin_dir.iterdir() if p.suffix.lower() == ".txt"):
         name = path.stem
         try:
             name_task, subject, number = parse_trial_name(name)
         except ValueError:
             name_task = None
-        if name_task != task:
-            report(path, None, f"file name is not of the form {task}_<Subject><3-digit trial>")
+        if name_task != task or path.suffix != ".txt":
+            reason = f"file name is not of the form {task}_<Subject><3-digit trial>.txt"
+            if name.casefold() in listed:
+                reason += f" (its case differs from {listed[name.casefold()]}.txt)"
+                miscased[name.casefold()] = path.name
+            report(path, None, reason)
             continue
         seen.add(name)
         entry = meta.get(name)
@@ -609,11 +616,12 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
         )
     for name, entry in meta.items():
         if name not in seen:
-            report(
-                kin_dir / f"{name}.txt",
-                None,
-                f"listed in {meta_path.name} line {entry.line} but the kinematics file is missing",
+            reason = (
+                f"listed in {meta_path.name} line {entry.line} but the kinematics file is missing"
             )
+            if name.casefold() in miscased:
+                reason += f" ({miscased[name.casefold()]} differs in case)"
+            report(kin_dir / f"{name}.txt", None, reason)
     return trials
 
 
