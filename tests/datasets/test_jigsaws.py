@@ -175,11 +175,7 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         t.kin("Knot_Tying_C001", text)
         t.entry("Knot_Tying_C001")
     elif problem == "non-numeric":
-        rows = _kin_text(_kin_values(4, 1)).splitlines()
-        fields = rows[3].split()
-        fields[75] = "nan"
-        rows[3] = "   ".join(fields)
-        t.kin("Knot_Tying_C001", "\n".join(rows) + "\n")
+        t.kin("Knot_Tying_C001", _one_field(4, row=3, column=75, value="nan"))
         t.entry("Knot_Tying_C001")
     elif problem == "empty":
         t.kin("Knot_Tying_C001", "\n\n")
@@ -198,13 +194,18 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         t.entry("Knot_Tying_C001")
         t.transcription("Knot_Tying_C001", "1 4 G1\n5 6 G16\n")
     elif problem == "non-ascii-number":
-        rows = _kin_text(_kin_values(6, 1)).splitlines()
-        fields = rows[4].split()
-        fields[2] = "1_000"
-        rows[4] = " ".join(fields)
-        t.kin("Knot_Tying_C001", "\n".join(rows) + "\n")
+        t.kin("Knot_Tying_C001", _one_field(6, row=4, column=2, value="1_000"))
         t.entry("Knot_Tying_C001")
     return t.finish()
+
+
+def _one_field(n_rows: int, row: int, column: int, value: str) -> str:
+    """A kinematics file of ``n_rows`` rows with field ``[row, column]`` (0-based) ``value``."""
+    rows = _kin_text(_kin_values(n_rows, 1)).splitlines()
+    fields = rows[row].split()
+    fields[column] = value
+    rows[row] = "   ".join(fields)
+    return "\n".join(rows) + "\n"
 
 
 @pytest.mark.parametrize(
