@@ -100,6 +100,8 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
         (["--slip", "1.5"], "argument --slip: expected a number in [0, 1), got '1.5'"),
         (["--hidden", "64,-1"], "argument --hidden"),
         (["--size", "1"], "--size: expected at least 2 cells"),
+        (["--seed", "99999999999999999999"], "argument --seed: expected an integer from 0 to"),
+        (["--threads", "100000"], "argument --threads: expected at most"),
         # An option of the other mode would be silently ignored: refused by name.
         (["--k", "5"], "argument --k: only for --mode rl; --mode irl does not use it"),
         (["--mode", "rl", "--trajectories", "50"], "argument --trajectories: only for --mode irl"),
@@ -175,6 +177,13 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 2 and "d.npz" in err and "value 99" in err
+    # An option the fit refuses is named as the option, not blamed on the demonstrations.
+    argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--quiet"]
+    code = main([*argv, "--optimizer", "lbfgs", "--batch-size", "10", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "argument --batch-size: the lbfgs optimizer needs the full batch" in err[0]
+    assert "demos" not in err[0]
 
 
 def test_help_lists_every_option(capsys):

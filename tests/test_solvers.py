@@ -80,3 +80,25 @@ def test_padding_beyond_s_works_in_value_iteration_and_evd():
     assert torch.allclose(q, p @ (r + 0.8 * v_ref), atol=1e-9)
     assert expected_value_difference(mdp, r, r) == pytest.approx(0.0, abs=1e-8)
     assert policy_evaluation(mdp, r, q.argmax(-1)).allclose(v, atol=1e-9)
+
+
+@pytest.mark.parametrize(("gamma", "r"), [(0.9998, 1.0), (0.9, 1e9)])
+def test_a_large_value_converges_to_the_closed_form(gamma, r):
+    # One absorbing state paying r per arrival: V = r / (1 - gamma). Near gamma = 1 the
+    # change shrinks slowly (more sweeps than the former fixed cap); with V = 1e10
+    # float64 cannot resolve a change of 1e-10 (the stopping rule's floor, 4 eps |V|).
+    mdp = TabularMDP(
+        torch.zeros(1, 1, 1, dtype=torch.long), torch.ones(1, 1, 1), torch.zeros(1, 1), gamma
+    )
+    v, _ = value_iteration(mdp, torch.full((1,), r))
+    assert float(v[0]) == pytest.approx(r / (1.0 - gamma), rel=1e-6)
+    pv = policy_evaluation(mdp, torch.full((1,), r), torch.zeros(1, dtype=torch.long))
+    assert float(pv[0]) == pytest.approx(r / (1.0 - gamma), rel=1e-6)
+
+
+def test_too_few_sweeps_raise_a_value_error_naming_gamma():
+    mdp = TabularMDP(
+        torch.zeros(1, 1, 1, dtype=torch.long), torch.ones(1, 1, 1), torch.zeros(1, 1), 0.99
+    )
+    with pytest.raises(ValueError, match=r"no convergence in 10 sweeps at gamma 0\.99"):
+        value_iteration(mdp, torch.ones(1), max_iter=10)

@@ -23,6 +23,7 @@ vrirl, so a config at any layer (an experiment's, ``vrirl.surgical``'s) can use 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -100,6 +101,29 @@ def nonnegative_int(text: str) -> int:
     value = int(text)
     if value < 0:
         raise ValueError("expected a non-negative integer")
+    return value
+
+
+SEED_LIMIT = 2**31
+"""Seeds are below 2^31: scikit-learn's ``random_state`` takes at most 2^32 - 1, and a
+seed that is offset per fold or run stays under it."""
+
+
+def seed_int(text: str) -> int:
+    """A seed: an integer in ``[0, SEED_LIMIT)``."""
+    value = int(text)
+    if not 0 <= value < SEED_LIMIT:
+        raise ValueError(f"expected an integer from 0 to {SEED_LIMIT - 1}")
+    return value
+
+
+def thread_count(text: str) -> int:
+    """A positive integer, at most 64 threads per CPU of this machine (more is a typo, and
+    torch's thread pool fails or hangs creating tens of thousands)."""
+    value = positive_int(text)
+    most = 64 * (os.cpu_count() or 1)
+    if value > most:
+        raise ValueError(f"expected at most {most} (64 per CPU; this machine has {most // 64})")
     return value
 
 

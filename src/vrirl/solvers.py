@@ -11,6 +11,7 @@ Everything runs in float64 on the MDP's device with the sparse successor tables.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -43,12 +44,39 @@ def _reward(mdp: TabularMDP, reward: Any) -> torch.Tensor:
     return r
 
 
+_EPS = torch.finfo(torch.float64).eps
+
+
+def _converged(delta: float, v_max: float, tol: float) -> bool:
+    """The sweeps' stopping rule: the sup-norm change ``delta`` is under ``tol``, or under
+    float64's resolution of V, ``4 eps max |V|`` (near gamma = 1, ``|V| ~ |r| / (1 - gamma)``
+    is large enough that round-off alone moves it by more than ``tol``)."""
+    return delta < max(tol, 4.0 * _EPS * v_max)
+
+
+def _max_sweeps(gamma: float, r_max: float, n_actions: int, tol: float) -> int:
+    """The default cap on sweeps: the change after the first sweep is at most about
+    ``max |r| + log A`` and shrinks by ``gamma`` a sweep, so ``log(tol / that) / log(gamma)``
+    sweeps reach ``tol``; twice that, and at least 100 000."""
+    if gamma <= 0.0:
+        return 100_000
+    scale = r_max + math.log(max(n_actions, 1)) + 1.0
+    return max(100_000, 2 * math.ceil(math.log(tol / scale) / math.log(gamma)) + 10)
+
+
+def _no_convergence(what: str, sweeps: int, gamma: float, delta: float) -> ValueError:
+    return ValueError(
+        f"{what}: no convergence in {sweeps} sweeps at gamma {gamma:g} (the last change "
+        f"was {delta:.3g}); pass a larger max_iter, or a smaller gamma"
+    )
+
+
 def value_iteration(
     mdp: TabularMDP,
     reward: Any,
     backup: str | Backup = "max",
     tol: float = 1e-10,
-    max_iter: int = 100_000,
+    max_iter: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Solve the Bellman optimality equation by value iteration.
 
@@ -56,8 +84,10 @@ def value_iteration(
         mdp: a full model (every reachable successor is a modelled state).
         reward: ``[S]`` reward received on arriving in each state.
         backup: ``"max"`` (eq. 7), ``"logsumexp"`` or any ``Backup``.
-        tol: stop when ``max |V_new - V| < tol`` (sup norm, float64).
-        max_iter: safety cap on iterations.
+        tol: stop when ``max |V_new - V| < tol`` (sup norm, float64), or below float64's
+            resolution of V (``4 eps max |V|``, for a gamma so near 1 that V is huge).
+        max_iter: cap on sweeps (None: enough for gamma's contraction to reach ``tol``,
+            at least 100 000). Not converging within it raises ``ValueError``.
 
     Returns:
         ``(V [S], Q [S, A])``, float64 tensors on the MDP's device; ``V = 0`` on terminal
@@ -66,17 +96,19 @@ def value_iteration(
     mdp.require_full("value_iteration")
     op = get_backup(backup)
     r = _reward(mdp, reward)
+    if max_iter is None:
+        max_iter = _max_sweeps(mdp.gamma, float(r.abs().max()), mdp.n_actions, tol)
     v = torch.zeros_like(r)
-    q = _expect(mdp, r + mdp.gamma * v)
+    delta = math.inf
     for _ in range(max_iter):
         q = _expect(mdp, r + mdp.gamma * v)
         v_new = continuation(op(q, dim=-1), mdp.terminal)
         delta = float((v_new - v).abs().max())
         v = v_new
-        if delta < tol:
+        if _converged(delta, float(v.abs().max()), tol):
             break
-    else:  # pragma: no cover - only for pathological gamma near 1
-        raise RuntimeError(f"value_iteration did not converge in {max_iter} iterations")
+    else:
+        raise _no_convergence("value_iteration", max_iter, mdp.gamma, delta)
     q = _expect(mdp, r + mdp.gamma * v)
     return continuation(op(q, dim=-1), mdp.terminal), q
 
@@ -87,7 +119,7 @@ def value_iteration_sharded(
     reward: Any,
     backup: str | Backup = "max",
     tol: float = 1e-10,
-    max_iter: int = 100_000,
+    max_iter: int | None = None,
     chunk_rows: int | None = 1 << 16,
 ) -> torch.Tensor:
     """``value_iteration`` over one rank's states: V* ``[S_own]`` (float64) of the own states.
@@ -132,16 +164,22 @@ def value_iteration_sharded(
             out[b] = continuation(op(q, dim=-1), None if ends is None else ends[b])
         return out
 
+    if max_iter is None:  # every rank the same cap: the largest reward of any rank
+        (r_max,) = all_reduce_max([float(r.abs().max()) if r.numel() else 0.0], mdp.device)
+        max_iter = _max_sweeps(mdp.gamma, r_max, mdp.n_actions, tol)
     v = torch.zeros_like(r)
+    delta = math.inf
     for _ in range(max_iter):
         v_new = sweep(v)
         local = float((v_new - v).abs().max()) if v.numel() else 0.0
-        (delta,) = all_reduce_max([local], mdp.device)
+        v_local = float(v_new.abs().max()) if v.numel() else 0.0
+        # Every rank stops at the same sweep: the change and max |V| over all states.
+        delta, v_max = all_reduce_max([local, v_local], mdp.device)
         v = v_new
-        if delta < tol:
+        if _converged(delta, v_max, tol):
             break
-    else:  # pragma: no cover - only for pathological gamma near 1
-        raise RuntimeError(f"value_iteration_sharded did not converge in {max_iter} iterations")
+    else:
+        raise _no_convergence("value_iteration_sharded", max_iter, mdp.gamma, delta)
     return sweep(v)
 
 
@@ -186,9 +224,12 @@ def policy_evaluation(
             return (pi * _expect(mdp, values)).sum(-1)
 
     v = torch.zeros_like(r)
-    while True:
+    sweeps = _max_sweeps(mdp.gamma, float(r.abs().max()), 1, tol)
+    delta = math.inf
+    for _ in range(sweeps):
         v_new = continuation(backup(r + mdp.gamma * v), mdp.terminal)
         delta = float((v_new - v).abs().max())
         v = v_new
-        if delta < tol:
+        if _converged(delta, float(v.abs().max()), tol):
             return v
+    raise _no_convergence("policy_evaluation", sweeps, mdp.gamma, delta)

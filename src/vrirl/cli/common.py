@@ -18,6 +18,7 @@ from typing import Any
 
 from vrirl.cli.options import add_options, argument_type
 from vrirl.cli.options import dest as option_dest
+from vrirl.config import thread_count
 from vrirl.experiments import config
 from vrirl.experiments.config import option
 from vrirl.memory import GIB
@@ -120,9 +121,7 @@ class Output:
     )
     threads: int | None = field(
         default=None,
-        metadata=option(
-            "CPU threads for torch (default: torch's own choice)", parse=config.positive_int
-        ),
+        metadata=option("CPU threads for torch (default: torch's own choice)", parse=thread_count),
     )
     quiet: bool = field(default=False, metadata=option("no progress bars or tables"))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -93,11 +94,20 @@ def run(args: argparse.Namespace) -> int:
                 run_ = run_fit(cfg, problem, callback)
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
-        except ValueError as exc:  # the network, or a checkpoint that cannot be used
-            raise CliError(str(exc)) from None
+        except ValueError as exc:  # an option, the network, or an unusable checkpoint
+            raise CliError(_as_flag(str(exc))) from None
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
     return 0
+
+
+def _as_flag(message: str) -> str:
+    """``"batch_size: ..."`` (``fit_irl``'s naming of its argument) as ``"argument
+    --batch-size: ..."`` where the name is one of this command's options."""
+    name, sep, rest = message.partition(": ")
+    if sep and name in {f.name for f in dataclasses.fields(FitConfig)}:
+        return f"argument {flag(FitConfig, name)}: {rest}"
+    return message
 
 
 def _report(

@@ -23,6 +23,7 @@ from vrirl.config import (
     positive_floats,
     positive_int,
     prior_mass,
+    seed_int,
     softmax_level,
 )
 from vrirl.fit.loop import OPTIMIZERS
@@ -59,7 +60,7 @@ __all__ = [
 class Run:
     """Where a run's tensors live and what seeds it."""
 
-    seed: int = field(default=0, metadata=option("random seed", parse=nonnegative_int))
+    seed: int = field(default=0, metadata=option("random seed", parse=seed_int))
     device: str = field(
         default="auto",
         metadata=option(

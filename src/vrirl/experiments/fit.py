@@ -373,6 +373,10 @@ def _n_actions_given(actions: Any) -> int:
     return int(np.asarray(actions).size)
 
 
+_DEMO_ARGUMENTS = ("states", "actions", "weights", "demos")
+"""The names ``fit_irl``'s messages start with when the demonstrations are at fault."""
+
+
 def run_fit(
     cfg: FitConfig,
     problem: FitProblem,
@@ -392,7 +396,8 @@ def run_fit(
         ``epic``), ``arrays`` (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
 
     Raises:
-        InputError: for the demonstrations, when ``fit_irl`` refuses them.
+        InputError: for the demonstrations, when ``fit_irl`` refuses them (its message
+            names ``states``, ``actions`` or ``weights``).
         ValueError: for a network the MDP cannot take, or an unusable checkpoint
             (``vrirl.checkpoint.CheckpointError``).
     """
@@ -437,6 +442,10 @@ def run_fit(
     except CheckpointError:
         raise
     except ValueError as exc:
+        # fit_irl names the argument it refuses: the demonstrations' are the file's fault,
+        # the others (batch_size, optimizer, ...) the options'.
+        if str(exc).split(":", 1)[0] not in _DEMO_ARGUMENTS:
+            raise
         raise InputError("demos", cfg.demos, str(exc)) from None
     with torch.no_grad():
         q = model.q()
