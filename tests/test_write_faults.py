@@ -153,6 +153,27 @@ def test_a_group_of_writes_is_all_or_nothing(tmp_path, monkeypatch):
     assert (tmp_path / "a.txt").read_text() == "old a\n"
 
 
+def test_a_rename_that_fails_puts_the_group_back(tmp_path):
+    # Every file is written; then the third rename fails (its destination is a directory):
+    # the two renamed before it are put back, a new file is removed, nothing is left over.
+    atomic_write_text(tmp_path / "a.txt", "old a\n")
+    atomic_write_text(tmp_path / "c.txt", "old c\n")
+    (tmp_path / "d.txt").mkdir()
+    with pytest.raises(WriteError) as info, atomic_group():
+        atomic_write_text(tmp_path / "a.txt", "new a\n")
+        atomic_write_text(tmp_path / "b.txt", "new b\n")
+        atomic_write_text(tmp_path / "d.txt", "new d\n")
+        atomic_write_text(tmp_path / "c.txt", "new c\n")
+    assert info.value.path == tmp_path / "d.txt"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt"]
+    assert (tmp_path / "a.txt").read_text() == "old a\n"
+    assert (tmp_path / "c.txt").read_text() == "old c\n"
+    with atomic_group():  # and a group that succeeds leaves no second name behind
+        atomic_write_text(tmp_path / "a.txt", "new a\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt"]
+    assert (tmp_path / "a.txt").read_text() == "new a\n"
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
 def test_a_read_only_report_directory_is_one_line(finished, tmp_path, capsys):
     out = tmp_path / "run"

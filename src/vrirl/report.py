@@ -8,7 +8,8 @@ A write that fails (a full disk, a read-only folder) raises ``WriteError`` namin
 destination, which is left as it was. Inside ``atomic_group`` the renames wait until every
 file of the group is written, so a failure leaves the whole previous report in place.
 A writer killed mid-file leaves its temporary (``.<name>.<random>.tmp``) behind, never the
-destination; ``remove_temporaries`` clears them when no writer is live.
+destination; ``remove_temporaries`` clears them when no writer is live. A group's renames
+are all or none: a rename that fails puts back the destinations already renamed over.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import json
 import math
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -124,13 +126,47 @@ def atomic_group() -> Iterator[None]:
         raise
     finally:
         _PENDING.reset(token)
+    _commit(pending)
+
+
+def _commit(pending: list[tuple[str, Path]]) -> None:
+    """Rename each temporary over its destination, all or none: each destination's previous
+    version is kept (a hard link beside it) until every rename has succeeded; a rename that
+    fails (the destination is a directory, say) puts the earlier ones back."""
+    done: list[tuple[Path, str | None]] = []
     for i, (tmp, path) in enumerate(pending):
+        previous = None
         try:
+            previous = _keep_previous(path)
             os.replace(tmp, path)
         except OSError as exc:
+            _unlink(previous)
             for later, _ in pending[i:]:
                 _unlink(later)
+            for done_path, kept in reversed(done):
+                if kept is None:
+                    _unlink(str(done_path))  # it did not exist before the group
+                else:
+                    os.replace(kept, done_path)
             raise WriteError(path, exc) from exc
+        done.append((path, previous))
+    for _, kept in done:
+        _unlink(kept)
+
+
+def _keep_previous(path: Path) -> str | None:
+    """A second name (a temporary's, so ``remove_temporaries`` knows it) for the file at
+    ``path``, or None when there is none: a hard link, else a copy."""
+    if not path.is_file():
+        return None
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TMP, dir=path.parent)
+    os.close(fd)
+    os.unlink(name)
+    try:
+        os.link(path, name)
+    except OSError:  # a filesystem without hard links
+        shutil.copy2(path, name)
+    return name
 
 
 def remove_temporaries(directory: str | os.PathLike[str]) -> list[Path]:
