@@ -190,6 +190,20 @@ def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
     assert "the saved run is 'vrirl grid'" in capsys.readouterr().err
 
 
+def test_a_run_refused_for_its_options_leaves_the_folders_run_resumable(tmp_path, capsys):
+    out = tmp_path / "run"
+    small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
+    small[2] = "--size=4"
+    assert main([*small, f"--out={out}", "--checkpoint-every=5"]) == 0
+    saved = (out / "config.json").read_bytes()
+    # Refused by the fit itself (not by the parser), after the options were read.
+    assert main([*small, f"--out={out}", "--optimizer=gn"]) == 2
+    assert main(["fit", "--mdp=x.npz", "--demos=y.npz", f"--out={out}", "--quiet"]) == 2
+    capsys.readouterr()
+    assert (out / "config.json").read_bytes() == saved
+    assert main(["grid", f"--resume={out}", "--quiet"]) == 0
+
+
 def test_fingerprints_see_any_change_and_add_up_over_parts():
     _, s, a = _grid_problem()
     mdp = random_mdp(n_states=200, n_actions=3, k=3, d=4)  # 1 800 successor slots

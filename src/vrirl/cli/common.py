@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import errno
 import fcntl
 import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,7 @@ __all__ = [
     "release_out",
     "restore_run_config",
     "run_command",
+    "run_config",
     "save_run_config",
     "set_threads",
     "write_report",
@@ -327,6 +329,42 @@ def save_run_config(out: Path, args: argparse.Namespace) -> None:
             "tuples": sorted(k for k, v in items.items() if isinstance(v, tuple)),
         },
     )
+
+
+@contextlib.contextmanager
+def run_config(
+    out: Path, args: argparse.Namespace, save: bool = True, state: str = "checkpoint.pt"
+) -> Iterator[None]:
+    """``save_run_config`` for the run inside the block (``save``: False saves nothing), so
+    that a ``--resume`` finds it beside the checkpoint; but a block that fails before
+    writing ``out/<state>`` (options refused, no usable input) puts the folder's previous
+    ``config.json`` back (or removes the new one): the earlier run's report stays whole and
+    resumable."""
+    if not save:
+        yield
+        return
+    path, checkpoint = out / "config.json", out / state
+    previous = path.read_bytes() if path.is_file() else None
+    stamp = _mtime(checkpoint)
+    save_run_config(out, args)
+    try:
+        yield
+    except BaseException:
+        if _mtime(checkpoint) == stamp:  # this run wrote no checkpoint to resume from
+            from vrirl.report import atomic_write
+
+            if previous is None:
+                path.unlink(missing_ok=True)
+            else:
+                atomic_write(path, lambda fh: fh.write(previous))
+        raise
+
+
+def _mtime(path: Path) -> int | None:
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return None
 
 
 def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -> Path:

@@ -22,7 +22,7 @@ from vrirl.cli.common import (
     memory_gate,
     print_table,
     restore_run_config,
-    save_run_config,
+    run_config,
     set_threads,
     write_report,
 )
@@ -80,8 +80,6 @@ def run(args: argparse.Namespace) -> int:
             session.info.world_size,
             session.main,
         )
-        if session.main and args.resume is None:
-            save_run_config(out, args)
         bar = Progress(cfg.steps or IRL_STEPS, "fit irl", quiet=args.quiet)
         board = TensorBoard(args.tensorboard, session.main)
 
@@ -90,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             board.log(row)
 
         try:
-            with bar, board:
+            with run_config(out, args, save=session.main and args.resume is None), bar, board:
                 run_ = run_fit(cfg, problem, callback)
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None

@@ -22,7 +22,7 @@ from vrirl.cli.common import (
     memory_gate,
     print_table,
     restore_run_config,
-    save_run_config,
+    run_config,
     set_threads,
     write_report,
 )
@@ -74,9 +74,8 @@ def run(args: argparse.Namespace) -> int:
         plan = memory_gate(
             args, lambda w, c: plan_grid(cfg, w, c), session.info.world_size, session.main
         )
-        if session.main and args.resume is None:
-            save_run_config(out, args)
-        run_ = _fit(args, cfg)
+        with run_config(out, args, save=session.main and args.resume is None):
+            run_ = _fit(args, cfg)
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
     return 0
@@ -188,7 +187,6 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
     if current().world_size > 1:
         raise CliError("--intentions: runs in one process (not under torchrun)")
     check_writable(out)
-    save_run_config(out, args)
     total = cfg.em_iterations * (cfg.max_intentions if cfg.fit_intentions == "auto" else 1)
     bar = Progress(total, "grid mixture", quiet=args.quiet)
     done = [0]
@@ -203,7 +201,7 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
         bar.bar.set_description_str(f"grid mixture: {name}")
 
     try:
-        with bar:
+        with run_config(out, args), bar:
             from vrirl.experiments.mixture import run_grid_mixture
 
             run_ = run_grid_mixture(cfg, callback=callback, on_stage=on_stage)
