@@ -186,6 +186,14 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     assert "demos" not in err[0]
 
 
+def test_grid_rl_with_lbfgs_fits_the_least_squares_loss(tmp_path):
+    # fit_rl takes L-BFGS only on the least-squares loss; the grid command sets it.
+    argv = "grid --mode rl --dims 2 --size 4 --objects 2 --steps 15 --optimizer lbfgs --quiet"
+    assert main([*argv.split(), "--out", str(tmp_path / "o")]) == 0
+    history = json.loads((tmp_path / "o" / "history.json").read_text())
+    assert history[-1]["loss"] < history[0]["loss"]
+
+
 def test_help_lists_every_option(capsys):
     with pytest.raises(SystemExit):
         main(["grid", "--help"])

@@ -282,6 +282,9 @@ def run_grid(
         def eval_fn(m: VRModel) -> dict[str, Any]:
             return {"q_error": q_error(m.q(), q_ref)}
 
+        if cfg.optimizer == "lbfgs":
+            # L-BFGS steps a loss's gradient: fit_rl's least-squares setting, the one it takes.
+            kwargs.update(residual=1.0, precondition=0)
         stage("fitting (RL)")
         result = fit_rl(
             model,
