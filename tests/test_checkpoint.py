@@ -204,6 +204,24 @@ def test_a_run_refused_for_its_options_leaves_the_folders_run_resumable(tmp_path
     assert main(["grid", f"--resume={out}", "--quiet"]) == 0
 
 
+def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
+    out = tmp_path / "run"
+    small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
+    small[2] = "--size=4"
+    assert main([*small, f"--out={out}", "--checkpoint-every=5"]) == 0
+    saved = json.loads((out / "config.json").read_text())
+    for edit, message in (
+        ({"options": [1]}, "config.json is unreadable (options: expected an object"),
+        ({"options": {**saved["options"], "hidden": "abc"}}, "gives --hidden 'abc', not a"),
+        ({"options": {**saved["options"], "size": "x"}}, "gives --size 'x', not a value"),
+    ):
+        (out / "config.json").write_text(json.dumps({**saved, **edit}))
+        capsys.readouterr()
+        assert main(["grid", f"--resume={out}", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
+
+
 def test_fingerprints_see_any_change_and_add_up_over_parts():
     _, s, a = _grid_problem()
     mdp = random_mdp(n_states=200, n_actions=3, k=3, d=4)  # 1 800 successor slots

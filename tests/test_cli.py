@@ -102,6 +102,7 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
         (["--size", "1"], "--size: expected at least 2 cells"),
         (["--seed", "99999999999999999999"], "argument --seed: expected an integer from 0 to"),
         (["--threads", "100000"], "argument --threads: expected at most"),
+        (["--out", ""], "argument --out: expected a path, got ''"),
         # An option of the other mode would be silently ignored: refused by name.
         (["--k", "5"], "argument --k: only for --mode rl; --mode irl does not use it"),
         (["--mode", "rl", "--trajectories", "50"], "argument --trajectories: only for --mode irl"),

@@ -26,6 +26,7 @@ import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 __all__ = [
@@ -102,6 +103,14 @@ def nonnegative_int(text: str) -> int:
     if value < 0:
         raise ValueError("expected a non-negative integer")
     return value
+
+
+def path(text: str) -> Path:
+    """A file or folder name; an empty one is refused (``Path("")`` is the current folder,
+    which no one means by typing nothing)."""
+    if not text.strip():
+        raise ValueError("expected a path")
+    return Path(text)
 
 
 SEED_LIMIT = 2**31

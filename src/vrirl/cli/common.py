@@ -19,6 +19,7 @@ from typing import Any
 
 from vrirl.cli.options import add_options, argument_type
 from vrirl.cli.options import dest as option_dest
+from vrirl.config import path as path_arg
 from vrirl.config import thread_count
 from vrirl.experiments import config
 from vrirl.experiments.config import option
@@ -119,7 +120,7 @@ class Output:
 
     out: Path | None = field(
         default=None,
-        metadata=option("report directory (default runs/{out_name}-<date>-<time>)", parse=Path),
+        metadata=option("report directory (default runs/{out_name}-<date>-<time>)", parse=path_arg),
     )
     threads: int | None = field(
         default=None,
@@ -137,7 +138,7 @@ class Logging:
         metadata=option(
             "log each history row (loss, held-out loss, Pearson or Q error, seconds per "
             "step) as TensorBoard scalars under DIR (the 'tensorboard' extra)",
-            parse=Path,
+            parse=path_arg,
             metavar="DIR",
         ),
     )
@@ -207,7 +208,7 @@ class Scale:
         metadata=option(
             "continue the run whose --out was DIR from DIR/checkpoint.pt, with its saved "
             "options (options given here must agree with them)",
-            parse=Path,
+            parse=path_arg,
             metavar="DIR",
         ),
     )
@@ -390,6 +391,8 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
     try:
         saved = json.loads(config_path.read_text(encoding="utf-8"))
         options = saved["options"]
+        if not isinstance(options, dict):
+            raise TypeError(f"options: expected an object, got {type(options).__name__}")
     except (ValueError, KeyError, TypeError) as exc:
         raise CliError(f"--resume {out}: {config_path.name} is unreadable ({exc})") from None
     if saved.get("command") != args.command:
@@ -414,9 +417,26 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
             value = tuple(value)
         elif dest in saved.get("paths", ()) and isinstance(value, str):
             value = Path(value)
+        if not _same_kind(current, value):  # a hand-edited file: refused, not run
+            raise CliError(
+                f"--resume {out}: {config_path.name} gives --{dest.replace('_', '-')} "
+                f"{value!r}, not a value of its kind ({type(current).__name__})"
+            )
         setattr(args, dest, value)
     args.out = out
     return out
+
+
+def _same_kind(current: Any, value: Any) -> bool:
+    """Whether a saved ``value`` can stand where the parser put ``current`` (None either
+    side, an int for a float, or the same type)."""
+    if current is None or value is None:
+        return True
+    if isinstance(current, bool) or isinstance(value, bool):
+        return isinstance(current, bool) and isinstance(value, bool)
+    if isinstance(current, float) and isinstance(value, int):
+        return True
+    return isinstance(value, type(current))
 
 
 def _show(value: Any) -> str:

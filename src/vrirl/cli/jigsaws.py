@@ -42,6 +42,7 @@ from vrirl.cli.common import (
 )
 from vrirl.cli.options import add_options, from_args, option_values, spelled
 from vrirl.config import option, positive_float
+from vrirl.config import path as path_arg
 from vrirl.datasets.jigsaws import TASKS
 from vrirl.experiments.jigsaws_config import JigsawsConfig
 from vrirl.parallel import current
@@ -76,7 +77,7 @@ class EvaluateCommand:
     (``JigsawsConfig``, ``SurgicalConfig``)."""
 
     root: Path | None = field(
-        default=None, metadata=option("JIGSAWS root (the folder holding the tasks)", parse=Path)
+        default=None, metadata=option("JIGSAWS root (the folder holding the tasks)", parse=path_arg)
     )
     synthetic: bool = field(
         default=False,
@@ -104,7 +105,7 @@ class EvaluateCommand:
         metadata=option(
             "continue the evaluation whose --out was DIR from the folds it finished "
             "(DIR/folds), with its saved options (options given here must agree with them)",
-            parse=Path,
+            parse=path_arg,
             metavar="DIR",
         ),
     )
@@ -114,8 +115,8 @@ class EvaluateCommand:
 class ScoreCommand:
     """The flags of ``vrirl jigsaws score`` besides the run flags."""
 
-    model: Path = field(metadata=option("saved model folder", parse=Path))
-    root: Path = field(metadata=option("JIGSAWS root to score", parse=Path))
+    model: Path = field(metadata=option("saved model folder", parse=path_arg))
+    root: Path = field(metadata=option("JIGSAWS root to score", parse=path_arg))
     task: str | None = field(
         default=None, metadata=option("task to score (default: the model's own)", parse=_task)
     )

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from vrirl.checkpoint import CheckpointError
+from vrirl.config import path as path_arg
 from vrirl.demos import as_pairs
 from vrirl.equations import boltzmann_log_prob
 from vrirl.experiments.config import (
@@ -60,7 +61,7 @@ class FitConfig(Run, Training, Network):
         metadata=option(
             "MDP .npz file: successors [S,A,K], probs [S,A,K], features [N,d], gamma; optional "
             "true_reward [S], terminal [S] (required unless --gym)",
-            parse=Path,
+            parse=path_arg,
         ),
     )
     gym: str | None = field(
@@ -86,7 +87,7 @@ class FitConfig(Run, Training, Network):
             "demonstrations: an .npz file (states, actions), a pickled list of imitation "
             "Trajectories (.pkl; unpickling runs code, so only files you trust), an imitation "
             "dataset directory, or a Minari dataset directory (required)",
-            parse=Path,
+            parse=path_arg,
         ),
     )
     beta: float = field(

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from vrirl.baselines import DeepMaxEntIRL, MaxEntIRL, fit_maxent
+from vrirl.config import path as path_arg
 from vrirl.demos import as_pairs
 from vrirl.envs.changes import added_slip, blocked_moves, random_actions, without_actions
 from vrirl.envs.grid import ObjectGrid
@@ -124,7 +125,7 @@ class TransferConfig(Run, Training, Network, GridProblem):
         metadata=option(
             "a source MDP .npz (successors, probs, features, gamma, true_reward; optional "
             "terminal) in place of the grid; needs --demos",
-            parse=Path,
+            parse=path_arg,
         ),
     )
     demos: Path | None = field(
@@ -132,7 +133,7 @@ class TransferConfig(Run, Training, Network, GridProblem):
         metadata=option(
             "the demonstrations in --source (as vrirl fit's --demos: .npz, imitation .pkl, "
             "Minari directory); the grid samples its own",
-            parse=Path,
+            parse=path_arg,
         ),
     )
     target: Path | None = field(
@@ -140,7 +141,7 @@ class TransferConfig(Run, Training, Network, GridProblem):
         metadata=option(
             "a second MDP .npz on the same states and actions, for the change 'target' "
             "(its true_reward if it has one, else the source's)",
-            parse=Path,
+            parse=path_arg,
         ),
     )
     changes: tuple[str, ...] = field(
