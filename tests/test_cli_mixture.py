@@ -68,6 +68,8 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intention-split", "0.5,0.6"], "argument --intention-split: expected"),
         (["--fit-intentions", "0"], "argument --fit-intentions: expected a positive integer"),
         (["--intentions", "2", "--mode", "rl"], "only for --mode irl"),
+        (["--intentions", "2", "--checkpoint-every", "5"], "--checkpoint-every: not supported"),
+        (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
     ],
 )
 def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_path):

@@ -179,6 +179,8 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
         (args.resume, "--resume"),
         (args.chunk_rows, "--chunk-rows"),
         (learn, "--learn-model"),
+        (getattr(args, "checkpoint_every", None), "--checkpoint-every"),
+        (getattr(args, "tensorboard", None), "--tensorboard"),
     ):
         if given is not None:
             raise CliError(f"{name}: not supported with several intentions (--intentions)")
