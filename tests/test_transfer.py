@@ -156,6 +156,10 @@ def test_vrirl_transfer_on_a_small_grid(tmp_path, capsys):
         (["--source", "nope.npz", "--demos", "d.npz"], "--source nope.npz: no such file"),
         (["--baselines", "gail"], "argument --baselines: expected baselines from"),
         (["--size", "1"], "--size: expected at least 2 cells"),
+        # Options the run would not use are refused by name, not silently ignored.
+        (["--target", "t.npz"], "--target: only with the change 'target'"),
+        (["--source", "s.npz", "--slip", "0.1"], "--slip: only for the built-in grid"),
+        (["--source", "s.npz", "--trajectories", "9"], "--trajectories: only for"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(extra, fragment, tmp_path, capsys, monkeypatch):

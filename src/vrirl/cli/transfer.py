@@ -19,7 +19,7 @@ from vrirl.cli.common import (
     set_threads,
     write_report,
 )
-from vrirl.cli.options import add_options, flag, from_args
+from vrirl.cli.options import add_options, dest, flag, from_args
 from vrirl.experiments.fit import InputError
 from vrirl.experiments.transfer import METHODS, TARGET_CHANGE, TransferConfig, run_transfer
 from vrirl.fit import IRL_STEPS
@@ -43,10 +43,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
+# The built-in grid's options: a --source brings its own MDP and demonstrations.
+_GRID_ONLY = ("dims", "size", "n_objects", "decay", "gamma", "slip", "trajectories", "length")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the transfer experiment and write its report."""
     t0 = time.perf_counter()
     cfg = from_args(TransferConfig, args)
+    _refuse_unused(args, cfg)
     if cfg.source is None:
         check_grid(cfg)
     set_threads(args)
@@ -88,6 +93,24 @@ def run(args: argparse.Namespace) -> int:
                 bar.close()
         _report(args, run_, out, t0)
     return 0
+
+
+def _refuse_unused(args: argparse.Namespace, cfg: TransferConfig) -> None:
+    """An option this run would not use is a user error (it would be silently ignored)."""
+    given = getattr(args, "given_options", set())
+    if cfg.source is not None:
+        for name in _GRID_ONLY:
+            if dest(TransferConfig, name) in given:
+                raise CliError(
+                    f"argument {flag(TransferConfig, name)}: only for the built-in grid; "
+                    f"{flag(TransferConfig, 'source')} brings its own MDP"
+                )
+    changes = {part for c in cfg.changes for part in c.split("+")}
+    if cfg.target is not None and "target" not in changes:
+        raise CliError(
+            f"argument {flag(TransferConfig, 'target')}: only with the change 'target' in "
+            f"{flag(TransferConfig, 'changes')}"
+        )
 
 
 def _report(args: argparse.Namespace, run_: Any, out: Any, t0: float) -> None:
