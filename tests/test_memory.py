@@ -40,6 +40,18 @@ def test_a_full_batch_step_on_ten_million_states_needs_the_expected_gigabytes():
     assert plan.fits and "network (forward+backward)" in plan.format()
 
 
+def test_a_wide_network_counts_its_parameters_and_their_state():
+    # d = 3 -> 1000 -> 1: (3 + 1) 1000 + (1000 + 1) parameters, each kept five times over in
+    # float32 (itself, its gradient, Adam's two moments, early stopping's best copy).
+    plan = plan_tabular_irl(25, 9, 1, 3, (1000,), available=64 * GIB)
+    assert plan.items["parameters and optimiser state"] == (4 * 1000 + 1001) * 5 * 4
+    # A network of 10^7 hidden units on 25 states: its parameters outweigh everything but
+    # the activations (measured: 3.88 GiB peak RSS of `vrirl fit --hidden 10000000` on
+    # such a problem, against this plan's 4.04 GiB and 3.11 GiB without the parameters).
+    wide = plan_tabular_irl(25, 9, 1, 3, (10**7,), n_pairs=1500, available=64 * GIB)
+    assert 3.9 * GIB < wide.total < 4.2 * GIB
+
+
 def test_ranks_and_chunks_shrink_the_plan():
     one = plan_tabular_irl(**BIG, available=16 * GIB)
     chunked = plan_tabular_irl(**BIG, chunk_rows=1 << 16, available=16 * GIB)

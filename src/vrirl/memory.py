@@ -20,6 +20,7 @@ or be killed, and to say which option would make it fit.
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -144,6 +145,17 @@ def _net_bytes_per_row(n_features: int, hidden: Sequence[int]) -> int:
     return _F32 * (n_features + 2 * sum(widths) + max(widths, default=0) + 8)
 
 
+def _n_params(n_features: int, hidden: Sequence[int]) -> int:
+    """The parameters of f's MLP, ``d -> hidden... -> 1``, weights and biases."""
+    widths = [int(n_features), *(int(h) for h in hidden), 1]
+    return sum((a + 1) * b for a, b in itertools.pairwise(widths))
+
+
+# Per parameter: itself, its gradient, Adam's two moments and the best step's copy
+# (early stopping's), all float32.
+_PARAM_COPIES = 5
+
+
 def plan_tabular_irl(
     n_states: int,
     n_actions: int,
@@ -197,6 +209,7 @@ def plan_tabular_irl(
         "features": n_tab * d * _F32,
         "counts": s_own * a * _F32,
         "demonstrations": int(n_pairs) * 6 * _I64,
+        "parameters and optimiser state": _n_params(d, hidden) * _PARAM_COPIES * _F32,
     }
     if sharded_fit:
         items["gathered f"] = n * 3 * _F32
