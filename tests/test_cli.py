@@ -150,6 +150,24 @@ def test_fit_on_user_files(tmp_path):
     assert {"nll", "pearson", "evd", "steps"} <= set(metrics)
 
 
+def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing(tmp_path, capsys):
+    # The tests run with warnings as errors: numpy's cast and divide warnings would fail it.
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    with np.load(demo_file) as raw:
+        demos = dict(raw)
+    demos["states"] = demos["states"].astype(np.float16)  # whole numbers, exactly
+    np.savez(tmp_path / "d16.npz", **demos)
+    with np.load(mdp_file) as raw:
+        mdp = dict(raw)
+    mdp["true_reward"] = np.ones_like(mdp["true_reward"])
+    np.savez(tmp_path / "flat.npz", **mdp)
+    argv = ["fit", "--mdp", str(tmp_path / "flat.npz"), "--demos", str(tmp_path / "d16.npz")]
+    assert main([*argv, "--steps", "2", "--quiet", "--out", str(tmp_path / "o")]) == 0
+    assert capsys.readouterr().err == ""
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["pearson"] is None  # undefined against a constant reward
+
+
 def test_fit_bad_files_name_the_file(tmp_path, capsys):
     mdp_file, demo_file = _write_user_files(tmp_path)
     bad = tmp_path / "bad.npz"

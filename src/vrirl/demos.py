@@ -88,7 +88,8 @@ def _int_array(x: Any, name: str) -> np.ndarray:
     if arr.dtype.kind not in "iu":
         if arr.dtype.kind == "f" and arr.size and np.all(np.isfinite(arr)):
             if np.all(arr == np.round(arr)):
-                big = np.flatnonzero(np.abs(arr.reshape(-1)) >= 2.0**63)
+                # In float64: 2^63 overflows a float16 array's own dtype.
+                big = np.flatnonzero(np.abs(arr.reshape(-1).astype(np.float64)) >= 2.0**63)
                 if big.size:
                     raise ValueError(
                         f"{name}: value {arr.reshape(-1)[big[0]]:g} at flat index "

@@ -52,7 +52,7 @@ def reward_scatter(true_r: Any, recovered_r: Any, title: str = "") -> Figure:
     x, y = _np(true_r).reshape(-1), _np(recovered_r).reshape(-1)
     slope, icpt = np.polyfit(y, x, 1) if np.std(y) > 0 else (0.0, float(np.mean(x)))
     y_al = slope * y + icpt
-    r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 else float("nan")
+    r = float(np.corrcoef(x, y)[0, 1]) if np.std(y) > 0 and np.std(x) > 0 else float("nan")
     fig = Figure(figsize=(5, 5))
     ax = fig.add_subplot()
     ax.scatter(x, y_al, s=3, alpha=0.35, edgecolors="none")
