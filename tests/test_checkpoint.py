@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 import random
 import signal
 import subprocess
@@ -103,6 +104,13 @@ def test_truncated_or_foreign_checkpoints_are_refused_naming_the_file(tmp_path):
     bad.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match=r"truncated\.pt: unreadable, truncated or corrupt"):
         fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=5, checkpoint=bad, resume=True)
+    # A pickle that is not plain data: refused without running it, in one line, without
+    # torch's warning (warnings are errors here) or its advice to load it unsafely.
+    foreign = tmp_path / "foreign.pt"
+    foreign.write_bytes(pickle.dumps({"steps": {1, 2}}, protocol=4))
+    with pytest.raises(CheckpointError, match=r"not plain tensors and containers") as info:
+        fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=5, checkpoint=foreign, resume=True)
+    assert "\n" not in str(info.value) and "weights_only" not in str(info.value)
     other, _, _ = _grid_problem(seed=1)  # another grid: other objects, other features
     with pytest.raises(CheckpointError, match=r"ckpt\.pt: saved for a different fit: .*mdp\."):
         model = VRModel(other.mdp, hidden=(8,), device="cpu")

@@ -21,6 +21,7 @@ import math
 import os
 import random
 import struct
+import warnings
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,7 @@ __all__ = [
     "content_digest",
     "digest_intact",
     "load_checkpoint",
+    "load_plain",
     "mdp_fingerprint",
     "pairs_fingerprint",
     "plain",
@@ -106,6 +108,30 @@ def _feed(h: Any, obj: Any) -> None:
     else:  # what else weights_only can read (a dtype, a device, bytes): by its repr
         text = repr(obj).encode("utf-8", "surrogatepass")
         h.update(f"R{type(obj).__name__}{len(text)}:".encode() + text)
+
+
+def load_plain(path: str | os.PathLike[str]) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU: tensors and plain containers,
+    never pickled code (a model or checkpoint may come from someone else).
+
+    Raises ``ValueError`` with the reason in one line. For a file that is not plain data
+    that is torch's refusal and what it refused, without its advice to load with
+    ``weights_only=False`` (which would run the file's code) and without the warnings it
+    prints about a foreign pickle's protocol.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        text = str(exc).strip()
+        if not text:
+            raise ValueError(type(exc).__name__) from exc
+        if text.startswith("Weights only load failed"):
+            what = text.split("WeightsUnpickler error:", 1)[-1].strip().splitlines()
+            found = next((line.strip() for line in what if line.strip()), "")
+            raise ValueError(f"not plain tensors and containers: {found}") from exc
+        raise ValueError(text.splitlines()[0]) from exc
 
 
 def content_digest(state: Mapping[str, Any]) -> str:
@@ -386,12 +412,10 @@ def load_checkpoint(
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(
-            f"checkpoint {path}: unreadable, truncated or corrupt ({reason})"
-        ) from None
+        state = load_plain(path)
+    except ValueError as exc:
+        reason = f"unreadable, truncated or corrupt ({exc})"
+        raise CheckpointError(f"checkpoint {path}: {reason}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a vrirl checkpoint ({FORMAT})")
     # Checkpoints written before the digest existed have none; they load as before.

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
-from vrirl.checkpoint import content_digest, digest_intact
+from vrirl.checkpoint import content_digest, digest_intact, load_plain
 from vrirl.device import resolve_device
 from vrirl.equations import boltzmann_log_prob, continuation, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP
@@ -247,10 +247,9 @@ class VRModel(nn.Module):
         truncated, not a vrirl model, or whose parameters do not fit the MDP.
         """
         try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ValueError(f"{path}: not a readable vrirl model ({reason})") from exc
+            payload = load_plain(path)
+        except ValueError as exc:
+            raise ValueError(f"{path}: not a readable vrirl model ({exc})") from exc
         if not isinstance(payload, dict) or payload.get("format") != "vrirl.VRModel/1":
             raise ValueError(f"{path}: not a vrirl model file")
         if not digest_intact(payload):

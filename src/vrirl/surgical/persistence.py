@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checkpoint import content_digest, digest_intact
+from vrirl.checkpoint import content_digest, digest_intact, load_plain
 from vrirl.report import atomic_torch_save, atomic_write_json
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig, config_dict
@@ -152,10 +152,9 @@ def read_payload(path: Path) -> Any:
     """``torch.load`` without unpickling code, its digest checked (and removed) when it has
     one; a one-line ``ValueError`` naming ``path`` for an unreadable or corrupt file."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{path}: not readable ({reason})") from exc
+        payload = load_plain(path)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not readable ({exc})") from exc
     if isinstance(payload, dict) and not digest_intact(payload):
         raise ValueError(
             f"{path}: truncated or corrupt (its contents do not match the digest saved with them)"
