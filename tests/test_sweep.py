@@ -36,6 +36,7 @@ from vrirl.experiments.sweep import (
     run_sweeps,
     sgd_irl,
     sgd_rl,
+    summarise,
     width_hidden,
 )
 from vrirl.fit import RL_STEPS
@@ -278,3 +279,16 @@ def test_figure_report_and_lr_probe_on_a_tiny_grid() -> None:
     probe = lr_probe("rl", lrs=(1e-5, 0.1), steps=5, device="cpu", **tiny)
     assert probe["chosen"] in (1e-5, 0.1) and set(probe["final"]) == {"1e-05", "0.1"}
     assert len(probe["final"]["0.1"]) == 4  # two depths and two widths
+
+
+def test_a_configuration_without_any_defined_metric_summarises_to_nan_silently() -> None:
+    # A network so deep that f is constant: Pearson r is undefined at every step. The row's
+    # statistics are NaN (null in the report), without numpy's warnings (errors here).
+    steps = np.arange(3)
+    curves = np.full((2, 3), np.nan)
+    row = summarise("100 layers", (10,) * 98, 2, steps, curves, [1.0, 1.0], "pearson", 2)
+    assert all(math.isnan(row[k]) for k in ("final_mean", "final_std", "best_mean"))
+    assert row["steps_to_threshold"] is None and row["seeds_reaching"] == 0
+    mixed = np.array([[np.nan, 0.5, 0.7], [np.nan, np.nan, np.nan]])
+    row = summarise("d", (10,), 2, steps, mixed, [1.0, 1.0], "pearson", 2)
+    assert row["final_mean"] == 0.7 and row["best_mean"] == 0.7

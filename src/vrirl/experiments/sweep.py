@@ -503,7 +503,8 @@ def summarise(
     """
     final = curves[:, -1] if final is None else np.asarray(final, dtype=float)
     runs = np.full(len(seconds), n_steps) if iterations is None else np.asarray(iterations)
-    best = np.nanmax(curves, 1) if metric == "pearson" else np.nanmin(curves, 1)
+    pick = np.nanmax if metric == "pearson" else np.nanmin
+    best = np.array([_finite(pick, c) for c in curves])
     reach = np.array([_first_reaching(steps, c, metric) for c in curves])
     hit = reach[np.isfinite(reach)]
     return {
@@ -511,15 +512,22 @@ def summarise(
         "hidden": list(hidden),
         "layers": len(hidden) + 2,
         "parameters": n_parameters(n_in, hidden),
-        "final_mean": float(np.nanmean(final)),
-        "final_std": float(np.nanstd(final)),
-        "best_mean": float(np.nanmean(best)),
+        "final_mean": _finite(np.nanmean, final),
+        "final_std": _finite(np.nanstd, final),
+        "best_mean": _finite(np.nanmean, best),
         "threshold": _threshold(metric),
         "steps_to_threshold": float(np.median(hit)) if hit.size else None,
         "seeds_reaching": int(hit.size),
         "seconds_per_step": float(np.mean(np.asarray(seconds) / np.maximum(runs, 1))),
         "iterations_mean": float(np.mean(runs)),
     }
+
+
+def _finite(stat: Callable[[np.ndarray], Any], x: Any) -> float:
+    """``stat`` (``np.nanmean``, ...) over the defined values of ``x``; NaN, without numpy's
+    warning, where none is (a network so deep that f is constant has no Pearson r)."""
+    x = np.asarray(x, dtype=float)
+    return float(stat(x)) if (~np.isnan(x)).any() else math.nan
 
 
 def _curve(history: list[Row], steps: np.ndarray, metric: str) -> np.ndarray:
