@@ -132,6 +132,11 @@ _SEGMENT_RE = re.compile(r"(?P<trial>.+)_(?P<start>[0-9]+)_(?P<end>[0-9]+)(?:\.t
 _GESTURE_RE = re.compile(r"G([0-9]{1,9})")
 _FRAME_RE = re.compile(r"[0-9]{1,18}")
 _FOLD_RE = re.compile(r"([0-9]{1,9})_Out")
+# A decimal number as the dataset writes them: ASCII digits, optional sign, point and
+# exponent (float() also takes "1_000", "١٢" and other scripts' digits, and "nan"), and a
+# character no such number holds (the quick test over a whole kinematics file).
+_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NOT_NUMERIC_RE = re.compile(r"[^0-9+\-.eE]")
 # Line ends as an editor counts them, so that "line k" in a message is the editor's line k
 # (str.splitlines also breaks at form feeds, \x1c-\x1e, \x85 and U+2028/2029).
 _LINE_END_RE = re.compile(r"\r\n|\r|\n")
@@ -425,14 +430,6 @@ def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -
     return None
 
 
-# A decimal number as the dataset writes them: ASCII digits, optional sign, point and
-# exponent (float() also takes "1_000", "١٢" and other scripts' digits, and "nan").
-_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
-
-
-_NOT_NUMERIC_RE = re.compile(r"[^0-9+\-.eE]")
-
-
 def _number(tok: str) -> bool:
     """True when ``tok`` is a finite number written as ``_NUMBER_RE`` reads it."""
     return _NUMBER_RE.fullmatch(tok) is not None and bool(np.isfinite(float(tok)))
@@ -450,15 +447,18 @@ def _read_meta(
             continue  # blank lines occur in the distributed files
         name = parts[0]
         reason = _meta_problem(parts, task, entries)
-        if reason is None and (name in entries or name in bad):
-            first = entries[name] if name in entries else None
-            scores = tuple(float(x) for x in parts[2:])
-            same = first is not None and (first.skill, first.grs, *first.items) == (
-                parts[1],
-                *scores,
-            )
+        entry = None
+        if reason is None:
+            scores = [float(x) for x in parts[2:]]
+            entry = _MetaEntry(i, parts[1], scores[0], tuple(scores[1:]))
+        if entry is not None and (name in entries or name in bad):
+            first = entries.get(name)
             line_1 = first.line if first is not None else bad[name]
-            if same:  # a repeat of the same entry: reported, the entry kept
+            if first is not None and (first.skill, first.grs, first.items) == (
+                entry.skill,
+                entry.grs,
+                entry.items,
+            ):  # a repeat of the same entry: reported, the entry kept
                 report(path, i, f"repeated entry for {name} (first at line {line_1})")
                 continue
             # Two entries that disagree: neither can be trusted.
@@ -470,8 +470,8 @@ def _read_meta(
                 bad.setdefault(name, i)
             report(path, i, reason)
             continue
-        scores_ = [float(x) for x in parts[2:]]
-        entries[name] = _MetaEntry(i, parts[1], scores_[0], tuple(scores_[1:]))
+        assert entry is not None
+        entries[name] = entry
     return entries, bad
 
 
