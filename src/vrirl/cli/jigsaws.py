@@ -37,7 +37,7 @@ from vrirl.cli.common import (
     default_out,
     print_table,
     restore_run_config,
-    save_run_config,
+    run_config,
     set_threads,
 )
 from vrirl.cli.options import add_options, from_args, option_values, spelled
@@ -367,17 +367,17 @@ def _evaluate(
     missing = [t for t in tasks if t not in loaded]
     if missing:
         raise CliError(f"no usable trials for {', '.join(missing)} under {dataset.root}")
-    if main and args.resume is None:
-        # Once the input is read and checked: a run refused for its input leaves the
-        # report of the folder's earlier run as it was, config.json included.
-        save_run_config(out, args)
     progress, close = _progress(args)
     folds = out / "folds"
     try:
         # Each finished fold is saved under --out/folds; --resume loads them (fold_cache).
+        # The run's config.json is saved once the input is read and checked (run_config:
+        # put back should the run fail before it starts its folds).
         fp = fingerprint([t for t in dataset.trials if t.task in tasks], tasks, cfg)
-        with FoldCache(folds, fp, resume=args.resume is not None).activate():
-            return run_jigsaws(dataset, tasks, cfg, progress)
+        saving = main and args.resume is None
+        with run_config(out, args, save=saving, state="folds"):
+            with FoldCache(folds, fp, resume=args.resume is not None).activate():
+                return run_jigsaws(dataset, tasks, cfg, progress)
     except FoldCacheError as exc:
         raise CliError(f"--resume {args.resume}: {exc}") from None
     except ValueError as exc:
