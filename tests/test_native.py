@@ -1,5 +1,5 @@
 """The compiled kernels (``VRIRL_NATIVE=1``, ``vrirl.native``) equal the eager ones: the
-fused likelihood (``vrirl.dynamics._online_tanh_nll``: loss, the sums of Q and Q^2 and every
+fused likelihood (``vrirl.factored._online_tanh_nll``: loss, the sums of Q and Q^2 and every
 gradient) on small shapes whose frames span several tiles and on tiles of whole frames, in
 1, 2 and 3 shares, and Q's forward pass (``factored_q``).
 
@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 
-from vrirl import VRModel, dynamics, native
+from vrirl import VRModel, dynamics, factored, native
 
 pytestmark = [
     pytest.mark.slow,
@@ -65,7 +65,7 @@ def _run(monkeypatch, on: bool, inputs, workers: int, need_grad: bool, rows: int
     monkeypatch.setenv(native.ENV, "1" if on else "0")
     a, u, gt, w1, acts, beta, log_pi0, params = inputs
     with torch.no_grad():
-        return dynamics._online_tanh_nll(
+        return factored._online_tanh_nll(
             a, u, gt, w1, acts, beta, log_pi0, params, rows * workers, need_grad, workers=workers
         )
 
@@ -139,7 +139,7 @@ def _model(hidden: tuple[int, ...] = (16, 8)) -> tuple[VRModel, torch.Tensor]:
 def test_native_factored_nll_trains_like_eager(monkeypatch, kernel, tile_rows):
     """Through ``factored_nll``: the loss and every parameter's gradient, a learned b's
     included, with ``VRIRL_NATIVE=1`` and without (``KEPT``: against the eager kept-block
-    path, ``_FactoredNLL``)."""
+    path, ``FactoredNLL``)."""
     results = []
     for on in (True, False):
         monkeypatch.setenv(native.ENV, "1" if on else "0")

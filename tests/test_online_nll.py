@@ -1,5 +1,5 @@
 """The one-pass likelihood kernel for frames whose actions span several tiles (the online
-softmax of ``vrirl.dynamics._online_tanh_nll``) equals the materialised likelihood under
+softmax of ``vrirl.factored._online_tanh_nll``) equals the materialised likelihood under
 autograd: loss, mean Q, mean Q^2 and every gradient, a learned b's included."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vrirl import VRModel, dynamics
+from vrirl import VRModel, dynamics, factored
 from vrirl.continuous import AffineModel, memory_plan, nll_backward
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -57,13 +57,13 @@ def _run(mdp, materialise: bool, log_pi0, calls: list[int]):
 @pytest.mark.parametrize("reference", [False, True])
 def test_online_kernel_equals_the_materialised_likelihood(monkeypatch, cls, reference):
     calls: list[int] = []
-    online = dynamics._online_tanh_nll
+    online = factored._online_tanh_nll
 
     def counted(*args, **kwargs):
         calls.append(1)
         return online(*args, **kwargs)
 
-    monkeypatch.setattr(dynamics, "_online_tanh_nll", counted)
+    monkeypatch.setattr(factored, "_online_tanh_nll", counted)
     log_pi0 = torch.log_softmax(torch.randn(A), 0) if reference else torch.zeros(A)
     fast = _run(_mdp(cls), False, log_pi0, calls)
     assert calls, "37 actions in tiles of 8: the online kernel runs"
@@ -107,9 +107,9 @@ def test_frame_shares_on_threads_equal_one_thread(workers):
     same sums in another order; atol 1e-5 for the output bias's zero), and the intra-op
     thread count is restored afterwards."""
     args = _kernel_inputs()
-    one = dynamics._online_tanh_nll(*args[:7], args[7], 16, True, workers=1)
+    one = factored._online_tanh_nll(*args[:7], args[7], 16, True, workers=1)
     threads = torch.get_num_threads()
-    many = dynamics._online_tanh_nll(*args[:7], args[7], 16, True, workers=workers)
+    many = factored._online_tanh_nll(*args[:7], args[7], 16, True, workers=workers)
     assert torch.get_num_threads() == threads
     for x, y in zip(one[:3], many[:3], strict=True):
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
@@ -130,13 +130,13 @@ def test_threads_default_to_the_intra_op_count_and_match_the_materialised_likeli
     default, and the result still equals the materialised likelihood (the first test's
     tolerances)."""
     shares: list[int] = []
-    frames = dynamics._online_frames
+    frames = factored._online_frames
 
     def counted(a, *rest):
         shares.append(int(a.shape[0]))
         return frames(a, *rest)
 
-    monkeypatch.setattr(dynamics, "_online_frames", counted)
+    monkeypatch.setattr(factored, "_online_frames", counted)
     log_pi0 = torch.zeros(A)
     torch.set_num_threads(2)
     try:

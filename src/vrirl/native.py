@@ -4,7 +4,7 @@ With the environment variable ``VRIRL_NATIVE=1`` the tanh network's tile loops o
 factored path run in C++ (``csrc/online_nll.cpp``), with no Python between the ops and the
 frames' shares on threads of their own without the GIL:
 
-- the online path of ``factored_nll`` (``vrirl.dynamics._online_tanh_nll``: 10^4 actions,
+- the online path of ``factored_nll`` (``vrirl.factored._online_tanh_nll``: 10^4 actions,
   a frame's actions in several tiles): the same tiles, tanh layers, online softmax and
   taken pairs' term;
 - ``factored_nll`` where a frame's actions fit one tile (256 actions, ``vrirl jigsaws

@@ -1,16 +1,16 @@
 // The fused likelihood (eq. 11) and Q's forward pass of a tanh network on the factored
 // affine path, in C++.
 //
-// online_nll: the same algorithm as vrirl.dynamics._online_frames, share by share: a frame's
+// online_nll: the same algorithm as vrirl.factored._online_frames, share by share: a frame's
 // actions go through the network in tiles; each tile is forwarded, its logits
 // s = b q + log pi0 are weighed by exp(s - m) against the running maximum m of the frame's
 // logits (the online softmax: the frame's accumulators are rescaled by exp(m_old - m) when m
 // grows and divided by sum exp(s - m) at the frame's end) and backpropagated at once; the
 // -b onehot(a_t) term is one batch of the taken pairs after the frames. Where a frame's
 // actions fit one share's tile (256 actions: vrirl jigsaws evaluate), blocks of whole frames
-// instead, as in vrirl.dynamics._kept_tanh_nll: each frame's softmax is exact within its
+// instead, as in vrirl.factored._kept_tanh_nll: each frame's softmax is exact within its
 // block and the block is backpropagated at once. forward_q: Q alone, in the tiles of
-// vrirl.dynamics._tile_bounds. The products are ATen calls on buffers allocated once per
+// vrirl.factored._tile_bounds. The products are ATen calls on buffers allocated once per
 // share; tanh, its derivative, the output layer's gradient and the bias sums are fused loops
 // over the tile while it is in cache. The shares run on threads of their own, one intra-op
 // thread each, with the GIL released for the whole call; their sums are added in share
@@ -435,7 +435,7 @@ void run_share(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOut& ou
 
 
 // One share of frames [f0, f1) when a frame's actions fit one tile (n_actions <= rows): the
-// loop of vrirl.dynamics._kept_tanh_nll. Blocks of rows / n_actions whole frames go through
+// loop of vrirl.factored._kept_tanh_nll. Blocks of rows / n_actions whole frames go through
 // the network as one tile, so the products run on rows * H and each frame's softmax is
 // exact within its block (no running maximum); the block is backpropagated at once from
 // dL/dq = b (p - onehot(a_t)). dL/dc is summed over the share's frames per action and
@@ -521,7 +521,7 @@ void run_share_kept(const Inputs& in, int64_t f0, int64_t f1, Tensor ga, ShareOu
 }
 
 // One share of Q's forward pass (no likelihood): q[f, j] for frames [f0, f1), in tiles of
-// at most ``rows`` pairs cut as vrirl.dynamics._tile_bounds cuts them (whole frames per
+// at most ``rows`` pairs cut as vrirl.factored._tile_bounds cuts them (whole frames per
 // tile where a frame's actions fit one).
 void run_share_q(const Tensor& a, const Tensor& c, const std::vector<Tensor>& p, int64_t rows,
                  int64_t f0, int64_t f1, Tensor q) {
