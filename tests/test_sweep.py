@@ -292,3 +292,26 @@ def test_a_configuration_without_any_defined_metric_summarises_to_nan_silently()
     mixed = np.array([[np.nan, 0.5, 0.7], [np.nan, np.nan, np.nan]])
     row = summarise("d", (10,), 2, steps, mixed, [1.0, 1.0], "pearson", 2)
     assert row["final_mean"] == 0.7 and row["best_mean"] == 0.7
+    assert row["undefined_seeds"] == 1
+
+
+def test_the_table_says_why_a_configuration_has_no_metric() -> None:
+    # Rows whose fitted reward is constant are counted and explained beside the table,
+    # not left as a bare "nan".
+    steps = np.arange(3)
+    dead = summarise("100 layers", (10,) * 98, 2, steps, np.full((2, 3), np.nan), [1.0] * 2,
+                     "pearson", 2)  # fmt: skip
+    mixed = np.array([[np.nan, 0.5, 0.7], [np.nan, np.nan, np.nan]])
+    half = summarise("4 layers", (10, 10), 2, steps, mixed, [1.0] * 2, "pearson", 2)
+    fine = summarise("3 layers", (10,), 2, steps, np.full((2, 3), 0.95), [1.0] * 2, "pearson", 2)
+    assert (dead["undefined_seeds"], half["undefined_seeds"], fine["undefined_seeds"]) == (2, 1, 0)
+    result = SweepResult("pearson", steps, {}, [fine, half, dead], {}, [0, 1])
+    table = markdown_table(result, SweepConfig(vary="depth"))
+    rows = {line.split(" | ")[0][2:]: line for line in table.splitlines() if line.startswith("| ")}
+    assert "| undefined | undefined |" in rows["100 layers"]
+    assert "| 0.7000 +- 0.0000 * | 0.7000 |" in rows["4 layers"]
+    assert "undefined" not in rows["3 layers"] and "*" not in rows["3 layers"]
+    assert (
+        "undefined for the fitted models of 4 layers (1 of 2), 100 layers (2 of 2) seeds" in table
+    )
+    assert "nan" not in table

@@ -499,7 +499,10 @@ def summarise(
 
     ``final`` is the metric of each seed's fitted model (default: the last curve point);
     ``iterations`` the iterations each seed ran (default ``n_steps``): they differ from
-    those where a fit stops early and keeps its best held-out step.
+    those where a fit stops early and keeps its best held-out step. ``undefined_seeds``
+    counts the seeds whose final metric is undefined (NaN: Pearson of a constant reward,
+    as from a network so deep that f no longer varies); the means are over the others,
+    and null when no seed has one.
     """
     final = curves[:, -1] if final is None else np.asarray(final, dtype=float)
     runs = np.full(len(seconds), n_steps) if iterations is None else np.asarray(iterations)
@@ -520,6 +523,7 @@ def summarise(
         "seeds_reaching": int(hit.size),
         "seconds_per_step": float(np.mean(np.asarray(seconds) / np.maximum(runs, 1))),
         "iterations_mean": float(np.mean(runs)),
+        "undefined_seeds": int(np.isnan(final).sum()),
     }
 
 
@@ -730,15 +734,32 @@ def markdown_table(result: SweepResult, cfg: SweepConfig, title: str | None = No
         + (" iterations run |" if run_col else ""),
         "|---|---|---:|---:|---:|---:|---:|" + ("---:|" if run_col else ""),
     ]
+    undefined = []
     for row in result.rows:
         reach = row["steps_to_threshold"]
         reach_txt = "never" if reach is None else f"{reach:.0f} ({row['seeds_reaching']} seeds)"
+        final = f"{row['final_mean']:.4f} +- {row['final_std']:.4f}"
+        if row.get("undefined_seeds"):
+            undefined.append(f"{row['label']} ({row['undefined_seeds']} of {len(result.seeds)})")
+            final = "undefined" if math.isnan(row["final_mean"]) else final + " *"
+        best = "undefined" if math.isnan(row["best_mean"]) else f"{row['best_mean']:.4f}"
         lines.append(
             f"| {row['label']} | {tuple(row['hidden'])} | {row['parameters']} "
-            f"| {row['final_mean']:.4f} +- {row['final_std']:.4f} | {row['best_mean']:.4f} "
-            f"| {reach_txt} | {1000 * row['seconds_per_step']:.2f} |"
+            f"| {final} | {best} | {reach_txt} | {1000 * row['seconds_per_step']:.2f} |"
             + (f" {row['iterations_mean']:.0f} |" if run_col else "")
         )
+    if undefined:
+        why = (
+            ": their reward is the same in every state (f no longer varies, as in a network "
+            "too deep for its gradients to reach the first layers), so it has no correlation"
+            if result.metric == "pearson"
+            else " (NaN)"
+        )
+        lines += [
+            "",
+            f"{name} is undefined for the fitted models of {', '.join(undefined)} seeds{why}; "
+            "* marks a mean over the other seeds.",
+        ]
     return "\n".join(lines) + "\n"
 
 
