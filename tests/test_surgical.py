@@ -3,6 +3,8 @@ trials, the factored fast path on it, scoring, and save/load."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -163,3 +165,49 @@ def test_fit_score_and_round_trip(trials, tmp_path):
             SurgicalModel.load(tmp_path / "m", device="cpu")
         path.write_bytes(intact)
     SurgicalModel.load(tmp_path / "m", device="cpu")
+
+
+def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeypatch):
+    # With --holdout the held-out trials judge the fit (early stopping) and re-fit b: the
+    # reference measure pi0 that fit and calibration use counts the kept trials alone,
+    # while scoring keeps pi0 over every training trial. The same for a gesture head.
+    from vrirl.demos import holdout_mask
+    from vrirl.surgical import model as surgical_model
+    from vrirl.surgical.scoring import baseline_log_prob
+
+    spec = StateSpec()
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 16, seed=0)
+    cfg = SurgicalConfig(n_actions=16, hidden=(8,), epochs=1, batch_size=64, lr=1e-2)
+    cfg = replace(cfg, device="cpu", holdout=0.3, per_gesture=True, gesture_min_frames=1)
+    experts = [t for t in trials if t.skill == "E"]
+    model = SurgicalModel.build(cfg, experts, space)
+    seen: dict[str, list[torch.Tensor]] = {"fit": [], "calibrate": []}
+    fit, pooled = surgical_model.fit_irl_continuous, surgical_model.pooled_rationality
+
+    def spy_fit(*args, **kwargs):
+        seen["fit"].append((kwargs["motion"].log_pi0.clone(), kwargs["holdout"], args[2]))
+        return fit(*args, **kwargs)
+
+    def spy_pooled(*args):
+        seen["calibrate"].append(args[4].clone())
+        return pooled(*args)
+
+    monkeypatch.setattr(surgical_model, "fit_irl_continuous", spy_fit)
+    monkeypatch.setattr(surgical_model, "pooled_rationality", spy_pooled)
+    model.fit(experts)
+    actions = [model.pairs(t)[1] for t in experts]
+    held = holdout_mask(torch.arange(len(actions)), 0.3, cfg.seed)
+    assert held is not None and 0 < int(held.sum()) < len(actions)
+    kept = torch.cat([a for a, h in zip(actions, held.tolist(), strict=True) if not h])
+    own = baseline_log_prob(np.bincount(kept.numpy(), minlength=16).astype(np.float64))
+    shared_pi0, holdout, fitted = seen["fit"][0]
+    assert holdout == 0.3 and len(fitted) == len(actions)
+    np.testing.assert_allclose(shared_pi0.numpy(), own, rtol=1e-6)
+    assert not np.allclose(own, model.baseline_logp)  # the held-out actions did count before
+    np.testing.assert_allclose(seen["calibrate"][0].numpy(), own, rtol=1e-6)
+    np.testing.assert_allclose(model.motion().log_pi0.numpy(), model.baseline_logp, rtol=1e-6)
+    heads = seen["fit"][1:]
+    assert heads, "per_gesture fits a head per gesture"
+    for head_pi0, head_holdout, _ in heads:
+        if head_holdout:  # its own held-out trials' actions are out of its pi0
+            assert not np.allclose(head_pi0.numpy(), model.baseline_logp)

@@ -150,15 +150,20 @@ class SurgicalModel:
         """State-free log-probabilities of each action: expert frequencies, add-one smoothed."""
         return baseline_log_prob(self.baseline_counts)
 
-    def motion(self, fit: bool = False, beta: float | None = None) -> MotionModel:
+    def motion(
+        self, fit: bool = False, beta: float | None = None, counts: np.ndarray | None = None
+    ) -> MotionModel:
         """The motion model at this model's b (or ``beta``): eq. 9 (``"boltzmann"``), or
         eq. 9 against ``pi0`` = the training experts' action frequencies (``"reference"``;
         ``pi0`` is ``baseline_logp``, fit on the training trials only). ``fit``: the one to
-        train with, which learns b when ``config.learn_beta``."""
+        train with, which learns b when ``config.learn_beta``. ``counts [A]``: the action
+        counts ``pi0`` is read from instead (a fit that holds trajectories out passes its
+        kept trajectories', ``_kept_counts``)."""
         learn = fit and self.config.learn_beta
         b = self.beta if beta is None else float(beta)
         if self.config.motion == "reference":
-            log_pi0 = torch.as_tensor(self.baseline_logp, dtype=torch.float32)
+            logp = self.baseline_logp if counts is None else baseline_log_prob(counts)
+            log_pi0 = torch.as_tensor(logp, dtype=torch.float32)
             return Reference(b, learn_beta=learn, log_pi0=log_pi0).to(self.vr.device)
         if learn:  # uniform pi0: eq. 9 with a learned b
             uniform = torch.zeros(self.action_space.n_actions)
@@ -213,7 +218,8 @@ class SurgicalModel:
         n_all = sum(len(a) for a in actions)
         n_heads = {k: sum(int((g == k).sum()) for g in gestures) for k in vocabulary}
         total = n_all + sum(n_heads.values())
-        motion = self.motion(fit=True)
+        held = self._held_out(len(actions), cfg.holdout)
+        motion = self.motion(fit=True, counts=self._kept_counts(actions, held))
 
         def wrapped(_vr: VRModel) -> dict[str, Any]:
             # Evaluate at the b being fit now (self.beta is the starting one until the end).
@@ -240,7 +246,7 @@ class SurgicalModel:
         )
         if cfg.learn_beta:
             self.beta = float(result.motion.beta)
-            self._calibrate_beta(states, actions)
+            self._calibrate_beta(states, actions, held, getattr(motion, "log_pi0", None))
         done = n_all
         for k in vocabulary:
             step = _scaled(callback, cfg.epochs * done / total, n_heads[k] / total)
@@ -253,17 +259,37 @@ class SurgicalModel:
         self.alarm_threshold = alarm_threshold(logp, cfg.alarm_quantile)
         return result
 
-    def _calibrate_beta(self, states: list[torch.Tensor], actions: list[torch.Tensor]) -> None:
-        """With a hold-out, b re-fit on the held-out trajectories with Q fixed
-        (``pooled_rationality``): the b that trials f never saw support. The training
-        frames' b is larger, since f partly memorises its own trials, and it is the
-        unseen operators' trials that the model scores. The fit's own draw of held-out
-        trajectories (``vrirl.demos.holdout_mask``, one group per trajectory)."""
-        mask = holdout_mask(torch.arange(len(actions)), self.config.holdout, self.config.seed)
-        if mask is None:
+    def _held_out(self, n: int, holdout: float) -> list[int]:
+        """The trajectories (of ``n``) a fit with ``holdout`` holds out: the fit's own draw
+        (``vrirl.demos.holdout_mask``, one group per trajectory, ``config.seed``)."""
+        mask = holdout_mask(torch.arange(n), holdout, self.config.seed)
+        return [] if mask is None else [i for i, h in enumerate(mask.tolist()) if h]
+
+    def _kept_counts(self, actions: list[torch.Tensor], held: list[int]) -> np.ndarray | None:
+        """Action counts ``[A]`` of the trajectories outside ``held``, for a fit's ``pi0``:
+        the held-out ones judge the fit (early stopping, b's calibration), so their actions
+        stay out of its reference measure. None without a hold-out (``baseline_counts``)."""
+        if not held:
+            return None
+        out = set(held)
+        kept = torch.cat([a for i, a in enumerate(actions) if i not in out])
+        n_actions = self.action_space.n_actions
+        return np.bincount(kept.numpy(), minlength=n_actions).astype(np.float64)
+
+    def _calibrate_beta(
+        self,
+        states: list[torch.Tensor],
+        actions: list[torch.Tensor],
+        held: list[int],
+        log_pi0: torch.Tensor | None,
+    ) -> None:
+        """With a hold-out, b re-fit on the held-out trajectories ``held`` with Q fixed
+        (``pooled_rationality``, against the fit's ``log_pi0``, which those trajectories'
+        actions are not in): the b that trials f never saw support. The training frames'
+        b is larger, since f partly memorises its own trials, and it is the unseen
+        operators' trials that the model scores."""
+        if not held:
             return
-        held = [i for i, h in enumerate(mask.tolist()) if h]
-        log_pi0 = getattr(self.motion(), "log_pi0", None)
         beta = pooled_rationality(
             self.vr,
             [states[i] for i in held],
@@ -298,11 +324,14 @@ class SurgicalModel:
         # A hold-out needs two trials at least (one to fit, one to judge).
         holdout = cfg.gesture_holdout if len(acts) > 1 else 0.0
         batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), holdout, cfg.batch_size)
+        # pi0 stays the shared one (every gesture's frames), less the head's held-out trials.
+        with_k = [i for i, m in enumerate(sel) if bool(m.any())]
+        held = [with_k[j] for j in self._held_out(len(acts), holdout)]
         result = fit_irl_continuous(
             head,
             xs,
             acts,
-            motion=self.motion(fit=True),
+            motion=self.motion(fit=True, counts=self._kept_counts(actions, held)),
             steps=cfg.epochs * per_epoch,
             lr=cfg.lr,
             batch_size=batch,
