@@ -318,6 +318,32 @@ def test_surgical_physics_residual_on_held_out_supertrials():
         physics_residual(model, trials, [0] * len(trials))
 
 
+def test_physics_residual_scores_each_group_under_its_own_model():
+    # A mapping gives each held-out group the model of its fold (a vocabulary fit without
+    # it): the folds follow the mapping, and a group without a model is not held out.
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BC")
+    spec = StateSpec()
+    cfg = SurgicalConfig(n_actions=12, hidden=(8,), device="cpu")
+    groups = [t.trial for t in trials]
+    models = {}
+    for g in sorted(set(groups)):
+        outside = [t for t in trials if t.trial != g]
+        space = fit_action_space([trial_accelerations(t, spec) for t in outside], 12, seed=0)
+        models[g] = SurgicalModel.build(cfg, outside, space)
+    per_fold = physics_residual(models, trials, groups)
+    first = sorted(models)[0]
+    for fold in per_fold["folds"]:
+        alone = physics_residual(dict.fromkeys(models, models[int(fold["group"])]), trials, groups)
+        same = next(f for f in alone["folds"] if f["group"] == fold["group"])
+        assert same["nll_physics"] == pytest.approx(fold["nll_physics"], rel=1e-9)
+    everyone = physics_residual(models[first], trials, groups)
+    assert everyone["nll_physics"] != pytest.approx(per_fold["nll_physics"], rel=1e-6)
+    partial = physics_residual({g: m for g, m in models.items() if g != first}, trials, groups)
+    assert partial["groups_without_model"] == [str(first)]
+    assert str(first) not in {f["group"] for f in partial["folds"]}
+    assert partial["frames"] == sum(t.n_frames - 1 for t in trials if t.trial != first)
+
+
 def test_model_cost_figure_draws_known_and_learned_rows():
     rows = [{"trajectories": n, "model": "known", "pearson": p} for n, p in ((10, 0.8), (100, 0.9))]
     fig = model_cost_figure(rows)  # only known rows: no TV panel lines, no warning

@@ -437,3 +437,31 @@ def test_a_scheme_that_cannot_run_says_why():
     assert set(m["classification"]) == {"SuperTrialOut"}
     assert set(m["schemes_not_run"]) == {"UserOut"}
     assert m["schemes_not_run"]["UserOut"].endswith("the experts here are in 1 user: D")
+
+
+def test_the_physics_residuals_held_out_supertrial_is_scored_by_a_model_that_never_saw_it(
+    trials, monkeypatch
+):
+    # --physics-residual's held-out NLL quantises a held-out supertrial's accelerations with
+    # an action vocabulary: its fold's, fit without that supertrial (the all-experts
+    # model's had seen it, an optimistic held-out NLL).
+    audit = Audit(monkeypatch)
+    given: list[Any] = []
+    residual = jig.physics_residual
+
+    def spy(models: Any, trials_: Sequence[Trial], groups: Sequence[Any]) -> Any:
+        given.append(models)
+        return residual(models, trials_, groups)
+
+    monkeypatch.setattr(jig, "physics_residual", spy)
+    run = jig.run_task("Suturing", trials, dataclasses.replace(_cfg(1), physics_residual=True))
+    (models,) = given
+    supertrials = {t.trial for t in trials}
+    assert set(models) == supertrials
+    for g, model in models.items():
+        group = {t.name for t in trials if t.trial == g}
+        assert not (audit.model_vocab[id(model)] | audit.model_train[id(model)]) & group, g
+    out = run.metrics["physics_residual"]
+    assert {f["group"] for f in out["folds"]} == {str(g) for g in supertrials}
+    assert out["groups_without_model"] == []
+    assert out["frames"] == sum(t.n_frames - 1 for t in trials)

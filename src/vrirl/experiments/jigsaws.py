@@ -771,7 +771,14 @@ def run_task(
     if per_gesture:
         metrics["gestures"] = gesture_metrics(rows, final.gesture_vocabulary)
     if cfg.physics_residual:
-        metrics["physics_residual"] = physics_residual(final, trials, [t.trial for t in trials])
+        # Each supertrial under its fold's model: a vocabulary that never saw it.
+        held_out_by = {
+            f.group: fits.model(f.outer[0], f"{task}: {_fold_name('SuperTrialOut', f.group)}")
+            for f in plans["folds"]["SuperTrialOut"]
+            if f.outer
+        }
+        groups = [t.trial for t in trials]
+        metrics["physics_residual"] = physics_residual(held_out_by, trials, groups)
     metrics["kmeans_seconds"] = fits.kmeans_seconds
     metrics["alarm_threshold"] = final.alarm_threshold
     metrics["vocabulary"] = vocabulary

@@ -7,7 +7,10 @@ linear-Gaussian correction on the state, ``x' = g(x) + G u_a + W x + c + eps``
 (``vrirl.estimate.fit_residual``). Both are Gaussian likelihoods of the next frame: the
 pure physics with only its noise covariance fitted, the corrected one with ``W``, ``c``
 and its covariance; each is fitted on the training groups' transitions and scored on the
-held-out group's, leave-one-group-out. The correction's ridge is chosen inside each fold,
+held-out group's, leave-one-group-out, each fold under a model whose action vocabulary
+never saw the held-out group (a vocabulary fit on every trial quantises the held-out
+accelerations with clusters that saw them: an optimistic held-out NLL). The correction's
+ridge is chosen inside each fold,
 by leave-one-group-out over the training groups alone (``RIDGES``): with d = 38 state
 dimensions the correction has d (d + 1) coefficients, and a small task's few thousand
 autocorrelated frames overfit it without one.
@@ -15,7 +18,7 @@ autocorrelated frames overfit it without one.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -66,21 +69,29 @@ def _choose_ridge(model: SurgicalModel, parts: Parts, groups: list[Any]) -> floa
 
 
 def physics_residual(
-    model: SurgicalModel, trials: Sequence[Trial], groups: Sequence[Any]
+    model: SurgicalModel | Mapping[Any, SurgicalModel],
+    trials: Sequence[Trial],
+    groups: Sequence[Any],
 ) -> dict[str, Any]:
     """Held-out NLL per frame of the pure physics and of the physics with a fitted residual.
 
     Args:
-        model: supplies the physics, the state spec and the action vocabulary (both
-            likelihoods use the same, so the comparison is of the dynamics alone).
+        model: supplies the physics, the state spec and the action vocabulary (a fold's two
+            likelihoods use the same, so the comparison is of the dynamics alone): a
+            mapping from each group to the model of the fold that holds it out, fit
+            without it (``vrirl jigsaws evaluate`` passes its supertrial-out models), or
+            one model for every fold, which must not have seen the trials it scores
+            (otherwise the held-out NLL is optimistic). A group missing from the mapping
+            is not held out (``groups_without_model``); its transitions still train the
+            other folds.
         trials: the task's trials (any skill: fitting dynamics reads no label).
         groups: one group per trial; each group is held out in turn (at least two).
 
     Returns:
         ``nll_physics``, ``nll_residual`` (nats per frame, pooled over the held-out frames of
         every fold), ``nll_gain`` (physics minus residual: positive when the correction
-        helps), ``frames`` and per-fold ``folds`` (each with the ridge its training groups
-        chose).
+        helps), ``frames``, per-fold ``folds`` (each with the ridge its training groups
+        chose) and ``groups_without_model``.
     """
     groups = list(groups)
     if len(groups) != len(trials):
@@ -88,17 +99,25 @@ def physics_residual(
     ids = sorted(set(groups), key=str)
     if len(ids) < 2:
         raise ValueError("groups: need at least two groups to hold one out")
-    parts = [trial_transitions(model, t) for t in trials]
+    models = model if isinstance(model, Mapping) else dict.fromkeys(ids, model)
+    # Each distinct model's transitions once (the action indices depend on its vocabulary).
+    by_model: dict[int, Parts] = {}
     folds = []
     sums = {"physics": 0.0, "residual": 0.0}
     frames = 0
     for g in ids:
+        if g not in models:
+            continue
+        m = models[g]
+        if id(m) not in by_model:
+            by_model[id(m)] = [trial_transitions(m, t) for t in trials]
+        parts = by_model[id(m)]
         inner = [(p, h) for p, h in zip(parts, groups, strict=True) if h != g]
         x, a, x_next = _stack([p for p, _ in inner])
         xt, at, xt_next = _stack([p for p, h in zip(parts, groups, strict=True) if h == g])
-        ridge = _choose_ridge(model, [p for p, _ in inner], [h for _, h in inner])
-        pure = fit_residual(model.physics, x, a, x_next, correct=False)
-        corrected = fit_residual(model.physics, x, a, x_next, ridge=ridge)
+        ridge = _choose_ridge(m, [p for p, _ in inner], [h for _, h in inner])
+        pure = fit_residual(m.physics, x, a, x_next, correct=False)
+        corrected = fit_residual(m.physics, x, a, x_next, ridge=ridge)
         nll = {"physics": pure.nll(xt, at, xt_next), "residual": corrected.nll(xt, at, xt_next)}
         n = len(at)
         for k in sums:
@@ -113,9 +132,12 @@ def physics_residual(
                 "nll_residual": nll["residual"],
             }
         )
+    if not folds:
+        raise ValueError("model: no group has a model to be held out under")
     out = {f"nll_{k}": v / frames for k, v in sums.items()}
     out["nll_gain"] = out["nll_physics"] - out["nll_residual"]
     out["frames"] = frames
     out["folds"] = folds
-    out["state_dim"] = int(model.spec.dim)
+    out["groups_without_model"] = [str(g) for g in ids if g not in models]
+    out["state_dim"] = int(next(iter(models.values())).spec.dim)
     return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in out.items()}
