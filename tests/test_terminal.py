@@ -12,7 +12,15 @@ import torch
 
 from conftest import random_mdp
 from vrirl import TabularMDP, VRModel, fit_irl, fit_rl, policy_evaluation, value_iteration
-from vrirl.baselines import MaxEntIRL, expected_visitation, fit_maxent, soft_backward_pass
+from vrirl.baselines import (
+    MaxEntIRL,
+    empirical_visitation,
+    expected_visitation,
+    fit_maxent,
+    soft_backward_pass,
+    start_distribution,
+    trajectory_log_likelihood,
+)
 from vrirl.equations import neumann_series
 from vrirl.metrics import epic, expected_value_difference, shaped
 from vrirl.solvers import greedy_policy, soft_value_iteration
@@ -160,6 +168,30 @@ def test_maxent_ignores_the_steps_after_a_terminal_state():
     rb = fit_maxent(b, other_tail, other_acts, steps=20)
     assert torch.equal(a.reward(), b.reward())
     assert ra.history[-1]["loss"] == rb.history[-1]["loss"]
+
+
+def test_maxent_gradient_is_the_likelihoods_when_a_trajectory_starts_in_a_terminal_state():
+    """A trajectory that starts in the terminal state has ended: the likelihood and mu_D
+    count none of its steps, and neither does the forward pass, so mu_D - mu_pi stays the
+    exact gradient of the mean trajectory log-likelihood."""
+    mdp = _chain()
+    states = torch.tensor([[0, 1, 2, 2], [2, 2, 2, 2], [1, 1, 2, 2], [2, 2, 2, 2]])
+    actions = torch.tensor([[1, 1, 0], [0, 1, 0], [0, 1, 1], [1, 1, 1]])
+    for discount in (True, False):
+        r = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64, requires_grad=True)
+        lp = soft_backward_pass(mdp, r, 3, discount=discount)
+        ll = trajectory_log_likelihood(lp, states, actions, terminal=mdp.terminal).mean()
+        ll.backward()
+        gamma = mdp.gamma if discount else 1.0
+        mu_d = empirical_visitation(states, 3, gamma=gamma, dtype=torch.float64,
+                                    terminal=mdp.terminal)  # fmt: skip
+        start = start_distribution(states[:, 0], 3, torch.float64)
+        mu_pi = expected_visitation(mdp, lp.detach(), start, discount=discount)
+        torch.testing.assert_close(r.grad, mu_d - mu_pi, atol=1e-12, rtol=0)
+    # Start mass on the terminal state takes no step (half the start mass here).
+    uniform = torch.full((3, 3, 2), math.log(0.5), dtype=torch.float64)
+    alone = expected_visitation(mdp, uniform, [0.0, 0.0, 1.0], discount=False)
+    assert alone.tolist() == [0.0, 0.0, 0.0]
 
 
 def test_epic_is_invariant_to_episodic_shaping():

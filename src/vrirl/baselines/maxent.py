@@ -45,7 +45,8 @@ Terminal states (``TabularMDP.terminal``): an episode ends on arriving in one, s
 backward pass reads no value after it, ``Q_t(s, a) = sum_k probs (w_t r(s'_k) + (1 -
 T(s'_k)) V_{t+1}(s'_k))``, the forward pass stops the mass that arrives there (it is
 counted once, on arrival), and a demonstration's steps after it reached a terminal state
-are not counted in ``mu_D`` or the likelihood.
+are not counted in ``mu_D`` or the likelihood; a trajectory that starts in one takes no
+step, in the data as in the forward pass.
 
 Everything uses the sparse successor tables (``index_select`` gathers, ``index_add_``
 scatters); no ``S x A x S`` array is built.
@@ -192,7 +193,9 @@ class _Tables:
     def forward(
         self, log_pi: torch.Tensor, start: torch.Tensor, weights: Sequence[float]
     ) -> torch.Tensor:
-        d = start.to(log_pi.dtype)
+        # A trajectory that starts in a terminal state has ended: it takes no step, as
+        # the demonstrations' own steps say (``_steps_in_episode``).
+        d = continuation(start.to(log_pi.dtype), self.terminal)
         visits = torch.zeros_like(d)
         probs = self.probs.to(log_pi.dtype)
         for t in range(log_pi.shape[0]):
@@ -255,7 +258,8 @@ def expected_visitation(
     ``D_{t+1}(s') = sum_{s, a, k: s'_k = s'} D_t(s) pi_t(a | s) probs[s, a, k]``, scattered
     with ``index_add_``; returns ``mu_pi = sum_{t=0}^{L-1} w_t D_{t+1}``, ``w_t = gamma^t``
     (default) or 1. The start states are not counted: the reward is received on arrival.
-    Mass that arrives in a terminal state is counted there once and goes no further.
+    Mass that arrives in a terminal state is counted there once and goes no further; start
+    mass on a terminal state takes no step (its episode has ended).
 
     Args:
         mdp: the model ``log_policy`` was computed on.
@@ -264,7 +268,8 @@ def expected_visitation(
         discount: must match the backward pass for the gradient to be exact.
 
     Returns:
-        ``[S]`` in ``log_policy``'s dtype; it sums to ``sum_t w_t`` times the start mass.
+        ``[S]`` in ``log_policy``'s dtype; without terminal states it sums to ``sum_t w_t``
+        times the start mass.
     """
     lp = _log_policy(mdp, log_policy)
     d0 = (
