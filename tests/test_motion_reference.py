@@ -212,3 +212,32 @@ def test_counts_nll_of_by_hand_and_for_a_plug_in_model():
     assert nll.item() == pytest.approx(expected, rel=1e-6)
     with pytest.raises(ValueError, match="pi0 has 3"):
         counts_nll_of(Reference(1.0, log_pi0=torch.zeros(3)), q, counts, 3)
+
+
+def test_continuous_fit_with_a_learned_b_pins_fs_scale_from_any_start():
+    """As on the tabular path: b and f's scale trade off, so the continuous fit rescales
+    f's output layer after each update to a unit RMS spread of the batch's Q (here the full
+    batch): fits started at b = 0.3 and b = 5 both end at Q's unit spread."""
+    rng = np.random.default_rng(1)
+    moves = torch.tensor([[0.2, 0.0], [0.0, 0.2], [-0.2, -0.2]])
+
+    def step(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        succ = (x[:, None, :] + moves[None])[:, :, None, :]  # [B, A, 1, d]
+        return succ, torch.ones(x.shape[0], 3, 1)
+
+    mdp = StepModel(step, 3, 2, 0.9)
+    xs = [torch.as_tensor(rng.normal(size=(40, 2)), dtype=torch.float32) for _ in range(5)]
+    # A Boltzmann demonstrator toward (1, 1): Q = minus the successor's squared distance.
+    gen = torch.Generator().manual_seed(0)
+    logits = [-4.0 * ((x[:, None, :] + moves[None]) - 1.0).square().sum(-1) for x in xs]
+    acts = [torch.multinomial(z.softmax(-1), 1, generator=gen).squeeze(1) for z in logits]
+    fits = []
+    for b0 in (0.3, 5.0):
+        model = VRModel(mdp, hidden=(8,), device="cpu", seed=0)
+        res = fit_irl_continuous(model, xs, acts, motion=Reference(b0, learn_beta=True),
+                                 steps=400, lr=3e-2, holdout=0.0, eval_every=100)  # fmt: skip
+        with torch.no_grad():
+            q = model.q(torch.cat(xs))
+        fits.append((res.motion.beta, float((q - q.mean()).square().mean().sqrt())))
+    (_, s1), (_, s2) = fits
+    assert s1 == pytest.approx(1.0, rel=1e-2) and s2 == pytest.approx(1.0, rel=1e-2), fits

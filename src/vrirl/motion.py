@@ -12,10 +12,12 @@ explains exactly what the action frequencies do not, and the likelihood gain ove
 is the reward's contribution. It may learn ``b`` (``learn_beta``), as ``log b`` beside f's
 parameters in the same loop; ``b`` and the scale of f trade off exactly (``b Q`` is all the
 likelihood sees, and Q is linear in f's output layer), so a fit that learns ``b`` pins f's
-scale: after every update it rescales f's output layer so that the batch's Q has unit root
-mean square deviation and moves the factor into ``b`` (``rescale``), which leaves the
-likelihood unchanged. ``b`` is then identified: the nats that one standard deviation of Q
-over (state, action) pairs is worth.
+scale: it rescales f's output layer so that Q has unit root mean square deviation and moves
+the factor into ``b`` (``rescale``), which leaves the likelihood unchanged. The tabular
+full-batch fit (``fit_irl``) does so after every update; the continuous minibatch fit
+(``fit_irl_continuous``) once, at its end, over the training frames (after every update its
+first rescales would leave b far below its optimum for Adam to climb back). ``b`` is then
+identified: the nats that one standard deviation of Q over (state, action) pairs is worth.
 """
 
 from __future__ import annotations

@@ -260,9 +260,18 @@ class ContinuousNLL:
         # The likelihood cannot see a constant in f; the centring penalty's minimum is
         # where the batch's mean Q is 0, so go there exactly.
         shift = q_mean if self.center > 0 else None
-        # Q's spread for pinning f's scale when the motion model learns b (Update.scale).
-        rms = math.sqrt(max(q_sq[0] - q_mean**2, 0.0)) if math.isfinite(q_sq[0]) else None
-        return Update(loss, {"epoch": step * self.batch / self.n_train}, shift, rms)
+        return Update(loss, {"epoch": step * self.batch / self.n_train}, shift=shift)
+
+    def q_spread(self) -> float:
+        """The root mean square deviation of Q over the training frames' (frame, action)
+        pairs (one forward pass, chunked as the updates are; summed over ranks)."""
+        idx = self.train.to(self.x.device)
+        q_sq: list[float] = []
+        with torch.no_grad():
+            q_mean = self.reduced_nll(self.x[idx], self.a[idx], q_sq=q_sq, drift=self._drift(idx))[
+                1
+            ]
+        return math.sqrt(max(q_sq[0] - q_mean**2, 0.0)) if math.isfinite(q_sq[0]) else math.nan
 
     def holdout_loss(self) -> float | None:
         # Summed over ranks: every rank sees the same held-out loss and stops together.
@@ -363,5 +372,14 @@ def fit_irl_continuous(
     plan = memory_plan(model, max_memory_mb, chunk_frames)
     objective = ContinuousNLL(model, x, a, train_idx, held_idx, mot, plan, batch_size, center, seed)
     result = train(model, objective, cfg, eval_fn=eval_fn, callback=callback, motion=mot)
+    if getattr(mot, "learns_beta", False):
+        # b and f's scale trade off exactly (the likelihood sees b Q alone): pin f's scale
+        # once the fit ends, to a unit spread of Q over the training frames, so that b is
+        # identified; the likelihood is unchanged. Not after every update, as the tabular
+        # full-batch fit does: from f's nearly flat start the first rescales put b far below
+        # its optimum, which Adam's bounded steps on log b climb back slowly (synthetic
+        # JIGSAWS, 3 tasks x 3 seeds: held-out experts' gain over pi0 0.56 against 0.69
+        # nats per frame, user-out macro accuracy 0.78 against 0.84).
+        mot.rescale(model.f_net.layers[-1], objective.q_spread())
     result.motion = mot
     return result

@@ -25,7 +25,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -84,6 +84,9 @@ class Update:
 
     loss: torch.Tensor | float
     row: Row = field(default_factory=dict)
+    # The rest by name: four optional numbers in a row are too easily passed in the wrong
+    # order (a continuous fit once handed its Q spread to ``value``, so b went unpinned).
+    _: KW_ONLY
     shift: torch.Tensor | float | None = None
     value: torch.Tensor | float | None = None
     scale: float | None = None

@@ -221,7 +221,9 @@ class RLObjective:
             loss, shift = self.sharded.rl_backward(*args)
         # residual 1 without preconditioning is exactly the loss's gradient (L-BFGS's case).
         value = loss if self.residual == 1.0 and self.precondition <= 1 else None
-        return Update(loss, {"k": math.inf if level is None else float(level)}, shift, value)
+        return Update(
+            loss, {"k": math.inf if level is None else float(level)}, shift=shift, value=value
+        )
 
     def _newton_step(self, level: float | None) -> Update:
         """The f-space Newton step ``delta`` of the residual (no ``.grad``) and the row."""
