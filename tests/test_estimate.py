@@ -4,6 +4,7 @@ true model, the continuous least-squares fits, and IRL on a learned model."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -218,6 +219,34 @@ def test_learned_model_fit_close_to_known_model_fit():
     assert learned["tv_weighted"] < 0.03 and learned["fallback"] == "offsets"
     assert run.arrays["model_tv"].shape == (25, 9)
     assert run.model.mdp.n_successors == 2 and run.model.mdp is not run.grid.mdp
+
+
+def test_the_learned_model_never_saw_the_trajectories_that_early_stopping_holds_out():
+    # The fit judges its steps on held-out trajectories: P is estimated from the others.
+    from vrirl.demos import as_pairs, split_holdout
+    from vrirl.experiments.grid import learn_grid_model
+
+    cfg = GridConfig(dims=2, size=4, n_objects=2, slip=0.2, trajectories=40, length=5,
+                     holdout=0.25, seed=3, device="cpu", learn_model=True)  # fmt: skip
+    grid = ObjectGrid(cfg.dims, cfg.size, cfg.n_objects, cfg.slip, seed=cfg.seed)
+    states, actions = grid.sample_demos(cfg.trajectories, cfg.length, cfg.beta, seed=cfg.seed)
+    _, info = learn_grid_model(grid, states, actions, cfg)
+    pairs = as_pairs(states, actions, grid.mdp.n_states, grid.mdp.n_actions)
+    kept, held = split_holdout(pairs, cfg.holdout, cfg.seed)  # the fit's own split
+    assert held is not None and info["held_out_trajectories"] == 10
+    assert info["transitions"] == len(kept) == 30 * 5
+    kept_rows = sorted(set(kept.group.tolist()))
+    ref = estimate_tabular(
+        transition_triples(states[kept_rows], actions[kept_rows], 16, grid.mdp.n_actions),
+        grid.mdp.n_actions, grid.mdp.features, grid.mdp.gamma, alpha=cfg.model_alpha,
+        fallback=cfg.model_fallback, coords=grid.coords,
+    )  # fmt: skip
+    estimate, _ = learn_grid_model(grid, states, actions, cfg)
+    torch.testing.assert_close(estimate.mdp.probs, ref.mdp.probs)
+    assert (
+        learn_grid_model(grid, states, actions, replace(cfg, holdout=0.0))[1]["transitions"]
+        == 40 * 5
+    )
 
 
 def test_learn_model_is_for_irl_only(tmp_path, capsys):

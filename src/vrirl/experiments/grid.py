@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from vrirl.backups import Max
-from vrirl.demos import as_pairs
+from vrirl.demos import as_pairs, holdout_mask
 from vrirl.envs.grid import ObjectGrid
 from vrirl.equations import boltzmann_log_prob
 from vrirl.estimate import FALLBACKS, TabularEstimate, estimate_tabular, transition_triples
@@ -180,9 +180,16 @@ def learn_grid_model(
 ) -> tuple[TabularEstimate, dict[str, Any]]:
     """P estimated from the demonstrations' transitions (``vrirl.estimate``) and how far
     it is from the grid's own: total variation per (s, a), averaged over every (s, a) and
-    over the demonstrated visits."""
+    over the demonstrated visits.
+
+    The trajectories ``[n, L+1]`` that the fit holds out for early stopping (``cfg.holdout``,
+    the fit's own draw: ``vrirl.demos.holdout_mask`` over trajectories, ``cfg.seed``) judge
+    a fit on this model, so P is estimated from the others alone."""
     t0 = time.perf_counter()
     mdp = grid.mdp
+    held = holdout_mask(torch.arange(states.shape[0]), cfg.holdout, cfg.seed)
+    if held is not None:
+        states, actions = states[~held], actions[~held]
     triples = transition_triples(states, actions, mdp.n_states, mdp.n_actions)
     estimate = estimate_tabular(
         triples,
@@ -201,6 +208,7 @@ def learn_grid_model(
         "alpha": estimate.alpha,
         "n_successors": estimate.mdp.n_successors,
         "transitions": int(triples[0].numel()),
+        "held_out_trajectories": 0 if held is None else int(held.sum()),
         "seen_fraction": float((visits > 0).double().mean()),
         "tv_mean": mean_total_variation(tv),
         "tv_weighted": mean_total_variation(tv, visits),
