@@ -156,11 +156,18 @@ def test_score_with_the_saved_model(evaluated, root, tmp_path):
         run("score --model {} --root {} --out {} --device cpu --quiet", evaluated, root, out) == 0
     )
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["tasks"]["Suturing"]["n_trials"] == 40
-    assert set(metrics["tasks"]["Suturing"]["by_skill"]) == {"N", "I", "E"}
+    task = metrics["tasks"]["Suturing"]
+    assert task["n_trials"] == 40 and task["training_trials_known"] is True
     scores = _rows(out / "scores.csv")
     assert len(scores) == 40 and all(float(r["beta_hat"]) >= 0.0 for r in scores)
-    assert "beta_hat" in metrics["tasks"]["Suturing"]["by_skill"]["E"]
+    # The saved model was fit on every expert trial of these files: scored again they are
+    # in-sample, flagged and left out of the means (no expert row is out-of-sample here).
+    experts = {r["trial"] for r in scores if r["skill"] == "E"}
+    assert experts and set(task["in_training"]) == experts
+    assert {r["trial"] for r in scores if r["in_training"] == "True"} == experts
+    assert set(task["by_skill"]) == {"N", "I"}
+    assert task["by_skill"]["N"]["trials"] + task["by_skill"]["I"]["trials"] == 40 - len(experts)
+    assert "beta_hat" in task["by_skill"]["I"]
     # A task's model folder works as well as the report folder.
     model = evaluated / "models" / "Suturing"
     assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0

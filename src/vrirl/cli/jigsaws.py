@@ -409,7 +409,7 @@ def _write_evaluation(out: Path, run: Any) -> None:
     # One group: a write that fails (a full disk) leaves the whole previous report.
     with atomic_group():
         for task, r in run.tasks.items():
-            r.model.meta = {"task": task}
+            r.model.meta = {**r.model.meta, "task": task}
             r.model.save(out / "models" / task)
             held = [row for row in r.rows if row.get("held_out", True)]  # as the metrics
             figures = {
@@ -620,6 +620,10 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
             table.append(
                 (f"{task} {skill} NLL/frame (gain)", f"{e['nll']:.3f} ({e['nll_gain']:+.3f})")
             )
-    table += [("trials", len(rows)), ("report", str(out))]
+    in_training = sum(len(s["in_training"]) for s in metrics["tasks"].values())
+    table += [("trials", len(rows))]
+    if in_training:
+        table += [("of which the model's own (not in the means)", in_training)]
+    table += [("report", str(out))]
     print_table(table, args.quiet)
     return 0

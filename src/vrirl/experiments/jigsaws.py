@@ -740,6 +740,8 @@ def run_task(
     }
     final_spec = plans["final"]
     final = fits.model(final_spec, f"{task}: all experts")
+    # Saved with the model: ``score_trials`` keeps the trials it saw out of its statistics.
+    final.meta = {**final.meta, "trained_on": sorted(final_spec.saw())}
 
     # The paper's rows: supertrial-out scores; a supertrial with no expert outside it can
     # only be scored by the all-experts model (fold "all_experts", not classified), which
@@ -1113,12 +1115,22 @@ def _alarm_trace(
 def score_trials(
     model: SurgicalModel, trials: Sequence[Trial], ks: Sequence[int] = (1, 10, 100)
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Score trials with a saved model: per-trial rows and per-skill means (JSON-ready)."""
-    rows = []
+    """Score trials with a saved model: per-trial rows and per-skill means (JSON-ready).
+
+    A model saved by ``vrirl jigsaws evaluate`` names the trials its fit saw
+    (``meta["trained_on"]``, its vocabulary's and its training trials): their rows say
+    ``in_training: true`` and stay out of the per-skill means and the correlations, which
+    are then out-of-sample; ``summary["in_training"]`` lists them. A model without that
+    record (``training_trials_known: false``) counts every row.
+    """
+    known = "trained_on" in model.meta
+    seen = set(model.meta.get("trained_on") or ())
+    every = []
     for t in trials:
         if t.n_frames < 2:
             continue
-        rows.append(_row(t, "scored", model.score(t, ks)))
+        every.append({**_row(t, "scored", model.score(t, ks)), "in_training": t.name in seen})
+    rows = [r for r in every if not r["in_training"]]
     by_skill = {}
     # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
     single = ("nll_single", "nll_gain_single") if any("nll_single" in r for r in rows) else ()
@@ -1145,7 +1157,9 @@ def score_trials(
     level = np.array([SKILL_LEVEL[r["skill"]] for r in rows], dtype=float)
     beta_hat = np.array([r.get("beta_hat", np.nan) for r in rows], dtype=float)
     summary = {
-        "n_trials": len(rows),
+        "n_trials": len(every),
+        "in_training": [r["trial"] for r in every if r["in_training"]],
+        "training_trials_known": known,
         "by_skill": by_skill,
         "spearman_neg_nll": {
             "grs": _safe_spearman(-nll, grs),
@@ -1156,7 +1170,7 @@ def score_trials(
             "skill": _safe_spearman(beta_hat, level),
         },
     }
-    return rows, summary
+    return every, summary
 
 
 def run_jigsaws(
