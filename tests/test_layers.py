@@ -35,6 +35,7 @@ LAYERS: dict[str, int] = {
     "vrirl.solvers": 1,
     "vrirl.metrics": 1,
     "vrirl.dynamics": 1,
+    "vrirl.factored": 1,
     "vrirl.parallel": 1,
     "vrirl.checkpoint": 1,
     "vrirl.transitions": 2,
