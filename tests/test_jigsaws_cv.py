@@ -33,8 +33,10 @@ import numpy as np
 import pytest
 
 import vrirl.experiments.jigsaws as jig
+import vrirl.experiments.jigsaws_metrics as jigsaws_metrics
 from vrirl.datasets.jigsaws import Trial
 from vrirl.datasets.synthetic import make_synthetic_jigsaws
+from vrirl.experiments.jigsaws_plan import fit_specs, task_plans
 from vrirl.surgical import SurgicalConfig, SurgicalModel
 
 SCHEME_GROUP = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
@@ -76,7 +78,7 @@ class Audit:
         self.given: dict[str, list[tuple[int, np.ndarray]]] = {}
         accelerations, fit_space = jig.trial_accelerations, jig.fit_action_space
         build, fit, score = SurgicalModel.build, SurgicalModel.fit, SurgicalModel.score
-        classify = jig.classify_skill
+        classify = jigsaws_metrics.classify_skill
         audit = self
 
         def trial_accelerations(trial: Trial, *args: Any, **kw: Any) -> np.ndarray:
@@ -117,7 +119,7 @@ class Audit:
         monkeypatch.setattr(SurgicalModel, "build", classmethod(build_))
         monkeypatch.setattr(SurgicalModel, "fit", fit_)
         monkeypatch.setattr(SurgicalModel, "score", score_)
-        monkeypatch.setattr(jig, "classify_skill", classify_skill)
+        monkeypatch.setattr(jigsaws_metrics, "classify_skill", classify_skill)
 
     def scorers(self, row: dict) -> list[int]:
         """The models whose scores ``row`` holds: the one set of this trial's recorded
@@ -400,7 +402,7 @@ def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
     costs = [cost(s) for s in submitted]
     assert len(submitted) == run.metrics["fits"] > 2
     assert costs == sorted(costs, reverse=True) and len(set(costs)) > 2
-    plan = [cost(s) for s in jig._specs(jig._task_plans(trials, cfg, cfg.vocabulary))]
+    plan = [cost(s) for s in fit_specs(task_plans(trials, cfg, cfg.vocabulary))]
     assert plan != sorted(plan, reverse=True)
 
 

@@ -64,12 +64,15 @@ Beyond the paper:
   classifier reads per-gesture scores too (``classification[scheme]["gesture_features"]``).
   Trials without a usable transcription are then left out of the evaluation and listed
   in ``skipped``; the learning curves follow the shared f (the heads start from it).
+
+Which model scores which row is planned in ``vrirl.experiments.jigsaws_plan``, and the
+statistics are read from the rows in ``vrirl.experiments.jigsaws_metrics``; this module
+fits and scores (``run_task``) and runs the tasks (``run_jigsaws``).
 """
 
 from __future__ import annotations
 
 import importlib
-import itertools
 import math
 import multiprocessing
 import time
@@ -80,17 +83,31 @@ from typing import Any
 
 import numpy as np
 import torch
-from sklearn.linear_model import LogisticRegression
-from sklearn.model_selection import LeaveOneGroupOut
-from sklearn.pipeline import Pipeline
-from sklearn.preprocessing import StandardScaler
-from threadpoolctl import threadpool_limits
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
 from vrirl.experiments import fold_cache
 from vrirl.experiments.jigsaws_config import USER_OUT_SCORERS, VOCABULARIES, JigsawsConfig
 from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
-from vrirl.metrics import spearman
+from vrirl.experiments.jigsaws_metrics import (
+    CLASSIFIER_FEATURES,
+    SKILL_LEVEL,
+    STATE_FREE_FEATURES,
+    classify_skill,
+    mean_finite,
+    safe_spearman,
+    task_metrics,
+)
+from vrirl.experiments.jigsaws_plan import (
+    SCHEME_GROUPS,
+    CrossValidation,
+    FitSpec,
+    Fold,
+    ScoredRow,
+    fit_specs,
+    group_of,
+    scored_by,
+    task_plans,
+)
 from vrirl.parallel import current
 from vrirl.surgical import (
     ActionSpace,
@@ -120,26 +137,6 @@ __all__ = [
     "score_trials",
 ]
 
-SKILL_LEVEL = {"N": 0, "I": 1, "E": 2}
-
-# Per-trial scores the skill classifier reads.
-# beta_hat (the trial's rationality under the experts' Q) sits beside the NLL: it says how
-# sharply the trial follows Q's ranking, which a per-frame likelihood averages away.
-CLASSIFIER_FEATURES = (
-    "nll",
-    "baseline_nll",
-    "nll_gain",
-    "rank_pct",
-    "alarms_per_min",
-    "beta_hat",
-)
-
-# The state-free control: the expert action frequencies' NLL alone, which cannot see how
-# actions depend on the state (reported beside the full classifier).
-STATE_FREE_FEATURES = ("baseline_nll",)
-
-# Cross-validation schemes and the row key (a trial's supertrial or operator) they group by.
-SCHEME_GROUPS = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
 
 # Published skill-classification accuracies from kinematics only, for comparison.
 PUBLISHED_SKILL_ACCURACY = [
@@ -149,69 +146,6 @@ PUBLISHED_SKILL_ACCURACY = [
 ]
 
 Progress = Callable[..., None]
-
-
-@dataclass(frozen=True)
-class FitSpec:
-    """What one scoring model was fit on, as sorted trial names: its identity.
-
-    ``vocabulary``: the trials whose accelerations the action clusters and their
-    standardisation were fit on (``train`` itself by default; see ``VOCABULARIES``);
-    ``train``: the expert trials the state scaling, the state-free baseline and the VR
-    function were fit on. Two uses with equal specs share one fit.
-    """
-
-    vocabulary: tuple[str, ...]
-    train: tuple[str, ...]
-
-    def saw(self) -> frozenset[str]:
-        """Every trial this model's fit read (its vocabulary's and its training trials)."""
-        return frozenset(self.vocabulary) | frozenset(self.train)
-
-
-@dataclass
-class ScoredRow:
-    """One trial's feature row (``_row``'s keys) and the model that scored it.
-
-    ``fallback``: scored by the supertrial fallback of a nested fold (module docstring).
-    ``fits``: where the row is the mean of the rows of several models (the matched
-    user-out scorers, one model per expert user), all of them, ``fit`` the first; empty
-    where ``fit`` alone scored it.
-    """
-
-    row: dict[str, Any]
-    fit: FitSpec
-    fallback: bool = False
-    fits: tuple[FitSpec, ...] = ()
-
-    def specs(self) -> tuple[FitSpec, ...]:
-        """Every model whose scores the row holds."""
-        return self.fits or (self.fit,)
-
-
-@dataclass
-class CrossValidation:
-    """One scheme's out-of-group features, per outer group (see the module docstring).
-
-    ``test[trial]``: the trial's row scored by its outer fold's model(s), trained without
-    the trial's group; ``train[g]``: the classifier's training rows for outer group ``g``
-    (empty unless nested), each scored by models trained without ``g`` and without the
-    row's own group (or, ``fallback``, its supertrial); ``dropped[g]``: outer-training
-    trials that no model could score (no expert left); ``curves``: NLL per frame by skill
-    per epoch of the outer models on their held-out groups (``_curves``).
-    """
-
-    scheme: str
-    group_key: str
-    test: dict[str, ScoredRow]
-    train: dict[Any, list[ScoredRow]]
-    dropped: dict[Any, list[str]]
-    curves: dict[str, Any]
-
-    def fits(self) -> set[FitSpec]:
-        """The distinct models behind this scheme's rows."""
-        rows = [*self.test.values(), *(r for rs in self.train.values() for r in rs)]
-        return {spec for r in rows for spec in r.specs()}
 
 
 @dataclass
@@ -239,11 +173,6 @@ class JigsawsRun:
     metrics: dict[str, Any]
     rows: list[dict[str, Any]]
     tasks: dict[str, TaskRun]
-
-
-def _mean(values: Sequence[float]) -> float:
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    return float(np.mean(vals)) if vals else float("nan")
 
 
 def _eval_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any]]:
@@ -274,130 +203,12 @@ def _eval_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any
     return fn
 
 
-def _group(trial: Trial, key: str) -> Any:
-    """The trial's group under a scheme's ``key`` (``SCHEME_GROUPS``' values)."""
-    return trial.trial if key == "supertrial" else trial.subject
-
-
-def _logo(groups: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Leave-one-group-out ``(train, test)`` index pairs over ``groups [n]``; a single
-    group is one test fold with nothing to train on."""
-    if len(np.unique(groups)) < 2:
-        return [(np.zeros(0, dtype=np.int64), np.arange(len(groups)))]
-    dummy = np.zeros((len(groups), 1))
-    return list(LeaveOneGroupOut().split(dummy, groups=groups))
-
-
-def _experts(trials: Sequence[Trial], idx: Sequence[int]) -> tuple[str, ...]:
-    return tuple(sorted(trials[i].name for i in idx if trials[i].skill == "E"))
-
-
-@dataclass
-class _Fold:
-    """One outer fold's plan: the held-out group, its trials and the models whose mean
-    features score them (empty: no expert outside the group), and each classifier training
-    row's (trial, models, fallback)."""
-
-    group: Any
-    test: list[str]
-    outer: tuple[FitSpec, ...]
-    inner: list[tuple[str, tuple[FitSpec, ...], bool]]
-
-
-def _plan(
-    trials: Sequence[Trial], key: str, nested: bool, vocabulary: str, matched: bool = False
-) -> list[_Fold]:
-    """The folds of one scheme (grouped by ``key``): which models score which row.
-
-    Labels choose only whose trials a model trains on (the experts outside the excluded
-    groups); which models score a trial depend on the trial's group, never its label.
-    ``matched``: a row is scored by one model per expert user outside the excluded groups
-    (its features the mean over them), not by one model on all of those users' trials, so
-    that every row, test or training, is scored by models of one operator each.
-    """
-    groups = np.array([_group(t, key) for t in trials])
-    every = tuple(sorted(t.name for t in trials))
-    folds = []
-    for tr, te in _logo(groups):
-        outside = tuple(sorted(trials[i].name for i in tr))
-        fold_vocab = {"train": outside, "all": every}.get(vocabulary, ())
-
-        def spec(train: tuple[str, ...], fold_vocab: tuple[str, ...] = fold_vocab) -> FitSpec:
-            return FitSpec(train if vocabulary == "experts" else fold_vocab, train)
-
-        def scorers(idx: Sequence[int]) -> tuple[FitSpec, ...]:
-            """The models on the expert trials among ``idx``: one, or one per operator."""
-            if not matched:
-                train = _experts(trials, idx)
-                return (spec(train),) if train else ()
-            users = sorted({trials[i].subject for i in idx if trials[i].skill == "E"})
-            return tuple(
-                spec(_experts(trials, [i for i in idx if trials[i].subject == u])) for u in users
-            )
-
-        outer = scorers(tr)
-        inner: list[tuple[str, tuple[FitSpec, ...], bool]] = []
-        if nested and outer:
-            for itr, ite in _logo(groups[tr]):
-                both_out = scorers(tr[itr])
-                for i in tr[ite]:
-                    if both_out:
-                        inner.append((trials[i].name, both_out, False))
-                        continue
-                    # No expert outside g and h: leave out the row's supertrial instead.
-                    same = trials[i].trial
-                    rest = scorers([j for j in tr if trials[j].trial != same])
-                    inner.append((trials[i].name, rest, True))
-        folds.append(_Fold(_group(trials[te[0]], key), [trials[i].name for i in te], outer, inner))
-    return folds
-
-
-def _task_plans(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str) -> dict[str, Any]:
-    """Each scheme's folds and the all-experts model's spec, for trials with frames.
-
-    Supertrial-out always runs (its rows are the paper's evaluation), nested when it is one
-    of ``cfg.schemes``; user-out runs when asked for and there are two expert users.
-    """
-    experts = [t for t in trials if t.skill == "E"]
-    plans: dict[str, Any] = {
-        "SuperTrialOut": _plan(trials, "supertrial", "SuperTrialOut" in cfg.schemes, vocabulary)
-    }
-    if "UserOut" in cfg.schemes and len({t.subject for t in experts}) > 1:
-        matched = cfg.user_out == "matched"
-        plans["UserOut"] = _plan(trials, "subject", True, vocabulary, matched=matched)
-    names = tuple(sorted(t.name for t in experts))
-    vocab = names if vocabulary == "experts" else tuple(sorted(t.name for t in trials))
-    final = FitSpec(vocab, names)
-    return {"folds": plans, "final": final}
-
-
-def _specs(plans: dict[str, Any]) -> list[FitSpec]:
-    """Every distinct model the plans need, in the order they are first needed."""
-    return list(dict.fromkeys([*_scored_by(plans), plans["final"]]))
-
-
-def _scored_by(plans: dict[str, Any]) -> dict[FitSpec, list[str]]:
-    """The trials each model of the plans scores (``_cross_validate``'s requests): every
-    outer model its fold's test trials, every inner model its training rows."""
-    need: dict[FitSpec, list[str]] = {}
-    for folds in plans["folds"].values():
-        for f in folds:
-            if not f.outer:
-                continue
-            for spec in f.outer:
-                need.setdefault(spec, []).extend(f.test)
-            for n, specs, _ in f.inner:
-                for spec in specs:
-                    need.setdefault(spec, []).append(n)
-    return need
-
-
 def _fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts") -> int:
     """The number of distinct models ``run_task`` fits for these trials (progress total)."""
     usable = [t for t in trials if t.n_frames >= 2]
     if not any(t.skill == "E" for t in usable):
         return 0
-    return len(_specs(_task_plans(usable, cfg, vocabulary)))
+    return len(fit_specs(task_plans(usable, cfg, vocabulary)))
 
 
 class _Fits:
@@ -585,8 +396,8 @@ def _fold_name(scheme: str, group: Any) -> str:
     return f"{group}_Out" if scheme == "SuperTrialOut" else f"user_{group}_out"
 
 
-def _cross_validate(task: str, scheme: str, folds: list[_Fold], fits: _Fits) -> CrossValidation:
-    """Fit and score one scheme's plan (``_plan``)."""
+def _cross_validate(task: str, scheme: str, folds: list[Fold], fits: _Fits) -> CrossValidation:
+    """Fit and score one scheme's plan (``plan_scheme``)."""
     key = SCHEME_GROUPS[scheme]
     what = "supertrial" if scheme == "SuperTrialOut" else "user"
     test: dict[str, ScoredRow] = {}
@@ -612,7 +423,7 @@ def _cross_validate(task: str, scheme: str, folds: list[_Fold], fits: _Fits) -> 
             if not specs:
                 dropped.setdefault(f.group, []).append(n)
                 continue
-            inner = _fold_name(scheme, _group(fits.by_name[n], key))
+            inner = _fold_name(scheme, group_of(fits.by_name[n], key))
             rows.append(scored(n, f"{name}/{inner}", specs, f"{desc}, inner", fallback))
         train[f.group] = rows
     curve_folds = [
@@ -638,7 +449,7 @@ def _mean_history(histories: Sequence[list[dict[str, Any]]]) -> list[dict[str, A
         keys = dict.fromkeys(
             k for h in histories for k in h[i] if k == "epoch" or k.startswith("nll:")
         )
-        out.append({k: _mean([h[i][k] for h in histories if k in h[i]]) for k in keys})
+        out.append({k: mean_finite([h[i][k] for h in histories if k in h[i]]) for k in keys})
     return out
 
 
@@ -726,14 +537,14 @@ def run_task(
         if progress is not None:
             progress(step["done"], total, desc, **kw)
 
-    plans = _task_plans(trials, cfg, vocabulary)
+    plans = task_plans(trials, cfg, vocabulary)
     evals: dict[FitSpec, list[str]] = {}
     for folds in plans["folds"].values():
         for f in folds:
             for spec in f.outer:
                 evals.setdefault(spec, []).extend(f.test)
     fits = _Fits(trials, cfg, evals, report, step)
-    fits.prefit(_specs(plans), cfg.workers, task, _scored_by(plans))
+    fits.prefit(fit_specs(plans), cfg.workers, task, scored_by(plans))
     cvs = {
         scheme: _cross_validate(task, scheme, folds, fits)
         for scheme, folds in plans["folds"].items()
@@ -767,7 +578,7 @@ def run_task(
     columns = None
     if per_gesture:
         columns = {s: gesture_columns(fits.models[f] for f in cv.fits()) for s, cv in cvs.items()}
-    metrics = _task_metrics(
+    metrics = task_metrics(
         task, trials, rows, cvs, cfg, final.action_space, vocabulary, gesture_features=columns
     )
     if per_gesture:
@@ -804,257 +615,6 @@ def run_task(
     return TaskRun(task, metrics, rows, curves, trace, final, skipped, cvs)
 
 
-def _protocol(cv: CrossValidation, vocabulary: str, matched: bool = False) -> str:
-    """Two sentences on how the scheme's features and classifier were fit (``matched``:
-    the user-out rows' one model per expert user)."""
-    group = "supertrial" if cv.scheme == "SuperTrialOut" else "user"
-    vocab = {
-        "experts": "action vocabulary included",
-        "train": "action vocabulary on every trial outside it, labels unused",
-        "all": "action vocabulary on every trial, test trials included",
-    }[vocabulary]
-    if matched and cv.scheme == "UserOut":
-        text = (
-            f"Leave-one-user-out, matched: each trial is scored by one expert model per expert "
-            f"user outside its user, each fit on that user's trials alone ({vocab}), its "
-            f"features the mean over them, whatever the trial's label. Nested: the classifier "
-            f"for a held-out user is trained on the other trials, each scored in the same way "
-            f"by the models of the expert users outside both its own user and the held-out one."
-        )
-    else:
-        text = (
-            f"Leave-one-{group}-out: each trial is scored by an expert model fit on the experts "
-            f"outside its {group} ({vocab}), whatever the trial's label. Nested: "
-            f"the classifier for a held-out {group} is trained on the other trials, each "
-            f"scored by a model trained on the experts outside both its own {group} and the "
-            f"held-out one."
-        )
-    if any(r.fallback for rows in cv.train.values() for r in rows):
-        text += (
-            f" Where no expert is left outside both, a row's models exclude its supertrial "
-            f"instead (its {group} seen, which no test row's model has)."
-        )
-    return text
-
-
-def _task_metrics(
-    task: str,
-    trials: Sequence[Trial],
-    rows: list[dict[str, Any]],
-    cvs: dict[str, CrossValidation],
-    cfg: JigsawsConfig,
-    space: ActionSpace,
-    vocabulary: str,
-    gesture_features: dict[str, tuple[str, ...]] | None = None,
-) -> dict[str, Any]:
-    """The task's metrics from its rows; ``gesture_features[scheme]`` (rewards per
-    gesture): per-gesture columns of a second classifier, read beside the usual ones.
-
-    Every statistic of the rows (``by_skill``, ``ordering``, ``spearman``) reads the rows
-    that are held out (``row["held_out"]``: scored by a model not fit on the trial); the
-    others, experts of a supertrial with no expert outside it, are named in
-    ``not_held_out``.
-    """
-    not_held = [r["trial"] for r in rows if not r.get("held_out", True)]
-    rows = [r for r in rows if r.get("held_out", True)]
-    by_skill: dict[str, dict[str, Any]] = {}
-    keys = (
-        "nll",
-        "baseline_nll",
-        "nll_gain",
-        "top1",
-        "rank_pct",
-        "accel_err_mode",
-        "accel_err_mean",
-        "accel_err_floor",
-        "baseline_accel_err_mode",
-        "alarms_per_min",
-        "alarm_frac",
-        "beta_hat",
-    )
-    for skill in SKILLS:
-        group = [r for r in rows if r["skill"] == skill]
-        entry: dict[str, Any] = {
-            "trials": len(group),
-            "frames": int(sum(r["frames"] for r in group)),
-        }
-        for k in keys:
-            entry[k] = _mean([r[k] for r in group if k in r])
-        for k in cfg.ks:
-            if f"top{k}" in (group[0] if group else {}):
-                entry[f"top{k}"] = _mean([r[f"top{k}"] for r in group])
-        by_skill[skill] = entry
-    held_experts = [r for r in rows if r["skill"] == "E"]
-    nll = {s: by_skill[s]["nll"] for s in SKILLS}
-    present = [s for s in ("E", "I", "N") if by_skill[s]["trials"]]
-    ordered = all(nll[a] < nll[b] for a, b in itertools.pairwise(present))
-    gain = {s: by_skill[s]["nll_gain"] for s in SKILLS}
-    ordering: dict[str, Any] = {
-        "nll": nll,
-        "expert_lt_intermediate_lt_novice": bool(ordered),
-        "nll_gain": gain,
-    }
-    classification: dict[str, Any] = {}
-    not_run: dict[str, str] = {}
-    for scheme in cfg.schemes:
-        cv = cvs.get(scheme)
-        if cv is None or not cv.test:
-            not_run[scheme] = _not_run(scheme, trials)
-            continue
-        test = [cv.test[t.name].row for t in trials if t.name in cv.test]
-        train_rows = {g: [r.row for r in rs] for g, rs in cv.train.items()}
-        c = classify_skill(test, cv.group_key, train_rows=train_rows)
-        free = classify_skill(
-            test, cv.group_key, train_rows=train_rows, features=STATE_FREE_FEATURES
-        )
-        c["state_free"] = {k: free[k] for k in ("micro_accuracy", "macro_accuracy", "features")}
-        if gesture_features is not None:
-            both = (*CLASSIFIER_FEATURES, *gesture_features.get(scheme, ()))
-            g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
-            keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
-            c["gesture_features"] = {k: g[k] for k in keep}
-        c["protocol"] = _protocol(cv, vocabulary, matched=cfg.user_out == "matched")
-        c["fits"] = len(cv.fits())
-        c["training_rows"] = sum(len(rs) for rs in cv.train.values())
-        c["fallback_rows"] = sum(r.fallback for rs in cv.train.values() for r in rs)
-        c["dropped_rows"] = sum(len(d) for d in cv.dropped.values())
-        c["test_rows"] = len(test)
-        classification[scheme] = c
-    out = {
-        "task": task,
-        "n_trials": len(trials),
-        "n_frames": int(sum(t.n_frames for t in trials)),
-        "n_actions": space.n_actions,
-        "by_skill": by_skill,
-        "held_out_expert_nll": _mean([r["nll"] for r in held_experts]),
-        "not_held_out": not_held,
-        "ordering": ordering,
-        "classification": classification,
-        "schemes_not_run": not_run,
-        "spearman": _correlations(rows),
-    }
-    louo = cvs.get("UserOut")
-    if louo is not None:
-        # The same by operator: held-out experts scored without their own surgeon.
-        urows = [r.row for r in louo.test.values()]
-        out["by_skill_user_out"] = {
-            s: {
-                "trials": sum(r["skill"] == s for r in urows),
-                **{
-                    k: _mean([r[k] for r in urows if r["skill"] == s])
-                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min", "beta_hat")
-                },
-            }
-            for s in SKILLS
-        }
-        unll = {s: out["by_skill_user_out"][s]["nll"] for s in SKILLS}
-        upresent = [s for s in ("E", "I", "N") if out["by_skill_user_out"][s]["trials"]]
-        ordering["nll_user_out"] = unll
-        ordering["expert_lt_intermediate_lt_novice_user_out"] = bool(
-            all(unll[a] < unll[b] for a, b in itertools.pairwise(upresent))
-        )
-        out["spearman_user_out"] = _correlations(urows)
-    return out
-
-
-def _not_run(scheme: str, trials: Sequence[Trial]) -> str:
-    """Why ``scheme`` classified no trial: what its folds lack in ``trials``."""
-    key = SCHEME_GROUPS[scheme]
-    groups = sorted({str(_group(t, key)) for t in trials if t.skill == "E"})
-    what = "users" if scheme == "UserOut" else "supertrials"
-    return (
-        f"{scheme} needs experts in at least two {what} (a held-out group's model learns "
-        f"from the experts outside it); the experts here are in {len(groups)} "
-        f"{what if len(groups) != 1 else what[:-1]}: "
-        f"{', '.join(groups) or 'none'}"
-    )
-
-
-def _correlations(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Spearman correlations of the per-trial scores with GRS and the skill level."""
-    grs = np.array([r["grs"] for r in rows], dtype=float)
-    level = np.array([SKILL_LEVEL[r["skill"]] for r in rows], dtype=float)
-    corr: dict[str, Any] = {}
-    for name, sign, key in (
-        ("neg_nll", -1, "nll"),
-        ("nll_gain", 1, "nll_gain"),
-        ("neg_alarms_per_min", -1, "alarms_per_min"),
-        ("neg_baseline_nll", -1, "baseline_nll"),
-        ("beta_hat", 1, "beta_hat"),
-    ):
-        v = sign * np.array([r.get(key, np.nan) for r in rows], dtype=float)
-        corr[name] = {"grs": _safe_spearman(v, grs), "skill": _safe_spearman(v, level)}
-    return corr
-
-
-def _safe_spearman(x: np.ndarray, y: np.ndarray) -> float:
-    ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 3 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:
-        return float("nan")
-    return spearman(x[ok], y[ok])
-
-
-def classify_skill(
-    rows: Sequence[dict[str, Any]],
-    group_key: str,
-    train_rows: dict[Any, Sequence[dict[str, Any]]] | None = None,
-    features: Sequence[str] = CLASSIFIER_FEATURES,
-) -> dict[str, Any]:
-    """Cross-validated N / I / E classification from per-trial scores.
-
-    A ``Pipeline`` of ``StandardScaler`` and multinomial ``LogisticRegression`` on
-    ``features`` (default ``CLASSIFIER_FEATURES``; ``STATE_FREE_FEATURES`` for the
-    state-free control) is fit per held-out group (supertrial or subject,
-    ``group_key``; ``LeaveOneGroupOut`` over ``rows``) and predicts that group's rows.
-    It is trained on ``train_rows[g]`` for held-out group ``g`` where given (nested
-    cross-validation: rows scored without ``g``, see ``run_task``), else on the rows of the
-    other groups. Returns micro accuracy (fraction of trials right), macro accuracy (mean
-    recall per class), the confusion matrix (rows true N, I, E; columns predicted) and the
-    predictions by trial name.
-    """
-
-    names = tuple(features)
-
-    def table(rs: Sequence[dict[str, Any]]) -> np.ndarray:
-        x = np.array([[float(r.get(k, np.nan)) for k in names] for r in rs])
-        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(names))
-
-    x = table(rows)
-    y = np.array([r["skill"] for r in rows])
-    groups = np.array([r[group_key] for r in rows])
-    pred = np.empty_like(y)
-    for tr, te in _logo(groups):
-        if train_rows is None:
-            train_x, train_y = x[tr], y[tr]
-        else:
-            fold = train_rows.get(rows[te[0]][group_key], [])
-            train_x, train_y = table(fold), np.array([r["skill"] for r in fold])
-        if len(np.unique(train_y)) < 2:
-            pred[te] = train_y[0] if train_y.size else "E"
-            continue
-        clf = Pipeline(
-            [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
-        )
-        # One thread: a six-feature regression gains nothing from BLAS threads, and on
-        # busy cores their hand-offs cost more than the fit.
-        with threadpool_limits(limits=1):
-            clf.fit(train_x, train_y)
-            pred[te] = clf.predict(x[te])
-    labels = [s for s in ("N", "I", "E") if s in set(y)]
-    confusion = [
-        [int(np.sum((y == t) & (pred == p))) for p in ("N", "I", "E")] for t in ("N", "I", "E")
-    ]
-    recalls = [float(np.mean(pred[y == s] == s)) for s in labels]
-    return {
-        "micro_accuracy": float(np.mean(pred == y)),
-        "macro_accuracy": float(np.mean(recalls)) if recalls else float("nan"),
-        "confusion": confusion,
-        "labels": ["N", "I", "E"],
-        "features": list(names),
-        "predictions": {r["trial"]: str(p) for r, p in zip(rows, pred, strict=True)},
-    }
-
-
 def _curves(
     folds: Sequence[tuple[list[dict[str, Any]], Sequence[Trial]]], rows: list[dict[str, Any]]
 ) -> dict[str, Any]:
@@ -1073,9 +633,11 @@ def _curves(
     out["epoch"] = [float(np.mean([h[i]["epoch"] for h, _ in folds])) for i in range(n)]
     for skill in SKILLS:
         series = [
-            _mean(
+            mean_finite(
                 [
-                    _mean([h[i].get(f"nll:{t.name}", math.nan) for t in ts if t.skill == skill])
+                    mean_finite(
+                        [h[i].get(f"nll:{t.name}", math.nan) for t in ts if t.skill == skill]
+                    )
                     for h, ts in folds
                 ]
             )
@@ -1083,7 +645,7 @@ def _curves(
         ]
         if any(math.isfinite(v) for v in series):
             out[f"nll_{skill}"] = series
-            out[f"baseline_nll_{skill}"] = _mean(
+            out[f"baseline_nll_{skill}"] = mean_finite(
                 [r["baseline_nll"] for r in rows if r["skill"] == skill]
             )
     return out
@@ -1140,7 +702,7 @@ def score_trials(
             by_skill[skill] = {
                 "trials": len(group),
                 **{
-                    k: _mean([r[k] for r in group])
+                    k: mean_finite([r[k] for r in group])
                     for k in (
                         "nll",
                         "baseline_nll",
@@ -1162,12 +724,12 @@ def score_trials(
         "training_trials_known": known,
         "by_skill": by_skill,
         "spearman_neg_nll": {
-            "grs": _safe_spearman(-nll, grs),
-            "skill": _safe_spearman(-nll, level),
+            "grs": safe_spearman(-nll, grs),
+            "skill": safe_spearman(-nll, level),
         },
         "spearman_beta_hat": {
-            "grs": _safe_spearman(beta_hat, grs),
-            "skill": _safe_spearman(beta_hat, level),
+            "grs": safe_spearman(beta_hat, grs),
+            "skill": safe_spearman(beta_hat, level),
         },
     }
     return every, summary

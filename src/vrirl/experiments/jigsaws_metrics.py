@@ -1,0 +1,319 @@
+"""The JIGSAWS evaluation's statistics from its out-of-group rows: the skill classifier
+(nested, per outer fold), per-skill means, the E < I < N ordering, Spearman correlations
+with GRS and skill, and each scheme's protocol sentence (``vrirl.experiments.jigsaws``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+from sklearn.pipeline import Pipeline
+from sklearn.preprocessing import StandardScaler
+from threadpoolctl import threadpool_limits
+
+from vrirl.datasets.jigsaws import SKILLS, Trial
+from vrirl.experiments.jigsaws_config import JigsawsConfig
+from vrirl.experiments.jigsaws_plan import (
+    SCHEME_GROUPS,
+    CrossValidation,
+    group_of,
+    leave_one_group_out,
+)
+from vrirl.metrics import spearman
+from vrirl.surgical import (
+    ActionSpace,
+)
+
+__all__ = [
+    "CLASSIFIER_FEATURES",
+    "SKILL_LEVEL",
+    "STATE_FREE_FEATURES",
+    "classify_skill",
+    "correlations",
+    "mean_finite",
+    "protocol_text",
+    "safe_spearman",
+    "scheme_not_run",
+    "task_metrics",
+]
+
+SKILL_LEVEL = {"N": 0, "I": 1, "E": 2}
+
+
+# Per-trial scores the skill classifier reads.
+# beta_hat (the trial's rationality under the experts' Q) sits beside the NLL: it says how
+# sharply the trial follows Q's ranking, which a per-frame likelihood averages away.
+CLASSIFIER_FEATURES = (
+    "nll",
+    "baseline_nll",
+    "nll_gain",
+    "rank_pct",
+    "alarms_per_min",
+    "beta_hat",
+)
+
+
+# The state-free control: the expert action frequencies' NLL alone, which cannot see how
+# actions depend on the state (reported beside the full classifier).
+STATE_FREE_FEATURES = ("baseline_nll",)
+
+
+def mean_finite(values: Sequence[float]) -> float:
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def protocol_text(cv: CrossValidation, vocabulary: str, matched: bool = False) -> str:
+    """Two sentences on how the scheme's features and classifier were fit (``matched``:
+    the user-out rows' one model per expert user)."""
+    group = "supertrial" if cv.scheme == "SuperTrialOut" else "user"
+    vocab = {
+        "experts": "action vocabulary included",
+        "train": "action vocabulary on every trial outside it, labels unused",
+        "all": "action vocabulary on every trial, test trials included",
+    }[vocabulary]
+    if matched and cv.scheme == "UserOut":
+        text = (
+            f"Leave-one-user-out, matched: each trial is scored by one expert model per expert "
+            f"user outside its user, each fit on that user's trials alone ({vocab}), its "
+            f"features the mean over them, whatever the trial's label. Nested: the classifier "
+            f"for a held-out user is trained on the other trials, each scored in the same way "
+            f"by the models of the expert users outside both its own user and the held-out one."
+        )
+    else:
+        text = (
+            f"Leave-one-{group}-out: each trial is scored by an expert model fit on the experts "
+            f"outside its {group} ({vocab}), whatever the trial's label. Nested: "
+            f"the classifier for a held-out {group} is trained on the other trials, each "
+            f"scored by a model trained on the experts outside both its own {group} and the "
+            f"held-out one."
+        )
+    if any(r.fallback for rows in cv.train.values() for r in rows):
+        text += (
+            f" Where no expert is left outside both, a row's models exclude its supertrial "
+            f"instead (its {group} seen, which no test row's model has)."
+        )
+    return text
+
+
+def task_metrics(
+    task: str,
+    trials: Sequence[Trial],
+    rows: list[dict[str, Any]],
+    cvs: dict[str, CrossValidation],
+    cfg: JigsawsConfig,
+    space: ActionSpace,
+    vocabulary: str,
+    gesture_features: dict[str, tuple[str, ...]] | None = None,
+) -> dict[str, Any]:
+    """The task's metrics from its rows; ``gesture_features[scheme]`` (rewards per
+    gesture): per-gesture columns of a second classifier, read beside the usual ones.
+
+    Every statistic of the rows (``by_skill``, ``ordering``, ``spearman``) reads the rows
+    that are held out (``row["held_out"]``: scored by a model not fit on the trial); the
+    others, experts of a supertrial with no expert outside it, are named in
+    ``not_held_out``.
+    """
+    not_held = [r["trial"] for r in rows if not r.get("held_out", True)]
+    rows = [r for r in rows if r.get("held_out", True)]
+    by_skill: dict[str, dict[str, Any]] = {}
+    keys = (
+        "nll",
+        "baseline_nll",
+        "nll_gain",
+        "top1",
+        "rank_pct",
+        "accel_err_mode",
+        "accel_err_mean",
+        "accel_err_floor",
+        "baseline_accel_err_mode",
+        "alarms_per_min",
+        "alarm_frac",
+        "beta_hat",
+    )
+    for skill in SKILLS:
+        group = [r for r in rows if r["skill"] == skill]
+        entry: dict[str, Any] = {
+            "trials": len(group),
+            "frames": int(sum(r["frames"] for r in group)),
+        }
+        for k in keys:
+            entry[k] = mean_finite([r[k] for r in group if k in r])
+        for k in cfg.ks:
+            if f"top{k}" in (group[0] if group else {}):
+                entry[f"top{k}"] = mean_finite([r[f"top{k}"] for r in group])
+        by_skill[skill] = entry
+    held_experts = [r for r in rows if r["skill"] == "E"]
+    nll = {s: by_skill[s]["nll"] for s in SKILLS}
+    present = [s for s in ("E", "I", "N") if by_skill[s]["trials"]]
+    ordered = all(nll[a] < nll[b] for a, b in itertools.pairwise(present))
+    gain = {s: by_skill[s]["nll_gain"] for s in SKILLS}
+    ordering: dict[str, Any] = {
+        "nll": nll,
+        "expert_lt_intermediate_lt_novice": bool(ordered),
+        "nll_gain": gain,
+    }
+    classification: dict[str, Any] = {}
+    not_run: dict[str, str] = {}
+    for scheme in cfg.schemes:
+        cv = cvs.get(scheme)
+        if cv is None or not cv.test:
+            not_run[scheme] = scheme_not_run(scheme, trials)
+            continue
+        test = [cv.test[t.name].row for t in trials if t.name in cv.test]
+        train_rows = {g: [r.row for r in rs] for g, rs in cv.train.items()}
+        c = classify_skill(test, cv.group_key, train_rows=train_rows)
+        free = classify_skill(
+            test, cv.group_key, train_rows=train_rows, features=STATE_FREE_FEATURES
+        )
+        c["state_free"] = {k: free[k] for k in ("micro_accuracy", "macro_accuracy", "features")}
+        if gesture_features is not None:
+            both = (*CLASSIFIER_FEATURES, *gesture_features.get(scheme, ()))
+            g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
+            keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
+            c["gesture_features"] = {k: g[k] for k in keep}
+        c["protocol"] = protocol_text(cv, vocabulary, matched=cfg.user_out == "matched")
+        c["fits"] = len(cv.fits())
+        c["training_rows"] = sum(len(rs) for rs in cv.train.values())
+        c["fallback_rows"] = sum(r.fallback for rs in cv.train.values() for r in rs)
+        c["dropped_rows"] = sum(len(d) for d in cv.dropped.values())
+        c["test_rows"] = len(test)
+        classification[scheme] = c
+    out = {
+        "task": task,
+        "n_trials": len(trials),
+        "n_frames": int(sum(t.n_frames for t in trials)),
+        "n_actions": space.n_actions,
+        "by_skill": by_skill,
+        "held_out_expert_nll": mean_finite([r["nll"] for r in held_experts]),
+        "not_held_out": not_held,
+        "ordering": ordering,
+        "classification": classification,
+        "schemes_not_run": not_run,
+        "spearman": correlations(rows),
+    }
+    louo = cvs.get("UserOut")
+    if louo is not None:
+        # The same by operator: held-out experts scored without their own surgeon.
+        urows = [r.row for r in louo.test.values()]
+        out["by_skill_user_out"] = {
+            s: {
+                "trials": sum(r["skill"] == s for r in urows),
+                **{
+                    k: mean_finite([r[k] for r in urows if r["skill"] == s])
+                    for k in ("nll", "baseline_nll", "nll_gain", "alarms_per_min", "beta_hat")
+                },
+            }
+            for s in SKILLS
+        }
+        unll = {s: out["by_skill_user_out"][s]["nll"] for s in SKILLS}
+        upresent = [s for s in ("E", "I", "N") if out["by_skill_user_out"][s]["trials"]]
+        ordering["nll_user_out"] = unll
+        ordering["expert_lt_intermediate_lt_novice_user_out"] = bool(
+            all(unll[a] < unll[b] for a, b in itertools.pairwise(upresent))
+        )
+        out["spearman_user_out"] = correlations(urows)
+    return out
+
+
+def scheme_not_run(scheme: str, trials: Sequence[Trial]) -> str:
+    """Why ``scheme`` classified no trial: what its folds lack in ``trials``."""
+    key = SCHEME_GROUPS[scheme]
+    groups = sorted({str(group_of(t, key)) for t in trials if t.skill == "E"})
+    what = "users" if scheme == "UserOut" else "supertrials"
+    return (
+        f"{scheme} needs experts in at least two {what} (a held-out group's model learns "
+        f"from the experts outside it); the experts here are in {len(groups)} "
+        f"{what if len(groups) != 1 else what[:-1]}: "
+        f"{', '.join(groups) or 'none'}"
+    )
+
+
+def correlations(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Spearman correlations of the per-trial scores with GRS and the skill level."""
+    grs = np.array([r["grs"] for r in rows], dtype=float)
+    level = np.array([SKILL_LEVEL[r["skill"]] for r in rows], dtype=float)
+    corr: dict[str, Any] = {}
+    for name, sign, key in (
+        ("neg_nll", -1, "nll"),
+        ("nll_gain", 1, "nll_gain"),
+        ("neg_alarms_per_min", -1, "alarms_per_min"),
+        ("neg_baseline_nll", -1, "baseline_nll"),
+        ("beta_hat", 1, "beta_hat"),
+    ):
+        v = sign * np.array([r.get(key, np.nan) for r in rows], dtype=float)
+        corr[name] = {"grs": safe_spearman(v, grs), "skill": safe_spearman(v, level)}
+    return corr
+
+
+def safe_spearman(x: np.ndarray, y: np.ndarray) -> float:
+    ok = np.isfinite(x) & np.isfinite(y)
+    if ok.sum() < 3 or np.std(x[ok]) == 0 or np.std(y[ok]) == 0:
+        return float("nan")
+    return spearman(x[ok], y[ok])
+
+
+def classify_skill(
+    rows: Sequence[dict[str, Any]],
+    group_key: str,
+    train_rows: dict[Any, Sequence[dict[str, Any]]] | None = None,
+    features: Sequence[str] = CLASSIFIER_FEATURES,
+) -> dict[str, Any]:
+    """Cross-validated N / I / E classification from per-trial scores.
+
+    A ``Pipeline`` of ``StandardScaler`` and multinomial ``LogisticRegression`` on
+    ``features`` (default ``CLASSIFIER_FEATURES``; ``STATE_FREE_FEATURES`` for the
+    state-free control) is fit per held-out group (supertrial or subject,
+    ``group_key``; ``LeaveOneGroupOut`` over ``rows``) and predicts that group's rows.
+    It is trained on ``train_rows[g]`` for held-out group ``g`` where given (nested
+    cross-validation: rows scored without ``g``, see ``vrirl.experiments.jigsaws.
+    run_task``), else on the rows of the other groups. Returns micro accuracy (fraction of
+    trials right), macro accuracy (mean recall per class), the confusion matrix (rows true
+    N, I, E; columns predicted) and the predictions by trial name.
+    """
+
+    names = tuple(features)
+
+    def table(rs: Sequence[dict[str, Any]]) -> np.ndarray:
+        x = np.array([[float(r.get(k, np.nan)) for k in names] for r in rs])
+        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(names))
+
+    x = table(rows)
+    y = np.array([r["skill"] for r in rows])
+    groups = np.array([r[group_key] for r in rows])
+    pred = np.empty_like(y)
+    for tr, te in leave_one_group_out(groups):
+        if train_rows is None:
+            train_x, train_y = x[tr], y[tr]
+        else:
+            fold = train_rows.get(rows[te[0]][group_key], [])
+            train_x, train_y = table(fold), np.array([r["skill"] for r in fold])
+        if len(np.unique(train_y)) < 2:
+            pred[te] = train_y[0] if train_y.size else "E"
+            continue
+        clf = Pipeline(
+            [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
+        )
+        # One thread: a six-feature regression gains nothing from BLAS threads, and on
+        # busy cores their hand-offs cost more than the fit.
+        with threadpool_limits(limits=1):
+            clf.fit(train_x, train_y)
+            pred[te] = clf.predict(x[te])
+    labels = [s for s in ("N", "I", "E") if s in set(y)]
+    confusion = [
+        [int(np.sum((y == t) & (pred == p))) for p in ("N", "I", "E")] for t in ("N", "I", "E")
+    ]
+    recalls = [float(np.mean(pred[y == s] == s)) for s in labels]
+    return {
+        "micro_accuracy": float(np.mean(pred == y)),
+        "macro_accuracy": float(np.mean(recalls)) if recalls else float("nan"),
+        "confusion": confusion,
+        "labels": ["N", "I", "E"],
+        "features": list(names),
+        "predictions": {r["trial"]: str(p) for r, p in zip(rows, pred, strict=True)},
+    }
