@@ -153,7 +153,8 @@ def _probe_table(probes: list[dict[str, Any]]) -> str:
         name = "Pearson" if p["mode"] == "irl" else "Q error"
         labels = list(next(iter(p["final"].values())))
         lines += [
-            f"## {p['mode'].upper()}: final {name} after {p['steps']} SGD updates (seed 0)",
+            f"## {p['mode'].upper()}: final {name} after {p['steps']} SGD updates "
+            f"(seed {p['config']['seed']})",
             "",
             "| lr | " + " | ".join(labels) + " | mean |",
             "|---|" + "---:|" * (len(labels) + 1),

@@ -17,6 +17,7 @@ from vrirl.experiments.sweep import (
     FIGURES,
     MOVING_LR,
     PAPER_LR,
+    PROBE_SEED,
     QUICK_FIGURE_BUDGET,
     WIDTHS,
     FigureSweep,
@@ -278,6 +279,10 @@ def test_figure_report_and_lr_probe_on_a_tiny_grid() -> None:
     assert "Capacity: final Pearson" in table
     probe = lr_probe("rl", lrs=(1e-5, 0.1), steps=5, device="cpu", **tiny)
     assert probe["chosen"] in (1e-5, 0.1) and set(probe["final"]) == {"1e-05", "0.1"}
+    # The probe's fits are none of the figures': its seed is outside every figure's seeds.
+    reported = {s.cfg.seed + i for s in sweeps for i in range(s.cfg.seeds)}
+    assert probe["config"]["seed"] == PROBE_SEED and PROBE_SEED not in reported
+    assert PROBE_SEED not in {s.cfg.seed + i for s in figure_sweeps(4) for i in range(s.cfg.seeds)}
     assert len(probe["final"]["0.1"]) == 4  # two depths and two widths
 
 

@@ -69,6 +69,7 @@ __all__ = [
     "PAPER_BATCH",
     "PAPER_LR",
     "PROBE_LRS",
+    "PROBE_SEED",
     "QUICK_FIGURE_BUDGET",
     "SGD_LR",
     "WIDTHS",
@@ -102,14 +103,22 @@ PAPER_LR = 1e-5
 """The seed's SGD learning rate."""
 PROBE_LRS: tuple[float, ...] = (1e-5, 1e-4, 1e-3, 1e-2, 0.1, 0.3, 1.0)
 """Learning rates that ``lr_probe`` tries."""
+PROBE_SEED = 1000
+"""The seed of ``lr_probe``'s grid, demonstrations and initialisations: outside the seeds
+the figures report (``--seed`` 0 and the next ``--seeds - 1``), so that no reported fit is
+one that chose its own learning rate."""
 MOVING_LR: dict[str, float] = {"rl": 0.3, "irl": 0.1}
 """The SGD learning rate that moves within a figure's iterations, per mode: the winner of
-``lr_probe`` over ``PROBE_LRS`` on the paper's grid (seed 0; networks of 3 and 8 layers
-of width 10, and widths 10 and 50 after a common layer of 10; 4000 updates of batch 50;
-the best mean final metric over the four among the rates with no non-finite run).
-Measured: RL mean final Q error 0.974 at 1e-5, 0.851 at 1e-2, 0.580 at 0.1, **0.532 at
-0.3**, 0.539 at 1; IRL mean final Pearson 0.034 at 1e-5, 0.648 at 1e-2, **0.749 at 0.1**,
-0.671 at 0.3, 0.116 at 1. ``python benchmarks/sweep_paper.py --probe-lr`` reruns it into
+``lr_probe`` over ``PROBE_LRS`` on the paper's grid (networks of 3 and 8 layers of width
+10, and widths 10 and 50 after a common layer of 10; 4000 updates of batch 50; the best
+mean final metric over the four among the rates with no non-finite run). These rates won
+on seed 0, which is also the figures' first seed: RL mean final Q error 0.974 at 1e-5,
+0.851 at 1e-2, 0.580 at 0.1, **0.532 at 0.3**, 0.539 at 1; IRL mean final Pearson 0.034
+at 1e-5, 0.648 at 1e-2, **0.749 at 0.1**, 0.671 at 0.3, 0.116 at 1. On ``PROBE_SEED``,
+which no figure reports, the probe picks 1 for RL (0.5388, against 0.5395 at 0.3) and 0.3
+for IRL (0.6792, against 0.6730 at 0.1): the same two rates at the top, within 0.007 of
+each other. The committed figures were run at the rates here, which stay.
+``python benchmarks/sweep_paper.py --probe-lr`` reruns the probe into
 ``benchmarks/results/sweep-lr-probe/``. (``SGD_LR`` stays the single sweep's default.)"""
 FIGURES: dict[int, tuple[str, str]] = {
     2: ("rl", "depth"),
@@ -872,8 +881,9 @@ def lr_probe(
 ) -> Row:
     """Which SGD learning rate moves within ``steps`` updates (gives ``MOVING_LR``).
 
-    One seed; the smallest and largest network of both sweeps (3 and 8 layers of width
-    10; widths 10 and 50 after a common layer of 10); plain SGD, batch ``PAPER_BATCH``,
+    One seed (``PROBE_SEED``, none of the figures'); the smallest and largest network of
+    both sweeps (3 and 8 layers of width 10; widths 10 and 50 after a common layer of 10);
+    plain SGD, batch ``PAPER_BATCH``,
     ``steps`` updates at each rate of ``lrs``, all on the same grid (and demonstrations).
     The chosen rate has the best mean final metric (highest Pearson, lowest Q error) over
     the four networks among the rates whose four final metrics are finite.
@@ -883,7 +893,8 @@ def lr_probe(
         lrs, steps: the rates tried and the updates per fit.
         quick: the quick grid instead of the paper's.
         on_stage: as in ``run_sweeps``.
-        overrides: other ``SweepConfig`` fields (``seeds`` defaults to 1 here).
+        overrides: other ``SweepConfig`` fields (``seeds`` defaults to 1 here and ``seed``
+            to ``PROBE_SEED``).
 
     Returns:
         ``{"mode", "steps", "lrs", "final": {lr: {label: metric}}, "mean": {lr: metric},
@@ -891,7 +902,7 @@ def lr_probe(
     """
     make = quick_config if quick else SweepConfig
     base: dict[str, Any] = dict(mode=mode, optimizer="sgd", steps=steps, eval_every=steps)
-    base.update({"seeds": 1, **overrides})
+    base.update({"seeds": 1, "seed": PROBE_SEED, **overrides})
     cfgs = [
         make(**base, vary=vary, values=values, lr=float(lr))
         for lr in lrs
