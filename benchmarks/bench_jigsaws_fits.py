@@ -44,7 +44,6 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     from vrirl import native
     from vrirl.datasets.jigsaws import load_jigsaws
     from vrirl.experiments import jigsaws as jig
-    from vrirl.experiments import jigsaws_plan
     from vrirl.fit import continuous
     from vrirl.surgical import model as surgical_model
 
@@ -68,14 +67,18 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     timed(jig, "fit_action_space", "kmeans")
     trials = [t for t in load_jigsaws(root, tasks=[task]).by_task(task) if t.n_frames >= 2]
     cfg = jig.JigsawsConfig()
-    plans = jigsaws_plan.task_plans(trials, cfg, cfg.vocabulary)
-    specs = jigsaws_plan.fit_specs(plans)
+    try:  # the plan's own module; trees before it kept the plan in jigsaws (--against)
+        from vrirl.experiments.jigsaws_plan import fit_specs, scored_by, task_plans
+    except ImportError:
+        task_plans, fit_specs, scored_by = jig._task_plans, jig._specs, jig._scored_by
+    plans = task_plans(trials, cfg, cfg.vocabulary)
+    specs = fit_specs(plans)
     evals: dict[Any, list[str]] = {}
     for folds in plans["folds"].values():
         for f in folds:
             for spec in f.outer:
                 evals.setdefault(spec, []).extend(f.test)
-    need = jigsaws_plan.scored_by(plans)
+    need = scored_by(plans)
     spec = specs[index]
     jig._start_worker(trials, cfg, evals)
     by_name = {t.name: t for t in trials}

@@ -215,9 +215,9 @@ def test_counts_nll_of_by_hand_and_for_a_plug_in_model():
 
 
 def test_continuous_fit_with_a_learned_b_pins_fs_scale_from_any_start():
-    """As on the tabular path: b and f's scale trade off, so the continuous fit rescales
-    f's output layer after each update to a unit RMS spread of the batch's Q (here the full
-    batch): fits started at b = 0.3 and b = 5 both end at Q's unit spread."""
+    """As on the tabular path, b and f's scale trade off: the continuous fit rescales f's
+    output layer once it ends, to a unit RMS spread of Q over the training frames, so fits
+    started at b = 0.3 and b = 5 both end at Q's unit spread."""
     rng = np.random.default_rng(1)
     moves = torch.tensor([[0.2, 0.0], [0.0, 0.2], [-0.2, -0.2]])
 

@@ -180,6 +180,9 @@ def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeyp
     cfg = SurgicalConfig(n_actions=16, hidden=(8,), epochs=1, batch_size=64, lr=1e-2)
     cfg = replace(cfg, device="cpu", holdout=0.3, per_gesture=True, gesture_min_frames=1)
     experts = [t for t in trials if t.skill == "E"]
+    # Gesture 11 left out of the first two trials, so a head's trials are not all of them.
+    first = [replace(t, gestures=np.where(t.gestures == 11, 1, t.gestures)) for t in experts[:2]]
+    experts = first + experts[2:]
     model = SurgicalModel.build(cfg, experts, space)
     seen: dict[str, list[torch.Tensor]] = {"fit": [], "calibrate": []}
     fit, pooled = surgical_model.fit_irl_continuous, surgical_model.pooled_rationality
@@ -206,8 +209,19 @@ def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeyp
     assert not np.allclose(own, model.baseline_logp)  # the held-out actions did count before
     np.testing.assert_allclose(seen["calibrate"][0].numpy(), own, rtol=1e-6)
     np.testing.assert_allclose(model.motion().log_pi0.numpy(), model.baseline_logp, rtol=1e-6)
+    # Each gesture head (in the vocabulary's order): pi0 over every training trial but the
+    # head's own held-out ones, drawn among the trials that have the gesture.
     heads = seen["fit"][1:]
-    assert heads, "per_gesture fits a head per gesture"
-    for head_pi0, head_holdout, _ in heads:
-        if head_holdout:  # its own held-out trials' actions are out of its pi0
-            assert not np.allclose(head_pi0.numpy(), model.baseline_logp)
+    gestures = model._training_gestures(experts)
+    assert len(heads) == len(model.gesture_vocabulary) > 0
+    held_any = False
+    for k, (head_pi0, head_holdout, _) in zip(model.gesture_vocabulary, heads, strict=True):
+        with_k = [i for i, g in enumerate(gestures) if bool((g == k).any())]
+        draw = holdout_mask(torch.arange(len(with_k)), head_holdout, cfg.seed)
+        out = set() if draw is None else {with_k[j] for j in np.flatnonzero(draw.numpy())}
+        held_any |= bool(out)
+        rest = torch.cat([a for i, a in enumerate(actions) if i not in out])
+        want = baseline_log_prob(np.bincount(rest.numpy(), minlength=16).astype(np.float64))
+        np.testing.assert_allclose(head_pi0.numpy(), want, rtol=1e-6, err_msg=str(k))
+    assert held_any, "some head holds a trial out"
+    assert [i for i, g in enumerate(gestures) if bool((g == 11).any())] == [2, 3, 4]

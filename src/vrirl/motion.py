@@ -13,11 +13,13 @@ is the reward's contribution. It may learn ``b`` (``learn_beta``), as ``log b`` 
 parameters in the same loop; ``b`` and the scale of f trade off exactly (``b Q`` is all the
 likelihood sees, and Q is linear in f's output layer), so a fit that learns ``b`` pins f's
 scale: it rescales f's output layer so that Q has unit root mean square deviation and moves
-the factor into ``b`` (``rescale``), which leaves the likelihood unchanged. The tabular
-full-batch fit (``fit_irl``) does so after every update; the continuous minibatch fit
-(``fit_irl_continuous``) once, at its end, over the training frames (after every update its
-first rescales would leave b far below its optimum for Adam to climb back). ``b`` is then
-identified: the nats that one standard deviation of Q over (state, action) pairs is worth.
+the factor into ``b`` (``rescale``), which leaves the likelihood unchanged. The tabular fit
+(``fit_irl``, full batch or minibatch) does so after every update; the continuous fit
+(``fit_irl_continuous``) once, at its end, over the training frames (after every update
+its first rescales, from f's nearly flat start, leave b far below its optimum for Adam's
+bounded steps on ``log b`` to climb back within the surgical fits' few hundred updates).
+``b`` is then identified: the nats that one standard deviation of Q over (state, action)
+pairs is worth.
 """
 
 from __future__ import annotations

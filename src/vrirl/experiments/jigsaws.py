@@ -551,8 +551,13 @@ def run_task(
     }
     final_spec = plans["final"]
     final = fits.model(final_spec, f"{task}: all experts")
-    # Saved with the model: ``score_trials`` keeps the trials it saw out of its statistics.
-    final.meta = {**final.meta, "trained_on": sorted(final_spec.saw())}
+    # Saved with the model: ``score_trials`` keeps the trials it was fit on out of its
+    # statistics (as ``held_out`` does below); the vocabulary's trials are recorded apart.
+    final.meta = {
+        **final.meta,
+        "trained_on": sorted(final_spec.train),
+        "vocabulary_from": sorted(final_spec.vocabulary),
+    }
 
     # The paper's rows: supertrial-out scores; a supertrial with no expert outside it can
     # only be scored by the all-experts model (fold "all_experts", not classified), which
@@ -679,11 +684,12 @@ def score_trials(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Score trials with a saved model: per-trial rows and per-skill means (JSON-ready).
 
-    A model saved by ``vrirl jigsaws evaluate`` names the trials its fit saw
-    (``meta["trained_on"]``, its vocabulary's and its training trials): their rows say
-    ``in_training: true`` and stay out of the per-skill means and the correlations, which
-    are then out-of-sample; ``summary["in_training"]`` lists them. A model without that
-    record (``training_trials_known: false``) counts every row.
+    A model saved by ``vrirl jigsaws evaluate`` names the trials it was fit on
+    (``meta["trained_on"]``; its action vocabulary's, which ``--vocabulary train|all``
+    widens to other trials, unlabelled, are ``meta["vocabulary_from"]``): their rows say
+    ``in_training: true`` and stay out of the per-skill means and the correlations, as the
+    evaluation's ``held_out`` rows do; ``summary["in_training"]`` lists them. A model
+    without that record (``training_trials_known: false``) counts every row.
     """
     known = "trained_on" in model.meta
     seen = set(model.meta.get("trained_on") or ())

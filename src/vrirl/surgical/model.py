@@ -324,7 +324,8 @@ class SurgicalModel:
         # A hold-out needs two trials at least (one to fit, one to judge).
         holdout = cfg.gesture_holdout if len(acts) > 1 else 0.0
         batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), holdout, cfg.batch_size)
-        # pi0 stays the shared one (every gesture's frames), less the head's held-out trials.
+        # pi0 over every gesture's frames of every training trial but this head's held-out
+        # ones (the frequencies the model scores with, less what judges this head).
         with_k = [i for i, m in enumerate(sel) if bool(m.any())]
         held = [with_k[j] for j in self._held_out(len(acts), holdout)]
         result = fit_irl_continuous(

@@ -9,7 +9,9 @@ pure physics with only its noise covariance fitted, the corrected one with ``W``
 and its covariance; each is fitted on the training groups' transitions and scored on the
 held-out group's, leave-one-group-out, each fold under a model whose action vocabulary
 never saw the held-out group (a vocabulary fit on every trial quantises the held-out
-accelerations with clusters that saw them: an optimistic held-out NLL). The correction's
+accelerations with clusters that saw them: an optimistic held-out NLL; ``vrirl jigsaws
+evaluate`` passes its supertrial-out models, whose vocabularies see every trial only under
+``--vocabulary all``, by design). The correction's
 ridge is chosen inside each fold,
 by leave-one-group-out over the training groups alone (``RIDGES``): with d = 38 state
 dimensions the correction has d (d + 1) coefficients, and a small task's few thousand
