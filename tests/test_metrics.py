@@ -12,10 +12,14 @@ from vrirl import (
     nll_per_step,
     pearson,
     policy_agreement,
+    policy_evaluation,
     q_error,
     spearman,
+    value_iteration,
 )
+from vrirl.backups import GeneralizedSoftmax
 from vrirl.envs import ObjectGrid
+from vrirl.solvers import greedy_policy
 
 
 def test_correlations_are_shift_and_scale_invariant():
@@ -56,6 +60,21 @@ def test_evd_is_zero_for_the_true_reward_and_positive_for_its_negation():
         0.0, abs=1e-9
     )
     assert expected_value_difference(grid.mdp, grid.reward, -grid.reward) > 0.1
+
+
+@pytest.mark.parametrize("backup", ["logsumexp", GeneralizedSoftmax(3.0)])
+def test_evd_under_a_soft_backup_compares_returns_not_soft_values(backup):
+    # The optimal value is the hard max's whatever the planning backup: a soft V* holds
+    # an entropy bonus no policy's return has (the true reward once scored 6.96 against
+    # itself). What remains is the soft-planned greedy policy's true shortfall.
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=1)
+    v_hard, _ = value_iteration(grid.mdp, grid.reward)
+    _, q_soft = value_iteration(grid.mdp, grid.reward, backup=backup)
+    v_pi = policy_evaluation(grid.mdp, grid.reward, greedy_policy(q_soft))
+    want = float((v_hard - v_pi).mean())
+    got = expected_value_difference(grid.mdp, grid.reward, grid.reward, backup)
+    assert got == pytest.approx(want, abs=1e-9) and 0.0 <= got < 0.05
+    assert expected_value_difference(grid.mdp, grid.reward, -grid.reward, backup) > 0.1
 
 
 def test_evd_from_a_known_v_and_a_vr_models_own_q_equals_the_solved_one():

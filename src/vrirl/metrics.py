@@ -124,23 +124,27 @@ def expected_value_difference(
 ) -> float:
     """EVD: value of the optimal policy minus that of the recovered reward's greedy policy.
 
-    Both values are under the true reward, averaged over a uniform start distribution;
-    0 means the recovered reward induces optimal behaviour. Needs a full model.
+    Both values are returns under the true reward (no entropy bonus), averaged over a
+    uniform start distribution; 0 means the recovered reward induces optimal behaviour.
+    Needs a full model.
 
     Args:
         mdp: the full model.
         true_reward, recovered_reward: ``[S]`` rewards received on arrival.
-        backup: the backup of both value iterations (eq. 7's max by default).
-        v_opt: the true reward's optimal ``V* [S]`` when already known (an
+        backup: the backup the recovered reward is planned with (eq. 7's max by default;
+            a soft one plans as a MaxEnt model would). The optimal value is always the
+            hard max's: a soft V* holds an entropy bonus that no policy's return has.
+        v_opt: the true reward's optimal ``V* [S]`` (hard max) when already known (an
             ``ObjectGrid``'s ``v``); None (default) solves for it by value iteration.
-        q_recovered: the recovered reward's optimal ``Q [S, A]`` when already known; for
-            a VR model's own reward (eq. 8) that is the model's ``q()`` (eq. 6), which
-            satisfies the Bellman optimality equation of ``r = f - gamma V`` for every
-            parameter value; None (default) solves for it by value iteration.
+        q_recovered: the recovered reward's optimal ``Q [S, A]`` under ``backup`` when
+            already known; for a VR model's own reward (eq. 8) that is the model's ``q()``
+            (eq. 6), which satisfies the Bellman optimality equation of ``r = f - gamma V``
+            under the model's backup for every parameter value; None (default) solves for
+            it by value iteration.
     """
     r_true = as_tensor(true_reward, torch.float64, "true_reward").to(mdp.device)
     if v_opt is None:
-        v_opt, _ = value_iteration(mdp, r_true, backup=backup)
+        v_opt, _ = value_iteration(mdp, r_true)
     else:
         v_opt = as_tensor(v_opt, torch.float64, "v_opt").to(mdp.device).reshape(-1)
         if v_opt.shape != r_true.reshape(-1).shape:
