@@ -159,6 +159,20 @@ def test_to_imitation_round_trips_and_gives_mceirls_occupancy(tmp_path):
         to_imitation(states[:, :3], actions)
 
 
+def test_to_imitation_cuts_vrirls_padding_off():
+    # vrirl pads a shorter trajectory with -1 (vrirl.demos.PAD); imitation would count
+    # the -1 as the last state, so each row ends at its first padded action.
+    states = np.array([[0, 1, 2, 3], [0, 1, -1, -1]])
+    actions = np.array([[1, 1, 0], [1, -1, -1]])
+    short = to_imitation(states, actions)[1]
+    np.testing.assert_array_equal(short.obs, [0, 1])
+    np.testing.assert_array_equal(short.acts, [1])
+    with pytest.raises(ValueError, match=r"actions\[0\]: an action follows the padding"):
+        to_imitation(states[:1], np.array([[1, -1, 0]]))
+    with pytest.raises(ValueError, match=r"states\[0\]: negative index -3"):
+        to_imitation(np.array([[0, -3, 2]]), np.array([[1, 0]]))
+
+
 def test_the_traced_loop_is_imitations_train(tmp_path):
     # fit_mce_irl steps MCEIRL._train_step as MCEIRL.train does: the same reward after k
     # steps from the same initialisation.

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from vrirl.demos import PAD
 from vrirl.extras import require
 
 __all__ = ["from_imitation", "from_minari", "state_indices", "to_imitation"]
@@ -139,13 +140,16 @@ def to_imitation(states: Any, actions: Any) -> list[Any]:
     Args:
         states: int ``[n, L+1]`` (or a list of ``[L_i + 1]`` arrays), integer observations
             of a ``Discrete`` space, as imitation's tabular algorithms count them.
-        actions: int ``[n, L]`` (or a list of ``[L_i]`` arrays).
+        actions: int ``[n, L]`` (or a list of ``[L_i]`` arrays). A row padded after its
+            end with ``vrirl.demos.PAD`` (-1, vrirl's own format for shorter trajectories)
+            is cut there: its ``L_i`` actions before the first padded one and the
+            ``L_i + 1`` states they join (imitation would count -1 as the last state).
 
     Returns:
         ``[Trajectory(obs [L_i + 1], acts [L_i], infos=None, terminal=True), ...]``.
 
     Raises:
-        ValueError: when the lengths do not pair up.
+        ValueError: when the lengths do not pair up, or a negative index is not padding.
     """
     types = require("imitation.data.types", "to_imitation")
     obs_list, act_list = list(np.asarray(s) for s in states), list(np.asarray(a) for a in actions)
@@ -159,6 +163,15 @@ def to_imitation(states: Any, actions: Any) -> list[Any]:
                 f"states[{i}], actions[{i}]: expected L + 1 states for L actions, got "
                 f"{len(obs)} and {len(acts)}"
             )
+        padded = np.flatnonzero(acts == PAD)
+        if padded.size:  # the row ends at its first padded action
+            n = int(padded[0])
+            if (acts[n:] != PAD).any():
+                raise ValueError(f"actions[{i}]: an action follows the padding -1")
+            obs, acts = obs[: n + 1], acts[:n]
+        for name, arr in ((f"states[{i}]", obs), (f"actions[{i}]", acts)):
+            if (arr < 0).any():
+                raise ValueError(f"{name}: negative index {int(arr[arr < 0][0])} (not padding)")
         out.append(types.Trajectory(obs=obs, acts=acts, infos=None, terminal=True))
     return out
 
