@@ -82,3 +82,34 @@ def test_a_two_dimensional_reward_is_kept_as_state_action_reward():
     g = from_seals(env)
     t = env.transition_matrix.astype(np.float64)
     np.testing.assert_allclose(g.reward_sa.numpy(), (t * env.reward_matrix).sum(-1))
+
+
+@pytest.mark.parametrize("name", ["seals/EarlyTermPos-v0", "seals/EarlyTermNeg-v0"])
+def test_an_environments_own_terminal_states_end_the_episode(name):
+    # Arriving in state 2 ends these episodes in seals, whose R(2) is never paid: the model
+    # marks it terminal (reward 0), so Q_seals = R(s) + gamma Q_vrirl again, on seals' own
+    # episodic semantics (before, state 2 was an absorbing state that kept paying).
+    env = gym.make(name)
+    base = env.unwrapped
+    gamma = 0.9
+    g = from_seals(env, gamma=gamma)
+    assert g.terminal.tolist() == [False, False, True]
+    assert g.mdp.terminal is not None and g.mdp.terminal.tolist() == [False, False, True]
+    assert float(g.reward[2]) == 0.0 and float(g.reward_sa[2].abs().sum()) == 0.0
+    _, q_vrirl = value_iteration(g.mdp, g.reward)
+    t, r = base.transition_matrix, base.reward_matrix
+    v = np.zeros(3)
+    for _ in range(2000):  # seals' semantics: R(s) paid in s, no value after state 2
+        q_seals = r[:, None] + gamma * (t * np.where([False, False, True], 0.0, v)).sum(-1)
+        v = q_seals.max(-1)
+    live = [0, 1]
+    np.testing.assert_allclose(
+        q_seals[live], (r[:, None] + gamma * q_vrirl.numpy())[live], rtol=1e-6
+    )
+    assert q_seals[1].argmax() == q_vrirl[1].argmax()
+    assert abs(float(q_vrirl[1, 0] - q_vrirl[1, 1])) > 0.5  # staying and ending now differ
+    # Back to seals the terminal state cannot end an episode: refused by name.
+    from vrirl.interop import to_seals
+
+    with pytest.raises(ValueError, match="mdp: has terminal states"):
+        to_seals(g.mdp, g.reward, horizon=5)

@@ -226,6 +226,11 @@ def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
     temperature ``b`` under seals' Q* is the one of ``b gamma`` under vrirl's. ``GymMDP.reward``
     is that ``R``; ``reward_sa`` holds seals' rewards exactly as ``[S, A]``.
 
+    Terminal states: where the environment overrides seals' ``terminal(state, n)`` (as
+    ``EarlyTermPos`` / ``EarlyTermNeg`` do), the states it calls terminal at ``n = 0`` are
+    terminal here too (``GymMDP.terminal``, ``mdp.terminal``). seals ends the episode on
+    arriving there and never pays their ``R``, so their ``reward`` and ``reward_sa`` are 0.
+
     Args:
         env: the environment (wrapped or not).
         gamma: the discount of the ``TabularMDP`` (seals' environments are fixed-horizon).
@@ -233,8 +238,8 @@ def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
             ``TabularModelPOMDP``'s ``observation_matrix``) or one-hot (an MDP).
 
     Returns:
-        ``GymMDP`` with no terminal states (episodes end at ``horizon``), ``start`` the
-        environment's ``initial_state_dist``.
+        ``GymMDP`` with the environment's own terminal states (none in most: their
+        episodes end at ``horizon``), ``start`` the environment's ``initial_state_dist``.
     """
     base_envs = require("seals.base_envs", "from_seals")
     base = getattr(env, "unwrapped", env)
@@ -247,18 +252,32 @@ def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
     n_states, n_actions = transitions.shape[:2]
     if features is None:
         features = getattr(base, "observation_matrix", None)
-    mdp = TabularMDP.from_dense(transitions, _features(features, n_states), gamma)
+    terminal = np.zeros(n_states, dtype=bool)
+    if type(base).terminal is not base_envs.BaseTabularModelPOMDP.terminal:
+        # The environment's own terminal states (the horizon's test needs n >= horizon).
+        terminal = np.array([bool(base.terminal(s, 0)) for s in range(n_states)])
+    mdp = TabularMDP.from_dense(
+        transitions,
+        _features(features, n_states),
+        gamma,
+        terminal=terminal if terminal.any() else None,
+    )
     r = np.asarray(base.reward_matrix, dtype=np.float64)
     if r.ndim == 1:
         reward_sa = np.broadcast_to(r[:, None], (n_states, n_actions)).copy()
     elif r.ndim == 2:
-        reward_sa = r
+        reward_sa = r.copy()
     else:
         reward_sa = (transitions * r).sum(-1)
+    reward_sa[terminal] = 0.0  # seals never pays in a state whose arrival ended the episode
+    reward = None
+    if r.ndim == 1:
+        reward = r.copy()
+        reward[terminal] = 0.0
     return GymMDP(
         mdp=mdp,
-        terminal=torch.zeros(n_states, dtype=torch.bool),
-        reward=torch.from_numpy(r.copy()) if r.ndim == 1 else None,
+        terminal=torch.from_numpy(terminal),
+        reward=None if reward is None else torch.from_numpy(reward),
         reward_sa=torch.from_numpy(np.ascontiguousarray(reward_sa)),
         start=torch.as_tensor(np.asarray(base.initial_state_dist, dtype=np.float64)),
         horizon=base.horizon,
@@ -315,8 +334,14 @@ def to_seals(
     S = 2 401, A = 81), built once from the sparse successors; seals keeps it without a copy.
 
     seals pays ``reward_matrix[s]`` in the state *left*, vrirl ``reward[s']`` on arrival;
-    the same ``[S]`` vector under either convention gives the same optimal policies (a
-    potential shaping, see ``from_seals``), so ``reward`` is passed through unchanged.
+    over an infinite horizon the same ``[S]`` vector under either convention gives the same
+    optimal policies (a potential shaping, see ``from_seals``), so ``reward`` is passed
+    through unchanged. At seals' finite ``horizon`` the two differ by one step: an
+    ``H``-step seals episode pays ``R(s_0) .. R(s_{H-1})``, vrirl's ``r(s_1) .. r(s_H)``, so
+    seals' time-indexed policy at step t is vrirl's with one step fewer to go (and its last
+    step is uniform). Models with terminal states are refused: seals' tabular environments
+    end episodes at the horizon alone and would pay a terminal state's reward on every step
+    left.
 
     Args:
         mdp: a full model (every successor a modelled state).
@@ -327,11 +352,17 @@ def to_seals(
             sees); None for the model's own ``features``.
 
     Raises:
-        ValueError: for a model that is not full, or shapes that do not match.
+        ValueError: for a model that is not full or has terminal states, or shapes that do
+            not match.
         ImportError: without seals (``pip install "vrirl[seals]"``).
     """
     base_envs = require("seals.base_envs", "to_seals")
     mdp.require_full("to_seals")
+    if mdp.terminal is not None and bool(mdp.terminal.any()):
+        raise ValueError(
+            "mdp: has terminal states, which seals' tabular environments cannot end an "
+            "episode in (they would pay the terminal state's reward on every step left)"
+        )
     n_states = mdp.n_states
     r = as_tensor(reward, torch.float64, "reward").reshape(-1)
     if r.shape[0] != n_states:
