@@ -221,3 +221,13 @@ def test_any_tabular_mdp_rolls_out_and_terminates():
         tabular_env(lake.mdp, lake.reward, start=np.ones(16))
     with pytest.raises(RuntimeError, match="call reset"):
         tabular_env(lake.mdp, lake.reward).step(0)
+
+
+def test_the_default_start_is_never_a_terminal_state():
+    # An episode that starts in a terminal state has already ended: the default start is
+    # uniform over the others (it once landed in a hole or the goal a third of the time).
+    lake = from_gymnasium(gym.make("FrozenLake-v1", is_slippery=False))
+    env = tabular_env(lake.mdp, lake.reward)  # the model's own terminal mask
+    starts = {env.reset(seed=i)[0] for i in range(400)}
+    live = set(np.flatnonzero(~lake.terminal.numpy()).tolist())
+    assert starts == live and len(live) == 11

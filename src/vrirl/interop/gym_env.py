@@ -39,7 +39,8 @@ class TabularEnv(gym.Env):
     Args:
         mdp: a full model (every successor is a modelled state).
         reward: ``[S]``.
-        start: ``[S]`` initial-state distribution; None for uniform.
+        start: ``[S]`` initial-state distribution; None for uniform over the states that
+            are not terminal (an episode that starts in one has already ended).
         terminal: bool ``[S]``; None for none.
 
     ``reset(options={"state": s})`` starts in ``s``.
@@ -83,7 +84,10 @@ class TabularEnv(gym.Env):
             if not 0 <= state < n_states:
                 raise ValueError(f"options['state']: {state} is outside [0, {n_states})")
         elif self.start is None:
-            state = int(self.np_random.integers(n_states))
+            live = np.flatnonzero(~self.terminal)
+            if live.size == 0:
+                raise ValueError("reset: every state is terminal (no episode can start)")
+            state = int(live[self.np_random.integers(live.size)])
         else:
             state = int(self.np_random.choice(n_states, p=self.start))
         self._state = state

@@ -302,7 +302,8 @@ def tabular_env(mdp: TabularMDP, reward: Any, start: Any = None, terminal: Any =
     Args:
         mdp: a full model.
         reward: ``[S]``, paid on arrival in each state.
-        start: ``[S]`` initial-state distribution; None for uniform.
+        start: ``[S]`` initial-state distribution; None for uniform over the states that
+            are not terminal.
         terminal: bool ``[S]``; arriving in one ends the episode (``terminated``). None:
             the model's own mask (``mdp.terminal``), if it has one.
     """
