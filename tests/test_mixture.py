@@ -293,3 +293,43 @@ def test_held_out_likelihood_chooses_two_intentions():
     sel = _select(2, (1, 2, 3))
     assert sel.chosen == 2
     assert sel.heldout_ll[1] > sel.heldout_ll[0] + 4 * sel.heldout_se[0]
+
+
+def test_weighted_demonstrations_keep_their_weights_in_the_mixture():
+    # A weighted DemoPairs: the E-step's trajectory likelihoods and the M-step's fit both
+    # weigh each pair (responsibilities multiply the pairs' own weights, not replace them).
+    mdp = random_mdp(n_states=6, n_actions=3, k=2, d=2, seed=5)
+    pairs = as_pairs(np.array([[0, 5, 2], [4, 4, 1]]), np.array([[1, 0, 2], [2, 1, 0]]), 6, 3)
+    w = torch.tensor([0.0, 3.0]).index_select(0, pairs.group)
+    weighted = type(pairs)(pairs.states, pairs.actions, pairs.group, w)
+    model = VRModel(mdp, hidden=(4,), device="cpu", seed=0)
+    plain = trajectory_log_likelihoods([model], pairs, 2, Boltzmann(1.0))
+    got = trajectory_log_likelihoods([model], weighted, 2, Boltzmann(1.0))
+    torch.testing.assert_close(got, plain * torch.tensor([[0.0], [3.0]], dtype=torch.float64))
+    both = weighted.weighted(torch.tensor([0.5, 2.0]))
+    torch.testing.assert_close(
+        both.weight, w * torch.tensor([0.5, 2.0]).index_select(0, pairs.group)
+    )
+
+
+def test_a_mixture_refuses_a_motion_model_its_components_would_share():
+    grid, _, s, a, _ = _two_intentions(20)
+    models = [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=j) for j in range(2)]
+    with pytest.raises(ValueError, match="motion: fit_irl_mixture takes"):
+        fit_irl_mixture(models, s, a, motion="reference", iterations=1)
+
+
+def test_a_weighted_fit_whose_weight_is_all_held_out_fits_every_pair():
+    # All the weight on the trajectories the hold-out draws (a mixture's rare intention):
+    # the fit takes every pair instead of dividing by a training weight of 0.
+    grid, _, s, a, _ = _two_intentions(20)
+    pairs = as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions)
+    from vrirl.demos import holdout_mask
+
+    held = holdout_mask(torch.arange(20), 0.1, 0)
+    assert held is not None
+    model = VRModel(grid.mdp, hidden=(4,), device="cpu", seed=0)
+    res = fit_irl(model, pairs, None, beta=5.0, steps=5, holdout=0.1, seed=0,
+                  weights=held.float())  # fmt: skip
+    assert all(math.isfinite(r["loss"]) for r in res.history)
+    assert "holdout_loss" not in res.history[-1]

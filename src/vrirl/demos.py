@@ -48,7 +48,9 @@ class DemoPairs:
     def weighted(self, weights: Any) -> DemoPairs:
         """These pairs with each trajectory weighted: ``weights [G]`` finite and
         non-negative, one per group (trajectory, or pair for flat input), indexed by
-        ``group``; ``ValueError`` naming ``weights`` otherwise."""
+        ``group``, multiplied into the pairs' own ``weight`` where they have one (a
+        mixture's responsibilities on weighted demonstrations); ``ValueError`` naming
+        ``weights`` otherwise."""
         w = torch.as_tensor(weights, dtype=torch.float32).reshape(-1)
         n_groups = int(self.group.max()) + 1 if len(self) else 0
         if w.numel() < n_groups:
@@ -56,6 +58,8 @@ class DemoPairs:
         if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
             raise ValueError("weights: expected finite non-negative numbers")
         w = w.to(self.group.device).index_select(0, self.group)
+        if self.weight is not None:
+            w = w * self.weight.to(w.device)
         if not float(w.sum()) > 0:
             raise ValueError("weights: every demonstrated pair has weight 0")
         return DemoPairs(self.states, self.actions, self.group, w)

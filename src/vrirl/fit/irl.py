@@ -356,8 +356,10 @@ def fit_irl(
         weights: float ``[n]``, one non-negative weight per trajectory (row or list entry;
             per pair for flat input), or None (default) for all ones: the fit then
             maximises the weighted likelihood ``sum_i w_i sum_t log P(a_it | s_it)`` per
-            unit weight, the M-step of a mixture (``fit_irl_mixture``). Tabular,
-            single-process fits only.
+            unit weight, the M-step of a mixture (``fit_irl_mixture``); multiplied into
+            the pairs' own weights when ``states`` is a weighted ``DemoPairs``. Where the
+            hold-out draw would leave the training fold no weight, the fit takes every
+            pair and stops at ``steps``. Tabular, single-process fits only.
 
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
@@ -452,6 +454,10 @@ def _tabular_objective(
     train_pairs, held = split_holdout(pairs, holdout, seed)
     if held is not None and not held.total > 0:  # weighted: no weight held out, no signal
         held = None
+    if held is not None and not train_pairs.total > 0:
+        # Weighted, with all the weight on the held-out trajectories (a mixture's rare
+        # intention): nothing to fit on, so fit on every pair without early stopping.
+        train_pairs, held = pairs, None
     # pi0 of a reference measure comes from the training pairs only (leak-free).
     motion = bind(motion, train_pairs.actions, model.mdp.n_actions)
     if isinstance(motion, torch.nn.Module):

@@ -139,7 +139,8 @@ def trajectory_log_likelihoods(
         motion: the demonstrator's action model (``log_prob`` of Q).
 
     Q is evaluated once per model on the visited states; each pair's log-probability is
-    gathered and summed per trajectory in float64.
+    gathered and summed per trajectory in float64, weighted by the pair's ``weight`` where
+    the pairs carry one (the weighted likelihood the M-step maximises).
     """
     rows, inv = torch.unique(pairs.states, return_inverse=True)
     out = torch.zeros(n_trajectories, len(models), dtype=torch.float64)
@@ -148,7 +149,10 @@ def trajectory_log_likelihoods(
             dev = model.device
             logp = motion.log_prob(model.q(rows.to(dev)))  # [B, A]
             taken = taken_log_prob(logp.index_select(0, inv.to(dev)), pairs.actions.to(dev))
-            out[:, k].index_add_(0, pairs.group, taken.double().cpu())
+            taken = taken.double().cpu()
+            if pairs.weight is not None:
+                taken = taken * pairs.weight.double().cpu()
+            out[:, k].index_add_(0, pairs.group, taken)
     return out
 
 
@@ -470,7 +474,9 @@ def fit_irl_mixture(
         states, actions: trajectories as ``fit_irl`` takes them (``[n, L+1]`` and
             ``[n, L]``, padded, or lists); or ``states`` a ``DemoPairs`` and ``actions``
             None. Each row (trajectory) has one latent intention.
-        beta, motion: the demonstrator's action model, as in ``fit_irl``.
+        beta, motion: the demonstrator's action model, as in ``fit_irl``, without
+            parameters of its own (a ``Reference``, whose pi0 and b the K components would
+            share, is refused).
         iterations: the most EM iterations (one M-step and one E-step each; default 20).
         tol: stop when ``l`` improves by less than ``tol`` nats per trajectory
             (default 1e-3).
@@ -504,6 +510,14 @@ def fit_irl_mixture(
     first_steps, steps = positive_int(first_steps, "first_steps"), positive_int(steps, "steps")
     tol = nonnegative_float(tol, "tol")
     mot = get_motion(motion, beta)
+    if isinstance(mot, torch.nn.Module):
+        # A reference measure or a learned b is state every component's M-step would move
+        # for all of them (and pi0 is bound inside each fit, not for the E-step).
+        raise ValueError(
+            "motion: fit_irl_mixture takes 'boltzmann', 'maxent' or another motion model "
+            "without parameters, not a Reference (its pi0 and b would be shared by the "
+            "K components)"
+        )
     mdp = models[0].mdp
     if isinstance(states, DemoPairs) and actions is None:
         pairs = states
