@@ -119,3 +119,51 @@ def test_continuous_actions_are_refused(tmp_path, monkeypatch):
     )
     with pytest.raises(ValueError, match="expected a Discrete action space"):
         from_minari(ds)
+
+
+def test_a_tuple_observation_space_reads_as_one_row_per_frame(tmp_path, monkeypatch):
+    # Blackjack's (sum, dealer card, usable ace): Minari returns one array per part; the
+    # callable sees them stacked [L + 1, 3], as state_indices documents (it read a
+    # transposed [3, L + 1] array before, silently wrong or of the wrong length).
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    env = gym.make("Blackjack-v1")
+    rng = np.random.default_rng(0)
+    buffers, recorded = [], []
+    for ep in range(6):
+        obs, _ = env.reset(seed=ep)
+        frames, acts, rews, terms, truncs = [obs], [], [], [], []
+        while True:
+            a = int(rng.integers(2))
+            obs, rew, terminated, truncated, _ = env.step(a)
+            frames.append(obs)
+            acts.append(a)
+            rews.append(rew)
+            terms.append(terminated)
+            truncs.append(truncated)
+            if terminated or truncated:
+                break
+        parts = tuple(np.array([f[i] for f in frames]) for i in range(3))
+        buffers.append(EpisodeBuffer(id=ep, observations=parts, actions=acts, rewards=rews,
+                                     terminations=terms, truncations=truncs, infos={}))  # fmt: skip
+        recorded.append((frames, acts))
+    ds = minari.create_dataset_from_buffers(
+        "vrirl/blackjack/random-v0",
+        buffers,
+        env=env,
+        eval_env=env.spec,
+        algorithm_name="random",
+        author="vrirl tests",
+        author_email="tests@example.invalid",
+        code_permalink="https://example.invalid/vrirl",
+        description="random Blackjack episodes",
+        ref_min_score=-1.0,
+        ref_max_score=1.0,
+    )
+
+    def index(o: np.ndarray) -> np.ndarray:
+        return o[:, 0] * 22 + o[:, 1] * 2 + o[:, 2]
+
+    states, actions = from_minari(ds, observations=index)
+    want = [[f[0] * 22 + f[1] * 2 + f[2] for f in frames] for frames, _ in recorded]
+    assert [s.tolist() for s in states] == want
+    assert [a.tolist() for a in actions] == [a for _, a in recorded]

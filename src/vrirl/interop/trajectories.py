@@ -205,13 +205,18 @@ def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = 
     Args:
         dataset: a ``minari.MinariDataset``, the path of a dataset directory (the one
             holding ``data/``, or ``data/`` itself), or the id of a dataset on local disk.
-        observations: see ``state_indices`` (None for ``Discrete`` observations).
+        observations: see ``state_indices`` (None for ``Discrete`` observations). Minari
+            returns a ``Tuple`` space's observations as one array per part; they reach
+            ``observations`` stacked as ``[L_i + 1, parts]`` (Blackjack's ``(sum, card,
+            ace)`` rows), as ``state_indices`` documents.
 
     Returns:
         ``(states, actions)``: lists of int64 ``[L_i + 1]`` and ``[L_i]`` arrays.
 
     Raises:
-        ValueError: for a non-``Discrete`` action space, or a dataset not on local disk.
+        ValueError: for a non-``Discrete`` action space, a ``Dict`` observation space, an
+            episode whose states are not its actions plus one, or a dataset not on local
+            disk.
         ImportError: without minari (``pip install "vrirl[minari]"``).
     """
     minari = require("minari", "from_minari")
@@ -219,11 +224,24 @@ def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = 
     ds = _open_minari(dataset, minari)
     if not isinstance(ds.action_space, spaces.Discrete):
         raise ValueError(f"dataset: expected a Discrete action space, got {ds.action_space}")
+    if isinstance(ds.observation_space, spaces.Dict):
+        raise ValueError("dataset: dict observations name no tabular state")
     states, actions = [], []
     for episode in ds.iterate_episodes():
         name = f"episode {episode.id}"
-        states.append(state_indices(episode.observations, observations, f"{name} observations"))
-        actions.append(_actions(episode.actions, f"{name} actions"))
+        obs = episode.observations
+        if isinstance(obs, tuple | list):  # a Tuple space: one array per part, [L+1] each
+            obs = np.stack([np.asarray(part).reshape(len(part), -1) for part in obs], 1)
+            obs = obs.reshape(obs.shape[0], -1)
+        s_i = state_indices(obs, observations, f"{name} observations")
+        a_i = _actions(episode.actions, f"{name} actions")
+        if len(s_i) != len(a_i) + 1:
+            raise ValueError(
+                f"{name}: {len(s_i)} states for {len(a_i)} actions (expected one more state "
+                "than actions)"
+            )
+        states.append(s_i)
+        actions.append(a_i)
     if not states:
         raise ValueError("dataset: no episodes")
     return states, actions
