@@ -18,6 +18,23 @@ from vrirl.interop import from_minari  # noqa: E402
 DATASET_ID = "vrirl/frozenlake/random-v0"
 
 
+def _create(dataset_id: str, buffers: list, env, description: str, low: float = 0.0):
+    """A dataset under ``MINARI_DATASETS_PATH`` from ``buffers``, with minari's own API."""
+    return minari.create_dataset_from_buffers(
+        dataset_id,
+        buffers,
+        env=env,
+        eval_env=env.spec,
+        algorithm_name="random",
+        author="vrirl tests",
+        author_email="tests@example.invalid",
+        code_permalink="https://example.invalid/vrirl",
+        description=description,
+        ref_min_score=low,
+        ref_max_score=1.0,
+    )
+
+
 @pytest.fixture
 def dataset(tmp_path, monkeypatch):
     """Five random FrozenLake episodes (at most 8 steps) in a dataset under ``tmp_path``,
@@ -51,19 +68,7 @@ def dataset(tmp_path, monkeypatch):
             )
         )
         recorded.append((observations, actions))
-    ds = minari.create_dataset_from_buffers(
-        DATASET_ID,
-        buffers,
-        env=env,
-        eval_env=env.spec,
-        algorithm_name="uniform random",
-        author="vrirl tests",
-        author_email="tests@example.invalid",
-        code_permalink="https://example.invalid/vrirl",
-        description="random FrozenLake episodes for vrirl's interop tests",
-        ref_min_score=0.0,
-        ref_max_score=1.0,
-    )
+    ds = _create(DATASET_ID, buffers, env, "random FrozenLake episodes for vrirl's interop tests")
     return ds, recorded, tmp_path / DATASET_ID
 
 
@@ -104,19 +109,7 @@ def test_continuous_actions_are_refused(tmp_path, monkeypatch):
         truncations=[False, False, True],
         infos={},
     )
-    ds = minari.create_dataset_from_buffers(
-        "vrirl/pendulum/three-steps-v0",
-        [buffer],
-        env=env,
-        eval_env=env.spec,
-        algorithm_name="random",
-        author="vrirl tests",
-        author_email="tests@example.invalid",
-        code_permalink="https://example.invalid/vrirl",
-        description="three steps",
-        ref_min_score=0.0,
-        ref_max_score=1.0,
-    )
+    ds = _create("vrirl/pendulum/three-steps-v0", [buffer], env, "three steps")
     with pytest.raises(ValueError, match="expected a Discrete action space"):
         from_minari(ds)
 
@@ -146,19 +139,7 @@ def test_a_tuple_observation_space_reads_as_one_row_per_frame(tmp_path, monkeypa
         buffers.append(EpisodeBuffer(id=ep, observations=parts, actions=acts, rewards=rews,
                                      terminations=terms, truncations=truncs, infos={}))  # fmt: skip
         recorded.append((frames, acts))
-    ds = minari.create_dataset_from_buffers(
-        "vrirl/blackjack/random-v0",
-        buffers,
-        env=env,
-        eval_env=env.spec,
-        algorithm_name="random",
-        author="vrirl tests",
-        author_email="tests@example.invalid",
-        code_permalink="https://example.invalid/vrirl",
-        description="random Blackjack episodes",
-        ref_min_score=-1.0,
-        ref_max_score=1.0,
-    )
+    ds = _create("vrirl/blackjack/random-v0", buffers, env, "random Blackjack episodes", -1.0)
 
     def index(o: np.ndarray) -> np.ndarray:
         return o[:, 0] * 22 + o[:, 1] * 2 + o[:, 2]
