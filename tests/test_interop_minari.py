@@ -35,6 +35,26 @@ def _create(dataset_id: str, buffers: list, env, description: str, low: float = 
     )
 
 
+def _episode(env, rng: np.random.Generator, seed: int, max_steps: int | None = None) -> tuple:
+    """One uniformly random episode: (observations, actions, rewards, terminations,
+    truncations), the last step truncated at ``max_steps`` if the episode has not ended."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    t = 0
+    while max_steps is None or t < max_steps:
+        a = int(rng.integers(env.action_space.n))
+        obs, rew, terminated, truncated, _ = env.step(a)
+        t += 1
+        observations.append(obs)
+        actions.append(a)
+        rewards.append(rew)
+        terms.append(terminated)
+        truncs.append(truncated or (t == max_steps and not terminated))
+        if terminated or truncated:
+            break
+    return observations, actions, rewards, terms, truncs
+
+
 @pytest.fixture
 def dataset(tmp_path, monkeypatch):
     """Five random FrozenLake episodes (at most 8 steps) in a dataset under ``tmp_path``,
@@ -44,18 +64,7 @@ def dataset(tmp_path, monkeypatch):
     rng = np.random.default_rng(0)
     buffers, recorded = [], []
     for ep in range(5):
-        obs, _ = env.reset(seed=ep)
-        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
-        for t in range(8):
-            a = int(rng.integers(4))
-            obs, rew, terminated, truncated, _ = env.step(a)
-            observations.append(obs)
-            actions.append(a)
-            rewards.append(rew)
-            terms.append(terminated)
-            truncs.append(truncated or (t == 7 and not terminated))
-            if terminated:
-                break
+        observations, actions, rewards, terms, truncs = _episode(env, rng, ep, 8)
         buffers.append(
             EpisodeBuffer(
                 id=ep,
@@ -123,18 +132,7 @@ def test_a_tuple_observation_space_reads_as_one_row_per_frame(tmp_path, monkeypa
     rng = np.random.default_rng(0)
     buffers, recorded = [], []
     for ep in range(6):
-        obs, _ = env.reset(seed=ep)
-        frames, acts, rews, terms, truncs = [obs], [], [], [], []
-        while True:
-            a = int(rng.integers(2))
-            obs, rew, terminated, truncated, _ = env.step(a)
-            frames.append(obs)
-            acts.append(a)
-            rews.append(rew)
-            terms.append(terminated)
-            truncs.append(truncated)
-            if terminated or truncated:
-                break
+        frames, acts, rews, terms, truncs = _episode(env, rng, ep)
         parts = tuple(np.array([f[i] for f in frames]) for i in range(3))
         buffers.append(EpisodeBuffer(id=ep, observations=parts, actions=acts, rewards=rews,
                                      terminations=terms, truncations=truncs, infos={}))  # fmt: skip
