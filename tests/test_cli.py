@@ -107,6 +107,7 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
         (["--k", "5"], "argument --k: only for --mode rl; --mode irl does not use it"),
         (["--mode", "rl", "--trajectories", "50"], "argument --trajectories: only for --mode irl"),
         (["--mode", "rl", "--holdout", "0.2"], "argument --holdout: only for --mode irl"),
+        (["--mode", "rl", "--beta", "2"], "argument --beta: only for --mode irl"),
     ],
 )
 def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
@@ -203,6 +204,21 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     assert code == 2 and len(err) == 1
     assert "argument --batch-size: the lbfgs optimizer needs the full batch" in err[0]
     assert "demos" not in err[0]
+
+
+def test_grid_rl_reports_the_optimizer_that_ran(tmp_path, capsys):
+    # fit_rl's default is gn in one process and adam on a shard (--chunk-rows): the report,
+    # the table and the progress bar's length name the one that took the steps.
+    argv = "grid --mode rl --dims 2 --size 4 --objects 2 --steps 300 --eval-every 10 --quiet"
+    argv = argv.split()
+    ran = {}
+    for name, more in (("whole", []), ("chunked", ["--chunk-rows", "5"])):
+        assert main([*argv, *more, "--out", str(tmp_path / name)]) == 0
+        ran[name] = json.loads((tmp_path / name / "metrics.json").read_text())
+    assert ran["whole"]["optimizer"] == "gn" and ran["whole"]["config"]["optimizer"] is None
+    assert ran["chunked"]["optimizer"] == "adam"
+    assert ran["chunked"]["steps"] == 300 > ran["whole"]["steps"]  # gn stops at its tol
+    assert ran["whole"]["q_error"] < 0.02
 
 
 def test_grid_rl_with_lbfgs_fits_the_least_squares_loss(tmp_path):

@@ -17,6 +17,8 @@ from vrirl.experiments.bench import (
 )
 from vrirl.experiments.sweep import MOVING_LR
 
+IRL_DEMOS = ["--trajectories", "200", "--length", "5"]  # IRL's alone: RL refuses them
+
 TINY_SWEEP = [
     "--dims",
     "2",
@@ -24,10 +26,6 @@ TINY_SWEEP = [
     "5",
     "--objects",
     "3",
-    "--trajectories",
-    "200",
-    "--length",
-    "5",
     "--steps",
     "4",
     "--eval-every",
@@ -73,6 +71,7 @@ def test_sweep_cli_width_irl_quick(tmp_path: Path) -> None:
         "--optimizer",
         "sgd",
         *TINY_SWEEP,
+        *IRL_DEMOS,
         "--values",
         "10,20",
         "--width",
@@ -129,6 +128,11 @@ def test_sweep_paper_script_refuses_unknown_figures(capsys: pytest.CaptureFixtur
         ["sweep", *TINY_SWEEP, "--values", "1"],
         ["sweep", *TINY_SWEEP, "--size", "1"],
         ["sweep", "--steps", "-3"],
+        # A flag of the other mode would be silently ignored: refused by name.
+        ["sweep", "--mode", "rl", "--beta", "2"],
+        ["sweep", "--mode", "rl", "--trajectories", "50"],
+        ["sweep", "--k", "5"],
+        ["sweep", "--figure", "2", "--length", "5"],
         ["bench", "--parts", "everything"],
         ["bench", "--quick", "--tiny"],
     ],

@@ -26,6 +26,9 @@ class FitResult:
         best_step: the step whose parameters the model holds at the end.
         motion: the motion model the fit used (IRL fits; with a learned b, its fitted
             value, e.g. ``result.motion.beta``); None where a fit has none.
+        optimizer: the optimiser that took the steps (``"adam"``, ``"gn"``, ...; a
+            default resolved, e.g. ``fit_rl``'s ``"gn"`` or, under ``chunk_rows``,
+            ``"adam"``); None where no training loop ran.
     """
 
     history: list[dict[str, Any]] = field(default_factory=list)
@@ -34,6 +37,7 @@ class FitResult:
     stopped_early: bool = False
     best_step: int = 0
     motion: Any = None
+    optimizer: str | None = None
 
     def record(
         self,

@@ -19,6 +19,7 @@ from typing import Any
 
 from vrirl.cli.options import add_options, argument_type
 from vrirl.cli.options import dest as option_dest
+from vrirl.cli.options import flag as option_flag
 from vrirl.config import path as path_arg
 from vrirl.config import thread_count
 from vrirl.experiments import config
@@ -55,6 +56,7 @@ __all__ = [
     "positive_int",
     "print_table",
     "probability",
+    "refuse_other_mode",
     "release_out",
     "restore_run_config",
     "run_command",
@@ -299,6 +301,21 @@ def check_grid(problem: config.GridProblem) -> None:
             f"--dims {problem.dims} --size {problem.size}: {n_states} states x "
             f"{3**problem.dims} actions is too large for one process"
         )
+
+
+def refuse_other_mode(
+    args: argparse.Namespace, cls: type, mode: str, mode_only: dict[str, tuple[str, ...]]
+) -> None:
+    """Refuse, by flag, a ``cls`` field given on the command line that only another mode
+    reads (``mode_only``: mode -> its own fields): it would be silently ignored."""
+    given = getattr(args, "given_options", set())
+    for other, names in mode_only.items():
+        for name in names if other != mode else ():
+            if option_dest(cls, name) in given:
+                raise CliError(
+                    f"argument {option_flag(cls, name)}: only for --mode {other}; "
+                    f"--mode {mode} does not use it"
+                )
 
 
 # Options a resumed run may change: where and how it runs (Output, Scale, --device), not

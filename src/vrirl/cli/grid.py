@@ -21,12 +21,13 @@ from vrirl.cli.common import (
     default_out,
     memory_gate,
     print_table,
+    refuse_other_mode,
     restore_run_config,
     run_config,
     set_threads,
     write_report,
 )
-from vrirl.cli.options import add_options, dest, flag, from_args
+from vrirl.cli.options import add_options, from_args
 from vrirl.experiments.grid import (
     MODE_ONLY,
     GridConfig,
@@ -36,6 +37,7 @@ from vrirl.experiments.grid import (
     run_grid,
 )
 from vrirl.fit import IRL_STEPS, RL_GN_STEPS, RL_STEPS
+from vrirl.fit.rl import rl_optimizer
 from vrirl.parallel import current
 
 
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume is not None:
         restore_run_config(args)
     check_grid(from_args(GridConfig, args))
-    _refuse_unused(args)
+    refuse_other_mode(args, GridConfig, args.mode, MODE_ONLY)
     set_threads(args)
     with Session(args) as session:
         out = default_out(args)
@@ -81,22 +83,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _refuse_unused(args: argparse.Namespace) -> None:
-    """A flag typed for the other mode is a user error (it would be silently ignored)."""
-    given = getattr(args, "given_options", set())
-    for mode, names in MODE_ONLY.items():
-        if mode == args.mode:
-            continue
-        for name in names:
-            if dest(GridConfig, name) in given:
-                raise CliError(
-                    f"argument {flag(GridConfig, name)}: only for --mode {mode}; "
-                    f"--mode {args.mode} does not use it"
-                )
-
-
 def _fit(args: argparse.Namespace, cfg: GridConfig) -> GridRun:
-    rl_steps = RL_GN_STEPS if cfg.optimizer in (None, "gn") else RL_STEPS  # gn: fit_rl's own
+    # fit_rl's own choice: gn in one process, adam on a shard (--chunk-rows, torchrun).
+    sharded = args.chunk_rows is not None or current().world_size > 1
+    rl_steps = RL_GN_STEPS if rl_optimizer(cfg.optimizer, sharded=sharded) == "gn" else RL_STEPS
     default_steps = IRL_STEPS if cfg.mode == "irl" else rl_steps
     metric = "pearson" if cfg.mode == "irl" else "q_error"
     bar = Progress(cfg.steps or default_steps, f"grid {cfg.mode}", quiet=args.quiet)
@@ -163,6 +153,7 @@ def _report(
             ("model TV (visits / all)", f"{learned['tv_weighted']:.4g} / {learned['tv_mean']:.4g}")
         )
     rows += [
+        ("optimizer", metrics["optimizer"]),
         ("steps (best)", f"{metrics['steps']} ({metrics['best_step']})"),
         ("fit seconds", metrics["fit_seconds"]),
         ("total seconds", metrics["total_seconds"]),

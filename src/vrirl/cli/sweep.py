@@ -18,6 +18,7 @@ from vrirl.cli.common import (
     check_writable,
     default_out,
     print_table,
+    refuse_other_mode,
     set_threads,
     write_report,
 )
@@ -25,6 +26,7 @@ from vrirl.cli.options import add_options, flag, option_values
 from vrirl.experiments.config import GridProblem, option
 from vrirl.experiments.sweep import (
     FIGURES,
+    MODE_ONLY,
     FigureSweep,
     SweepConfig,
     SweepResult,
@@ -125,6 +127,7 @@ def build_config(args: argparse.Namespace) -> SweepConfig:
     """The ``SweepConfig`` that the command line describes."""
     fields_ = option_values(SweepConfig, args)
     cfg = quick_config(**fields_) if args.quick else SweepConfig(**fields_)
+    refuse_other_mode(args, SweepConfig, cfg.mode, MODE_ONLY)
     _check(cfg)
     return cfg
 
@@ -139,6 +142,7 @@ def build_figure(args: argparse.Namespace) -> list[FigureSweep]:
     shared = option_values(SweepConfig, args, skip=_FIGURE_OWN)
     sweeps = figure_sweeps(args.figure, quick=args.quick, **shared)
     for sweep in sweeps:
+        refuse_other_mode(args, SweepConfig, sweep.cfg.mode, MODE_ONLY)
         _check(sweep.cfg)
     return sweeps
 

@@ -58,7 +58,7 @@ __all__ = [
 
 MODE_ONLY: dict[str, tuple[str, ...]] = {
     "irl": (
-        *("trajectories", "length", "batch_size", "holdout"),
+        *("trajectories", "length", "beta", "batch_size", "holdout"),
         *("intentions", "fit_intentions", "max_intentions", "intention_split"),
         *(
             "em_iterations",
@@ -71,9 +71,9 @@ MODE_ONLY: dict[str, tuple[str, ...]] = {
     ),
     "rl": ("k",),
 }
-"""The ``GridConfig`` fields that one mode alone reads (the demonstrations and the IRL
-fit's batches and hold-out, several intentions, a learned model; the RL fit's softmax
-level); the other mode ignores them."""
+"""The ``GridConfig`` fields that one mode alone reads (the demonstrations, their b, the
+IRL fit's batches and hold-out, several intentions, a learned model; the RL fit's softmax
+level); the other mode ignores them (``--mode rl`` saves its policy at the default b)."""
 
 
 @dataclass
@@ -343,6 +343,7 @@ def run_grid(
             metrics["final_k"] = "max"
     metrics.update(
         {
+            "optimizer": result.optimizer,
             "steps": result.steps,
             "best_step": result.best_step,
             "stopped_early": result.stopped_early,

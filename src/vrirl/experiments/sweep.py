@@ -65,6 +65,7 @@ __all__ = [
     "DEPTHS",
     "FIGURES",
     "FIGURE_BUDGET",
+    "MODE_ONLY",
     "MOVING_LR",
     "PAPER_BATCH",
     "PAPER_LR",
@@ -153,6 +154,14 @@ def n_parameters(n_in: int, hidden: Sequence[int]) -> int:
     """Weights and biases of the MLP ``n_in -> hidden... -> 1``."""
     widths = [n_in, *hidden, 1]
     return sum((a + 1) * b for a, b in itertools.pairwise(widths))
+
+
+MODE_ONLY: dict[str, tuple[str, ...]] = {
+    "irl": ("trajectories", "length", "beta"),
+    "rl": ("k", "precondition"),
+}
+"""The ``SweepConfig`` fields that one mode alone reads (IRL's demonstrations and their b;
+RL's softmax level and preconditioner); the other mode ignores them."""
 
 
 @dataclass

@@ -405,7 +405,7 @@ def train(
     if isinstance(opt, GaussNewton) and surrogate is None:
         raise ValueError("optimizer: gn needs a least-squares objective (this fit's is not)")
     closure = _Closure(fitted, objective) if isinstance(opt, torch.optim.LBFGS) else None
-    result = FitResult()
+    result = FitResult(optimizer=cfg.optimizer)
     stopper = EarlyStopping(fitted, cfg.tol, cfg.patience)
     start, elapsed, evaluations = 1, 0.0, 0
     state = checkpoint.load() if checkpoint is not None else None

@@ -41,6 +41,7 @@ __all__ = [
     "k_schedule",
     "level_at",
     "rl_backward",
+    "rl_optimizer",
     "rl_residual",
 ]
 
@@ -58,6 +59,17 @@ the f-space Newton step its rows are asked to take)."""
 RL_TOL = 1e-2
 """``fit_rl``'s default convergence test for ``gn``: stop at the hard max once the
 f-space Newton step's root mean square is under this fraction of ``mean |f|``."""
+
+
+def rl_optimizer(optimizer: str | None, *, sharded: bool, residual: float = 0.0) -> str:
+    """The optimiser ``fit_rl`` runs: ``optimizer`` where given, else ``RL_OPTIMIZER``
+    (``"gn"``) where gn runs (one process, no ``chunk_rows``, ``residual=0``), else
+    ``"adam"``. ``sharded``: the fit runs on a shard (several ranks or ``chunk_rows``).
+    The CLI asks this too, so its progress bar and report name the optimiser that ran."""
+    if optimizer is not None:
+        return optimizer
+    return RL_OPTIMIZER if not sharded and residual == 0.0 else "adam"
+
 
 Schedule = Callable[[float], "float | None"]
 
@@ -353,8 +365,7 @@ def fit_rl(
         )
     chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
     shard = resolve_shard(model, shard, chunk_rows)
-    if optimizer is None:  # gn where it runs: one process, the Newton direction alone
-        optimizer = RL_OPTIMIZER if shard is None and residual == 0.0 else "adam"
+    optimizer = rl_optimizer(optimizer, sharded=shard is not None, residual=residual)
     optimizer = choice(optimizer, "optimizer", tuple(RL_LRS))
     gauss_newton = optimizer == "gn"
     if steps is None:
