@@ -5,7 +5,8 @@ number in it that is not a timing, a memory reading or a host fact, to 1e-6. The
 file is ``tests/golden/runs.json``; a change that adds a key or moves a number on purpose
 updates it with ``VRIRL_UPDATE_GOLDEN=1 python -m pytest tests/test_golden_runs.py``.
 A run whose arithmetic is unchanged reproduces the numbers bit for bit on one machine; the
-tolerance is for a reordered sum.
+tolerance is for a reordered sum (another CPU's vector width, another thread count), and
+``LOOSER`` widens it for the few numbers that amplify such round-off by their nature.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ SUBCOMMANDS: dict[str, str] = {
     "grid rl": f"grid --mode rl {GRID_RL} --steps 30 --seed 2",
     "grid learned model": f"grid {GRID} --slip 0.2 --learn-model --steps 30 --seed 3",
     "fit": "fit --mdp {mdp} --demos {demos} --beta 3 --steps 25 --seed 4",
-    "sweep": f"sweep --mode rl --vary depth {GRID} --steps 20 --seeds 1 --values 2,3",
+    "sweep": f"sweep --mode rl --vary depth {GRID_RL} --steps 20 --seeds 1 --values 2,3",
     "sweep sgd": f"sweep --mode irl --vary width --optimizer sgd {GRID} --steps 20 "
     "--seeds 1 --values 4,8",
     "bench": "bench --tiny",
@@ -94,10 +95,29 @@ def runs(tmp_path_factory) -> dict[str, dict]:
     return out
 
 
-def _same(now: float, pinned: float) -> bool:
+# Numbers whose round-off from a reordered sum is amplified, measured between two CPUs
+# (AVX-512 and AVX2) on the same code: run name -> key pattern -> relative tolerance.
+LOOSER: dict[str, dict[str, float]] = {
+    # gn stops at its convergence test (RL_TOL: a Newton step under 1% of mean |f|), and
+    # where the last step lands within it moves with the round-off: q_error 0.00775 on
+    # one CPU, 0.00793 on the other, in 9 steps on both.
+    "grid rl": {r"pearson|q_error|q_error_soft": 5e-2},
+    # The trials' maximum-likelihood b is flat at its optimum: 3e-5 apart where every
+    # likelihood agreed to 1e-6.
+    "jigsaws evaluate": {r".*\.beta_hat": 1e-4},
+}
+
+
+def _same(now: float, pinned: float, rel: float = 1e-6) -> bool:
     if math.isnan(pinned):
         return math.isnan(now)
-    return math.isclose(now, pinned, rel_tol=1e-6, abs_tol=1e-6)
+    return math.isclose(now, pinned, rel_tol=rel, abs_tol=1e-6)
+
+
+def _tolerance(name: str, path: str) -> float:
+    """The relative tolerance of number ``path`` of run ``name`` (``LOOSER``, else 1e-6)."""
+    looser = LOOSER.get(name, {})
+    return max([1e-6, *(tol for key, tol in looser.items() if re.fullmatch(key, path))])
 
 
 def test_every_subcommand_keeps_its_report_keys_and_numbers(runs):
@@ -114,6 +134,7 @@ def test_every_subcommand_keeps_its_report_keys_and_numbers(runs):
         moved = {
             path: (value, got["numbers"].get(path))
             for path, value in want["numbers"].items()
-            if path not in got["numbers"] or not _same(got["numbers"][path], value)
+            if path not in got["numbers"]
+            or not _same(got["numbers"][path], value, _tolerance(name, path))
         }
         assert not moved, f"vrirl {name}: numbers moved (pinned, now): {moved}"
