@@ -390,3 +390,22 @@ def test_fused_tanh_with_learned_offsets_equals_autograd(tile_rows):
     # The loss sums 13 frames; the output bias's gradient is 0 up to round-off.
     for g, r in zip(grads, ref[1], strict=True):
         torch.testing.assert_close(g, r, atol=1e-5, rtol=1e-4)
+
+
+def test_gamma_moves_the_reward_alone_not_q_or_the_likelihood():
+    # Q = sum P f (eq. 6) has no gamma: the likelihood (eq. 11) and every score built on
+    # it are the same at any discount; r = f - gamma V* (eq. 8) is what gamma decides.
+    x = torch.randn(40, D, generator=torch.Generator().manual_seed(3))
+    models = []
+    for gamma in (0.5, 0.9):
+        affine = _affine()
+        affine.gamma = gamma
+        torch.manual_seed(5)  # _model's move away from the initialisation draws from it
+        models.append(_model(affine, seed=4))
+    low, high = models
+    with torch.no_grad():
+        torch.testing.assert_close(low.q(x), high.q(x), rtol=0, atol=0)
+        v = high.backup(high.q(x), dim=-1)
+        gap = low.reward(x) - high.reward(x)
+    torch.testing.assert_close(gap, 0.4 * v, rtol=1e-5, atol=1e-5)
+    assert float(gap.abs().max()) > 1e-2

@@ -46,8 +46,17 @@ class SurgicalConfig:
         metadata=option("acceleration clusters (the paper: 10000)", parse=positive_int),
     )
     """Acceleration clusters (the paper: 10 000)."""
-    gamma: float = field(default=0.9, metadata=option("discount", parse=fraction))
-    """Discount of the VR function f = r + gamma V* (eq. 5)."""
+    gamma: float = field(
+        default=0.9,
+        metadata=option(
+            "discount of f = r + gamma V*: it sets the saved model's reward r = f - gamma V* "
+            "alone; the likelihood and every score read Q = sum P f, which has no gamma",
+            parse=fraction,
+        ),
+    )
+    """Discount of the VR function f = r + gamma V* (eq. 5). Only the recovered reward
+    r = f - gamma V* (eq. 8, ``vr.reward(x)``) depends on it: Q = sum P f (eq. 6), the
+    Boltzmann likelihood (eqs. 9, 11) and so every score of ``jigsaws evaluate`` do not."""
     beta: float = field(
         default=1.0,
         metadata=option(
