@@ -5,8 +5,15 @@ from __future__ import annotations
 import base64
 import csv
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
 from html.parser import HTMLParser
+from pathlib import Path
 
 import pytest
 import torch
@@ -234,3 +241,60 @@ def test_user_errors_exit_2(tmp_path, capsys):
         run("evaluate --root {} --task Juggling", tmp_path)
     assert exc.value.code == 2
     assert _one_line_error(capsys)
+
+
+def _children(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return []
+
+
+def _alive(pid: str) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has ended: it waits only to be reaped
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc")
+@pytest.mark.parametrize("when", ["spawning", "fitting"])
+def test_ctrl_c_with_workers_stops_at_once_without_a_traceback(root, tmp_path, when):
+    # Ctrl-C goes to the terminal's whole process group: the workers' own and the parent's.
+    # Interrupted while its workers start (importing torch) or while they fit, the command
+    # ends in seconds with one line and status 130, and leaves no worker behind.
+    argv = [sys.executable, "-m", "vrirl.cli", "jigsaws", "evaluate", f"--root={root}"]
+    argv += f"--task Suturing {TINY} --epochs 100 --workers 2 --out {tmp_path / 'o'}".split()
+    argv.remove("--quiet")  # the progress bar says when the first model is fit
+    proc = subprocess.Popen(
+        argv,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # a group of its own, as a terminal's job has
+        # A shell's background job starts with SIGINT ignored; a terminal's does not.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read(1), "")))
+    reader.start()
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(_children(proc.pid)) >= 3 if when == "spawning" else "models fit" in "".join(err):
+            break  # spawning: the resource tracker and the two workers exist
+        time.sleep(0.01)
+    workers = _children(proc.pid)
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.monotonic()
+    code = proc.wait(timeout=60)
+    seconds = time.monotonic() - t0
+    reader.join(timeout=10)
+    proc.stderr.close()
+    text = "".join(err)
+    assert code == 130, text[-2000:]
+    assert "Traceback" not in text and text.rstrip().endswith("vrirl jigsaws: interrupted")
+    assert seconds < 10, seconds  # the fits (about 5 s each here) are not waited out
+    # The workers (and the resource tracker, which follows its parent) end too.
+    while time.monotonic() < t0 + 30 and any(_alive(pid) for pid in workers):
+        time.sleep(0.1)
+    assert not [pid for pid in workers if _alive(pid)]

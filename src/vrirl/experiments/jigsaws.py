@@ -72,11 +72,14 @@ fits and scores (``run_task``) and runs the tasks (``run_jigsaws``).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import math
 import multiprocessing
+import signal
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -318,17 +321,22 @@ class _Fits:
             initializer=_start_worker,
             initargs=(trials, self.cfg, self.evals),
         ) as pool:
-            jobs = {pool.submit(_fit_in_worker, spec, need.get(spec, [])): spec for spec in todo}
-            for job in as_completed(jobs):
-                spec = jobs[job]
-                model, history, kmeans_seconds, scores = job.result()
-                for trial, score in scores.items():
-                    self.scores[(spec, trial)] = score
-                fold_cache.store(self._key(spec), model, history)
-                self._keep(spec, model, history)
-                self.kmeans_seconds += kmeans_seconds
-                self.step["done"] += self.cfg.surgical.epochs
-                self.report(f"{desc}: {len(self.models)} models fit")
+            try:
+                with _sigint_blocked():  # the workers start with it blocked (_start_worker)
+                    jobs = {pool.submit(_fit_in_worker, s, need.get(s, [])): s for s in todo}
+                for job in as_completed(jobs):
+                    spec = jobs[job]
+                    model, history, kmeans_seconds, scores = job.result()
+                    for trial, score in scores.items():
+                        self.scores[(spec, trial)] = score
+                    fold_cache.store(self._key(spec), model, history)
+                    self._keep(spec, model, history)
+                    self.kmeans_seconds += kmeans_seconds
+                    self.step["done"] += self.cfg.surgical.epochs
+                    self.report(f"{desc}: {len(self.models)} models fit")
+            except KeyboardInterrupt:
+                _stop_workers(pool)  # the fits stored so far stay in the fold cache
+                raise
 
     def _cost(self, spec: FitSpec, scored: Sequence[str]) -> float:
         """A fit job's work in frame-passes through f over every action: a training frame
@@ -371,11 +379,55 @@ class _Fits:
         return self.scores[key]
 
 
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """End ``pool`` now: cancel the jobs not started and terminate the running ones, so
+    that an interrupt does not wait out fits of minutes (``shutdown`` alone would)."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:
+        terminate()
+        return
+    # Before 3.14: the workers, taken before shutdown forgets them.
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+
+
 # A worker process's own ``_Fits`` (``_start_worker``), which fits one spec per job.
 _WORKER: dict[str, _Fits] = {}
 
 
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Hold SIGINT off while the pool spawns its workers (in the main thread; elsewhere
+    a no-op), and raise the ``KeyboardInterrupt`` of one that came at the end.
+
+    Ctrl-C reaches the terminal's whole process group, and the parent alone answers it
+    (``_stop_workers``). A process inherits its parent's signal mask through fork and
+    exec, so each worker starts with SIGINT blocked: one still importing torch holds it
+    pending instead of printing a traceback, and ``_start_worker`` then ignores it. Here
+    a handler records it meanwhile, so that no interrupt lands between a worker's start
+    and the pool's record of it (a worker the pool does not know is never stopped).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one: now
+        signal.signal(signal.SIGINT, previous)
+    if received:
+        raise KeyboardInterrupt
+
+
 def _start_worker(trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]) -> None:
+    # Born with SIGINT blocked (``_sigint_blocked``): ignore it, which drops a pending one.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     torch.set_num_threads(1)
     _WORKER["fits"] = _Fits(trials, cfg, evals, lambda *a, **k: None, {"done": 0})
 
