@@ -81,10 +81,12 @@ def test_evaluate_writes_the_report(evaluated):
         assert 0.0 <= c["micro_accuracy"] <= 1.0 and 0.0 <= c["macro_accuracy"] <= 1.0
         assert sum(map(sum, c["confusion"])) == 40
     assert set(task["spearman"]["neg_nll"]) == {"grs", "skill"}
-    assert len(task["curves"]["epoch"]) == 3 and "nll_E" in task["curves"]
+    # A point every second epoch (--eval-every-epochs 2) of the 2: at the start and the end.
+    assert task["curves"]["epoch"] == pytest.approx([0.0, 2.0], abs=0.1)
+    assert "nll_E" in task["curves"]
     # The same curves for the user-out models, each operator held out.
     user_out = task["curves"]["UserOut"]
-    assert len(user_out["epoch"]) == 3
+    assert len(user_out["epoch"]) == 2
     assert {"nll_N", "nll_I", "nll_E", "baseline_nll_E"} <= set(user_out)
     for scheme, c in task["classification"].items():
         assert c["protocol"].startswith("Leave-one-") and "Nested" in c["protocol"], scheme

@@ -225,3 +225,28 @@ def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeyp
         np.testing.assert_allclose(head_pi0.numpy(), want, rtol=1e-6, err_msg=str(k))
     assert held_any, "some head holds a trial out"
     assert [i for i, g in enumerate(gestures) if bool((g == 11).any())] == [2, 3, 4]
+
+
+def test_the_learning_curves_cadence_changes_no_fitted_number(trials):
+    # Without a hold-out nothing reads the curve's evaluations: a fit evaluated every epoch
+    # and one evaluated every second epoch end with the same parameters and b, bit for bit.
+    spec = StateSpec()
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 16, seed=0)
+    cfg = SurgicalConfig(n_actions=16, hidden=(8, 8), epochs=4, batch_size=32, device="cpu")
+    experts = [t for t in trials if t.skill == "E"]
+    novice = next(t for t in trials if t.skill == "N")
+    fitted, points = [], []
+    for every in (1, 2):
+        model = SurgicalModel.build(cfg, experts, space)
+        result = model.fit(
+            experts,
+            eval_fn=lambda m: {"nll": float(-m.log_prob(*m.pairs(novice)).mean())},
+            eval_every_epochs=every,
+        )
+        fitted.append(model)
+        points.append([r for r in result.history if "nll" in r])
+    for key, value in fitted[0].vr.state_dict().items():
+        assert torch.equal(value, fitted[1].vr.state_dict()[key]), key
+    assert fitted[0].beta == fitted[1].beta and cfg.learn_beta
+    assert len(points[0]) == 5 and len(points[1]) == 3  # epochs 0..4, and 0, 2, 4
+    assert points[0][-1]["nll"] == points[1][-1]["nll"]

@@ -37,8 +37,18 @@ class JigsawsConfig:
         ),
     )
     eval_every_epochs: int = field(
-        default=1, metadata=option("epochs between learning-curve points", parse=positive_int)
+        default=2,
+        metadata=option(
+            "epochs between learning-curve points (each point scores every held-out frame) "
+            "and, with --holdout, between the early-stopping checks",
+            parse=positive_int,
+        ),
     )
+    """Epochs between learning-curve points. A point runs Q's forward pass over every
+    frame the curve follows (the outer models' held-out trials), which at every epoch was
+    the largest share of ``--task all``. Without a hold-out nothing else reads it, so the
+    models and scores are the same at any cadence (``tests/test_surgical.py``); with one,
+    the early-stopping checks come at the same epochs."""
     ks: tuple[int, ...] = (1, 10, 100)
     """Top-k hit rates to report (k below the number of actions)."""
     vocabulary: str = field(
