@@ -227,6 +227,29 @@ def test_a_report_folder_reused_holds_one_run_alone(root, tmp_path):
     assert saved["task"] == "Knot_Tying"
 
 
+def _tree(folder) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_run_that_fails_before_its_first_fold_leaves_the_folder_as_it_was(root, tmp_path):
+    # The earlier run's report, config.json and finished folds (its resume) stay byte for
+    # byte when a new run into the folder fails once its input is read: here no expert.
+    out = tmp_path / "out"
+    args = "evaluate --root {} --task Suturing --schemes SuperTrialOut --out {} " + TINY
+    assert run(args, root, out) == 0
+    before = _tree(out)
+    assert any(name.startswith("folds/") for name in before)
+    bad = tmp_path / "bad"
+    shutil.copytree(root / "Suturing", bad / "Suturing")
+    meta = bad / "Suturing" / "meta_file_Suturing.txt"
+    meta.write_text(meta.read_text().replace("\tE\t", "\tN\t"))
+    assert run(args.replace("--schemes", "--epochs 3 --schemes"), bad, out) == 2
+    assert _tree(out) == before
+    fresh = tmp_path / "fresh"
+    assert run(args, bad, fresh) == 2
+    assert not fresh.exists() or _tree(fresh) == {}  # nothing of the failed run is left
+
+
 def _one_line_error(capsys) -> bool:
     err = capsys.readouterr().err.strip().splitlines()
     return len(err) == 1 and "error" in err[0]

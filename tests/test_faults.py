@@ -89,9 +89,11 @@ JIGSAWS_POINTS = [
     (["fold", 3], "same"),
     pytest.param(["write", "config.json", 1, 0.5], "config.json", marks=slow),
     pytest.param(["write", "manifest.json", 1, 0.5], "manifest.json", marks=slow),
-    pytest.param(["kmeans", 1], "same", marks=slow),
+    # Before its first fold is stored a run has written nothing to continue from (an
+    # earlier run's folds in the folder stay as they were until then).
+    pytest.param(["kmeans", 1], "folds", marks=slow),
     pytest.param(["kmeans", 4], "same", marks=slow),
-    pytest.param(["fold", 1], "same", marks=slow),
+    pytest.param(["fold", 1], "folds", marks=slow),
     pytest.param(["fold", 16], "same", marks=slow),  # the last of 16: all experts
     pytest.param(["write", "fold.pt", 2, 0.5], "same", marks=slow),
     pytest.param(["write", "pipeline.pt", 5, 0.5], "same", marks=slow),

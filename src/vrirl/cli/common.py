@@ -356,9 +356,9 @@ def run_config(
     """``save_run_config`` for the run inside the block (``save``: False saves nothing), so
     that a ``--resume`` finds it beside the checkpoint; but a block that fails before
     writing ``out/<state>`` (a checkpoint file, or the folder of a JIGSAWS evaluation's
-    folds, which a fresh evaluation recreates; options refused, no usable input) puts the
-    folder's previous ``config.json`` back (or removes the new one): the earlier run's
-    report stays whole and resumable."""
+    folds, which a fresh evaluation replaces when it stores its first; options refused, no
+    usable input, no expert to learn from) puts the folder's previous ``config.json`` back
+    (or removes the new one): the earlier run's report stays whole and resumable."""
     if not save:
         yield
         return

@@ -84,13 +84,19 @@ def fingerprint(trials: Sequence[Trial], tasks: Sequence[str], config: Any) -> d
 class FoldCache:
     """The finished folds under ``root`` for the run ``fingerprint`` describes.
 
-    ``FoldCache(root, fp)`` starts afresh (removing what ``root`` held: it is vrirl's own
-    folder); ``FoldCache(root, fp, resume=True)`` continues: ``root/manifest.json`` must
-    exist and hold ``fp`` (``FoldCacheError`` otherwise).
+    ``FoldCache(root, fp)`` starts afresh: it loads no fold (every rank alike: the run
+    holds its own folds in memory), and its first ``store`` replaces what ``root`` held
+    (vrirl's own folder), so that a run which fails before it finishes a fold leaves an
+    earlier run's folds, and so its report, as they were.
+    ``FoldCache(root, fp, resume=True)`` continues: ``root/manifest.json`` must exist and
+    hold ``fp`` (``FoldCacheError`` otherwise). A run stopped before its first fold has
+    no ``root``, and so nothing to continue (``--resume`` says so, as for a checkpoint).
     """
 
     def __init__(self, root: Path, fp: dict[str, Any], resume: bool = False) -> None:
         self.root, self.fingerprint = Path(root), fp
+        self.fresh = not resume
+        self._started = resume  # a fresh run's folder is replaced at its first store
         manifest = self.root / "manifest.json"
         if resume:
             if not manifest.is_file():
@@ -108,9 +114,15 @@ class FoldCache:
                     f"{self.root}: the finished folds are of other settings or data: "
                     f"{'; '.join(diffs[:3])}{more}"
                 )
-        elif current().is_main:
+
+    def _start(self) -> None:
+        """A fresh run's first store: replace the folder's folds with this run's manifest."""
+        if not self._started:
             shutil.rmtree(self.root, ignore_errors=True)
-            atomic_write_json(manifest, {"format": FORMAT, "fingerprint": fp})
+            atomic_write_json(
+                self.root / "manifest.json", {"format": FORMAT, "fingerprint": self.fingerprint}
+            )
+            self._started = True
 
     @contextmanager
     def activate(self) -> Iterator[FoldCache]:
@@ -126,7 +138,10 @@ class FoldCache:
         return self.root / hashlib.sha256(text.encode()).hexdigest()[:20]
 
     def load(self, key: Any, device: str) -> Fold | None:
-        """The fold ``key``'s model and history, or None when it did not finish."""
+        """The fold ``key``'s model and history, or None when it did not finish (always in a
+        fresh run: what the folder held is an earlier run's)."""
+        if self.fresh:
+            return None
         folder = self._dir(key)
         path = folder / "fold.pt"
         if not path.is_file():
@@ -144,6 +159,7 @@ class FoldCache:
         """Save a finished fold (rank 0 only): the model first, ``fold.pt`` last."""
         if not current().is_main:
             return
+        self._start()
         folder = self._dir(key)
         model.save(folder / "model")
         names = ["model/model.pt", "model/pipeline.pt", "model/pipeline.json"]
