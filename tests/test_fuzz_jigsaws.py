@@ -190,7 +190,7 @@ def meta_lines(draw: st.DrawFn) -> tuple[list[str], Problem | None, bool]:
         reason = f"repeated entry for {FUZZED} (first at line 2)"
         return [good, line, line], Problem("meta", 3, reason), True
     if kind == "disagreement":  # another skill or GRS: neither entry stands
-        other = META_LINE.format(name=FUZZED, skill="I", grs=draw(st.integers(5, 30)))
+        other = META_LINE.format(name=FUZZED, skill="I", grs=draw(st.integers(6, 30)))
         reason = f"entry for {FUZZED} disagrees with line 2"
         return [good, line, other], Problem("meta", 3, reason), False
     reason = {

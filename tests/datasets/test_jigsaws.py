@@ -193,6 +193,13 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         t.good("Knot_Tying_C001")
         t.entry("Knot_Tying_C001")
         t.transcription("Knot_Tying_C001", "1 4 G1\n5 6 G16\n")
+    elif problem == "huge":  # finite, but its square overflows: a corrupt file
+        t.kin("Knot_Tying_C001", _one_field(6, row=4, column=38, value="1e300"))
+        t.entry("Knot_Tying_C001")
+    elif problem in ("grs", "grs-item"):
+        t.good("Knot_Tying_C001")
+        scores = "999\t\t\t2\t2\t2\t2\t3\t2" if problem == "grs" else "20\t\t\t2\t9\t2\t2\t3\t2"
+        t.meta_line(f"Knot_Tying_C001\t\tI\t{scores}")
     elif problem == "non-ascii-number":
         t.kin("Knot_Tying_C001", _one_field(6, row=4, column=2, value="1_000"))
         t.entry("Knot_Tying_C001")
@@ -220,6 +227,13 @@ def _one_field(n_rows: int, row: int, column: int, value: str) -> str:
         ("bad-transcription", "Knot_Tying_C001.txt line 2: segment 3-6 overlaps", 1),
         ("unknown-gesture", "Knot_Tying_C001.txt line 2: gesture 'G16' is not one of G1-G15", 1),
         ("non-ascii-number", "Knot_Tying_C001.txt line 5: non-numeric value '1_000'", 1),
+        ("huge", "Knot_Tying_C001.txt line 5: value '1e300' in column 39 is past 1e+06", 1),
+        ("grs", "meta_file_Knot_Tying.txt line 2: GRS '999' is outside its scale (6 to 30)", 2),
+        (
+            "grs-item",
+            "meta_file_Knot_Tying.txt line 2: GRS item 2 '9' is outside its scale (1 to 5)",
+            2,
+        ),
     ],
 )
 def test_strict_mode_raises_naming_file_and_line(

@@ -36,12 +36,14 @@ columns, got 40``. Nothing is dropped without one of the two.
   row means the file was truncated; its rows are not trusted either, because a cut file can
   also be out of step with its transcription, so the trial is skipped rather than shortened.
   Trailing blank lines are allowed; a blank line between rows is a row with 0 columns.
-- Non-numeric or non-finite (nan, inf) field: the whole file is skipped, naming the column.
+- Non-numeric or non-finite (nan, inf) field, or one past ``MAX_ABS_KINEMATICS`` (10⁶) in
+  magnitude: the whole file is skipped, naming the column.
   A number is ASCII digits with an optional sign, point and exponent (Python's ``float``
   also reads ``1_000`` and other scripts' digits; the files never hold them).
 - Kinematics file with no (valid) meta entry: skipped, since skill and GRS are unknown.
-- Malformed meta line (field count other than 9, unknown skill, non-numeric score, a
-  second entry for a trial that disagrees with its first): the line is reported against
+- Malformed meta line (field count other than 9, unknown skill, non-numeric score, a GRS
+  outside 6-30 or an item outside 1-5, a second entry for a trial that disagrees with its
+  first): the line is reported against
   the meta file; its trial then has no meta entry. A repeat of the same entry is reported
   and the entry kept.
   Blank lines are ignored. Fields are split on whitespace, so runs of tabs are fine.
@@ -120,6 +122,14 @@ SKILL_BY_SUBJECT: dict[str, str] = {
 }
 SCHEMES: tuple[str, ...] = ("SuperTrialOut", "UserOut")
 N_GRS_ITEMS = 6
+GRS_ITEM_RANGE = (1.0, 5.0)
+"""The scale of each of the six GRS items (modified OSATS: 1 to 5)."""
+GRS_RANGE = (N_GRS_ITEMS * GRS_ITEM_RANGE[0], N_GRS_ITEMS * GRS_ITEM_RANGE[1])
+"""The GRS total's scale, 6 to 30: the items' sum."""
+MAX_ABS_KINEMATICS = 1e6
+"""The largest magnitude a kinematics field may hold. The fields are positions (m),
+rotation-matrix entries, velocities (m/s, rad/s) and gripper angles (rad): a value past
+this is a corrupt file, and its square (a speed) would overflow the state features."""
 N_GESTURES = 15
 """The dataset's gesture vocabulary is G1 to G15."""
 
@@ -427,6 +437,13 @@ def _meta_problem(parts: list[str], task: str, entries: dict[str, _MetaEntry]) -
     for tok in parts[2:]:
         if not _number(tok):
             return f"score {_shown(tok)} is not a finite number"
+    low, high = GRS_RANGE
+    if not low <= float(parts[2]) <= high:
+        return f"GRS {_shown(parts[2])} is outside its scale ({low:g} to {high:g})"
+    low, high = GRS_ITEM_RANGE
+    for k, tok in enumerate(parts[3:], start=1):
+        if not low <= float(tok) <= high:
+            return f"GRS item {k} {_shown(tok)} is outside its scale ({low:g} to {high:g})"
     return None
 
 
@@ -511,6 +528,14 @@ def _read_kinematics(path: Path) -> np.ndarray:
         raise _Problem(
             k // N_COLUMNS + 1,
             f"non-finite value {_shown(tokens[k])} in column {k % N_COLUMNS + 1}",
+        )
+    huge = np.abs(values) > MAX_ABS_KINEMATICS
+    if huge.any():
+        k = int(np.flatnonzero(huge)[0])
+        raise _Problem(
+            k // N_COLUMNS + 1,
+            f"value {_shown(tokens[k])} in column {k % N_COLUMNS + 1} is past "
+            f"{MAX_ABS_KINEMATICS:g} in magnitude",
         )
     if _NOT_NUMERIC_RE.search("".join(tokens)):  # numpy reads "1_000" and "١٢" too
         k = next(k for k, tok in enumerate(tokens) if _NUMBER_RE.fullmatch(tok) is None)
