@@ -284,7 +284,7 @@ def _alive(pid: str) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc")
-@pytest.mark.parametrize("when", ["spawning", "fitting"])
+@pytest.mark.parametrize("when", ["spawning", pytest.param("fitting", marks=pytest.mark.slow)])
 def test_ctrl_c_with_workers_stops_at_once_without_a_traceback(root, tmp_path, when):
     # Ctrl-C goes to the terminal's whole process group: the workers' own and the parent's.
     # Interrupted while its workers start (importing torch) or while they fit, the command

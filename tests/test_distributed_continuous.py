@@ -126,6 +126,7 @@ def test_two_gloo_processes_equal_one_process(tmp_path):
     assert "holdout_loss" in two[0]["h_batch"][-1]
 
 
+@pytest.mark.slow  # the default tier keeps test_two_gloo_processes_equal_one_process
 @pytest.mark.skipif(shutil.which("torchrun") is None, reason="torchrun is not on PATH")
 def test_torchrun_jigsaws_evaluate_equals_one_process_and_only_rank0_writes(tmp_path):
     opts = "jigsaws evaluate --synthetic --task Suturing --scale 0.05 --n-actions 12 "

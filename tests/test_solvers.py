@@ -82,7 +82,10 @@ def test_padding_beyond_s_works_in_value_iteration_and_evd():
     assert policy_evaluation(mdp, r, q.argmax(-1)).allclose(v, atol=1e-9)
 
 
-@pytest.mark.parametrize(("gamma", "r"), [(0.9998, 1.0), (0.9, 1e9)])
+@pytest.mark.parametrize(
+    ("gamma", "r"),
+    [pytest.param(0.9998, 1.0, marks=pytest.mark.slow), (0.9, 1e9)],  # 5 000 sweeps: slow
+)
 def test_a_large_value_converges_to_the_closed_form(gamma, r):
     # One absorbing state paying r per arrival: V = r / (1 - gamma). Near gamma = 1 the
     # change shrinks slowly (more sweeps than the former fixed cap); with V = 1e10
