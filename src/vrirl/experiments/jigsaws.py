@@ -399,8 +399,9 @@ _WORKER: dict[str, _Fits] = {}
 
 @contextlib.contextmanager
 def _sigint_blocked() -> Iterator[None]:
-    """Hold SIGINT off while the pool spawns its workers (in the main thread; elsewhere
-    a no-op), and raise the ``KeyboardInterrupt`` of one that came at the end.
+    """Hold SIGINT off while the pool spawns its workers (in the main thread of a POSIX
+    system; elsewhere a no-op), and raise the ``KeyboardInterrupt`` of one that came at
+    the end.
 
     Ctrl-C reaches the terminal's whole process group, and the parent alone answers it
     (``_stop_workers``). A process inherits its parent's signal mask through fork and
@@ -409,7 +410,8 @@ def _sigint_blocked() -> Iterator[None]:
     a handler records it meanwhile, so that no interrupt lands between a worker's start
     and the pool's record of it (a worker the pool does not know is never stopped).
     """
-    if threading.current_thread() is not threading.main_thread():
+    posix = hasattr(signal, "pthread_sigmask")  # signal masks are POSIX's
+    if not posix or threading.current_thread() is not threading.main_thread():
         yield
         return
     received: list[int] = []
@@ -427,7 +429,8 @@ def _sigint_blocked() -> Iterator[None]:
 def _start_worker(trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]) -> None:
     # Born with SIGINT blocked (``_sigint_blocked``): ignore it, which drops a pending one.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     torch.set_num_threads(1)
     _WORKER["fits"] = _Fits(trials, cfg, evals, lambda *a, **k: None, {"done": 0})
 
