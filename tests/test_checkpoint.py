@@ -222,6 +222,13 @@ def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
         ({"options": [1]}, "config.json is unreadable (options: expected an object"),
         ({"options": {**saved["options"], "hidden": "abc"}}, "gives --hidden 'abc', not a"),
         ({"options": {**saved["options"], "size": "x"}}, "gives --size 'x', not a value"),
+        # Values of the right kind are held to the checks a typed value meets.
+        ({"options": {**saved["options"], "steps": -3}}, "json: --steps: expected a positive"),
+        ({"options": {**saved["options"], "beta": math.nan}}, "json: --beta: expected a finite"),
+        ({"options": {**saved["options"], "hidden": [0]}}, "json: --hidden: expected comma-"),
+        ({"options": {**saved["options"], "mode": "xyz"}}, "json: --mode: invalid choice 'xyz'"),
+        ({"options": {**saved["options"], "device": "tpu"}}, "--device: invalid choice 'tpu'"),
+        ({"options": {**saved["options"], "threads": 10**6}}, "--threads: expected at most"),
     ):
         (out / "config.json").write_text(json.dumps({**saved, **edit}))
         capsys.readouterr()

@@ -27,6 +27,7 @@ from vrirl.experiments.config import option
 from vrirl.memory import GIB
 
 __all__ = [
+    "BOOKKEEPING",
     "LOCK_NAME",
     "CliError",
     "Logging",
@@ -102,7 +103,35 @@ class Parser(argparse.ArgumentParser):
             if action is not None:
                 given.add(action.dest)
         ns.given_options = given
+        if not hasattr(ns, "parse_saved"):  # a subcommand's parser has set its own
+            ns.parse_saved = self.parse_saved
         return ns, rest
+
+    def parse_saved(self, dest: str, value: Any) -> Any:
+        """``value`` for ``dest`` as read from a saved run's ``config.json``, checked as if
+        typed on this command line: through its flag's parser and choices, so that a
+        hand-edited file is held to the checks a typed value meets. Raises ``ValueError``
+        with the parser's message."""
+        action = next((a for a in self._actions if a.dest == dest), None)
+        if action is None or value is None or isinstance(value, bool):
+            return value  # not a typed flag's value (store_true flags are kind-checked)
+        if callable(action.type):
+            try:
+                value = action.type(_typed(value))
+            except (argparse.ArgumentTypeError, ValueError, TypeError) as exc:
+                raise ValueError(str(exc)) from None
+        if action.choices is not None and value not in action.choices:
+            shown = ", ".join(repr(c) for c in action.choices)
+            raise ValueError(f"invalid choice {value!r} (choose from {shown})")
+        return value
+
+
+def _typed(value: Any) -> str:
+    """A saved option's value spelled as a command line would type it; floats by ``repr``,
+    which reads back to the same float (and spells NaN ``nan``)."""
+    if isinstance(value, list | tuple):
+        return ",".join(_typed(v) for v in value) or "()"
+    return repr(value) if isinstance(value, float) else str(value)
 
 
 # The parsers of vrirl.experiments.config as argparse types, for flags still declared by
@@ -322,7 +351,9 @@ def refuse_other_mode(
 # what it computes.
 _RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in fields(group)}
 _RESUME_FREE.add(option_dest(config.Run, "device"))
-_NOT_OPTIONS = {"run", "out_name", "command", "given_options"}
+BOOKKEEPING = frozenset({"run", "given_options", "parse_saved"})
+"""Namespace entries that are the parser's bookkeeping, not options."""
+_NOT_OPTIONS = BOOKKEEPING | {"out_name", "command"}
 
 
 def _saved_form(value: Any) -> Any:
@@ -435,11 +466,16 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
             value = tuple(value)
         elif dest in saved.get("paths", ()) and isinstance(value, str):
             value = Path(value)
+        flag = "--" + dest.replace("_", "-")
         if not _same_kind(current, value):  # a hand-edited file: refused, not run
             raise CliError(
-                f"--resume {out}: {config_path.name} gives --{dest.replace('_', '-')} "
-                f"{value!r}, not a value of its kind ({type(current).__name__})"
+                f"--resume {out}: {config_path.name} gives {flag} {value!r}, not a value "
+                f"of its kind ({type(current).__name__})"
             )
+        try:
+            value = args.parse_saved(dest, value) if hasattr(args, "parse_saved") else value
+        except ValueError as exc:
+            raise CliError(f"--resume {out}: {config_path.name}: {flag}: {exc}") from None
         setattr(args, dest, value)
     args.out = out
     return out

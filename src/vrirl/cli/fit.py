@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
+    BOOKKEEPING,
     CliError,
     Progress,
     Session,
@@ -29,9 +30,6 @@ from vrirl.cli.common import (
 from vrirl.cli.options import add_options, flag, from_args
 from vrirl.experiments.fit import FitConfig, FitRun, InputError, load_problem, plan_fit, run_fit
 from vrirl.fit import IRL_STEPS
-
-# Namespace entries that are argparse's bookkeeping, not options.
-_NOT_OPTIONS = ("run", "given_options")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -124,7 +122,7 @@ def _report(
     metrics["config"] = {
         k: (str(v) if isinstance(v, Path) else v)
         for k, v in vars(args).items()
-        if k not in _NOT_OPTIONS
+        if k not in BOOKKEEPING
     }
     metrics["memory_plan"] = plan
     metrics["world_size"] = world_size
