@@ -182,6 +182,8 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     assert "bad.npz" in err[0] and "sums to 0.5" in err[0]
     code = main(["fit", "--mdp", str(tmp_path / "missing.npz"), "--demos", str(demo_file)])
     assert code == 2 and "missing.npz: no such file" in capsys.readouterr().err
+    code = main(["fit", "--mdp", str(tmp_path), "--demos", str(demo_file)])
+    assert code == 2 and f"--mdp {tmp_path}: a folder, not a file" in capsys.readouterr().err
     np.savez(tmp_path / "d.npz", states=np.array([0, 99]), actions=np.array([0, 0]))
     code = main(
         [

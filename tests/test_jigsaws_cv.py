@@ -441,6 +441,12 @@ def test_a_scheme_that_cannot_run_says_why():
     assert m["schemes_not_run"]["UserOut"].endswith("the experts here are in 1 user: D")
 
 
+def test_a_task_without_an_expert_names_the_meta_file_its_skills_come_from():
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BC")
+    with pytest.raises(ValueError, match=r"no usable trial has skill E in meta_file_Suturing\.txt"):
+        jig.run_task("Suturing", trials, _cfg(epochs=1))
+
+
 def test_the_physics_residuals_held_out_supertrial_is_scored_by_a_model_that_never_saw_it(
     trials, monkeypatch
 ):

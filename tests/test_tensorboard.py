@@ -41,3 +41,14 @@ def test_rl_logs_the_q_error_and_level(tmp_path):
     argv += ["--optimizer", "adam"]  # the annealed level (gn's is the hard max throughout)
     assert main([*argv, "--out", str(tmp_path / "run"), "--tensorboard", str(logs)]) == 0
     assert {"loss", "q_error", "k"} <= set(_scalars(logs))
+
+
+def test_a_log_dir_that_is_a_file_is_refused_naming_the_flag(tmp_path, capsys):
+    taken = tmp_path / "taken"
+    taken.write_text("the user's file\n")
+    argv = ["grid", *GRID.split(), "--steps", "5", "--quiet", "--out", str(tmp_path / "run")]
+    for log_dir, message in ((taken, "not a folder"), (taken / "sub", "Not a directory")):
+        assert main([*argv, "--tensorboard", str(log_dir)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"--tensorboard {log_dir}: {message}" in err, err
+    assert taken.read_text() == "the user's file\n"

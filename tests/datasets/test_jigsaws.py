@@ -193,6 +193,10 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
         t.good("Knot_Tying_C001")
         t.entry("Knot_Tying_C001")
         t.transcription("Knot_Tying_C001", "1 4 G1\n5 6 G16\n")
+    elif problem == "transcription-folder":  # where the file would be: named, not taken as none
+        t.good("Knot_Tying_C001")
+        t.entry("Knot_Tying_C001")
+        (t.tr_dir / "Knot_Tying_C001.txt").mkdir()
     elif problem == "huge":  # finite, but its square overflows: a corrupt file
         t.kin("Knot_Tying_C001", _one_field(6, row=4, column=38, value="1e300"))
         t.entry("Knot_Tying_C001")
@@ -227,6 +231,7 @@ def _one_field(n_rows: int, row: int, column: int, value: str) -> str:
         ("bad-transcription", "Knot_Tying_C001.txt line 2: segment 3-6 overlaps", 1),
         ("unknown-gesture", "Knot_Tying_C001.txt line 2: gesture 'G16' is not one of G1-G15", 1),
         ("non-ascii-number", "Knot_Tying_C001.txt line 5: non-numeric value '1_000'", 1),
+        ("transcription-folder", "transcriptions/Knot_Tying_C001.txt: not a file", 1),
         ("huge", "Knot_Tying_C001.txt line 5: value '1e300' in column 39 is past 1e+06", 1),
         ("grs", "meta_file_Knot_Tying.txt line 2: GRS '999' is outside its scale (6 to 30)", 2),
         (
@@ -248,7 +253,7 @@ def test_strict_mode_raises_naming_file_and_line(
     data, messages = _load(root, tasks=TASK)
     assert len(data.skipped) == n_skipped and len(messages) == n_skipped
     assert message in messages[0]
-    loads = problem in ("bad-transcription", "unknown-gesture")  # unlabelled
+    loads = problem in ("bad-transcription", "unknown-gesture", "transcription-folder")
     expected = ["Knot_Tying_B001"] + (["Knot_Tying_C001"] if loads else [])
     assert list(data.names) == expected
 
@@ -260,6 +265,13 @@ def test_missing_root_or_task_folder(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=re.escape(str(root / "Needle_Passing"))):
         load_jigsaws(root)  # "all" needs every task folder
     assert len(load_jigsaws(root, tasks=TASK, strict=True)) == 0
+    meta = root / TASK / f"meta_file_{TASK}.txt"
+    meta.unlink()
+    with pytest.raises(FileNotFoundError, match=f"meta file not found: {re.escape(str(meta))}"):
+        load_jigsaws(root, tasks=TASK)
+    meta.mkdir()
+    with pytest.raises(FileNotFoundError, match=f"meta file is not a file: {re.escape(str(meta))}"):
+        load_jigsaws(root, tasks=TASK)
     with pytest.raises(ValueError, match="task"):
         load_jigsaws(root, tasks="Juggling")
 

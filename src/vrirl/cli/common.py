@@ -194,7 +194,12 @@ class TensorBoard:
             raise CliError(
                 '--tensorboard: needs the tensorboard package: pip install "vrirl[tensorboard]"'
             ) from None
-        self.writer = SummaryWriter(str(log_dir))
+        if log_dir.exists() and not log_dir.is_dir():
+            raise CliError(f"--tensorboard {log_dir}: not a folder")
+        try:
+            self.writer = SummaryWriter(str(log_dir))
+        except OSError as exc:  # a folder it cannot make (no permission, a file on the way)
+            raise CliError(f"--tensorboard {log_dir}: {exc.strerror or exc}") from None
 
     def log(self, row: dict[str, Any], prefix: str = "", step: int | None = None) -> None:
         """Write ``row``'s numbers at ``step`` (default ``row["step"]``)."""

@@ -90,6 +90,7 @@ __all__ = [
     "folds",
     "folds_from_names",
     "load_jigsaws",
+    "meta_file",
     "parse_trial_name",
     "write_jigsaws",
 ]
@@ -572,6 +573,11 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
     return labels
 
 
+def meta_file(task: str) -> str:
+    """The name of ``task``'s meta file (trial, skill, GRS and its items), in its folder."""
+    return f"meta_file_{task}.txt"
+
+
 def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
     task_dir = root / task
     if not task_dir.is_dir():
@@ -579,9 +585,10 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
     kin_dir = task_dir / "kinematics" / "AllGestures"
     if not kin_dir.is_dir():
         raise FileNotFoundError(f"JIGSAWS kinematics folder not found: {kin_dir}")
-    meta_path = task_dir / f"meta_file_{task}.txt"
+    meta_path = task_dir / meta_file(task)
     if not meta_path.is_file():
-        raise FileNotFoundError(f"JIGSAWS meta file not found: {meta_path}")
+        what = "is not a file" if meta_path.exists() else "not found"
+        raise FileNotFoundError(f"JIGSAWS meta file {what}: {meta_path}")
 
     meta, bad_meta = _read_meta(meta_path, task, report)
     trials: list[Trial] = []
@@ -625,6 +632,8 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
                 transcribed = True
             except _Problem as p:
                 report(t_path, p.line, p.reason, "trial loaded with every frame unlabelled")
+        elif t_path.exists():  # a folder where the file would be: named, not taken as none
+            report(t_path, None, "not a file", "trial loaded with every frame unlabelled")
         trials.append(
             Trial(
                 name=name,
@@ -828,7 +837,7 @@ def _write_task(root: Path, task: str, group: list[Trial], experimental_setup: b
         # Tab runs with empty fields between them, like the distributed meta files.
         items = "\t".join(_fmt_score(x) for x in t.grs_items)
         meta_lines.append(f"{t.name}\t\t{t.skill}\t\t{_fmt_score(t.grs)}\t\t\t{items}\n")
-    atomic_write_text(task_dir / f"meta_file_{task}.txt", "".join(meta_lines) + "\n")
+    atomic_write_text(task_dir / meta_file(task), "".join(meta_lines) + "\n")
     if experimental_setup:
         _write_setup(root / "Experimental_setup" / task, group)
 

@@ -148,7 +148,7 @@ def _load_npz(path: Path | None, keys: tuple[str, ...], name: str) -> dict[str, 
     if path is None:
         raise InputError(name, None, f"{name}: no file given")
     if not path.is_file():
-        raise InputError(name, path, "no such file")
+        raise InputError(name, path, "a folder, not a file" if path.is_dir() else "no such file")
     # The file is opened here, not by np.load: np.load leaves its own handle open when
     # the zip archive turns out to be corrupt.
     try:

@@ -87,7 +87,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial
+from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial, meta_file
 from vrirl.experiments import fold_cache
 from vrirl.experiments.jigsaws_config import USER_OUT_SCORERS, VOCABULARIES, JigsawsConfig
 from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
@@ -585,7 +585,10 @@ def run_task(
         ]
         trials = [t for t in trials if t.transcribed]
     if not any(t.skill == "E" for t in trials):
-        raise ValueError(f"{task}: no expert trials to learn from")
+        raise ValueError(
+            f"{task}: no expert trials to learn from (no usable trial has skill E in "
+            f"{meta_file(task)})"
+        )
     step = {"done": done}
 
     def report(desc: str, **kw: Any) -> None:
