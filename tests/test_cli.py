@@ -151,6 +151,26 @@ def test_fit_on_user_files(tmp_path):
     assert {"nll", "pearson", "evd", "steps"} <= set(metrics)
 
 
+def test_a_report_into_a_reused_folder_leaves_no_file_of_the_earlier_report(tmp_path):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    out = tmp_path / "fit"
+    argv = ["fit", "--demos", str(demo_file), "--steps", "5", "--quiet", "--out", str(out)]
+    assert main([*argv, "--mdp", str(mdp_file)]) == 0
+    listed = json.loads((out / "metrics.json").read_text())["report_files"]
+    assert "reward_scatter.png" in listed and (out / "reward_scatter.png").is_file()
+    (out / "notes.png").write_bytes(b"the user's own")  # in the folder, in no report
+    with np.load(mdp_file) as raw:
+        np.savez(tmp_path / "no_truth.npz", **{k: raw[k] for k in raw if k != "true_reward"})
+    assert main([*argv, "--mdp", str(tmp_path / "no_truth.npz")]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "pearson" not in metrics and "reward_scatter.png" not in metrics["report_files"]
+    assert not (out / "reward_scatter.png").exists()  # the first run's, of another reward
+    assert (out / "notes.png").read_bytes() == b"the user's own"
+    assert sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".npz")) == sorted(
+        ["notes.png", *(n for n in metrics["report_files"] if n != "history.json")]
+    )
+
+
 def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing(tmp_path, capsys):
     # The tests run with warnings as errors: numpy's cast and divide warnings would fail it.
     mdp_file, demo_file = _write_user_files(tmp_path)

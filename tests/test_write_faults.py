@@ -16,7 +16,7 @@ import torch
 
 from vrirl.cli import main
 from vrirl.cli.common import LOCK_NAME, CliError, claim_out, release_out
-from vrirl.report import WriteError, atomic_group, atomic_write_text
+from vrirl.report import WriteError, atomic_group, atomic_remove, atomic_write_text
 
 GRID = [
     "grid",
@@ -159,16 +159,20 @@ def test_a_rename_that_fails_puts_the_group_back(tmp_path):
     atomic_write_text(tmp_path / "a.txt", "old a\n")
     atomic_write_text(tmp_path / "c.txt", "old c\n")
     (tmp_path / "d.txt").mkdir()
+    atomic_write_text(tmp_path / "e.txt", "old e\n")
     with pytest.raises(WriteError) as info, atomic_group():
+        atomic_remove(tmp_path / "e.txt")  # a removal waits for the group's renames
         atomic_write_text(tmp_path / "a.txt", "new a\n")
         atomic_write_text(tmp_path / "b.txt", "new b\n")
         atomic_write_text(tmp_path / "d.txt", "new d\n")
         atomic_write_text(tmp_path / "c.txt", "new c\n")
     assert info.value.path == tmp_path / "d.txt"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt", "e.txt"]
     assert (tmp_path / "a.txt").read_text() == "old a\n"
     assert (tmp_path / "c.txt").read_text() == "old c\n"
     with atomic_group():  # and a group that succeeds leaves no second name behind
+        atomic_remove(tmp_path / "e.txt")
+        assert (tmp_path / "e.txt").is_file()  # until the group ends
         atomic_write_text(tmp_path / "a.txt", "new a\n")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt"]
     assert (tmp_path / "a.txt").read_text() == "new a\n"

@@ -33,6 +33,7 @@ import torch
 __all__ = [
     "WriteError",
     "atomic_group",
+    "atomic_remove",
     "atomic_savefig",
     "atomic_savez",
     "atomic_torch_save",
@@ -47,8 +48,9 @@ _TMP = ".tmp"
 # mkstemp's names for atomic_write's temporaries: "." + the destination's name + "." + 8
 # random characters + _TMP.
 _TMP_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
-# (temporary, destination) pairs of the innermost open atomic_group; None outside one.
-_PENDING: ContextVar[list[tuple[str, Path]] | None] = ContextVar("_PENDING", default=None)
+# (temporary, destination) pairs of the innermost open atomic_group, a None temporary for
+# a destination to remove (atomic_remove); None outside a group.
+_PENDING: ContextVar[list[tuple[str | None, Path]] | None] = ContextVar("_PENDING", default=None)
 
 
 class WriteError(OSError):
@@ -105,6 +107,16 @@ def _unlink(tmp: str | None) -> None:
             pass
 
 
+def atomic_remove(path: str | os.PathLike[str]) -> None:
+    """Remove the file ``path`` if it is there; inside ``atomic_group``, only once every
+    file of the group is in place (a group that fails leaves it, as it leaves the rest)."""
+    pending = _PENDING.get()
+    if pending is None:
+        _unlink(str(path))
+    else:
+        pending.append((None, Path(path)))
+
+
 @contextmanager
 def atomic_group() -> Iterator[None]:
     """Write several files as one: each ``atomic_write`` inside the block writes its
@@ -116,7 +128,7 @@ def atomic_group() -> Iterator[None]:
     if _PENDING.get() is not None:
         yield
         return
-    pending: list[tuple[str, Path]] = []
+    pending: list[tuple[str | None, Path]] = []
     token = _PENDING.set(pending)
     try:
         yield
@@ -129,12 +141,15 @@ def atomic_group() -> Iterator[None]:
     _commit(pending)
 
 
-def _commit(pending: list[tuple[str, Path]]) -> None:
+def _commit(pending: list[tuple[str | None, Path]]) -> None:
     """Rename each temporary over its destination, all or none: each destination's previous
     version is kept (a hard link beside it) until every rename has succeeded; a rename that
-    fails (the destination is a directory, say) puts the earlier ones back."""
+    fails (the destination is a directory, say) puts the earlier ones back. The removals
+    come after every rename has succeeded."""
     done: list[tuple[Path, str | None]] = []
     for i, (tmp, path) in enumerate(pending):
+        if tmp is None:
+            continue  # a removal: below, once the group's files are all in place
         previous = None
         try:
             previous = _keep_previous(path)
@@ -152,6 +167,9 @@ def _commit(pending: list[tuple[str, Path]]) -> None:
         done.append((path, previous))
     for _, kept in done:
         _unlink(kept)
+    for tmp, path in pending:
+        if tmp is None:
+            _unlink(str(path))
 
 
 def _keep_previous(path: Path) -> str | None:

@@ -783,10 +783,23 @@ def write_report(
     as one ``vrirl.report.atomic_group`` (a caller's open group takes them in).
 
     The figures and arrays go first and ``metrics.json`` last, so a report whose metrics
-    exist is complete.
+    exist is complete. ``metrics["report_files"]`` lists the other files this report
+    wrote; those that the folder's previous report listed and this one did not write (a
+    reward scatter of a run that had a true reward) are removed with the group, so the
+    folder holds this report alone.
     """
-    from vrirl.report import atomic_group, atomic_savefig, atomic_savez, atomic_write_json
+    from vrirl.report import (
+        atomic_group,
+        atomic_remove,
+        atomic_savefig,
+        atomic_savez,
+        atomic_write_json,
+    )
 
+    files = ["arrays.npz"] if arrays else []
+    files += [f"{name}.png" for name in figures or {}]
+    files += ["history.json"] if history is not None else []
+    stale = sorted(set(_report_files(out / "metrics.json")) - set(files))
     # One group: a write that fails (a full disk) leaves the whole previous report.
     with atomic_group():
         if arrays:
@@ -795,4 +808,26 @@ def write_report(
             atomic_savefig(out / f"{name}.png", fig)
         if history is not None:
             atomic_write_json(out / "history.json", history)
-        atomic_write_json(out / "metrics.json", metrics)
+        atomic_write_json(out / "metrics.json", {**metrics, "report_files": files})
+        for name in stale:
+            atomic_remove(out / name)
+
+
+def _report_files(metrics_path: Path) -> list[str]:
+    """The files an earlier report in the folder listed as its own: plain names of the
+    files ``write_report`` writes, so that a hand-edited list removes nothing else."""
+    import json
+
+    try:
+        listed = json.loads(metrics_path.read_text(encoding="utf-8")).get("report_files", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    if not isinstance(listed, list):
+        return []
+    return [
+        name
+        for name in listed
+        if isinstance(name, str)
+        and Path(name).name == name
+        and (name.endswith(".png") or name in ("arrays.npz", "history.json"))
+    ]
