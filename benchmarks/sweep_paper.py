@@ -168,6 +168,10 @@ def _probe_table(probes: list[dict[str, Any]]) -> str:
 
 def run(argv: list[str]) -> int:
     """Run what ``argv`` asks for; returns the first non-zero exit status, else 0."""
+    if "-h" in argv or "--help" in argv:
+        # This script's own flags (the docstring), then those it passes to vrirl sweep.
+        print(__doc__.strip() + "\n\nThe options of every vrirl sweep it runs:\n")
+        return main(["sweep", "--help"])
     try:
         figures, argv = _take(argv, "--figure")
         only, argv = _take(argv, "--only")

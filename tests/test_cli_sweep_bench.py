@@ -113,6 +113,13 @@ def test_sweep_paper_script_refuses_unknown_figures(capsys: pytest.CaptureFixtur
     assert script.run(["--figure", "2", "--threads", "0"]) == 2
     _one_line_error(capsys)
     assert script.figure_dir(4, quick=False).name == "sweep-fig4-irl-depth"
+    # --help names the script's own flags, then vrirl sweep's.
+    with pytest.raises(SystemExit) as info:
+        script.run(["--help"])
+    assert info.value.code == 0
+    shown = capsys.readouterr().out
+    assert all(f in shown for f in ("--figure", "--time", "--probe-lr", "--only", "--quick"))
+    assert shown.index("--probe-lr") < shown.index("usage: vrirl sweep")
 
 
 @pytest.mark.parametrize(

@@ -37,6 +37,7 @@ from vrirl.experiments.grid import (
     run_grid,
 )
 from vrirl.fit import IRL_STEPS, RL_GN_STEPS, RL_STEPS
+from vrirl.fit.irl import runs_sharded
 from vrirl.fit.rl import rl_optimizer
 from vrirl.parallel import current
 
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _fit(args: argparse.Namespace, cfg: GridConfig) -> GridRun:
     # fit_rl's own choice: gn in one process, adam on a shard (--chunk-rows, torchrun).
-    sharded = args.chunk_rows is not None or current().world_size > 1
+    sharded = runs_sharded(args.chunk_rows)
     rl_steps = RL_GN_STEPS if rl_optimizer(cfg.optimizer, sharded=sharded) == "gn" else RL_STEPS
     default_steps = IRL_STEPS if cfg.mode == "irl" else rl_steps
     metric = "pearson" if cfg.mode == "irl" else "q_error"

@@ -35,6 +35,7 @@ __all__ = [
     "TabularNLL",
     "fit_irl",
     "resolve_shard",
+    "runs_sharded",
 ]
 
 IRL_OPTIMIZER = "adam"
@@ -230,10 +231,17 @@ def resolve_shard(
     path, else None (the single-process path)."""
     if shard is not None:
         return shard
-    info = current()
-    if info.world_size > 1 or chunk_rows is not None:
+    if runs_sharded(chunk_rows):
+        info = current()
         return TabularShard.split(model.mdp, info.rank, info.world_size)
     return None
+
+
+def runs_sharded(chunk_rows: int | None) -> bool:
+    """Whether a fit given no shard runs on one (``resolve_shard``): under a process group
+    of several ranks, or where ``chunk_rows`` asks for the chunked path. The CLI asks it
+    before any model exists, to size a progress bar by the optimiser that will run."""
+    return current().world_size > 1 or chunk_rows is not None
 
 
 def _refuse_tabular_only(**given: bool) -> None:
