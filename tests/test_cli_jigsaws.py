@@ -250,9 +250,10 @@ def test_a_run_that_fails_before_its_first_fold_leaves_the_folder_as_it_was(root
     assert not fresh.exists() or _tree(fresh) == {}  # nothing of the failed run is left
 
 
-def _one_line_error(capsys) -> bool:
+def _one_line_error(capsys, command: str = "evaluate") -> bool:
+    # Errors of the data and of the arguments alike start with the whole command.
     err = capsys.readouterr().err.strip().splitlines()
-    return len(err) == 1 and "error" in err[0]
+    return len(err) == 1 and err[0].startswith(f"vrirl jigsaws {command}: error: ")
 
 
 def test_user_errors_exit_2(tmp_path, capsys):
@@ -261,7 +262,7 @@ def test_user_errors_exit_2(tmp_path, capsys):
     assert run("evaluate --root {} --task Suturing --quiet", tmp_path) == 2  # no task folder
     assert _one_line_error(capsys)
     assert run("score --model {} --root {} --quiet", tmp_path / "nope", tmp_path) == 2
-    assert _one_line_error(capsys)
+    assert _one_line_error(capsys, "score")
     with pytest.raises(SystemExit) as exc:
         run("evaluate --root {} --task Juggling", tmp_path)
     assert exc.value.code == 2
@@ -317,7 +318,7 @@ def test_ctrl_c_with_workers_stops_at_once_without_a_traceback(root, tmp_path, w
     proc.stderr.close()
     text = "".join(err)
     assert code == 130, text[-2000:]
-    assert "Traceback" not in text and text.rstrip().endswith("vrirl jigsaws: interrupted")
+    assert "Traceback" not in text and text.rstrip().endswith("vrirl jigsaws evaluate: interrupted")
     assert seconds < 10, seconds  # the fits (about 5 s each here) are not waited out
     # The workers (and the resource tracker, which follows its parent) end too.
     while time.monotonic() < t0 + 30 and any(_alive(pid) for pid in workers):

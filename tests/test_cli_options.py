@@ -115,6 +115,15 @@ def test_a_bad_value_is_one_line_naming_the_flag(
     assert err.count("\n") == 0 and message in err, err
 
 
+def test_a_message_that_quotes_the_word_does_not_quote_it_twice(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--size", "x"])
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("argument --size: invalid literal for int() with base 10: 'x'"), err
+
+
 def test_unset_fields_default_to_none_and_leave_the_dataclass_default() -> None:
     parser = _parser(unset=("size", "mode"))
     args = parser.parse_args(["--hidden", "4"])

@@ -103,8 +103,8 @@ class Parser(argparse.ArgumentParser):
             if action is not None:
                 given.add(action.dest)
         ns.given_options = given
-        if not hasattr(ns, "parse_saved"):  # a subcommand's parser has set its own
-            ns.parse_saved = self.parse_saved
+        if not hasattr(ns, "parse_saved"):  # the innermost subcommand's parser sets these
+            ns.parse_saved, ns.prog = self.parse_saved, self.prog
         return ns, rest
 
     def parse_saved(self, dest: str, value: Any) -> Any:
@@ -356,7 +356,7 @@ def refuse_other_mode(
 # what it computes.
 _RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in fields(group)}
 _RESUME_FREE.add(option_dest(config.Run, "device"))
-BOOKKEEPING = frozenset({"run", "given_options", "parse_saved"})
+BOOKKEEPING = frozenset({"run", "given_options", "parse_saved", "prog"})
 """Namespace entries that are the parser's bookkeeping, not options."""
 _NOT_OPTIONS = BOOKKEEPING | {"out_name", "command"}
 
@@ -760,7 +760,7 @@ def run_command(args: argparse.Namespace) -> int:
             raise
         return _fail(args, f"{exc.filename}: {exc.strerror or exc}")
     except KeyboardInterrupt:
-        sys.stderr.write(f"vrirl {args.command}: interrupted\n")
+        sys.stderr.write(f"{_prog(args)}: interrupted\n")
         return 130
     finally:
         release_out()
@@ -768,8 +768,14 @@ def run_command(args: argparse.Namespace) -> int:
 
 def _fail(args: argparse.Namespace, message: str) -> int:
     line = " ".join(message.split())  # one line, whatever the message holds
-    sys.stderr.write(f"vrirl {args.command}: error: {line}\n")
+    sys.stderr.write(f"{_prog(args)}: error: {line}\n")
     return 2
+
+
+def _prog(args: argparse.Namespace) -> str:
+    """The command as its parser's own errors name it (``vrirl jigsaws evaluate``), so that
+    every error of one command starts alike."""
+    return getattr(args, "prog", None) or f"vrirl {args.command}"
 
 
 def write_report(

@@ -52,7 +52,9 @@ def argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
         try:
             return parse(text)
         except (ValueError, TypeError) as exc:
-            raise argparse.ArgumentTypeError(f"{exc}, got {text!r}") from None
+            message = str(exc)  # int()'s and float()'s own messages already quote the word
+            got = "" if repr(text) in message else f", got {text!r}"
+            raise argparse.ArgumentTypeError(f"{message}{got}") from None
 
     typed.__name__ = getattr(parse, "__name__", "value")
     return typed
