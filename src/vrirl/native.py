@@ -63,7 +63,16 @@ def build() -> tuple[Any | None, str]:
         module = cpp_extension.load_inline(
             name=f"vrirl_online_nll_{_cpu_tag()}",
             cpp_sources=SOURCE.read_text(),
-            extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512"],
+            # -fno-trapping-math, as torch's own build: without it the compiler keeps the
+            # comparisons of tanh's clamp as branches (an ordered compare may raise an FP
+            # exception), and a loop of tanh does not vectorise where no AVX-512 path is
+            # written by hand (AVX2: the share's tanh ran one float at a time).
+            extra_cflags=[
+                "-O3",
+                "-march=native",
+                "-mprefer-vector-width=512",
+                "-fno-trapping-math",
+            ],
             verbose=False,
         )
     except Exception as exc:  # a missing compiler, ninja, headers: fall back, say why

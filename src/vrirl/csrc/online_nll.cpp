@@ -85,6 +85,9 @@ inline void add_tanh_row(const float* x, const float* y, float* out, int64_t w) 
     _mm512_mask_storeu_ps(out + j, k, tanh16(v));
   }
 #else
+  // ivdep: called in place (out == x), which defeats the compiler's overlap check, and an
+  // element-wise pass has no dependence between iterations; so it vectorises (AVX2).
+#pragma GCC ivdep
   for (int64_t j = 0; j < w; ++j) out[j] = tanh_f(x[j] + y[j]);
 #endif
 }
@@ -105,11 +108,17 @@ inline void offset_tanh_row(const float* a, const float* u, int64_t stride, cons
     _mm512_mask_storeu_ps(out + j, k, tanh16(acc));
   }
 #else
-  for (int64_t j = 0; j < w; ++j) {
-    float z = a[j];
-    for (int64_t r = 0; r < m; ++r) z += u[r * stride] * w1u[r * w + j];
-    out[j] = tanh_f(z);
+  // The sum a row of w1u at a time, then tanh over the row: unit-stride passes that
+  // vectorise, where a sum over r inside the loop over j did not.
+  for (int64_t j = 0; j < w; ++j) out[j] = a[j];
+  for (int64_t r = 0; r < m; ++r) {
+    const float ur = u[r * stride];
+    const float* row = w1u + r * w;
+#pragma GCC ivdep
+    for (int64_t j = 0; j < w; ++j) out[j] += ur * row[j];
   }
+#pragma GCC ivdep
+  for (int64_t j = 0; j < w; ++j) out[j] = tanh_f(out[j]);
 #endif
 }
 
