@@ -212,6 +212,20 @@ def test_a_run_refused_for_its_options_leaves_the_folders_run_resumable(tmp_path
     assert main(["grid", f"--resume={out}", "--quiet"]) == 0
 
 
+def test_a_run_resumes_with_an_option_whose_value_is_of_another_kind_than_its_default(
+    tmp_path, capsys
+):
+    # --model-alpha defaults to the word 'auto' and takes a number too: the saved 2.5 is
+    # read back through the flag's parser, not refused for not being a string.
+    out = tmp_path / "run"
+    small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
+    argv = [*small, "--learn-model", "--model-alpha=2.5", f"--out={out}", "--checkpoint-every=5"]
+    assert main(argv) == 0
+    assert json.loads((out / "config.json").read_text())["options"]["model_alpha"] == 2.5
+    capsys.readouterr()
+    assert main(["grid", f"--resume={out}", "--quiet"]) == 0, capsys.readouterr().err
+
+
 def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
     out = tmp_path / "run"
     small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
@@ -220,8 +234,11 @@ def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
     saved = json.loads((out / "config.json").read_text())
     for edit, message in (
         ({"options": [1]}, "config.json is unreadable (options: expected an object"),
-        ({"options": {**saved["options"], "hidden": "abc"}}, "gives --hidden 'abc', not a"),
-        ({"options": {**saved["options"], "size": "x"}}, "gives --size 'x', not a value"),
+        ({"options": {**saved["options"], "hidden": "abc"}}, "json: --hidden: invalid literal"),
+        ({"options": {**saved["options"], "size": "x"}}, "json: --size: invalid literal"),
+        ({"options": {**saved["options"], "size": True}}, "json: --size: expected a value, got"),
+        ({"options": {**saved["options"], "steps": False}}, "--steps: expected a value, got"),
+        ({"options": {**saved["options"], "learn_model": 1}}, "--learn-model: expected true or"),
         # Values of the right kind are held to the checks a typed value meets.
         ({"options": {**saved["options"], "steps": -3}}, "json: --steps: expected a positive"),
         ({"options": {**saved["options"], "beta": math.nan}}, "json: --beta: expected a finite"),

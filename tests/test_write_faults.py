@@ -174,6 +174,8 @@ def test_a_rename_that_fails_puts_the_group_back(tmp_path):
         atomic_remove(tmp_path / "e.txt")
         assert (tmp_path / "e.txt").is_file()  # until the group ends
         atomic_write_text(tmp_path / "a.txt", "new a\n")
+        atomic_remove(tmp_path / "a.txt")  # the group writes it too: it stays
+        atomic_remove(tmp_path / "d.txt")  # a folder: left, and the group is not failed
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "c.txt", "d.txt"]
     assert (tmp_path / "a.txt").read_text() == "new a\n"
 

@@ -109,7 +109,9 @@ def _unlink(tmp: str | None) -> None:
 
 def atomic_remove(path: str | os.PathLike[str]) -> None:
     """Remove the file ``path`` if it is there; inside ``atomic_group``, only once every
-    file of the group is in place (a group that fails leaves it, as it leaves the rest)."""
+    file of the group is in place (a group that fails leaves it, as it leaves the rest),
+    and not where the group writes ``path`` itself. A removal that fails once the group is
+    in place (a folder by that name) leaves the file, and raises nothing."""
     pending = _PENDING.get()
     if pending is None:
         _unlink(str(path))
@@ -167,9 +169,14 @@ def _commit(pending: list[tuple[str | None, Path]]) -> None:
         done.append((path, previous))
     for _, kept in done:
         _unlink(kept)
+    written = {path for path, _ in done}
     for tmp, path in pending:
-        if tmp is None:
-            _unlink(str(path))
+        if tmp is None and path not in written:  # a file the group wrote anew stays
+            try:
+                if path.is_file() or path.is_symlink():
+                    os.unlink(path)
+            except OSError:
+                pass  # the group is in place; a file left over is no reason to fail it
 
 
 def _keep_previous(path: Path) -> str | None:

@@ -8,6 +8,7 @@ import atexit
 import contextlib
 import errno
 import fcntl
+import json
 import math
 import os
 import sys
@@ -107,19 +108,32 @@ class Parser(argparse.ArgumentParser):
             ns.parse_saved, ns.prog = self.parse_saved, self.prog
         return ns, rest
 
-    def parse_saved(self, dest: str, value: Any) -> Any:
+    def parse_saved(self, dest: str, value: Any, current: Any) -> Any:
         """``value`` for ``dest`` as read from a saved run's ``config.json``, checked as if
-        typed on this command line: through its flag's parser and choices, so that a
-        hand-edited file is held to the checks a typed value meets. Raises ``ValueError``
-        with the parser's message."""
+        typed on this command line: a flag's word through its parser and choices, a
+        switch's as true or false, so that a hand-edited file is held to the checks a
+        typed value meets (``current``: the parser's value, for a destination no flag
+        has). Raises ``ValueError`` saying what is wrong."""
         action = next((a for a in self._actions if a.dest == dest), None)
-        if action is None or value is None or isinstance(value, bool):
-            return value  # not a typed flag's value (store_true flags are kind-checked)
+        if action is None:
+            if not _same_kind(current, value):
+                raise ValueError(f"{value!r} is not a value of its kind ({type(current).__name__})")
+            return value
+        if action.nargs == 0:  # a switch (store_true): true or false, nothing else
+            if not isinstance(value, bool):
+                raise ValueError(f"expected true or false, got {value!r}")
+            return value
+        if value is None:
+            return value  # not given: the default, or a preset's
+        if isinstance(value, bool):  # JSON's true/false is no word a flag takes
+            raise ValueError(f"expected a value, got {json.dumps(value)}")
         if callable(action.type):
             try:
                 value = action.type(_typed(value))
             except (argparse.ArgumentTypeError, ValueError, TypeError) as exc:
                 raise ValueError(str(exc)) from None
+        elif not isinstance(value, str):  # a flag without a parser takes the word itself
+            raise ValueError(f"expected a word, got {value!r}")
         if action.choices is not None and value not in action.choices:
             shown = ", ".join(repr(c) for c in action.choices)
             raise ValueError(f"invalid choice {value!r} (choose from {shown})")
@@ -472,13 +486,8 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
         elif dest in saved.get("paths", ()) and isinstance(value, str):
             value = Path(value)
         flag = "--" + dest.replace("_", "-")
-        if not _same_kind(current, value):  # a hand-edited file: refused, not run
-            raise CliError(
-                f"--resume {out}: {config_path.name} gives {flag} {value!r}, not a value "
-                f"of its kind ({type(current).__name__})"
-            )
-        try:
-            value = args.parse_saved(dest, value) if hasattr(args, "parse_saved") else value
+        try:  # a hand-edited file: refused, not run
+            value = args.parse_saved(dest, value, current)
         except ValueError as exc:
             raise CliError(f"--resume {out}: {config_path.name}: {flag}: {exc}") from None
         setattr(args, dest, value)

@@ -254,13 +254,14 @@ def run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _surgical_config(args: argparse.Namespace) -> SurgicalConfig:
-    """The ``SurgicalConfig`` that the command line describes: its flags given, else
-    ``--synthetic``'s reduced problem where it has a value, else the dataclass's defaults."""
+def _surgical_config(args: argparse.Namespace, device: str) -> SurgicalConfig:
+    """The ``SurgicalConfig`` that the command line describes, on ``device``: its flags
+    given, else ``--synthetic``'s reduced problem where it has a value, else the
+    dataclass's defaults."""
     preset = _SYNTHETIC if args.synthetic else {}
     try:
         return SurgicalConfig(
-            **(preset | option_values(SurgicalConfig, args)), seed=args.seed, device=args.device
+            **(preset | option_values(SurgicalConfig, args)), seed=args.seed, device=device
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -281,12 +282,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
     with Session(args) as session:
         # Every rank runs the whole evaluation (each fit is data-parallel over the ranks);
         # only rank 0 writes and prints, the others are quiet.
-        if session.info.active:  # each rank on its own GPU ("auto" stays as given on one)
-            args.device = session.device
-        return _run_evaluate(args, session.main, t0)
+        # Each rank on its own GPU ("auto" stays as given on one). Not written into args:
+        # the saved run keeps the device as typed, which a resumed run reads back.
+        device = session.device if session.info.active else args.device
+        return _run_evaluate(args, session.main, t0, device)
 
 
-def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
+def _run_evaluate(args: argparse.Namespace, main: bool, t0: float, device: str) -> int:
 
     out = default_out(args)
     if main:
@@ -296,7 +298,7 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float) -> int:
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
     if args.scale is not None and not args.synthetic:
         raise CliError("--scale: only meaningful with --synthetic")
-    cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args))
+    cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args, device))
     tasks = list(TASKS) if args.task == "all" else [args.task]
     if args.synthetic:
         from vrirl.datasets.synthetic import write_synthetic_jigsaws

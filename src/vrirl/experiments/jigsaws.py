@@ -585,9 +585,10 @@ def run_task(
         ]
         trials = [t for t in trials if t.transcribed]
     if not any(t.skill == "E" for t in trials):
+        why = "; per-gesture rewards use only transcribed trials" if per_gesture else ""
         raise ValueError(
             f"{task}: no expert trials to learn from (no usable trial has skill E in "
-            f"{meta_file(task)})"
+            f"{meta_file(task)}{why})"
         )
     step = {"done": done}
 
