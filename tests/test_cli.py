@@ -171,6 +171,27 @@ def test_a_report_into_a_reused_folder_leaves_no_file_of_the_earlier_report(tmp_
     )
 
 
+def test_demonstrations_with_moves_the_mdp_cannot_make_are_fit_with_one_warning(tmp_path, capsys):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    argv = ["fit", "--mdp", str(mdp_file), "--steps", "3", "--quiet"]
+    assert main([*argv, "--demos", str(demo_file), "--out", str(tmp_path / "a")]) == 0
+    assert "warning" not in capsys.readouterr().err  # sampled from the MDP: every move fits
+    moves = json.loads((tmp_path / "a" / "metrics.json").read_text())["demo_moves"]
+    assert moves == {"checked": 300 * 5, "zero_probability": 0, "first": None}
+    with np.load(demo_file) as raw:
+        demos = dict(raw)
+    s = demos["states"]  # [300, 6] on a 5 x 5 grid: a move goes to a neighbouring cell
+    s[3, 2] = (s[3, 1] + 12) % 25  # two rows and two columns away: from it and to it
+    np.savez(tmp_path / "far.npz", **demos)
+    assert main([*argv, "--demos", str(tmp_path / "far.npz"), "--out", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vrirl fit: warning: --demos ")
+    assert "2 of 1500 moves have probability 0" in err[0]
+    assert f"trajectory 3, step 1: state {s[3, 1]}, action {demos['actions'][3, 1]}" in err[0]
+    moves = json.loads((tmp_path / "b" / "metrics.json").read_text())["demo_moves"]
+    assert moves["zero_probability"] == 2 and moves["first"]["next_state"] == int(s[3, 2])
+
+
 def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing(tmp_path, capsys):
     # The tests run with warnings as errors: numpy's cast and divide warnings would fail it.
     mdp_file, demo_file = _write_user_files(tmp_path)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vrirl import VRModel, fit_irl
-from vrirl.demos import PAD, as_pairs, holdout_mask, split_holdout
+from vrirl.demos import PAD, as_pairs, demo_moves, holdout_mask, split_holdout
 from vrirl.envs import ObjectGrid
 
 STATES = [np.array([0, 1, 2, 3]), np.array([4, 5]), np.array([6]), np.array([7, 8, 9])]
@@ -145,3 +145,23 @@ def test_holdout_mask_is_the_draw_over_sorted_unique_ids(group):
         n_hold = min(max(round(0.3 * len(ids)), 1), len(ids) - 1)
         held = ids[np.random.default_rng(seed).choice(len(ids), size=n_hold, replace=False)]
         assert torch.equal(holdout_mask(group, 0.3, seed), torch.isin(group, held))
+
+
+def test_demo_moves_are_the_consecutive_entries_of_each_trajectory():
+    # Lists of any lengths: L + 1 states give L moves, L states L - 1.
+    moves = demo_moves([[0, 1, 2], [5, 6]], [[7, 8], [9, 4]])
+    assert moves.states.tolist() == [0, 1, 5] and moves.next_states.tolist() == [1, 2, 6]
+    assert moves.actions.tolist() == [7, 8, 9] and moves.trajectory.tolist() == [0, 0, 1]
+    assert moves.step.tolist() == [0, 1, 0]
+    # [n, L + 1] arrays with padding: a row's moves end where its padding begins.
+    s = np.array([[0, 1, 2], [3, 4, PAD]])
+    a = np.array([[5, 6], [7, PAD]])
+    moves = demo_moves(s, a)
+    assert list(zip(moves.states, moves.actions, moves.next_states, strict=True)) == [
+        (0, 5, 1),
+        (1, 6, 2),
+        (3, 7, 4),
+    ]
+    # [n, L] arrays: the pair after a pair is its move; flat pairs show none.
+    assert demo_moves(s[:, :2], a).next_states.tolist() == [1, 4]
+    assert len(demo_moves(np.array([0, 1, 2]), np.array([0, 0, 0])).states) == 0

@@ -120,3 +120,12 @@ def test_zero_probability_padding_may_point_outside_modelled_states():
     probs = np.array([[[1.0, 0.0]], [[1.0, 0.0]]])
     mdp = TabularMDP(succ, probs, np.zeros((3, 1)), 0.9)
     assert mdp.is_full
+
+
+def test_probability_of_a_move_sums_the_slots_of_its_successor():
+    # _parts by hand: P(1 | 0, 1) fills two slots (1.0 and 0.0), P(0 | 1, 0) is 0.75.
+    succ, probs, feats = _parts()
+    succ[0, 0] = [1, 1]  # two slots of one successor: 0.5 + 0.5
+    mdp = TabularMDP(succ, probs, feats, 0.9)
+    p = mdp.probability([0, 0, 0, 1, 1, 1], [0, 0, 1, 0, 0, 1], [1, 0, 1, 0, 1, 1])
+    torch.testing.assert_close(p, torch.tensor([1.0, 0.0, 1.0, 0.75, 0.25, 0.0]))

@@ -8,7 +8,16 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["PAD", "DemoPairs", "as_pairs", "holdout_mask", "pair_counts", "split_holdout"]
+__all__ = [
+    "PAD",
+    "DemoMoves",
+    "DemoPairs",
+    "as_pairs",
+    "demo_moves",
+    "holdout_mask",
+    "pair_counts",
+    "split_holdout",
+]
 
 
 @dataclass(frozen=True)
@@ -117,6 +126,15 @@ def _is_trajectory_list(x: Any) -> bool:
     )
 
 
+def _per_trajectory(states: Any, actions: Any) -> bool:
+    """Whether ``states`` is a list of per-trajectory arrays; but equal-length lists beside
+    an array are an array written as lists (the same pairs either way)."""
+    rectangular = _is_trajectory_list(states) and len({len(t) for t in states}) == 1
+    return _is_trajectory_list(states) and not (
+        rectangular and not isinstance(actions, list | tuple)
+    )
+
+
 def _from_trajectory_list(states: Any, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
     length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``."""
@@ -203,10 +221,7 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             raise ValueError("states: no demonstrated pairs")
         _check_range(states.states, states.actions, n_states, n_actions)
         return states
-    # A list of per-trajectory arrays; but equal-length lists beside an array are an
-    # array written as lists (the same pairs either way).
-    rectangular = _is_trajectory_list(states) and len({len(t) for t in states}) == 1
-    if _is_trajectory_list(states) and not (rectangular and not isinstance(actions, list | tuple)):
+    if _per_trajectory(states, actions):
         s, a, group = _from_trajectory_list(states, actions)
     else:
         s = _int_array(states, "states")
@@ -316,3 +331,47 @@ def pair_counts(
     if 2 * visited.numel() > n_states:
         return None, counts
     return visited, counts.index_select(0, visited)
+
+
+@dataclass(frozen=True)
+class DemoMoves:
+    """Demonstrated moves ``states [T] --actions [T]--> next_states [T]``, each at step
+    ``step [T]`` of trajectory ``trajectory [T]`` (int64 numpy arrays)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    trajectory: np.ndarray
+    step: np.ndarray
+
+
+def demo_moves(states: Any, actions: Any) -> DemoMoves:
+    """The moves the demonstrations show, where they say what followed a pair: the
+    consecutive entries of a per-trajectory list or of an ``[n, L]`` or ``[n, L+1]``
+    array (``-1`` padding ends a row). Flat ``[M]`` pairs and ``DemoPairs`` show none.
+    Takes what ``as_pairs`` accepts (call that first: this checks nothing)."""
+    rows: list[tuple[np.ndarray, np.ndarray]] = []
+    if isinstance(states, DemoPairs):
+        pass
+    elif _per_trajectory(states, actions):
+        rows = [
+            (np.asarray(s_i, np.int64), np.asarray(a_i, np.int64))
+            for s_i, a_i in zip(states, actions, strict=True)
+        ]
+    else:
+        s, a = np.asarray(states, np.int64), np.asarray(actions, np.int64)
+        if s.ndim == 2:
+            rows = list(zip(s, a, strict=True))
+    parts: list[tuple[np.ndarray, ...]] = []
+    for i, (s_i, a_i) in enumerate(rows):
+        n = min(len(a_i), len(s_i) - 1)  # the pairs with a state after them
+        cur, act, nxt = s_i[:n], a_i[:n], s_i[1 : n + 1]
+        steps = np.arange(n)
+        keep = (cur != PAD) & (act != PAD) & (nxt != PAD)
+        parts.append((cur[keep], act[keep], nxt[keep], np.full(int(keep.sum()), i), steps[keep]))
+    if not parts:
+        empty = np.zeros(0, np.int64)
+        return DemoMoves(empty, empty, empty, empty, empty)
+    return DemoMoves(
+        *(np.concatenate(column).astype(np.int64) for column in zip(*parts, strict=True))
+    )

@@ -405,6 +405,17 @@ class TabularMDP:
         dense.scatter_add_(-1, self.successors.cpu(), self.probs.cpu().double())
         return dense
 
+    def probability(self, states: Any, actions: Any, next_states: Any) -> torch.Tensor:
+        """``P(s' | s, a)`` of each move: int ``states``, ``actions``, ``next_states [T]``
+        -> float32 ``[T]``, the sum of ``probs[s, a, k]`` over the slots ``k`` whose
+        successor is ``s'`` (a successor may fill several slots)."""
+        s, a, s_next = (
+            torch.as_tensor(x, dtype=torch.int64, device=self.device)
+            for x in (states, actions, next_states)
+        )
+        hit = self.successors[s, a] == s_next[:, None]
+        return (self.probs[s, a] * hit).sum(-1)
+
     def arrays(self) -> dict[str, Any]:
         """The constructor's arguments as CPU tensors and a float (``terminal`` only when
         the model has a mask): ``TabularMDP(**mdp.arrays())`` rebuilds it."""

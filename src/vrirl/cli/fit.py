@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
             problem = load_problem(cfg)
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
+        if session.main:
+            _warn_of_moves(args, problem.moves)
         out = default_out(args)
         if session.main:
             check_writable(out)
@@ -95,6 +98,21 @@ def run(args: argparse.Namespace) -> int:
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
     return 0
+
+
+def _warn_of_moves(args: argparse.Namespace, moves: dict[str, Any] | None) -> None:
+    """One line on stderr where the demonstrations show moves the MDP cannot make: the fit
+    goes on (it reads only the pairs), but such files are seldom of one system."""
+    if not moves or not moves["zero_probability"]:
+        return
+    m, source = moves["first"], args.gym or args.mdp
+    sys.stderr.write(
+        f"vrirl fit: warning: {flag(FitConfig, 'demos')} {args.demos}: "
+        f"{moves['zero_probability']} of {moves['checked']} moves have probability 0 under "
+        f"{source} (the first: trajectory {m['trajectory']}, step {m['step']}: state "
+        f"{m['state']}, action {m['action']} -> state {m['next_state']}); the fit reads "
+        "only the (state, action) pairs\n"
+    )
 
 
 def _as_flag(message: str) -> str:

@@ -16,7 +16,7 @@ import torch
 
 from vrirl.checkpoint import CheckpointError
 from vrirl.config import path as path_arg
-from vrirl.demos import as_pairs
+from vrirl.demos import as_pairs, demo_moves
 from vrirl.equations import boltzmann_log_prob
 from vrirl.experiments.config import (
     Network,
@@ -121,6 +121,7 @@ class FitProblem:
     states: Any
     actions: Any
     true_reward: np.ndarray | None = None
+    moves: dict[str, Any] | None = None  # demo_moves_check: the moves the demos show
 
 
 @dataclass
@@ -320,7 +321,32 @@ def load_problem(cfg: FitConfig) -> FitProblem:
         as_pairs(states, actions, mdp.n_states, mdp.n_actions)
     except (ValueError, TypeError) as exc:
         raise InputError("demos", cfg.demos, _first_line(exc)) from None
-    return FitProblem(mdp, states, actions, true_r)
+    return FitProblem(mdp, states, actions, true_r, demo_moves_check(mdp, states, actions))
+
+
+def demo_moves_check(mdp: TabularMDP, states: Any, actions: Any) -> dict[str, Any]:
+    """How many of the moves the demonstrations show (``vrirl.demos.demo_moves``: what
+    followed each pair, where they say) the MDP gives probability 0: ``{"checked": T,
+    "zero_probability": Z, "first": {"trajectory", "step", "state", "action",
+    "next_state"} or None}``. IRL reads only the (s, a) pairs, so such moves change no
+    number; but demonstrations the model cannot produce are seldom of that model."""
+    moves = demo_moves(states, actions)
+    zero = np.zeros(0, bool)
+    if len(moves.states):
+        in_range = (moves.next_states >= 0) & (moves.next_states < mdp.n_rows)
+        p = mdp.probability(moves.states, moves.actions, np.where(in_range, moves.next_states, 0))
+        zero = ~in_range | (p.cpu().numpy() <= 0)
+    first = None
+    if zero.any():
+        i = int(np.flatnonzero(zero)[0])
+        first = {
+            "trajectory": int(moves.trajectory[i]),
+            "step": int(moves.step[i]),
+            "state": int(moves.states[i]),
+            "action": int(moves.actions[i]),
+            "next_state": int(moves.next_states[i]),
+        }
+    return {"checked": len(moves.states), "zero_probability": int(zero.sum()), "first": first}
 
 
 def load_mdp(path: Path | None, name: str = "mdp") -> tuple[TabularMDP, np.ndarray | None]:
@@ -463,6 +489,8 @@ def run_fit(
         "n_actions": mdp.n_actions,
         "config": asdict(cfg),
     }
+    if problem.moves is not None:
+        metrics["demo_moves"] = problem.moves
     arrays: dict[str, Any] = {"r": r, "v": v, "q": q, "policy": logp.exp()}
     if true_r is not None:
         metrics["pearson"] = pearson(r, true_r)
