@@ -254,11 +254,12 @@ def run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _surgical_config(args: argparse.Namespace, device: str) -> SurgicalConfig:
-    """The ``SurgicalConfig`` that the command line describes, on ``device``: its flags
-    given, else ``--synthetic``'s reduced problem where it has a value, else the
-    dataclass's defaults."""
+def _surgical_config(args: argparse.Namespace, device: str | None = None) -> SurgicalConfig:
+    """The ``SurgicalConfig`` that the command line describes, on ``device`` (default
+    ``--device``): its flags given, else ``--synthetic``'s reduced problem where it has a
+    value, else the dataclass's defaults."""
     preset = _SYNTHETIC if args.synthetic else {}
+    device = args.device if device is None else device
     try:
         return SurgicalConfig(
             **(preset | option_values(SurgicalConfig, args)), seed=args.seed, device=device
