@@ -69,8 +69,6 @@ def run(args: argparse.Namespace) -> int:
             problem = load_problem(cfg)
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
-        if session.main:
-            _warn_of_moves(args, problem.moves)
         out = default_out(args)
         if session.main:
             check_writable(out)
@@ -97,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(_as_flag(str(exc))) from None
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
+            _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
     return 0
 
 
