@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import write_grid_files
+from test_fuzz_settings import assert_one_line, run_cli
 from vrirl.cli import main
 
 TINY = [
@@ -111,15 +112,24 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
     ],
 )
 def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
+    # In this process (a fresh interpreter per case costs seconds of imports);
+    # test_a_bad_argument_in_a_real_process_gives_one_line_and_status_2 runs the same path
+    # through the installed entry point.
+    code, err = run_cli(main, ["grid", *args, "--quiet"])
+    assert code == 2
+    assert_one_line(err, fragment)
+    assert "Traceback" not in err
+
+
+def test_a_bad_argument_in_a_real_process_gives_one_line_and_status_2():
     proc = subprocess.run(
-        [sys.executable, "-m", "vrirl.cli", "grid", *args, "--quiet"],
+        [sys.executable, "-m", "vrirl.cli", "grid", "--dims", "0", "--quiet"],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and fragment in lines[0], proc.stderr
+    assert_one_line(proc.stderr, "argument --dims: expected a positive integer, got '0'")
     assert "Traceback" not in proc.stderr
 
 

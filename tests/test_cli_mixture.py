@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
+from test_fuzz_settings import assert_one_line, run_cli
 from vrirl.cli import main
 
 TINY = [
@@ -72,13 +71,9 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
     ],
 )
-def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_path):
-    proc = subprocess.run(
-        [sys.executable, "-m", "vrirl.cli", "grid", *TINY, *args, "--out", str(tmp_path / "x")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and fragment in lines[0], proc.stderr
+def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_path, monkeypatch):
+    # In this process: test_cli.py runs one bad argument through a real one.
+    monkeypatch.chdir(tmp_path)  # a relative path (--tensorboard tb) lands here
+    code, err = run_cli(main, ["grid", *TINY, *args, "--out", str(tmp_path / "x")])
+    assert code == 2
+    assert_one_line(err, fragment)

@@ -288,10 +288,11 @@ def test_features_do_not_depend_on_the_trials_own_label(trials, monkeypatch):
 # least CONTROL, above every null value the band accepts, so that a pipeline that cannot
 # classify fails the control instead of passing the null trivially. On the synthetic data,
 # where skill is goal-directedness alone (matched action frequencies), the small problem
-# here (scale 0.1, 12 actions, 6 epochs; the matched user-out protocol's models are of one
-# operator each, so scale 0.05 at 4 epochs leaves them too weak for a control of 0.45)
-# gives the control 0.68 against a null of 0.13, 0.17, 0.20 and 0.22; at the --synthetic
-# preset the control is 0.80-0.93.
+# here (scale 0.1, 12 actions, 6 epochs of batches of 64 at lr 2e-2; the matched user-out
+# protocol's models are of one operator each, so scale 0.05 at 4 epochs leaves them too
+# weak for a control of 0.45, and so does lr 1e-2 at these batches: 0.40) gives the control
+# 0.58 against a null of 0.12, 0.13, 0.17 and 0.18 (batches of 32 at lr 1e-2, in twice the
+# time: 0.68 against 0.13-0.22); at the --synthetic preset the control is 0.80-0.93.
 CONTROL = 0.45
 NULL_MAX = 0.40
 CHANCE = 1.0 / 3.0
@@ -314,6 +315,9 @@ def test_user_out_accuracy_falls_to_chance_with_labels_permuted_among_users():
     users = sorted({t.subject for t in trials})
     skills = [next(t.skill for t in trials if t.subject == u) for u in users]
     cfg = _cfg(epochs=6, schemes=("UserOut",))
+    cfg = dataclasses.replace(
+        cfg, surgical=dataclasses.replace(cfg.surgical, batch_size=64, lr=2e-2)
+    )
 
     def macro(labels: list[str]) -> float:
         by_user = dict(zip(users, labels, strict=True))
