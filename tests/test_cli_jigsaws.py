@@ -196,10 +196,18 @@ def test_skipped_files_are_reported_and_strict_fails(root, tmp_path, capsys):
     victim = bad / "Suturing" / "kinematics" / "AllGestures" / "Suturing_B001.txt"
     lines = victim.read_text().splitlines()
     victim.write_text("\n".join([*lines[:3], "1.0 2.0"]) + "\n")
+    # A recording the meta file does not list (read before B001): no trial, and no error
+    # even under --strict, as the distributed release's surplus files are.
+    surplus = victim.with_name("Suturing_B000.txt")
+    surplus.write_text("")
     args = "evaluate --root {} --task Suturing --schemes SuperTrialOut --out {} "
     assert run(args + TINY, bad, tmp_path / "out") == 0
-    skipped = json.loads((tmp_path / "out" / "metrics.json").read_text())["skipped"]
-    assert any("Suturing_B001" in s["path"] and "columns" in s["reason"] for s in skipped)
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert any(
+        "Suturing_B001" in s["path"] and "columns" in s["reason"] for s in metrics["skipped"]
+    )
+    assert metrics["unlisted"] == [str(surplus)]
+    assert not any("Suturing_B000" in s["path"] for s in metrics["skipped"])
     capsys.readouterr()
     assert run(args + "--strict " + TINY, bad, tmp_path / "o2") == 2
     err = capsys.readouterr().err.strip().splitlines()

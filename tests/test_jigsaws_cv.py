@@ -26,6 +26,8 @@ import concurrent.futures
 import dataclasses
 import itertools
 import math
+import os
+import pickle
 from collections.abc import Sequence
 from typing import Any
 
@@ -350,6 +352,48 @@ def test_fits_in_worker_processes_equal_the_fits_in_this_one(trials):
         assert {n: r.fit for n, r in cv.test.items()} == {n: r.fit for n, r in other.test.items()}
         for g, rows in cv.train.items():
             assert [r.row for r in rows] == [r.row for r in other.train[g]]
+
+
+def test_the_workers_start_from_a_file_not_from_megabytes_through_their_spawn_pipe(
+    trials, monkeypatch
+):
+    """A spawned worker reads its start-up arguments only after importing torch, and its
+    parent writes them to the pipe in full first: the pool's arguments are a file's path,
+    well under a pipe's buffer, so the parent spawns both workers at once and an interrupt
+    is answered at once (the trials alone pickle to megabytes). The workers fit from that
+    file what this process would (``test_fits_in_worker_processes_equal_the_fits_in_this_one``
+    compares the fits themselves)."""
+    started: list[tuple[Any, ...]] = []
+    loaded: list[int] = []
+
+    class Started(Exception):
+        pass
+
+    class RecordingPool:
+        """Starts one worker here from the arguments a real pool would pickle, fits nothing."""
+
+        def __init__(self, workers, mp_context, initializer, initargs):
+            started.append(initargs)
+            initializer(*initargs)
+            loaded.append(len(jig._WORKER["fits"].by_name))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, spec, names):
+            raise Started  # enough: the start is what is checked
+
+    monkeypatch.setattr(jig, "ProcessPoolExecutor", RecordingPool)
+    monkeypatch.setattr(jig, "_WORKER", {})
+    cfg = dataclasses.replace(_cfg(epochs=1), workers=2)
+    with pytest.raises(Started):
+        jig.run_task("Suturing", trials, cfg)
+    assert len(started) == 1 and loaded == [len(trials)]
+    assert len(pickle.dumps(started[0])) < 4096 < len(pickle.dumps(trials))
+    assert not os.path.exists(started[0][0])  # the file is gone with the pool
 
 
 def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):

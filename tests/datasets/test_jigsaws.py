@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,7 @@ def messy(tmp_path: Path) -> Tree:
     t.meta_line("")  # blank line inside the meta file
     t.kin("Knot_Tying_D001", "")  # empty, but listed in the meta file
     t.entry("Knot_Tying_D001", skill="E", grs=25)
-    t.good("Knot_Tying_E001", seed=3)  # no meta entry
+    t.good("Knot_Tying_E001", seed=3)  # no meta entry: a recording the dataset dropped
     values = _kin_values(6, 4)
     truncated = _kin_text(values[:5]) + "   ".join(f"{x:.6f}" for x in values[5, :40]) + "\n"
     t.kin("Knot_Tying_F001", truncated)
@@ -132,7 +133,6 @@ def test_messy_tree_reports_every_skipped_file_with_its_reason(messy: Tree) -> N
     expected = [
         (meta, 7, "skill must be one of N, I, E, got 'X'"),
         (kin / "Knot_Tying_D001.txt", None, "empty file"),
-        (kin / "Knot_Tying_E001.txt", None, "no entry in meta_file_Knot_Tying.txt"),
         (kin / "Knot_Tying_F001.txt", 6, "expected 76 columns, got 40 (truncated final row)"),
         (kin / "Knot_Tying_G001.txt", 3, "non-numeric value 'abc' in column 17"),
         (kin / "Knot_Tying_H001.txt", None, "its entry in meta_file_Knot_Tying.txt (line 7) is"),
@@ -145,12 +145,13 @@ def test_messy_tree_reports_every_skipped_file_with_its_reason(messy: Tree) -> N
     ]
     got = [(s.path, s.line, s.reason) for s in data.skipped]
     assert len(got) == len(expected)
+    assert data.unlisted == [kin / "Knot_Tying_E001.txt"]  # no meta entry: no trial
     for (path, line, reason), (e_path, e_line, e_reason) in zip(got, expected, strict=True):
         assert (path, line) == (e_path, e_line)
         assert reason.startswith(e_reason)
     # One warning per skipped file, carrying the same text a report would show.
     assert messages == [str(s) for s in data.skipped]
-    assert "Knot_Tying_F001.txt line 6: expected 76 columns, got 40" in messages[3]
+    assert "Knot_Tying_F001.txt line 6: expected 76 columns, got 40" in messages[2]
 
 
 def test_gestures_are_per_frame_from_one_based_inclusive_ranges(messy: Tree) -> None:
@@ -180,8 +181,6 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
     elif problem == "empty":
         t.kin("Knot_Tying_C001", "\n\n")
         t.entry("Knot_Tying_C001")
-    elif problem == "no-meta":
-        t.good("Knot_Tying_C001")
     elif problem == "bad-meta":
         t.good("Knot_Tying_C001")
         t.meta_line("Knot_Tying_C001\t\tI\t20\t\t\t2\t2\t2")
@@ -210,6 +209,35 @@ def _single_problem_tree(root: Path, problem: str) -> Path:
     return t.finish()
 
 
+def test_recordings_the_meta_file_does_not_list_are_no_trials_and_no_error(
+    tmp_path: Path,
+) -> None:
+    """As in the distributed release (40 kinematics files per task, 39, 36 and 28 listed;
+    one surplus file empty): a file the meta file does not list is not read, not warned
+    about and not refused under ``strict``; ``unlisted`` names it."""
+    t = Tree(tmp_path)
+    t.good("Knot_Tying_B001")
+    t.entry("Knot_Tying_B001")
+    t.good("Knot_Tying_C001")  # recorded, then dropped from the meta file
+    t.kin("Knot_Tying_H002", "")  # the release's empty Knot_Tying_H002.txt
+    root = t.finish()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for strict in (False, True):
+            data = load_jigsaws(root, tasks=TASK, strict=strict)
+            assert data.names == ("Knot_Tying_B001",) and data.skipped == []
+            names = ["Knot_Tying_C001.txt", "Knot_Tying_H002.txt"]
+            assert data.unlisted == [t.kin_dir / n for n in names]
+
+
+def test_a_task_named_twice_is_loaded_once(tmp_path: Path) -> None:
+    t = Tree(tmp_path)
+    t.good("Knot_Tying_B001")
+    t.entry("Knot_Tying_B001")
+    data = load_jigsaws(t.finish(), tasks=[TASK, TASK])
+    assert data.names == ("Knot_Tying_B001",)
+
+
 def _one_field(n_rows: int, row: int, column: int, value: str) -> str:
     """A kinematics file of ``n_rows`` rows with field ``[row, column]`` (0-based) ``value``."""
     rows = _kin_text(_kin_values(n_rows, 1)).splitlines()
@@ -225,7 +253,6 @@ def _one_field(n_rows: int, row: int, column: int, value: str) -> str:
         ("truncated", "Knot_Tying_C001.txt line 812: expected 76 columns, got 40", 1),
         ("non-numeric", "Knot_Tying_C001.txt line 4: non-finite value 'nan' in column 76", 1),
         ("empty", "Knot_Tying_C001.txt: empty file", 1),
-        ("no-meta", "Knot_Tying_C001.txt: no entry in meta_file_Knot_Tying.txt", 1),
         # The malformed line, then the kinematics file it leaves without an entry.
         ("bad-meta", "meta_file_Knot_Tying.txt line 2: expected 9 fields", 2),
         ("bad-transcription", "Knot_Tying_C001.txt line 2: segment 3-6 overlaps", 1),

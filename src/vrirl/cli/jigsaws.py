@@ -353,6 +353,7 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float, device: str) 
             )
     rows += [
         ("skipped files", len(run.metrics["skipped"])),
+        ("kinematics files no meta file lists (not trials)", len(run.metrics["unlisted"])),
         ("seconds", run.metrics["total_seconds"]),
         ("report", str(out)),
     ]
@@ -401,6 +402,7 @@ def _write_evaluation(out: Path, run: Any) -> None:
     )
     from vrirl.report import (
         atomic_group,
+        atomic_remove,
         atomic_write,
         atomic_write_json,
         atomic_write_text,
@@ -434,22 +436,22 @@ def _write_evaluation(out: Path, run: Any) -> None:
         atomic_write_text(out / "summary.md", _summary_md(run.metrics))
         atomic_write_text(out / "report.html", render_report(run.metrics, images))
         atomic_write_json(out / "metrics.json", run.metrics)  # last: its report is complete
-    _remove_stale(out, run.tasks, written)
+        # An earlier evaluation's figures that this one did not write (other tasks'; one
+        # this run has no data for) go with the group, once every file above is in place.
+        for task in TASKS:
+            for name, _ in FIGURES:
+                if f"{name}_{task}.png" not in written:
+                    atomic_remove(out / f"{name}_{task}.png")
+    _remove_stale_models(out, run.tasks)
 
 
-def _remove_stale(out: Path, tasks: Any, written: set[str]) -> None:
-    """Remove what an earlier evaluation's report in ``out`` wrote and this one did not
-    (the models and figures of other tasks; a figure this run has no data for), once this
-    report is complete: the folder is then this report alone, and ``vrirl jigsaws score
-    --model out`` reads no other run's model."""
-    from vrirl.experiments.jigsaws_html import FIGURES
-
+def _remove_stale_models(out: Path, tasks: Any) -> None:
+    """Remove the saved models of the tasks an earlier evaluation in ``out`` ran and this
+    one did not, once this report is complete: ``vrirl jigsaws score --model out`` then
+    reads no other run's model."""
     for task in TASKS:
         if task not in tasks:
             shutil.rmtree(out / "models" / task, ignore_errors=True)
-        for name, _ in FIGURES:
-            if f"{name}_{task}.png" not in written:
-                (out / f"{name}_{task}.png").unlink(missing_ok=True)
 
 
 def _summary_md(m: dict[str, Any]) -> str:
@@ -493,6 +495,9 @@ def _summary_md(m: dict[str, Any]) -> str:
     lines += ["## Published kinematics-only skill classification", ""]
     for p in m["published_skill_accuracy"]:
         lines.append(f"- {p['method']}: {p['accuracy']} ({p['note']})")
+    if m.get("unlisted"):
+        lines += ["", "## Kinematics files no meta file lists (not trials)", ""]
+        lines += [f"- {path}" for path in m["unlisted"]]
     if m["skipped"]:
         lines += ["", "## Skipped data files", ""]
         lines += [
@@ -570,12 +575,11 @@ def run_score(args: argparse.Namespace) -> int:
     with Session(args) as session:
         # Scoring has no fit to share out: every rank scores (the same) trials, and only
         # rank 0 writes and prints, so the command behaves the same under torchrun.
-        if session.info.active:
-            args.device = session.device
-        return _run_score(args, session.main, t0)
+        device = session.device if session.info.active else args.device
+        return _run_score(args, session.main, t0, device)
 
 
-def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
+def _run_score(args: argparse.Namespace, main: bool, t0: float, device: str) -> int:
     from vrirl.experiments.jigsaws import score_trials
     from vrirl.report import atomic_write_json, atomic_write_text
     from vrirl.surgical import SurgicalModel
@@ -588,7 +592,7 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
     models = []
     for d in _model_dirs(args.model):
         try:
-            models.append(SurgicalModel.load(d, device=args.device))
+            models.append(SurgicalModel.load(d, device=device))
         except ValueError as exc:
             raise CliError(str(exc)) from None
     if args.task not in (None, "all"):
@@ -598,6 +602,7 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
     rows: list[dict[str, Any]] = []
     metrics: dict[str, Any] = {"tasks": {}, "model": str(args.model), "root": str(args.root)}
     skipped: list[dict[str, Any]] = []
+    unlisted: list[str] = []
     for model in models:
         task = args.task if args.task not in (None, "all") else model.meta.get("task")
         if task is None:
@@ -608,10 +613,12 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float) -> int:
         skipped += [
             {"path": str(s.path), "line": s.line, "reason": s.reason} for s in dataset.skipped
         ]
+        unlisted += [str(path) for path in dataset.unlisted]
         trial_rows, summary = score_trials(model, dataset.by_task(task))
         rows += trial_rows
         metrics["tasks"][task] = summary
     metrics["skipped"] = skipped
+    metrics["unlisted"] = unlisted
     metrics["seconds"] = time.perf_counter() - t0
     if not main:
         return 0

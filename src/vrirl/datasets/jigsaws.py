@@ -40,7 +40,12 @@ columns, got 40``. Nothing is dropped without one of the two.
   magnitude: the whole file is skipped, naming the column.
   A number is ASCII digits with an optional sign, point and exponent (Python's ``float``
   also reads ``1_000`` and other scripts' digits; the files never hold them).
-- Kinematics file with no (valid) meta entry: skipped, since skill and GRS are unknown.
+- Kinematics file with no meta entry at all: not a trial of the dataset. The meta file is
+  the list of the usable trials: the distributed release holds 40 kinematics files per
+  task where its meta files list 39, 36 and 28 (the rest are dropped recordings, one of
+  them an empty file), so such a file is neither read, warned about nor refused under
+  ``strict``; it is listed in ``JigsawsDataset.unlisted``.
+- Kinematics file whose meta entry is malformed: skipped, since skill and GRS are unknown.
 - Malformed meta line (field count other than 9, unknown skill, non-numeric score, a GRS
   outside 6-30 or an item outside 1-5, a second entry for a trial that disagrees with its
   first): the line is reported against
@@ -311,11 +316,14 @@ class Fold:
 
 @dataclass
 class JigsawsDataset:
-    """Trials loaded from ``root`` and the files left out (``skipped``), in load order."""
+    """Trials loaded from ``root``, the files left out (``skipped``) and the kinematics files
+    that no meta file lists (``unlisted``: the dataset's own dropped recordings), in load
+    order."""
 
     root: Path
     trials: list[Trial]
     skipped: list[SkippedFile] = field(default_factory=list)
+    unlisted: list[Path] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.trials)
@@ -377,7 +385,7 @@ def _check_task(task: str) -> str:
 def _task_list(tasks: str | Iterable[str]) -> tuple[str, ...]:
     if isinstance(tasks, str):
         return TASKS if tasks == "all" else (_check_task(tasks),)
-    out = tuple(tasks)
+    out = tuple(dict.fromkeys(tasks))  # a task named twice is loaded once
     for t in out:
         _check_task(t)
     return out
@@ -393,11 +401,13 @@ class _Problem(Exception):
 
 
 class _Reporter:
-    """Collects skipped files, or raises at the first one in strict mode."""
+    """Collects skipped files, or raises at the first one in strict mode; and the kinematics
+    files no meta file lists (``unlisted``), which are no problem of the data."""
 
     def __init__(self, strict: bool) -> None:
         self.strict = strict
         self.skipped: list[SkippedFile] = []
+        self.unlisted: list[Path] = []
 
     def __call__(self, path: Path, line: int | None, reason: str, then: str = "") -> None:
         """Report ``reason`` at ``path`` (and ``line``); ``then``: what loading does about
@@ -611,11 +621,11 @@ def _load_task(root: Path, task: str, report: _Reporter) -> list[Trial]:
             continue
         seen.add(name)
         entry = meta.get(name)
+        if entry is None and name not in bad_meta:
+            report.unlisted.append(path)  # not a trial of the dataset (module docstring)
+            continue
         if entry is None:
-            if name in bad_meta:
-                reason = f"its entry in {meta_path.name} (line {bad_meta[name]}) is malformed"
-            else:
-                reason = f"no entry in {meta_path.name}"
+            reason = f"its entry in {meta_path.name} (line {bad_meta[name]}) is malformed"
             report(path, None, reason)
             continue
         try:
@@ -666,8 +676,9 @@ def load_jigsaws(
 
     ``tasks`` is ``"all"``, one task name or several. In the default mode irregular files are
     skipped with a ``JigsawsWarning`` and listed in ``skipped``; ``strict=True`` raises
-    ``JigsawsFormatError`` instead (see the module docstring for the rules). Trials come out
-    per task in ``tasks`` order, sorted by name within a task.
+    ``JigsawsFormatError`` instead (see the module docstring for the rules). Kinematics
+    files that the meta file does not list are no trials and no error: ``unlisted``.
+    Trials come out per task in ``tasks`` order, sorted by name within a task.
     """
     root = Path(root)
     if not root.is_dir():
@@ -676,7 +687,7 @@ def load_jigsaws(
     trials: list[Trial] = []
     for task in _task_list(tasks):
         trials.extend(_load_task(root, task, report))
-    return JigsawsDataset(root=root, trials=trials, skipped=report.skipped)
+    return JigsawsDataset(root, trials, skipped=report.skipped, unlisted=report.unlisted)
 
 
 def folds_from_names(names: Iterable[str], scheme: str = "SuperTrialOut") -> list[Fold]:

@@ -76,7 +76,10 @@ import contextlib
 import importlib
 import math
 import multiprocessing
+import os
+import pickle
 import signal
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -315,12 +318,15 @@ class _Fits:
         # with a long fit while the others idle at the end; the order changes no result.
         todo.sort(key=lambda spec: -self._cost(spec, need.get(spec, [])))
         context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
-        with ProcessPoolExecutor(
-            min(workers, len(todo)),
-            mp_context=context,
-            initializer=_start_worker,
-            initargs=(trials, self.cfg, self.evals),
-        ) as pool:
+        with (
+            _worker_inputs(trials, self.cfg, self.evals) as inputs,
+            ProcessPoolExecutor(
+                min(workers, len(todo)),
+                mp_context=context,
+                initializer=_start_worker,
+                initargs=(inputs,),
+            ) as pool,
+        ):
             try:
                 with _sigint_blocked():  # the workers start with it blocked (_start_worker)
                     jobs = {pool.submit(_fit_in_worker, s, need.get(s, [])): s for s in todo}
@@ -426,12 +432,36 @@ def _sigint_blocked() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
-def _start_worker(trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]) -> None:
+@contextlib.contextmanager
+def _worker_inputs(
+    trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]
+) -> Iterator[str]:
+    """A temporary file holding what every worker starts from (``_start_worker``); its path,
+    removed at the end.
+
+    The pool's workers get the path, not the trials: a spawned process receives its
+    arguments through a pipe that its parent writes in full before going on, and reads
+    them only once it has imported what they need (torch). Megabytes of kinematics there
+    would hold this process in the write until each worker's imports end, one worker after
+    the other, with SIGINT blocked (``_sigint_blocked``) all along.
+    """
+    with tempfile.TemporaryDirectory(prefix="vrirl-fits-") as tmp:
+        path = os.path.join(tmp, "inputs.pkl")
+        with open(path, "wb") as fh:
+            pickle.dump((trials, cfg, evals), fh, protocol=pickle.HIGHEST_PROTOCOL)
+        yield path
+
+
+def _start_worker(inputs: str) -> None:
+    """A worker's start: ``inputs`` is ``_worker_inputs``'s file (trials, configuration and
+    the learning curves' trials per fit)."""
     # Born with SIGINT blocked (``_sigint_blocked``): ignore it, which drops a pending one.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     torch.set_num_threads(1)
+    with open(inputs, "rb") as fh:
+        trials, cfg, evals = pickle.load(fh)  # this process's parent wrote it
     _WORKER["fits"] = _Fits(trials, cfg, evals, lambda *a, **k: None, {"done": 0})
 
 
@@ -854,6 +884,8 @@ def run_jigsaws(
         "summary": summary,
         "published_skill_accuracy": PUBLISHED_SKILL_ACCURACY,
         "skipped": skipped,
+        # Kinematics files no meta file lists: the dataset's dropped recordings, not trials.
+        "unlisted": [str(path) for path in dataset.unlisted],
         "config": asdict(cfg),
         "vocabulary": vocabulary,
         "seconds": time.perf_counter() - t0,
