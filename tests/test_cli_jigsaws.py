@@ -96,6 +96,17 @@ def test_evaluate_writes_the_report(evaluated):
     assert task["classification"]["SuperTrialOut"]["fallback_rows"] == 0
     assert task["ordering"]["nll_user_out"].keys() == {"N", "I", "E"}
     assert "expert_lt_intermediate_lt_novice" in task["ordering"]
+    # The headline gives both orderings: supertrial-out scores a held-out expert with its
+    # own operator's other trials in training, user-out with no operator seen.
+    summary = metrics["summary"]["Suturing"]
+    assert summary["nll_user_out"] == task["ordering"]["nll_user_out"]
+    assert (
+        summary["ordering_ok_user_out"]
+        == (task["ordering"]["expert_lt_intermediate_lt_novice_user_out"])
+    )
+    text = (evaluated / "summary.md").read_text()
+    assert "Ordering E < I < N, supertrial-out (a held-out expert's own operator" in text
+    assert "Ordering E < I < N, user-out (no operator seen in training)" in text
     rows = _rows(evaluated / "trials.csv")
     assert len(rows) == 40
     assert {"trial", "skill", "grs", "nll", "fold", "pred_loso"} <= set(rows[0])

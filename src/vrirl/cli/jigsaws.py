@@ -321,13 +321,23 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float, device: str) 
     _write_evaluation(out, run)
     rows: list[tuple[str, Any]] = []
     for task, s in run.metrics["summary"].items():
+        # Supertrial-out: a held-out expert's own operator is in its model's training.
         nll = s["nll"]
         rows.append(
             (
-                f"{task} NLL/frame E < I < N",
+                f"{task} NLL/frame E < I < N, supertrial-out (experts' operators seen)",
                 f"{nll['E']:.3f} < {nll['I']:.3f} < {nll['N']:.3f}: {s['ordering_ok']}",
             )
         )
+        if "nll_user_out" in s:
+            unll = s["nll_user_out"]
+            rows.append(
+                (
+                    f"{task} NLL/frame E < I < N, user-out (no operator seen)",
+                    f"{unll['E']:.3f} < {unll['I']:.3f} < {unll['N']:.3f}: "
+                    f"{s['ordering_ok_user_out']}",
+                )
+            )
         for scheme in cfg.schemes:
             if f"{scheme}_micro" in s:
                 rows.append(
@@ -469,11 +479,21 @@ def _summary_md(m: dict[str, Any]) -> str:
                 f"| {e['nll_gain']:.3f} | {e.get('top1', float('nan')):.3f} | "
                 f"{e['alarms_per_min']:.1f} |"
             )
+        order = tm["ordering"]
         lines += [
             "",
-            f"Ordering E < I < N: {tm['ordering']['expert_lt_intermediate_lt_novice']}",
+            "Ordering E < I < N, supertrial-out (a held-out expert's own operator is in its "
+            f"model's training): {order['expert_lt_intermediate_lt_novice']}",
             "",
         ]
+        if "nll_user_out" in order:
+            unll = order["nll_user_out"]
+            lines += [
+                "Ordering E < I < N, user-out (no operator seen in training): "
+                f"{order['expert_lt_intermediate_lt_novice_user_out']} "
+                f"({unll['E']:.3f} < {unll['I']:.3f} < {unll['N']:.3f})",
+                "",
+            ]
         for scheme, why in tm.get("schemes_not_run", {}).items():
             lines += [f"{scheme} not run: {why}.", ""]
         if tm.get("not_held_out"):

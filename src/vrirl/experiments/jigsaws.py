@@ -862,6 +862,18 @@ def run_jigsaws(
         task: {
             "ordering_ok": r.metrics["ordering"]["expert_lt_intermediate_lt_novice"],
             "nll": r.metrics["ordering"]["nll"],
+            # Supertrial-out scores a held-out expert with its own operator's other trials
+            # in training, and no novice or intermediate so: user-out sees no operator.
+            **(
+                {
+                    "ordering_ok_user_out": r.metrics["ordering"][
+                        "expert_lt_intermediate_lt_novice_user_out"
+                    ],
+                    "nll_user_out": r.metrics["ordering"]["nll_user_out"],
+                }
+                if "nll_user_out" in r.metrics["ordering"]
+                else {}
+            ),
             **{
                 f"{scheme}_micro": c["micro_accuracy"]
                 for scheme, c in r.metrics["classification"].items()
