@@ -38,7 +38,7 @@ import vrirl.experiments.jigsaws as jig
 import vrirl.experiments.jigsaws_metrics as jigsaws_metrics
 from vrirl.datasets.jigsaws import Trial
 from vrirl.datasets.synthetic import make_synthetic_jigsaws
-from vrirl.experiments.jigsaws_plan import fit_specs, task_plans
+from vrirl.experiments.jigsaws_plan import fit_specs, plan_scheme, task_plans
 from vrirl.surgical import SurgicalConfig, SurgicalModel
 
 SCHEME_GROUP = {"SuperTrialOut": "supertrial", "UserOut": "subject"}
@@ -210,6 +210,39 @@ def test_no_feature_row_comes_from_a_model_that_saw_the_test_group(trials, monke
             # The vocabulary of every model in the fold was fit without the test group.
             vocab = [audit.model_vocab[m] for r in [*test, *train] for m in audit.scorers(r)]
             assert not any(v & group for v in vocab)
+
+
+@pytest.mark.parametrize("scheme", ["SuperTrialOut", "UserOut"])
+@pytest.mark.parametrize("matched", [True, False])
+def test_a_train_vocabulary_is_clustered_without_the_rows_own_group(trials, scheme, matched):
+    """``vocabulary="train"`` (the action vocabulary on the trials a row's models may see,
+    labels unused): a test row's vocabulary leaves out its group, and a classifier training
+    row's of group h (held-out g) leaves out g and h, as its models do (the row's
+    supertrial in the fallback), so that both kinds of row are built alike."""
+    key = SCHEME_GROUP[scheme]
+    by_name = {t.name: t for t in trials}
+
+    def group(name: str, key: str = key) -> Any:
+        return getattr(by_name[name], TRIAL_ATTR[key])
+
+    folds = plan_scheme(trials, key, nested=True, vocabulary="train", matched=matched)
+    checked = 0
+    for fold in folds:
+        g_names = {n for n in by_name if group(n) == fold.group}
+        for spec in fold.outer:
+            assert set(spec.vocabulary) == set(by_name) - g_names
+        for name, specs, fallback in fold.inner:
+            h = group(name)
+            if fallback:
+                st = by_name[name].trial
+                left_out = g_names | {n for n, t in by_name.items() if t.trial == st}
+            else:
+                left_out = g_names | {n for n in by_name if group(n) == h}
+            for spec in specs:
+                assert set(spec.vocabulary) == set(by_name) - left_out, (fold.group, name)
+                assert set(spec.train) <= set(spec.vocabulary)
+                checked += 1
+    assert checked > len(trials)
 
 
 def _expert_users(trials: Sequence[Trial], excluded: set[str]) -> dict[str, set[str]]:

@@ -44,12 +44,12 @@ The protocol, leak-free and label-blind (``run_task``):
   no expert at all is dropped from the classifier's training set (``dropped_rows``).
 
 ``run_task``'s ``vocabulary`` chooses the trials the action vocabulary is fit on:
-``"experts"`` (the default, above), ``"train"`` (every trial outside the outer fold's test
-group, every skill, labels unused: the paper's unlabelled clustering within the fold; the
-inner models share their outer fold's) or ``"all"`` (every trial once, test trials
-included: the paper's choice and this module's earlier protocol, kept to measure the
-difference). With ``"experts"``, ``n_actions`` must not exceed the frames of the smallest
-expert training set.
+``"experts"`` (the default, above), ``"train"`` (every trial the model's rows leave in,
+every skill, labels unused: the paper's unlabelled clustering within the fold; outside the
+outer fold's test group for its outer models, outside both groups for an inner model)
+or ``"all"`` (every trial once, test trials included: the paper's choice and this
+module's earlier protocol, kept to measure the difference). With ``"experts"``,
+``n_actions`` must not exceed the frames of the smallest expert training set.
 
 Beyond the paper:
 
@@ -586,10 +586,10 @@ def run_task(
 
     ``vocabulary`` (``VOCABULARIES``; None: ``cfg.vocabulary``): which trials each model's
     action vocabulary is fit on, ``"experts"`` (its own training trials), ``"train"`` (the
-    outer fold's training trials, every skill) or ``"all"`` (every trial; leaks the test
-    trials' accelerations, unlabelled). ``rows`` (one per trial) are the supertrial-out
-    scores, with the user-out fold, NLL and gain beside them when that scheme runs; ``cv``
-    says which model scored which row.
+    trials outside the groups its rows leave out, every skill) or ``"all"`` (every trial;
+    leaks the test trials' accelerations, unlabelled). ``rows`` (one per trial) are the
+    supertrial-out scores, with the user-out fold, NLL and gain beside them when that
+    scheme runs; ``cv`` says which model scored which row.
     """
     vocabulary = cfg.vocabulary if vocabulary is None else vocabulary
     if vocabulary not in VOCABULARIES:

@@ -149,23 +149,27 @@ def plan_scheme(
     groups = np.array([group_of(t, key) for t in trials])
     every = tuple(sorted(t.name for t in trials))
     folds = []
+
+    def scorers(idx: Sequence[int]) -> tuple[FitSpec, ...]:
+        """The models on the expert trials among ``idx`` (the trials a row's models may
+        see): one, or one per operator. The vocabulary: those experts' own trials
+        (``"experts"``), every trial among ``idx`` (``"train"``: so an inner row's, as a
+        test row's, is clustered without the row's group) or every trial (``"all"``)."""
+        seen = tuple(sorted(trials[i].name for i in idx))
+        vocab = {"train": seen, "all": every}.get(vocabulary)
+
+        def spec(train: tuple[str, ...]) -> FitSpec:
+            return FitSpec(train if vocab is None else vocab, train)
+
+        if not matched:
+            train = _experts(trials, idx)
+            return (spec(train),) if train else ()
+        users = sorted({trials[i].subject for i in idx if trials[i].skill == "E"})
+        return tuple(
+            spec(_experts(trials, [i for i in idx if trials[i].subject == u])) for u in users
+        )
+
     for tr, te in leave_one_group_out(groups):
-        outside = tuple(sorted(trials[i].name for i in tr))
-        fold_vocab = {"train": outside, "all": every}.get(vocabulary, ())
-
-        def spec(train: tuple[str, ...], fold_vocab: tuple[str, ...] = fold_vocab) -> FitSpec:
-            return FitSpec(train if vocabulary == "experts" else fold_vocab, train)
-
-        def scorers(idx: Sequence[int]) -> tuple[FitSpec, ...]:
-            """The models on the expert trials among ``idx``: one, or one per operator."""
-            if not matched:
-                train = _experts(trials, idx)
-                return (spec(train),) if train else ()
-            users = sorted({trials[i].subject for i in idx if trials[i].skill == "E"})
-            return tuple(
-                spec(_experts(trials, [i for i in idx if trials[i].subject == u])) for u in users
-            )
-
         outer = scorers(tr)
         inner: list[tuple[str, tuple[FitSpec, ...], bool]] = []
         if nested and outer:
