@@ -252,8 +252,17 @@ def test_evaluation_reports_gestures_from_held_out_rows():
         n = sum(r.get(f"frames_{name}", 0) for r in held)
         assert e["frames"] == n > 0
     c = run.metrics["classification"]["SuperTrialOut"]["gesture_features"]
-    extra = c["features"][len(jig.CLASSIFIER_FEATURES) :]
-    assert extra and all(f.split("_")[-1] in g["vocabulary"] for f in extra)
+    # The per-gesture columns of each outer fold come from that fold's models alone, none
+    # of which saw the fold's supertrial.
+    folds = run.cv["SuperTrialOut"].fold_fits()
+    assert set(c["features"]) == {str(group) for group in folds} and len(folds) == 5
+    for group, specs in folds.items():
+        held = {t.name for t in trials if t.trial == group}
+        assert specs and not any(held & spec.saw() for spec in specs), group
+        names = c["features"][str(group)]
+        assert names[: len(jig.CLASSIFIER_FEATURES)] == list(jig.CLASSIFIER_FEATURES)
+        extra = names[len(jig.CLASSIFIER_FEATURES) :]
+        assert extra and all(f.split("_")[-1] in g["vocabulary"] for f in extra)
     html = render_report(
         {"tasks": {"Suturing": run.metrics}, "skipped": []},
         {"Suturing": {}},

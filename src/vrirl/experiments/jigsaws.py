@@ -671,7 +671,12 @@ def run_task(
                 row["nll_gain_louo"] = r.row["nll_gain"]
     columns = None
     if per_gesture:
-        columns = {s: gesture_columns(fits.models[f] for f in cv.fits()) for s, cv in cvs.items()}
+        # Per outer fold, from that fold's models alone: which gestures have a column is
+        # then no choice made with a model that saw the fold's test group.
+        columns = {
+            s: {g: gesture_columns(fits.models[f] for f in specs) for g, specs in folds.items()}
+            for s, folds in ((s, cv.fold_fits()) for s, cv in cvs.items())
+        }
     metrics = task_metrics(
         task, trials, rows, cvs, cfg, final.action_space, vocabulary, gesture_features=columns
     )

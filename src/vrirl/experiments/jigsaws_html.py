@@ -195,7 +195,7 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
             scheme,
             c["gesture_features"].get("micro_accuracy"),
             c["gesture_features"].get("macro_accuracy"),
-            len(c["gesture_features"].get("features", [])),
+            _feature_count(c["gesture_features"].get("features", [])),
         ]
         for scheme, c in tm.get("classification", {}).items()
         if "gesture_features" in c
@@ -206,8 +206,16 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
         + "\n"
         + _table(header, rows)
         + "\n<p>Skill classification with the per-gesture scores added:</p>\n"
-        + _table(["scheme", "micro accuracy", "macro accuracy", "features"], accuracy)
+        + _table(["scheme", "micro accuracy", "macro accuracy", "features per fold"], accuracy)
     )
+
+
+def _feature_count(features: Any) -> str:
+    """How many features the classifier read: one count, or the range over its folds
+    (``classify_skill``'s features per held-out group)."""
+    per_fold = features.values() if isinstance(features, dict) else [features]
+    counts = sorted({len(v) for v in per_fold}) or [0]
+    return str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
 
 
 def _spearman_table(tm: Mapping[str, Any]) -> str:

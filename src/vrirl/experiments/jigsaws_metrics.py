@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -109,10 +109,11 @@ def task_metrics(
     cfg: JigsawsConfig,
     space: ActionSpace,
     vocabulary: str,
-    gesture_features: dict[str, tuple[str, ...]] | None = None,
+    gesture_features: dict[str, dict[Any, tuple[str, ...]]] | None = None,
 ) -> dict[str, Any]:
-    """The task's metrics from its rows; ``gesture_features[scheme]`` (rewards per
-    gesture): per-gesture columns of a second classifier, read beside the usual ones.
+    """The task's metrics from its rows; ``gesture_features[scheme][g]`` (rewards per
+    gesture): per-gesture columns of a second classifier for held-out group g, read beside
+    the usual ones.
 
     Every statistic of the rows (``by_skill``, ``ordering``, ``spearman``) reads the rows
     that are held out (``row["held_out"]``: scored by a model not fit on the trial); the
@@ -173,7 +174,10 @@ def task_metrics(
         )
         c["state_free"] = {k: free[k] for k in ("micro_accuracy", "macro_accuracy", "features")}
         if gesture_features is not None:
-            both = (*CLASSIFIER_FEATURES, *gesture_features.get(scheme, ()))
+            both = {
+                group: (*CLASSIFIER_FEATURES, *cols)
+                for group, cols in gesture_features.get(scheme, {}).items()
+            }
             g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
             keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
             c["gesture_features"] = {k: g[k] for k in keep}
@@ -262,37 +266,45 @@ def classify_skill(
     rows: Sequence[dict[str, Any]],
     group_key: str,
     train_rows: dict[Any, Sequence[dict[str, Any]]] | None = None,
-    features: Sequence[str] = CLASSIFIER_FEATURES,
+    features: Sequence[str] | Mapping[Any, Sequence[str]] = CLASSIFIER_FEATURES,
 ) -> dict[str, Any]:
     """Cross-validated N / I / E classification from per-trial scores.
 
     A ``Pipeline`` of ``StandardScaler`` and multinomial ``LogisticRegression`` on
     ``features`` (default ``CLASSIFIER_FEATURES``; ``STATE_FREE_FEATURES`` for the
-    state-free control) is fit per held-out group (supertrial or subject,
-    ``group_key``; ``LeaveOneGroupOut`` over ``rows``) and predicts that group's rows.
+    state-free control; a mapping: held-out group g's own, ``features[g]``) is fit per
+    held-out group (supertrial or subject, ``group_key``; ``LeaveOneGroupOut`` over
+    ``rows``) and predicts that group's rows.
     It is trained on ``train_rows[g]`` for held-out group ``g`` where given (nested
     cross-validation: rows scored without ``g``, see ``vrirl.experiments.jigsaws.
     run_task``), else on the rows of the other groups. Returns micro accuracy (fraction of
     trials right), macro accuracy (mean recall per class), the confusion matrix (rows true
-    N, I, E; columns predicted) and the predictions by trial name.
+    N, I, E; columns predicted), the features (per group, for a mapping) and the
+    predictions by trial name.
     """
+    per_group = isinstance(features, Mapping)
 
-    names = tuple(features)
+    def names(g: Any) -> tuple[str, ...]:
+        if isinstance(features, Mapping):
+            return tuple(features[g])
+        return tuple(features)
 
-    def table(rs: Sequence[dict[str, Any]]) -> np.ndarray:
-        x = np.array([[float(r.get(k, np.nan)) for k in names] for r in rs])
-        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(names))
+    def table(rs: Sequence[dict[str, Any]], keys: tuple[str, ...]) -> np.ndarray:
+        x = np.array([[float(r.get(k, np.nan)) for k in keys] for r in rs])
+        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(keys))
 
-    x = table(rows)
     y = np.array([r["skill"] for r in rows])
     groups = np.array([r[group_key] for r in rows])
     pred = np.empty_like(y)
     for tr, te in leave_one_group_out(groups):
+        g = rows[te[0]][group_key]
+        keys = names(g)
+        x = table(rows, keys)
         if train_rows is None:
             train_x, train_y = x[tr], y[tr]
         else:
-            fold = train_rows.get(rows[te[0]][group_key], [])
-            train_x, train_y = table(fold), np.array([r["skill"] for r in fold])
+            fold = train_rows.get(g, [])
+            train_x, train_y = table(fold, keys), np.array([r["skill"] for r in fold])
         if len(np.unique(train_y)) < 2:
             pred[te] = train_y[0] if train_y.size else "E"
             continue
@@ -314,6 +326,10 @@ def classify_skill(
         "macro_accuracy": float(np.mean(recalls)) if recalls else float("nan"),
         "confusion": confusion,
         "labels": ["N", "I", "E"],
-        "features": list(names),
+        "features": (
+            {str(g): list(names(g)) for g in dict.fromkeys(groups.tolist())}
+            if per_group
+            else list(names(None))
+        ),
         "predictions": {r["trial"]: str(p) for r, p in zip(rows, pred, strict=True)},
     }

@@ -104,6 +104,16 @@ class CrossValidation:
         rows = [*self.test.values(), *(r for rs in self.train.values() for r in rs)]
         return {spec for r in rows for spec in r.specs()}
 
+    def fold_fits(self) -> dict[Any, set[FitSpec]]:
+        """Per outer group g, the distinct models behind its fold's rows: g's test rows and
+        its classifier's training rows, none of them trained on g."""
+        out: dict[Any, set[FitSpec]] = {}
+        for r in self.test.values():
+            out.setdefault(r.row[self.group_key], set()).update(r.specs())
+        for g, rows in self.train.items():
+            out.setdefault(g, set()).update(spec for r in rows for spec in r.specs())
+        return out
+
 
 def group_of(trial: Trial, key: str) -> Any:
     """The trial's group under a scheme's ``key`` (``SCHEME_GROUPS``' values)."""
