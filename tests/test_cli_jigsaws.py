@@ -343,3 +343,14 @@ def test_ctrl_c_with_workers_stops_at_once_without_a_traceback(root, tmp_path, w
     while time.monotonic() < t0 + 30 and any(_alive(pid) for pid in workers):
         time.sleep(0.1)
     assert not [pid for pid in workers if _alive(pid)]
+
+
+def test_the_alarm_quantile_flag_refuses_what_the_model_refuses(capsys):
+    # A quantile must leave mass on both sides: the flag checks (0, 1), as the model does,
+    # and names itself (its check once took 0, which the model then refused by field name).
+    for value in ("0", "1"):
+        with pytest.raises(SystemExit) as exc:
+            run(f"evaluate --synthetic --alarm-quantile {value} --quiet")
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "argument --alarm-quantile: expected a number in (0, 1)" in err[0]

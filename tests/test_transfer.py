@@ -177,3 +177,25 @@ class _nothing:
 
     def __exit__(self, *exc):
         return False
+
+
+def test_the_training_options_given_reach_the_fit(monkeypatch):
+    """--steps, --lr and --optimizer, where given, are the VR fit's (``Training.given``,
+    one for every IRL experiment): transfer's fit once ran Adam whatever --optimizer said."""
+    import vrirl.experiments.transfer as transfer_mod
+
+    seen: list[dict] = []
+    real = transfer_mod.fit_irl
+
+    def recording(*args, **kwargs):
+        seen.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(transfer_mod, "fit_irl", recording)
+    cfg = TransferConfig(
+        dims=2, size=3, n_objects=1, trajectories=40, changes=("slip",), baselines=(),
+        hidden=(8,), steps=3, lr=0.3, optimizer="kfac", device="cpu", holdout=0.0,
+    )  # fmt: skip
+    run_transfer(cfg)
+    assert [(k["steps"], k["lr"], k["optimizer"]) for k in seen] == [(3, 0.3, "kfac")]
+    assert TransferConfig().given() == {}

@@ -36,6 +36,7 @@ __all__ = [
     "fraction",
     "int_tuple",
     "nonnegative_int",
+    "open_fraction",
     "option",
     "positive_float",
     "positive_int",
@@ -157,6 +158,14 @@ def fraction(text: str) -> float:
     value = finite_float(text)
     if not 0 <= value < 1:
         raise ValueError("expected a number in [0, 1)")
+    return value
+
+
+def open_fraction(text: str) -> float:
+    """A number in (0, 1): a quantile that must leave mass on both sides."""
+    value = finite_float(text)
+    if not 0 < value < 1:
+        raise ValueError("expected a number in (0, 1)")
     return value
 
 

@@ -10,6 +10,7 @@ parsers of one word live in ``vrirl.config`` and are re-exported here.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from vrirl.config import (
     OPTION,
@@ -158,6 +159,12 @@ class Training:
     eval_every: int = field(
         default=50, metadata=option("steps between history rows", parse=positive_int)
     )
+
+    def given(self) -> dict[str, Any]:
+        """``steps``, ``lr`` and ``optimizer`` where set, as ``fit_irl``/``fit_rl``
+        keywords: an option left out takes the fit's own default."""
+        opts = (("steps", self.steps), ("lr", self.lr), ("optimizer", self.optimizer))
+        return {k: v for k, v in opts if v is not None}
 
 
 @dataclass

@@ -437,13 +437,7 @@ def run_fit(
         seed=cfg.seed,
         out_scale=IRL_OUT_SCALE,
     )
-    kwargs: dict[str, Any] = dict(cfg.extra)
-    if cfg.steps:
-        kwargs["steps"] = cfg.steps
-    if cfg.lr:
-        kwargs["lr"] = cfg.lr
-    if cfg.optimizer is not None:
-        kwargs["optimizer"] = cfg.optimizer
+    kwargs: dict[str, Any] = {**cfg.extra, **cfg.given()}
     eval_fn = None
     if true_r is not None:
         r_dev = torch.as_tensor(true_r, dtype=torch.float64)

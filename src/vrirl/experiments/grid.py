@@ -160,8 +160,7 @@ def fit_grid_irl(
     """The IRL fit of ``run_grid`` (Algorithm 2, ``fit_irl``) with ``cfg``'s settings;
     ``states, actions``: as ``fit_irl`` takes them (trajectories, or ``DemoPairs`` and
     None); ``more``: further keywords of ``fit_irl`` (evaluation, callback, checkpoints)."""
-    given = (("steps", cfg.steps), ("lr", cfg.lr), ("optimizer", cfg.optimizer))
-    opts = {k: v for k, v in given if v is not None}
+    opts = cfg.given()
     return fit_irl(
         model,
         states,
@@ -251,13 +250,7 @@ def run_grid(
     true_r, true_q = grid.reward, grid.q
     model = grid_model(grid.mdp, cfg)
     learned: dict[str, Any] = {}
-    kwargs: dict[str, Any] = dict(cfg.extra)
-    if cfg.steps is not None:
-        kwargs["steps"] = cfg.steps
-    if cfg.lr is not None:
-        kwargs["lr"] = cfg.lr
-    if cfg.optimizer is not None:
-        kwargs["optimizer"] = cfg.optimizer
+    kwargs: dict[str, Any] = {**cfg.extra, **cfg.given()}
     dev_true_r = true_r.to(model.device)
     if cfg.mode == "irl":
         stage("sampling demonstrations")

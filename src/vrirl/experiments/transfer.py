@@ -346,11 +346,6 @@ def _fit_vr(
         seed=cfg.seed,
         out_scale=IRL_OUT_SCALE,
     )
-    kwargs: dict[str, Any] = {}
-    if cfg.steps is not None:
-        kwargs["steps"] = cfg.steps
-    if cfg.lr is not None:
-        kwargs["lr"] = cfg.lr
     result = fit_irl(
         model,
         source.states,
@@ -361,7 +356,7 @@ def _fit_vr(
         eval_every=cfg.eval_every,
         seed=cfg.seed,
         callback=callback,
-        **kwargs,
+        **cfg.given(),  # steps, lr and optimizer where given
     )
     info = {"steps": result.steps, "best_step": result.best_step, "seconds": result.seconds}
     return model, info

@@ -10,7 +10,14 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from vrirl.config import fraction, int_tuple, option, positive_float, positive_int
+from vrirl.config import (
+    fraction,
+    int_tuple,
+    open_fraction,
+    option,
+    positive_float,
+    positive_int,
+)
 from vrirl.datasets.jigsaws import FIELDS
 from vrirl.surgical.state import StateSpec
 from vrirl.vr import ACTIVATIONS
@@ -115,7 +122,9 @@ class SurgicalConfig:
     """Memory bound of one update (MiB); sets the frames per chunk."""
     alarm_quantile: float = field(
         default=0.01,
-        metadata=option("alarm below this quantile of the experts' log-likelihood", parse=fraction),
+        metadata=option(
+            "alarm below this quantile of the experts' log-likelihood", parse=open_fraction
+        ),
     )
     """An alarm fires where log P(a|x) is below this quantile of the training frames."""
     per_gesture: bool = field(
