@@ -69,6 +69,8 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intentions", "2", "--mode", "rl"], "only for --mode irl"),
         (["--intentions", "2", "--checkpoint-every", "5"], "--checkpoint-every: not supported"),
         (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
+        # Too few trajectories to give each intention one: refused, not raised silently.
+        (["--intentions", "2", "--trajectories", "1"], "gives intention 2 no trajectory"),
     ],
 )
 def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_path, monkeypatch):

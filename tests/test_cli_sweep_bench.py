@@ -133,6 +133,8 @@ def test_sweep_paper_script_refuses_unknown_figures(capsys: pytest.CaptureFixtur
         ["sweep", "--vary", "height"],
         ["sweep", "--seeds", "0"],
         ["sweep", *TINY_SWEEP, "--values", "1"],
+        # A repeated value would pool two runs under one label, read as two seeds.
+        ["sweep", *TINY_SWEEP, "--values", "3,3"],
         ["sweep", *TINY_SWEEP, "--size", "1"],
         ["sweep", "--steps", "-3"],
         # A flag of the other mode would be silently ignored: refused by name.

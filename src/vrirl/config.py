@@ -32,6 +32,7 @@ from typing import Any
 __all__ = [
     "OPTION",
     "Option",
+    "distinct_ints",
     "finite_float",
     "fraction",
     "int_tuple",
@@ -178,6 +179,16 @@ def int_tuple(text: str) -> tuple[int, ...]:
     values = tuple(int(t) for t in text.replace(" ", "").split(","))
     if any(v <= 0 for v in values):
         raise ValueError("expected comma-separated positive widths (or 'linear')")
+    return values
+
+
+def distinct_ints(text: str) -> tuple[int, ...]:
+    """Comma-separated distinct positive integers (``int_tuple``'s form): a sweep's
+    values, each one configuration, so a repeat would pool two runs under one label."""
+    values = int_tuple(text)
+    repeated = sorted({v for v in values if values.count(v) > 1})
+    if repeated:
+        raise ValueError(f"{repeated[0]} is given twice (each value is one configuration)")
     return values
 
 

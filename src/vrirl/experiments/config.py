@@ -15,6 +15,7 @@ from typing import Any
 from vrirl.config import (
     OPTION,
     Option,
+    distinct_ints,
     finite_float,
     fraction,
     int_tuple,
@@ -41,6 +42,7 @@ __all__ = [
     "Run",
     "SoftmaxLevel",
     "Training",
+    "distinct_ints",
     "finite_float",
     "fraction",
     "fractions",

@@ -65,12 +65,19 @@ def default_split(k: int) -> tuple[float, ...]:
 
 
 def _counts(n: int, split: tuple[float, ...]) -> list[int]:
-    """``n`` trajectories divided by ``split`` (largest remainders), each at least 1."""
+    """``n`` trajectories divided by ``split`` (largest remainders); ``ValueError`` where
+    an intention would get none (raising ``n`` instead would change what was asked)."""
     raw = np.asarray(split) * n
     counts = np.floor(raw).astype(int)
     for j in np.argsort(-(raw - counts))[: n - counts.sum()]:
         counts[j] += 1
-    return [max(int(c), 1) for c in counts]
+    if (counts < 1).any():
+        j = int(np.argmin(counts))
+        raise ValueError(
+            f"trajectories: {n} split {', '.join(f'{w:g}' for w in split)} gives intention "
+            f"{j + 1} no trajectory; give more trajectories"
+        )
+    return [int(c) for c in counts]
 
 
 def intention_demos(

@@ -49,7 +49,7 @@ from vrirl.experiments.config import (
     GridProblem,
     Run,
     SoftmaxLevel,
-    int_tuple,
+    distinct_ints,
     nonnegative_int,
     option,
     positive_float,
@@ -188,7 +188,8 @@ class SweepConfig(Run, SoftmaxLevel, Activation, GridProblem):
     values: tuple[int, ...] = field(
         default=(),
         metadata=option(
-            "depths or widths, comma-separated (default 3..8 or 10,20,..,50)", parse=int_tuple
+            "depths or widths, comma-separated, distinct (default 3..8 or 10,20,..,50)",
+            parse=distinct_ints,
         ),
     )
     width: int = field(
