@@ -109,6 +109,8 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
         (["--mode", "rl", "--trajectories", "50"], "argument --trajectories: only for --mode irl"),
         (["--mode", "rl", "--holdout", "0.2"], "argument --holdout: only for --mode irl"),
         (["--mode", "rl", "--beta", "2"], "argument --beta: only for --mode irl"),
+        # Legal, but value iteration would take hours: refused before any work.
+        (["--gamma", "0.99999", "--dims", "1", "--size", "2"], "gamma 0.99999: value_iteration"),
     ],
 )
 def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
@@ -303,3 +305,18 @@ def test_atomic_writes_replace_whole_files_with_ordinary_permissions(tmp_path):
     os.umask(mask)
     assert target.stat().st_mode & 0o777 == 0o666 & ~mask
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_fit_refuses_an_mdp_whose_gamma_its_evd_cannot_solve_before_fitting(tmp_path):
+    # The EVD solves the MDP after the fit: a gamma too near 1 for that is refused at once,
+    # naming the file, instead of fitting and then iterating for hours.
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    arrays = dict(np.load(mdp_file))
+    arrays["gamma"] = np.array(1 - 1e-7)
+    slow = tmp_path / "slow.npz"
+    np.savez(slow, **arrays)
+    argv = ["fit", "--mdp", str(slow), "--demos", str(demo_file), "--quiet"]
+    code, err = run_cli(main, [*argv, "--out", str(tmp_path / "out")])
+    assert code == 2
+    assert_one_line(err, f"--mdp {slow}: gamma 0.9999999: the EVD would need about")
+    assert not (tmp_path / "out" / "metrics.json").exists()

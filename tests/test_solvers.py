@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -105,3 +107,22 @@ def test_too_few_sweeps_raise_a_value_error_naming_gamma():
     )
     with pytest.raises(ValueError, match=r"no convergence in 10 sweeps at gamma 0\.99"):
         value_iteration(mdp, torch.ones(1), max_iter=10)
+
+
+def test_a_gamma_too_near_one_is_refused_up_front_naming_it():
+    """Value iteration's sweeps grow as 1 / (1 - gamma): past ``SWEEP_LIMIT`` (about
+    0.99997 at the default tol) the solvers refuse at once instead of iterating for hours;
+    the message names gamma and the largest that is solved."""
+    from vrirl.solvers import SWEEP_LIMIT, max_sweeps
+
+    r = torch.tensor([0.0, 1.0, -1.0])
+    for g in (0.99999, 1 - 1e-7):
+        slow = random_mdp(n_states=3, n_actions=2, k=2, d=2, gamma=g)
+        with pytest.raises(ValueError, match=re.escape(f"gamma {g!r}: value_iteration would")):
+            value_iteration(slow, r)
+        with pytest.raises(ValueError, match=re.escape(f"gamma {g!r}: policy_evaluation")):
+            policy_evaluation(slow, r, torch.zeros(3, dtype=torch.int64))
+    # The bound is the sweeps' own: just inside it a cap is given, at most twice the limit.
+    assert max_sweeps(0.99997, 1.0, 2) <= 2 * SWEEP_LIMIT + 10
+    with pytest.raises(ValueError, match=re.escape("gamma up to about 0.99997")):
+        max_sweeps(0.99998, 1.0, 2)

@@ -22,7 +22,9 @@ from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
 
 __all__ = [
+    "SWEEP_LIMIT",
     "greedy_policy",
+    "max_sweeps",
     "policy_evaluation",
     "soft_value_iteration",
     "value_iteration",
@@ -54,14 +56,30 @@ def _converged(delta: float, v_max: float, tol: float) -> bool:
     return delta < max(tol, 4.0 * _EPS * v_max)
 
 
-def _max_sweeps(gamma: float, r_max: float, n_actions: int, tol: float) -> int:
+SWEEP_LIMIT = 1_000_000
+"""The most sweeps a solver may need to reach its ``tol`` (``max_sweeps``): a gamma so near
+1 that it needs more (about 0.99997 at the default tol) is refused up front, rather than
+iterated for hours."""
+
+
+def max_sweeps(
+    gamma: float, r_max: float, n_actions: int, tol: float = 1e-10, what: str = "value_iteration"
+) -> int:
     """The default cap on sweeps: the change after the first sweep is at most about
     ``max |r| + log A`` and shrinks by ``gamma`` a sweep, so ``log(tol / that) / log(gamma)``
-    sweeps reach ``tol``; twice that, and at least 100 000."""
+    sweeps reach ``tol``; twice that, and at least 100 000. ``ValueError`` (naming gamma)
+    when reaching ``tol`` needs more than ``SWEEP_LIMIT``."""
     if gamma <= 0.0:
         return 100_000
     scale = r_max + math.log(max(n_actions, 1)) + 1.0
-    return max(100_000, 2 * math.ceil(math.log(tol / scale) / math.log(gamma)) + 10)
+    needed = math.ceil(math.log(tol / scale) / math.log(gamma))
+    if needed > SWEEP_LIMIT:
+        most = math.exp(math.log(tol / scale) / SWEEP_LIMIT)
+        raise ValueError(
+            f"gamma {gamma!r}: {what} would need about {needed:,} sweeps to converge (at most "
+            f"{SWEEP_LIMIT:,}: gamma up to about {math.floor(most * 1e6) / 1e6:g} here)"
+        )
+    return max(100_000, 2 * needed + 10)
 
 
 def _no_convergence(what: str, sweeps: int, gamma: float, delta: float) -> ValueError:
@@ -97,7 +115,7 @@ def value_iteration(
     op = get_backup(backup)
     r = _reward(mdp, reward)
     if max_iter is None:
-        max_iter = _max_sweeps(mdp.gamma, float(r.abs().max()), mdp.n_actions, tol)
+        max_iter = max_sweeps(mdp.gamma, float(r.abs().max()), mdp.n_actions, tol)
     v = torch.zeros_like(r)
     delta = math.inf
     for _ in range(max_iter):
@@ -166,7 +184,7 @@ def value_iteration_sharded(
 
     if max_iter is None:  # every rank the same cap: the largest reward of any rank
         (r_max,) = all_reduce_max([float(r.abs().max()) if r.numel() else 0.0], mdp.device)
-        max_iter = _max_sweeps(mdp.gamma, r_max, mdp.n_actions, tol)
+        max_iter = max_sweeps(mdp.gamma, r_max, mdp.n_actions, tol, "value_iteration_sharded")
     v = torch.zeros_like(r)
     delta = math.inf
     for _ in range(max_iter):
@@ -224,7 +242,7 @@ def policy_evaluation(
             return (pi * _expect(mdp, values)).sum(-1)
 
     v = torch.zeros_like(r)
-    sweeps = _max_sweeps(mdp.gamma, float(r.abs().max()), 1, tol)
+    sweeps = max_sweeps(mdp.gamma, float(r.abs().max()), 1, tol, "policy_evaluation")
     delta = math.inf
     for _ in range(sweeps):
         v_new = continuation(backup(r + mdp.gamma * v), mdp.terminal)

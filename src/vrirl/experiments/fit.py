@@ -33,6 +33,7 @@ from vrirl.mdp import TabularMDP
 from vrirl.memory import MemoryPlan, plan_tabular_irl
 from vrirl.metrics import epic, expected_value_difference, nll_per_step, pearson, spearman
 from vrirl.result import FitResult
+from vrirl.solvers import max_sweeps
 from vrirl.vr import VRModel
 
 __all__ = [
@@ -316,6 +317,15 @@ def load_problem(cfg: FitConfig) -> FitProblem:
         if cfg.gamma is not None:
             raise InputError("gamma", None, "only with --gym (an --mdp file holds its own gamma)")
         mdp, true_r = load_mdp(cfg.mdp)
+    if true_r is not None and mdp.is_full:
+        # The EVD solves the MDP once the fit is done: a gamma too near 1 for that is
+        # refused now, not after the fit.
+        try:
+            max_sweeps(mdp.gamma, float(np.abs(true_r).max()), mdp.n_actions, what="the EVD")
+        except ValueError as exc:
+            if cfg.gym is not None:
+                raise InputError("gym", None, f"{cfg.gym}: {exc}") from None
+            raise InputError("mdp", cfg.mdp, str(exc)) from None
     states, actions = load_demos(cfg.demos)
     try:
         as_pairs(states, actions, mdp.n_states, mdp.n_actions)
