@@ -69,6 +69,11 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intentions", "2", "--mode", "rl"], "only for --mode irl"),
         (["--intentions", "2", "--checkpoint-every", "5"], "--checkpoint-every: not supported"),
         (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
+        # Flags this run would not read: refused by name, as another mode's are.
+        (["--em-steps", "5"], "argument --em-steps: only with several intentions"),
+        (["--intentions", "2", "--max-intentions", "3"], "only with --fit-intentions auto"),
+        (["--model-alpha", "1"], "argument --model-alpha: only with --learn-model"),
+        (["--model-fallback", "stay"], "argument --model-fallback: only with --learn-model"),
         # Too few trajectories to give each intention one: refused, not raised silently.
         (["--intentions", "2", "--trajectories", "1"], "gives intention 2 no trajectory"),
     ],

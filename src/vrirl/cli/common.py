@@ -13,7 +13,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -59,6 +59,7 @@ __all__ = [
     "print_table",
     "probability",
     "refuse_other_mode",
+    "refuse_unused",
     "release_out",
     "restore_run_config",
     "run_command",
@@ -351,19 +352,24 @@ def check_grid(problem: config.GridProblem) -> None:
         )
 
 
+def refuse_unused(args: argparse.Namespace, cls: type, names: Iterable[str], why: str) -> None:
+    """Refuse, by flag, a ``cls`` field among ``names`` given on the command line that this
+    run would not read (``why`` says so): it would be silently ignored."""
+    given = getattr(args, "given_options", set())
+    for name in names:
+        if option_dest(cls, name) in given:
+            raise CliError(f"argument {option_flag(cls, name)}: {why}")
+
+
 def refuse_other_mode(
     args: argparse.Namespace, cls: type, mode: str, mode_only: dict[str, tuple[str, ...]]
 ) -> None:
     """Refuse, by flag, a ``cls`` field given on the command line that only another mode
     reads (``mode_only``: mode -> its own fields): it would be silently ignored."""
-    given = getattr(args, "given_options", set())
     for other, names in mode_only.items():
-        for name in names if other != mode else ():
-            if option_dest(cls, name) in given:
-                raise CliError(
-                    f"argument {option_flag(cls, name)}: only for --mode {other}; "
-                    f"--mode {mode} does not use it"
-                )
+        if other != mode:
+            why = f"only for --mode {other}; --mode {mode} does not use it"
+            refuse_unused(args, cls, names, why)
 
 
 # Options a resumed run may change: where and how it runs (Output, Scale, --device), not

@@ -22,6 +22,7 @@ from vrirl.cli.common import (
     memory_gate,
     print_table,
     refuse_other_mode,
+    refuse_unused,
     restore_run_config,
     run_config,
     set_threads,
@@ -40,6 +41,11 @@ from vrirl.fit import IRL_STEPS, RL_GN_STEPS, RL_STEPS
 from vrirl.fit.irl import runs_sharded
 from vrirl.fit.rl import rl_optimizer
 from vrirl.parallel import current
+
+LEARN_MODEL_ONLY = ("model_fallback", "model_alpha")
+"""``GridConfig`` fields that only ``--learn-model`` reads."""
+MIXTURE_ONLY = ("em_iterations", "em_restarts", "em_steps", "max_intentions")
+"""``GridConfig`` fields that only a mixture of intentions reads (``is_mixture``)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,8 +68,16 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.resume is not None:
         restore_run_config(args)
-    check_grid(from_args(GridConfig, args))
+    problem = from_args(GridConfig, args)
+    check_grid(problem)
     refuse_other_mode(args, GridConfig, args.mode, MODE_ONLY)
+    if not problem.learn_model:
+        refuse_unused(args, GridConfig, LEARN_MODEL_ONLY, "only with --learn-model")
+    if not is_mixture(problem):
+        why = "only with several intentions (--intentions K > 1 or --fit-intentions)"
+        refuse_unused(args, GridConfig, MIXTURE_ONLY, why)
+    elif problem.fit_intentions != "auto":
+        refuse_unused(args, GridConfig, ("max_intentions",), "only with --fit-intentions auto")
     set_threads(args)
     with Session(args) as session:
         out = default_out(args)
