@@ -70,7 +70,8 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intentions", "2", "--checkpoint-every", "5"], "--checkpoint-every: not supported"),
         (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
         # Flags this run would not read: refused by name, as another mode's are.
-        (["--em-steps", "5"], "argument --em-steps: only with several intentions"),
+        # (TINY's own --em-* flags, without --intentions; the first of them is named.)
+        ([], "only with several intentions (--intentions K > 1 or --fit-intentions)"),
         (["--intentions", "2", "--max-intentions", "3"], "only with --fit-intentions auto"),
         (["--model-alpha", "1"], "argument --model-alpha: only with --learn-model"),
         (["--model-fallback", "stay"], "argument --model-fallback: only with --learn-model"),
