@@ -218,3 +218,20 @@ def test_least_squares_ceiling_of_a_linear_reward_is_one() -> None:
     assert 0 < least_squares_ceiling(grid) < 1  # exponential emissions are not linear
     grid._reward = grid.distances @ [1.0, -2.0, 0.5]
     assert least_squares_ceiling(grid) == pytest.approx(1.0)
+
+
+def test_a_folder_reused_by_another_subcommand_holds_its_report_alone(tmp_path: Path) -> None:
+    # A sweep's report (its table.md and curves.png listed in report_files), then a grid's
+    # into the same folder, then the sweep's again: each removes the other's files.
+    out = tmp_path / "out"
+    sweep = ["sweep", *TINY_SWEEP, "--mode", "rl", "--values", "3", "--quiet", "--out", str(out)]
+    grid = ["grid", "--dims", "2", "--size", "3", "--objects", "1", "--trajectories", "20"]
+    grid += ["--steps", "3", "--quiet", "--out", str(out)]
+    assert main(sweep) == 0
+    first = json.loads((out / "metrics.json").read_text())["report_files"]
+    assert {"table.md", "curves.png"} <= set(first)
+    assert main(grid) == 0
+    assert not (out / "table.md").exists() and not (out / "curves.png").exists()
+    assert (out / "learning_curve.png").is_file()
+    assert main(sweep) == 0
+    assert (out / "table.md").is_file() and not (out / "learning_curve.png").exists()

@@ -117,7 +117,6 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark and write its report."""
     from vrirl.experiments.bench import markdown_report, million_in_subprocess, run_bench
     from vrirl.plots import bench_figures
-    from vrirl.report import atomic_write_text
 
     t0 = time.perf_counter()
     cfg = build_config(args)
@@ -151,8 +150,7 @@ def run(args: argparse.Namespace) -> int:
     results["total_seconds"] = time.perf_counter() - t0
     table = markdown_report(results)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "bench.md", table)
-    write_report(out, results, figures=bench_figures(results))
+    write_report(out, results, figures=bench_figures(results), texts={"bench.md": table})
     rows: list[tuple[str, Any]] = []
     cmp_ = results.get("compare")
     if cmp_:

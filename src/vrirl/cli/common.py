@@ -61,6 +61,7 @@ __all__ = [
     "refuse_other_mode",
     "refuse_unused",
     "release_out",
+    "remove_previous_report",
     "restore_run_config",
     "run_command",
     "run_config",
@@ -799,39 +800,52 @@ def write_report(
     arrays: dict[str, Any] | None = None,
     figures: dict[str, Any] | None = None,
     history: list[dict[str, Any]] | None = None,
+    texts: dict[str, str] | None = None,
 ) -> None:
-    """Write ``metrics.json``, ``arrays.npz``, ``history.json`` and ``<name>.png`` atomically,
-    as one ``vrirl.report.atomic_group`` (a caller's open group takes them in).
+    """Write ``metrics.json``, ``arrays.npz``, ``history.json``, ``<name>.png`` and the
+    text files ``texts`` (name -> contents: ``table.md``) atomically, as one
+    ``vrirl.report.atomic_group`` (a caller's open group takes them in).
 
     The figures and arrays go first and ``metrics.json`` last, so a report whose metrics
     exist is complete. ``metrics["report_files"]`` lists the other files this report
     wrote; those that the folder's previous report listed and this one did not write (a
     reward scatter of a run that had a true reward) are removed with the group, so the
-    folder holds this report alone.
+    folder holds this report alone (``remove_previous_report``).
     """
     from vrirl.report import (
         atomic_group,
-        atomic_remove,
         atomic_savefig,
         atomic_savez,
         atomic_write_json,
+        atomic_write_text,
     )
 
     files = ["arrays.npz"] if arrays else []
     files += [f"{name}.png" for name in figures or {}]
     files += ["history.json"] if history is not None else []
-    stale = sorted(set(_report_files(out / "metrics.json")) - set(files))
+    files += list(texts or {})
     # One group: a write that fails (a full disk) leaves the whole previous report.
     with atomic_group():
         if arrays:
             atomic_savez(out / "arrays.npz", **arrays)
         for name, fig in (figures or {}).items():
             atomic_savefig(out / f"{name}.png", fig)
+        for name, text in (texts or {}).items():
+            atomic_write_text(out / name, text)
         if history is not None:
             atomic_write_json(out / "history.json", history)
         atomic_write_json(out / "metrics.json", {**metrics, "report_files": files})
-        for name in stale:
-            atomic_remove(out / name)
+        remove_previous_report(out, files)
+
+
+def remove_previous_report(out: Path, files: list[str]) -> None:
+    """Inside the ``atomic_group`` of a report whose files besides ``metrics.json`` are
+    ``files``: remove, once the group is in place, the files the folder's previous report
+    listed in its ``report_files`` that this one does not write (any subcommand's)."""
+    from vrirl.report import atomic_remove
+
+    for name in sorted(set(_report_files(out / "metrics.json")) - set(files)):
+        atomic_remove(out / name)
 
 
 def _report_files(metrics_path: Path) -> list[str]:
@@ -850,5 +864,10 @@ def _report_files(metrics_path: Path) -> list[str]:
         for name in listed
         if isinstance(name, str)
         and Path(name).name == name
-        and (name.endswith(".png") or name in ("arrays.npz", "history.json"))
+        and (name.endswith(_REPORT_SUFFIXES) or name in ("arrays.npz", "history.json"))
     ]
+
+
+# The kinds of file a report lists in its report_files (figures, tables, pages), so that a
+# hand-edited list removes no model, checkpoint or configuration.
+_REPORT_SUFFIXES = (".png", ".md", ".csv", ".html")

@@ -36,6 +36,7 @@ from vrirl.cli.common import (
     check_writable,
     default_out,
     print_table,
+    remove_previous_report,
     restore_run_config,
     run_config,
     set_threads,
@@ -412,7 +413,6 @@ def _write_evaluation(out: Path, run: Any) -> None:
     )
     from vrirl.report import (
         atomic_group,
-        atomic_remove,
         atomic_write,
         atomic_write_json,
         atomic_write_text,
@@ -445,13 +445,11 @@ def _write_evaluation(out: Path, run: Any) -> None:
         atomic_write_text(out / "trials.csv", _csv(run.rows))
         atomic_write_text(out / "summary.md", _summary_md(run.metrics))
         atomic_write_text(out / "report.html", render_report(run.metrics, images))
-        atomic_write_json(out / "metrics.json", run.metrics)  # last: its report is complete
-        # An earlier evaluation's figures that this one did not write (other tasks'; one
-        # this run has no data for) go with the group, once every file above is in place.
-        for task in TASKS:
-            for name, _ in FIGURES:
-                if f"{name}_{task}.png" not in written:
-                    atomic_remove(out / f"{name}_{task}.png")
+        files = [*sorted(written), "trials.csv", "summary.md", "report.html"]
+        # Last: its report is complete. An earlier report's files that this one did not
+        # write (other tasks' figures; any subcommand's) go with the group.
+        atomic_write_json(out / "metrics.json", {**run.metrics, "report_files": files})
+        remove_previous_report(out, files)
     _remove_stale_models(out, run.tasks)
 
 

@@ -39,7 +39,6 @@ from vrirl.experiments.sweep import (
     quick_config,
     run_sweeps,
 )
-from vrirl.report import atomic_write_text
 
 
 @dataclass
@@ -221,8 +220,8 @@ def _write_sweep(
     arrays: dict[str, Any] = {"steps": result.steps}
     arrays.update({f"curve_{i}": c for i, c in enumerate(result.curves.values())})
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "table.md", markdown_table(result, cfg))
-    write_report(out, metrics, arrays, {"curves": fig})
+    texts = {"table.md": markdown_table(result, cfg)}
+    write_report(out, metrics, arrays, {"curves": fig}, texts=texts)
     rows = _summary_rows(result)
     rows += [("total seconds", metrics["total_seconds"]), ("report", str(out))]
     print_table(rows, quiet)
@@ -255,8 +254,8 @@ def _write_figure(
         arrays[f"steps_{key}"] = result.steps
         arrays.update({f"curve_{key}_{i}": c for i, c in enumerate(result.curves.values())})
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "table.md", figure_table(figure, sweeps, results))
-    write_report(out, metrics, arrays, {"curves": fig})
+    texts = {"table.md": figure_table(figure, sweeps, results)}
+    write_report(out, metrics, arrays, {"curves": fig}, texts=texts)
     rows = [
         row for s, r in zip(sweeps, results, strict=True) for row in _summary_rows(r, f"{s.name}: ")
     ]
