@@ -327,16 +327,14 @@ def _run_evaluate(args: argparse.Namespace, main: bool, t0: float, device: str) 
         rows.append(
             (
                 f"{task} NLL/frame E < I < N, supertrial-out (experts' operators seen)",
-                f"{nll['E']:.3f} < {nll['I']:.3f} < {nll['N']:.3f}: {s['ordering_ok']}",
+                f"{_ordered(nll)}: {s['ordering_ok']}",
             )
         )
         if "nll_user_out" in s:
-            unll = s["nll_user_out"]
             rows.append(
                 (
                     f"{task} NLL/frame E < I < N, user-out (no operator seen)",
-                    f"{unll['E']:.3f} < {unll['I']:.3f} < {unll['N']:.3f}: "
-                    f"{s['ordering_ok_user_out']}",
+                    f"{_ordered(s['nll_user_out'])}: {s['ordering_ok_user_out']}",
                 )
             )
         for scheme in cfg.schemes:
@@ -462,6 +460,11 @@ def _remove_stale_models(out: Path, tasks: Any) -> None:
             shutil.rmtree(out / "models" / task, ignore_errors=True)
 
 
+def _ordered(nll: dict[str, float]) -> str:
+    """NLL per frame by skill as the ordering it is tested for: ``E < I < N``."""
+    return f"{nll['E']:.3f} < {nll['I']:.3f} < {nll['N']:.3f}"
+
+
 def _summary_md(m: dict[str, Any]) -> str:
     lines = ["# JIGSAWS evaluation", ""]
     for task, tm in m["tasks"].items():
@@ -485,11 +488,10 @@ def _summary_md(m: dict[str, Any]) -> str:
             "",
         ]
         if "nll_user_out" in order:
-            unll = order["nll_user_out"]
             lines += [
                 "Ordering E < I < N, user-out (no operator seen in training): "
                 f"{order['expert_lt_intermediate_lt_novice_user_out']} "
-                f"({unll['E']:.3f} < {unll['I']:.3f} < {unll['N']:.3f})",
+                f"({_ordered(order['nll_user_out'])})",
                 "",
             ]
         for scheme, why in tm.get("schemes_not_run", {}).items():

@@ -250,7 +250,6 @@ def run_grid(
     true_r, true_q = grid.reward, grid.q
     model = grid_model(grid.mdp, cfg)
     learned: dict[str, Any] = {}
-    kwargs: dict[str, Any] = {**cfg.extra, **cfg.given()}
     dev_true_r = true_r.to(model.device)
     if cfg.mode == "irl":
         stage("sampling demonstrations")
@@ -283,6 +282,7 @@ def run_grid(
         def eval_fn(m: VRModel) -> dict[str, Any]:
             return {"q_error": q_error(m.q(), q_ref)}
 
+        kwargs: dict[str, Any] = {**cfg.extra, **cfg.given()}
         if cfg.optimizer == "lbfgs":
             # L-BFGS steps a loss's gradient: fit_rl's least-squares setting, the one it takes.
             kwargs.update(residual=1.0, precondition=0)
