@@ -193,6 +193,35 @@ def test_score_with_the_saved_model(evaluated, root, tmp_path):
     assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0
 
 
+def test_score_knows_its_own_trials_by_recording(evaluated, root):
+    """A trial is the model's own by its recording, not its name: another data set's trial
+    with a training trial's name counts, and a training recording under another name is
+    the model's own."""
+    import dataclasses
+
+    from vrirl.datasets.jigsaws import load_jigsaws
+    from vrirl.experiments.jigsaws import score_trials
+    from vrirl.surgical import SurgicalModel
+
+    model = SurgicalModel.load(evaluated / "models" / "Suturing", device="cpu")
+    trials = load_jigsaws(root, "Suturing").by_task("Suturing")
+    expert = next(t for t in trials if t.skill == "E")
+    assert expert.name in model.meta["trained_on"]
+    other = dataclasses.replace(expert, kinematics=expert.kinematics + 1e-3)
+    name = f"Suturing_{expert.subject}009"  # no such trial in the files
+    renamed = dataclasses.replace(expert, name=name, trial=9)
+    rows, summary = score_trials(model, [other, renamed])
+    assert summary["in_training_by"] == "recording"
+    assert [r["in_training"] for r in rows] == [False, True]
+    assert summary["in_training"] == [name]
+    assert summary["by_skill"]["E"]["trials"] == 1
+    # A model that records names alone (saved before the digests) is matched by name.
+    model.meta = {k: v for k, v in model.meta.items() if k != "trained_on_recordings"}
+    rows, summary = score_trials(model, [other, renamed])
+    assert summary["in_training_by"] == "name"
+    assert [r["in_training"] for r in rows] == [True, False]
+
+
 def test_evaluate_synthetic_end_to_end(tmp_path):
     args = "evaluate --synthetic --scale 0.05 --task Knot_Tying --schemes SuperTrialOut --out {} "
     assert run(args + TINY, tmp_path / "syn") == 0

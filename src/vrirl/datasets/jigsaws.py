@@ -63,6 +63,7 @@ columns, got 40``. Nothing is dropped without one of the two.
 
 from __future__ import annotations
 
+import hashlib
 import re
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
@@ -281,6 +282,14 @@ class Trial:
     def duration(self) -> float:
         """Trial length in seconds, ``T / FRAME_RATE``."""
         return self.n_frames / FRAME_RATE
+
+    @property
+    def recording(self) -> str:
+        """SHA-256 of the kinematics (``float64``, little-endian, row-major): which
+        recording this is, whatever the file's name. A saved model records its training
+        trials' so that scoring knows its own trials by content, not by name."""
+        kin = np.ascontiguousarray(self.kinematics, dtype="<f8")
+        return hashlib.sha256(kin.tobytes()).hexdigest()
 
     def features(
         self,

@@ -641,10 +641,13 @@ def run_task(
     final_spec = plans["final"]
     final = fits.model(final_spec, f"{task}: all experts")
     # Saved with the model: ``score_trials`` keeps the trials it was fit on out of its
-    # statistics (as ``held_out`` does below); the vocabulary's trials are recorded apart.
+    # statistics (as ``held_out`` does below), known by their recordings' digests, since
+    # other data (synthetic, another release) reuses the names; the vocabulary's trials
+    # are recorded apart.
     final.meta = {
         **final.meta,
         "trained_on": sorted(final_spec.train),
+        "trained_on_recordings": {n: fits.by_name[n].recording for n in sorted(final_spec.train)},
         "vocabulary_from": sorted(final_spec.vocabulary),
     }
 
@@ -778,20 +781,36 @@ def score_trials(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Score trials with a saved model: per-trial rows and per-skill means (JSON-ready).
 
-    A model saved by ``vrirl jigsaws evaluate`` names the trials it was fit on
-    (``meta["trained_on"]``; its action vocabulary's, which ``--vocabulary train|all``
-    widens to other trials, unlabelled, are ``meta["vocabulary_from"]``): their rows say
-    ``in_training: true`` and stay out of the per-skill means and the correlations, as the
-    evaluation's ``held_out`` rows do; ``summary["in_training"]`` lists them. A model
-    without that record (``training_trials_known: false``) counts every row.
+    A model saved by ``vrirl jigsaws evaluate`` records the trials it was fit on
+    (``meta["trained_on"]``, with each recording's digest ``Trial.recording`` in
+    ``meta["trained_on_recordings"]``; its action vocabulary's, which ``--vocabulary
+    train|all`` widens to other trials, unlabelled, are ``meta["vocabulary_from"]``): a
+    trial whose kinematics are one of those recordings, whatever its name, says
+    ``in_training: true`` and stays out of the per-skill means and the correlations, as the
+    evaluation's ``held_out`` rows do; ``summary["in_training"]`` lists them. A trial that
+    only shares a training trial's name (another data set's, e.g. a synthetic model
+    scoring the real files) counts. A model that records names alone is matched by name
+    (``summary["in_training_by"]``: ``"recording"`` or ``"name"``); one without either
+    record (``training_trials_known: false``) counts every row.
     """
     known = "trained_on" in model.meta
-    seen = set(model.meta.get("trained_on") or ())
+    recordings = model.meta.get("trained_on_recordings")
+    if recordings is not None:
+        own = set(recordings.values())
+
+        def trained(t: Trial) -> bool:
+            return t.recording in own
+    else:
+        names = set(model.meta.get("trained_on") or ())
+
+        def trained(t: Trial) -> bool:
+            return t.name in names
+
     every = []
     for t in trials:
         if t.n_frames < 2:
             continue
-        every.append({**_row(t, "scored", model.score(t, ks)), "in_training": t.name in seen})
+        every.append({**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)})
     rows = [r for r in every if not r["in_training"]]
     by_skill = {}
     # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
@@ -822,6 +841,7 @@ def score_trials(
         "n_trials": len(every),
         "in_training": [r["trial"] for r in every if r["in_training"]],
         "training_trials_known": known,
+        "in_training_by": None if not known else "name" if recordings is None else "recording",
         "by_skill": by_skill,
         "spearman_neg_nll": {
             "grs": safe_spearman(-nll, grs),
