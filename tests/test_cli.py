@@ -257,8 +257,20 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     code = main([*argv, "--optimizer", "lbfgs", "--batch-size", "10", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
-    assert "argument --batch-size: the lbfgs optimizer needs the full batch" in err[0]
+    assert "argument --batch-size: the lbfgs optimizer fits the full batch" in err[0]
     assert "demos" not in err[0]
+
+
+def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):
+    """The library names what it refuses by its parameter (``batch_size: ...``); every
+    subcommand's error names the flag the user typed instead."""
+    argv = ["grid", "--dims", "2", "--size", "3", "--objects", "1", "--trajectories", "4"]
+    argv += ["--optimizer", "lbfgs", "--batch-size", "8", "--quiet", "--out", str(tmp_path)]
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("vrirl grid: error: argument --batch-size: the lbfgs optimizer")
+    assert "batch_size" not in err[0]
 
 
 def test_grid_rl_reports_the_optimizer_that_ran(tmp_path, capsys):

@@ -108,6 +108,9 @@ class Parser(argparse.ArgumentParser):
         ns.given_options = given
         if not hasattr(ns, "parse_saved"):  # the innermost subcommand's parser sets these
             ns.parse_saved, ns.prog = self.parse_saved, self.prog
+            ns.flags = {
+                a.dest: max(a.option_strings, key=len) for a in self._actions if a.option_strings
+            }
         return ns, rest
 
     def parse_saved(self, dest: str, value: Any, current: Any) -> Any:
@@ -783,9 +786,22 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _fail(args: argparse.Namespace, message: str) -> int:
-    line = " ".join(message.split())  # one line, whatever the message holds
+    line = as_flags(args, " ".join(message.split()))  # one line, whatever the message holds
     sys.stderr.write(f"{_prog(args)}: error: {line}\n")
     return 2
+
+
+def as_flags(args: argparse.Namespace, message: str) -> str:
+    """``message`` with a leading Python parameter name (``batch_size: ...``, as the library
+    names what it refuses) spelled as the flag the user typed, in argparse's own words
+    (``argument --batch-size: ...``). Only a flag given on this command line is named: a
+    name no typed flag set (an ``--mdp`` file's own ``gamma``) stays as the library wrote
+    it."""
+    head, sep, rest = message.partition(": ")
+    flag = getattr(args, "flags", {}).get(head)
+    if sep and flag is not None and head in getattr(args, "given_options", ()):
+        return f"argument {flag}: {rest}"
+    return message
 
 
 def _prog(args: argparse.Namespace) -> str:

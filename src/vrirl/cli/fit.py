@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -92,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
         except ValueError as exc:  # an option, the network, or an unusable checkpoint
-            raise CliError(_as_flag(str(exc))) from None
+            raise CliError(str(exc)) from None
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
@@ -112,15 +111,6 @@ def _warn_of_moves(args: argparse.Namespace, moves: dict[str, Any] | None) -> No
         f"{m['state']}, action {m['action']} -> state {m['next_state']}); the fit reads "
         "only the (state, action) pairs\n"
     )
-
-
-def _as_flag(message: str) -> str:
-    """``"batch_size: ..."`` (``fit_irl``'s naming of its argument) as ``"argument
-    --batch-size: ..."`` where the name is one of this command's options."""
-    name, sep, rest = message.partition(": ")
-    if sep and name in {f.name for f in dataclasses.fields(FitConfig)}:
-        return f"argument {flag(FitConfig, name)}: {rest}"
-    return message
 
 
 def _report(

@@ -383,7 +383,9 @@ def fit_irl(
     shared = {"beta": beta, "motion": motion, "batch_size": batch_size, "holdout": holdout}
     shared |= {"center": center, "seed": seed}
     if optimizer in ("lbfgs", "kfac") and batch_size is not None:
-        raise ValueError(f"batch_size: the {optimizer} optimizer needs the full batch (None)")
+        raise ValueError(
+            f"batch_size: the {optimizer} optimizer fits the full batch (give no batch size)"
+        )
     if not model.is_tabular:  # state vectors, chunked over frames
         if optimizer != "adam":
             raise ValueError(f"optimizer: continuous models fit with adam, not {optimizer!r}")
