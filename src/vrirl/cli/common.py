@@ -595,6 +595,12 @@ class Session:
         """True on the rank that prints and writes (rank 0)."""
         return self.info.is_main
 
+    def fit_device(self, args: argparse.Namespace) -> str:
+        """The device this rank fits on: its own GPU under torchrun with several ranks,
+        else ``--device`` as typed (``"auto"`` stays ``"auto"``). Not written into
+        ``args``: a saved run keeps the device as typed, which a resumed run reads back."""
+        return self.device if self.info.active else args.device
+
     def __enter__(self) -> Session:
         return self
 

@@ -284,10 +284,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     with Session(args) as session:
         # Every rank runs the whole evaluation (each fit is data-parallel over the ranks);
         # only rank 0 writes and prints, the others are quiet.
-        # Each rank on its own GPU ("auto" stays as given on one). Not written into args:
-        # the saved run keeps the device as typed, which a resumed run reads back.
-        device = session.device if session.info.active else args.device
-        return _run_evaluate(args, session.main, t0, device)
+        return _run_evaluate(args, session.main, t0, session.fit_device(args))
 
 
 def _run_evaluate(args: argparse.Namespace, main: bool, t0: float, device: str) -> int:
@@ -595,8 +592,7 @@ def run_score(args: argparse.Namespace) -> int:
     with Session(args) as session:
         # Scoring has no fit to share out: every rank scores (the same) trials, and only
         # rank 0 writes and prints, so the command behaves the same under torchrun.
-        device = session.device if session.info.active else args.device
-        return _run_score(args, session.main, t0, device)
+        return _run_score(args, session.main, t0, session.fit_device(args))
 
 
 def _run_score(args: argparse.Namespace, main: bool, t0: float, device: str) -> int:
@@ -630,9 +626,7 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float, device: str) -> 
         dataset = _load(args.root, task, args.strict)
         if model.config.per_gesture:
             _require_transcriptions(args.root, dataset.by_task(task))
-        skipped += [
-            {"path": str(s.path), "line": s.line, "reason": s.reason} for s in dataset.skipped
-        ]
+        skipped += [s.as_dict() for s in dataset.skipped]
         unlisted += [str(path) for path in dataset.unlisted]
         trial_rows, summary = score_trials(model, dataset.by_task(task))
         rows += trial_rows

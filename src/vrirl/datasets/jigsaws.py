@@ -193,6 +193,10 @@ class SkippedFile:
     def __str__(self) -> str:
         return _location(self.path, self.line) + ": " + self.reason
 
+    def as_dict(self) -> dict[str, str | int | None]:
+        """``{"path", "line", "reason"}``, JSON-ready (the reports' ``skipped`` rows)."""
+        return {"path": str(self.path), "line": self.line, "reason": self.reason}
+
 
 def parse_trial_name(name: str) -> tuple[str, str, int]:
     """``"Knot_Tying_B001"`` -> ``("Knot_Tying", "B", 1)``; ``ValueError`` if not of that form."""

@@ -90,7 +90,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, SkippedFile, Trial, meta_file
+from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, Trial, meta_file
 from vrirl.experiments import fold_cache
 from vrirl.experiments.jigsaws_config import USER_OUT_SCORERS, VOCABULARIES, JigsawsConfig
 from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
@@ -880,7 +880,7 @@ def run_jigsaws(
         done += fits[task] * cfg.surgical.epochs
         runs[task] = run
         rows.extend(run.rows)
-    skipped = [_skipped(s) for s in dataset.skipped]
+    skipped = [s.as_dict() for s in dataset.skipped]
     for run in runs.values():
         skipped.extend(run.skipped)
     summary = {
@@ -937,10 +937,6 @@ def _strip_predictions(m: dict[str, Any]) -> dict[str, Any]:
         for k, v in m["classification"].items()
     }
     return out
-
-
-def _skipped(s: SkippedFile) -> dict[str, Any]:
-    return {"path": str(s.path), "line": s.line, "reason": s.reason}
 
 
 _MOVED_TO_PLOTS = ("SKILL_NAMES", "alarm_figure", "curves_figure", "grs_figure")
