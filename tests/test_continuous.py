@@ -96,6 +96,24 @@ def test_stochastic_step_model_equals_loop():
     torch.testing.assert_close(model.q(x), _loop_q(model, x), atol=1e-5, rtol=1e-5)
 
 
+def test_step_model_refuses_a_step_it_cannot_read():
+    """Probabilities summing to 0.5 halved Q (eq. 6) silently; shapes went unchecked."""
+    shifts = torch.zeros(A, 2, D)
+    half = torch.full((A, 2), 0.25)
+
+    def halved(x):
+        return x[:, None, None, :] + shifts[None], half.expand(x.shape[0], -1, -1)
+
+    def flat(x):
+        return x[:, None, :].expand(-1, A, -1), torch.ones(x.shape[0], A)
+
+    x = torch.randn(4, D)
+    with pytest.raises(ValueError, match="step's probabilities"):
+        _model(StepModel(halved, A, D, 0.8)).q(x)
+    with pytest.raises(ValueError, match=rf"step: expected successors \[B=4, A={A}, K, d={D}\]"):
+        _model(StepModel(flat, A, D, 0.8)).q(x)
+
+
 @pytest.mark.parametrize("activation", ["tanh", "silu"])
 @pytest.mark.parametrize("materialise", [False, True])
 def test_chunked_gradient_equals_full_batch(activation, materialise):
@@ -274,6 +292,16 @@ def test_fit_input_errors():
         fit_irl_continuous(model, x, torch.zeros(10, dtype=torch.long), steps=0)
     with pytest.raises(ValueError, match="actions"):
         fit_irl_continuous(model, x, torch.zeros(10), steps=1)
+
+
+@pytest.mark.parametrize("n_actions", [3, 9])
+def test_log_prob_actions_needs_one_action_per_state(n_actions):
+    """More actions than states read past the scored frames (uninitialised memory came
+    back as log-probabilities), fewer dropped frames: both are refused."""
+    model = VRModel(_affine(), hidden=(4,), device="cpu")
+    x = torch.randn(6, D)
+    with pytest.raises(ValueError, match=rf"states \[6, d\] and actions \[{n_actions}\]"):
+        log_prob_actions(model, x, torch.zeros(n_actions, dtype=torch.long))
 
 
 def test_factored_q_needs_no_successor_tensor():

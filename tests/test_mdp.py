@@ -8,7 +8,7 @@ import scipy.sparse as sp
 import torch
 
 from conftest import random_mdp
-from vrirl import TabularMDP
+from vrirl import TabularMDP, VRModel
 
 
 def _parts():
@@ -129,3 +129,38 @@ def test_probability_of_a_move_sums_the_slots_of_its_successor():
     mdp = TabularMDP(succ, probs, feats, 0.9)
     p = mdp.probability([0, 0, 0, 1, 1, 1], [0, 0, 1, 0, 0, 1], [1, 0, 1, 0, 1, 1])
     torch.testing.assert_close(p, torch.tensor([1.0, 0.0, 1.0, 0.75, 0.25, 0.0]))
+
+
+@pytest.mark.parametrize(
+    ("states", "actions", "next_states", "match"),
+    [
+        ([0], [-1], [1], r"actions: indices must lie in \[0, A=2\), got range \[-1, -1\]"),
+        ([5], [0], [1], r"states: indices must lie in \[0, S=2\)"),
+        ([0], [0], [2], r"next_states: indices must lie in \[0, N=2\)"),
+        ([0.7], [0], [1], "states"),
+        ([0, 1], [0], [1, 1], "expected equal lengths, got 2, 1, 2"),
+        ([[0, 1]], [[0, 0]], [[1, 1]], "states: expected a 1-D array"),
+    ],
+)
+def test_probability_refuses_moves_it_cannot_read(states, actions, next_states, match):
+    """A negative action wrapped to the last one, a fraction was truncated, unequal
+    lengths broadcast: each gave a number; each is now refused by name."""
+    mdp = TabularMDP(*_parts(), 0.9)
+    with pytest.raises(ValueError, match=match):
+        mdp.probability(states, actions, next_states)
+
+
+def test_model_refuses_a_state_array_of_two_dimensions_and_rows_out_of_range():
+    mdp = TabularMDP(*_parts(), 0.9)
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    with pytest.raises(
+        ValueError, match=r"states: expected a 1-D array of indices, got shape \(2, 1\)"
+    ):
+        model.q(torch.tensor([[0], [1]]))
+    with pytest.raises(ValueError, match=r"rows: indices must lie in \[0, N=2\)"):
+        model.f([2])
+    assert model.q(torch.tensor(1)).shape == (1, 2)  # a scalar is one state
+    for beta in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="beta: expected a finite number >= 0"):
+            model.policy(beta)
+    torch.testing.assert_close(model.policy(0.0), torch.full((2, 2), 0.5))

@@ -47,6 +47,32 @@ def test_policy_evaluation_of_the_greedy_policy_is_v_star():
     assert torch.allclose(v_pi, v, atol=1e-8)
 
 
+def test_policy_evaluation_takes_numpy_and_refuses_policies_it_cannot_read():
+    """A [1] policy gave V of state 0 alone, a fraction was truncated to an action, and
+    rows that are not distributions ran every sweep to NaN: each is refused by name."""
+    mdp = random_mdp(seed=5)
+    n, a = mdp.n_states, mdp.n_actions
+    r = torch.randn(n, dtype=torch.float64)
+    greedy = value_iteration(mdp, r)[1].argmax(-1)
+    torch.testing.assert_close(
+        policy_evaluation(mdp, r, greedy.numpy()), policy_evaluation(mdp, r, greedy)
+    )
+    one_hot = torch.nn.functional.one_hot(greedy, a).double()
+    torch.testing.assert_close(
+        policy_evaluation(mdp, r, one_hot.tolist()), policy_evaluation(mdp, r, greedy)
+    )
+    cases = [
+        (greedy[:1], rf"policy: expected actions \[S={n}\] or probabilities"),
+        (torch.full((n,), 0.7, dtype=torch.float64), "policy"),
+        (torch.full((n,), a), rf"policy: indices must lie in \[0, A={a}\)"),
+        (torch.ones(n, a), "policy"),
+        (torch.ones(n, 1), "policy: expected actions"),
+    ]
+    for policy, match in cases:
+        with pytest.raises(ValueError, match=match):
+            policy_evaluation(mdp, r, policy)
+
+
 def test_value_iteration_refuses_a_partial_model():
     with pytest.raises(ValueError, match="value_iteration needs a full model"):
         value_iteration(random_mdp(n_extra_rows=3), torch.zeros(30))

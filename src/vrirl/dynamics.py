@@ -34,7 +34,7 @@ from vrirl.equations import (
     taken_log_prob,
 )
 from vrirl.factored import FactoredMLP, FactoredNLL, OnlineNLL, fused_nll, native_kernel
-from vrirl.mdp import AffineDynamics
+from vrirl.mdp import AffineDynamics, check_distributions
 
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
@@ -50,6 +50,7 @@ __all__ = [
     "log_prob_actions",
     "materialised_q",
     "memory_plan",
+    "state_action_pairs",
     "state_vectors",
 ]
 
@@ -109,8 +110,24 @@ class StepModel:
         self.max_memory_mb = max_memory_mb
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``."""
-        return self._step(x)
+        """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``.
+
+        The user's function is checked on every call, as ``TabularMDP`` checks its
+        arrays: a shape other than these, or a row ``[b, a]`` that is not a distribution
+        (which would scale Q, eq. 6, silently), raises ``ValueError``."""
+        succ, probs = self._step(x)
+        b, a, d = x.shape[0], self.n_actions, self.state_dim
+        if succ.ndim != 4 or succ.shape[:2] != (b, a) or succ.shape[3] != d:
+            raise ValueError(
+                f"step: expected successors [B={b}, A={a}, K, d={d}], got {tuple(succ.shape)}"
+            )
+        if probs.shape != succ.shape[:3]:
+            raise ValueError(
+                f"step: expected probabilities {tuple(succ.shape[:3])} (successors' [B, A, K]), "
+                f"got {tuple(probs.shape)}"
+            )
+        check_distributions(probs.detach(), "step's probabilities")
+        return succ, probs
 
     def to(self, device: torch.device | str) -> StepModel:
         """A copy with its tensors on ``device``."""
@@ -464,12 +481,23 @@ def log_prob_actions(
     ``motion``: a motion model (``vrirl.motion``) whose ``log_prob(q)`` replaces eq. 9 at
     ``beta``; None for eq. 9.
     """
-    acts = _actions(actions, int(model.mdp.n_actions), model.device)
+    x, acts = state_action_pairs(model, states, actions)
     out = torch.empty(acts.shape[0], device=model.device)
-    for sl, q in iter_q(model, states, max_memory_mb=max_memory_mb, chunk_frames=chunk_frames):
+    for sl, q in iter_q(model, x, max_memory_mb=max_memory_mb, chunk_frames=chunk_frames):
         lp = boltzmann_log_prob(q, beta) if motion is None else motion.log_prob(q)
         out[sl] = taken_log_prob(lp, acts[sl])
     return out
+
+
+def state_action_pairs(model: Any, states: Any, actions: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """``states [M, d]`` and ``actions [M]`` of a continuous model as its tensors
+    (``float32 [M, d]``, ``int64 [M]``, on its device), one action per state; raises
+    ``ValueError`` when the counts differ or an action is out of ``[0, A)``."""
+    x = as_state_tensor(model, states)
+    a = _actions(actions, int(model.mdp.n_actions), model.device)
+    if x.shape[0] != a.shape[0]:
+        raise ValueError(f"states [{x.shape[0]}, d] and actions [{a.shape[0]}]: counts differ")
+    return x, a
 
 
 def _actions(actions: Any, n_actions: int, device: torch.device) -> torch.Tensor:

@@ -46,7 +46,7 @@ import torch
 
 from vrirl.demos import as_pairs
 from vrirl.dynamics import AffineModel
-from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor
+from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor, index_tensor
 
 __all__ = [
     "ALPHA_GRID",
@@ -151,10 +151,7 @@ def estimate_tabular(
         ("actions", a, n_actions),
         ("next_states", s_next, n_states),
     ):
-        if t.numel() and (int(t.min()) < 0 or int(t.max()) >= n):
-            raise ValueError(
-                f"{name}: indices must lie in [0, {n}), got range [{int(t.min())}, {int(t.max())}]"
-            )
+        index_tensor(t, n, name)  # the range check
     if alpha != "auto" and not (
         isinstance(alpha, int | float) and math.isfinite(alpha) and alpha > 0
     ):
@@ -433,8 +430,7 @@ def _transitions(
             f"states {tuple(x.shape)}, actions {tuple(acts.shape)}, next_states "
             f"{tuple(x_next.shape)}: expected [M, d], [M] and [M, d]"
         )
-    if acts.numel() and (int(acts.min()) < 0 or int(acts.max()) >= n_actions):
-        raise ValueError(f"actions: indices must lie in [0, {n_actions})")
+    index_tensor(acts, n_actions, "actions")  # the range check
     return x, acts, x_next
 
 

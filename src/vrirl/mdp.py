@@ -17,12 +17,37 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-__all__ = ["AffineDynamics", "ContinuousModel", "TabularMDP", "as_tensor"]
+__all__ = [
+    "AffineDynamics",
+    "ContinuousModel",
+    "TabularMDP",
+    "as_tensor",
+    "check_distributions",
+    "index_tensor",
+]
 
 PROB_TOL = 1e-5
 # Entries per block of the constructor's checks. Each check builds elementwise masks; in
 # blocks they cost a few times 16 MiB, not a few times S*A*K bytes (2.5 GiB at 10^7 states).
 CHECK_BLOCK = 1 << 24
+
+
+def index_tensor(x: Any, n: int, name: str, size: str = "") -> torch.Tensor:
+    """Indices into ``n`` things as ``int64 [M]`` (a scalar is one index): ``as_tensor``'s
+    conversion and checks, then one dimension and the range ``[0, n)``. Raises
+    ``ValueError`` naming ``name`` for an array of two or more dimensions (a ``[n, L]``
+    trajectory array is no list of indices) or an index outside the range (``size``, e.g.
+    ``"S"``, names ``n`` in the message); negative indices never wrap."""
+    t = as_tensor(x, torch.int64, name)
+    if t.ndim > 1:
+        raise ValueError(f"{name}: expected a 1-D array of indices, got shape {tuple(t.shape)}")
+    t = t.reshape(-1)
+    if t.numel() and (int(t.min()) < 0 or int(t.max()) >= n):
+        bound = f"{size}={n}" if size else str(n)
+        raise ValueError(
+            f"{name}: indices must lie in [0, {bound}), got range [{int(t.min())}, {int(t.max())}]"
+        )
+    return t
 
 
 def as_tensor(x: Any, dtype: torch.dtype, name: str) -> torch.Tensor:
@@ -133,7 +158,7 @@ def _first_where(test: Callable[..., torch.Tensor], *ts: torch.Tensor) -> tuple[
     return None
 
 
-def _check_distributions(p: torch.Tensor, name: str) -> None:
+def check_distributions(p: torch.Tensor, name: str) -> None:
     """Raise ``ValueError`` unless every ``p[..., :]`` row is a probability distribution.
 
     The message names ``name``, the first offending entry (negative, NaN or inf) or the
@@ -237,7 +262,7 @@ class TabularMDP:
                 f"successors{list(idx)} = {int(succ[idx])} is outside [0, {n_rows}) "
                 "(the rows of features)"
             )
-        _check_distributions(probs, "probs")
+        check_distributions(probs, "probs")
         bad = ~torch.isfinite(feats)
         if bool(bad.any()):
             idx = _first_index(bad)
@@ -342,7 +367,7 @@ class TabularMDP:
             raise ValueError(f"transitions: empty shape {tuple(p.shape)}")
         # Checked here, not by the constructor: its messages would name the compressed
         # successor slots, which the caller never saw.
-        _check_distributions(p, "transitions")
+        check_distributions(p, "transitions")
         nnz = (p != 0).sum(-1)
         k = max(int(nnz.max()), 1)
         # Sort each row's probabilities descending: the nonzeros come first.
@@ -408,11 +433,21 @@ class TabularMDP:
     def probability(self, states: Any, actions: Any, next_states: Any) -> torch.Tensor:
         """``P(s' | s, a)`` of each move: int ``states``, ``actions``, ``next_states [T]``
         -> float32 ``[T]``, the sum of ``probs[s, a, k]`` over the slots ``k`` whose
-        successor is ``s'`` (a successor may fill several slots)."""
+        successor is ``s'`` (a successor may fill several slots). Raises ``ValueError``
+        for lengths that differ or an index out of range (``index_tensor``)."""
         s, a, s_next = (
-            torch.as_tensor(x, dtype=torch.int64, device=self.device)
-            for x in (states, actions, next_states)
+            index_tensor(x, n, name, size).to(self.device)
+            for x, n, name, size in (
+                (states, self.n_states, "states", "S"),
+                (actions, self.n_actions, "actions", "A"),
+                (next_states, self.n_rows, "next_states", "N"),
+            )
         )
+        if not (s.shape == a.shape == s_next.shape):
+            raise ValueError(
+                f"states, actions, next_states: expected equal lengths, got {len(s)}, "
+                f"{len(a)}, {len(s_next)}"
+            )
         hit = self.successors[s, a] == s_next[:, None]
         return (self.probs[s, a] * hit).sum(-1)
 

@@ -14,11 +14,12 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.equations import continuation, expect
-from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor
 from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
 
 __all__ = [
@@ -82,10 +83,12 @@ def max_sweeps(
     return max(100_000, 2 * needed + 10)
 
 
-def _no_convergence(what: str, sweeps: int, gamma: float, delta: float) -> ValueError:
+def _no_convergence(
+    what: str, sweeps: int, gamma: float, delta: float, remedy: str = "a larger max_iter, or "
+) -> ValueError:
     return ValueError(
         f"{what}: no convergence in {sweeps} sweeps at gamma {gamma:g} (the last change "
-        f"was {delta:.3g}); pass a larger max_iter, or a smaller gamma"
+        f"was {delta:.3g}); pass {remedy}a smaller gamma"
     )
 
 
@@ -222,21 +225,33 @@ def policy_evaluation(
     """Value ``V^pi [S]`` (float64) of a policy under ``reward`` (arrival convention),
     0 on terminal states, by iterating the policy's Bellman equation to ``tol`` (sup norm).
 
-    ``policy`` is either int actions ``[S]`` or probabilities ``[S, A]``.
+    ``policy`` is either int actions ``[S]`` or probabilities ``[S, A]`` (a tensor, numpy
+    array or sequence); ``ValueError`` names ``policy`` for any other shape, an action out
+    of ``[0, A)`` or a row that is not a distribution.
     """
     mdp.require_full("policy_evaluation")
     r = _reward(mdp, reward)
-    if policy.ndim == 1:
+    n, n_actions = mdp.n_states, mdp.n_actions
+    shape = tuple(policy.shape) if isinstance(policy, torch.Tensor) else np.shape(policy)
+    if shape not in ((n,), (n, n_actions)):
+        raise ValueError(
+            f"policy: expected actions [S={n}] or probabilities [S={n}, A={n_actions}], "
+            f"got shape {shape}"
+        )
+    if len(shape) == 1:
         # A deterministic policy reads one action's successors per state: S K per sweep,
         # not S A K.
-        a = policy.to(mdp.device, torch.int64)[:, None, None].expand(-1, 1, mdp.n_successors)
+        actions = index_tensor(policy, n_actions, "policy", "A").to(mdp.device)
+        a = actions[:, None, None].expand(-1, 1, mdp.n_successors)
         succ, probs = mdp.successors.gather(1, a), mdp.probs.gather(1, a)
 
         def backup(values: torch.Tensor) -> torch.Tensor:
             return expect(values, succ, probs).squeeze(1)
 
     else:
-        pi = policy.to(mdp.device, torch.float64)
+        pi = as_tensor(policy, torch.float64, "policy")
+        check_distributions(pi, "policy")
+        pi = pi.to(mdp.device)
 
         def backup(values: torch.Tensor) -> torch.Tensor:
             return (pi * _expect(mdp, values)).sum(-1)
@@ -250,4 +265,4 @@ def policy_evaluation(
         v = v_new
         if _converged(delta, float(v.abs().max()), tol):
             return v
-    raise _no_convergence("policy_evaluation", sweeps, mdp.gamma, delta)
+    raise _no_convergence("policy_evaluation", sweeps, mdp.gamma, delta, remedy="")

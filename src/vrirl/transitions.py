@@ -16,7 +16,7 @@ from torch import nn
 
 from vrirl.dynamics import continuous_q, state_vectors
 from vrirl.equations import expect
-from vrirl.mdp import ContinuousModel, TabularMDP, as_tensor
+from vrirl.mdp import ContinuousModel, TabularMDP, index_tensor
 
 __all__ = [
     "ContinuousTransitions",
@@ -104,19 +104,13 @@ class TabularTransitions:
         if states is None:
             return None
         mdp = self.mdp
-        s = as_tensor(states, torch.int64, "states").to(mdp.successors.device).reshape(-1)
-        if s.numel() and (int(s.min()) < 0 or int(s.max()) >= mdp.n_states):
-            raise ValueError(
-                f"states: indices must lie in [0, S={mdp.n_states}), got range "
-                f"[{int(s.min())}, {int(s.max())}]"
-            )
-        return s
+        return index_tensor(states, mdp.n_states, "states", "S").to(mdp.successors.device)
 
     def f(self, net: nn.Module, inputs: Any = None) -> torch.Tensor:
         feats = self.mdp.features
         if inputs is None:
             return net(feats)
-        rows = as_tensor(inputs, torch.int64, "rows").to(feats.device).reshape(-1)
+        rows = index_tensor(inputs, feats.shape[0], "rows", "N").to(feats.device)
         return net(feats.index_select(0, rows))
 
     def f_at(self, net: nn.Module, states: torch.Tensor | None) -> torch.Tensor:

@@ -23,6 +23,7 @@ from torch import nn
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.checkpoint import content_digest, digest_intact, load_plain
+from vrirl.checks import nonnegative_float
 from vrirl.device import resolve_device
 from vrirl.equations import boltzmann_log_prob, continuation, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP
@@ -192,8 +193,9 @@ class VRModel(nn.Module):
         return reward_from_f(f_s, v, self.gamma, terminal_of(self.transitions, s))
 
     def log_policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
-        """Eq. 9 in log form: ``log softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
-        return boltzmann_log_prob(self.q(states), beta)
+        """Eq. 9 in log form: ``log softmax_a(beta Q*(s, a))`` -> ``[B, A]``; ``beta`` finite
+        and >= 0 (0 is the uniform policy)."""
+        return boltzmann_log_prob(self.q(states), nonnegative_float(beta, "beta"))
 
     def policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
         """Eq. 9: the Boltzmann policy ``softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""

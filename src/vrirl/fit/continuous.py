@@ -24,6 +24,7 @@ from vrirl.dynamics import (
     drifts,
     factored_nll,
     memory_plan,
+    state_action_pairs,
 )
 from vrirl.equations import taken_log_prob
 from vrirl.fit.loop import LoopConfig, Update, train
@@ -122,10 +123,7 @@ def _flatten_demos(
             [torch.full((x.shape[0],), i, dtype=torch.int64) for i, x in enumerate(xs)]
         )
         return torch.cat(xs), torch.cat(acts), group
-    x = as_state_tensor(model, states)
-    a = _actions(actions, int(model.mdp.n_actions), model.device)
-    if x.shape[0] != a.shape[0]:
-        raise ValueError(f"states [{x.shape[0]}, d] and actions [{a.shape[0]}]: counts differ")
+    x, a = state_action_pairs(model, states, actions)
     return x, a, torch.arange(x.shape[0])
 
 
@@ -355,13 +353,13 @@ def fit_irl_continuous(
     positive_int(batch_size, "batch_size", allow_none=True)
     center = nonnegative_float(center, "center")
     mot = get_motion(motion, beta)
-    if mot.backup is not None:
-        model.backup = mot.backup
     x, a, group = _flatten_demos(model, states, actions)
     if x.shape[0] == 0:
         raise ValueError("states: no demonstrated frames")
     if not bool(torch.isfinite(x).all()):
         raise ValueError("states: contains non-finite values")
+    if mot.backup is not None:  # once the inputs are checked: a refused call changes nothing
+        model.backup = mot.backup
     train_idx, held_idx = _split(group, holdout, seed)
     # pi0 of a reference measure comes from the training frames only (leak-free).
     mot = bind(mot, a[train_idx.to(a.device)], int(model.mdp.n_actions))
