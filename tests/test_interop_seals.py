@@ -64,8 +64,13 @@ def test_registered_seals_environments():
     np.testing.assert_allclose(g.mdp.to_dense().numpy(), base.transition_matrix, atol=1e-7)
     assert g.mdp.n_states == 28 and g.mdp.n_actions == 4
     assert torch.equal(g.mdp.features, torch.as_tensor(base.observation_matrix).float())
-    risky = from_seals(gym.make("seals/RiskyPath-v0"))  # a TabularModelMDP: one-hot features
+    risky_env = gym.make("seals/RiskyPath-v0")
+    risky = from_seals(risky_env)  # a TabularModelMDP: one-hot features
     assert torch.equal(risky.mdp.features, torch.eye(4))
+    # Its model's own horizon is None: the episode length is the registered time limit.
+    assert risky_env.unwrapped.horizon is None and risky.horizon == 5
+    assert from_seals(gym.make("seals/EarlyTermPos-v0")).horizon == 10
+    assert g.horizon == base.horizon == 9
     with pytest.raises(ValueError, match="expected a seals tabular model environment"):
         from_seals(gym.make("FrozenLake-v1"))
 

@@ -280,8 +280,19 @@ def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
         reward=None if reward is None else torch.from_numpy(reward),
         reward_sa=torch.from_numpy(np.ascontiguousarray(reward_sa)),
         start=torch.as_tensor(np.asarray(base.initial_state_dist, dtype=np.float64)),
-        horizon=base.horizon,
+        horizon=_horizon(env, base),
     )
+
+
+def _horizon(env: Any, base: Any) -> int | None:
+    """A seals environment's episode length: its model's own ``horizon``, else the time
+    limit it is registered with (``EarlyTermPos``, ``RiskyPath``: the model leaves it None
+    and gymnasium's ``TimeLimit`` ends the episode), else None."""
+    if base.horizon is not None:
+        return int(base.horizon)
+    spec = getattr(env, "spec", None) or getattr(base, "spec", None)
+    steps = getattr(spec, "max_episode_steps", None)
+    return None if steps is None else int(steps)
 
 
 def register_envs() -> tuple[str, ...]:
