@@ -265,3 +265,23 @@ def test_a_saved_model_with_an_unknown_backup_is_refused(tmp_path):
     VRModel(grid.mdp, backup=Median(), device="cpu").save(path)
     with pytest.raises(ValueError, match="saved with backup 'Median'"):
         VRModel.load(path)
+
+
+def test_a_refused_fit_leaves_the_model_as_it_was_and_says_why():
+    """``motion="maxent"`` set the model's backup before the demonstrations were read, so
+    a refused call still changed it; an empty list was blamed on its dtype."""
+    grid = ObjectGrid(2, 3, 1, 0.0, 1.0, 0.9, 0)
+    model = VRModel(grid.mdp, hidden=(4,), device="cpu")
+    backup = model.backup
+    with pytest.raises(ValueError, match="outside"):
+        fit_irl(model, [0, 99], [0, 0], motion="maxent", steps=1)
+    assert model.backup is backup
+    for empty in ([], torch.tensor([]), np.zeros(0)):
+        with pytest.raises(ValueError, match="states: no demonstrated pairs"):
+            fit_irl(model, empty, empty, steps=1)
+
+
+def test_q_error_refuses_arrays_of_two_shapes():
+    q = torch.ones(3, 2)
+    with pytest.raises(ValueError, match=r"mean_abs_q_error: shapes differ, \(6,\) vs \(1,\)"):
+        q_error(q, [1.0])

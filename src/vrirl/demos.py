@@ -93,6 +93,8 @@ def _int_array(x: Any, name: str) -> np.ndarray:
                 "lengths (pass variable-length trajectories as a list of 1-D arrays, or padded "
                 "with -1)"
             ) from None
+    if arr.size == 0 and arr.dtype.kind in "biuf":
+        return arr.astype(np.int64)  # no indices (an empty list is float64 to numpy)
     if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:
         bad = np.flatnonzero(arr.reshape(-1) > np.iinfo(np.int64).max)
         raise ValueError(

@@ -102,8 +102,11 @@ def _ranks(x: np.ndarray) -> np.ndarray:
 
 
 def mean_abs_q_error(q: Any, q_ref: Any) -> float:
-    """``mean |Q - Q_ref|`` over all entries of two ``[S, A]`` arrays."""
+    """``mean |Q - Q_ref|`` over all entries of two ``[S, A]`` arrays (of one shape:
+    ``ValueError`` otherwise, where numpy would broadcast)."""
     a, b = _np(q), _np(q_ref)
+    if a.shape != b.shape:
+        raise ValueError(f"mean_abs_q_error: shapes differ, {a.shape} vs {b.shape}")
     return float(np.abs(a - b).mean())
 
 

@@ -410,8 +410,6 @@ def fit_irl(
             **shared,
         )
     mot = get_motion(motion, beta)
-    if mot.backup is not None:
-        model.backup = mot.backup
     shard = resolve_shard(model, shard, chunk_rows)
     if shard is not None and optimizer in ("lbfgs", "kfac"):
         raise ValueError(
@@ -425,6 +423,8 @@ def fit_irl(
         if shard is not None:
             raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
+    if mot.backup is not None:  # once the inputs are checked: a refused call changes nothing
+        model.backup = mot.backup
     gen = torch.Generator(device="cpu").manual_seed(seed)
     objective, mot = _tabular_objective(
         model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
