@@ -380,7 +380,7 @@ def refuse_other_mode(
 # what it computes.
 _RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in fields(group)}
 _RESUME_FREE.add(option_dest(config.Run, "device"))
-BOOKKEEPING = frozenset({"run", "given_options", "parse_saved", "prog"})
+BOOKKEEPING = frozenset({"run", "given_options", "parse_saved", "prog", "flags"})
 """Namespace entries that are the parser's bookkeeping, not options."""
 _NOT_OPTIONS = BOOKKEEPING | {"out_name", "command"}
 
