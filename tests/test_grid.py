@@ -100,3 +100,21 @@ def test_inverse_cdf_draws_equal_the_gathered_rows(spread):
     u[5] = 0.0
     want = torch.searchsorted(cdf[s], u[:, None], right=True).squeeze(1)
     assert torch.equal(_inverse_cdf(cdf, s, u), want)
+
+
+def test_the_report_scores_the_pairs_the_fit_held_out():
+    """``nll`` counts every pair, most of them the fit's own; ``nll_holdout`` reads the
+    trajectories the fit held out, so it equals the fit's own held-out loss at the step it
+    kept (eq. 11 per pair, computed by the fit's objective)."""
+    from vrirl.experiments.grid import GridConfig, run_grid
+
+    cfg = GridConfig(dims=2, size=4, n_objects=2, trajectories=60, length=6, steps=40)
+    cfg.holdout, cfg.eval_every = 0.25, 5
+    run = run_grid(cfg)
+    held = [row["holdout_loss"] for row in run.result.history if "holdout_loss" in row]
+    kept = next(r for r in run.result.history if r["step"] == run.result.best_step)
+    assert kept["holdout_loss"] == min(held)
+    assert run.metrics["nll_holdout"] == pytest.approx(kept["holdout_loss"], rel=1e-5)
+    # The held-out pairs are not the training pairs: the two NLLs differ.
+    assert run.metrics["nll_holdout"] != pytest.approx(run.metrics["nll"], rel=1e-3)
+    assert run.metrics["nll_true_holdout"] > 0

@@ -157,8 +157,11 @@ def _report(
         ("evd", metrics["evd"]),
     ]
     if mode == "irl":
-        rows.append(("nll per step", metrics["nll"]))
-        rows.append(("nll of true Q*", metrics["nll_true"]))
+        rows.append(("nll per step (every pair)", metrics["nll"]))
+        rows.append(("nll of true Q* (every pair)", metrics["nll_true"]))
+        if "nll_holdout" in metrics:
+            rows.append(("nll per step (held-out)", metrics["nll_holdout"]))
+            rows.append(("nll of true Q* (held-out)", metrics["nll_true_holdout"]))
     else:
         rows.append(("q_error (vs max VI)", metrics["q_error"]))
         rows.append(("q_error (vs soft VI)", metrics["q_error_soft"]))

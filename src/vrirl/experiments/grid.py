@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from vrirl.backups import Max
-from vrirl.demos import as_pairs, holdout_mask
+from vrirl.demos import as_pairs, holdout_mask, split_holdout
 from vrirl.envs.grid import ObjectGrid
 from vrirl.equations import boltzmann_log_prob
 from vrirl.estimate import FALLBACKS, TabularEstimate, estimate_tabular, transition_triples
@@ -321,9 +321,16 @@ def run_grid(
     }
     if cfg.mode == "irl":
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
+        true_log_policy = boltzmann_log_prob(true_q, cfg.beta)
         s_, a_ = pairs.states, pairs.actions
+        # Every pair: most of them (1 - holdout) are the fit's own.
         metrics["nll"] = nll_per_step(log_policy.cpu(), s_, a_)
-        metrics["nll_true"] = nll_per_step(boltzmann_log_prob(true_q, cfg.beta), s_, a_)
+        metrics["nll_true"] = nll_per_step(true_log_policy, s_, a_)
+        # The trajectories the fit held out (its own draw), which it never trained on.
+        _, held = split_holdout(pairs, cfg.holdout, cfg.seed)
+        if held is not None:
+            metrics["nll_holdout"] = nll_per_step(log_policy.cpu(), held.states, held.actions)
+            metrics["nll_true_holdout"] = nll_per_step(true_log_policy, held.states, held.actions)
     else:
         metrics["q_error"] = q_error(q.cpu(), true_q)
         last_k = result.history[-1].get("k") if result.history else None
