@@ -75,6 +75,7 @@ __all__ = [
     "expected_visitation",
     "fit_maxent",
     "soft_backward_pass",
+    "standardised_features",
     "start_distribution",
     "trajectory_log_likelihood",
 ]
@@ -374,6 +375,16 @@ def trajectory_log_likelihood(
 
 
 # ----------------------------------------------------------------------------- the models
+def standardised_features(mdp: TabularMDP) -> torch.Tensor:
+    """The modelled states' features standardised over the states, float64 ``[S, d]``
+    (zero mean, unit spread; a constant column stays 0): what the MaxEnt rewards read, and
+    what the benchmark gives every peer's reward network."""
+    phi = mdp.features[: mdp.n_states].double()
+    std = phi.std(0, unbiased=False)
+    std = torch.where(std > 1e-12, std, torch.ones_like(std))
+    return (phi - phi.mean(0)) / std
+
+
 class MaxEntIRL(nn.Module):
     """MaxEnt IRL's linear reward ``r(s) = w . phi~(s)`` (Ziebart et al. 2008).
 
@@ -396,10 +407,7 @@ class MaxEntIRL(nn.Module):
         mdp.require_full(type(self).__name__)
         dev = mdp.device if device is None else torch.device(device)
         self.mdp = mdp.to(dev)
-        phi = self.mdp.features[: self.mdp.n_states].double()
-        std = phi.std(0, unbiased=False)
-        std = torch.where(std > 1e-12, std, torch.ones_like(std))
-        self.register_buffer("phi", ((phi - phi.mean(0)) / std).float())
+        self.register_buffer("phi", standardised_features(self.mdp).float())
         self._tables = _Tables(self.mdp)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)

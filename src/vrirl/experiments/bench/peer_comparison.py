@@ -21,7 +21,7 @@ from collections.abc import Callable
 import torch
 from threadpoolctl import threadpool_limits
 
-from vrirl.baselines.maxent import start_distribution
+from vrirl.baselines.maxent import standardised_features, start_distribution
 from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.bench.config import BenchConfig, Row, Stage
 from vrirl.experiments.bench.probes import MIB, PeakMemory
@@ -74,7 +74,15 @@ def _mce(cfg: BenchConfig, memory: Row) -> Extra:
         with PeakMemory() as mem:
             t0 = time.perf_counter()
             start = start_distribution(states[:, 0], grid.mdp.n_states, torch.float64)
-            env = to_seals(grid.mdp, grid.reward, horizon=cfg.length, start=start)
+            # MCE IRL's reward network reads the standardised features that every other
+            # method's does (VRFunction and the MaxEnt rewards standardise their own).
+            env = to_seals(
+                grid.mdp,
+                grid.reward,
+                horizon=cfg.length,
+                start=start,
+                observations=standardised_features(grid.mdp),
+            )
             # What MCEIRL would count from imitation Trajectory objects, built once.
             occupancy = peer.demo_occupancy(states, grid.mdp.n_states, cfg.gamma)
             setup = time.perf_counter() - t0

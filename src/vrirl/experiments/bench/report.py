@@ -70,7 +70,11 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
         f"{g['length']}, beta {g['beta']:g}; all methods on the same demonstrations, one after "
         "the other in one process. Fit seconds exclude the per-step evaluations; s / step is "
         "the median of short fits of the three methods timed in turn. Each method is its "
-        "best configuration (highest Pearson ever reached) of the tuning table below.",
+        "best configuration (highest Pearson ever reached) of the tuning table below. "
+        f"VR-IRL's likelihood (eq. 9) is given the demonstrator's beta {g['beta']:g}; linear "
+        "MaxEnt learns its reward's scale in w, and Deep MaxEnt's and MCE IRL's reward "
+        "temperature is a tuning dimension (the reward scale column below). Every method's "
+        "reward reads the same standardised features.",
         "",
         f"| method | configuration | s / step | s to Pearson {target:g} (step) "
         "| best Pearson (s, step) | final Pearson | EVD | peak RSS MiB (+ during fit) |",
