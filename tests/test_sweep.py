@@ -320,3 +320,5 @@ def test_the_table_says_why_a_configuration_has_no_metric() -> None:
         "undefined for the fitted models of 4 layers (1 of 2), 100 layers (2 of 2) seeds" in table
     )
     assert "nan" not in table
+    # The best column was read with the true reward: the table says so.
+    assert "best Pearson: the mean over seeds of each fit's best Pearson" in table

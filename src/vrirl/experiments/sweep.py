@@ -779,6 +779,12 @@ def markdown_table(result: SweepResult, cfg: SweepConfig, title: str | None = No
             f"{name} is undefined for the fitted models of {', '.join(undefined)} seeds{why}; "
             "* marks a mean over the other seeds.",
         ]
+    lines += [
+        "",
+        f"best {name}: the mean over seeds of each fit's best {name} over its recorded "
+        f"iterations, read with the true {'reward' if result.metric == 'pearson' else 'Q'}: "
+        "a fit cannot stop there by itself (its final value is what it returns).",
+    ]
     return "\n".join(lines) + "\n"
 
 

@@ -88,11 +88,15 @@ class MixtureResult:
     """What ``fit_irl_mixture`` did.
 
     Attributes:
-        weights: float64 ``[K]`` mixing weights ``w``.
-        responsibilities: float64 ``[n, K]`` posteriors ``g_ik`` of the last E-step (rows:
-            the trajectories with at least one pair, in input order).
+        weights: float64 ``[K]`` mixing weights ``w``: with the models, the parameters the
+            last E-step was run on (the last M-step's, ``w = mean_i g_ik`` of the E-step
+            before it).
+        responsibilities: float64 ``[n, K]`` posteriors ``g_ik`` of the last E-step, under
+            ``weights`` and the models (rows: the trajectories with at least one pair, in
+            input order). Their mean is the next M-step's weights, not ``weights``: one
+            more iteration would move them.
         log_likelihood: the observed-data log-likelihood ``l`` (nats, summed over
-            trajectories) at the end.
+            trajectories) of ``weights`` and the models.
         history: one row per EM iteration: ``iteration``, ``log_likelihood``,
             ``weights`` (list), ``kept`` (per component: True when its M-step was kept,
             False when put back), ``m_steps`` (optimiser updates per component),
@@ -587,7 +591,6 @@ def fit_irl_mixture(
         if it > 1 and ll - previous < tol * n:
             result.converged = True
             break
-    # The weights that go with the last responsibilities (the M-step's exact update).
     result.seconds = time.perf_counter() - t0
     return result
 
