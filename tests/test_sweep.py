@@ -73,6 +73,7 @@ def test_default_depth_configurations_and_custom_values() -> None:
         ({"optimizer": "lbfgs"}, "optimizer"),
         ({"seeds": 0}, "seeds"),
         ({"values": (1,)}, "depth"),
+        ({"values": (3, 4, 3)}, "values: 3 is given twice"),
         ({"lr": -1.0}, "lr"),
         ({"optimizer": "sgd", "fit_defaults": True}, "fit_defaults"),
     ],

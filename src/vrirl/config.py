@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +42,7 @@ __all__ = [
     "positive_float",
     "positive_int",
     "prior_mass",
+    "refuse_repeats",
     "softmax_level",
 ]
 
@@ -186,10 +187,16 @@ def distinct_ints(text: str) -> tuple[int, ...]:
     """Comma-separated distinct positive integers (``int_tuple``'s form): a sweep's
     values, each one configuration, so a repeat would pool two runs under one label."""
     values = int_tuple(text)
-    repeated = sorted({v for v in values if values.count(v) > 1})
+    refuse_repeats(values)
+    return values
+
+
+def refuse_repeats(values: Sequence[int]) -> None:
+    """Raise ``ValueError`` naming the first value given twice (each value of a sweep is
+    one configuration: a repeat would pool two runs under one label)."""
+    repeated = sorted({v for v in values if list(values).count(v) > 1})
     if repeated:
         raise ValueError(f"{repeated[0]} is given twice (each value is one configuration)")
-    return values
 
 
 def positive_floats(text: str) -> tuple[float, ...]:

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.config import refuse_repeats
 from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.config import (
     Activation,
@@ -316,6 +317,10 @@ class SweepConfig(Run, SoftmaxLevel, Activation, GridProblem):
             raise ValueError(f"lr: expected a finite positive learning rate, got {self.lr!r}")
         if self.fit_defaults and self.optimizer != "adam":
             raise ValueError(f"fit_defaults: the library's fits use adam, not {self.optimizer!r}")
+        try:
+            refuse_repeats(self.values)
+        except ValueError as exc:
+            raise ValueError(f"values: {exc}") from None
         configurations(self)  # validates the values
 
 
