@@ -271,3 +271,33 @@ def test_bench_cli_without_the_extra_is_a_one_line_error(monkeypatch, capsys, tm
     assert main(["bench", "--tiny", "--parts", "peers", "--out", str(tmp_path / "b")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and 'pip install "vrirl[peers]"' in err and "--parts" in err
+
+
+def test_every_activation_is_tuned_and_every_reward_reads_standardised_features(monkeypatch):
+    """Deep MaxEnt and VR-IRL are tuned over the same activations (Deep MaxEnt peaks
+    higher with ReLU on the peers' grid), and imitation's MCE IRL reads the standardised
+    features the others read (it had the raw ones)."""
+    import vrirl.experiments.bench.peer_comparison as pc
+
+    seen = {}
+    real = pc.to_seals
+
+    def spy(*args, **kwargs):
+        seen["observations"] = kwargs.get("observations")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pc, "to_seals", spy)
+    torch.set_num_threads(1)
+    acts = ("tanh", "relu")
+    cfg = tiny_config(peer_size=4, vr_activations=acts, deep_activations=acts, evd=False)
+    out = peers(cfg)
+    vr = [(r["config"]["activation"], r["config"]["lr"]) for r in out["tuning"]["vr"]]
+    assert sorted(vr) == sorted((a, lr) for a in acts for lr in ["default (0.05)"])
+    deep = sorted(r["config"]["activation"] for r in out["tuning"]["deep_maxent"])
+    assert deep == ["relu", "tanh"]
+    assert out["methods"]["vr"]["config"]["activation"] in acts
+    phi = seen["observations"].double()
+    torch.testing.assert_close(phi.mean(0), torch.zeros(phi.shape[1], dtype=torch.float64))
+    torch.testing.assert_close(
+        phi.std(0, unbiased=False), torch.ones(phi.shape[1], dtype=torch.float64)
+    )

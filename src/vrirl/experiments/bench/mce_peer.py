@@ -159,7 +159,13 @@ def fit_mce_irl(
         call_seconds = time.perf_counter() - t0
     row = {
         "method": "MCE IRL (imitation)",
-        "config": {"lr": lr, "scale": scale, "steps": steps, "hidden": list(hidden)},
+        "config": {
+            "lr": lr,
+            "scale": scale,
+            "steps": steps,
+            "hidden": list(hidden),
+            "activation": "relu",  # imitation's BasicRewardNet
+        },
         "fit_call_seconds": call_seconds - tracer.overhead,
     }
     return row, reward.reward().detach().double().cpu(), tracer.trace

@@ -115,16 +115,18 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
         "",
         "### Tuning (every configuration tried)",
         "",
-        "| method | lr | reward scale | best Pearson | at s (step) | final Pearson "
-        f"| s to {target:g} | traced s / step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| method | optimizer | activation | lr | reward scale | best Pearson | at s (step) "
+        f"| final Pearson | s to {target:g} | traced s / step |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for key in cmp_["tuning"]:
         for row in cmp_["tuning"][key]:
             c = row["config"]
             lr = c["lr"] if isinstance(c["lr"], str) else f"{c['lr']:g}"
+            optimizer = c.get("optimizer", "adam")
             lines.append(
-                f"| {row['method']} | {lr} | {c.get('scale', '-')} "
+                f"| {row['method']} | {optimizer} | {c.get('activation', '-')} | {lr} "
+                f"| {c.get('scale', '-')} "
                 f"| {row['best_pearson']:.4f} | {_fmt(row['seconds_to_best'])} "
                 f"({row['step_of_best']}) | {row['final_pearson']:.4f} "
                 f"| {_fmt(row['seconds_to_target'])} | {_fmt(row['traced_seconds_per_step'])} |"

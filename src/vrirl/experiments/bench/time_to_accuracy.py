@@ -12,6 +12,7 @@ are tuned: a learning-rate grid, and for Deep MaxEnt the reward's temperature (s
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -62,11 +63,20 @@ def _demos(cfg: BenchConfig) -> tuple[ObjectGrid, torch.Tensor, torch.Tensor]:
 Fit = tuple[Row, torch.Tensor, Trace]
 
 
-def _vr_model(cfg: BenchConfig, grid: ObjectGrid) -> VRModel:
+DEFAULT_ACTIVATION = "tanh"
+"""VRModel's (and DeepMaxEntIRL's) default hidden nonlinearity: the default recipe's."""
+
+
+def _vr_model(cfg: BenchConfig, grid: ObjectGrid, activation: str = DEFAULT_ACTIVATION) -> VRModel:
     """VR-IRL's fresh network as the IRL experiments build it (output layer at
     ``IRL_OUT_SCALE``)."""
     return VRModel(
-        grid.mdp, hidden=cfg.vr_hidden, device=cfg.device, seed=cfg.seed, out_scale=IRL_OUT_SCALE
+        grid.mdp,
+        hidden=cfg.vr_hidden,
+        activation=activation,
+        device=cfg.device,
+        seed=cfg.seed,
+        out_scale=IRL_OUT_SCALE,
     )
 
 
@@ -78,8 +88,10 @@ def _warm_up(
     growth; about 1.7 CPU seconds seen on a 16-state grid; K-FAC's first factor pass and
     inverses: 20 ms for the first fit's second step against 14 ms in the next fit's, on
     the peers' grid) that no method's time should carry."""
-    for optimizer in dict.fromkeys((IRL_OPTIMIZER, *cfg.vr_optimizers)):
-        model = _vr_model(cfg, grid)
+    for optimizer, activation in itertools.product(
+        dict.fromkeys((IRL_OPTIMIZER, *cfg.vr_optimizers)), cfg.vr_activations
+    ):
+        model = _vr_model(cfg, grid, activation)
         fit_irl(
             model,
             states,
@@ -90,8 +102,9 @@ def _warm_up(
             seed=cfg.seed,
             optimizer=optimizer,
         )
-    deep = _maxent_model(cfg, grid, True, cfg.beta)
-    fit_maxent(deep, states, actions, steps=2, lr=cfg.deep_lrs[0], seed=cfg.seed)
+    for activation in cfg.deep_activations:
+        deep = _maxent_model(cfg, grid, True, cfg.beta, activation)
+        fit_maxent(deep, states, actions, steps=2, lr=cfg.deep_lrs[0], seed=cfg.seed)
 
 
 Extra = Callable[
@@ -110,10 +123,11 @@ def _fit_vr(
     lr: float | None,
     on_row: Callable[[Row], None] | None,
     optimizer: str = IRL_OPTIMIZER,
+    activation: str = DEFAULT_ACTIVATION,
 ) -> Fit:
     """VR-IRL traced at every step: ``fit_irl`` full batch, no hold-out, ``cfg.vr_steps``,
-    ``optimizer`` at ``lr`` (None: its default, ``IRL_LR``)."""
-    model = _vr_model(cfg, grid)
+    ``optimizer`` at ``lr`` (None: its default, ``IRL_LR``), f's hidden ``activation``."""
+    model = _vr_model(cfg, grid, activation)
     tracer = Tracer(grid.reward.to(model.device), on_row)
     kwargs = {} if lr is None else {"lr": lr}
     with PeakMemory() as mem:
@@ -137,6 +151,7 @@ def _fit_vr(
         r = model.reward().detach().cpu()
     config = {
         "hidden": list(cfg.vr_hidden),
+        "activation": activation,
         "lr": f"default ({IRL_LR[optimizer]:g})" if lr is None else lr,
         "steps": cfg.vr_steps,
     }
@@ -151,10 +166,21 @@ def _fit_vr(
     return row, r, tracer.trace
 
 
-def _maxent_model(cfg: BenchConfig, grid: ObjectGrid, deep: bool, scale: float) -> MaxEntIRL:
+def _maxent_model(
+    cfg: BenchConfig,
+    grid: ObjectGrid,
+    deep: bool,
+    scale: float,
+    activation: str = DEFAULT_ACTIVATION,
+) -> MaxEntIRL:
     if deep:
         return ScaledDeepMaxEntIRL(
-            grid.mdp, hidden=cfg.deep_hidden, scale=scale, device=cfg.device, seed=cfg.seed
+            grid.mdp,
+            hidden=cfg.deep_hidden,
+            activation=activation,
+            scale=scale,
+            device=cfg.device,
+            seed=cfg.seed,
         )
     return MaxEntIRL(grid.mdp, device=cfg.device, seed=cfg.seed)
 
@@ -168,9 +194,11 @@ def _fit_maxent(
     lr: float,
     scale: float,
     on_row: Callable[[Row], None] | None,
+    activation: str = DEFAULT_ACTIVATION,
 ) -> Fit:
-    """(Deep) MaxEnt IRL traced at every step through ``fit_maxent`` (Adam)."""
-    model = _maxent_model(cfg, grid, deep, scale)
+    """(Deep) MaxEnt IRL traced at every step through ``fit_maxent`` (Adam); a deep
+    reward's hidden ``activation``."""
+    model = _maxent_model(cfg, grid, deep, scale, activation)
     tracer = Tracer(grid.reward.to(model.device), on_row)
     steps = cfg.deep_steps if deep else cfg.linear_steps
     with PeakMemory() as mem:
@@ -192,6 +220,7 @@ def _fit_maxent(
     config: Row = {"lr": lr, "scale": scale if deep else "learned (linear w)", "steps": steps}
     if deep:
         config["hidden"] = list(cfg.deep_hidden)
+        config["activation"] = activation
     row: Row = {
         "method": "Deep MaxEnt IRL" if deep else "MaxEnt IRL",
         "config": config,
@@ -259,7 +288,7 @@ def _probe_costs(
         for key, row in chosen.items():
             c = row["config"]
             if key == "vr":
-                model = _vr_model(cfg, grid)
+                model = _vr_model(cfg, grid, c["activation"])
                 kw = {} if isinstance(c["lr"], str) else {"lr": c["lr"]}
                 res = fit_irl(
                     model,
@@ -275,7 +304,9 @@ def _probe_costs(
                 )
             else:
                 deep = key == "deep_maxent"
-                model = _maxent_model(cfg, grid, deep, c["scale"] if deep else 1.0)
+                scale = c["scale"] if deep else 1.0
+                activation = c["activation"] if deep else DEFAULT_ACTIVATION
+                model = _maxent_model(cfg, grid, deep, scale, activation)
                 res = fit_maxent(model, states, actions, steps=n_me, lr=c["lr"], eval_every=1)
             samples[key].append(step_seconds(res.history))
     return {k: float(np.median(v)) for k, v in samples.items()}
@@ -414,29 +445,45 @@ def compare(
         "least_squares_linear_pearson": least_squares_ceiling(grid),
     }
 
-    def vr_run(lr: float | None, opt: str = IRL_OPTIMIZER) -> Callable[[], Fit]:
-        return lambda: _fit_vr(cfg, grid, states, actions, lr, on_row, opt)
+    def vr_run(lr: float | None, opt: str, act: str) -> Callable[[], Fit]:
+        return lambda: _fit_vr(cfg, grid, states, actions, lr, on_row, opt, act)
 
-    def me_run(deep: bool, lr: float, scale: float) -> Callable[[], Fit]:
-        return lambda: _fit_maxent(cfg, grid, states, actions, deep, lr, scale, on_row)
+    def me_run(
+        deep: bool, lr: float, scale: float, act: str = DEFAULT_ACTIVATION
+    ) -> Callable[[], Fit]:
+        return lambda: _fit_maxent(cfg, grid, states, actions, deep, lr, scale, on_row, act)
 
     vr_lrs = list(cfg.vr_lrs)
     vr_opts = [o for o in cfg.vr_optimizers if o != IRL_OPTIMIZER]
-    vr_runs = [vr_run(lr) for lr in vr_lrs] + [vr_run(None, o) for o in vr_opts]
+    # Every activation with each rate of the default optimiser and each other optimiser.
+    vr_grid = [
+        (lr, opt, act)
+        for act in cfg.vr_activations
+        for lr, opt in [(lr, IRL_OPTIMIZER) for lr in vr_lrs] + [(None, o) for o in vr_opts]
+    ]
+    vr_runs = [vr_run(lr, opt, act) for lr, opt, act in vr_grid]
     vr_labels = [
-        f"compare: VR-IRL lr {'default' if lr is None else f'{lr:g}'}" for lr in vr_lrs
-    ] + [f"compare: VR-IRL {o}" for o in vr_opts]
-    deep_grid = [(lr, sc) for sc in cfg.scales() for lr in cfg.deep_lrs]
+        f"compare: VR-IRL {act} "
+        + (f"lr {'default' if lr is None else f'{lr:g}'}" if opt == IRL_OPTIMIZER else opt)
+        for lr, opt, act in vr_grid
+    ]
+    deep_grid = [
+        (lr, sc, act) for act in cfg.deep_activations for sc in cfg.scales() for lr in cfg.deep_lrs
+    ]
     fits: dict[str, Fit] = {}
     tuning: dict[str, list[Row]] = {}
     fits["vr"], tuning["vr"], vr_fits = tune(vr_runs, cfg.target, stage, vr_labels)
-    # The default-rate run, for the speed-up at fit_irl's own settings.
-    vr_default = vr_fits[vr_lrs.index(None)] if None in vr_lrs and len(vr_lrs) > 1 else None
+    # The default recipe's run (default rate and activation), for the speed-up at
+    # fit_irl's own settings.
+    default = (None, IRL_OPTIMIZER, cfg.vr_activations[0])
+    vr_default = (
+        vr_fits[vr_grid.index(default)] if default in vr_grid and len(vr_grid) > 1 else None
+    )
     fits["deep_maxent"], tuning["deep_maxent"], _ = tune(
-        [me_run(True, lr, sc) for lr, sc in deep_grid],
+        [me_run(True, lr, sc, act) for lr, sc, act in deep_grid],
         cfg.target,
         stage,
-        [f"compare: Deep MaxEnt lr {lr:g} scale {sc:g}" for lr, sc in deep_grid],
+        [f"compare: Deep MaxEnt {act} lr {lr:g} scale {sc:g}" for lr, sc, act in deep_grid],
     )
     fits["maxent"], tuning["maxent"], _ = tune(
         [me_run(False, lr, 1.0) for lr in cfg.linear_lrs],
