@@ -276,6 +276,9 @@ def test_a_refused_fit_leaves_the_model_as_it_was_and_says_why():
     with pytest.raises(ValueError, match="outside"):
         fit_irl(model, [0, 99], [0, 0], motion="maxent", steps=1)
     assert model.backup is backup
+    with pytest.raises(ValueError, match="holdout"):  # refused once the backup is set
+        fit_irl(model, [[0, 1], [1, 2]], [[0], [0]], motion="maxent", holdout=1.5, steps=1)
+    assert model.backup is backup
     for empty in ([], torch.tensor([]), np.zeros(0)):
         with pytest.raises(ValueError, match="states: no demonstrated pairs"):
             fit_irl(model, empty, empty, steps=1)
@@ -283,5 +286,7 @@ def test_a_refused_fit_leaves_the_model_as_it_was_and_says_why():
 
 def test_q_error_refuses_arrays_of_two_shapes():
     q = torch.ones(3, 2)
-    with pytest.raises(ValueError, match=r"mean_abs_q_error: shapes differ, \(6,\) vs \(1,\)"):
+    with pytest.raises(ValueError, match=r"mean_abs_q_error: shapes differ, \(3, 2\) vs \(1,\)"):
         q_error(q, [1.0])
+    with pytest.raises(ValueError, match=r"shapes differ, \(3, 2\) vs \(2, 3\)"):
+        q_error(q, q.T)

@@ -63,9 +63,9 @@ def test_policy_evaluation_takes_numpy_and_refuses_policies_it_cannot_read():
     )
     cases = [
         (greedy[:1], rf"policy: expected actions \[S={n}\] or probabilities"),
-        (torch.full((n,), 0.7, dtype=torch.float64), "policy"),
+        (torch.full((n,), 0.7, dtype=torch.float64), r"policy\[0\] = 0.7 is not an integer index"),
         (torch.full((n,), a), rf"policy: indices must lie in \[0, A={a}\)"),
-        (torch.ones(n, a), "policy"),
+        (torch.ones(n, a), rf"policy\[0\] sums to {a}, expected 1"),
         (torch.ones(n, 1), "policy: expected actions"),
     ]
     for policy, match in cases:

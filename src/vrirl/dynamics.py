@@ -34,7 +34,7 @@ from vrirl.equations import (
     taken_log_prob,
 )
 from vrirl.factored import FactoredMLP, FactoredNLL, OnlineNLL, fused_nll, native_kernel
-from vrirl.mdp import AffineDynamics, check_distributions
+from vrirl.mdp import AffineDynamics, check_distributions, index_tensor
 
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
@@ -504,10 +504,4 @@ def _actions(actions: Any, n_actions: int, device: torch.device) -> torch.Tensor
     a = actions if isinstance(actions, torch.Tensor) else torch.as_tensor(np.asarray(actions))
     if a.dtype.is_floating_point or a.dtype == torch.bool:
         raise ValueError(f"actions: expected integer indices, got dtype {a.dtype}")
-    a = a.reshape(-1).to(device=device, dtype=torch.int64)
-    if a.numel() and (int(a.min()) < 0 or int(a.max()) >= n_actions):
-        raise ValueError(
-            f"actions: indices must lie in [0, A={n_actions}), got range "
-            f"[{int(a.min())}, {int(a.max())}]"
-        )
-    return a
+    return index_tensor(a, n_actions, "actions", "A").to(device)

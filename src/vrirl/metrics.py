@@ -104,10 +104,10 @@ def _ranks(x: np.ndarray) -> np.ndarray:
 def mean_abs_q_error(q: Any, q_ref: Any) -> float:
     """``mean |Q - Q_ref|`` over all entries of two ``[S, A]`` arrays (of one shape:
     ``ValueError`` otherwise, where numpy would broadcast)."""
-    a, b = _np(q), _np(q_ref)
-    if a.shape != b.shape:
-        raise ValueError(f"mean_abs_q_error: shapes differ, {a.shape} vs {b.shape}")
-    return float(np.abs(a - b).mean())
+    shapes = [tuple(x.shape) if hasattr(x, "shape") else np.shape(x) for x in (q, q_ref)]
+    if shapes[0] != shapes[1]:
+        raise ValueError(f"mean_abs_q_error: shapes differ, {shapes[0]} vs {shapes[1]}")
+    return float(np.abs(_np(q) - _np(q_ref)).mean())
 
 
 def q_error(q: Any, q_ref: Any) -> float:

@@ -24,9 +24,11 @@ pairs is worth.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
@@ -48,6 +50,7 @@ __all__ = [
     "bind",
     "counts_nll_of",
     "get_motion",
+    "motion_backup",
 ]
 
 MOTIONS = ("boltzmann", "maxent", "reference")
@@ -266,3 +269,18 @@ def get_motion(spec: str | MotionModel, beta: float = 1.0) -> MotionModel:
         "motion: expected 'boltzmann' or 'maxent' or 'reference' or a MotionModel "
         f"(log_prob and backup), got {spec!r}"
     )
+
+
+@contextlib.contextmanager
+def motion_backup(model: Any, motion: MotionModel) -> Iterator[None]:
+    """Give ``model`` the backup ``motion`` implies (eq. 7's max, or MaxEnt's logsumexp)
+    for the fit run inside; a fit refused there (``ValueError``: a hold-out, a checkpoint
+    of another run) leaves the model's own backup as it was."""
+    previous = model.backup
+    if motion.backup is not None:
+        model.backup = motion.backup
+    try:
+        yield
+    except ValueError:
+        model.backup = previous
+        raise

@@ -111,7 +111,11 @@ class TabularTransitions:
         if inputs is None:
             return net(feats)
         rows = index_tensor(inputs, feats.shape[0], "rows", "N").to(feats.device)
-        return net(feats.index_select(0, rows))
+        return self._f_rows(net, rows)
+
+    def _f_rows(self, net: nn.Module, rows: torch.Tensor) -> torch.Tensor:
+        """f on feature rows already known to be in range (no check: no host sync)."""
+        return net(self.mdp.features.index_select(0, rows))
 
     def f_at(self, net: nn.Module, states: torch.Tensor | None) -> torch.Tensor:
         return self.f(net, torch.arange(self.mdp.n_states) if states is None else states)
@@ -123,7 +127,7 @@ class TabularTransitions:
         if s is not None and 2 * succ.numel() < mdp.n_rows:
             # Few states: evaluate f only on the rows their successors reach.
             rows, inverse = torch.unique(succ, return_inverse=True)
-            return expect(model.f(rows), inverse, probs)
+            return expect(self._f_rows(model.f_net, rows), inverse, probs)
         # One pass of f over every row, then a gather: O(S A K + net(N)).
         return expect(model.f(), succ, probs)
 

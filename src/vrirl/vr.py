@@ -198,7 +198,8 @@ class VRModel(nn.Module):
         return boltzmann_log_prob(self.q(states), nonnegative_float(beta, "beta"))
 
     def policy(self, beta: float = 1.0, states: Any = None) -> torch.Tensor:
-        """Eq. 9: the Boltzmann policy ``softmax_a(beta Q*(s, a))`` -> ``[B, A]``."""
+        """Eq. 9: the Boltzmann policy ``softmax_a(beta Q*(s, a))`` -> ``[B, A]``; ``beta``
+        a finite number >= 0 (``ValueError`` otherwise; 0 is the uniform policy)."""
         return self.log_policy(beta, states).exp()
 
     # ----------------------------------------------------------------- persistence

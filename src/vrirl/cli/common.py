@@ -768,8 +768,8 @@ def run_command(args: argparse.Namespace) -> int:
     """
     try:
         return int(args.run(args) or 0)
-    except CliError as exc:
-        return _fail(args, str(exc))
+    except CliError as exc:  # the library's refusals among them: named by the flag typed
+        return _fail(args, as_flags(args, " ".join(str(exc).split())))
     except FloatingPointError as exc:
         from vrirl.fit.loop import DivergenceError
 
@@ -792,7 +792,7 @@ def run_command(args: argparse.Namespace) -> int:
 
 
 def _fail(args: argparse.Namespace, message: str) -> int:
-    line = as_flags(args, " ".join(message.split()))  # one line, whatever the message holds
+    line = " ".join(message.split())  # one line, whatever the message holds
     sys.stderr.write(f"{_prog(args)}: error: {line}\n")
     return 2
 

@@ -28,7 +28,7 @@ from vrirl.dynamics import (
 )
 from vrirl.equations import taken_log_prob
 from vrirl.fit.loop import LoopConfig, Update, train
-from vrirl.motion import MotionModel, bind, get_motion
+from vrirl.motion import MotionModel, bind, get_motion, motion_backup
 from vrirl.parallel import (
     all_reduce_gradients,
     all_reduce_sum,
@@ -358,18 +358,19 @@ def fit_irl_continuous(
         raise ValueError("states: no demonstrated frames")
     if not bool(torch.isfinite(x).all()):
         raise ValueError("states: contains non-finite values")
-    if mot.backup is not None:  # once the inputs are checked: a refused call changes nothing
-        model.backup = mot.backup
-    train_idx, held_idx = _split(group, holdout, seed)
-    # pi0 of a reference measure comes from the training frames only (leak-free).
-    mot = bind(mot, a[train_idx.to(a.device)], int(model.mdp.n_actions))
-    if isinstance(mot, torch.nn.Module):
-        mot.to(model.device)
-        if current().world_size > 1:
-            broadcast_module(mot)
-    plan = memory_plan(model, max_memory_mb, chunk_frames)
-    objective = ContinuousNLL(model, x, a, train_idx, held_idx, mot, plan, batch_size, center, seed)
-    result = train(model, objective, cfg, eval_fn=eval_fn, callback=callback, motion=mot)
+    with motion_backup(model, mot):
+        train_idx, held_idx = _split(group, holdout, seed)
+        # pi0 of a reference measure comes from the training frames only (leak-free).
+        mot = bind(mot, a[train_idx.to(a.device)], int(model.mdp.n_actions))
+        if isinstance(mot, torch.nn.Module):
+            mot.to(model.device)
+            if current().world_size > 1:
+                broadcast_module(mot)
+        plan = memory_plan(model, max_memory_mb, chunk_frames)
+        objective = ContinuousNLL(
+            model, x, a, train_idx, held_idx, mot, plan, batch_size, center, seed
+        )
+        result = train(model, objective, cfg, eval_fn=eval_fn, callback=callback, motion=mot)
     if getattr(mot, "learns_beta", False):
         # b and f's scale trade off exactly (the likelihood sees b Q alone): pin f's scale
         # once the fit ends, to a unit spread of Q over the training frames, so that b is

@@ -19,7 +19,7 @@ from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
 from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
-from vrirl.motion import MotionModel, Reference, bind, counts_nll_of, get_motion
+from vrirl.motion import MotionModel, Reference, bind, counts_nll_of, get_motion, motion_backup
 from vrirl.parallel import TabularShard, broadcast_module, current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
@@ -423,26 +423,25 @@ def fit_irl(
         if shard is not None:
             raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
-    if mot.backup is not None:  # once the inputs are checked: a refused call changes nothing
-        model.backup = mot.backup
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    objective, mot = _tabular_objective(
-        model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
-    )
-    saver = None
-    if checkpoint is not None:
-        config = _checkpoint_config(cfg, model, shard, pairs, **shared)
-        saver = Checkpoint(checkpoint, "fit_irl", config, every or cfg.eval_every, resume)
-    result = train(
-        model,
-        objective,
-        cfg,
-        eval_fn=eval_fn,
-        callback=callback,
-        checkpoint=saver,
-        generator=gen,
-        motion=mot,
-    )
+    with motion_backup(model, mot):
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        objective, mot = _tabular_objective(
+            model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
+        )
+        saver = None
+        if checkpoint is not None:
+            config = _checkpoint_config(cfg, model, shard, pairs, **shared)
+            saver = Checkpoint(checkpoint, "fit_irl", config, every or cfg.eval_every, resume)
+        result = train(
+            model,
+            objective,
+            cfg,
+            eval_fn=eval_fn,
+            callback=callback,
+            checkpoint=saver,
+            generator=gen,
+            motion=mot,
+        )
     result.motion = mot
     return result
 
