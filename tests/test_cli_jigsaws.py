@@ -214,6 +214,7 @@ def test_score_knows_its_own_trials_by_recording(evaluated, root):
     assert summary["in_training_by"] == "recording"
     assert [r["in_training"] for r in rows] == [False, True]
     assert summary["in_training"] == [name]
+    assert summary["same_name_other_recording"] == [expert.name]
     assert summary["by_skill"]["E"]["trials"] == 1
     # A model that records names alone (saved before the digests) is matched by name.
     model.meta = {k: v for k, v in model.meta.items() if k != "trained_on_recordings"}

@@ -789,7 +789,8 @@ def score_trials(
     ``in_training: true`` and stays out of the per-skill means and the correlations, as the
     evaluation's ``held_out`` rows do; ``summary["in_training"]`` lists them. A trial that
     only shares a training trial's name (another data set's, e.g. a synthetic model
-    scoring the real files) counts. A model that records names alone is matched by name
+    scoring the real files) counts, and is listed in
+    ``summary["same_name_other_recording"]``. A model that records names alone is matched by name
     (``summary["in_training_by"]``: ``"recording"`` or ``"name"``); one without either
     record (``training_trials_known: false``) counts every row.
     """
@@ -842,6 +843,13 @@ def score_trials(
         "in_training": [r["trial"] for r in every if r["in_training"]],
         "training_trials_known": known,
         "in_training_by": None if not known else "name" if recordings is None else "recording",
+        # Trials named as a training trial but another recording (another data set's, or
+        # an edited copy): counted, and listed so that a user can tell.
+        "same_name_other_recording": [
+            r["trial"]
+            for r in every
+            if recordings is not None and r["trial"] in recordings and not r["in_training"]
+        ],
         "by_skill": by_skill,
         "spearman_neg_nll": {
             "grs": safe_spearman(-nll, grs),
