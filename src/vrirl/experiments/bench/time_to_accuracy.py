@@ -5,13 +5,15 @@ and one set of demonstrations.
 linear MaxEnt IRL (Ziebart et al. 2008) and Deep MaxEnt IRL (Wulfmeier et al. 2016), both
 through ``fit_maxent``. The Pearson correlation of the recovered reward with the true one is
 recorded after every gradient step against wall time *spent in the fit* (the evaluations
-are timed and subtracted), so time-to-accuracy compares optimisation alone. The baselines
-are tuned: a learning-rate grid, and for Deep MaxEnt the reward's temperature (see
-``ScaledDeepMaxEnt``); the best configuration is reported beside the whole grid.
+are timed and subtracted), so time-to-accuracy compares optimisation alone. Every method
+is tuned: a learning-rate grid; for VR-IRL its optimisers, for Deep MaxEnt the reward's
+temperature (see ``ScaledDeepMaxEnt``), and for both networks the hidden activation; the
+best configuration is reported beside the whole grid.
 """
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 import time
@@ -63,8 +65,8 @@ def _demos(cfg: BenchConfig) -> tuple[ObjectGrid, torch.Tensor, torch.Tensor]:
 Fit = tuple[Row, torch.Tensor, Trace]
 
 
-DEFAULT_ACTIVATION = "tanh"
-"""VRModel's (and DeepMaxEntIRL's) default hidden nonlinearity: the default recipe's."""
+DEFAULT_ACTIVATION: str = inspect.signature(VRModel).parameters["activation"].default
+"""VRModel's default hidden nonlinearity: the default recipe's (and DeepMaxEntIRL's)."""
 
 
 def _vr_model(cfg: BenchConfig, grid: ObjectGrid, activation: str = DEFAULT_ACTIVATION) -> VRModel:
@@ -407,9 +409,9 @@ def compare(
 ) -> Row:
     """VR-IRL vs MaxEnt vs Deep MaxEnt on one grid and one set of demonstrations.
 
-    Every configuration of every method (``vr_lrs`` and ``vr_optimizers``; ``deep_lrs`` x
-    ``scales()``;
-    ``linear_lrs``) is fitted in turn and traced at every step; each method is represented
+    Every configuration of every method (``vr_activations`` x (``vr_lrs`` and
+    ``vr_optimizers``); ``deep_activations`` x ``scales()`` x ``deep_lrs``; ``linear_lrs``)
+    is fitted in turn and traced at every step; each method is represented
     by its configuration with the highest Pearson ever reached (an oracle choice that
     favours the baselines, whose Pearson peaks and then falls).
 
