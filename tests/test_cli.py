@@ -161,6 +161,11 @@ def test_fit_on_user_files(tmp_path):
     assert main(argv) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"nll", "pearson", "evd", "steps"} <= set(metrics)
+    # nll counts every pair (most the fit's own); nll_holdout the trajectories the fit held
+    # out, so it is the fit's own held-out loss at the step it kept.
+    history = json.loads((out / "history.json").read_text())
+    kept = next(row for row in history if row["step"] == metrics["best_step"])
+    assert metrics["nll_holdout"] == pytest.approx(kept["holdout_loss"], rel=1e-5)
 
 
 def test_a_report_into_a_reused_folder_leaves_no_file_of_the_earlier_report(tmp_path):

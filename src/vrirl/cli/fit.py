@@ -149,7 +149,7 @@ def _report(
     print_table(
         [
             (k, metrics[k])
-            for k in ("nll", "pearson", "spearman", "evd", "steps", "fit_seconds")
+            for k in ("nll", "nll_holdout", "pearson", "spearman", "evd", "steps", "fit_seconds")
             if k in metrics
         ]
         + [("report", str(out))],

@@ -16,7 +16,7 @@ import torch
 
 from vrirl.checkpoint import CheckpointError
 from vrirl.config import path as path_arg
-from vrirl.demos import as_pairs, demo_moves
+from vrirl.demos import as_pairs, demo_moves, split_holdout
 from vrirl.equations import boltzmann_log_prob
 from vrirl.experiments.config import (
     Network,
@@ -483,8 +483,9 @@ def run_fit(
         r = model.reward()
         v = model.value()
         logp = boltzmann_log_prob(q, cfg.beta).cpu()
+    pairs = as_pairs(problem.states, problem.actions, mdp.n_states, mdp.n_actions)
     metrics: dict[str, Any] = {
-        "nll": nll_per_step(logp, problem.states, problem.actions),
+        "nll": nll_per_step(logp, pairs.states, pairs.actions),  # every pair, most trained on
         "steps": result.steps,
         "best_step": result.best_step,
         "fit_seconds": result.seconds,
@@ -493,6 +494,10 @@ def run_fit(
         "n_actions": mdp.n_actions,
         "config": asdict(cfg),
     }
+    # The trajectories the fit held out (its own draw), which it never trained on.
+    _, held = split_holdout(pairs, cfg.holdout, cfg.seed)
+    if held is not None:
+        metrics["nll_holdout"] = nll_per_step(logp, held.states, held.actions)
     if problem.moves is not None:
         metrics["demo_moves"] = problem.moves
     arrays: dict[str, Any] = {"r": r, "v": v, "q": q, "policy": logp.exp()}
