@@ -193,6 +193,20 @@ def test_score_with_the_saved_model(evaluated, root, tmp_path):
     assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0
 
 
+def test_score_replaces_the_previous_report_in_its_folder(evaluated, root, tmp_path):
+    """jigsaws score wrote scores.csv and metrics.json alone: another subcommand's report
+    in the folder kept its figures and arrays beside them."""
+    out = tmp_path / "reused"
+    grid = "grid --dims 2 --size 3 --objects 1 --trajectories 10 --length 3 --steps 3"
+    assert main([*grid.split(), "--quiet", "--out", str(out)]) == 0
+    before = json.loads((out / "metrics.json").read_text())["report_files"]
+    assert any(name.endswith(".png") for name in before)
+    assert run("score --model {} --root {} --out {} --quiet", evaluated, root, out) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["report_files"] == ["scores.csv"]
+    assert sorted(p.name for p in out.iterdir() if p.name in before) == []
+
+
 def test_score_knows_its_own_trials_by_recording(evaluated, root):
     """A trial is the model's own by its recording, not its name: another data set's trial
     with a training trial's name counts, and a training recording under another name is

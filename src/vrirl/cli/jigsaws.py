@@ -40,6 +40,7 @@ from vrirl.cli.common import (
     restore_run_config,
     run_config,
     set_threads,
+    write_report,
 )
 from vrirl.cli.options import add_options, from_args, option_values, spelled
 from vrirl.config import option, positive_float
@@ -597,7 +598,6 @@ def run_score(args: argparse.Namespace) -> int:
 
 def _run_score(args: argparse.Namespace, main: bool, t0: float, device: str) -> int:
     from vrirl.experiments.jigsaws import score_trials
-    from vrirl.report import atomic_write_json, atomic_write_text
     from vrirl.surgical import SurgicalModel
 
     if not args.model.exists():
@@ -636,8 +636,9 @@ def _run_score(args: argparse.Namespace, main: bool, t0: float, device: str) -> 
     metrics["seconds"] = time.perf_counter() - t0
     if not main:
         return 0
-    atomic_write_text(out / "scores.csv", _csv(rows))
-    atomic_write_json(out / "metrics.json", metrics)
+    # One report like every subcommand's: scores.csv listed in report_files, and the
+    # folder's previous report's other files removed with the group.
+    write_report(out, metrics, texts={"scores.csv": _csv(rows)})
     table: list[tuple[str, Any]] = []
     for task, s in metrics["tasks"].items():
         for skill, e in s["by_skill"].items():
