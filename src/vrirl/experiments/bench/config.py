@@ -23,8 +23,9 @@ class BenchConfig(GridProblem):
 
     The comparison's grid and its Boltzmann demonstrations are ``GridProblem``'s (the
     paper's), followed by the fits, the tuning grids and the scaling and roofline series.
-    ``vrirl bench`` offers ``trajectories``, ``vr_steps`` and ``deep_steps`` as flags; the
-    other fields are set by its presets (``quick_config``, ``tiny_config``).
+    ``vrirl bench`` offers ``trajectories``, ``vr_steps``, ``deep_steps``, ``peer_size``,
+    ``mce_steps`` and ``mce_lrs`` as flags; the other fields are set by its presets
+    (``quick_config``, ``tiny_config``).
     """
 
     target: float = 0.9
