@@ -219,6 +219,21 @@ def test_every_public_module_is_on_an_api_page():
     assert not stale, f"docs/api/ names modules that do not exist: {stale}"
 
 
+def test_the_core_page_lists_every_top_level_name():
+    """docs/api/core.md's table is the map of ``import vrirl``: every name in
+    ``vrirl.__all__`` is in it, and it names nothing the package does not export."""
+    import vrirl
+
+    text = (DOCS / "api" / "core.md").read_text()
+    table = "\n".join(line for line in text.splitlines() if line.startswith("| `"))
+    listed = set(re.findall(r"`(\w+)`", table))
+    missing = [name for name in vrirl.__all__ if name not in listed]
+    assert not missing, f"names vrirl exports that docs/api/core.md does not list: {missing}"
+    # Besides the exports, the table may name what a listed subpackage holds (envs's).
+    stale = [n for n in listed - set(vrirl.__all__) if not hasattr(vrirl.envs, n)]
+    assert not stale, f"docs/api/core.md lists names vrirl does not export: {stale}"
+
+
 def _cli_reference():
     path = DOCS / "hooks" / "cli_reference.py"
     spec = importlib.util.spec_from_file_location("cli_reference", path)
