@@ -456,10 +456,12 @@ def run_fit(
             return {"pearson": pearson(m.reward(), r_dev)}
 
     try:
+        # The pairs once: the fit and the report's NLLs read them.
+        pairs = as_pairs(problem.states, problem.actions, mdp.n_states, mdp.n_actions)
         result = fit_irl(
             model,
-            problem.states,
-            problem.actions,
+            pairs,
+            None,
             beta=cfg.beta,
             motion=cfg.motion,
             batch_size=cfg.batch_size,
@@ -483,7 +485,6 @@ def run_fit(
         r = model.reward()
         v = model.value()
         logp = boltzmann_log_prob(q, cfg.beta).cpu()
-    pairs = as_pairs(problem.states, problem.actions, mdp.n_states, mdp.n_actions)
     metrics: dict[str, Any] = {
         "nll": nll_per_step(logp, pairs.states, pairs.actions),  # every pair, most trained on
         "steps": result.steps,
