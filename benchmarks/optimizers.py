@@ -53,8 +53,10 @@ def parse_optimizer(word: str) -> dict[str, Any]:
     ``adam@0.01:3000`` (and that many most steps, the schedule's horizon), a suffix
     ``~1`` for the initial scale of f's output layer (``VRModel(out_scale=...)``; without
     it IRL starts at ``IRL_OUT_SCALE``, RL at 1) and a last suffix ``^0.999`` for Adam's
-    second-moment decay (IRL; without it ``ADAM_BETAS``) -> the fit's keyword arguments,
-    with ``out_scale`` for the model."""
+    second-moment decay (IRL; without it ``ADAM_BETAS``), and after a ``%`` f's hidden
+    activation (``%relu``; without it the model's default) -> the fit's keyword arguments,
+    with ``out_scale`` and ``activation`` for the model."""
+    word, _, activation = word.partition("%")
     word, _, beta2 = word.partition("^")
     word, _, scale = word.partition("~")
     word, _, steps = word.partition(":")
@@ -65,18 +67,20 @@ def parse_optimizer(word: str) -> dict[str, Any]:
         **({"steps": int(steps)} if steps else {}),
         **({"out_scale": float(scale)} if scale else {}),
         **({"betas": (0.9, float(beta2))} if beta2 else {}),
+        **({"activation": activation} if activation else {}),
     }
 
 
 def label(kwargs: dict[str, Any]) -> str:
     lr, steps, scale = kwargs.get("lr"), kwargs.get("steps"), kwargs.get("out_scale")
-    betas = kwargs.get("betas")
+    betas, activation = kwargs.get("betas"), kwargs.get("activation")
     return (
         kwargs["optimizer"]
         + ("" if lr is None else f"@{lr:g}")
         + ("" if steps is None else f":{steps}")
         + ("" if scale is None else f"~{scale:g}")
         + ("" if betas is None else f"^{betas[1]:g}")
+        + ("" if activation is None else f"%{activation}")
     )
 
 
@@ -90,7 +94,8 @@ def fit_one(
     """One traced fit; the row of ``label(kwargs)`` on this grid."""
     name = label(kwargs)
     scale = kwargs.pop("out_scale", IRL_OUT_SCALE if mode == "irl" else 1.0)
-    model = VRModel(grid.mdp, device="cpu", seed=0, out_scale=scale)
+    net = {"activation": kwargs.pop("activation")} if "activation" in kwargs else {}
+    model = VRModel(grid.mdp, device="cpu", seed=0, out_scale=scale, **net)
     true_r, true_q = grid.reward, grid.q
     traced = [0.0, 0.0]  # CPU and wall seconds spent tracing
     cpu0 = time.process_time()
@@ -146,7 +151,7 @@ def build(spec: dict[str, Any], mode: str) -> tuple[ObjectGrid, Any]:
 def markdown(rows: list[dict[str, Any]], mode: str, meta: dict[str, Any]) -> str:
     """The table, then per optimiser the median ratio of CPU seconds to the target against
     the first optimiser."""
-    what = "Pearson 0.95" if mode == "irl" else "Q error 2%"
+    what = f"Pearson {TARGET[mode]:g}" if mode == "irl" else f"Q error {TARGET[mode]:.0%}"
     lines = [
         f"# Optimisers ({mode}): time to {what}",
         "",
@@ -191,23 +196,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--optimizers",
         default="adam@0.01:3000~1,adam,kfac",
-        help="comma-separated name[@lr][:steps][~out_scale][^beta2] (adam@0.01:3000~1: the "
+        help="comma-separated name[@lr][:steps][~out_scale][^beta2][%activation] "
+        "(adam@0.01:3000~1: the "
         "recipe before the default, from f's default initialisation; no @lr: the fit's "
         "default recipe; no ~: IRL starts at IRL_OUT_SCALE; ^0.95: Adam's second-moment "
-        "decay, IRL only, else ADAM_BETAS); the first is the baseline of the ratios",
+        "decay, IRL only, else ADAM_BETAS; %relu: f's activation, else tanh); the first is "
+        "the baseline of the ratios",
     )
+    p.add_argument("--target", type=float, default=None, help="IRL: Pearson; RL: relative Q error")
     p.add_argument("--only", default="", help="comma-separated grid indices (default all)")
     p.add_argument("--eval-every", type=int, default=10)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.target is not None:
+        TARGET[args.mode] = args.target
     # The first torch.optim optimiser imports torch._dynamo (about a CPU second): import it
     # here, untimed, so that no fit of the table pays it.
     importlib.import_module("torch._dynamo")
     picks = [int(i) for i in args.only.split(",") if i] or list(range(len(GRIDS)))
     optimizers = [parse_optimizer(w) for w in args.optimizers.split(",") if w]
-    meta = {"threads": args.threads, "loadavg_start": round(os.getloadavg()[0], 2)}
+    meta = {
+        "threads": args.threads,
+        "target": TARGET[args.mode],
+        "loadavg_start": round(os.getloadavg()[0], 2),
+    }
     rows = []
     for turn, i in enumerate(picks):
         grid, demos = build(GRIDS[i], args.mode)

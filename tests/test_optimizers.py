@@ -218,3 +218,36 @@ def test_grid_irl_fit_takes_the_configured_optimizer(tmp_path, problem):
     path = tmp_path / "grid.pt"
     fit_grid_irl(VRModel(grid.mdp, device="cpu"), s, a, cfg, checkpoint=path)
     assert torch.load(path, weights_only=False)["config"]["optimizer"] == "sgd"
+
+
+def _optimizers_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "optimizers.py"
+    spec = importlib.util.spec_from_file_location("optimizers_bench", path)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    return script
+
+
+def test_the_optimizers_benchmark_spec_reads_every_suffix_and_fits_the_activation(problem):
+    script = _optimizers_script()
+    kwargs = script.parse_optimizer("adam@0.03:40~1^0.95%relu")
+    assert kwargs == {
+        "optimizer": "adam",
+        "lr": 0.03,
+        "steps": 40,
+        "out_scale": 1.0,
+        "betas": (0.9, 0.95),
+        "activation": "relu",
+    }
+    assert script.label(kwargs) == "adam@0.03:40~1^0.95%relu"
+    grid, s, a = problem
+    demos = (s, a)
+    tanh = script.fit_one(grid, demos, "irl", script.parse_optimizer("adam:20"), 10)
+    relu = script.fit_one(grid, demos, "irl", script.parse_optimizer("adam:20%relu"), 10)
+    assert relu["optimizer"] == "adam:20%relu" and relu["steps"] == tanh["steps"] == 20
+    # The same seed and recipe: only the activation can move the result.
+    assert abs(relu["final"] - tanh["final"]) > 1e-4
