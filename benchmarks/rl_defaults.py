@@ -110,30 +110,33 @@ def markdown(rows: list[dict[str, Any]], note: str = "") -> str:
         f"Median {100 * statistics.median(errs):.2f}%, worst {100 * max(errs):.2f}% "
         f"over {len(rows)} grids; {sum(e <= 0.02 for e in errs)} of {len(rows)} at <= 2%.",
     ]
-    head = "| dims | size | objects | slip | gamma | seed | S | A | steps | Q error | fit s |"
-    rule = "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    cpu = sum(r["fit_cpu_seconds"] for r in rows)
+    wall = sum(r["fit_seconds"] for r in rows)
+    lines.append(f"Fitting in all: {cpu:.1f} CPU seconds, {wall:.1f} wall seconds.")
+    head = "| dims | size | objects | slip | gamma | seed | S | A | steps | Q error | fit s "
+    head += "| CPU s |"
+    rule = "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
     if beside:
-        cpu = sum(r["fit_cpu_seconds"] for r in rows)
         former = sum(r["former_fit_cpu_seconds"] for r in rows)
-        wall = sum(r["former_fit_seconds"] for r in rows) / sum(r["fit_seconds"] for r in rows)
+        wall = sum(r["former_fit_seconds"] for r in rows) / wall
         ok = sum(r["former_q_error"] <= 0.02 for r in rows)
         lines.append(
             f"Beside it in one run: {ok} of {len(rows)} at <= 2% before; CPU seconds "
             f"{cpu:.1f} against {former:.1f} before, {former / cpu:.2f}x sooner in CPU "
             f"and {wall:.2f}x in wall time in total."
         )
-        head += " CPU s | before: Q error | CPU s | CPU ratio | wall ratio |"
-        rule += "---:|---:|---:|---:|---:|"
+        head += " before: Q error | CPU s | CPU ratio | wall ratio |"
+        rule += "---:|---:|---:|---:|"
     lines += [note, "", head, rule] if note else ["", head, rule]
     for r in rows:
         line = (
             f"| {r['dims']} | {r['size']} | {r['n_objects']} | {r['slip']:g} | {r['gamma']:g} "
             f"| {r['seed']} | {r['states']} | {r['actions']} | {r['steps']} "
-            f"| {100 * r['q_error']:.2f}% | {r['fit_seconds']:.1f} |"
+            f"| {100 * r['q_error']:.2f}% | {r['fit_seconds']:.1f} | {r['fit_cpu_seconds']:.1f} |"
         )
         if beside:
             line += (
-                f" {r['fit_cpu_seconds']:.1f} | {100 * r['former_q_error']:.2f}% "
+                f" {100 * r['former_q_error']:.2f}% "
                 f"| {r['former_fit_cpu_seconds']:.1f} | {r['cpu_ratio']:.2f} "
                 f"| {r['wall_ratio']:.2f} |"
             )
