@@ -513,6 +513,30 @@ def test_experts_the_all_experts_model_was_fit_on_are_in_no_statistic():
         assert m["by_skill"][skill]["nll"] == pytest.approx(float(np.mean(nll)))
 
 
+@pytest.mark.parametrize("vocabulary", ["train", "all"])
+def test_a_fallback_row_whose_vocabulary_saw_it_is_held_out_only_under_all(vocabulary):
+    # As above, supertrial 1's trials fall back to the all-experts model. Under "train"
+    # (a vocabulary outside the test group) that model's k-means saw every trial, so no
+    # fallback row is held out; "all" clusters every trial in every fold by design, so
+    # there only its training experts are not.
+    trials = [
+        t
+        for t in make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BCDEF")
+        if t.skill != "E" or t.trial == 1
+    ]
+    cfg = dataclasses.replace(_cfg(epochs=1, schemes=("SuperTrialOut",)), vocabulary=vocabulary)
+    run = jig.run_task("Suturing", trials, cfg)
+    fallback = {r["trial"] for r in run.rows if r["fold"] == "all_experts"}
+    assert {"Suturing_B001", "Suturing_D001", "Suturing_E001"} <= fallback
+    assert set(run.model.meta["vocabulary_from"]) >= fallback
+    not_held = {r["trial"] for r in run.rows if not r["held_out"]}
+    own = {"Suturing_D001", "Suturing_E001"}
+    assert not_held == (fallback if vocabulary == "train" else own)
+    assert sorted(run.metrics["not_held_out"]) == sorted(not_held)
+    counted = sum(v["trials"] for v in run.metrics["by_skill"].values())
+    assert counted == len(run.rows) - len(not_held)
+
+
 def test_a_scheme_that_cannot_run_says_why():
     # One expert user (D): user-out has no expert outside a held-out D.
     trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BCD")

@@ -496,9 +496,10 @@ def _summary_md(m: dict[str, Any]) -> str:
             lines += [f"{scheme} not run: {why}.", ""]
         if tm.get("not_held_out"):
             lines += [
-                "Not held out, left out of the table and every statistic (experts of a "
+                "Not held out, left out of the table and every statistic (trials of a "
                 "supertrial with no expert outside it, scored by the all-experts model that "
-                f"was fit on them): {', '.join(tm['not_held_out'])}.",
+                "was fit on them or clustered its actions on them): "
+                f"{', '.join(tm['not_held_out'])}.",
                 "",
             ]
         for scheme, c in tm["classification"].items():

@@ -653,8 +653,11 @@ def run_task(
 
     # The paper's rows: supertrial-out scores; a supertrial with no expert outside it can
     # only be scored by the all-experts model (fold "all_experts", not classified), which
-    # was fit on that supertrial's experts: their rows are listed but not held out.
+    # was fit on that supertrial's experts: their rows are listed but not held out. Under
+    # "train" (a vocabulary outside the test group) neither are the rows that model's
+    # k-means clustered (every trial); "all" clusters every trial in every fold by design.
     sto = cvs["SuperTrialOut"]
+    fit_on = final_spec.train if vocabulary == "all" else final_spec.saw()
     rows, scores = [], {}
     for t in trials:
         if t.name in sto.test:
@@ -663,7 +666,7 @@ def run_task(
         else:
             scores[t.name] = fits.score(final_spec, t.name, f"{task}: all experts")
             row = _row(t, "all_experts", scores[t.name])
-            rows.append({**row, "held_out": t.name not in final_spec.train})
+            rows.append({**row, "held_out": t.name not in fit_on})
     louo = cvs.get("UserOut")
     if louo is not None:
         for row in rows:

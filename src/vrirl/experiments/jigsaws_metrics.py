@@ -117,8 +117,9 @@ def task_metrics(
 
     Every statistic of the rows (``by_skill``, ``ordering``, ``spearman``) reads the rows
     that are held out (``row["held_out"]``: scored by a model not fit on the trial); the
-    others, experts of a supertrial with no expert outside it, are named in
-    ``not_held_out``.
+    others, experts of a supertrial with no expert outside it (and, under the "train"
+    vocabulary, that supertrial's other trials, which the all-experts model's vocabulary
+    clustered), are named in ``not_held_out``.
     """
     not_held = [r["trial"] for r in rows if not r.get("held_out", True)]
     rows = [r for r in rows if r.get("held_out", True)]
