@@ -116,6 +116,52 @@ def test_two_gloo_processes_equal_one_process(tmp_path):
         assert r2["loss"] == pytest.approx(r1["loss"], rel=1e-4)
 
 
+def _resume_worker(rank: int, world: int, port: int, folder: str) -> None:
+    """Fit 10 steps with a checkpoint at a per-rank path (rank 0 alone writes its own),
+    then resume: rank 0 finds step 10, rank 1 no file."""
+    import datetime
+
+    import torch.distributed as dist
+
+    from vrirl.checkpoint import CheckpointError
+
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo",
+        init_method=f"tcp://127.0.0.1:{port}",
+        rank=rank,
+        world_size=world,
+        timeout=datetime.timedelta(seconds=60),  # a hang fails the test, not the suite
+    )
+    try:
+        grid, s, a = _problem()
+        ck = f"{folder}/rank{rank}.pt"
+        kw = dict(IRL, steps=10, chunk_rows=20, checkpoint=ck, checkpoint_every=5)
+        fit_irl(VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1), s, a, **kw)
+        try:
+            fit_irl(VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1), s, a, **kw, resume=True)
+            said = "resumed"
+        except CheckpointError as exc:
+            said = str(exc)
+        with open(f"{folder}/said{rank}.txt", "w") as fh:
+            fh.write(said)
+        dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ranks_that_would_resume_from_different_points_refuse_alike(tmp_path):
+    # Only rank 0 writes a checkpoint: with a path no other rank sees, rank 1 started
+    # afresh while rank 0 resumed, and the two waited for each other until gloo's timeout.
+    mp.spawn(_resume_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    said = [(tmp_path / f"said{r}.txt").read_text() for r in range(2)]
+    assert not (tmp_path / "rank1.pt").exists()
+    for text in said:
+        assert text.startswith(f"checkpoint {tmp_path}/rank"), text
+        assert "(one from no file, another from step 10)" in text
+        assert "filesystem they share" in text
+
+
 @pytest.mark.skipif(shutil.which("torchrun") is None, reason="torchrun is not on PATH")
 def test_torchrun_grid_equals_one_process_and_only_rank0_writes(tmp_path):
     opts = [

@@ -31,10 +31,16 @@ from typing import Any, Protocol
 
 import torch
 
-from vrirl.checkpoint import load_checkpoint, rng_states, save_checkpoint, set_rng_states
+from vrirl.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    rng_states,
+    save_checkpoint,
+    set_rng_states,
+)
 from vrirl.fit.gauss_newton import GaussNewton
 from vrirl.fit.kfac import KFAC
-from vrirl.parallel import current
+from vrirl.parallel import all_reduce_max, current
 from vrirl.result import FitResult
 
 __all__ = [
@@ -228,15 +234,46 @@ class Checkpoint:
     every: int
     resume: bool = False
 
-    def load(self) -> dict[str, Any] | None:
-        """The saved state when resuming from an existing file (checked), else None."""
-        if not self.resume or not Path(self.path).is_file():
-            return None
-        return load_checkpoint(Path(self.path), self.config, kind=self.kind)
+    def load(self, device: torch.device | str = "cpu") -> dict[str, Any] | None:
+        """The saved state when resuming from an existing file (checked), else None.
+
+        Under ``torch.distributed`` every rank reads the file that rank 0 wrote, so all
+        must find the same step: otherwise every rank raises ``CheckpointError`` (a rank
+        that started afresh beside one that resumed would wait for it forever). ``device``
+        carries that one comparison (the process group's device).
+        """
+        state, error = None, None
+        if self.resume and Path(self.path).is_file():
+            try:
+                state = load_checkpoint(Path(self.path), self.config, kind=self.kind)
+            except CheckpointError as exc:
+                error = exc
+        if self.resume and current().world_size > 1:
+            step = _NO_FILE if state is None else int(state["step"])
+            step = _UNUSABLE if error is not None else step
+            low, high = all_reduce_max([-step, step], device)
+            if -int(low) != int(high):
+                raise CheckpointError(
+                    f"checkpoint {self.path}: the ranks would resume from different points "
+                    f"(one from {_found(-int(low))}, another from {_found(int(high))}); "
+                    "every rank reads the file rank 0 writes, so it must be on a "
+                    "filesystem they share"
+                )
+        if error is not None:
+            raise error
+        return state
 
     def save(self, state: dict[str, Any]) -> None:
         if current().is_main:
             save_checkpoint(Path(self.path), {"kind": self.kind, "config": self.config, **state})
+
+
+# What a rank found at its checkpoint's path, in ``Checkpoint.load``'s comparison.
+_NO_FILE, _UNUSABLE = -1, -2
+
+
+def _found(step: int) -> str:
+    return {_NO_FILE: "no file", _UNUSABLE: "a file it cannot use"}.get(step, f"step {step}")
 
 
 def _optimizer(model: Any, cfg: LoopConfig) -> torch.optim.Optimizer:
@@ -408,7 +445,8 @@ def train(
     result = FitResult(optimizer=cfg.optimizer)
     stopper = EarlyStopping(fitted, cfg.tol, cfg.patience)
     start, elapsed, evaluations = 1, 0.0, 0
-    state = checkpoint.load() if checkpoint is not None else None
+    device = next(iter(fitted.parameters())).device
+    state = checkpoint.load(device) if checkpoint is not None else None
     if state is not None:
         start, elapsed = _restore(state, fitted, opt, sched, generator, result, stopper)
         evaluations = int(state.get("evaluations", start - 1))
