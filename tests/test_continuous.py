@@ -110,7 +110,8 @@ def test_step_model_refuses_a_step_it_cannot_read():
     x = torch.randn(4, D)
     with pytest.raises(ValueError, match="step's probabilities"):
         _model(StepModel(halved, A, D, 0.8)).q(x)
-    with pytest.raises(ValueError, match=rf"step: expected successors \[B=4, A={A}, K, d={D}\]"):
+    # The memory plan reads K off the first frame's step: B is 1 there.
+    with pytest.raises(ValueError, match=rf"step: expected successors \[B=1, A={A}, K, d={D}\]"):
         _model(StepModel(flat, A, D, 0.8)).q(x)
 
 
@@ -437,3 +438,86 @@ def test_gamma_moves_the_reward_alone_not_q_or_the_likelihood():
         gap = low.reward(x) - high.reward(x)
     torch.testing.assert_close(gap, 0.4 * v, rtol=1e-5, atol=1e-5)
     assert float(gap.abs().max()) > 1e-2
+
+
+def _stochastic(k: int, declared: int | None = None) -> StepModel:
+    shifts = torch.randn(A, k, D, generator=torch.Generator().manual_seed(k)) * 0.2
+    probs = torch.full((A, k), 1.0 / k)
+
+    def step(x):
+        return x[:, None, None, :] + shifts[None], probs.expand(x.shape[0], -1, -1)
+
+    return StepModel(step, A, D, 0.8, n_successors=declared)
+
+
+def test_the_memory_plan_counts_every_successor_of_a_step_model():
+    # The bound read K from n_successors, which StepModel did not have: K = 16 got the
+    # chunk of K = 1 and used 5.5x the memory asked for.
+    x = torch.randn(7, D)
+    one = memory_plan(_model(_stochastic(1)), 8.0, states=x)
+    many = memory_plan(_model(_stochastic(16)), 8.0, states=x)
+    assert many.bytes_per_frame == 16 * one.bytes_per_frame
+    assert many.chunk_frames == 8 * 2**20 // many.bytes_per_frame < one.chunk_frames // 15
+    declared = memory_plan(_model(_stochastic(16, declared=16)), 8.0)  # no probe needed
+    assert declared == many
+    with pytest.raises(ValueError, match=r"step: expected K=3 successors \(n_successors\), got 2"):
+        _model(_stochastic(2, declared=3)).q(x)
+
+
+def test_continuous_models_refuse_what_they_cannot_read():
+    x = torch.randn(4, D)
+    model = _model(_affine())
+    for bad in (float("nan"), float("inf")):
+        y = x.clone()
+        y[1, 2] = bad
+        for call in (model.q, model.reward, lambda s: log_prob_actions(model, s, [0] * 4)):
+            with pytest.raises(ValueError, match="states: contains non-finite values"):
+                call(y)
+    with pytest.raises(TypeError, match="states: expected a numeric array, got dtype <U3"):
+        model.q("abc")
+    with pytest.raises(ValueError, match=r"actions: expected integer indices \[M\], got None"):
+        log_prob_actions(model, x, None)
+    with pytest.raises(ValueError, match="states: no demonstrated frames"):
+        fit_irl_continuous(model, [], [], steps=1)
+
+    def step(x):
+        return x[:, None, None, :].expand(-1, A, 1, -1), torch.ones(x.shape[0], A, 1)
+
+    for kwargs, match in (
+        (dict(n_actions=0), "n_actions: expected a positive integer"),
+        (dict(state_dim=0), "state_dim: expected a positive integer"),
+        (dict(feature_mean=torch.zeros(3)), rf"feature_mean: expected \[d={D}\], got shape \(3,\)"),
+        (dict(feature_std=[1.0] * D + [float("nan")]), "feature_std: contains non-finite"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            StepModel(step, **{"n_actions": A, "state_dim": D, "gamma": 0.9, **kwargs})
+    g_mat, u = torch.randn(D, M), torch.randn(A, M)
+    with pytest.raises(ValueError, match="G: contains non-finite values"):
+        AffineModel(None, g_mat.where(g_mat > 0, torch.nan), u, 0.9)
+    with pytest.raises(ValueError, match="expected at least one state dimension"):
+        AffineModel(None, g_mat, u[:0], 0.9)
+
+
+def test_a_step_or_drift_of_the_wrong_kind_is_named():
+    x = torch.randn(3, D)
+    flat = _model(AffineModel(lambda s: s[:, :2], torch.randn(D, M), torch.randn(A, M), 0.9))
+    with pytest.raises(ValueError, match=rf"drift: expected g\(x\) \[B=3, d={D}\], got \(3, 2\)"):
+        flat.q(x)
+    base = _stochastic(2)
+    returns = {
+        "numpy": lambda s: tuple(t.numpy() for t in base.step(s)),
+        "triple": lambda s: (*base.step(s), None),
+        "nan": lambda s: (base.step(s)[0] * torch.nan, base.step(s)[1]),
+    }
+    for name, match in (
+        ("numpy", "step: expected tensors, got ndarray and ndarray"),
+        ("triple", r"step: expected a pair \(successors, probabilities\)"),
+        ("nan", "step's successors: contains non-finite values"),
+    ):
+        with pytest.raises((TypeError, ValueError), match=match):
+            _model(StepModel(returns[name], A, D, 0.8)).q(x)
+    # Float64 successors are read at the states' precision: the same Q as float32 ones.
+    double = StepModel(lambda s: (base.step(s)[0].double(), base.step(s)[1]), A, D, 0.8)
+    ref, model = _model(base), _model(double)
+    model.load_state_dict(ref.state_dict())
+    torch.testing.assert_close(model.q(x), ref.q(x))

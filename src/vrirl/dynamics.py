@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vrirl.checks import positive_int
 from vrirl.equations import (
     boltzmann_log_prob,
     expectation,
@@ -42,6 +43,7 @@ __all__ = [
     "ChunkPlan",
     "StepModel",
     "as_state_tensor",
+    "checked_drift",
     "continuous_q",
     "drifts",
     "factored_nll",
@@ -61,10 +63,34 @@ _F32 = 4  # bytes
 def _tensor(x: Any, name: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x.detach().to(dtype)
+    if x is None:
+        raise TypeError(f"{name}: expected a numeric array, got None")
     arr = np.asarray(x)
-    if arr.dtype == object:
-        raise TypeError(f"{name}: expected a numeric array, got dtype object")
+    if arr.dtype.kind not in "biuf":
+        raise TypeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     return torch.as_tensor(arr).to(dtype)
+
+
+def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
+    """``x`` itself; raises ``ValueError`` naming ``name`` when it holds NaN or inf."""
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains non-finite values")
+    return x
+
+
+def _dims(n_actions: Any, state_dim: Any) -> tuple[int, int]:
+    """A and d of a continuous model, each a positive integer."""
+    return positive_int(n_actions, "n_actions"), positive_int(state_dim, "state_dim")
+
+
+def _feature_stat(x: Any, name: str, state_dim: int) -> torch.Tensor | None:
+    """An optional ``[d]`` standardisation statistic of f's input (finite)."""
+    if x is None:
+        return None
+    t = _finite(_tensor(x, name), name)
+    if t.shape != (state_dim,):
+        raise ValueError(f"{name}: expected [d={state_dim}], got shape {tuple(t.shape)}")
+    return t
 
 
 def _move(obj: Any, device: torch.device) -> Any:
@@ -83,12 +109,15 @@ class StepModel:
     Args:
         step: ``step(x [B, d]) -> (x' [B, A, K, d], p [B, A, K])``; probabilities of each
             ``[b, a]`` row sum to 1.
-        n_actions, state_dim: A and d.
+        n_actions, state_dim: A and d (positive).
         gamma: discount factor in [0, 1).
         feature_mean, feature_std: optional ``[d]`` statistics with which f standardises
             its input (fit them on the training states).
         max_memory_mb: optional memory bound (MiB) that ``continuous_q`` and
             ``fit_irl_continuous`` respect when not given one (default 1024).
+        n_successors: K, the successors of each ``(x, a)``, which the memory bound counts;
+            None (default): read from the step's output on the first frame when a bound
+            is planned (``memory_plan``). A step that returns another K is refused.
     """
 
     def __init__(
@@ -100,27 +129,45 @@ class StepModel:
         feature_mean: Any = None,
         feature_std: Any = None,
         max_memory_mb: float | None = None,
+        n_successors: int | None = None,
     ) -> None:
         self._step = step
-        self.n_actions = int(n_actions)
-        self.state_dim = int(state_dim)
+        self.n_actions, self.state_dim = _dims(n_actions, state_dim)
         self.gamma = _check_gamma(gamma)
-        self.feature_mean = None if feature_mean is None else _tensor(feature_mean, "feature_mean")
-        self.feature_std = None if feature_std is None else _tensor(feature_std, "feature_std")
+        self.feature_mean = _feature_stat(feature_mean, "feature_mean", self.state_dim)
+        self.feature_std = _feature_stat(feature_std, "feature_std", self.state_dim)
         self.max_memory_mb = max_memory_mb
+        self.n_successors = positive_int(n_successors, "n_successors", allow_none=True)
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``.
 
         The user's function is checked on every call, as ``TabularMDP`` checks its
-        arrays: a shape other than these, or a row ``[b, a]`` that is not a distribution
-        (which would scale Q, eq. 6, silently), raises ``ValueError``."""
-        succ, probs = self._step(x)
+        arrays: a shape other than these, a K other than ``n_successors``, non-finite
+        successors, or a row ``[b, a]`` that is not a distribution (which would scale Q,
+        eq. 6, silently), raises ``ValueError``. Float successors of another precision
+        are read as ``x``'s."""
+        out = self._step(x)
+        if not (isinstance(out, tuple | list) and len(out) == 2):
+            raise TypeError("step: expected a pair (successors, probabilities) of tensors")
+        succ, probs = out
+        if not (isinstance(succ, torch.Tensor) and isinstance(probs, torch.Tensor)):
+            raise TypeError(
+                f"step: expected tensors, got {type(succ).__name__} and {type(probs).__name__}"
+            )
         b, a, d = x.shape[0], self.n_actions, self.state_dim
         if succ.ndim != 4 or succ.shape[:2] != (b, a) or succ.shape[3] != d:
             raise ValueError(
                 f"step: expected successors [B={b}, A={a}, K, d={d}], got {tuple(succ.shape)}"
             )
+        if self.n_successors is not None and succ.shape[2] != self.n_successors:
+            raise ValueError(
+                f"step: expected K={self.n_successors} successors (n_successors), "
+                f"got {succ.shape[2]}"
+            )
+        if not succ.dtype.is_floating_point:
+            raise ValueError(f"step: expected float successors, got dtype {succ.dtype}")
+        succ = _finite(succ.to(x.dtype), "step's successors")
         if probs.shape != succ.shape[:3]:
             raise ValueError(
                 f"step: expected probabilities {tuple(succ.shape[:3])} (successors' [B, A, K]), "
@@ -159,18 +206,22 @@ class AffineModel:
         max_memory_mb: float | None = None,
     ) -> None:
         self._g = g
-        self.G = _tensor(G, "G")
-        self.u = _tensor(u, "u")
+        self.G = _finite(_tensor(G, "G"), "G")
+        self.u = _finite(_tensor(u, "u"), "u")
         if self.G.ndim != 2 or self.u.ndim != 2 or self.u.shape[1] != self.G.shape[1]:
             raise ValueError(
                 f"G {tuple(self.G.shape)} and u {tuple(self.u.shape)}: expected G [d, m] "
                 "and u [A, m]"
             )
-        self.n_actions = int(self.u.shape[0])
-        self.state_dim = int(self.G.shape[0])
+        if min(self.G.shape[0], self.u.shape[0]) == 0:
+            raise ValueError(
+                f"G {tuple(self.G.shape)} and u {tuple(self.u.shape)}: expected at least "
+                "one state dimension (d) and one action (A)"
+            )
+        self.n_actions, self.state_dim = _dims(self.u.shape[0], self.G.shape[0])
         self.gamma = _check_gamma(gamma)
-        self.feature_mean = None if feature_mean is None else _tensor(feature_mean, "feature_mean")
-        self.feature_std = None if feature_std is None else _tensor(feature_std, "feature_std")
+        self.feature_mean = _feature_stat(feature_mean, "feature_mean", self.state_dim)
+        self.feature_std = _feature_stat(feature_std, "feature_std", self.state_dim)
         self.max_memory_mb = max_memory_mb
 
     def drift(self, x: torch.Tensor) -> torch.Tensor:
@@ -185,7 +236,7 @@ class AffineModel:
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Materialised successors ``[B, A, 1, d]`` and probabilities (all 1) ``[B, A, 1]``."""
-        succ = self.drift(x)[:, None, :] + self.offsets()[None]
+        succ = checked_drift(self, x)[:, None, :] + self.offsets()[None]
         return succ[:, :, None, :], torch.ones((*succ.shape[:2], 1), device=succ.device)
 
     def to(self, device: torch.device | str) -> AffineModel:
@@ -202,6 +253,26 @@ def _check_gamma(gamma: float) -> float:
 
 def _is_affine(mdp: Any) -> bool:
     return isinstance(mdp, AffineDynamics)
+
+
+def checked_drift(mdp: Any, x: torch.Tensor) -> torch.Tensor:
+    """An affine model's ``g(x)`` for states ``x [B, d]``, checked to be ``[B, d]`` (a
+    user's ``g`` or ``drift`` of another shape would broadcast, or fail deep in a kernel)."""
+    g = mdp.drift(x)
+    if not isinstance(g, torch.Tensor) or g.shape != x.shape:
+        shape = tuple(g.shape) if isinstance(g, torch.Tensor) else type(g).__name__
+        raise ValueError(f"drift: expected g(x) [B={x.shape[0]}, d={x.shape[1]}], got {shape}")
+    return g
+
+
+def _successors(mdp: Any, states: torch.Tensor | None) -> int:
+    """K of a materialised model: its declared ``n_successors``, else the K its step gives
+    the first of ``states`` (one frame, no graph), else 1."""
+    k = getattr(mdp, "n_successors", None)
+    if k is None and states is not None and len(states):
+        with torch.no_grad():
+            k = mdp.step(states[:1])[0].shape[2]
+    return int(k or 1)
 
 
 # ------------------------------------------------------------------------- memory plan
@@ -231,12 +302,16 @@ def memory_plan(
     chunk_frames: int | None = None,
     tile_rows: int | None = None,
     materialise: bool = False,
+    *,
+    states: torch.Tensor | None = None,
 ) -> ChunkPlan:
     """Frames per chunk (and pairs per tile) that keep a fit step under ``max_memory_mb``.
 
     The estimate counts float32 tensors: on the factored path Q, its log-softmax and their
     gradients (~8 values per (frame, action)) plus a tile workspace; on the materialised
-    path every successor's input, each layer's activations and their gradients. An explicit
+    path every successor's input, each layer's activations and their gradients, for each
+    of the K successors of an ``(x, a)`` (the model's ``n_successors``; undeclared, the K
+    its step gives the first of ``states [B, d]``, the frames planned for). An explicit
     ``chunk_frames`` overrides the estimate. Raises ``ValueError`` when not even one frame
     fits.
     """
@@ -265,10 +340,9 @@ def memory_plan(
         per_frame = 8 * n_actions * _F32
     else:
         # Per successor: the state and its standardised copies, each layer's saved output
-        # and its gradient temporaries (measured peak RSS is ~0.9 of this). A model may
-        # declare its successors per (x, a) as ``n_successors`` (default 1).
+        # and its gradient temporaries (measured peak RSS is ~0.9 of this).
         workspace = 0
-        k = int(getattr(mdp, "n_successors", 1) or 1)
+        k = _successors(mdp, states)
         per_frame = n_actions * k * (4 * int(mdp.state_dim) + 6 * sum(widths) + 16) * _F32
     if chunk_frames is None:
         if budget < workspace + per_frame:
@@ -313,7 +387,7 @@ def factored_q(
     """
     mdp, net = model.mdp, model.f_net
     first, act, rest = _split_net(model)
-    g = mdp.drift(x) if drift is None else drift
+    g = checked_drift(mdp, x) if drift is None else drift
     a = first((g - net.mean) / net.std)  # [B, H1], bias included
     c = (mdp.offsets() / net.std) @ first.weight.T  # [A, H1]: the offset carries no bias
     if act is None:  # linear f: Q is the sum of the two parts
@@ -345,7 +419,7 @@ def factored_nll(
     """
     mdp, net = model.mdp, model.f_net
     first, act, rest = _split_net(model)
-    g = mdp.drift(x) if drift is None else drift
+    g = checked_drift(mdp, x) if drift is None else drift
     a = first((g - net.mean) / net.std)
     u, gt = _offset_factors(mdp, net.std)
     b = beta if isinstance(beta, torch.Tensor) else torch.tensor(float(beta), device=a.device)
@@ -400,7 +474,7 @@ def state_vectors(states: Any, state_dim: int, device: torch.device) -> torch.Te
         x = x[None]
     if x.ndim != 2 or x.shape[1] != d:
         raise ValueError(f"states: expected state vectors [B, {d}], got shape {tuple(x.shape)}")
-    return x
+    return _finite(x, "states")
 
 
 def continuous_q(
@@ -421,7 +495,7 @@ def continuous_q(
     chunk by chunk) to bound it.
     """
     x = as_state_tensor(model, states)
-    plan = memory_plan(model, max_memory_mb, chunk_frames, tile_rows, materialise)
+    plan = memory_plan(model, max_memory_mb, chunk_frames, tile_rows, materialise, states=x)
     parts = [_q_chunk(model, x[i : i + plan.chunk_frames], plan) for i in _starts(len(x), plan)]
     if not parts:
         return x.new_zeros(0, int(model.mdp.n_actions))
@@ -446,7 +520,9 @@ def drifts(model: Any, x: torch.Tensor, plan: ChunkPlan) -> torch.Tensor | None:
     if not plan.factored:
         return None
     with torch.no_grad():
-        parts = [model.mdp.drift(x[i : i + plan.chunk_frames]) for i in _starts(len(x), plan)]
+        parts = [
+            checked_drift(model.mdp, x[i : i + plan.chunk_frames]) for i in _starts(len(x), plan)
+        ]
     return torch.cat(parts) if parts else x.new_zeros(x.shape)
 
 
@@ -459,7 +535,7 @@ def iter_q(
 ) -> Iterator[tuple[slice, torch.Tensor]]:
     """``(frames, q [b, A])`` per chunk, without gradients: for scoring long recordings."""
     x = as_state_tensor(model, states)
-    plan = memory_plan(model, max_memory_mb, chunk_frames)
+    plan = memory_plan(model, max_memory_mb, chunk_frames, states=x)
     with torch.no_grad():
         for i in _starts(len(x), plan):
             sl = slice(i, min(i + plan.chunk_frames, len(x)))
@@ -501,7 +577,12 @@ def state_action_pairs(model: Any, states: Any, actions: Any) -> tuple[torch.Ten
 
 
 def _actions(actions: Any, n_actions: int, device: torch.device) -> torch.Tensor:
-    a = actions if isinstance(actions, torch.Tensor) else torch.as_tensor(np.asarray(actions))
+    if actions is None:
+        raise ValueError("actions: expected integer indices [M], got None")
+    arr = actions if isinstance(actions, torch.Tensor) else np.asarray(actions)
+    if isinstance(arr, np.ndarray) and arr.dtype.kind not in "biuf":
+        raise ValueError(f"actions: expected integer indices, got dtype {arr.dtype}")
+    a = torch.as_tensor(arr)
     if a.dtype.is_floating_point or a.dtype == torch.bool:
         raise ValueError(f"actions: expected integer indices, got dtype {a.dtype}")
     return index_tensor(a, n_actions, "actions", "A").to(device)

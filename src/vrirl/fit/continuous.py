@@ -111,6 +111,8 @@ def _flatten_demos(
     if isinstance(states, list | tuple):
         if not isinstance(actions, list | tuple) or len(actions) != len(states):
             raise ValueError("states, actions: pass two sequences of equal length (trajectories)")
+        if not states:
+            raise ValueError("states: no demonstrated frames (no trajectories)")
         xs = [as_state_tensor(model, s) for s in states]
         acts = [_actions(a, int(model.mdp.n_actions), model.device) for a in actions]
         for i, (x, a) in enumerate(zip(xs, acts, strict=True)):
@@ -356,8 +358,6 @@ def fit_irl_continuous(
     x, a, group = _flatten_demos(model, states, actions)
     if x.shape[0] == 0:
         raise ValueError("states: no demonstrated frames")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError("states: contains non-finite values")
     with motion_backup(model, mot):
         train_idx, held_idx = _split(group, holdout, seed)
         # pi0 of a reference measure comes from the training frames only (leak-free).
@@ -366,7 +366,7 @@ def fit_irl_continuous(
             mot.to(model.device)
             if current().world_size > 1:
                 broadcast_module(mot)
-        plan = memory_plan(model, max_memory_mb, chunk_frames)
+        plan = memory_plan(model, max_memory_mb, chunk_frames, states=x)
         objective = ContinuousNLL(
             model, x, a, train_idx, held_idx, mot, plan, batch_size, center, seed
         )
