@@ -85,3 +85,24 @@ def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_pa
     code, err = run_cli(main, ["grid", *TINY, *args, "--out", str(tmp_path / "x")])
     assert code == 2
     assert_one_line(err, fragment)
+
+
+def test_a_mixture_report_replaces_the_folders_models_all_or_nothing(tmp_path, capsys):
+    """The models were saved outside the report's group, and config.json was kept: a
+    report that failed to write left new models and configuration beside the old report;
+    a rerun with fewer intentions left the old model_2.pt."""
+    out = tmp_path / "run"
+    assert main(["grid", *TINY, "--intentions", "3", "--out", str(out)]) == 0
+    assert (out / "model_2.pt").is_file()
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    (out / "em.png").unlink()
+    (out / "em.png").mkdir()  # the report's write of em.png fails
+    capsys.readouterr()
+    assert main(["grid", *TINY, "--intentions", "2", "--seed", "3", "--out", str(out)]) == 2
+    assert "em.png: cannot write" in capsys.readouterr().err
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after == {k: v for k, v in before.items() if k != "em.png"}
+    (out / "em.png").rmdir()
+    assert main(["grid", *TINY, "--intentions", "2", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.glob("model*.pt")) == ["model_0.pt", "model_1.pt"]
+    assert json.loads((out / "config.json").read_text())["options"]["intentions"] == 2

@@ -199,3 +199,20 @@ def test_the_training_options_given_reach_the_fit(monkeypatch):
     run_transfer(cfg)
     assert [(k["steps"], k["lr"], k["optimizer"]) for k in seen] == [(3, 0.3, "kfac")]
     assert TransferConfig().given() == {}
+
+
+def test_a_transfer_report_that_fails_to_write_keeps_the_previous_model(tmp_path, capsys):
+    """model.pt was saved outside the report's group: a failed write replaced it."""
+    out = tmp_path / "run"
+    argv = ["transfer", "--dims", "2", "--size", "4", "--objects", "2", "--trajectories", "50"]
+    argv += ["--hidden", "8", "--steps", "10", "--baseline-steps", "5", "--changes", "none"]
+    argv += ["--threads", "1", "--quiet", "--device", "cpu", "--out", str(out)]
+    assert main(argv) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    (out / "transfer.png").unlink()
+    (out / "transfer.png").mkdir()
+    capsys.readouterr()
+    assert main([*argv, "--seed", "3"]) == 2
+    assert "transfer.png: cannot write" in capsys.readouterr().err
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after == {k: v for k, v in before.items() if k != "transfer.png"}

@@ -823,16 +823,20 @@ def write_report(
     figures: dict[str, Any] | None = None,
     history: list[dict[str, Any]] | None = None,
     texts: dict[str, str] | None = None,
+    models: dict[str, Any] | None = None,
 ) -> None:
-    """Write ``metrics.json``, ``arrays.npz``, ``history.json``, ``<name>.png`` and the
-    text files ``texts`` (name -> contents: ``table.md``) atomically, as one
+    """Write ``metrics.json``, ``arrays.npz``, ``history.json``, ``<name>.png``, the
+    text files ``texts`` (name -> contents: ``table.md``) and the models ``models`` (name
+    -> ``VRModel``, saved as ``<name>.pt``) atomically, as one
     ``vrirl.report.atomic_group`` (a caller's open group takes them in).
 
     The figures and arrays go first and ``metrics.json`` last, so a report whose metrics
     exist is complete. ``metrics["report_files"]`` lists the other files this report
     wrote; those that the folder's previous report listed and this one did not write (a
     reward scatter of a run that had a true reward) are removed with the group, so the
-    folder holds this report alone (``remove_previous_report``).
+    folder holds this report alone (``remove_previous_report``). A report with models
+    replaces the folder's models: its other ``model.pt`` and ``model_<i>.pt`` go too (a
+    mixture of fewer intentions leaves no ``model_2.pt``); one without leaves them.
     """
     from vrirl.report import (
         atomic_group,
@@ -848,6 +852,8 @@ def write_report(
     files += list(texts or {})
     # One group: a write that fails (a full disk) leaves the whole previous report.
     with atomic_group():
+        for name, model in (models or {}).items():
+            model.save(out / f"{name}.pt")
         if arrays:
             atomic_savez(out / "arrays.npz", **arrays)
         for name, fig in (figures or {}).items():
@@ -858,6 +864,20 @@ def write_report(
             atomic_write_json(out / "history.json", history)
         atomic_write_json(out / "metrics.json", {**metrics, "report_files": files})
         remove_previous_report(out, files)
+        if models is not None:
+            _remove_other_models(out, {f"{name}.pt" for name in models})
+
+
+def _remove_other_models(out: Path, kept: set[str]) -> None:
+    """Inside a report's group: remove the folder's ``model.pt`` and ``model_<i>.pt`` files
+    that are not ``kept`` (the models of an earlier report)."""
+    from vrirl.report import atomic_remove
+
+    for path in sorted(out.glob("model*.pt")):
+        stem = path.stem
+        ours = stem == "model" or (stem.startswith("model_") and stem[6:].isdigit())
+        if ours and path.name not in kept:
+            atomic_remove(path)
 
 
 def remove_previous_report(out: Path, files: list[str]) -> None:

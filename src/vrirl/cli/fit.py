@@ -122,7 +122,6 @@ def _report(
     t0: float,
 ) -> None:
     from vrirl.plots import learning_curve, reward_scatter
-    from vrirl.report import atomic_group
 
     metrics = run_.metrics
     # vrirl fit's report records its whole command line, run flags included.
@@ -143,9 +142,10 @@ def _report(
     if true_r is not None:
         figures["reward_scatter"] = reward_scatter(true_r, run_.arrays["r"])
     metrics["total_seconds"] = time.perf_counter() - t0
-    with atomic_group():  # the model and the report, all new or all as they were
-        run_.model.save(out / "model.pt")
-        write_report(out, metrics, run_.arrays, figures, run_.result.history)
+    # The model and the report, all new or all as they were.
+    write_report(
+        out, metrics, run_.arrays, figures, run_.result.history, models={"model": run_.model}
+    )
     print_table(
         [
             (k, metrics[k])

@@ -130,7 +130,6 @@ def _report(
     t0: float,
 ) -> None:
     from vrirl.plots import learning_curve, model_error_figure, reward_scatter
-    from vrirl.report import atomic_group
 
     mode = args.mode
     metric = "pearson" if mode == "irl" else "q_error"
@@ -147,9 +146,10 @@ def _report(
         arrays = run_.arrays
         figures["model_error"] = model_error_figure(arrays["model_tv"], arrays["model_visits"])
     metrics["total_seconds"] = time.perf_counter() - t0
-    with atomic_group():  # the model and the report, all new or all as they were
-        run_.model.save(out / "model.pt")
-        write_report(out, metrics, run_.arrays, figures, run_.result.history)
+    # The model and the report, all new or all as they were.
+    write_report(
+        out, metrics, run_.arrays, figures, run_.result.history, models={"model": run_.model}
+    )
     rows: list[tuple[str, Any]] = [
         ("states x actions", f"{metrics['n_states']} x {metrics['n_actions']}"),
         ("pearson", metrics["pearson"]),
@@ -211,14 +211,18 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
     def on_stage(name: str) -> None:
         bar.bar.set_description_str(f"grid mixture: {name}")
 
-    try:
-        with run_config(out, args), bar:
-            from vrirl.experiments.mixture import run_grid_mixture
+    from vrirl.experiments.mixture import run_grid_mixture
 
-            run_ = run_grid_mixture(cfg, callback=callback, on_stage=on_stage)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    _report_mixture(args, run_, out, t0)
+    # The report inside run_config's block: one that fails (a full disk) puts the
+    # folder's previous config.json back, as a refused run does (a mixture saves no
+    # checkpoint to resume from).
+    with run_config(out, args):
+        try:
+            with bar:
+                run_ = run_grid_mixture(cfg, callback=callback, on_stage=on_stage)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        _report_mixture(args, run_, out, t0)
     return 0
 
 
@@ -227,8 +231,6 @@ def _report_mixture(args: argparse.Namespace, run_: Any, out: Path, t0: float) -
     from vrirl.plots import em_figure, intention_scatter, intention_selection_figure
 
     metrics = run_.metrics
-    for i, model in enumerate(run_.models):
-        model.save(out / f"model_{i}.pt")
     figures = {
         "intention_scatter": intention_scatter(
             run_.arrays["true_r"],
@@ -244,7 +246,8 @@ def _report_mixture(args: argparse.Namespace, run_: Any, out: Path, t0: float) -
             sel["k"], sel["heldout_ll"], sel["heldout_se"], sel["chosen"]
         )
     metrics["total_seconds"] = time.perf_counter() - t0
-    write_report(out, metrics, run_.arrays, figures, run_.result.history)
+    models = {f"model_{i}": model for i, model in enumerate(run_.models)}
+    write_report(out, metrics, run_.arrays, figures, run_.result.history, models=models)
     rows: list[tuple[str, Any]] = [
         ("states x actions", f"{metrics['n_states']} x {metrics['n_actions']}"),
         ("trajectories", metrics["n_trajectories"]),

@@ -119,8 +119,7 @@ def _report(args: argparse.Namespace, run_: Any, out: Any, t0: float) -> None:
     metrics = run_.metrics
     metrics["total_seconds"] = time.perf_counter() - t0
     figures = {"transfer": transfer_figure(metrics["changes"])}
-    run_.model.save(out / "model.pt")
-    write_report(out, metrics, run_.arrays, figures)
+    write_report(out, metrics, run_.arrays, figures, models={"model": run_.model})
     rows: list[tuple[str, Any]] = [
         ("states x actions", f"{metrics['n_states']} x {metrics['n_actions']}"),
     ]
