@@ -135,6 +135,9 @@ def test_sweep_paper_script_refuses_unknown_figures(capsys: pytest.CaptureFixtur
         ["sweep", *TINY_SWEEP, "--values", "1"],
         # A repeated value would pool two runs under one label, read as two seeds.
         ["sweep", *TINY_SWEEP, "--values", "3,3"],
+        # 'linear' and an empty list read as no values: the whole default sweep ran.
+        ["sweep", *TINY_SWEEP, "--values", "linear"],
+        ["sweep", *TINY_SWEEP, "--values", ""],
         ["sweep", *TINY_SWEEP, "--size", "1"],
         ["sweep", "--steps", "-3"],
         # A flag of the other mode would be silently ignored: refused by name.
@@ -235,3 +238,21 @@ def test_a_folder_reused_by_another_subcommand_holds_its_report_alone(tmp_path: 
     assert (out / "learning_curve.png").is_file()
     assert main(sweep) == 0
     assert (out / "table.md").is_file() and not (out / "learning_curve.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (["sweep", "--values", "linear"], "argument --values: expected comma-separated distinct"),
+        (["sweep", "--values", "3,,4"], "got '3,,4'"),
+        (["grid", "--hidden", "64,,64"], "positive widths (or 'linear'), got '64,,64'"),
+    ],
+)
+def test_a_list_of_integers_that_is_not_one_is_named_in_the_flags_words(
+    args: list[str], said: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(args)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert said in err and "int()" not in err, err

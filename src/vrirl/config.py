@@ -177,16 +177,26 @@ def int_tuple(text: str) -> tuple[int, ...]:
     text = text.strip()
     if text in ("", "none", "linear", "()"):
         return ()
-    values = tuple(int(t) for t in text.replace(" ", "").split(","))
-    if any(v <= 0 for v in values):
-        raise ValueError("expected comma-separated positive widths (or 'linear')")
+    return _positive_ints(text, "expected comma-separated positive widths (or 'linear')")
+
+
+def _positive_ints(text: str, expected: str) -> tuple[int, ...]:
+    """``text``'s comma-separated positive integers; ``ValueError(expected, got ...)``
+    for anything else (an empty item, a fraction, a word)."""
+    words = text.replace(" ", "").split(",")
+    try:
+        values = tuple(int(w) for w in words)
+    except ValueError:
+        values = ()
+    if not values or any(v <= 0 for v in values):
+        raise ValueError(f"{expected}, got {text!r}")
     return values
 
 
 def distinct_ints(text: str) -> tuple[int, ...]:
-    """Comma-separated distinct positive integers (``int_tuple``'s form): a sweep's
-    values, each one configuration, so a repeat would pool two runs under one label."""
-    values = int_tuple(text)
+    """Comma-separated distinct positive integers (at least one): a sweep's values, each
+    one configuration, so a repeat would pool two runs under one label."""
+    values = _positive_ints(text.strip(), "expected comma-separated distinct positive integers")
     refuse_repeats(values)
     return values
 
