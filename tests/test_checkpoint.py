@@ -192,6 +192,11 @@ def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
     assert err.count("\n") == 1
     assert "--resume" in err and "--size 5 conflicts with the saved run's --size 4" in err
     assert main(["grid", f"--resume={out}", "--size=4", "--threads=1", "--quiet"]) == 0
+    # The same folder spelled another way (absolute against relative) is no conflict.
+    rel = os.path.relpath(out)
+    assert main(["grid", f"--resume={rel}", f"--out={out.resolve()}", "--quiet"]) == 0
+    assert main(["grid", f"--resume={out}", f"--out={tmp_path}", "--quiet"]) == 2
+    assert "names another directory" in capsys.readouterr().err
     assert main(["grid", f"--resume={tmp_path / 'nothing'}"]) == 2
     assert "no run to continue" in capsys.readouterr().err
     assert main(["fit", f"--resume={out}"]) == 2

@@ -460,7 +460,7 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
     import json
 
     out = Path(args.resume)
-    if args.out is not None and Path(args.out) != out:
+    if args.out is not None and Path(args.out).resolve() != out.resolve():
         raise CliError(f"--resume {out}: --out {args.out} names another directory")
     config_path, ckpt = out / "config.json", out / state
     if not config_path.is_file() or not ckpt.exists():
