@@ -160,6 +160,10 @@ def test_vrirl_transfer_on_a_small_grid(tmp_path, capsys):
         (["--target", "t.npz"], "--target: only with the change 'target'"),
         (["--source", "s.npz", "--slip", "0.1"], "--slip: only for the built-in grid"),
         (["--source", "s.npz", "--trajectories", "9"], "--trajectories: only for"),
+        # A repeat ran one change or baseline once and reported it once; 0 started at 1 state.
+        (["--changes", "none,none"], "argument --changes: none is given twice"),
+        (["--baselines", "maxent,maxent"], "argument --baselines: maxent is given twice"),
+        (["--start-fraction", "0"], "argument --start-fraction: expected a number in (0, 1)"),
     ],
 )
 def test_bad_arguments_are_one_line_errors(extra, fragment, tmp_path, capsys, monkeypatch):

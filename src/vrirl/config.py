@@ -201,9 +201,10 @@ def distinct_ints(text: str) -> tuple[int, ...]:
     return values
 
 
-def refuse_repeats(values: Sequence[int]) -> None:
+def refuse_repeats(values: Sequence[Any]) -> None:
     """Raise ``ValueError`` naming the first value given twice (each value of a sweep is
-    one configuration: a repeat would pool two runs under one label)."""
+    one configuration: a repeat would pool two runs under one label; a change or a
+    baseline of a transfer run one row)."""
     repeated = sorted({v for v in values if list(values).count(v) > 1})
     if repeated:
         raise ValueError(f"{repeated[0]} is given twice (each value is one configuration)")

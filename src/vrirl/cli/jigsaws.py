@@ -185,7 +185,8 @@ def _load(root: Path, tasks: Any, strict: bool) -> Any:
     from vrirl.datasets.jigsaws import JigsawsFormatError, JigsawsWarning, load_jigsaws
 
     if not root.is_dir():
-        raise CliError(f"--root {root}: no such directory")
+        what = "not a directory" if root.exists() else "no such directory"
+        raise CliError(f"--root {root}: {what}")
     try:
         with warnings.catch_warnings():
             # Skipped files are listed in the report; one warning per file would be noise.

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from vrirl.baselines import DeepMaxEntIRL, MaxEntIRL, fit_maxent
+from vrirl.config import open_fraction, refuse_repeats
 from vrirl.config import path as path_arg
 from vrirl.demos import as_pairs
 from vrirl.envs.changes import added_slip, blocked_moves, random_actions, without_actions
@@ -96,6 +97,7 @@ def change_list(text: str) -> tuple[str, ...]:
         if not item or bad:
             raise ValueError(f"expected changes from {', '.join(CHANGES)} (joined by '+')")
         out.append(item)
+    refuse_repeats(out)
     return tuple(out)
 
 
@@ -107,6 +109,7 @@ def baseline_list(text: str) -> tuple[str, ...]:
     names = tuple(text.split(","))
     if any(n not in BASELINES for n in names):
         raise ValueError(f"expected baselines from {', '.join(BASELINES)}, or 'none'")
+    refuse_repeats(names)
     return names
 
 
@@ -176,8 +179,8 @@ class TransferConfig(Run, Training, Network, GridProblem):
         default=0.1,
         metadata=option(
             "the change 'start' starts uniformly among this fraction of the states, those "
-            "of the lowest optimal value",
-            parse=fraction,
+            "of the lowest optimal value (in (0, 1); at least one state)",
+            parse=open_fraction,
         ),
     )
     baselines: tuple[str, ...] = field(
