@@ -239,7 +239,10 @@ def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
     saved = json.loads((out / "config.json").read_text())
     for edit, message in (
         ({"options": [1]}, "config.json is unreadable (options: expected an object"),
-        ({"options": {**saved["options"], "hidden": "abc"}}, "json: --hidden: invalid literal"),
+        (
+            {"options": {**saved["options"], "hidden": "abc"}},
+            "json: --hidden: expected comma-separated positive widths",
+        ),
         ({"options": {**saved["options"], "size": "x"}}, "json: --size: invalid literal"),
         ({"options": {**saved["options"], "size": True}}, "json: --size: expected a value, got"),
         ({"options": {**saved["options"], "steps": False}}, "--steps: expected a value, got"),
@@ -280,3 +283,22 @@ def test_fingerprints_see_any_change_and_add_up_over_parts():
     x = torch.randn(1000)
     assert _hash_sum(x) == (_hash_sum(x[:333]) + _hash_sum(x[333:], 333)) % 2**64
     assert pairs_fingerprint(s, a) != pairs_fingerprint(s, a.flip(0))
+
+
+def test_resume_refuses_a_folder_whose_report_another_subcommand_wrote_since(tmp_path, capsys):
+    """A sweep's report written into a grid's folder was silently replaced by the grid's
+    when the grid resumed (its curves and table removed)."""
+    out = tmp_path / "run"
+    small = [*GRID_CLI[:6], "--steps=10", "--eval-every=5", "--hidden=8", "--quiet"]
+    small[2] = "--size=4"
+    assert main([*small, f"--out={out}", "--checkpoint-every=5"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["command"] == "vrirl grid"
+    assert main([*small, f"--out={out}", "--resume", str(out)]) == 0  # its own report: fine
+    sweep = ["sweep", *small[1:6], "--steps=5", "--seeds=1", "--values=2", "--quiet"]
+    assert main([*sweep, f"--out={out}"]) == 0
+    before = (out / "metrics.json").read_bytes()
+    capsys.readouterr()
+    assert main(["grid", f"--resume={out}", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "written by 'vrirl sweep' after this run" in err
+    assert (out / "metrics.json").read_bytes() == before and (out / "table.md").is_file()

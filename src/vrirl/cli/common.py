@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import contextlib
+import contextvars
 import errno
 import fcntl
 import json
@@ -478,6 +479,14 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
             f"--resume {out}: the saved run is 'vrirl {saved.get('command')}', "
             f"not 'vrirl {args.command}'"
         )
+    report = _report_command(out / "metrics.json")
+    if report is not None and report != _prog(args):
+        # Another subcommand wrote its report here after this run's: resuming would
+        # replace that report with this run's.
+        raise CliError(
+            f"--resume {out}: the folder's report was written by '{report}' after this "
+            "run; resume a copy of the folder made before it, or run afresh elsewhere"
+        )
     given = getattr(args, "given_options", set())
     for dest, value in options.items():
         if dest in ("resume", "out") or dest in _NOT_OPTIONS or not hasattr(args, dest):
@@ -503,6 +512,16 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
         setattr(args, dest, value)
     args.out = out
     return out
+
+
+def _report_command(metrics_path: Path) -> str | None:
+    """The command that wrote the report ``metrics_path`` (``report_metrics``), or None
+    (no report, an unreadable one, or one written before reports recorded it)."""
+    try:
+        command = json.loads(metrics_path.read_text(encoding="utf-8")).get("command")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return command if isinstance(command, str) else None
 
 
 def _same_kind(current: Any, value: Any) -> bool:
@@ -757,6 +776,19 @@ def release_out() -> None:
 atexit.register(release_out)
 
 
+# The command whose report is being written (``run_command`` sets it): every report
+# records it (``report_metrics``), so that ``--resume`` knows whose report a folder holds.
+_COMMAND: contextvars.ContextVar[str | None] = contextvars.ContextVar("command", default=None)
+
+
+def report_metrics(metrics: dict[str, Any], files: list[str]) -> dict[str, Any]:
+    """``metrics.json``'s contents for a report whose other files are ``files``: the
+    metrics, the command that wrote them (``command``: ``"vrirl grid"``, when run from the
+    command line) and ``report_files``."""
+    command = _COMMAND.get()
+    return {**metrics, **({"command": command} if command else {}), "report_files": files}
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Run a parsed subcommand (``args.run``): the command line's one error handler.
 
@@ -766,6 +798,7 @@ def run_command(args: argparse.Namespace) -> int:
     ``vrirl <cmd>: error: <message>``, and exit status 2; an interrupt is status 130.
     Report directories claimed by the command are released however it ends.
     """
+    token = _COMMAND.set(_prog(args))
     try:
         return int(args.run(args) or 0)
     except CliError as exc:  # the library's refusals among them: named by the flag typed
@@ -788,6 +821,7 @@ def run_command(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{_prog(args)}: interrupted\n")
         return 130
     finally:
+        _COMMAND.reset(token)
         release_out()
 
 
@@ -862,7 +896,7 @@ def write_report(
             atomic_write_text(out / name, text)
         if history is not None:
             atomic_write_json(out / "history.json", history)
-        atomic_write_json(out / "metrics.json", {**metrics, "report_files": files})
+        atomic_write_json(out / "metrics.json", report_metrics(metrics, files))
         remove_previous_report(out, files)
         if models is not None:
             _remove_other_models(out, {f"{name}.pt" for name in models})

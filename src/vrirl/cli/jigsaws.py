@@ -37,6 +37,7 @@ from vrirl.cli.common import (
     default_out,
     print_table,
     remove_previous_report,
+    report_metrics,
     restore_run_config,
     run_config,
     set_threads,
@@ -445,7 +446,7 @@ def _write_evaluation(out: Path, run: Any) -> None:
         files = [*sorted(written), "trials.csv", "summary.md", "report.html"]
         # Last: its report is complete. An earlier report's files that this one did not
         # write (other tasks' figures; any subcommand's) go with the group.
-        atomic_write_json(out / "metrics.json", {**run.metrics, "report_files": files})
+        atomic_write_json(out / "metrics.json", report_metrics(run.metrics, files))
         remove_previous_report(out, files)
     _remove_stale_models(out, run.tasks)
 
