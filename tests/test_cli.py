@@ -276,6 +276,14 @@ def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("vrirl grid: error: argument --batch-size: the lbfgs optimizer")
     assert "batch_size" not in err[0]
+    # A typed flag named later in the message too; prose words that are flags stay words.
+    argv[argv.index("--batch-size") : argv.index("--batch-size") + 2] = ["--chunk-rows", "3"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "vrirl grid: error: argument --optimizer: lbfgs runs in a single process without "
+        "--chunk-rows or a shard"
+    )
 
 
 def test_grid_rl_reports_the_optimizer_that_ran(tmp_path, capsys):

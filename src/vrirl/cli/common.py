@@ -836,12 +836,28 @@ def as_flags(args: argparse.Namespace, message: str) -> str:
     names what it refuses) spelled as the flag the user typed, in argparse's own words
     (``argument --batch-size: ...``). Only a flag given on this command line is named: a
     name no typed flag set (an ``--mdp`` file's own ``gamma``) stays as the library wrote
-    it."""
+    it. Later in the message, a snake_case name of a typed flag is spelled as the flag too
+    (``lbfgs runs ... without --chunk-rows``); a plain word (``steps``) is left as prose.
+    """
+    import re
+
+    flags, given = getattr(args, "flags", {}), getattr(args, "given_options", ())
+
+    def typed(name: str) -> str | None:
+        return flags.get(name) if name in given else None
+
+    def spell(match: re.Match[str]) -> str:
+        return typed(match.group(0)) or match.group(0)
+
     head, sep, rest = message.partition(": ")
-    flag = getattr(args, "flags", {}).get(head)
-    if sep and flag is not None and head in getattr(args, "given_options", ()):
-        return f"argument {flag}: {rest}"
-    return message
+    flag = typed(head) if sep else None
+    if flag is None:
+        return message
+    return f"argument {flag}: {re.sub(_SNAKE_CASE, spell, rest)}"
+
+
+# A Python parameter's name as the library's messages write it (``chunk_rows``).
+_SNAKE_CASE = r"\b[a-z]+(?:_[a-z0-9]+)+\b"
 
 
 def _prog(args: argparse.Namespace) -> str:
