@@ -243,7 +243,10 @@ def test_a_hand_edited_saved_config_is_refused_in_one_line(tmp_path, capsys):
             {"options": {**saved["options"], "hidden": "abc"}},
             "json: --hidden: expected comma-separated positive widths",
         ),
-        ({"options": {**saved["options"], "size": "x"}}, "json: --size: invalid literal"),
+        (
+            {"options": {**saved["options"], "size": "x"}},
+            "json: --size: expected a positive integer",
+        ),
         ({"options": {**saved["options"], "size": True}}, "json: --size: expected a value, got"),
         ({"options": {**saved["options"], "steps": False}}, "--steps: expected a value, got"),
         ({"options": {**saved["options"], "learn_model": 1}}, "--learn-model: expected true or"),

@@ -119,9 +119,15 @@ def test_a_message_that_quotes_the_word_does_not_quote_it_twice(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     with pytest.raises(SystemExit):
+        _parser().parse_args(["--hidden", "4,,4"])
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("argument --hidden: expected comma-separated positive widths (or "
+                        "'linear'), got '4,,4'"), err  # fmt: skip
+    # A message that does not quote it gets the word once; int()'s words are not shown.
+    with pytest.raises(SystemExit):
         _parser().parse_args(["--size", "x"])
     err = capsys.readouterr().err.strip()
-    assert err.endswith("argument --size: invalid literal for int() with base 10: 'x'"), err
+    assert err.endswith("argument --size: expected a positive integer, got 'x'"), err
 
 
 def test_unset_fields_default_to_none_and_leave_the_dataclass_default() -> None:

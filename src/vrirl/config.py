@@ -92,9 +92,18 @@ def option(
 
 
 # ------------------------------------------------------------------- parsers of one word
+def _integer(text: str, expected: str) -> int:
+    """``int(text)``; ``ValueError(expected)`` for a word that is no integer (``1.5``,
+    ``x``), in the same words as an integer out of range."""
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(expected) from None
+
+
 def positive_int(text: str) -> int:
     """An integer > 0."""
-    value = int(text)
+    value = _integer(text, "expected a positive integer")
     if value <= 0:
         raise ValueError("expected a positive integer")
     return value
@@ -102,7 +111,7 @@ def positive_int(text: str) -> int:
 
 def nonnegative_int(text: str) -> int:
     """An integer >= 0."""
-    value = int(text)
+    value = _integer(text, "expected a non-negative integer")
     if value < 0:
         raise ValueError("expected a non-negative integer")
     return value
@@ -123,9 +132,10 @@ seed that is offset per fold or run stays under it."""
 
 def seed_int(text: str) -> int:
     """A seed: an integer in ``[0, SEED_LIMIT)``."""
-    value = int(text)
+    expected = f"expected an integer from 0 to {SEED_LIMIT - 1}"
+    value = _integer(text, expected)
     if not 0 <= value < SEED_LIMIT:
-        raise ValueError(f"expected an integer from 0 to {SEED_LIMIT - 1}")
+        raise ValueError(expected)
     return value
 
 
