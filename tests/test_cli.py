@@ -345,3 +345,33 @@ def test_fit_refuses_an_mdp_whose_gamma_its_evd_cannot_solve_before_fitting(tmp_
     assert code == 2
     assert_one_line(err, f"--mdp {slow}: gamma 0.9999999: the EVD would need about")
     assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_a_constant_true_reward_is_said_beside_the_null_metrics(tmp_path):
+    """A constant true_reward is a legal file, but Pearson and the normalised returns are
+    then undefined: they were null in metrics.json and nan in the table, unexplained."""
+    from test_fuzz_settings import run_cli
+    from vrirl.envs import ObjectGrid
+
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(50, 5, 3.0, seed=0)
+    arrays = {k: np.asarray(v) for k, v in grid.mdp.arrays().items()}
+    mdp, demos = tmp_path / "m.npz", tmp_path / "d.npz"
+    np.savez(mdp, **arrays, true_reward=np.full(grid.mdp.n_states, 0.5))
+    np.savez(demos, states=np.asarray(s), actions=np.asarray(a))
+    files = ["--demos", str(demos), "--steps", "5", "--quiet"]
+    code, err = run_cli(main, ["fit", "--mdp", str(mdp), *files, "--out", str(tmp_path / "f")])
+    assert code == 0
+    assert err == (
+        f"vrirl fit: warning: --mdp {mdp}: true_reward is constant (0.5 everywhere): "
+        "pearson, spearman and epic are undefined (null in metrics.json)\n"
+    )
+    assert json.loads((tmp_path / "f" / "metrics.json").read_text())["pearson"] is None
+    argv = ["transfer", "--source", str(mdp), *files, "--baseline-steps", "2"]
+    code, err = run_cli(main, [*argv, "--changes", "none", "--out", str(tmp_path / "t")])
+    assert code == 0 and err.count("\n") == 1
+    assert err.startswith(f"vrirl transfer: warning: --source {mdp}: true_reward is constant")
+    # A reward that varies is no warning.
+    np.savez(mdp, **arrays, true_reward=np.asarray(grid.reward))
+    code, err = run_cli(main, ["fit", "--mdp", str(mdp), *files, "--out", str(tmp_path / "f")])
+    assert (code, err) == (0, "")

@@ -860,6 +860,22 @@ def as_flags(args: argparse.Namespace, message: str) -> str:
 _SNAKE_CASE = r"\b[a-z]+(?:_[a-z0-9]+)+\b"
 
 
+def warn_of_constant_reward(
+    args: argparse.Namespace, source: str, true_r: Any, undefined: str
+) -> None:
+    """One line on stderr where the true reward ``true_r [S]`` of ``source`` (the flag and
+    file it came from) is constant: ``undefined`` (the metrics it leaves without meaning,
+    null in ``metrics.json``) are then no measurement of the fit."""
+    import numpy as np
+
+    r = np.asarray(true_r, dtype=np.float64)
+    if r.size and float(r.max() - r.min()) == 0.0:
+        sys.stderr.write(
+            f"{_prog(args)}: warning: {source}: true_reward is constant ({float(r[0]):g} "
+            f"everywhere): {undefined} are undefined (null in metrics.json)\n"
+        )
+
+
 def _prog(args: argparse.Namespace) -> str:
     """The command as its parser's own errors name it (``vrirl jigsaws evaluate``), so that
     every error of one command starts alike."""

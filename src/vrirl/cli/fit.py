@@ -25,6 +25,7 @@ from vrirl.cli.common import (
     restore_run_config,
     run_config,
     set_threads,
+    warn_of_constant_reward,
     write_report,
 )
 from vrirl.cli.options import add_options, flag, from_args
@@ -95,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
+            if problem.true_reward is not None:
+                source = f"{flag(FitConfig, 'mdp')} {args.mdp}" if args.mdp else args.gym
+                undefined = "pearson, spearman and epic"
+                warn_of_constant_reward(args, source, problem.true_reward, undefined)
     return 0
 
 

@@ -17,6 +17,7 @@ from vrirl.cli.common import (
     default_out,
     print_table,
     set_threads,
+    warn_of_constant_reward,
     write_report,
 )
 from vrirl.cli.options import add_options, dest, flag, from_args
@@ -92,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
             for bar in bars.values():
                 bar.close()
         _report(args, run_, out, t0)
+        source = f"--source {args.source}" if args.source else "the grid"
+        undefined = "the normalised returns (every policy is optimal) and pearson"
+        warn_of_constant_reward(args, source, run_.arrays["true_r"], undefined)
     return 0
 
 
