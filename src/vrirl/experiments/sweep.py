@@ -436,7 +436,10 @@ def figure_sweeps(figure: int, quick: bool = False, **overrides: Any) -> list[Fi
         ),
         FigureSweep(
             "sgd",
-            f"SGD, batch {batch}, lr {MOVING_LR[mode]:g} (moves)",
+            # Said in the report itself: the rate was probed with the true reward on seed
+            # 0, the figures' first seed (MOVING_LR).
+            f"SGD, batch {batch}, lr {MOVING_LR[mode]:g} (moves; probed on seed 0 with "
+            "the true reward)",
             make(mode=mode, vary=vary, lr=MOVING_LR[mode], **sgd, **overrides),
         ),
         FigureSweep(
