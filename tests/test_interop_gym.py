@@ -153,6 +153,12 @@ def test_user_features_and_bad_environments():
         from_gymnasium(gym.make("CartPole-v1"))
     with pytest.raises(ValueError, match="gamma"):
         from_gymnasium(env, gamma=1.0)
+    # An entry whose probabilities do not sum to 1 is named as the env's own table.
+    halved = gym.make("FrozenLake-v1", is_slippery=False)
+    p = halved.unwrapped.P
+    p[0][0] = [(0.5, *p[0][0][0][1:])]
+    with pytest.raises(ValueError, match=r"env\.unwrapped\.P\[0\]\[0\]: probabilities sum to 0\.5"):
+        from_gymnasium(halved)
 
 
 # ------------------------------------------------------------------------ models out

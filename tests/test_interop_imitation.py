@@ -191,3 +191,37 @@ def test_irl_from_gym_demonstrations_recovers_a_reward_that_plans_optimally():
     assert bool((greedy_policy(q) == greedy_policy(q_opt))[live].all())
     v = policy_evaluation(lake.mdp, lake.episodic_reward(), greedy_policy(q))
     assert float(v[0]) == pytest.approx(float(v_opt[0]), rel=1e-6)
+
+
+def test_an_integer_observation_table_matches_only_its_own_rows():
+    """Observations were cast to an integer table's dtype before matching: 0.7 read as 0,
+    and [0.7, 0.2] silently became state 0."""
+    table = np.array([[0, 0], [0, 1], [1, 0], [1, 1]])
+    assert state_indices(np.array([[1.0, 0.0], [0.0, 1.0]]), table).tolist() == [2, 1]
+    assert state_indices(np.array([[1, 1]]), table).tolist() == [3]
+    for obs in ([[0.7, 0.2]], [[0.999, 1.0]]):
+        with pytest.raises(ValueError, match=r"obs\[0\] = .* is no row of observations"):
+            state_indices(np.array(obs), table)
+
+
+def test_the_reward_net_refuses_a_table_or_state_it_cannot_read():
+    lake = from_gymnasium(gym.make("FrozenLake-v1"))
+    acts = gym.spaces.Discrete(4)
+    # An [S, A] table was flattened into S * A states' rewards.
+    with pytest.raises(ValueError, match=r"reward: expected a table \[S\] .*got shape \[16, 4\]"):
+        reward_net(lake.reward_sa, action_space=acts)
+    with pytest.raises(ValueError, match=r"observation_space: Discrete\(9\) for a reward of 16"):
+        reward_net(lake.reward, observation_space=gym.spaces.Discrete(9), action_space=acts)
+    net = reward_net(lake.reward, action_space=acts)
+    with pytest.raises(ValueError, match=r"next_state: indices must lie in \[0, S=16\)"):
+        net(torch.zeros(1), torch.zeros(1), torch.tensor([16]), torch.zeros(1))
+
+
+def test_to_imitation_names_a_row_without_actions():
+    from vrirl.interop import to_imitation
+
+    states = np.array([[0, 1, 2], [3, -1, -1]])
+    actions = np.array([[0, 1], [-1, -1]])
+    with pytest.raises(ValueError, match=r"actions\[1\]: no action"):
+        to_imitation(states, actions)
+    assert len(to_imitation(states[:1], actions[:1])) == 1

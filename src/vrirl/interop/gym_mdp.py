@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from vrirl.extras import require
-from vrirl.mdp import TabularMDP, as_tensor
+from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
 
 __all__ = [
     "GymMDP",
@@ -181,6 +181,13 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
     for t in np.flatnonzero(terminal):
         rows[t] = [{int(t): 1.0} for _ in range(n_actions)]
         reward_sa[t] = 0.0
+    for s, row in enumerate(rows):  # named as the env's entry, not as vrirl's array
+        for a, merged in enumerate(row):
+            total = sum(merged.values())
+            if abs(total - 1.0) > PROB_TOL:
+                raise ValueError(
+                    f"env.unwrapped.P[{s}][{a}]: probabilities sum to {total:.6g}, expected 1"
+                )
     k = max(len(m) for row in rows for m in row)
     succ = np.zeros((n_states, n_actions, k), dtype=np.int64)
     probs = np.zeros((n_states, n_actions, k))

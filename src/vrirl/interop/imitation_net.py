@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from vrirl.extras import require
-from vrirl.mdp import as_tensor
+from vrirl.mdp import as_tensor, index_tensor
 from vrirl.vr import VRModel
 
 reward_nets = require("imitation.rewards.reward_nets", "vrirl.interop.imitation_net")
@@ -55,12 +55,23 @@ class VRRewardNet(reward_nets.RewardNet):
             n_states, n_actions = reward.mdp.n_states, reward.mdp.n_actions
             table = None
         else:
-            table = as_tensor(reward, torch.float32, "reward").reshape(-1)
+            table = as_tensor(reward, torch.float32, "reward")
+            if table.ndim != 1:
+                # An [S, A] table flattened would be read as S * A states' rewards.
+                raise ValueError(
+                    f"reward: expected a table [S] of rewards on arrival, got shape "
+                    f"{list(table.shape)}"
+                )
             n_states, n_actions = int(table.shape[0]), None
             if action_space is None:
                 raise ValueError("action_space: required with a reward table")
         if observation_space is None:
             observation_space = spaces.Discrete(n_states)
+        elif isinstance(observation_space, spaces.Discrete) and observation_space.n != n_states:
+            raise ValueError(
+                f"observation_space: Discrete({observation_space.n}) for a reward of "
+                f"{n_states} states"
+            )
         if action_space is None:
             action_space = spaces.Discrete(n_actions)
         super().__init__(observation_space, action_space, normalize_images=False)
@@ -98,7 +109,7 @@ class VRRewardNet(reward_nets.RewardNet):
             obs = obs[:, 0]
         if obs.ndim != 1:
             raise ValueError(f"next_state: cannot read states from shape {list(obs.shape)}")
-        return obs.long()
+        return index_tensor(obs, self.n_states, "next_state", "S")
 
     def forward(
         self,

@@ -56,6 +56,10 @@ def state_indices(obs: Any, observations: Any = None, name: str = "obs") -> np.n
     table = np.asarray(observations)
     if table.ndim != 2:
         raise ValueError(f"observations: expected an [S, d] table, got shape {list(table.shape)}")
+    if table.dtype.kind != "f":
+        # An integer table is matched in the observations' type: cast to the table's, a
+        # float observation was truncated (0.7 read as 0) and matched a row it is not.
+        table = table.astype(np.result_type(table.dtype, arr.dtype), copy=False)
     rows = {row.tobytes(): s for s, row in enumerate(table)}
     if len(rows) != table.shape[0]:
         raise ValueError("observations: two states share one observation, so it names neither")
@@ -149,7 +153,8 @@ def to_imitation(states: Any, actions: Any) -> list[Any]:
         ``[Trajectory(obs [L_i + 1], acts [L_i], infos=None, terminal=True), ...]``.
 
     Raises:
-        ValueError: when the lengths do not pair up, or a negative index is not padding.
+        ValueError: when the lengths do not pair up, a negative index is not padding, or a
+            row has no action.
     """
     types = require("imitation.data.types", "to_imitation")
     obs_list, act_list = list(np.asarray(s) for s in states), list(np.asarray(a) for a in actions)
@@ -169,6 +174,11 @@ def to_imitation(states: Any, actions: Any) -> list[Any]:
             if (acts[n:] != PAD).any():
                 raise ValueError(f"actions[{i}]: an action follows the padding -1")
             obs, acts = obs[: n + 1], acts[:n]
+        if not len(acts):
+            raise ValueError(
+                f"actions[{i}]: no action (an imitation Trajectory needs at least one); "
+                "leave the row out"
+            )
         for name, arr in ((f"states[{i}]", obs), (f"actions[{i}]", acts)):
             if (arr < 0).any():
                 raise ValueError(f"{name}: negative index {int(arr[arr < 0][0])} (not padding)")
