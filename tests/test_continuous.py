@@ -460,6 +460,7 @@ def test_the_memory_plan_counts_every_successor_of_a_step_model():
     assert many.chunk_frames == 8 * 2**20 // many.bytes_per_frame < one.chunk_frames // 15
     declared = memory_plan(_model(_stochastic(16, declared=16)), 8.0)  # no probe needed
     assert declared == many
+    assert memory_plan(_model(_stochastic(16)), 8.0) == many  # no frames: the zero state
     with pytest.raises(ValueError, match=r"step: expected K=3 successors \(n_successors\), got 2"):
         _model(_stochastic(2, declared=3)).q(x)
 

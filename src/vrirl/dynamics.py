@@ -116,8 +116,9 @@ class StepModel:
         max_memory_mb: optional memory bound (MiB) that ``continuous_q`` and
             ``fit_irl_continuous`` respect when not given one (default 1024).
         n_successors: K, the successors of each ``(x, a)``, which the memory bound counts;
-            None (default): read from the step's output on the first frame when a bound
-            is planned (``memory_plan``). A step that returns another K is refused.
+            None (default): read from the step's output on the first frame planned for
+            (the zero state when none is given; ``memory_plan``). A step that returns
+            another K than a declared one is refused.
     """
 
     def __init__(
@@ -265,14 +266,17 @@ def checked_drift(mdp: Any, x: torch.Tensor) -> torch.Tensor:
     return g
 
 
-def _successors(mdp: Any, states: torch.Tensor | None) -> int:
+def _successors(mdp: Any, states: torch.Tensor | None, device: torch.device) -> int:
     """K of a materialised model: its declared ``n_successors``, else the K its step gives
-    the first of ``states`` (one frame, no graph), else 1."""
+    the first of ``states`` (one frame, no graph; without frames, the zero state)."""
     k = getattr(mdp, "n_successors", None)
-    if k is None and states is not None and len(states):
+    if k is None:
+        probe = states[:1] if states is not None and len(states) else None
+        if probe is None:
+            probe = torch.zeros(1, int(mdp.state_dim), device=device)
         with torch.no_grad():
-            k = mdp.step(states[:1])[0].shape[2]
-    return int(k or 1)
+            k = mdp.step(probe)[0].shape[2]
+    return int(k)
 
 
 # ------------------------------------------------------------------------- memory plan
@@ -311,7 +315,8 @@ def memory_plan(
     gradients (~8 values per (frame, action)) plus a tile workspace; on the materialised
     path every successor's input, each layer's activations and their gradients, for each
     of the K successors of an ``(x, a)`` (the model's ``n_successors``; undeclared, the K
-    its step gives the first of ``states [B, d]``, the frames planned for). An explicit
+    its step gives the first of ``states [B, d]``, the frames planned for, or without them
+    the zero state). An explicit
     ``chunk_frames`` overrides the estimate. Raises ``ValueError`` when not even one frame
     fits.
     """
@@ -342,7 +347,7 @@ def memory_plan(
         # Per successor: the state and its standardised copies, each layer's saved output
         # and its gradient temporaries (measured peak RSS is ~0.9 of this).
         workspace = 0
-        k = _successors(mdp, states)
+        k = _successors(mdp, states, model.device)
         per_frame = n_actions * k * (4 * int(mdp.state_dim) + 6 * sum(widths) + 16) * _F32
     if chunk_frames is None:
         if budget < workspace + per_frame:

@@ -67,7 +67,7 @@ def nll_backward(
     Returns the loss and the mean of Q over all (frame, action) pairs (both floats).
     """
     mot = motion if motion is not None else get_motion("boltzmann", beta)
-    plan = plan if plan is not None else memory_plan(model)
+    plan = plan if plan is not None else memory_plan(model, states=states)
     n = int(states.shape[0])
     n_total = n if n_total is None else int(n_total)
     # A motion model that is log_softmax(b Q + log pi0) (eq. 9, or against a reference
