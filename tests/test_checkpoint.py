@@ -305,3 +305,6 @@ def test_resume_refuses_a_folder_whose_report_another_subcommand_wrote_since(tmp
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "written by 'vrirl sweep' after this run" in err
     assert (out / "metrics.json").read_bytes() == before and (out / "table.md").is_file()
+    # A report written before the run is the folder's past: the run resumes over it.
+    (out / "checkpoint.pt").touch()
+    assert main(["grid", f"--resume={out}", "--quiet"]) == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -209,8 +210,9 @@ def test_demonstrations_with_moves_the_mdp_cannot_make_are_fit_with_one_warning(
     assert moves["zero_probability"] == 2 and moves["first"]["next_state"] == int(s[3, 2])
 
 
-def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing(tmp_path, capsys):
-    # The tests run with warnings as errors: numpy's cast and divide warnings would fail it.
+def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing_else(tmp_path, capsys):
+    # The tests run with warnings as errors: numpy's cast and divide warnings would fail it;
+    # the one line on stderr is vrirl's own about the constant reward.
     mdp_file, demo_file = _write_user_files(tmp_path)
     with np.load(demo_file) as raw:
         demos = dict(raw)
@@ -222,7 +224,8 @@ def test_fit_on_float16_states_and_a_constant_reward_warns_of_nothing(tmp_path, 
     np.savez(tmp_path / "flat.npz", **mdp)
     argv = ["fit", "--mdp", str(tmp_path / "flat.npz"), "--demos", str(tmp_path / "d16.npz")]
     assert main([*argv, "--steps", "2", "--quiet", "--out", str(tmp_path / "o")]) == 0
-    assert capsys.readouterr().err == ""
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "true_reward is constant (1 everywhere)" in err, err
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert metrics["pearson"] is None  # undefined against a constant reward
 
@@ -276,7 +279,7 @@ def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("vrirl grid: error: argument --batch-size: the lbfgs optimizer")
     assert "batch_size" not in err[0]
-    # A typed flag named later in the message too; prose words that are flags stay words.
+    # A typed flag named later in the message too (as a word of its own: see below).
     argv[argv.index("--batch-size") : argv.index("--batch-size") + 2] = ["--chunk-rows", "3"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
@@ -375,3 +378,15 @@ def test_a_constant_true_reward_is_said_beside_the_null_metrics(tmp_path):
     np.savez(mdp, **arrays, true_reward=np.asarray(grid.reward))
     code, err = run_cli(main, ["fit", "--mdp", str(mdp), *files, "--out", str(tmp_path / "f")])
     assert (code, err) == (0, "")
+
+
+def test_as_flags_spells_parameter_names_but_not_paths_or_prose():
+    from vrirl.cli.common import as_flags
+
+    args = argparse.Namespace(
+        flags={"mdp": "--mdp", "batch_size": "--batch-size", "steps": "--steps"},
+        given_options={"mdp", "batch_size", "steps"},
+    )
+    said = as_flags(args, "mdp: runs/batch_size/m.npz: batch_size too large for 10 steps")
+    assert said == "argument --mdp: runs/batch_size/m.npz: --batch-size too large for 10 steps"
+    assert as_flags(args, "mdp: see my_batch_size.txt") == "argument --mdp: see my_batch_size.txt"

@@ -458,9 +458,22 @@ def test_the_memory_plan_counts_every_successor_of_a_step_model():
     many = memory_plan(_model(_stochastic(16)), 8.0, states=x)
     assert many.bytes_per_frame == 16 * one.bytes_per_frame
     assert many.chunk_frames == 8 * 2**20 // many.bytes_per_frame < one.chunk_frames // 15
-    declared = memory_plan(_model(_stochastic(16, declared=16)), 8.0)  # no probe needed
-    assert declared == many
-    assert memory_plan(_model(_stochastic(16)), 8.0) == many  # no frames: the zero state
+    declared = _stochastic(16, declared=16)
+    calls = []
+    probed = declared._step
+    declared._step = lambda s: calls.append(len(s)) or probed(s)
+    assert memory_plan(_model(declared), 8.0) == many and calls == []  # no probe needed
+    assert memory_plan(_model(_stochastic(16)), 8.0) == one  # no frames to ask: K = 1
+    # No frames: nothing is probed and nothing is computed (a step that cannot take the
+    # zero state is never asked about one).
+    empty = StepModel(lambda s: _stochastic(2).step(s / s.norm(dim=1, keepdim=True)), A, D, 0.8)
+    assert _model(empty).q(torch.zeros(0, D)).shape == (0, A)
+    # A count from numpy (gymnasium's Discrete.n is a numpy integer) is a count.
+    base = _stochastic(2)
+    assert (
+        StepModel(base._step, np.int64(A), np.int64(D), 0.8, n_successors=np.int64(2)).n_actions
+        == A
+    )
     with pytest.raises(ValueError, match=r"step: expected K=3 successors \(n_successors\), got 2"):
         _model(_stochastic(2, declared=3)).q(x)
 
@@ -476,7 +489,7 @@ def test_continuous_models_refuse_what_they_cannot_read():
                 call(y)
     with pytest.raises(TypeError, match="states: expected a numeric array, got dtype <U3"):
         model.q("abc")
-    with pytest.raises(ValueError, match=r"actions: expected integer indices \[M\], got None"):
+    with pytest.raises(TypeError, match=r"actions: expected integer indices \[M\], got None"):
         log_prob_actions(model, x, None)
     with pytest.raises(ValueError, match="states: no demonstrated frames"):
         fit_irl_continuous(model, [], [], steps=1)

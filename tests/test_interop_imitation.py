@@ -212,6 +212,8 @@ def test_the_reward_net_refuses_a_table_or_state_it_cannot_read():
         reward_net(lake.reward_sa, action_space=acts)
     with pytest.raises(ValueError, match=r"observation_space: Discrete\(9\) for a reward of 16"):
         reward_net(lake.reward, observation_space=gym.spaces.Discrete(9), action_space=acts)
+    column = reward_net(lake.reward[:, None], action_space=acts)  # [S, 1] is [S]
+    assert column.n_states == 16
     net = reward_net(lake.reward, action_space=acts)
     with pytest.raises(ValueError, match=r"next_state: indices must lie in \[0, S=16\)"):
         net(torch.zeros(1), torch.zeros(1), torch.tensor([16]), torch.zeros(1))

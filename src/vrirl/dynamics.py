@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -78,9 +79,16 @@ def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
     return x
 
 
+def _count(value: Any, name: str, allow_none: bool = False) -> int | None:
+    """A positive integer count (a numpy integer too: gymnasium's ``Discrete.n``)."""
+    if value is None or isinstance(value, bool) or not hasattr(value, "__index__"):
+        return positive_int(value, name, allow_none)
+    return positive_int(operator.index(value), name)
+
+
 def _dims(n_actions: Any, state_dim: Any) -> tuple[int, int]:
     """A and d of a continuous model, each a positive integer."""
-    return positive_int(n_actions, "n_actions"), positive_int(state_dim, "state_dim")
+    return _count(n_actions, "n_actions"), _count(state_dim, "state_dim")  # type: ignore[return-value]
 
 
 def _feature_stat(x: Any, name: str, state_dim: int) -> torch.Tensor | None:
@@ -117,8 +125,8 @@ class StepModel:
             ``fit_irl_continuous`` respect when not given one (default 1024).
         n_successors: K, the successors of each ``(x, a)``, which the memory bound counts;
             None (default): read from the step's output on the first frame planned for
-            (the zero state when none is given; ``memory_plan``). A step that returns
-            another K than a declared one is refused.
+            (``memory_plan``; declare it where the bound is planned without frames). A
+            step that returns another K than a declared one is refused.
     """
 
     def __init__(
@@ -138,7 +146,7 @@ class StepModel:
         self.feature_mean = _feature_stat(feature_mean, "feature_mean", self.state_dim)
         self.feature_std = _feature_stat(feature_std, "feature_std", self.state_dim)
         self.max_memory_mb = max_memory_mb
-        self.n_successors = positive_int(n_successors, "n_successors", allow_none=True)
+        self.n_successors = _count(n_successors, "n_successors", allow_none=True)
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``.
@@ -266,17 +274,14 @@ def checked_drift(mdp: Any, x: torch.Tensor) -> torch.Tensor:
     return g
 
 
-def _successors(mdp: Any, states: torch.Tensor | None, device: torch.device) -> int:
+def _successors(mdp: Any, states: torch.Tensor | None) -> int:
     """K of a materialised model: its declared ``n_successors``, else the K its step gives
-    the first of ``states`` (one frame, no graph; without frames, the zero state)."""
+    the first of ``states`` (one frame, no graph), else 1 (no frames to ask about)."""
     k = getattr(mdp, "n_successors", None)
-    if k is None:
-        probe = states[:1] if states is not None and len(states) else None
-        if probe is None:
-            probe = torch.zeros(1, int(mdp.state_dim), device=device)
+    if k is None and states is not None and len(states):
         with torch.no_grad():
-            k = mdp.step(probe)[0].shape[2]
-    return int(k)
+            k = mdp.step(states[:1])[0].shape[2]
+    return int(k or 1)
 
 
 # ------------------------------------------------------------------------- memory plan
@@ -315,8 +320,8 @@ def memory_plan(
     gradients (~8 values per (frame, action)) plus a tile workspace; on the materialised
     path every successor's input, each layer's activations and their gradients, for each
     of the K successors of an ``(x, a)`` (the model's ``n_successors``; undeclared, the K
-    its step gives the first of ``states [B, d]``, the frames planned for, or without them
-    the zero state). An explicit
+    its step gives the first of ``states [B, d]``, the frames planned for; 1 without
+    them). An explicit
     ``chunk_frames`` overrides the estimate. Raises ``ValueError`` when not even one frame
     fits.
     """
@@ -347,7 +352,8 @@ def memory_plan(
         # Per successor: the state and its standardised copies, each layer's saved output
         # and its gradient temporaries (measured peak RSS is ~0.9 of this).
         workspace = 0
-        k = _successors(mdp, states, model.device)
+        # K counts only where the estimate sets the chunk (no step is probed otherwise).
+        k = _successors(mdp, states if chunk_frames is None else None)
         per_frame = n_actions * k * (4 * int(mdp.state_dim) + 6 * sum(widths) + 16) * _F32
     if chunk_frames is None:
         if budget < workspace + per_frame:
@@ -583,10 +589,10 @@ def state_action_pairs(model: Any, states: Any, actions: Any) -> tuple[torch.Ten
 
 def _actions(actions: Any, n_actions: int, device: torch.device) -> torch.Tensor:
     if actions is None:
-        raise ValueError("actions: expected integer indices [M], got None")
+        raise TypeError("actions: expected integer indices [M], got None")
     arr = actions if isinstance(actions, torch.Tensor) else np.asarray(actions)
     if isinstance(arr, np.ndarray) and arr.dtype.kind not in "biuf":
-        raise ValueError(f"actions: expected integer indices, got dtype {arr.dtype}")
+        raise TypeError(f"actions: expected integer indices, got dtype {arr.dtype}")
     a = torch.as_tensor(arr)
     if a.dtype.is_floating_point or a.dtype == torch.bool:
         raise ValueError(f"actions: expected integer indices, got dtype {a.dtype}")

@@ -531,10 +531,11 @@ class ContinuousModel(Protocol):
     ``[B, A, K, d]`` and their probabilities ``[B, A, K]`` (K = 1 for deterministic
     physics).
 
-    Optional members, each read in one place: ``feature_mean``/``feature_std`` (``[d]``,
-    f's input standardisation; ``vrirl.transitions``), ``to(device)`` (a copy on the
-    device), ``max_memory_mb`` and ``n_successors`` (the chunk plan's bound and K;
-    ``vrirl.dynamics.memory_plan``). A model that is also ``AffineDynamics`` gets the
+    Optional members: ``feature_mean``/``feature_std`` (``[d]``, f's input
+    standardisation; ``vrirl.transitions``), ``to(device)`` (a copy on the device),
+    ``max_memory_mb`` and ``n_successors`` (the chunk plan's bound and K, read by
+    ``vrirl.dynamics.memory_plan``; undeclared, K is read off the step at the first frame
+    planned for). A model that is also ``AffineDynamics`` gets the
     factored first layer.
     """
 

@@ -480,9 +480,10 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
             f"not 'vrirl {args.command}'"
         )
     report = _report_command(out / "metrics.json")
-    if report is not None and report != _prog(args):
-        # Another subcommand wrote its report here after this run's: resuming would
-        # replace that report with this run's.
+    if report is not None and report != _prog(args) and _newer(out / "metrics.json", ckpt):
+        # Another subcommand wrote its report here after this run's last state: resuming
+        # would replace that report with this run's (one written before the run is its
+        # folder's past, which any run there replaces).
         raise CliError(
             f"--resume {out}: the folder's report was written by '{report}' after this "
             "run; resume a copy of the folder made before it, or run afresh elsewhere"
@@ -517,11 +518,24 @@ def restore_run_config(args: argparse.Namespace, state: str = "checkpoint.pt") -
 def _report_command(metrics_path: Path) -> str | None:
     """The command that wrote the report ``metrics_path`` (``report_metrics``), or None
     (no report, an unreadable one, or one written before reports recorded it)."""
-    try:
-        command = json.loads(metrics_path.read_text(encoding="utf-8")).get("command")
-    except (OSError, ValueError, AttributeError):
-        return None
+    command = _read_report(metrics_path).get("command")
     return command if isinstance(command, str) else None
+
+
+def _newer(path: Path, than: Path) -> bool:
+    """Whether ``path`` was modified after ``than`` (False when either is missing)."""
+    a, b = _mtime(path), _mtime(than)
+    return a is not None and b is not None and a > b
+
+
+def _read_report(metrics_path: Path) -> dict[str, Any]:
+    """An earlier report's ``metrics.json`` as a dict; empty when it is missing, unreadable
+    or not an object (the report then claims nothing)."""
+    try:
+        report = json.loads(metrics_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return report if isinstance(report, dict) else {}
 
 
 def _same_kind(current: Any, value: Any) -> bool:
@@ -856,8 +870,9 @@ def as_flags(args: argparse.Namespace, message: str) -> str:
     return f"argument {flag}: {re.sub(_SNAKE_CASE, spell, rest)}"
 
 
-# A Python parameter's name as the library's messages write it (``chunk_rows``).
-_SNAKE_CASE = r"\b[a-z]+(?:_[a-z0-9]+)+\b"
+# A Python parameter's name as the library's messages write it (``chunk_rows``), as a
+# word of its own: not part of a path or file name (``runs/batch_size/m.npz``).
+_SNAKE_CASE = r"(?<![\w/.\\-])[a-z]+(?:_[a-z0-9]+)+(?![\w/.\\-])"
 
 
 def warn_of_constant_reward(
@@ -959,12 +974,7 @@ def remove_previous_report(out: Path, files: list[str]) -> None:
 def _report_files(metrics_path: Path) -> list[str]:
     """The files an earlier report in the folder listed as its own: plain names of the
     files ``write_report`` writes, so that a hand-edited list removes nothing else."""
-    import json
-
-    try:
-        listed = json.loads(metrics_path.read_text(encoding="utf-8")).get("report_files", [])
-    except (OSError, ValueError, AttributeError):
-        return []
+    listed = _read_report(metrics_path).get("report_files", [])
     if not isinstance(listed, list):
         return []
     return [

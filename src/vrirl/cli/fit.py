@@ -97,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
             _report(args, run_, out, plan, session.info.world_size, t0)
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
             if problem.true_reward is not None:
-                source = f"{flag(FitConfig, 'mdp')} {args.mdp}" if args.mdp else args.gym
+                given = "mdp" if args.mdp else "gym"
+                source = f"{flag(FitConfig, given)} {getattr(args, given)}"
                 undefined = "pearson, spearman and epic"
                 warn_of_constant_reward(args, source, problem.true_reward, undefined)
     return 0

@@ -222,12 +222,16 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
                 run_ = run_grid_mixture(cfg, callback=callback, on_stage=on_stage)
         except ValueError as exc:
             raise CliError(str(exc)) from None
-        _report_mixture(args, run_, out, t0)
+        rows = _report_mixture(args, run_, out, t0)
+    print_table(rows, args.quiet)
     return 0
 
 
-def _report_mixture(args: argparse.Namespace, run_: Any, out: Path, t0: float) -> None:
-    """``run_``: a ``vrirl.experiments.mixture.MixtureRun``."""
+def _report_mixture(
+    args: argparse.Namespace, run_: Any, out: Path, t0: float
+) -> list[tuple[str, Any]]:
+    """Write the report of ``run_`` (a ``vrirl.experiments.mixture.MixtureRun``); return
+    the table's rows, printed once the report is kept."""
     from vrirl.plots import em_figure, intention_scatter, intention_selection_figure
 
     metrics = run_.metrics
@@ -274,4 +278,4 @@ def _report_mixture(args: argparse.Namespace, run_: Any, out: Path, t0: float) -
     ]
     if sel is not None:
         rows.insert(3, ("K chosen (held-out ll)", f"{sel['chosen']} of {sel['k']}"))
-    print_table(rows, args.quiet)
+    return rows

@@ -243,11 +243,12 @@ class Checkpoint:
         carries that one comparison (the process group's device).
         """
         state, error = None, None
-        if self.resume and Path(self.path).is_file():
-            try:
+        try:  # any failure here waits for the comparison, so no rank skips it alone
+            if self.resume and Path(self.path).is_file():
                 state = load_checkpoint(Path(self.path), self.config, kind=self.kind)
-            except CheckpointError as exc:
-                error = exc
+                int(state["step"])
+        except Exception as exc:  # raised again below, on this rank
+            state, error = None, exc
         if self.resume and current().world_size > 1:
             step = _NO_FILE if state is None else int(state["step"])
             step = _UNUSABLE if error is not None else step

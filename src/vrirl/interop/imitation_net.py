@@ -56,6 +56,8 @@ class VRRewardNet(reward_nets.RewardNet):
             table = None
         else:
             table = as_tensor(reward, torch.float32, "reward")
+            if table.ndim == 2 and table.shape[1] == 1:  # a column of rewards is [S] too
+                table = table[:, 0]
             if table.ndim != 1:
                 # An [S, A] table flattened would be read as S * A states' rewards.
                 raise ValueError(
