@@ -1,8 +1,10 @@
 """The action set: per-frame accelerations standardised and clustered by mini-batch k-means.
 
-Every trial's frames are clustered (no skill label is used: the paper builds its dynamics
-from unlabelled data) into ``n_actions`` centroids; a frame's action is its nearest
-centroid.
+The frames of the trials given (``fit_action_space``; which trials is the evaluation's
+choice, ``JigsawsConfig.vocabulary``: by default each model's own training trials, and
+no skill label is used: the paper builds its dynamics from unlabelled data) are
+standardised by their own mean and deviation and clustered into ``n_actions`` centroids;
+a frame's action is its nearest centroid (a tie goes to the lower index).
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ class ActionSpace:
         return (np.asarray(acc, dtype=np.float64) - self.mean) / self.std
 
     def assign(self, acc: np.ndarray, batch: int = 8192) -> np.ndarray:
-        """The nearest centroid of each acceleration ``[N, m]`` -> ``int64 [N]``."""
+        """The nearest centroid of each acceleration ``[N, m]`` -> ``int64 [N]`` (in
+        standardised units; a frame equally near two goes to the lower index)."""
         z = torch.as_tensor(self.standardise(acc), dtype=torch.float64)
         cent = torch.as_tensor(self.centroids, dtype=torch.float64)
         out = [torch.cdist(z[i : i + batch], cent).argmin(1) for i in range(0, len(z), batch)]

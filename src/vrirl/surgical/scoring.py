@@ -239,9 +239,10 @@ def summarise(
     Keys: ``frames``, ``minutes``, ``nll`` (eq. 11 per frame), ``baseline_nll`` (state-free
     expert frequencies), ``nll_gain = baseline_nll - nll`` (nats/frame, > 0: the states
     help), ``nll_ratio``, ``top<k>`` hit rates for ``k < A`` (the observed cluster among the
-    k most probable), ``rank_pct`` (mean rank / A; 0.5 is chance), ``accel_err_mode`` /
-    ``accel_err_mean`` (distance, in standardised acceleration units, from the observed
-    acceleration to the most probable centroid / to the policy's mean acceleration),
+    k most probable), ``rank_pct`` (mean rank / A, ranks from 0; chance is (A - 1) / (2A)),
+    ``accel_err_mode`` / ``accel_err_mean`` (distance, in standardised acceleration units,
+    from the observed acceleration to the most probable centroid / to the policy's mean
+    acceleration),
     ``accel_err_floor`` (to the observed frame's own centroid: the quantisation floor), the
     same two for the state-free baseline, ``alarms_per_min`` (runs of alarm frames per
     minute) and ``alarm_frac``. A trial without frames gets ``frames``, ``minutes`` and NaN
