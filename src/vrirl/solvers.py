@@ -4,7 +4,11 @@ Convention (the seed's): the reward is received on arrival,
 ``Q(s, a) = sum_s' P(s'|s, a) [r(s') + gamma V(s')]`` and ``V(s) = backup_a Q(s, a)``;
 on a terminal state of the MDP (``TabularMDP.terminal``) the episode is over, ``V(s) = 0``
 (``vrirl.equations.continuation``), so arriving there pays ``r(s)`` and nothing after.
-Everything runs in float64 on the MDP's device with the sparse successor tables.
+Everything runs in float64 on the MDP's device with the sparse successor tables, on the
+MDP's probabilities as ``TabularMDP`` stores them (float32): the solution is exact for
+that model, and differs from the solution of float64 probabilities by their round-off
+amplified by ``1 / (1 - gamma)`` (measured on random 6-state models: V* 2.7e-6 apart of 10
+at gamma 0.9, 2.5e-2 of 970 at 0.999).
 ``value_iteration_sharded`` is value iteration with the states split over the ranks of a
 ``torch.distributed`` process group, for models too big for one process.
 """
@@ -107,6 +111,8 @@ def value_iteration(
         backup: ``"max"`` (eq. 7), ``"logsumexp"`` or any ``Backup``.
         tol: stop when ``max |V_new - V| < tol`` (sup norm, float64), or below float64's
             resolution of V (``4 eps max |V|``, for a gamma so near 1 that V is huge).
+            The last sweep's change, not V's error: that is at most ``tol gamma / (1 -
+            gamma)`` (1e-7 at the default tol and gamma 0.999, measured 1.0e-7).
         max_iter: cap on sweeps (None: enough for gamma's contraction to reach ``tol``,
             at least 100 000). Not converging within it raises ``ValueError``.
 
