@@ -36,7 +36,7 @@ from vrirl.equations import (
     taken_log_prob,
 )
 from vrirl.factored import FactoredMLP, FactoredNLL, OnlineNLL, fused_nll, native_kernel
-from vrirl.mdp import AffineDynamics, check_distributions, index_tensor
+from vrirl.mdp import AffineDynamics, check_distributions, index_tensor, require_finite
 
 __all__ = [
     "DEFAULT_MAX_MEMORY_MB",
@@ -72,13 +72,6 @@ def _tensor(x: Any, name: str, dtype: torch.dtype = torch.float32) -> torch.Tens
     return torch.as_tensor(arr).to(dtype)
 
 
-def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
-    """``x`` itself; raises ``ValueError`` naming ``name`` when it holds NaN or inf."""
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: contains non-finite values")
-    return x
-
-
 def _count(value: Any, name: str, allow_none: bool = False) -> int | None:
     """A positive integer count (a numpy integer too: gymnasium's ``Discrete.n``)."""
     if value is None or isinstance(value, bool) or not hasattr(value, "__index__"):
@@ -95,7 +88,7 @@ def _feature_stat(x: Any, name: str, state_dim: int) -> torch.Tensor | None:
     """An optional ``[d]`` standardisation statistic of f's input (finite)."""
     if x is None:
         return None
-    t = _finite(_tensor(x, name), name)
+    t = require_finite(_tensor(x, name), name)
     if t.shape != (state_dim,):
         raise ValueError(f"{name}: expected [d={state_dim}], got shape {tuple(t.shape)}")
     return t
@@ -176,7 +169,7 @@ class StepModel:
             )
         if not succ.dtype.is_floating_point:
             raise ValueError(f"step: expected float successors, got dtype {succ.dtype}")
-        succ = _finite(succ.to(x.dtype), "step's successors")
+        succ = require_finite(succ.to(x.dtype), "step's successors")
         if probs.shape != succ.shape[:3]:
             raise ValueError(
                 f"step: expected probabilities {tuple(succ.shape[:3])} (successors' [B, A, K]), "
@@ -215,8 +208,8 @@ class AffineModel:
         max_memory_mb: float | None = None,
     ) -> None:
         self._g = g
-        self.G = _finite(_tensor(G, "G"), "G")
-        self.u = _finite(_tensor(u, "u"), "u")
+        self.G = require_finite(_tensor(G, "G"), "G")
+        self.u = require_finite(_tensor(u, "u"), "u")
         if self.G.ndim != 2 or self.u.ndim != 2 or self.u.shape[1] != self.G.shape[1]:
             raise ValueError(
                 f"G {tuple(self.G.shape)} and u {tuple(self.u.shape)}: expected G [d, m] "
@@ -485,7 +478,7 @@ def state_vectors(states: Any, state_dim: int, device: torch.device) -> torch.Te
         x = x[None]
     if x.ndim != 2 or x.shape[1] != d:
         raise ValueError(f"states: expected state vectors [B, {d}], got shape {tuple(x.shape)}")
-    return _finite(x, "states")
+    return require_finite(x, "states")
 
 
 def continuous_q(

@@ -24,6 +24,7 @@ __all__ = [
     "as_tensor",
     "check_distributions",
     "index_tensor",
+    "require_finite",
 ]
 
 PROB_TOL = 1e-5
@@ -48,6 +49,14 @@ def index_tensor(x: Any, n: int, name: str, size: str = "") -> torch.Tensor:
             f"{name}: indices must lie in [0, {bound}), got range [{int(t.min())}, {int(t.max())}]"
         )
     return t
+
+
+def require_finite(x: torch.Tensor, name: str) -> torch.Tensor:
+    """``x`` itself; raises ``ValueError`` naming ``name`` when it holds NaN or inf (one
+    device synchronisation)."""
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains non-finite values")
+    return x
 
 
 def as_tensor(x: Any, dtype: torch.dtype, name: str) -> torch.Tensor:

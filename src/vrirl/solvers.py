@@ -23,7 +23,7 @@ import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.equations import continuation, expect
-from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor
+from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor, require_finite
 from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
 
 __all__ = [
@@ -46,8 +46,7 @@ def _reward(mdp: TabularMDP, reward: Any) -> torch.Tensor:
     r = as_tensor(reward, torch.float64, "reward").to(mdp.device).reshape(-1)
     if r.shape[0] != mdp.n_states:
         raise ValueError(f"reward: expected shape [S={mdp.n_states}], got {tuple(r.shape)}")
-    if not bool(torch.isfinite(r).all()):
-        raise ValueError("reward: contains non-finite values")
+    require_finite(r, "reward")
     return r
 
 
@@ -174,8 +173,7 @@ def value_iteration_sharded(
     r = as_tensor(reward, torch.float64, "reward").to(mdp.device).reshape(-1)
     if r.shape[0] != hi - lo:
         raise ValueError(f"reward: expected shape [S_own={hi - lo}], got {tuple(r.shape)}")
-    if not bool(torch.isfinite(r).all()):
-        raise ValueError("reward: contains non-finite values")
+    require_finite(r, "reward")
     succ, probs = mdp.successors[lo:hi], mdp.probs[lo:hi]
     ends = None if mdp.terminal is None else mdp.terminal[lo:hi]
     counts = [b - a for a, b in shard_bounds(shard.n_states, shard.world_size)]

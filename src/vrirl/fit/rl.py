@@ -24,7 +24,7 @@ from vrirl.fit.gauss_newton import LeastSquares, module_outputs
 from vrirl.fit.irl import resolve_shard
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
 from vrirl.fit.sharded import ShardedObjective
-from vrirl.mdp import as_tensor
+from vrirl.mdp import as_tensor, require_finite
 from vrirl.parallel import TabularShard, broadcast_module
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
@@ -434,9 +434,7 @@ def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) 
         pass
     elif r_obs.numel() != n_expected:
         raise ValueError(f"rewards: expected S={n_expected} values, got {r_obs.numel()}")
-    if not bool(torch.isfinite(r_obs).all()):
-        raise ValueError("rewards: contains non-finite values")
-    return r_obs
+    return require_finite(r_obs, "rewards")
 
 
 def _checkpoint_config(
