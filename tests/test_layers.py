@@ -31,6 +31,7 @@ LAYERS: dict[str, int] = {
     "vrirl.memory": 0,
     "vrirl.extras": 0,
     "vrirl.native": 0,
+    "vrirl.activations": 0,
     "vrirl.motion": 1,
     "vrirl.solvers": 1,
     "vrirl.metrics": 1,

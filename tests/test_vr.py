@@ -275,3 +275,36 @@ def test_gather_gradients_equal_index_selects_bit_for_bit():
         dual = torch.autograd.forward_ad.make_dual(values, tangent)
         jv = torch.autograd.forward_ad.unpack_dual(gather(dual, successors)).tangent
     assert torch.equal(jv, tangent[successors])
+
+
+def test_fs_tanh_is_tanh_in_value_derivative_and_both_ad_modes():
+    # vrirl.activations computes tanh as 2 sigmoid(2x) - 1 (faster on CPUs); it must be the
+    # same function, with torch's derivative, through autograd, torch.func and in place.
+    from vrirl.activations import Tanh, tanh, tanh_
+
+    x32 = torch.cat([torch.linspace(-30, 30, 200_001), torch.tensor([-1e-30, 0.0, 1e-30])])
+    assert (tanh(x32) - torch.tanh(x32)).abs().max() <= 2e-7
+    assert torch.equal(tanh_(x32.clone()), tanh(x32))  # the tile loops' in-place copy
+    special = torch.tensor([float("inf"), -float("inf"), float("nan")])
+    assert torch.equal(tanh(special)[:2], torch.tensor([1.0, -1.0]))
+    assert tanh(special)[2].isnan()
+    x = torch.linspace(-8, 8, 1001, dtype=torch.float64, requires_grad=True)
+    assert (tanh(x) - torch.tanh(x)).abs().max() <= 1e-15
+    (g,) = torch.autograd.grad(tanh(x).sum(), x, create_graph=True)
+    (g_ref,) = torch.autograd.grad(torch.tanh(x).sum(), x, create_graph=True)
+    assert (g - g_ref).abs().max() <= 1e-15
+    (gg,) = torch.autograd.grad(g.sum(), x)  # second order: 2 tanh^3 - 2 tanh
+    (gg_ref,) = torch.autograd.grad(g_ref.sum(), x)
+    assert (gg - gg_ref).abs().max() <= 1e-14
+    v = torch.randn(1001, dtype=torch.float64)
+    _load_jvp_decompositions()
+    jv = torch.func.jvp(tanh, (x.detach(),), (v,))[1]
+    assert (jv - (1 - torch.tanh(x.detach()) ** 2) * v).abs().max() <= 1e-14
+    assert torch.equal(torch.func.vmap(tanh)(x.detach()[None]), tanh(x.detach())[None])
+    # Every tanh network of the library runs it: VRModel's f and Deep MaxEnt's reward.
+    from vrirl.baselines.maxent import _ACTIVATIONS as DEEP
+
+    net = VRModel(random_mdp(n_states=6, n_actions=2), hidden=(4, 4), device="cpu").f_net
+    tanhs = [m for m in net.layers if isinstance(m, torch.nn.Tanh)]
+    assert len(tanhs) == 2 and all(type(m) is Tanh for m in tanhs)
+    assert DEEP["tanh"] is Tanh

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from vrirl.activations import tanh_ as _tanh_
 from vrirl.equations import reference_log_prob
 from vrirl.native import online_kernel
 
@@ -67,10 +68,6 @@ def _rest_forward(
         hs.append(h)
     w_out, b_out = params[-2], params[-1]
     return torch.addmv(b_out, h, w_out[0]), hs
-
-
-def _tanh_(x: torch.Tensor) -> torch.Tensor:
-    return x.tanh_()
 
 
 class FactoredMLP(torch.autograd.Function):
@@ -481,10 +478,10 @@ def _tanh_layers(
 
     Returns the last hidden output ``[n, H]``; every product writes into a buffer.
     """
-    z1.tanh_()
+    _tanh_(z1)
     for k in range(len(hs) - 1):
         torch.addmm(params[2 * k + 1], hs[k], params[2 * k].T, out=hs[k + 1])
-        hs[k + 1].tanh_()
+        _tanh_(hs[k + 1])
     return hs[-1]
 
 

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from vrirl.activations import Tanh
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.checkpoint import content_digest, digest_intact, load_plain
 from vrirl.checks import nonnegative_float
@@ -32,7 +33,7 @@ from vrirl.transitions import Transitions, terminal_of, transitions_for
 
 __all__ = ["ACTIVATIONS", "VRFunction", "VRModel", "resolve_device"]
 
-_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
+_ACTIVATIONS = {"tanh": Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
 ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
 """The hidden nonlinearities ``VRFunction`` accepts (every config offers exactly these)."""
 

@@ -62,6 +62,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vrirl.activations import Tanh
 from vrirl.backups import LogSumExp
 from vrirl.equations import continuation, expect
 from vrirl.fit.loop import LoopConfig, Update, train
@@ -453,7 +454,7 @@ class MaxEntIRL(nn.Module):
             )
 
 
-_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": Tanh, "relu": nn.ReLU}
 
 
 class DeepMaxEntIRL(MaxEntIRL):
