@@ -116,6 +116,27 @@ def test_bad_arguments_are_named(kwargs, message):
         fit_irl(VRModel(grid.mdp, device="cpu"), s, a, **kwargs)
 
 
+def test_numpy_and_tensor_integers_are_counts():
+    """A count of numpy's or torch's integer type (a loop bound read from an array) is the
+    same count as the Python int; the fit's recorded settings stay plain ints (JSON)."""
+    import json
+
+    grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
+    s, a = grid.sample_demos(5, 3, beta=1.0)
+    kinds = [dict(steps=4, eval_every=2, patience=3), dict(steps=np.int64(4),
+             eval_every=np.int32(2), patience=torch.tensor(3))]  # fmt: skip
+    results = [fit_irl(VRModel(grid.mdp, device="cpu"), s, a, **kw) for kw in kinds]
+    assert [h["step"] for h in results[1].history] == [h["step"] for h in results[0].history]
+    assert results[1].history[-1]["loss"] == results[0].history[-1]["loss"]
+    assert type(results[1].steps) is int
+    json.dumps(results[1].history)
+    fit = fit_rl(VRModel(grid.mdp, device="cpu"), rewards=grid.reward, steps=np.int64(3))
+    assert fit.steps == 3
+    for bad in (np.True_, torch.tensor(True), np.float64(4.0), torch.tensor(4.0)):
+        with pytest.raises(ValueError, match="steps: expected a positive integer"):
+            fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=bad)
+
+
 def test_bad_demonstrations_are_named():
     grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
     m = VRModel(grid.mdp, device="cpu")

@@ -3,18 +3,33 @@
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any
 
 __all__ = ["choice", "nonnegative_float", "nonnegative_int", "positive_float", "positive_int"]
 
 
+def _integer(value: Any) -> int | None:
+    """``value`` as a Python ``int`` when it is an integer of any kind (``int``, a numpy
+    integer such as gymnasium's ``Discrete.n``, a one-element integer tensor), else None;
+    a bool is not a count."""
+    if isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool"):
+        return None
+    try:
+        return operator.index(value)
+    except TypeError:
+        return None
+
+
 def positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
-    """``value`` when it is a positive ``int`` (or None with ``allow_none``)."""
+    """``value`` as an ``int`` when it is a positive integer (``_integer``: numpy and
+    one-element tensor integers too), or None with ``allow_none``."""
     if value is None and allow_none:
         return None
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+    out = _integer(value)
+    if out is None or out <= 0:
         raise ValueError(f"{name}: expected a positive integer, got {value!r}")
-    return value
+    return out
 
 
 def positive_float(value: Any, name: str, what: str = "value") -> float:
@@ -40,10 +55,11 @@ def nonnegative_float(value: Any, name: str) -> float:
 
 
 def nonnegative_int(value: Any, name: str) -> int:
-    """``value`` when it is an ``int`` >= 0."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+    """``value`` as an ``int`` when it is an integer >= 0 (of any kind: ``_integer``)."""
+    out = _integer(value)
+    if out is None or out < 0:
         raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
-    return value
+    return out
 
 
 def choice(value: Any, name: str, choices: tuple[str, ...]) -> str:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import math
-import operator
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -72,16 +71,9 @@ def _tensor(x: Any, name: str, dtype: torch.dtype = torch.float32) -> torch.Tens
     return torch.as_tensor(arr).to(dtype)
 
 
-def _count(value: Any, name: str, allow_none: bool = False) -> int | None:
-    """A positive integer count (a numpy integer too: gymnasium's ``Discrete.n``)."""
-    if value is None or isinstance(value, bool) or not hasattr(value, "__index__"):
-        return positive_int(value, name, allow_none)
-    return positive_int(operator.index(value), name)
-
-
 def _dims(n_actions: Any, state_dim: Any) -> tuple[int, int]:
     """A and d of a continuous model, each a positive integer."""
-    return _count(n_actions, "n_actions"), _count(state_dim, "state_dim")  # type: ignore[return-value]
+    return positive_int(n_actions, "n_actions"), positive_int(state_dim, "state_dim")  # type: ignore[return-value]
 
 
 def _feature_stat(x: Any, name: str, state_dim: int) -> torch.Tensor | None:
@@ -139,7 +131,7 @@ class StepModel:
         self.feature_mean = _feature_stat(feature_mean, "feature_mean", self.state_dim)
         self.feature_std = _feature_stat(feature_std, "feature_std", self.state_dim)
         self.max_memory_mb = max_memory_mb
-        self.n_successors = _count(n_successors, "n_successors", allow_none=True)
+        self.n_successors = positive_int(n_successors, "n_successors", allow_none=True)
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Successors ``[B, A, K, d]`` and probabilities ``[B, A, K]`` of states ``[B, d]``.

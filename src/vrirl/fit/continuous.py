@@ -352,7 +352,7 @@ def fit_irl_continuous(
         tol=nonnegative_float(tol, "tol"),
         patience=positive_int(patience, "patience"),
     )
-    positive_int(batch_size, "batch_size", allow_none=True)
+    batch_size = positive_int(batch_size, "batch_size", allow_none=True)
     center = nonnegative_float(center, "center")
     mot = get_motion(motion, beta)
     x, a, group = _flatten_demos(model, states, actions)

@@ -497,12 +497,13 @@ def _loop_config(
     """``fit_irl``'s loop settings, checked, with the optimiser's default recipe filled in
     (``IRL_LR``, ``IRL_WARMUP``; a continuous model's rate ``_CONTINUOUS_LR``)."""
     optimizer = choice(optimizer, "optimizer", tuple(IRL_LR))  # gn is RL's alone
+    steps = positive_int(steps, "steps")
     if warmup is None:  # the default recipe's warm-up goes with its default rate
-        warmup = min(IRL_WARMUP[optimizer], int(steps) // 10) if lr is None else 0
+        warmup = min(IRL_WARMUP[optimizer], steps // 10) if lr is None else 0
     if lr is None:
         lr = IRL_LR[optimizer] if model.is_tabular else _CONTINUOUS_LR
     return LoopConfig(
-        steps=positive_int(steps, "steps"),
+        steps=steps,
         lr=positive_float(lr, "lr", "learning rate"),
         optimizer=optimizer,
         weight_decay=nonnegative_float(weight_decay, "weight_decay"),
