@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.checks import nonnegative_int
+
 __all__ = [
     "PAD",
     "DemoMoves",
@@ -28,13 +30,16 @@ class DemoPairs:
     ``group`` is the trajectory (row) each pair came from, so that a hold-out split keeps
     whole trajectories apart; flat input gives one group per pair. ``weight`` (float32,
     None for all ones) weighs each pair in the likelihood: a mixture's M-step gives each
-    trajectory's pairs its responsibility under one intention.
+    trajectory's pairs its responsibility under one intention. ``n_groups``: how many
+    trajectories the pairs were read from (``as_pairs``; a trajectory without pairs
+    counts), None where unknown.
     """
 
     states: torch.Tensor
     actions: torch.Tensor
     group: torch.Tensor
     weight: torch.Tensor | None = None
+    n_groups: int | None = None
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
@@ -47,12 +52,13 @@ class DemoPairs:
     def take(self, mask: torch.Tensor) -> DemoPairs:
         """The pairs where ``mask [M]`` is true."""
         w = None if self.weight is None else self.weight[mask]
-        return DemoPairs(self.states[mask], self.actions[mask], self.group[mask], w)
+        return DemoPairs(self.states[mask], self.actions[mask], self.group[mask], w, self.n_groups)
 
     def to(self, device: torch.device | str) -> DemoPairs:
         """The pairs on ``device``."""
         w = None if self.weight is None else self.weight.to(device)
-        return DemoPairs(self.states.to(device), self.actions.to(device), self.group.to(device), w)
+        moved = (self.states.to(device), self.actions.to(device), self.group.to(device))
+        return DemoPairs(*moved, w, self.n_groups)
 
     def weighted(self, weights: Any) -> DemoPairs:
         """These pairs with each trajectory weighted: ``weights [G]`` finite and
@@ -60,9 +66,18 @@ class DemoPairs:
         ``group``, multiplied into the pairs' own ``weight`` where they have one (a
         mixture's responsibilities on weighted demonstrations); ``ValueError`` naming
         ``weights`` otherwise."""
-        w = torch.as_tensor(weights, dtype=torch.float32).reshape(-1)
-        n_groups = int(self.group.max()) + 1 if len(self) else 0
-        if w.numel() < n_groups:
+        if isinstance(weights, torch.Tensor):
+            w = weights.detach().to("cpu", torch.float32).reshape(-1)
+        else:
+            try:
+                w = torch.as_tensor(np.asarray(weights, dtype=np.float64), dtype=torch.float32)
+            except (TypeError, ValueError):
+                raise ValueError(f"weights: expected numbers, got {weights!r}") from None
+            w = w.reshape(-1)
+        # The count where as_pairs knew it; else at least one per group id seen.
+        known = self.n_groups is not None
+        n_groups = self.n_groups if known else (int(self.group.max()) + 1 if len(self) else 0)
+        if w.numel() < n_groups or (known and w.numel() != n_groups):
             raise ValueError(f"weights: expected one per trajectory ({n_groups}), got {w.numel()}")
         if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
             raise ValueError("weights: expected finite non-negative numbers")
@@ -71,7 +86,7 @@ class DemoPairs:
             w = w * self.weight.to(w.device)
         if not float(w.sum()) > 0:
             raise ValueError("weights: every demonstrated pair has weight 0")
-        return DemoPairs(self.states, self.actions, self.group, w)
+        return DemoPairs(self.states, self.actions, self.group, w, self.n_groups)
 
 
 def _int_array(x: Any, name: str) -> np.ndarray:
@@ -225,6 +240,7 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
         return states
     if _per_trajectory(states, actions):
         s, a, group = _from_trajectory_list(states, actions)
+        n_groups = len(states)
     else:
         s = _int_array(states, "states")
         a = _int_array(actions, "actions")
@@ -244,6 +260,7 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             )
         if s.ndim not in (1, 2):
             raise ValueError(f"states: expected 1 or 2 dimensions, got shape {s.shape}")
+        n_groups = s.shape[0]
         if s.ndim == 2:
             s, a, group = _unpad(s, a)
         else:
@@ -256,6 +273,7 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
         torch.from_numpy(np.ascontiguousarray(s)),
         torch.from_numpy(np.ascontiguousarray(a)),
         torch.from_numpy(np.ascontiguousarray(group, dtype=np.int64)),
+        n_groups=int(n_groups),
     )
 
 
@@ -272,8 +290,13 @@ def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor
         one group. With ``holdout > 0`` and two or more groups at least one group is held
         out and at least one kept, so early stopping never switches itself off.
     """
-    if not (0.0 <= holdout < 1.0):
+    try:
+        fraction = float(holdout)
+    except (TypeError, ValueError):
+        fraction = float("nan")
+    if isinstance(holdout, bool) or not (0.0 <= fraction < 1.0):
         raise ValueError(f"holdout: expected a fraction in [0, 1), got {holdout!r}")
+    holdout = fraction
     group = group.cpu()
     # Trajectory ids are small non-negative integers: a count per id and a lookup table
     # find the same sorted ids and the same mask as unique and isin, without their sorts.
@@ -283,7 +306,7 @@ def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor
     if holdout == 0 or n_groups < 2:
         return None
     n_hold = min(max(round(holdout * n_groups), 1), n_groups - 1)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
     held_ids = ids[torch.from_numpy(rng.choice(n_groups, size=n_hold, replace=False))]
     if not dense:
         return torch.isin(group, held_ids)

@@ -45,14 +45,29 @@ def _np(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float64).reshape(-1)
 
 
+# Relative spread under which a vector counts as constant (float64 round-off): the mean of
+# [0.1] * 7 is not exactly 0.1, so "centred norm > 0" would call it varying (pearson, EPIC).
+_CONSTANT = 1e-12
+
+
+def _correlation(saa: float, sbb: float, sab: float, raa: float, rbb: float) -> float:
+    """Pearson's r from centred sums ``saa, sbb, sab`` and raw sums of squares ``raa, rbb``
+    (the scale the centring's round-off is relative to); nan when either side is constant
+    to within ``_CONSTANT``."""
+    if saa <= (_CONSTANT**2) * raa or sbb <= (_CONSTANT**2) * rbb or not saa * sbb > 0:
+        return float("nan")
+    return sab / float(np.sqrt(saa * sbb))
+
+
 def pearson(x: Any, y: Any) -> float:
-    """Pearson correlation of two ``[n]`` arrays (nan when either is constant)."""
+    """Pearson correlation of two ``[n]`` arrays (nan when either is constant, to float64
+    round-off: a relative spread under ``_CONSTANT``)."""
     a, b = _np(x), _np(y)
     if a.shape != b.shape:
         raise ValueError(f"pearson: shapes differ, {a.shape} vs {b.shape}")
+    raa, rbb = float((a * a).sum()), float((b * b).sum())
     a, b = a - a.mean(), b - b.mean()
-    denom = np.sqrt((a * a).sum() * (b * b).sum())
-    return float((a * b).sum() / denom) if denom > 0 else float("nan")
+    return _correlation(float((a * a).sum()), float((b * b).sum()), float((a * b).sum()), raa, rbb)
 
 
 def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -69,12 +84,12 @@ def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
     n, sa, sb = all_reduce_sum([a.numel(), float(a.sum()), float(b.sum())], a.device)
     if n == 0:
         return float("nan")
+    raw = [float(a.square().sum()), float(b.square().sum())]
     a, b = a - sa / n, b - sb / n
-    saa, sbb, sab = all_reduce_sum(
-        [float(a.square().sum()), float(b.square().sum()), float((a * b).sum())], a.device
+    saa, sbb, sab, raa, rbb = all_reduce_sum(
+        [float(a.square().sum()), float(b.square().sum()), float((a * b).sum()), *raw], a.device
     )
-    denom = (saa * sbb) ** 0.5
-    return sab / denom if denom > 0 else float("nan")
+    return _correlation(saa, sbb, sab, raa, rbb)
 
 
 def spearman(x: Any, y: Any) -> float:
@@ -111,9 +126,12 @@ def mean_abs_q_error(q: Any, q_ref: Any) -> float:
 
 
 def q_error(q: Any, q_ref: Any) -> float:
-    """Relative Q error: ``mean |Q - Q_ref| / mean |Q_ref|`` (0 is exact)."""
-    b = _np(q_ref)
-    return mean_abs_q_error(q, q_ref) / float(np.abs(b).mean())
+    """Relative Q error: ``mean |Q - Q_ref| / mean |Q_ref|`` (0 is exact; inf, or nan
+    for ``Q = 0``, where ``Q_ref`` is 0 everywhere)."""
+    err, scale = mean_abs_q_error(q, q_ref), float(np.abs(_np(q_ref)).mean())
+    if scale == 0.0:  # relative to nothing: exact (0 / 0) is nan, like any other error
+        return float("inf") if err > 0 else float("nan")
+    return err / scale
 
 
 def expected_value_difference(
@@ -155,7 +173,7 @@ def expected_value_difference(
     if q_recovered is None:
         _, q_recovered = value_iteration(mdp, recovered_reward, backup=backup)
     else:
-        q_recovered = as_tensor(q_recovered, torch.float64, "q_recovered").to(mdp.device)
+        q_recovered = _q_table(q_recovered, "q_recovered").to(mdp.device)
         if q_recovered.shape != (mdp.n_states, mdp.n_actions):
             raise ValueError(
                 f"q_recovered: expected shape [S={mdp.n_states}, A={mdp.n_actions}], "
@@ -167,26 +185,42 @@ def expected_value_difference(
 
 def policy_agreement(q: Any, q_ref: Any) -> float:
     """Fraction of states where the greedy actions of ``q`` and ``q_ref [S, A]`` agree."""
-    a = as_tensor(q, torch.float64, "q")
-    b = as_tensor(q_ref, torch.float64, "q_ref")
+    a = _q_table(q, "q")
+    b = _q_table(q_ref, "q_ref")
     if a.shape != b.shape:
         raise ValueError(f"policy_agreement: shapes differ, {tuple(a.shape)} vs {tuple(b.shape)}")
     return float((a.argmax(-1) == b.argmax(-1)).double().mean())
 
 
+def _q_table(q: Any, name: str) -> torch.Tensor:
+    """``q`` as a float64 ``[S, A]`` table whose greedy actions mean something: 2-D and
+    without NaN (``argmax`` would take a NaN row's first action; -inf, an action ruled
+    out, is a value)."""
+    t = as_tensor(q, torch.float64, name)
+    if t.ndim != 2:
+        raise ValueError(f"{name}: expected shape [S, A], got {tuple(t.shape)}")
+    if bool(torch.isnan(t).any()):
+        raise ValueError(f"{name}: contains NaN")
+    return t
+
+
 def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
     """Mean negative log-likelihood per demonstrated step (eq. 11 divided by M).
 
-    ``log_policy [S, A]``; ``states``/``actions`` as accepted by ``fit_irl``.
+    ``log_policy [S, A]``; ``states``/``actions`` as accepted by ``fit_irl``. Weighted
+    ``DemoPairs`` (``DemoPairs.weighted``) give the weighted mean, ``-sum_m w_m log
+    P(a_m|s_m) / sum_m w_m``, as the fit's likelihood takes them.
     """
     lp = as_tensor(log_policy, torch.float64, "log_policy")
     pairs = as_pairs(states, actions, lp.shape[0], lp.shape[1])
-    return float(-lp.cpu()[pairs.states, pairs.actions].mean())
+    taken = lp.cpu()[pairs.states.cpu(), pairs.actions.cpu()]
+    if pairs.weight is None:
+        return float(-taken.mean())
+    w = pairs.weight.cpu().double()
+    return float(-(w * taken).sum() / w.sum())
 
 
 # ----------------------------------------------------------------------------------- EPIC
-# Relative spread under which a canonical reward counts as constant (float64 round-off).
-_CONSTANT = 1e-12
 
 
 @dataclass(frozen=True)
@@ -241,12 +275,19 @@ def shaped(
         elif r.ndim == 2:
             base = TransitionReward(action=r)
         elif r.ndim == 3:
+            _same_states(r.shape[0], phi, "reward")
+            if r.shape[2] != r.shape[0]:
+                raise ValueError(f"reward: expected [S, A, S], got shape {tuple(r.shape)}")
             return r + gamma * phi_next[None, None, :] - phi[:, None, None]
         else:
             raise ValueError(
                 "reward: expected [S], [S, A], [S, A, S] or a TransitionReward, "
                 f"got shape {tuple(r.shape)}"
             )
+    for part in (base.departure, base.action, base.arrival):
+        if part is not None:
+            n = part.shape[0] if hasattr(part, "shape") else len(part)
+            _same_states(n, phi, "reward")
 
     def plus(part: Any, extra: torch.Tensor) -> torch.Tensor:
         if part is None:
@@ -258,6 +299,14 @@ def shaped(
         action=base.action,
         arrival=plus(base.arrival, gamma * phi_next),
     )
+
+
+def _same_states(n_states: int, phi: torch.Tensor, name: str) -> None:
+    """``ValueError`` unless ``name`` covers as many states as the potential ``phi [S]``."""
+    if n_states != phi.numel():
+        raise ValueError(
+            f"potential: expected one value per state of {name} ({n_states}), got {phi.numel()}"
+        )
 
 
 def _distribution(p: Any, shape: tuple[int, ...], name: str, device: torch.device) -> torch.Tensor:

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checks import nonnegative_float, positive_int
+from vrirl.checks import nonnegative_float, nonnegative_int, positive_int
 from vrirl.demos import DemoPairs, as_pairs, holdout_mask
 from vrirl.equations import taken_log_prob
 from vrirl.fit.irl import fit_irl
@@ -128,7 +128,8 @@ class MixtureResult:
 def _compact(pairs: DemoPairs) -> tuple[DemoPairs, int]:
     """The pairs with trajectory ids renumbered ``0..n-1`` (input order), and ``n``."""
     ids, inv = torch.unique(pairs.group, return_inverse=True)
-    return DemoPairs(pairs.states, pairs.actions, inv, pairs.weight), int(ids.numel())
+    n = int(ids.numel())
+    return DemoPairs(pairs.states, pairs.actions, inv, pairs.weight, n), n
 
 
 def trajectory_log_likelihoods(
@@ -217,7 +218,7 @@ def kmeans(
     (lowest within-cluster sum of squares). Written on torch, so that importing the
     library loads no learning toolkit.
     """
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
     n = x.shape[0]
     best, best_inertia = torch.zeros(n, dtype=torch.int64), math.inf
     for _ in range(n_init):
@@ -376,7 +377,7 @@ def linear_start(
     cell = inv * n_actions + pairs.actions.cpu()  # each pair's (visited state, action)
     group = pairs.group.cpu()
     n_cells = x.shape[0] * n_actions
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
     found: list[tuple[float, int, torch.Tensor]] = []
     for run in range(restarts):
         if run == 0:
