@@ -6,10 +6,17 @@ import math
 import operator
 from typing import Any
 
-__all__ = ["choice", "nonnegative_float", "nonnegative_int", "positive_float", "positive_int"]
+__all__ = [
+    "as_integer",
+    "choice",
+    "nonnegative_float",
+    "nonnegative_int",
+    "positive_float",
+    "positive_int",
+]
 
 
-def _integer(value: Any) -> int | None:
+def as_integer(value: Any) -> int | None:
     """``value`` as a Python ``int`` when it is an integer of any kind (``int``, a numpy
     integer such as gymnasium's ``Discrete.n``, a one-element integer tensor), else None;
     a bool is not a count."""
@@ -22,11 +29,11 @@ def _integer(value: Any) -> int | None:
 
 
 def positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
-    """``value`` as an ``int`` when it is a positive integer (``_integer``: numpy and
+    """``value`` as an ``int`` when it is a positive integer (``as_integer``: numpy and
     one-element tensor integers too), or None with ``allow_none``."""
     if value is None and allow_none:
         return None
-    out = _integer(value)
+    out = as_integer(value)
     if out is None or out <= 0:
         raise ValueError(f"{name}: expected a positive integer, got {value!r}")
     return out
@@ -55,8 +62,8 @@ def nonnegative_float(value: Any, name: str) -> float:
 
 
 def nonnegative_int(value: Any, name: str) -> int:
-    """``value`` as an ``int`` when it is an integer >= 0 (of any kind: ``_integer``)."""
-    out = _integer(value)
+    """``value`` as an ``int`` when it is an integer >= 0 (of any kind: ``as_integer``)."""
+    out = as_integer(value)
     if out is None or out < 0:
         raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
     return out

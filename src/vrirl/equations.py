@@ -32,6 +32,8 @@ from typing import Any
 
 import torch
 
+from vrirl.checks import as_integer
+
 __all__ = [
     "boltzmann_log_prob",
     "continuation",
@@ -407,8 +409,9 @@ def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 
         if gamma <= 0:
             return 1
         return min(max(math.ceil(math.log(tail) / math.log(gamma)), 1), 1000)
-    if isinstance(precondition, bool) or not isinstance(precondition, int) or precondition < 0:
+    terms = as_integer(precondition)
+    if terms is None or terms < 0:
         raise ValueError(
             f"precondition: expected 'auto' or a non-negative integer, got {precondition!r}"
         )
-    return precondition
+    return terms

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.checks import positive_float, positive_int
 from vrirl.demos import as_pairs
 from vrirl.dynamics import AffineModel
 from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor, index_tensor
@@ -138,6 +139,11 @@ def estimate_tabular(
     """
     feats = as_tensor(features, torch.float32, "features")
     n_states = int(feats.shape[0])
+    n_actions = positive_int(n_actions, "n_actions")
+    if len(transitions) != 3:
+        raise ValueError(
+            f"transitions: expected (states, actions, next_states), got {len(transitions)} arrays"
+        )
     s, a, s_next = (
         as_tensor(t, torch.int64, name).reshape(-1).cpu()
         for t, name in zip(transitions, ("states", "actions", "next_states"), strict=True)
@@ -152,14 +158,15 @@ def estimate_tabular(
         ("next_states", s_next, n_states),
     ):
         index_tensor(t, n, name)  # the range check
-    if alpha != "auto" and not (
-        isinstance(alpha, int | float) and math.isfinite(alpha) and alpha > 0
-    ):
-        raise ValueError(f"alpha: expected a finite positive prior mass or 'auto', got {alpha!r}")
+    if not (isinstance(alpha, str) and alpha == "auto"):
+        if isinstance(alpha, bool) or isinstance(alpha, str):
+            raise ValueError(
+                f"alpha: expected a finite positive prior mass or 'auto', got {alpha!r}"
+            )
+        alpha = positive_float(alpha, "alpha", "prior mass or 'auto'")
     if fallback not in FALLBACKS:
         raise ValueError(f"fallback: expected one of {FALLBACKS}, got {fallback!r}")
-    if max_successors is not None and int(max_successors) < 1:
-        raise ValueError(f"max_successors: expected a positive integer, got {max_successors!r}")
+    max_successors = positive_int(max_successors, "max_successors", allow_none=True)
     n_rows = n_states * n_actions
     row = s * n_actions + a  # the (s, a) of each transition
     # Observed counts as (row, s') keys, and the fallback's pseudo-counts alpha b(s'|s, a).

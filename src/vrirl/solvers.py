@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
+from vrirl.checks import nonnegative_float, positive_int
 from vrirl.equations import continuation, expect
 from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor, require_finite
 from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
@@ -73,10 +74,12 @@ def max_sweeps(
     ``max |r| + log A`` and shrinks by ``gamma`` a sweep, so ``log(tol / that) / log(gamma)``
     sweeps reach ``tol``; twice that, and at least 100 000. ``ValueError`` (naming gamma)
     when reaching ``tol`` needs more than ``SWEEP_LIMIT``."""
+    tol = nonnegative_float(tol, "tol")
     if gamma <= 0.0:
         return 100_000
     scale = r_max + math.log(max(n_actions, 1)) + 1.0
-    needed = math.ceil(math.log(tol / scale) / math.log(gamma))
+    # tol 0 converges at round-off (_converged): count the sweeps to float64's resolution.
+    needed = math.ceil(math.log(max(tol, _EPS) / scale) / math.log(gamma))
     if needed > SWEEP_LIMIT:
         most = math.exp(math.log(tol / scale) / SWEEP_LIMIT)
         raise ValueError(
@@ -122,6 +125,7 @@ def value_iteration(
     mdp.require_full("value_iteration")
     op = get_backup(backup)
     r = _reward(mdp, reward)
+    tol, max_iter = nonnegative_float(tol, "tol"), positive_int(max_iter, "max_iter", True)
     if max_iter is None:
         max_iter = max_sweeps(mdp.gamma, float(r.abs().max()), mdp.n_actions, tol)
     v = torch.zeros_like(r)
@@ -189,6 +193,7 @@ def value_iteration_sharded(
             out[b] = continuation(op(q, dim=-1), None if ends is None else ends[b])
         return out
 
+    tol, max_iter = nonnegative_float(tol, "tol"), positive_int(max_iter, "max_iter", True)
     if max_iter is None:  # every rank the same cap: the largest reward of any rank
         (r_max,) = all_reduce_max([float(r.abs().max()) if r.numel() else 0.0], mdp.device)
         max_iter = max_sweeps(mdp.gamma, r_max, mdp.n_actions, tol, "value_iteration_sharded")

@@ -24,7 +24,7 @@ from torch import nn
 from vrirl.activations import Tanh
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.checkpoint import content_digest, digest_intact, load_plain
-from vrirl.checks import nonnegative_float
+from vrirl.checks import as_integer, nonnegative_float, nonnegative_int
 from vrirl.device import resolve_device
 from vrirl.equations import boltzmann_log_prob, continuation, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP
@@ -61,9 +61,11 @@ class VRFunction(nn.Module):
             raise ValueError(
                 f"activation: expected one of {sorted(_ACTIVATIONS)}, got {activation!r}"
             )
-        hidden = tuple(int(h) for h in hidden)
-        if any(h <= 0 for h in hidden):
-            raise ValueError(f"hidden: widths must be positive, got {hidden}")
+        listed = hasattr(hidden, "__iter__") and not isinstance(hidden, str)
+        widths = [as_integer(h) for h in hidden] if listed else [None]
+        if any(h is None or h <= 0 for h in widths):
+            raise ValueError(f"hidden: expected a sequence of positive widths, got {hidden!r}")
+        hidden = tuple(int(h) for h in widths)  # type: ignore[arg-type]
         self.hidden = hidden
         self.activation = activation
         mean = torch.zeros(n_in) if mean is None else mean.float()
@@ -122,7 +124,7 @@ class VRModel(nn.Module):
         super().__init__()
         dev = resolve_device(device)
         self.backup = get_backup(backup)
-        self.seed = int(seed)
+        self.seed = nonnegative_int(seed, "seed")
         self.out_scale = float(out_scale)
         if not (math.isfinite(self.out_scale) and self.out_scale >= 0):
             raise ValueError(f"out_scale: expected a finite number >= 0, got {out_scale!r}")

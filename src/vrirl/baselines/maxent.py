@@ -64,6 +64,7 @@ from torch import nn
 
 from vrirl.activations import Tanh
 from vrirl.backups import LogSumExp
+from vrirl.checks import nonnegative_int
 from vrirl.equations import continuation, expect
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
@@ -238,10 +239,12 @@ def soft_backward_pass(
 
 
 def _log_policy(mdp: TabularMDP, log_policy: Any) -> torch.Tensor:
+    # A numpy array keeps its float precision (float64 in, float64 out), as a tensor does.
+    floating = getattr(getattr(log_policy, "dtype", None), "kind", "") == "f"
     lp = (
         log_policy
         if isinstance(log_policy, torch.Tensor)
-        else as_tensor(log_policy, torch.float32, "log_policy")
+        else as_tensor(log_policy, torch.float64 if floating else torch.float32, "log_policy")
     )
     if lp.ndim != 3 or tuple(lp.shape[1:]) != (mdp.n_states, mdp.n_actions) or lp.shape[0] < 1:
         raise ValueError(
@@ -325,6 +328,8 @@ def _steps_in_episode(states: torch.Tensor, terminal: Any) -> torch.Tensor:
     """bool ``[n, L]``: step ``t`` of trajectory ``states [n, L+1]`` is taken before the
     trajectory reached a terminal state (none of ``states[:, :t+1]`` is terminal)."""
     mask = as_tensor(terminal, torch.bool, "terminal").to(states.device).reshape(-1)
+    if states.numel() and mask.numel() <= int(states.max()):
+        raise ValueError(f"terminal: expected one flag per state, got {mask.numel()}")
     ended = mask[states[:, :-1]].to(torch.int64).cummax(dim=1).values
     return ended == 0
 
@@ -357,10 +362,12 @@ def trajectory_log_likelihood(
     Returns:
         ``[n]`` in ``log_policy``'s dtype, differentiable through it.
     """
+    # A numpy array keeps its float precision (float64 in, float64 out), as a tensor does.
+    floating = getattr(getattr(log_policy, "dtype", None), "kind", "") == "f"
     lp = (
         log_policy
         if isinstance(log_policy, torch.Tensor)
-        else as_tensor(log_policy, torch.float32, "log_policy")
+        else as_tensor(log_policy, torch.float64 if floating else torch.float32, "log_policy")
     )
     if lp.ndim != 3:
         raise ValueError(f"log_policy: expected shape [L, S, A], got {tuple(lp.shape)}")
@@ -411,7 +418,7 @@ class MaxEntIRL(nn.Module):
         self.register_buffer("phi", standardised_features(self.mdp).float())
         self._tables = _Tables(self.mdp)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+            torch.manual_seed(nonnegative_int(seed, "seed"))
             self.net = self._build(self.mdp.n_features).to(dev)
 
     def _build(self, n_features: int) -> nn.Module:
@@ -576,7 +583,7 @@ def fit_maxent(
     )
     objective = _MaxEntObjective(model, s, a, discount)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        torch.manual_seed(nonnegative_int(seed, "seed"))
         return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)
 
 

@@ -15,6 +15,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
+from vrirl.checks import as_integer, nonnegative_int, positive_int
 from vrirl.mdp import TabularMDP
 from vrirl.solvers import value_iteration
 
@@ -46,7 +47,7 @@ def draw_objects(seed: int, n_states: int, n_objects: int) -> tuple[np.ndarray, 
 
     One place for the draws, so every builder of the same grid places the same objects.
     """
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
     cells = rng.choice(n_states, size=n_objects, replace=n_objects > n_states)
     return cells, rng.uniform(-1.0, 1.0, size=n_objects)
 
@@ -182,8 +183,10 @@ class ObjectGrid:
         """The rewards of ``k`` intentions, each emitted by its own object set: float64
         ``[k, S]``, row j from the objects ``j * n, ..., (j + 1) * n - 1`` with
         ``n = n_objects // k`` (the features stay the distances to all objects)."""
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= self.n_objects:
+        count = as_integer(k)
+        if count is None or not 1 <= count <= self.n_objects:
             raise ValueError(f"k: expected an integer in [1, {self.n_objects}], got {k!r}")
+        k = count
         n = self.n_objects // k
         rows = [
             emission_reward(
@@ -204,11 +207,11 @@ def boltzmann_demos(
     ``q [S, A]`` (float64 true Q*). Starts are uniform over states. Returns ``(states [n,
     length+1], actions [n, length])`` int64 tensors; vectorised over trajectories.
     """
-    if n_trajectories < 1 or length < 1:
-        raise ValueError("n_trajectories and length must be positive")
+    n_trajectories = positive_int(n_trajectories, "n_trajectories")
+    length = positive_int(length, "length")
     if not (math.isfinite(beta) and beta >= 0):
         raise ValueError(f"beta: expected a finite non-negative number, got {beta!r}")
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
     # Inverse-CDF sampling on the cumulative policy: one searchsorted per step is far
     # cheaper than torch.multinomial over [n, A] rows.
     cdf = torch.softmax(beta * q, dim=-1).cumsum(-1)  # float64 [S, A]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from vrirl.checks import nonnegative_int, positive_int
 from vrirl.envs.grid import (
     cell_coords,
     draw_objects,
@@ -133,8 +134,8 @@ def object_grid_demos(
     the same ``f*`` and seed the trajectories are the same. Returns ``(states [n,
     length+1], actions [n, length])`` int64.
     """
-    if n_trajectories < 1 or length < 1:
-        raise ValueError("n_trajectories and length must be positive")
+    n_trajectories = positive_int(n_trajectories, "n_trajectories")
+    length = positive_int(length, "length")
     if not (np.isfinite(beta) and beta >= 0):
         raise ValueError(f"beta: expected a finite non-negative number, got {beta!r}")
     n_states = int(size) ** int(dims)
@@ -142,7 +143,7 @@ def object_grid_demos(
         raise ValueError(f"f_star: expected shape [S={n_states}], got {tuple(f_star.shape)}")
     moves = grid_moves(dims)
     n_act, n_slots = moves.shape[0], 2 if slip > 0 else 1  # with_slip's K
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
     n = n_trajectories
     states = torch.empty(n, length + 1, dtype=torch.int64)
     actions = torch.empty(n, length, dtype=torch.int64)

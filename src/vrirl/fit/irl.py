@@ -424,7 +424,7 @@ def fit_irl(
             raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
     with motion_backup(model, mot):
-        gen = torch.Generator(device="cpu").manual_seed(seed)
+        gen = torch.Generator(device="cpu").manual_seed(nonnegative_int(seed, "seed"))
         objective, mot = _tabular_objective(
             model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
         )

@@ -92,13 +92,24 @@ def k_schedule(
         if k != "anneal":
             raise ValueError(f"k: expected a number, 'anneal', (k0, k1) or a callable, got {k!r}")
         return lambda t: None if t >= 0.9 else 10.0 * 100.0 ** (t / 0.9)
-    if isinstance(k, int | float):
-        if not k > 0:
+    expected = f"k: expected a number, 'anneal', (k0, k1) or a callable, got {k!r}"
+    if isinstance(k, bool):
+        raise ValueError(expected)
+    if not isinstance(k, Sequence) and getattr(k, "ndim", 0) == 0:
+        # A number of any kind: int, float, numpy scalar, 0-d tensor.
+        try:
+            level = float(k)
+        except (TypeError, ValueError):
+            raise ValueError(expected) from None
+        if not level > 0:
             raise ValueError(f"k: expected a positive level, got {k!r}")
-        return lambda t: None if math.isinf(k) else float(k)
-    k0, k1 = (float(x) for x in k)
-    if not (k0 > 0 and k1 > 0):
-        raise ValueError(f"k: expected positive levels, got {k!r}")
+        return lambda t: None if math.isinf(level) else level
+    try:
+        k0, k1 = (float(x) for x in k)
+    except (TypeError, ValueError):
+        raise ValueError(expected) from None
+    if not (k0 > 0 and k1 > 0 and math.isfinite(k0) and math.isfinite(k1)):
+        raise ValueError(f"k: expected positive finite levels, got {k!r}")
     return lambda t: k0 * (k1 / k0) ** t
 
 
@@ -399,7 +410,7 @@ def fit_rl(
             "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
         )
     r_obs = _observed_rewards(model, rewards, shard)
-    torch.manual_seed(seed)
+    torch.manual_seed(nonnegative_int(seed, "seed"))
     objective = RLObjective(
         model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
         gauss_newton=gauss_newton, tol=tol,

@@ -1,0 +1,212 @@
+"""The public API on arguments of every reasonable kind: the right number, or a
+``ValueError`` that names the argument (never a wrong number, never torch's own error)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vrirl import VRModel, fit_irl, fit_rl, k_schedule
+from vrirl import metrics as M
+from vrirl.baselines.maxent import empirical_visitation, trajectory_log_likelihood
+from vrirl.demos import as_pairs
+from vrirl.envs import ObjectGrid
+from vrirl.envs.changes import without_actions
+from vrirl.equations import neumann_terms
+from vrirl.estimate import estimate_tabular, transition_triples
+from vrirl.solvers import policy_evaluation, value_iteration
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+
+
+# ------------------------------------------------------------------------------ metrics
+@pytest.mark.parametrize("value", [0.1, 0.3, 1 / 3, 0.7, 123.456])
+@pytest.mark.parametrize("n", [3, 7, 10])
+def test_pearson_of_a_constant_is_nan_in_float64_as_in_float32(value, n):
+    # The mean of [0.1] * 7 is not exactly 0.1: centred deviations of ~1e-17 are round-off.
+    assert math.isnan(M.pearson(np.full(n, value), np.arange(n.__float__())))
+    assert math.isnan(M.pearson(torch.full((n,), value), torch.arange(float(n))))
+    assert math.isnan(M.pearson_sharded(torch.full((n,), value, dtype=torch.float64),
+                                        torch.arange(float(n))))  # fmt: skip
+    assert math.isnan(M.spearman(np.full(n, value), np.arange(float(n))))
+    # A real spread far below the values' size is still a correlation.
+    x = 1e6 + np.arange(n) * 1e-3
+    assert M.pearson(x, np.arange(n) ** 2) == pytest.approx(
+        np.corrcoef(np.arange(n), np.arange(n) ** 2)[0, 1], abs=1e-6
+    )
+
+
+def test_nll_per_step_weighs_weighted_pairs_as_the_fit_does(grid):
+    s, a = grid.sample_demos(4, 5, 2.0, seed=0)
+    lp = torch.log_softmax(torch.randn(16, 9, generator=torch.Generator().manual_seed(0)), -1)
+    pairs = as_pairs(s, a, 16, 9)
+    taken = lp[s[:, :-1], a].double()  # [4, 5]
+    assert M.nll_per_step(lp, pairs, None) == pytest.approx(float(-taken.mean()), rel=1e-12)
+    w = torch.tensor([1.0, 0.0, 0.0, 3.0])
+    want = float(-(w[:, None] * taken).sum() / (5 * w.sum()))
+    assert M.nll_per_step(lp, pairs.weighted(w), None) == pytest.approx(want, rel=1e-6)
+    assert M.nll_per_step(lp, pairs.weighted([1, 0, 0, 0]), None) == pytest.approx(
+        float(-taken[0].mean()), rel=1e-6
+    )
+
+
+def test_weights_are_one_per_trajectory_exactly(grid):
+    s, a = grid.sample_demos(6, 8, 2.0, seed=0)
+    pairs = as_pairs(s, a, 16, 9)
+    for n in (5, 7, 48):  # 48: one per pair, misread as one per trajectory before
+        with pytest.raises(
+            ValueError, match=rf"weights: expected one per trajectory \(6\), got {n}"
+        ):
+            pairs.weighted(np.ones(n))
+    with pytest.raises(ValueError, match="weights: expected one per trajectory"):
+        fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=2, weights=np.ones(48))
+    with pytest.raises(ValueError, match="weights: expected numbers"):
+        pairs.weighted(["a"] * 6)
+    # A trajectory without pairs still counts: its weight is its own.
+    s2, a2 = s.clone(), a.clone()
+    s2[-1, 1:], a2[-1, :] = -1, -1
+    assert as_pairs(s2, a2, 16, 9).weighted(np.ones(6)).weight.shape == (40,)
+
+
+def test_greedy_metrics_refuse_nan_q(grid):
+    nan = torch.full((16, 9), float("nan"))
+    with pytest.raises(ValueError, match="q_recovered: contains NaN"):
+        M.expected_value_difference(grid.mdp, grid.reward, grid.reward, q_recovered=nan)
+    with pytest.raises(ValueError, match="q: contains NaN"):
+        M.policy_agreement(torch.full((3, 2), float("nan")), torch.tensor([[1.0, 0]] * 3))
+    with pytest.raises(ValueError, match=r"q: expected shape \[S, A\]"):
+        M.policy_agreement(torch.tensor([1.0, 0.0]), torch.tensor([1.0, 0.0]))
+    ruled_out = torch.tensor([[0.0, -math.inf], [-math.inf, 1.0]])  # -inf is a value
+    assert M.policy_agreement(ruled_out, torch.tensor([[1.0, 0.0], [0.0, 1.0]])) == 1.0
+
+
+def test_q_error_against_a_zero_reference_is_inf_or_nan():
+    assert M.q_error(np.ones((2, 2)), np.zeros((2, 2))) == math.inf
+    assert math.isnan(M.q_error(np.zeros((2, 2)), np.zeros((2, 2))))
+
+
+def test_shaping_checks_the_potential_against_the_reward():
+    rng = np.random.default_rng(0)
+    r, ra, phi = rng.normal(size=5), rng.normal(size=(5, 3)), rng.normal(size=3)
+    for reward in (r, ra, rng.normal(size=(5, 3, 5))):
+        with pytest.raises(
+            ValueError, match=r"potential: expected one value per state of reward \(5\), got 3"
+        ):
+            M.shaped(reward, phi, 0.9)
+    shaped = M.shaped(r, rng.normal(size=5), 0.9)
+    assert shaped.departure.shape == (5,) and shaped.arrival.shape == (5,)
+
+
+# ------------------------------------------------------------------------------ fits
+def test_fit_seeds_of_any_integer_kind_and_bad_seeds_named(grid):
+    s, a = grid.sample_demos(6, 4, 2.0, seed=0)
+    runs = [fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=3, seed=seed)
+            for seed in (1, np.int64(1), torch.tensor(1))]  # fmt: skip
+    assert runs[0].history[-1]["loss"] == runs[1].history[-1]["loss"] == runs[2].history[-1]["loss"]
+    for bad in (1.5, None, True, -1, "1"):
+        with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
+            fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=2, seed=bad)
+        with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
+            VRModel(grid.mdp, device="cpu", seed=bad)
+    with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
+        fit_rl(VRModel(grid.mdp, device="cpu"), rewards=grid.reward, steps=2, seed=-1)
+
+
+@pytest.mark.parametrize("holdout", ["x", None, True, float("nan"), 1.0])
+def test_fit_holdout_must_be_a_fraction(grid, holdout):
+    s, a = grid.sample_demos(6, 4, 2.0, seed=0)
+    with pytest.raises(ValueError, match=r"holdout: expected a fraction in \[0, 1\)"):
+        fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=2, holdout=holdout)
+
+
+def test_holdout_of_numpy_and_tensor_kinds_is_the_same_split(grid):
+    s, a = grid.sample_demos(20, 4, 2.0, seed=0)
+    runs = [fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=3, holdout=h)
+            for h in (0.25, np.float32(0.25), torch.tensor(0.25))]  # fmt: skip
+    held = [r.history[-1]["holdout_loss"] for r in runs]
+    assert held[0] == held[1] == held[2]
+
+
+def test_k_schedule_reads_numbers_of_any_kind():
+    for k in (5, 5.0, np.float32(5), np.int64(5), torch.tensor(5.0)):
+        assert k_schedule(k)(0.3) == 5.0
+    assert k_schedule(math.inf)(0.3) is None
+    assert k_schedule(np.array([1.0, 100.0]))(0.5) == pytest.approx(10.0)
+    for bad in (True, (1, 2, 3), "x", (1, math.inf)):
+        with pytest.raises(ValueError, match="k: expected"):
+            k_schedule(bad)
+
+
+def test_neumann_terms_of_a_numpy_integer():
+    assert neumann_terms(0.9, np.int64(2)) == 2
+    with pytest.raises(ValueError, match="precondition: expected 'auto' or a non-negative"):
+        neumann_terms(0.9, 2.5)
+
+
+# --------------------------------------------------------------------------- solvers
+def test_solvers_take_tol_0_as_round_off_and_refuse_bad_tol(grid):
+    v, _ = value_iteration(grid.mdp, grid.reward, tol=0.0)
+    assert torch.allclose(v, grid.v, atol=1e-9)
+    policy = grid.q.argmax(-1)
+    assert torch.allclose(policy_evaluation(grid.mdp, grid.reward, policy, tol=0.0), grid.v,
+                          atol=1e-9)  # fmt: skip
+    for tol in (-1.0, math.nan, "x"):
+        with pytest.raises(ValueError, match="tol: expected a finite number >= 0"):
+            value_iteration(grid.mdp, grid.reward, tol=tol)
+        with pytest.raises(ValueError, match="tol: expected a finite number >= 0"):
+            policy_evaluation(grid.mdp, grid.reward, policy, tol=tol)
+    for bad in (2.5, True, 0):
+        with pytest.raises(ValueError, match="max_iter: expected a positive integer"):
+            value_iteration(grid.mdp, grid.reward, max_iter=bad)
+
+
+# ------------------------------------------------------------------ environments, models
+def test_grid_counts_and_widths_are_named(grid):
+    for bad in (2.5, True):
+        with pytest.raises(ValueError, match="n_trajectories: expected a positive integer"):
+            grid.sample_demos(bad, 5, 1.0)
+    assert grid.intention_rewards(np.int64(2)).shape == (2, 16)
+    for hidden in (8, (8, 2.5), (0,), "64"):
+        with pytest.raises(ValueError, match="hidden: expected a sequence of positive widths"):
+            VRModel(grid.mdp, hidden=hidden, device="cpu")
+    assert VRModel(grid.mdp, hidden=np.array([4, 4]), device="cpu").f_net.hidden == (4, 4)
+    with pytest.raises(ValueError, match="removed: expected integer action indices"):
+        without_actions(grid.mdp, [2.7])
+    assert without_actions(grid.mdp, [np.int64(2)])[1] == [0, 1, 3, 4, 5, 6, 7, 8]
+
+
+def test_estimate_tabular_checks_its_counts_and_prior(grid):
+    s, a = grid.sample_demos(20, 5, 2.0, seed=0)
+    triples = transition_triples(s, a, 16, 9)
+    feats = grid.mdp.features
+    with pytest.raises(ValueError, match="n_actions: expected a positive integer"):
+        estimate_tabular(triples, 9.0, feats, 0.9)
+    with pytest.raises(ValueError, match=r"transitions: expected \(states, actions, next_states\)"):
+        estimate_tabular(triples[:2], 9, feats, 0.9)
+    with pytest.raises(ValueError, match="max_successors: expected a positive integer"):
+        estimate_tabular(triples, 9, feats, 0.9, max_successors=2.5)
+    for bad in (True, "x", -1.0):
+        with pytest.raises(ValueError, match="alpha: expected a finite positive prior mass"):
+            estimate_tabular(triples, 9, feats, 0.9, alpha=bad)
+    plain = estimate_tabular(triples, 9, feats, 0.9, alpha=1.0).mdp.probs
+    for alpha in (np.float32(1.0), np.int64(1)):
+        assert torch.equal(estimate_tabular(triples, 9, feats, 0.9, alpha=alpha).mdp.probs, plain)
+
+
+def test_maxent_trajectory_helpers_keep_float64_and_name_terminal(grid):
+    s, a = grid.sample_demos(3, 4, 2.0, seed=0)
+    lp = np.log(np.full((4, 16, 9), 1 / 9))
+    out = trajectory_log_likelihood(lp, s, a)
+    assert out.dtype == torch.float64
+    assert torch.allclose(out, torch.full((3,), 4 * math.log(1 / 9), dtype=torch.float64),
+                          rtol=1e-14)  # fmt: skip
+    with pytest.raises(ValueError, match="terminal: expected one flag per state"):
+        trajectory_log_likelihood(lp, s, a, terminal=torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="terminal: expected one flag per state"):
+        empirical_visitation(s, 16, terminal=torch.zeros(3, dtype=torch.bool))
