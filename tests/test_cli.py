@@ -390,3 +390,35 @@ def test_as_flags_spells_parameter_names_but_not_paths_or_prose():
     said = as_flags(args, "mdp: runs/batch_size/m.npz: batch_size too large for 10 steps")
     assert said == "argument --mdp: runs/batch_size/m.npz: --batch-size too large for 10 steps"
     assert as_flags(args, "mdp: see my_batch_size.txt") == "argument --mdp: see my_batch_size.txt"
+
+
+@pytest.mark.parametrize("command", [["fit", "--mdp", "m.npz", "--demos", "d.npz"], ["transfer"]])
+def test_irl_only_commands_offer_irl_optimizers_alone(command, tmp_path, capsys):
+    # gn is fit_rl's: vrirl fit and vrirl transfer fit IRL alone, so their parser refuses it
+    # before any work (transfer built its grid and sampled demonstrations first).
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    help_text = capsys.readouterr().out
+    assert (
+        "{adam,sgd,lbfgs,kfac}" in help_text and "gn" not in help_text.split("--optimizer")[1][:40]
+    )
+    assert "for rl" not in help_text
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--optimizer", "gn", "--out", str(out)])
+    assert exc.value.code == 2
+    assert "argument --optimizer: invalid choice: 'gn'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_refused_run_leaves_no_empty_report_folder(tmp_path, capsys):
+    # Refusals after the folder was claimed (a memory plan, a gamma too near 1) remove the
+    # folders the run created, parents too; a folder the user had stays.
+    out = tmp_path / "new" / "run"
+    assert main(["grid", "--max-memory", "0.001", "--out", str(out), "--quiet"]) == 2
+    assert "--max-memory" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    assert main(["grid", "--gamma", "0.99999", "--out", str(mine), "--quiet"]) == 2
+    assert mine.is_dir() and not any(mine.iterdir())

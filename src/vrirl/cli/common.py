@@ -705,9 +705,13 @@ def print_table(rows: list[tuple[str, Any]], quiet: bool = False) -> None:
 
 def check_writable(path: Path) -> None:
     """Fail early, as a user error, when the report directory cannot be created or
-    written, or another run is writing to it; then claim it (``claim_out``)."""
+    written, or another run is writing to it; then claim it (``claim_out``). The
+    directories it creates are removed again by ``release_out`` where the run left them
+    empty (refused before it wrote anything)."""
+    missing = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
+        _CREATED.extend(missing)  # deepest first
     except OSError as exc:
         raise CliError(f"--out {path}: cannot create directory ({exc.strerror})") from None
     if not os.access(path, os.W_OK):
@@ -718,6 +722,7 @@ def check_writable(path: Path) -> None:
 # The lock file in a report directory, held (fcntl.flock) by the one run writing to it.
 LOCK_NAME = ".vrirl.lock"
 _HELD: dict[Path, int] = {}  # lock file -> descriptor, for release_out
+_CREATED: list[Path] = []  # directories check_writable created, deepest first
 
 
 def claim_out(path: Path) -> Path:
@@ -777,7 +782,9 @@ def _holder(fd: int) -> str:
 
 
 def release_out() -> None:
-    """Remove and unlock every report directory this process claimed (``claim_out``)."""
+    """Remove and unlock every report directory this process claimed (``claim_out``),
+    then remove the directories ``check_writable`` created that are still empty: a run
+    refused before its first file leaves no folder behind."""
     for lock, fd in list(_HELD.items()):
         try:
             os.unlink(lock)  # while still locked: a waiting run then locks a fresh file
@@ -785,6 +792,11 @@ def release_out() -> None:
             pass
         os.close(fd)
         del _HELD[lock]
+    while _CREATED:
+        try:
+            _CREATED.pop(0).rmdir()  # only an empty directory goes
+        except OSError:
+            pass
 
 
 atexit.register(release_out)

@@ -28,6 +28,7 @@ from vrirl.config import (
     seed_int,
     softmax_level,
 )
+from vrirl.fit.irl import IRL_LR, IRL_STEPS
 from vrirl.fit.loop import OPTIMIZERS
 from vrirl.vr import ACTIVATIONS
 
@@ -36,6 +37,7 @@ __all__ = [
     "OPTION",
     "Activation",
     "GridProblem",
+    "IRLTraining",
     "Intentions",
     "Network",
     "Option",
@@ -167,6 +169,34 @@ class Training:
         keywords: an option left out takes the fit's own default."""
         opts = (("steps", self.steps), ("lr", self.lr), ("optimizer", self.optimizer))
         return {k: v for k, v in opts if v is not None}
+
+
+@dataclass
+class IRLTraining(Training):
+    """``Training`` of a subcommand that fits IRL alone (``vrirl fit``, ``vrirl transfer``):
+    the same fields, offered with ``fit_irl``'s optimisers and defaults only, so that
+    ``--optimizer gn`` (RL's) is refused by the parser, before any work."""
+
+    steps: int | None = field(
+        default=None,
+        metadata=option(f"maximum optimiser updates (default {IRL_STEPS})", parse=positive_int),
+    )
+    optimizer: str | None = field(
+        default=None,
+        metadata=option(
+            "adam (default); sgd; lbfgs (L-BFGS, strong-Wolfe line search); kfac (K-FAC "
+            "natural gradient on the likelihood's Fisher)",
+            choices=tuple(IRL_LR),
+        ),
+    )
+    lr: float | None = field(
+        default=None,
+        metadata=option(
+            "learning rate (default: the optimizer's own; adam 0.05 after a 100-step warm-up, "
+            "sgd 0.01, lbfgs and kfac 1)",
+            parse=positive_float,
+        ),
+    )
 
 
 @dataclass

@@ -19,9 +19,9 @@ from vrirl.config import path as path_arg
 from vrirl.demos import as_pairs, demo_moves, split_holdout
 from vrirl.equations import boltzmann_log_prob
 from vrirl.experiments.config import (
+    IRLTraining,
     Network,
     Run,
-    Training,
     fraction,
     option,
     positive_float,
@@ -50,7 +50,7 @@ __all__ = [
 
 
 @dataclass
-class FitConfig(Run, Training, Network):
+class FitConfig(Run, IRLTraining, Network):
     """Configuration of one fit on a user's files (``vrirl fit`` offers each field as a
     flag): the files, the demonstrator's motion model, and as in ``GridConfig`` the VR
     function (``Network``), the fit (``Training``) and the seed and device (``Run``)."""

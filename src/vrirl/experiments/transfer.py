@@ -36,9 +36,9 @@ from vrirl.envs.changes import added_slip, blocked_moves, random_actions, withou
 from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.config import (
     GridProblem,
+    IRLTraining,
     Network,
     Run,
-    Training,
     fraction,
     option,
     positive_int,
@@ -114,7 +114,7 @@ def baseline_list(text: str) -> tuple[str, ...]:
 
 
 @dataclass
-class TransferConfig(Run, Training, Network, GridProblem):
+class TransferConfig(Run, IRLTraining, Network, GridProblem):
     """Configuration of one transfer run (``vrirl transfer`` offers each field as a flag):
     the source (the paper's grid, ``GridProblem``, by default), the VR function and its fit
     (``Network``, ``Training``), the changes and the baselines."""
