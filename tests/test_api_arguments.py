@@ -210,3 +210,15 @@ def test_maxent_trajectory_helpers_keep_float64_and_name_terminal(grid):
         trajectory_log_likelihood(lp, s, a, terminal=torch.zeros(3, dtype=torch.bool))
     with pytest.raises(ValueError, match="terminal: expected one flag per state"):
         empirical_visitation(s, 16, terminal=torch.zeros(3, dtype=torch.bool))
+
+
+def test_bools_are_no_rates_and_fit_rl_leaves_the_global_rng_alone(grid):
+    s, a = grid.sample_demos(6, 4, 2.0, seed=0)
+    for kwargs, name in ((dict(beta=True), "beta"), (dict(lr=np.True_), "lr")):
+        with pytest.raises(ValueError, match=f"{name}: expected a finite positive"):
+            fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=2, **kwargs)
+    torch.manual_seed(5)
+    want = torch.rand(3)
+    torch.manual_seed(5)
+    fit_rl(VRModel(grid.mdp, device="cpu"), rewards=grid.reward, steps=3, seed=11)
+    assert torch.equal(torch.rand(3), want)  # fit_rl reseeded it with its own seed before

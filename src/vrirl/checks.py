@@ -39,10 +39,17 @@ def positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
     return out
 
 
+def _real(value: Any) -> float:
+    """``float(value)``; ``TypeError`` for a bool (True is not a rate or a temperature)."""
+    if isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool"):
+        raise TypeError("a bool")
+    return float(value)
+
+
 def positive_float(value: Any, name: str, what: str = "value") -> float:
     """``float(value)`` when it is finite and > 0; ``what`` names it in the message."""
     try:
-        out = float(value)
+        out = _real(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name}: expected a finite positive {what}, got {value!r}") from None
     if not (math.isfinite(out) and out > 0):
@@ -53,7 +60,7 @@ def positive_float(value: Any, name: str, what: str = "value") -> float:
 def nonnegative_float(value: Any, name: str) -> float:
     """``float(value)`` when it is finite and >= 0."""
     try:
-        out = float(value)
+        out = _real(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}") from None
     if not (math.isfinite(out) and out >= 0):

@@ -33,6 +33,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp
+from vrirl.checks import positive_float
 from vrirl.equations import (
     boltzmann_log_prob,
     counts_nll,
@@ -82,10 +83,7 @@ class MotionModel(Protocol):
 
 
 def _check_beta(beta: float) -> float:
-    beta = float(beta)
-    if not (math.isfinite(beta) and beta > 0):
-        raise ValueError(f"beta: expected a finite positive number, got {beta!r}")
-    return beta
+    return positive_float(beta, "beta", "number")
 
 
 @dataclass(frozen=True)

@@ -410,7 +410,9 @@ def fit_rl(
             "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
         )
     r_obs = _observed_rewards(model, rewards, shard)
-    torch.manual_seed(nonnegative_int(seed, "seed"))
+    # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
+    # global RNG is left alone (it was reseeded here, though nothing drew from it).
+    seed = nonnegative_int(seed, "seed")
     objective = RLObjective(
         model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
         gauss_newton=gauss_newton, tol=tol,
