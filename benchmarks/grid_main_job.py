@@ -36,6 +36,15 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
+def _revision(src: Path) -> str:
+    """The tree's commit (``-dirty`` with uncommitted changes), recorded in place of its
+    path: a result file names no machine's folders."""
+    out = subprocess.run(
+        ["git", "-C", str(src), "describe", "--always", "--dirty"], capture_output=True, text=True
+    )
+    return out.stdout.strip() or "unknown"
+
+
 def one_run(src: Path, extra: list[str]) -> dict[str, Any]:
     """One ``vrirl grid`` process on the tree ``src``; its wall seconds and metrics."""
     env = {**os.environ, "PYTHONPATH": str(src / "src")}
@@ -67,7 +76,9 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     trees = {"this": ROOT, **({"against": args.against.resolve()} if args.against else {})}
     record: dict[str, Any] = {
-        "argv": argv,
+        "runs_per_tree": args.runs,
+        "extra_flags": args.extra,
+        "trees": {name: _revision(src) for name, src in trees.items()},
         "cpu": _cpu(),
         "cpu_count": os.cpu_count(),
         "load_average_start": os.getloadavg()[0],

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -36,6 +37,9 @@ def test_pearson_of_a_constant_is_nan_in_float64_as_in_float32(value, n):
                                         torch.arange(float(n))))  # fmt: skip
     assert math.isnan(M.spearman(np.full(n, value), np.arange(float(n))))
     # A real spread far below the values' size is still a correlation.
+    tiny = 300 + 1e-10 * np.random.default_rng(n).normal(size=1000)
+    assert M.pearson(tiny, tiny) == pytest.approx(1.0, abs=1e-9)
+    assert M.pearson_sharded(torch.as_tensor(tiny), torch.as_tensor(tiny)) == pytest.approx(1.0)
     x = 1e6 + np.arange(n) * 1e-3
     assert M.pearson(x, np.arange(n) ** 2) == pytest.approx(
         np.corrcoef(np.arange(n), np.arange(n) ** 2)[0, 1], abs=1e-6
@@ -101,6 +105,9 @@ def test_shaping_checks_the_potential_against_the_reward():
             M.shaped(reward, phi, 0.9)
     shaped = M.shaped(r, rng.normal(size=5), 0.9)
     assert shaped.departure.shape == (5,) and shaped.arrival.shape == (5,)
+    # A scalar part broadcasts over any S, as before.
+    scalar = M.TransitionReward(departure=torch.tensor(1.0), arrival=torch.ones(4))
+    assert torch.allclose(M.shaped(scalar, torch.zeros(4), 0.9).departure, torch.ones(4).double())
 
 
 # ------------------------------------------------------------------------------ fits
@@ -109,11 +116,16 @@ def test_fit_seeds_of_any_integer_kind_and_bad_seeds_named(grid):
     runs = [fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=3, seed=seed)
             for seed in (1, np.int64(1), torch.tensor(1))]  # fmt: skip
     assert runs[0].history[-1]["loss"] == runs[1].history[-1]["loss"] == runs[2].history[-1]["loss"]
+    whole = fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=3, seed=1.0)  # int() took it
+    assert whole.history[-1]["loss"] == runs[0].history[-1]["loss"]
     for bad in (1.5, None, True, -1, "1"):
         with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
             fit_irl(VRModel(grid.mdp, device="cpu"), s, a, steps=2, seed=bad)
-        with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
+    for bad in (1.5, None, True, "1"):
+        with pytest.raises(ValueError, match="seed: expected an integer"):
             VRModel(grid.mdp, device="cpu", seed=bad)
+    # torch's generator takes a negative seed, and a model saved with one must load.
+    assert VRModel(grid.mdp, device="cpu", seed=-1).seed == -1
     with pytest.raises(ValueError, match="seed: expected an integer >= 0"):
         fit_rl(VRModel(grid.mdp, device="cpu"), rewards=grid.reward, steps=2, seed=-1)
 
@@ -156,6 +168,11 @@ def test_solvers_take_tol_0_as_round_off_and_refuse_bad_tol(grid):
     policy = grid.q.argmax(-1)
     assert torch.allclose(policy_evaluation(grid.mdp, grid.reward, policy, tol=0.0), grid.v,
                           atol=1e-9)  # fmt: skip
+    zero, _ = value_iteration(grid.mdp, np.zeros(16), tol=0.0)  # converged at sweep one
+    assert torch.equal(zero, torch.zeros(16, dtype=torch.float64))
+    near_one = dataclasses.replace(grid.mdp, gamma=0.99999)
+    with pytest.raises(ValueError, match=r"gamma 0\.99999: value_iteration would need about"):
+        value_iteration(near_one, grid.reward, tol=0.0)
     for tol in (-1.0, math.nan, "x"):
         with pytest.raises(ValueError, match="tol: expected a finite number >= 0"):
             value_iteration(grid.mdp, grid.reward, tol=tol)
@@ -195,6 +212,8 @@ def test_estimate_tabular_checks_its_counts_and_prior(grid):
         with pytest.raises(ValueError, match="alpha: expected a finite positive prior mass"):
             estimate_tabular(triples, 9, feats, 0.9, alpha=bad)
     plain = estimate_tabular(triples, 9, feats, 0.9, alpha=1.0).mdp.probs
+    lazily = estimate_tabular((t for t in triples), 9, feats, 0.9, alpha=1.0).mdp.probs
+    assert torch.equal(lazily, plain)
     for alpha in (np.float32(1.0), np.int64(1)):
         assert torch.equal(estimate_tabular(triples, 9, feats, 0.9, alpha=alpha).mdp.probs, plain)
 

@@ -422,3 +422,7 @@ def test_a_refused_run_leaves_no_empty_report_folder(tmp_path, capsys):
     mine.mkdir()
     assert main(["grid", "--gamma", "0.99999", "--out", str(mine), "--quiet"]) == 2
     assert mine.is_dir() and not any(mine.iterdir())
+    # Spelled through a folder that does not exist, it is still the user's folder.
+    via = tmp_path / "absent" / ".." / "mine"
+    assert main(["grid", "--gamma", "0.99999", "--out", str(via), "--quiet"]) == 2
+    assert mine.is_dir() and not (tmp_path / "absent").exists()

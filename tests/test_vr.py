@@ -308,3 +308,12 @@ def test_fs_tanh_is_tanh_in_value_derivative_and_both_ad_modes():
     tanhs = [m for m in net.layers if isinstance(m, torch.nn.Tanh)]
     assert len(tanhs) == 2 and all(type(m) is Tanh for m in tanhs)
     assert DEEP["tanh"] is Tanh
+    # Half precision and compiled code run torch's own tanh (2 sigmoid(2x) - 1 rounds a
+    # small bfloat16 tanh to 0; Dynamo cannot trace a custom function with a jvp).
+    small = torch.tensor([1e-3, 3e-3, -1e-3], dtype=torch.bfloat16)
+    assert torch.equal(tanh(small), torch.tanh(small))
+    assert torch.equal(tanh_(small.clone()), torch.tanh(small))
+    layer = torch.nn.Sequential(torch.nn.Linear(4, 8), Tanh(), torch.nn.Linear(8, 1))
+    inputs = torch.randn(5, 4)
+    compiled = torch.compile(layer, backend="eager", fullgraph=True)
+    assert torch.allclose(compiled(inputs), layer(inputs), atol=1e-6)

@@ -8,8 +8,9 @@ factored continuous path. In float32 the result is within 1.8e-7 of ``torch.tanh
 (absolute; in float64 within 4e-16), the same size as the round-off of the product that
 follows it, and the derivative is the same ``1 - tanh^2`` from the output, so autograd,
 forward mode (``torch.func.jvp``, the Gauss-Newton fit) and the hand-written tile backward
-of ``vrirl.factored`` all see the function they expect. One difference from
-``torch.tanh``: ``-0.0`` comes out as ``+0.0``.
+of ``vrirl.factored`` all see the function they expect. The error is absolute: below
+about 1e-7 the result is 0 (``torch.tanh(1e-8)`` is 1e-8), and ``-0.0`` comes out as
+``+0.0``. Half precision and code under ``torch.compile`` run ``torch.tanh`` itself.
 """
 
 from __future__ import annotations
@@ -22,8 +23,17 @@ from torch import nn
 __all__ = ["Tanh", "tanh", "tanh_"]
 
 
+def _torch_own(x: torch.Tensor) -> bool:
+    """Where ``torch.tanh`` itself runs: half precision (``2 sigmoid(2x) - 1`` would round
+    tanh(1e-3) to 0 in bfloat16) and code being compiled (inductor writes a vectorised tanh
+    of its own, and Dynamo cannot trace a custom function with a jvp)."""
+    return x.dtype in (torch.float16, torch.bfloat16) or torch.compiler.is_compiling()
+
+
 def tanh_(x: torch.Tensor) -> torch.Tensor:
     """``x <- tanh(x)`` in place, no autograd (the tile loops' buffers). Returns ``x``."""
+    if _torch_own(x):
+        return x.tanh_()
     return x.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
 
 
@@ -54,6 +64,8 @@ class _Tanh(torch.autograd.Function):
 
 def tanh(x: torch.Tensor) -> torch.Tensor:
     """``tanh(x)`` for any shape, with autograd (module docstring: how, and how exact)."""
+    if _torch_own(x):
+        return torch.tanh(x)
     return _Tanh.apply(x)
 
 

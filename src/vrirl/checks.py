@@ -6,6 +6,8 @@ import math
 import operator
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "as_integer",
     "choice",
@@ -13,6 +15,7 @@ __all__ = [
     "nonnegative_int",
     "positive_float",
     "positive_int",
+    "seed_number",
 ]
 
 
@@ -73,6 +76,20 @@ def nonnegative_int(value: Any, name: str) -> int:
     out = as_integer(value)
     if out is None or out < 0:
         raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
+    return out
+
+
+def seed_number(value: Any, name: str = "seed", negative: bool = False) -> int:
+    """``value`` as a seed ``int``: an integer of any kind (``as_integer``) or a float that
+    is a whole number (``1.0``, which ``int()`` took before); >= 0 unless ``negative``
+    (numpy's generators take no negative seed; torch's take any, and a saved model may
+    hold one). A bool, None or a fraction is refused: the same seed must mean one draw."""
+    out = as_integer(value)
+    if out is None and isinstance(value, float | np.floating) and float(value).is_integer():
+        out = int(value)
+    if out is None or (out < 0 and not negative):
+        what = "an integer" if negative else "an integer >= 0"
+        raise ValueError(f"{name}: expected {what}, got {value!r}")
     return out
 
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checks import nonnegative_int
+from vrirl.checks import seed_number
 
 __all__ = [
     "PAD",
@@ -306,7 +306,7 @@ def holdout_mask(group: torch.Tensor, holdout: float, seed: int) -> torch.Tensor
     if holdout == 0 or n_groups < 2:
         return None
     n_hold = min(max(round(holdout * n_groups), 1), n_groups - 1)
-    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
+    rng = np.random.default_rng(seed_number(seed))
     held_ids = ids[torch.from_numpy(rng.choice(n_groups, size=n_hold, replace=False))]
     if not dense:
         return torch.isin(group, held_ids)

@@ -140,6 +140,7 @@ def estimate_tabular(
     feats = as_tensor(features, torch.float32, "features")
     n_states = int(feats.shape[0])
     n_actions = positive_int(n_actions, "n_actions")
+    transitions = tuple(transitions)  # any iterable of the three arrays
     if len(transitions) != 3:
         raise ValueError(
             f"transitions: expected (states, actions, next_states), got {len(transitions)} arrays"

@@ -9,6 +9,7 @@ policy agreement).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +19,7 @@ import torch
 from vrirl.demos import as_pairs
 from vrirl.equations import continuation, expect, gather
 from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
-from vrirl.parallel import all_reduce_sum
+from vrirl.parallel import all_reduce_max, all_reduce_sum
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
 __all__ = [
@@ -45,29 +46,23 @@ def _np(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float64).reshape(-1)
 
 
-# Relative spread under which a vector counts as constant (float64 round-off): the mean of
-# [0.1] * 7 is not exactly 0.1, so "centred norm > 0" would call it varying (pearson, EPIC).
-_CONSTANT = 1e-12
-
-
-def _correlation(saa: float, sbb: float, sab: float, raa: float, rbb: float) -> float:
-    """Pearson's r from centred sums ``saa, sbb, sab`` and raw sums of squares ``raa, rbb``
-    (the scale the centring's round-off is relative to); nan when either side is constant
-    to within ``_CONSTANT``."""
-    if saa <= (_CONSTANT**2) * raa or sbb <= (_CONSTANT**2) * rbb or not saa * sbb > 0:
+def _correlation(saa: float, sbb: float, sab: float, constant: bool) -> float:
+    """Pearson's r from the centred sums ``saa, sbb, sab``; nan where a side is
+    ``constant`` (all its values equal: centring ``[0.1] * 7`` leaves deviations of 1e-17,
+    round-off of the mean, which no threshold on them tells from a real tiny spread)."""
+    if constant or not saa * sbb > 0:
         return float("nan")
     return sab / float(np.sqrt(saa * sbb))
 
 
 def pearson(x: Any, y: Any) -> float:
-    """Pearson correlation of two ``[n]`` arrays (nan when either is constant, to float64
-    round-off: a relative spread under ``_CONSTANT``)."""
+    """Pearson correlation of two ``[n]`` arrays (nan when either is constant)."""
     a, b = _np(x), _np(y)
     if a.shape != b.shape:
         raise ValueError(f"pearson: shapes differ, {a.shape} vs {b.shape}")
-    raa, rbb = float((a * a).sum()), float((b * b).sum())
+    constant = a.size == 0 or a.min() == a.max() or b.min() == b.max()
     a, b = a - a.mean(), b - b.mean()
-    return _correlation(float((a * a).sum()), float((b * b).sum()), float((a * b).sum()), raa, rbb)
+    return _correlation(float((a * a).sum()), float((b * b).sum()), float((a * b).sum()), constant)
 
 
 def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
@@ -84,12 +79,15 @@ def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
     n, sa, sb = all_reduce_sum([a.numel(), float(a.sum()), float(b.sum())], a.device)
     if n == 0:
         return float("nan")
-    raw = [float(a.square().sum()), float(b.square().sum())]
+    # Every rank's extremes (an empty shard has none): constant where max == min overall.
+    ends = [float(t.max()) if t.numel() else -math.inf for t in (a, -a, b, -b)]
+    a_max, a_neg_min, b_max, b_neg_min = all_reduce_max(ends, a.device)
+    constant = a_max == -a_neg_min or b_max == -b_neg_min
     a, b = a - sa / n, b - sb / n
-    saa, sbb, sab, raa, rbb = all_reduce_sum(
-        [float(a.square().sum()), float(b.square().sum()), float((a * b).sum()), *raw], a.device
+    saa, sbb, sab = all_reduce_sum(
+        [float(a.square().sum()), float(b.square().sum()), float((a * b).sum())], a.device
     )
-    return _correlation(saa, sbb, sab, raa, rbb)
+    return _correlation(saa, sbb, sab, constant)
 
 
 def spearman(x: Any, y: Any) -> float:
@@ -221,6 +219,8 @@ def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
 
 
 # ----------------------------------------------------------------------------------- EPIC
+# Relative spread under which a canonical reward counts as constant (float64 round-off).
+_CONSTANT = 1e-12
 
 
 @dataclass(frozen=True)
@@ -285,9 +285,9 @@ def shaped(
                 f"got shape {tuple(r.shape)}"
             )
     for part in (base.departure, base.action, base.arrival):
-        if part is not None:
-            n = part.shape[0] if hasattr(part, "shape") else len(part)
-            _same_states(n, phi, "reward")
+        t = None if part is None else as_tensor(part, torch.float64, "reward")
+        if t is not None and t.ndim > 0:  # a scalar part broadcasts over any S
+            _same_states(t.shape[0], phi, "reward")
 
     def plus(part: Any, extra: torch.Tensor) -> torch.Tensor:
         if part is None:

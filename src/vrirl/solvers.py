@@ -58,7 +58,8 @@ def _converged(delta: float, v_max: float, tol: float) -> bool:
     """The sweeps' stopping rule: the sup-norm change ``delta`` is under ``tol``, or under
     float64's resolution of V, ``4 eps max |V|`` (near gamma = 1, ``|V| ~ |r| / (1 - gamma)``
     is large enough that round-off alone moves it by more than ``tol``)."""
-    return delta < max(tol, 4.0 * _EPS * v_max)
+    # A sweep that changed nothing has converged, at tol 0 and V = 0 too.
+    return delta == 0.0 or delta < max(tol, 4.0 * _EPS * v_max)
 
 
 SWEEP_LIMIT = 1_000_000
@@ -79,7 +80,8 @@ def max_sweeps(
         return 100_000
     scale = r_max + math.log(max(n_actions, 1)) + 1.0
     # tol 0 converges at round-off (_converged): count the sweeps to float64's resolution.
-    needed = math.ceil(math.log(max(tol, _EPS) / scale) / math.log(gamma))
+    tol = max(tol, _EPS)
+    needed = math.ceil(math.log(tol / scale) / math.log(gamma))
     if needed > SWEEP_LIMIT:
         most = math.exp(math.log(tol / scale) / SWEEP_LIMIT)
         raise ValueError(

@@ -24,7 +24,7 @@ from torch import nn
 from vrirl.activations import Tanh
 from vrirl.backups import Backup, GeneralizedSoftmax, LogSumExp, Max, get_backup
 from vrirl.checkpoint import content_digest, digest_intact, load_plain
-from vrirl.checks import as_integer, nonnegative_float, nonnegative_int
+from vrirl.checks import as_integer, nonnegative_float, seed_number
 from vrirl.device import resolve_device
 from vrirl.equations import boltzmann_log_prob, continuation, reward_from_f
 from vrirl.mdp import ContinuousModel, TabularMDP
@@ -124,7 +124,7 @@ class VRModel(nn.Module):
         super().__init__()
         dev = resolve_device(device)
         self.backup = get_backup(backup)
-        self.seed = nonnegative_int(seed, "seed")
+        self.seed = seed_number(seed, negative=True)  # torch's generator takes any
         self.out_scale = float(out_scale)
         if not (math.isfinite(self.out_scale) and self.out_scale >= 0):
             raise ValueError(f"out_scale: expected a finite number >= 0, got {out_scale!r}")

@@ -64,7 +64,7 @@ from torch import nn
 
 from vrirl.activations import Tanh
 from vrirl.backups import LogSumExp
-from vrirl.checks import nonnegative_int
+from vrirl.checks import seed_number
 from vrirl.equations import continuation, expect
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
@@ -238,14 +238,17 @@ def soft_backward_pass(
     return _Tables(mdp).backward(r, _weights(mdp.gamma, horizon, discount))
 
 
-def _log_policy(mdp: TabularMDP, log_policy: Any) -> torch.Tensor:
-    # A numpy array keeps its float precision (float64 in, float64 out), as a tensor does.
+def _as_log_policy(log_policy: Any) -> torch.Tensor:
+    """``log_policy`` as a tensor: a tensor as it is (autograd kept), an array in its own
+    float precision (float64 in, float64 out; float32 for anything else)."""
+    if isinstance(log_policy, torch.Tensor):
+        return log_policy
     floating = getattr(getattr(log_policy, "dtype", None), "kind", "") == "f"
-    lp = (
-        log_policy
-        if isinstance(log_policy, torch.Tensor)
-        else as_tensor(log_policy, torch.float64 if floating else torch.float32, "log_policy")
-    )
+    return as_tensor(log_policy, torch.float64 if floating else torch.float32, "log_policy")
+
+
+def _log_policy(mdp: TabularMDP, log_policy: Any) -> torch.Tensor:
+    lp = _as_log_policy(log_policy)
     if lp.ndim != 3 or tuple(lp.shape[1:]) != (mdp.n_states, mdp.n_actions) or lp.shape[0] < 1:
         raise ValueError(
             f"log_policy: expected shape [L, S={mdp.n_states}, A={mdp.n_actions}], "
@@ -362,13 +365,7 @@ def trajectory_log_likelihood(
     Returns:
         ``[n]`` in ``log_policy``'s dtype, differentiable through it.
     """
-    # A numpy array keeps its float precision (float64 in, float64 out), as a tensor does.
-    floating = getattr(getattr(log_policy, "dtype", None), "kind", "") == "f"
-    lp = (
-        log_policy
-        if isinstance(log_policy, torch.Tensor)
-        else as_tensor(log_policy, torch.float64 if floating else torch.float32, "log_policy")
-    )
+    lp = _as_log_policy(log_policy)
     if lp.ndim != 3:
         raise ValueError(f"log_policy: expected shape [L, S, A], got {tuple(lp.shape)}")
     s, a = _trajectories(states, actions, lp.shape[1], lp.shape[2], lp.device)
@@ -418,7 +415,7 @@ class MaxEntIRL(nn.Module):
         self.register_buffer("phi", standardised_features(self.mdp).float())
         self._tables = _Tables(self.mdp)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(nonnegative_int(seed, "seed"))
+            torch.manual_seed(seed_number(seed))
             self.net = self._build(self.mdp.n_features).to(dev)
 
     def _build(self, n_features: int) -> nn.Module:
@@ -583,7 +580,7 @@ def fit_maxent(
     )
     objective = _MaxEntObjective(model, s, a, discount)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(nonnegative_int(seed, "seed"))
+        torch.manual_seed(seed_number(seed))
         return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)
 
 

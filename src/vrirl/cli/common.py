@@ -708,10 +708,13 @@ def check_writable(path: Path) -> None:
     written, or another run is writing to it; then claim it (``claim_out``). The
     directories it creates are removed again by ``release_out`` where the run left them
     empty (refused before it wrote anything)."""
-    missing = [p for p in (path, *path.parents) if not p.exists()]
+    # The directories as they are on disk (".." and links resolved, as mkdir walks them):
+    # "x/../mine" names the user's "mine", which exists, whether or not "x" does.
+    missing = {Path(os.path.realpath(p)) for p in (path, *path.parents)}
+    missing = {p for p in missing if not os.path.lexists(p)}
     try:
         path.mkdir(parents=True, exist_ok=True)
-        _CREATED.extend(missing)  # deepest first
+        _CREATED.extend(sorted(missing, key=lambda p: len(p.parts), reverse=True))
     except OSError as exc:
         raise CliError(f"--out {path}: cannot create directory ({exc.strerror})") from None
     if not os.access(path, os.W_OK):

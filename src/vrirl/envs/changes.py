@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from vrirl.checks import as_integer, nonnegative_int
+from vrirl.checks import as_integer, seed_number
 from vrirl.mdp import TabularMDP
 
 __all__ = ["added_slip", "blocked_moves", "random_actions", "without_actions"]
@@ -61,7 +61,7 @@ def blocked_moves(
     own = torch.arange(n_states)[:, None, None]
     stays = (probs * (succ == own)).sum(-1)  # P(s | s, a), [S, A]
     moves = torch.nonzero(stays < 1.0 - 1e-6)
-    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
+    rng = np.random.default_rng(seed_number(seed))
     n_blocked = round(fraction * len(moves))
     pick = moves[torch.from_numpy(rng.choice(len(moves), size=n_blocked, replace=False))]
     blocked = torch.zeros(n_states, mdp.n_actions, dtype=torch.bool)
@@ -81,7 +81,7 @@ def random_actions(n_actions: int, fraction: float, seed: int = 0) -> list[int]:
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction: expected a fraction in [0, 1], got {fraction!r}")
     n = min(round(fraction * n_actions), n_actions - 1)
-    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
+    rng = np.random.default_rng(seed_number(seed))
     return sorted(int(a) for a in rng.choice(n_actions, size=n, replace=False))
 
 

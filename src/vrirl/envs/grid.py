@@ -15,7 +15,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from vrirl.checks import as_integer, nonnegative_int, positive_int
+from vrirl.checks import as_integer, positive_int, seed_number
 from vrirl.mdp import TabularMDP
 from vrirl.solvers import value_iteration
 
@@ -47,7 +47,7 @@ def draw_objects(seed: int, n_states: int, n_objects: int) -> tuple[np.ndarray, 
 
     One place for the draws, so every builder of the same grid places the same objects.
     """
-    rng = np.random.default_rng(nonnegative_int(seed, "seed"))
+    rng = np.random.default_rng(seed_number(seed))
     cells = rng.choice(n_states, size=n_objects, replace=n_objects > n_states)
     return cells, rng.uniform(-1.0, 1.0, size=n_objects)
 
@@ -211,7 +211,7 @@ def boltzmann_demos(
     length = positive_int(length, "length")
     if not (math.isfinite(beta) and beta >= 0):
         raise ValueError(f"beta: expected a finite non-negative number, got {beta!r}")
-    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
+    gen = torch.Generator().manual_seed(seed_number(seed))
     # Inverse-CDF sampling on the cumulative policy: one searchsorted per step is far
     # cheaper than torch.multinomial over [n, A] rows.
     cdf = torch.softmax(beta * q, dim=-1).cumsum(-1)  # float64 [S, A]

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vrirl.checks import nonnegative_int, positive_int
+from vrirl.checks import positive_int, seed_number
 from vrirl.envs.grid import (
     cell_coords,
     draw_objects,
@@ -143,7 +143,7 @@ def object_grid_demos(
         raise ValueError(f"f_star: expected shape [S={n_states}], got {tuple(f_star.shape)}")
     moves = grid_moves(dims)
     n_act, n_slots = moves.shape[0], 2 if slip > 0 else 1  # with_slip's K
-    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
+    gen = torch.Generator().manual_seed(seed_number(seed))
     n = n_trajectories
     states = torch.empty(n, length + 1, dtype=torch.int64)
     actions = torch.empty(n, length, dtype=torch.int64)

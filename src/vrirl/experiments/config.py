@@ -28,7 +28,7 @@ from vrirl.config import (
     seed_int,
     softmax_level,
 )
-from vrirl.fit.irl import IRL_LR, IRL_STEPS
+from vrirl.fit.irl import IRL_LR, IRL_STEPS, IRL_WARMUP
 from vrirl.fit.loop import OPTIMIZERS
 from vrirl.vr import ACTIVATIONS
 
@@ -192,8 +192,9 @@ class IRLTraining(Training):
     lr: float | None = field(
         default=None,
         metadata=option(
-            "learning rate (default: the optimizer's own; adam 0.05 after a 100-step warm-up, "
-            "sgd 0.01, lbfgs and kfac 1)",
+            "learning rate (default: the optimizer's own: "
+            + ", ".join(f"{name} {rate:g}" for name, rate in IRL_LR.items())
+            + f"; adam's after a {IRL_WARMUP['adam']}-step warm-up)",
             parse=positive_float,
         ),
     )

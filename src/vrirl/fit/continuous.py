@@ -14,7 +14,12 @@ from typing import Any
 
 import torch
 
-from vrirl.checks import nonnegative_float, nonnegative_int, positive_float, positive_int
+from vrirl.checks import (
+    nonnegative_float,
+    positive_float,
+    positive_int,
+    seed_number,
+)
 from vrirl.demos import holdout_mask
 from vrirl.dynamics import (
     ChunkPlan,
@@ -177,7 +182,7 @@ class ContinuousNLL:
             self.params += list(motion.parameters())
         self.n_train = int(train.numel())
         self.batch = self.n_train if batch_size is None else min(int(batch_size), self.n_train)
-        self.gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
+        self.gen = torch.Generator().manual_seed(seed_number(seed))
         self.info = current()
         if self.info.world_size > 1:
             broadcast_module(model)  # every rank starts from rank 0's parameters

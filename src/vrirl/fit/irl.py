@@ -14,7 +14,14 @@ from typing import Any
 import torch
 
 from vrirl.checkpoint import mdp_fingerprint, pairs_fingerprint, vector_fingerprint
-from vrirl.checks import choice, nonnegative_float, nonnegative_int, positive_float, positive_int
+from vrirl.checks import (
+    choice,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    seed_number,
+)
 from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
 from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, train
@@ -424,7 +431,7 @@ def fit_irl(
             raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
     with motion_backup(model, mot):
-        gen = torch.Generator(device="cpu").manual_seed(nonnegative_int(seed, "seed"))
+        gen = torch.Generator(device="cpu").manual_seed(seed_number(seed))
         objective, mot = _tabular_objective(
             model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
         )

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checks import nonnegative_float, nonnegative_int, positive_int
+from vrirl.checks import nonnegative_float, positive_int, seed_number
 from vrirl.demos import DemoPairs, as_pairs, holdout_mask
 from vrirl.equations import taken_log_prob
 from vrirl.fit.irl import fit_irl
@@ -218,7 +218,7 @@ def kmeans(
     (lowest within-cluster sum of squares). Written on torch, so that importing the
     library loads no learning toolkit.
     """
-    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
+    gen = torch.Generator().manual_seed(seed_number(seed))
     n = x.shape[0]
     best, best_inertia = torch.zeros(n, dtype=torch.int64), math.inf
     for _ in range(n_init):
@@ -377,7 +377,7 @@ def linear_start(
     cell = inv * n_actions + pairs.actions.cpu()  # each pair's (visited state, action)
     group = pairs.group.cpu()
     n_cells = x.shape[0] * n_actions
-    gen = torch.Generator().manual_seed(nonnegative_int(seed, "seed"))
+    gen = torch.Generator().manual_seed(seed_number(seed))
     found: list[tuple[float, int, torch.Tensor]] = []
     for run in range(restarts):
         if run == 0:

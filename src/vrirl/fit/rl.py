@@ -18,7 +18,7 @@ import torch
 
 from vrirl.backups import at_level
 from vrirl.checkpoint import mdp_fingerprint, vector_fingerprint
-from vrirl.checks import choice, nonnegative_int, positive_float, positive_int
+from vrirl.checks import choice, nonnegative_int, positive_float, positive_int, seed_number
 from vrirl.equations import continuation, expect, neumann_series, neumann_terms, reward_from_f
 from vrirl.fit.gauss_newton import LeastSquares, module_outputs
 from vrirl.fit.irl import resolve_shard
@@ -412,7 +412,7 @@ def fit_rl(
     r_obs = _observed_rewards(model, rewards, shard)
     # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
     # global RNG is left alone (it was reseeded here, though nothing drew from it).
-    seed = nonnegative_int(seed, "seed")
+    seed = seed_number(seed)
     objective = RLObjective(
         model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
         gauss_newton=gauss_newton, tol=tol,
