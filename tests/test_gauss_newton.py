@@ -111,3 +111,28 @@ def test_gauss_newton_refuses_what_it_cannot_fit(grid):
     s, a = grid.sample_demos(50, 3, beta=3.0, seed=0)
     with pytest.raises(ValueError, match="optimizer"):
         fit_irl(model, s, a, optimizer="gn", steps=2)
+
+
+def test_gauss_newton_near_gamma_1_takes_the_whole_series_and_is_not_the_default():
+    # At gamma 0.999 the Newton step needs 4 603 Neumann terms; capped at 1 000 (the
+    # gradient fits' cap) the step was too small, the test passed after 3 steps, Q 219% off.
+    import numpy as np
+
+    from vrirl import TabularMDP, value_iteration
+
+    rng = np.random.default_rng(0)
+    p = rng.random((6, 3, 3))
+    p /= p.sum(-1, keepdims=True)
+    mdp = TabularMDP(successors=rng.integers(0, 6, (6, 3, 3)), probs=p, features=np.eye(6),
+                     gamma=0.999)  # fmt: skip
+    rewards = rng.normal(size=6)
+    _, q_ref = value_iteration(mdp, rewards)
+    model = VRModel(mdp, hidden=(), device="cpu")
+    result = fit_rl(model, rewards, optimizer="gn")
+    assert result.optimizer == "gn" and q_error(model.q().detach(), q_ref) < 0.02
+    # Above RL_GN_GAMMA its steps can cycle on a network f (58% Q error on a 20^2 grid at
+    # gamma 0.97): fit_rl chooses Adam there by itself.
+    assert fit_rl(VRModel(mdp, hidden=(), device="cpu"), rewards, steps=3).optimizer == "adam"
+    near = TabularMDP(successors=mdp.successors, probs=mdp.probs, features=mdp.features,
+                      gamma=0.95)  # fmt: skip
+    assert fit_rl(VRModel(near, hidden=(), device="cpu"), rewards, steps=3).optimizer == "gn"

@@ -398,17 +398,23 @@ def neumann_series(
     return delta
 
 
-def neumann_terms(gamma: float, precondition: int | str = "auto", tail: float = 0.01) -> int:
+def neumann_terms(
+    gamma: float, precondition: int | str = "auto", tail: float = 0.01, most: int | None = 1000
+) -> int:
     """The Neumann terms ``fit_rl`` uses: ``precondition`` itself when it is a count, else
-    (``"auto"``) the fewest with ``gamma^terms <= tail``, capped at 1000.
+    (``"auto"``) the fewest with ``gamma^terms <= tail``, capped at ``most`` (None: no cap).
 
     Ten terms were the old fixed default: at gamma 0.95 they cover only 40% of
-    ``(I - gamma P)^-1`` (0.95^10 = 0.6), and smooth errors in f then survive the fit.
+    ``(I - gamma P)^-1`` (0.95^10 = 0.6), and smooth errors in f then survive the fit. The
+    cap of 1000 binds above gamma 0.9954: a gradient fit's direction is then a cheaper
+    approximation, but Gauss-Newton's step and its stopping test read the series as f's
+    error and take it whole (``most=None``: 4 603 terms at gamma 0.999).
     """
     if precondition == "auto":
         if gamma <= 0:
             return 1
-        return min(max(math.ceil(math.log(tail) / math.log(gamma)), 1), 1000)
+        terms = max(math.ceil(math.log(tail) / math.log(gamma)), 1)
+        return terms if most is None else min(terms, most)
     terms = as_integer(precondition)
     if terms is None or terms < 0:
         raise ValueError(

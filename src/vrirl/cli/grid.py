@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
 def _fit(args: argparse.Namespace, cfg: GridConfig) -> GridRun:
     # fit_rl's own choice: gn in one process, adam on a shard (--chunk-rows, torchrun).
     sharded = runs_sharded(args.chunk_rows)
-    rl_steps = RL_GN_STEPS if rl_optimizer(cfg.optimizer, sharded=sharded) == "gn" else RL_STEPS
+    chosen = rl_optimizer(cfg.optimizer, sharded=sharded, gamma=cfg.gamma)
+    rl_steps = RL_GN_STEPS if chosen == "gn" else RL_STEPS
     default_steps = IRL_STEPS if cfg.mode == "irl" else rl_steps
     metric = "pearson" if cfg.mode == "irl" else "q_error"
     bar = Progress(cfg.steps or default_steps, f"grid {cfg.mode}", quiet=args.quiet)

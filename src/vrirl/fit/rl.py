@@ -30,6 +30,7 @@ from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
 __all__ = [
+    "RL_GN_GAMMA",
     "RL_GN_STEPS",
     "RL_LR",
     "RL_LRS",
@@ -52,7 +53,13 @@ RL_GN_STEPS = 100
 RL_LR = 3e-3
 """``fit_rl``'s default initial learning rate (Adam's)."""
 RL_OPTIMIZER = "gn"
-"""``fit_rl``'s default optimiser (``vrirl.fit.loop.OPTIMIZERS``)."""
+"""``fit_rl``'s default optimiser (``vrirl.fit.loop.OPTIMIZERS``) up to ``RL_GN_GAMMA``."""
+RL_GN_GAMMA = 0.95
+"""The largest discount at which ``fit_rl`` chooses Gauss-Newton by itself: the range its
+defaults were measured on (13 object grids, gamma 0.8-0.95, ``benchmarks/rl_defaults.py``).
+Above it Gauss-Newton's policy-iteration steps can cycle: on a 2-D grid of 20^2 it stayed at
+58% Q error for 100 steps at gamma 0.97 and 79% at 0.99, where Adam reached 0.09%; so the
+default there is Adam (``optimizer="gn"`` still runs it)."""
 RL_LRS: dict[str, float] = {"adam": RL_LR, "sgd": RL_LR, "lbfgs": 1.0, "gn": 0.5}
 """``fit_rl``'s default initial learning rate per optimiser (for ``gn``, the fraction of
 the f-space Newton step its rows are asked to take)."""
@@ -61,14 +68,18 @@ RL_TOL = 1e-2
 f-space Newton step's root mean square is under this fraction of ``mean |f|``."""
 
 
-def rl_optimizer(optimizer: str | None, *, sharded: bool, residual: float = 0.0) -> str:
+def rl_optimizer(
+    optimizer: str | None, *, sharded: bool, gamma: float, residual: float = 0.0
+) -> str:
     """The optimiser ``fit_rl`` runs: ``optimizer`` where given, else ``RL_OPTIMIZER``
-    (``"gn"``) where gn runs (one process, no ``chunk_rows``, ``residual=0``), else
-    ``"adam"``. ``sharded``: the fit runs on a shard (several ranks or ``chunk_rows``).
-    The CLI asks this too, so its progress bar and report name the optimiser that ran."""
+    (``"gn"``) where gn runs (one process, no ``chunk_rows``, ``residual=0``) and was
+    measured (``gamma <= RL_GN_GAMMA``), else ``"adam"``. ``sharded``: the fit runs on a
+    shard (several ranks or ``chunk_rows``). The CLI asks this too, so its progress bar
+    and report name the optimiser that ran."""
     if optimizer is not None:
         return optimizer
-    return RL_OPTIMIZER if not sharded and residual == 0.0 else "adam"
+    gn_runs = not sharded and residual == 0.0 and gamma <= RL_GN_GAMMA
+    return RL_OPTIMIZER if gn_runs else "adam"
 
 
 Schedule = Callable[[float], "float | None"]
@@ -345,7 +356,8 @@ def fit_rl(
                Newton-like direction overshoots on some (Q error up to 20%), and fewer
                steps leave the hard-max phase unconverged.
            optimizer: None (default): ``"gn"`` where it runs (one process, no
-               ``chunk_rows``, ``residual=0``), else ``"adam"``; ``"sgd"``; ``"lbfgs"`` only
+               ``chunk_rows``, ``residual=0``) and the discount is at most
+               ``RL_GN_GAMMA`` = 0.95, else ``"adam"``; ``"sgd"``; ``"lbfgs"`` only
                with ``residual=1, precondition=0``, the one setting whose direction is a
                loss's gradient. ``"kfac"`` is refused: preconditioning the f-space direction
                by its Kronecker-factored Gauss-Newton matrix ``J_f^T J_f`` (with the exact
@@ -376,7 +388,9 @@ def fit_rl(
         )
     chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
     shard = resolve_shard(model, shard, chunk_rows)
-    optimizer = rl_optimizer(optimizer, sharded=shard is not None, residual=residual)
+    optimizer = rl_optimizer(
+        optimizer, sharded=shard is not None, gamma=model.gamma, residual=residual
+    )
     optimizer = choice(optimizer, "optimizer", tuple(RL_LRS))
     gauss_newton = optimizer == "gn"
     if steps is None:
@@ -396,7 +410,9 @@ def fit_rl(
     warmup = nonnegative_int(warmup, "warmup")
     if not (0.0 <= residual <= 1.0):
         raise ValueError(f"residual: expected a weight in [0, 1], got {residual!r}")
-    precondition = neumann_terms(model.gamma, precondition)
+    # Gauss-Newton's step and its convergence test are the series itself: it takes the
+    # series whole, where a gradient fit's direction keeps neumann_terms' cap.
+    precondition = neumann_terms(model.gamma, precondition, most=None if gauss_newton else 1000)
     if optimizer == "lbfgs" and (residual != 1.0 or precondition > 1):
         raise ValueError(
             "optimizer: lbfgs needs the least-squares gradient (residual=1, precondition=0); "
