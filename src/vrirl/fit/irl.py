@@ -345,7 +345,11 @@ def fit_irl(
             count (default 1e-4).
         patience: evaluations without improvement before stopping (default 10).
         center: weight of ``(mean Q)^2`` in the loss (default 1). The likelihood cannot
-            see a constant added to f, and without this Adam lets f drift.
+            see a constant added to f, and without this Adam lets f drift. The mean is
+            over the rows the likelihood reads: the demonstrated states, or every state
+            once more than half are demonstrated (one full pass is then cheaper than an
+            indexed one; a minibatch: its own states). The set only moves the constant
+            it pins: r changes by a constant, the likelihood and Pearson not at all.
         weight_decay: Adam's (L2) weight decay (default 0).
         eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
         eval_every: steps between history rows (default 50).
