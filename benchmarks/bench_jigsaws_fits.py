@@ -80,7 +80,11 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
                 evals.setdefault(spec, []).extend(f.test)
     need = scored_by(plans)
     spec = specs[index]
-    jig._start_worker(trials, cfg, evals)
+    if hasattr(jig, "_worker_inputs"):  # the worker now starts from a file of its inputs
+        with jig._worker_inputs(trials, cfg, evals) as inputs:
+            jig._start_worker(inputs)
+    else:  # trees before it passed the inputs themselves (--against)
+        jig._start_worker(trials, cfg, evals)
     by_name = {t.name: t for t in trials}
 
     def frames(names: Any) -> int:
