@@ -19,11 +19,17 @@ __all__ = [
 ]
 
 
+def _is_bool(value: Any) -> bool:
+    """A Python, numpy or torch bool: no count, rate or temperature, though int() and
+    float() take it."""
+    return isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool")
+
+
 def as_integer(value: Any) -> int | None:
     """``value`` as a Python ``int`` when it is an integer of any kind (``int``, a numpy
     integer such as gymnasium's ``Discrete.n``, a one-element integer tensor), else None;
     a bool is not a count."""
-    if isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool"):
+    if _is_bool(value):
         return None
     try:
         return operator.index(value)
@@ -43,8 +49,8 @@ def positive_int(value: Any, name: str, allow_none: bool = False) -> int | None:
 
 
 def _real(value: Any) -> float:
-    """``float(value)``; ``TypeError`` for a bool (True is not a rate or a temperature)."""
-    if isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool"):
+    """``float(value)``; ``TypeError`` for a bool (``_is_bool``)."""
+    if _is_bool(value):
         raise TypeError("a bool")
     return float(value)
 
