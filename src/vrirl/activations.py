@@ -1,8 +1,9 @@
 """tanh for the networks' hidden layers, computed as ``2 sigmoid(2 x) - 1``.
 
 The identity ``tanh(x) = 2 sigmoid(2 x) - 1`` is exact; the point is speed. PyTorch's CPU
-tanh kernel costs about twice its sigmoid kernel on AVX2 machines (one core, ``[10^4, 64]``
-float32: 2.3 ms against 1.1 ms for the whole expression here, ``benchmarks/tanh.py``), and
+tanh kernel costs about three times its sigmoid kernel on AVX2 machines (one core,
+``[10^4, 64]`` float32: 2.1 ms against 0.63 ms), twice this whole expression (1.1 ms,
+``benchmarks/tanh.py``), and
 tanh is a fifth of an IRL step on the paper's grid and most of the elementwise work of the
 factored continuous path. In float32 the result is within 1.8e-7 of ``torch.tanh``
 (absolute; in float64 within 4e-16), the same size as the round-off of the product that
