@@ -98,6 +98,30 @@ def test_ratio_and_dominance_read_off_the_traces():
     assert peer_ratio(vr2, peer2)["ratio_to_best"] is None  # VR never reaches 0.85
 
 
+def test_deep_maxents_time_to_99_percent_is_its_fastest_configurations():
+    from vrirl.experiments.bench.time_to_accuracy import _speedup
+
+    vr = _trace([0.0, 0.1, 0.2, 0.3], [0.1, 0.5, 0.89, 0.95])
+    # The configuration that peaks highest (0.9 at 30 s) passes 0.891 only at 30 s; a
+    # faster rate that peaks at 0.895 passes it at 2 s.
+    peak = ({"config": {"lr": 0.01}}, None, _trace([0.0, 10.0, 30.0], [0.2, 0.8, 0.9]))
+    fast = ({"config": {"lr": 0.1}}, None, _trace([0.0, 1.0, 2.0], [0.2, 0.7, 0.895]))
+    slow = ({"config": {"lr": 1e-3}}, None, _trace([0.0, 50.0], [0.2, 0.3]))
+    fit_vr = ({"config": {}}, None, vr)
+    cost = {"vr": 1.0, "deep_maxent": 2.0}
+    sp = _speedup(fit_vr, peak, cost, [slow, peak, fast])
+    assert sp["deep_best_pearson"] == 0.9 and sp["deep_seconds_to_best"] == 30.0
+    assert sp["deep_config_to_best"] == {"lr": 0.01}
+    assert sp["ratio_to_best"] == pytest.approx(30.0 / 0.3)
+    assert sp["level_99"] == pytest.approx(0.891)
+    assert sp["deep_config_to_99"] == {"lr": 0.1}
+    assert (sp["deep_seconds_to_99"], sp["deep_steps_to_99"]) == (2.0, 2)
+    assert sp["ratio_to_99"] == pytest.approx(2.0 / 0.3)
+    assert sp["modelled_ratio_to_99"] == pytest.approx(2 * 2.0 / (3 * 1.0))
+    # Without the other configurations, the chosen one's own reading.
+    assert _speedup(fit_vr, peak, cost)["deep_seconds_to_99"] == 30.0
+
+
 seals_envs = pytest.importorskip("seals.base_envs")
 mce_irl = pytest.importorskip("imitation.algorithms.mce_irl")
 imit_logger = pytest.importorskip("imitation.util.logger")

@@ -21,14 +21,21 @@ def _fmt(x: Any, digits: int = 3) -> str:
     return str(x)
 
 
+def _config(config: Row) -> str:
+    """A configuration as the tables write it: ``lr 0.01, scale 1, ...``."""
+    return ", ".join(f"{k} {v}" for k, v in config.items())
+
+
 def _ratio_line(sp: Row, name: str, what: str) -> str:
     if sp.get(f"vr_at_start_{name}"):
         return (
             f"- to {what} ({sp[f'level_{name}']:.4f}): VR-IRL is there before its first "
             "step (no ratio)"
         )
+    conf = sp.get(f"deep_config_to_{name}")
+    which = f" ({_config(conf)})" if conf else ""
     return (
-        f"- to {what} ({sp[f'level_{name}']:.4f}): Deep MaxEnt "
+        f"- to {what} ({sp[f'level_{name}']:.4f}): Deep MaxEnt{which} "
         f"{_fmt(sp[f'deep_seconds_to_{name}'])} s "
         f"(step {_fmt(sp[f'deep_steps_to_{name}'])}), VR-IRL {_fmt(sp[f'vr_seconds_to_{name}'])} s "
         f"(step {_fmt(sp[f'vr_steps_to_{name}'])}): **{_fmt(sp[f'ratio_to_{name}'])}x** measured, "
@@ -89,7 +96,7 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for row in cmp_["methods"].values():
-        conf = ", ".join(f"{k} {v}" for k, v in row["config"].items())
+        conf = _config(row["config"])
         lines.append(
             f"| {row['method']} | {conf} | {_fmt(row['seconds_per_step'])} "
             f"| {_fmt(row['seconds_to_target'])} ({_fmt(row['steps_to_target'])}) "

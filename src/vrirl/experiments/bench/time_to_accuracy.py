@@ -314,20 +314,37 @@ def _probe_costs(
     return {k: float(np.median(v)) for k, v in samples.items()}
 
 
-def _speedup(vr: Fit, deep: Fit, cost: dict[str, float]) -> Row:
+def _first_to(fits: Sequence[Fit], level: float) -> Fit | None:
+    """The fit among ``fits`` whose trace first reaches ``level`` in wall seconds (None
+    when none does): a method's time to a level is its fastest configuration's."""
+    timed = [(f[2].first_time(level), i) for i, f in enumerate(fits)]
+    reached = [(t, i) for t, i in timed if t is not None]
+    return fits[min(reached)[1]] if reached else None
+
+
+def _speedup(vr: Fit, deep: Fit, cost: dict[str, float], deep_fits: Sequence[Fit] = ()) -> Row:
     """VR's time to Deep MaxEnt's best Pearson against Deep MaxEnt's own, measured on the
-    traces and modelled as steps x (probed seconds per step)."""
-    vr_tr, deep_tr = vr[2], deep[2]
-    deep_best, _, deep_s = deep_tr.best()
+    traces and modelled as steps x (probed seconds per step).
+
+    Deep MaxEnt's time to 99% of its best is that of whichever of ``deep_fits`` (every
+    configuration tried; ``deep`` alone when empty) gets there first, not the one that
+    peaks highest: another rate may pass that level sooner, and the baseline gets the
+    faster reading. Its steps are that configuration's, at the chosen one's probed cost.
+    """
+    vr_tr = vr[2]
+    deep_best, _, deep_s = deep[2].best()
     out: Row = {
         "deep_best_pearson": deep_best,
         "deep_step_of_best": deep_s,
         "step_cost_ratio": cost["deep_maxent"] / cost["vr"],
     }
     for name, level in (("best", deep_best), ("99", 0.99 * deep_best)):
+        first = deep if name == "best" else _first_to(list(deep_fits) or [deep], level)
+        deep_tr = (first or deep)[2]
         d_t, v_t = deep_tr.first_time(level), vr_tr.first_time(level)
         d_s, v_s = deep_tr.first_step(level), vr_tr.first_step(level)
         out[f"level_{name}"] = level
+        out[f"deep_config_to_{name}"] = (first or deep)[0]["config"]
         out[f"deep_seconds_to_{name}"] = d_t
         out[f"vr_seconds_to_{name}"] = v_t
         out[f"deep_steps_to_{name}"] = d_s
@@ -500,7 +517,7 @@ def compare(
     vr_default = (
         vr_fits[vr_grid.index(default)] if default in vr_grid and len(vr_grid) > 1 else None
     )
-    fits["deep_maxent"], tuning["deep_maxent"], _ = tune(
+    fits["deep_maxent"], tuning["deep_maxent"], deep_fits = tune(
         [me_run(True, lr, sc, act) for lr, sc, act in deep_grid],
         cfg.target,
         stage,
@@ -527,9 +544,9 @@ def compare(
             stage(f"compare: expected value difference ({row['method']})")
             row["evd"] = _evd(grid, r)
         methods[key] = row
-    speedup = _speedup(fits["vr"], fits["deep_maxent"], cost)
+    speedup = _speedup(fits["vr"], fits["deep_maxent"], cost, deep_fits)
     if vr_default is not None:
-        default = _speedup(vr_default, fits["deep_maxent"], cost)
+        default = _speedup(vr_default, fits["deep_maxent"], cost, deep_fits)
         speedup["vr_default_lr"] = {
             k: default[k]
             for k in (
