@@ -283,3 +283,15 @@ def test_every_half_open_fraction_goes_through_one_check(grid, bad):
     assert added_slip(grid.mdp, torch.tensor(0.25)).probs[..., -1].max() == 0.25
     cfg = SurgicalConfig(gesture_holdout=np.float64(0.5), n_actions=np.int64(8))
     assert (cfg.gesture_holdout, cfg.n_actions) == (0.5, 8) and type(cfg.n_actions) is int
+
+
+def test_a_one_element_array_is_a_number_as_a_one_element_tensor_is():
+    from vrirl import checks
+
+    for one in (np.array([0.25]), torch.tensor([0.25]), np.array([[0.25]]), np.float32(0.25)):
+        assert checks.fraction(one, "slip") == 0.25
+        assert checks.positive_float(one, "lr") == 0.25
+    # Several numbers, or a bool array, are still no number.
+    for bad in (np.array([0.1, 0.2]), torch.tensor([0.1, 0.2]), np.array([True]), [0.25]):
+        with pytest.raises(ValueError, match="slip: expected a fraction"):
+            checks.fraction(bad, "slip")

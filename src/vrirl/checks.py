@@ -54,6 +54,12 @@ def _real(value: Any) -> float:
     takes both, but ``lr="0.1"`` is a caller's mistake (the CLI parses its words itself)."""
     if _is_bool(value) or isinstance(value, str | bytes):
         raise TypeError("not a number")
+    if getattr(value, "shape", ()) != () and getattr(value, "size", None) is not None:
+        # A one-element array as a one-element tensor: ``float()`` takes the tensor but
+        # numpy 2 refuses the array, and ``as_integer`` takes both kinds alike.
+        size = value.numel() if callable(value.size) else value.size
+        if size == 1:
+            return float(value.reshape(()).item())
     return float(value)
 
 
