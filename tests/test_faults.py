@@ -25,7 +25,7 @@ import torch
 
 from vrirl.checkpoint import FORMAT, load_checkpoint
 from vrirl.cli import main
-from vrirl.cli.common import LOCK_NAME
+from vrirl.cli.report_dir import LOCK_NAME
 from vrirl.datasets.synthetic import write_synthetic_jigsaws
 from vrirl.report import _TMP_NAME
 

@@ -15,7 +15,12 @@ import pytest
 import torch
 
 from vrirl.cli import main
-from vrirl.cli.common import LOCK_NAME, CliError, claim_out, release_out
+from vrirl.cli.errors import CliError
+from vrirl.cli.report_dir import (
+    LOCK_NAME,
+    claim_out,
+    release_out,
+)
 from vrirl.report import WriteError, atomic_group, atomic_remove, atomic_write_text
 
 GRID = [

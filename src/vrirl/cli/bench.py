@@ -9,16 +9,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from vrirl.cli.common import (
-    CliError,
     Progress,
     add_common,
-    check_writable,
     default_out,
     print_table,
     set_threads,
+)
+from vrirl.cli.errors import CliError
+from vrirl.cli.options import add_options, option_values, spelled
+from vrirl.cli.report_dir import (
+    check_writable,
     write_report,
 )
-from vrirl.cli.options import add_options, option_values, spelled
 from vrirl.experiments.bench import BenchConfig, quick_config, tiny_config
 from vrirl.experiments.config import option
 

@@ -1,27 +1,25 @@
-"""Shared pieces of the ``vrirl`` subcommands: argument types, the run and output flags,
-errors, progress, output."""
+"""Shared pieces of the ``vrirl`` subcommands: argument types, the run, output and scale
+flags, the process-group session, progress bars and tables, and ``run_command``, the one
+error handler. The report folder is ``vrirl.cli.report_dir``'s; a run's saved options and
+``--resume`` are ``vrirl.cli.resume``'s."""
 
 from __future__ import annotations
 
 import argparse
-import atexit
-import contextlib
-import contextvars
-import errno
-import fcntl
 import json
 import math
-import os
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field, fields
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, argument_type
 from vrirl.cli.options import dest as option_dest
 from vrirl.cli.options import flag as option_flag
+from vrirl.cli.report_dir import COMMAND, check_writable, release_out
 from vrirl.config import path as path_arg
 from vrirl.config import thread_count
 from vrirl.experiments import config
@@ -29,9 +27,6 @@ from vrirl.experiments.config import option
 from vrirl.memory import GIB
 
 __all__ = [
-    "BOOKKEEPING",
-    "LOCK_NAME",
-    "CliError",
     "Logging",
     "Output",
     "Parser",
@@ -45,9 +40,8 @@ __all__ = [
     "add_scale_args",
     "check_device",
     "check_grid",
-    "check_writable",
     "checkpoint_options",
-    "claim_out",
+    "command_name",
     "default_out",
     "finite_float",
     "fraction",
@@ -61,19 +55,9 @@ __all__ = [
     "probability",
     "refuse_other_mode",
     "refuse_unused",
-    "release_out",
-    "remove_previous_report",
-    "restore_run_config",
     "run_command",
-    "run_config",
-    "save_run_config",
     "set_threads",
-    "write_report",
 ]
-
-
-class CliError(Exception):
-    """A user error: printed as one line ``vrirl <cmd>: error: <message>``, exit status 2."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -377,171 +361,6 @@ def refuse_other_mode(
             refuse_unused(args, cls, names, why)
 
 
-# Options a resumed run may change: where and how it runs (Output, Scale, --device), not
-# what it computes.
-_RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in fields(group)}
-_RESUME_FREE.add(option_dest(config.Run, "device"))
-BOOKKEEPING = frozenset({"run", "given_options", "parse_saved", "prog", "flags"})
-"""Namespace entries that are the parser's bookkeeping, not options."""
-_NOT_OPTIONS = BOOKKEEPING | {"out_name", "command"}
-
-
-def _saved_form(value: Any) -> Any:
-    if isinstance(value, Path):
-        return str(value.resolve())  # a resumed run may start from another directory
-    if isinstance(value, tuple):
-        return [_saved_form(v) for v in value]
-    return value
-
-
-def save_run_config(out: Path, args: argparse.Namespace) -> None:
-    """Write ``out/config.json``: the subcommand, its options and which are paths/tuples."""
-    from vrirl.report import atomic_write_json
-
-    items = {k: v for k, v in vars(args).items() if k not in _NOT_OPTIONS | {"resume"}}
-    atomic_write_json(
-        out / "config.json",
-        {
-            "command": args.command,
-            "options": {k: _saved_form(v) for k, v in items.items()},
-            "paths": sorted(k for k, v in items.items() if isinstance(v, Path)),
-            "tuples": sorted(k for k, v in items.items() if isinstance(v, tuple)),
-        },
-    )
-
-
-@contextlib.contextmanager
-def run_config(
-    out: Path, args: argparse.Namespace, save: bool = True, state: str = "checkpoint.pt"
-) -> Iterator[None]:
-    """``save_run_config`` for the run inside the block (``save``: False saves nothing), so
-    that a ``--resume`` finds it beside the checkpoint; but a block that fails before
-    writing ``out/<state>`` (a checkpoint file, or the folder of a JIGSAWS evaluation's
-    folds, which a fresh evaluation replaces when it stores its first; options refused, no
-    usable input, no expert to learn from) puts the folder's previous ``config.json`` back
-    (or removes the new one): the earlier run's report stays whole and resumable."""
-    if not save:
-        yield
-        return
-    path, checkpoint = out / "config.json", out / state
-    previous = path.read_bytes() if path.is_file() else None
-    stamp = _mtime(checkpoint)
-    save_run_config(out, args)
-    try:
-        yield
-    except BaseException:
-        if _mtime(checkpoint) == stamp:  # this run wrote no checkpoint to resume from
-            from vrirl.report import atomic_write
-
-            if previous is None:
-                path.unlink(missing_ok=True)
-            else:
-                atomic_write(path, lambda fh: fh.write(previous))
-        raise
-
-
-def _mtime(path: Path) -> int | None:
-    try:
-        return path.stat().st_mtime_ns
-    except OSError:
-        return None
-
-
-def restore_run_config(
-    args: argparse.Namespace, state: str = "checkpoint.pt", older: dict[str, Any] | None = None
-) -> Path:
-    """For ``--resume DIR``: take DIR's saved options; return DIR (the report directory).
-
-    ``DIR/config.json`` and ``DIR/<state>`` (what the run continues from: its checkpoint,
-    or the folder of a JIGSAWS evaluation's finished folds) must exist.
-
-    Options not spelled out on this command line take their saved values. Those spelled
-    out must equal the saved ones, except the ones that only change where and how the run
-    goes (``--device``, ``--threads``, ``--quiet``, ``--checkpoint-every``,
-    ``--chunk-rows``, ``--max-memory``). Raises ``CliError``.
-    """
-    import json
-
-    out = Path(args.resume)
-    if args.out is not None and Path(args.out).resolve() != out.resolve():
-        raise CliError(f"--resume {out}: --out {args.out} names another directory")
-    config_path, ckpt = out / "config.json", out / state
-    if not config_path.is_file() or not ckpt.exists():
-        missing = config_path if not config_path.is_file() else ckpt
-        raise CliError(f"--resume {out}: no run to continue ({missing.name} is missing)")
-    try:
-        saved = json.loads(config_path.read_text(encoding="utf-8"))
-        options = saved["options"]
-        if not isinstance(options, dict):
-            raise TypeError(f"options: expected an object, got {type(options).__name__}")
-        # Options added since the run was saved: the values it ran with.
-        options = {**(older or {}), **options}
-    except (ValueError, KeyError, TypeError) as exc:
-        raise CliError(f"--resume {out}: {config_path.name} is unreadable ({exc})") from None
-    if saved.get("command") != args.command:
-        raise CliError(
-            f"--resume {out}: the saved run is 'vrirl {saved.get('command')}', "
-            f"not 'vrirl {args.command}'"
-        )
-    report = _report_command(out / "metrics.json")
-    if report is not None and report != _prog(args) and _newer(out / "metrics.json", ckpt):
-        # Another subcommand wrote its report here after this run's last state: resuming
-        # would replace that report with this run's (one written before the run is its
-        # folder's past, which any run there replaces).
-        raise CliError(
-            f"--resume {out}: the folder's report was written by '{report}' after this "
-            "run; resume a copy of the folder made before it, or run afresh elsewhere"
-        )
-    given = getattr(args, "given_options", set())
-    for dest, value in options.items():
-        if dest in ("resume", "out") or dest in _NOT_OPTIONS or not hasattr(args, dest):
-            continue
-        current = getattr(args, dest)
-        if dest in given and (dest in _RESUME_FREE or _saved_form(current) == value):
-            continue  # an allowed change, or a repetition of the saved value
-        if dest in given:
-            flag = "--" + dest.replace("_", "-")
-            raise CliError(
-                f"--resume {out}: {flag} {_show(current)} conflicts with the saved run's "
-                f"{flag} {_show(value)}"
-            )
-        if dest in saved.get("tuples", ()) and isinstance(value, list):
-            value = tuple(value)
-        elif dest in saved.get("paths", ()) and isinstance(value, str):
-            value = Path(value)
-        flag = "--" + dest.replace("_", "-")
-        try:  # a hand-edited file: refused, not run
-            value = args.parse_saved(dest, value, current)
-        except ValueError as exc:
-            raise CliError(f"--resume {out}: {config_path.name}: {flag}: {exc}") from None
-        setattr(args, dest, value)
-    args.out = out
-    return out
-
-
-def _report_command(metrics_path: Path) -> str | None:
-    """The command that wrote the report ``metrics_path`` (``report_metrics``), or None
-    (no report, an unreadable one, or one written before reports recorded it)."""
-    command = _read_report(metrics_path).get("command")
-    return command if isinstance(command, str) else None
-
-
-def _newer(path: Path, than: Path) -> bool:
-    """Whether ``path`` was modified after ``than`` (False when either is missing)."""
-    a, b = _mtime(path), _mtime(than)
-    return a is not None and b is not None and a > b
-
-
-def _read_report(metrics_path: Path) -> dict[str, Any]:
-    """An earlier report's ``metrics.json`` as a dict; empty when it is missing, unreadable
-    or not an object (the report then claims nothing)."""
-    try:
-        report = json.loads(metrics_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return report if isinstance(report, dict) else {}
-
-
 def _same_kind(current: Any, value: Any) -> bool:
     """Whether a saved ``value`` can stand where the parser put ``current`` (None either
     side, an int for a float, or the same type)."""
@@ -552,12 +371,6 @@ def _same_kind(current: Any, value: Any) -> bool:
     if isinstance(current, float) and isinstance(value, int):
         return True
     return isinstance(value, type(current))
-
-
-def _show(value: Any) -> str:
-    if isinstance(value, list | tuple):
-        return ",".join(str(v) for v in value) or "linear"
-    return str(value)
 
 
 def memory_gate(
@@ -727,121 +540,6 @@ def print_table(rows: list[tuple[str, Any]], quiet: bool = False) -> None:
         print(f"{name.ljust(width)}  {text}")
 
 
-def check_writable(path: Path) -> None:
-    """Fail early, as a user error, when the report directory cannot be created or
-    written, or another run is writing to it; then claim it (``claim_out``). The
-    directories it creates are removed again by ``release_out`` where the run left them
-    empty (refused before it wrote anything)."""
-    # The directories as they are on disk (".." and links resolved, as mkdir walks them):
-    # "x/../mine" names the user's "mine", which exists, whether or not "x" does.
-    missing = {Path(os.path.realpath(p)) for p in (path, *path.parents)}
-    missing = {p for p in missing if not os.path.lexists(p)}
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        _CREATED.extend(sorted(missing, key=lambda p: len(p.parts), reverse=True))
-    except OSError as exc:
-        raise CliError(f"--out {path}: cannot create directory ({exc.strerror})") from None
-    if not os.access(path, os.W_OK):
-        raise CliError(f"--out {path}: directory is not writable")
-    claim_out(path)
-
-
-# The lock file in a report directory, held (fcntl.flock) by the one run writing to it.
-LOCK_NAME = ".vrirl.lock"
-_HELD: dict[Path, int] = {}  # lock file -> descriptor, for release_out
-_CREATED: list[Path] = []  # directories check_writable created, deepest first
-
-
-def claim_out(path: Path) -> Path:
-    """Make this process the only vrirl run writing to the report directory ``path``.
-
-    The lock is ``path/.vrirl.lock`` under ``fcntl.flock``, which the kernel drops when the
-    process dies, however it dies: a lock file left by a killed run is stale and taken
-    over. The file records the holder's process id for the refusal message. Having the
-    lock, no other writer is live, so the temporaries of killed writers are removed
-    (``vrirl.report.remove_temporaries``). Released by ``release_out`` (``run_command``
-    does it when the subcommand ends) or at exit. Raises ``CliError`` when another live
-    process holds it. Returns the lock file.
-    """
-    from vrirl.report import remove_temporaries
-
-    lock = path / LOCK_NAME
-    if lock in _HELD:
-        return lock
-    while True:
-        try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise CliError(f"--out {path}: cannot create {LOCK_NAME} ({exc.strerror})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            holder = _holder(fd)
-            os.close(fd)
-            if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                raise CliError(f"--out {path}: cannot lock {LOCK_NAME} ({exc.strerror})") from None
-            raise CliError(
-                f"--out {path}: another vrirl run ({holder}) is writing to this directory "
-                f"(lock file {lock})"
-            ) from None
-        # The previous holder may have removed the file between our open and our lock: the
-        # lock is then on a deleted file, and another run may hold a new one. Try again.
-        try:
-            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        os.close(fd)
-    os.ftruncate(fd, 0)
-    os.write(fd, f"{os.getpid()}\n".encode())
-    _HELD[lock] = fd
-    remove_temporaries(path)
-    return lock
-
-
-def _holder(fd: int) -> str:
-    try:
-        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
-    except OSError:
-        text = ""
-    return f"process {text}" if text.isdigit() else "a process"
-
-
-def release_out() -> None:
-    """Remove and unlock every report directory this process claimed (``claim_out``),
-    then remove the directories ``check_writable`` created that are still empty: a run
-    refused before its first file leaves no folder behind."""
-    for lock, fd in list(_HELD.items()):
-        try:
-            os.unlink(lock)  # while still locked: a waiting run then locks a fresh file
-        except OSError:
-            pass
-        os.close(fd)
-        del _HELD[lock]
-    while _CREATED:
-        try:
-            _CREATED.pop(0).rmdir()  # only an empty directory goes
-        except OSError:
-            pass
-
-
-atexit.register(release_out)
-
-
-# The command whose report is being written (``run_command`` sets it): every report
-# records it (``report_metrics``), so that ``--resume`` knows whose report a folder holds.
-_COMMAND: contextvars.ContextVar[str | None] = contextvars.ContextVar("command", default=None)
-
-
-def report_metrics(metrics: dict[str, Any], files: list[str]) -> dict[str, Any]:
-    """``metrics.json``'s contents for a report whose other files are ``files``: the
-    metrics, the command that wrote them (``command``: ``"vrirl grid"``, when run from the
-    command line) and ``report_files``."""
-    command = _COMMAND.get()
-    return {**metrics, **({"command": command} if command else {}), "report_files": files}
-
-
 def run_command(args: argparse.Namespace) -> int:
     """Run a parsed subcommand (``args.run``): the command line's one error handler.
 
@@ -851,7 +549,7 @@ def run_command(args: argparse.Namespace) -> int:
     ``vrirl <cmd>: error: <message>``, and exit status 2; an interrupt is status 130.
     Report directories claimed by the command are released however it ends.
     """
-    token = _COMMAND.set(_prog(args))
+    token = COMMAND.set(command_name(args))
     try:
         return int(args.run(args) or 0)
     except CliError as exc:  # the library's refusals among them: named by the flag typed
@@ -871,16 +569,16 @@ def run_command(args: argparse.Namespace) -> int:
             raise
         return _fail(args, f"{exc.filename}: {exc.strerror or exc}")
     except KeyboardInterrupt:
-        sys.stderr.write(f"{_prog(args)}: interrupted\n")
+        sys.stderr.write(f"{command_name(args)}: interrupted\n")
         return 130
     finally:
-        _COMMAND.reset(token)
+        COMMAND.reset(token)
         release_out()
 
 
 def _fail(args: argparse.Namespace, message: str) -> int:
     line = " ".join(message.split())  # one line, whatever the message holds
-    sys.stderr.write(f"{_prog(args)}: error: {line}\n")
+    sys.stderr.write(f"{command_name(args)}: error: {line}\n")
     return 2
 
 
@@ -925,106 +623,12 @@ def warn_of_constant_reward(
     r = np.asarray(true_r, dtype=np.float64)
     if r.size and float(r.max() - r.min()) == 0.0:
         sys.stderr.write(
-            f"{_prog(args)}: warning: {source}: true_reward is constant ({float(r[0]):g} "
+            f"{command_name(args)}: warning: {source}: true_reward is constant ({float(r[0]):g} "
             f"everywhere): {undefined} are undefined (null in metrics.json)\n"
         )
 
 
-def _prog(args: argparse.Namespace) -> str:
+def command_name(args: argparse.Namespace) -> str:
     """The command as its parser's own errors name it (``vrirl jigsaws evaluate``), so that
     every error of one command starts alike."""
     return getattr(args, "prog", None) or f"vrirl {args.command}"
-
-
-def write_report(
-    out: Path,
-    metrics: dict[str, Any],
-    arrays: dict[str, Any] | None = None,
-    figures: dict[str, Any] | None = None,
-    history: list[dict[str, Any]] | None = None,
-    texts: dict[str, str] | None = None,
-    models: dict[str, Any] | None = None,
-) -> None:
-    """Write ``metrics.json``, ``arrays.npz``, ``history.json``, ``<name>.png``, the
-    text files ``texts`` (name -> contents: ``table.md``) and the models ``models`` (name
-    -> ``VRModel``, saved as ``<name>.pt``) atomically, as one
-    ``vrirl.report.atomic_group`` (a caller's open group takes them in).
-
-    The figures and arrays go first and ``metrics.json`` last, so a report whose metrics
-    exist is complete. ``metrics["report_files"]`` lists the other files this report
-    wrote; those that the folder's previous report listed and this one did not write (a
-    reward scatter of a run that had a true reward) are removed with the group, so the
-    folder holds this report alone (``remove_previous_report``). A report with models
-    replaces the folder's models: its other ``model.pt`` and ``model_<i>.pt`` go too (a
-    mixture of fewer intentions leaves no ``model_2.pt``); one without leaves them.
-    """
-    from vrirl.report import (
-        atomic_group,
-        atomic_savefig,
-        atomic_savez,
-        atomic_write_json,
-        atomic_write_text,
-    )
-
-    files = ["arrays.npz"] if arrays else []
-    files += [f"{name}.png" for name in figures or {}]
-    files += ["history.json"] if history is not None else []
-    files += list(texts or {})
-    # One group: a write that fails (a full disk) leaves the whole previous report.
-    with atomic_group():
-        for name, model in (models or {}).items():
-            model.save(out / f"{name}.pt")
-        if arrays:
-            atomic_savez(out / "arrays.npz", **arrays)
-        for name, fig in (figures or {}).items():
-            atomic_savefig(out / f"{name}.png", fig)
-        for name, text in (texts or {}).items():
-            atomic_write_text(out / name, text)
-        if history is not None:
-            atomic_write_json(out / "history.json", history)
-        atomic_write_json(out / "metrics.json", report_metrics(metrics, files))
-        remove_previous_report(out, files)
-        if models is not None:
-            _remove_other_models(out, {f"{name}.pt" for name in models})
-
-
-def _remove_other_models(out: Path, kept: set[str]) -> None:
-    """Inside a report's group: remove the folder's ``model.pt`` and ``model_<i>.pt`` files
-    that are not ``kept`` (the models of an earlier report)."""
-    from vrirl.report import atomic_remove
-
-    for path in sorted(out.glob("model*.pt")):
-        stem = path.stem
-        ours = stem == "model" or (stem.startswith("model_") and stem[6:].isdigit())
-        if ours and path.name not in kept:
-            atomic_remove(path)
-
-
-def remove_previous_report(out: Path, files: list[str]) -> None:
-    """Inside the ``atomic_group`` of a report whose files besides ``metrics.json`` are
-    ``files``: remove, once the group is in place, the files the folder's previous report
-    listed in its ``report_files`` that this one does not write (any subcommand's)."""
-    from vrirl.report import atomic_remove
-
-    for name in sorted(set(_report_files(out / "metrics.json")) - set(files)):
-        atomic_remove(out / name)
-
-
-def _report_files(metrics_path: Path) -> list[str]:
-    """The files an earlier report in the folder listed as its own: plain names of the
-    files ``write_report`` writes, so that a hand-edited list removes nothing else."""
-    listed = _read_report(metrics_path).get("report_files", [])
-    if not isinstance(listed, list):
-        return []
-    return [
-        name
-        for name in listed
-        if isinstance(name, str)
-        and Path(name).name == name
-        and (name.endswith(_REPORT_SUFFIXES) or name in ("arrays.npz", "history.json"))
-    ]
-
-
-# The kinds of file a report lists in its report_files (figures, tables, pages), so that a
-# hand-edited list removes no model, checkpoint or configuration.
-_REPORT_SUFFIXES = (".png", ".md", ".csv", ".html")

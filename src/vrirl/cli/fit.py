@@ -9,8 +9,6 @@ from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
-    BOOKKEEPING,
-    CliError,
     Progress,
     Session,
     TensorBoard,
@@ -21,13 +19,17 @@ from vrirl.cli.common import (
     default_out,
     memory_gate,
     print_table,
-    restore_run_config,
-    run_config,
     set_threads,
     warn_of_constant_reward,
-    write_report,
 )
+from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, flag, from_args
+from vrirl.cli.report_dir import write_report
+from vrirl.cli.resume import (
+    BOOKKEEPING,
+    restore_run_config,
+    run_config,
+)
 from vrirl.experiments.fit import FitConfig, FitRun, InputError, load_problem, plan_fit, run_fit
 from vrirl.fit import IRL_STEPS
 

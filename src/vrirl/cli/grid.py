@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
-    CliError,
     Progress,
     Session,
     TensorBoard,
@@ -16,19 +15,24 @@ from vrirl.cli.common import (
     add_output,
     add_scale_args,
     check_grid,
-    check_writable,
     checkpoint_options,
     default_out,
     memory_gate,
     print_table,
     refuse_other_mode,
     refuse_unused,
-    restore_run_config,
-    run_config,
     set_threads,
+)
+from vrirl.cli.errors import CliError
+from vrirl.cli.options import add_options, from_args
+from vrirl.cli.report_dir import (
+    check_writable,
     write_report,
 )
-from vrirl.cli.options import add_options, from_args
+from vrirl.cli.resume import (
+    restore_run_config,
+    run_config,
+)
 from vrirl.experiments.grid import (
     MODE_ONLY,
     GridConfig,

@@ -26,24 +26,28 @@ from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
-    CliError,
     Parser,
     Progress,
     Session,
     TensorBoard,
     add_common,
     add_logging,
-    check_writable,
     default_out,
     print_table,
+    set_threads,
+)
+from vrirl.cli.errors import CliError
+from vrirl.cli.options import add_options, from_args, option_values, spelled
+from vrirl.cli.report_dir import (
+    check_writable,
     remove_previous_report,
     report_metrics,
-    restore_run_config,
-    run_config,
-    set_threads,
     write_report,
 )
-from vrirl.cli.options import add_options, from_args, option_values, spelled
+from vrirl.cli.resume import (
+    restore_run_config,
+    run_config,
+)
 from vrirl.config import option, positive_float
 from vrirl.config import path as path_arg
 from vrirl.datasets.jigsaws import TASKS

@@ -9,20 +9,22 @@ from pathlib import Path
 from typing import Any
 
 from vrirl.cli.common import (
-    CliError,
     Progress,
     TensorBoard,
     add_logging,
     add_output,
     check_grid,
-    check_writable,
     default_out,
     print_table,
     refuse_other_mode,
     set_threads,
+)
+from vrirl.cli.errors import CliError
+from vrirl.cli.options import add_options, flag, option_values
+from vrirl.cli.report_dir import (
+    check_writable,
     write_report,
 )
-from vrirl.cli.options import add_options, flag, option_values
 from vrirl.experiments.config import GridProblem, option
 from vrirl.experiments.sweep import (
     FIGURES,

@@ -8,19 +8,21 @@ import time
 from typing import Any
 
 from vrirl.cli.common import (
-    CliError,
     Progress,
     Session,
     add_output,
     check_grid,
-    check_writable,
     default_out,
     print_table,
     set_threads,
     warn_of_constant_reward,
+)
+from vrirl.cli.errors import CliError
+from vrirl.cli.options import add_options, dest, flag, from_args
+from vrirl.cli.report_dir import (
+    check_writable,
     write_report,
 )
-from vrirl.cli.options import add_options, dest, flag, from_args
 from vrirl.experiments.fit import InputError
 from vrirl.experiments.transfer import METHODS, TARGET_CHANGE, TransferConfig, run_transfer
 from vrirl.fit import IRL_STEPS
