@@ -247,6 +247,10 @@ def test_fit_defaults_sweep_records_what_the_fit_records(mode: str) -> None:
     for row in result.rows:
         assert 1 <= row["iterations_mean"] <= 6 and math.isfinite(row["final_mean"])
     assert "iterations run" in markdown_table(result, cfg)
+    # Each seed's fitted model is recorded, and the figures draw every seed at every step.
+    for label in result.curves:
+        assert result.finals[label].shape == (cfg.seeds,)
+        assert not np.isnan(result.plotted_curves()[label]).any()
 
 
 def test_capacity_trend_signs_the_metric() -> None:
@@ -340,3 +344,23 @@ def test_the_table_says_why_a_configuration_has_no_metric() -> None:
     assert "nan" not in table
     # The best column was read with the true reward: the table says so.
     assert "best Pearson: the mean over seeds of each fit's best Pearson" in table
+
+
+def test_the_figures_keep_every_seed_after_an_early_stop():
+    nan = float("nan")
+    curves = np.array([[0.1, nan, 0.5, nan, nan], [0.2, 0.3, 0.4, 0.6, 0.7]])
+    steps = np.array([0, 30, 50, 100, 150])
+    # Seed 0 stopped early after step 50; its fitted model (the best held-out step's)
+    # measures 0.45. Step 30 was recorded by seed 1 alone.
+    result = SweepResult(
+        "pearson", steps, {"w": curves}, [], {}, [0, 1], {"w": np.array([0.45, 0.7])}
+    )
+    plotted = result.plotted_curves()["w"]
+    np.testing.assert_allclose(plotted[0], [0.1, 0.1, 0.5, 0.45, 0.45])
+    np.testing.assert_allclose(plotted[1], curves[1])
+    # The mean after the stop is over both seeds, not seed 1's alone (0.6, 0.7).
+    np.testing.assert_allclose(plotted.mean(0)[3:], [0.525, 0.575])
+    assert np.isnan(result.curves["w"][0, 3])  # the saved curves keep their gaps
+    # Without recorded finals, the gaps between points are still filled and the tail left.
+    bare = SweepResult("pearson", steps, {"w": curves}, [], {}, [0, 1]).plotted_curves()["w"]
+    assert bare[0, 1] == 0.1 and np.isnan(bare[0, 3])

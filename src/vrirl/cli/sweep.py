@@ -211,7 +211,7 @@ def _write_sweep(
 
     fig = curves_with_bands(
         result.steps,
-        result.curves,
+        result.plotted_curves(),
         "gradient iterations",
         _ylabel(result.metric),
         title=f"{cfg.mode.upper()}: varying {cfg.vary} ({cfg.optimizer}, "
@@ -242,7 +242,7 @@ def _write_figure(
     metric = results[0].metric
     fig = curve_panels(
         [r.steps for r in results],
-        [r.curves for r in results],
+        [r.plotted_curves() for r in results],
         [s.title for s in sweeps],
         xlabel="gradient iterations",
         ylabel=_ylabel(metric),

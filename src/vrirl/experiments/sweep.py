@@ -472,6 +472,8 @@ class SweepResult:
         rows: one summary dict per configuration (see ``summarise``).
         seconds: ``label -> [n_seeds]`` fit wall time (evaluation included).
         seeds: the seeds used.
+        finals: ``label -> float [n_seeds]`` the metric of each seed's fitted model (after
+            an early stop, the best held-out step's); empty where not recorded.
     """
 
     metric: str
@@ -480,6 +482,31 @@ class SweepResult:
     rows: list[Row]
     seconds: dict[str, list[float]]
     seeds: list[int]
+    finals: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def plotted_curves(self) -> dict[str, np.ndarray]:
+        """``curves`` as the figures draw them, every seed at every step: a gap between a
+        fit's recorded points (a step another fit recorded) holds its last value, and
+        after its last point (an early stop) it is its fitted model's metric (``finals``).
+        A mean over seeds then stays over all of them, where averaging the fits still
+        running jumped at each stop. The curves saved in ``metrics.json`` keep their
+        gaps."""
+        out = {}
+        for label, curves in self.curves.items():
+            filled = np.array(curves, dtype=float, copy=True)
+            final = self.finals.get(label)
+            for i, c in enumerate(filled):
+                seen = np.flatnonzero(~np.isnan(c))
+                if not seen.size:
+                    continue
+                last = seen[-1]
+                if final is not None and last + 1 < c.size:
+                    c[last + 1 :] = final[i]
+                for j in range(seen[0] + 1, last + 1):
+                    if np.isnan(c[j]):
+                        c[j] = c[j - 1]
+            out[label] = filled
+        return out
 
     def metrics(self, cfg: SweepConfig, total_seconds: float) -> Row:
         """A JSON-ready summary (configuration, per-configuration table, curves)."""
@@ -710,7 +737,8 @@ def run_sweeps(
             )
             for label, hidden in configs
         ]
-        results.append(SweepResult(metric, steps, curves, rows, seconds[v], seeds))
+        fitted = {label: np.array(finals[v][label]) for label, _ in configs}
+        results.append(SweepResult(metric, steps, curves, rows, seconds[v], seeds, fitted))
     return results
 
 
