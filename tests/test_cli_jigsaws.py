@@ -298,6 +298,27 @@ def test_score_scores_new_recordings_without_a_rating(evaluated, root, tmp_path)
     assert rated["Suturing_B002"]["nll"] == rows[0]["nll"] and rows[0]["nll"] != "nan"
 
 
+def test_score_names_a_recording_too_short_to_score(evaluated, root, tmp_path, capsys):
+    """A one-frame recording has no action: it gets no row, and the report says so under
+    ``skipped`` (where it was dropped without a word), as evaluate's does."""
+    kin = root / "Suturing" / "kinematics" / "AllGestures"
+    new = tmp_path / "new" / "Suturing" / "kinematics" / "AllGestures"
+    new.mkdir(parents=True)
+    shutil.copy(kin / "Suturing_B002.txt", new / "Suturing_Z001.txt")
+    first = (kin / "Suturing_C003.txt").read_text().splitlines()[0]
+    (new / "Suturing_Z002.txt").write_text(first + "\n")
+    score = "score --model {} --root {} --out {}"
+    capsys.readouterr()
+    assert run(score, evaluated / "models" / "Suturing", tmp_path / "new", tmp_path / "s") == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("not"))
+    assert line.split() == "not scored (fewer than 2 frames: no action) 1".split()
+    metrics = json.loads((tmp_path / "s" / "metrics.json").read_text())
+    short = {"path": "Suturing_Z002", "reason": "fewer than 2 frames (no action)"}
+    assert metrics["tasks"]["Suturing"]["skipped"] == [short]
+    assert short in metrics["skipped"]
+    assert [r["trial"] for r in _rows(tmp_path / "s" / "scores.csv")] == ["Suturing_Z001"]
+
+
 def test_evaluate_all_runs_the_tasks_the_root_holds(root, tmp_path, capsys):
     # The release comes as one archive per task: a root with Suturing alone runs it and
     # names the others, where it stopped at the first missing folder.

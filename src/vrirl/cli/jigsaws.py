@@ -652,6 +652,7 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
         skipped += [s.as_dict() for s in dataset.skipped]
         unlisted += [str(path) for path in dataset.unlisted]
         trial_rows, summary = score_trials(model, dataset.by_task(task))
+        skipped += summary["skipped"]  # the trials with no action, beside the files
         rows += trial_rows
         metrics["tasks"][task] = summary
     metrics["skipped"] = skipped
@@ -673,6 +674,9 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
     for r in unrated[:UNRATED_SHOWN]:
         table.append((f"{r['trial']} NLL/frame (gain)", f"{r['nll']:.3f} ({r['nll_gain']:+.3f})"))
     table += [("trials", len(rows))]
+    short = sum(len(s["skipped"]) for s in metrics["tasks"].values())
+    if short:
+        table += [("not scored (fewer than 2 frames: no action)", short)]
     if unrated:
         table += [("of which unrated (no meta entry; not in the means)", len(unrated))]
     if in_training:

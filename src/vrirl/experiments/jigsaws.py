@@ -573,6 +573,14 @@ def _row(trial: Trial, fold: str, scores: TrialScore) -> dict[str, Any]:
     return row
 
 
+def _with_actions(trials: Sequence[Trial]) -> tuple[list[Trial], list[dict[str, str]]]:
+    """The trials with at least one action (two frames), and a ``skipped`` entry for each
+    of the others: a one-frame recording has no (state, action) pair to score."""
+    kept = [t for t in trials if t.n_frames >= 2]
+    short = [t for t in trials if t.n_frames < 2]
+    return kept, [{"path": t.name, "reason": "fewer than 2 frames (no action)"} for t in short]
+
+
 def run_task(
     task: str,
     trials: Sequence[Trial],
@@ -596,12 +604,7 @@ def run_task(
         raise ValueError(f"vocabulary: expected one of {VOCABULARIES}, got {vocabulary!r}")
     if cfg.user_out not in USER_OUT_SCORERS:
         raise ValueError(f"user_out: expected one of {USER_OUT_SCORERS}, got {cfg.user_out!r}")
-    skipped = [
-        {"path": t.name, "reason": "fewer than 2 frames (no action)"}
-        for t in trials
-        if t.n_frames < 2
-    ]
-    trials = [t for t in trials if t.n_frames >= 2]
+    trials, skipped = _with_actions(trials)
     unrated = [t.name for t in trials if t.skill is None]
     if unrated:  # folds, classifier and ordering all read the skill
         more = f" and {len(unrated) - 3} more" if len(unrated) > 3 else ""
@@ -811,7 +814,9 @@ def score_trials(
     (``summary["in_training_by"]``: ``"recording"`` or ``"name"``); one without either
     record (``training_trials_known: false``) counts every row. An unrated trial (``skill``
     None: a new recording without a meta entry) gets its row, is listed in
-    ``summary["unrated"]`` and is in no per-skill mean or correlation.
+    ``summary["unrated"]`` and is in no per-skill mean or correlation. A trial of fewer
+    than two frames has no action to score: it has no row, and ``summary["skipped"]``
+    names it, as the evaluation's ``skipped`` does.
     """
     known = "trained_on" in model.meta
     recordings = model.meta.get("trained_on_recordings")
@@ -830,11 +835,10 @@ def score_trials(
         def trained(t: Trial) -> bool:
             return t.name in names
 
-    every = []
-    for t in trials:
-        if t.n_frames < 2:
-            continue
-        every.append({**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)})
+    trials, skipped = _with_actions(trials)
+    every = [
+        {**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)} for t in trials
+    ]
     rows = [r for r in every if not r["in_training"]]
     by_skill = {}
     # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
@@ -865,6 +869,7 @@ def score_trials(
     beta_hat = np.array([r.get("beta_hat", np.nan) for r in rows], dtype=float)
     summary = {
         "n_trials": len(every),
+        "skipped": skipped,
         "unrated": [r["trial"] for r in every if r["skill"] is None],
         "in_training": [r["trial"] for r in every if r["in_training"]],
         "training_trials_known": known,
