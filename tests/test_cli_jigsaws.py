@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import csv
 import json
+import math
 import os
 import shutil
 import signal
@@ -536,3 +537,16 @@ def test_the_evaluation_refuses_unrated_trials_by_name(root, tmp_path):
         ValueError, match=f"the evaluation needs every trial's skill; unrated: {unrated.name}"
     ):
         run_task("Suturing", [unrated, *trials[1:]], JigsawsConfig())
+
+
+def test_the_csv_scores_are_written_in_full():
+    """Rounded to 6 digits, close NLLs tie and a correlation recomputed from the file
+    differs from the report's; every digit reads back to the same float."""
+    import numpy as np
+
+    from vrirl.cli.jigsaws import _csv
+
+    values = [2.0794415416798357, np.float64(2.0794419), float("nan")]
+    text = _csv([{"trial": f"t{i}", "nll": v} for i, v in enumerate(values)])
+    read = [float(r["nll"]) for r in csv.DictReader(text.splitlines())]
+    assert read[:2] == [float(v) for v in values[:2]] and math.isnan(read[2])

@@ -578,3 +578,23 @@ def test_the_physics_residuals_held_out_supertrial_is_scored_by_a_model_that_nev
     assert {f["group"] for f in out["folds"]} == {str(g) for g in supertrials}
     assert out["groups_without_model"] == []
     assert out["frames"] == sum(t.n_frames - 1 for t in trials)
+
+
+def test_a_fold_without_two_levels_to_learn_from_is_listed_as_a_constant_guess():
+    def row(trial: str, skill: str, user: str, nll: float) -> dict[str, Any]:
+        return {"trial": trial, "skill": skill, "user": user, "nll": nll}
+
+    rows = [
+        row("a1", "E", "A", 1.0),
+        row("a2", "E", "A", 1.1),
+        row("b1", "N", "B", 3.0),
+        row("b2", "N", "B", 3.2),
+        row("c1", "I", "C", 2.0),
+    ]
+    out = jigsaws_metrics.classify_skill(rows, "user", features=("nll",))
+    assert out["constant_folds"] == {}  # every fold trains on two levels or more
+    # Nested training rows: fold A's hold one level, fold B's none.
+    train = {"A": [rows[2], rows[3]], "B": [], "C": rows[:4]}
+    out = jigsaws_metrics.classify_skill(rows, "user", train, features=("nll",))
+    assert out["constant_folds"] == {"A": "N", "B": "E"}
+    assert [out["predictions"][t] for t in ("a1", "a2", "b1", "b2")] == ["N", "N", "E", "E"]

@@ -221,7 +221,9 @@ def _csv(rows: list[dict[str, Any]]) -> str:
 
 def _fmt(v: Any) -> Any:
     if isinstance(v, float):
-        return f"{v:.6g}"
+        # Every digit (the shortest exact form): rounded scores tie, and a correlation
+        # recomputed from the file then differs from the report's.
+        return repr(float(v))
     return "" if v is None else v
 
 

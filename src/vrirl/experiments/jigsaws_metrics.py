@@ -280,8 +280,11 @@ def classify_skill(
     cross-validation: rows scored without ``g``, see ``vrirl.experiments.jigsaws.
     run_task``), else on the rows of the other groups. Returns micro accuracy (fraction of
     trials right), macro accuracy (mean recall per class), the confusion matrix (rows true
-    N, I, E; columns predicted), the features (per group, for a mapping) and the
-    predictions by trial name.
+    N, I, E; columns predicted), the features (per group, for a mapping), the
+    predictions by trial name, and ``constant_folds``: held-out group -> the level all its
+    rows were given where the training rows held fewer than two levels (the one they hold,
+    or ``"E"`` with none), so that no classifier could be fit; those rows count in the
+    accuracies.
     """
     per_group = isinstance(features, Mapping)
 
@@ -297,6 +300,7 @@ def classify_skill(
     y = np.array([r["skill"] for r in rows])
     groups = np.array([r[group_key] for r in rows])
     pred = np.empty_like(y)
+    constant: dict[str, str] = {}
     for tr, te in leave_one_group_out(groups):
         g = rows[te[0]][group_key]
         keys = names(g)
@@ -307,7 +311,10 @@ def classify_skill(
             fold = train_rows.get(g, [])
             train_x, train_y = table(fold, keys), np.array([r["skill"] for r in fold])
         if len(np.unique(train_y)) < 2:
+            # No classifier to fit: the one level its training rows hold, or with none the
+            # expert level; listed, since these rows count in the accuracies.
             pred[te] = train_y[0] if train_y.size else "E"
+            constant[str(g)] = str(pred[te[0]])
             continue
         clf = Pipeline(
             [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
@@ -333,4 +340,5 @@ def classify_skill(
             else list(names(None))
         ),
         "predictions": {r["trial"]: str(p) for r, p in zip(rows, pred, strict=True)},
+        "constant_folds": constant,
     }
