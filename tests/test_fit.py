@@ -311,3 +311,27 @@ def test_q_error_refuses_arrays_of_two_shapes():
         q_error(q, [1.0])
     with pytest.raises(ValueError, match=r"shapes differ, \(3, 2\) vs \(2, 3\)"):
         q_error(q, q.T)
+
+
+def test_correlations_refuse_arrays_of_two_shapes_holding_as_many_numbers():
+    from vrirl.metrics import spearman
+
+    q = torch.arange(6.0).reshape(2, 3) ** 2
+    for corr, name in ((pearson, "pearson"), (spearman, "spearman")):
+        with pytest.raises(ValueError, match=rf"{name}: shapes differ, \(2, 3\) vs \(3, 2\)"):
+            corr(q, q.T)
+        assert corr(q, q) == pytest.approx(1.0)  # equal shapes read flat
+        assert corr(q.reshape(-1), np.asarray(q).reshape(-1).tolist()) == pytest.approx(1.0)
+
+
+def test_evd_refuses_a_non_finite_v_opt_and_shaping_keeps_float64_parts():
+    from vrirl.metrics import expected_value_difference, shaped
+
+    grid = ObjectGrid(dims=2, size=3, n_objects=2, seed=0)
+    v = grid.v.clone()
+    v[0] = float("nan")
+    with pytest.raises(ValueError, match="v_opt: contains non-finite"):
+        expected_value_difference(grid.mdp, grid.reward, grid.reward, v_opt=v)
+    r = shaped(torch.ones(9, 5, dtype=torch.float32), torch.zeros(9), 0.9)
+    assert r.action.dtype == torch.float64
+    assert shaped([[1.0] * 5] * 9, [0.0] * 9, 0.9).action.dtype == torch.float64

@@ -85,6 +85,30 @@ def test_every_optimizer_recovers_the_reward_and_counts_evaluations(problem):
     assert all(e >= st for e, st in zip(evals["lbfgs"][1:], steps, strict=False))
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs", "kfac"])
+def test_a_rows_loss_is_where_its_update_started_for_every_optimizer(problem, optimizer):
+    """Row k's loss is the training loss at the parameters after k - 1 updates (what
+    update k's gradient was taken at), for L-BFGS as for the others; it reported the line
+    search's last trial, which need not be any point the fit passed through."""
+    from vrirl.metrics import nll_per_step
+
+    grid, s, a = problem
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=3)
+    states = []
+
+    def snapshot(_row):
+        states.append({k: v.clone() for k, v in model.state_dict().items()})
+
+    kw = dict(beta=3.0, steps=8, eval_every=1, holdout=0.0, optimizer=optimizer)
+    res = fit_irl(model, s, a, callback=snapshot, **kw)
+    probe = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=3)
+    for k in range(1, len(res.history)):
+        probe.load_state_dict(states[k - 1])  # the parameters after k - 1 updates
+        with torch.no_grad():
+            want = nll_per_step(probe.log_policy(3.0), s, a)
+        assert res.history[k]["loss"] == pytest.approx(want, rel=1e-5, abs=1e-6), k
+
+
 def test_lbfgs_closure_reuses_the_accepted_points_evaluation(problem):
     grid = problem[0]
     model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)

@@ -18,7 +18,7 @@ import torch
 
 from vrirl.demos import as_pairs
 from vrirl.equations import continuation, expect, gather
-from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
+from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor, require_finite
 from vrirl.parallel import all_reduce_max, all_reduce_sum
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
@@ -55,11 +55,20 @@ def _correlation(saa: float, sbb: float, sab: float, constant: bool) -> float:
     return sab / float(np.sqrt(saa * sbb))
 
 
+def _paired(x: Any, y: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` and ``y`` as float64 vectors, once their shapes agree as given: a ``[2, 3]``
+    and a ``[3, 2]`` (a Q table and its transpose) hold as many numbers, not the same
+    entries in the same places."""
+    shape_x, shape_y = tuple(np.shape(x)), tuple(np.shape(y))
+    if shape_x != shape_y:
+        raise ValueError(f"{name}: shapes differ, {shape_x} vs {shape_y}")
+    return _np(x), _np(y)
+
+
 def pearson(x: Any, y: Any) -> float:
-    """Pearson correlation of two ``[n]`` arrays (nan when either is constant)."""
-    a, b = _np(x), _np(y)
-    if a.shape != b.shape:
-        raise ValueError(f"pearson: shapes differ, {a.shape} vs {b.shape}")
+    """Pearson correlation of two ``[n]`` arrays (any equal shapes, read flat; nan when
+    either is constant)."""
+    a, b = _paired(x, y, "pearson")
     constant = a.size == 0 or a.min() == a.max() or b.min() == b.max()
     a, b = a - a.mean(), b - b.mean()
     return _correlation(float((a * a).sum()), float((b * b).sum()), float((a * b).sum()), constant)
@@ -91,10 +100,9 @@ def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
 
 
 def spearman(x: Any, y: Any) -> float:
-    """Spearman rank correlation of two ``[n]`` arrays (ties get average ranks)."""
-    a, b = _np(x), _np(y)
-    if a.shape != b.shape:
-        raise ValueError(f"spearman: shapes differ, {a.shape} vs {b.shape}")
+    """Spearman rank correlation of two ``[n]`` arrays (any equal shapes, read flat; ties
+    get average ranks)."""
+    a, b = _paired(x, y, "spearman")
     return pearson(_ranks(a), _ranks(b))
 
 
@@ -165,7 +173,8 @@ def expected_value_difference(
     if v_opt is None:
         v_opt, _ = value_iteration(mdp, r_true)
     else:
-        v_opt = as_tensor(v_opt, torch.float64, "v_opt").to(mdp.device).reshape(-1)
+        v_opt = require_finite(as_tensor(v_opt, torch.float64, "v_opt"), "v_opt")
+        v_opt = v_opt.to(mdp.device).reshape(-1)
         if v_opt.shape != r_true.reshape(-1).shape:
             raise ValueError(f"v_opt: expected shape [S={mdp.n_states}], got {tuple(v_opt.shape)}")
     if q_recovered is None:
@@ -294,9 +303,10 @@ def shaped(
             return extra
         return as_tensor(part, torch.float64, "reward") + extra
 
+    action = None if base.action is None else as_tensor(base.action, torch.float64, "reward")
     return TransitionReward(
         departure=plus(base.departure, -phi),
-        action=base.action,
+        action=action,
         arrival=plus(base.arrival, gamma * phi_next),
     )
 

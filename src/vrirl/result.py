@@ -19,7 +19,12 @@ class FitResult:
         history: one dict per evaluation (every ``eval_every`` steps and the last step),
             with at least ``step``, ``loss`` and ``seconds`` (wall time since the fit
             started), plus ``holdout_loss`` where a held-out set exists and whatever the
-            user's ``eval_fn(model)`` returned.
+            user's ``eval_fn(model)`` returned. Row ``k``'s ``loss`` is the training loss
+            that update ``k``'s own gradient was taken at, i.e. at the parameters after
+            ``k - 1`` updates (every optimiser alike; for L-BFGS its line search's starting
+            point): it comes with the step at no cost. ``holdout_loss`` and ``eval_fn``'s
+            entries are of the parameters after update ``k``; row 0 (the start) is of the
+            initial parameters throughout.
         steps: optimiser updates taken.
         seconds: wall time of the whole fit.
         stopped_early: True when the held-out criterion ended the fit before ``steps``.

@@ -73,7 +73,8 @@ class Update:
     """What one step of an objective hands back to the loop.
 
     Attributes:
-        loss: the update's loss (a detached tensor or a float).
+        loss: the loss at the parameters the update's gradient was taken at, before the
+            update (a detached tensor or a float; the history row's ``loss``).
         row: extra history fields of this step (e.g. RL's level ``k``, the epoch).
         shift: a constant the loop subtracts from f's output bias after the optimiser step
             (an exact move along the one direction, a constant in f, that the objective
@@ -371,7 +372,9 @@ class _Closure:
     def __init__(self, model: Any, objective: Objective) -> None:
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.objective, self.evaluations, self.step = objective, 0, 0
+        # The latest evaluation, and the step's first (at the point the step started from).
         self.update: Update | None = None
+        self.first: Update | None = None
         self._memo: tuple[torch.Tensor, list[torch.Tensor | None], float, Update] | None = None
 
     def _flat(self) -> torch.Tensor:
@@ -383,6 +386,7 @@ class _Closure:
             _, grads, value, self.update = self._memo
             for p, g in zip(self.params, grads, strict=True):
                 p.grad = None if g is None else g.clone()
+            self.first = self.first or self.update
             return value
         for p in self.params:
             p.grad = None
@@ -393,6 +397,7 @@ class _Closure:
         value = float(update.value)
         grads = [None if p.grad is None else p.grad.detach().clone() for p in self.params]
         self._memo, self.update = (x, grads, value, update), update
+        self.first = self.first or update
         return value
 
     def state(self) -> dict[str, Any] | None:
@@ -497,12 +502,15 @@ def train(
     step = start - 1
     for step in range(start, cfg.steps + 1):
         if closure is not None:  # L-BFGS evaluates as often as its line search asks
-            closure.step, closure.evaluations = step, 0
+            closure.step, closure.evaluations, closure.first = step, 0, None
             opt.step(closure)
+            # The accepted point, which the line search's last trial need not be: its own
+            # loss and gradient for the check (the next step's first call reuses them).
+            accepted = closure()
             evaluations += closure.evaluations
-            assert closure.update is not None
-            update = closure.update
-            check_finite(step, update.loss, fitted)  # the accepted point's
+            assert closure.update is not None and closure.first is not None
+            check_finite(step, accepted, fitted)
+            update = closure.first  # the row's loss: where the step started, as for all
         else:
             opt.zero_grad(set_to_none=True)
             if isinstance(opt, KFAC) and opt.wants_factors():
