@@ -836,9 +836,7 @@ def score_trials(
             return t.name in names
 
     trials, skipped = _with_actions(trials)
-    every = [
-        {**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)} for t in trials
-    ]
+    every = [{**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)} for t in trials]
     rows = [r for r in every if not r["in_training"]]
     by_skill = {}
     # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
