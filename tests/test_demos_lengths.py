@@ -87,8 +87,19 @@ def test_the_holdout_keeps_variable_length_trajectories_whole():
         (np.array([[0, 1, 2]]), np.array([[1, -1, 1]]), r"actions\[0, 2\] = 1 follows the padding"),
         (np.array([[0, -1, 2]]), np.array([[1, 1]]), r"states\[0, 1\] is the padding -1"),
         (np.array([[-1, -1]]), np.array([[-1, -1]]), "no demonstrated pairs"),
-        (np.array([0, -1]), np.array([1, 1]), r"states: value -1 at flat index 1 is outside"),
-        (np.array([[0, 1]]), np.array([[-2, 0]]), r"actions: value -2 at flat index 0"),
+        (np.array([0, -1]), np.array([1, 1]), r"states\[1\] = -1 is outside \[0, 10\)"),
+        (np.array([[0, 1]]), np.array([[-2, 0]]), r"actions\[0, 0\] = -2 is outside"),
+        # Indexed as given, not among the pairs left after the padding (it said index 2).
+        (np.array([[0, 1, -1], [2, 3, 4]]), np.array([[1, -1], [3, 1]]), r"actions\[1, 0\] = 3"),
+        # A trajectory's final state is a state too, though no pair reads it.
+        (np.array([[0, 1, 99]]), np.array([[1, 1]]), r"states\[0, 2\] = 99 is outside"),
+        (np.array([[0, 1, -7]]), np.array([[1, 1]]), r"states\[0, 2\] = -7 is outside"),
+        (
+            [np.array([0, 1, 2]), np.array([3, 10])],
+            [np.array([0, 1]), np.array([2])],
+            r"states\[1\]\[1\] = 10 is outside \[0, 10\)",
+        ),
+        ([np.array([0, 1])], [np.array([-1])], r"actions\[0\]\[0\] = -1 is outside"),
     ],
 )
 def test_bad_trajectories_are_refused_by_name(states, actions, match):

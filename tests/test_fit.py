@@ -140,7 +140,7 @@ def test_numpy_and_tensor_integers_are_counts():
 def test_bad_demonstrations_are_named():
     grid = ObjectGrid(dims=2, size=3, n_objects=1, seed=0)
     m = VRModel(grid.mdp, device="cpu")
-    with pytest.raises(ValueError, match="actions: value 9 at flat index 1 is outside"):
+    with pytest.raises(ValueError, match=r"actions\[1\] = 9 is outside \[0, 9\)"):
         fit_irl(m, [0, 1], [0, 9])
     with pytest.raises(ValueError, match="expected equal shapes, or trajectories"):
         fit_irl(m, np.zeros((2, 5), int), np.zeros((2, 3), int))

@@ -152,9 +152,12 @@ def _per_trajectory(states: Any, actions: Any) -> bool:
     )
 
 
-def _from_trajectory_list(states: Any, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _from_trajectory_list(
+    states: Any, actions: Any, n_states: int, n_actions: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
-    length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``."""
+    length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``, every entry in
+    range (``_check_entries``)."""
     if not _is_trajectory_list(actions) or len(actions) != len(states):
         raise ValueError(
             f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
@@ -164,6 +167,8 @@ def _from_trajectory_list(states: Any, actions: Any) -> tuple[np.ndarray, np.nda
         # An empty list has dtype float64 in numpy: read it as no indices.
         s_i = _int_array(s_i, f"states[{i}]") if len(s_i) else np.zeros(0, np.int64)
         a_i = _int_array(a_i, f"actions[{i}]") if len(a_i) else np.zeros(0, np.int64)
+        _check_entries(s_i, n_states, f"states[{i}]")
+        _check_entries(a_i, n_actions, f"actions[{i}]")
         if s_i.shape[0] == a_i.shape[0] + 1:
             s_i = s_i[:-1]
         elif s_i.shape[0] != a_i.shape[0]:
@@ -198,6 +203,21 @@ def _unpad(s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     rows = np.broadcast_to(np.arange(s.shape[0])[:, None], s.shape)
     keep = ~pad
     return s[keep], a[keep], rows[keep]
+
+
+def _check_entries(arr: np.ndarray, n: int, name: str, padded: bool = False) -> None:
+    """``ValueError`` at the first entry of ``arr`` outside ``[0, n)``, indexed as the
+    caller gave it (``actions[3, 1]``, not its place among the pairs left after the
+    padding), the padding ``-1`` of a padded ``[n, L]`` array excepted. Every entry
+    counts: a trajectory's final state too, which no pair reads."""
+    bad = (arr < 0) | (arr >= n)
+    if padded:
+        bad &= arr != PAD
+    where = np.argwhere(bad)
+    if where.size:
+        idx = tuple(int(v) for v in where[0])
+        at = "][".join(str(i) for i in idx) if name.endswith("]") else ", ".join(map(str, idx))
+        raise ValueError(f"{name}[{at}] = {int(arr[idx])} is outside [0, {n})")
 
 
 def _check_range(s: Any, a: Any, n_states: int, n_actions: int) -> None:
@@ -239,11 +259,13 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
         _check_range(states.states, states.actions, n_states, n_actions)
         return states
     if _per_trajectory(states, actions):
-        s, a, group = _from_trajectory_list(states, actions)
+        s, a, group = _from_trajectory_list(states, actions, n_states, n_actions)
         n_groups = len(states)
     else:
         s = _int_array(states, "states")
         a = _int_array(actions, "actions")
+        _check_entries(s, n_states, "states", padded=s.ndim == 2)
+        _check_entries(a, n_actions, "actions", padded=a.ndim == 2)
         if s.shape == a.shape:
             pass
         elif (
@@ -268,7 +290,6 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
     if s.size == 0:
         raise ValueError("states: no demonstrated pairs")
     s, a = s.reshape(-1), a.reshape(-1)
-    _check_range(s, a, n_states, n_actions)
     return DemoPairs(
         torch.from_numpy(np.ascontiguousarray(s)),
         torch.from_numpy(np.ascontiguousarray(a)),
