@@ -259,7 +259,7 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
         ]
     )
     err = capsys.readouterr().err
-    assert code == 2 and "d.npz" in err and "value 99" in err
+    assert code == 2 and "d.npz" in err and "states[1] = 99 is outside" in err
     # An option the fit refuses is named as the option, not blamed on the demonstrations.
     argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--quiet"]
     code = main([*argv, "--optimizer", "lbfgs", "--batch-size", "10", "--out", str(tmp_path / "o")])
@@ -267,6 +267,35 @@ def test_fit_bad_files_name_the_file(tmp_path, capsys):
     assert code == 2 and len(err) == 1
     assert "argument --batch-size: the lbfgs optimizer fits the full batch" in err[0]
     assert "demos" not in err[0]
+
+
+def test_a_misspelt_array_is_refused_and_the_users_own_arrays_are_left_alone(tmp_path, capsys):
+    """``terminals`` for ``terminal`` fitted a model without terminal states, and
+    ``true_rewards`` reported no Pearson, without a word; a weights array was ignored."""
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    with np.load(mdp_file) as raw:
+        mdp = dict(raw)
+    with np.load(demo_file) as raw:
+        demos = dict(raw)
+    n = mdp["successors"].shape[0]
+    ones = np.ones(len(demos["states"]))
+    cases = [
+        ({**mdp, "terminals": np.zeros(n, bool)}, demos, "'terminals' (did you mean 'terminal'?)"),
+        ({**mdp, "true_rewards": np.zeros(n)}, demos, "(did you mean 'true_reward'?)"),
+        (mdp, {**demos, "action": demos["actions"]}, "'action' (did you mean 'actions'?)"),
+        (mdp, {**demos, "weights": ones}, "array 'weights': not read from a file"),
+    ]
+    for i, (m, d, message) in enumerate(cases):
+        np.savez(tmp_path / f"m{i}.npz", **m)
+        np.savez(tmp_path / f"d{i}.npz", **d)
+        argv = ["fit", "--mdp", str(tmp_path / f"m{i}.npz"), "--demos", str(tmp_path / f"d{i}.npz")]
+        assert main([*argv, "--quiet", "--out", str(tmp_path / f"o{i}")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    # An array of the user's own, named like none of the file's, is left alone.
+    np.savez(tmp_path / "notes.npz", **mdp, notes=np.arange(3))
+    argv = ["fit", "--mdp", str(tmp_path / "notes.npz"), "--demos", str(demo_file), "--steps", "2"]
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "ok")]) == 0
 
 
 def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):

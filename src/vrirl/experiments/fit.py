@@ -5,6 +5,7 @@ and measure it."""
 
 from __future__ import annotations
 
+import difflib
 import pickle
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -141,12 +142,22 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _load_npz(path: Path | None, keys: tuple[str, ...], name: str) -> dict[str, Any]:
-    """Every array of the ``.npz`` file ``path``, which must hold ``keys``.
+def _load_npz(
+    path: Path | None,
+    keys: tuple[str, ...],
+    name: str,
+    optional: tuple[str, ...] = (),
+    unread: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """Every array of the ``.npz`` file ``path``, which must hold ``keys`` and may hold
+    ``optional``. Other arrays are allowed, except one named almost as one of those (a
+    misspelt ``terminals`` would leave the model without its terminal states, without a
+    word) and those of ``unread`` (name -> why no file of this kind reads it).
 
     Loaded with ``allow_pickle=False``: a file may come from someone else, and unpickling
     runs arbitrary code, so an object array is refused, by name.
     """
+    unread = unread or {}
     if path is None:
         raise InputError(name, None, f"{name}: no file given")
     if not path.is_file():
@@ -187,6 +198,15 @@ def _load_npz(path: Path | None, keys: tuple[str, ...], name: str) -> dict[str, 
     missing = [k for k in keys if k not in found]
     if missing:
         raise InputError(name, path, f"missing array(s) {', '.join(missing)}")
+    for k in found:
+        # Other arrays are the user's own (notes, a seed) and left alone; but one named
+        # almost as an array the file may hold is a misspelling, which would change the
+        # fit without a word (``terminals``: no terminal states).
+        close = difflib.get_close_matches(k, keys + optional, n=1, cutoff=0.8)
+        if k not in keys + optional and close:
+            raise InputError(name, path, f"unknown array {k!r} (did you mean {close[0]!r}?)")
+        if k in unread:
+            raise InputError(name, path, f"array {k!r}: {unread[k]}")
     for k in keys:
         # A member that is not .npy data comes back as raw bytes.
         if not isinstance(found[k], np.ndarray):
@@ -270,7 +290,8 @@ def load_demos(path: Path | None) -> tuple[Any, Any]:
         raise
     except Exception as exc:  # the libraries' own errors for a dataset they cannot read
         raise InputError("demos", path, _first_line(exc)) from None
-    demos = _load_npz(path, ("states", "actions"), "demos")
+    weights = "not read from a file (per-trajectory weights are fit_irl's weights=)"
+    demos = _load_npz(path, ("states", "actions"), "demos", unread={"weights": weights})
     return demos["states"], demos["actions"]
 
 
@@ -359,6 +380,11 @@ def demo_moves_check(mdp: TabularMDP, states: Any, actions: Any) -> dict[str, An
     return {"checked": len(moves.states), "zero_probability": int(zero.sum()), "first": first}
 
 
+MDP_ARRAYS = ("successors", "probs", "features", "gamma")
+MDP_OPTIONAL = ("true_reward", "terminal")
+"""The arrays of an MDP ``.npz`` file (``load_mdp``): those it must hold, and may."""
+
+
 def load_mdp(path: Path | None, name: str = "mdp") -> tuple[TabularMDP, np.ndarray | None]:
     """The MDP ``.npz`` file ``path`` (arrays ``successors``, ``probs``, ``features``,
     ``gamma``; optional ``true_reward [S]``, ``terminal [S]``) and its true reward (None
@@ -367,7 +393,7 @@ def load_mdp(path: Path | None, name: str = "mdp") -> tuple[TabularMDP, np.ndarr
     Raises:
         InputError: (field ``name``) naming the file that is missing, unreadable or invalid.
     """
-    raw = _load_npz(path, ("successors", "probs", "features", "gamma"), name)
+    raw = _load_npz(path, MDP_ARRAYS, name, MDP_OPTIONAL)
     gamma = _gamma(raw["gamma"], path, name)
     try:
         mdp = TabularMDP(
