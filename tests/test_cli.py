@@ -298,6 +298,32 @@ def test_a_misspelt_array_is_refused_and_the_users_own_arrays_are_left_alone(tmp
     assert main([*argv, "--quiet", "--out", str(tmp_path / "ok")]) == 0
 
 
+@pytest.mark.parametrize("command", ["fit", "grid"])
+def test_a_fresh_run_does_not_replace_an_unfinished_runs_checkpoint(tmp_path, capsys, command):
+    """Without --resume, a run into a folder whose checkpoint is an unfinished run's
+    replaced it, and the steps that run had taken, without a word."""
+    from vrirl.checkpoint import load_checkpoint, save_checkpoint
+
+    if command == "fit":
+        mdp_file, demo_file = _write_user_files(tmp_path)
+        argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file)]
+    else:
+        argv = ["grid", "--dims", "2", "--size", "4", "--objects", "2", "--trajectories", "50"]
+    out = tmp_path / "run"
+    argv += ["--steps", "4", "--quiet", "--out", str(out)]
+    assert main(argv) == 0
+    assert main(argv) == 0  # a finished run's checkpoint: replaced by a fresh run
+    ckpt = out / "checkpoint.pt"
+    state = load_checkpoint(ckpt)
+    save_checkpoint(ckpt, {**state, "done": False, "step": 2})  # as if killed after step 2
+    before = ckpt.read_bytes()
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds an unfinished run (stopped after step 2)" in err[0]
+    assert f"--resume {out}" in err[0] and ckpt.read_bytes() == before
+
+
 def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):
     """The library names what it refuses by its parameter (``batch_size: ...``); every
     subcommand's error names the flag the user typed instead."""
