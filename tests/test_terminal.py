@@ -318,3 +318,37 @@ def test_the_chunked_rl_step_honours_the_mask_as_the_single_process_one():
         with torch.no_grad():
             out.append(model.reward())
     assert torch.allclose(out[0], out[1], atol=1e-5)
+
+
+def test_vrirl_fit_reports_correlations_the_constant_in_f_cannot_move(tmp_path):
+    """With terminal states among others, f + c moves r by c there and by c (1 - gamma)
+    elsewhere: the same likelihood, another Pearson over all states. The report adds the
+    correlations over the non-terminal states, which the constant leaves alone."""
+    import json
+
+    from vrirl.cli import main
+    from vrirl.envs import ObjectGrid
+    from vrirl.metrics import pearson
+
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=0)
+    terminal = np.zeros(grid.mdp.n_states, bool)
+    terminal[[0, 7, 18]] = True
+    mdp = TabularMDP(**{**grid.mdp.arrays(), "terminal": terminal})
+    arrays = {k: np.asarray(v) for k, v in mdp.arrays().items()}
+    np.savez(tmp_path / "m.npz", **arrays, true_reward=np.asarray(grid.reward))
+    s, a = grid.sample_demos(200, 5, 3.0, seed=0)
+    np.savez(tmp_path / "d.npz", states=np.asarray(s), actions=np.asarray(a))
+    out = tmp_path / "o"
+    argv = ["fit", "--mdp", str(tmp_path / "m.npz"), "--demos", str(tmp_path / "d.npz")]
+    assert main([*argv, "--steps", "40", "--beta", "3", "--quiet", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    with np.load(out / "arrays.npz") as saved:
+        r, true_r = saved["r"].astype(np.float64), saved["true_r"]
+    inner = ~terminal
+    assert metrics["pearson_nonterminal"] == pytest.approx(pearson(r[inner], true_r[inner]))
+    assert metrics["pearson"] == pytest.approx(pearson(r, true_r))
+    # Another constant in f: the correlation over all states moves, the other does not.
+    c = 5.0
+    r_c = r + np.where(terminal, c, c * (1 - mdp.gamma))
+    assert abs(pearson(r_c, true_r) - metrics["pearson"]) > 1e-3
+    assert pearson(r_c[inner], true_r[inner]) == pytest.approx(metrics["pearson_nonterminal"])

@@ -456,7 +456,11 @@ def run_fit(
     Returns:
         ``FitRun``: ``metrics`` (``nll`` per step of the demonstrations, steps, seconds,
         and with a true reward ``pearson``, ``spearman`` and, on a full MDP, ``evd`` and
-        ``epic``), ``arrays`` (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
+        ``epic``; with terminal states among others also ``pearson_nonterminal`` and
+        ``spearman_nonterminal``, over the non-terminal states: f's constant moves the
+        terminal rewards by c and the others by c (1 - gamma), which moves the
+        correlations over all states but not these, nor EVD or EPIC), ``arrays``
+        (``r``, ``v``, ``q``, ``policy``, ``true_r``), the model, the fit.
 
     Raises:
         InputError: for the demonstrations, when ``fit_irl`` refuses them (its message
@@ -531,6 +535,14 @@ def run_fit(
     if true_r is not None:
         metrics["pearson"] = pearson(r, true_r)
         metrics["spearman"] = spearman(r, true_r)
+        inner = None if mdp.terminal is None else ~mdp.terminal.cpu().numpy()
+        if inner is not None and 0 < inner.sum() < inner.size:
+            # f + c moves r by c (1 - gamma) off the terminal states and by c on them, a
+            # shaping no policy sees, so the correlations over all states depend on the
+            # fit's arbitrary constant; over the other states they do not.
+            r_in = r.double().cpu().numpy()[inner]
+            metrics["pearson_nonterminal"] = pearson(r_in, true_r[inner])
+            metrics["spearman_nonterminal"] = spearman(r_in, true_r[inner])
         if mdp.is_full:
             metrics["evd"] = expected_value_difference(mdp, true_r, r.double().cpu())
             metrics["epic"] = epic(r.double().cpu(), true_r, mdp)
