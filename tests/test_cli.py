@@ -482,3 +482,25 @@ def test_a_refused_run_leaves_no_empty_report_folder(tmp_path, capsys):
     via = tmp_path / "absent" / ".." / "mine"
     assert main(["grid", "--gamma", "0.99999", "--out", str(via), "--quiet"]) == 2
     assert mine.is_dir() and not (tmp_path / "absent").exists()
+
+
+def test_a_fit_that_never_improved_says_so_and_one_action_is_refused(tmp_path, capsys):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--steps", "30"]
+    capsys.readouterr()
+    assert main([*argv, "--lr", "1e6", "--quiet", "--out", str(tmp_path / "o")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "never improved on the starting point" in err[0]
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["best_step"] == 0
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "ok")]) == 0
+    assert "never improved" not in capsys.readouterr().err
+    # One action: every policy takes it, and the likelihood holds no information.
+    with np.load(mdp_file) as raw:
+        one = {k: (raw[k][:, :1] if k in ("successors", "probs") else raw[k]) for k in raw}
+    np.savez(tmp_path / "one.npz", **one)
+    with np.load(demo_file) as raw:
+        demos = {"states": raw["states"], "actions": np.where(raw["actions"] < 0, -1, 0)}
+    np.savez(tmp_path / "d1.npz", **demos)
+    argv = ["fit", "--mdp", str(tmp_path / "one.npz"), "--demos", str(tmp_path / "d1.npz")]
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "o1")]) == 2
+    assert "the MDP has one action" in capsys.readouterr().err

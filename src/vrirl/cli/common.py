@@ -57,6 +57,7 @@ __all__ = [
     "refuse_unused",
     "run_command",
     "set_threads",
+    "warn_if_untrained",
 ]
 
 
@@ -644,6 +645,18 @@ def warn_of_constant_reward(
         sys.stderr.write(
             f"{command_name(args)}: warning: {source}: true_reward is constant ({float(r[0]):g} "
             f"everywhere): {undefined} are undefined (null in metrics.json)\n"
+        )
+
+
+def warn_if_untrained(args: argparse.Namespace, metrics: dict[str, Any]) -> None:
+    """One line on stderr where a fit's held-out loss never improved on its start
+    (``best_step`` 0 after some steps): the saved model is then the untrained one, which
+    a report's numbers alone do not say."""
+    if metrics.get("best_step") == 0 and metrics.get("steps", 0) > 0:
+        sys.stderr.write(
+            f"{command_name(args)}: warning: the held-out loss never improved on the "
+            f"starting point in {metrics['steps']} steps, so the model saved is the "
+            "untrained one (best_step 0); a smaller --lr may help\n"
         )
 
 

@@ -20,6 +20,7 @@ from vrirl.cli.common import (
     memory_gate,
     print_table,
     set_threads,
+    warn_if_untrained,
     warn_of_constant_reward,
 )
 from vrirl.cli.errors import CliError
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
+            warn_if_untrained(args, run_.metrics)
             if problem.true_reward is not None:
                 given = "mdp" if args.mdp else "gym"
                 source = f"{flag(FitConfig, given)} {getattr(args, given)}"

@@ -22,6 +22,7 @@ from vrirl.cli.common import (
     refuse_other_mode,
     refuse_unused,
     set_threads,
+    warn_if_untrained,
 )
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, from_args
@@ -104,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
             run_ = _fit(args, cfg)
         if session.main:
             _report(args, run_, out, plan, session.info.world_size, t0)
+            warn_if_untrained(args, run_.metrics)
     return 0
 
 
