@@ -15,6 +15,7 @@ __all__ = [
     "DemoMoves",
     "DemoPairs",
     "as_pairs",
+    "check_entries",
     "demo_moves",
     "holdout_mask",
     "pair_counts",
@@ -157,7 +158,7 @@ def _from_trajectory_list(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
     length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``, every entry in
-    range (``_check_entries``)."""
+    range (``check_entries``)."""
     if not _is_trajectory_list(actions) or len(actions) != len(states):
         raise ValueError(
             f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
@@ -167,8 +168,8 @@ def _from_trajectory_list(
         # An empty list has dtype float64 in numpy: read it as no indices.
         s_i = _int_array(s_i, f"states[{i}]") if len(s_i) else np.zeros(0, np.int64)
         a_i = _int_array(a_i, f"actions[{i}]") if len(a_i) else np.zeros(0, np.int64)
-        _check_entries(s_i, n_states, f"states[{i}]")
-        _check_entries(a_i, n_actions, f"actions[{i}]")
+        check_entries(s_i, n_states, f"states[{i}]")
+        check_entries(a_i, n_actions, f"actions[{i}]")
         if s_i.shape[0] == a_i.shape[0] + 1:
             s_i = s_i[:-1]
         elif s_i.shape[0] != a_i.shape[0]:
@@ -205,11 +206,13 @@ def _unpad(s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return s[keep], a[keep], rows[keep]
 
 
-def _check_entries(arr: np.ndarray, n: int, name: str, padded: bool = False) -> None:
+def check_entries(arr: Any, n: int, name: str, padded: bool = False) -> None:
     """``ValueError`` at the first entry of ``arr`` outside ``[0, n)``, indexed as the
     caller gave it (``actions[3, 1]``, not its place among the pairs left after the
     padding), the padding ``-1`` of a padded ``[n, L]`` array excepted. Every entry
-    counts: a trajectory's final state too, which no pair reads."""
+    counts: a trajectory's final state too, which no pair reads. ``arr``: an int array or
+    tensor of any shape."""
+    arr = arr.cpu().numpy() if isinstance(arr, torch.Tensor) else np.asarray(arr)
     bad = (arr < 0) | (arr >= n)
     if padded:
         bad &= arr != PAD
@@ -264,8 +267,8 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
     else:
         s = _int_array(states, "states")
         a = _int_array(actions, "actions")
-        _check_entries(s, n_states, "states", padded=s.ndim == 2)
-        _check_entries(a, n_actions, "actions", padded=a.ndim == 2)
+        check_entries(s, n_states, "states", padded=s.ndim == 2)
+        check_entries(a, n_actions, "actions", padded=a.ndim == 2)
         if s.shape == a.shape:
             pass
         elif (

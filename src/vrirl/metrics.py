@@ -67,7 +67,7 @@ def _paired(x: Any, y: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def pearson(x: Any, y: Any) -> float:
     """Pearson correlation of two ``[n]`` arrays (any equal shapes, read flat; nan when
-    either is constant)."""
+    either is constant or holds NaN or inf)."""
     a, b = _paired(x, y, "pearson")
     constant = a.size == 0 or a.min() == a.max() or b.min() == b.max()
     a, b = a - a.mean(), b - b.mean()
@@ -101,7 +101,7 @@ def pearson_sharded(x: torch.Tensor, y: torch.Tensor) -> float:
 
 def spearman(x: Any, y: Any) -> float:
     """Spearman rank correlation of two ``[n]`` arrays (any equal shapes, read flat; ties
-    get average ranks)."""
+    get average ranks; nan as ``pearson``'s)."""
     a, b = _paired(x, y, "spearman")
     return pearson(_ranks(a), _ranks(b))
 
@@ -153,7 +153,9 @@ def expected_value_difference(
 
     Both values are returns under the true reward (no entropy bonus), averaged over a
     uniform start distribution; 0 means the recovered reward induces optimal behaviour.
-    Needs a full model.
+    Needs a full model. The greedy policy takes the first of tied actions: where the
+    recovered Q ties (a constant recovered reward, a state with one action) EVD is
+    defined but rests on that order, which round-off in Q can decide.
 
     Args:
         mdp: the full model.

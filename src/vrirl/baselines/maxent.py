@@ -65,6 +65,7 @@ from torch import nn
 from vrirl.activations import Tanh
 from vrirl.backups import LogSumExp
 from vrirl.checks import seed_number
+from vrirl.demos import check_entries
 from vrirl.equations import continuation, expect
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
@@ -107,14 +108,6 @@ def _int_tensor(x: Any, name: str) -> torch.Tensor:
     return t.to(torch.int64)
 
 
-def _check_range(t: torch.Tensor, n: int, name: str) -> None:
-    bad = (t < 0) | (t >= n)
-    if bool(bad.any()):
-        flat = int(torch.nonzero(bad.reshape(-1))[0, 0])
-        idx = [int(i) for i in np.unravel_index(flat, tuple(t.shape))]
-        raise ValueError(f"{name}{idx} = {int(t.reshape(-1)[flat])} is outside [0, {n})")
-
-
 def _trajectories(
     states: Any, actions: Any, n_states: int, n_actions: int, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -131,8 +124,8 @@ def _trajectories(
             f"actions: expected shape [n, L] = {[s.shape[0], s.shape[1] - 1]} to match "
             f"states {tuple(s.shape)}, got {tuple(a.shape)}"
         )
-    _check_range(s, n_states, "states")
-    _check_range(a, n_actions, "actions")
+    check_entries(s, n_states, "states")
+    check_entries(a, n_actions, "actions")
     return s.to(device), a.to(device)
 
 
@@ -316,7 +309,7 @@ def empirical_visitation(
     s = _int_tensor(states, "states")
     if s.ndim != 2 or s.shape[1] < 2 or s.shape[0] < 1:
         raise ValueError(f"states: expected shape [n, L+1] with n, L >= 1, got {tuple(s.shape)}")
-    _check_range(s, n_states, "states")
+    check_entries(s, n_states, "states")
     arrivals = s[:, 1:]
     w = torch.tensor(
         [gamma**t for t in range(arrivals.shape[1])], dtype=dtype, device=s.device
@@ -344,7 +337,7 @@ def start_distribution(
     s = _int_tensor(start_states, "start_states").reshape(-1)
     if s.numel() == 0:
         raise ValueError("start_states: no start states")
-    _check_range(s, n_states, "start_states")
+    check_entries(s, n_states, "start_states")
     return torch.bincount(s, minlength=n_states).to(dtype) / s.numel()
 
 
@@ -447,7 +440,7 @@ class MaxEntIRL(nn.Module):
         if states is None:
             return r
         s = _int_tensor(states, "states").to(self.device)
-        _check_range(s, self.mdp.n_states, "states")
+        check_entries(s, self.mdp.n_states, "states")
         return r[s]
 
     def log_policy(self, horizon: int, *, discount: bool = True) -> torch.Tensor:
