@@ -486,14 +486,17 @@ def test_a_refused_run_leaves_no_empty_report_folder(tmp_path, capsys):
 
 def test_a_fit_that_never_improved_says_so_and_one_action_is_refused(tmp_path, capsys):
     mdp_file, demo_file = _write_user_files(tmp_path)
-    argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--steps", "30"]
+    argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--eval-every", "5"]
     capsys.readouterr()
     assert main([*argv, "--lr", "1e6", "--quiet", "--out", str(tmp_path / "o")]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "never improved on the starting point" in err[0]
-    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["best_step"] == 0
-    assert main([*argv, "--quiet", "--out", str(tmp_path / "ok")]) == 0
-    assert "never improved" not in capsys.readouterr().err
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["best_step"] == 0 and metrics["stopped_early"]
+    # A fit that learns, and one too short to pass the tolerance yet, say nothing.
+    for steps in ("60", "3"):
+        assert main([*argv, "--steps", steps, "--quiet", "--out", str(tmp_path / steps)]) == 0
+        assert "never improved" not in capsys.readouterr().err
     # One action: every policy takes it, and the likelihood holds no information.
     with np.load(mdp_file) as raw:
         one = {k: (raw[k][:, :1] if k in ("successors", "probs") else raw[k]) for k in raw}

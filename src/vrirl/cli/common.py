@@ -649,14 +649,15 @@ def warn_of_constant_reward(
 
 
 def warn_if_untrained(args: argparse.Namespace, metrics: dict[str, Any]) -> None:
-    """One line on stderr where a fit's held-out loss never improved on its start
-    (``best_step`` 0 after some steps): the saved model is then the untrained one, which
-    a report's numbers alone do not say."""
-    if metrics.get("best_step") == 0 and metrics.get("steps", 0) > 0:
+    """One line on stderr where early stopping found the held-out loss never improving on
+    the start (``stopped_early`` with ``best_step`` 0): the saved model is then the
+    untrained one, which a report's numbers alone do not say. A fit too short for its
+    first improvement to pass the tolerance says nothing."""
+    if metrics.get("best_step") == 0 and metrics.get("stopped_early"):
         sys.stderr.write(
             f"{command_name(args)}: warning: the held-out loss never improved on the "
-            f"starting point in {metrics['steps']} steps, so the model saved is the "
-            "untrained one (best_step 0); a smaller --lr may help\n"
+            f"starting point (early-stopped at step {metrics.get('steps')}), so the model "
+            "saved is the untrained one (best_step 0); a smaller --lr may help\n"
         )
 
 

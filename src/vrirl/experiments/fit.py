@@ -519,6 +519,7 @@ def run_fit(
         "nll": nll_per_step(logp, pairs.states, pairs.actions),  # every pair, most trained on
         "steps": result.steps,
         "best_step": result.best_step,
+        "stopped_early": result.stopped_early,
         "fit_seconds": result.seconds,
         "seed": cfg.seed,
         "n_states": mdp.n_states,
