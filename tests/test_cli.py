@@ -484,7 +484,7 @@ def test_a_refused_run_leaves_no_empty_report_folder(tmp_path, capsys):
     assert mine.is_dir() and not (tmp_path / "absent").exists()
 
 
-def test_a_fit_that_never_improved_says_so_and_one_action_is_refused(tmp_path, capsys):
+def test_a_fit_that_never_improved_says_so_and_so_does_one_action(tmp_path, capsys):
     mdp_file, demo_file = _write_user_files(tmp_path)
     argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--eval-every", "5"]
     capsys.readouterr()
@@ -505,5 +505,6 @@ def test_a_fit_that_never_improved_says_so_and_one_action_is_refused(tmp_path, c
         demos = {"states": raw["states"], "actions": np.where(raw["actions"] < 0, -1, 0)}
     np.savez(tmp_path / "d1.npz", **demos)
     argv = ["fit", "--mdp", str(tmp_path / "one.npz"), "--demos", str(tmp_path / "d1.npz")]
-    assert main([*argv, "--quiet", "--out", str(tmp_path / "o1")]) == 2
-    assert "the MDP has one action" in capsys.readouterr().err
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "o1")]) == 0
+    err = capsys.readouterr().err  # beside the moves the cut model cannot make
+    assert "one.npz: one action, which every policy takes" in err

@@ -98,6 +98,12 @@ def run(args: argparse.Namespace) -> int:
             _report(args, run_, out, plan, session.info.world_size, t0)
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
             warn_if_untrained(args, run_.metrics)
+            if problem.mdp.n_actions == 1:
+                sys.stderr.write(
+                    f"vrirl fit: warning: {args.gym or args.mdp}: one action, which every "
+                    "policy takes: the likelihood is constant, so the demonstrations say "
+                    "nothing of the reward (the model saved is the initial network's)\n"
+                )
             if problem.true_reward is not None:
                 given = "mdp" if args.mdp else "gym"
                 source = f"{flag(FitConfig, given)} {getattr(args, given)}"

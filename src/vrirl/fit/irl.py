@@ -421,13 +421,6 @@ def fit_irl(
             **loop,
             **shared,
         )
-    if model.mdp.n_actions < 2:
-        # Every policy takes the one action: eq. 11 is 0 whatever f, and a "recovered"
-        # reward would be the initial network's.
-        raise ValueError(
-            "actions: the MDP has one action, so the demonstrations say nothing about the "
-            "reward (every policy takes it; the likelihood is constant)"
-        )
     mot = get_motion(motion, beta)
     shard = resolve_shard(model, shard, chunk_rows)
     if shard is not None and optimizer in ("lbfgs", "kfac"):
