@@ -77,6 +77,15 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--model-fallback", "stay"], "argument --model-fallback: only with --learn-model"),
         # Too few trajectories to give each intention one: refused, not raised silently.
         (["--intentions", "2", "--trajectories", "1"], "gives intention 2 no trajectory"),
+        # Flags a mixture would ignore: refused, naming what made the run a mixture.
+        (["--intentions", "2", "--optimizer", "lbfgs"], "--optimizer lbfgs: not supported"),
+        (["--intentions", "2", "--max-memory", "1e-6"], "(--intentions 2)"),
+        (["--fit-intentions", "2", "--learn-model"], "(--fit-intentions 2)"),
+        # auto scores each K on held-out trajectories: it needs two.
+        (
+            ["--fit-intentions", "auto", "--trajectories", "1"],
+            "argument --trajectories: --fit-intentions 'auto' scores each K on held-out",
+        ),
     ],
 )
 def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_path, monkeypatch):
@@ -106,3 +115,11 @@ def test_a_mixture_report_replaces_the_folders_models_all_or_nothing(tmp_path, c
     assert main(["grid", *TINY, "--intentions", "2", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.glob("model*.pt")) == ["model_0.pt", "model_1.pt"]
     assert json.loads((out / "config.json").read_text())["options"]["intentions"] == 2
+
+
+def test_an_intention_split_without_several_intentions_is_refused(tmp_path):
+    args = ["--dims", "2", "--size", "4", "--objects", "2", "--trajectories", "20"]
+    args += ["--intention-split", "0.5,0.5", "--quiet", "--out", str(tmp_path / "x")]
+    code, err = run_cli(main, ["grid", *args])
+    assert code == 2
+    assert_one_line(err, "argument --intention-split: only with several intentions")

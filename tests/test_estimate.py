@@ -149,6 +149,21 @@ def test_transition_triples_skip_padding():
     assert s_next.tolist() == [1, 2, 4]
     with pytest.raises(ValueError, match="states"):
         transition_triples(torch.tensor([[0, 9]]), torch.tensor([[0]]), 5, 3)
+    # The user's own indices and lengths: read through states[:, 1:], the successors
+    # were blamed one step early, and a list's states by their sliced length.
+    for states, actions, match in (
+        ([[0, 1, 2], [3, -1, -1]], [[0, 1], [1, -1]], r"states\[1, 1\] is the padding -1, but"),
+        ([[0, 1, 9]], [[0, 1]], r"states\[0, 2\] = 9 is outside \[0, 5\)"),
+        ([np.array([0, 1])], [np.array([0, 1])], r"states\[0\] has 2 entries and actions\[0\] 2"),
+        ([np.array([0, 1, 7])], [np.array([0, 1])], r"states\[0\]\[2\] = 7 is outside"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            transition_triples(
+                np.asarray(states) if not isinstance(states[0], np.ndarray) else states,
+                np.asarray(actions) if not isinstance(actions[0], np.ndarray) else actions,
+                5,
+                3,
+            )
 
 
 def test_estimate_rejects_bad_input():

@@ -333,3 +333,13 @@ def test_a_weighted_fit_whose_weight_is_all_held_out_fits_every_pair():
                   weights=held.float())  # fmt: skip
     assert all(math.isfinite(r["loss"]) for r in res.history)
     assert "holdout_loss" not in res.history[-1]
+
+
+def test_a_start_with_a_trajectory_in_no_intention_is_refused():
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(6, 4, beta=3.0, seed=0)
+    init = np.full((6, 2), 0.5)
+    init[2] = 0.0  # the mixing weights of the first E-step would sum to 5/6
+    models = [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=i) for i in range(2)]
+    with pytest.raises(ValueError, match="init: row 2 sums to 0"):
+        fit_irl_mixture(models, s, a, beta=3.0, init=init, iterations=1)

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from vrirl.checks import positive_float, positive_int
-from vrirl.demos import as_pairs
+from vrirl.demos import PAD, as_pairs, check_entries
 from vrirl.dynamics import AffineModel
 from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor, index_tensor
 
@@ -81,7 +81,16 @@ def transition_triples(
     Pair ``t`` of a trajectory is ``(states[t], actions[t], states[t + 1])``; the pairs and
     their successors are read by the same ``as_pairs``, so padding and errors are its own.
     """
+    # The successors' own faults are named here, at the user's indices: read through
+    # as_pairs, states[:, 1:] would be blamed at its own (one step early).
     if isinstance(states, list | tuple):
+        for i, (s_i, a_i) in enumerate(zip(states, actions, strict=False)):
+            if len(s_i) != len(a_i) + 1:
+                raise ValueError(
+                    f"states[{i}] has {len(s_i)} entries and actions[{i}] {len(a_i)}: "
+                    "transitions need L + 1 states for L actions"
+                )
+            check_entries(np.asarray(s_i), n_states, f"states[{i}]")
         heads = [np.asarray(t)[:-1] for t in states]
         tails = [np.asarray(t)[1:] for t in states]
     else:
@@ -91,6 +100,16 @@ def transition_triples(
             raise ValueError(
                 f"states: expected trajectories [n, L+1] (or a list of them), got shape {arr.shape}"
             )
+        check_entries(arr, n_states, "states", padded=True)
+        acts = np.asarray(actions.detach().cpu() if isinstance(actions, torch.Tensor) else actions)
+        if acts.shape == (arr.shape[0], arr.shape[1] - 1):
+            missing = np.argwhere((acts != PAD) & (arr[:, 1:] == PAD))
+            if missing.size:
+                i, t = (int(v) for v in missing[0])
+                raise ValueError(
+                    f"states[{i}, {t + 1}] is the padding -1, but actions[{i}, {t}] = "
+                    f"{int(acts[i, t])} needs its successor there"
+                )
         heads, tails = arr[:, :-1], arr[:, 1:]
     pairs = as_pairs(heads, actions, n_states, n_actions)
     nexts = as_pairs(tails, actions, n_states, n_actions)
@@ -217,6 +236,9 @@ def loo_alpha(
     is predicted with ``(n_j - 1 + alpha b_j) / (n - 1 + alpha)``. The log-likelihood
     ``sum_j n_j log(...)`` is maximised over ``grid``; an entry seen once that the fallback
     cannot reach (``b_j = 0``) is predicted with 0 whatever alpha, so it is left out.
+    The fallback ``b`` stays the one pooled from every transition, the left-out one
+    included (``"offsets"`` pools an action's moves over all cells): leaving it out of
+    the pool too would move the choice only with a handful of trajectories.
 
     Args:
         rows: int ``[E]``, the ``(s, a)`` row of each entry; count, base: float64 ``[E]``.

@@ -49,7 +49,7 @@ from vrirl.parallel import current
 
 LEARN_MODEL_ONLY = ("model_fallback", "model_alpha")
 """``GridConfig`` fields that only ``--learn-model`` reads."""
-MIXTURE_ONLY = ("em_iterations", "em_restarts", "em_steps", "max_intentions")
+MIXTURE_ONLY = ("em_iterations", "em_restarts", "em_steps", "max_intentions", "intention_split")
 """``GridConfig`` fields that only a mixture of intentions reads (``is_mixture``)."""
 
 
@@ -196,15 +196,26 @@ def _report(
 def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float) -> int:
     """``--intentions K`` / ``--fit-intentions``: the mixture of VR functions by EM."""
     learn = True if args.learn_model else None
+    # The flag that made this run a mixture, as typed: --intentions K, or --fit-intentions.
+    given_k = "fit_intentions" in getattr(args, "given_options", ()) or args.intentions == 1
+    why = (
+        f"--fit-intentions {args.fit_intentions}" if given_k else f"--intentions {args.intentions}"
+    )
+    # Its M-steps are Adam's (at 1e-2 without warm-up) and it has no memory plan: another
+    # optimiser or a memory bound would be ignored, so each is refused by name.
+    other_optimizer = args.optimizer if args.optimizer not in (None, "adam") else None
     for given, name in (
         (args.resume, "--resume"),
         (args.chunk_rows, "--chunk-rows"),
         (learn, "--learn-model"),
         (getattr(args, "checkpoint_every", None), "--checkpoint-every"),
         (getattr(args, "tensorboard", None), "--tensorboard"),
+        (other_optimizer, f"--optimizer {other_optimizer}"),
+        (getattr(args, "max_memory", None), "--max-memory"),
+        (getattr(args, "max_memory_mb", None), "--max-memory-mb"),
     ):
         if given is not None:
-            raise CliError(f"{name}: not supported with several intentions (--intentions)")
+            raise CliError(f"{name}: not supported with several intentions ({why})")
     if cfg.mode != "irl":
         raise CliError("--intentions: several intentions need --mode irl")
     if current().world_size > 1:

@@ -126,7 +126,8 @@ class Training:
     steps: int | None = field(
         default=None,
         metadata=option(
-            "maximum optimiser updates (default: 1000 for irl; for rl 100 with gn, 8000 otherwise)",
+            "maximum optimiser updates (default: 1000 for irl; for rl 100 with gn, 8000 "
+            "otherwise; a mixture's first M-step 3000)",
             parse=positive_int,
         ),
     )
@@ -144,7 +145,8 @@ class Training:
         default=None,
         metadata=option(
             "learning rate (default: the optimizer's own; adam 0.05 after a 100-step warm-up "
-            "for irl, 3e-3 for rl; lbfgs and kfac 1; gn 0.5, its fraction of the Newton step)",
+            "for irl, 3e-3 for rl; lbfgs and kfac 1; gn 0.5, its fraction of the Newton step; "
+            "a mixture's M-steps adam 1e-2 without warm-up)",
             parse=positive_float,
         ),
     )

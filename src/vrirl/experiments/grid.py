@@ -211,7 +211,8 @@ def learn_grid_model(
         "seen_fraction": float((visits > 0).double().mean()),
         "tv_mean": mean_total_variation(tv),
         "tv_weighted": mean_total_variation(tv, visits),
-        "tv_unseen": float(tv[visits == 0].mean()) if bool((visits == 0).any()) else 0.0,
+        # A mean over no pair is none: 0 would read as a perfect estimate.
+        "tv_unseen": float(tv[visits == 0].mean()) if bool((visits == 0).any()) else None,
         "estimate_seconds": seconds,
         "tv": tv,
         "visits": visits,

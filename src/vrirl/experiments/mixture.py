@@ -178,6 +178,11 @@ def run_grid_mixture(
         def on_k(k: int) -> None:
             stage(f"fitting K={k} of {k_values[-1]}")
 
+        if cfg.trajectories < 2:  # select_intentions scores held-out trajectories
+            raise ValueError(
+                "trajectories: fit_intentions 'auto' scores each K on held-out trajectories "
+                "(a fifth of them); give at least 2"
+            )
         selection = select_intentions(
             make_models,
             states,

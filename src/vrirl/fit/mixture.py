@@ -444,7 +444,10 @@ def _initial_responsibilities(
         raise ValueError(f"init: expected shape ({n}, {k}), got {tuple(resp.shape)}")
     if not bool(torch.isfinite(resp).all()) or bool((resp < 0).any()):
         raise ValueError("init: expected finite non-negative responsibilities")
-    return resp / resp.sum(1, keepdim=True).clamp(min=1e-300), None
+    empty = torch.nonzero(resp.sum(1) <= 0)
+    if empty.numel():  # no distribution to normalise: the mixing weights would not sum to 1
+        raise ValueError(f"init: row {int(empty[0, 0])} sums to 0 (a trajectory in no intention)")
+    return resp / resp.sum(1, keepdim=True), None
 
 
 def fit_irl_mixture(
