@@ -88,3 +88,16 @@ def test_cli_prints_stores_and_enforces_the_plan(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "memory plan: needs" in err and "--max-memory" in err
     assert not (tmp_path / "no" / "metrics.json").exists()
+
+
+def test_a_learned_model_is_in_the_grids_plan():
+    """--learn-model holds a second model's tables and, while estimating, every
+    transition's triple and key sorts: 0.78 GiB measured at 1e6 trajectories of 10 on the
+    paper's grid with slip, which the plan left out."""
+    kw = dict(trajectories=1_000_000, length=10)
+    known = plan_grid_experiment(4, 10, 8, 0.2, (64, 64), **kw)
+    learned = plan_grid_experiment(4, 10, 8, 0.2, (64, 64), learn_model=True, **kw)
+    assert learned.peak_phase == "estimate"
+    assert 0.6 * GIB < learned.total - known.total < 0.9 * GIB
+    tables = 10**4 * 81 * (2 * (8 + 4) + 16)
+    assert learned.items["learned model (tables, TV, visits)"] == tables

@@ -253,12 +253,16 @@ def plan_grid_experiment(
     chunk_rows: int | None = None,
     batch_size: int | None = None,
     available: int | None = None,
+    learn_model: bool = False,
 ) -> MemoryPlan:
     """``plan_tabular_irl`` for ``vrirl grid``, plus what the experiment itself builds.
 
     The experiment builds the whole ``ObjectGrid`` on every rank (coordinates, distances
     and their temporaries), solves it by value iteration (float64 ``[S, A]`` arrays) for the
-    true Q* the demonstrations follow, and measures the fit on ``[S, A]`` arrays.
+    true Q* the demonstrations follow, and measures the fit on ``[S, A]`` arrays. With
+    ``learn_model`` it also holds the learned model (its tables, the total variation and
+    visits ``[S, A]``) and, while estimating it, the transitions' ``(s, a, s')`` triples
+    and the sorts over their integer keys (``vrirl.estimate``).
     """
     s = int(size) ** int(dims)
     a = 3 ** int(dims)
@@ -283,6 +287,11 @@ def plan_grid_experiment(
     plan.phases["build"]["grid temporaries"] = s * n_objects * dims * 8 * 3
     plan.phases["reference solution"] = {"value iteration and sampling": s * a * 8 * 3}
     plan.phases["measure"] = {"report arrays": s * a * _F32 * 5}
+    if learn_model:
+        plan.items["learned model (tables, TV, visits)"] = s * a * (k * (_I64 + _F32) + 16)
+        # int64 s, a, s' per transition; its keys, their sort (values and order) and the
+        # unique pass's inverse: measured 0.78 GiB at 9e6 transitions, 10^4 states.
+        plan.phases["estimate"] = {"transitions, keys and sorts": pairs * 9 * _I64}
     plan.notes.update({"dims": int(dims), "size": int(size), "mode": mode})
     return plan
 

@@ -233,6 +233,7 @@ def plan_grid(cfg: GridConfig, world_size: int = 1, chunk_rows: int | None = Non
         world_size=world_size,
         chunk_rows=chunk_rows,
         batch_size=cfg.batch_size,
+        learn_model=cfg.learn_model,
     )
 
 
