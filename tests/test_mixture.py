@@ -164,6 +164,12 @@ def test_default_split_and_matching():
     assert default_split(2) == pytest.approx((2 / 3, 1 / 3))
     corr = np.array([[0.1, 0.9], [0.8, 0.2], [0.3, 0.3]])
     assert match_intentions(corr) == [1, 0, None]
+    # An empty component (weight 0: never fitted) takes no true intention, though its
+    # random reward correlates best with one; a fitted one gets it.
+    corr = np.array([[0.7, 0.2], [0.1, 0.35], [0.2, 0.5]])
+    assert match_intentions(corr) == [0, None, 1]
+    assert match_intentions(corr, [0.5, 0.5, 0.0]) == [0, 1, None]
+    assert match_intentions(np.array([[np.nan, 0.2], [0.4, 0.1]])) == [1, 0]
 
 
 def _two_intentions(n: int, seed: int = 0):

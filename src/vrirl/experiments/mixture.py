@@ -107,14 +107,23 @@ def intention_demos(
     return torch.cat(states)[perm], torch.cat(actions)[perm], torch.cat(labels)[perm]
 
 
-def match_intentions(corr: np.ndarray) -> list[int | None]:
+def match_intentions(corr: np.ndarray, weights: Any = None) -> list[int | None]:
     """The true intention matched to each fitted one, maximising the summed Pearson
     (Hungarian, ``scipy.optimize.linear_sum_assignment``); ``corr [K_fit, K_true]``.
-    With more fitted than true intentions the extra ones are matched to None."""
-    rows, cols = linear_sum_assignment(corr, maximize=True)
+    With more fitted than true intentions the extra ones are matched to None.
+
+    ``weights [K_fit]``: the mixing weights; a component of weight 0 holds no trajectory
+    (its network was never fitted, or was emptied) and is matched to None, where its
+    random reward could take a true intention from a fitted component. An undefined
+    Pearson (a constant reward) counts as -1."""
+    live = np.arange(corr.shape[0])
+    if weights is not None:
+        live = live[np.asarray(weights, dtype=np.float64).reshape(-1) > 0]
+    score = np.nan_to_num(np.asarray(corr, dtype=np.float64)[live], nan=-1.0)
+    rows, cols = linear_sum_assignment(score, maximize=True)
     match: list[int | None] = [None] * corr.shape[0]
     for r, c in zip(rows, cols, strict=True):
-        match[int(r)] = int(c)
+        match[int(live[r])] = int(c)
     return match
 
 
@@ -162,7 +171,7 @@ def run_grid_mixture(
 
     def eval_fn(models: list[VRModel], res: MixtureResult) -> dict[str, Any]:
         corr = np.array([[pearson(m.reward(), dev_r[j]) for j in range(k_true)] for m in models])
-        match = match_intentions(corr)
+        match = match_intentions(corr, res.weights)
         row: dict[str, Any] = {
             "pearson": [None if c is None else float(corr[i, c]) for i, c in enumerate(match)]
         }
@@ -278,7 +287,7 @@ def _measure(
     with torch.no_grad():
         r = torch.stack([m.reward().double().cpu() for m in models])
     corr = np.array([[pearson(r[i], true_r[j]) for j in range(k_true)] for i in range(k_fit)])
-    match = match_intentions(corr)
+    match = match_intentions(corr, result.weights)
     per = [None if c is None else float(corr[i, c]) for i, c in enumerate(match)]
     matched = [p for p in per if p is not None]
     counts = torch.bincount(labels, minlength=k_true).double()
