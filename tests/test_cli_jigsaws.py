@@ -550,3 +550,30 @@ def test_the_csv_scores_are_written_in_full():
     text = _csv([{"trial": f"t{i}", "nll": v} for i, v in enumerate(values)])
     read = [float(r["nll"]) for r in csv.DictReader(text.splitlines())]
     assert read[:2] == [float(v) for v in values[:2]] and math.isnan(read[2])
+
+
+def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
+    evaluated, root, tmp_path, capsys
+):
+    """Without --resume, an evaluation into a folder of unfinished folds replaced them at
+    its first fold, though --resume would have continued them; a finished one's (its
+    report written after its folds began) are replaced, as before."""
+    import argparse
+
+    from vrirl.cli.resume import refuse_unfinished_folds
+
+    done = tmp_path / "done"
+    shutil.copytree(evaluated, done)
+    manifest = done / "folds" / "manifest.json"
+    later = (done / "metrics.json").stat().st_mtime_ns + 10**9
+    os.utime(done / "metrics.json", ns=(later, later))  # the copy's report is the newer
+    fresh = argparse.Namespace(resume=None, prog="vrirl jigsaws evaluate", command="jigsaws")
+    refuse_unfinished_folds(done, fresh)  # finished: no refusal
+    os.utime(manifest, ns=(later + 10**9, later + 10**9))  # folds begun after the report
+    before = sorted(p.name for p in (done / "folds").iterdir())
+    capsys.readouterr()
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, done) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
+    assert f"--resume {done}" in err[0]
+    assert sorted(p.name for p in (done / "folds").iterdir()) == before

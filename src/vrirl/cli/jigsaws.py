@@ -45,6 +45,7 @@ from vrirl.cli.report_dir import (
     write_report,
 )
 from vrirl.cli.resume import (
+    refuse_unfinished_folds,
     restore_run_config,
     run_config,
 )
@@ -306,6 +307,7 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     main = session.main
     out = default_out(args)
     session.check_writable(out)
+    refuse_unfinished_folds(out, args)
     for s in args.schemes:
         if s not in ("SuperTrialOut", "UserOut"):
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")

@@ -18,7 +18,14 @@ from vrirl.cli.options import dest as option_dest
 from vrirl.cli.report_dir import read_report
 from vrirl.experiments import config
 
-__all__ = ["BOOKKEEPING", "restore_run_config", "run_config", "save_run_config"]
+__all__ = [
+    "BOOKKEEPING",
+    "refuse_unfinished_folds",
+    "report_command",
+    "restore_run_config",
+    "run_config",
+    "save_run_config",
+]
 
 
 # Options a resumed run may change: where and how it runs (Output, Scale, --device), not
@@ -131,7 +138,7 @@ def restore_run_config(
             f"--resume {out}: the saved run is 'vrirl {saved.get('command')}', "
             f"not 'vrirl {args.command}'"
         )
-    report = _report_command(out / "metrics.json")
+    report = report_command(out / "metrics.json")
     if report is not None and report != command_name(args) and _newer(out / "metrics.json", ckpt):
         # Another subcommand wrote its report here after this run's last state: resuming
         # would replace that report with this run's (one written before the run is its
@@ -167,7 +174,7 @@ def restore_run_config(
     return out
 
 
-def _report_command(metrics_path: Path) -> str | None:
+def report_command(metrics_path: Path) -> str | None:
     """The command that wrote the report ``metrics_path`` (``report_metrics``), or None
     (no report, an unreadable one, or one written before reports recorded it)."""
     command = read_report(metrics_path).get("command")
@@ -184,3 +191,21 @@ def _show(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value) or "linear"
     return str(value)
+
+
+def refuse_unfinished_folds(out: Path, args: argparse.Namespace) -> None:
+    """For a fresh JIGSAWS evaluation (no ``--resume``) into ``out``: ``CliError`` when
+    ``out/folds`` holds an unfinished evaluation's folds, which the fresh run would replace
+    once it stores its first, where ``--resume`` continues them. Finished means an
+    evaluation's report written after those folds began (``metrics.json``, by this same
+    command, newer than ``folds/manifest.json``)."""
+    manifest = out / "folds" / "manifest.json"
+    if args.resume is not None or not manifest.is_file():
+        return
+    metrics = out / "metrics.json"
+    if report_command(metrics) == command_name(args) and _newer(metrics, manifest):
+        return
+    raise CliError(
+        f"--out {out}: holds an unfinished evaluation's folds: continue it with --resume "
+        f"{out}, or remove {out / 'folds'} to start afresh"
+    )
