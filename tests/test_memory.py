@@ -101,3 +101,12 @@ def test_a_learned_model_is_in_the_grids_plan():
     assert 0.6 * GIB < learned.total - known.total < 0.9 * GIB
     tables = 10**4 * 81 * (2 * (8 + 4) + 16)
     assert learned.items["learned model (tables, TV, visits)"] == tables
+
+
+def test_a_minibatch_larger_than_the_demonstrations_is_planned_per_draw():
+    """--batch-size 1e8 on 10 000 pairs drew 1e8 indices a step (about 5 GB measured),
+    which the plan, counting only the states a batch covers, let through."""
+    small = plan_tabular_irl(100, 9, 1, 4, (8,), n_pairs=10_000, batch_size=1_000)
+    huge = plan_tabular_irl(100, 9, 1, 4, (8,), n_pairs=10_000, batch_size=10**8)
+    assert huge.phases["step"]["minibatch draw"] == 10**8 * 52
+    assert huge.total - small.total > 4.8 * GIB

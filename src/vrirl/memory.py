@@ -226,6 +226,10 @@ def plan_tabular_irl(
             "Q and likelihood": q_states * a * (12 + 8 * k),
         },
     }
+    if batch_size is not None:
+        # The draw of a minibatch step: its indices, states and actions, their unique pass
+        # (sort, inverse) and weights, per drawn pair, however few states it covers.
+        phases["step"]["minibatch draw"] = int(batch_size) * (6 * _I64 + _F32)
     notes = {
         "n_states": s,
         "n_actions": a,
