@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from vrirl import VRModel, fit_irl, fit_rl, k_schedule
+from vrirl import TabularMDP, VRModel, fit_irl, fit_rl, k_schedule
 from vrirl import metrics as M
 from vrirl.baselines.maxent import empirical_visitation, trajectory_log_likelihood
 from vrirl.demos import as_pairs
@@ -295,3 +295,14 @@ def test_a_one_element_array_is_a_number_as_a_one_element_tensor_is():
     for bad in (np.array([0.1, 0.2]), torch.tensor([0.1, 0.2]), np.array([True]), [0.25]):
         with pytest.raises(ValueError, match="slip: expected a fraction"):
             checks.fraction(bad, "slip")
+
+
+def test_successors_given_as_s_by_a_say_so_when_probs_disagree():
+    succ = np.zeros((4, 2), int)
+    with pytest.raises(
+        ValueError, match=r"\(successors \[S, A\], read as K = 1\), got \(4, 2, 3\)"
+    ):
+        TabularMDP(succ, np.ones((4, 2, 3)) / 3, np.ones(4), 0.9)
+    with pytest.raises(ValueError, match=r"successors \(4, 2, 1\), got"):  # given [S, A, 1]
+        TabularMDP(succ[..., None], np.ones((4, 2, 3)) / 3, np.ones(4), 0.9)
+    assert TabularMDP(succ, np.ones((4, 2)), np.ones(4), 0.9).features.shape == (4, 1)

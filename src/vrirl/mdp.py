@@ -210,12 +210,15 @@ class TabularMDP:
     """A sparse tabular MDP with state features (validated, immutable).
 
     Attributes:
-        successors: int64 ``[S, A, K]``, row indices into ``features`` in ``[0, N)``.
-            Zero-probability padding that points past the S modelled states is stored as
-            row 0 (it carries no weight), so gathers over ``[S]`` values stay in range.
+        successors: int64 ``[S, A, K]``, row indices into ``features`` in ``[0, N)``
+            (given as ``[S, A]``: deterministic, K = 1, and ``probs`` then ``[S, A]`` or
+            ``[S, A, 1]``). Zero-probability padding that points past the S modelled
+            states is stored as row 0 (it carries no weight), so gathers over ``[S]``
+            values stay in range.
         probs: float32 ``[S, A, K]``, ``P(successors[s, a, k] | s, a)``; each ``[s, a]`` row
             sums to 1 (padding entries have probability 0).
-        features: float32 ``[N, d]`` with ``N >= S``: row ``i`` describes state ``i``.
+        features: float32 ``[N, d]`` with ``N >= S``: row ``i`` describes state ``i``
+            (given as ``[N]``: one feature, ``[N, 1]``).
         gamma: discount factor in ``[0, 1)``.
         terminal: bool ``[S]`` or None (no terminal states): arriving in a terminal state
             ends the episode, so nothing is received after it, ``V = 0`` there and
@@ -240,15 +243,17 @@ class TabularMDP:
         feats = as_tensor(self.features, torch.float32, "features")
         if feats.ndim == 1:
             feats = feats[:, None]
-        if succ.ndim == 2:  # deterministic shorthand [S, A]
+        shorthand = succ.ndim == 2  # deterministic [S, A]
+        if shorthand:
             succ = succ[..., None]
         if probs.ndim == 2:
             probs = probs[..., None]
         if succ.ndim != 3:
             raise ValueError(f"successors: expected shape [S, A, K], got {tuple(succ.shape)}")
         if probs.shape != succ.shape:
+            read = " (successors [S, A], read as K = 1)" if shorthand else ""
             raise ValueError(
-                f"probs: expected the shape of successors {tuple(succ.shape)}, "
+                f"probs: expected the shape of successors {tuple(succ.shape)}{read}, "
                 f"got {tuple(probs.shape)}"
             )
         if feats.ndim != 2:
