@@ -508,3 +508,20 @@ def test_a_fit_that_never_improved_says_so_and_so_does_one_action(tmp_path, caps
     assert main([*argv, "--quiet", "--out", str(tmp_path / "o1")]) == 0
     err = capsys.readouterr().err  # beside the moves the cut model cannot make
     assert "one.npz: one action, which every policy takes" in err
+
+
+def test_an_out_that_is_a_file_and_a_demos_folder_of_no_format_are_named(tmp_path, capsys):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    argv = ["fit", "--mdp", str(mdp_file), "--quiet"]
+    (tmp_path / "taken").write_text("mine\n")
+    capsys.readouterr()
+    assert main([*argv, "--demos", str(demo_file), "--out", str(tmp_path / "taken")]) == 2
+    assert f"--out {tmp_path / 'taken'}: is a file, not a directory" in capsys.readouterr().err
+    below = tmp_path / "taken" / "run"
+    assert main([*argv, "--demos", str(demo_file), "--out", str(below)]) == 2
+    assert "is a file, not a directory" in capsys.readouterr().err
+    assert (tmp_path / "taken").read_text() == "mine\n"
+    (tmp_path / "empty").mkdir()
+    assert main([*argv, "--demos", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "neither an imitation dataset (dataset_info.json) nor" in err[0]

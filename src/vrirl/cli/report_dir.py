@@ -42,6 +42,10 @@ def check_writable(path: Path) -> None:
         path.mkdir(parents=True, exist_ok=True)
         _CREATED.extend(sorted(missing, key=lambda p: len(p.parts), reverse=True))
     except OSError as exc:
+        taken = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+        if taken is not None:  # mkdir's "File exists" would name no file
+            what = "is a file" if taken == path else f"cannot be made: {taken} is a file"
+            raise CliError(f"--out {path}: {what}, not a directory") from None
         raise CliError(f"--out {path}: cannot create directory ({exc.strerror})") from None
     if not os.access(path, os.W_OK):
         raise CliError(f"--out {path}: directory is not writable")

@@ -283,6 +283,15 @@ def load_demos(path: Path | None) -> tuple[Any, Any]:
             if (path / "dataset_info.json").is_file():
                 serialize = require("imitation.data.serialize", "an imitation dataset")
                 return from_imitation(serialize.load(path))
+            if not ((path / "data").is_dir() or path.name == "data"):
+                # Minari's own answer ("No data found in data path") names no format.
+                raise InputError(
+                    "demos",
+                    path,
+                    "a folder that is neither an imitation dataset (dataset_info.json) nor "
+                    "a Minari dataset (data/); demonstrations in a file are an .npz of "
+                    "states and actions",
+                )
             return from_minari(path)
         if path.suffix.lower() in (".pkl", ".pickle"):
             return from_imitation(_unpickle(path))
