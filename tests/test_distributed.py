@@ -231,7 +231,7 @@ def test_torchrun_refusal_on_rank0_ends_every_rank_with_one_line(tmp_path):
                           text=True, timeout=120)  # fmt: skip
     lines = [line for line in proc.stderr.splitlines() if line.startswith("vrirl grid: error:")]
     assert len(lines) == 2, proc.stderr[-3000:]
-    assert any("cannot create directory" in line for line in lines)
+    assert any("is a file, not a directory" in line for line in lines)
     assert any("refused on rank 0 (its message says why)" in line for line in lines)
     # No rank died in a collective; what remains is torchrun's own report of exit code 2.
     assert "Connection closed" not in proc.stderr and "vrirl/parallel" not in proc.stderr
