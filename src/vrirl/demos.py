@@ -223,17 +223,6 @@ def check_entries(arr: Any, n: int, name: str, padded: bool = False) -> None:
         raise ValueError(f"{name}[{at}] = {int(arr[idx])} is outside [0, {n})")
 
 
-def _check_range(s: Any, a: Any, n_states: int, n_actions: int) -> None:
-    """``ValueError`` at the first state outside ``[0, S)`` or action outside ``[0, A)``."""
-    for name, arr, n in (("states", s, n_states), ("actions", a, n_actions)):
-        arr = arr.cpu().numpy() if isinstance(arr, torch.Tensor) else arr
-        bad = np.flatnonzero((arr < 0) | (arr >= n))
-        if bad.size:
-            raise ValueError(
-                f"{name}: value {int(arr[bad[0]])} at flat index {int(bad[0])} is outside [0, {n})"
-            )
-
-
 def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPairs:
     """Demonstrated pairs from equal-shape arrays or from trajectories.
 
@@ -259,7 +248,8 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             raise ValueError("actions: expected None when states are DemoPairs")
         if len(states) == 0:
             raise ValueError("states: no demonstrated pairs")
-        _check_range(states.states, states.actions, n_states, n_actions)
+        check_entries(states.states, n_states, "states")
+        check_entries(states.actions, n_actions, "actions")
         return states
     if _per_trajectory(states, actions):
         s, a, group = _from_trajectory_list(states, actions, n_states, n_actions)

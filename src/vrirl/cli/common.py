@@ -57,6 +57,7 @@ __all__ = [
     "refuse_unused",
     "run_command",
     "set_threads",
+    "warn",
     "warn_if_untrained",
 ]
 
@@ -632,6 +633,13 @@ def as_flags(args: argparse.Namespace, message: str) -> str:
 _SNAKE_CASE = r"(?<![\w/.\\-])[a-z]+(?:_[a-z0-9]+)+(?![\w/.\\-])"
 
 
+def warn(args: argparse.Namespace, message: str) -> None:
+    """``message`` as one warning line on stderr, ``vrirl <cmd>: warning: <message>``: the
+    run goes on, and its report is written."""
+    line = " ".join(message.split())
+    sys.stderr.write(f"{command_name(args)}: warning: {line}\n")
+
+
 def warn_of_constant_reward(
     args: argparse.Namespace, source: str, true_r: Any, undefined: str
 ) -> None:
@@ -642,9 +650,10 @@ def warn_of_constant_reward(
 
     r = np.asarray(true_r, dtype=np.float64)
     if r.size and float(r.max() - r.min()) == 0.0:
-        sys.stderr.write(
-            f"{command_name(args)}: warning: {source}: true_reward is constant ({float(r[0]):g} "
-            f"everywhere): {undefined} are undefined (null in metrics.json)\n"
+        warn(
+            args,
+            f"{source}: true_reward is constant ({float(r[0]):g} everywhere): {undefined} "
+            "are undefined (null in metrics.json)",
         )
 
 
@@ -654,10 +663,11 @@ def warn_if_untrained(args: argparse.Namespace, metrics: dict[str, Any]) -> None
     untrained one, which a report's numbers alone do not say. A fit too short for its
     first improvement to pass the tolerance says nothing."""
     if metrics.get("best_step") == 0 and metrics.get("stopped_early"):
-        sys.stderr.write(
-            f"{command_name(args)}: warning: the held-out loss never improved on the "
-            f"starting point (early-stopped at step {metrics.get('steps')}), so the model "
-            "saved is the untrained one (best_step 0); a smaller --lr may help\n"
+        warn(
+            args,
+            "the held-out loss never improved on the starting point (early-stopped at step "
+            f"{metrics.get('steps')}), so the model saved is the untrained one (best_step 0); "
+            "a smaller --lr may help",
         )
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from vrirl.cli.common import (
     memory_gate,
     print_table,
     set_threads,
+    warn,
     warn_if_untrained,
     warn_of_constant_reward,
 )
@@ -99,10 +99,11 @@ def run(args: argparse.Namespace) -> int:
             _warn_of_moves(args, problem.moves)  # after the run: an error stays one line
             warn_if_untrained(args, run_.metrics)
             if problem.mdp.n_actions == 1:
-                sys.stderr.write(
-                    f"vrirl fit: warning: {args.gym or args.mdp}: one action, which every "
-                    "policy takes: the likelihood is constant, so the demonstrations say "
-                    "nothing of the reward (the model saved is the initial network's)\n"
+                warn(
+                    args,
+                    f"{args.gym or args.mdp}: one action, which every policy takes: the "
+                    "likelihood is constant, so the demonstrations say nothing of the reward "
+                    "(the model saved is the initial network's)",
                 )
             if problem.true_reward is not None:
                 given = "mdp" if args.mdp else "gym"
@@ -118,12 +119,12 @@ def _warn_of_moves(args: argparse.Namespace, moves: dict[str, Any] | None) -> No
     if not moves or not moves["zero_probability"]:
         return
     m, source = moves["first"], args.gym or args.mdp
-    sys.stderr.write(
-        f"vrirl fit: warning: {flag(FitConfig, 'demos')} {args.demos}: "
-        f"{moves['zero_probability']} of {moves['checked']} moves have probability 0 under "
-        f"{source} (the first: trajectory {m['trajectory']}, step {m['step']}: state "
-        f"{m['state']}, action {m['action']} -> state {m['next_state']}); the fit reads "
-        "only the (state, action) pairs\n"
+    warn(
+        args,
+        f"{flag(FitConfig, 'demos')} {args.demos}: {moves['zero_probability']} of "
+        f"{moves['checked']} moves have probability 0 under {source} (the first: trajectory "
+        f"{m['trajectory']}, step {m['step']}: state {m['state']}, action {m['action']} -> "
+        f"state {m['next_state']}); the fit reads only the (state, action) pairs",
     )
 
 
