@@ -556,24 +556,35 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     evaluated, root, tmp_path, capsys
 ):
     """Without --resume, an evaluation into a folder of unfinished folds replaced them at
-    its first fold, though --resume would have continued them; a finished one's (its
-    report written after its folds began) are replaced, as before."""
+    its first fold, though --resume would have continued them. A finished one's are
+    replaced, as before, and finished is the manifest's own mark: a copy of a finished
+    folder whose files' times changed (as ``cp -r`` leaves them) is still finished."""
     import argparse
 
-    from vrirl.cli.resume import refuse_unfinished_folds
+    from vrirl.cli.resume import refuse_unfinished
+    from vrirl.experiments.fold_cache import FoldCache, unfinished
+    from vrirl.surgical import SurgicalModel
 
     done = tmp_path / "done"
-    shutil.copytree(evaluated, done)
+    shutil.copytree(evaluated, done, copy_function=shutil.copy)  # times not kept
     manifest = done / "folds" / "manifest.json"
     later = (done / "metrics.json").stat().st_mtime_ns + 10**9
-    os.utime(done / "metrics.json", ns=(later, later))  # the copy's report is the newer
+    os.utime(manifest, ns=(later, later))  # copied after the report
     fresh = argparse.Namespace(resume=None, prog="vrirl jigsaws evaluate", command="jigsaws")
-    refuse_unfinished_folds(done, fresh)  # finished: no refusal
-    os.utime(manifest, ns=(later + 10**9, later + 10**9))  # folds begun after the report
-    before = sorted(p.name for p in (done / "folds").iterdir())
+    assert not unfinished(done / "folds")
+    refuse_unfinished(done, fresh, state="folds")  # finished: no refusal
+
+    # An evaluation stopped after its first fold: its manifest is not marked done.
+    stopped = tmp_path / "stopped"
+    shutil.copytree(evaluated, stopped)
+    saved = json.loads((stopped / "folds" / "manifest.json").read_text())
+    model = SurgicalModel.load(evaluated / "models" / "Suturing")
+    FoldCache(stopped / "folds", saved["fingerprint"]).store(["key"], model, [])
+    assert unfinished(stopped / "folds")
+    before = sorted(p.name for p in (stopped / "folds").iterdir())
     capsys.readouterr()
-    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, done) == 2
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, stopped) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
-    assert f"--resume {done}" in err[0]
-    assert sorted(p.name for p in (done / "folds").iterdir()) == before
+    assert f"--resume {stopped}" in err[0]
+    assert sorted(p.name for p in (stopped / "folds").iterdir()) == before

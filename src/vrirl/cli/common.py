@@ -319,26 +319,10 @@ def memory_limit(args: argparse.Namespace) -> int | None:
 
 def checkpoint_options(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """The checkpoint and chunking keywords of a fit (``fit_irl``/``fit_rl``) that the
-    ``Scale`` flags ask for, checkpointing into the report directory ``out``.
-
-    A fresh run (no ``--resume``) into a folder whose checkpoint is an unfinished run's is
-    refused (``CliError``): it would replace the steps that run had taken, which
-    ``--resume`` continues. A finished run's checkpoint, or an unreadable one, holds
-    nothing to continue, and a fresh run replaces it."""
+    ``Scale`` flags ask for, checkpointing into the report directory ``out`` (a fresh run
+    over an unfinished one's checkpoint is refused before, by ``resume.refuse_unfinished``).
+    """
     path = out / "checkpoint.pt"
-    if args.resume is None and path.is_file():
-        from vrirl.checkpoint import CheckpointError, load_checkpoint
-
-        try:
-            state = load_checkpoint(path)
-        except CheckpointError:
-            state = {"done": True}
-        if not state.get("done", True):
-            raise CliError(
-                f"--out {out}: holds an unfinished run (stopped after step "
-                f"{state.get('step')}): continue it with --resume {out}, or remove "
-                f"{path} to start afresh"
-            )
     extra: dict[str, Any] = {
         "checkpoint": path,
         "checkpoint_every": args.checkpoint_every,

@@ -28,6 +28,7 @@ from vrirl.cli.options import add_options, flag, from_args
 from vrirl.cli.report_dir import write_report
 from vrirl.cli.resume import (
     BOOKKEEPING,
+    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -73,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
         out = default_out(args)
         session.check_writable(out)
+        refuse_unfinished(out, args)
         cfg.extra = checkpoint_options(args, out)
         plan = memory_gate(
             args,

@@ -31,6 +31,7 @@ from vrirl.cli.report_dir import (
     write_report,
 )
 from vrirl.cli.resume import (
+    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -87,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
     with Session(args) as session:
         out = default_out(args)
         session.check_writable(out)
+        refuse_unfinished(out, args)
         if args.mode == "rl" and args.optimizer is None and args.resume is None:
             # Saved with the run's options: a resume continues with the optimiser that
             # ran, so gn resumed on a shard is refused as such, not as a checkpoint "for

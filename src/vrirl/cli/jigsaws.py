@@ -45,7 +45,7 @@ from vrirl.cli.report_dir import (
     write_report,
 )
 from vrirl.cli.resume import (
-    refuse_unfinished_folds,
+    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -307,7 +307,7 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     main = session.main
     out = default_out(args)
     session.check_writable(out)
-    refuse_unfinished_folds(out, args)
+    refuse_unfinished(out, args, state="folds")
     for s in args.schemes:
         if s not in ("SuperTrialOut", "UserOut"):
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
@@ -340,7 +340,10 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     run.metrics["world_size"] = current().world_size
     if not main:
         return 0
+    from vrirl.experiments.fold_cache import mark_finished
+
     _write_evaluation(out, run)
+    mark_finished(out / "folds")  # a fresh run may replace them now (refuse_unfinished)
     rows: list[tuple[str, Any]] = []
     for task, s in run.metrics["summary"].items():
         # Supertrial-out: a held-out expert's own operator is in its model's training.

@@ -20,7 +20,7 @@ from vrirl.experiments import config
 
 __all__ = [
     "BOOKKEEPING",
-    "refuse_unfinished_folds",
+    "refuse_unfinished",
     "report_command",
     "restore_run_config",
     "run_config",
@@ -193,19 +193,37 @@ def _show(value: Any) -> str:
     return str(value)
 
 
-def refuse_unfinished_folds(out: Path, args: argparse.Namespace) -> None:
-    """For a fresh JIGSAWS evaluation (no ``--resume``) into ``out``: ``CliError`` when
-    ``out/folds`` holds an unfinished evaluation's folds, which the fresh run would replace
-    once it stores its first, where ``--resume`` continues them. Finished means an
-    evaluation's report written after those folds began (``metrics.json``, by this same
-    command, newer than ``folds/manifest.json``)."""
-    manifest = out / "folds" / "manifest.json"
-    if args.resume is not None or not manifest.is_file():
+def refuse_unfinished(out: Path, args: argparse.Namespace, state: str = "checkpoint.pt") -> None:
+    """For a fresh run (no ``--resume``) into ``out``: ``CliError`` where ``out/<state>``
+    (what the run saves as it goes: a fit's checkpoint, or the folder of a JIGSAWS
+    evaluation's folds) is an unfinished run's, which the fresh run would replace and
+    ``--resume`` continues.
+
+    Both tell "finished" by the saved state's own ``done`` flag, set as the run's work
+    ends (so a copied folder keeps it); an unreadable state, or one saved without the
+    flag, holds nothing to continue, and the fresh run replaces it."""
+    if args.resume is not None:
         return
-    metrics = out / "metrics.json"
-    if report_command(metrics) == command_name(args) and _newer(metrics, manifest):
+    path = out / state
+    if state != "checkpoint.pt":
+        from vrirl.experiments.fold_cache import unfinished  # imports the surgical model
+
+        if unfinished(path):
+            raise CliError(
+                f"--out {out}: holds an unfinished evaluation's folds: continue it with "
+                f"--resume {out}, or remove {path} to start afresh"
+            )
         return
-    raise CliError(
-        f"--out {out}: holds an unfinished evaluation's folds: continue it with --resume "
-        f"{out}, or remove {out / 'folds'} to start afresh"
-    )
+    if not path.is_file():
+        return
+    from vrirl.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        saved = load_checkpoint(path)
+    except CheckpointError:
+        return
+    if not saved.get("done", True):
+        raise CliError(
+            f"--out {out}: holds an unfinished run (stopped after step {saved.get('step')}): "
+            f"continue it with --resume {out}, or remove {path} to start afresh"
+        )

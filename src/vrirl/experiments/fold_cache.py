@@ -10,9 +10,11 @@ others; the models are fit from their own seed, independently of one another, so
 result equals the uninterrupted evaluation's.
 
 ``<root>/manifest.json`` holds the fingerprint of what the folds depend on: the settings
-and a SHA-256 of every trial (its name, labels and kinematics). A resume with other
-settings or data is refused, naming the differences. Only rank 0 writes under
-``torchrun``; every rank reads, so ``<root>`` must be a directory all ranks see.
+and a SHA-256 of every trial (its name, labels and kinematics); and ``done``, whether the
+evaluation finished and wrote its report (``mark_finished``), which tells a fresh run
+whether it may replace the folds (``unfinished``). A resume with other settings or data is
+refused, naming the differences. Only rank 0 writes under ``torchrun``; every rank reads,
+so ``<root>`` must be a directory all ranks see.
 """
 
 from __future__ import annotations
@@ -34,7 +36,17 @@ from vrirl.report import atomic_write_json
 from vrirl.surgical import SurgicalModel
 from vrirl.surgical.config import SAVED_BEFORE
 
-__all__ = ["FORMAT", "FoldCache", "FoldCacheError", "fingerprint", "fit_once", "saved", "store"]
+__all__ = [
+    "FORMAT",
+    "FoldCache",
+    "FoldCacheError",
+    "fingerprint",
+    "fit_once",
+    "mark_finished",
+    "saved",
+    "store",
+    "unfinished",
+]
 
 FORMAT = "vrirl.jigsaws-folds/1"
 _KIND = "jigsaws_fold"
@@ -130,9 +142,7 @@ class FoldCache:
         """A fresh run's first store: replace the folder's folds with this run's manifest."""
         if not self._started:
             shutil.rmtree(self.root, ignore_errors=True)
-            atomic_write_json(
-                self.root / "manifest.json", {"format": FORMAT, "fingerprint": self.fingerprint}
-            )
+            _write_manifest(self.root, self.fingerprint, done=False)
             self._started = True
 
     @contextmanager
@@ -184,6 +194,34 @@ class FoldCache:
 
     def _config(self, key: Any) -> dict[str, Any]:
         return {"fingerprint": self.fingerprint, "key": json.loads(json.dumps(key, default=list))}
+
+
+def _write_manifest(root: Path, fp: Any, done: bool) -> None:
+    atomic_write_json(root / "manifest.json", {"format": FORMAT, "fingerprint": fp, "done": done})
+
+
+def _manifest(root: Path) -> dict[str, Any] | None:
+    try:
+        saved = json.loads((Path(root) / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return saved if isinstance(saved, dict) and saved.get("format") == FORMAT else None
+
+
+def mark_finished(root: Path) -> None:
+    """Record in ``root``'s manifest that its evaluation finished, its report written
+    (``"done": true``): a fresh run into the folder may then replace the folds."""
+    saved = _manifest(root)
+    if saved is not None and saved.get("done") is False:
+        _write_manifest(Path(root), saved.get("fingerprint"), done=True)
+
+
+def unfinished(root: Path) -> bool:
+    """Whether ``root`` holds an evaluation's folds that it did not finish (its manifest
+    says ``"done": false``), which ``FoldCache(root, fp, resume=True)`` continues. A
+    missing or unreadable manifest, or one saved before manifests recorded it, is not."""
+    saved = _manifest(root)
+    return saved is not None and saved.get("done") is False
 
 
 def saved(key: Any, device: str) -> Fold | None:
