@@ -67,7 +67,7 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--intention-split", "0.5,0.6"], "argument --intention-split: expected"),
         (["--fit-intentions", "0"], "argument --fit-intentions: expected a positive integer"),
         (["--intentions", "2", "--mode", "rl"], "only for --mode irl"),
-        (["--intentions", "2", "--checkpoint-every", "5"], "--checkpoint-every: not supported"),
+        (["--intentions", "2", "--checkpoint-every", "5"], "after every EM iteration"),
         (["--intentions", "2", "--tensorboard", "tb"], "--tensorboard: not supported"),
         # Flags this run would not read: refused by name, as another mode's are.
         # (TINY's own --em-* flags, without --intentions; the first of them is named.)
@@ -97,9 +97,10 @@ def test_grid_intention_errors_give_one_line_and_status_2(args, fragment, tmp_pa
 
 
 def test_a_mixture_report_replaces_the_folders_models_all_or_nothing(tmp_path, capsys):
-    """The models were saved outside the report's group, and config.json was kept: a
-    report that failed to write left new models and configuration beside the old report;
-    a rerun with fewer intentions left the old model_2.pt."""
+    """The models were saved outside the report's group: a report that failed to write
+    left new models beside the old report; a rerun with fewer intentions left the old
+    model_2.pt. The failed run's EM state and options (checkpoint.pt, config.json) are
+    its own, as a fit's are: --resume writes its report."""
     out = tmp_path / "run"
     assert main(["grid", *TINY, "--intentions", "3", "--out", str(out)]) == 0
     assert (out / "model_2.pt").is_file()
@@ -110,8 +111,15 @@ def test_a_mixture_report_replaces_the_folders_models_all_or_nothing(tmp_path, c
     assert main(["grid", *TINY, "--intentions", "2", "--seed", "3", "--out", str(out)]) == 2
     assert "em.png: cannot write" in capsys.readouterr().err
     after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    assert after == {k: v for k, v in before.items() if k != "em.png"}
+    own = ("em.png", "checkpoint.pt", "config.json")
+    assert {k: v for k, v in after.items() if k not in own} == {
+        k: v for k, v in before.items() if k not in own
+    }
+    assert json.loads((out / "config.json").read_text())["options"]["seed"] == 3
     (out / "em.png").rmdir()
+    assert main(["grid", "--resume", str(out), "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["seed"] == 3
+    assert not (out / "model_2.pt").exists()
     assert main(["grid", *TINY, "--intentions", "2", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.glob("model*.pt")) == ["model_0.pt", "model_1.pt"]
     assert json.loads((out / "config.json").read_text())["options"]["intentions"] == 2

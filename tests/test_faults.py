@@ -242,6 +242,58 @@ def test_a_killed_grid_run_resumes_or_names_what_is_missing(
         assert err.count("\n") == 1 and f"({expect} is missing)" in err, err
 
 
+MIXTURE = [
+    "grid",
+    "--dims=2",
+    "--size=5",
+    "--objects=2",
+    "--trajectories=60",
+    "--length=5",
+    "--steps=40",
+    "--em-steps=10",
+    "--em-iterations=3",
+    "--em-restarts=2",
+    "--eval-every=10",
+    "--hidden=8",
+    "--intentions=2",
+    "--threads=1",
+    "--quiet",
+]
+# The EM state is saved after each of the 3 iterations; the first save may not finish.
+MIXTURE_POINTS = [
+    (["write", "checkpoint.pt", 2, 0.5], "same"),
+    pytest.param(["write", "checkpoint.pt", 1, 0.5], "checkpoint.pt", marks=slow),
+    pytest.param(["written", "checkpoint.pt", 3], "same", marks=slow),
+    pytest.param(["write", "metrics.json", 1, 0.5], "same", marks=slow),
+]
+
+
+@pytest.fixture(scope="module")
+def mixture_ref(tmp_path_factory):
+    ref = tmp_path_factory.mktemp("ref") / "mixture"
+    assert main([*MIXTURE, f"--out={ref}"]) == 0
+    return ref
+
+
+@pytest.mark.parametrize(("point", "expect"), MIXTURE_POINTS)
+def test_a_killed_mixture_resumes_from_its_last_em_iteration(
+    zygote, mixture_ref, tmp_path, capsys, point, expect
+):
+    """Several intentions saved no EM state: a killed mixture started again. Its report
+    after --resume is the uninterrupted run's; a fresh run over it is refused."""
+    out = tmp_path / "run"
+    if expect == "same" and point[0] == "write" and point[1] == "checkpoint.pt":
+        zygote.run(point, [*MIXTURE, f"--out={out}"], out.parent / "log0.txt")
+        assert main([*MIXTURE, f"--out={out}"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "stopped after EM iteration 1" in err, err
+        shutil.rmtree(out)
+    kill_and_resume(zygote, point, expect, MIXTURE, out, mixture_ref)
+    err = capsys.readouterr().err
+    if expect != "same":
+        assert err.count("\n") == 1 and f"({expect} is missing)" in err, err
+
+
 @pytest.fixture(scope="module")
 def jigsaws_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("jigsaws") / "data"

@@ -349,3 +349,74 @@ def test_a_start_with_a_trajectory_in_no_intention_is_refused():
     models = [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=i) for i in range(2)]
     with pytest.raises(ValueError, match="init: row 2 sums to 0"):
         fit_irl_mixture(models, s, a, beta=3.0, init=init, iterations=1)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_at(row_count: int):
+    """A callback that interrupts EM once it has reported ``row_count`` rows (after that
+    iteration's state is saved, as a killed process would be)."""
+    rows = []
+
+    def callback(row):
+        rows.append(row)
+        if len(rows) == row_count:
+            raise _Stop
+
+    return callback
+
+
+def test_an_interrupted_mixture_resumes_to_the_uninterrupted_result(tmp_path):
+    """EM saved after every iteration: continued from its file (into models of other
+    initial parameters, which the file replaces), it takes the same path to the same
+    mixture; a finished file gives its result whole; other settings are refused."""
+    grid, _, s, a, _ = _two_intentions(60)
+    opts = {"iterations": 4, "first_steps": 60, "steps": 20, "restarts": 2, "tol": 0.0}
+
+    def models(k, seed=0):
+        return [VRModel(grid.mdp, hidden=(16,), device="cpu", seed=seed + j) for j in range(k)]
+
+    want = fit_irl_mixture(models(2), s, a, seed=0, **opts)
+    path = tmp_path / "em.pt"
+    with pytest.raises(_Stop):
+        fit_irl_mixture(models(2), s, a, seed=0, checkpoint=path, callback=_stop_at(2), **opts)
+    rows = []
+    got_models = models(2, seed=50)
+    got = fit_irl_mixture(
+        got_models, s, a, seed=0, checkpoint=path, resume=True, callback=rows.append, **opts
+    )
+    assert got.iterations == want.iterations == 4 and len(rows) == 4  # 2 replayed, 2 new
+    assert [r["log_likelihood"] for r in got.history] == [r["log_likelihood"] for r in want.history]
+    assert torch.equal(got.weights, want.weights)
+    assert torch.equal(got.responsibilities, want.responsibilities)
+    again = fit_irl_mixture(models(2, seed=70), s, a, seed=0, checkpoint=path, resume=True, **opts)
+    assert again.log_likelihood == want.log_likelihood and again.iterations == 4
+    with pytest.raises(ValueError, match=r"settings\.steps: saved 20, now 30"):
+        fit_irl_mixture(
+            models(2), s, a, seed=0, checkpoint=path, resume=True, **{**opts, "steps": 30}
+        )
+
+
+def test_an_interrupted_choice_of_k_resumes_to_the_same_choice(tmp_path):
+    """select_intentions keeps every K's EM state in one file: a resumed selection takes
+    the finished K whole and continues the one interrupted."""
+    grid, _, s, a, _ = _two_intentions(60)
+    opts = {"iterations": 3, "first_steps": 60, "steps": 20, "restarts": 2, "tol": 0.0}
+
+    def models(k, seed=0):
+        return [VRModel(grid.mdp, hidden=(16,), device="cpu", seed=seed + j) for j in range(k)]
+
+    want = select_intentions(models, s, a, k_values=(1, 2), seed=0, **opts)
+    path = tmp_path / "em.pt"
+    with pytest.raises(_Stop):  # K = 1's three iterations, then K = 2's first
+        select_intentions(
+            models, s, a, k_values=(1, 2), seed=0, checkpoint=path, callback=_stop_at(4), **opts
+        )
+    got = select_intentions(
+        lambda k: models(k, 40), s, a, k_values=(1, 2), seed=0, checkpoint=path, resume=True, **opts
+    )
+    assert got.heldout_ll == want.heldout_ll and got.chosen == want.chosen
+    for k in (1, 2):
+        assert got.results[k].log_likelihood == want.results[k].log_likelihood

@@ -207,10 +207,8 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
     # optimiser or a memory bound would be ignored, so each is refused by name.
     other_optimizer = args.optimizer if args.optimizer not in (None, "adam") else None
     for given, name in (
-        (args.resume, "--resume"),
         (args.chunk_rows, "--chunk-rows"),
         (learn, "--learn-model"),
-        (getattr(args, "checkpoint_every", None), "--checkpoint-every"),
         (getattr(args, "tensorboard", None), "--tensorboard"),
         (other_optimizer, f"--optimizer {other_optimizer}"),
         (getattr(args, "max_memory", None), "--max-memory"),
@@ -218,6 +216,11 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
     ):
         if given is not None:
             raise CliError(f"{name}: not supported with several intentions ({why})")
+    if getattr(args, "checkpoint_every", None) is not None:
+        raise CliError(
+            f"--checkpoint-every: several intentions ({why}) save their EM state after "
+            "every EM iteration"
+        )
     if cfg.mode != "irl":
         raise CliError("--intentions: several intentions need --mode irl")
     if current().world_size > 1:
@@ -238,13 +241,19 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
 
     from vrirl.experiments.mixture import run_grid_mixture
 
-    # The report inside run_config's block: one that fails (a full disk) puts the
-    # folder's previous config.json back, as a refused run does (a mixture saves no
-    # checkpoint to resume from).
-    with run_config(out, args):
+    # The report inside run_config's block: one that fails (a full disk) before the EM
+    # saved its first iteration puts the folder's previous config.json back, as a refused
+    # run does. The EM state is saved after every iteration (vrirl.fit.em_checkpoint).
+    with run_config(out, args, save=args.resume is None):
         try:
             with bar:
-                run_ = run_grid_mixture(cfg, callback=callback, on_stage=on_stage)
+                run_ = run_grid_mixture(
+                    cfg,
+                    callback=callback,
+                    on_stage=on_stage,
+                    checkpoint=out / "checkpoint.pt",
+                    resume=args.resume is not None,
+                )
         except ValueError as exc:
             raise CliError(str(exc)) from None
         rows = _report_mixture(args, run_, out, t0)

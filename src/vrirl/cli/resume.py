@@ -223,7 +223,9 @@ def refuse_unfinished(out: Path, args: argparse.Namespace, state: str = "checkpo
     except CheckpointError:
         return
     if not saved.get("done", True):
+        # A mixture's checkpoint counts EM iterations (vrirl.fit.em_checkpoint).
+        unit = "EM iteration" if saved.get("kind") == "irl_mixture" else "step"
         raise CliError(
-            f"--out {out}: holds an unfinished run (stopped after step {saved.get('step')}): "
+            f"--out {out}: holds an unfinished run (stopped after {unit} {saved.get('step')}): "
             f"continue it with --resume {out}, or remove {path} to start afresh"
         )

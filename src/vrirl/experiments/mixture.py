@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -131,9 +132,12 @@ def run_grid_mixture(
     cfg: GridConfig,
     callback: Callable[[dict[str, Any]], None] | None = None,
     on_stage: Callable[[str], None] | None = None,
+    checkpoint: Path | None = None,
+    resume: bool = False,
 ) -> MixtureRun:
     """Build the grid with ``cfg.intentions`` object sets, sample their demonstrations,
-    fit the mixture (K given, or chosen from 1..``max_intentions``) and measure it."""
+    fit the mixture (K given, or chosen from 1..``max_intentions``) and measure it; the
+    EM state saved to, or resumed from, ``checkpoint`` (``fit_irl_mixture``'s)."""
     if cfg.mode != "irl":
         raise ValueError("--intentions: several intentions need --mode irl")
     t_start = time.perf_counter()
@@ -202,6 +206,8 @@ def run_grid_mixture(
             on_k=on_k,
             eval_fn=eval_fn,
             callback=callback,
+            checkpoint=checkpoint,
+            resume=resume,
             **mixture,
         )
         k_fit = selection.chosen
@@ -218,6 +224,8 @@ def run_grid_mixture(
             seed=cfg.seed,
             eval_fn=eval_fn,
             callback=callback,
+            checkpoint=checkpoint,
+            resume=resume,
             **mixture,
         )
     fit_seconds = time.perf_counter() - t_fit

@@ -49,7 +49,9 @@ dimension, so the penalty would be arbitrary.
 from __future__ import annotations
 
 import copy
+import inspect
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -58,9 +60,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.checkpoint import vector_fingerprint
 from vrirl.checks import nonnegative_float, positive_int, seed_number
 from vrirl.demos import DemoPairs, as_pairs, holdout_mask
 from vrirl.equations import taken_log_prob
+from vrirl.fit.em_checkpoint import EMCheckpoint, em_config, fits_of
 from vrirl.fit.irl import fit_irl
 from vrirl.metrics import pearson
 from vrirl.motion import MotionModel, get_motion
@@ -469,6 +473,8 @@ def fit_irl_mixture(
     fit_options: dict[str, Any] | None = None,
     eval_fn: Callable[[list[VRModel], MixtureResult], dict[str, Any]] | None = None,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
 ) -> MixtureResult:
     """Fit K VR functions and mixing weights to trajectories of latent intention by EM.
 
@@ -506,17 +512,55 @@ def fit_irl_mixture(
         fit_options: further ``fit_irl`` keywords for the M-steps (``lr``, ``patience``,
             ``eval_every``, ``center``, ``batch_size``, ...).
         eval_fn: ``eval_fn(models, result) -> dict`` merged into each history row.
-        callback: called with each history row (progress bars live here).
+        callback: called with each history row (progress bars live here); a resumed fit
+            passes its saved rows first.
+        checkpoint: a file to save the EM state to after every iteration
+            (``vrirl.fit.em_checkpoint``); None (default) saves none.
+        resume: continue from ``checkpoint``'s last finished iteration (it must exist and
+            be of these trajectories and settings, else ``CheckpointError``); the result
+            equals the uninterrupted fit's. A finished fit's file gives its result whole.
 
     Returns:
         ``MixtureResult``. The observed-data log-likelihood of ``history`` is
         non-decreasing from the second row on (generalised EM; see the module).
     """
     models = _check_models(models)
-    k = len(models)
-    iterations = positive_int(iterations, "iterations")
-    first_steps, steps = positive_int(first_steps, "first_steps"), positive_int(steps, "steps")
-    tol = nonnegative_float(tol, "tol")
+    em = _EM(
+        iterations, tol, init, restarts, first_steps, steps, warm_lr, holdout, seed, fit_options
+    )
+    mot = _motion_without_parameters(motion, beta)
+    mdp = models[0].mdp
+    if isinstance(states, DemoPairs) and actions is None:
+        pairs = states
+    else:
+        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
+    pairs, n = _compact(pairs)
+    store = None
+    if checkpoint is not None:
+        settings = {**em.settings(), "k": len(models), "beta": float(beta), "motion": str(motion)}
+        config = em_config(mdp, pairs, models, settings)
+        store = EMCheckpoint(checkpoint, config, [len(models)], resume=resume)
+    return em.fit(models, pairs, n, beta, motion, mot, eval_fn, callback, store)
+
+
+def _em_of(seed: int, mixture: dict[str, Any]) -> tuple[_EM, tuple[Any, Any]]:
+    """``fit_irl_mixture``'s keywords ``mixture`` (its defaults where absent) as its EM
+    options, and its ``eval_fn`` and ``callback``."""
+    mixture = dict(mixture)
+    callbacks = (mixture.pop("eval_fn", None), mixture.pop("callback", None))
+    for name in ("checkpoint", "resume"):
+        if name in mixture:
+            raise TypeError(f"select_intentions: {name} is its own keyword")
+    defaults = inspect.signature(fit_irl_mixture).parameters
+    unknown = sorted(set(mixture) - set(defaults))
+    if unknown:
+        raise TypeError(f"fit_irl_mixture: unexpected keyword {unknown[0]!r}")
+    names = [f for f in _EM.__dataclass_fields__ if f != "seed"]
+    em = _EM(seed=seed, **{name: mixture.get(name, defaults[name].default) for name in names})
+    return em, callbacks
+
+
+def _motion_without_parameters(motion: str | MotionModel, beta: float) -> Any:
     mot = get_motion(motion, beta)
     if isinstance(mot, torch.nn.Module):
         # A reference measure or a learned b is state every component's M-step would move
@@ -526,77 +570,168 @@ def fit_irl_mixture(
             "without parameters, not a Reference (its pi0 and b would be shared by the "
             "K components)"
         )
-    mdp = models[0].mdp
-    if isinstance(states, DemoPairs) and actions is None:
-        pairs = states
-    else:
-        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
-    pairs, n = _compact(pairs)
-    t0 = time.perf_counter()
-    resp, start = _initial_responsibilities(init, pairs, n, mdp, k, restarts, seed)
-    options = dict(fit_options or {})
-    first_lr = float(options.pop("lr", 1e-2))
-    warm_lr = first_lr if warm_lr is None else float(warm_lr)
-    weights = resp.mean(0)
-    result = MixtureResult(weights, resp, -math.inf, start=start)
-    log_lik: torch.Tensor | None = None  # log p(tau_i | k) of the current parameters
-    fits: list[FitResult] = [FitResult() for _ in models]
-    for it in range(1, iterations + 1):
-        # M-step: mixing weights exactly, each f_k by a warm-started weighted fit.
-        weights = resp.mean(0)
-        saved = [copy.deepcopy(m.state_dict()) for m in models]
-        for j, model in enumerate(models):
-            mass = resp[:, j]
-            if float(mass.sum()) <= 1e-9 * n:  # an empty intention: nothing to fit
-                continue
-            fits[j] = fit_irl(
-                model,
-                pairs,
-                None,
-                beta=beta,
-                motion=motion,
-                steps=first_steps if it == 1 else steps,
-                lr=first_lr if it == 1 else warm_lr,
-                holdout=holdout,
-                seed=seed,
-                weights=mass,
-                **options,
+    return mot
+
+
+@dataclass
+class _EM:
+    """``fit_irl_mixture``'s EM options (see there), and its loop."""
+
+    iterations: int
+    tol: float
+    init: str | Any
+    restarts: int
+    first_steps: int
+    steps: int
+    warm_lr: float | None
+    holdout: float
+    seed: int
+    fit_options: dict[str, Any] | None
+
+    def __post_init__(self) -> None:
+        self.iterations = positive_int(self.iterations, "iterations")
+        self.tol = nonnegative_float(self.tol, "tol")
+        self.first_steps = positive_int(self.first_steps, "first_steps")
+        self.steps = positive_int(self.steps, "steps")
+        self.fit_options = dict(self.fit_options or {})
+
+    def settings(self) -> dict[str, Any]:
+        """The options as a checkpoint's configuration records them (an init array by
+        its fingerprint)."""
+        out = {f: getattr(self, f) for f in self.__dataclass_fields__ if f != "init"}
+        if isinstance(self.init, str):
+            out["init"] = self.init
+        else:
+            arr = torch.as_tensor(np.asarray(self.init, dtype=np.float64))
+            out["init"] = vector_fingerprint(arr.reshape(-1))
+        out["fit_options"] = {k: v for k, v in self.fit_options.items() if _plain_option(v)}
+        return out
+
+    def fit(
+        self,
+        models: list[VRModel],
+        pairs: DemoPairs,
+        n: int,
+        beta: float,
+        motion: str | MotionModel,
+        mot: Any,
+        eval_fn: Callable[[list[VRModel], MixtureResult], dict[str, Any]] | None,
+        callback: Callable[[dict[str, Any]], None] | None,
+        store: EMCheckpoint | None,
+    ) -> MixtureResult:
+        """EM on ``pairs`` (``n`` trajectories, ids ``0..n-1``) for ``models``, from
+        ``store``'s entry for ``len(models)`` where it holds one."""
+        k, mdp = len(models), models[0].mdp
+        options = dict(self.fit_options)
+        first_lr = float(options.pop("lr", 1e-2))
+        warm_lr = first_lr if self.warm_lr is None else float(self.warm_lr)
+        saved_entry = None if store is None else store.entry(k)
+        log_lik: torch.Tensor | None = None  # log p(tau_i | k) of the current parameters
+        if saved_entry is None:
+            t0 = time.perf_counter()
+            resp, start = _initial_responsibilities(
+                self.init, pairs, n, mdp, k, self.restarts, self.seed
             )
-        new_lik = trajectory_log_likelihoods(models, pairs, n, mot)
-        kept = [True] * k
-        if log_lik is not None:
-            # Generalised EM: a component whose weighted log-likelihood fell is put back.
+            result = MixtureResult(resp.mean(0), resp, -math.inf, start=start)
+            fits: list[FitResult] = [FitResult() for _ in models]
+        else:
+            result, log_lik = _restored(saved_entry, models, mot)
+            resp, fits = result.responsibilities, list(result.fits)
+            t0 = time.perf_counter() - result.seconds
+            if callback is not None:
+                for row in result.history:
+                    callback(row)
+            if saved_entry["done"]:
+                return result
+        for it in range(result.iterations + 1, self.iterations + 1):
+            # M-step: mixing weights exactly, each f_k by a warm-started weighted fit.
+            weights = resp.mean(0)
+            saved = [copy.deepcopy(m.state_dict()) for m in models]
             for j, model in enumerate(models):
-                if float(resp[:, j] @ new_lik[:, j]) < float(resp[:, j] @ log_lik[:, j]):
-                    model.load_state_dict(saved[j])
-                    new_lik[:, j] = log_lik[:, j]
-                    kept[j] = False
-        log_lik = new_lik
-        # E-step.
-        resp, marginal = e_step(log_lik, weights)
-        ll = float(marginal.sum())
-        previous, result.log_likelihood = result.log_likelihood, ll
-        result.weights, result.responsibilities = weights, resp
-        result.iterations, result.fits = it, list(fits)
-        row: dict[str, Any] = {
-            "iteration": it,
-            "log_likelihood": ll,
-            "weights": [float(w) for w in weights],
-            "kept": kept,
-            "m_steps": [f.steps for f in fits],
-            "seconds": time.perf_counter() - t0,
-        }
-        if eval_fn is not None:
-            with torch.no_grad():
-                row.update(eval_fn(models, result))
-        result.history.append(row)
-        if callback is not None:
-            callback(row)
-        if it > 1 and ll - previous < tol * n:
-            result.converged = True
-            break
-    result.seconds = time.perf_counter() - t0
-    return result
+                mass = resp[:, j]
+                if float(mass.sum()) <= 1e-9 * n:  # an empty intention: nothing to fit
+                    continue
+                fits[j] = fit_irl(
+                    model,
+                    pairs,
+                    None,
+                    beta=beta,
+                    motion=motion,
+                    steps=self.first_steps if it == 1 else self.steps,
+                    lr=first_lr if it == 1 else warm_lr,
+                    holdout=self.holdout,
+                    seed=self.seed,
+                    weights=mass,
+                    **options,
+                )
+            new_lik = trajectory_log_likelihoods(models, pairs, n, mot)
+            kept = [True] * k
+            if log_lik is not None:
+                # Generalised EM: a component whose weighted log-likelihood fell is put back.
+                for j, model in enumerate(models):
+                    if float(resp[:, j] @ new_lik[:, j]) < float(resp[:, j] @ log_lik[:, j]):
+                        model.load_state_dict(saved[j])
+                        new_lik[:, j] = log_lik[:, j]
+                        kept[j] = False
+            log_lik = new_lik
+            # E-step.
+            resp, marginal = e_step(log_lik, weights)
+            ll = float(marginal.sum())
+            previous, result.log_likelihood = result.log_likelihood, ll
+            result.weights, result.responsibilities = weights, resp
+            result.iterations, result.fits = it, list(fits)
+            row: dict[str, Any] = {
+                "iteration": it,
+                "log_likelihood": ll,
+                "weights": [float(w) for w in weights],
+                "kept": kept,
+                "m_steps": [f.steps for f in fits],
+                "seconds": time.perf_counter() - t0,
+            }
+            if eval_fn is not None:
+                with torch.no_grad():
+                    row.update(eval_fn(models, result))
+            result.history.append(row)
+            result.converged = it > 1 and ll - previous < self.tol * n
+            result.seconds = time.perf_counter() - t0
+            if store is not None:
+                store.save(k, models, result, log_lik, result.converged or it == self.iterations)
+            if callback is not None:
+                callback(row)
+            if result.converged:
+                break
+        result.seconds = time.perf_counter() - t0
+        return result
+
+
+def _plain_option(value: Any) -> bool:
+    """Whether a ``fit_irl`` option is a setting a checkpoint can record (not a callable
+    or an object such as a reference model)."""
+    if isinstance(value, list | tuple):
+        return all(_plain_option(v) for v in value)
+    return value is None or isinstance(value, bool | int | float | str)
+
+
+def _restored(
+    entry: dict[str, Any], models: list[VRModel], mot: Any
+) -> tuple[MixtureResult, torch.Tensor | None]:
+    """The ``MixtureResult`` and log-likelihoods a saved EM entry holds, its parameters
+    loaded into ``models``."""
+    for model, state in zip(models, entry["models"], strict=True):
+        model.load_state_dict(state)
+    start = None if entry["start"] is None else LinearStart(**entry["start"])
+    result = MixtureResult(
+        entry["weights"],
+        entry["responsibilities"],
+        float(entry["log_likelihood"]),
+        history=[dict(row) for row in entry["history"]],
+        fits=fits_of(entry, mot),
+        iterations=int(entry["iteration"]),
+        converged=bool(entry["converged"]),
+        seconds=float(entry["seconds"]),
+        start=start,
+    )
+    return result, entry["log_lik"]
 
 
 @dataclass
@@ -640,6 +775,8 @@ def select_intentions(
     seed: int = 0,
     duplicate: float = 0.9,
     on_k: Callable[[int], None] | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    resume: bool = False,
     **mixture: Any,
 ) -> IntentionSelection:
     """Choose the number of intentions by held-out log-likelihood over trajectories.
@@ -654,6 +791,9 @@ def select_intentions(
         duplicate: a K with two fitted rewards correlated above this (Pearson; default
             0.9) found one intention twice and does not compete.
         on_k: called with each K before its fit (progress).
+        checkpoint, resume: as in ``fit_irl_mixture``, one file for every K (each K's EM
+            state an entry of it): a resumed selection takes the finished K whole and
+            continues the others.
         mixture: further ``fit_irl_mixture`` keywords.
 
     Returns:
@@ -678,9 +818,21 @@ def select_intentions(
         raise ValueError("heldout: expected a positive fraction and two or more trajectories")
     held_traj = torch.zeros(n, dtype=torch.bool)
     held_traj[pairs.group[mask]] = True
-    train, _ = _compact(pairs.take(~mask))
+    train, n_train = _compact(pairs.take(~mask))
     held, n_held = _compact(pairs.take(mask))
-    mot = get_motion(motion, beta)
+    mot = _motion_without_parameters(motion, beta)
+    em, callbacks = _em_of(seed, mixture)
+    store = None
+    if checkpoint is not None:
+        settings = {
+            **em.settings(),
+            "k_values": k_values,
+            "heldout": float(heldout),
+            "beta": float(beta),
+            "motion": str(motion),
+        }
+        config = em_config(mdp, train, first, settings)
+        store = EMCheckpoint(checkpoint, config, k_values, resume=resume)
     scores: dict[int, torch.Tensor] = {}
     models_by_k: dict[int, list[VRModel]] = {}
     results: dict[int, MixtureResult] = {}
@@ -690,7 +842,8 @@ def select_intentions(
         models = first if i == 0 else list(make_models(kk))
         if len(models) != kk:
             raise ValueError(f"make_models({kk}): returned {len(models)} models")
-        res = fit_irl_mixture(models, train, None, beta=beta, motion=motion, seed=seed, **mixture)
+        models = _check_models(models)
+        res = em.fit(models, train, n_train, beta, motion, mot, *callbacks, store)
         log_lik = trajectory_log_likelihoods(models, held, n_held, mot)
         scores[kk] = e_step(log_lik, res.weights)[1]
         models_by_k[kk], results[kk] = models, res
