@@ -356,6 +356,7 @@ def test_fit_irl_honours_weight_decay_and_center_on_a_continuous_model():
         (dict(center=-1.0), "center"),
         (dict(weight_decay=float("nan")), "weight_decay"),
         (dict(patience=0), "patience"),
+        (dict(warmup=50), "warmup"),  # was ignored: the continuous Adam has no warm-up
     ],
 )
 def test_fit_irl_refuses_what_a_continuous_model_cannot_honour(kwargs, name):

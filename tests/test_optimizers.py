@@ -275,3 +275,77 @@ def test_the_optimizers_benchmark_spec_reads_every_suffix_and_fits_the_activatio
     assert relu["optimizer"] == "adam:20%relu" and relu["steps"] == tanh["steps"] == 20
     # The same seed and recipe: only the activation can move the result.
     assert abs(relu["final"] - tanh["final"]) > 1e-4
+
+
+def test_lbfgs_in_rl_evaluates_each_step_at_its_own_softmax_level():
+    """RL's level follows its schedule, so the evaluation L-BFGS's previous step accepted
+    is of another objective: carried over, each row's k was one step behind and the
+    line search compared two functions."""
+    from vrirl.fit.rl import k_schedule, level_at
+
+    grid = ObjectGrid(dims=2, size=6, n_objects=3, gamma=0.9, seed=1)
+    model = VRModel(grid.mdp, hidden=(8,), seed=3, device="cpu")
+    steps, k = 12, (10.0, 1000.0)
+    lsq = {"residual": 1.0, "precondition": 0}  # the least-squares gradient L-BFGS needs
+    res = fit_rl(model, grid.reward, steps=steps, optimizer="lbfgs", eval_every=1, k=k, **lsq)
+    want = [level_at(k_schedule(k), row["step"], steps) for row in res.history]
+    assert [row["k"] for row in res.history] == pytest.approx(want, rel=1e-12)
+
+
+def test_gauss_newton_counts_the_updates_it_took_when_its_test_stops_it():
+    """The step whose Newton step passes the test moves nothing: 12 updates were
+    reported as 13, and best_step named parameters the model never held."""
+    from vrirl.fit.gauss_newton import GaussNewton
+
+    grid = ObjectGrid(dims=2, size=6, n_objects=3, gamma=0.9, seed=1)
+    model = VRModel(grid.mdp, hidden=(8,), seed=3, device="cpu")
+    taken = []
+    real = GaussNewton.step
+
+    def counted(self, problem):
+        taken.append(1)
+        return real(self, problem)
+
+    GaussNewton.step = counted
+    try:
+        res = fit_rl(model, grid.reward, optimizer="gn", steps=100, eval_every=1)
+    finally:
+        GaussNewton.step = real
+    assert res.stopped_early and res.history[-1]["step"] == len(taken) + 1
+    assert res.steps == res.best_step == len(taken)
+
+
+def test_gauss_newton_stops_at_once_on_the_zero_rewards_solution():
+    """f = 0 solves zero rewards exactly: the test divided 0 by mean |f| = 0, NaN never
+    passed, and every step ran."""
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, gamma=0.9, seed=1)
+    model = VRModel(grid.mdp, hidden=(8,), seed=3, device="cpu", out_scale=0.0)
+    res = fit_rl(model, torch.zeros(grid.mdp.n_states), optimizer="gn", steps=30, eval_every=1)
+    assert res.history[0]["newton_step"] == 0.0
+    assert res.stopped_early and res.steps == 0
+
+
+def test_kfac_leaves_no_hook_on_the_model(problem):
+    """Each K-FAC fit hooked every layer for good: after three fits the first layer held
+    three hooks, each keeping its optimiser's factors alive and running on every pass."""
+    grid, s, a = problem
+    model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=2)
+    for _ in range(3):
+        fit_irl(model, s, a, **{**IRL, "steps": 6}, optimizer="kfac")
+    assert all(not layer._forward_hooks for layer in model.f_net.layers)
+
+
+def test_small_held_out_gains_that_add_up_to_tol_count():
+    """Each gain was compared with the previous loss, so gains of 0.6 tol never counted
+    and the fit stopped after 1.8 tol of improvement; they count once they add up to more
+    than tol since the last gain that counted (Keras's min_delta)."""
+    from vrirl.fit.loop import EarlyStopping
+
+    model = torch.nn.Linear(1, 1)
+    stopper = EarlyStopping(model, tol=1e-2, patience=3)
+    losses = [1.0 - 0.006 * i for i in range(12)]
+    stops = [stopper.update(loss, i, model) for i, loss in enumerate(losses)]
+    assert not any(stops)
+    assert stopper.loss == losses[-1] and stopper.step == 11
+    flat = EarlyStopping(model, tol=1e-2, patience=3)
+    assert [flat.update(1.0 - 1e-4 * i, i, model) for i in range(4)] == [False] * 3 + [True]

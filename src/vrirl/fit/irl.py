@@ -335,7 +335,8 @@ def fit_irl(
             eq. 11's Fisher, ``vrirl.fit.kfac``; full batch, single process).
         warmup: steps of linear warm-up of the rate; None (default): the optimiser's own
             (``IRL_WARMUP``, at most a tenth of ``steps``) with its default rate, none
-            with a rate given as ``lr``.
+            with a rate given as ``lr``. Tabular models only (a continuous model's Adam
+            has no warm-up: a positive value is refused).
         betas: Adam's ``(beta1, beta2)`` for tabular models (default ``ADAM_BETAS``,
             torch's (0.9, 0.999)).
         batch_size: pairs per update; None (default) is the full batch, computed on
@@ -402,6 +403,7 @@ def fit_irl(
         if optimizer != "adam":
             raise ValueError(f"optimizer: continuous models fit with adam, not {optimizer!r}")
         _refuse_tabular_only(
+            warmup=warmup is not None and warmup > 0,
             betas=tuple(cfg.betas) != ADAM_BETAS,
             checkpoint=checkpoint is not None,
             checkpoint_every=every is not None,

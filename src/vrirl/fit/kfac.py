@@ -20,9 +20,13 @@ stays under ``kl_clip`` (Ba, Grosse and Martens 2017): large steps early, the fu
 natural step near the optimum.
 
 Directions the data cannot identify have no Fisher: a constant in f moves no policy, so
-along the output bias only the damping (and the fit's ``center`` term, whose gradient is
-in ``grad``) acts; the factors are refreshed every ``every`` steps from one sampled
-backward pass, an exponential average with ``decay`` smoothing the sampling noise.
+the exact Fisher along the output bias is zero. The Kronecker factors do not see that
+(the bias's entry of ``A`` is 1, so that direction gets the output layer's ``G`` as its
+curvature, and the rows' correlations that Q = P f creates are dropped), but the
+likelihood's gradient along it is zero as well: only the fit's ``center`` term, whose
+gradient is in ``grad``, moves it, preconditioned by ``G``. The factors are refreshed
+every ``every`` steps from one sampled backward pass, an exponential average with
+``decay`` smoothing the sampling noise.
 """
 
 from __future__ import annotations
@@ -75,18 +79,13 @@ class KFAC(torch.optim.Optimizer):
         defaults = dict(lr=lr, damping=damping, kl_clip=kl_clip, weight_decay=weight_decay)
         super().__init__(params, defaults)
         self.decay, self.every = decay, every
-        self._capturing = False
         self._inputs: dict[int, torch.Tensor] = {}
         self._grads: dict[int, torch.Tensor] = {}
-        for i, layer in enumerate(self.layers):
-            layer.register_forward_hook(self._hook(i))
 
     def _hook(self, i: int) -> Any:
         def forward(
             _module: nn.Module, inputs: tuple[torch.Tensor, ...], out: torch.Tensor
         ) -> None:
-            if not self._capturing:
-                return
             self._inputs[i] = inputs[0].detach().reshape(-1, inputs[0].shape[-1])
 
             def backward(grad: torch.Tensor) -> None:
@@ -107,13 +106,18 @@ class KFAC(torch.optim.Optimizer):
     def capture(self) -> Iterator[None]:
         """Record the layers' inputs and output gradients of the sampled loss run inside,
         and fold them into the factors."""
-        self._capturing = True
         self._inputs.clear()
         self._grads.clear()
+        # Hooked only while capturing: no other forward pass pays for them, and none
+        # outlives the optimiser on the model.
+        handles = [
+            layer.register_forward_hook(self._hook(i)) for i, layer in enumerate(self.layers)
+        ]
         try:
             yield
         finally:
-            self._capturing = False
+            for handle in handles:
+                handle.remove()
         if len(self._grads) != len(self.layers):
             raise RuntimeError("KFAC: the sampled loss did not reach every layer")
         for i, layer in enumerate(self.layers):

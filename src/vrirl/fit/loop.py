@@ -110,6 +110,9 @@ class Objective(Protocol):
     An objective that Gauss-Newton can step has ``least_squares()``: the last
     ``backward``'s ``vrirl.fit.gauss_newton.LeastSquares`` surrogate (its ``backward`` then
     need not fill ``.grad``).
+    An objective whose loss at given parameters depends on the step has
+    ``varies_with_step = True``: L-BFGS then does not carry an evaluation over from one
+    step to the next.
     """
 
     def start(self) -> Update | None:
@@ -144,7 +147,8 @@ class LoopConfig:
         warmup: the rate rises linearly over the first ``warmup`` steps (0: none).
         eval_every: steps between history rows (the last step always has one).
         first_step_row: also record step 1 (RL's first row).
-        tol: a held-out improvement below ``tol`` does not count.
+        tol: a held-out improvement counts when the loss is more than ``tol`` below the
+            last one that counted (``EarlyStopping``).
         patience: evaluations without improvement before stopping.
     """
 
@@ -188,16 +192,22 @@ class EarlyStopping:
         self.tol, self.patience = tol, patience
         self.loss, self.step, self.params = math.inf, 0, copy.deepcopy(model.state_dict())
         self.bad = 0
+        self.counted = math.inf  # the loss of the last improvement that counted
 
     def update(self, loss: float | None, step: int, model: torch.nn.Module) -> bool:
         """Count one evaluation; True when ``patience`` of them in a row did not improve.
 
-        Without a held-out set (``loss`` None) every evaluation counts as an improvement
-        and the fit never stops early.
+        An improvement counts when the loss is more than ``tol`` below the last one that
+        counted (so that small gains which add up to more than ``tol`` count, as with
+        Keras's ``min_delta``); the parameters kept are those of the lowest loss, counted
+        or not. Without a held-out set (``loss`` None) every evaluation counts as an
+        improvement and the fit never stops early.
         """
         improved = True
         if loss is not None:
-            improved = loss < self.loss - self.tol
+            improved = loss < self.counted - self.tol
+            if improved:
+                self.counted = loss
             if loss < self.loss:
                 self.loss, self.step = loss, step
                 self.params = copy.deepcopy(model.state_dict())
@@ -210,11 +220,14 @@ class EarlyStopping:
             "best_step": self.step,
             "best_params": _cpu(self.params),
             "bad_evals": self.bad,
+            "counted_loss": self.counted,
         }
 
     def load(self, state: dict[str, Any]) -> None:
         self.loss, self.step = state["best_loss"], state["best_step"]
         self.params, self.bad = state["best_params"], state["bad_evals"]
+        # A checkpoint from before the counted loss was kept: its best was its reference.
+        self.counted = state.get("counted_loss", self.loss)
 
 
 def checkpoint_agreed(
@@ -380,6 +393,13 @@ class _Closure:
     def _flat(self) -> torch.Tensor:
         return torch.cat([p.detach().reshape(-1) for p in self.params])
 
+    def new_step(self, step: int) -> None:
+        """Begin update ``step``: an objective that changes with the step (RL's softmax
+        level follows its schedule) is not the one the remembered evaluation was of."""
+        self.step, self.evaluations, self.first = step, 0, None
+        if getattr(self.objective, "varies_with_step", False):
+            self._memo = None
+
     def __call__(self) -> float:
         x = self._flat()
         if self._memo is not None and torch.equal(self._memo[0], x):
@@ -502,7 +522,7 @@ def train(
     step = start - 1
     for step in range(start, cfg.steps + 1):
         if closure is not None:  # L-BFGS evaluates as often as its line search asks
-            closure.step, closure.evaluations, closure.first = step, 0, None
+            closure.new_step(step)
             opt.step(closure)
             # The accepted point, which the line search's last trial need not be: its own
             # loss and gradient for the check (the next step's first call reuses them).
@@ -523,6 +543,7 @@ def train(
             if update.stop:  # converged here: the row, and no further move
                 evaluate(step, update)
                 result.stopped_early = True
+                step -= 1  # the updates taken: this step's was not
                 break
             if isinstance(opt, GaussNewton):
                 assert surrogate is not None

@@ -235,6 +235,9 @@ class RLObjective:
         self.model, self.rewards, self.schedule, self.steps = model, rewards, schedule, steps
         self.residual, self.precondition = residual, precondition
         self.gauss_newton, self.tol = gauss_newton, tol
+        # The softmax level follows its schedule, so one step's loss is not the next's.
+        levels = {level_at(schedule, step, steps) for step in range(1, steps + 1)}
+        self.varies_with_step = len(levels) > 1
         self._delta: torch.Tensor | None = None
         self.sharded = None
         if shard is not None:
@@ -267,7 +270,10 @@ class RLObjective:
             self._delta = _neumann(self.model, q, e, p) if p > 1 else e
             # delta estimates f's error (f - delta solves eq. 8 under the greedy policy):
             # its size relative to f's is what the convergence test reads.
-            size = float(self._delta.square().mean().sqrt() / f_all[: e.numel()].abs().mean())
+            rms = float(self._delta.square().mean().sqrt())
+            scale = float(f_all[: e.numel()].abs().mean())
+            # A zero step is converged even where f is zero (the zero reward's solution).
+            size = 0.0 if rms == 0.0 else rms / scale if scale > 0.0 else math.inf
         stop = self.tol is not None and level is None and size <= self.tol
         row = {"k": math.inf if level is None else float(level), "newton_step": size}
         return Update(e.square().mean(), row, stop=stop)
