@@ -588,3 +588,27 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
     assert f"--resume {stopped}" in err[0]
     assert sorted(p.name for p in (stopped / "folds").iterdir()) == before
+
+
+def test_a_scheme_twice_and_thousands_of_workers_are_refused(root, tmp_path, capsys):
+    """--schemes UserOut,UserOut ran the scheme twice; --workers 100000 spawned a process
+    per model without a cap, as --threads has."""
+    base = "evaluate --root {} --task Suturing --out {} " + TINY
+    for extra, fragment in (
+        (" --schemes UserOut,UserOut", "--schemes: UserOut,UserOut names a scheme twice"),
+        (" --workers 100000", "argument --workers: expected at most"),
+    ):
+        capsys.readouterr()
+        assert run(base + extra, root, tmp_path / "x") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and fragment in err[0], err
+
+
+def test_a_resume_may_change_the_workers(evaluated, tmp_path):
+    """--workers only sets how many processes fit at once (the folds' fingerprint leaves it
+    out), but --resume refused it as a conflict with the saved run's."""
+    out = tmp_path / "again"
+    shutil.copytree(evaluated, out)
+    before = (out / "trials.csv").read_text()
+    assert run("evaluate --resume {} --workers 2 --quiet", out) == 0
+    assert (out / "trials.csv").read_text() == before

@@ -76,7 +76,11 @@ def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
         (["--model-alpha", "1"], "argument --model-alpha: only with --learn-model"),
         (["--model-fallback", "stay"], "argument --model-fallback: only with --learn-model"),
         # Too few trajectories to give each intention one: refused, not raised silently.
-        (["--intentions", "2", "--trajectories", "1"], "gives intention 2 no trajectory"),
+        (["--intentions", "2", "--trajectories", "1"], "2 intentions need at least as many"),
+        (
+            ["--intentions", "2", "--trajectories", "2", "--intention-split", "0.99,0.01"],
+            "gives intention 2 no trajectory",
+        ),
         # Flags a mixture would ignore: refused, naming what made the run a mixture.
         (["--intentions", "2", "--optimizer", "lbfgs"], "--optimizer lbfgs: not supported"),
         (["--intentions", "2", "--max-memory", "1e-6"], "(--intentions 2)"),

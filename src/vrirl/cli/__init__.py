@@ -42,9 +42,20 @@ def build_parser() -> Parser:
     return parser
 
 
+def _interrupted() -> int:
+    """An interrupt before a subcommand runs (importing its modules, parsing): one line
+    and status 130, as ``run_command`` answers one during the command."""
+    sys.stderr.write("vrirl: interrupted\n")
+    return 130
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vrirl`` console script; returns the exit status."""
-    return run_command(build_parser().parse_args(argv))
+    try:
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:
+        return _interrupted()
+    return run_command(args)
 
 
 def console() -> None:
@@ -60,9 +71,13 @@ def console() -> None:
     command). Reference counting frees
     everything as before; frozen objects are only never searched for cycles.
     """
-    parser = build_parser()
-    gc.freeze()
-    status = run_command(parser.parse_args())
+    try:
+        parser = build_parser()
+        gc.freeze()
+        args = parser.parse_args()
+    except KeyboardInterrupt:
+        sys.exit(_interrupted())
+    status = run_command(args)
     gc.freeze()
     sys.exit(status)
 

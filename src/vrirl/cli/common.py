@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -313,7 +314,8 @@ def memory_limit(args: argparse.Namespace) -> int | None:
     for name, unit in _MEMORY_FLAGS:
         value = getattr(args, name, None)
         if value is not None:
-            return int(value * unit)
+            # A bound beyond any machine (1e300 GiB) is no bound, not an overflow.
+            return int(min(value * unit, 2.0**62))
     return None
 
 
@@ -338,11 +340,11 @@ def check_grid(problem: config.GridProblem) -> None:
     process (more than 5e8 state-action pairs)."""
     if problem.size < 2:
         raise CliError(f"argument --size: expected at least 2 cells, got {problem.size}")
-    n_states = problem.size**problem.dims
-    if n_states * 3**problem.dims > 5e8:
+    # In logarithms first: size**dims of a huge --dims is an integer too long to compute.
+    if problem.dims * math.log(3 * problem.size) > math.log(5e8):
         raise CliError(
-            f"--dims {problem.dims} --size {problem.size}: {n_states} states x "
-            f"{3**problem.dims} actions is too large for one process"
+            f"--dims {problem.dims} --size {problem.size}: {problem.size}^{problem.dims} "
+            f"states x 3^{problem.dims} actions is too large for one process"
         )
 
 
@@ -573,12 +575,37 @@ def run_command(args: argparse.Namespace) -> int:
         if exc.filename is None:
             raise
         return _fail(args, f"{exc.filename}: {exc.strerror or exc}")
+    except MemoryError as exc:  # numpy's allocation errors among them
+        return _fail(args, f"out of memory: {_first_line(exc)}")
+    except RuntimeError as exc:
+        if not _is_out_of_memory(exc):
+            raise
+        return _fail(args, f"out of memory: {_first_line(exc)}")
     except KeyboardInterrupt:
         sys.stderr.write(f"{command_name(args)}: interrupted\n")
         return 130
     finally:
         COMMAND.reset(token)
         release_out()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    # torch's allocator prefixes the C++ check that failed ("[enforce fail at ...] err
+    # == 0."): the reason follows it.
+    text = re.sub(r"^\[enforce fail[^\]]*\]\s*[^.]*\.\s*", "", text)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _is_out_of_memory(exc: RuntimeError) -> bool:
+    """Whether torch failed to allocate (its CPU allocator's and CUDA's messages), as a
+    problem too large for the machine: a user's size, not a defect to trace."""
+    import torch
+
+    if isinstance(exc, torch.cuda.OutOfMemoryError):
+        return True
+    text = str(exc)
+    return "can't allocate memory" in text or "out of memory" in text.lower()
 
 
 def _fail(args: argparse.Namespace, message: str) -> int:
@@ -595,8 +622,6 @@ def as_flags(args: argparse.Namespace, message: str) -> str:
     it. Later in the message, a snake_case name of a typed flag is spelled as the flag too
     (``lbfgs runs ... without --chunk-rows``); a plain word (``steps``) is left as prose.
     """
-    import re
-
     flags, given = getattr(args, "flags", {}), getattr(args, "given_options", ())
 
     def typed(name: str) -> str | None:

@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         out = default_out(args)
         session.check_writable(out)
         refuse_unfinished(out, args)
+        _refuse_inputs_inside(args, out)
         cfg.extra = checkpoint_options(args, out)
         plan = memory_gate(
             args,
@@ -128,6 +129,20 @@ def _warn_of_moves(args: argparse.Namespace, moves: dict[str, Any] | None) -> No
         f"{m['trajectory']}, step {m['step']}: state {m['state']}, action {m['action']} -> "
         f"state {m['next_state']}); the fit reads only the (state, action) pairs",
     )
+
+
+def _refuse_inputs_inside(args: argparse.Namespace, out: Path) -> None:
+    """Refuse an ``--mdp`` or ``--demos`` file inside ``--out``: the report replaces the
+    folder's files (``arrays.npz``, ``model.pt``, the previous report's), and an input of
+    the same name would be overwritten by the run that reads it."""
+    folder = out.resolve()
+    for name in ("mdp", "demos"):
+        given = getattr(args, name, None)
+        if given is not None and folder in Path(given).resolve().parents:
+            raise CliError(
+                f"{flag(FitConfig, name)} {given}: is inside --out {out}, whose files the "
+                "report replaces; keep the inputs elsewhere or give another --out"
+            )
 
 
 def _report(

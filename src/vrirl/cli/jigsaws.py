@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import os
 import shutil
 import tempfile
 import time
@@ -32,6 +33,7 @@ from vrirl.cli.common import (
     TensorBoard,
     add_common,
     add_logging,
+    check_device,
     default_out,
     print_table,
     set_threads,
@@ -248,12 +250,18 @@ def _progress(args: argparse.Namespace) -> tuple[Any, Any]:
     return progress, close
 
 
+_WORKERS_PER_CPU = 4
+"""The most ``--workers`` per CPU: more processes than that only wait for one another."""
+
+
 def run_synth(args: argparse.Namespace) -> int:
     """Write synthetic JIGSAWS data under ``--out``."""
     from vrirl.datasets.synthetic import write_synthetic_jigsaws
 
     out = default_out(args)
     check_writable(out)
+    check_device(args)  # the generator is numpy's, but a device asked for must exist
+    set_threads(args)
     t0 = time.perf_counter()
     try:
         ds = write_synthetic_jigsaws(out, scale=args.scale, seed=args.seed)
@@ -311,6 +319,15 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     for s in args.schemes:
         if s not in ("SuperTrialOut", "UserOut"):
             raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
+    if len(set(args.schemes)) != len(args.schemes):
+        raise CliError(f"--schemes: {','.join(args.schemes)} names a scheme twice")
+    cpus = os.cpu_count() or 1
+    if args.workers > _WORKERS_PER_CPU * cpus:
+        # Each is a process: tens of thousands would only queue (and spawn for minutes).
+        raise CliError(
+            f"argument --workers: expected at most {_WORKERS_PER_CPU * cpus} "
+            f"({_WORKERS_PER_CPU} per CPU; this machine has {cpus}), got {args.workers}"
+        )
     if args.scale is not None and not args.synthetic:
         raise CliError("--scale: only meaningful with --synthetic")
     cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args, device))

@@ -12,11 +12,12 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from vrirl.cli.common import Output, Scale, command_name
+from vrirl.cli.common import Logging, Output, Scale, command_name
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import dest as option_dest
 from vrirl.cli.report_dir import read_report
 from vrirl.experiments import config
+from vrirl.experiments.jigsaws_config import JigsawsConfig
 
 __all__ = [
     "BOOKKEEPING",
@@ -34,6 +35,9 @@ _RESUME_FREE = {option_dest(group, f.name) for group in (Output, Scale) for f in
 
 
 _RESUME_FREE.add(option_dest(config.Run, "device"))
+# Where the fits run and where their curves are logged, not what they compute: the folds
+# fingerprint leaves --workers out for that reason.
+_RESUME_FREE |= {option_dest(Logging, "tensorboard"), option_dest(JigsawsConfig, "workers")}
 
 
 BOOKKEEPING = frozenset({"run", "given_options", "parse_saved", "prog", "flags"})

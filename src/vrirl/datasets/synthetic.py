@@ -59,6 +59,7 @@ on which other trials are generated with it. Goals depend only on the task and `
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,6 +84,7 @@ from vrirl.datasets.jigsaws import (
 __all__ = [
     "DT",
     "MOTION_SCALE",
+    "SYNTHETIC_MARK",
     "goal_directedness",
     "goal_index",
     "make_synthetic_jigsaws",
@@ -759,6 +761,11 @@ def make_synthetic_jigsaws(
     return out
 
 
+SYNTHETIC_MARK = "vrirl-synthetic.json"
+"""The file ``write_synthetic_jigsaws`` leaves in a root it wrote: a later write may
+replace that data (and no real release holds it)."""
+
+
 def write_synthetic_jigsaws(
     root: str | Path,
     scale: float = 1.0,
@@ -771,8 +778,26 @@ def write_synthetic_jigsaws(
 
     Returns the dataset loaded strictly from the written files (so values carry the file's
     nine significant digits). See ``make_synthetic_jigsaws`` for the arguments.
+
+    The synthetic trials bear the release's names (``Suturing_B001``, ...), so writing them
+    over a real release would replace it: a ``root`` that holds a task folder is refused
+    (``ValueError``) unless synthetic data were written there (``SYNTHETIC_MARK``, written
+    first).
     """
+    root = Path(root)
+    held = [t for t in TASKS if (root / t).exists()]
+    if held and not (root / SYNTHETIC_MARK).is_file():
+        raise ValueError(
+            f"{root}: holds {held[0]}/, which is not synthetic data written here (no "
+            f"{SYNTHETIC_MARK}): the synthetic trials would replace its files; write them "
+            "to a new or empty folder"
+        )
     trials = make_synthetic_jigsaws(scale=scale, seed=seed, tasks=tasks, subjects=subjects)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / SYNTHETIC_MARK).write_text(
+        json.dumps({"synthetic": True, "scale": float(scale), "seed": int(seed)}) + "\n",
+        encoding="utf-8",
+    )
     write_jigsaws(root, trials, experimental_setup=experimental_setup)
     written = tuple(dict.fromkeys(t.task for t in trials))
     return load_jigsaws(root, tasks=written, strict=True)

@@ -74,9 +74,10 @@ def _counts(n: int, split: tuple[float, ...]) -> list[int]:
         counts[j] += 1
     if (counts < 1).any():
         j = int(np.argmin(counts))
+        shown = ", ".join(f"{w:g}" for w in split[:6]) + (", ..." if len(split) > 6 else "")
         raise ValueError(
-            f"trajectories: {n} split {', '.join(f'{w:g}' for w in split)} gives intention "
-            f"{j + 1} no trajectory; give more trajectories"
+            f"trajectories: {n} split {shown} gives intention {j + 1} no trajectory; give "
+            "more trajectories"
         )
     return [int(c) for c in counts]
 
@@ -143,6 +144,24 @@ def run_grid_mixture(
     t_start = time.perf_counter()
     stage = on_stage or (lambda _name: None)
     k_true = cfg.intentions
+    # Each intention, true or fitted, needs a trajectory: refused before anything of K's
+    # size is built (a K of 10^20 would otherwise fill the memory first).
+    asked = [("intentions", k_true)]
+    if cfg.fit_intentions == "auto":
+        if cfg.trajectories < 2:  # select_intentions scores held-out trajectories
+            raise ValueError(
+                "trajectories: fit_intentions 'auto' scores each K on held-out trajectories "
+                "(a fifth of them); give at least 2"
+            )
+        asked.append(("max_intentions", cfg.max_intentions))
+    elif cfg.fit_intentions is not None:
+        asked.append(("fit_intentions", int(cfg.fit_intentions)))
+    for name, k in asked:
+        if k > cfg.trajectories:
+            raise ValueError(
+                f"{name}: {k} intentions need at least as many trajectories "
+                f"(--trajectories {cfg.trajectories})"
+            )
     split = cfg.intention_split or default_split(k_true)
     if len(split) != k_true:
         raise ValueError(
@@ -191,11 +210,6 @@ def run_grid_mixture(
         def on_k(k: int) -> None:
             stage(f"fitting K={k} of {k_values[-1]}")
 
-        if cfg.trajectories < 2:  # select_intentions scores held-out trajectories
-            raise ValueError(
-                "trajectories: fit_intentions 'auto' scores each K on held-out trajectories "
-                "(a fifth of them); give at least 2"
-            )
         selection = select_intentions(
             make_models,
             states,
