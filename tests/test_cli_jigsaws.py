@@ -612,3 +612,39 @@ def test_a_resume_may_change_the_workers(evaluated, tmp_path):
     before = (out / "trials.csv").read_text()
     assert run("evaluate --resume {} --workers 2 --quiet", out) == 0
     assert (out / "trials.csv").read_text() == before
+
+
+def _keep_skills(root: Path, out: Path, skills: str) -> Path:
+    """A copy of the synthetic Suturing release whose meta file lists only ``skills``."""
+    shutil.copytree(root / "Suturing", out / "Suturing")
+    meta = out / "Suturing" / "meta_file_Suturing.txt"
+    rows = [r for r in meta.read_text().splitlines() if r.strip() and r.split()[1] in skills]
+    meta.write_text("\n".join(rows) + "\n")
+    return out
+
+
+def test_one_skill_level_claims_no_ordering_and_no_accuracy(root, tmp_path, capsys):
+    """With experts alone, E < I < N compared nothing and was reported True, and every
+    trial "classified right" gave accuracies of 1.000 beside the published ones."""
+    data = _keep_skills(root, tmp_path / "data", "E")
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY.replace(" --quiet", ""),
+               data, out) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    task = json.loads((out / "metrics.json").read_text())["tasks"]["Suturing"]
+    assert task["ordering"]["expert_lt_intermediate_lt_novice"] is None
+    for c in task["classification"].values():
+        assert c["micro_accuracy"] is None and c["macro_accuracy"] is None
+        assert c["skill_levels"] == ["E"]
+    assert "(I, N: no trials): n/a" in printed and "n/a (one skill level" in printed
+    assert "True" not in printed
+
+
+def test_two_skill_levels_are_ordered_between_themselves(evaluated):
+    from vrirl.experiments.jigsaws_metrics import skill_ordering
+
+    nan = float("nan")
+    assert skill_ordering({"E": 1.0, "I": nan, "N": 2.0}) is True
+    assert skill_ordering({"E": 2.0, "I": None, "N": 1.0}) is False
+    assert skill_ordering({"E": 1.0, "I": nan, "N": nan}) is None

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import os
 import shutil
 import tempfile
@@ -368,14 +369,14 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
         rows.append(
             (
                 f"{task} NLL/frame E < I < N, supertrial-out (experts' operators seen)",
-                f"{_ordered(nll)}: {s['ordering_ok']}",
+                _ordered(nll, s["ordering_ok"]),
             )
         )
         if "nll_user_out" in s:
             rows.append(
                 (
                     f"{task} NLL/frame E < I < N, user-out (no operator seen)",
-                    f"{_ordered(s['nll_user_out'])}: {s['ordering_ok_user_out']}",
+                    _ordered(s["nll_user_out"], s["ordering_ok_user_out"]),
                 )
             )
         for scheme in cfg.schemes:
@@ -383,14 +384,14 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
                 rows.append(
                     (
                         f"{task} skill accuracy {scheme} (micro/macro)",
-                        f"{s[f'{scheme}_micro']:.3f} / {s[f'{scheme}_macro']:.3f}",
+                        _accuracy(s[f"{scheme}_micro"], s[f"{scheme}_macro"]),
                     )
                 )
             if f"{scheme}_gesture_micro" in s:
                 rows.append(
                     (
                         f"{task} skill accuracy {scheme}, per-gesture features (micro/macro)",
-                        f"{s[f'{scheme}_gesture_micro']:.3f} / {s[f'{scheme}_gesture_macro']:.3f}",
+                        _accuracy(s[f"{scheme}_gesture_micro"], s[f"{scheme}_gesture_macro"]),
                     )
                 )
         experts = run.metrics["tasks"][task].get("gestures", {}).get("by_skill", {}).get("E")
@@ -503,9 +504,22 @@ def _remove_stale_models(out: Path, tasks: Any) -> None:
             shutil.rmtree(out / "models" / task, ignore_errors=True)
 
 
-def _ordered(nll: dict[str, float]) -> str:
-    """NLL per frame by skill as the ordering it is tested for: ``E < I < N``."""
-    return f"{nll['E']:.3f} < {nll['I']:.3f} < {nll['N']:.3f}"
+def _ordered(nll: dict[str, float | None], ok: bool | None) -> str:
+    """NLL per frame by skill as the ordering it is tested for, ``E < I < N``, over the
+    levels scored, and the test's outcome (``n/a`` where fewer than two were scored)."""
+    scored = {s: v for s, v in nll.items() if v is not None and math.isfinite(v)}
+    text = " < ".join(f"{s} {v:.3f}" for s, v in scored.items() if s in "EIN")
+    absent = [s for s in ("E", "I", "N") if s not in scored]
+    if absent:
+        text += f" ({', '.join(absent)}: no trials)"
+    return f"{text}: {'n/a' if ok is None else ok}"
+
+
+def _accuracy(micro: float | None, macro: float | None) -> str:
+    """Micro / macro accuracy; ``n/a`` where the rows held one skill level."""
+    if micro is None or macro is None:
+        return "n/a (one skill level: nothing to tell apart)"
+    return f"{micro:.3f} / {macro:.3f}"
 
 
 def _summary_md(m: dict[str, Any]) -> str:
@@ -527,14 +541,16 @@ def _summary_md(m: dict[str, Any]) -> str:
         lines += [
             "",
             "Ordering E < I < N, supertrial-out (a held-out expert's own operator is in its "
-            f"model's training): {order['expert_lt_intermediate_lt_novice']}",
+            "model's training): "
+            + _ordered(order["nll"], order["expert_lt_intermediate_lt_novice"]),
             "",
         ]
         if "nll_user_out" in order:
             lines += [
                 "Ordering E < I < N, user-out (no operator seen in training): "
-                f"{order['expert_lt_intermediate_lt_novice_user_out']} "
-                f"({_ordered(order['nll_user_out'])})",
+                + _ordered(
+                    order["nll_user_out"], order["expert_lt_intermediate_lt_novice_user_out"]
+                ),
                 "",
             ]
         for scheme, why in tm.get("schemes_not_run", {}).items():
@@ -549,8 +565,8 @@ def _summary_md(m: dict[str, Any]) -> str:
             ]
         for scheme, c in tm["classification"].items():
             lines.append(
-                f"- skill classification {scheme}: micro {c['micro_accuracy']:.3f}, "
-                f"macro {c['macro_accuracy']:.3f}"
+                f"- skill classification {scheme}: micro {_num(c['micro_accuracy'])}, "
+                f"macro {_num(c['macro_accuracy'])}"
             )
         for name, c in tm["spearman"].items():
             lines.append(f"- Spearman {name}: GRS {_num(c['grs'])}, skill {_num(c['skill'])}")
@@ -601,7 +617,7 @@ def _gestures_md(tm: dict[str, Any]) -> list[str]:
             gf = c["gesture_features"]
             lines.append(
                 f"- skill classification {scheme} with per-gesture scores: micro "
-                f"{gf['micro_accuracy']:.3f}, macro {gf['macro_accuracy']:.3f}"
+                f"{_num(gf['micro_accuracy'])}, macro {_num(gf['macro_accuracy'])}"
             )
     return lines
 

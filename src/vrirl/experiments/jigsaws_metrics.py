@@ -152,12 +152,10 @@ def task_metrics(
         by_skill[skill] = entry
     held_experts = [r for r in rows if r["skill"] == "E"]
     nll = {s: by_skill[s]["nll"] for s in SKILLS}
-    present = [s for s in ("E", "I", "N") if by_skill[s]["trials"]]
-    ordered = all(nll[a] < nll[b] for a, b in itertools.pairwise(present))
     gain = {s: by_skill[s]["nll_gain"] for s in SKILLS}
     ordering: dict[str, Any] = {
         "nll": nll,
-        "expert_lt_intermediate_lt_novice": bool(ordered),
+        "expert_lt_intermediate_lt_novice": skill_ordering(nll),
         "nll_gain": gain,
     }
     classification: dict[str, Any] = {}
@@ -217,13 +215,24 @@ def task_metrics(
             for s in SKILLS
         }
         unll = {s: out["by_skill_user_out"][s]["nll"] for s in SKILLS}
-        upresent = [s for s in ("E", "I", "N") if out["by_skill_user_out"][s]["trials"]]
         ordering["nll_user_out"] = unll
-        ordering["expert_lt_intermediate_lt_novice_user_out"] = bool(
-            all(unll[a] < unll[b] for a, b in itertools.pairwise(upresent))
-        )
+        ordering["expert_lt_intermediate_lt_novice_user_out"] = skill_ordering(unll)
         out["spearman_user_out"] = correlations(urows)
     return out
+
+
+def skill_ordering(nll: Mapping[str, float | None]) -> bool | None:
+    """Whether the NLL per frame rises E < I < N over the skill levels scored (a level
+    of no trial has a NaN or None NLL and is left out); None where fewer than two levels
+    were scored: nothing was compared, so the ordering is neither found nor refuted."""
+    scored = [float(v) for v in (nll.get(s) for s in ("E", "I", "N")) if _finite(v)]
+    if len(scored) < 2:
+        return None
+    return all(a < b for a, b in itertools.pairwise(scored))
+
+
+def _finite(value: Any) -> bool:
+    return value is not None and math.isfinite(float(value))
 
 
 def scheme_not_run(scheme: str, trials: Sequence[Trial]) -> str:
@@ -279,7 +288,9 @@ def classify_skill(
     It is trained on ``train_rows[g]`` for held-out group ``g`` where given (nested
     cross-validation: rows scored without ``g``, see ``vrirl.experiments.jigsaws.
     run_task``), else on the rows of the other groups. Returns micro accuracy (fraction of
-    trials right), macro accuracy (mean recall per class), the confusion matrix (rows true
+    trials right) and macro accuracy (mean recall per class), both None where the rows
+    hold fewer than two skill levels (``skill_levels``: those they hold, nothing to tell
+    apart), the confusion matrix (rows true
     N, I, E; columns predicted), the features (per group, for a mapping), the
     predictions by trial name, and ``constant_folds``: held-out group -> the level all its
     rows were given where the training rows held fewer than two levels (the one they hold,
@@ -329,9 +340,13 @@ def classify_skill(
         [int(np.sum((y == t) & (pred == p))) for p in ("N", "I", "E")] for t in ("N", "I", "E")
     ]
     recalls = [float(np.mean(pred[y == s] == s)) for s in labels]
+    # With one level among the rows scored, every prediction of it is "right" whatever
+    # the model: no skill was told apart, so no accuracy is reported.
+    told_apart = len(labels) >= 2
     return {
-        "micro_accuracy": float(np.mean(pred == y)),
-        "macro_accuracy": float(np.mean(recalls)) if recalls else float("nan"),
+        "micro_accuracy": float(np.mean(pred == y)) if told_apart else None,
+        "macro_accuracy": float(np.mean(recalls)) if told_apart else None,
+        "skill_levels": labels,
         "confusion": confusion,
         "labels": ["N", "I", "E"],
         "features": (
