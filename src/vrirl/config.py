@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,9 +150,29 @@ def thread_count(text: str) -> int:
     return value
 
 
+_INFINITIES = ("inf", "infinity")
+"""The words ``float`` reads as infinity (any case, with a sign): an infinity asked for,
+unlike a literal past the largest float (``1e309``), which ``float`` also reads as one."""
+
+
+def _number(text: str, expected: str = "expected a number") -> float:
+    """``float(text)``; ``ValueError(expected)`` for a word that is no number (``''``,
+    ``abc``, ``1,1``, ``0x10``), in our words rather than ``float``'s. A literal past the
+    largest float (``1e309``) is refused as well: ``float`` silently reads it as infinity,
+    which no one typing digits means. ``inf``, ``infinity`` and ``nan`` pass, for the
+    caller to accept or refuse."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(expected) from None
+    if math.isinf(value) and text.strip().lstrip("+-").lower() not in _INFINITIES:
+        raise ValueError(f"expected a number of magnitude at most {sys.float_info.max:.2g}")
+    return value
+
+
 def finite_float(text: str) -> float:
     """A finite number."""
-    value = float(text)
+    value = _number(text)
     if not math.isfinite(value):
         raise ValueError("expected a finite number")
     return value
@@ -229,16 +250,14 @@ def positive_floats(text: str) -> tuple[float, ...]:
 
 
 def softmax_level(text: str) -> float | str:
-    """The RL generalized-softmax level: a positive number, or ``anneal``
-    (``vrirl.fit.k_schedule``)."""
+    """The RL generalized-softmax level: a positive number (``inf``: the hard max, as
+    ``vrirl.fit.k_schedule`` reads it), or ``anneal`` (``vrirl.fit.k_schedule``)."""
     if text == "anneal":
         return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError("expected a positive number or 'anneal'") from None
+    expected = "expected a positive number or 'anneal'"
+    value = _number(text, expected)
     if not value > 0:
-        raise ValueError("expected a positive number or 'anneal'")
+        raise ValueError(expected)
     return value
 
 
@@ -247,10 +266,8 @@ def prior_mass(text: str) -> float | str:
     ``vrirl.estimate.loo_alpha``)."""
     if text == "auto":
         return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError("expected a positive number or 'auto'") from None
+    expected = "expected a positive number or 'auto'"
+    value = _number(text, expected)
     if not (math.isfinite(value) and value > 0):
-        raise ValueError("expected a positive number or 'auto'")
+        raise ValueError(expected)
     return value

@@ -289,10 +289,13 @@ def test_strict_mode_raises_naming_file_and_line(
 def test_missing_root_or_task_folder(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=re.escape(str(tmp_path / "nowhere"))):
         load_jigsaws(tmp_path / "nowhere")
-    root = Tree(tmp_path).finish()
+    tree = Tree(tmp_path)  # one trial: an empty meta file would be reported first
+    tree.good("Knot_Tying_B001")
+    tree.entry("Knot_Tying_B001")
+    root = tree.finish()
     with pytest.raises(FileNotFoundError, match=re.escape(str(root / "Needle_Passing"))):
         load_jigsaws(root)  # "all" needs every task folder
-    assert len(load_jigsaws(root, tasks=TASK, strict=True)) == 0
+    assert len(load_jigsaws(root, tasks=TASK, strict=True)) == 1
     meta = root / TASK / f"meta_file_{TASK}.txt"
     meta.unlink()
     with pytest.raises(FileNotFoundError, match=f"meta file not found: {re.escape(str(meta))}"):

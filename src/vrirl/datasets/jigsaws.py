@@ -56,13 +56,18 @@ columns, got 40``. Nothing is dropped without one of the two.
   the meta file; its trial then has no meta entry. A repeat of the same entry is reported
   and the entry kept.
   Blank lines are ignored. Fields are split on whitespace, so runs of tabs are fine.
+- Meta file that is empty (or only blank lines): reported, ``"empty file"``, as an empty
+  kinematics file is; it lists no trial, so none of its task loads. (Not with
+  ``unrated=True``, where a task needs no meta file.)
 - Meta entry whose kinematics file does not exist: reported against the missing path.
-- Transcription that is malformed, overlapping, names a gesture outside G1-G15, or
-  reaches past the last frame: the transcription file is reported and the trial still
-  loads, with every frame unlabelled and ``Trial.transcribed`` False. A missing
-  transcription (some trials have none) is not an error: the trial loads unlabelled with
-  ``transcribed`` False and nothing is reported.
-- Missing root, task folder, kinematics folder or meta file: ``FileNotFoundError``.
+- Transcription that is malformed, overlapping, reversed (a start after its end), names a
+  gesture outside G1-G15, or reaches past the last frame: the transcription file is
+  reported and the trial still loads, with every frame unlabelled and
+  ``Trial.transcribed`` False. A missing transcription (some trials have none) is not an
+  error: the trial loads unlabelled with ``transcribed`` False and nothing is reported.
+- Missing root, task folder, kinematics folder or meta file, or a file where one of the
+  folders should be: ``FileNotFoundError``, whose one line names the path and what the
+  release layout keeps there.
 """
 
 from __future__ import annotations
@@ -592,6 +597,8 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
         start, end, k = int(parts[0]), int(parts[1]), int(g[1])
         if not 1 <= k <= N_GESTURES:
             raise _Problem(i, f"gesture {_shown(parts[-1])} is not one of G1-G{N_GESTURES}")
+        if start > end:
+            raise _Problem(i, f"segment {start}-{end} is reversed (its start is after its end)")
         if not 1 <= start <= end <= n_frames:
             raise _Problem(i, f"segment {start}-{end} is outside frames 1-{n_frames}")
         if labels[start - 1 : end].any():
@@ -608,13 +615,32 @@ def meta_file(task: str) -> str:
     return f"meta_file_{task}.txt"
 
 
+def _require_folder(path: Path, role: str) -> None:
+    """Raise ``FileNotFoundError`` unless ``path`` is a folder, in one line naming ``path``,
+    what is there instead (nothing, a file) and ``role``, what the release layout keeps
+    there: the loader is called from scripts and CLIs alike, so it cannot name the flag
+    that gave the path, but it can say what was expected at it."""
+    if path.is_dir():
+        return
+    if path.is_file():
+        found = f"{path} is a file, not a folder"
+    elif path.exists():
+        found = f"{path} is not a folder"
+    else:
+        found = f"no folder {path}"
+    raise FileNotFoundError(f"{found} ({role})")
+
+
+_ROOT_ROLE = "the JIGSAWS root, which holds one folder per task"
+_TASK_ROLE = "the task's folder in the JIGSAWS release layout"
+_KINEMATICS_ROLE = "the task's kinematics files in the JIGSAWS release layout"
+
+
 def _load_task(root: Path, task: str, report: _Reporter, unrated: bool = False) -> list[Trial]:
     task_dir = root / task
-    if not task_dir.is_dir():
-        raise FileNotFoundError(f"JIGSAWS task folder not found: {task_dir}")
+    _require_folder(task_dir, _TASK_ROLE)
     kin_dir = task_dir / "kinematics" / "AllGestures"
-    if not kin_dir.is_dir():
-        raise FileNotFoundError(f"JIGSAWS kinematics folder not found: {kin_dir}")
+    _require_folder(kin_dir, _KINEMATICS_ROLE)
     meta_path = task_dir / meta_file(task)
     if unrated and not meta_path.exists():
         meta, bad_meta = {}, {}  # new recordings, none rated
@@ -623,6 +649,10 @@ def _load_task(root: Path, task: str, report: _Reporter, unrated: bool = False) 
         raise FileNotFoundError(f"JIGSAWS meta file {what}: {meta_path}")
     else:
         meta, bad_meta = _read_meta(meta_path, task, report)
+        if not unrated and not any(line.strip() for line in _read_lines(meta_path)):
+            # Named as an empty kinematics file is: else every trial is merely unlisted
+            # and the task loads nothing with no file to blame.
+            report(meta_path, None, "empty file", f"it lists no {task} trial, so none loads")
     trials: list[Trial] = []
     seen: set[str] = set()
     # The dataset's names are case-exact; a name that differs only in case is named as such.
@@ -711,8 +741,7 @@ def load_jigsaws(
     Trials come out per task in ``tasks`` order, sorted by name within a task.
     """
     root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"JIGSAWS root folder not found: {root}")
+    _require_folder(root, _ROOT_ROLE)
     report = _Reporter(strict)
     trials: list[Trial] = []
     for task in _task_list(tasks):
@@ -819,8 +848,7 @@ def folds(
     _check_task(task)
     _check_scheme(scheme)
     root = source.root if isinstance(source, JigsawsDataset) else Path(source)
-    if not root.is_dir():
-        raise FileNotFoundError(f"JIGSAWS root folder not found: {root}")
+    _require_folder(root, _ROOT_ROLE)
     setup_dir = _find_setup_dir(root, task, scheme)
     if setup_dir is not None:
         return _read_setup_folds(setup_dir)
@@ -828,8 +856,7 @@ def folds(
         names = [t.name for t in source.by_task(task)]
     else:
         kin_dir = root / task / "kinematics" / "AllGestures"
-        if not kin_dir.is_dir():
-            raise FileNotFoundError(f"JIGSAWS kinematics folder not found: {kin_dir}")
+        _require_folder(kin_dir, _KINEMATICS_ROLE)
         names = [
             p.stem
             for p in kin_dir.glob("*.txt")
