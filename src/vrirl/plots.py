@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -44,12 +45,17 @@ def _np(x: Any) -> np.ndarray:
     return x.detach().cpu().double().numpy() if hasattr(x, "detach") else np.asarray(x, float)
 
 
+def _number(x: float | None) -> float:
+    """``x`` as a float, None (not reported, undefined) as NaN: drawn as nothing."""
+    return math.nan if x is None else float(x)
+
+
 def _aligned(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """``y [n]`` mapped onto ``x [n]`` by the least-squares line ``slope y + icpt`` over the
     pairs finite in both: a recovered reward is only defined up to shift and scale (a
-    constant ``y``: ``x``'s mean; a non-finite ``y`` stays NaN, undrawn)."""
+    constant ``x`` or ``y``: ``x``'s mean, exactly; a non-finite ``y`` stays NaN, undrawn)."""
     ok = np.isfinite(x) & np.isfinite(y)
-    if ok.sum() < 2 or y[ok].min() == y[ok].max():
+    if ok.sum() < 2 or y[ok].min() == y[ok].max() or x[ok].min() == x[ok].max():
         centre = float(np.mean(x[ok])) if ok.any() else 0.0
         return np.where(np.isfinite(y), centre, np.nan)
     slope, icpt = np.polyfit(y[ok], x[ok], 1)
@@ -64,11 +70,29 @@ def _aligned_scatter(ax: Any, x: np.ndarray, y: np.ndarray) -> None:
     ax.scatter(x, y_al, s=size, alpha=0.8 if x.size <= 500 else 0.35, edgecolors="none")
     both = np.concatenate([x, y_al])
     both = both[np.isfinite(both)]
-    if both.size:
+    # Drawn only where it has a length: at a single spot (a constant true reward) it
+    # would be an invisible line that the legend still lists.
+    if both.size and both.min() < both.max():
         lo, hi = float(both.min()), float(both.max())
         ax.plot([lo, hi], [lo, hi], color="k", lw=1, ls="--", label="identity")
     ax.set_xlabel("true reward")
     ax.grid(alpha=0.3)
+
+
+def _pearson_text(x: np.ndarray, y: np.ndarray, r: float) -> str:
+    """``"Pearson 0.123"`` for the Pearson ``r`` of true ``x`` and recovered ``y``, or, where
+    ``r`` is NaN, why it is undefined (``vrirl.metrics.pearson``'s cases), not ``"nan"``."""
+    if math.isfinite(r):
+        return f"Pearson {r:.3f}"
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        why = "non-finite reward values"
+    elif x.size and x.min() == x.max():
+        why = "constant true reward"
+    elif y.size and y.min() == y.max():
+        why = "constant recovered reward"
+    else:
+        why = "no pairs"
+    return f"Pearson undefined ({why})"
 
 
 def reward_scatter(true_r: Any, recovered_r: Any, title: str = "") -> Figure:
@@ -79,8 +103,9 @@ def reward_scatter(true_r: Any, recovered_r: Any, title: str = "") -> Figure:
     ax = fig.add_subplot()
     _aligned_scatter(ax, x, y)
     ax.set_ylabel("recovered reward (affinely aligned)")
-    ax.set_title(title or f"Pearson {pearson(x, y):.3f}, {x.size} states")
-    ax.legend(loc="upper left")
+    ax.set_title(title or f"{_pearson_text(x, y, pearson(x, y))}, {x.size} states")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left")
     return fig
 
 
@@ -92,6 +117,31 @@ class _PlainLogFormatter(LogFormatterSciNotation):
         return f"{x:.3g}" if super().__call__(x, pos) else ""
 
 
+_FEW_POINTS = 10
+"""A curve of at most this many points is drawn with markers: lines alone hide points
+that coincide (a Gauss-Newton fit's two rows, say)."""
+
+_CURVE_MARKERS = ("o", "x", "d")
+"""``learning_curve``'s markers, one per line in turn, so that equal values all show."""
+
+
+def _finite_rows(history: Sequence[dict[str, Any]], key: str) -> tuple[list[Any], list[float]]:
+    """The steps and values of ``key`` over the history rows where it is a number (not
+    missing, None or NaN: a metric undefined in every row, such as the Pearson of a
+    constant true reward, gives no rows, so no curve, axis or legend entry)."""
+    rows = [(h["step"], float(h[key])) for h in history if h.get(key) is not None]
+    rows = [(s, v) for s, v in rows if not math.isnan(v)]
+    return [s for s, _ in rows], [v for _, v in rows]
+
+
+def _curve_label(key: str) -> str:
+    """A history column's legend label; the training loss says when it was taken, as it
+    differs from the other columns (``vrirl.result.FitResult.history``)."""
+    if key == "loss":
+        return "training loss (before the step's update)"
+    return key.replace("_", " ")
+
+
 def learning_curve(
     history: Sequence[dict[str, Any]],
     keys: Sequence[str] = ("loss", "holdout_loss"),
@@ -101,29 +151,32 @@ def learning_curve(
     """Loss columns of a fit's history vs step, and optionally a metric on a right axis.
 
     The legend sits below the axes, where no curve runs; the held-out loss is dashed, so
-    that the training loss under it shows."""
+    that the training loss under it shows, and curves of few points carry markers. A
+    column without a number in any row is left out."""
     fig = Figure(figsize=(7, 4.4), layout="constrained")
     ax = fig.add_subplot()
+    markers = itertools.cycle(_CURVE_MARKERS)
+    drawn: list[float] = []
     for key in keys:
-        rows = [(h["step"], h[key]) for h in history if h.get(key) is not None]
-        if rows:
-            s, v = zip(*rows, strict=True)
-            ax.plot(s, v, label=key.replace("_", " "), ls="--" if "holdout" in key else "-")
+        s, v = _finite_rows(history, key)
+        if s:
+            ls = "--" if "holdout" in key else "-"
+            marker = next(markers) if len(s) <= _FEW_POINTS else None
+            ax.plot(s, v, label=_curve_label(key), ls=ls, marker=marker, ms=5, mfc="none")
+            drawn += v
     ax.set_xlabel("gradient step")
     ax.set_ylabel("loss")
-    if any(h.get("loss", 1) > 0 for h in history) and all(
-        h.get(k, 1) is None or h.get(k, 1) > 0 for h in history for k in keys
-    ):
+    if drawn and min(drawn) > 0:
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(_PlainLogFormatter())
         ax.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
     lines, labels = ax.get_legend_handles_labels()
     if right is not None:
-        rows = [(h["step"], h[right]) for h in history if h.get(right) is not None]
-        if rows:
+        s, v = _finite_rows(history, right)
+        if s:
             ax2 = ax.twinx()
-            s, v = zip(*rows, strict=True)
-            (line,) = ax2.plot(s, v, color="tab:red", label=right)
+            marker = next(markers) if len(s) <= _FEW_POINTS else None
+            (line,) = ax2.plot(s, v, color="tab:red", label=right, marker=marker, ms=5)
             ax2.set_ylabel(right)
             lines.append(line)
             labels.append(right)
@@ -137,13 +190,15 @@ def learning_curve(
 def _bands(ax: Any, x: Any, curves: dict[str, Any]) -> None:
     """One line per label on ``ax``: the mean over seeds of ``curves[label] [n_seeds, T]``
     with a min-max band, against ``x [T]``; points where no seed has a value (after an
-    early stop, say) are left out."""
+    early stop, say) are left out, and a label with no value at all is listed as undefined
+    (it has no line to show)."""
     xs = _np(x)
     for label, c in curves.items():
         arr = np.atleast_2d(_np(c))
         some = np.isfinite(arr).any(0)
         arr, at = arr[:, some], xs[some]
-        (line,) = ax.plot(at, np.nanmean(arr, axis=0), label=label)
+        shown = label if some.any() else f"{label} (undefined: no finite value)"
+        (line,) = ax.plot(at, np.nanmean(arr, axis=0), label=shown)
         if arr.shape[0] > 1:
             ax.fill_between(
                 at, np.nanmin(arr, 0), np.nanmax(arr, 0), alpha=0.2, color=line.get_color()
@@ -214,7 +269,9 @@ def time_to_accuracy_figure(
     ``current`` reading of ``vrirl.experiments.bench.dominance``; the dashed line of the
     same colour is its best so far, the ``best`` reading. Straight segments between rows
     would show a method whose steps take seconds (MCE IRL) climbing long before its first
-    update lands.
+    update lands. A row at zero fit seconds (the start) is not drawn, as a log axis has no
+    place for it; its Pearson still counts towards the best so far. The legend sits below
+    the panels, where it covers no curve.
     """
     clocks = [("seconds", "fit seconds (evaluations subtracted)")]
     if all(row["trace"].get("cpu_seconds") for row in methods.values()):
@@ -224,15 +281,18 @@ def time_to_accuracy_figure(
         ax = fig.add_subplot(1, len(clocks), i + 1)
         for row in methods.values():
             tr = row["trace"]
-            # A log axis drops times <= 0, and the first rows' fit-only time can round to 0.
-            sec = np.maximum(np.array(tr[clock], float), 1e-4)
+            sec = np.array(tr[clock], float)
             p = np.array([math.nan if x is None else x for x in tr["pearson"]], float)
             read = ~np.isnan(p)  # unread rows (a constant reward): the line starts after
             sec, p = sec[read], p[read]
-            (line,) = ax.plot(sec, p, drawstyle="steps-post", label=row["method"])
+            best = np.maximum.accumulate(p)
+            # A log axis has no place for a time <= 0 (the first rows' fit-only time can
+            # round to 0): each curve starts at its first real time, not at a made-up one.
+            real = sec > 0
+            (line,) = ax.plot(sec[real], p[real], drawstyle="steps-post", label=row["method"])
             ax.plot(
-                sec,
-                np.maximum.accumulate(p),
+                sec[real],
+                best[real],
                 drawstyle="steps-post",
                 ls="--",
                 lw=0.8,
@@ -246,17 +306,28 @@ def time_to_accuracy_figure(
         ax.set_ylabel("Pearson (recovered vs true reward)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize="small")
+    # One legend for the panels (they list the same lines), below them: inside, any fixed
+    # corner covered some method's curve.
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(
+        handles, labels, loc="outside lower center", ncols=min(len(handles), 3), fontsize="small"
+    )
     return fig
 
 
 def _step_cost_axes(ax: Any) -> None:
-    """Log-log axes of seconds per VR step against S*A*K (scaling and roofline alike)."""
+    """Log-log axes of seconds per VR step against S*A*K (scaling and roofline alike).
+
+    Minor ticks are labelled only where no decade is in view (else "3x10^2" and "4x10^2"
+    ran together across a decade and a half), and then in plain numbers ("302", not
+    "3.02x10^2"), which stay apart even over a narrow range."""
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("S * A * K")
     ax.set_ylabel("seconds per VR step")
     ax.grid(alpha=0.3, which="both")
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False, minor_thresholds=(0, 0.4)))
     ax.legend(fontsize="small")
 
 
@@ -524,7 +595,8 @@ def intention_scatter(
     axes = fig.subplots(1, max(len(drawn), 1), squeeze=False)[0]
     for ax, i in zip(axes, drawn, strict=False):
         _aligned_scatter(ax, t[match[i]], r[i])
-        ax.set_title(f"intention {i} vs true {match[i]}: Pearson {pearsons[i]:.3f}")
+        pearson_text = _pearson_text(t[match[i]], r[i], _number(pearsons[i]))
+        ax.set_title(f"intention {i} vs true {match[i]}: {pearson_text}")
     axes[0].set_ylabel("recovered reward (affinely aligned)")
     return fig
 
@@ -555,18 +627,42 @@ def em_figure(history: Sequence[dict[str, Any]], true_weights: Sequence[float] =
 
 
 def intention_selection_figure(
-    k_values: Sequence[int], heldout_ll: Sequence[float], heldout_se: Sequence[float], chosen: int
+    k_values: Sequence[int],
+    heldout_ll: Sequence[float],
+    heldout_se: Sequence[float],
+    chosen: int,
+    *,
+    distinct: Sequence[bool] | None = None,
 ) -> Figure:
     """Held-out log-likelihood per trajectory against the number of intentions, with two
-    standard errors of each K's difference from the best, and the chosen K marked."""
-    fig = Figure(figsize=(5.5, 4))
+    standard errors of each K's difference from the best, and the chosen K marked.
+
+    ``distinct[i]`` (``vrirl.fit.mixture.IntentionSelection.distinct``; None: all) is False
+    for a K ruled out because two of its fitted rewards duplicate each other: its marker
+    is hollow. The legend sits below the axes, where it covers no error bar."""
+    fig = Figure(figsize=(5.5, 4.4), layout="constrained")
     ax = fig.add_subplot()
-    ax.errorbar(k_values, heldout_ll, yerr=2 * np.asarray(heldout_se, float), marker="o")
-    ax.axvline(chosen, color="tab:red", ls="--", label=f"chosen K = {chosen}")
+    k, ll = np.asarray(k_values, float), np.asarray(heldout_ll, float)
+    line = ax.errorbar(k, ll, yerr=2 * np.asarray(heldout_se, float), marker="o", ms=7)[0]
+    # Behind the error bars (zorder 1), which it would otherwise hide at the chosen K.
+    ax.axvline(chosen, color="tab:red", ls="--", zorder=1, label=f"chosen K = {chosen}")
+    ruled_out = ~np.asarray(distinct if distinct is not None else [True] * k.size, bool)
+    if ruled_out.any():
+        # Hollow markers (the filled ones left out there): these K did not compete.
+        ax.scatter(
+            k[ruled_out],
+            ll[ruled_out],
+            s=49,
+            facecolors="none",
+            edgecolors=line.get_color(),
+            zorder=3,
+            label="not distinct (duplicate rewards)",
+        )
+        line.set_markevery(list(np.flatnonzero(~ruled_out)))
     ax.set_xlabel("intentions K")
     ax.set_ylabel("held-out log-likelihood (nats / trajectory)")
     ax.set_xticks(list(k_values))
-    ax.legend(loc="best")
+    fig.legend(loc="outside lower center", ncols=2, fontsize="small", frameon=False)
     ax.grid(alpha=0.3)
     return fig
 
@@ -582,19 +678,39 @@ _TRANSFER_LABELS = {
 
 def transfer_figure(changes: dict[str, dict[str, Any]], title: str = "") -> Figure:
     """Normalised return (0 uniform random, 1 optimal) per change of the dynamics, one bar
-    per method: ``changes[change]["normalised"][method]`` as ``vrirl transfer`` reports it."""
+    per method: ``changes[change]["normalised"][method]`` as ``vrirl transfer`` reports it.
+
+    A change whose values are all None or NaN (the optimal policy's return equals the
+    uniform one's, so none is defined) gets a note at its group instead of bars."""
     names = list(changes)
     methods = [m for m in _TRANSFER_LABELS if any(m in changes[c]["normalised"] for c in names)]
     fig = Figure(figsize=(max(7.5, 1.3 * len(names) + 4), 4.5))
     ax = fig.add_subplot()
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(names))
+    heights = np.array(
+        [[_number(changes[c]["normalised"].get(m)) for c in names] for m in methods], float
+    ).reshape(len(methods), len(names))
     for i, m in enumerate(methods):
-        y = [changes[c]["normalised"].get(m, float("nan")) for c in names]
-        ax.bar(x + (i - (len(methods) - 1) / 2) * width, y, width, label=_TRANSFER_LABELS[m])
+        ax.bar(
+            x + (i - (len(methods) - 1) / 2) * width, heights[i], width, label=_TRANSFER_LABELS[m]
+        )
+    for j in np.flatnonzero(np.isnan(heights).all(0)) if methods else ():
+        # x in data units (the group), y in axes units (mid-height whatever the limits).
+        ax.text(
+            x[j],
+            0.5,
+            "undefined:\noptimal = uniform",
+            transform=ax.get_xaxis_transform(),
+            ha="center",
+            va="center",
+            fontsize="small",
+            color="0.35",
+        )
     ax.axhline(1.0, color="k", lw=1, ls="--")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xticks(x, names, rotation=20, ha="right")
+    ax.set_xlim(-0.5, len(names) - 0.5)  # every group in view, a group without bars too
     ax.set_ylabel("normalised return (0 random, 1 optimal)")
     ax.set_title(title or "re-planned rewards after a change of the dynamics")
     ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -611,11 +727,15 @@ def model_error_figure(tv: Any, visits: Any) -> Figure:
     labels = ["0" if b == 0 else "1" if b == 1 else f"{2 ** (b - 1)}-{2**b - 1}" for b in ids]
     means = np.array([t[bins == b].mean() for b in ids])
     shares = np.array([(bins == b).mean() for b in ids])
-    fig = Figure(figsize=(7, 4))
+    # Wider with more bins, and the bin labels slanted: side by side they ran together.
+    fig = Figure(figsize=(max(7.0, 0.6 * len(ids) + 2.5), 4), layout="constrained")
     ax = fig.add_subplot()
     x = np.arange(len(ids))
     ax.bar(x, means, color="tab:blue", alpha=0.8, label="mean TV")
-    ax.set_xticks(x, labels)
+    ax.set_xticks(x, labels, rotation=45, ha="right", rotation_mode="anchor")
+    # TV is never negative: an exact model (TV = 0) gets zero bars on the axis, not an
+    # axis centred on 0.
+    ax.set_ylim(bottom=0.0)
     ax.set_xlabel("visits of (s, a) in the data")
     ax.set_ylabel("total variation to the true P(. | s, a)")
     twin = ax.twinx()

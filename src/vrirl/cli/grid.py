@@ -281,7 +281,7 @@ def _report_mixture(
     sel = metrics.get("intention_selection")
     if sel is not None:
         figures["intention_selection"] = intention_selection_figure(
-            sel["k"], sel["heldout_ll"], sel["heldout_se"], sel["chosen"]
+            sel["k"], sel["heldout_ll"], sel["heldout_se"], sel["chosen"], distinct=sel["distinct"]
         )
     metrics["total_seconds"] = time.perf_counter() - t0
     models = {f"model_{i}": model for i, model in enumerate(run_.models)}
