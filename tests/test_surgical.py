@@ -134,7 +134,9 @@ def test_fit_score_and_round_trip(trials, tmp_path):
     model = SurgicalModel.build(cfg, experts, space)
     rows = []
     result = model.fit(experts, eval_fn=lambda m: {"probe": 1.0}, callback=rows.append)
-    assert [r["epoch"] for r in rows][-1] == pytest.approx(3.0, abs=0.5)
+    # Three epochs end at epoch 3 exactly: an epoch is the updates of one permutation of
+    # the training frames (it was frames seen over frames, 2.8 with the remainders left).
+    assert [r["epoch"] for r in rows][-1] == 3.0 and rows[0]["epoch"] == 0
     assert all("probe" in r for r in rows) and result.steps > 0
     assert np.isfinite(model.alarm_threshold)
     s = model.score(trials[0], ks=(1, 5, 100))

@@ -185,6 +185,34 @@ def test_a_rename_that_fails_puts_the_group_back(tmp_path):
     assert (tmp_path / "a.txt").read_text() == "new a\n"
 
 
+def test_a_ctrl_c_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypatch):
+    """A SIGINT after the first rename stopped the group there: the folder held the new
+    a.txt beside the old b.txt and c.txt, two runs' files. The group now completes, then
+    the interrupt is raised."""
+    import signal
+
+    for name in ("a", "b", "c"):
+        atomic_write_text(tmp_path / f"{name}.txt", f"old {name}\n")
+    real = os.replace
+    renames = []
+
+    def replace(src, dst):
+        real(src, dst)
+        renames.append(dst)
+        if len(renames) == 1:
+            signal.raise_signal(signal.SIGINT)  # Ctrl-C, between two renames
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt), atomic_group():
+        for name in ("a", "b", "c"):
+            atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
+    monkeypatch.undo()
+    assert len(renames) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]
+    assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
 def test_a_read_only_report_directory_is_one_line(finished, tmp_path, capsys):
     out = tmp_path / "run"

@@ -265,7 +265,9 @@ class ContinuousNLL:
         # The likelihood cannot see a constant in f; the centring penalty's minimum is
         # where the batch's mean Q is 0, so go there exactly.
         shift = q_mean if self.center > 0 else None
-        return Update(loss, {"epoch": step * self.batch / self.n_train}, shift=shift)
+        # An epoch is one permutation of the training frames: n_train // batch updates
+        # (the remainder is left to the next permutation), as the models schedule them.
+        return Update(loss, {"epoch": step / (self.n_train // self.batch)}, shift=shift)
 
     def q_spread(self) -> float:
         """The root mean square deviation of Q over the training frames' (frame, action)
