@@ -420,3 +420,20 @@ def test_an_interrupted_choice_of_k_resumes_to_the_same_choice(tmp_path):
     assert got.heldout_ll == want.heldout_ll and got.chosen == want.chosen
     for k in (1, 2):
         assert got.results[k].log_likelihood == want.results[k].log_likelihood
+
+
+def test_one_intention_reports_no_start_no_pair_and_no_agreement():
+    """K = 1 reported a start of log-likelihood 0.0 after 0 iterations, a largest reward
+    correlation of 0.0 and (with one true intention) an ARI of 1.0: measurements of
+    nothing, now None."""
+    import vrirl.fit.mixture as mixture
+    from vrirl.experiments.mixture import assignment_ari
+
+    grid, _, s, a, labels = _two_intentions(40)
+    models = [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)]
+    res = fit_irl_mixture(models, s, a, iterations=1, first_steps=5)
+    assert res.start is None
+    assert mixture._largest_correlation(models) is None
+    one = torch.zeros(5, dtype=torch.int64)
+    assert assignment_ari(one, one) is None
+    assert assignment_ari(labels, torch.zeros_like(labels)) == pytest.approx(0.0)

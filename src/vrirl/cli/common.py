@@ -538,12 +538,16 @@ class Progress:
 
 
 def print_table(rows: list[tuple[str, Any]], quiet: bool = False) -> None:
-    """Print ``name  value`` rows aligned (numbers to 4 significant digits)."""
+    """Print ``name  value`` rows aligned (numbers to 4 significant digits; a value the
+    report holds as null, None or NaN, as ``n/a``)."""
     if quiet:
         return
     width = max(len(name) for name, _ in rows)
     for name, value in rows:
-        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            text = "n/a"
+        else:
+            text = f"{value:.4g}" if isinstance(value, float) else str(value)
         print(f"{name.ljust(width)}  {text}")
 
 

@@ -109,6 +109,16 @@ def intention_demos(
     return torch.cat(states)[perm], torch.cat(actions)[perm], torch.cat(labels)[perm]
 
 
+def assignment_ari(labels: torch.Tensor, assignments: torch.Tensor) -> float | None:
+    """The adjusted Rand index of the fitted ``assignments [n]`` against the true
+    ``labels [n]``; None where the labels hold one intention: agreement with a partition
+    of one block is undefined (scikit-learn's 1.0 for two single blocks is a convention,
+    not a recovery)."""
+    if len(torch.unique(labels)) < 2:
+        return None
+    return float(adjusted_rand_score(labels.numpy(), assignments.numpy()))
+
+
 def match_intentions(corr: np.ndarray, weights: Any = None) -> list[int | None]:
     """The true intention matched to each fitted one, maximising the summed Pearson
     (Hungarian, ``scipy.optimize.linear_sum_assignment``); ``corr [K_fit, K_true]``.
@@ -199,7 +209,7 @@ def run_grid_mixture(
             "pearson": [None if c is None else float(corr[i, c]) for i, c in enumerate(match)]
         }
         if res.responsibilities.shape[0] == len(labels):
-            row["ari"] = float(adjusted_rand_score(labels.numpy(), res.assignments.numpy()))
+            row["ari"] = assignment_ari(labels, res.assignments)
         return row
 
     selection = None
@@ -325,7 +335,7 @@ def _measure(
         "true_reward_correlation": [
             [pearson(true_r[i], true_r[j]) for j in range(k_true)] for i in range(k_true)
         ],
-        "assignment_ari": float(adjusted_rand_score(labels.numpy(), assign.numpy())),
+        "assignment_ari": assignment_ari(labels, assign),
         "log_likelihood": float(marginal.sum()),
         "em_log_likelihood": [row["log_likelihood"] for row in result.history],
         "em_iterations": result.iterations,

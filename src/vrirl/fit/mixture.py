@@ -110,7 +110,7 @@ class MixtureResult:
         converged: True when ``l`` improved by less than ``tol`` per trajectory.
         seconds: wall time.
         start: the ``LinearStart`` that chose the initial responsibilities (None when
-            ``init`` was ``"kmeans"`` or an array).
+            ``init`` was ``"kmeans"`` or an array, or for one intention: nothing to choose).
     """
 
     weights: torch.Tensor
@@ -372,8 +372,8 @@ def linear_start(
     iterations = positive_int(iterations, "iterations")
     t0 = time.perf_counter()
     n = n_trajectories
-    if k == 1:
-        return LinearStart(torch.ones(n, 1, dtype=torch.float64), [0.0], [0], 0)
+    if k == 1:  # one intention: every trajectory is its own, and no restart runs
+        return LinearStart(torch.ones(n, 1, dtype=torch.float64), [], [], 0)
     rows, inv = torch.unique(pairs.states.cpu(), return_inverse=True)
     x = successor_features(rows, mdp)  # [B, A, d], centred over actions
     x = x / x.reshape(-1, x.shape[2]).std(0).clamp(min=1e-12)  # a scale-free ridge
@@ -437,6 +437,8 @@ def _initial_responsibilities(
     ``LinearStart`` that chose them (None unless ``init="linear"``); ``init`` as in
     ``fit_irl_mixture``."""
     if isinstance(init, str):
+        if k == 1 and init in ("linear", "kmeans"):  # nothing to choose: no start to report
+            return torch.ones(n, 1, dtype=torch.float64), None
         if init == "linear":
             start = linear_start(pairs, n, mdp, k, restarts=restarts, seed=seed)
             return start.responsibilities, start
@@ -744,7 +746,7 @@ class IntentionSelection:
             trajectory, under the mixture fitted on the other trajectories).
         heldout_se: the standard error of each K's paired difference from the best K.
         reward_correlation: per K, the largest Pearson correlation between two of its
-            fitted rewards (0 for K = 1).
+            fitted rewards (None for K = 1: no pair).
         distinct: per K, True when that correlation is at most ``duplicate`` (only these
             compete).
         chosen: the smallest distinct K within two standard errors of the best distinct K.
@@ -755,7 +757,7 @@ class IntentionSelection:
     k_values: list[int]
     heldout_ll: list[float]
     heldout_se: list[float]
-    reward_correlation: list[float]
+    reward_correlation: list[float | None]
     distinct: list[bool]
     chosen: int
     models: dict[int, list[VRModel]]
@@ -849,7 +851,7 @@ def select_intentions(
         models_by_k[kk], results[kk] = models, res
     means = [float(scores[kk].mean()) for kk in k_values]
     corr = [_largest_correlation(models_by_k[kk]) for kk in k_values]
-    distinct = [c <= duplicate for c in corr]
+    distinct = [c is None or c <= duplicate for c in corr]
     if not any(distinct):
         distinct = [True] * len(k_values)
     best = max((i for i in range(len(k_values)) if distinct[i]), key=lambda i: means[i])
@@ -867,9 +869,12 @@ def select_intentions(
     )
 
 
-def _largest_correlation(models: Sequence[VRModel]) -> float:
-    """The largest Pearson correlation between two of the models' rewards (eq. 8)."""
+def _largest_correlation(models: Sequence[VRModel]) -> float | None:
+    """The largest Pearson correlation between two of the models' rewards (eq. 8); None
+    for one model (no pair)."""
+    if len(models) < 2:
+        return None
     with torch.no_grad():
         rewards = [m.reward() for m in models]
     pairs = [(i, j) for i in range(len(models)) for j in range(i + 1, len(models))]
-    return max((pearson(rewards[i], rewards[j]) for i, j in pairs), default=0.0)
+    return max(pearson(rewards[i], rewards[j]) for i, j in pairs)
