@@ -198,7 +198,13 @@ def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
     assert main(["grid", f"--resume={out}", f"--out={tmp_path}", "--quiet"]) == 2
     assert "names another directory" in capsys.readouterr().err
     assert main(["grid", f"--resume={tmp_path / 'nothing'}"]) == 2
-    assert "no run to continue" in capsys.readouterr().err
+    assert "no run to continue (no such folder)" in capsys.readouterr().err
+    # The folder is named first: it was "--out X names another directory" before.
+    assert main(["grid", f"--resume={tmp_path / 'nothing'}", f"--out={out}"]) == 2
+    assert "no run to continue (no such folder)" in capsys.readouterr().err
+    (tmp_path / "a_file").write_text("")
+    assert main(["grid", f"--resume={tmp_path / 'a_file'}"]) == 2
+    assert "no run to continue (a file, not a run's folder)" in capsys.readouterr().err
     assert main(["fit", f"--resume={out}"]) == 2
     assert "the saved run is 'vrirl grid'" in capsys.readouterr().err
 

@@ -140,3 +140,12 @@ def test_fit_refuses_inputs_inside_its_report_folder(tmp_path):
     assert code == 2
     assert_one_line(err, f"--mdp {inside}: is inside --out {out}")
     assert inside.read_bytes() == mdp_file.read_bytes()
+
+
+@pytest.mark.parametrize("value", ["-inf", "-1e-3", "-.5"])
+def test_a_value_starting_with_a_minus_reaches_its_flags_parser(tmp_path, value):
+    """argparse took -1e-3 and -inf for options: "expected one argument" hid what was
+    wrong with the value."""
+    code, err = run_cli(main, ["grid", "--gamma", value, "--out", str(tmp_path)])
+    assert code == 2
+    assert_one_line(err, "argument --gamma: expected", f"got '{value}'")

@@ -71,6 +71,17 @@ class Parser(argparse.ArgumentParser):
     (checked against the saved run) from a default (replaced by the saved value).
     """
 
+    # argparse takes a token for an option unless it reads as a negative number, and its
+    # own test knows only -1 and -1.5: -1e-3 and -inf were "expected one argument", and
+    # never reached the flag's parser and its message. No vrirl option looks like a number.
+    _NEGATIVE_NUMBER = re.compile(
+        r"^-(\d+\.?\d*|\.\d+)(e[-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE
+    )
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = self._NEGATIVE_NUMBER
+
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)

@@ -122,6 +122,9 @@ def restore_run_config(
     ``--chunk-rows``, ``--max-memory``). Raises ``CliError``.
     """
     out = Path(args.resume)
+    if not out.is_dir():  # before --out: the folder to continue is what is wrong
+        what = "a file, not a run's folder" if out.exists() else "no such folder"
+        raise CliError(f"--resume {out}: no run to continue ({what})")
     if args.out is not None and Path(args.out).resolve() != out.resolve():
         raise CliError(f"--resume {out}: --out {args.out} names another directory")
     config_path, ckpt = out / "config.json", out / state
