@@ -149,3 +149,15 @@ def test_a_value_starting_with_a_minus_reaches_its_flags_parser(tmp_path, value)
     code, err = run_cli(main, ["grid", "--gamma", value, "--out", str(tmp_path)])
     assert code == 2
     assert_one_line(err, "argument --gamma: expected", f"got '{value}'")
+
+
+def test_a_memory_plan_refusal_names_its_largest_part_and_its_bound(tmp_path):
+    """--hidden 10^20 was refused as "needs ... GiB but ... are available (--max-memory)",
+    blaming a flag not given and naming nothing to make smaller."""
+    argv = ["grid", *TINY.split(), "--hidden", HUGE, "--out", str(tmp_path)]
+    code, err = run_cli(main, argv)
+    assert code == 2
+    assert_one_line(err, "(the largest part parameters", "(this machine's available memory)")
+    code, err = run_cli(main, [*argv[:-2], "--max-memory", "1e-6", "--out", str(tmp_path)])
+    assert code == 2
+    assert_one_line(err, "GiB are available (--max-memory)")

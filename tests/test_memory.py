@@ -65,7 +65,9 @@ def test_ranks_and_chunks_shrink_the_plan():
     assert not one.fits
     advice = suggest(lambda w, c: plan_tabular_irl(**BIG, world_size=w, chunk_rows=c), one)
     assert advice.startswith("--chunk-rows 65536 would need")
-    with pytest.raises(MemoryError, match=r"needs .* GiB per process but 16\.00 GiB"):
+    with pytest.raises(
+        MemoryError, match=r"needs .* GiB per process \(the largest part .*\) but 16\.00 GiB"
+    ):
         check_plan(one, advice)
 
 

@@ -326,13 +326,21 @@ def suggest(plan_for: Any, plan: MemoryPlan) -> str:
     return ""
 
 
-def check_plan(plan: MemoryPlan, advice: str = "") -> None:
-    """Raise ``MemoryError`` with a one-line message when the plan does not fit."""
+def check_plan(plan: MemoryPlan, advice: str = "", *, bound: str = "--max-memory") -> None:
+    """Raise ``MemoryError`` with a one-line message when the plan does not fit: the
+    total, its largest item (what to make smaller), and what set the bound (``bound``:
+    the flag, or where the available memory was read)."""
     if plan.fits:
         return
     assert plan.available is not None
     hint = f"; {advice}" if advice else ""
+    peak = plan.peak_phase
+    held = {**plan.items, **(plan.phases[peak] if peak is not None else {})}
+    largest = ""
+    if held:
+        name, size = max(held.items(), key=lambda kv: kv[1])
+        largest = f" (the largest part {name}, {size / GIB:.2f} GiB)"
     raise MemoryError(
-        f"memory plan: needs {plan.total / GIB:.2f} GiB per process but "
-        f"{plan.available / GIB:.2f} GiB are available (--max-memory){hint}"
+        f"memory plan: needs {plan.total / GIB:.2f} GiB per process{largest} but "
+        f"{plan.available / GIB:.2f} GiB are available ({bound}){hint}"
     )

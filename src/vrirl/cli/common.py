@@ -418,8 +418,9 @@ def memory_gate(
             other.available = plan.available
             return other
 
+        bound = "--max-memory" if limit is not None else "this machine's available memory"
         try:
-            check_plan(plan, suggest(again, plan))
+            check_plan(plan, suggest(again, plan), bound=bound)
         except MemoryError as exc:
             raise CliError(str(exc)) from None
     return plan.as_dict()
