@@ -350,3 +350,23 @@ def test_a_resume_on_changed_data_is_refused_naming_the_difference(
         in err
     )
     assert "data_sha256: saved '" in err, err
+
+
+def test_a_fresh_run_killed_before_its_first_checkpoint_leaves_the_old_options(
+    zygote, grid_ref, tmp_path
+):
+    """A fresh run (another seed) over a finished one's folder replaces config.json at
+    its start; killed outright before its first checkpoint, it left the old run's
+    checkpoint beside its own options, and --resume was refused as "a different fit".
+    The next command puts the old options back, so the old run resumes."""
+    out = tmp_path / "run"
+    shutil.copytree(grid_ref, out)
+    old = (out / "config.json").read_bytes()
+    answer = zygote.run(["step", 5], [*GRID, "--seed=9", f"--out={out}"], tmp_path / "log.txt")
+    assert answer == {"signal": 9}
+    assert (out / "config.json").read_bytes() != old  # the killed run's options
+    assert main(["grid", f"--resume={out}", "--quiet"]) == 0
+    assert (out / "config.json").read_bytes() == old
+    assert not (out / ".config.previous.json").exists()
+    # The old run's report again (its config.json names the folder it was copied from).
+    same(_json(out / "metrics.json", out), _json(grid_ref / "metrics.json", grid_ref), "metrics")

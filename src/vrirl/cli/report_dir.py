@@ -21,6 +21,7 @@ __all__ = [
     "LOCK_NAME",
     "check_writable",
     "claim_out",
+    "live_writer",
     "read_report",
     "release_out",
     "remove_previous_report",
@@ -108,6 +109,27 @@ def claim_out(path: Path) -> Path:
     _HELD[lock] = fd
     remove_temporaries(path)
     return lock
+
+
+def live_writer(path: Path) -> bool:
+    """Whether another live process holds ``path``'s lock (``claim_out``) now: its files
+    are being written, and only it may repair them."""
+    lock = path / LOCK_NAME
+    if lock in _HELD or not lock.is_file():
+        return False
+    try:
+        fd = os.open(lock, os.O_RDWR)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        return exc.errno in (errno.EAGAIN, errno.EACCES)
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
 
 
 def _holder(fd: int) -> str:

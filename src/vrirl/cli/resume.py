@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import fields
 from pathlib import Path
@@ -15,12 +16,14 @@ from typing import Any
 from vrirl.cli.common import Logging, Output, Scale, command_name
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import dest as option_dest
-from vrirl.cli.report_dir import read_report
+from vrirl.cli.report_dir import live_writer, read_report
 from vrirl.experiments import config
 from vrirl.experiments.jigsaws_config import JigsawsConfig
 
 __all__ = [
     "BOOKKEEPING",
+    "PREVIOUS_CONFIG",
+    "recover_run_config",
     "refuse_unfinished",
     "report_command",
     "restore_run_config",
@@ -71,6 +74,11 @@ def save_run_config(out: Path, args: argparse.Namespace) -> None:
     )
 
 
+PREVIOUS_CONFIG = ".config.previous.json"
+"""Where ``run_config`` keeps the folder's earlier ``config.json`` while a run that has
+written its own has not yet written its state (``recover_run_config``)."""
+
+
 @contextlib.contextmanager
 def run_config(
     out: Path, args: argparse.Namespace, save: bool = True, state: str = "checkpoint.pt"
@@ -80,25 +88,53 @@ def run_config(
     writing ``out/<state>`` (a checkpoint file, or the folder of a JIGSAWS evaluation's
     folds, which a fresh evaluation replaces when it stores its first; options refused, no
     usable input, no expert to learn from) puts the folder's previous ``config.json`` back
-    (or removes the new one): the earlier run's report stays whole and resumable."""
+    (or removes the new one): the earlier run's report stays whole and resumable.
+
+    The previous file is kept on disk (``PREVIOUS_CONFIG``) until the block ends, so that
+    a run killed outright (SIGKILL) before its state is written has it put back by the
+    next command in the folder (``recover_run_config``)."""
     if not save:
         yield
         return
-    path, checkpoint = out / "config.json", out / state
-    previous = path.read_bytes() if path.is_file() else None
+    recover_run_config(out, state)
+    path, kept, checkpoint = out / "config.json", out / PREVIOUS_CONFIG, out / state
+    from vrirl.report import atomic_write
+
+    if path.is_file():
+        previous = path.read_bytes()
+        atomic_write(kept, lambda fh: fh.write(previous))
     stamp = _mtime(checkpoint)
     save_run_config(out, args)
     try:
         yield
     except BaseException:
         if _mtime(checkpoint) == stamp:  # this run wrote no checkpoint to resume from
-            from vrirl.report import atomic_write
-
-            if previous is None:
-                path.unlink(missing_ok=True)
+            if kept.is_file():
+                os.replace(kept, path)
             else:
-                atomic_write(path, lambda fh: fh.write(previous))
+                path.unlink(missing_ok=True)
         raise
+    finally:
+        kept.unlink(missing_ok=True)
+
+
+def recover_run_config(out: Path, state: str = "checkpoint.pt") -> None:
+    """Put back the folder's earlier ``config.json`` where a run killed outright had
+    replaced it and written no state of its own (``out/<state>`` older than its
+    ``config.json``): the options then match the state again, and ``--resume`` continues
+    the run that state is of. Where the killed run did write its state, its own options
+    stay, and the kept copy goes."""
+    kept = out / PREVIOUS_CONFIG
+    if not kept.is_file() or live_writer(out):  # a live run's own copy: its to handle
+        return
+    written, config = _mtime(out / state), _mtime(out / "config.json")
+    try:
+        if written is None or config is None or config > written:
+            os.replace(kept, out / "config.json")
+        else:
+            kept.unlink()
+    except FileNotFoundError:  # another rank of the same resume got there first
+        pass
 
 
 def _mtime(path: Path) -> int | None:
@@ -127,6 +163,7 @@ def restore_run_config(
         raise CliError(f"--resume {out}: no run to continue ({what})")
     if args.out is not None and Path(args.out).resolve() != out.resolve():
         raise CliError(f"--resume {out}: --out {args.out} names another directory")
+    recover_run_config(out, state)
     config_path, ckpt = out / "config.json", out / state
     if not config_path.is_file() or not ckpt.exists():
         missing = config_path if not config_path.is_file() else ckpt
