@@ -407,7 +407,7 @@ def test_the_workers_start_from_a_file_not_from_megabytes_through_their_spawn_pi
 
         def __init__(self, workers, mp_context, initializer, initargs):
             started.append(initargs)
-            initializer(*initargs)
+            _in_this_process(initializer, initargs)
             loaded.append(len(jig._WORKER["fits"].by_name))
 
         def __enter__(self):
@@ -429,6 +429,18 @@ def test_the_workers_start_from_a_file_not_from_megabytes_through_their_spawn_pi
     assert not os.path.exists(started[0][0])  # the file is gone with the pool
 
 
+def _in_this_process(initializer: Any, initargs: tuple[Any, ...]) -> None:
+    """A worker's start run here: it ignores SIGINT (a worker leaves Ctrl-C to its parent),
+    which this process, the test run's, must not keep doing after."""
+    import signal
+
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        initializer(*initargs)
+    finally:
+        signal.signal(signal.SIGINT, handler)
+
+
 def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
     """The worker pool receives the fit jobs in decreasing order of their work: 3 passes
     per epoch over the training frames, one per evaluation over the learning curve's
@@ -441,7 +453,7 @@ def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
         """Runs each job here, at submission, and records the order."""
 
         def __init__(self, workers, mp_context, initializer, initargs):
-            initializer(*initargs)
+            _in_this_process(initializer, initargs)
 
         def __enter__(self):
             return self

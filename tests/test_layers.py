@@ -25,6 +25,7 @@ LAYERS: dict[str, int] = {
     "vrirl.device": 0,
     "vrirl.result": 0,
     "vrirl.report": 0,
+    "vrirl.interrupts": 0,
     "vrirl.backups": 0,
     "vrirl.mdp": 0,
     "vrirl.demos": 0,

@@ -20,9 +20,7 @@ import math
 import os
 import re
 import shutil
-import signal
 import tempfile
-import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -31,6 +29,8 @@ from typing import IO, Any
 
 import numpy as np
 import torch
+
+from vrirl.interrupts import interrupts_held
 
 __all__ = [
     "WriteError",
@@ -142,32 +142,9 @@ def atomic_group() -> Iterator[None]:
         raise
     finally:
         _PENDING.reset(token)
-    with _interrupts_deferred():
+    # Every rename made, or all undone: never a report of two runs' files.
+    with interrupts_held():
         _commit(pending)
-
-
-@contextmanager
-def _interrupts_deferred() -> Iterator[None]:
-    """Hold a Ctrl-C (SIGINT) that arrives inside the block until it ends, then answer it
-    as the handler that was in place would have: a group's renames are then all made, or
-    all undone on a failure, never cut between two (a report of two runs' files). Only
-    in the main thread, where Python runs signal handlers; a kill that cannot be caught
-    (SIGKILL) can still cut them, and the next ``--resume`` rewrites the report."""
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is not threading.main_thread() or previous is None:
-        yield
-        return
-    caught: list[int] = []
-    signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught:
-        if callable(previous):
-            previous(signal.SIGINT, None)
-        elif previous == signal.SIG_DFL:
-            signal.raise_signal(signal.SIGINT)
 
 
 def _commit(pending: list[tuple[str | None, Path]]) -> None:

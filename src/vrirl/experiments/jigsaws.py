@@ -80,7 +80,6 @@ import os
 import pickle
 import signal
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -114,6 +113,7 @@ from vrirl.experiments.jigsaws_plan import (
     scored_by,
     task_plans,
 )
+from vrirl.interrupts import interrupts_held
 from vrirl.parallel import current
 from vrirl.surgical import (
     ActionSpace,
@@ -328,7 +328,11 @@ class _Fits:
             ) as pool,
         ):
             try:
-                with _sigint_blocked():  # the workers start with it blocked (_start_worker)
+                # Ctrl-C reaches the whole process group and the parent alone answers it
+                # (_stop_workers). Held, and blocked in the mask the workers inherit
+                # (_start_worker then ignores it), while they start: no interrupt lands
+                # between a worker's start and the pool's record of it.
+                with interrupts_held(mask=True):
                     jobs = {pool.submit(_fit_in_worker, s, need.get(s, [])): s for s in todo}
                 for job in as_completed(jobs):
                     spec = jobs[job]
@@ -404,35 +408,6 @@ _WORKER: dict[str, _Fits] = {}
 
 
 @contextlib.contextmanager
-def _sigint_blocked() -> Iterator[None]:
-    """Hold SIGINT off while the pool spawns its workers (in the main thread of a POSIX
-    system; elsewhere a no-op), and raise the ``KeyboardInterrupt`` of one that came at
-    the end.
-
-    Ctrl-C reaches the terminal's whole process group, and the parent alone answers it
-    (``_stop_workers``). A process inherits its parent's signal mask through fork and
-    exec, so each worker starts with SIGINT blocked: one still importing torch holds it
-    pending instead of printing a traceback, and ``_start_worker`` then ignores it. Here
-    a handler records it meanwhile, so that no interrupt lands between a worker's start
-    and the pool's record of it (a worker the pool does not know is never stopped).
-    """
-    posix = hasattr(signal, "pthread_sigmask")  # signal masks are POSIX's
-    if not posix or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    received: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one: now
-        signal.signal(signal.SIGINT, previous)
-    if received:
-        raise KeyboardInterrupt
-
-
-@contextlib.contextmanager
 def _worker_inputs(
     trials: list[Trial], cfg: JigsawsConfig, evals: dict[FitSpec, list[str]]
 ) -> Iterator[str]:
@@ -443,7 +418,7 @@ def _worker_inputs(
     arguments through a pipe that its parent writes in full before going on, and reads
     them only once it has imported what they need (torch). Megabytes of kinematics there
     would hold this process in the write until each worker's imports end, one worker after
-    the other, with SIGINT blocked (``_sigint_blocked``) all along.
+    the other, with SIGINT blocked (``interrupts_held(mask=True)``) all along.
     """
     with tempfile.TemporaryDirectory(prefix="vrirl-fits-") as tmp:
         path = os.path.join(tmp, "inputs.pkl")
@@ -455,7 +430,8 @@ def _worker_inputs(
 def _start_worker(inputs: str) -> None:
     """A worker's start: ``inputs`` is ``_worker_inputs``'s file (trials, configuration and
     the learning curves' trials per fit)."""
-    # Born with SIGINT blocked (``_sigint_blocked``): ignore it, which drops a pending one.
+    # Born with SIGINT blocked (``interrupts_held(mask=True)`` in the parent): ignore it,
+    # which drops a pending one.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
