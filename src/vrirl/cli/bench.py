@@ -13,6 +13,7 @@ from vrirl.cli.common import (
     add_common,
     default_out,
     print_table,
+    refuse_unused,
     set_threads,
 )
 from vrirl.cli.errors import CliError
@@ -33,6 +34,9 @@ def _parts(text: str) -> tuple[str, ...]:
     parts = tuple(p for p in text.replace(" ", "").split(",") if p)
     if not parts or any(p not in PARTS for p in parts):
         raise ValueError(f"expected a comma-separated subset of {','.join(PARTS)}")
+    twice = next((p for p in parts if parts.count(p) > 1), None)
+    if twice is not None:
+        raise ValueError(f"{twice} is given twice (each part runs once)")
     return parts
 
 
@@ -70,6 +74,14 @@ _PRESETS = ("quick", "tiny")
 # value applies where the flag is not given.
 _FLAGS = ("trajectories", "deep_steps", "vr_steps", "peer_size", "mce_steps", "mce_lrs")
 
+PART_ONLY: dict[tuple[str, ...], tuple[str, ...]] = {
+    ("compare", "peers"): ("trajectories", "deep_steps", "vr_steps"),
+    ("peers",): ("peer_size", "mce_steps", "mce_lrs"),
+}
+"""The ``BenchConfig`` flags that only some parts read (the comparison's demonstrations and
+fits, which the peers rerun on their own grid; the peers' grid and MCE IRL): the scaling
+and roofline parts read none of them."""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``bench`` subcommand: ``BenchCommand``'s flags, the ``BenchConfig`` fields
@@ -101,6 +113,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace) -> BenchConfig:
     """The ``BenchConfig`` that the command line describes."""
+    if args.tiny and args.million:
+        raise CliError(
+            "argument --million: not allowed with argument --tiny (a smoke test of seconds; "
+            "the 10^6-state fit takes ~5 min)"
+        )
+    for parts, names in PART_ONLY.items():
+        if not set(parts) & set(args.parts):
+            run = ",".join(args.parts)
+            why = f"only for --parts {' or '.join(parts)}; --parts {run} does not read it"
+            refuse_unused(args, BenchConfig, names, why)
     device = args.device
     if device == "auto":
         import torch

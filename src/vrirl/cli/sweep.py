@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -17,6 +18,7 @@ from vrirl.cli.common import (
     default_out,
     print_table,
     refuse_other_mode,
+    refuse_unused,
     set_threads,
 )
 from vrirl.cli.errors import CliError
@@ -86,6 +88,10 @@ _FIGURE_OWN = (
 )
 
 
+SGD_ONLY = ("batch_size",)
+"""``SweepConfig`` fields that only the SGD optimiser reads."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` subcommand: a flag per ``SweepConfig`` field, ``--figure``,
     ``--quick`` and the run flags."""
@@ -129,6 +135,9 @@ def build_config(args: argparse.Namespace) -> SweepConfig:
     fields_ = option_values(SweepConfig, args)
     cfg = quick_config(**fields_) if args.quick else SweepConfig(**fields_)
     refuse_other_mode(args, SweepConfig, cfg.mode, MODE_ONLY)
+    if cfg.optimizer != "sgd":  # adam's fits take the full batch (a figure's SGD reads it)
+        why = f"only with --optimizer sgd; {cfg.optimizer} fits the full batch"
+        refuse_unused(args, SweepConfig, SGD_ONLY, why)
     _check(cfg)
     return cfg
 
@@ -197,11 +206,35 @@ def _summary_rows(result: SweepResult, prefix: str = "") -> list[tuple[str, Any]
     return [
         (
             f"{prefix}{r['label']} {tuple(r['hidden'])}",
-            f"final {name} {r['final_mean']:.4f} +- {r['final_std']:.4f}, "
-            f"best {r['best_mean']:.4f}",
+            f"final {name} {_final(r, len(result.seeds))}",
         )
         for r in result.rows
     ]
+
+
+def _final(row: dict[str, Any], n_seeds: int) -> str:
+    """A summary row's final and best metric: the mean, with the spread over seeds only
+    where two or more seeds have a value; "undefined" where none has (NaN: the Pearson of
+    a constant reward), as ``table.md`` says."""
+    undefined = int(row.get("undefined_seeds") or 0)
+    defined = n_seeds - undefined
+    mean, best = row["final_mean"], row["best_mean"]
+    if defined < 1 or math.isnan(mean):
+        final = "undefined"
+    else:
+        final = f"{mean:.4f}"
+        if defined > 1:
+            final += f" +- {row['final_std']:.4f}"
+        if undefined:
+            final += f" ({undefined} of {n_seeds} seeds undefined)"
+    best_text = "undefined" if math.isnan(best) else f"{best:.4f}"
+    return f"{final}, best {best_text}"
+
+
+def _title(cfg: SweepConfig, n_seeds: int) -> str:
+    """The plot title of one sweep; a band only where there are seeds to span."""
+    seeds = f"{n_seeds} seed" if n_seeds == 1 else f"{n_seeds} seeds, min-max band"
+    return f"{cfg.mode.upper()}: varying {cfg.vary} ({cfg.optimizer}, {seeds})"
 
 
 def _write_sweep(
@@ -214,8 +247,7 @@ def _write_sweep(
         result.plotted_curves(),
         "gradient iterations",
         _ylabel(result.metric),
-        title=f"{cfg.mode.upper()}: varying {cfg.vary} ({cfg.optimizer}, "
-        f"{len(result.seeds)} seeds, min-max band)",
+        title=_title(cfg, len(result.seeds)),
         log_y=result.metric == "q_error",
     )
     metrics = result.metrics(cfg, seconds)

@@ -14,17 +14,25 @@ from vrirl.cli.common import (
     check_grid,
     default_out,
     print_table,
+    refuse_unused,
     set_threads,
     warn_of_constant_reward,
 )
 from vrirl.cli.errors import CliError
-from vrirl.cli.options import add_options, dest, flag, from_args
+from vrirl.cli.options import add_options, argument_type, dest, flag, from_args
 from vrirl.cli.report_dir import (
     check_writable,
     write_report,
 )
 from vrirl.experiments.fit import InputError
-from vrirl.experiments.transfer import METHODS, TARGET_CHANGE, TransferConfig, run_transfer
+from vrirl.experiments.transfer import (
+    BASELINES,
+    METHODS,
+    TARGET_CHANGE,
+    TransferConfig,
+    baseline_list,
+    run_transfer,
+)
 from vrirl.fit import IRL_STEPS
 
 
@@ -42,12 +50,38 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(0 = uniform random, 1 = optimal).",
     )
     add_options(p, TransferConfig)
+    baselines = dest(TransferConfig, "baselines")
+    next(a for a in p._actions if a.dest == baselines).type = argument_type(_baselines)
     add_output(p, "transfer")
     p.set_defaults(run=run)
 
 
 # The built-in grid's options: a --source brings its own MDP and demonstrations.
 _GRID_ONLY = ("dims", "size", "n_objects", "decay", "gamma", "slip", "trajectories", "length")
+
+CHANGE_ONLY: dict[str, str] = {
+    "slip": "added_slip",
+    "blocked": "blocked",
+    "removed": "removed",
+    "start": "start_fraction",
+    "target": "target",
+}
+"""The ``TransferConfig`` field that only one change of ``--changes`` reads."""
+
+_NO_OP = {
+    "added_slip": "0 adds no slip",
+    "blocked": "0 blocks no move",
+    "removed": "0 removes no action",
+}
+"""Why an amount of 0 makes its change none (the target would be the source itself)."""
+
+
+def _baselines(text: str) -> tuple[str, ...]:
+    """``baseline_list``, with blank text refused (as ``--changes ''`` is): no baseline is
+    spelled ``none``."""
+    if not text.strip():
+        raise ValueError(f"expected baselines from {', '.join(BASELINES)}, or 'none'")
+    return baseline_list(text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,21 +136,46 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _refuse_unused(args: argparse.Namespace, cfg: TransferConfig) -> None:
-    """An option this run would not use is a user error (it would be silently ignored)."""
-    given = getattr(args, "given_options", set())
+    """An option this run would not use is a user error (it would be silently ignored), as
+    are changes that contradict or repeat themselves and the amount 0 of a change asked for
+    (the change would then be none)."""
     if cfg.source is not None:
-        for name in _GRID_ONLY:
-            if dest(TransferConfig, name) in given:
-                raise CliError(
-                    f"argument {flag(TransferConfig, name)}: only for the built-in grid; "
-                    f"{flag(TransferConfig, 'source')} brings its own MDP"
-                )
+        why = f"only for the built-in grid; {flag(TransferConfig, 'source')} brings its own MDP"
+        refuse_unused(args, TransferConfig, _GRID_ONLY, why)
+    _check_changes(cfg.changes)
     changes = {part for c in cfg.changes for part in c.split("+")}
-    if cfg.target is not None and "target" not in changes:
-        raise CliError(
-            f"argument {flag(TransferConfig, 'target')}: only with the change 'target' in "
-            f"{flag(TransferConfig, 'changes')}"
-        )
+    for change, name in CHANGE_ONLY.items():
+        if change not in changes:
+            why = f"only with the change '{change}' in {flag(TransferConfig, 'changes')}"
+            refuse_unused(args, TransferConfig, (name,), why)
+        elif name in _NO_OP and getattr(cfg, name) == 0:
+            raise CliError(
+                f"argument {flag(TransferConfig, name)}: {_NO_OP[name]}, so the change "
+                f"'{change}' would leave the source as it is"
+            )
+    if not cfg.baselines:
+        why = f"only with a baseline in {flag(TransferConfig, 'baselines')} (none is fitted)"
+        refuse_unused(args, TransferConfig, ("baseline_steps",), why)
+
+
+def _check_changes(changes: tuple[str, ...]) -> None:
+    """Refuse a change that joins 'none' (the source itself) with another, names one part
+    twice (``slip+slip``), or repeats an earlier change in another order."""
+    seen: dict[frozenset[str], str] = {}
+    for change in changes:
+        parts = change.split("+")
+        why = None
+        if "none" in parts and len(parts) > 1:
+            why = "joins 'none' (the source itself) with a change"
+        twice = next((p for p in parts if parts.count(p) > 1), None)
+        if twice is not None:
+            why = f"makes the change '{twice}' twice"
+        key = frozenset(parts)
+        if why is None and key in seen:
+            why = f"is {seen[key]!r} given twice"
+        if why is not None:
+            raise CliError(f"argument {flag(TransferConfig, 'changes')}: {change!r} {why}")
+        seen[key] = change
 
 
 def _report(args: argparse.Namespace, run_: Any, out: Any, t0: float) -> None:
