@@ -336,7 +336,13 @@ def test_the_table_says_why_a_configuration_has_no_metric() -> None:
     table = markdown_table(result, SweepConfig(vary="depth"))
     rows = {line.split(" | ")[0][2:]: line for line in table.splitlines() if line.startswith("| ")}
     assert "| undefined | undefined |" in rows["100 layers"]
-    assert "| 0.7000 +- 0.0000 * | 0.7000 |" in rows["4 layers"]
+    # One seed of two has a value: no spread to report (it claimed +- 0.0000).
+    assert "| 0.7000 * | 0.7000 |" in rows["4 layers"]
+    assert "| 0.9500 +- 0.0000 | 0.9500 |" in rows["3 layers"]  # two equal seeds
+    one = markdown_table(
+        SweepResult("pearson", steps, {}, [fine], {}, [0]), SweepConfig(vary="depth")
+    )
+    assert "one seed, no spread" in one and "+-" not in one.split("| 3 layers")[1]
     assert "undefined" not in rows["3 layers"] and "*" not in rows["3 layers"]
     assert (
         "undefined for the fitted models of 4 layers (1 of 2), 100 layers (2 of 2) seeds" in table

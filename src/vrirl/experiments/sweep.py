@@ -782,7 +782,8 @@ def markdown_table(result: SweepResult, cfg: SweepConfig, title: str | None = No
             if cfg.mode == "irl"
             else ""
         )
-        + f". Seeds {result.seeds}; {iters}; mean +- std over seeds.",
+        + f". Seeds {result.seeds}; {iters}; "
+        + ("one seed, no spread." if len(result.seeds) == 1 else "mean +- std over seeds."),
         "",
         f"| configuration | hidden | parameters | final {name} | best {name} "
         f"| iterations to {name} {op} {thr:g} | ms / iteration |"
@@ -793,7 +794,9 @@ def markdown_table(result: SweepResult, cfg: SweepConfig, title: str | None = No
     for row in result.rows:
         reach = row["steps_to_threshold"]
         reach_txt = "never" if reach is None else f"{reach:.0f} ({row['seeds_reaching']} seeds)"
-        final = f"{row['final_mean']:.4f} +- {row['final_std']:.4f}"
+        final = f"{row['final_mean']:.4f}"
+        if len(result.seeds) - row.get("undefined_seeds", 0) > 1:  # a spread to report
+            final += f" +- {row['final_std']:.4f}"
         if row.get("undefined_seeds"):
             undefined.append(f"{row['label']} ({row['undefined_seeds']} of {len(result.seeds)})")
             final = "undefined" if math.isnan(row["final_mean"]) else final + " *"
@@ -945,7 +948,8 @@ def figure_title(figure: int, cfg: SweepConfig, n_seeds: int) -> str:
     grid = f"{cfg.dims}-D grid of {cfg.size}^{cfg.dims} states, {3**cfg.dims} actions"
     if cfg.mode == "irl":
         grid += f", {cfg.trajectories} trajectories, b = {cfg.beta:g}"
-    return f"{_figure_name(figure)} - {grid}; mean of {n_seeds} seeds, min-max band"
+    band = "one seed" if n_seeds == 1 else f"mean of {n_seeds} seeds, min-max band"
+    return f"{_figure_name(figure)} - {grid}; {band}"
 
 
 def lr_probe(
