@@ -171,7 +171,9 @@ def test_solvers_take_tol_0_as_round_off_and_refuse_bad_tol(grid):
     zero, _ = value_iteration(grid.mdp, np.zeros(16), tol=0.0)  # converged at sweep one
     assert torch.equal(zero, torch.zeros(16, dtype=torch.float64))
     near_one = dataclasses.replace(grid.mdp, gamma=0.99999)
-    with pytest.raises(ValueError, match=r"gamma 0\.99999: value_iteration would need about"):
+    with pytest.raises(
+        ValueError, match=r"gamma: 0\.99999 is too close to 1: value_iteration would need about"
+    ):
         value_iteration(near_one, grid.reward, tol=0.0)
     for tol in (-1.0, math.nan, "x"):
         with pytest.raises(ValueError, match="tol: expected a finite number >= 0"):

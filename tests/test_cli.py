@@ -111,7 +111,10 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
         (["--mode", "rl", "--holdout", "0.2"], "argument --holdout: only for --mode irl"),
         (["--mode", "rl", "--beta", "2"], "argument --beta: only for --mode irl"),
         # Legal, but value iteration would take hours: refused before any work.
-        (["--gamma", "0.99999", "--dims", "1", "--size", "2"], "gamma 0.99999: value_iteration"),
+        (
+            ["--gamma", "0.99999", "--dims", "1", "--size", "2"],
+            "argument --gamma: 0.99999 is too close to 1",
+        ),
     ],
 )
 def test_grid_bad_arguments_give_one_line_and_status_2(args, fragment):
@@ -402,7 +405,7 @@ def test_fit_refuses_an_mdp_whose_gamma_its_evd_cannot_solve_before_fitting(tmp_
     argv = ["fit", "--mdp", str(slow), "--demos", str(demo_file), "--quiet"]
     code, err = run_cli(main, [*argv, "--out", str(tmp_path / "out")])
     assert code == 2
-    assert_one_line(err, f"--mdp {slow}: gamma 0.9999999: the EVD would need about")
+    assert_one_line(err, f"--mdp {slow}: gamma: 0.9999999 is too close to 1: the EVD would need")
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 

@@ -161,3 +161,10 @@ def test_a_memory_plan_refusal_names_its_largest_part_and_its_bound(tmp_path):
     code, err = run_cli(main, [*argv[:-2], "--max-memory", "1e-6", "--out", str(tmp_path)])
     assert code == 2
     assert_one_line(err, "GiB are available (--max-memory)")
+
+
+def test_a_gamma_too_close_to_one_names_the_flag(tmp_path):
+    """The message began "gamma 0.9999999:", which the CLI could not spell as the flag."""
+    code, err = run_cli(main, ["grid", "--gamma", "0.9999999", "--out", str(tmp_path)])
+    assert code == 2
+    assert_one_line(err, "argument --gamma: 0.9999999 is too close to 1")

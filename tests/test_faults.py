@@ -225,11 +225,16 @@ def kill_and_resume(
     same_report(out, ref)
 
 
+def _reference(tmp_path_factory: Any, name: str, argv: list[str]) -> Path:
+    """The uninterrupted run's report folder, that a killed and resumed one must equal."""
+    ref = tmp_path_factory.mktemp("ref") / name
+    assert main([*argv, f"--out={ref}"]) == 0
+    return ref
+
+
 @pytest.fixture(scope="module")
 def grid_ref(tmp_path_factory):
-    ref = tmp_path_factory.mktemp("ref") / "grid"
-    assert main([*GRID, f"--out={ref}"]) == 0
-    return ref
+    return _reference(tmp_path_factory, "grid", GRID)
 
 
 @pytest.mark.parametrize(("point", "expect"), GRID_POINTS)
@@ -270,9 +275,7 @@ MIXTURE_POINTS = [
 
 @pytest.fixture(scope="module")
 def mixture_ref(tmp_path_factory):
-    ref = tmp_path_factory.mktemp("ref") / "mixture"
-    assert main([*MIXTURE, f"--out={ref}"]) == 0
-    return ref
+    return _reference(tmp_path_factory, "mixture", MIXTURE)
 
 
 @pytest.mark.parametrize(("point", "expect"), MIXTURE_POINTS)

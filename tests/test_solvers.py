@@ -144,9 +144,13 @@ def test_a_gamma_too_near_one_is_refused_up_front_naming_it():
     r = torch.tensor([0.0, 1.0, -1.0])
     for g in (0.99999, 1 - 1e-7):
         slow = random_mdp(n_states=3, n_actions=2, k=2, d=2, gamma=g)
-        with pytest.raises(ValueError, match=re.escape(f"gamma {g!r}: value_iteration would")):
+        with pytest.raises(
+            ValueError, match=re.escape(f"gamma: {g!r} is too close to 1: value_iteration would")
+        ):
             value_iteration(slow, r)
-        with pytest.raises(ValueError, match=re.escape(f"gamma {g!r}: policy_evaluation")):
+        with pytest.raises(
+            ValueError, match=re.escape(f"gamma: {g!r} is too close to 1: policy_evaluation")
+        ):
             policy_evaluation(slow, r, torch.zeros(3, dtype=torch.int64))
     # The bound is the sweeps' own: just inside it a cap is given, at most twice the limit.
     assert max_sweeps(0.99997, 1.0, 2) <= 2 * SWEEP_LIMIT + 10

@@ -85,7 +85,8 @@ def max_sweeps(
     if needed > SWEEP_LIMIT:
         most = math.exp(math.log(tol / scale) / SWEEP_LIMIT)
         raise ValueError(
-            f"gamma {gamma!r}: {what} would need about {needed:,} sweeps to converge (at most "
+            f"gamma: {gamma!r} is too close to 1: {what} would need about {needed:,} sweeps "
+            f"to converge (at most "
             f"{SWEEP_LIMIT:,}: gamma up to about {math.floor(most * 1e6) / 1e6:g} here)"
         )
     return max(100_000, 2 * needed + 10)

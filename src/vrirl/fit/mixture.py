@@ -129,6 +129,14 @@ class MixtureResult:
         return self.responsibilities.argmax(1)
 
 
+def _trajectory_pairs(states: Any, actions: Any, mdp: Any) -> tuple[DemoPairs, int]:
+    """The demonstrations as pairs (``states`` a ``DemoPairs`` with ``actions`` None, or
+    trajectories as ``fit_irl`` takes them), trajectory ids ``0..n-1``, and ``n``."""
+    if isinstance(states, DemoPairs) and actions is None:
+        return _compact(states)
+    return _compact(as_pairs(states, actions, mdp.n_states, mdp.n_actions))
+
+
 def _compact(pairs: DemoPairs) -> tuple[DemoPairs, int]:
     """The pairs with trajectory ids renumbered ``0..n-1`` (input order), and ``n``."""
     ids, inv = torch.unique(pairs.group, return_inverse=True)
@@ -532,11 +540,7 @@ def fit_irl_mixture(
     )
     mot = _motion_without_parameters(motion, beta)
     mdp = models[0].mdp
-    if isinstance(states, DemoPairs) and actions is None:
-        pairs = states
-    else:
-        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
-    pairs, n = _compact(pairs)
+    pairs, n = _trajectory_pairs(states, actions, mdp)
     store = None
     if checkpoint is not None:
         settings = {**em.settings(), "k": len(models), "beta": float(beta), "motion": str(motion)}
@@ -810,11 +814,7 @@ def select_intentions(
         raise ValueError("k_values: expected at least one number of intentions")
     first = list(make_models(k_values[0]))
     mdp = first[0].mdp
-    if isinstance(states, DemoPairs) and actions is None:
-        pairs = states
-    else:
-        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
-    pairs, n = _compact(pairs)
+    pairs, n = _trajectory_pairs(states, actions, mdp)
     mask = holdout_mask(pairs.group, nonnegative_float(heldout, "heldout"), seed)
     if mask is None:
         raise ValueError("heldout: expected a positive fraction and two or more trajectories")
