@@ -168,3 +168,18 @@ def test_a_gamma_too_close_to_one_names_the_flag(tmp_path):
     code, err = run_cli(main, ["grid", "--gamma", "0.9999999", "--out", str(tmp_path)])
     assert code == 2
     assert_one_line(err, "argument --gamma: 0.9999999 is too close to 1")
+
+
+def test_a_task_of_no_usable_trials_names_the_file_left_out(tmp_path):
+    """Without --strict, an empty meta file left "no usable trials for Suturing" and the
+    reason in a hidden warning."""
+    from vrirl.datasets.synthetic import write_synthetic_jigsaws
+
+    root = tmp_path / "data"
+    write_synthetic_jigsaws(root, scale=0.02, seed=1, tasks=["Suturing"])
+    meta = root / "Suturing" / "meta_file_Suturing.txt"
+    meta.write_text("")
+    argv = ["jigsaws", "evaluate", "--root", str(root), "--task", "Suturing", "--quiet"]
+    code, err = run_cli(main, [*argv, "--out", str(tmp_path / "run")])
+    assert code == 2
+    assert_one_line(err, "no usable trials for Suturing", f"(skipped: {meta}")

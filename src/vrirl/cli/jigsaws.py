@@ -423,7 +423,11 @@ def _evaluate(
     loaded = {t.task for t in dataset.trials}
     missing = [t for t in tasks if t not in loaded]
     if missing:
-        raise CliError(f"no usable trials for {', '.join(missing)} under {dataset.root}")
+        # The loader's reasons for the files it left out of those tasks (an empty meta
+        # file, say), the first of them: without --strict they were warnings, hidden.
+        why = [str(s) for s in dataset.skipped if any(t in Path(s.path).parts for t in missing)]
+        because = f" (skipped: {why[0]}{', ...' if len(why) > 1 else ''})" if why else ""
+        raise CliError(f"no usable trials for {', '.join(missing)} under {dataset.root}{because}")
     progress, close = _progress(args)
     folds = out / "folds"
     try:

@@ -198,7 +198,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _ylabel(metric: str) -> str:
-    return "Pearson (recovered vs true reward)" if metric == "pearson" else "mean Q error vs VI"
+    return (
+        "Pearson (recovered vs true reward)"
+        if metric == "pearson"
+        else "relative Q error vs VI (mean |Q - Q*| / mean |Q*|)"
+    )
 
 
 def _summary_rows(result: SweepResult, prefix: str = "") -> list[tuple[str, Any]]:
