@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -329,3 +330,19 @@ def test_a_diverging_fit_stops_with_the_step_and_quantity(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1, err
     assert "the fit diverged at step " in err and (" loss became" in err or "gradient" in err)
+
+
+def test_a_diverged_fit_leaves_the_folder_as_its_report(finished, tmp_path, capsys):
+    """A fresh run over a finished one that diverged left its own unfinished checkpoint
+    and options beside the old report: the next fresh run was refused as "unfinished", and
+    --resume (which keeps --lr) diverged again. Its checkpoint goes, and the options are
+    the old run's again."""
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.name != "checkpoint.pt"}
+    argv = [*GRID, "--lr=1e30", "--checkpoint-every=1", f"--out={out}"]
+    assert main(argv) == 2
+    assert "the fit diverged at step " in capsys.readouterr().err
+    assert not (out / "checkpoint.pt").exists()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert main([*GRID, f"--out={out}"]) == 0  # not refused as an unfinished run

@@ -88,7 +88,8 @@ def run_config(
     writing ``out/<state>`` (a checkpoint file, or the folder of a JIGSAWS evaluation's
     folds, which a fresh evaluation replaces when it stores its first; options refused, no
     usable input, no expert to learn from) puts the folder's previous ``config.json`` back
-    (or removes the new one): the earlier run's report stays whole and resumable.
+    (or removes the new one): the earlier run's report stays whole and resumable. A fit
+    that diverged removes the checkpoint it wrote, which would only diverge again.
 
     The previous file is kept on disk (``PREVIOUS_CONFIG``) until the block ends, so that
     a run killed outright (SIGKILL) before its state is written has it put back by the
@@ -107,7 +108,16 @@ def run_config(
     save_run_config(out, args)
     try:
         yield
-    except BaseException:
+    except BaseException as exc:
+        from vrirl.fit.loop import DivergenceError
+
+        diverged = isinstance(exc, DivergenceError) and checkpoint.is_file()
+        if diverged and _mtime(checkpoint) != stamp:
+            # Its checkpoint holds nothing to continue: resumed (with the same options, as
+            # --resume asks) it diverges again, and left there it would refuse the next
+            # fresh run as unfinished. The folder goes back to its report.
+            checkpoint.unlink()
+            stamp = None
         if _mtime(checkpoint) == stamp:  # this run wrote no checkpoint to resume from
             if kept.is_file():
                 os.replace(kept, path)
