@@ -204,14 +204,20 @@ def test_a_ctrl_c_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypa
             signal.raise_signal(signal.SIGINT)  # Ctrl-C, between two renames
 
     monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(KeyboardInterrupt), atomic_group():
-        for name in ("a", "b", "c"):
-            atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
+    # Python's own Ctrl-C handler, whatever this process was started with (a job started
+    # in the background of a script starts with SIGINT ignored).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt), atomic_group():
+            for name in ("a", "b", "c"):
+                atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     monkeypatch.undo()
     assert len(renames) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]
     assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
