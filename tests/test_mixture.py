@@ -437,3 +437,27 @@ def test_one_intention_reports_no_start_no_pair_and_no_agreement():
     one = torch.zeros(5, dtype=torch.int64)
     assert assignment_ari(one, one) is None
     assert assignment_ari(labels, torch.zeros_like(labels)) == pytest.approx(0.0)
+
+
+def test_the_em_checkpoints_arguments_are_checked(tmp_path):
+    """resume without a checkpoint ran a fresh fit; numpy-typed fit options were left out
+    of the saved settings, so a resume with others was accepted; select_intentions took
+    a models= keyword and dropped it."""
+    grid, _, s, a, _ = _two_intentions(40)
+
+    def models(k):
+        return [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in range(k)]
+
+    opts = {"iterations": 1, "first_steps": 5, "restarts": 1}
+    with pytest.raises(ValueError, match=r"^resume: needs the checkpoint file"):
+        fit_irl_mixture(models(2), s, a, resume=True, **opts)
+    with pytest.raises(ValueError, match=r"^resume: needs the checkpoint file"):
+        select_intentions(models, s, a, k_values=(1,), resume=True, **opts)
+    path = tmp_path / "em.pt"
+    fit_irl_mixture(models(2), s, a, checkpoint=path, fit_options={"lr": np.float32(0.01)}, **opts)
+    with pytest.raises(ValueError, match=r"fit_options\.lr: saved 0\.00999"):
+        fit_irl_mixture(
+            models(2), s, a, checkpoint=path, resume=True, fit_options={"lr": 0.5}, **opts
+        )
+    with pytest.raises(TypeError, match="unexpected keyword 'models'"):
+        select_intentions(models, s, a, k_values=(1,), models=models(1), **opts)

@@ -511,12 +511,17 @@ def _remove_stale_models(out: Path, tasks: Any) -> None:
 def _ordered(nll: dict[str, float | None], ok: bool | None) -> str:
     """NLL per frame by skill as the ordering it is tested for, ``E < I < N``, over the
     levels scored, and the test's outcome (``n/a`` where fewer than two were scored)."""
-    scored = {s: v for s, v in nll.items() if v is not None and math.isfinite(v)}
-    text = " < ".join(f"{s} {v:.3f}" for s, v in scored.items() if s in "EIN")
+    # In the order tested, E, I, N, whatever order the report's dict holds them in.
+    scored = {s: nll[s] for s in ("E", "I", "N") if _finite(nll.get(s))}
+    text = " < ".join(f"{s} {v:.3f}" for s, v in scored.items())
     absent = [s for s in ("E", "I", "N") if s not in scored]
     if absent:
         text += f" ({', '.join(absent)}: no trials)"
     return f"{text}: {'n/a' if ok is None else ok}"
+
+
+def _finite(value: Any) -> bool:
+    return value is not None and math.isfinite(value)
 
 
 def _accuracy(micro: float | None, macro: float | None) -> str:

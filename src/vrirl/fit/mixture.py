@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checkpoint import vector_fingerprint
+from vrirl.checkpoint import plain, vector_fingerprint
 from vrirl.checks import nonnegative_float, positive_int, seed_number
 from vrirl.demos import DemoPairs, as_pairs, holdout_mask
 from vrirl.equations import taken_log_prob
@@ -541,6 +541,7 @@ def fit_irl_mixture(
     mot = _motion_without_parameters(motion, beta)
     mdp = models[0].mdp
     pairs, n = _trajectory_pairs(states, actions, mdp)
+    _check_resume(checkpoint, resume)
     store = None
     if checkpoint is not None:
         settings = {**em.settings(), "k": len(models), "beta": float(beta), "motion": str(motion)}
@@ -558,10 +559,12 @@ def _em_of(seed: int, mixture: dict[str, Any]) -> tuple[_EM, tuple[Any, Any]]:
         if name in mixture:
             raise TypeError(f"select_intentions: {name} is its own keyword")
     defaults = inspect.signature(fit_irl_mixture).parameters
-    unknown = sorted(set(mixture) - set(defaults))
-    if unknown:
-        raise TypeError(f"fit_irl_mixture: unexpected keyword {unknown[0]!r}")
     names = [f for f in _EM.__dataclass_fields__ if f != "seed"]
+    # The EM's options only: the models, the data, beta, motion and seed are
+    # select_intentions' own arguments.
+    unknown = sorted(set(mixture) - set(names))
+    if unknown:
+        raise TypeError(f"select_intentions: unexpected keyword {unknown[0]!r}")
     em = _EM(seed=seed, **{name: mixture.get(name, defaults[name].default) for name in names})
     return em, callbacks
 
@@ -610,7 +613,7 @@ class _EM:
         else:
             arr = torch.as_tensor(np.asarray(self.init, dtype=np.float64))
             out["init"] = vector_fingerprint(arr.reshape(-1))
-        out["fit_options"] = {k: v for k, v in self.fit_options.items() if _plain_option(v)}
+        out["fit_options"] = {k: plain(v) for k, v in self.fit_options.items() if _plain_option(v)}
         return out
 
     def fit(
@@ -710,9 +713,15 @@ class _EM:
         return result
 
 
+def _check_resume(checkpoint: Any, resume: bool) -> None:
+    if resume and checkpoint is None:  # as fit_irl refuses it: nothing to continue from
+        raise ValueError("resume: needs the checkpoint file to continue from (checkpoint=)")
+
+
 def _plain_option(value: Any) -> bool:
     """Whether a ``fit_irl`` option is a setting a checkpoint can record (not a callable
     or an object such as a reference model)."""
+    value = plain(value)  # numpy scalars as the numbers they are
     if isinstance(value, list | tuple):
         return all(_plain_option(v) for v in value)
     return value is None or isinstance(value, bool | int | float | str)
@@ -824,6 +833,7 @@ def select_intentions(
     held, n_held = _compact(pairs.take(mask))
     mot = _motion_without_parameters(motion, beta)
     em, callbacks = _em_of(seed, mixture)
+    _check_resume(checkpoint, resume)
     store = None
     if checkpoint is not None:
         settings = {
