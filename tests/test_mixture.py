@@ -102,6 +102,21 @@ def test_weighted_counts_are_the_weighted_likelihood():
     assert loss == pytest.approx(by_hand, rel=1e-5)
 
 
+def test_a_sharded_fit_refuses_weighted_pairs_it_would_count_unweighted():
+    """A weighted DemoPairs given as states to a chunked fit was fitted as if unweighted
+    (its first loss the all-trajectory value): the sharded counts have no weights."""
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(6, 4, beta=2.0, seed=0)
+    pairs = as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions)
+    weighted = pairs.weighted(torch.tensor([1.0, 1.0, 0.0, 0.0, 0.0, 0.0]))
+    model = VRModel(grid.mdp, hidden=(4,), device="cpu", seed=0)
+    with pytest.raises(ValueError, match=r"^states: a weighted DemoPairs: supported in single"):
+        fit_irl(model, weighted, None, steps=2, holdout=0.0, chunk_rows=8)
+    with pytest.raises(ValueError, match=r"^weights: supported in single"):
+        fit_irl(model, pairs, None, steps=2, holdout=0.0, chunk_rows=8, weights=np.ones(6))
+    assert fit_irl(model, pairs, None, steps=2, holdout=0.0, chunk_rows=8).steps == 2
+
+
 def test_an_integer_weight_equals_repeating_the_trajectory():
     grid = ObjectGrid(dims=2, size=5, n_objects=3, seed=1)
     s, a = grid.sample_demos(6, 4, beta=3.0, seed=1)

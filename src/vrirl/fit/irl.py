@@ -380,7 +380,8 @@ def fit_irl(
             unit weight, the M-step of a mixture (``fit_irl_mixture``); multiplied into
             the pairs' own weights when ``states`` is a weighted ``DemoPairs``. Where the
             hold-out draw would leave the training fold no weight, the fit takes every
-            pair and stops at ``steps``. Tabular, single-process fits only.
+            pair and stops at ``steps``. Tabular, single-process fits only, as are
+            weighted ``DemoPairs`` given as ``states``.
 
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
@@ -434,9 +435,12 @@ def fit_irl(
     n_states = model.mdp.n_states if shard is None else shard.n_states
     pairs = as_pairs(states, actions, n_states, model.mdp.n_actions)
     if weights is not None:
-        if shard is not None:
-            raise ValueError("weights: supported in single-process fits only (no shard)")
         pairs = pairs.weighted(weights)
+    if shard is not None and pairs.weight is not None:
+        # The sharded objective counts pairs by torch.unique, which has no weights: a
+        # weighted DemoPairs given as `states` would be fitted unweighted.
+        what = "weights" if weights is not None else "states: a weighted DemoPairs"
+        raise ValueError(f"{what}: supported in single-process fits only (no shard)")
     with motion_backup(model, mot):
         gen = torch.Generator(device="cpu").manual_seed(seed_number(seed))
         objective, mot = _tabular_objective(
