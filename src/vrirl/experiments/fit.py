@@ -535,7 +535,8 @@ def run_fit(
         "n_actions": mdp.n_actions,
         "config": asdict(cfg),
     }
-    # The trajectories the fit held out (its own draw), which it never trained on.
+    # The trajectories the fit held out (its own draw): never trained on, but their loss
+    # chose the step kept, so this is a validation score, not a test one.
     _, held = split_holdout(pairs, cfg.holdout, cfg.seed)
     if held is not None:
         metrics["nll_holdout"] = nll_per_step(logp, held.states, held.actions)

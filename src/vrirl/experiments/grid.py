@@ -328,7 +328,8 @@ def run_grid(
         # Every pair: most of them (1 - holdout) are the fit's own.
         metrics["nll"] = nll_per_step(log_policy.cpu(), s_, a_)
         metrics["nll_true"] = nll_per_step(true_log_policy, s_, a_)
-        # The trajectories the fit held out (its own draw), which it never trained on.
+        # The trajectories the fit held out (its own draw): never trained on, but their loss
+        # chose the step kept, so this is a validation score, not a test one.
         _, held = split_holdout(pairs, cfg.holdout, cfg.seed)
         if held is not None:
             metrics["nll_holdout"] = nll_per_step(log_policy.cpu(), held.states, held.actions)
