@@ -176,3 +176,39 @@ def test_demo_moves_are_the_consecutive_entries_of_each_trajectory():
     # [n, L] arrays: the pair after a pair is its move; flat pairs show none.
     assert demo_moves(s[:, :2], a).next_states.tolist() == [1, 4]
     assert len(demo_moves(np.array([0, 1, 2]), np.array([0, 0, 0])).states) == 0
+
+
+def test_boltzmann_demos_end_each_episode_in_its_terminal_state():
+    """The sampler walked on past a terminal state, so that a fit trained on pairs of an
+    episode that had ended (and started episodes in terminal states)."""
+    from vrirl.envs.grid import boltzmann_demos
+    from vrirl.mdp import TabularMDP
+
+    # A chain 0 - 1 - 2 - 3, state 3 terminal; action 0 steps left, action 1 right.
+    p = np.zeros((4, 2, 4))
+    for s in range(4):
+        p[s, 0, max(s - 1, 0)] = 1.0
+        p[s, 1, min(s + 1, 3)] = 1.0
+    terminal = np.array([False, False, False, True])
+    mdp = TabularMDP.from_dense(p, np.eye(4), 0.9, terminal=terminal)
+    q = torch.tensor([[0.0, 1.0]] * 4, dtype=torch.float64)
+    s, a = boltzmann_demos(mdp, q, 4000, 6, beta=1.0, seed=0)
+    assert s.shape == (4000, 7) and a.shape == (4000, 6)
+    assert not terminal[s[:, 0].numpy()].any()  # no episode starts where it has ended
+    for s_i, a_i in zip(s.tolist(), a.tolist(), strict=True):
+        n = next((t for t, x in enumerate(s_i) if x == PAD), len(s_i))
+        ends = [t for t in range(n) if terminal[s_i[t]]]
+        # Padding begins right after the first terminal state, and only there.
+        assert ends in ([], [n - 1]) and (not ends or n <= 7)
+        assert all(x == PAD for x in s_i[n:]) and all(x == PAD for x in a_i[n - 1 :])
+        assert all(x != PAD for x in a_i[: n - 1])
+        if not ends:
+            assert n == 7
+    pairs = as_pairs(s, a, 4, 2)
+    assert not terminal[pairs.states.numpy()].any()
+    # Away from the terminal state the actions are the Boltzmann policy's: P(right) = e/(1+e).
+    right = (pairs.actions[pairs.states == 0] == 1).double().mean().item()
+    assert right == pytest.approx(np.e / (1 + np.e), abs=0.02)
+    with pytest.raises(ValueError, match="every state is terminal"):
+        everywhere = TabularMDP.from_dense(p, np.eye(4), 0.9, terminal=np.ones(4, bool))
+        boltzmann_demos(everywhere, q, 2, 3, beta=1.0)

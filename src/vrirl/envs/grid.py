@@ -22,6 +22,7 @@ from vrirl.checks import (
     positive_int,
     seed_number,
 )
+from vrirl.demos import PAD
 from vrirl.mdp import TabularMDP
 from vrirl.solvers import value_iteration
 
@@ -210,7 +211,10 @@ def boltzmann_demos(
     """Sample trajectories of the Boltzmann policy ``softmax_a(beta q)`` (eq. 9) on ``mdp``.
 
     ``q [S, A]`` (float64 true Q*). Starts are uniform over states. Returns ``(states [n,
-    length+1], actions [n, length])`` int64 tensors; vectorised over trajectories.
+    length+1], actions [n, length])`` int64 tensors; vectorised over trajectories. On an
+    ``mdp`` with terminal states an episode ends on arriving in one: it starts uniformly
+    among the others, and after its last state its entries are ``vrirl.demos.PAD`` (-1),
+    the padding ``as_pairs`` reads as a shorter trajectory.
     """
     n_trajectories = positive_int(n_trajectories, "n_trajectories")
     length = positive_int(length, "length")
@@ -223,9 +227,19 @@ def boltzmann_demos(
     n_states = mdp.n_states
     states = torch.empty(n_trajectories, length + 1, dtype=torch.int64)
     actions = torch.empty(n_trajectories, length, dtype=torch.int64)
-    states[:, 0] = torch.randint(n_states, (n_trajectories,), generator=gen)
+    terminal = None if mdp.terminal is None or not mdp.terminal.any() else mdp.terminal.cpu()
+    if terminal is None:
+        states[:, 0] = torch.randint(n_states, (n_trajectories,), generator=gen)
+    else:  # an episode that starts in a terminal state has already ended
+        live = torch.nonzero(~terminal).squeeze(1)
+        if not live.numel():
+            raise ValueError("mdp: every state is terminal (no episode can start)")
+        states[:, 0] = live[torch.randint(live.numel(), (n_trajectories,), generator=gen)]
     for t in range(length):
         s = states[:, t]
+        ended = None if terminal is None else (s == PAD) | terminal[s.clamp(min=0)]
+        if ended is not None:
+            s = s.masked_fill(ended, 0)  # drawn for, then padded: the draws stay aligned
         u = torch.rand(n_trajectories, 1, generator=gen, dtype=torch.float64)
         a = _inverse_cdf(cdf, s, u[:, 0]).clamp_(max=cdf.shape[1] - 1)
         actions[:, t] = a
@@ -235,6 +249,9 @@ def boltzmann_demos(
         else:
             k = torch.multinomial(mdp.probs[s, a].double(), 1, generator=gen).squeeze(1)
             states[:, t + 1] = succ.gather(1, k[:, None]).squeeze(1)
+        if ended is not None:
+            actions[ended, t] = PAD
+            states[ended, t + 1] = PAD
     return states, actions
 
 
