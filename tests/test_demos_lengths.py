@@ -212,3 +212,31 @@ def test_boltzmann_demos_end_each_episode_in_its_terminal_state():
     with pytest.raises(ValueError, match="every state is terminal"):
         everywhere = TabularMDP.from_dense(p, np.eye(4), 0.9, terminal=np.ones(4, bool))
         boltzmann_demos(everywhere, q, 2, 3, beta=1.0)
+
+
+def test_a_trajectory_of_a_partial_model_may_end_in_a_state_without_transitions():
+    """A partial model's trajectory that ends in a feature row beyond its S modelled
+    states was refused, though no pair reads its final state; flat pairs went through."""
+    from vrirl.mdp import TabularMDP
+
+    mdp = TabularMDP(np.array([[0, 1], [0, 2]]), np.ones((2, 2)), np.eye(3), 0.9)  # S 2, N 3
+    want = as_pairs(np.array([0, 1]), np.array([1, 1]), 2, 2)
+    for s, a in (
+        ([[0, 1, 2]], [[1, 1]]),
+        ([np.array([0, 1, 2])], [np.array([1, 1])]),
+        (np.array([[0, 1, 2], [0, 2, PAD]]), np.array([[1, 1], [1, PAD]])),
+    ):
+        pairs = as_pairs(s, a, mdp.n_states, mdp.n_actions, mdp.n_rows)
+        assert pairs.states.tolist()[:2] == want.states.tolist()
+        assert fit_irl(VRModel(mdp, hidden=(4,), seed=0), s, a, holdout=0.0, steps=2).steps == 2
+    # A state a pair reads stays within S, and a final state within N.
+    for s, a, message in (
+        ([[0, 2, 2]], [[1, 1]], r"states\[0\]\[1\] = 2 is outside \[0, 2\)"),
+        ([[0, 1, 3]], [[1, 1]], r"states\[0\]\[2\] = 3 is outside \[0, 3\)"),
+        (np.array([[0, 1, 2], [0, 2, PAD]]), np.array([[1, 1], [1, 0]]), r"states\[1, 1\] = 2"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            fit_irl(VRModel(mdp, hidden=(4,), seed=0), s, a, holdout=0.0, steps=2)
+    # Without n_rows, the final state is checked against S as before.
+    with pytest.raises(ValueError, match=r"states\[0\]\[2\] = 2 is outside \[0, 2\)"):
+        as_pairs([[0, 1, 2]], [[1, 1]], 2, 2)

@@ -154,11 +154,11 @@ def _per_trajectory(states: Any, actions: Any) -> bool:
 
 
 def _from_trajectory_list(
-    states: Any, actions: Any, n_states: int, n_actions: int
+    states: Any, actions: Any, n_states: int, n_actions: int, n_rows: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
     length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``, every entry in
-    range (``check_entries``)."""
+    range (``check_entries``; a final state, the ``L_i + 1``-th, in ``[0, n_rows)``)."""
     if not _is_trajectory_list(actions) or len(actions) != len(states):
         raise ValueError(
             f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
@@ -168,7 +168,10 @@ def _from_trajectory_list(
         # An empty list has dtype float64 in numpy: read it as no indices.
         s_i = _int_array(s_i, f"states[{i}]") if len(s_i) else np.zeros(0, np.int64)
         a_i = _int_array(a_i, f"actions[{i}]") if len(a_i) else np.zeros(0, np.int64)
-        check_entries(s_i, n_states, f"states[{i}]")
+        final = None
+        if s_i.shape[0] == a_i.shape[0] + 1:
+            final = np.arange(s_i.shape[0]) == a_i.shape[0]
+        check_entries(s_i, n_states, f"states[{i}]", final=final, n_final=n_rows)
         check_entries(a_i, n_actions, f"actions[{i}]")
         if s_i.shape[0] == a_i.shape[0] + 1:
             s_i = s_i[:-1]
@@ -206,24 +209,37 @@ def _unpad(s: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return s[keep], a[keep], rows[keep]
 
 
-def check_entries(arr: Any, n: int, name: str, padded: bool = False) -> None:
+def check_entries(
+    arr: Any,
+    n: int,
+    name: str,
+    padded: bool = False,
+    final: np.ndarray | None = None,
+    n_final: int | None = None,
+) -> None:
     """``ValueError`` at the first entry of ``arr`` outside ``[0, n)``, indexed as the
     caller gave it (``actions[3, 1]``, not its place among the pairs left after the
     padding), the padding ``-1`` of a padded ``[n, L]`` array excepted. Every entry
-    counts: a trajectory's final state too, which no pair reads. ``arr``: an int array or
-    tensor of any shape."""
+    counts: a trajectory's final state too, which no pair reads; the entries ``final``
+    (bool, ``arr``'s shape) marks, trajectories' final states, are checked against
+    ``[0, n_final)`` instead (a partial model's feature rows, where a trajectory may end
+    without a transition of its own). ``arr``: an int array or tensor of any shape."""
     arr = arr.cpu().numpy() if isinstance(arr, torch.Tensor) else np.asarray(arr)
-    bad = (arr < 0) | (arr >= n)
+    limit: Any = n if final is None or n_final is None else np.where(final, n_final, n)
+    bad = (arr < 0) | (arr >= limit)
     if padded:
         bad &= arr != PAD
     where = np.argwhere(bad)
     if where.size:
         idx = tuple(int(v) for v in where[0])
         at = "][".join(str(i) for i in idx) if name.endswith("]") else ", ".join(map(str, idx))
-        raise ValueError(f"{name}[{at}] = {int(arr[idx])} is outside [0, {n})")
+        bound = limit if isinstance(limit, int) else int(limit[idx])
+        raise ValueError(f"{name}[{at}] = {int(arr[idx])} is outside [0, {bound})")
 
 
-def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPairs:
+def as_pairs(
+    states: Any, actions: Any, n_states: int, n_actions: int, n_rows: int | None = None
+) -> DemoPairs:
     """Demonstrated pairs from equal-shape arrays or from trajectories.
 
     Args:
@@ -235,6 +251,9 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
             any lengths.
         actions: int ``[M]`` or ``[n, L]``; or a list of ``[L_i]`` arrays with such states.
         n_states, n_actions: S and A, for range checks.
+        n_rows: the range of a trajectory's final state, which no pair reads: a partial
+            model's ``N`` feature rows (``TabularMDP.n_rows``), among which a trajectory
+            can end in a state without transitions; None (default) is ``n_states``.
 
     Each trajectory (row, or list entry) is one group for the hold-out split.
 
@@ -251,13 +270,19 @@ def as_pairs(states: Any, actions: Any, n_states: int, n_actions: int) -> DemoPa
         check_entries(states.states, n_states, "states")
         check_entries(states.actions, n_actions, "actions")
         return states
+    n_rows = n_states if n_rows is None else n_rows
     if _per_trajectory(states, actions):
-        s, a, group = _from_trajectory_list(states, actions, n_states, n_actions)
+        s, a, group = _from_trajectory_list(states, actions, n_states, n_actions, n_rows)
         n_groups = len(states)
     else:
         s = _int_array(states, "states")
         a = _int_array(actions, "actions")
-        check_entries(s, n_states, "states", padded=s.ndim == 2)
+        final = None
+        if n_rows > n_states and s.ndim == 2 and a.ndim == 2 and s.shape[1] == a.shape[1] + 1:
+            # Each row's final state: after its last action (before the padding).
+            final = np.zeros(s.shape, dtype=bool)
+            final[np.arange(s.shape[0]), (a != PAD).sum(axis=1)] = True
+        check_entries(s, n_states, "states", padded=s.ndim == 2, final=final, n_final=n_rows)
         check_entries(a, n_actions, "actions", padded=a.ndim == 2)
         if s.shape == a.shape:
             pass

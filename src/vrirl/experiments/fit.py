@@ -358,7 +358,7 @@ def load_problem(cfg: FitConfig) -> FitProblem:
             raise InputError("mdp", cfg.mdp, str(exc)) from None
     states, actions = load_demos(cfg.demos)
     try:
-        as_pairs(states, actions, mdp.n_states, mdp.n_actions)
+        as_pairs(states, actions, mdp.n_states, mdp.n_actions, mdp.n_rows)
     except (ValueError, TypeError) as exc:
         raise InputError("demos", cfg.demos, _first_line(exc)) from None
     return FitProblem(mdp, states, actions, true_r, demo_moves_check(mdp, states, actions))
@@ -496,7 +496,7 @@ def run_fit(
 
     try:
         # The pairs once: the fit and the report's NLLs read them.
-        pairs = as_pairs(problem.states, problem.actions, mdp.n_states, mdp.n_actions)
+        pairs = as_pairs(problem.states, problem.actions, mdp.n_states, mdp.n_actions, mdp.n_rows)
         result = fit_irl(
             model,
             pairs,

@@ -433,7 +433,8 @@ def fit_irl(
     if shard is not None and isinstance(mot, Reference):
         raise ValueError("motion: 'reference' is supported in single-process fits only")
     n_states = model.mdp.n_states if shard is None else shard.n_states
-    pairs = as_pairs(states, actions, n_states, model.mdp.n_actions)
+    n_rows = model.mdp.n_rows if shard is None else None  # a final state's range
+    pairs = as_pairs(states, actions, n_states, model.mdp.n_actions, n_rows)
     if weights is not None:
         pairs = pairs.weighted(weights)
     if shard is not None and pairs.weight is not None:

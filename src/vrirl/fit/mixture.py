@@ -134,7 +134,7 @@ def _trajectory_pairs(states: Any, actions: Any, mdp: Any) -> tuple[DemoPairs, i
     trajectories as ``fit_irl`` takes them), trajectory ids ``0..n-1``, and ``n``."""
     if isinstance(states, DemoPairs) and actions is None:
         return _compact(states)
-    return _compact(as_pairs(states, actions, mdp.n_states, mdp.n_actions))
+    return _compact(as_pairs(states, actions, mdp.n_states, mdp.n_actions, mdp.n_rows))
 
 
 def _compact(pairs: DemoPairs) -> tuple[DemoPairs, int]:

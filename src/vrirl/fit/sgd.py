@@ -40,7 +40,7 @@ class SGDNLL:
         self, model: VRModel, states: Any, actions: Any, beta: float, batch_size: int, seed: int
     ) -> None:
         mdp = model.mdp
-        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions)
+        pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions, mdp.n_rows)
         self.model, self.beta, self.batch_size = model, beta, batch_size
         self.s, self.a = pairs.states.to(model.device), pairs.actions.to(model.device)
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
