@@ -308,3 +308,19 @@ def test_successors_given_as_s_by_a_say_so_when_probs_disagree():
     with pytest.raises(ValueError, match=r"successors \(4, 2, 1\), got"):  # given [S, A, 1]
         TabularMDP(succ[..., None], np.ones((4, 2, 3)) / 3, np.ones(4), 0.9)
     assert TabularMDP(succ, np.ones((4, 2)), np.ones(4), 0.9).features.shape == (4, 1)
+
+
+def test_meta_tensors_are_refused_by_the_argument_they_came_in():
+    """A 'meta' tensor (shapes without data) failed deep inside torch ("Cannot copy out of
+    meta tensor", "Tensor.item() cannot be called on meta tensors")."""
+    mdp = TabularMDP(np.array([[0, 1], [0, 1]]), np.ones((2, 2)), np.eye(2), 0.9)
+    model = VRModel(mdp, hidden=(4,), device="cpu")
+    meta = {"device": "meta"}
+    with pytest.raises(ValueError, match=r"^states: a tensor on the 'meta' device"):
+        fit_irl(model, torch.tensor([0, 1], **meta), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match=r"^rewards: a tensor on the 'meta' device"):
+        fit_rl(model, torch.zeros(2, **meta))
+    with pytest.raises(ValueError, match=r"^successors: a tensor on the 'meta' device"):
+        TabularMDP(torch.zeros(2, 2, dtype=torch.long, **meta), np.ones((2, 2)), np.eye(2), 0.9)
+    with pytest.raises(ValueError, match=r"^device: 'meta' holds no values"):
+        VRModel(mdp, device="meta")

@@ -97,6 +97,8 @@ def _int_array(x: Any, name: str) -> np.ndarray:
     truncate 1.7 to 1, and turn inf or 1e30 into an arbitrary integer).
     """
     if isinstance(x, torch.Tensor):
+        if x.is_meta:  # shapes without data
+            raise ValueError(f"{name}: a tensor on the 'meta' device holds no values")
         t = x.detach().cpu()
         # numpy has no bfloat16: floats go through float64, which holds them exactly.
         arr = (t.double() if t.is_floating_point() else t).numpy()

@@ -12,6 +12,8 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     if device is None or str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(device)
+    if device.type == "meta":  # shapes without data: no model can be fitted or evaluated
+        raise ValueError("device: 'meta' holds no values (use 'cpu', 'cuda' or 'auto')")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device: 'cuda' was requested but no CUDA device is available")
     return device

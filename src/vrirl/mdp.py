@@ -71,6 +71,8 @@ def as_tensor(x: Any, dtype: torch.dtype, name: str) -> torch.Tensor:
     """
     if isinstance(x, torch.Tensor):
         t = x.detach()
+        if t.is_meta:  # shapes without data: every check below would fail inside torch
+            raise ValueError(f"{name}: a tensor on the 'meta' device holds no values")
     else:
         try:
             arr = np.asarray(x)
