@@ -199,3 +199,26 @@ def test_transfer_reads_the_amount_of_a_change_asked_for(extra: list[str]) -> No
 def test_transfer_baselines_none_still_means_none() -> None:
     args = build_parser().parse_args(["transfer", "--baselines", "none"])
     assert args.baselines == ()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--changes", "none,removed", "--removed", "0.01"], "--removed 0.01 of the 9 actions"),
+        (["--changes", "blocked", "--blocked", "1e-9"], "--blocked 1e-09 of the model's moves"),
+    ],
+)
+def test_transfer_refuses_an_amount_that_rounds_to_no_change(
+    extra: list[str], message: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--removed 0.01 of 9 actions removed none and --blocked 1e-9 blocked no move, and
+    each was reported as a change; it is refused before any fit runs."""
+    from vrirl.experiments import transfer
+
+    def no_fit(*_args: object, **_kwargs: object) -> None:
+        raise AssertionError("a fit ran before the refusal")
+
+    monkeypatch.setattr(transfer, "_fit_vr", no_fit)
+    code, err = run_cli(main, ["transfer", *TINY_TRANSFER, *extra, "--out", str(tmp_path / "o")])
+    assert code == 2, err
+    assert_one_line(err, message, "rounds to none", "would leave the source as it is")

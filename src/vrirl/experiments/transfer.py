@@ -297,6 +297,35 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
     return _Source(mdp, torch.as_tensor(true_r), states, actions, rect)
 
 
+def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
+    """The actions the change 'removed' takes away; ``InputError`` where the fraction
+    rounds to none of the ``n_actions`` (the change would then be none)."""
+    removed = random_actions(n_actions, cfg.removed, seed=cfg.seed)
+    if not removed:
+        raise InputError(
+            "removed",
+            None,
+            f"{cfg.removed:g} of the {n_actions} actions rounds to none, so the change "
+            f"'removed' would leave the source as it is (more than {0.5 / n_actions:.3g} "
+            "removes one)",
+        )
+    return removed
+
+
+def _blocked_moves(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, torch.Tensor]:
+    """``mdp`` with the change 'blocked''s moves blocked, and those moves; ``InputError``
+    where the fraction rounds to none of its moves (the change would then be none)."""
+    changed, blocked = blocked_moves(mdp, cfg.blocked, seed=cfg.seed)
+    if not bool(blocked.any()):
+        raise InputError(
+            "blocked",
+            None,
+            f"{cfg.blocked:g} of the model's moves rounds to none, so the change 'blocked' "
+            "would leave the source as it is",
+        )
+    return changed, blocked
+
+
 def _target(cfg: TransferConfig, source: _Source, change: str) -> _Target:
     """The target MDP, true reward and start distribution of ``change``."""
     mdp, true_r = source.mdp, source.true_r.double()
@@ -318,13 +347,13 @@ def _target(cfg: TransferConfig, source: _Source, change: str) -> _Target:
             true_r = torch.as_tensor(other_r, dtype=torch.float64)
         said.append(f"the MDP of {cfg.target}")
     if "blocked" in parts:
-        mdp, blocked = blocked_moves(mdp, cfg.blocked, seed=cfg.seed)
+        mdp, blocked = _blocked_moves(cfg, mdp)
         said.append(f"{int(blocked.sum())} moves blocked ({cfg.blocked:.0%} of the moves)")
     if "slip" in parts:
         mdp = added_slip(mdp, cfg.added_slip)
         said.append(f"slip {cfg.added_slip:g}")
     if "removed" in parts:
-        removed = random_actions(mdp.n_actions, cfg.removed, seed=cfg.seed)
+        removed = _removed_actions(cfg, mdp.n_actions)
         mdp, kept = without_actions(mdp, removed)
         said.append(f"actions {removed} removed")
     start = torch.full((mdp.n_states,), 1.0 / mdp.n_states, dtype=torch.float64)
@@ -464,6 +493,11 @@ def run_transfer(
     source = _load_source(cfg, stage)
     mdp = source.mdp
     mdp.require_full("vrirl transfer's source")
+    # An amount that rounds to no change is refused before the fits, not after them.
+    if any("removed" in c.split("+") for c in cfg.changes):
+        _removed_actions(cfg, mdp.n_actions)
+    if any("blocked" in c.split("+") for c in cfg.changes):
+        _blocked_moves(cfg, mdp)
     stage("fitting VR-IRL")
     model, vr_info = _fit_vr(cfg, source, lambda row: rows("vr_irl", row))
     device = model.device
