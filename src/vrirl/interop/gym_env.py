@@ -12,6 +12,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from vrirl.checks import as_integer
 from vrirl.envs.grid import ObjectGrid
 from vrirl.extras import require
 from vrirl.mdp import TabularMDP, as_tensor
@@ -80,9 +81,7 @@ class TabularEnv(gym.Env):
         super().reset(seed=seed)
         n_states = self.mdp.n_states
         if options and "state" in options:
-            state = int(options["state"])
-            if not 0 <= state < n_states:
-                raise ValueError(f"options['state']: {state} is outside [0, {n_states})")
+            state = _index(options["state"], n_states, "options['state']")
         elif self.start is None:
             live = np.flatnonzero(~self.terminal)
             if live.size == 0:
@@ -97,9 +96,7 @@ class TabularEnv(gym.Env):
         """One transition: ``(s', reward[s'], terminal[s'], False, {"prob": P(s'|s, a)})``."""
         if self._state is None:
             raise RuntimeError("step: call reset() first")
-        a = int(action)
-        if not 0 <= a < self.mdp.n_actions:
-            raise ValueError(f"action: {action!r} is outside [0, {self.mdp.n_actions})")
+        a = _index(action, self.mdp.n_actions, "action")
         p = self._probs[self._state, a]
         k = int(self.np_random.choice(p.shape[0], p=p)) if p.shape[0] > 1 else 0
         nxt = int(self._successors[self._state, a, k])
@@ -127,6 +124,18 @@ class ObjectGridEnv(TabularEnv):
     ) -> None:
         self.grid = ObjectGrid(dims, size, n_objects, slip, decay, gamma, seed)
         super().__init__(self.grid.mdp, self.grid.reward)
+
+
+def _index(value: Any, n: int, name: str) -> int:
+    """``value`` as an ``int`` in ``[0, n)``: an integer of any kind (``as_integer``: a
+    numpy integer such as ``Discrete.sample()`` gives, a 0-d integer array); a fraction,
+    which ``int()`` would truncate to another action or state, is refused."""
+    out = as_integer(value)
+    if out is None:
+        raise ValueError(f"{name}: expected an integer, got {value!r}")
+    if not 0 <= out < n:
+        raise ValueError(f"{name}: {out} is outside [0, {n})")
+    return out
 
 
 def _vector(x: Any, n: int, name: str, dtype: torch.dtype) -> np.ndarray:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.checks import positive_int
 from vrirl.extras import require
 from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor
 
@@ -386,8 +387,7 @@ def to_seals(
     r = as_tensor(reward, torch.float64, "reward").reshape(-1)
     if r.shape[0] != n_states:
         raise ValueError(f"reward: expected [S={n_states}], got {r.shape[0]} entries")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon: expected a positive integer, got {horizon!r}")
+    horizon = positive_int(horizon, "horizon")  # numpy and tensor integers too
     if start is None:
         p0 = np.full(n_states, 1.0 / n_states)
     else:

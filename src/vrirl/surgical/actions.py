@@ -18,6 +18,7 @@ import torch
 import torch.distributed as dist
 from threadpoolctl import threadpool_limits
 
+from vrirl.checks import positive_int
 from vrirl.parallel import current
 
 __all__ = ["ActionSpace", "fit_action_space"]
@@ -71,9 +72,11 @@ def fit_action_space(
     process group of several ranks (all passing the same accelerations) rank 0 clusters and
     broadcasts its centroids, so every rank has the same action space.
     """
-    acc = np.concatenate([np.asarray(a, dtype=np.float64) for a in accelerations])
-    if isinstance(n_actions, bool) or int(n_actions) < 1:
-        raise ValueError(f"n_actions: expected a positive integer, got {n_actions!r}")
+    n_actions = positive_int(n_actions, "n_actions")
+    arrays = [np.asarray(a, dtype=np.float64) for a in accelerations]
+    if not arrays:
+        raise ValueError("accelerations: expected at least one trial's [T - 1, m] array, got none")
+    acc = np.concatenate(arrays)
     if acc.shape[0] < n_actions:
         raise ValueError(
             f"n_actions: {n_actions} clusters need at least as many frames, got {acc.shape[0]}"

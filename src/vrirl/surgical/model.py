@@ -128,10 +128,34 @@ class SurgicalModel:
         train_trials: Sequence[Trial],
         action_space: ActionSpace,
     ) -> SurgicalModel:
-        """A fresh model whose feature scaling and baseline come from ``train_trials``."""
+        """A fresh model whose feature scaling and baseline come from ``train_trials``.
+
+        ``action_space``'s centroids are ``[A, m]`` with ``m = config.spec.action_dim`` (6
+        per arm); each trial of ``T`` frames gives ``T - 1`` (state, action) pairs.
+
+        Raises:
+            ValueError: naming ``train_trials`` when there is none or no trial has two
+                frames, or ``action_space`` when its ``m`` is not the config's.
+        """
         if not train_trials:
             raise ValueError("train_trials: need at least one training trial")
         spec = config.spec
+        width = action_space.centroids.shape[1]
+        if width != spec.action_dim:
+            raise ValueError(
+                f"action_space: its centroids have {width} acceleration numbers, but the "
+                f"config's {len(spec.manipulators)} arm(s) {spec.manipulators} give "
+                f"{spec.action_dim} (6 per arm)"
+            )
+        # A trial of T frames gives T - 1 (state, action) pairs: one frame gives none.
+        if all(t.kinematics.shape[0] < 2 for t in train_trials):
+            names = ", ".join(repr(t.name) for t in train_trials[:3])
+            if len(train_trials) > 3:
+                names += f" and {len(train_trials) - 3} more"
+            raise ValueError(
+                f"train_trials: no trial has two frames, so none gives a (state, action) "
+                f"pair ({names})"
+            )
         x = np.concatenate([trial_pairs(t, spec)[0] for t in train_trials])
         acts = np.concatenate([action_space.assign(trial_pairs(t, spec)[1]) for t in train_trials])
         counts = np.bincount(acts, minlength=action_space.n_actions).astype(np.float64)
