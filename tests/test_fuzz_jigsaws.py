@@ -218,13 +218,17 @@ BAD_TRANSCRIPTIONS = [
 
 @st.composite
 def transcriptions(draw: st.DrawFn, n_frames: int) -> tuple[bytes | None, Problem | None]:
-    kind = draw(st.sampled_from(["none", "valid", "malformed", "outside", "overlap", "gesture"]))
+    kinds = ["none", "valid", "overrun", "malformed", "outside", "overlap", "gesture"]
+    kind = draw(st.sampled_from(kinds))
     if kind == "none":
         return None, None
     if kind == "valid":
         return f"1 {n_frames} G{draw(st.integers(1, 15))}\n".encode(), None
-    if kind == "outside":
-        text = f"1 {n_frames + draw(st.integers(1, 10**6))} G1\n"
+    if kind == "overrun":  # ends past the last frame: clipped to it, no problem
+        return f"1 {n_frames + draw(st.integers(1, 10**6))} G1\n".encode(), None
+    if kind == "outside":  # starts past the last frame
+        start = n_frames + draw(st.integers(1, 10**6))
+        text = f"{start} {start + draw(st.integers(0, 10))} G1\n"
         return text.encode(), Problem("transcription", 1, "is outside frames")
     if kind == "overlap":
         return b"1 1 G1\n1 1 G2\n", Problem("transcription", 2, "overlaps an earlier segment")

@@ -190,3 +190,62 @@ def test_a_reversed_segment_is_said_to_be_reversed(root: Path) -> None:
     assert (skipped.path, skipped.line) == (path, line)
     assert skipped.reason.startswith(f"segment {segment} is reversed")
     assert not data.trial(f"{TASK}_B001").transcribed
+
+
+def test_a_segment_past_the_last_frame_is_clipped_to_it_and_listed(root: Path) -> None:
+    """A transcription one frame longer than its recording lost every label of the trial
+    (and --strict refused the data set); the frames that exist keep their labels."""
+    kin = root / TASK / "kinematics" / "AllGestures" / f"{TASK}_B001.txt"
+    path = root / TASK / "transcriptions" / f"{TASK}_B001.txt"
+    n_frames = len(kin.read_text().splitlines())
+    lines = path.read_text().splitlines()
+    start, _, gesture = lines[-1].split()
+    lines[-1] = f"{start} {n_frames + 2} {gesture}"
+    path.write_text("\n".join(lines) + "\n")
+    before = load_jigsaws(root, tasks=TASK)  # the default mode: the same, with no warning
+    data = load_jigsaws(root, tasks=TASK, strict=True)
+    trial = data.trial(f"{TASK}_B001")
+    assert trial.transcribed and trial.gestures.shape == (n_frames,)
+    assert trial.segments()[-1] == (int(start), n_frames, int(gesture[1:]))
+    assert trial.gestures[int(start) - 1 :].tolist() == [int(gesture[1:])] * (
+        n_frames - int(start) + 1
+    )
+    [clipped] = data.clipped
+    assert (clipped.path, clipped.line, clipped.end, clipped.n_frames) == (
+        path,
+        len(lines),
+        n_frames + 2,
+        n_frames,
+    )
+    assert before.clipped == data.clipped and not data.skipped
+    # A segment that starts past the last frame is still refused.
+    lines[-1] = f"{n_frames + 1} {n_frames + 3} {gesture}"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(JigsawsFormatError, match="is outside frames"):
+        load_jigsaws(root, tasks=TASK, strict=True)
+
+
+def test_scoring_names_a_new_recording_it_cannot_read(root: Path) -> None:
+    """With unrated=True (jigsaws score) a malformed recording that no meta file lists was
+    filed as unlisted and left out with no word, even under --strict."""
+    meta = root / TASK / meta_file(TASK)
+    name = f"{TASK}_C001"
+    meta.write_text("".join(line + "\n" for line in meta.read_text().splitlines()
+                            if not line.startswith(name)))  # fmt: skip
+    kin = root / TASK / "kinematics" / "AllGestures" / f"{name}.txt"
+    rows = kin.read_text().splitlines()
+    rows[4] = " ".join(["nan", *rows[4].split()[1:]])
+    kin.write_text("\n".join(rows) + "\n")
+    with pytest.raises(JigsawsFormatError) as exc:
+        load_jigsaws(root, tasks=TASK, strict=True, unrated=True)
+    assert (exc.value.path, exc.value.line) == (kin, 5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", JigsawsWarning)
+        data = load_jigsaws(root, tasks=TASK, unrated=True)
+    [skipped] = data.skipped
+    assert skipped.path == kin and skipped.reason.endswith("recording not scored")
+    assert name not in data.names and kin not in data.unlisted
+    # An empty recording no meta file lists stays the release's dropped recording.
+    kin.write_text("")
+    data = load_jigsaws(root, tasks=TASK, strict=True, unrated=True)
+    assert kin in data.unlisted and not data.skipped

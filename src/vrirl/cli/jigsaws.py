@@ -407,6 +407,7 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     rows += [
         ("skipped files", len(run.metrics["skipped"])),
         ("kinematics files no meta file lists (not trials)", len(run.metrics["unlisted"])),
+        ("transcription segments clipped to the last frame", len(run.metrics["clipped"])),
         ("seconds", run.metrics["total_seconds"]),
         ("report", str(out)),
     ]
@@ -587,6 +588,13 @@ def _summary_md(m: dict[str, Any]) -> str:
     if m.get("unlisted"):
         lines += ["", "## Kinematics files no meta file lists (not trials)", ""]
         lines += [f"- {path}" for path in m["unlisted"]]
+    if m.get("clipped"):
+        lines += ["", "## Transcription segments clipped to their recording's last frame", ""]
+        lines += [
+            f"- {c['path']} line {c['line']}: {c['start']}-{c['end']} read as "
+            f"{c['start']}-{c['n_frames']}"
+            for c in m["clipped"]
+        ]
     if m["skipped"]:
         lines += ["", "## Skipped data files", ""]
         lines += [
@@ -690,6 +698,7 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
     metrics: dict[str, Any] = {"tasks": {}, "model": str(args.model), "root": str(args.root)}
     skipped: list[dict[str, Any]] = []
     unlisted: list[str] = []
+    clipped: list[dict[str, Any]] = []
     for model in models:
         task = args.task if args.task not in (None, "all") else model.meta.get("task")
         if task is None:
@@ -700,12 +709,14 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
             _require_transcriptions(args.root, dataset.by_task(task))
         skipped += [s.as_dict() for s in dataset.skipped]
         unlisted += [str(path) for path in dataset.unlisted]
+        clipped += [c.as_dict() for c in dataset.clipped]
         trial_rows, summary = score_trials(model, dataset.by_task(task))
         skipped += summary["skipped"]  # the trials with no action, beside the files
         rows += trial_rows
         metrics["tasks"][task] = summary
     metrics["skipped"] = skipped
     metrics["unlisted"] = unlisted
+    metrics["clipped"] = clipped
     metrics["seconds"] = time.perf_counter() - t0
     if not main:
         return 0
@@ -730,6 +741,11 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
         table += [("of which unrated (no meta entry; not in the means)", len(unrated))]
     if in_training:
         table += [("of which the model's own (not in the means)", in_training)]
+    files = len(metrics["skipped"]) - short  # the files left out, beside the short trials
+    if files:
+        table += [("skipped files (metrics.json names them)", files)]
+    if clipped:
+        table += [("transcription segments clipped to the last frame", len(clipped))]
     table += [("report", str(out))]
     print_table(table, args.quiet)
     return 0

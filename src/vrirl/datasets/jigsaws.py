@@ -48,7 +48,9 @@ columns, got 40``. Nothing is dropped without one of the two.
   the list of the usable trials: the distributed release holds 40 kinematics files per
   task where its meta files list 39, 36 and 28 (the rest are dropped recordings, one of
   them an empty file), so such a file is neither read, warned about nor refused under
-  ``strict``; it is listed in ``JigsawsDataset.unlisted``.
+  ``strict``; it is listed in ``JigsawsDataset.unlisted``. With ``unrated=True`` (new
+  recordings to score) such a file is a trial: one that cannot be read is reported,
+  ``"recording not scored"``, and an empty one stays unlisted.
 - Kinematics file whose meta entry is malformed: skipped, since skill and GRS are unknown.
 - Malformed meta line (field count other than 9, unknown skill, non-numeric score, a GRS
   outside 6-30 or an item outside 1-5, a second entry for a trial that disagrees with its
@@ -60,8 +62,12 @@ columns, got 40``. Nothing is dropped without one of the two.
   kinematics file is; it lists no trial, so none of its task loads. (Not with
   ``unrated=True``, where a task needs no meta file.)
 - Meta entry whose kinematics file does not exist: reported against the missing path.
+- Transcription segment that starts within the kinematics' frames but ends past the last
+  one (annotations a few frames longer than the recording): the segment is clipped to the
+  last frame and listed in ``JigsawsDataset.clipped`` (``ClippedSegment``); no frame that
+  exists loses its label, so it is neither warned about nor refused under ``strict``.
 - Transcription that is malformed, overlapping, reversed (a start after its end), names a
-  gesture outside G1-G15, or reaches past the last frame: the transcription file is
+  gesture outside G1-G15, or starts past the last frame: the transcription file is
   reported and the trial still loads, with every frame unlabelled and
   ``Trial.transcribed`` False. A missing transcription (some trials have none) is not an
   error: the trial loads unlabelled with ``transcribed`` False and nothing is reported.
@@ -96,6 +102,7 @@ __all__ = [
     "SKILL_BY_SUBJECT",
     "SUBJECTS",
     "TASKS",
+    "ClippedSegment",
     "Fold",
     "JigsawsDataset",
     "JigsawsFormatError",
@@ -206,6 +213,30 @@ class SkippedFile:
     def as_dict(self) -> dict[str, str | int | None]:
         """``{"path", "line", "reason"}``, JSON-ready (the reports' ``skipped`` rows)."""
         return {"path": str(self.path), "line": self.line, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class ClippedSegment:
+    """A transcription segment ``start``-``end`` (1-based, inclusive) at ``line`` of
+    ``path`` that ran past its recording's last frame ``n_frames``: loaded as
+    ``start``-``n_frames``."""
+
+    path: Path
+    line: int
+    start: int
+    end: int
+    n_frames: int
+
+    def __str__(self) -> str:
+        return (
+            f"{_location(self.path, self.line)}: segment {self.start}-{self.end} clipped to "
+            f"the last frame, {self.n_frames}"
+        )
+
+    def as_dict(self) -> dict[str, str | int]:
+        """``{"path", "line", "start", "end", "n_frames"}``, JSON-ready."""
+        return {"path": str(self.path), "line": self.line, "start": self.start,
+                "end": self.end, "n_frames": self.n_frames}  # fmt: skip
 
 
 def parse_trial_name(name: str) -> tuple[str, str, int]:
@@ -341,14 +372,16 @@ class Fold:
 
 @dataclass
 class JigsawsDataset:
-    """Trials loaded from ``root``, the files left out (``skipped``) and the kinematics files
-    that no meta file lists (``unlisted``: the dataset's own dropped recordings), in load
+    """Trials loaded from ``root``, the files left out (``skipped``), the kinematics files
+    that no meta file lists (``unlisted``: the dataset's own dropped recordings) and the
+    transcription segments clipped to their recording's last frame (``clipped``), in load
     order."""
 
     root: Path
     trials: list[Trial]
     skipped: list[SkippedFile] = field(default_factory=list)
     unlisted: list[Path] = field(default_factory=list)
+    clipped: list[ClippedSegment] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.trials)
@@ -427,12 +460,14 @@ class _Problem(Exception):
 
 class _Reporter:
     """Collects skipped files, or raises at the first one in strict mode; and the kinematics
-    files no meta file lists (``unlisted``), which are no problem of the data."""
+    files no meta file lists (``unlisted``) and the clipped transcription segments
+    (``clipped``), which are no problem of the data."""
 
     def __init__(self, strict: bool) -> None:
         self.strict = strict
         self.skipped: list[SkippedFile] = []
         self.unlisted: list[Path] = []
+        self.clipped: list[ClippedSegment] = []
 
     def __call__(self, path: Path, line: int | None, reason: str, then: str = "") -> None:
         """Report ``reason`` at ``path`` (and ``line``); ``then``: what loading does about
@@ -582,9 +617,12 @@ def _read_kinematics(path: Path) -> np.ndarray:
     return values.reshape(-1, N_COLUMNS)
 
 
-def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
-    """``int64 [n_frames]`` gesture labels (0 = unlabelled); raises ``_Problem``."""
+def _read_transcription(path: Path, n_frames: int) -> tuple[np.ndarray, list[ClippedSegment]]:
+    """``int64 [n_frames]`` gesture labels (0 = unlabelled) and the segments clipped to the
+    last frame (one that starts within the frames and ends past them); raises
+    ``_Problem``."""
     labels = np.zeros(n_frames, dtype=np.int64)
+    clipped: list[ClippedSegment] = []
     n_segments = 0
     for i, line in enumerate(_read_lines(path), 1):
         parts = line.split()
@@ -599,15 +637,17 @@ def _read_transcription(path: Path, n_frames: int) -> np.ndarray:
             raise _Problem(i, f"gesture {_shown(parts[-1])} is not one of G1-G{N_GESTURES}")
         if start > end:
             raise _Problem(i, f"segment {start}-{end} is reversed (its start is after its end)")
-        if not 1 <= start <= end <= n_frames:
+        if not 1 <= start <= n_frames:
             raise _Problem(i, f"segment {start}-{end} is outside frames 1-{n_frames}")
+        if end > n_frames:  # annotated a little past the recording: the frames that exist
+            clipped.append(ClippedSegment(path, i, start, end, n_frames))
         if labels[start - 1 : end].any():
             raise _Problem(i, f"segment {start}-{end} overlaps an earlier segment")
         labels[start - 1 : end] = k
         n_segments += 1
     if n_segments == 0:
         raise _Problem(None, "empty file")
-    return labels
+    return labels, clipped
 
 
 def meta_file(task: str) -> str:
@@ -683,8 +723,12 @@ def _load_task(root: Path, task: str, report: _Reporter, unrated: bool = False) 
         try:
             kin = _read_kinematics(path)
         except _Problem as p:
-            if entry is None:  # unrated: no trial of the dataset, so no error (nor under
-                report.unlisted.append(path)  # strict), as it was without unrated=True
+            if entry is None and p.reason == "empty file":
+                # Unrated: the release's empty dropped recording is no trial, and no error
+                # (nor under strict), as it was without unrated=True.
+                report.unlisted.append(path)
+            elif entry is None:  # a recording to score that cannot be read: said, not hidden
+                report(path, p.line, p.reason, "recording not scored")
             else:
                 report(path, p.line, p.reason)
             continue
@@ -693,8 +737,9 @@ def _load_task(root: Path, task: str, report: _Reporter, unrated: bool = False) 
         t_path = task_dir / "transcriptions" / path.name
         if t_path.is_file():
             try:
-                gestures = _read_transcription(t_path, kin.shape[0])
+                gestures, clipped = _read_transcription(t_path, kin.shape[0])
                 transcribed = True
+                report.clipped += clipped
             except _Problem as p:
                 report(t_path, p.line, p.reason, "trial loaded with every frame unlabelled")
         elif t_path.exists():  # a folder where the file would be: named, not taken as none
@@ -746,7 +791,9 @@ def load_jigsaws(
     trials: list[Trial] = []
     for task in _task_list(tasks):
         trials.extend(_load_task(root, task, report, unrated))
-    return JigsawsDataset(root, trials, skipped=report.skipped, unlisted=report.unlisted)
+    return JigsawsDataset(
+        root, trials, skipped=report.skipped, unlisted=report.unlisted, clipped=report.clipped
+    )
 
 
 def folds_from_names(names: Iterable[str], scheme: str = "SuperTrialOut") -> list[Fold]:

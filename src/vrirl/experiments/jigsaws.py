@@ -936,6 +936,8 @@ def run_jigsaws(
         "skipped": skipped,
         # Kinematics files no meta file lists: the dataset's dropped recordings, not trials.
         "unlisted": [str(path) for path in dataset.unlisted],
+        # Transcription segments that ran past their recording's last frame, clipped to it.
+        "clipped": [c.as_dict() for c in dataset.clipped],
         "config": asdict(cfg),
         "vocabulary": vocabulary,
         "seconds": time.perf_counter() - t0,
