@@ -4,6 +4,7 @@ end to end on a small grid (the paper's grid is measured by the README's command
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -119,6 +120,28 @@ def test_a_target_file_equals_the_same_change_made_in_place(tmp_path):
         assert other["returns"][method] == pytest.approx(value, rel=1e-9, abs=1e-9), method
     assert other["normalised"]["optimal"] == 1.0 and other["normalised"]["uniform"] == 0.0
     assert run.metrics["skipped"] == {}
+
+
+def test_a_target_where_every_policy_is_as_good_has_no_normalised_return(tmp_path):
+    """The uniform policy was built in float32, whose rows sum to 1 + 3e-8: its return
+    then missed the optimum's by 2e-6, and a target where every action moves alike (every
+    policy equally good) reported every method as exactly optimal instead of nan."""
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    source, demos = _user_files(grid, tmp_path)
+    mdp = grid.mdp
+    same = TabularMDP(
+        mdp.successors[:, :1].repeat(1, mdp.n_actions, 1),
+        mdp.probs[:, :1].repeat(1, mdp.n_actions, 1),
+        mdp.features,
+        mdp.gamma,
+    )
+    target = tmp_path / "same.npz"
+    same.to_npz(str(target))
+    cfg = TransferConfig(source=source, demos=demos, target=target, changes=("target",),
+                         baselines=(), hidden=(4,), steps=5, device="cpu")  # fmt: skip
+    row = run_transfer(cfg).metrics["changes"]["target"]
+    assert row["returns"]["uniform"] == pytest.approx(row["returns"]["optimal"], abs=1e-12)
+    assert all(math.isnan(v) for v in row["normalised"].values()), row["normalised"]
 
 
 def test_vrirl_transfer_on_a_small_grid(tmp_path, capsys):

@@ -442,7 +442,11 @@ def evaluate_change(
     target = _target(cfg, source, change)
     t_mdp = target.mdp
     _, q_opt = value_iteration(t_mdp, target.true_r)
-    uniform = torch.full((t_mdp.n_states, t_mdp.n_actions), 1.0 / t_mdp.n_actions)
+    # float64: float32 rows sum to 1 + 3e-8, which policy evaluation amplifies past
+    # normalised_return's test of equal returns.
+    uniform = torch.full(
+        (t_mdp.n_states, t_mdp.n_actions), 1.0 / t_mdp.n_actions, dtype=torch.float64
+    )
     returns = {
         "optimal": _returns(target, greedy_policy(q_opt)),
         "uniform": _returns(target, uniform),
