@@ -27,6 +27,7 @@ from vrirl.experiments.grid import GridConfig, run_grid
 from vrirl.mdp import AffineDynamics, ContinuousModel, TabularMDP
 from vrirl.metrics import mean_total_variation, total_variation
 from vrirl.plots import model_cost_figure
+from vrirl.solvers import value_iteration
 from vrirl.surgical import (
     StateSpec,
     SurgicalConfig,
@@ -234,6 +235,25 @@ def test_learned_model_fit_close_to_known_model_fit():
     assert learned["tv_weighted"] < 0.03 and learned["fallback"] == "offsets"
     assert run.arrays["model_tv"].shape == (25, 9)
     assert run.model.mdp.n_successors == 2 and run.model.mdp is not run.grid.mdp
+
+
+def test_a_learned_model_fit_judges_its_policy_on_the_true_dynamics():
+    """EVD re-planned the recovered reward on the true model, but the policy agreement read
+    the fitted model's own Q, planned on the learned dynamics (0.75 against 0.94)."""
+    from vrirl.metrics import expected_value_difference, policy_agreement
+
+    cfg = GridConfig(dims=2, size=4, n_objects=2, slip=0.3, trajectories=30, length=4,
+                     steps=30, seed=1, device="cpu", learn_model=True)  # fmt: skip
+    run = run_grid(cfg)
+    with torch.no_grad():
+        r = run.model.reward().double().cpu()
+    _, q_true_dynamics = value_iteration(run.grid.mdp, r)
+    want = policy_agreement(q_true_dynamics, run.grid.q)
+    assert run.metrics["policy_agreement"] == want
+    assert run.metrics["evd"] == expected_value_difference(run.grid.mdp, run.grid.reward, r)
+    with torch.no_grad():
+        on_learned = policy_agreement(run.model.q().cpu(), run.grid.q)
+    assert on_learned != want  # this grid tells the two apart
 
 
 def test_the_learned_model_never_saw_the_trajectories_that_early_stopping_holds_out():

@@ -41,7 +41,7 @@ from vrirl.metrics import (
     total_variation,
 )
 from vrirl.result import FitResult
-from vrirl.solvers import soft_value_iteration
+from vrirl.solvers import soft_value_iteration, value_iteration
 from vrirl.vr import VRModel
 
 __all__ = [
@@ -313,13 +313,17 @@ def run_grid(
     # so EVD runs no value iteration of its own.
     known_max = not cfg.learn_model and isinstance(model.backup, Max)
     own_q = q.cpu() if known_max else None
+    if cfg.learn_model:
+        # The model's Q plans on the learned dynamics; the reward's policy is judged on the
+        # true ones, by EVD and the agreement alike (one value iteration for both).
+        _, own_q = value_iteration(grid.mdp, r.double().cpu())
     metrics: dict[str, Any] = {
         "pearson": pearson(r, true_r),
         "spearman": spearman(r, true_r),
         "evd": expected_value_difference(
             grid.mdp, true_r, r.double().cpu(), v_opt=grid.v, q_recovered=own_q
         ),
-        "policy_agreement": policy_agreement(q.cpu(), true_q),
+        "policy_agreement": policy_agreement(q.cpu() if own_q is None else own_q, true_q),
     }
     if cfg.mode == "irl":
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
