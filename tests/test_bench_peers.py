@@ -98,6 +98,30 @@ def test_ratio_and_dominance_read_off_the_traces():
     assert peer_ratio(vr2, peer2)["ratio_to_best"] is None  # VR never reaches 0.85
 
 
+def test_no_ratio_when_vr_is_at_the_peers_best_before_its_first_step():
+    """peer_ratio gave 2000x (bold in bench.md) where VR's untrained start already beat the
+    peer's best, while the Deep MaxEnt speed-up beside it said "no ratio"."""
+    from vrirl.experiments.bench.report import _versus_md
+
+    vr = _trace([0.0, 0.1, 0.2], [0.30, 0.5, 0.9], cpu=[0.0, 0.05, 0.1])
+    peer = _trace([0.0, 1.0, 2.0], [0.1, 0.2, 0.15])
+    r = peer_ratio(vr, peer, 0.01, 0.5)
+    assert r["vr_at_start"] and r["vr_steps_to_best"] == 0
+    assert r["ratio_to_best"] is None and r["cpu_ratio_to_best"] is None
+    assert r["ratio_with_setup"] is None
+    row = {
+        **r,
+        "method": "peer",
+        "dominance": {"current": {"holds": True}, "best": {"holds": True}},
+    }
+    [*_, line] = _versus_md({"versus": {"peer": row}})
+    assert "no ratio (VR-IRL there at step 0)" in line and "x**" not in line
+    # A VR that never reaches the peer's best reads "never", not "neverx".
+    low = _trace([0.0, 0.1], [0.0, 0.1])
+    never = {**peer_ratio(low, peer), "method": "peer", "dominance": row["dominance"]}
+    assert "**never**" in _versus_md({"versus": {"peer": never}})[-1]
+
+
 def test_deep_maxents_time_to_99_percent_is_its_fastest_configurations():
     from vrirl.experiments.bench.time_to_accuracy import _speedup
 

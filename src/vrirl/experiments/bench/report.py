@@ -54,6 +54,13 @@ def _versus_md(cmp_: Row) -> list[str]:
     ]
     for v in cmp_["versus"].values():
         dom = v["dominance"]
+        # VR-IRL at the peer's best before its first step: no ratio, as in the speed-up.
+        at_start = bool(v.get("vr_at_start"))
+
+        def times(x: Any, at_start: bool = at_start) -> str:
+            if at_start:
+                return "no ratio (VR-IRL there at step 0)"
+            return "never" if x is None else f"{_fmt(x)}x"
 
         def holds(d: Row) -> str:
             if d["holds"]:
@@ -66,8 +73,8 @@ def _versus_md(cmp_: Row) -> list[str]:
             f"| {v['method']} | {v['level_best']:.4f} ({v['peer_step_of_best']}) "
             f"| {_fmt(v['peer_seconds_to_best'])} ({_fmt(v['peer_cpu_seconds_to_best'])}) "
             f"| {_fmt(v['vr_seconds_to_best'])} ({_fmt(v['vr_cpu_seconds_to_best'])}, "
-            f"{_fmt(v['vr_steps_to_best'])}) | **{_fmt(v['ratio_to_best'])}x** "
-            f"| {_fmt(v['cpu_ratio_to_best'])}x | {_fmt(v.get('ratio_with_setup'))}x "
+            f"{_fmt(v['vr_steps_to_best'])}) | **{times(v['ratio_to_best'])}** "
+            f"| {times(v['cpu_ratio_to_best'])} | {times(v.get('ratio_with_setup'))} "
             f"({_fmt(v.get('vr_setup_seconds'))}, {_fmt(v.get('peer_setup_seconds'))}) "
             f"| {holds(dom['current'])} / {holds(dom['best'])} |"
         )

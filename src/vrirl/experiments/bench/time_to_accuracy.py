@@ -375,13 +375,16 @@ def peer_ratio(vr: Trace, peer: Trace, vr_setup: float = 0.0, peer_setup: float 
     """VR's time to a peer's best Pearson against the peer's own, in wall and CPU seconds.
 
     ``ratio_to_best = peer_seconds_to_best / vr_seconds_to_best`` (None when VR never
-    gets there); ``cpu_ratio_to_best`` the same in CPU seconds; ``ratio_with_setup`` the
-    wall ratio with each fit's set-up (``setup_seconds``) added to its time.
+    gets there, or is there before its first step: ``vr_at_start``, as in the Deep MaxEnt
+    speed-up, since its step-0 stamp is no time); ``cpu_ratio_to_best`` the same in CPU
+    seconds; ``ratio_with_setup`` the wall ratio with each fit's set-up
+    (``setup_seconds``) added to its time.
     """
     best, _, step = peer.best()
     d_t, v_t = peer.first_time(best), vr.first_time(best)
     d_c, v_c = peer.first_cpu(best), vr.first_cpu(best)
-    reached = d_t is not None and v_t is not None
+    at_start = vr.first_step(best) == 0
+    reached = d_t is not None and v_t is not None and not at_start
     return {
         "vr_setup_seconds": vr_setup,
         "peer_setup_seconds": peer_setup,
@@ -393,8 +396,9 @@ def peer_ratio(vr: Trace, peer: Trace, vr_setup: float = 0.0, peer_setup: float 
         "peer_cpu_seconds_to_best": d_c,
         "vr_cpu_seconds_to_best": v_c,
         "vr_steps_to_best": vr.first_step(best),
-        "ratio_to_best": d_t / v_t if (d_t is not None and v_t) else None,
-        "cpu_ratio_to_best": d_c / v_c if (d_c is not None and v_c) else None,
+        "vr_at_start": at_start,
+        "ratio_to_best": d_t / v_t if (reached and v_t) else None,
+        "cpu_ratio_to_best": d_c / v_c if (d_c is not None and v_c and not at_start) else None,
         "vr_best_pearson": vr.best()[0],
     }
 
