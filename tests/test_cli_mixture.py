@@ -51,6 +51,27 @@ def test_grid_intentions_writes_the_mixture_report(tmp_path):
         assert (out / name).is_file(), name
 
 
+def test_the_smallest_intention_pearson_counts_every_true_intention(tmp_path):
+    """min_intention_pearson was the minimum over the matched fitted intentions, so a fit of
+    fewer intentions than true ones dropped the unrecovered ones and scored better."""
+
+    for k_fit in (1, 2):
+        out = tmp_path / f"k{k_fit}"
+        argv = ["grid", *TINY, "--intentions", "2", "--fit-intentions", str(k_fit)]
+        assert main([*argv, "--out", str(out)]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        by_true = m["true_intention_pearson"]
+        assert len(by_true) == 2
+        for i, j in enumerate(m["intention_match"]):
+            if j is not None:
+                assert by_true[j] == m["intention_pearson"][i]
+        if k_fit == 1:
+            # NaN: null in the JSON, as every undefined figure is.
+            assert by_true.count(None) == 1 and m["min_intention_pearson"] is None
+        else:
+            assert None not in by_true and m["min_intention_pearson"] == min(by_true)
+
+
 def test_grid_fit_intentions_auto_reports_the_choice(tmp_path):
     out = tmp_path / "auto"
     argv = ["grid", *TINY, "--intentions", "2", "--fit-intentions", "auto"]

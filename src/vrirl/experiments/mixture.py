@@ -5,6 +5,7 @@ trajectory's intention."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -321,7 +322,14 @@ def _measure(
     corr = np.array([[pearson(r[i], true_r[j]) for j in range(k_true)] for i in range(k_fit)])
     match = match_intentions(corr, result.weights)
     per = [None if c is None else float(corr[i, c]) for i, c in enumerate(match)]
-    matched = [p for p in per if p is not None]
+    # Per true intention: its matched fit's Pearson, None where no fitted intention is
+    # matched to it (fewer fitted than true), so the minimum is over every true intention
+    # (over the matched ones alone, fitting fewer intentions scored better).
+    by_true: list[float | None] = [None] * k_true
+    for p, c in zip(per, match, strict=True):
+        if c is not None:
+            by_true[c] = p
+    defined = [p for p in by_true if p is not None and not math.isnan(p)]
     counts = torch.bincount(labels, minlength=k_true).double()
     metrics: dict[str, Any] = {
         "intentions": k_true,
@@ -330,7 +338,10 @@ def _measure(
         "mixing_weights": [float(w) for w in result.weights],
         "intention_pearson": per,
         "intention_match": match,
-        "min_intention_pearson": min(matched) if matched else float("nan"),
+        "true_intention_pearson": by_true,
+        # NaN unless every true intention has a defined Pearson (min() would order NaNs
+        # by position).
+        "min_intention_pearson": min(defined) if len(defined) == k_true else float("nan"),
         "pearson_matrix": corr.tolist(),
         "true_reward_correlation": [
             [pearson(true_r[i], true_r[j]) for j in range(k_true)] for i in range(k_true)
