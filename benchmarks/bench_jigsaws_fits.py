@@ -44,6 +44,11 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     from vrirl import native
     from vrirl.datasets.jigsaws import load_jigsaws
     from vrirl.experiments import jigsaws as jig
+
+    try:  # the fits' own module; trees before it fitted in jigsaws (--against)
+        from vrirl.experiments import jigsaws_fits as fits
+    except ImportError:
+        fits = jig
     from vrirl.fit import continuous
     from vrirl.surgical import model as surgical_model
 
@@ -64,7 +69,7 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
     timed(continuous.ContinuousNLL, "backward", "training")
     timed(surgical_model.SurgicalModel, "log_prob", "curve_and_alarms")
     timed(surgical_model.SurgicalModel, "score", "scoring")
-    timed(jig, "fit_action_space", "kmeans")
+    timed(fits, "fit_action_space", "kmeans")
     trials = [t for t in load_jigsaws(root, tasks=[task]).by_task(task) if t.n_frames >= 2]
     cfg = jig.JigsawsConfig()
     try:  # the plan's own module; trees before it kept the plan in jigsaws (--against)
@@ -80,11 +85,11 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
                 evals.setdefault(spec, []).extend(f.test)
     need = scored_by(plans)
     spec = specs[index]
-    if hasattr(jig, "_worker_inputs"):  # the worker now starts from a file of its inputs
-        with jig._worker_inputs(trials, cfg, evals) as inputs:
-            jig._start_worker(inputs)
+    if hasattr(fits, "_worker_inputs"):  # the worker now starts from a file of its inputs
+        with fits._worker_inputs(trials, cfg, evals) as inputs:
+            fits._start_worker(inputs)
     else:  # trees before it passed the inputs themselves (--against)
-        jig._start_worker(trials, cfg, evals)
+        fits._start_worker(trials, cfg, evals)
     by_name = {t.name: t for t in trials}
 
     def frames(names: Any) -> int:
@@ -92,7 +97,7 @@ def _job(root: str, task: str, index: int) -> dict[str, Any]:
 
     native.online_kernel()  # VRIRL_NATIVE=1: loaded (the build checked) before the clock
     t0 = time.process_time()
-    jig._fit_in_worker(spec, need.get(spec, []))
+    fits._fit_in_worker(spec, need.get(spec, []))
     total = time.process_time() - t0
     return {
         "job": index,

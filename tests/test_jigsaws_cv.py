@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 
 import vrirl.experiments.jigsaws as jig
+import vrirl.experiments.jigsaws_fits as jigsaws_fits
 import vrirl.experiments.jigsaws_metrics as jigsaws_metrics
 from vrirl.datasets.jigsaws import Trial
 from vrirl.datasets.synthetic import make_synthetic_jigsaws
@@ -78,7 +79,8 @@ class Audit:
         self.calls: list[tuple[list[dict], str, dict | None]] = []
         # trial -> (model, its features of the trial) for every score given
         self.given: dict[str, list[tuple[int, np.ndarray]]] = {}
-        accelerations, fit_space = jig.trial_accelerations, jig.fit_action_space
+        accelerations = jigsaws_fits.trial_accelerations
+        fit_space = jigsaws_fits.fit_action_space
         build, fit, score = SurgicalModel.build, SurgicalModel.fit, SurgicalModel.score
         classify = jigsaws_metrics.classify_skill
         audit = self
@@ -116,8 +118,8 @@ class Audit:
             audit.calls.append((list(rows), group_key, train_rows))
             return classify(rows, group_key, *args, **kw)
 
-        monkeypatch.setattr(jig, "trial_accelerations", trial_accelerations)
-        monkeypatch.setattr(jig, "fit_action_space", fit_action_space)
+        monkeypatch.setattr(jigsaws_fits, "trial_accelerations", trial_accelerations)
+        monkeypatch.setattr(jigsaws_fits, "fit_action_space", fit_action_space)
         monkeypatch.setattr(SurgicalModel, "build", classmethod(build_))
         monkeypatch.setattr(SurgicalModel, "fit", fit_)
         monkeypatch.setattr(SurgicalModel, "score", score_)
@@ -408,7 +410,7 @@ def test_the_workers_start_from_a_file_not_from_megabytes_through_their_spawn_pi
         def __init__(self, workers, mp_context, initializer, initargs):
             started.append(initargs)
             _in_this_process(initializer, initargs)
-            loaded.append(len(jig._WORKER["fits"].by_name))
+            loaded.append(len(jigsaws_fits._WORKER["fits"].by_name))
 
         def __enter__(self):
             return self
@@ -419,8 +421,8 @@ def test_the_workers_start_from_a_file_not_from_megabytes_through_their_spawn_pi
         def submit(self, fn, spec, names):
             raise Started  # enough: the start is what is checked
 
-    monkeypatch.setattr(jig, "ProcessPoolExecutor", RecordingPool)
-    monkeypatch.setattr(jig, "_WORKER", {})
+    monkeypatch.setattr(jigsaws_fits, "ProcessPoolExecutor", RecordingPool)
+    monkeypatch.setattr(jigsaws_fits, "_WORKER", {})
     cfg = dataclasses.replace(_cfg(epochs=1), workers=2)
     with pytest.raises(Started):
         jig.run_task("Suturing", trials, cfg)
@@ -467,7 +469,7 @@ def test_fit_jobs_go_to_the_pool_longest_first(trials, monkeypatch):
             done.set_result(fn(spec, names))
             return done
 
-    monkeypatch.setattr(jig, "ProcessPoolExecutor", InlinePool)
+    monkeypatch.setattr(jigsaws_fits, "ProcessPoolExecutor", InlinePool)
     epochs = 1
     cfg = dataclasses.replace(_cfg(epochs=epochs), workers=2)
     run = jig.run_task("Suturing", trials, cfg)

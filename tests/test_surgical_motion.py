@@ -20,7 +20,8 @@ import vrirl.surgical.model as surgical_model
 from vrirl.datasets.synthetic import make_synthetic_jigsaws
 from vrirl.demos import holdout_mask
 from vrirl.equations import frequency_log_prob
-from vrirl.surgical import SurgicalConfig, SurgicalModel
+from vrirl.experiments.jigsaws_fits import trial_nll_fn
+from vrirl.surgical import SurgicalConfig, SurgicalModel, fit_action_space, trial_accelerations
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -81,9 +82,7 @@ def test_every_fold_reads_pi0_from_its_own_training_trials(trials, monkeypatch):
 
 def test_learned_beta_is_saved_and_scores_are_reproduced(trials, tmp_path):
     experts = [t for t in trials if t.skill == "E"]
-    space = jig.fit_action_space(
-        [jig.trial_accelerations(t, _config().spec) for t in experts], 12, seed=0
-    )
+    space = fit_action_space([trial_accelerations(t, _config().spec) for t in experts], 12, seed=0)
     model = SurgicalModel.build(_config(epochs=2), experts, space)
     model.fit(experts)
     assert model.beta != pytest.approx(1.0)  # fitted, not the starting value
@@ -98,9 +97,7 @@ def test_learned_beta_is_saved_and_scores_are_reproduced(trials, tmp_path):
 
 def _experts_model(trials: list, **kw: Any) -> tuple[SurgicalModel, list]:
     experts = [t for t in trials if t.skill == "E"]
-    space = jig.fit_action_space(
-        [jig.trial_accelerations(t, _config().spec) for t in experts], 12, seed=0
-    )
+    space = fit_action_space([trial_accelerations(t, _config().spec) for t in experts], 12, seed=0)
     return SurgicalModel.build(_config(**kw), experts, space), experts
 
 
@@ -110,7 +107,7 @@ def test_learning_curve_points_are_scored_at_the_b_being_fit(trials):
     # frame for novices at the --synthetic preset).
     model, experts = _experts_model(trials, epochs=2)
     novice = next(t for t in trials if t.skill == "N")
-    result = model.fit(experts, eval_fn=jig._eval_fn([novice]))
+    result = model.fit(experts, eval_fn=trial_nll_fn([novice]))
     assert model.beta != pytest.approx(1.0, rel=0.05)
     last = result.history[-1][f"nll:{novice.name}"]
     assert last == pytest.approx(float(-model.log_prob(*model.pairs(novice)).mean()), rel=1e-5)
