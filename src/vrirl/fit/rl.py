@@ -23,6 +23,7 @@ from vrirl.equations import continuation, expect, neumann_series, neumann_terms,
 from vrirl.fit.gauss_newton import LeastSquares, module_outputs
 from vrirl.fit.irl import resolve_shard
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, checkpoint_agreed, train
+from vrirl.fit.reward_scale import RewardScale
 from vrirl.fit.sharded import ShardedObjective
 from vrirl.mdp import as_tensor, require_finite
 from vrirl.parallel import TabularShard, broadcast_module
@@ -344,6 +345,14 @@ def fit_rl(
        mean squared error 0.755 by default against 0.693 by the plain gradient). For the
        least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
 
+       Rewards far from the scale the defaults were chosen at (an RMS more than about 11
+       times from 0.25) are fitted in units of a power of two that brings them there and
+       f's output layer is scaled back (``vrirl.fit.reward_scale``): the same fit, exactly,
+       with its rows (``loss``, ``k``) and ``eval_fn`` in the rewards' own units. The model
+       starts from its own f in those units: for rewards far below a fresh network's output
+       (about 0.1), build it with ``out_scale=0``, or float32 cannot hold the small f next
+       to the large one it starts from.
+
        Args:
            model: updated in place from its current parameters (full-batch over all S).
            rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
@@ -432,12 +441,16 @@ def fit_rl(
             "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
         )
     r_obs = _observed_rewards(model, rewards, shard)
+    # Rewards far from the scale the defaults were chosen at are fitted in units that
+    # bring them there, exactly (vrirl.fit.reward_scale).
+    n_total = model.mdp.n_states if shard is None else shard.n_states
+    scale = RewardScale(r_obs, n_total, sharded=shard is not None)
     # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
     # global RNG is left alone (it was reseeded here, though nothing drew from it).
     seed = seed_number(seed)
     objective = RLObjective(
-        model, r_obs, schedule, steps, residual, precondition, shard, chunk_rows,
-        gauss_newton=gauss_newton, tol=tol,
+        model, scale.rewards(r_obs), scale.schedule(schedule), steps, residual, precondition,
+        shard, chunk_rows, gauss_newton=gauss_newton, tol=tol,
     )  # fmt: skip
     saver = None
     cfg = LoopConfig(
@@ -452,9 +465,19 @@ def fit_rl(
     if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
         settings = {"k": _k_config(k), "residual": float(residual)}
         settings |= {"precondition": int(precondition), "tol": tol, "seed": int(seed)}
+        settings["reward_scale"] = scale.sigma  # its checkpoints hold f in the fit's units
         config = _checkpoint_config(cfg, model, shard, r_obs, **settings)
         saver = Checkpoint(checkpoint, "fit_rl", config, every or eval_every, resume)
-    return train(model, objective, cfg, eval_fn=eval_fn, callback=callback, checkpoint=saver)
+    with scale.fitting(model):
+        result = train(
+            model,
+            objective,
+            cfg,
+            eval_fn=scale.eval_fn(eval_fn),
+            callback=scale.callback(callback),
+            checkpoint=saver,
+        )
+    return scale.result(result)
 
 
 def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) -> torch.Tensor:
@@ -483,10 +506,14 @@ def _checkpoint_config(
     precondition: int,
     tol: float | None,
     seed: int,
+    reward_scale: float = 1.0,
 ) -> dict[str, Any]:
-    """Everything a ``fit_rl`` result depends on: a resume checks it against the file."""
+    """Everything a ``fit_rl`` result depends on: a resume checks it against the file
+    (``reward_scale``, the fit's units, only where it is not 1: the files of fits in the
+    rewards' own units stay as they were)."""
     offset = 0 if shard is None else shard.global_states[0]
     return {
+        **({} if reward_scale == 1.0 else {"reward_scale": reward_scale}),
         "k": k,
         "steps": cfg.steps,
         "lr": cfg.lr,
