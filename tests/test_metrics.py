@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -99,3 +101,33 @@ def test_nll_per_step_by_hand():
     assert nll_per_step(logp, [0, 1, 1], [1, 0, 1]) == pytest.approx(
         -(np.log(0.5) + np.log(0.9) + np.log(0.1)) / 3
     )
+
+
+def test_a_large_offset_changes_neither_epic_nor_evd():
+    """EPIC read a reward of spread 0.2 on an offset of 1e12 as constant (nan: its
+    constant test scaled with the offset), and EVD drifted 1.8% (the offset rode the
+    float32 probabilities' round-off into V); Spearman gave a number for an infinity."""
+    from vrirl.envs import ObjectGrid
+    from vrirl.metrics import epic, expected_value_difference, spearman
+
+    grid = ObjectGrid(dims=2, size=6, n_objects=3, slip=0.1, seed=0)
+    r_true = grid.reward.double()
+    r_other = torch.from_numpy(np.random.default_rng(0).normal(size=grid.mdp.n_states))
+    r_other = 0.5 * r_true + 0.1 * r_other
+    want_epic = epic(r_true, r_other, grid.mdp)
+    want_evd = expected_value_difference(grid.mdp, r_true, r_other)
+    # Tolerances: float64 holds a reward of 0.1 on an offset of 1e12 to about 1e-4 (the
+    # inputs themselves lose those digits).
+    for offset in (1e12, 1e13):
+        got = epic(r_true + offset, r_other + offset, grid.mdp)
+        assert got == pytest.approx(want_epic, rel=1e-3), offset
+        evd = expected_value_difference(grid.mdp, r_true + offset, r_other + offset)
+        assert evd == pytest.approx(want_evd, rel=offset * 2e-15), offset
+    # A given V* carries the offset too (its own digits: a moderate one here).
+    given = expected_value_difference(grid.mdp, r_true, r_other, v_opt=grid.v.double())
+    v_opt = grid.v.double() + 1e6 / (1 - grid.mdp.gamma)
+    evd = expected_value_difference(grid.mdp, r_true + 1e6, r_other, v_opt=v_opt)
+    assert evd == pytest.approx(given, rel=1e-6)
+    # A constant reward is still one, whatever its offset.
+    assert math.isnan(epic(torch.full_like(r_true, 1e12), r_other, grid.mdp))
+    assert math.isnan(spearman([1.0, 2.0, math.inf], [1.0, 2.0, 3.0]))

@@ -108,9 +108,10 @@ def spearman(x: Any, y: Any) -> float:
 
 def _ranks(x: np.ndarray) -> np.ndarray:
     """Ranks 1..n of ``x [n]``, ties sharing their average rank (``scipy.stats.rankdata``'s
-    default, without importing scipy.stats, about 1 CPU s); all NaN when ``x`` has a NaN."""
+    default, without importing scipy.stats, about 1 CPU s); all NaN when ``x`` has a NaN
+    or an infinity (as ``pearson`` is then)."""
     x = np.asarray(x, dtype=np.float64).reshape(-1)
-    if np.isnan(x).any():
+    if not np.isfinite(x).all():
         return np.full(x.shape, np.nan)
     order = np.argsort(x, kind="stable")
     sorted_x = x[order]
@@ -172,15 +173,26 @@ def expected_value_difference(
             it by value iteration.
     """
     r_true = as_tensor(true_reward, torch.float64, "true_reward").to(mdp.device)
+    # Without terminal states a constant c added to a reward changes no greedy policy and
+    # moves every value by c / (1 - gamma); taken out first (one of the reward's own
+    # values, so a constant reward becomes exactly 0 and keeps its ties), an offset of
+    # 1e12 cannot ride the stored float32 probabilities' round-off (rows summing to 1
+    # within about 6e-8) into V state by state.
+    episodic = mdp.terminal is not None and bool(mdp.terminal.any())
+    shift = 0.0 if episodic or not r_true.numel() else float(r_true.reshape(-1)[0])
+    r_true = r_true - shift
     if v_opt is None:
         v_opt, _ = value_iteration(mdp, r_true)
     else:
         v_opt = require_finite(as_tensor(v_opt, torch.float64, "v_opt"), "v_opt")
-        v_opt = v_opt.to(mdp.device).reshape(-1)
+        v_opt = v_opt.to(mdp.device).reshape(-1) - shift / (1.0 - mdp.gamma)
         if v_opt.shape != r_true.reshape(-1).shape:
             raise ValueError(f"v_opt: expected shape [S={mdp.n_states}], got {tuple(v_opt.shape)}")
     if q_recovered is None:
-        _, q_recovered = value_iteration(mdp, recovered_reward, backup=backup)
+        recovered = as_tensor(recovered_reward, torch.float64, "recovered_reward")
+        if not episodic and recovered.numel():
+            recovered = recovered - recovered.reshape(-1)[0]
+        _, q_recovered = value_iteration(mdp, recovered.to(mdp.device), backup=backup)
     else:
         q_recovered = _q_table(q_recovered, "q_recovered").to(mdp.device)
         if q_recovered.shape != (mdp.n_states, mdp.n_actions):
@@ -414,6 +426,12 @@ def _canonical(
     ends = mdp.terminal
     if ends is not None and bool(ends.any()):
         return _canonical_episodic(x, y, dense, mdp, d_s, d_a, ends)
+    # A constant added to R leaves C unchanged (c + gamma c - c - gamma c = 0), so each part
+    # loses one of its own values first, exactly: an offset of 1e12 then neither sets the
+    # scale that tells a constant reward (nor costs the spread its digits in the sums).
+    x = x - x.reshape(-1)[0]
+    y = None if y is None else y - y[0]
+    dense = None if dense is None else dense - dense.reshape(-1)[0]
     if dense is None:
         m, scale = _expected_reward(x, y, dense, d_s, d_a)
         v = gamma * m if y is None else y + gamma * m
