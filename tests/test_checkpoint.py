@@ -115,6 +115,10 @@ def test_truncated_or_foreign_checkpoints_are_refused_naming_the_file(tmp_path):
     with pytest.raises(CheckpointError, match=r"ckpt\.pt: saved for a different fit: .*mdp\."):
         model = VRModel(other.mdp, hidden=(8,), device="cpu")
         fit_irl(model, s, a, steps=5, checkpoint=path, resume=True)
+    # Other demonstrations: the message says what differs, beside the two hashes.
+    with pytest.raises(CheckpointError, match=r"actions_hash: the demonstrated actions differ"):
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu")
+        fit_irl(model, s, (a + 1) % grid.mdp.n_actions, steps=5, checkpoint=path, resume=True)
     with pytest.raises(CheckpointError, match=r"model\.hidden: saved \[8\], now \[4\]"):
         fit_irl(
             VRModel(grid.mdp, hidden=(4,), device="cpu"),

@@ -373,7 +373,24 @@ def config_differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
         return out
     if _same(saved, current):
         return []
-    return [f"{prefix.rstrip('.')}: saved {_short(saved)}, now {_short(current)}"]
+    name = prefix.rstrip(".")
+    what = _HASHED.get(name.rsplit(".", 1)[-1])
+    if what is not None:  # a fingerprint: say what differs, not only two hex numbers
+        return [f"{name}: {what} differ (saved {_short(saved)}, now {_short(current)})"]
+    return [f"{name}: saved {_short(saved)}, now {_short(current)}"]
+
+
+# What each fingerprint's hash is of (``mdp_fingerprint``, ``pairs_fingerprint``,
+# ``vector_fingerprint``), for the messages of ``config_differences``.
+_HASHED = {
+    "successors_hash": "the MDP's successors",
+    "probs_hash": "the MDP's transition probabilities",
+    "features_hash": "the MDP's features",
+    "terminal_hash": "the MDP's terminal states",
+    "states_hash": "the demonstrated states",
+    "actions_hash": "the demonstrated actions",
+    "hash": "the values",
+}
 
 
 def _short(value: Any, limit: int = 80) -> str:
