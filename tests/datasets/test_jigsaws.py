@@ -105,7 +105,7 @@ def messy(tmp_path: Path) -> Tree:
     t.meta_line("Knot_Tying_H001\t\tX\t13\t\t\t2\t2\t2\t2\t3\t2")  # unknown skill
     t.good("Knot_Tying_I001", n_rows=5, seed=7)
     t.entry("Knot_Tying_I001")
-    t.transcription("Knot_Tying_I001", "1 3 G1\n4 9 G5\n")  # past the last frame
+    t.transcription("Knot_Tying_I001", "1 3 G1\n6 9 G5\n")  # starts past the last frame
     t.entry("Knot_Tying_B002")  # listed, but no kinematics file
     t.finish()
     return t
@@ -140,7 +140,7 @@ def test_messy_tree_reports_every_skipped_file_with_its_reason(messy: Tree) -> N
         (
             messy.tr_dir / "Knot_Tying_I001.txt",
             2,
-            "segment 4-9 is outside frames 1-5; trial loaded with every frame unlabelled",
+            "segment 6-9 is outside frames 1-5; trial loaded with every frame unlabelled",
         ),
         (kin / "Knot_Tying_B002.txt", None, "listed in meta_file_Knot_Tying.txt line 9 but"),
     ]
