@@ -47,6 +47,7 @@ def _summary(metrics: dict) -> dict:
         "fit_intentions",
         "intention_pearson",
         "intention_match",
+        "true_intention_pearson",
         "min_intention_pearson",
         "assignment_ari",
         "mixing_weights",

@@ -116,6 +116,11 @@ def test_no_ratio_when_vr_is_at_the_peers_best_before_its_first_step():
     }
     [*_, line] = _versus_md({"versus": {"peer": row}})
     assert "no ratio (VR-IRL there at step 0)" in line and "x**" not in line
+    from vrirl.cli.bench import _peer_rows
+
+    grid = {"dims": 2, "size": 3, "n_states": 9}
+    [_, printed] = _peer_rows({"grid": grid, "versus": {"peer": row}})
+    assert printed[1] == "no ratio (VR-IRL there at step 0)"  # not "never got there"
     # A VR that never reaches the peer's best reads "never", not "neverx".
     low = _trace([0.0, 0.1], [0.0, 0.1])
     never = {**peer_ratio(low, peer), "method": "peer", "dominance": row["dominance"]}

@@ -123,11 +123,12 @@ def test_a_large_offset_changes_neither_epic_nor_evd():
         assert got == pytest.approx(want_epic, rel=1e-3), offset
         evd = expected_value_difference(grid.mdp, r_true + offset, r_other + offset)
         assert evd == pytest.approx(want_evd, rel=offset * 2e-15), offset
-    # A given V* carries the offset too (its own digits: a moderate one here).
-    given = expected_value_difference(grid.mdp, r_true, r_other, v_opt=grid.v.double())
-    v_opt = grid.v.double() + 1e6 / (1 - grid.mdp.gamma)
-    evd = expected_value_difference(grid.mdp, r_true + 1e6, r_other, v_opt=v_opt)
-    assert evd == pytest.approx(given, rel=1e-6)
+    # A given V* (a solver's, carrying its own round-off of the offset) is matched by V^pi
+    # of the same reward: the reward is not shifted then (a shifted one gave EVD -2.19).
+    for offset in (1e3, 1e6):
+        v_opt, _ = value_iteration(grid.mdp, r_true + offset)
+        evd = expected_value_difference(grid.mdp, r_true + offset, r_other, v_opt=v_opt)
+        assert evd == pytest.approx(want_evd, rel=1e-4), offset
     # A constant reward is still one, whatever its offset.
     assert math.isnan(epic(torch.full_like(r_true, 1e12), r_other, grid.mdp))
     assert math.isnan(spearman([1.0, 2.0, math.inf], [1.0, 2.0, 3.0]))

@@ -265,3 +265,13 @@ def test_the_target_change_is_known_by_its_parts_in_either_order(tmp_path):
         assert metrics["target"]["change"] == order
     a, b = (got[o]["target"]["vr_irl"] for o in ("slip+blocked", "blocked+slip"))
     assert a == pytest.approx(b, rel=1e-9)
+
+
+def test_removing_from_a_one_action_model_says_so():
+    # random_actions keeps one action, so with one action the change is always none.
+    from vrirl.experiments.fit import InputError
+    from vrirl.experiments.transfer import _removed_actions
+
+    with pytest.raises(InputError, match="the model has one action"):
+        _removed_actions(TransferConfig(removed=0.5), 1)
+    assert _removed_actions(TransferConfig(removed=0.5), 4) == random_actions(4, 0.5, seed=0)

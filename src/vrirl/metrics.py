@@ -177,15 +177,16 @@ def expected_value_difference(
     # moves every value by c / (1 - gamma); taken out first (one of the reward's own
     # values, so a constant reward becomes exactly 0 and keeps its ties), an offset of
     # 1e12 cannot ride the stored float32 probabilities' round-off (rows summing to 1
-    # within about 6e-8) into V state by state.
+    # within about 6e-8) into V state by state. A given V* keeps the true reward as it
+    # is: it carries that round-off itself, which V^pi's must then match.
     episodic = mdp.terminal is not None and bool(mdp.terminal.any())
-    shift = 0.0 if episodic or not r_true.numel() else float(r_true.reshape(-1)[0])
-    r_true = r_true - shift
+    if not episodic and v_opt is None and r_true.numel():
+        r_true = r_true - r_true.reshape(-1)[0]
     if v_opt is None:
         v_opt, _ = value_iteration(mdp, r_true)
     else:
         v_opt = require_finite(as_tensor(v_opt, torch.float64, "v_opt"), "v_opt")
-        v_opt = v_opt.to(mdp.device).reshape(-1) - shift / (1.0 - mdp.gamma)
+        v_opt = v_opt.to(mdp.device).reshape(-1)
         if v_opt.shape != r_true.reshape(-1).shape:
             raise ValueError(f"v_opt: expected shape [S={mdp.n_states}], got {tuple(v_opt.shape)}")
     if q_recovered is None:

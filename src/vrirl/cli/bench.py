@@ -190,18 +190,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append(("time-to-Deep-MaxEnt-best ratio", "n/a" if ratio is None else ratio))
     pe = results.get("peers")
     if pe:
-        g = pe["grid"]
-        rows.append(("peers' grid", f"{g['dims']}-D, {g['size']} cells ({g['n_states']} states)"))
-        for v in pe["versus"].values():
-            ratio = v["ratio_to_best"]
-            rows.append(
-                (
-                    f"time to {v['method']}'s best ({v['level_best']:.4f})",
-                    "n/a (VR-IRL never got there)"
-                    if ratio is None
-                    else f"{ratio:.1f}x wall, {v['cpu_ratio_to_best']:.1f}x CPU",
-                )
-            )
+        rows += _peer_rows(pe)
     sc = results.get("scaling")
     if sc:
         rows.append(("exponent in S*A*K (all points)", sc["exponent_all"]))
@@ -212,3 +201,20 @@ def run(args: argparse.Namespace) -> int:
     rows += [("total seconds", results["total_seconds"]), ("report", str(out))]
     print_table(rows, args.quiet)
     return 0
+
+
+def _peer_rows(peers: dict[str, Any]) -> list[tuple[str, str]]:
+    """The printed table's rows of the peers part: its grid, and per peer VR-IRL's time to
+    the peer's best against the peer's own."""
+    g = peers["grid"]
+    rows = [("peers' grid", f"{g['dims']}-D, {g['size']} cells ({g['n_states']} states)")]
+    for v in peers["versus"].values():
+        ratio = v["ratio_to_best"]
+        if v.get("vr_at_start"):  # no ratio: its step-0 stamp is no time
+            shown = "no ratio (VR-IRL there at step 0)"
+        elif ratio is None:
+            shown = "n/a (VR-IRL never got there)"
+        else:
+            shown = f"{ratio:.1f}x wall, {v['cpu_ratio_to_best']:.1f}x CPU"
+        rows.append((f"time to {v['method']}'s best ({v['level_best']:.4f})", shown))
+    return rows

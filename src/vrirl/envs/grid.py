@@ -210,10 +210,10 @@ def boltzmann_demos(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample trajectories of the Boltzmann policy ``softmax_a(beta q)`` (eq. 9) on ``mdp``.
 
-    ``q [S, A]`` (float64 true Q*). Starts are uniform over states. Returns ``(states [n,
-    length+1], actions [n, length])`` int64 tensors; vectorised over trajectories. On an
-    ``mdp`` with terminal states an episode ends on arriving in one: it starts uniformly
-    among the others, and after its last state its entries are ``vrirl.demos.PAD`` (-1),
+    ``q [S, A]`` (float64 true Q*). Returns ``(states [n, length+1], actions [n,
+    length])`` int64 tensors; vectorised over trajectories. Starts are uniform over the
+    states, the terminal ones excepted: on an ``mdp`` with terminal states an episode ends
+    on arriving in one, and after its last state its entries are ``vrirl.demos.PAD`` (-1),
     the padding ``as_pairs`` reads as a shorter trajectory.
     """
     n_trajectories = positive_int(n_trajectories, "n_trajectories")

@@ -301,6 +301,10 @@ def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
     """The actions the change 'removed' takes away; ``InputError`` where the fraction
     rounds to none of the ``n_actions`` (the change would then be none)."""
     removed = random_actions(n_actions, cfg.removed, seed=cfg.seed)
+    if not removed and n_actions == 1:
+        raise InputError(
+            "removed", None, "the model has one action, which the change 'removed' keeps"
+        )
     if not removed:
         raise InputError(
             "removed",
@@ -497,10 +501,12 @@ def run_transfer(
     source = _load_source(cfg, stage)
     mdp = source.mdp
     mdp.require_full("vrirl transfer's source")
-    # An amount that rounds to no change is refused before the fits, not after them.
-    if any("removed" in c.split("+") for c in cfg.changes):
-        _removed_actions(cfg, mdp.n_actions)
-    if any("blocked" in c.split("+") for c in cfg.changes):
+    # An amount that rounds to no change is refused before the fits, not after them (a
+    # change of the target MDP's is told on that MDP, in _target).
+    parts = [set(c.split("+")) for c in cfg.changes]
+    if any("removed" in p for p in parts):
+        _removed_actions(cfg, mdp.n_actions)  # the target has the source's actions
+    if any("blocked" in p and "target" not in p for p in parts):
         _blocked_moves(cfg, mdp)
     stage("fitting VR-IRL")
     model, vr_info = _fit_vr(cfg, source, lambda row: rows("vr_irl", row))
