@@ -250,7 +250,8 @@ def test_a_learned_model_fit_judges_its_policy_on_the_true_dynamics():
     _, q_true_dynamics = value_iteration(run.grid.mdp, r)
     want = policy_agreement(q_true_dynamics, run.grid.q)
     assert run.metrics["policy_agreement"] == want
-    assert run.metrics["evd"] == expected_value_difference(run.grid.mdp, run.grid.reward, r)
+    evd = expected_value_difference(run.grid.mdp, run.grid.reward, r)
+    assert run.metrics["evd"] == pytest.approx(evd, rel=1e-6)  # V* given as grid.v there
     with torch.no_grad():
         on_learned = policy_agreement(run.model.q().cpu(), run.grid.q)
     assert on_learned != want  # this grid tells the two apart
