@@ -148,7 +148,9 @@ class SweepConfig(Run, SoftmaxLevel, Activation, GridProblem):
         metadata=option(
             "with adam: call fit_irl/fit_rl with all their own defaults (iterations, learning "
             "rate, schedule, eval-every, hold-out early stopping) except the flags given; "
-            "--steps then caps the fit's default iterations"
+            "--steps then caps the fit's default iterations. Every variant starts from the "
+            "sweep's one network per seed, PyTorch's initialisation (not the IRL commands' "
+            "output layer at a tenth)"
         ),
     )
     seeds: int = field(
