@@ -12,6 +12,7 @@ __all__ = [
     "as_integer",
     "choice",
     "fraction",
+    "is_finite_number",
     "nonnegative_float",
     "nonnegative_int",
     "positive_float",
@@ -24,6 +25,12 @@ def _is_bool(value: Any) -> bool:
     """A Python, numpy or torch bool: no count, rate or temperature, though int() and
     float() take it."""
     return isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool")
+
+
+def is_finite_number(value: Any) -> bool:
+    """Whether ``value`` is a number and finite (None, NaN and infinities are not): a
+    report's figure that may be missing or undefined."""
+    return value is not None and math.isfinite(float(value))
 
 
 def as_integer(value: Any) -> int | None:

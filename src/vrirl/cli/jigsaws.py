@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import math
 import os
 import shutil
 import tempfile
@@ -27,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vrirl.checks import is_finite_number
 from vrirl.cli.common import (
     Parser,
     Progress,
@@ -513,16 +513,12 @@ def _ordered(nll: dict[str, float | None], ok: bool | None) -> str:
     """NLL per frame by skill as the ordering it is tested for, ``E < I < N``, over the
     levels scored, and the test's outcome (``n/a`` where fewer than two were scored)."""
     # In the order tested, E, I, N, whatever order the report's dict holds them in.
-    scored = {s: nll[s] for s in ("E", "I", "N") if _finite(nll.get(s))}
+    scored = {s: nll[s] for s in ("E", "I", "N") if is_finite_number(nll.get(s))}
     text = " < ".join(f"{s} {v:.3f}" for s, v in scored.items())
     absent = [s for s in ("E", "I", "N") if s not in scored]
     if absent:
         text += f" ({', '.join(absent)}: no trials)"
     return f"{text}: {'n/a' if ok is None else ok}"
-
-
-def _finite(value: Any) -> bool:
-    return value is not None and math.isfinite(value)
 
 
 def _accuracy(micro: float | None, macro: float | None) -> str:

@@ -85,16 +85,17 @@ def claim_out(path: Path) -> Path:
         except OSError as exc:
             raise CliError(f"--out {path}: cannot create {LOCK_NAME} ({exc.strerror})") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            locked = _try_lock(fd)
         except OSError as exc:
+            os.close(fd)
+            raise CliError(f"--out {path}: cannot lock {LOCK_NAME} ({exc.strerror})") from None
+        if not locked:
             holder = _holder(fd)
             os.close(fd)
-            if exc.errno not in (errno.EAGAIN, errno.EACCES):
-                raise CliError(f"--out {path}: cannot lock {LOCK_NAME} ({exc.strerror})") from None
             raise CliError(
                 f"--out {path}: another vrirl run ({holder}) is writing to this directory "
                 f"(lock file {lock})"
-            ) from None
+            )
         # The previous holder may have removed the file between our open and our lock: the
         # lock is then on a deleted file, and another run may hold a new one. Try again.
         try:
@@ -122,14 +123,26 @@ def live_writer(path: Path) -> bool:
     except OSError:
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError as exc:
-        return exc.errno in (errno.EAGAIN, errno.EACCES)
-    else:
+        if not _try_lock(fd):
+            return True
         fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except OSError:  # a lock that cannot be taken at all: no writer this can tell of
         return False
     finally:
         os.close(fd)
+
+
+def _try_lock(fd: int) -> bool:
+    """Take the exclusive ``flock`` on ``fd`` without waiting: True when taken, False when
+    another process holds it; other failures raise ``OSError``."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EAGAIN, errno.EACCES):
+            return False
+        raise
+    return True
 
 
 def _holder(fd: int) -> str:

@@ -16,6 +16,7 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
 from threadpoolctl import threadpool_limits
 
+from vrirl.checks import is_finite_number
 from vrirl.datasets.jigsaws import SKILLS, Trial
 from vrirl.experiments.jigsaws_config import JigsawsConfig
 from vrirl.experiments.jigsaws_plan import (
@@ -225,14 +226,10 @@ def skill_ordering(nll: Mapping[str, float | None]) -> bool | None:
     """Whether the NLL per frame rises E < I < N over the skill levels scored (a level
     of no trial has a NaN or None NLL and is left out); None where fewer than two levels
     were scored: nothing was compared, so the ordering is neither found nor refuted."""
-    scored = [float(v) for v in (nll.get(s) for s in ("E", "I", "N")) if _finite(v)]
+    scored = [float(v) for v in (nll.get(s) for s in ("E", "I", "N")) if is_finite_number(v)]
     if len(scored) < 2:
         return None
     return all(a < b for a, b in itertools.pairwise(scored))
-
-
-def _finite(value: Any) -> bool:
-    return value is not None and math.isfinite(float(value))
 
 
 def scheme_not_run(scheme: str, trials: Sequence[Trial]) -> str:
