@@ -274,4 +274,8 @@ def test_removing_from_a_one_action_model_says_so():
 
     with pytest.raises(InputError, match="the model has one action"):
         _removed_actions(TransferConfig(removed=0.5), 1)
+    # Every action asked for: random_actions would keep one, removing less than asked.
+    with pytest.raises(InputError, match="would remove every one"):
+        _removed_actions(TransferConfig(removed=1.0), 9)
+    assert len(_removed_actions(TransferConfig(removed=0.9), 9)) == 8
     assert _removed_actions(TransferConfig(removed=0.5), 4) == random_actions(4, 0.5, seed=0)

@@ -301,6 +301,14 @@ def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
     """The actions the change 'removed' takes away; ``InputError`` where the fraction
     rounds to none of the ``n_actions`` (the change would then be none)."""
     removed = random_actions(n_actions, cfg.removed, seed=cfg.seed)
+    if round(cfg.removed * n_actions) >= n_actions and n_actions > 1:
+        # random_actions keeps one action: the change would remove less than asked.
+        raise InputError(
+            "removed",
+            None,
+            f"{cfg.removed:g} of the {n_actions} actions would remove every one; the change "
+            f"'removed' keeps at least one (give less than {(n_actions - 0.5) / n_actions:.3g})",
+        )
     if not removed and n_actions == 1:
         raise InputError(
             "removed", None, "the model has one action, which the change 'removed' keeps"
