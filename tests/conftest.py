@@ -8,6 +8,7 @@ import torch
 
 from vrirl import TabularMDP
 from vrirl.envs import ObjectGrid
+from vrirl.metrics import TransitionReward
 
 
 def random_mdp(
@@ -66,3 +67,25 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def dense_reward(
+    reward: TransitionReward | np.ndarray, n_states: int, n_actions: int
+) -> np.ndarray:
+    """``R(s, a, s')`` as a dense ``[S, A, S]`` array from any accepted form."""
+    out = np.zeros((n_states, n_actions, n_states))
+    if isinstance(reward, TransitionReward):
+        for part, add in (
+            (reward.departure, lambda v: v[:, None, None]),
+            (reward.action, lambda v: v[:, :, None]),
+            (reward.arrival, lambda v: v[None, None, :]),
+        ):
+            if part is not None:
+                out = out + add(np.asarray(part, dtype=np.float64))
+        return out
+    r = np.asarray(reward, dtype=np.float64)
+    if r.ndim == 1:
+        return out + r[None, None, :]
+    if r.ndim == 2:
+        return out + r[:, :, None]
+    return out + r

@@ -7,29 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import random_mdp
+from conftest import dense_reward, random_mdp
 from vrirl.envs import ObjectGrid
 from vrirl.metrics import TransitionReward, canonicalize_reward, epic, shaped
-
-
-def _dense(reward: TransitionReward | np.ndarray, n_states: int, n_actions: int) -> np.ndarray:
-    """``R(s, a, s')`` as a dense ``[S, A, S]`` array from any accepted form."""
-    out = np.zeros((n_states, n_actions, n_states))
-    if isinstance(reward, TransitionReward):
-        for part, add in (
-            (reward.departure, lambda v: v[:, None, None]),
-            (reward.action, lambda v: v[:, :, None]),
-            (reward.arrival, lambda v: v[None, None, :]),
-        ):
-            if part is not None:
-                out = out + add(np.asarray(part, dtype=np.float64))
-        return out
-    r = np.asarray(reward, dtype=np.float64)
-    if r.ndim == 1:
-        return out + r[None, None, :]
-    if r.ndim == 2:
-        return out + r[:, :, None]
-    return out + r
 
 
 def _brute_force(r1, r2, mdp, d_s=None, d_a=None) -> tuple[float, np.ndarray]:
@@ -63,8 +43,8 @@ def _brute_force(r1, r2, mdp, d_s=None, d_a=None) -> tuple[float, np.ndarray]:
                     c[s, a, s2] = r[s, a, s2] + gamma * e_next - e_here - gamma * e_all
         return c
 
-    c1 = canonical(_dense(r1, n_s, n_a))
-    c2 = canonical(_dense(r2, n_s, n_a))
+    c1 = canonical(dense_reward(r1, n_s, n_a))
+    c2 = canonical(dense_reward(r2, n_s, n_a))
     w = d_s[:, None, None] * d_a[None, :, None] * p  # the model's transitions
     w = w / w.sum()  # the stored float32 probabilities sum to 1 only to round-off
     m1, m2 = (w * c1).sum(), (w * c2).sum()
@@ -141,7 +121,7 @@ def test_epic_is_invariant_to_potential_shaping_and_positive_scale(tiny, form):
     assert epic(moved, other, tiny) == pytest.approx(epic(r, other, tiny), abs=1e-12)
     # A shaping with another discount is a different reward; a negative scale is opposite.
     assert epic(r, shaped(r, phi, 0.3), tiny) > 0.01
-    neg = -_dense(r, tiny.n_states, tiny.n_actions)
+    neg = -dense_reward(r, tiny.n_states, tiny.n_actions)
     assert epic(r, neg, tiny) == pytest.approx(1.0, abs=1e-12)
 
 

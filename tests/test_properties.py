@@ -26,6 +26,7 @@ import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from conftest import dense_reward
 from test_fuzz_settings import SCALES
 from vrirl import TabularMDP, VRModel, expected_value_difference, fit_rl, value_iteration
 from vrirl.fit.reward_scale import RewardScale
@@ -192,26 +193,6 @@ def _random_reward(rng: np.random.Generator, form: str, n_s: int, n_a: int) -> A
     return TransitionReward(*parts)
 
 
-def _dense(reward: Any, n_s: int, n_a: int) -> np.ndarray:
-    """Any accepted form as a dense float64 ``R(s, a, s') [S, A, S]``."""
-    out = np.zeros((n_s, n_a, n_s))
-    if isinstance(reward, TransitionReward):
-        for part, index in (
-            (reward.departure, (slice(None), None, None)),
-            (reward.action, (slice(None), slice(None), None)),
-            (reward.arrival, (None, None, slice(None))),
-        ):
-            if part is not None:
-                out = out + np.asarray(part, dtype=np.float64)[index]
-        return out
-    r = np.asarray(reward, dtype=np.float64)
-    if r.ndim == 1:
-        return out + r[None, None, :]
-    if r.ndim == 2:
-        return out + r[:, :, None]
-    return out + r
-
-
 def _affine(reward: Any, scale: float, offset: float = 0.0) -> Any:
     """``scale R + offset`` in ``R``'s own form (a ``TransitionReward``'s offset goes on
     its first present part)."""
@@ -320,7 +301,7 @@ def test_epic_is_zero_for_a_shaped_and_scaled_reward(scale: int) -> None:
         n_s, n_a, gamma = mdp.n_states, mdp.n_actions, mdp.gamma
         r = _random_reward(rng, form, n_s, n_a)
         phi = rng.normal(size=n_s) * phi_scale
-        dense = _dense(r, n_s, n_a)
+        dense = dense_reward(r, n_s, n_a)
         phi_next = np.where(case.ends, 0.0, phi)
         by_hand = c * (dense + gamma * phi_next[None, None, :] - phi[:, None, None])
         _, spread = _epic_ref(dense, by_hand, case)
@@ -329,7 +310,7 @@ def test_epic_is_zero_for_a_shaped_and_scaled_reward(scale: int) -> None:
         if isinstance(by_lib, torch.Tensor):
             by_lib = by_lib.numpy()
         np.testing.assert_allclose(
-            _dense(by_lib, n_s, n_a), by_hand, rtol=1e-12, atol=1e-12 * np.abs(by_hand).max()
+            dense_reward(by_lib, n_s, n_a), by_hand, rtol=1e-12, atol=1e-12 * np.abs(by_hand).max()
         )
         for other in (by_hand, by_lib):
             assert epic(r, other, mdp) == pytest.approx(0.0, abs=1e-6)
@@ -352,8 +333,8 @@ def test_epic_is_symmetric_bounded_and_matches_the_reference(scale: int) -> None
         # Sometimes a reward correlated with the first, to reach distances near 0.
         r2 = _random_reward(rng, form2, n_s, n_a)
         if rng.random() < 0.3:
-            r2 = _dense(r1, n_s, n_a) + 0.1 * _dense(r2, n_s, n_a)
-        ref, spread = _epic_ref(_dense(r1, n_s, n_a), _dense(r2, n_s, n_a), case)
+            r2 = dense_reward(r1, n_s, n_a) + 0.1 * dense_reward(r2, n_s, n_a)
+        ref, spread = _epic_ref(dense_reward(r1, n_s, n_a), dense_reward(r2, n_s, n_a), case)
         assume(spread > 1e-6)
         d12, d21 = epic(r1, r2, mdp), epic(r2, r1, mdp)
         assert 0.0 <= d12 <= 1.0
@@ -383,7 +364,7 @@ def test_epic_is_unchanged_by_a_constant_offset(scale: int) -> None:
         n_s, n_a = mdp.n_states, mdp.n_actions
         r1 = _random_reward(rng, form1, n_s, n_a)
         r2 = _random_reward(rng, form2, n_s, n_a)
-        ref, spread = _epic_ref(_dense(r1, n_s, n_a), _dense(r2, n_s, n_a), case)
+        ref, spread = _epic_ref(dense_reward(r1, n_s, n_a), dense_reward(r2, n_s, n_a), case)
         assume(spread > 1e-6)
         d = epic(r1, r2, mdp)
         assert d**2 == pytest.approx(ref**2, abs=1e-12)
