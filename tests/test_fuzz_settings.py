@@ -35,13 +35,14 @@ SCALES = pytest.mark.parametrize(
 )
 
 
-def fuzz(max_examples: int, scale: int) -> settings:
-    """Hypothesis settings for ``max_examples * scale`` derandomized examples."""
+def fuzz(max_examples: int, scale: int, deadline: timedelta | None = DEADLINE) -> settings:
+    """Hypothesis settings for ``max_examples * scale`` derandomized examples (``deadline``
+    None: no per-example deadline)."""
     return settings(
         max_examples=max_examples * scale,
         derandomize=True,
         database=None,
-        deadline=DEADLINE,
+        deadline=deadline,
         # File-writing examples are slower than Hypothesis expects of a generator.
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
         print_blob=False,

@@ -23,28 +23,16 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from conftest import dense_reward
-from test_fuzz_settings import SCALES
+from test_fuzz_settings import SCALES, fuzz
 from vrirl import TabularMDP, VRModel, expected_value_difference, fit_rl, value_iteration
 from vrirl.fit.reward_scale import RewardScale
 from vrirl.metrics import TransitionReward, epic, pearson, shaped, spearman
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def _settings(max_examples: int, scale: int) -> settings:
-    """``max_examples * scale`` derandomized examples, no database, no deadline."""
-    return settings(
-        max_examples=max_examples * scale,
-        derandomize=True,
-        database=None,
-        deadline=None,
-        suppress_health_check=[HealthCheck.too_slow],
-        print_blob=False,
-    )
 
 
 # ------------------------------------------------------------------------- strategies
@@ -232,7 +220,7 @@ def test_vr_reward_is_f_minus_gamma_max_expected_f(scale: int) -> None:
     ``model.q() = P f``, ``model.value() = (1 - T) max_a P f``, against a dense float64
     reference, for every parameter value (``r = f`` on terminal states)."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(vr_models())
     def check(drawn: tuple[Case, VRModel]) -> None:
         case, model = drawn
@@ -257,7 +245,7 @@ def test_value_iteration_on_the_vr_reward_recovers_the_model_q(scale: int) -> No
     on ``r = model.reward()`` (eq. 8) returns ``Q* = model.q()`` (eq. 6) and
     ``V* = model.value()`` (eq. 7) to float32 tolerance, terminal states included."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(vr_models())
     def check(drawn: tuple[Case, VRModel]) -> None:
         case, model = drawn
@@ -289,7 +277,7 @@ def test_epic_is_zero_for_a_shaped_and_scaled_reward(scale: int) -> None:
     ``c > 0``, built densely here and by ``shaped``, on models with and without terminal
     states; the two constructions agree."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(
         mdps(min_states=2),
         st.sampled_from(FORMS),
@@ -324,7 +312,7 @@ def test_epic_is_symmetric_bounded_and_matches_the_reference(scale: int) -> None
     """EPIC (Gleave et al. eq. 2 on Definition 4.1's canonical rewards) of two random
     rewards lies in ``[0, 1]``, is symmetric, and equals the dense float64 reference."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(mdps(min_states=2), st.sampled_from(FORMS), st.sampled_from(FORMS))
     def check(case: Case, form1: str, form2: str) -> None:
         mdp, rng = case.mdp, case.rng
@@ -352,7 +340,7 @@ def test_epic_is_unchanged_by_a_constant_offset(scale: int) -> None:
     gamma)``), so EPIC (Gleave et al. Definition 4.1, eq. 2) is unchanged when ``b`` is
     added to either reward."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(
         mdps(min_states=2, terminal="never"),
         st.sampled_from(FORMS),
@@ -394,7 +382,7 @@ def test_evd_is_nonnegative_and_matches_the_reference(scale: int) -> None:
     ``pi`` greedy in the recovered reward's Q* (eq. 6), is ``>= 0`` (to 1e-9) and equals
     the dense float64 reference (value iteration and a linear solve of ``V^pi``)."""
 
-    @_settings(25, scale)
+    @fuzz(25, scale, deadline=None)
     @given(evd_cases())
     def check(drawn: tuple[Case, np.ndarray, np.ndarray]) -> None:
         case, r_true, r_rec = drawn
@@ -415,7 +403,7 @@ def test_evd_is_zero_for_the_true_reward(scale: int) -> None:
     """EVD is 0 when the recovered reward is the true one: its greedy policy is optimal
     (eq. 7's max), with and without terminal states."""
 
-    @_settings(25, scale)
+    @fuzz(25, scale, deadline=None)
     @given(evd_cases())
     def check(drawn: tuple[Case, np.ndarray, np.ndarray]) -> None:
         case, r_true, _ = drawn
@@ -432,7 +420,7 @@ def test_evd_is_invariant_to_positive_scale_and_shift_of_the_recovered_reward(
     (``c > 0``; a constant ``b`` only without terminal states: it moves every Q* by
     ``b / (1 - gamma)``), so EVD is unchanged (rel 1e-6)."""
 
-    @_settings(25, scale)
+    @fuzz(25, scale, deadline=None)
     @given(evd_cases(terminal="never"), st.floats(1e-3, 1e3), st.floats(-1e3, 1e3))
     def check(drawn: tuple[Case, np.ndarray, np.ndarray], c: float, b: float) -> None:
         case, r_true, r_rec = drawn
@@ -450,7 +438,7 @@ def test_evd_is_invariant_to_a_shift_of_the_true_reward(scale: int) -> None:
     every ``V^pi`` (eq. 7's values) by ``b / (1 - gamma)``, so EVD is unchanged (rel
     1e-6)."""
 
-    @_settings(25, scale)
+    @fuzz(25, scale, deadline=None)
     @given(evd_cases(terminal="never"), st.floats(-1e3, 1e3))
     def check(drawn: tuple[Case, np.ndarray, np.ndarray], b: float) -> None:
         case, r_true, r_rec = drawn
@@ -505,7 +493,7 @@ def test_pearson_is_invariant_to_positive_affine_maps(scale: int) -> None:
     only up to ``c r + b``) is unchanged by ``a x + b``, ``c y + d`` with ``a, c > 0``,
     equals ``np.corrcoef``, and is nan for a constant side; so is Spearman's."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(
         paired_vectors(),
         st.floats(1e-3, 1e3),
@@ -531,7 +519,7 @@ def test_spearman_is_invariant_to_strictly_increasing_maps(scale: int) -> None:
     unchanged by strictly increasing maps of either side, equal to Pearson's r of the
     reference average ranks."""
 
-    @_settings(30, scale)
+    @fuzz(30, scale, deadline=None)
     @given(
         paired_vectors(), st.sampled_from(sorted(INCREASING)), st.sampled_from(sorted(INCREASING))
     )
@@ -558,7 +546,7 @@ def test_fit_rl_is_equivariant_under_power_of_two_reward_scales(scale: int) -> N
     same numbers, so from ``out_scale=0`` the fitted f, Q* (eq. 6) and r (eq. 8) are
     exactly ``2^(k - k')`` apart and the losses ``4^(k - k')``."""
 
-    @_settings(10, scale)
+    @fuzz(10, scale, deadline=None)
     @given(
         mdps(terminal="maybe"),
         st.sampled_from(OCTAVES),
