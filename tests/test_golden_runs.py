@@ -100,11 +100,13 @@ def runs(tmp_path_factory) -> dict[str, dict]:
 LOOSER: dict[str, dict[str, float]] = {
     # gn stops at its convergence test (RL_TOL: a Newton step under 1% of mean |f|), and
     # where the last step lands within it moves with the round-off: q_error 0.00775 on
-    # one CPU, 0.00793 on the other, in 9 steps on both.
-    "grid rl": {r"pearson|q_error|q_error_soft": 5e-2},
+    # one CPU, 0.00793 on the other, in 9 steps on both. Its Spearman over 25 states then
+    # moves by one swapped pair (12 / (n (n^2 - 1)) = 7.7e-4).
+    "grid rl": {r"pearson|q_error|q_error_soft": 5e-2, r"spearman": 5e-3},
     # The trials' maximum-likelihood b is flat at its optimum: 3e-5 apart where every
-    # likelihood agreed to 1e-6.
+    # likelihood agreed to 1e-6; ``score`` re-fits the same b on its own trials.
     "jigsaws evaluate": {r".*\.beta_hat": 1e-4},
+    "jigsaws score": {r".*\.beta_hat": 1e-4},
 }
 
 
