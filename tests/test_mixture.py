@@ -143,17 +143,25 @@ def test_weights_are_checked():
         fit_irl(model, s, a, weights=[0.0] * 4, steps=1)
 
 
-def test_kmeans_separates_blobs_as_scikit_learn_does():
+def test_kmeans_is_scikit_learns_and_separates_blobs():
     from sklearn.cluster import KMeans
 
     rng = np.random.default_rng(0)
     centres = np.array([[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]])
     truth = rng.integers(0, 3, 600)
     x = centres[truth] + rng.normal(size=(600, 2))
-    ours = kmeans(torch.from_numpy(x), 3, seed=0).numpy()
-    theirs = KMeans(3, n_init=4, random_state=0).fit_predict(x)
-    assert adjusted_rand_score(truth, ours) == pytest.approx(adjusted_rand_score(truth, theirs))
+    ours = kmeans(torch.from_numpy(x), 3, seed=7).numpy()
+    theirs = KMeans(3, n_init=4, random_state=7).fit_predict(x)
+    np.testing.assert_array_equal(ours, theirs)
     assert adjusted_rand_score(truth, ours) > 0.95
+
+
+def test_kmeans_of_fewer_distinct_points_than_clusters_leaves_one_empty_without_a_warning():
+    # Identical trajectories' scores: two distinct points for three intentions.
+    x = torch.tensor([[0.0, 0.0]] * 4 + [[1.0, 1.0]] * 4, dtype=torch.float64)
+    labels = kmeans(x, 3, seed=0)  # the suite turns warnings into errors
+    assert len(set(labels.tolist())) == 2
+    assert labels[:4].unique().numel() == 1 and labels[4:].unique().numel() == 1
 
 
 def test_trajectory_scores_equal_loops():

@@ -53,6 +53,7 @@ import inspect
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,6 +61,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl import clustering
 from vrirl.checkpoint import plain, vector_fingerprint
 from vrirl.checks import nonnegative_float, positive_int, seed_number
 from vrirl.demos import DemoPairs, as_pairs, holdout_mask
@@ -224,36 +226,21 @@ def trajectory_scores(
 def kmeans(
     x: torch.Tensor, k: int, seed: int = 0, n_init: int = 4, max_iter: int = 100
 ) -> torch.Tensor:
-    """k-means++ (Arthur & Vassilvitskii 2007): D^2 seeding, then Lloyd's iterations.
+    """k-means++ (Arthur & Vassilvitskii 2007) of ``x [n, d]`` -> int64 labels ``[n]``.
 
-    ``x [n, d]`` float64 -> int64 labels ``[n]`` of the best of ``n_init`` seedings
-    (lowest within-cluster sum of squares). Written on torch, so that importing the
-    library loads no learning toolkit.
+    scikit-learn's ``KMeans`` (``vrirl.clustering.kmeans``): D^2 seeding, then Lloyd's
+    iterations, the best of ``n_init`` seedings by within-cluster sum of squares.
     """
-    gen = torch.Generator().manual_seed(seed_number(seed))
-    n = x.shape[0]
-    best, best_inertia = torch.zeros(n, dtype=torch.int64), math.inf
-    for _ in range(n_init):
-        centres = x[torch.randint(n, (1,), generator=gen)]
-        for _ in range(1, k):
-            d2 = torch.cdist(x, centres).square().min(1).values
-            # D^2 sampling: the next centre far from those chosen, with probability ~ d^2.
-            p = d2 / d2.sum() if float(d2.sum()) > 0 else torch.full_like(d2, 1.0 / n)
-            centres = torch.cat([centres, x[torch.multinomial(p, 1, generator=gen)]])
-        labels = torch.cdist(x, centres).argmin(1)
-        for _ in range(max_iter):
-            counts = torch.bincount(labels, minlength=k).to(x.dtype)
-            sums = torch.zeros_like(centres).index_add_(0, labels, x)
-            # An emptied cluster keeps its centre (it may win points back).
-            centres = torch.where(counts[:, None] > 0, sums / counts.clamp(min=1)[:, None], centres)
-            new = torch.cdist(x, centres).argmin(1)
-            if torch.equal(new, labels):
-                break
-            labels = new
-        inertia = float((x - centres[labels]).square().sum())
-        if inertia < best_inertia:
-            best, best_inertia = labels, inertia
-    return best
+    from sklearn.exceptions import ConvergenceWarning  # with scikit-learn, on first use
+
+    with warnings.catch_warnings():
+        # Fewer distinct points than k leaves clusters empty, and the caller handles an
+        # empty intention (its component is not fitted); the warning would only repeat it.
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fitted = clustering.kmeans(
+            x.double().cpu().numpy(), k, seed, n_init=n_init, max_iter=max_iter
+        )
+    return torch.from_numpy(fitted.labels_.astype(np.int64))
 
 
 def kmeans_responsibilities(
@@ -269,9 +256,10 @@ def kmeans_responsibilities(
         seed: seeds k-means.
 
     Returns:
-        float64 ``[n, k]`` one-hot rows: ``kmeans`` (four k-means++ seedings, the lowest
-        inertia kept) on ``trajectory_scores``, unscaled (every column is in the
-        features' own units, and rescaling would inflate the columns that carry no signal).
+        float64 ``[n, k]`` one-hot rows: ``kmeans`` (scikit-learn's, four k-means++
+        seedings, the lowest inertia kept) on ``trajectory_scores``, unscaled (every column
+        is in the features' own units, and rescaling would inflate the columns that carry
+        no signal).
     """
     if k == 1:
         return torch.ones(n_trajectories, 1, dtype=torch.float64)

@@ -9,16 +9,15 @@ a frame's action is its nearest centroid (a tie goes to the lower index).
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from threadpoolctl import threadpool_limits
 
 from vrirl.checks import positive_int
+from vrirl.clustering import kmeans
 from vrirl.parallel import current
 
 __all__ = ["ActionSpace", "fit_action_space"]
@@ -94,21 +93,7 @@ def _rank0_kmeans(z: np.ndarray, n_actions: int, seed: int, batch_size: int) -> 
     info = current()
     centroids = np.zeros((int(n_actions), z.shape[1]), dtype=np.float64)
     if info.is_main:
-        # scikit-learn on first use (importlib, as the optional extras are): importing the
-        # surgical package, which every command line's settings do, must not pay for it.
-        kmeans = importlib.import_module("sklearn.cluster").MiniBatchKMeans
-        km = kmeans(
-            n_clusters=int(n_actions),
-            random_state=int(seed),
-            batch_size=int(batch_size),
-            n_init=3,
-            max_no_improvement=20,
-        )
-        # As many BLAS / OpenMP threads as torch's intra-op pool (``--threads``), so that
-        # one setting bounds the process: with more threads than free cores k-means++'s
-        # small products wait on descheduled threads (about 20x slower on 2 busy cores).
-        with threadpool_limits(limits=torch.get_num_threads()):
-            km.fit(z)
+        km = kmeans(z, n_actions, seed, n_init=3, batch_size=batch_size, max_no_improvement=20)
         centroids = km.cluster_centers_.astype(np.float64)
     if info.active:
         # The seed alone need not give equal clusters on every rank (threaded reductions
