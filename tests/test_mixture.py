@@ -18,13 +18,13 @@ from vrirl.envs.grid import ObjectGrid
 from vrirl.experiments.mixture import default_split, intention_demos, match_intentions
 from vrirl.fit.irl import TabularNLL
 from vrirl.fit.mixture import (
-    _compact,
     e_step,
     kmeans,
     linear_start,
     trajectory_log_likelihoods,
     trajectory_scores,
 )
+from vrirl.fit.mixture.likelihood import _compact
 from vrirl.motion import Boltzmann
 from vrirl.solvers import value_iteration
 
@@ -449,14 +449,14 @@ def test_one_intention_reports_no_start_no_pair_and_no_agreement():
     """K = 1 reported a start of log-likelihood 0.0 after 0 iterations, a largest reward
     correlation of 0.0 and (with one true intention) an ARI of 1.0: measurements of
     nothing, now None."""
-    import vrirl.fit.mixture as mixture
     from vrirl.experiments.mixture import assignment_ari
+    from vrirl.fit.mixture.select import _largest_correlation
 
     grid, _, s, a, labels = _two_intentions(40)
     models = [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)]
     res = fit_irl_mixture(models, s, a, iterations=1, first_steps=5)
     assert res.start is None
-    assert mixture._largest_correlation(models) is None
+    assert _largest_correlation(models) is None
     one = torch.zeros(5, dtype=torch.int64)
     assert assignment_ari(one, one) is None
     assert assignment_ari(labels, torch.zeros_like(labels)) == pytest.approx(0.0)
