@@ -271,3 +271,38 @@ def test_the_learning_curves_cadence_changes_no_fitted_number(trials):
     assert fitted[0].beta == fitted[1].beta and cfg.learn_beta
     assert len(points[0]) == 5 and len(points[1]) == 3  # epochs 0..4, and 0, 2, 4
     assert points[0][-1]["nll"] == points[1][-1]["nll"]
+
+
+def test_a_hold_out_fit_runs_its_epochs_over_the_frames_it_keeps(trials, monkeypatch):
+    # The hold-out holds out whole trials, not a fraction of the frames: an epoch is a
+    # pass over the kept trials' frames, however long the held-out ones are.
+    from vrirl.demos import holdout_mask
+    from vrirl.surgical import model as surgical_model
+
+    spec = StateSpec()
+    experts = [t for t in trials if t.skill == "E"][:2]
+    # One long trial and one of 40 frames: which one is held out decides the kept frames.
+    short = replace(
+        experts[1], kinematics=experts[1].kinematics[:40], gestures=experts[1].gestures[:40]
+    )
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 12, seed=0)
+    seen: list[tuple[int, int, int]] = []
+    fit = surgical_model.fit_irl_continuous
+
+    def spy_fit(*args, **kwargs):
+        seen.append((kwargs["steps"], kwargs["batch_size"], kwargs["eval_every"]))
+        return fit(*args, **kwargs)
+
+    monkeypatch.setattr(surgical_model, "fit_irl_continuous", spy_fit)
+    for train in ([experts[0], short], [short, experts[0]]):
+        cfg = SurgicalConfig(n_actions=12, hidden=(8,), epochs=4, batch_size=8, lr=1e-2)
+        cfg = replace(cfg, device="cpu", holdout=0.5)
+        model = SurgicalModel.build(cfg, train, space)
+        seen.clear()
+        model.fit(train, eval_fn=lambda _m: {}, eval_every_epochs=1)
+        lengths = [len(model.pairs(t)[1]) for t in train]
+        held = holdout_mask(torch.arange(2), 0.5, cfg.seed)
+        assert held is not None and int(held.sum()) == 1
+        kept = sum(n for n, h in zip(lengths, held.tolist(), strict=True) if not h)
+        batch = min(8, kept)
+        assert seen == [(4 * (kept // batch), batch, kept // batch)], (lengths, held)

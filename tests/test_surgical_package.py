@@ -84,11 +84,11 @@ def test_modules_import_one_way():
 
 
 @pytest.mark.parametrize(
-    ("n_frames", "holdout", "batch_size", "want"),
-    [(100, 0.0, 32, (32, 3)), (10, 0.0, 32, (10, 1)), (100, 0.2, 32, (32, 2)), (1, 1.0, 8, (1, 1))],
+    ("n_train", "batch_size", "want"),
+    [(100, 32, (32, 3)), (10, 32, (10, 1)), (80, 32, (32, 2)), (0, 8, (1, 1))],
 )
-def test_epoch_schedule(n_frames, holdout, batch_size, want):
-    assert model.epoch_schedule(n_frames, holdout, batch_size) == want
+def test_epoch_schedule(n_train, batch_size, want):
+    assert model.epoch_schedule(n_train, batch_size) == want
 
 
 def test_baseline_log_prob_is_add_one_smoothed():

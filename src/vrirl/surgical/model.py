@@ -236,7 +236,6 @@ class SurgicalModel:
         cfg = self.config
         states, actions = self._training_pairs(trials)
         gestures = self._training_gestures(trials) if cfg.per_gesture else []
-        batch, per_epoch = epoch_schedule(sum(len(a) for a in actions), cfg.holdout, cfg.batch_size)
         self.gesture_vr, self.gesture_beta = {}, {}
         vocabulary = gesture_vocabulary(gestures, cfg.gesture_min_frames)
         # Progress in epochs of the whole work (frames x epochs), the heads' included.
@@ -244,6 +243,7 @@ class SurgicalModel:
         n_heads = {k: sum(int((g == k).sum()) for g in gestures) for k in vocabulary}
         total = n_all + sum(n_heads.values())
         held = self._held_out(len(actions), cfg.holdout)
+        batch, per_epoch = epoch_schedule(_kept_frames(actions, held), cfg.batch_size)
         motion = self.motion(fit=True, counts=self._kept_counts(actions, held))
 
         def wrapped(_vr: VRModel) -> dict[str, Any]:
@@ -348,11 +348,12 @@ class SurgicalModel:
         head.load_state_dict(self.vr.state_dict())
         # A hold-out needs two trials at least (one to fit, one to judge).
         holdout = cfg.gesture_holdout if len(acts) > 1 else 0.0
-        batch, per_epoch = epoch_schedule(sum(len(a) for a in acts), holdout, cfg.batch_size)
+        held_acts = self._held_out(len(acts), holdout)
+        batch, per_epoch = epoch_schedule(_kept_frames(acts, held_acts), cfg.batch_size)
         # pi0 over every gesture's frames of every training trial but this head's held-out
         # ones (the frequencies the model scores with, less what judges this head).
         with_k = [i for i, m in enumerate(sel) if bool(m.any())]
-        held = [with_k[j] for j in self._held_out(len(acts), holdout)]
+        held = [with_k[j] for j in held_acts]
         result = fit_irl_continuous(
             head,
             xs,
@@ -520,9 +521,17 @@ def _scaled(
     return lambda row: callback(row | {"epoch": offset + weight * row["epoch"]})
 
 
-def epoch_schedule(n_frames: int, holdout: float, batch_size: int) -> tuple[int, int]:
-    """Frames per update and updates per epoch for ``n_frames`` frames of which ``holdout``
-    (a fraction) is held out: ``batch_size``, or fewer if fewer frames are left to train on."""
-    n_train = n_frames - round(holdout * n_frames)
+def _kept_frames(actions: list[torch.Tensor], held: list[int]) -> int:
+    """The frames of the trials outside ``held``: what a fit trains on."""
+    out = set(held)
+    return sum(len(a) for i, a in enumerate(actions) if i not in out)
+
+
+def epoch_schedule(n_train: int, batch_size: int) -> tuple[int, int]:
+    """Frames per update and updates per epoch for ``n_train`` frames to train on:
+    ``batch_size``, or fewer if fewer frames are left. ``n_train`` counts the frames of
+    the trials a fit keeps, after its hold-out (which holds out whole trials, so not a
+    fixed fraction of the frames: ``SurgicalModel`` counts the fit's own draw)."""
+    n_train = int(n_train)
     batch = min(batch_size, max(n_train, 1))
     return batch, max(1, n_train // batch)
