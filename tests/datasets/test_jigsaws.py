@@ -480,6 +480,12 @@ def test_trial_validates_its_fields() -> None:
         Trial(**{**kw, "subject": "C"})
     with pytest.raises(ValueError, match="skill"):
         Trial(**{**kw, "skill": "X"})
+    # A NaN velocity would be read as action 0 (the nearest-centroid argmin), silently.
+    for bad in (np.nan, np.inf):
+        kin = good.kinematics.copy()
+        kin[2, 13] = bad
+        with pytest.raises(ValueError, match=r"Knot_Tying_B001' frame 2 column 13 is not finite"):
+            Trial(**{**kw, "kinematics": kin})
     assert good.kinematics.dtype == np.float64 and good.duration == good.n_frames / 30.0
 
 

@@ -209,6 +209,15 @@ class Trial:
         kin = np.asarray(self.kinematics, dtype=np.float64)
         if kin.ndim != 2 or kin.shape[1] != N_COLUMNS:
             raise ValueError(f"kinematics: expected shape [T, {N_COLUMNS}], got {kin.shape}")
+        bad = np.argwhere(~np.isfinite(kin))
+        if bad.size:
+            # A NaN state or acceleration has no nearest action (argmin reads it as action
+            # 0), so no trial holds one; the loader skips such a recording.
+            row, col = (int(i) for i in bad[0])
+            raise ValueError(
+                f"kinematics: trial {self.name!r} frame {row} column {col} is not finite "
+                f"({kin[row, col]!r})"
+            )
         ges = np.asarray(self.gestures, dtype=np.int64)
         if ges.shape != (kin.shape[0],):
             raise ValueError(f"gestures: expected shape [{kin.shape[0]}], got {ges.shape}")
