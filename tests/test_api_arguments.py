@@ -324,3 +324,28 @@ def test_meta_tensors_are_refused_by_the_argument_they_came_in():
         TabularMDP(torch.zeros(2, 2, dtype=torch.long, **meta), np.ones((2, 2)), np.eye(2), 0.9)
     with pytest.raises(ValueError, match=r"^device: 'meta' holds no values"):
         VRModel(mdp, device="meta")
+
+
+# ------------------------------------------------------------------------------ JIGSAWS
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        # A bare string once passed the planning step ("UserOut" in "UserOut") and failed
+        # with KeyError 'U' after every model was fitted.
+        ({"schemes": "Userout"}, "schemes: expected SuperTrialOut and/or UserOut, got 'Userout'"),
+        ({"schemes": ("SuperTrialOut", "Userout")}, "got 'Userout'"),
+        ({"schemes": ()}, "schemes: expected SuperTrialOut and/or UserOut, got none"),
+        ({"schemes": ("UserOut", "UserOut")}, "names a scheme twice"),
+        ({"ks": (1, 0)}, "ks: expected"),
+        ({"eval_every_epochs": 0}, "eval_every_epochs: expected"),
+        ({"workers": 1.5}, "workers: expected"),
+        ({"vocabulary": "everything"}, "vocabulary: expected one of"),
+        ({"user_out": "mean"}, "user_out: expected one of"),
+    ],
+)
+def test_a_jigsaws_config_refuses_bad_settings_before_any_fit(changes, message):
+    from vrirl.experiments.jigsaws_config import JigsawsConfig
+
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        JigsawsConfig(**changes)
+    assert JigsawsConfig(schemes="UserOut").schemes == ("UserOut",)

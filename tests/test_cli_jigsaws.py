@@ -597,6 +597,9 @@ def test_a_scheme_twice_and_thousands_of_workers_are_refused(root, tmp_path, cap
     for extra, fragment in (
         (" --schemes UserOut,UserOut", "--schemes: UserOut,UserOut names a scheme twice"),
         (" --workers 100000", "argument --workers: expected at most"),
+        # No scheme: the report had no classifier and said nothing of why.
+        (" --schemes ,", "argument --schemes: expected SuperTrialOut and/or UserOut, got none"),
+        (" --schemes Userout", "argument --schemes: expected SuperTrialOut and/or UserOut, got"),
     ):
         capsys.readouterr()
         assert run(base + extra, root, tmp_path / "x") == 2

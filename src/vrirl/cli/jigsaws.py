@@ -41,6 +41,7 @@ from vrirl.cli.common import (
 )
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, from_args, option_values, spelled
+from vrirl.cli.options import flag as option_flag
 from vrirl.cli.report_dir import (
     check_writable,
     remove_previous_report,
@@ -317,11 +318,6 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     out = default_out(args)
     session.check_writable(out)
     refuse_unfinished(out, args, state="folds")
-    for s in args.schemes:
-        if s not in ("SuperTrialOut", "UserOut"):
-            raise CliError(f"--schemes: expected SuperTrialOut and/or UserOut, got {s!r}")
-    if len(set(args.schemes)) != len(args.schemes):
-        raise CliError(f"--schemes: {','.join(args.schemes)} names a scheme twice")
     cpus = os.cpu_count() or 1
     if args.workers > _WORKERS_PER_CPU * cpus:
         # Each is a process: tens of thousands would only queue (and spawn for minutes).
@@ -331,7 +327,14 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
         )
     if args.scale is not None and not args.synthetic:
         raise CliError("--scale: only meaningful with --synthetic")
-    cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args, device))
+    try:
+        cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args, device))
+    except ValueError as exc:  # JigsawsConfig's own checks name its field: here, its flag
+        name, _, why = str(exc).partition(": ")
+        try:
+            raise CliError(f"argument {option_flag(JigsawsConfig, name)}: {why}") from None
+        except KeyError:  # a field no flag sets
+            raise CliError(str(exc)) from None
     tasks = list(TASKS) if args.task == "all" else [args.task]
     missing: list[str] = []
     if args.task == "all" and not args.synthetic and args.root.is_dir():

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from vrirl import checks
 from vrirl.config import option, positive_int
+from vrirl.datasets.jigsaws import SCHEMES
 from vrirl.surgical.config import SurgicalConfig, name_tuple
 
 __all__ = ["USER_OUT_SCORERS", "VOCABULARIES", "JigsawsConfig"]
@@ -86,3 +88,22 @@ class JigsawsConfig:
             "NLL per frame (leave-one-supertrial-out) against the pure physics"
         ),
     )
+
+    def __post_init__(self) -> None:
+        # The command line parses and checks its flags; a script's values are checked here,
+        # before any fit (the evaluation reads schemes and ks only when it scores).
+        schemes = (self.schemes,) if isinstance(self.schemes, str) else tuple(self.schemes)
+        expected = " and/or ".join(SCHEMES)
+        if not schemes:
+            raise ValueError(f"schemes: expected {expected}, got none")
+        for scheme in schemes:
+            if scheme not in SCHEMES:
+                raise ValueError(f"schemes: expected {expected}, got {scheme!r}")
+        if len(set(schemes)) != len(schemes):
+            raise ValueError(f"schemes: {','.join(schemes)} names a scheme twice")
+        self.schemes = schemes
+        self.ks = tuple(checks.positive_int(k, "ks") for k in self.ks)
+        self.eval_every_epochs = checks.positive_int(self.eval_every_epochs, "eval_every_epochs")
+        self.workers = checks.positive_int(self.workers, "workers")
+        checks.choice(self.vocabulary, "vocabulary", VOCABULARIES)
+        checks.choice(self.user_out, "user_out", USER_OUT_SCORERS)
