@@ -662,3 +662,31 @@ def test_the_ordering_line_reads_e_i_n_whatever_order_the_report_holds():
     assert _ordered({"N": 0.9, "I": float("nan"), "E": 0.5}, True) == (
         "E 0.500 < N 0.900 (I: no trials): True"
     )
+
+
+def test_a_task_that_cannot_be_evaluated_is_refused_before_any_fit(root, tmp_path, capsys):
+    """--task all fitted every fold of the other tasks before it met a task without an
+    expert (and --resume met it again); --n-actions above a vocabulary's frames was met
+    at that vocabulary, after the folds before it."""
+    data = tmp_path / "data"
+    shutil.copytree(root, data)
+    meta = data / "Suturing" / "meta_file_Suturing.txt"
+    rows = [r.split() for r in meta.read_text().splitlines() if r.strip()]
+    meta.write_text("".join(" ".join([r[0], "I", *r[2:]]) + "\n" for r in rows))
+    base = "evaluate --root {} --out {} " + TINY
+    for extra, fragment, out in (
+        (" --task all", "Suturing: no expert trials to learn from", tmp_path / "a"),
+        (
+            " --task Knot_Tying --n-actions 100000",
+            "argument --n-actions: 100000 clusters need at least as many frames; a Knot_Tying "
+            "model's action vocabulary",
+            tmp_path / "b",
+        ),
+    ):
+        capsys.readouterr()
+        args = base if "--n-actions" not in extra else base.replace(" --n-actions 12", "")
+        assert run(args + extra, data, out) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and fragment in err[0], err
+        # Nothing was fitted: no fold of any task was saved.
+        assert not (out / "folds").exists() or not any((out / "folds").iterdir())

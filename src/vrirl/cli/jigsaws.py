@@ -41,7 +41,6 @@ from vrirl.cli.common import (
 )
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, from_args, option_values, spelled
-from vrirl.cli.options import flag as option_flag
 from vrirl.cli.report_dir import (
     check_writable,
     remove_previous_report,
@@ -329,12 +328,8 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
         raise CliError("--scale: only meaningful with --synthetic")
     try:
         cfg = from_args(JigsawsConfig, args, surgical=_surgical_config(args, device))
-    except ValueError as exc:  # JigsawsConfig's own checks name its field: here, its flag
-        name, _, why = str(exc).partition(": ")
-        try:
-            raise CliError(f"argument {option_flag(JigsawsConfig, name)}: {why}") from None
-        except KeyError:  # a field no flag sets
-            raise CliError(str(exc)) from None
+    except ValueError as exc:  # JigsawsConfig's own checks, named by the flag typed
+        raise CliError(str(exc)) from None
     tasks = list(TASKS) if args.task == "all" else [args.task]
     missing: list[str] = []
     if args.task == "all" and not args.synthetic and args.root.is_dir():

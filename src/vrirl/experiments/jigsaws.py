@@ -84,7 +84,7 @@ import numpy as np
 
 from vrirl.datasets.jigsaws import SKILLS, JigsawsDataset, Trial, meta_file
 from vrirl.experiments.jigsaws_config import USER_OUT_SCORERS, VOCABULARIES, JigsawsConfig
-from vrirl.experiments.jigsaws_fits import ExpertFits, fits_per_task
+from vrirl.experiments.jigsaws_fits import ExpertFits, check_vocabularies, planned_fits
 from vrirl.experiments.jigsaws_gestures import gesture_columns, gesture_metrics
 from vrirl.experiments.jigsaws_metrics import (
     CLASSIFIER_FEATURES,
@@ -273,29 +273,13 @@ def _with_actions(trials: Sequence[Trial]) -> tuple[list[Trial], list[dict[str, 
     return kept, [{"path": t.name, "reason": "fewer than 2 frames (no action)"} for t in short]
 
 
-def run_task(
-    task: str,
-    trials: Sequence[Trial],
-    cfg: JigsawsConfig,
-    progress: Progress | None = None,
-    done: int = 0,
-    total: int = 0,
-    vocabulary: str | None = None,
-) -> TaskRun:
-    """Evaluate one task (see the module docstring); ``progress(done, total, desc, **kw)``.
-
-    ``vocabulary`` (``VOCABULARIES``; None: ``cfg.vocabulary``): which trials each model's
-    action vocabulary is fit on, ``"experts"`` (its own training trials), ``"train"`` (the
-    trials outside the groups its rows leave out, every skill) or ``"all"`` (every trial;
-    leaks the test trials' accelerations, unlabelled). ``rows`` (one per trial) are the
-    supertrial-out scores, with the user-out fold, NLL and gain beside them when that
-    scheme runs; ``cv`` says which model scored which row.
-    """
-    vocabulary = cfg.vocabulary if vocabulary is None else vocabulary
-    if vocabulary not in VOCABULARIES:
-        raise ValueError(f"vocabulary: expected one of {VOCABULARIES}, got {vocabulary!r}")
-    if cfg.user_out not in USER_OUT_SCORERS:
-        raise ValueError(f"user_out: expected one of {USER_OUT_SCORERS}, got {cfg.user_out!r}")
+def usable_trials(
+    task: str, trials: Sequence[Trial], cfg: JigsawsConfig
+) -> tuple[list[Trial], list[dict[str, str]]]:
+    """The trials of ``task`` that ``run_task`` evaluates, and a ``skipped`` entry for each
+    of the others (one frame; untranscribed, for per-gesture rewards). ``ValueError``
+    where the task cannot be evaluated: an unrated trial, or no expert to learn from.
+    ``run_jigsaws`` asks it of every task before it fits anything."""
     trials, skipped = _with_actions(trials)
     unrated = [t.name for t in trials if t.skill is None]
     if unrated:  # folds, classifier and ordering all read the skill
@@ -322,6 +306,32 @@ def run_task(
             f"{task}: no expert trials to learn from (no usable trial has skill E in "
             f"{meta_file(task)}{why})"
         )
+    return trials, skipped
+
+
+def run_task(
+    task: str,
+    trials: Sequence[Trial],
+    cfg: JigsawsConfig,
+    progress: Progress | None = None,
+    done: int = 0,
+    total: int = 0,
+    vocabulary: str | None = None,
+) -> TaskRun:
+    """Evaluate one task (see the module docstring); ``progress(done, total, desc, **kw)``.
+
+    ``vocabulary`` (``VOCABULARIES``; None: ``cfg.vocabulary``): which trials each model's
+    action vocabulary is fit on, ``"experts"`` (its own training trials), ``"train"`` (the
+    trials outside the groups its rows leave out, every skill) or ``"all"`` (every trial;
+    leaks the test trials' accelerations, unlabelled). ``rows`` (one per trial) are the
+    supertrial-out scores, with the user-out fold, NLL and gain beside them when that
+    scheme runs; ``cv`` says which model scored which row.
+    """
+    vocabulary = cfg.vocabulary if vocabulary is None else vocabulary
+    if vocabulary not in VOCABULARIES:
+        raise ValueError(f"vocabulary: expected one of {VOCABULARIES}, got {vocabulary!r}")
+    trials, skipped = usable_trials(task, trials, cfg)
+    per_gesture = cfg.surgical.per_gesture
     step = {"done": done}
 
     def report(desc: str, **kw: Any) -> None:
@@ -599,7 +609,13 @@ def run_jigsaws(
     for task, trials in per_task.items():
         if not trials:
             raise ValueError(f"{task}: no trials loaded")
-    fits = {task: fits_per_task(t, cfg, vocabulary) for task, t in per_task.items()}
+    # Every task's trials are checked before the first fit: a task that cannot be
+    # evaluated would otherwise end the run after the others' fits.
+    usable = {task: usable_trials(task, t, cfg)[0] for task, t in per_task.items()}
+    specs = {task: planned_fits(t, cfg, vocabulary) for task, t in usable.items()}
+    for task, planned in specs.items():
+        check_vocabularies(task, planned, usable[task], cfg.surgical.n_actions)
+    fits = {task: len(planned) for task, planned in specs.items()}
     total = sum(fits.values()) * cfg.surgical.epochs
     done = 0
     runs: dict[str, TaskRun] = {}

@@ -36,7 +36,7 @@ from vrirl.surgical import (
     trial_accelerations,
 )
 
-__all__ = ["ExpertFits", "fits_per_task", "trial_nll_fn"]
+__all__ = ["ExpertFits", "check_vocabularies", "fits_per_task", "planned_fits", "trial_nll_fn"]
 
 
 def trial_nll_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str, Any]]:
@@ -67,12 +67,36 @@ def trial_nll_fn(trials: Sequence[Trial]) -> Callable[[SurgicalModel], dict[str,
     return fn
 
 
-def fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts") -> int:
-    """The number of distinct models ``run_task`` fits for these trials (progress total)."""
+def planned_fits(
+    trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts"
+) -> list[FitSpec]:
+    """The distinct models ``run_task`` fits for these trials (none without an expert)."""
     usable = [t for t in trials if t.n_frames >= 2]
     if not any(t.skill == "E" for t in usable):
-        return 0
-    return len(fit_specs(task_plans(usable, cfg, vocabulary)))
+        return []
+    return fit_specs(task_plans(usable, cfg, vocabulary))
+
+
+def fits_per_task(trials: Sequence[Trial], cfg: JigsawsConfig, vocabulary: str = "experts") -> int:
+    """The number of distinct models ``run_task`` fits for these trials (progress total)."""
+    return len(planned_fits(trials, cfg, vocabulary))
+
+
+def check_vocabularies(
+    task: str, specs: Sequence[FitSpec], trials: Sequence[Trial], n_actions: int
+) -> None:
+    """``ValueError`` naming ``n_actions`` where one of the models ``specs`` would cluster
+    fewer acceleration frames (``T - 1`` per trial) than ``n_actions``: asked before the
+    first fit, which would otherwise meet it at that vocabulary, after the others' fits."""
+    frames = {t.name: t.n_frames - 1 for t in trials}
+    for spec in specs:
+        have = sum(frames[n] for n in spec.vocabulary)
+        if have < n_actions:
+            shown = ", ".join(spec.vocabulary[:3]) + (", ..." if len(spec.vocabulary) > 3 else "")
+            raise ValueError(
+                f"n_actions: {n_actions} clusters need at least as many frames; a {task} "
+                f"model's action vocabulary ({len(spec.vocabulary)} trials: {shown}) has {have}"
+            )
 
 
 class ExpertFits:
