@@ -690,3 +690,17 @@ def test_a_task_that_cannot_be_evaluated_is_refused_before_any_fit(root, tmp_pat
         assert len(err) == 1 and fragment in err[0], err
         # Nothing was fitted: no fold of any task was saved.
         assert not (out / "folds").exists() or not any((out / "folds").iterdir())
+
+
+def test_a_folds_folder_of_the_users_own_is_not_replaced(root, tmp_path, capsys):
+    """--out D whose D/folds held the user's own files: the first finished fold deleted
+    the folder, whoever it belonged to."""
+    out = tmp_path / "run"
+    (out / "folds").mkdir(parents=True)
+    (out / "folds" / "split_0.txt").write_text("mine\n")
+    capsys.readouterr()
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, out) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds files that are not a vrirl evaluation's folds" in err[0]
+    assert f"--out {out}" in err[0]
+    assert (out / "folds" / "split_0.txt").read_text() == "mine\n"

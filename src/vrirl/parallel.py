@@ -44,6 +44,7 @@ __all__ = [
     "gather_rows",
     "init_distributed",
     "launched",
+    "refuse_together",
     "same_on_every_rank",
     "shard_bounds",
 ]
@@ -216,6 +217,28 @@ def same_on_every_rank(values: dict[str, int], device: torch.device | str = "cpu
         )
 
 
+def refuse_together(
+    error: ValueError | None, name: str, device: torch.device | str = "cpu"
+) -> None:
+    """Raise ``ValueError`` on every rank when any rank refused (``error`` is its own
+    refusal, None where it accepted); a no-op when none did. One all-reduce of a flag per
+    rank: a check whose outcome depends on the rank (its own part of an argument) would
+    otherwise end one rank while the others wait in their next collective until the
+    timeout. A rank that refused raises its own ``error``; the others name ``name`` and
+    the first rank that refused."""
+    if _world() == 1:
+        if error is not None:
+            raise error
+        return
+    flags = [0.0] * _world()
+    flags[dist.get_rank()] = float(error is not None)
+    refused = [r for r, flag in enumerate(all_reduce_max(flags, device)) if flag]
+    if error is not None:
+        raise error
+    if refused:
+        raise ValueError(f"{name}: refused on rank {refused[0]} (its message says why)")
+
+
 def broadcast_module(module: nn.Module, src: int = 0) -> None:
     """Copy rank ``src``'s parameters and buffers to every rank (in place)."""
     if _world() == 1:
@@ -358,6 +381,37 @@ class TabularShard:
     def n_rows(self) -> int:
         """N of the whole problem: the length of the gathered f."""
         return int(sum(self.row_counts))
+
+    def state_counts(self, device: torch.device | str = "cpu") -> list[int]:
+        """Every rank's number of own states, in rank order: the ``counts`` with which
+        ``all_gather_rows`` assembles a state vector ``[S]`` (one all-reduce; every rank
+        must call it).
+
+        Each rank's real ``global_states`` are gathered, not rebuilt by ``shard_bounds``,
+        so any contiguous split is assembled right. Raises ``ValueError`` on every rank
+        alike (all hold the same gathered spans) when the spans do not tile ``[0, S)`` in
+        rank order, or a rank's span is not as long as its own ``states``: rank order is
+        the order the gathered parts are concatenated in.
+        """
+        if self.world_size != _world():
+            raise ValueError(
+                f"shard: made for {self.world_size} ranks, the process group has {_world()}"
+            )
+        spans = [0.0] * (3 * self.world_size)
+        spans[3 * self.rank : 3 * self.rank + 3] = [*self.global_states, self.n_own]
+        table = [int(v) for v in all_reduce_sum(spans, device)]
+        bounds = [tuple(table[3 * r : 3 * r + 2]) for r in range(self.world_size)]
+        lengths = table[2::3]
+        ends = [0, *(hi for _, hi in bounds)]
+        tiled = all(lo == end and lo <= hi for (lo, hi), end in zip(bounds, ends[:-1], strict=True))
+        if not (tiled and ends[-1] == self.n_states) or any(
+            hi - lo != n for (lo, hi), n in zip(bounds, lengths, strict=True)
+        ):
+            raise ValueError(
+                f"shard: the ranks' global states {bounds} (own states {lengths}) do not "
+                f"split [0, S={self.n_states}) contiguously in rank order"
+            )
+        return lengths
 
     def check(self, mdp: TabularMDP) -> None:
         """Raise ``ValueError`` when this shard does not describe ``mdp``."""

@@ -25,7 +25,7 @@ from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.checks import nonnegative_float, positive_int
 from vrirl.equations import continuation, expect
 from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor, require_finite
-from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, shard_bounds
+from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks
 
 __all__ = [
     "SWEEP_LIMIT",
@@ -183,7 +183,9 @@ def value_iteration_sharded(
     require_finite(r, "reward")
     succ, probs = mdp.successors[lo:hi], mdp.probs[lo:hi]
     ends = None if mdp.terminal is None else mdp.terminal[lo:hi]
-    counts = [b - a for a, b in shard_bounds(shard.n_states, shard.world_size)]
+    # Each rank's real number of states (one all-reduce): shard_bounds' sizes would pad
+    # and cut the state vector of any other contiguous split wrongly.
+    counts = shard.state_counts(mdp.device)
     rows = None if shard.local_rows is None else shard.local_rows.to(mdp.device)
 
     def sweep(v: torch.Tensor) -> torch.Tensor:

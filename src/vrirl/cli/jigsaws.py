@@ -439,7 +439,8 @@ def _evaluate(
             with FoldCache(folds, fp, resume=args.resume is not None).activate():
                 return run_jigsaws(dataset, tasks, cfg, progress)
     except FoldCacheError as exc:
-        raise CliError(f"--resume {args.resume}: {exc}") from None
+        given = f"--resume {args.resume}" if args.resume is not None else f"--out {out}"
+        raise CliError(f"{given}: {exc}") from None
     except ValueError as exc:
         raise CliError(str(exc)) from None
     finally:

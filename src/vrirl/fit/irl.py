@@ -433,7 +433,9 @@ def fit_irl(
     if shard is not None and isinstance(mot, Reference):
         raise ValueError("motion: 'reference' is supported in single-process fits only")
     n_states = model.mdp.n_states if shard is None else shard.n_states
-    n_rows = model.mdp.n_rows if shard is None else None  # a final state's range
+    # A final state's range: the global N (a partial model's unmodelled rows included),
+    # the same on every rank; a shard's is the sum of every rank's rows.
+    n_rows = model.mdp.n_rows if shard is None else shard.n_rows
     pairs = as_pairs(states, actions, n_states, model.mdp.n_actions, n_rows)
     if weights is not None:
         pairs = pairs.weighted(weights)

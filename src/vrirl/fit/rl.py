@@ -26,7 +26,7 @@ from vrirl.fit.loop import Checkpoint, LoopConfig, Update, checkpoint_agreed, tr
 from vrirl.fit.reward_scale import RewardScale
 from vrirl.fit.sharded import ShardedObjective
 from vrirl.mdp import as_tensor, require_finite
-from vrirl.parallel import TabularShard, broadcast_module
+from vrirl.parallel import TabularShard, broadcast_module, refuse_together
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -243,6 +243,10 @@ class RLObjective:
         self.sharded = None
         if shard is not None:
             self.sharded = ShardedObjective(model, shard, chunk_rows)
+            if precondition > 1 and not gauss_newton:
+                # Each Neumann term gathers the state vector: the split is gathered (and a
+                # non-contiguous one refused on every rank) before the first step.
+                self.sharded.state_counts()
             broadcast_module(model)
 
     def start(self) -> None:
@@ -482,17 +486,37 @@ def fit_rl(
 
 def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) -> torch.Tensor:
     """The observed rewards ``R(s)`` as float32 ``[S]`` on the model's device, checked;
-    under a shard, this rank's own ``[S_own]`` (the global vector, or already its part)."""
+    under a shard, this rank's own ``[S_own]``: the global vector's part, or, with a shard
+    of a bigger MDP (``local_rows`` set), the part itself.
+
+    Under a shard the refusal is agreed before any collective (``refuse_together``): the
+    checks read this rank's part, and a rank refusing alone left the others waiting in
+    ``RewardScale``'s all-reduce.
+    """
     mdp = model.mdp
     r_obs = as_tensor(rewards, torch.float32, "rewards").to(model.device).reshape(-1)
-    n_expected = mdp.n_states if shard is None else shard.n_states
-    if shard is not None and r_obs.numel() == n_expected:
+    if shard is None:
+        if r_obs.numel() != mdp.n_states:
+            raise ValueError(f"rewards: expected S={mdp.n_states} values, got {r_obs.numel()}")
+        return require_finite(r_obs, "rewards")
+    error = None
+    # Only a part of a bigger MDP knows its own states' rewards alone; a split of the
+    # model's whole MDP given S_own values took the same first S_own on every rank.
+    part = shard.local_rows is not None
+    if r_obs.numel() == shard.n_states:
         r_obs = r_obs[shard.global_states[0] : shard.global_states[1]]
-    elif shard is not None and r_obs.numel() == shard.n_own:
-        pass
-    elif r_obs.numel() != n_expected:
-        raise ValueError(f"rewards: expected S={n_expected} values, got {r_obs.numel()}")
-    return require_finite(r_obs, "rewards")
+    elif not (part and r_obs.numel() == shard.n_own):
+        own = f", or this rank's S_own={shard.n_own}" if part else ""
+        error = ValueError(
+            f"rewards: expected S={shard.n_states} values{own}, got {r_obs.numel()}"
+        )
+    if error is None:
+        try:
+            require_finite(r_obs, "rewards")
+        except ValueError as exc:
+            error = exc
+    refuse_together(error, "rewards", model.device)
+    return r_obs
 
 
 def _checkpoint_config(

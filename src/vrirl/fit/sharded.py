@@ -42,7 +42,6 @@ from vrirl.parallel import (
     all_reduce_sum,
     blocks,
     gather_rows,
-    shard_bounds,
 )
 from vrirl.vr import VRModel
 
@@ -112,6 +111,7 @@ class ShardedObjective:
         self.features = mdp.features[shard.rows[0] : shard.rows[1]]
         self.local_rows = None if shard.local_rows is None else shard.local_rows.to(model.device)
         self.global_lo, self.global_hi = shard.global_states
+        self._state_counts: list[int] | None = None
 
     # ------------------------------------------------------------------------- f and Q
     def f_own(self) -> torch.Tensor:
@@ -347,7 +347,7 @@ class ShardedObjective:
         succ = self.successors.gather(1, pick).reshape(-1, k)
         probs = self.probs.gather(1, pick).reshape(-1, k)
         glob = succ if self.local_rows is None else self.local_rows[succ]
-        counts = [h - lo for lo, h in shard_bounds(self.shard.n_states, self.shard.world_size)]
+        counts = self.state_counts()
         return neumann_series(
             e,
             glob,
@@ -357,6 +357,14 @@ class ShardedObjective:
             lambda t: all_gather_rows(t, counts),
             terminal=ends,
         )
+
+    def state_counts(self) -> list[int]:
+        """Every rank's number of own states, in rank order (``TabularShard.state_counts``),
+        gathered on the first call: the real split, where sizes rebuilt by ``shard_bounds``
+        mis-cut the state vector of any other contiguous one. Every rank must call it."""
+        if self._state_counts is None:
+            self._state_counts = self.shard.state_counts(self.probs.device)
+        return self._state_counts
 
 
 def sync_standardisation(model: VRModel, shard: TabularShard) -> None:
