@@ -314,6 +314,26 @@ def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
     assert not (out / LOCK_NAME).exists()
 
 
+def test_a_run_in_a_parent_folder_leaves_a_nested_runs_temporaries(tmp_path):
+    """Claiming --out P deleted every temporary below P, a live run's in P/inner among
+    them: its checkpoint's rename then failed ("cannot write")."""
+    out, inner = tmp_path / "parent", tmp_path / "parent" / "inner"
+    (inner / "models").mkdir(parents=True)
+    (inner / LOCK_NAME).write_text("12345\n")  # another run's folder, live or not
+    live = inner / ".checkpoint.pt.abcd1234.tmp"
+    deeper = inner / "models" / ".model.pt.abcd1234.tmp"
+    (out / "models").mkdir()
+    own = out / "models" / ".model_0.pt.abcd1234.tmp"  # this folder's own, a killed writer's
+    for tmp in (live, deeper, own):
+        tmp.write_bytes(b"half")
+    try:
+        claim_out(out)
+    finally:
+        release_out()
+    assert live.exists() and deeper.exists()
+    assert not own.exists()
+
+
 def test_a_lock_that_cannot_be_created_is_one_line(tmp_path, monkeypatch):
     out = tmp_path / "run"
     out.mkdir()

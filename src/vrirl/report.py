@@ -198,16 +198,26 @@ def _keep_previous(path: Path) -> str | None:
     return name
 
 
-def remove_temporaries(directory: str | os.PathLike[str]) -> list[Path]:
+def remove_temporaries(
+    directory: str | os.PathLike[str], other_runs: str | None = None
+) -> list[Path]:
     """Delete the temporaries that killed writers left under ``directory``; return them.
 
     Only for a folder no live process is writing to (the command line holds its lock).
+    A subfolder holding a file named ``other_runs`` (another run's lock file) is another
+    run's folder, perhaps live: it and what lies below it are left alone.
     """
     removed = []
-    for tmp in Path(directory).rglob(f".*{_TMP}"):
-        if _TMP_NAME.fullmatch(tmp.name) and tmp.is_file() and not tmp.is_symlink():
-            _unlink(str(tmp))
-            removed.append(tmp)
+    for folder, subfolders, files in os.walk(directory):
+        if other_runs is not None:
+            subfolders[:] = [
+                d for d in subfolders if not os.path.lexists(Path(folder, d, other_runs))
+            ]
+        for name in files:
+            tmp = Path(folder, name)
+            if _TMP_NAME.fullmatch(name) and tmp.is_file() and not tmp.is_symlink():
+                _unlink(str(tmp))
+                removed.append(tmp)
     return removed
 
 

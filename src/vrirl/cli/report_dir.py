@@ -108,7 +108,7 @@ def claim_out(path: Path) -> Path:
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
     _HELD[lock] = fd
-    remove_temporaries(path)
+    remove_temporaries(path, other_runs=LOCK_NAME)
     return lock
 
 
