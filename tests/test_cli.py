@@ -327,6 +327,35 @@ def test_a_fresh_run_does_not_replace_an_unfinished_runs_checkpoint(tmp_path, ca
     assert f"--resume {out}" in err[0] and ckpt.read_bytes() == before
 
 
+@pytest.mark.parametrize(
+    "other",
+    [
+        "sweep --mode rl --vary depth --dims 2 --size 4 --objects 2 --steps 2 --seeds 1 "
+        "--values 2,3",
+        "transfer --dims 2 --size 4 --objects 2 --trajectories 20 --steps 2",
+        "bench --tiny",
+        "jigsaws synth --scale 0.05",
+    ],
+)
+def test_another_command_does_not_replace_an_unfinished_run(tmp_path, capsys, other):
+    """A grid run stopped after step 2, then another command into its folder: that one's
+    report replaced the run's config.json, and --resume could continue it no more."""
+    from vrirl.checkpoint import load_checkpoint, save_checkpoint
+
+    out = tmp_path / "run"
+    argv = ["grid", "--dims", "2", "--size", "4", "--objects", "2", "--trajectories", "50"]
+    assert main([*argv, "--steps", "4", "--quiet", "--out", str(out)]) == 0
+    ckpt = out / "checkpoint.pt"
+    save_checkpoint(ckpt, {**load_checkpoint(ckpt), "done": False, "step": 2})
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert main([*other.split(), "--quiet", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds an unfinished run (stopped after step 2)" in err[0], err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert main([*argv, "--quiet", "--resume", str(out)]) == 0  # and it still resumes
+
+
 def test_a_refused_option_is_named_as_the_flag_typed(tmp_path, capsys):
     """The library names what it refuses by its parameter (``batch_size: ...``); every
     subcommand's error names the flag the user typed instead."""

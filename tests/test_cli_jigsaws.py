@@ -559,9 +559,7 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     its first fold, though --resume would have continued them. A finished one's are
     replaced, as before, and finished is the manifest's own mark: a copy of a finished
     folder whose files' times changed (as ``cp -r`` leaves them) is still finished."""
-    import argparse
-
-    from vrirl.cli.resume import refuse_unfinished
+    from vrirl.cli.report_dir import refuse_unfinished
     from vrirl.experiments.fold_cache import FoldCache, unfinished
     from vrirl.surgical import SurgicalModel
 
@@ -570,9 +568,8 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     manifest = done / "folds" / "manifest.json"
     later = (done / "metrics.json").stat().st_mtime_ns + 10**9
     os.utime(manifest, ns=(later, later))  # copied after the report
-    fresh = argparse.Namespace(resume=None, prog="vrirl jigsaws evaluate", command="jigsaws")
     assert not unfinished(done / "folds")
-    refuse_unfinished(done, fresh, state="folds")  # finished: no refusal
+    refuse_unfinished(done)  # finished: no refusal
 
     # An evaluation stopped after its first fold: its manifest is not marked done.
     stopped = tmp_path / "stopped"
@@ -587,6 +584,12 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
     assert f"--resume {stopped}" in err[0]
+    assert sorted(p.name for p in (stopped / "folds").iterdir()) == before
+    # Nor does another command's run (its report would replace the evaluation's config).
+    grid = "grid --dims 2 --size 4 --objects 2 --trajectories 20 --steps 2 --quiet --out"
+    assert main([*grid.split(), str(stopped)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
     assert sorted(p.name for p in (stopped / "folds").iterdir()) == before
 
 

@@ -333,7 +333,7 @@ def memory_limit(args: argparse.Namespace) -> int | None:
 def checkpoint_options(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """The checkpoint and chunking keywords of a fit (``fit_irl``/``fit_rl``) that the
     ``Scale`` flags ask for, checkpointing into the report directory ``out`` (a fresh run
-    over an unfinished one's checkpoint is refused before, by ``resume.refuse_unfinished``).
+    over an unfinished one's checkpoint is refused before, by ``report_dir.refuse_unfinished``).
     """
     path = out / "checkpoint.pt"
     extra: dict[str, Any] = {
@@ -464,15 +464,15 @@ class Session:
         """True on the rank that prints and writes (rank 0)."""
         return self.info.is_main
 
-    def check_writable(self, out: Path) -> None:
-        """``check_writable(out)`` on rank 0, which alone writes. Under torchrun every rank
-        then learns whether it passed: a refusal ends each rank with one line (exit 2),
-        where the others waited in their first collective until rank 0's exit broke it
-        and printed gloo's traceback."""
+    def check_writable(self, out: Path, resuming: bool = False) -> None:
+        """``check_writable(out, resuming)`` on rank 0, which alone writes. Under torchrun
+        every rank then learns whether it passed: a refusal ends each rank with one line
+        (exit 2), where the others waited in their first collective until rank 0's exit
+        broke it and printed gloo's traceback."""
         error = None
         if self.main:
             try:
-                check_writable(out)
+                check_writable(out, resuming)
             except CliError as exc:
                 error = exc
         if self.info.world_size > 1:

@@ -28,7 +28,6 @@ from vrirl.cli.options import add_options, flag, from_args
 from vrirl.cli.report_dir import write_report
 from vrirl.cli.resume import (
     BOOKKEEPING,
-    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -73,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise CliError(f"{flag(FitConfig, exc.field)} {exc}") from None
         out = default_out(args)
-        session.check_writable(out)
-        refuse_unfinished(out, args)
+        session.check_writable(out, resuming=args.resume is not None)
         _refuse_inputs_inside(args, out)
         cfg.extra = checkpoint_options(args, out)
         plan = memory_gate(

@@ -27,11 +27,9 @@ from vrirl.cli.common import (
 from vrirl.cli.errors import CliError
 from vrirl.cli.options import add_options, from_args
 from vrirl.cli.report_dir import (
-    check_writable,
     write_report,
 )
 from vrirl.cli.resume import (
-    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -87,8 +85,7 @@ def run(args: argparse.Namespace) -> int:
     set_threads(args)
     with Session(args) as session:
         out = default_out(args)
-        session.check_writable(out)
-        refuse_unfinished(out, args)
+        session.check_writable(out, resuming=args.resume is not None)
         if args.mode == "rl" and args.optimizer is None and args.resume is None:
             # Saved with the run's options: a resume continues with the optimiser that
             # ran, so gn resumed on a shard is refused as such, not as a checkpoint "for
@@ -225,7 +222,6 @@ def _run_mixture(args: argparse.Namespace, cfg: GridConfig, out: Path, t0: float
         raise CliError("--intentions: several intentions need --mode irl")
     if current().world_size > 1:
         raise CliError("--intentions: runs in one process (not under torchrun)")
-    check_writable(out)
     total = cfg.em_iterations * (cfg.max_intentions if cfg.fit_intentions == "auto" else 1)
     bar = Progress(total, "grid mixture", quiet=args.quiet)
     done = [0]

@@ -48,7 +48,6 @@ from vrirl.cli.report_dir import (
     write_report,
 )
 from vrirl.cli.resume import (
-    refuse_unfinished,
     restore_run_config,
     run_config,
 )
@@ -315,8 +314,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
 def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device: str) -> int:
     main = session.main
     out = default_out(args)
-    session.check_writable(out)
-    refuse_unfinished(out, args, state="folds")
+    session.check_writable(out, resuming=args.resume is not None)
     cpus = os.cpu_count() or 1
     if args.workers > _WORKERS_PER_CPU * cpus:
         # Each is a process: tens of thousands would only queue (and spawn for minutes).

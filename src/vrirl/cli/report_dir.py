@@ -30,11 +30,13 @@ __all__ = [
 ]
 
 
-def check_writable(path: Path) -> None:
+def check_writable(path: Path, resuming: bool = False) -> None:
     """Fail early, as a user error, when the report directory cannot be created or
     written, or another run is writing to it; then claim it (``claim_out``). The
     directories it creates are removed again by ``release_out`` where the run left them
-    empty (refused before it wrote anything)."""
+    empty (refused before it wrote anything). Unless ``resuming`` (``--resume``), a
+    folder that holds an unfinished run is refused too (``refuse_unfinished``), whatever
+    the command: any command's report would replace that run's, or its saved config."""
     # The directories as they are on disk (".." and links resolved, as mkdir walks them):
     # "x/../mine" names the user's "mine", which exists, whether or not "x" does.
     missing = {Path(os.path.realpath(p)) for p in (path, *path.parents)}
@@ -51,6 +53,42 @@ def check_writable(path: Path) -> None:
     if not os.access(path, os.W_OK):
         raise CliError(f"--out {path}: directory is not writable")
     claim_out(path)
+    if not resuming:
+        refuse_unfinished(path)
+
+
+def refuse_unfinished(out: Path) -> None:
+    """``CliError`` where ``out`` holds an unfinished run's saved state, which a fresh run
+    into it would replace and ``--resume`` continues: a fit's ``checkpoint.pt``, or the
+    ``folds`` folder of a JIGSAWS evaluation.
+
+    Both tell "finished" by the saved state's own ``done`` flag, set as the run's work
+    ends (so a copied folder keeps it); an unreadable state, or one saved without the
+    flag, holds nothing to continue, and the fresh run replaces it."""
+    from vrirl.experiments.fold_cache import unfinished  # imports the surgical model
+
+    folds = out / "folds"
+    if unfinished(folds):
+        raise CliError(
+            f"--out {out}: holds an unfinished evaluation's folds: continue it with "
+            f"--resume {out}, or remove {folds} to start afresh"
+        )
+    path = out / "checkpoint.pt"
+    if not path.is_file():
+        return
+    from vrirl.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        saved = load_checkpoint(path)
+    except CheckpointError:
+        return
+    if not saved.get("done", True):
+        # A mixture's checkpoint counts EM iterations (vrirl.fit.em_checkpoint).
+        unit = "EM iteration" if saved.get("kind") == "irl_mixture" else "step"
+        raise CliError(
+            f"--out {out}: holds an unfinished run (stopped after {unit} {saved.get('step')}): "
+            f"continue it with --resume {out}, or remove {path} to start afresh"
+        )
 
 
 # The lock file in a report directory, held (fcntl.flock) by the one run writing to it.

@@ -24,7 +24,6 @@ __all__ = [
     "BOOKKEEPING",
     "PREVIOUS_CONFIG",
     "recover_run_config",
-    "refuse_unfinished",
     "report_command",
     "restore_run_config",
     "run_config",
@@ -245,41 +244,3 @@ def _show(value: Any) -> str:
     if isinstance(value, list | tuple):
         return ",".join(str(v) for v in value) or "linear"
     return str(value)
-
-
-def refuse_unfinished(out: Path, args: argparse.Namespace, state: str = "checkpoint.pt") -> None:
-    """For a fresh run (no ``--resume``) into ``out``: ``CliError`` where ``out/<state>``
-    (what the run saves as it goes: a fit's checkpoint, or the folder of a JIGSAWS
-    evaluation's folds) is an unfinished run's, which the fresh run would replace and
-    ``--resume`` continues.
-
-    Both tell "finished" by the saved state's own ``done`` flag, set as the run's work
-    ends (so a copied folder keeps it); an unreadable state, or one saved without the
-    flag, holds nothing to continue, and the fresh run replaces it."""
-    if args.resume is not None:
-        return
-    path = out / state
-    if state != "checkpoint.pt":
-        from vrirl.experiments.fold_cache import unfinished  # imports the surgical model
-
-        if unfinished(path):
-            raise CliError(
-                f"--out {out}: holds an unfinished evaluation's folds: continue it with "
-                f"--resume {out}, or remove {path} to start afresh"
-            )
-        return
-    if not path.is_file():
-        return
-    from vrirl.checkpoint import CheckpointError, load_checkpoint
-
-    try:
-        saved = load_checkpoint(path)
-    except CheckpointError:
-        return
-    if not saved.get("done", True):
-        # A mixture's checkpoint counts EM iterations (vrirl.fit.em_checkpoint).
-        unit = "EM iteration" if saved.get("kind") == "irl_mixture" else "step"
-        raise CliError(
-            f"--out {out}: holds an unfinished run (stopped after {unit} {saved.get('step')}): "
-            f"continue it with --resume {out}, or remove {path} to start afresh"
-        )
