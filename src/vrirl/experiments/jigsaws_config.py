@@ -76,11 +76,15 @@ class JigsawsConfig:
         default=1,
         metadata=option(
             "expert models fit at once, each in its own process of one torch thread (the "
-            "fits are independent and seeded, so the results do not depend on it)",
+            "fits are independent and seeded: the same results as --workers 1 at "
+            "--threads 1; beside more threads, to float32 round-off)",
             parse=positive_int,
         ),
     )
-    """Processes that fit the distinct models of a task side by side (1: in this one)."""
+    """Processes that fit the distinct models of a task side by side (1: in this one).
+    A worker fits at one torch thread; the in-process fit at ``--threads``, whose tiles and
+    frame shares follow the thread count, so there the sums are split otherwise: NLLs
+    agree to about 1e-7 (measured 2.4e-7 on 40 trials at 2 threads against 2 workers)."""
     physics_residual: bool = field(
         default=False,
         metadata=option(
