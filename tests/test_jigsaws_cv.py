@@ -612,3 +612,19 @@ def test_a_fold_without_two_levels_to_learn_from_is_listed_as_a_constant_guess()
     out = jigsaws_metrics.classify_skill(rows, "user", train, features=("nll",))
     assert out["constant_folds"] == {"A": "N", "B": "E"}
     assert [out["predictions"][t] for t in ("a1", "a2", "b1", "b2")] == ["N", "N", "E", "E"]
+
+
+def test_a_missing_feature_is_the_training_rows_mean_not_zero():
+    """A trial without a feature (b of a trial with no pair to fit it on) was scored as
+    if it were 0, a value of its own (b = 0: no better than pi0), far from every training
+    row: here it made a novice an expert."""
+
+    def row(trial: str, skill: str, user: str, nll: float, beta: float) -> dict[str, Any]:
+        return {"trial": trial, "skill": skill, "user": user, "nll": nll, "beta_hat": beta}
+
+    rows = [row(f"e{i}", "E", f"E{i}", 1.0 + 0.1 * i, 10.0 + i) for i in range(4)]
+    rows += [row(f"n{i}", "N", f"N{i}", 3.0 + 0.1 * i, 20.0 + i) for i in range(4)]
+    rows[-1]["beta_hat"] = float("nan")  # a novice whose b is missing
+    out = jigsaws_metrics.classify_skill(rows, "user", features=("nll", "beta_hat"))
+    assert out["predictions"]["n3"] == "N"
+    assert out["micro_accuracy"] == 1.0

@@ -11,6 +11,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from sklearn.impute import SimpleImputer
 from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import StandardScaler
@@ -277,7 +278,8 @@ def classify_skill(
 ) -> dict[str, Any]:
     """Cross-validated N / I / E classification from per-trial scores.
 
-    A ``Pipeline`` of ``StandardScaler`` and multinomial ``LogisticRegression`` on
+    A ``Pipeline`` of ``SimpleImputer`` (a missing feature: the training rows' mean),
+    ``StandardScaler`` and multinomial ``LogisticRegression`` on
     ``features`` (default ``CLASSIFIER_FEATURES``; ``STATE_FREE_FEATURES`` for the
     state-free control; a mapping: held-out group g's own, ``features[g]``) is fit per
     held-out group (supertrial or subject, ``group_key``; ``LeaveOneGroupOut`` over
@@ -303,7 +305,9 @@ def classify_skill(
 
     def table(rs: Sequence[dict[str, Any]], keys: tuple[str, ...]) -> np.ndarray:
         x = np.array([[float(r.get(k, np.nan)) for k in keys] for r in rs])
-        return np.where(np.isfinite(x), x, 0.0).reshape(len(rs), len(keys))
+        # A missing feature stays missing (NaN) for the pipeline's imputer: a 0 would be a
+        # value of its own (b = 0 is "no better than pi0").
+        return np.where(np.isfinite(x), x, np.nan).reshape(len(rs), len(keys))
 
     y = np.array([r["skill"] for r in rows])
     groups = np.array([r[group_key] for r in rows])
@@ -325,7 +329,13 @@ def classify_skill(
             constant[str(g)] = str(pred[te[0]])
             continue
         clf = Pipeline(
-            [("scale", StandardScaler()), ("logreg", LogisticRegression(C=1.0, max_iter=5000))]
+            [
+                # The training rows' mean stands in for a missing feature (a column with
+                # none: 0, standardised away), so a test row's gap reads the training data.
+                ("impute", SimpleImputer(strategy="mean", keep_empty_features=True)),
+                ("scale", StandardScaler()),
+                ("logreg", LogisticRegression(C=1.0, max_iter=5000)),
+            ]
         )
         # One thread: a six-feature regression gains nothing from BLAS threads, and on
         # busy cores their hand-offs cost more than the fit.
