@@ -6,9 +6,10 @@ other columns). Action: the per-frame linear and angular accelerations of both a
 
     a_t = (v_{t+1} - v_t) / dt,    alpha_t = (w_{t+1} - w_t) / dt        (12 numbers),
 
-standardised and clustered with mini-batch k-means into ``n_actions`` centroids over every
-trial's frames; no skill label is used, as the paper builds its dynamics from unlabelled
-data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
+standardised and clustered with mini-batch k-means into ``n_actions`` centroids over the
+frames of the trials given (the evaluation's default: each model's own training trials,
+``JigsawsConfig.vocabulary``); no skill label is used, as the paper builds its dynamics
+from unlabelled data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
 
     p' = p + v dt + a dt^2 / 2,   v' = v + a dt,   w' = w + alpha dt,
     R' = exp([w]x dt) R  (the current w, so R' depends on x only),   gripper carried,
