@@ -484,3 +484,46 @@ def test_the_em_checkpoints_arguments_are_checked(tmp_path):
         )
     with pytest.raises(TypeError, match="unexpected keyword 'models'"):
         select_intentions(models, s, a, k_values=(1,), models=models(1), **opts)
+
+
+def _mixture_under_a_group(rank: int, world: int, port: int, folder: str) -> None:
+    import datetime
+    from pathlib import Path
+
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo",
+        init_method=f"tcp://127.0.0.1:{port}",
+        rank=rank,
+        world_size=world,
+        timeout=datetime.timedelta(seconds=60),
+    )
+    try:
+        grid, _, s, a, _ = _two_intentions(20)
+        models = [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in range(2)]
+        try:
+            fit_irl_mixture(models, s, a, iterations=1, first_steps=2)
+            said = "fitted"
+        except ValueError as exc:
+            said = str(exc)
+        Path(folder, f"rank{rank}.txt").write_text(said)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_a_mixture_under_a_process_group_is_refused_on_every_rank(tmp_path):
+    """Each M-step's weighted fit was sharded without its weights: every rank failed with
+    "weights: supported in single-process fits only (no shard)", which named no cause."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = int(sock.getsockname()[1])
+    mp.spawn(_mixture_under_a_group, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    for rank in range(2):
+        said = (tmp_path / f"rank{rank}.txt").read_text()
+        assert said.startswith("models: a mixture is fitted in one process; this is rank"), said

@@ -24,6 +24,7 @@ from vrirl.fit.irl import fit_irl
 from vrirl.fit.mixture.likelihood import _trajectory_pairs, e_step, trajectory_log_likelihoods
 from vrirl.fit.mixture.start import LinearStart, _initial_responsibilities
 from vrirl.motion import MotionModel, get_motion
+from vrirl.parallel import current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel
 
@@ -71,6 +72,15 @@ class MixtureResult:
 
 
 def _check_models(models: Sequence[VRModel]) -> list[VRModel]:
+    info = current()
+    if info.world_size > 1:
+        # Each M-step is a weighted fit, which a process group would shard without its
+        # weights (refused there as "weights: ... single-process fits only"); every rank
+        # raises this alike, so none waits in a collective.
+        raise ValueError(
+            f"models: a mixture is fitted in one process; this is rank {info.rank} of a "
+            f"process group of {info.world_size} (run it without torchrun)"
+        )
     models = list(models)
     if not models:
         raise ValueError("models: expected at least one VRModel")
