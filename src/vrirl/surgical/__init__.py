@@ -9,7 +9,8 @@ other columns). Action: the per-frame linear and angular accelerations of both a
 standardised and clustered with mini-batch k-means into ``n_actions`` centroids over the
 frames of the trials given (the evaluation's default: each model's own training trials,
 ``JigsawsConfig.vocabulary``); no skill label is used, as the paper builds its dynamics
-from unlabelled data. The physics over ``dt = 1/30`` s is affine in the action (``SurgicalPhysics``):
+from unlabelled data. The physics over ``dt = 1/30`` s is affine in the action
+(``SurgicalPhysics``):
 
     p' = p + v dt + a dt^2 / 2,   v' = v + a dt,   w' = w + alpha dt,
     R' = exp([w]x dt) R  (the current w, so R' depends on x only),   gripper carried,
