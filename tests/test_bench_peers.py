@@ -22,6 +22,7 @@ from vrirl.experiments.bench import (
     peer_ratio,
     peer_size,
     peers,
+    run_bench,
     tiny_config,
 )
 from vrirl.interop import dense_bytes
@@ -392,3 +393,17 @@ def test_ratio_lines_say_when_vr_starts_at_the_level_and_the_peers_grid_fits():
     assert _ratio_line(sp, "best", "x") == (
         "- to x (-0.0080): VR-IRL is there before its first step (no ratio)"
     )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "want"),
+    [
+        # ObjectGrid refused size 1 only once the peers part began.
+        ({"peer_size": 1}, r"^peer_size: expected at least 2 cells, got 1$"),
+        # torch's Adam could not convert the first step, 10 lr, to float32: a RuntimeError.
+        ({"mce_lrs": (0.1, 1e38)}, r"^mce_lrs: expected learning rates in \(0, 3.4e\+37\] "),
+    ],
+)
+def test_a_config_built_in_python_is_refused_before_any_part_runs(overrides, want):
+    with pytest.raises(ValueError, match=want):
+        run_bench(tiny_config(**overrides), ("peers",))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 from pathlib import Path
 
 import numpy as np
@@ -252,6 +253,21 @@ def test_invalid_arguments() -> None:
         make_synthetic_jigsaws(scale=SCALE, tasks="Juggling")
     with pytest.raises(ValueError, match="seed"):
         make_synthetic_jigsaws(scale=SCALE, seed=-1)
+
+
+# Only scales that fail at once without the bound: 1001 would simulate for hours.
+@pytest.mark.parametrize("scale", [1e20, 1e300])
+def test_a_scale_past_what_the_generator_can_hold_is_refused_by_name(tmp_path, scale) -> None:
+    """1e20 failed in numpy ("Maximum allowed dimension exceeded"), naming no argument;
+    1e300 overflowed. The bound is ``SCALE_MAX``, 1000."""
+    want = (
+        rf"^scale: expected a positive number of at most 1000 \(.*\), got {re.escape(repr(scale))}$"
+    )
+    with pytest.raises(ValueError, match=want):
+        make_synthetic_jigsaws(scale=scale)
+    with pytest.raises(ValueError, match=want):  # before it writes anything
+        write_synthetic_jigsaws(tmp_path / "d", scale=scale, tasks="Knot_Tying")
+    assert not (tmp_path / "d").exists()
 
 
 def test_master_orientation_keeps_its_offset_to_the_slave_without_noise(monkeypatch) -> None:

@@ -140,10 +140,15 @@ def build_config(args: argparse.Namespace) -> BenchConfig:
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and write its report."""
     from vrirl.experiments.bench import markdown_report, million_in_subprocess, run_bench
+    from vrirl.experiments.bench.run import check_bench
     from vrirl.plots import bench_figures
 
     t0 = time.perf_counter()
     cfg = build_config(args)
+    try:  # BenchConfig's own checks, named by the flag typed, before the progress bar
+        check_bench(cfg, args.parts)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     if "peers" in args.parts:
         from vrirl.experiments.bench.peer_comparison import require_peers
 
@@ -167,10 +172,17 @@ def run(args: argparse.Namespace) -> int:
             bar.bar.set_postfix({"pearson": f"{row['pearson']:.4f}"}, refresh=False)
 
     with bar:
-        results = run_bench(cfg, args.parts, on_stage, on_row)
+        try:
+            results = run_bench(cfg, args.parts, on_stage, on_row)
+        except ValueError as exc:  # any later refusal of the library's, named alike
+            raise CliError(str(exc)) from None
         if args.million:
             on_stage("10^6-state IRL (own process)")
-            results["million"] = million_in_subprocess(threads=args.threads)
+            # The run's seed and device, as for every other part: --seed gives the same
+            # fit, and --device is where it runs.
+            results["million"] = million_in_subprocess(
+                threads=args.threads, seed=cfg.seed, device=cfg.device
+            )
     results["total_seconds"] = time.perf_counter() - t0
     table = markdown_report(results)
     out.mkdir(parents=True, exist_ok=True)

@@ -341,7 +341,10 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
 
         scale = args.scale if args.scale is not None else _SYNTHETIC_SCALE
         with tempfile.TemporaryDirectory(prefix="vrirl-jigsaws-") as tmp:
-            dataset = write_synthetic_jigsaws(tmp, scale=scale, seed=args.seed, tasks=tasks)
+            try:
+                dataset = write_synthetic_jigsaws(tmp, scale=scale, seed=args.seed, tasks=tasks)
+            except ValueError as exc:  # the generator's own checks (scale), named by the flag
+                raise CliError(str(exc)) from None
             source = {"synthetic": True, "scale": scale, "seed": args.seed}
             run = _evaluate(dataset, tasks, cfg, args, out, main)
     else:

@@ -84,6 +84,7 @@ from vrirl.datasets.jigsaws import (
 __all__ = [
     "DT",
     "MOTION_SCALE",
+    "SCALE_MAX",
     "SYNTHETIC_MARK",
     "goal_directedness",
     "goal_index",
@@ -122,10 +123,22 @@ _GOAL_SEED = 917_403  # goals are a property of the task, not of the generator s
 _PSM_COLS = {m: columns(m) for m in ("PSML", "PSMR")}
 
 
+SCALE_MAX = 1000.0
+"""The largest ``scale``. A task's trials are simulated together, and their frames (76
+float64 columns each, the replay history and the stacked copy) peak at about 0.4 GB per
+unit of scale (measured: 194 MB for Suturing's 40 trials at 0.5, about 10 s), so 1000
+would need some 400 GB and hours per task: no machine this runs on holds it. Past it,
+a scale such as 1e20 failed deep in numpy ("Maximum allowed dimension exceeded") or
+overflowed, naming no argument; JIGSAWS itself is scale 1."""
+
+
 def _scale_plan(task: str, scale: float) -> tuple[int, float]:
     """Number of goals and the time factor ``f`` for a task at ``scale``."""
-    if not (np.isfinite(scale) and scale > 0):
-        raise ValueError(f"scale: expected a positive number, got {scale!r}")
+    if not (np.isfinite(scale) and 0 < scale <= SCALE_MAX):
+        raise ValueError(
+            f"scale: expected a positive number of at most {SCALE_MAX:g} (about 0.4 GB of "
+            f"frames per unit of scale and task), got {scale!r}"
+        )
     n_full = _N_GOALS_FULL[task]
     n = max(2, round(scale * n_full))
     f = min(1.0, max(_MIN_F, scale * n_full / n))

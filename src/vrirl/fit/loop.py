@@ -44,6 +44,7 @@ from vrirl.parallel import all_reduce_max, current, same_on_every_rank
 from vrirl.result import FitResult
 
 __all__ = [
+    "LR_MAX",
     "OPTIMIZERS",
     "Checkpoint",
     "DivergenceError",
@@ -309,9 +310,26 @@ def _found(step: int) -> str:
     return {_NO_FILE: "no file", _UNUSABLE: "a file it cannot use"}.get(step, f"step {step}")
 
 
+LR_MAX = float(torch.finfo(torch.float32).max)
+"""The largest learning rate a fit takes: float32's largest number. torch's optimisers
+apply the rate to float32 parameters (SGD's ``add_(grad, alpha=-lr)``), and a rate past it
+cannot be converted to float32 at all (a ``RuntimeError`` from deep in ``step``) where a
+rate below it merely diverges (``DivergenceError``, with its advice)."""
+
+
 def _optimizer(model: Any, cfg: LoopConfig) -> torch.optim.Optimizer:
     """``cfg.optimizer`` over ``model``'s trainable parameters (a ``VRModel``, or a
-    ``ModuleDict`` of it and a motion model that learns its b)."""
+    ``ModuleDict`` of it and a motion model that learns its b).
+
+    Every fit's optimiser is built here, so a rate past ``LR_MAX`` is refused here, for
+    every optimiser alike (K-FAC's and Gauss-Newton's steps are clipped rather than
+    overflow, but such a rate is no less a typo there).
+    """
+    if not cfg.lr <= LR_MAX:  # NaN fails it too
+        raise ValueError(
+            f"lr: expected a learning rate of at most {LR_MAX:.4g} (float32's largest "
+            f"number), got {cfg.lr!r}"
+        )
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "adam":
         # torch's fused kernel: one pass per parameter instead of a dozen foreach ops (about

@@ -9,12 +9,48 @@ from typing import Any
 
 from vrirl.experiments.config import GridProblem, option, positive_floats, positive_int
 
-__all__ = ["BenchConfig", "Row", "Stage", "quick_config", "tiny_config"]
+__all__ = [
+    "MCE_LR_MAX",
+    "BenchConfig",
+    "Row",
+    "Stage",
+    "mce_rates",
+    "peer_side",
+    "quick_config",
+    "tiny_config",
+]
 
 Row = dict[str, Any]
 """A JSON-ready result row."""
 Stage = Callable[[str], None]
 """Progress callback: called with a short description of the stage starting."""
+
+MCE_LR_MAX = 3.4e37
+"""The largest MCE IRL learning rate: imitation's ``MCEIRL`` steps with torch's Adam at
+its default ``beta1 = 0.9``, whose first step is ``lr / (1 - beta1)``, which must be a
+float32 number (past ``vrirl.fit.loop.LR_MAX`` it is a ``RuntimeError`` inside
+``Adam.step``, not a divergence). ``LR_MAX * 0.1`` rounded down: at that product itself
+the step, divided by ``1 - 0.9 = 0.09999999999999998``, lands one rounding past
+``LR_MAX``."""
+_WHY_MCE_MAX = "Adam's first step, lr / (1 - 0.9), must be a float32 number"
+
+
+def peer_side(text: str) -> int:
+    """The peers' cells per dimension: an integer >= 2 (one cell leaves no move to make,
+    and ``ObjectGrid`` refuses it only after the comparison's other parts have run)."""
+    value = positive_int(text)
+    if value < 2:
+        raise ValueError("expected at least 2 cells")
+    return value
+
+
+def mce_rates(text: str) -> tuple[float, ...]:
+    """MCE IRL's learning rates: comma-separated positive numbers of at most
+    ``MCE_LR_MAX``."""
+    rates = positive_floats(text)
+    if any(lr > MCE_LR_MAX for lr in rates):
+        raise ValueError(f"expected learning rates of at most {MCE_LR_MAX:.4g} ({_WHY_MCE_MAX})")
+    return rates
 
 
 @dataclass
@@ -74,7 +110,7 @@ class BenchConfig(GridProblem):
         metadata=option(
             "cells per dimension of the peers' grid (default: the largest whose dense "
             "S x A x S model fits 8 GiB; 7 for the 4-D grid)",
-            parse=positive_int,
+            parse=peer_side,
         ),
     )
     mce_steps: int = field(
@@ -83,7 +119,7 @@ class BenchConfig(GridProblem):
     )
     mce_lrs: tuple[float, ...] = field(
         default=(3e-2, 1e-1),
-        metadata=option("MCE IRL Adam learning rates, comma-separated", parse=positive_floats),
+        metadata=option("MCE IRL Adam learning rates, comma-separated", parse=mce_rates),
     )
     """imitation's default is 1e-2. On the 4-D grid of 5 cells (20 000 trajectories) 1e-2,
     3e-2 and 1e-1 at reward scale 1 and b, 30 steps, and 1e-1 and 3e-1 at scale 1, 60
@@ -110,6 +146,20 @@ class BenchConfig(GridProblem):
     """Seeds the grid, the demonstrations and every initialisation."""
     device: str = "cpu"
     """'cpu', 'cuda' or 'auto'."""
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first flag-settable field out of range (what the
+        CLI's parsers refuse, for a config built in Python), before any part runs."""
+        if self.peer_size is not None and not (
+            isinstance(self.peer_size, int) and self.peer_size >= 2
+        ):
+            raise ValueError(f"peer_size: expected at least 2 cells, got {self.peer_size!r}")
+        bad = [lr for lr in self.mce_lrs if not 0 < lr <= MCE_LR_MAX]  # NaN is bad too
+        if bad:
+            raise ValueError(
+                f"mce_lrs: expected learning rates in (0, {MCE_LR_MAX:.4g}] ({_WHY_MCE_MAX}), "
+                f"got {bad[0]!r}"
+            )
 
     def scales(self, values: tuple[float, ...] | None = None) -> list[float]:
         """``values`` (default ``deep_scales``) with -1 replaced by ``beta``, no repeats."""

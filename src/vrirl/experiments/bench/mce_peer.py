@@ -38,6 +38,7 @@ from vrirl.baselines.maxent import empirical_visitation, start_distribution
 from vrirl.experiments.bench.config import Row
 from vrirl.experiments.bench.tracing import Trace, Tracer
 from vrirl.extras import require
+from vrirl.fit.loop import DivergenceError
 
 _WHAT = "vrirl bench's MCE IRL peer"
 mce_irl = require("imitation.algorithms.mce_irl", _WHAT, extra="peers")
@@ -91,14 +92,22 @@ class ScaledBasicRewardNet(reward_nets.BasicRewardNet):
 
 
 class _Reward:
-    """``reward() [S]`` of the net on every state's observation, for ``Tracer.eval_fn``."""
+    """``reward() [S]`` of the net on every state's observation, for ``Tracer.eval_fn``;
+    ``step`` is the update that made it (0: the start), for ``DivergenceError``."""
 
     def __init__(self, net: ScaledBasicRewardNet, obs: torch.Tensor) -> None:
-        self.net, self.obs = net, obs
+        self.net, self.obs, self.step = net, obs, 0
 
     def reward(self) -> torch.Tensor:
         with torch.no_grad():
-            return mce_irl.squeeze_r(self.net(self.obs, None, None, None))
+            r = mce_irl.squeeze_r(self.net(self.obs, None, None, None))
+        # imitation's loop has no divergence check of its own: a rate too large makes the
+        # reward NaN or inf, which the in-house fits' ``check_finite`` would stop as a
+        # ``DivergenceError``; so this fit stops alike, before Pearson refuses it.
+        bad = r[~torch.isfinite(r)]
+        if bad.numel():
+            raise DivergenceError(self.step, "MCE IRL reward", float(bad[0]))
+        return r
 
 
 def fit_mce_irl(
@@ -129,6 +138,9 @@ def fit_mce_irl(
     Returns:
         ``(row, r [S] after the last step, trace)``; the trace's seconds are fit time alone
         (the Pearson evaluations subtracted).
+
+    Raises:
+        DivergenceError: the reward became NaN or inf (a learning rate too large).
     """
     torch.manual_seed(seed)
     net = ScaledBasicRewardNet(env.observation_space, env.action_space, hidden, scale)
@@ -152,6 +164,7 @@ def fit_mce_irl(
             row: Row = {"step": step}
             if step:  # step 0: the starting parameters, as the in-house fits' first row
                 _, visitations = algo._train_step(obs)
+                reward.step = step
                 row["linf_delta"] = float(np.max(np.abs(algo.demo_state_om - visitations)))
             row["seconds"] = time.perf_counter() - t0
             row.update(tracer.eval_fn(reward))

@@ -34,6 +34,7 @@ def million(
     eval_every: int = 5,
     seed: int = 0,
     threads: int | None = None,
+    device: str = "cpu",
     on_stage: Stage | None = None,
 ) -> Row:
     """A 10^6-state tabular IRL: ``dims``-D grid of ``side`` cells, decay ``0.2 * side``.
@@ -41,7 +42,9 @@ def million(
     Builds the grid, solves it once by value iteration (to draw Boltzmann demonstrations),
     then fits ``fit_irl`` (full batch, no hold-out) until the Pearson correlation reaches
     ``target`` or ``budget_seconds`` of fitting pass. Reports fit seconds (evaluations
-    subtracted), peak RSS of the process and of the fit alone.
+    subtracted), peak RSS of the process and of the fit alone. ``seed`` seeds the grid,
+    the demonstrations and the fit; ``device`` is where the fit runs ('cpu' or 'cuda': the
+    grid and its demonstrations are built on the CPU either way).
     """
     stage = on_stage or (lambda _t: None)
     if threads:
@@ -56,8 +59,8 @@ def million(
     states, actions = grid.sample_demos(trajectories, length, beta, seed=seed)
     setup = time.perf_counter() - t0
     setup_peak = peak_rss_bytes()
-    model = VRModel(grid.mdp, hidden=hidden, device="cpu", seed=seed)
-    true_r = grid.reward
+    model = VRModel(grid.mdp, hidden=hidden, device=device, seed=seed)
+    true_r = grid.reward.to(model.device)
     tracer = Tracer(true_r)
 
     class _Done(Exception):
@@ -98,6 +101,8 @@ def million(
         "beta": beta,
         "hidden": list(hidden),
         "threads": torch.get_num_threads(),
+        "seed": seed,
+        "device": str(model.device),
         "setup_seconds": setup,
         "setup_peak_rss_mib": setup_peak / MIB,
         "fit_peak_rss_mib": mem.peak / MIB,

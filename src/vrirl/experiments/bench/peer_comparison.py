@@ -29,7 +29,7 @@ from vrirl.experiments.bench.time_to_accuracy import Extra, Fit, compare, tune
 from vrirl.extras import require
 from vrirl.interop import dense_bytes, to_seals
 
-__all__ = ["mce_bytes", "peer_size", "peers", "require_peers"]
+__all__ = ["mce_bytes", "peer_grid_size", "peer_size", "peers", "require_peers"]
 
 GIB = 2**30
 
@@ -129,6 +129,25 @@ def _mce(cfg: BenchConfig, memory: Row) -> Extra:
     return run
 
 
+def peer_grid_size(cfg: BenchConfig) -> int:
+    """The peers' cells per dimension: ``cfg.peer_size`` or, when None, ``peer_size(dims,
+    length, peer_gib)``.
+
+    Raises:
+        ValueError: naming ``peer_size``, when that grid's MCE IRL arrays exceed
+            ``peer_gib`` (``run_bench`` asks before any part runs, so that a size too large
+            is refused at once rather than after the comparison's minutes).
+    """
+    size = cfg.peer_size or peer_size(cfg.dims, cfg.length, cfg.peer_gib)
+    need = mce_bytes(size**cfg.dims, 3**cfg.dims, cfg.length)
+    if need > cfg.peer_gib * GIB:
+        raise ValueError(
+            f"peer_size: a {cfg.dims}-D grid of {size} cells needs {need / GIB:.1f} GiB for "
+            f"MCE IRL's dense model, over peer_gib = {cfg.peer_gib:g}"
+        )
+    return size
+
+
 def peers(
     cfg: BenchConfig,
     on_stage: Stage | None = None,
@@ -150,14 +169,8 @@ def peers(
         ValueError: when the chosen grid's MCE IRL arrays exceed ``peer_gib``.
     """
     require_peers()
-    size = cfg.peer_size or peer_size(cfg.dims, cfg.length, cfg.peer_gib)
-    n_states, n_actions = size**cfg.dims, 3**cfg.dims
-    need = mce_bytes(n_states, n_actions, cfg.length)
-    if need > cfg.peer_gib * GIB:
-        raise ValueError(
-            f"peer_size: a {cfg.dims}-D grid of {size} cells needs {need / GIB:.1f} GiB for "
-            f"MCE IRL's dense model, over peer_gib = {cfg.peer_gib:g}"
-        )
+    size = peer_grid_size(cfg)
+    n_actions = 3**cfg.dims
     memory: Row = {
         "peer_gib": cfg.peer_gib,
         "size": size,
