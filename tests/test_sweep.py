@@ -370,3 +370,14 @@ def test_the_figures_keep_every_seed_after_an_early_stop():
     # Without recorded finals, the gaps between points are still filled and the tail left.
     bare = SweepResult("pearson", steps, {"w": curves}, [], {}, [0, 1]).plotted_curves()["w"]
     assert bare[0, 1] == 0.1 and np.isnan(bare[0, 3])
+
+
+@pytest.mark.parametrize("quick", [False, True])
+@pytest.mark.parametrize("figure", [2, 3, 4, 5])
+def test_a_figures_defaults_panel_names_the_iterations_its_fits_may_run(figure, quick):
+    """Figs. 4-5 said "at most 1500 iterations" (the cap) where fit_irl's default, under
+    the cap, let its fits run 1000."""
+    from vrirl.experiments.sweep import figure_sweeps
+
+    (defaults,) = [s for s in figure_sweeps(figure, quick=quick) if s.name == "defaults"]
+    assert f"at most {defaults.cfg.resolved_steps()} iterations)" in defaults.title

@@ -55,7 +55,8 @@ class FigureBudget:
     sgd_steps: int
     """SGD updates per fit, in both SGD variants."""
     irl_cap: int | None
-    """Cap on fit_irl's own default iterations (None: the default as fit.py has it)."""
+    """Cap on fit_irl's own default iterations (None: the default as fit.py has it; a
+    cap above that default leaves it: the fits run ``min(cap, default)``)."""
     rl_cap: int | None
     """Cap on fit_rl's own default iterations (None: the default as fit.py has it)."""
     points: int
@@ -76,7 +77,8 @@ default (8000 iterations at 44 Neumann terms) alone would take about 95 minutes 
 Figs. 2-3, so it is capped; at 1000 and 1500 iterations it ends at the same Q error
 (0.037 / 0.032 for 3 layers, 0.210 / 0.209 for 6, seed 0). fit_irl's hold-out stop
 ended the one full default fit timed (5 layers, seed 0) at 2350 iterations, Pearson 0.90;
-the cap keeps its curve to 1500."""
+the cap kept its curve to 1500. fit_irl's default is now 1000 iterations, under the cap,
+so the IRL figures' defaults run 1000 (their panels say so)."""
 QUICK_FIGURE_BUDGET = FigureBudget(sgd_steps=400, irl_cap=200, rl_cap=200, points=20)
 """``--quick``: the quick grid, all four figures in about 95 s (33, 22, 23 and 16 s)."""
 
@@ -131,6 +133,15 @@ def figure_sweeps(figure: int, quick: bool = False, **overrides: Any) -> list[Fi
     cap = budget.irl_cap if mode == "irl" else budget.rl_cap
     fit = "fit_irl" if mode == "irl" else "fit_rl"
     batch = overrides.get("batch_size", PAPER_BATCH)
+    defaults = make(
+        mode=mode,
+        vary=vary,
+        optimizer="adam",
+        fit_defaults=True,
+        steps=cap,
+        eval_every=None if mode == "irl" or cap is None else max(1, cap // budget.points),
+        **overrides,
+    )
     return [
         FigureSweep(
             "sgd-paper-lr",
@@ -147,18 +158,10 @@ def figure_sweeps(figure: int, quick: bool = False, **overrides: Any) -> list[Fi
         ),
         FigureSweep(
             "defaults",
-            f"vrirl defaults (Adam, {fit}"
-            + ("" if cap is None else f", at most {cap} iterations")
-            + ")",
-            make(
-                mode=mode,
-                vary=vary,
-                optimizer="adam",
-                fit_defaults=True,
-                steps=cap,
-                eval_every=None if mode == "irl" or cap is None else max(1, cap // budget.points),
-                **overrides,
-            ),
+            # The iterations the fits may run: the cap, or the fit's own default below it
+            # (fit_irl's 1 000 under the IRL cap of 1 500).
+            f"vrirl defaults (Adam, {fit}, at most {defaults.resolved_steps()} iterations)",
+            defaults,
         ),
     ]
 
