@@ -80,6 +80,9 @@ class SweepResult:
             "steps": self.steps.tolist(),
             "table": self.rows,
             "curves": {k: v.tolist() for k, v in self.curves.items()},
+            # The end of each seed's drawn curve after an early stop (plotted_curves), so
+            # that the figure can be redrawn from the report.
+            "finals": {k: np.asarray(v).tolist() for k, v in self.finals.items()},
             "config": asdict(cfg),
             "total_seconds": total_seconds,
         }
