@@ -89,3 +89,29 @@ def dense_reward(
     if r.ndim == 2:
         return out + r[:, :, None]
     return out + r
+
+
+def free_port() -> int:
+    """A TCP port free on this machine now, for a gloo group's rendezvous."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def join_gloo(rank: int, world: int, port: int, timeout_s: float = 60.0) -> None:
+    """Join a gloo group of ``world`` ranks on one thread each (``mp.spawn``'s workers),
+    with a timeout: a hang fails the test, not the suite."""
+    import datetime
+
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo",
+        init_method=f"tcp://127.0.0.1:{port}",
+        rank=rank,
+        world_size=world,
+        timeout=datetime.timedelta(seconds=timeout_s),
+    )

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 import sys
 
@@ -16,6 +15,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from conftest import free_port, join_gloo
 from vrirl import VRModel, fit_irl, fit_rl
 from vrirl.cli import main
 from vrirl.distributed import (
@@ -29,12 +29,6 @@ from vrirl.envs import ObjectGrid
 
 REL = 1e-5
 GRID = dict(dims=2, size=7, n_objects=3, slip=0.2, seed=0)
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _params(model: VRModel) -> torch.Tensor:
@@ -78,10 +72,7 @@ def _fits(rank: int, world: int) -> dict[str, object]:
 def _worker(rank: int, world: int, port: int, path: str) -> None:
     import torch.distributed as dist
 
-    torch.set_num_threads(1)
-    dist.init_process_group(
-        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
-    )
+    join_gloo(rank, world, port)
     try:
         assert current().world_size == world
         out = _fits(rank, world)
@@ -96,7 +87,7 @@ def _worker(rank: int, world: int, port: int, path: str) -> None:
 
 def test_two_gloo_processes_equal_one_process(tmp_path):
     path = str(tmp_path / "rank0.pt")
-    mp.spawn(_worker, args=(2, _free_port(), path), nprocs=2, join=True)
+    mp.spawn(_worker, args=(2, free_port(), path), nprocs=2, join=True)
     two = torch.load(path, weights_only=False)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -116,23 +107,6 @@ def test_two_gloo_processes_equal_one_process(tmp_path):
         assert r2["loss"] == pytest.approx(r1["loss"], rel=1e-4)
 
 
-def _join(rank: int, world: int, port: int) -> None:
-    """Join a gloo group of ``world`` ranks on one thread each, with a timeout of 60 s: a
-    hang fails the test, not the suite."""
-    import datetime
-
-    import torch.distributed as dist
-
-    torch.set_num_threads(1)
-    dist.init_process_group(
-        "gloo",
-        init_method=f"tcp://127.0.0.1:{port}",
-        rank=rank,
-        world_size=world,
-        timeout=datetime.timedelta(seconds=60),
-    )
-
-
 def _resume_worker(rank: int, world: int, port: int, folder: str) -> None:
     """Fit 10 steps with a checkpoint at a per-rank path (rank 0 alone writes its own),
     then resume: rank 0 finds step 10, rank 1 no file."""
@@ -140,7 +114,7 @@ def _resume_worker(rank: int, world: int, port: int, folder: str) -> None:
 
     from vrirl.checkpoint import CheckpointError
 
-    _join(rank, world, port)
+    join_gloo(rank, world, port)
     try:
         grid, s, a = _problem()
         ck = f"{folder}/rank{rank}.pt"
@@ -161,7 +135,7 @@ def _resume_worker(rank: int, world: int, port: int, folder: str) -> None:
 def test_ranks_that_would_resume_from_different_points_refuse_alike(tmp_path):
     # Only rank 0 writes a checkpoint: with a path no other rank sees, rank 1 started
     # afresh while rank 0 resumed, and the two waited for each other until gloo's timeout.
-    mp.spawn(_resume_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_resume_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     said = [(tmp_path / f"said{r}.txt").read_text() for r in range(2)]
     assert not (tmp_path / "rank1.pt").exists()
     for text in said:
@@ -175,7 +149,7 @@ def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) 
     all-reduce, rank 1 the first step's, and both waited until gloo's timeout."""
     import torch.distributed as dist
 
-    _join(rank, world, port)
+    join_gloo(rank, world, port)
     try:
         grid, s, a = _problem()
         said = []
@@ -200,7 +174,7 @@ def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) 
 
 
 def test_a_checkpoint_given_to_some_ranks_only_is_refused_on_every_rank(tmp_path):
-    mp.spawn(_one_rank_checkpoints_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2)
+    mp.spawn(_one_rank_checkpoints_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
     for rank in range(2):
         said = json.loads((tmp_path / f"said{rank}.txt").read_text())
         assert len(said) == 6
@@ -225,7 +199,7 @@ def test_torchrun_refusal_on_rank0_ends_every_rank_with_one_line(tmp_path):
     # Rank 0 alone checks --out: it exited 2, and rank 1, waiting in its first collective,
     # died of gloo's "Connection closed by peer" with a traceback.
     (tmp_path / "file").write_text("")
-    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}"]
+    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={free_port()}"]
     cmd += ["-m", "vrirl.cli", "grid", "--dims=2", "--size=4", "--steps=2", "--quiet"]
     proc = subprocess.run([*cmd, f"--out={tmp_path / 'file' / 'x'}"], capture_output=True,
                           text=True, timeout=120)  # fmt: skip
@@ -253,7 +227,7 @@ def test_torchrun_grid_equals_one_process_and_only_rank0_writes(tmp_path):
         "--threads=1",
         "--quiet",
     ]
-    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}"]
+    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={free_port()}"]
     cmd += ["-m", "vrirl.cli", *opts, f"--out={tmp_path / 'two'}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]

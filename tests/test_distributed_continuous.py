@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 
 import numpy as np
@@ -18,6 +17,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from conftest import free_port, join_gloo
 from vrirl import VRModel
 from vrirl.cli import main
 from vrirl.continuous import AffineModel, fit_irl_continuous
@@ -26,12 +26,6 @@ from vrirl.surgical import SurgicalModel
 
 REL = 1e-5
 D, M, A = 3, 2, 7  # state dim, action dim, actions
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _params(model: VRModel) -> torch.Tensor:
@@ -88,10 +82,7 @@ def _fits() -> dict[str, object]:
 def _worker(rank: int, world: int, port: int, path: str) -> None:
     import torch.distributed as dist
 
-    torch.set_num_threads(1)
-    dist.init_process_group(
-        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
-    )
+    join_gloo(rank, world, port)
     try:
         assert current().world_size == world
         out = _fits()
@@ -102,7 +93,7 @@ def _worker(rank: int, world: int, port: int, path: str) -> None:
 
 def test_two_gloo_processes_equal_one_process(tmp_path):
     path = str(tmp_path / "rank")
-    mp.spawn(_worker, args=(2, _free_port(), path), nprocs=2, join=True)
+    mp.spawn(_worker, args=(2, free_port(), path), nprocs=2, join=True)
     two = [torch.load(f"{path}.{r}", weights_only=False) for r in range(2)]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -131,7 +122,7 @@ def test_two_gloo_processes_equal_one_process(tmp_path):
 def test_torchrun_jigsaws_evaluate_equals_one_process_and_only_rank0_writes(tmp_path):
     opts = "jigsaws evaluate --synthetic --task Suturing --scale 0.05 --n-actions 12 "
     opts += "--epochs 2 --hidden 8,8 --batch-size 32 --schemes SuperTrialOut --threads 1 --quiet"
-    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={_free_port()}"]
+    cmd = [shutil.which("torchrun"), "--nproc_per_node=2", f"--master_port={free_port()}"]
     cmd += ["-m", "vrirl.cli", *opts.split(), f"--out={tmp_path / 'two'}"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]

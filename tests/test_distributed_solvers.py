@@ -9,12 +9,11 @@ sums are float32 network outputs compared with the single-process ones.
 
 from __future__ import annotations
 
-import socket
-
 import pytest
 import torch
 import torch.multiprocessing as mp
 
+from conftest import free_port, join_gloo
 from vrirl import VRModel
 from vrirl.envs import ObjectGrid
 from vrirl.envs.shard import object_grid_demos, object_grid_shard
@@ -25,12 +24,6 @@ from vrirl.solvers import value_iteration, value_iteration_sharded
 
 GRID = dict(dims=2, size=7, n_objects=3, slip=0.2, decay=2.0, gamma=0.9, seed=0)
 DEMOS = dict(n_trajectories=200, length=6, beta=3.0, seed=5)
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 @pytest.mark.parametrize("slip", [0.0, 0.3])
@@ -60,10 +53,7 @@ def test_value_iteration_sharded_refuses_a_wrong_reward():
 def _worker(rank: int, world: int, port: int, path: str) -> None:
     import torch.distributed as dist
 
-    torch.set_num_threads(1)
-    dist.init_process_group(
-        "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world
-    )
+    join_gloo(rank, world, port)
     try:
         n_states = GRID["size"] ** GRID["dims"]
         counts = [hi - lo for lo, hi in shard_bounds(n_states, world)]
@@ -95,7 +85,7 @@ def test_sharded_value_iteration_demos_and_reward_equal_one_process(tmp_path):
     # both sides.
     world = 3
     path = str(tmp_path / "rank0.pt")
-    mp.spawn(_worker, args=(world, _free_port(), path), nprocs=world, join=True)
+    mp.spawn(_worker, args=(world, free_port(), path), nprocs=world, join=True)
     got = torch.load(path, weights_only=False)
     grid = ObjectGrid(**GRID)
     assert torch.equal(got["v"], grid.v)  # bit for bit: the same sweeps, the same float64

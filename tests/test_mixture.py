@@ -11,7 +11,7 @@ import pytest
 import torch
 from sklearn.metrics import adjusted_rand_score
 
-from conftest import random_mdp
+from conftest import free_port, join_gloo, random_mdp
 from vrirl import VRModel, fit_irl, fit_irl_mixture, pearson, select_intentions
 from vrirl.demos import as_pairs
 from vrirl.envs.grid import ObjectGrid
@@ -487,19 +487,11 @@ def test_the_em_checkpoints_arguments_are_checked(tmp_path):
 
 
 def _mixture_under_a_group(rank: int, world: int, port: int, folder: str) -> None:
-    import datetime
     from pathlib import Path
 
     import torch.distributed as dist
 
-    torch.set_num_threads(1)
-    dist.init_process_group(
-        "gloo",
-        init_method=f"tcp://127.0.0.1:{port}",
-        rank=rank,
-        world_size=world,
-        timeout=datetime.timedelta(seconds=60),
-    )
+    join_gloo(rank, world, port)
     try:
         grid, _, s, a, _ = _two_intentions(20)
         models = [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in range(2)]
@@ -516,14 +508,9 @@ def _mixture_under_a_group(rank: int, world: int, port: int, folder: str) -> Non
 def test_a_mixture_under_a_process_group_is_refused_on_every_rank(tmp_path):
     """Each M-step's weighted fit was sharded without its weights: every rank failed with
     "weights: supported in single-process fits only (no shard)", which named no cause."""
-    import socket
-
     import torch.multiprocessing as mp
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = int(sock.getsockname()[1])
-    mp.spawn(_mixture_under_a_group, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_mixture_under_a_group, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     for rank in range(2):
         said = (tmp_path / f"rank{rank}.txt").read_text()
         assert said.startswith("models: a mixture is fitted in one process; this is rank"), said

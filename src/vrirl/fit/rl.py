@@ -507,9 +507,7 @@ def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) 
         r_obs = r_obs[shard.global_states[0] : shard.global_states[1]]
     elif not (part and r_obs.numel() == shard.n_own):
         own = f", or this rank's S_own={shard.n_own}" if part else ""
-        error = ValueError(
-            f"rewards: expected S={shard.n_states} values{own}, got {r_obs.numel()}"
-        )
+        error = ValueError(f"rewards: expected S={shard.n_states} values{own}, got {r_obs.numel()}")
     if error is None:
         try:
             require_finite(r_obs, "rewards")
