@@ -214,5 +214,31 @@ def test_rewards_of_one_ranks_part_are_refused_alike_on_every_rank(tmp_path):
     assert said[1][3] == "rewards: contains non-finite values"
 
 
+def _value_iteration_worker(rank: int, folder: str) -> None:
+    part = object_grid_shard(**GRID, rank=rank, world_size=2)
+    reward = part.reward.clone()
+    if rank == 1:
+        reward[0] = float("nan")  # one rank's part only
+    said = [
+        _said(lambda: value_iteration_sharded(part.mdp, part.shard, reward)),
+        _said(lambda: value_iteration_sharded(part.mdp, part.shard, reward[: 1 + rank])),
+        _said(lambda: value_iteration_sharded(part.mdp, part.shard, part.reward)),
+    ]
+    with open(f"{folder}/said{rank}.json", "w") as fh:
+        json.dump(said, fh)
+
+
+def test_value_iteration_refuses_one_ranks_bad_reward_on_every_rank(tmp_path):
+    # A NaN or a wrong length in one rank's part was refused by that rank alone, before
+    # the first sweep; the other waited in the sweep's all-gather (a hang).
+    _spawn(_value_iteration_worker, str(tmp_path))
+    said = [json.loads((tmp_path / f"said{r}.json").read_text()) for r in range(2)]
+    assert said[0][0] == "reward: refused on rank 1 (its message says why)"
+    assert said[1][0].startswith("reward: ") and "finite" in said[1][0]
+    for rank in range(2):
+        assert said[rank][1].startswith("reward: ")
+        assert said[rank][2] == "ran"
+
+
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(pytest.main([__file__, "-q"]))

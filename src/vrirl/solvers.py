@@ -25,7 +25,7 @@ from vrirl.backups import Backup, GeneralizedSoftmax, get_backup
 from vrirl.checks import nonnegative_float, positive_int
 from vrirl.equations import continuation, expect
 from vrirl.mdp import TabularMDP, as_tensor, check_distributions, index_tensor, require_finite
-from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks
+from vrirl.parallel import TabularShard, all_gather_rows, all_reduce_max, blocks, refuse_together
 
 __all__ = [
     "SWEEP_LIMIT",
@@ -178,9 +178,17 @@ def value_iteration_sharded(
     if shard.local_rows is None:
         mdp.require_full("value_iteration_sharded")
     r = as_tensor(reward, torch.float64, "reward").to(mdp.device).reshape(-1)
+    # The checks read this rank's part: agreed before the first collective, so that a
+    # rank refusing alone leaves no other waiting in the sweep's all-gather.
+    error = None
     if r.shape[0] != hi - lo:
-        raise ValueError(f"reward: expected shape [S_own={hi - lo}], got {tuple(r.shape)}")
-    require_finite(r, "reward")
+        error = ValueError(f"reward: expected shape [S_own={hi - lo}], got {tuple(r.shape)}")
+    else:
+        try:
+            require_finite(r, "reward")
+        except ValueError as exc:
+            error = exc
+    refuse_together(error, "reward", mdp.device)
     succ, probs = mdp.successors[lo:hi], mdp.probs[lo:hi]
     ends = None if mdp.terminal is None else mdp.terminal[lo:hi]
     # Each rank's real number of states (one all-reduce): shard_bounds' sizes would pad
