@@ -349,3 +349,21 @@ def test_a_jigsaws_config_refuses_bad_settings_before_any_fit(changes, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         JigsawsConfig(**changes)
     assert JigsawsConfig(schemes="UserOut").schemes == ("UserOut",)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"lr": -1.0}, "lr: expected a finite positive value"),
+        ({"beta": 0.0}, "beta: expected a finite positive value"),
+        ({"gamma": 1.0}, r"gamma: expected a discount in \[0, 1\)"),
+        ({"max_memory_mb": float("nan")}, "max_memory_mb: expected a finite positive value"),
+        ({"seed": -1}, "seed: expected an integer >= 0"),
+    ],
+)
+def test_a_surgical_config_refuses_bad_settings_before_any_work(changes, message):
+    # Each was first read by a fit, after the action vocabulary's k-means and the pairs.
+    from vrirl.surgical.config import SurgicalConfig
+
+    with pytest.raises(ValueError, match=message):
+        SurgicalConfig(**changes)

@@ -181,6 +181,12 @@ class SurgicalConfig:
         self.per_gesture = bool(self.per_gesture)
         self.gesture_holdout = checks.fraction(self.gesture_holdout, "gesture_holdout")
         self.holdout = checks.fraction(self.holdout, "holdout")
+        # Checked here, not first where a fit reads them (after the k-means and the pairs):
+        # a script's typo is named before any work.
+        self.gamma = checks.fraction(self.gamma, "gamma", "discount")
+        for name in ("beta", "lr", "max_memory_mb"):
+            setattr(self, name, checks.positive_float(getattr(self, name), name))
+        self.seed = checks.seed_number(self.seed)
         checks.choice(self.rotation_frame, "rotation_frame", ROTATION_FRAMES)
         if not 0.0 < self.alarm_quantile < 1.0:
             raise ValueError(
