@@ -367,3 +367,29 @@ def test_a_surgical_config_refuses_bad_settings_before_any_work(changes, message
 
     with pytest.raises(ValueError, match=message):
         SurgicalConfig(**changes)
+
+
+def test_a_surgical_config_keeps_none_for_the_default_memory_bound_and_bounds_lr():
+    # A saved pipeline's config may hold max_memory_mb=None (the default bound): loading it
+    # rebuilds the config, which must not refuse it.
+    from vrirl.surgical.config import SurgicalConfig
+
+    assert SurgicalConfig(max_memory_mb=None).max_memory_mb is None
+    with pytest.raises(ValueError, match="lr: expected a learning rate of at most"):
+        SurgicalConfig(lr=1e39)
+
+
+def test_the_jigsaws_module_keeps_its_public_constants():
+    from vrirl.datasets import jigsaws
+
+    for name in ("COLUMNS_PER_MANIPULATOR", "GRS_RANGE", "GRS_ITEM_RANGE", "N_GESTURES"):
+        assert name in jigsaws.__all__ and hasattr(jigsaws, name)
+    assert jigsaws.N_GESTURES == 15 and jigsaws.GRS_RANGE == (6.0, 30.0)
+
+
+def test_a_bench_config_takes_a_numpy_integer_peer_size():
+    from vrirl.experiments.bench.config import BenchConfig
+
+    BenchConfig(peer_size=np.int64(5)).validate()
+    with pytest.raises(ValueError, match="peer_size: expected at least 2 cells"):
+        BenchConfig(peer_size=np.int64(1)).validate()

@@ -352,6 +352,8 @@ def test_another_command_does_not_replace_an_unfinished_run(tmp_path, capsys, ot
     assert main([*other.split(), "--quiet", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds an unfinished run (stopped after step 2)" in err[0], err
+    # The command that can continue it, not the refused one (which may have no --resume).
+    assert f"continue it with vrirl grid --resume {out}," in err[0]
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
     assert main([*argv, "--quiet", "--resume", str(out)]) == 0  # and it still resumes
 

@@ -590,6 +590,7 @@ def test_a_fresh_evaluation_does_not_replace_an_unfinished_ones_folds(
     assert main([*grid.split(), str(stopped)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds an unfinished evaluation's folds" in err[0]
+    assert f"continue it with vrirl jigsaws evaluate --resume {stopped}," in err[0]
     assert sorted(p.name for p in (stopped / "folds").iterdir()) == before
 
 
@@ -707,3 +708,7 @@ def test_a_folds_folder_of_the_users_own_is_not_replaced(root, tmp_path, capsys)
     assert len(err) == 1 and "holds files that are not a vrirl evaluation's folds" in err[0]
     assert f"--out {out}" in err[0]
     assert (out / "folds" / "split_0.txt").read_text() == "mine\n"
+    # vrirl's own folder with a damaged manifest (a run killed as it started) is replaced.
+    (out / "folds" / "split_0.txt").unlink()
+    (out / "folds" / "manifest.json").write_text('{"format": "vrirl.jigs')
+    assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, out) == 0

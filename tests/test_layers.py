@@ -22,6 +22,7 @@ LAYERS: dict[str, int] = {
     "vrirl.equations": 0,
     "vrirl.config": 0,
     "vrirl.checks": 0,
+    "vrirl.clustering": 0,
     "vrirl.device": 0,
     "vrirl.result": 0,
     "vrirl.report": 0,

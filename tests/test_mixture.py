@@ -514,3 +514,11 @@ def test_a_mixture_under_a_process_group_is_refused_on_every_rank(tmp_path):
     for rank in range(2):
         said = (tmp_path / f"rank{rank}.txt").read_text()
         assert said.startswith("models: a mixture is fitted in one process; this is rank"), said
+
+
+def test_kmeans_of_fewer_points_than_clusters_leaves_the_rest_empty():
+    # select_intentions fits K on four-fifths of the trajectories: with 5 trajectories and
+    # K = 5, scikit-learn's KMeans refused 4 samples for 5 clusters.
+    x = torch.tensor([[0.0], [1.0], [2.0], [3.0]], dtype=torch.float64)
+    labels = kmeans(x, 5, seed=0)
+    assert sorted(labels.tolist()) == [0, 1, 2, 3]

@@ -9,6 +9,7 @@ thread bound and the import are handled once.
 from __future__ import annotations
 
 import importlib
+import warnings
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,7 @@ def kmeans(
     *,
     n_init: int,
     batch_size: int | None = None,
+    empty_ok: bool = False,
     **options: Any,
 ) -> Any:
     """scikit-learn's k-means++ fitted on ``x [n, d]``: the fitted estimator (its
@@ -40,7 +42,9 @@ def kmeans(
     (an integer >= 0) is its ``random_state``, modulo 2^32. It runs with as many BLAS /
     OpenMP threads as torch's intra-op pool (``--threads``), so that one setting bounds the
     process: with more threads than free cores, k-means++'s small products wait on
-    descheduled threads (about 20x slower on 2 busy cores).
+    descheduled threads (about 20x slower on 2 busy cores). ``empty_ok``: fewer distinct
+    points than clusters leaves some empty without scikit-learn's ``ConvergenceWarning``
+    (for a caller that handles an empty cluster).
     """
     # Imported on first use: importing the package (every command line's settings do)
     # must not pay for scikit-learn.
@@ -54,6 +58,9 @@ def kmeans(
         **extra,
         **options,
     )
-    with threadpool_limits(limits=torch.get_num_threads()):
+    with threadpool_limits(limits=torch.get_num_threads()), warnings.catch_warnings():
+        if empty_ok:
+            converge = importlib.import_module("sklearn.exceptions").ConvergenceWarning
+            warnings.simplefilter("ignore", converge)
         estimator.fit(np.asarray(x, dtype=np.float64))
     return estimator

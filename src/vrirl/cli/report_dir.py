@@ -71,7 +71,7 @@ def refuse_unfinished(out: Path) -> None:
     if unfinished(folds):
         raise CliError(
             f"--out {out}: holds an unfinished evaluation's folds: continue it with "
-            f"--resume {out}, or remove {folds} to start afresh"
+            f"vrirl jigsaws evaluate --resume {out}, or remove {folds} to start afresh"
         )
     path = out / "checkpoint.pt"
     if not path.is_file():
@@ -85,10 +85,24 @@ def refuse_unfinished(out: Path) -> None:
     if not saved.get("done", True):
         # A mixture's checkpoint counts EM iterations (vrirl.fit.em_checkpoint).
         unit = "EM iteration" if saved.get("kind") == "irl_mixture" else "step"
+        # The command that saved it resumes it (grid and fit save checkpoints), whichever
+        # command is refused here.
+        saved_by = _saved_command(out)
+        again = f"vrirl {saved_by} --resume {out}" if saved_by else f"--resume {out}"
         raise CliError(
             f"--out {out}: holds an unfinished run (stopped after {unit} {saved.get('step')}): "
-            f"continue it with --resume {out}, or remove {path} to start afresh"
+            f"continue it with {again}, or remove {path} to start afresh"
         )
+
+
+def _saved_command(out: Path) -> str | None:
+    """The subcommand whose run ``out/config.json`` records (None: none readable)."""
+    try:
+        saved = json.loads((out / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    command = saved.get("command") if isinstance(saved, dict) else None
+    return command if isinstance(command, str) and command.isidentifier() else None
 
 
 # The lock file in a report directory, held (fcntl.flock) by the one run writing to it.

@@ -65,15 +65,6 @@ def _with_older_settings(saved: Any) -> Any:
     return saved
 
 
-def _format_of(manifest: Path) -> str | None:
-    """The ``format`` a folds folder's manifest names (None: no readable manifest)."""
-    try:
-        saved = json.loads(manifest.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    return saved.get("format") if isinstance(saved, dict) else None
-
-
 class FoldCacheError(ValueError):
     """Finished folds that cannot be used: another run's, or a damaged file (named)."""
 
@@ -131,11 +122,12 @@ class FoldCache:
         self._started = resume  # a fresh run's folder is replaced at its first store
         manifest = self.root / "manifest.json"
         if not resume and self.root.is_dir() and any(self.root.iterdir()):
-            # The first store replaces the folder: only vrirl's own folds are replaced.
-            if _format_of(manifest) != FORMAT:
+            # The first store replaces the folder: only vrirl's own folds are replaced (a
+            # folder with vrirl's manifest, readable or not: a damaged one is replaced).
+            if not manifest.is_file():
                 raise FoldCacheError(
                     f"{self.root}: holds files that are not a vrirl evaluation's folds (no "
-                    f"{manifest.name} of {FORMAT}); move them, or write to another folder"
+                    f"{manifest.name}); move them, or write to another folder"
                 )
         if resume:
             if not manifest.is_file():

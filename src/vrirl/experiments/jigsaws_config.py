@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from vrirl import checks
+import vrirl.checks as checks
 from vrirl.config import option, positive_int
 from vrirl.datasets.jigsaws import SCHEMES
 from vrirl.surgical.config import SurgicalConfig, name_tuple

@@ -20,6 +20,7 @@ from vrirl.config import (
     positive_int,
 )
 from vrirl.datasets.jigsaws import FIELDS
+from vrirl.fit.loop import LR_MAX
 from vrirl.surgical.physics import ROTATION_FRAMES
 from vrirl.surgical.state import StateSpec
 from vrirl.vr import ACTIVATIONS
@@ -184,8 +185,14 @@ class SurgicalConfig:
         # Checked here, not first where a fit reads them (after the k-means and the pairs):
         # a script's typo is named before any work.
         self.gamma = checks.fraction(self.gamma, "gamma", "discount")
-        for name in ("beta", "lr", "max_memory_mb"):
-            setattr(self, name, checks.positive_float(getattr(self, name), name))
+        self.beta = checks.positive_float(self.beta, "beta")
+        self.lr = checks.positive_float(self.lr, "lr")
+        if self.lr > LR_MAX:  # the fit's own check (fit.loop), before the k-means
+            raise ValueError(
+                f"lr: expected a learning rate of at most {LR_MAX:.4g}, got {self.lr!r}"
+            )
+        if self.max_memory_mb is not None:  # None: the default bound (dynamics)
+            self.max_memory_mb = checks.positive_float(self.max_memory_mb, "max_memory_mb")
         self.seed = checks.seed_number(self.seed)
         checks.choice(self.rotation_frame, "rotation_frame", ROTATION_FRAMES)
         if not 0.0 < self.alarm_quantile < 1.0:

@@ -83,10 +83,16 @@ from vrirl.datasets.jigsaws.folds import (
     folds_from_names,
 )
 from vrirl.datasets.jigsaws.format import (
+    COLUMNS_PER_MANIPULATOR,
     FIELDS,
     FRAME_RATE,
+    GRS_ITEM_RANGE,
+    GRS_RANGE,
     MANIPULATORS,
+    MAX_ABS_KINEMATICS,
     N_COLUMNS,
+    N_GESTURES,
+    N_GRS_ITEMS,
     SCHEMES,
     SKILL_BY_SUBJECT,
     SKILLS,
@@ -111,10 +117,16 @@ from vrirl.datasets.jigsaws.write import (
 )
 
 __all__ = [
+    "COLUMNS_PER_MANIPULATOR",
     "FIELDS",
     "FRAME_RATE",
+    "GRS_ITEM_RANGE",
+    "GRS_RANGE",
     "MANIPULATORS",
+    "MAX_ABS_KINEMATICS",
     "N_COLUMNS",
+    "N_GESTURES",
+    "N_GRS_ITEMS",
     "SCHEMES",
     "SKILLS",
     "SKILL_BY_SUBJECT",

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from vrirl.checks import as_integer
 from vrirl.experiments.config import GridProblem, option, positive_floats, positive_int
 
 __all__ = [
@@ -150,9 +151,8 @@ class BenchConfig(GridProblem):
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first flag-settable field out of range (what the
         CLI's parsers refuse, for a config built in Python), before any part runs."""
-        if self.peer_size is not None and not (
-            isinstance(self.peer_size, int) and self.peer_size >= 2
-        ):
+        size = None if self.peer_size is None else as_integer(self.peer_size)
+        if self.peer_size is not None and not (size is not None and size >= 2):
             raise ValueError(f"peer_size: expected at least 2 cells, got {self.peer_size!r}")
         bad = [lr for lr in self.mce_lrs if not 0 < lr <= MCE_LR_MAX]  # NaN is bad too
         if bad:

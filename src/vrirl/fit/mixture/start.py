@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from vrirl import clustering
 from vrirl.checks import positive_int, seed_number
+from vrirl.clustering import kmeans as cluster_kmeans
 from vrirl.demos import DemoPairs
 from vrirl.fit.mixture.likelihood import e_step
 
@@ -56,20 +55,23 @@ def trajectory_scores(
 def kmeans(
     x: torch.Tensor, k: int, seed: int = 0, n_init: int = 4, max_iter: int = 100
 ) -> torch.Tensor:
-    """k-means++ (Arthur & Vassilvitskii 2007) of ``x [n, d]`` -> int64 labels ``[n]``.
+    """k-means++ (Arthur & Vassilvitskii 2007) of ``x [n, d]`` -> int64 labels ``[n]`` in
+    ``0..k-1`` (with fewer than k points, some clusters are empty).
 
     scikit-learn's ``KMeans`` (``vrirl.clustering.kmeans``): D^2 seeding, then Lloyd's
     iterations, the best of ``n_init`` seedings by within-cluster sum of squares.
     """
-    from sklearn.exceptions import ConvergenceWarning  # with scikit-learn, on first use
-
-    with warnings.catch_warnings():
-        # Fewer distinct points than k leaves clusters empty, and the caller handles an
-        # empty intention (its component is not fitted); the warning would only repeat it.
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        fitted = clustering.kmeans(
-            x.double().cpu().numpy(), k, seed, n_init=n_init, max_iter=max_iter
-        )
+    # Fewer (distinct) points than k leaves clusters empty, and the caller handles an
+    # empty intention (its component is not fitted): at most one cluster per point, and no
+    # warning to repeat it (select_intentions fits K on a part of the trajectories).
+    fitted = cluster_kmeans(
+        x.double().cpu().numpy(),
+        min(int(k), x.shape[0]),
+        seed,
+        n_init=n_init,
+        empty_ok=True,
+        max_iter=max_iter,
+    )
     return torch.from_numpy(fitted.labels_.astype(np.int64))
 
 
