@@ -368,7 +368,10 @@ def fit_irl(
         chunk_rows: evaluate f on at most this many feature rows at a time (recomputed in
             the backward pass) and Q on at most this many states, so memory stays bounded
             for any S; None (default) evaluates everything at once.
-        shard: this rank's part of a bigger MDP (``vrirl.envs.shard.object_grid_shard``).
+        shard: this rank's part of a bigger MDP (``vrirl.envs.shard.object_grid_shard``),
+            with the model built by ``vrirl.fit.sharded.shard_model`` (a ``VRModel`` built
+            on the part alone standardises the features by that part's own statistics,
+            which differ from rank to rank).
             By default, when a ``torch.distributed`` process group of several ranks is
             initialised, the model's MDP is split evenly (``TabularShard.split``). Either
             way ``states``/``actions`` are the global demonstrations, the same on every
