@@ -97,11 +97,7 @@ def refuse_unfinished(out: Path) -> None:
 
 def _saved_command(out: Path) -> str | None:
     """The subcommand whose run ``out/config.json`` records (None: none readable)."""
-    try:
-        saved = json.loads((out / "config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    command = saved.get("command") if isinstance(saved, dict) else None
+    command = read_report(out / "config.json").get("command")  # any JSON object's reader
     return command if isinstance(command, str) and command.isidentifier() else None
 
 
