@@ -38,7 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from rl_defaults import GRIDS
 from vrirl import VRModel, fit_irl, fit_rl, q_error
 from vrirl.envs import ObjectGrid
-from vrirl.fit import IRL_OUT_SCALE
+from vrirl.fit import IRL_OUT_SCALE, kfac
 from vrirl.metrics import pearson
 from vrirl.report import atomic_write_json, atomic_write_text
 
@@ -53,10 +53,12 @@ def parse_optimizer(word: str) -> dict[str, Any]:
     ``adam@0.01:3000`` (and that many most steps, the schedule's horizon), a suffix
     ``~1`` for the initial scale of f's output layer (``VRModel(out_scale=...)``; without
     it IRL starts at ``IRL_OUT_SCALE``, RL at 1) and a last suffix ``^0.999`` for Adam's
-    second-moment decay (IRL; without it ``ADAM_BETAS``), and after a ``%`` f's hidden
+    second-moment decay (IRL; without it ``ADAM_BETAS``), ``kfac/10`` for K-FAC's factor
+    refresh interval (``vrirl.fit.kfac.FACTOR_EVERY``), and after a ``%`` f's hidden
     activation (``%relu``; without it the model's default) -> the fit's keyword arguments,
     with ``out_scale`` and ``activation`` for the model."""
     word, _, activation = word.partition("%")
+    word, _, every = word.partition("/")
     word, _, beta2 = word.partition("^")
     word, _, scale = word.partition("~")
     word, _, steps = word.partition(":")
@@ -68,18 +70,21 @@ def parse_optimizer(word: str) -> dict[str, Any]:
         **({"out_scale": float(scale)} if scale else {}),
         **({"betas": (0.9, float(beta2))} if beta2 else {}),
         **({"activation": activation} if activation else {}),
+        **({"every": int(every)} if every else {}),
     }
 
 
 def label(kwargs: dict[str, Any]) -> str:
     lr, steps, scale = kwargs.get("lr"), kwargs.get("steps"), kwargs.get("out_scale")
     betas, activation = kwargs.get("betas"), kwargs.get("activation")
+    every = kwargs.get("every")
     return (
         kwargs["optimizer"]
         + ("" if lr is None else f"@{lr:g}")
         + ("" if steps is None else f":{steps}")
         + ("" if scale is None else f"~{scale:g}")
         + ("" if betas is None else f"^{betas[1]:g}")
+        + ("" if every is None else f"/{every}")
         + ("" if activation is None else f"%{activation}")
     )
 
@@ -95,6 +100,7 @@ def fit_one(
     name = label(kwargs)
     scale = kwargs.pop("out_scale", IRL_OUT_SCALE if mode == "irl" else 1.0)
     net = {"activation": kwargs.pop("activation")} if "activation" in kwargs else {}
+    every = kwargs.pop("every", None)
     model = VRModel(grid.mdp, device="cpu", seed=0, out_scale=scale, **net)
     true_r, true_q = grid.reward, grid.q
     traced = [0.0, 0.0]  # CPU and wall seconds spent tracing
@@ -108,12 +114,14 @@ def fit_one(
         return {"value": value, "cpu": time.process_time() - cpu0 - traced[0]}
 
     common = dict(eval_fn=eval_fn, eval_every=eval_every, **kwargs)
-    if mode == "irl":
-        # Patience counts evaluations: keep fit_irl's own 10 x 50 = 500 steps of it.
-        patience = max(1, 500 // eval_every)
-        result = fit_irl(model, *demos, beta=BETA, patience=patience, **common)
-    else:
-        result = fit_rl(model, grid.reward, **common)
+    saved_every = kfac.FACTOR_EVERY
+    if every is not None:  # K-FAC reads its default refresh interval when it is built
+        kfac.FACTOR_EVERY = every
+    try:
+        result = _fit(model, demos, grid, mode, eval_every, common)
+    finally:
+        kfac.FACTOR_EVERY = saved_every
+
     with torch.no_grad():
         final = pearson(model.reward(), true_r) if mode == "irl" else q_error(model.q(), true_q)
     first = next((r for r in result.history if reached(r["value"], mode)), None)
@@ -137,6 +145,16 @@ def fit_one(
         before = result.history.index(first) / max(len(result.history), 1)
         row["wall_to_target"] = first["seconds"] - traced[1] * before
     return row
+
+
+def _fit(
+    model: VRModel, demos: Any, grid: ObjectGrid, mode: str, eval_every: int, common: dict
+) -> Any:
+    if mode == "irl":
+        # Patience counts evaluations: keep fit_irl's own 10 x 50 = 500 steps of it.
+        patience = max(1, 500 // eval_every)
+        return fit_irl(model, *demos, beta=BETA, patience=patience, **common)
+    return fit_rl(model, grid.reward, **common)
 
 
 def build(spec: dict[str, Any], mode: str) -> tuple[ObjectGrid, Any]:

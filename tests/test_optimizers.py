@@ -325,6 +325,50 @@ def test_gauss_newton_stops_at_once_on_the_zero_rewards_solution():
     assert res.stopped_early and res.steps == 0
 
 
+def test_kfac_fused_fisher_pass_is_the_separate_pass_exactly(problem, monkeypatch):
+    """The factor refreshes run the sampled loss on the step's own forward pass
+    (``TabularNLL.fuses_fisher``): the same draw and the same graph as a separate
+    ``fisher()`` pass before the step, so the fit is bitwise the same; and the factors come
+    from the sampled loss's output gradients, not the loss's (which would move the fit)."""
+    from vrirl.fit import irl, kfac
+
+    grid, s, a = problem
+    kw = {**IRL, "steps": 12, "holdout": 0.0}
+
+    def fitted() -> torch.Tensor:
+        model = VRModel(grid.mdp, hidden=(8, 8), device="cpu", seed=2)
+        fit_irl(model, s, a, optimizer="kfac", **kw)
+        return params(model)
+
+    fused = fitted()
+    monkeypatch.setattr(irl.TabularNLL, "fuses_fisher", False)
+    assert torch.equal(fitted(), fused)
+    # Had the factors kept the last output gradient (the loss's), the steps would differ.
+    monkeypatch.setattr(irl.TabularNLL, "fuses_fisher", True)
+    first = kfac.KFAC._hook
+
+    def last_wins(self, i):
+        forward = first(self, i)
+
+        def hooked(module, inputs, out):
+            forward(module, inputs, out)
+            out.register_hook(lambda g: self._grads.__setitem__(i, g.reshape(-1, g.shape[-1])))
+
+        return hooked
+
+    monkeypatch.setattr(kfac.KFAC, "_hook", last_wins)
+    assert not torch.equal(fitted(), fused)
+
+
+def test_kfac_refresh_interval_defaults_to_the_module_constant(monkeypatch):
+    from vrirl.fit import kfac
+
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1))
+    assert KFAC(net).every == kfac.FACTOR_EVERY
+    monkeypatch.setattr(kfac, "FACTOR_EVERY", 7)
+    assert KFAC(net).every == 7 and KFAC(net, every=3).every == 3
+
+
 def test_kfac_leaves_no_hook_on_the_model(problem):
     """Each K-FAC fit hooked every layer for good: after three fits the first layer held
     three hooks, each keeping its optimiser's factors alive and running on every pass."""

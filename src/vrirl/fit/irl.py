@@ -134,7 +134,10 @@ class TabularNLL:
             loss = _nll(self.model, self.rows, self.counts, self.train.total, self.motion)[0]
         return Update(loss)
 
-    def backward(self, step: int) -> Update:
+    def backward(self, step: int, fisher: bool = False) -> Update:
+        """Eq. 11's gradient into ``.grad``; with ``fisher`` (full batch), first the sampled
+        loss of ``fisher()`` backpropagated on the same forward pass (one pass of f less
+        per K-FAC refresh; the same draw, so the same factors)."""
         if self.batch_size is None:
             rows, counts, n = self.rows, self.counts, self.train.total
         else:
@@ -148,6 +151,10 @@ class TabularNLL:
             n = self.batch_size if w is None else max(float(ones.sum()), 1e-12)
         loss, q_mean, q = _nll_q(self.model, rows, counts, n, self.motion)
         value = loss + self.center * q_mean.square()
+        if fisher:
+            if self.batch_size is not None:
+                raise ValueError("fisher: the sampled loss is taken over the full batch only")
+            self._sampled_grad(q, retain_graph=True)
         value.backward()
         rms = None
         if getattr(self.motion, "learns_beta", False):
@@ -164,14 +171,23 @@ class TabularNLL:
         Fisher ``(n_s / n) beta^2 (diag pi_s - pi_s pi_s^T)``. Drawn by the CPU generator
         (saved in checkpoints) by inverse CDF, so CPU and CUDA fits sample alike.
         """
-        logp = self.motion.log_prob(self.model._q(self.rows))  # [R, A]
+        self._sampled_grad(self.model._q(self.rows))
+
+    fuses_fisher = True
+    """``backward(step, fisher=True)`` runs ``fisher()`` on its own forward pass."""
+
+    def _sampled_grad(self, q: torch.Tensor, retain_graph: bool = False) -> None:
+        """``fisher()``'s sampled loss from Q over the count rows ``[R, A]``, backpropagated
+        with ``torch.autograd.grad`` (``.grad`` untouched)."""
+        logp = self.motion.log_prob(q)  # [R, A]
         weight = (self.counts.sum(1) / self.train.total).sqrt()  # [R]
         with torch.no_grad():
             u = torch.rand(logp.shape[0], 1, generator=self.gen).to(logp.device)
             cdf = logp.detach().exp().cumsum(1)
             a = torch.searchsorted(cdf, u * cdf[:, -1:]).clamp_(max=logp.shape[1] - 1)
         sampled = -(weight * logp.gather(1, a).squeeze(1)).sum()
-        torch.autograd.grad(sampled, [p for p in self.model.parameters() if p.requires_grad])
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        torch.autograd.grad(sampled, params, retain_graph=retain_graph)
 
     def holdout_loss(self) -> float | None:
         if self.held is None:

@@ -55,11 +55,14 @@ class KFAC(torch.optim.Optimizer):
         damping: Tikhonov damping ``lambda`` of the Fisher (split between the factors).
         kl_clip: the most ``lr^2 <step, grad>`` one step may take.
         decay: the exponential average of the factors.
-        every: steps between factor refreshes (each costs one sampled backward pass).
+        every: steps between factor refreshes (each costs one sampled backward pass; None:
+            ``FACTOR_EVERY`` as it is when the optimiser is built).
         weight_decay: L2 weight decay, added to the gradient before preconditioning.
 
     The loop calls ``wants_factors()`` before each step and, when True, runs the
-    objective's ``fisher()`` inside ``capture()``; ``step()`` then preconditions ``.grad``.
+    objective's ``fisher()`` inside ``capture()`` (or its fused ``backward(step,
+    fisher=True)``, whose first backward pass is the sampled loss's: the factors take the
+    first output gradient each layer sees); ``step()`` then preconditions ``.grad``.
     """
 
     def __init__(
@@ -69,7 +72,7 @@ class KFAC(torch.optim.Optimizer):
         damping: float = 1e-3,
         kl_clip: float = 1e-2,
         decay: float = 0.9,
-        every: int = FACTOR_EVERY,
+        every: int | None = None,
         weight_decay: float = 0.0,
     ) -> None:
         self.layers = [m for m in net.modules() if isinstance(m, nn.Linear)]
@@ -78,7 +81,8 @@ class KFAC(torch.optim.Optimizer):
             raise ValueError("KFAC: every parameter must belong to an nn.Linear with a bias")
         defaults = dict(lr=lr, damping=damping, kl_clip=kl_clip, weight_decay=weight_decay)
         super().__init__(params, defaults)
-        self.decay, self.every = decay, every
+        self.decay = decay
+        self.every = FACTOR_EVERY if every is None else int(every)
         self._inputs: dict[int, torch.Tensor] = {}
         self._grads: dict[int, torch.Tensor] = {}
 
@@ -89,7 +93,9 @@ class KFAC(torch.optim.Optimizer):
             self._inputs[i] = inputs[0].detach().reshape(-1, inputs[0].shape[-1])
 
             def backward(grad: torch.Tensor) -> None:
-                self._grads[i] = grad.detach().reshape(-1, grad.shape[-1])
+                # The first backward pass through the capture's forward is the sampled
+                # loss's; a fused objective's own loss follows it on the same graph.
+                self._grads.setdefault(i, grad.detach().reshape(-1, grad.shape[-1]))
 
             out.register_hook(backward)
 
@@ -120,19 +126,19 @@ class KFAC(torch.optim.Optimizer):
                 handle.remove()
         if len(self._grads) != len(self.layers):
             raise RuntimeError("KFAC: the sampled loss did not reach every layer")
-        for i, layer in enumerate(self.layers):
-            a = self._inputs[i]
-            a = torch.cat([a, torch.ones_like(a[:, :1])], dim=1)
-            a_new = a.T @ a / a.shape[0]
-            g = self._grads[i]
-            g_new = g.T @ g
-            st = self.state[layer.weight]
-            if "A" in st:
-                st["A"].mul_(self.decay).add_(a_new, alpha=1.0 - self.decay)
-                st["G"].mul_(self.decay).add_(g_new, alpha=1.0 - self.decay)
-            else:
-                st["A"], st["G"] = a_new, g_new
-            self._invert(st, self.param_groups[0]["damping"])
+        with torch.no_grad():
+            for i, layer in enumerate(self.layers):
+                a = self._inputs[i]
+                a = torch.cat([a, torch.ones_like(a[:, :1])], dim=1)
+                g = self._grads[i]
+                st = self.state[layer.weight]
+                if "A" in st:  # the exponential average, one product each
+                    keep, rate = self.decay, 1.0 - self.decay
+                    st["A"].addmm_(a.T, a, beta=keep, alpha=rate / a.shape[0])
+                    st["G"].addmm_(g.T, g, beta=keep, alpha=rate)
+                else:
+                    st["A"], st["G"] = a.T @ a / a.shape[0], g.T @ g
+                self._invert(st, self.param_groups[0]["damping"])
         self._inputs.clear()
         self._grads.clear()
 
@@ -140,14 +146,11 @@ class KFAC(torch.optim.Optimizer):
     def _invert(st: dict[str, Any], damping: float) -> None:
         a, g = st["A"], st["G"]
         # pi balances the damping between the factors by their mean eigenvalues.
-        mean_a = torch.trace(a) / a.shape[0]
-        mean_g = torch.trace(g) / g.shape[0]
-        pi = torch.sqrt(mean_a / mean_g.clamp_min(1e-30)).clamp(1e-6, 1e6)
+        pi = torch.sqrt(a.diagonal().mean() / g.diagonal().mean().clamp_min(1e-30))
+        pi = pi.clamp(1e-6, 1e6)
         root = damping**0.5
-        eye_a = torch.eye(a.shape[0], dtype=a.dtype, device=a.device)
-        eye_g = torch.eye(g.shape[0], dtype=g.dtype, device=g.device)
-        st["A_inv"] = torch.linalg.inv(a + pi * root * eye_a)
-        st["G_inv"] = torch.linalg.inv(g + root / pi * eye_g)
+        st["A_inv"] = torch.linalg.inv(_plus_diagonal(a, pi * root))
+        st["G_inv"] = torch.linalg.inv(_plus_diagonal(g, root / pi))
 
     @torch.no_grad()
     def step(self, closure: Any = None) -> None:  # type: ignore[override]
@@ -178,3 +181,10 @@ class KFAC(torch.optim.Optimizer):
             layer.bias.sub_(nat[:, -1], alpha=lr * scale)
         st = self._state()
         st["steps"] = int(st.get("steps", 0)) + 1
+
+
+def _plus_diagonal(m: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """``m + d I`` for a square ``m`` (``d`` a 0-dim tensor), without building ``I``."""
+    out = m.clone()
+    out.diagonal().add_(d)
+    return out

@@ -107,7 +107,9 @@ class Objective(Protocol):
 
     An objective that K-FAC can precondition also has ``fisher()``: it backpropagates,
     with ``torch.autograd.grad`` (leaving ``.grad`` alone), a sampled loss whose gradient
-    ``g`` has ``E[g g^T]`` equal to the objective's Fisher or Gauss-Newton matrix.
+    ``g`` has ``E[g g^T]`` equal to the objective's Fisher or Gauss-Newton matrix. One with
+    ``fuses_fisher = True`` takes ``backward(step, fisher=True)`` instead on the steps that
+    refresh K-FAC's factors: that sampled loss first, then the loss, on one forward pass.
     An objective that Gauss-Newton can step has ``least_squares()``: the last
     ``backward``'s ``vrirl.fit.gauss_newton.LeastSquares`` surrogate (its ``backward`` then
     need not fill ``.grad``).
@@ -553,9 +555,15 @@ def train(
             opt.zero_grad(set_to_none=True)
             if isinstance(opt, KFAC) and opt.wants_factors():
                 assert fisher is not None
-                with opt.capture():
-                    fisher()
-            update = objective.backward(step)
+                if getattr(objective, "fuses_fisher", False):
+                    with opt.capture():  # the sampled loss first, on the step's own forward
+                        update = objective.backward(step, fisher=True)
+                else:
+                    with opt.capture():
+                        fisher()
+                    update = objective.backward(step)
+            else:
+                update = objective.backward(step)
             check_finite(step, update.loss, fitted)
             evaluations += 1
             if update.stop:  # converged here: the row, and no further move
