@@ -242,3 +242,32 @@ def test_value_iteration_refuses_one_ranks_bad_reward_on_every_rank(tmp_path):
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(pytest.main([__file__, "-q"]))
+
+
+def _memory_gate_worker(rank: int, folder: str) -> None:
+    import argparse
+
+    from vrirl.cli.common import CliError, memory_gate
+    from vrirl.memory import MemoryPlan
+
+    def plan_for(world: int, chunk_rows: int | None) -> MemoryPlan:
+        # Each rank reads its own node's available memory: rank 1's is short.
+        return MemoryPlan({"tables": 2**30}, available=2**20 if rank == 1 else 2**40)
+
+    args = argparse.Namespace(chunk_rows=None, max_memory=None, quiet=True)
+    try:
+        memory_gate(args, plan_for, 2, rank == 0)
+        said = "ran"
+    except CliError as exc:
+        said = str(exc)
+    with open(f"{folder}/said{rank}.json", "w") as fh:
+        json.dump(said, fh)
+
+
+def test_memory_gate_refuses_on_every_rank_when_one_ranks_memory_is_short(tmp_path):
+    # Rank 1 refused its plan alone and ended; rank 0 went on into the fit, where it
+    # waited in the first collective until the group's timeout (a hang).
+    _spawn(_memory_gate_worker, str(tmp_path))
+    said = [json.loads((tmp_path / f"said{r}.json").read_text()) for r in range(2)]
+    assert said[0] == "memory plan: refused on rank 1 (its message says why)"
+    assert said[1] != "ran" and "GiB" in said[1]

@@ -396,14 +396,19 @@ def memory_gate(
     plan_for: Callable[[int, int | None], Any],
     world_size: int,
     main: bool = True,
+    device: Any = "cpu",
 ) -> dict[str, Any]:
     """Print the memory plan (rank 0, unless ``--quiet``) and refuse one that won't fit.
 
     ``plan_for(world_size, chunk_rows)`` builds a ``vrirl.memory.MemoryPlan``; the
     available memory is ``--max-memory`` (``memory_limit``) or the node's available RAM
     shared among its ranks. Returns the plan as stored in ``metrics.json`` under ``memory_plan``.
+    Under a process group every rank refuses when any does (``parallel.refuse_together``
+    on ``device``): each rank reads its own node's available memory, and a rank that
+    went on alone would wait in the fit's first collective until the group's timeout.
     """
     from vrirl.memory import check_plan, suggest
+    from vrirl.parallel import refuse_together
 
     plan = plan_for(world_size, args.chunk_rows)
     limit = memory_limit(args)
@@ -411,6 +416,7 @@ def memory_gate(
         plan.available = limit
     if main and not args.quiet:
         print(plan.format())
+    error: ValueError | None = None
     if not plan.fits:
 
         def again(w: int, c: int | None) -> Any:
@@ -422,7 +428,11 @@ def memory_gate(
         try:
             check_plan(plan, suggest(again, plan), bound=bound)
         except MemoryError as exc:
-            raise CliError(str(exc)) from None
+            error = ValueError(str(exc))
+    try:
+        refuse_together(error, "memory plan", device)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     return plan.as_dict()
 
 

@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
             lambda w, c: plan_fit(cfg, problem, w, c),
             session.info.world_size,
             session.main,
+            session.device,
         )
         bar = Progress(cfg.steps or IRL_STEPS, "fit irl", quiet=args.quiet)
         board = TensorBoard(args.tensorboard, session.main)

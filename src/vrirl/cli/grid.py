@@ -98,7 +98,11 @@ def run(args: argparse.Namespace) -> int:
         if is_mixture(cfg):
             return _run_mixture(args, from_args(GridConfig, args, device=session.device), out, t0)
         plan = memory_gate(
-            args, lambda w, c: plan_grid(cfg, w, c), session.info.world_size, session.main
+            args,
+            lambda w, c: plan_grid(cfg, w, c),
+            session.info.world_size,
+            session.main,
+            session.device,
         )
         with run_config(out, args, save=session.main and args.resume is None):
             run_ = _fit(args, cfg)
