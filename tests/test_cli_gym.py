@@ -121,9 +121,17 @@ def test_fit_from_a_minari_dataset(tmp_path, monkeypatch):
     code, metrics, arrays = _fit(tmp_path, folder, "--steps", "20", "--gamma", "0.95")
     assert code == 0
     assert metrics["config"]["gamma"] == 0.95 and arrays["q"].shape == (16, 4)
-    # The report's NLL is over every demonstrated step of the dataset.
+    # The report's NLL is over every demonstrated step of the dataset: the fit read each
+    # recorded episode whole (a reader dropping a step or an episode shows here).
     n_steps = sum(len(a) for _, a, _, _ in episodes)
     assert np.isfinite(metrics["nll"]) and n_steps > 20
+    assert metrics["demo_moves"]["checked"] == n_steps
+    assert metrics["demo_moves"]["zero_probability"] == 0  # the model's own moves
+    from vrirl.experiments.fit import load_demos
+
+    states, actions = load_demos(folder)
+    assert [s.tolist() for s in states] == [list(o) for o, _, _, _ in episodes]
+    assert [a.tolist() for a in actions] == [list(a) for _, a, _, _ in episodes]
 
 
 def _one_line_error(capsys, argv) -> str:

@@ -65,3 +65,22 @@ def test_tabular_env_takes_integers_of_any_kind_only_in_range(lake):
         env.step(-1)
     with pytest.raises(ValueError, match=r"^options\['state'\]: 16 is outside \[0, 16\)"):
         env.reset(options={"state": np.int64(16)})
+
+
+def test_a_float32_start_distribution_is_renormalised(lake):
+    # float32(1/3) * 3 - 1 = 3e-8 passes the 1e-6 check but not numpy's choice (1.5e-8),
+    # which reset() draws the start with: the distribution is kept renormalised in float64.
+    full = TabularMDP(np.tile([0, 1, 2], (3, 1, 1)), np.full((3, 1, 3), 1 / 3), np.eye(3), 0.9)
+    start = np.full(3, 1 / 3, dtype=np.float32)
+    env = tabular_env(full, np.zeros(3), start=start)
+    assert env.start.dtype == np.float64 and abs(env.start.sum() - 1.0) <= 1e-15
+    starts = {env.reset(seed=i)[0] for i in range(50)}
+    assert starts == {0, 1, 2}
+    with pytest.raises(ValueError, match="start: expected a probability distribution"):
+        tabular_env(full, np.zeros(3), start=[0.5, 0.5, np.nan])
+    pytest.importorskip("seals", reason="the seals extra is not installed")
+    seals_env = to_seals(full, np.zeros(3), 5, start=start)
+    assert abs(seals_env.initial_state_dist.sum() - 1.0) <= 1e-15
+    seals_env.reset(seed=0)
+    with pytest.raises(ValueError, match="start: expected a probability distribution"):
+        to_seals(full, np.zeros(3), 5, start=[0.5, 0.5, np.nan])

@@ -237,3 +237,56 @@ def test_the_default_start_is_never_a_terminal_state():
     starts = {env.reset(seed=i)[0] for i in range(400)}
     live = set(np.flatnonzero(~lake.terminal.numpy()).tolist())
     assert starts == live and len(live) == 11
+
+
+class _TableEnv:
+    """A bare environment exposing only what ``from_gymnasium`` reads: ``P``, the spaces
+    and the start distribution."""
+
+    def __init__(self, table: dict, start: list[float]) -> None:
+        self.P = table
+        self.observation_space = gym.spaces.Discrete(len(table))
+        self.action_space = gym.spaces.Discrete(len(table[0]))
+        self.initial_state_distrib = np.asarray(start)
+
+
+def test_a_state_entered_both_with_and_without_done_is_refused():
+    # gymnasium flags transitions, vrirl states: state 1 ends the episode when entered by
+    # action 0 and not by action 1, whose route on to state 2 pays +1. Marking 1 terminal
+    # would cut that route silently (Q(0, .) = [0, 0] instead of [0, 0.9]).
+    table = {
+        0: {0: [(1.0, 1, 0.0, True)], 1: [(1.0, 1, 0.0, False)]},
+        1: {0: [(1.0, 2, 1.0, True)], 1: [(1.0, 2, 1.0, True)]},
+        2: {0: [(1.0, 2, 0.0, True)], 1: [(1.0, 2, 0.0, True)]},
+    }
+    with pytest.raises(
+        ValueError, match=r"state 1 is entered with done .*P\[0\]\[0\].*P\[0\]\[1\]"
+    ):
+        from_gymnasium(_TableEnv(table, [1.0, 0.0, 0.0]))
+    # A not-done entry from a state no episode reaches changes no episode (as in Taxi,
+    # whose arrived-passenger states are entered without done only from such states).
+    table[0][1] = [(1.0, 1, 0.0, True)]
+    table[3] = {0: [(1.0, 1, 0.0, False)], 1: [(1.0, 3, 0.0, False)]}
+    g = from_gymnasium(_TableEnv(table, [1.0, 0.0, 0.0, 0.0]))
+    assert g.terminal.tolist() == [False, True, True, False]
+    # Reached from the start, it is refused again.
+    with pytest.raises(ValueError, match=r"state 1 is entered with done .*P\[3\]\[0\]"):
+        from_gymnasium(_TableEnv(table, [0.5, 0.0, 0.0, 0.5]))
+
+
+@pytest.mark.parametrize("name", ["Taxi-v3", "CliffWalking-v0", "FrozenLake-v1"])
+def test_the_toy_text_environments_pass_the_done_check(name):
+    g = from_gymnasium(gym.make(name))
+    assert bool(g.terminal.any())
+
+
+def test_info_prob_is_the_probability_of_the_successor_reached():
+    # A successor may fill several slots (vrirl.TabularMDP.probability sums them).
+    from vrirl import TabularMDP
+
+    mdp = TabularMDP([[[1, 1]], [[0, 0]]], np.full((2, 1, 2), 0.5), np.eye(2), 0.9)
+    env = tabular_env(mdp, np.zeros(2), start=[1.0, 0.0])
+    env.reset(seed=0)
+    nxt, *_, info = env.step(0)
+    assert nxt == 1 and info["prob"] == pytest.approx(float(mdp.probability([0], [0], [1])[0]))
+    assert info["prob"] == pytest.approx(1.0)

@@ -3,6 +3,8 @@ trajectories."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -146,3 +148,90 @@ def test_a_tuple_observation_space_reads_as_one_row_per_frame(tmp_path, monkeypa
     want = [[f[0] * 22 + f[1] * 2 + f[2] for f in frames] for frames, _ in recorded]
     assert [s.tolist() for s in states] == want
     assert [a.tolist() for a in actions] == [a for _, a in recorded]
+
+
+class _SpacesEnv(gym.Env):
+    """An environment with the class's spaces, whose every frame is a sample of them."""
+
+    observation_space: Any
+    action_space: Any
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+class _ShiftedActions(_SpacesEnv):
+    observation_space = gym.spaces.Discrete(4)
+    action_space = gym.spaces.Discrete(3, start=1)
+
+
+class _ShiftedObservations(_SpacesEnv):
+    observation_space = gym.spaces.Discrete(4, start=10)
+    action_space = gym.spaces.Discrete(3)
+
+
+class _MixedTuple(_SpacesEnv):
+    observation_space = gym.spaces.Tuple(
+        (gym.spaces.Discrete(3), gym.spaces.Box(0, 5, (2,), dtype=np.float32))
+    )
+    action_space = gym.spaces.Discrete(2)
+
+
+def _three_steps(cls: type, observations, actions):
+    """A dataset of one three-step episode of ``cls`` (registered: Minari stores its spec)."""
+    env_id = f"vrirl-tests/{cls.__name__.strip('_')}-v0"
+    if env_id not in gym.registry:  # registering twice warns
+        gym.register(env_id, entry_point=f"{__name__}:{cls.__name__}")
+    env = gym.make(env_id, disable_env_checker=True)
+    buffer = EpisodeBuffer(
+        id=0,
+        observations=observations,
+        actions=actions,
+        rewards=[0.0] * 3,
+        terminations=[False] * 3,
+        truncations=[False, False, True],
+        infos={},
+    )
+    return _create(f"vrirl/{cls.__name__.strip('_').lower()}/three-v0", [buffer], env, "three")
+
+
+def test_discrete_spaces_that_do_not_start_at_0_are_refused(tmp_path, monkeypatch):
+    # Discrete(n, start=k) holds k .. k+n-1: read raw, its values would be indices shifted
+    # by k (silently, wherever they stay in range), as from_gymnasium refuses them too.
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    ds = _three_steps(_ShiftedActions, np.array([0, 1, 2, 3]), np.array([1, 2, 3]))
+    with pytest.raises(
+        ValueError,
+        match=r"dataset\.action_space: expected a Discrete space starting at 0, got "
+        r"Discrete\(3, start=1\)",
+    ):
+        from_minari(ds)
+    ds = _three_steps(_ShiftedObservations, np.array([10, 11, 13, 12]), np.array([0, 1, 2]))
+    with pytest.raises(
+        ValueError,
+        match=r"dataset\.observation_space: expected a Discrete space starting at 0, got "
+        r"Discrete\(4, start=10\)",
+    ):
+        from_minari(ds)
+
+
+def test_tuple_parts_of_different_widths_are_one_row_per_frame(tmp_path, monkeypatch):
+    # Tuple(Discrete(3), Box(2,)): parts [L + 1] and [L + 1, 2] become rows [L + 1, 3].
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    cells = np.array([0, 1, 2, 0])
+    parts = (cells, np.stack([cells, cells + 1], 1).astype(np.float32))
+    ds = _three_steps(_MixedTuple, parts, np.array([0, 1, 0]))
+    seen = []
+
+    def index(o: np.ndarray) -> np.ndarray:
+        seen.append(o)
+        return o[:, 0]
+
+    states, actions = from_minari(ds, observations=index)
+    assert [s.tolist() for s in states] == [cells.tolist()]
+    assert [a.tolist() for a in actions] == [[0, 1, 0]]
+    np.testing.assert_array_equal(seen[0], np.stack([cells, cells, cells + 1], 1))

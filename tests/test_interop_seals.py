@@ -118,3 +118,34 @@ def test_an_environments_own_terminal_states_end_the_episode(name):
 
     with pytest.raises(ValueError, match="mdp: has terminal states"):
         to_seals(g.mdp, g.reward, horizon=5)
+
+
+def test_to_seals_steps_a_model_whose_float32_probabilities_do_not_sum_to_1():
+    # The model stores float32 probabilities (3 * float32(1/3) - 1 = 3e-8); numpy's choice,
+    # which seals samples with, refuses rows more than 1.5e-8 from 1 ("Probabilities do not
+    # sum to 1"), so to_seals hands seals rows renormalised in float64.
+    from vrirl import TabularMDP
+    from vrirl.envs import ObjectGrid
+    from vrirl.interop import to_seals
+
+    thirds = TabularMDP(np.tile([0, 1, 2], (3, 1, 1)), np.full((3, 1, 3), 1 / 3), np.eye(3), 0.9)
+    grid = ObjectGrid(dims=2, size=5, n_objects=3, slip=0.1, seed=0)
+    for mdp, reward in ((thirds, np.zeros(3)), (grid.mdp, grid.reward)):
+        env = to_seals(mdp, reward, horizon=10)
+        np.testing.assert_allclose(env.transition_matrix.sum(-1), 1.0, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(env.transition_matrix, mdp.to_dense().numpy(), atol=1e-7)
+        env.reset(seed=0)
+        for t in range(30):
+            env.step(t % mdp.n_actions)
+    back = to_seals(from_seals(_random_env()).mdp, _random_env().reward_matrix, horizon=20)
+    np.testing.assert_allclose(back.transition_matrix.sum(-1), 1.0, rtol=0, atol=1e-15)
+
+
+def test_a_time_limit_shorter_than_the_models_horizon_is_the_horizon():
+    # An episode ends at seals' horizon or gymnasium's TimeLimit, whichever comes first.
+    from gymnasium.wrappers import TimeLimit
+
+    assert from_seals(gym.make("seals/CliffWorld7x4-v0", max_episode_steps=4)).horizon == 4
+    assert from_seals(gym.make("seals/CliffWorld7x4-v0", max_episode_steps=30)).horizon == 9
+    assert from_seals(TimeLimit(_random_env(), max_episode_steps=5)).horizon == 5
+    assert from_seals(TimeLimit(_random_env(), max_episode_steps=50)).horizon == 20

@@ -15,6 +15,7 @@ import torch
 from vrirl.checks import as_integer
 from vrirl.envs.grid import ObjectGrid
 from vrirl.extras import require
+from vrirl.interop.gym_mdp import _renormalised, _start_distribution
 from vrirl.mdp import TabularMDP, as_tensor
 
 gym = require("gymnasium", "vrirl.interop.gym_env")
@@ -56,11 +57,8 @@ class TabularEnv(gym.Env):
         n_states, n_actions = mdp.n_states, mdp.n_actions
         self.mdp = mdp
         self.reward = _vector(reward, n_states, "reward", torch.float64)
-        self.start = None if start is None else _vector(start, n_states, "start", torch.float64)
-        if self.start is not None and (
-            (self.start < 0).any() or abs(self.start.sum() - 1.0) > 1e-6
-        ):
-            raise ValueError("start: expected a probability distribution over the S states")
+        # Checked, then renormalised in float64: reset() draws from it with numpy's choice.
+        self.start = None if start is None else _start_distribution(start, n_states)
         self.terminal = (
             np.zeros(n_states, dtype=bool)
             if terminal is None
@@ -68,8 +66,7 @@ class TabularEnv(gym.Env):
         )
         self._successors = mdp.successors.cpu().numpy()
         # float64 and renormalised once: numpy's choice wants probabilities that sum to 1.
-        probs = mdp.probs.cpu().double().numpy()
-        self._probs = probs / probs.sum(-1, keepdims=True)
+        self._probs = _renormalised(mdp.probs.cpu().double().numpy())
         self.observation_space = spaces.Discrete(n_states)
         self.action_space = spaces.Discrete(n_actions)
         self._state: int | None = None
@@ -97,11 +94,13 @@ class TabularEnv(gym.Env):
         if self._state is None:
             raise RuntimeError("step: call reset() first")
         a = _index(action, self.mdp.n_actions, "action")
-        p = self._probs[self._state, a]
+        p, successors = self._probs[self._state, a], self._successors[self._state, a]
         k = int(self.np_random.choice(p.shape[0], p=p)) if p.shape[0] > 1 else 0
-        nxt = int(self._successors[self._state, a, k])
+        nxt = int(successors[k])
         self._state = nxt
-        return nxt, float(self.reward[nxt]), bool(self.terminal[nxt]), False, {"prob": p[k]}
+        # P(s'|s, a) sums every slot that holds s' (a successor may fill several).
+        prob = float(p[successors == nxt].sum())
+        return nxt, float(self.reward[nxt]), bool(self.terminal[nxt]), False, {"prob": prob}
 
 
 class ObjectGridEnv(TabularEnv):

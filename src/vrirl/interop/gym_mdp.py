@@ -39,6 +39,43 @@ __all__ = [
 
 # Rewards of the transitions into one state that differ by less than this are one reward.
 _SAME_REWARD = 1e-12
+# How far from 1 a given start distribution may sum (float32 round-off and more).
+_START_TOL = 1e-6
+
+
+def _renormalised(probs: np.ndarray) -> np.ndarray:
+    """``probs`` as float64 with each row (the last axis) divided by its sum, in place when
+    it is float64 already. numpy's ``Generator.choice`` (what ``TabularEnv`` and seals
+    sample with) refuses rows more than about 1.5e-8 from 1, and a model's float32
+    probabilities miss by up to 3e-8 (``3 * float32(1/3)``); checked rows, so this only
+    removes round-off. Rows must not sum to 0."""
+    probs = np.asarray(probs, dtype=np.float64)
+    probs /= probs.sum(-1, keepdims=True)
+    return probs
+
+
+def _start_distribution(start: Any, n_states: int) -> np.ndarray:
+    """A given initial-state distribution as float64 ``[S]``, checked and renormalised.
+
+    It may sum to 1 within 1e-6 (a float32 distribution does not to numpy's 1.5e-8), and is
+    returned divided by its sum so that ``reset`` can draw from it (``_renormalised``).
+
+    Raises:
+        ValueError: naming ``start``, for the wrong length, a non-finite or negative
+            entry, or a sum away from 1.
+    """
+    p0 = as_tensor(start, torch.float64, "start").reshape(-1).cpu().numpy()
+    if (
+        p0.shape[0] != n_states
+        or not np.isfinite(p0).all()
+        or (p0 < 0).any()
+        or abs(p0.sum() - 1.0) > _START_TOL
+    ):
+        raise ValueError(
+            f"start: expected a probability distribution over the S={n_states} states "
+            f"(entries >= 0 summing to 1), got {p0.shape[0]} entries summing to {p0.sum():.6g}"
+        )
+    return _renormalised(p0.copy())
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,10 +138,24 @@ def _features(features: Any, n_states: int) -> torch.Tensor:
 
 
 def _discrete_size(space: Any, spaces: Any, name: str) -> int:
+    """The size ``n`` of a ``Discrete(n)`` space whose values are the indices ``0 .. n-1``.
+
+    gymnasium's ``Discrete(n, start=k)`` holds ``k .. k+n-1``: read as indices they would
+    be shifted by ``k`` (silently, wherever they stay in range), so it is refused.
+
+    Args:
+        space: the space.
+        spaces: the ``gymnasium.spaces`` module.
+        name: names the space in errors (``"env.action_space"``).
+
+    Raises:
+        ValueError: naming ``name``, for a space that is not ``Discrete`` or does not
+            start at 0.
+    """
     if not isinstance(space, spaces.Discrete):
-        raise ValueError(f"env.{name}: expected a Discrete space, got {space}")
+        raise ValueError(f"{name}: expected a Discrete space, got {space}")
     if int(getattr(space, "start", 0)) != 0:
-        raise ValueError(f"env.{name}: expected a Discrete space starting at 0, got {space}")
+        raise ValueError(f"{name}: expected a Discrete space starting at 0, got {space}")
     return int(space.n)
 
 
@@ -115,9 +166,11 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
     that reach the same state are merged (slippery FrozenLake lists a wall bump twice), so
     K is the most distinct successors of any ``(s, a)``. A state reached by a transition
     flagged ``done`` is terminal (``TabularMDP.terminal``; see the module's docstring):
-    gymnasium flags transitions, ``TabularMDP`` flags states, and in Taxi the four states
-    where the passenger has arrived are reached with ``done`` by the drop-off and without
-    it only from states no episode visits.
+    gymnasium flags transitions, ``TabularMDP`` flags states, so an environment whose
+    episodes can enter such a state without ``done`` (from a state reached from the start
+    distribution) is refused. In Taxi the four states where the passenger has arrived are
+    reached with ``done`` by the drop-off and without it only from states no episode
+    visits.
 
     Args:
         env: a gymnasium environment (wrapped or not) with ``Discrete`` observation and
@@ -131,7 +184,8 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
         (``initial_state_distrib`` where the environment has one).
 
     Raises:
-        ValueError: naming what the environment lacks (``P``, Discrete spaces, an entry).
+        ValueError: naming what the environment lacks (``P``, Discrete spaces starting at
+            0, an entry), or a state its episodes enter both with and without ``done``.
         ImportError: without gymnasium (``pip install "vrirl[gym]"``).
     """
     spaces = require("gymnasium.spaces", "from_gymnasium")
@@ -142,12 +196,14 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
             f"env: expected a discrete environment that exposes its model as "
             f"env.unwrapped.P (FrozenLake, Taxi, CliffWalking); {type(base).__name__} has no P"
         )
-    n_states = _discrete_size(base.observation_space, spaces, "observation_space")
-    n_actions = _discrete_size(base.action_space, spaces, "action_space")
+    n_states = _discrete_size(base.observation_space, spaces, "env.observation_space")
+    n_actions = _discrete_size(base.action_space, spaces, "env.action_space")
     rows: list[list[dict[int, float]]] = []
     reward_sa = np.zeros((n_states, n_actions))
     terminal = np.zeros(n_states, dtype=bool)
     arrivals: list[tuple[int, int, float]] = []  # (source, arrival, reward) with prob > 0
+    done_entry: dict[int, tuple[int, int]] = {}  # a state -> one (s, a) entering it with done
+    live_moves: list[list[tuple[int, int]]] = [[] for _ in range(n_states)]  # without done
     for s in range(n_states):
         row = []
         for a in range(n_actions):
@@ -173,10 +229,16 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
                     continue
                 merged[nxt] = merged.get(nxt, 0.0) + prob
                 reward_sa[s, a] += prob * float(rew)
-                terminal[nxt] |= bool(done)
+                if done:
+                    terminal[nxt] = True
+                    done_entry.setdefault(nxt, (s, a))
+                else:
+                    live_moves[s].append((a, nxt))
                 arrivals.append((s, nxt, float(rew)))
             row.append(merged)
         rows.append(row)
+    start = getattr(base, "initial_state_distrib", None)
+    _refuse_done_of_transitions(terminal, done_entry, live_moves, start)
     # A terminal state's episode is over: its transitions (absorbing, so the model stays
     # full) are never followed, and no reward is taken there.
     for t in np.flatnonzero(terminal):
@@ -197,7 +259,6 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
             for slot, (nxt, prob) in enumerate(merged.items()):
                 succ[s, a, slot], probs[s, a, slot] = nxt, prob
     mdp = TabularMDP(succ, probs, _features(features, n_states), gamma, terminal=terminal)
-    start = getattr(base, "initial_state_distrib", None)
     return GymMDP(
         mdp=mdp,
         terminal=mdp.terminal,
@@ -205,6 +266,52 @@ def from_gymnasium(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP
         reward_sa=torch.from_numpy(reward_sa),
         start=None if start is None else torch.as_tensor(np.asarray(start, dtype=np.float64)),
     )
+
+
+def _refuse_done_of_transitions(
+    terminal: np.ndarray,
+    done_entry: dict[int, tuple[int, int]],
+    live_moves: list[list[tuple[int, int]]],
+    start: Any,
+) -> None:
+    """Refuse a ``done`` flag that depends on the transition, not on the state entered,
+    where an episode can tell.
+
+    gymnasium flags transitions, ``TabularMDP`` states: a state entered with ``done`` by one
+    transition is terminal for every transition. That is the environment's own semantics
+    unless an episode enters it without ``done``; then the episode would go on there, and a
+    terminal mask would cut it short and drop the rewards after it, silently. Only the
+    entries an episode can make count: those from the states reached from the start
+    distribution (every state, without one) by moves that do not end the episode. Taxi
+    enters its arrived-passenger states without ``done`` only from states no episode
+    reaches, and passes.
+
+    Raises:
+        ValueError: naming the state, an entry with ``done`` and one without it.
+    """
+    n_states = len(terminal)
+    if start is None:
+        frontier = list(range(n_states))
+    else:
+        frontier = [int(s) for s in np.flatnonzero(np.asarray(start, dtype=np.float64) > 0)]
+    seen = np.zeros(n_states, dtype=bool)
+    seen[frontier] = True
+    while frontier:
+        s = frontier.pop()
+        if terminal[s]:
+            continue  # the episode ended here (or started in a terminal state): no moves on
+        for a, nxt in live_moves[s]:
+            if terminal[nxt]:
+                ds, da = done_entry[nxt]
+                raise ValueError(
+                    f"env.unwrapped.P: state {nxt} is entered with done (P[{ds}][{da}]) and "
+                    f"without it (P[{s}][{a}], which an episode from the start can take); "
+                    "vrirl marks states terminal, not transitions, so this environment's "
+                    "episodes cannot be modelled"
+                )
+            if not seen[nxt]:
+                seen[nxt] = True
+                frontier.append(nxt)
 
 
 def _arrival_reward(
@@ -293,14 +400,28 @@ def from_seals(env: Any, gamma: float = 0.9, features: Any = None) -> GymMDP:
 
 
 def _horizon(env: Any, base: Any) -> int | None:
-    """A seals environment's episode length: its model's own ``horizon``, else the time
-    limit it is registered with (``EarlyTermPos``, ``RiskyPath``: the model leaves it None
-    and gymnasium's ``TimeLimit`` ends the episode), else None."""
+    """A seals environment's episode length: the shorter of its model's own ``horizon``
+    and its time limit, whichever is set (``EarlyTermPos``, ``RiskyPath``: the model
+    leaves the horizon None and gymnasium's ``TimeLimit`` ends the episode), else None.
+
+    An episode ends at whichever comes first. The time limit is that of the ``TimeLimit``
+    wrappers around ``env`` (``gymnasium.make(..., max_episode_steps=N)`` adds one, and
+    so may a user by hand, with no spec to say so); without one, the spec's."""
+    limits = []
+    wrapper = env
+    while wrapper is not base and wrapper is not None:
+        steps = getattr(wrapper, "_max_episode_steps", None)  # gymnasium's TimeLimit
+        if steps is not None:
+            limits.append(int(steps))
+        wrapper = getattr(wrapper, "env", None)
+    if not limits:
+        spec = getattr(env, "spec", None) or getattr(base, "spec", None)
+        steps = getattr(spec, "max_episode_steps", None)
+        if steps is not None:
+            limits.append(int(steps))
     if base.horizon is not None:
-        return int(base.horizon)
-    spec = getattr(env, "spec", None) or getattr(base, "spec", None)
-    steps = getattr(spec, "max_episode_steps", None)
-    return None if steps is None else int(steps)
+        limits.append(int(base.horizon))
+    return min(limits) if limits else None
 
 
 def register_envs() -> tuple[str, ...]:
@@ -388,12 +509,9 @@ def to_seals(
     if r.shape[0] != n_states:
         raise ValueError(f"reward: expected [S={n_states}], got {r.shape[0]} entries")
     horizon = positive_int(horizon, "horizon")  # numpy and tensor integers too
-    if start is None:
-        p0 = np.full(n_states, 1.0 / n_states)
-    else:
-        p0 = as_tensor(start, torch.float64, "start").reshape(-1).numpy()
-        if p0.shape[0] != n_states or (p0 < 0).any() or abs(p0.sum() - 1.0) > 1e-6:
-            raise ValueError(f"start: expected a distribution over S={n_states} states")
+    p0 = (
+        np.full(n_states, 1.0 / n_states) if start is None else _start_distribution(start, n_states)
+    )
     obs = mdp.features[:n_states] if observations is None else observations
     obs = as_tensor(obs, torch.float32, "observations")
     if obs.ndim != 2 or obs.shape[0] != n_states:
@@ -402,7 +520,9 @@ def to_seals(
     if dense.shape[2] != n_states:
         dense = dense[..., :n_states].contiguous()
     return base_envs.TabularModelPOMDP(
-        transition_matrix=dense.numpy(),  # shares the tensor's memory
+        # In place (a fresh array): the float32 probabilities' rows, off 1 by up to 3e-8,
+        # would fail numpy's choice when seals steps the environment.
+        transition_matrix=_renormalised(dense.numpy()),
         observation_matrix=obs.cpu().numpy(),
         reward_matrix=r.cpu().numpy(),
         horizon=horizon,

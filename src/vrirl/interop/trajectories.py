@@ -16,6 +16,7 @@ import numpy as np
 
 from vrirl.demos import PAD
 from vrirl.extras import require
+from vrirl.interop.gym_mdp import _discrete_size
 
 __all__ = ["from_imitation", "from_minari", "state_indices", "to_imitation"]
 
@@ -209,6 +210,26 @@ def _open_minari(dataset: Any, minari: Any) -> Any:
         ) from None
 
 
+def _frames(parts: tuple | list, name: str) -> np.ndarray:
+    """A ``Tuple`` space's observations, one array per part (``[L + 1, ...]`` each), as
+    one row per frame ``[L + 1, d]``: the parts flattened and side by side, in order, so
+    parts of different widths (``Discrete`` and ``Box(2,)``: 1 + 2 columns) join too."""
+    columns = []
+    for i, part in enumerate(parts):
+        if isinstance(part, dict | tuple | list):
+            raise ValueError(
+                f"{name} part {i}: a nested {type(part).__name__} space names no tabular state"
+            )
+        arr = np.asarray(part)
+        if arr.ndim == 0 or len(arr) != len(np.asarray(parts[0])):
+            raise ValueError(
+                f"{name} part {i}: expected one entry per frame like part 0, got shape "
+                f"{list(arr.shape)}"
+            )
+        columns.append(arr.reshape(len(arr), -1))
+    return np.concatenate(columns, axis=1)
+
+
 def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = None) -> Demos:
     """A Minari dataset's episodes as vrirl trajectories (discrete spaces).
 
@@ -217,14 +238,16 @@ def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = 
             holding ``data/``, or ``data/`` itself), or the id of a dataset on local disk.
         observations: see ``state_indices`` (None for ``Discrete`` observations). Minari
             returns a ``Tuple`` space's observations as one array per part; they reach
-            ``observations`` stacked as ``[L_i + 1, parts]`` (Blackjack's ``(sum, card,
-            ace)`` rows), as ``state_indices`` documents.
+            ``observations`` side by side as ``[L_i + 1, d]``, each part flattened to its
+            columns in order (Blackjack's ``(sum, card, ace)`` rows; ``(Discrete(3),
+            Box(2,))`` gives 3 columns), as ``state_indices`` documents.
 
     Returns:
         ``(states, actions)``: lists of int64 ``[L_i + 1]`` and ``[L_i]`` arrays.
 
     Raises:
-        ValueError: for a non-``Discrete`` action space, a ``Dict`` observation space, an
+        ValueError: for a non-``Discrete`` action space, a ``Discrete`` action or
+            observation space that does not start at 0, a ``Dict`` observation space, an
             episode whose states are not its actions plus one, or a dataset not on local
             disk.
         ImportError: without minari (``pip install "vrirl[minari]"``).
@@ -234,15 +257,18 @@ def from_minari(dataset: Any, observations: Any | Callable[[np.ndarray], Any] = 
     ds = _open_minari(dataset, minari)
     if not isinstance(ds.action_space, spaces.Discrete):
         raise ValueError(f"dataset: expected a Discrete action space, got {ds.action_space}")
+    # Values of Discrete(n, start=k) are not indices: refused as from_gymnasium does.
+    _discrete_size(ds.action_space, spaces, "dataset.action_space")
+    if isinstance(ds.observation_space, spaces.Discrete):
+        _discrete_size(ds.observation_space, spaces, "dataset.observation_space")
     if isinstance(ds.observation_space, spaces.Dict):
         raise ValueError("dataset: dict observations name no tabular state")
     states, actions = [], []
     for episode in ds.iterate_episodes():
         name = f"episode {episode.id}"
         obs = episode.observations
-        if isinstance(obs, tuple | list):  # a Tuple space: one array per part, [L+1] each
-            obs = np.stack([np.asarray(part).reshape(len(part), -1) for part in obs], 1)
-            obs = obs.reshape(obs.shape[0], -1)
+        if isinstance(obs, tuple | list):  # a Tuple space: one array per part
+            obs = _frames(obs, f"{name} observations")
         s_i = state_indices(obs, observations, f"{name} observations")
         a_i = _actions(episode.actions, f"{name} actions")
         if len(s_i) != len(a_i) + 1:
