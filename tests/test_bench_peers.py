@@ -182,7 +182,10 @@ def test_to_seals_is_the_dense_model_and_from_seals_reads_it_back():
     s, a = 7, 4
     expect = np.zeros(25)
     np.add.at(expect, g.mdp.successors[s, a].numpy(), g.mdp.probs[s, a].double().numpy())
-    np.testing.assert_array_equal(t[s, a], expect)
+    # Each row divided by its sum in float64: float32 rows miss 1 by more than numpy's
+    # sampler allows.
+    np.testing.assert_allclose(t[s, a], expect / expect.sum(), rtol=0, atol=1e-15)
+    assert np.abs(t.sum(-1) - 1.0).max() < 1e-15
     np.testing.assert_array_equal(env.observation_matrix, g.mdp.features[:25].numpy())
     assert env.horizon == 6 and np.allclose(env.initial_state_dist, start.numpy())
     back = from_seals(env, gamma=0.9, features=g.mdp.features[:25])
