@@ -54,10 +54,12 @@ def parse_optimizer(word: str) -> dict[str, Any]:
     ``~1`` for the initial scale of f's output layer (``VRModel(out_scale=...)``; without
     it IRL starts at ``IRL_OUT_SCALE``, RL at 1) and a last suffix ``^0.999`` for Adam's
     second-moment decay (IRL; without it ``ADAM_BETAS``), ``kfac/10`` for K-FAC's factor
-    refresh interval (``vrirl.fit.kfac.FACTOR_EVERY``), and after a ``%`` f's hidden
+    refresh interval (``vrirl.fit.kfac.FACTOR_EVERY``) and ``kfac=0.003`` (last) for its KL
+    bound (``KL_CLIP``), and after a ``%`` f's hidden
     activation (``%relu``; without it the model's default) -> the fit's keyword arguments,
     with ``out_scale`` and ``activation`` for the model."""
     word, _, activation = word.partition("%")
+    word, _, clip = word.partition("=")
     word, _, every = word.partition("/")
     word, _, beta2 = word.partition("^")
     word, _, scale = word.partition("~")
@@ -71,13 +73,14 @@ def parse_optimizer(word: str) -> dict[str, Any]:
         **({"betas": (0.9, float(beta2))} if beta2 else {}),
         **({"activation": activation} if activation else {}),
         **({"every": int(every)} if every else {}),
+        **({"kl_clip": float(clip)} if clip else {}),
     }
 
 
 def label(kwargs: dict[str, Any]) -> str:
     lr, steps, scale = kwargs.get("lr"), kwargs.get("steps"), kwargs.get("out_scale")
     betas, activation = kwargs.get("betas"), kwargs.get("activation")
-    every = kwargs.get("every")
+    every, clip = kwargs.get("every"), kwargs.get("kl_clip")
     return (
         kwargs["optimizer"]
         + ("" if lr is None else f"@{lr:g}")
@@ -85,6 +88,7 @@ def label(kwargs: dict[str, Any]) -> str:
         + ("" if scale is None else f"~{scale:g}")
         + ("" if betas is None else f"^{betas[1]:g}")
         + ("" if every is None else f"/{every}")
+        + ("" if clip is None else f"={clip:g}")
         + ("" if activation is None else f"%{activation}")
     )
 
@@ -100,7 +104,7 @@ def fit_one(
     name = label(kwargs)
     scale = kwargs.pop("out_scale", IRL_OUT_SCALE if mode == "irl" else 1.0)
     net = {"activation": kwargs.pop("activation")} if "activation" in kwargs else {}
-    every = kwargs.pop("every", None)
+    every, clip = kwargs.pop("every", None), kwargs.pop("kl_clip", None)
     model = VRModel(grid.mdp, device="cpu", seed=0, out_scale=scale, **net)
     true_r, true_q = grid.reward, grid.q
     traced = [0.0, 0.0]  # CPU and wall seconds spent tracing
@@ -114,13 +118,14 @@ def fit_one(
         return {"value": value, "cpu": time.process_time() - cpu0 - traced[0]}
 
     common = dict(eval_fn=eval_fn, eval_every=eval_every, **kwargs)
-    saved_every = kfac.FACTOR_EVERY
-    if every is not None:  # K-FAC reads its default refresh interval when it is built
-        kfac.FACTOR_EVERY = every
+    saved = kfac.FACTOR_EVERY, kfac.KL_CLIP
+    # K-FAC reads its default refresh interval and KL bound when it is built.
+    kfac.FACTOR_EVERY = saved[0] if every is None else every
+    kfac.KL_CLIP = saved[1] if clip is None else clip
     try:
         result = _fit(model, demos, grid, mode, eval_every, common)
     finally:
-        kfac.FACTOR_EVERY = saved_every
+        kfac.FACTOR_EVERY, kfac.KL_CLIP = saved
 
     with torch.no_grad():
         final = pearson(model.reward(), true_r) if mode == "irl" else q_error(model.q(), true_q)
@@ -214,11 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--optimizers",
         default="adam@0.01:3000~1,adam,kfac",
-        help="comma-separated name[@lr][:steps][~out_scale][^beta2][%activation] "
+        help="comma-separated name[@lr][:steps][~out_scale][^beta2][/every][=kl_clip]"
+        "[%activation] "
         "(adam@0.01:3000~1: the "
         "recipe before the default, from f's default initialisation; no @lr: the fit's "
         "default recipe; no ~: IRL starts at IRL_OUT_SCALE; ^0.95: Adam's second-moment "
-        "decay, IRL only, else ADAM_BETAS; %relu: f's activation, else tanh); the first is "
+        "decay, IRL only, else ADAM_BETAS; /10 and =0.003: K-FAC's factor refresh interval and "
+        "KL bound; %relu: f's activation, else tanh); the first is "
         "the baseline of the ratios",
     )
     p.add_argument("--target", type=float, default=None, help="IRL: Pearson; RL: relative Q error")

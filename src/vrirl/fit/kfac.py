@@ -44,6 +44,12 @@ __all__ = ["KFAC"]
 FACTOR_EVERY = 5
 """Steps between K-FAC's factor refreshes by default (each one sampled backward pass more)."""
 
+KL_CLIP = 3e-3
+"""K-FAC's default bound on one step's quadratic KL model, ``lr^2 <step, grad>``: measured
+on the 13 grids of ``benchmarks/optimizers.py`` (``kfac=0.003``), fewer steps to Pearson
+0.95 than 1e-2 on 11 of 12 grids for tanh and for ReLU (median 1.16x and 1.24x less CPU
+time), final Pearson within -0.02..+0.02 (``benchmarks/results/optimizers_kfac_clip.md``)."""
+
 
 class KFAC(torch.optim.Optimizer):
     """K-FAC on the linear layers of a ``VRFunction`` (``f_net``).
@@ -53,7 +59,8 @@ class KFAC(torch.optim.Optimizer):
             must belong to them).
         lr: the step's scale (1 is the damped natural step).
         damping: Tikhonov damping ``lambda`` of the Fisher (split between the factors).
-        kl_clip: the most ``lr^2 <step, grad>`` one step may take.
+        kl_clip: the most ``lr^2 <step, grad>`` one step may take (None: ``KL_CLIP`` as
+            it is when the optimiser is built).
         decay: the exponential average of the factors.
         every: steps between factor refreshes (each costs one sampled backward pass; None:
             ``FACTOR_EVERY`` as it is when the optimiser is built).
@@ -70,7 +77,7 @@ class KFAC(torch.optim.Optimizer):
         net: nn.Module,
         lr: float = 1.0,
         damping: float = 1e-3,
-        kl_clip: float = 1e-2,
+        kl_clip: float | None = None,
         decay: float = 0.9,
         every: int | None = None,
         weight_decay: float = 0.0,
@@ -79,6 +86,7 @@ class KFAC(torch.optim.Optimizer):
         params = [p for m in self.layers for p in (m.weight, m.bias)]
         if len(params) != len(list(net.parameters())):
             raise ValueError("KFAC: every parameter must belong to an nn.Linear with a bias")
+        kl_clip = KL_CLIP if kl_clip is None else float(kl_clip)
         defaults = dict(lr=lr, damping=damping, kl_clip=kl_clip, weight_decay=weight_decay)
         super().__init__(params, defaults)
         self.decay = decay
