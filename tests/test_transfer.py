@@ -13,14 +13,19 @@ import torch
 from vrirl.cli import main
 from vrirl.envs import ObjectGrid
 from vrirl.envs.changes import added_slip, blocked_moves, random_actions, without_actions
+from vrirl.experiments import transfer as transfer_mod
+from vrirl.experiments.fit import InputError
 from vrirl.experiments.transfer import (
     TransferConfig,
+    _Source,
     behaviour_cloning,
     change_list,
+    evaluate_change,
     normalised_return,
     run_transfer,
 )
 from vrirl.mdp import TabularMDP
+from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
 SMALL = dict(dims=2, size=6, n_objects=3, trajectories=1500, length=10, beta=5.0)
 
@@ -118,7 +123,16 @@ def test_a_target_file_equals_the_same_change_made_in_place(tmp_path):
     slip, other = run.metrics["changes"]["slip"], run.metrics["changes"]["target"]
     for method, value in slip["returns"].items():
         assert other["returns"][method] == pytest.approx(value, rel=1e-9, abs=1e-9), method
-    assert other["normalised"]["optimal"] == 1.0 and other["normalised"]["uniform"] == 0.0
+    # The anchors of the normalisation, computed here apart from the run: the optimal and
+    # the uniform policy's returns on the slipped model from the uniform start.
+    slipped = added_slip(grid.mdp, 0.2)
+    _, q = value_iteration(slipped, grid.reward)
+    uniform = torch.full((25, 9), 1.0 / 9, dtype=torch.float64)
+    j_opt = float(policy_evaluation(slipped, grid.reward, greedy_policy(q)).mean())
+    j_uniform = float(policy_evaluation(slipped, grid.reward, uniform).mean())
+    assert other["returns"]["optimal"] == pytest.approx(j_opt, rel=1e-9)
+    assert other["returns"]["uniform"] == pytest.approx(j_uniform, rel=1e-9)
+    assert j_opt - j_uniform > 0.1  # a span the normalised returns can be read against
     assert run.metrics["skipped"] == {}
 
 
@@ -163,7 +177,12 @@ def test_vrirl_transfer_on_a_small_grid(tmp_path, capsys):
             "bc",
             "bc_greedy",
         }
-        assert norm["optimal"] == 1.0 and norm["uniform"] == 0.0, name
+        returns = result["returns"]
+        # A span between the uniform policy and the optimum to normalise by (the smallest
+        # measured is 4.07), and the re-planned VR reward near the optimum (0.993 at the
+        # least measured, seed 0) and above behaviour cloning (0.72 at the most).
+        assert returns["optimal"] - returns["uniform"] > 1.0, name
+        assert norm["vr_irl"] >= 0.98 and norm["vr_irl"] > norm["bc"] + 0.1, name
         # Nothing beats the optimum of the true reward (to policy-evaluation round-off).
         assert max(norm.values()) <= 1.0 + 1e-8, name
     assert changes["removed"]["n_actions"] == 7  # 2 of the 9 moves removed
@@ -277,5 +296,164 @@ def test_removing_from_a_one_action_model_says_so():
     # Every action asked for: random_actions would keep one, removing less than asked.
     with pytest.raises(InputError, match="would remove every one"):
         _removed_actions(TransferConfig(removed=1.0), 9)
-    assert len(_removed_actions(TransferConfig(removed=0.9), 9)) == 8
+    assert len(_removed_actions(TransferConfig(removed=0.75), 9)) == 7
     assert _removed_actions(TransferConfig(removed=0.5), 4) == random_actions(4, 0.5, seed=0)
+
+
+# ------------------------------------------------------ refusals before the fits, by hand
+def _no_fit(monkeypatch) -> None:
+    """Make any VR-IRL fit fail the test: a refusal must come before the fits."""
+
+    def no_fit(*_args, **_kwargs):
+        raise AssertionError("a fit ran before the refusal")
+
+    monkeypatch.setattr(transfer_mod, "_fit_vr", no_fit)
+
+
+TINY = ["transfer", "--dims", "2", "--size", "4", "--objects", "2", "--trajectories", "20"]
+TINY += ["--length", "3", "--hidden", "4", "--steps", "2", "--baselines", "none"]
+TINY += ["--threads", "1", "--quiet", "--device", "cpu"]
+
+
+def _grid_target(folder, name: str, size: int = 4, **arrays) -> str:
+    """The tiny CLI grid's own model (16 states, 9 actions; ``size`` cells a side) as a
+    --target file, with ``arrays`` replacing or adding its arrays."""
+    mdp = ObjectGrid(dims=2, size=size, n_objects=2, seed=0).mdp
+    out = {k: np.asarray(v) for k, v in mdp.arrays().items()}
+    out.update(arrays)
+    np.savez(folder / name, **out)
+    return name
+
+
+@pytest.mark.parametrize(
+    ("changes", "target", "extra", "fragment"),
+    [
+        ("none,target", None, [], "--target nope.npz: no such file"),
+        ("none,target", {"true_reward": np.ones(3)}, [], "true_reward has 3 values, S=16"),
+        ("none,target", {"true_reward": np.full(16, np.inf)}, [], "is not finite"),
+        ("none,target", {"size": 3}, [], "has S x A = 9 x 9; the source has 16 x 9"),
+        # blocked on the target file is told on that file's moves, also before the fits
+        ("target+blocked", {}, ["--blocked", "1e-9"], "--blocked 1e-09 of the model's moves"),
+    ],
+)
+def test_a_bad_target_is_refused_before_any_fit(
+    changes, target, extra, fragment, tmp_path, capsys, monkeypatch
+):
+    """The --target file was only read by the first change that used it, after the VR fit,
+    both MaxEnt fits and every earlier change: the work was thrown away."""
+    monkeypatch.chdir(tmp_path)
+    _no_fit(monkeypatch)
+    name = "nope.npz" if target is None else _grid_target(tmp_path, "t.npz", **target)
+    argv = [*TINY, "--changes", changes, "--target", name, *extra, "--out", "o"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+    assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_blocking_every_move_is_refused_before_any_fit(tmp_path, capsys, monkeypatch):
+    """--blocked 0.999 rounded to every move of a small grid: every action then stays put,
+    and every normalised return was null with exit status 0 and no message."""
+    _no_fit(monkeypatch)
+    argv = [*TINY, "--changes", "none,blocked", "--blocked", "0.999", "--out", str(tmp_path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--blocked 0.999 of the model's 108 moves" in err[0], err
+    assert "would block every one" in err[0] and "(give less than 0.995)" in err[0]
+
+
+def test_removing_all_but_one_action_is_refused():
+    # One action left is the same policy for every method: every normalised return null.
+    from vrirl.experiments.transfer import _removed_actions
+
+    with pytest.raises(InputError, match=r"0\.9 of the 9 actions would leave one action"):
+        _removed_actions(TransferConfig(removed=0.9), 9)
+    with pytest.raises(
+        InputError, match=r"would leave one action: every policy is then the same.*two actions"
+    ):
+        _removed_actions(TransferConfig(removed=0.5), 2)
+    assert len(_removed_actions(TransferConfig(removed=0.7), 9)) == 6  # 3 left
+
+
+def _chain_files(folder, terminal: list[bool], n_actions: int = 2):
+    """The 3-state chain of ``_chain`` (or its first ``n_actions``) and 5 demonstrations."""
+    mdp = _chain(terminal)
+    source, demos = folder / "chain.npz", folder / "chain_d.npz"
+    arrays = {k: np.asarray(v) for k, v in mdp.arrays().items()}
+    arrays["successors"] = arrays["successors"][:, :n_actions]
+    arrays["probs"] = arrays["probs"][:, :n_actions]
+    np.savez(source, **arrays, true_reward=np.array([1.0, 1.0, 3.0]))
+    states = np.array([[0, 1, 1]] * 5)
+    np.savez(demos, states=states, actions=np.array([[1, 0]] * 5) % n_actions)
+    return source, demos
+
+
+def test_a_source_with_one_action_is_refused_before_any_fit(tmp_path, monkeypatch):
+    """One action is every policy: eq. 9's likelihood is constant, the fit untrained, and
+    every normalised return was null with exit status 0."""
+    _no_fit(monkeypatch)
+    source, demos = _chain_files(tmp_path, [False, False, True], n_actions=1)
+    cfg = TransferConfig(source=source, demos=demos, changes=("none",), baselines=())
+    with pytest.raises(InputError, match="has one action, so every policy is the same") as exc:
+        run_transfer(cfg)
+    assert exc.value.field == "source"
+
+
+def _chain(terminal: list[bool]) -> TabularMDP:
+    """States 0 - 1 - 2 on a line, gamma 0.5; action 0 stays, action 1 moves right (2
+    stays at 2); ``terminal`` the mask ``[3]``."""
+    succ = np.array([[[0], [1]], [[1], [2]], [[2], [2]]])
+    return TabularMDP(succ, np.ones((3, 2, 1)), [[0.0], [1.0], [2.0]], 0.5, terminal=terminal)
+
+
+def test_normalised_returns_by_hand_and_the_start_change_skips_terminal_states():
+    """On the chain with state 2 terminal and the arrival rewards (1, 1, 3), worked out by
+    hand (V = 0 on the terminal state): V* = (2.5, 3, 0); the uniform policy's V = (20/9,
+    8/3, 0); the learned reward (0, 1, 0) re-planned moves right at 0 and stays at 1, true
+    V = (2, 2, 0); BC (stay or move at 0, move at 1) V = (7/3, 3, 0).
+
+    The change 'start' ranked every state by V*: the terminal state (V* = 0, lowest with
+    positive rewards) became the whole start set, every return was 0 and every normalised
+    return nan. It starts among the non-terminal states: here state 0 (V* 2.5 < 3)."""
+    mdp = _chain([False, False, True])
+    source = _Source(mdp, torch.tensor([1.0, 1.0, 3.0]), None, None, True)
+    rewards = {"vr_irl": torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)}
+    bc = torch.tensor([[0.5, 0.5], [0.0, 1.0], [0.5, 0.5]], dtype=torch.float64)
+    right = torch.tensor([[0.0, 1.0]] * 3, dtype=torch.float64)
+    cfg = TransferConfig(start_fraction=1 / 3)
+    none = evaluate_change(cfg, source, "none", rewards, bc, right)
+    # From the uniform start (1/3 each): the terminal state adds 0 to every return.
+    assert none["returns"]["optimal"] == pytest.approx(11 / 6, abs=1e-8)
+    assert none["returns"]["uniform"] == pytest.approx(44 / 27, abs=1e-8)
+    assert none["returns"]["vr_irl"] == pytest.approx(4 / 3, abs=1e-8)
+    assert none["normalised"]["vr_irl"] == pytest.approx(-16 / 11, abs=1e-7)
+    assert none["normalised"]["bc"] == pytest.approx(8 / 11, abs=1e-7)
+    start = evaluate_change(cfg, source, "start", rewards, bc, right)
+    assert start["returns"]["optimal"] == pytest.approx(2.5, abs=1e-8)
+    assert start["returns"]["uniform"] == pytest.approx(20 / 9, abs=1e-8)
+    got = {k: start["normalised"][k] for k in ("vr_irl", "bc", "bc_greedy")}
+    assert got == pytest.approx({"vr_irl": -0.8, "bc": 0.4, "bc_greedy": 1.0}, abs=1e-7)
+    assert "the 1 non-terminal states of lowest optimal value" in start["description"]
+
+
+def test_the_start_change_on_a_model_of_terminal_states_only_is_refused(tmp_path, monkeypatch):
+    _no_fit(monkeypatch)
+    source, demos = _chain_files(tmp_path, [True, True, True])
+    cfg = TransferConfig(source=source, demos=demos, changes=("none", "start"), baselines=())
+    with pytest.raises(ValueError, match="changes: the change 'start' starts among the non-"):
+        run_transfer(cfg)
+
+
+def test_a_target_where_every_policy_is_as_good_is_warned_of(tmp_path, capsys, monkeypatch):
+    """A --target whose true_reward is constant gave null normalised returns with exit
+    status 0 and no message (only a constant source reward was said)."""
+    monkeypatch.chdir(tmp_path)
+    name = _grid_target(tmp_path, "t.npz", true_reward=np.full(16, 0.5))
+    argv = [*TINY, "--changes", "none,target", "--target", name, "--out", "o"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err  # the change 'none' is as it was: no line of its own
+    assert err[0].startswith("vrirl transfer: warning: change 'target' (the MDP of t.npz)")
+    assert "the optimal and the uniform policy have the same return (5" in err[0]
+    norm = json.loads((tmp_path / "o" / "metrics.json").read_text())["changes"]["target"]
+    assert all(v is None for v in norm["normalised"].values())

@@ -4,8 +4,11 @@ the true return with the optimum, the MaxEnt baselines and behaviour cloning."""
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from typing import Any
+
+import numpy as np
 
 from vrirl.cli.common import (
     Progress,
@@ -16,6 +19,7 @@ from vrirl.cli.common import (
     print_table,
     refuse_unused,
     set_threads,
+    warn,
     warn_of_constant_reward,
 )
 from vrirl.cli.errors import CliError
@@ -129,10 +133,38 @@ def run(args: argparse.Namespace) -> int:
             for bar in bars.values():
                 bar.close()
         _report(args, run_, out, t0)
-        source = f"--source {args.source}" if args.source else "the grid"
-        undefined = "the normalised returns (every policy is optimal) and pearson"
-        warn_of_constant_reward(args, source, run_.arrays["true_r"], undefined)
+        _warn_of_undefined(args, run_)
     return 0
+
+
+def _undefined(value: Any) -> bool:
+    """A normalised return the report holds as undefined: NaN, or null once written."""
+    return value is None or (isinstance(value, float) and math.isnan(value))
+
+
+def _warn_of_undefined(args: argparse.Namespace, run_: Any) -> None:
+    """The run's one place for the warnings of undefined metrics (the report is written
+    either way): a constant source reward (every change, and Pearson, undefined), else one
+    line for each change where the optimal and the uniform policy have the same return
+    (``J_optimal = J_uniform``, seen only after planning: a target file whose true_reward
+    is constant, or dynamics where every policy is as good), whose normalised returns are
+    then null in ``metrics.json``."""
+    source = f"--source {args.source}" if args.source else "the grid"
+    true_r = np.asarray(run_.arrays["true_r"], dtype=np.float64)
+    if true_r.size and float(true_r.max() - true_r.min()) == 0.0:
+        # Every change is then undefined for this one reason: said once, not per change.
+        undefined = "the normalised returns (every policy is optimal) and pearson"
+        warn_of_constant_reward(args, source, true_r, undefined)
+        return
+    for change, row in run_.metrics["changes"].items():
+        if _undefined(row["normalised"]["optimal"]):
+            warn(
+                args,
+                f"change '{change}' ({row['description']}): the optimal and the uniform "
+                f"policy have the same return ({row['returns']['optimal']:.6g}), so every "
+                "policy is as good and its normalised returns are undefined (null in "
+                "metrics.json)",
+            )
 
 
 def _refuse_unused(args: argparse.Namespace, cfg: TransferConfig) -> None:

@@ -82,8 +82,8 @@ EVALUATION = (
     "exact policy evaluation on the target under the true reward: V^pi iterated to a "
     "sup-norm change below 1e-10, J = sum_s rho(s) V^pi(s) from the target's start "
     "distribution rho (uniform over all states, or for 'start' uniform over the "
-    "start_fraction of states with the lowest optimal value); normalised (J - J_uniform) / "
-    "(J_optimal - J_uniform)"
+    "start_fraction of the non-terminal states with the lowest optimal value); normalised "
+    "(J - J_uniform) / (J_optimal - J_uniform)"
 )
 
 
@@ -178,8 +178,8 @@ class TransferConfig(Run, IRLTraining, Network, GridProblem):
     start_fraction: float = field(
         default=0.1,
         metadata=option(
-            "the change 'start' starts uniformly among this fraction of the states, those "
-            "of the lowest optimal value (in (0, 1); at least one state)",
+            "the change 'start' starts uniformly among this fraction of the non-terminal "
+            "states, those of the lowest optimal value (in (0, 1); at least one state)",
             parse=open_fraction,
         ),
     )
@@ -284,6 +284,15 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
     mdp, true_r = load_mdp(cfg.source, "source")
     if true_r is None:
         raise InputError("source", cfg.source, "needs a true_reward [S] to measure returns")
+    if mdp.n_actions < 2:
+        # Every policy is then the one action: eq. 9's likelihood is constant (nothing to
+        # learn) and every return on a target is the same (no normalised return).
+        raise InputError(
+            "source",
+            cfg.source,
+            "has one action, so every policy is the same: there is no reward to learn from "
+            "the demonstrations and no return to compare (at least 2 actions are needed)",
+        )
     if cfg.demos is None:
         raise InputError("demos", None, "--source needs its demonstrations (--demos)")
     states, actions = load_demos(cfg.demos)
@@ -299,15 +308,32 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
 
 def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
     """The actions the change 'removed' takes away; ``InputError`` where the fraction
-    rounds to none of the ``n_actions`` (the change would then be none)."""
+    rounds to none of the ``n_actions`` (the change would then be none), or would leave
+    fewer than 2 actions (every policy would then be the same, and no normalised return
+    would be defined)."""
     removed = random_actions(n_actions, cfg.removed, seed=cfg.seed)
-    if round(cfg.removed * n_actions) >= n_actions and n_actions > 1:
+    asked = round(cfg.removed * n_actions)
+    # Two actions at least must stay: with one, every policy is that action and
+    # J_optimal = J_uniform (no normalised return).
+    hint = (
+        f"give at most {(n_actions - 2) / n_actions:.3g}"
+        if n_actions > 2
+        else "the model has two actions"
+    )
+    if asked >= n_actions and n_actions > 1:
         # random_actions keeps one action: the change would remove less than asked.
         raise InputError(
             "removed",
             None,
             f"{cfg.removed:g} of the {n_actions} actions would remove every one; the change "
-            f"'removed' keeps at least one (give less than {(n_actions - 0.5) / n_actions:.3g})",
+            f"'removed' keeps at least two ({hint})",
+        )
+    if asked == n_actions - 1 and n_actions > 1:
+        raise InputError(
+            "removed",
+            None,
+            f"{cfg.removed:g} of the {n_actions} actions would leave one action: every "
+            f"policy is then the same, so no return can be compared ({hint})",
         )
     if not removed and n_actions == 1:
         raise InputError(
@@ -325,8 +351,9 @@ def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
 
 
 def _blocked_moves(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, torch.Tensor]:
-    """``mdp`` with the change 'blocked''s moves blocked, and those moves; ``InputError``
-    where the fraction rounds to none of its moves (the change would then be none)."""
+    """``mdp`` with the change 'blocked''s moves blocked, and those moves (bool ``[S, A]``);
+    ``InputError`` where the fraction rounds to none of its moves (the change would then
+    be none) or to every one (every action would then stay put: every policy the same)."""
     changed, blocked = blocked_moves(mdp, cfg.blocked, seed=cfg.seed)
     if not bool(blocked.any()):
         raise InputError(
@@ -335,28 +362,80 @@ def _blocked_moves(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, to
             f"{cfg.blocked:g} of the model's moves rounds to none, so the change 'blocked' "
             "would leave the source as it is",
         )
+    # A move may leave its state (blocked_moves' definition): none left after the change
+    # means every (s, a) stays put, so every policy has the same return.
+    own = torch.arange(mdp.n_states, device=changed.device)[:, None, None]
+    stays = (changed.probs.double() * (changed.successors == own)).sum(-1)
+    if not bool((stays < 1.0 - 1e-6).any()):
+        n_blocked = int(blocked.sum())
+        raise InputError(
+            "blocked",
+            None,
+            f"{cfg.blocked:g} of the model's {n_blocked} moves would block every one: every "
+            "action would then stay put, so every policy is the same and no return can be "
+            f"compared (give less than {(n_blocked - 0.5) / n_blocked:.3g})",
+        )
     return changed, blocked
 
 
-def _target(cfg: TransferConfig, source: _Source, change: str) -> _Target:
-    """The target MDP, true reward and start distribution of ``change``."""
+def _load_target(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, torch.Tensor | None]:
+    """The MDP of ``cfg.target`` and its true reward (float64 ``[S]``, or None where the
+    file has none), checked against the source ``mdp``: the same S x A, a full model.
+
+    Raises:
+        InputError: (field ``target``) for a file missing, unreadable or invalid, or not on
+            the source's states and actions.
+    """
+    other, other_r = load_mdp(cfg.target, "target")
+    if (other.n_states, other.n_actions) != (mdp.n_states, mdp.n_actions):
+        raise InputError(
+            "target",
+            cfg.target,
+            f"has S x A = {other.n_states} x {other.n_actions}; the source has "
+            f"{mdp.n_states} x {mdp.n_actions} (the same states and actions are needed)",
+        )
+    try:
+        other.require_full("the target")
+    except ValueError as exc:
+        raise InputError("target", cfg.target, str(exc)) from None
+    true_r = None if other_r is None else torch.as_tensor(other_r, dtype=torch.float64)
+    return other, true_r
+
+
+def _start_candidates(mdp: TabularMDP, change: str) -> torch.Tensor:
+    """The states ``[n]`` (int64, CPU) the change 'start' may start in: the non-terminal
+    ones. An episode started in a terminal state is already over (V = 0 there for every
+    policy), so with positive rewards the terminal states, of the lowest V*, would be the
+    whole start set and every policy would return 0. ``ValueError`` where none is left."""
+    if mdp.terminal is None:
+        return torch.arange(mdp.n_states)
+    cand = torch.nonzero(~mdp.terminal.cpu()).squeeze(1)
+    if not cand.numel():
+        raise ValueError(
+            f"changes: the change {change!r} starts among the non-terminal states of lowest "
+            "optimal value, but every state of its MDP is terminal (an episode started "
+            "there is over, so every policy returns 0)"
+        )
+    return cand
+
+
+def _target(
+    cfg: TransferConfig,
+    source: _Source,
+    change: str,
+    other: tuple[TabularMDP, torch.Tensor | None] | None = None,
+) -> _Target:
+    """The target MDP, true reward and start distribution of ``change``; ``other`` is
+    ``_load_target``'s ``(mdp, true_r)`` for the part 'target' (read here where None)."""
     mdp, true_r = source.mdp, source.true_r.double()
     kept = list(range(mdp.n_actions))
     parts = change.split("+")
     said = []
     if "target" in parts:
-        other, other_r = load_mdp(cfg.target, "target")
-        if (other.n_states, other.n_actions) != (mdp.n_states, mdp.n_actions):
-            raise InputError(
-                "target",
-                cfg.target,
-                f"has S x A = {other.n_states} x {other.n_actions}; the source has "
-                f"{mdp.n_states} x {mdp.n_actions} (the same states and actions are needed)",
-            )
-        other.require_full("the target")
-        mdp = other
+        other_mdp, other_r = other if other is not None else _load_target(cfg, mdp)
+        mdp = other_mdp
         if other_r is not None:
-            true_r = torch.as_tensor(other_r, dtype=torch.float64)
+            true_r = other_r
         said.append(f"the MDP of {cfg.target}")
     if "blocked" in parts:
         mdp, blocked = _blocked_moves(cfg, mdp)
@@ -371,11 +450,13 @@ def _target(cfg: TransferConfig, source: _Source, change: str) -> _Target:
     start = torch.full((mdp.n_states,), 1.0 / mdp.n_states, dtype=torch.float64)
     if "start" in parts:
         v_opt, _ = value_iteration(mdp, true_r)
-        n = max(1, round(cfg.start_fraction * mdp.n_states))
-        low = torch.argsort(v_opt.cpu(), stable=True)[:n]
+        cand = _start_candidates(mdp, change)
+        n = max(1, round(cfg.start_fraction * cand.numel()))
+        low = cand[torch.argsort(v_opt.cpu()[cand], stable=True)[:n]]
         start = torch.zeros(mdp.n_states, dtype=torch.float64)
         start[low] = 1.0 / n
-        said.append(f"start uniform over the {n} states of lowest optimal value")
+        which = "states" if cand.numel() == mdp.n_states else "non-terminal states"
+        said.append(f"start uniform over the {n} {which} of lowest optimal value")
     return _Target(mdp, true_r, start, kept, "; ".join(said) or "the source itself")
 
 
@@ -446,12 +527,14 @@ def evaluate_change(
     rewards: dict[str, torch.Tensor],
     bc: torch.Tensor,
     bc_greedy: torch.Tensor,
+    other: tuple[TabularMDP, torch.Tensor | None] | None = None,
 ) -> dict[str, Any]:
     """One change's row of the report: every learned reward ``rewards[name] [S]``
     re-planned by value iteration on the changed model, the BC policies ``[S, A]`` as
     they are, the optimal and the uniform policy, their exact returns and normalised
-    returns (``EVALUATION``)."""
-    target = _target(cfg, source, change)
+    returns (``EVALUATION``). ``other``: the ``--target`` MDP and its true reward ``[S]``
+    (or None) as ``run_transfer`` loaded them before the fits; None reads ``cfg.target``."""
+    target = _target(cfg, source, change, other)
     t_mdp = target.mdp
     _, q_opt = value_iteration(t_mdp, target.true_r)
     # float64: float32 rows sum to 1 + 3e-8, which policy evaluation amplifies past
@@ -499,7 +582,13 @@ def run_transfer(
         ``arrays`` the learned rewards and the BC policy.
 
     Raises:
-        InputError: for a file that cannot be used (``source``, ``demos``, ``target``).
+        InputError: for a file that cannot be used (``source``, ``demos``, ``target``),
+            a source with one action, or an amount of a change that makes it none or
+            leaves every policy the same (``removed``, ``blocked``).
+        ValueError: (``changes: ...``) for the change 'start' on an MDP whose every state
+            is terminal.
+
+    Every refusal comes before the fits (none is told after the work is done).
     """
     t0 = time.perf_counter()
     stage = on_stage or (lambda _name: None)
@@ -509,13 +598,26 @@ def run_transfer(
     source = _load_source(cfg, stage)
     mdp = source.mdp
     mdp.require_full("vrirl transfer's source")
-    # An amount that rounds to no change is refused before the fits, not after them (a
-    # change of the target MDP's is told on that MDP, in _target).
+    # Every input and amount is refused before the fits, not after them: a bad --target,
+    # or an amount that rounds to no change or to one where every policy is the same,
+    # would otherwise throw the fits' work away. The target is read once, here.
     parts = [set(c.split("+")) for c in cfg.changes]
+    other = None
+    if any("target" in p for p in parts):
+        other = _load_target(cfg, mdp)
     if any("removed" in p for p in parts):
         _removed_actions(cfg, mdp.n_actions)  # the target has the source's actions
-    if any("blocked" in p and "target" not in p for p in parts):
-        _blocked_moves(cfg, mdp)
+    # 'blocked' and 'start' are told on the MDP they change: the target's where the change
+    # has the part 'target' (every change keeps the terminal mask, which 'start' reads).
+    blocked_on: set[bool] = set()  # the MDPs already checked for 'blocked': target or not
+    for change, p in zip(cfg.changes, parts, strict=True):
+        on_target = "target" in p
+        base = other[0] if on_target and other is not None else mdp
+        if "blocked" in p and on_target not in blocked_on:
+            _blocked_moves(cfg, base)
+            blocked_on.add(on_target)
+        if "start" in p:
+            _start_candidates(base, change)
     stage("fitting VR-IRL")
     model, vr_info = _fit_vr(cfg, source, lambda row: rows("vr_irl", row))
     device = model.device
@@ -540,7 +642,7 @@ def run_transfer(
     changes: dict[str, Any] = {}
     for change in cfg.changes:
         stage(f"change {change}: planning")
-        changes[change] = evaluate_change(cfg, source, change, rewards, bc, bc_greedy)
+        changes[change] = evaluate_change(cfg, source, change, rewards, bc, bc_greedy, other)
     metrics: dict[str, Any] = {
         "changes": changes,
         "fits": fits,
