@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import html as html_text
 import itertools
 import math
 import os
@@ -628,3 +629,66 @@ def test_a_missing_feature_is_the_training_rows_mean_not_zero():
     out = jigsaws_metrics.classify_skill(rows, "user", features=("nll", "beta_hat"))
     assert out["predictions"]["n3"] == "N"
     assert out["micro_accuracy"] == 1.0
+
+
+def test_a_learning_curve_point_is_the_mean_over_the_held_out_trials_not_over_folds():
+    # Fold a holds one intermediate (NLL 1), fold b three (NLL 2): the tables' mean over
+    # trials is 1.75; a mean of per-fold means (1.5) weighs a's trial three times over.
+    def trial(name: str, skill: str) -> Any:
+        return dataclasses.make_dataclass("T", ["name", "skill"])(name, skill)
+
+    a = [trial("a1", "I")]
+    b = [trial(f"b{i}", "I") for i in range(3)]
+    history_a = [{"epoch": 0.0, "nll:a1": 3.0}, {"epoch": 1.0, "nll:a1": 1.0}]
+    history_b = [
+        {"epoch": 0.0, **{f"nll:b{i}": 4.0 for i in range(3)}},
+        {"epoch": 1.0, **{f"nll:b{i}": 2.0 for i in range(3)}},
+    ]
+    rows = [{"skill": "I", "baseline_nll": v} for v in (1.0, 2.0, 2.0, 2.0)]
+    out = jig._curves([(history_a, a), (history_b, b)], rows)
+    assert out["epoch"] == [0.0, 1.0]
+    assert out["nll_I"] == pytest.approx([3.75, 1.75])
+    assert out["baseline_nll_I"] == pytest.approx(1.75)
+    assert "nll_E" not in out and "nll_N" not in out
+
+
+@pytest.fixture(scope="module")
+def unequal(trials: list[Trial]) -> Any:
+    """Both schemes with supertrial 1 short of an intermediate (C001): the folds hold
+    unequal numbers of trials of a skill (the real JIGSAWS misses trials)."""
+    kept = [t for t in trials if t.name != "Suturing_C001"]
+    cfg = dataclasses.replace(_cfg(epochs=1), eval_every_epochs=1)
+    return jig.run_task("Suturing", kept, cfg)
+
+
+def test_the_learning_curves_end_at_the_tables_nll_with_unequal_folds(unequal):
+    m, curves = unequal.metrics, unequal.curves
+    for table, c in ((m["by_skill"], curves), (m["by_skill_user_out"], curves["UserOut"])):
+        assert c["epoch"][-1] == 1.0
+        for skill in ("N", "I", "E"):
+            assert table[skill]["trials"] > 0
+            # The last point is the final fold models' scores of the same trials.
+            assert c[f"nll_{skill}"][-1] == pytest.approx(table[skill]["nll"], abs=1e-6), skill
+            assert c[f"baseline_nll_{skill}"] == pytest.approx(table[skill]["baseline_nll"])
+
+
+def test_the_report_and_summary_give_the_protocols_fallback_caveat(unequal):
+    # User-out with two expert users: outer D, inner E leaves no expert outside both, so
+    # E's rows are scored by models that saw E. The page must not claim otherwise.
+    from vrirl.cli.jigsaws import _summary_md
+    from vrirl.experiments.jigsaws_html import render_report
+
+    m = unequal.metrics
+    c = m["classification"]["UserOut"]
+    assert c["fallback_rows"] > 0
+    caveat = "Where no expert is left outside both, a row's models exclude its supertrial"
+    assert caveat in c["protocol"]
+    count = f"fallback rows: {c['fallback_rows']} of {c['training_rows']} training rows"
+    html = render_report({"tasks": {"Suturing": m}, "skipped": []}, {"Suturing": {}})
+    section = html[html.index("<h3>Protocol</h3>") : html.index("<h3>Scores by skill")]
+    assert html_text.escape(caveat) in section and count in section
+    summary = _summary_md({"tasks": {"Suturing": m}, "published_skill_accuracy": [], "skipped": []})
+    line = next(x for x in summary.splitlines() if x.startswith("- protocol UserOut:"))
+    assert caveat in line and count in line
+    # Supertrial-out has no fallback row: its count says so.
+    assert "fallback rows: 0 of" in section

@@ -11,6 +11,7 @@ from vrirl.metrics import pearson, spearman
 from vrirl.plots import (
     curve_panels,
     curves_with_bands,
+    gestures_figure,
     grs_figure,
     intention_scatter,
     intention_selection_figure,
@@ -268,3 +269,28 @@ def test_step_cost_log_axes_label_their_ticks_without_overlap(lo, hi):
         labels = _in_view(ax, "x")
         assert any(t.get_text() for t in labels)  # a narrow range still has numbers
         assert _overlapping(labels) == [] and _overlapping(_in_view(ax, "y")) == []
+
+
+def test_gestures_figure_marks_a_gesture_whose_own_reward_some_folds_lacked():
+    # The bars follow the fold models that scored the held-out frames: all of them had the
+    # gesture's head (solid), none (hatched), or some (dotted, labelled n/k folds).
+    def entry(own: bool, n: int, k: int) -> dict:
+        return {
+            "own_reward": own,
+            "own_reward_all_experts": True,
+            "own_reward_folds": n,
+            "scored_folds": k,
+            "nll_gain_single": 0.01,
+            "by_skill": {"E": {"nll_gain": 0.1}},
+        }
+
+    gestures = {
+        "by_gesture": {"G1": entry(True, 5, 5), "G5": entry(False, 0, 5), "G11": entry(False, 2, 5)}
+    }
+    fig = gestures_figure("Suturing", gestures)
+    left = fig.axes[0]
+    bars = left.patches
+    assert [b.get_hatch() for b in bars] == [None, "//", ".."]
+    assert bars[0].get_facecolor() != bars[2].get_facecolor() != bars[1].get_facecolor()
+    labels = [t.get_text() for t in left.texts]
+    assert labels == ["5/5 folds", "0/5 folds", "2/5 folds"]

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import dataclasses
+import html as html_text
 
 import numpy as np
 import pytest
@@ -255,6 +256,7 @@ def test_evaluation_reports_gestures_from_held_out_rows():
     # The per-gesture columns of each outer fold come from that fold's models alone, none
     # of which saw the fold's supertrial.
     folds = run.cv["SuperTrialOut"].fold_fits()
+    assert c["not_run"] is None and c["folds_with_gesture_columns"] == c["folds"] == len(folds)
     assert set(c["features"]) == {str(group) for group in folds} and len(folds) == 5
     for group, specs in folds.items():
         held = {t.name for t in trials if t.trial == group}
@@ -274,3 +276,117 @@ def test_evaluation_reports_gestures_from_held_out_rows():
     assert fingerprint(trials, ["Suturing"], cfg) != fingerprint(relabelled, ["Suturing"], cfg)
     plain = jig.JigsawsConfig()
     assert fingerprint(trials, ["Suturing"], plain) == fingerprint(relabelled, ["Suturing"], plain)
+
+
+def _sparse_gesture_run() -> tuple[jig.TaskRun, list[Trial], SurgicalConfig]:
+    """Supertrial-out on subjects B, D, E with ``gesture_min_frames`` 200: the all-experts
+    model has heads for G1 (252 expert pairs) and G11 (249), but a fold model, fit on the
+    experts of four supertrials (194-207 pairs of each), has G11's in two folds and G1's
+    in four; an inner model (three supertrials) has none."""
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BDE")
+    surgical = SurgicalConfig(
+        n_actions=8,
+        hidden=(4,),
+        epochs=1,
+        batch_size=32,
+        device="cpu",
+        per_gesture=True,
+        gesture_min_frames=200,
+    )
+    cfg = jig.JigsawsConfig(surgical=surgical, schemes=("SuperTrialOut",), ks=(1, 3))
+    return jig.run_task("Suturing", trials, cfg), trials, surgical
+
+
+@pytest.fixture(scope="module")
+def sparse_gestures() -> tuple[jig.TaskRun, list[Trial], SurgicalConfig]:
+    return _sparse_gesture_run()
+
+
+def test_own_reward_is_the_fold_models_not_the_all_experts_model(sparse_gestures):
+    # The held-out frames are scored by each fold's model; where that model has no head
+    # for a gesture the shared f scores its frames, whatever the all-experts model has.
+    from vrirl.cli.jigsaws import _summary_md
+    from vrirl.surgical.gestures import gesture_vocabulary, pair_gestures
+
+    run, trials, surgical = sparse_gestures
+    by_name = {t.name: t for t in trials}
+    g = run.metrics["gestures"]
+    assert g["vocabulary"] == ["G1", "G11"]  # the all-experts model's
+    # No fold model but two has G11's head: its held-out frames were not all its own.
+    assert g["by_gesture"]["G11"]["own_reward"] is False
+    cv = run.cv["SuperTrialOut"]
+    # Recomputed from each fold model's training trials, apart from the code under test.
+    fold_heads = {
+        r.row["fold"]: gesture_vocabulary(
+            [pair_gestures(by_name[n]) for n in r.fit.train], surgical.gesture_min_frames
+        )
+        for r in cv.test.values()
+    }
+    partial = []
+    for name, e in g["by_gesture"].items():
+        k = int(name[1:])
+        folds = {r["fold"] for r in run.rows if r["held_out"] and r.get(f"frames_{name}", 0) > 0}
+        folds.discard("all_experts")
+        own = [f for f in folds if k in fold_heads[f]]
+        assert e["own_reward_all_experts"] == (k in run.model.gesture_vocabulary)
+        assert e["scored_folds"] == len(folds) == 5
+        assert e["own_reward_folds"] == len(own)
+        assert e["own_reward"] == (len(own) == len(folds))
+        if e["own_reward_all_experts"] and 0 < len(own) < len(folds):
+            partial.append(name)
+    assert partial  # the case the all-experts model called "yes"
+    e = g["by_gesture"]["G11"]
+    assert (e["own_reward"], e["own_reward_folds"], e["own_reward_all_experts"]) == (False, 2, True)
+    text = "partly (2 of 5 folds)"
+    html = render_report({"tasks": {"Suturing": run.metrics}, "skipped": []}, {"Suturing": {}})
+    assert text in html
+    summary = _summary_md(
+        {"tasks": {"Suturing": run.metrics}, "published_skill_accuracy": [], "skipped": []}
+    )
+    assert f"| G11 | {text} |" in summary
+
+
+def test_the_gesture_classifier_is_not_run_where_no_fold_has_a_gesture_column(sparse_gestures):
+    # No inner model has a head, so no fold's classifier reads a per-gesture column: what
+    # it would report is the usual classifier again, not one with per-gesture scores.
+    from vrirl.cli.jigsaws import _summary_md
+
+    run, _, _ = sparse_gestures
+    c = run.metrics["classification"]["SuperTrialOut"]
+    gf = c["gesture_features"]
+    assert all(f == list(jig.CLASSIFIER_FEATURES) for f in gf["features"].values())
+    assert gf["micro_accuracy"] is None and gf["macro_accuracy"] is None
+    assert gf["not_run"] and gf["folds_with_gesture_columns"] == 0 and gf["folds"] == 5
+    html = render_report({"tasks": {"Suturing": run.metrics}, "skipped": []}, {"Suturing": {}})
+    assert html_text.escape(f"not run: {gf['not_run']}") in html
+    summary = _summary_md(
+        {"tasks": {"Suturing": run.metrics}, "published_skill_accuracy": [], "skipped": []}
+    )
+    assert (
+        "skill classification SuperTrialOut with per-gesture scores: n/a (not run: "
+        f"{gf['not_run']})" in summary
+    )
+
+
+def test_the_evaluate_command_prints_a_gesture_classifier_not_run_as_such(
+    tmp_path, capsys, monkeypatch
+):
+    # A fold whose models share no gesture head: its columns are none (as with the inner
+    # models of few trials); with every fold so, the printed table says not run.
+    import vrirl.experiments.jigsaws as jigsaws_module
+
+    monkeypatch.setattr(jigsaws_module, "gesture_columns", lambda models: ())
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="BDE")
+    root = tmp_path / "data"
+    write_jigsaws(root, trials, experimental_setup=False)
+    out = tmp_path / "ev"
+    args = (
+        f"jigsaws evaluate --root {root} --task Suturing --per-gesture --schemes SuperTrialOut "
+        f"--n-actions 8 --epochs 1 --hidden 4 --batch-size 32 --threads 1 --out {out}"
+    )
+    assert main(args.split()) == 0
+    printed = capsys.readouterr().out
+    line = next(x for x in printed.splitlines() if "per-gesture features" in x)
+    assert "n/a (not run: no fold has a per-gesture column" in line
+    assert "with per-gesture scores: n/a (not run" in (out / "summary.md").read_text()
+    assert "not run: no fold has a per-gesture column" in (out / "report.html").read_text()

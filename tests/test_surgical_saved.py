@@ -6,20 +6,29 @@
 ``hidden=(4,)``, one epoch on the expert trials, ``meta={"task": "Suturing"}``.
 ``kinematics.npy`` holds the first 24 frames of trial ``Suturing_B001`` and
 ``expected.json`` that code's ``score(trial, ks=(1, 3))`` of them, so the data stays fixed
-whatever becomes of the synthetic generator.
+whatever becomes of the synthetic generator. Copies of it damaged as another version's
+writer might save them (fields of other kinds, arrays that do not fit) are one error line
+naming the file, exit status 2.
 """
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
+from vrirl.checkpoint import load_plain
+from vrirl.cli import main
 from vrirl.datasets.jigsaws import Trial
+from vrirl.datasets.synthetic import write_synthetic_jigsaws
 from vrirl.surgical import SurgicalConfig, SurgicalModel
+from vrirl.surgical.persistence import write_payload
 
 SAVED = Path(__file__).parent / "data" / "surgical_model_v1"
 
@@ -100,3 +109,68 @@ def test_v1_model_saves_back_in_the_same_format(tmp_path):
     old_json = json.loads((SAVED / "pipeline.json").read_text())
     old_json["config"] |= implied
     assert json.loads((tmp_path / "again" / "pipeline.json").read_text()) == old_json
+
+
+def _edited(tmp: Path, edit: Any) -> Path:
+    """A copy of the v1 model whose ``pipeline.pt`` is changed by ``edit(payload)``, its
+    digest recomputed (as another version's writer would save it)."""
+    d = tmp / "model"
+    shutil.copytree(SAVED, d)
+    payload = load_plain(d / "pipeline.pt")
+    payload.pop("digest", None)
+    edit(payload)
+    write_payload(payload, d / "pipeline.pt")
+    return d
+
+
+def _set(key: str, value: Any) -> Any:
+    return lambda p: p.__setitem__(key, value)
+
+
+def _set_in(outer: str, key: str, value: Any) -> Any:
+    return lambda p: p[outer].__setitem__(key, value)
+
+
+_DAMAGED = {
+    "trained_on not a list": (
+        _set("meta", {"task": "Suturing", "trained_on": 5}),
+        "meta.trained_on",
+    ),
+    "trained_on_recordings a list": (
+        _set("meta", {"task": "Suturing", "trained_on_recordings": ["a", "b"]}),
+        "meta.trained_on_recordings",
+    ),
+    "centroids shorter than the baseline": (
+        lambda p: p.__setitem__("centroids", p["centroids"][:4]),
+        "baseline_counts",
+    ),
+    "a config value out of range": (_set_in("config", "n_actions", -4), "config: n_actions"),
+    "a config value of the wrong kind": (_set_in("config", "hidden", "x"), "config:"),
+    "a threshold that is no number": (_set("alarm_threshold", "low"), "alarm_threshold"),
+    "a task that is no task": (_set("meta", {"task": "Knot-Tying"}), "meta.task"),
+}
+
+
+@pytest.fixture(scope="module")
+def suturing_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("jigsaws")
+    write_synthetic_jigsaws(root, scale=0.05, seed=0, tasks=["Suturing"])
+    return root
+
+
+@pytest.mark.parametrize("case", list(_DAMAGED))
+def test_a_damaged_saved_model_is_one_error_line_naming_its_file(
+    case, tmp_path, suturing_root, capsys
+):
+    # Before: tracebacks at scoring time (exit 1), or messages that read like the user's
+    # own flags ("n_actions: expected a positive integer"), naming no file.
+    edit, what = _DAMAGED[case]
+    d = _edited(tmp_path, edit)
+    args = ["jigsaws", "score", "--model", str(d), "--root", str(suturing_root), "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert f"{d / 'pipeline.pt'}: " in err and what in err, err
+    if case != "a task that is no task":  # the loader's own check; the task is the CLI's
+        with pytest.raises(ValueError, match=re.escape(f"{d / 'pipeline.pt'}: ")):
+            SurgicalModel.load(d, device="cpu")

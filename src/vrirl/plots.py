@@ -539,9 +539,12 @@ def gestures_figure(task: str, gestures: dict[str, Any]) -> Figure:
     ``gestures`` is a task's ``metrics["gestures"]`` (``vrirl.experiments.
     jigsaws_gestures.gesture_metrics``). Left: per gesture, the held-out NLL per frame of
     the single reward minus that of the gesture's own (nats per frame, > 0: the gesture's
-    reward explains its frames better; hatched: a gesture without its own VR function,
-    scored by the shared one). Right: per gesture and skill level, the gain of the
-    per-gesture model over the state-free ``pi0`` (nats per frame).
+    reward explains its frames better). The held-out frames were scored by the fold
+    models: solid, every fold's model had the gesture's own VR function; hatched, none
+    had (the shared one scored them); light and dotted, some folds' had, and the bar is
+    labelled with how many of the folds (``own_reward_folds`` of ``scored_folds``).
+    Right: per gesture and skill level, the gain of the per-gesture model over the
+    state-free ``pi0`` (nats per frame).
     """
     names = list(gestures.get("by_gesture", {}))
     entries = [gestures["by_gesture"][n] for n in names]
@@ -550,14 +553,19 @@ def gestures_figure(task: str, gestures: dict[str, Any]) -> Figure:
     left, right = fig.subplots(1, 2)
     for i, e in enumerate(entries):
         own = bool(e.get("own_reward"))
-        left.bar(
+        # Older reports know the all-experts model's heads alone: all or none.
+        n, k = e.get("own_reward_folds"), e.get("scored_folds")
+        partly = not own and bool(n) and bool(k)
+        bar = left.bar(
             x[i],
             e.get("nll_gain_single", np.nan),
             0.6,
-            color="tab:green" if own else "white",
+            color="tab:green" if own else "#b7e4b7" if partly else "white",
             edgecolor="tab:green",
-            hatch=None if own else "//",
+            hatch=None if own else ".." if partly else "//",
         )
+        if k:
+            left.bar_label(bar, labels=[f"{n}/{k} folds"], fontsize=7)
     left.axhline(0.0, color="k", lw=0.8)
     left.set_xticks(x, names)
     left.set_ylabel("single-reward NLL - per-gesture NLL (nats/frame)")

@@ -387,10 +387,17 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
                     )
                 )
             if f"{scheme}_gesture_micro" in s:
+                why = s.get(f"{scheme}_gesture_not_run")
                 rows.append(
                     (
                         f"{task} skill accuracy {scheme}, per-gesture features (micro/macro)",
-                        _accuracy(s[f"{scheme}_gesture_micro"], s[f"{scheme}_gesture_macro"]),
+                        f"n/a (not run: {why})"
+                        if why
+                        else _accuracy(s[f"{scheme}_gesture_micro"], s[f"{scheme}_gesture_macro"])
+                        + _gesture_folds(
+                            s.get(f"{scheme}_gesture_folds_with_gesture_columns"),
+                            s.get(f"{scheme}_gesture_folds"),
+                        ),
                     )
                 )
         experts = run.metrics["tasks"][task].get("gestures", {}).get("by_skill", {}).get("E")
@@ -529,6 +536,9 @@ def _accuracy(micro: float | None, macro: float | None) -> str:
 
 
 def _summary_md(m: dict[str, Any]) -> str:
+    """The text of ``summary.md`` from the evaluation's metrics (``run_jigsaws``')."""
+    from vrirl.experiments.jigsaws_html import row_counts
+
     lines = ["# JIGSAWS evaluation", ""]
     for task, tm in m["tasks"].items():
         lines += [
@@ -574,6 +584,12 @@ def _summary_md(m: dict[str, Any]) -> str:
                 f"- skill classification {scheme}: micro {_num(c['micro_accuracy'])}, "
                 f"macro {_num(c['macro_accuracy'])}"
             )
+        for scheme, c in tm["classification"].items():
+            # The whole protocol, its fallback caveat included, and the rows it covers: the
+            # fallback rows' models saw the row's operator, which the nested sentence denies.
+            text = " ".join(x for x in (c.get("protocol", ""), row_counts(c)) if x)
+            if text:
+                lines.append(f"- protocol {scheme}: {text}")
         for name, c in tm["spearman"].items():
             lines.append(f"- Spearman {name}: GRS {_num(c['grs'])}, skill {_num(c['skill'])}")
         lines += _gestures_md(tm)
@@ -603,6 +619,8 @@ def _summary_md(m: dict[str, Any]) -> str:
 
 def _gestures_md(tm: dict[str, Any]) -> list[str]:
     """The rewards-per-gesture lines of a task's summary (none without them)."""
+    from vrirl.experiments.jigsaws_html import own_reward_text
+
     g = tm.get("gestures")
     if not g:
         return []
@@ -619,7 +637,7 @@ def _gestures_md(tm: dict[str, Any]) -> list[str]:
     for name, e in g["by_gesture"].items():
         per = e["by_skill"]
         lines.append(
-            f"| {name} | {'yes' if e['own_reward'] else 'shared'} | {int(e['frames'])} "
+            f"| {name} | {own_reward_text(e)} | {int(e['frames'])} "
             f"| {_num(e['nll'])} | {_num(e['nll_single'])} "
             f"| {_num(per.get('E', {}).get('nll_gain'))} "
             f"| {_num(per.get('N', {}).get('nll_gain'))} |"
@@ -628,11 +646,26 @@ def _gestures_md(tm: dict[str, Any]) -> list[str]:
     for scheme, c in tm["classification"].items():
         if "gesture_features" in c:
             gf = c["gesture_features"]
+            if gf.get("not_run"):
+                lines.append(
+                    f"- skill classification {scheme} with per-gesture scores: n/a (not run: "
+                    f"{gf['not_run']})"
+                )
+                continue
             lines.append(
                 f"- skill classification {scheme} with per-gesture scores: micro "
                 f"{_num(gf['micro_accuracy'])}, macro {_num(gf['macro_accuracy'])}"
+                + _gesture_folds(gf.get("folds_with_gesture_columns"), gf.get("folds"))
             )
     return lines
+
+
+def _gesture_folds(with_columns: int | None, folds: int | None) -> str:
+    """`` (per-gesture columns in n of k folds)``: how many folds' classifiers read one
+    (the others read the usual features alone); empty for an older report."""
+    if with_columns is None or folds is None:
+        return ""
+    return f" (per-gesture columns in {with_columns} of {folds} folds)"
 
 
 def _num(v: Any) -> str:
@@ -683,9 +716,16 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
     models = []
     for d in _model_dirs(args.model):
         try:
-            models.append(SurgicalModel.load(d, device=device))
+            model = SurgicalModel.load(d, device=device)
         except ValueError as exc:
             raise CliError(str(exc)) from None
+        task = model.meta.get("task")
+        if task is not None and task not in TASKS:
+            # Named by the file: the loader's "task: expected one of" reads like --task.
+            raise CliError(
+                f"{d / 'pipeline.pt'}: meta.task: expected one of {', '.join(TASKS)}, got {task!r}"
+            )
+        models.append(model)
     if args.task not in (None, "all"):
         models = [m for m in models if m.meta.get("task") in (args.task, None)]
         if not models:

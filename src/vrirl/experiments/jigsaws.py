@@ -404,7 +404,14 @@ def run_task(
         task, trials, rows, cvs, cfg, final.action_space, vocabulary, gesture_features=columns
     )
     if per_gesture:
-        metrics["gestures"] = gesture_metrics(rows, final.gesture_vocabulary)
+        # A held-out frame is scored by its fold's model(s), whose gestures come from their
+        # own training trials: whether a gesture had its own reward is theirs to say, not
+        # the all-experts model's (which scored no held-out row).
+        fold_vocabularies: dict[str, tuple[int, ...]] = {}
+        for r in sto.test.values():
+            heads = [set(fits.models[spec].gesture_vocabulary) for spec in r.specs()]
+            fold_vocabularies[r.row["fold"]] = tuple(sorted(set.intersection(*heads)))
+        metrics["gestures"] = gesture_metrics(rows, final.gesture_vocabulary, fold_vocabularies)
     if cfg.physics_residual:
         # Each supertrial under its fold's model: a vocabulary that never saw it.
         held_out_by = {
@@ -440,12 +447,16 @@ def run_task(
 def _curves(
     folds: Sequence[tuple[list[dict[str, Any]], Sequence[Trial]]], rows: list[dict[str, Any]]
 ) -> dict[str, Any]:
-    """Mean over folds of each skill's NLL per frame at each evaluated epoch.
+    """Each skill's NLL per frame at each evaluated epoch, over the held-out trials.
 
     ``folds``: per outer fold, its model's history (rows with ``nll:<trial>``) and its
-    held-out trials; a fold's point is the mean over its trials of the skill, and the curve
-    the mean over the folds that hold the skill. ``baseline_nll_<skill>``: the mean over
-    ``rows`` of the skill (the state-free baseline, one number).
+    held-out trials. A skill's point is the mean over every held-out trial of the skill,
+    of all folds together, of its NLL per frame under its own fold's model at that epoch:
+    the tables' average (``by_skill``: the mean over trials), so that the curve's last
+    point, the final models', is the table's value also when the folds hold unequal
+    numbers of trials (a mean of per-fold means would weigh a small fold's trials more).
+    ``baseline_nll_<skill>``: the mean over ``rows`` of the skill (the state-free
+    baseline, one number, the same trial mean).
     """
     out: dict[str, Any] = {"epoch": []}
     folds = [(h, ts) for h, ts in folds if h]
@@ -457,10 +468,10 @@ def _curves(
         series = [
             mean_finite(
                 [
-                    mean_finite(
-                        [h[i].get(f"nll:{t.name}", math.nan) for t in ts if t.skill == skill]
-                    )
+                    h[i].get(f"nll:{t.name}", math.nan)
                     for h, ts in folds
+                    for t in ts
+                    if t.skill == skill
                 ]
             )
             for i in range(n)
@@ -657,6 +668,14 @@ def run_jigsaws(
                 for scheme, c in r.metrics["classification"].items()
                 if "gesture_features" in c
                 for kind in ("micro", "macro")
+            },
+            # Why those are None where no fold's classifier had a per-gesture column (it
+            # would have been the usual classifier again), and how many folds had one.
+            **{
+                f"{scheme}_gesture_{key}": c["gesture_features"].get(key)
+                for scheme, c in r.metrics["classification"].items()
+                if "gesture_features" in c
+                for key in ("not_run", "folds", "folds_with_gesture_columns")
             },
         }
         for task, r in runs.items()

@@ -58,17 +58,56 @@ def _trial_mean(rows: Sequence[Mapping[str, Any]], key: str) -> float:
     return float(np.mean(vals)) if vals else math.nan
 
 
-def gesture_metrics(rows: Sequence[Mapping[str, Any]], vocabulary: Sequence[int]) -> dict[str, Any]:
+def _own_reward(
+    held: Sequence[Mapping[str, Any]],
+    k: int,
+    suffix: str,
+    fold_vocabularies: Mapping[str, Sequence[int]],
+) -> dict[str, Any]:
+    """Whether gesture k's held-out frames were scored by a head of k: per fold holding
+    frames of k, whether its models (``fold_vocabularies[fold]``) have one."""
+    frames: dict[str, float] = {}
+    for r in held:
+        n = float(r.get(f"frames{suffix}", 0.0) or 0.0)
+        if n:
+            frames[r["fold"]] = frames.get(r["fold"], 0.0) + n
+    own = [f for f in frames if k in fold_vocabularies.get(f, ())]
+    return {
+        # Every fold's frames of k under k's own head; a gesture with no frame has none.
+        "own_reward": bool(frames) and len(own) == len(frames),
+        "own_reward_folds": len(own),
+        "scored_folds": len(frames),
+        "own_reward_frames": float(sum(frames[f] for f in own)),
+    }
+
+
+def gesture_metrics(
+    rows: Sequence[Mapping[str, Any]],
+    vocabulary: Sequence[int],
+    fold_vocabularies: Mapping[str, Sequence[int]] | None = None,
+) -> dict[str, Any]:
     """The ``gestures`` section of a task's metrics from its held-out rows.
 
     ``rows``: the leave-one-supertrial-out rows (those of fold ``all_experts``, scored by a
     model that saw them, are left out); ``vocabulary``: the gestures of the all-experts
-    model. Keys: ``vocabulary`` (``G<k>`` names), ``held_out`` (frames, ``nll`` per frame
-    under the per-gesture model, ``nll_single`` under the shared f, and their difference
-    ``nll_gain_single``, frame-weighted over every held-out pair), ``by_skill`` (the same per
-    skill level) and ``by_gesture`` (per ``G<k>`` labelled in the rows: the same three, and
-    per skill the frames, ``nll``, ``nll_gain`` over pi0, frame-weighted, and the mean over
-    trials of ``beta_hat``).
+    model; ``fold_vocabularies[fold]``: the gestures that every model which scored the
+    rows of ``fold`` (a row's ``"fold"``) has its own VR function for. Keys:
+    ``vocabulary`` (``G<k>`` names, the all-experts model's), ``held_out`` (frames,
+    ``nll`` per frame under the per-gesture model, ``nll_single`` under the shared f, and
+    their difference ``nll_gain_single``, frame-weighted over every held-out pair),
+    ``by_skill`` (the same per skill level) and ``by_gesture`` (per ``G<k>`` labelled in
+    the rows: the same three, and per skill the frames, ``nll``, ``nll_gain`` over pi0,
+    frame-weighted, and the mean over trials of ``beta_hat``).
+
+    A held-out frame of gesture k is scored by its fold's model, whose gestures come from
+    its own (fewer) training trials: that model may have no head for k, and then the
+    shared f scores the frame. So, with ``fold_vocabularies``, ``by_gesture[G<k>]`` says
+    ``own_reward_folds`` (the folds holding frames of k whose models have k's head), of
+    ``scored_folds`` (the folds holding frames of k), ``own_reward_frames`` (the held-out
+    frames of k scored by a head of k) and ``own_reward`` (k's frames were all scored by a
+    head of k: every such fold has it); ``own_reward_all_experts`` is whether the
+    all-experts model has k's head (which scored no held-out frame). Without it (a caller
+    that knows only the all-experts model), ``own_reward`` is that model's.
     """
     held = [r for r in rows if r.get("fold") != "all_experts" and "nll_single" in r]
 
@@ -92,7 +131,11 @@ def gesture_metrics(rows: Sequence[Mapping[str, Any]], vocabulary: Sequence[int]
     for k in labelled:
         suffix = f"_{gesture_name(k)}"
         entry = nlls(held, suffix)
-        entry["own_reward"] = k in vocabulary
+        entry["own_reward_all_experts"] = k in vocabulary
+        if fold_vocabularies is None:
+            entry["own_reward"] = k in vocabulary
+        else:
+            entry.update(_own_reward(held, k, suffix, fold_vocabularies))
         entry["by_skill"] = {}
         for skill in SKILLS:
             group = [r for r in held if r["skill"] == skill and f"frames{suffix}" in r]

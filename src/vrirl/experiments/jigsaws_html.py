@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from string import Template
 from typing import Any
 
-__all__ = ["FIGURES", "render_report"]
+__all__ = ["FIGURES", "own_reward_text", "render_report", "row_counts"]
 
 # The figures of one task, in page order: (file-name prefix, caption).
 FIGURES = (
@@ -160,8 +160,10 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
     held = g.get("held_out", {})
     experts = g.get("by_skill", {}).get("E", {})
     lead = (
-        f"<p>One VR function per gesture ({html.escape(', '.join(g.get('vocabulary', [])))}"
-        "; other frames: the shared one). Held-out experts' NLL per frame "
+        "<p>One VR function per gesture of a model's training trials (the all-experts "
+        f"model's: {html.escape(', '.join(g.get('vocabulary', [])) or 'none')}; a held-out "
+        "frame is scored by its fold's model, whose gestures are in the 'own reward' column; "
+        "other frames: the shared one). Held-out experts' NLL per frame "
         f"{_num(experts.get('nll'))} against {_num(experts.get('nll_single'))} for the single "
         f"reward (gain {_num(experts.get('nll_gain_single'))} nats/frame); every held-out "
         f"trial: {_num(held.get('nll'))} against {_num(held.get('nll_single'))}.</p>"
@@ -173,7 +175,7 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
         rows.append(
             [
                 name,
-                "yes" if e.get("own_reward") else "shared",
+                own_reward_text(e),
                 int(e.get("frames", 0)),
                 e.get("nll"),
                 e.get("nll_single"),
@@ -181,7 +183,7 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
                 *(per.get(s, {}).get("beta_hat", math.nan) for s in skills),
             ]
         )
-    header = [
+    header_g = [
         "gesture",
         "own reward",
         "frames",
@@ -190,24 +192,53 @@ def _gestures_section(tm: Mapping[str, Any]) -> str:
         *(f"gain {s}" for s in skills),
         *(f"beta_hat {s}" for s in skills),
     ]
-    accuracy = [
-        [
-            scheme,
-            c["gesture_features"].get("micro_accuracy"),
-            c["gesture_features"].get("macro_accuracy"),
-            _feature_count(c["gesture_features"].get("features", [])),
-        ]
-        for scheme, c in tm.get("classification", {}).items()
-        if "gesture_features" in c
+    accuracy = []
+    for scheme, c in tm.get("classification", {}).items():
+        gf = c.get("gesture_features")
+        if gf is None:
+            continue
+        folds = gf.get("folds")
+        with_columns = gf.get("folds_with_gesture_columns")
+        accuracy.append(
+            [
+                scheme,
+                gf.get("micro_accuracy"),
+                gf.get("macro_accuracy"),
+                _feature_count(gf.get("features", [])),
+                "" if folds is None else f"{with_columns} of {folds}",
+                # Without a per-gesture column it would be the usual classifier again.
+                f"not run: {gf['not_run']}" if gf.get("not_run") else "",
+            ]
+        )
+    header = [
+        "scheme",
+        "micro accuracy",
+        "macro accuracy",
+        "features per fold",
+        "folds with per-gesture columns",
+        "note",
     ]
     return (
         "<h3>Rewards per gesture (held out)</h3>\n"
         + lead
         + "\n"
-        + _table(header, rows)
+        + _table(header_g, rows)
         + "\n<p>Skill classification with the per-gesture scores added:</p>\n"
-        + _table(["scheme", "micro accuracy", "macro accuracy", "features per fold"], accuracy)
+        + _table(header, accuracy)
     )
+
+
+def own_reward_text(e: Mapping[str, Any]) -> str:
+    """Whether a gesture's held-out frames had its own reward (``gestures.by_gesture``'s
+    entry): ``yes``, ``partly`` or ``shared``, with the folds whose models have its head
+    of the folds that scored its frames (the fold models, not the all-experts model,
+    scored them); an older report without the fold counts: ``yes`` or ``shared``. Shared
+    by ``report.html`` and ``summary.md``."""
+    if "scored_folds" not in e:
+        return "yes" if e.get("own_reward") else "shared"
+    n, k = int(e.get("own_reward_folds", 0)), int(e["scored_folds"])
+    word = "yes" if e.get("own_reward") else "shared" if n == 0 else "partly"
+    return f"{word} ({n} of {k} folds)"
 
 
 def _feature_count(features: Any) -> str:
@@ -230,15 +261,40 @@ def _spearman_table(tm: Mapping[str, Any]) -> str:
 
 
 def _protocol(tm: Mapping[str, Any]) -> str:
-    """Each scheme's protocol (its first two sentences), as paragraphs."""
+    """Each scheme's protocol, as paragraphs: the whole text, its caveats included (the
+    fallback rows, whose models saw the row's own operator, are what the nested sentence
+    does not cover), and the row counts behind it (``row_counts``)."""
     parts = []
     for scheme, c in tm.get("classification", {}).items():
-        text = str(c.get("protocol", ""))
-        sentences = [s.strip() for s in text.split(". ") if s.strip()]
-        two = ". ".join(sentences[:2])
-        two = two if two.endswith(".") else two + "."
-        parts.append(f'<p class="protocol"><b>{html.escape(scheme)}.</b> {html.escape(two)}</p>')
+        text = str(c.get("protocol", "")).strip()
+        text = text if not text or text.endswith(".") else text + "."
+        counts = row_counts(c)
+        more = f" {counts}" if counts else ""
+        parts.append(
+            f'<p class="protocol"><b>{html.escape(scheme)}.</b> {html.escape(text + more)}</p>'
+        )
     return "\n".join(parts) or "<p>No classification was run.</p>"
+
+
+def row_counts(c: Mapping[str, Any]) -> str:
+    """The sentence on a scheme's classifier rows (``classification[scheme]``): test and
+    training rows, and how many training rows were fallback rows (scored by models that
+    saw the row's own operator) or dropped; empty where the metrics hold no counts (an
+    older report). Shared by ``report.html`` and ``summary.md``."""
+    if "training_rows" not in c:
+        return ""
+    fallback = int(c.get("fallback_rows", 0))
+    text = (
+        f"Classifier rows: {_num(c.get('test_rows'))} test, {_num(c.get('training_rows'))} "
+        f"training; fallback rows: {fallback} of {_num(c.get('training_rows'))} training rows"
+    )
+    if fallback:
+        # The nested sentence of the protocol does not hold for these rows: say so here.
+        text += " (scored by models that left out the row's supertrial, not its operator)"
+    dropped = int(c.get("dropped_rows", 0))
+    if dropped:
+        text += f"; {dropped} dropped (no expert model could score them)"
+    return text + "."
 
 
 def _figure(png: bytes, caption: str) -> str:

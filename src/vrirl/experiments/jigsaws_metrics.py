@@ -175,13 +175,9 @@ def task_metrics(
         )
         c["state_free"] = {k: free[k] for k in ("micro_accuracy", "macro_accuracy", "features")}
         if gesture_features is not None:
-            both = {
-                group: (*CLASSIFIER_FEATURES, *cols)
-                for group, cols in gesture_features.get(scheme, {}).items()
-            }
-            g = classify_skill(test, cv.group_key, train_rows=train_rows, features=both)
-            keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
-            c["gesture_features"] = {k: g[k] for k in keep}
+            c["gesture_features"] = _gesture_classifier(
+                test, cv.group_key, train_rows, gesture_features.get(scheme, {})
+            )
         c["protocol"] = protocol_text(cv, vocabulary, matched=cfg.user_out == "matched")
         c["fits"] = len(cv.fits())
         c["training_rows"] = sum(len(rs) for rs in cv.train.values())
@@ -221,6 +217,40 @@ def task_metrics(
         ordering["expert_lt_intermediate_lt_novice_user_out"] = skill_ordering(unll)
         out["spearman_user_out"] = correlations(urows)
     return out
+
+
+GESTURE_CLASSIFIER_NOT_RUN = (
+    "no fold has a per-gesture column: no gesture has its own reward in every model "
+    "behind any fold's rows, so the classifier would read the usual features alone"
+)
+
+
+def _gesture_classifier(
+    test: Sequence[dict[str, Any]],
+    group_key: str,
+    train_rows: dict[Any, Sequence[dict[str, Any]]],
+    columns: Mapping[Any, Sequence[str]],
+) -> dict[str, Any]:
+    """The second classifier, reading ``columns[g]`` (per-gesture columns of held-out
+    group g) beside ``CLASSIFIER_FEATURES``: ``classify_skill``'s accuracies, confusion
+    and features, ``folds`` and ``folds_with_gesture_columns``, and ``not_run`` (None, or
+    why no classifier with per-gesture scores was run: where no fold has a column, it
+    would be the usual classifier again, so its accuracies are None, not that one's)."""
+    both = {group: (*CLASSIFIER_FEATURES, *cols) for group, cols in columns.items()}
+    with_columns = sum(bool(cols) for cols in columns.values())
+    out: dict[str, Any] = {"folds": len(columns), "folds_with_gesture_columns": with_columns}
+    if not with_columns:
+        return {
+            "micro_accuracy": None,
+            "macro_accuracy": None,
+            "confusion": None,
+            "features": {str(g): list(f) for g, f in both.items()},
+            **out,
+            "not_run": GESTURE_CLASSIFIER_NOT_RUN,
+        }
+    g = classify_skill(test, group_key, train_rows=train_rows, features=both)
+    keep = ("micro_accuracy", "macro_accuracy", "confusion", "features")
+    return {**{k: g[k] for k in keep}, **out, "not_run": None}
 
 
 def skill_ordering(nll: Mapping[str, float | None]) -> bool | None:

@@ -111,19 +111,26 @@ def load_pipeline(
         config = SurgicalConfig(**(older | payload["config"] | {"device": device}))
     except TypeError as exc:  # fields this version does not know, or lacks
         raise ValueError(f"{path}: a surgical config this version cannot read ({exc})") from exc
+    except ValueError as exc:  # a field's value out of range or of the wrong kind
+        # Named by the file: the message alone reads like the user's own flag.
+        raise ValueError(f"{path}: config: {exc}") from exc
+    arrays = {key: _array(payload[key], key, path) for key in _ARRAYS}
+    _check_shapes(arrays, config, path)
+    alarm_threshold = _number(payload["alarm_threshold"], "alarm_threshold", path)
+    beta = None if payload.get("beta") is None else _number(payload["beta"], "beta", path)
     saved = SavedPipeline(
         config=config,
         action_space=ActionSpace(
-            mean=payload["action_mean"].numpy(),
-            std=payload["action_std"].numpy(),
-            centroids=payload["centroids"].numpy(),
+            mean=arrays["action_mean"],
+            std=arrays["action_std"],
+            centroids=arrays["centroids"],
         ),
-        feature_mean=payload["feature_mean"].numpy(),
-        feature_std=payload["feature_std"].numpy(),
-        baseline_counts=payload["baseline_counts"].numpy(),
-        alarm_threshold=payload["alarm_threshold"],
-        meta=dict(payload.get("meta") or {}),
-        beta=None if payload.get("beta") is None else float(payload["beta"]),
+        feature_mean=arrays["feature_mean"],
+        feature_std=arrays["feature_std"],
+        baseline_counts=arrays["baseline_counts"],
+        alarm_threshold=alarm_threshold,
+        meta=_meta(payload.get("meta"), path),
+        beta=beta,
     )
     state = read_payload(directory / "model.pt")
     if not isinstance(state, dict) or not isinstance(state.get("state_dict"), dict):
@@ -141,6 +148,94 @@ _KEYS = {
     "baseline_counts",
     "alarm_threshold",
 }
+
+
+_ARRAYS = (
+    "action_mean",
+    "action_std",
+    "centroids",
+    "feature_mean",
+    "feature_std",
+    "baseline_counts",
+)
+
+
+def _number(value: Any, key: str, path: Path) -> float:
+    """``payload[key]`` as a float; ``ValueError`` naming the file where it is no number
+    (a string such as ``"low"`` would otherwise read as the user's own flag)."""
+    if isinstance(value, bool | str):
+        raise ValueError(f"{path}: {key}: expected a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {key}: expected a number, got {value!r} ({exc})") from exc
+
+
+def _array(value: Any, key: str, path: Path) -> np.ndarray:
+    """``payload[key]`` as an array; ``ValueError`` naming the file where it is no tensor."""
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{path}: {key}: expected a tensor, got {type(value).__name__}")
+    return value.numpy()
+
+
+def _check_shapes(arrays: dict[str, np.ndarray], config: SurgicalConfig, path: Path) -> None:
+    """``ValueError`` naming the file where the saved arrays do not fit one another or the
+    config's state: checked here, since a mismatch would otherwise surface only when a
+    trial is scored, as a traceback that names no file."""
+    centroids = arrays["centroids"]
+    if centroids.ndim != 2 or centroids.shape[0] < 1:
+        raise ValueError(f"{path}: centroids: expected [A, m], got shape {centroids.shape}")
+    n_actions, m = centroids.shape
+    want = {
+        "action_mean": (m,),
+        "action_std": (m,),
+        "feature_mean": (config.spec.dim,),
+        "feature_std": (config.spec.dim,),
+        "baseline_counts": (n_actions,),
+    }
+    for key, shape in want.items():
+        if arrays[key].shape != shape:
+            raise ValueError(
+                f"{path}: {key}: expected shape {shape} (centroids {tuple(centroids.shape)}, "
+                f"a state of {config.spec.dim}), got {arrays[key].shape}"
+            )
+
+
+# The meta keys ``vrirl jigsaws`` writes and reads (``score_trials``), with the kind each
+# must be; other keys are the saver's own and pass as they are.
+_META_STRINGS = ("task", "vocabulary")
+_META_LISTS = ("trained_on", "vocabulary_from")
+_META_DICTS = ("trained_on_recordings", "vocabulary_recordings")
+
+
+def _meta(meta: Any, path: Path) -> dict[str, Any]:
+    """The saved ``meta`` as a dict, its known keys checked (None: absent); ``ValueError``
+    naming the file and the key where one has another kind (another version's writer)."""
+    if meta is None:
+        return {}
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: meta: expected a mapping, got {type(meta).__name__}")
+
+    def bad(key: str, want: str) -> ValueError:
+        got = meta[key]
+        shown = repr(got) if len(repr(got)) <= 60 else type(got).__name__
+        return ValueError(f"{path}: meta.{key}: expected {want}, got {shown}")
+
+    for key in _META_STRINGS:
+        if meta.get(key) is not None and not isinstance(meta[key], str):
+            raise bad(key, "a string")
+    for key in _META_LISTS:
+        v = meta.get(key)
+        if v is not None and not (isinstance(v, list) and all(isinstance(n, str) for n in v)):
+            raise bad(key, "a list of trial names")
+    for key in _META_DICTS:
+        v = meta.get(key)
+        ok = isinstance(v, dict) and all(
+            isinstance(n, str) and isinstance(d, str) for n, d in v.items()
+        )
+        if v is not None and not ok:
+            raise bad(key, "a mapping of trial names to recording digests")
+    return dict(meta)
 
 
 def write_payload(payload: dict[str, Any], path: Path) -> None:
