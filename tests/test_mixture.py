@@ -3,6 +3,7 @@ weighted M-step objective, EM's monotone likelihood, k-means, recovery and the c
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 
@@ -522,3 +523,127 @@ def test_kmeans_of_fewer_points_than_clusters_leaves_the_rest_empty():
     x = torch.tensor([[0.0], [1.0], [2.0], [3.0]], dtype=torch.float64)
     labels = kmeans(x, 5, seed=0)
     assert sorted(labels.tolist()) == [0, 1, 2, 3]
+
+
+def _one_intention_demos():
+    """80 trajectories of one intention on a 5² grid (a fast select_intentions)."""
+    grid = ObjectGrid(dims=2, size=5, n_objects=2, seed=0)
+    s, a, _ = intention_demos(grid, grid.intention_rewards(1), (1.0,), 80, 6, 5.0, 0)
+
+    def make(k: int) -> list[VRModel]:
+        return [VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in range(k)]
+
+    opts = {"beta": 5.0, "iterations": 1, "first_steps": 30, "restarts": 1, "duplicate": 1.0}
+    return grid, s, a, make, opts
+
+
+def test_the_chosen_k_does_not_depend_on_the_order_of_k_values():
+    """chosen was the first K listed within two SE of the best, not the smallest: on one
+    intention, (1, 2) chose 1 and (2, 1) chose 2 from the same numbers. The candidates are
+    now fitted and reported ascending, and a repeated K is refused."""
+    _, s, a, make, opts = _one_intention_demos()
+    up = select_intentions(make, s, a, k_values=(1, 2), **opts)
+    down = select_intentions(make, s, a, k_values=(2, 1), **opts)
+    best = max(ll for ll, d in zip(up.heldout_ll, up.distinct, strict=True) if d)
+    rows = zip(up.k_values, up.heldout_ll, up.heldout_se, up.distinct, strict=True)
+    smallest = min(k for k, ll, se, d in rows if d and best - ll <= 2.0 * se)
+    assert up.chosen == down.chosen == smallest
+    assert up.k_values == down.k_values == [1, 2]
+    assert down.heldout_ll == up.heldout_ll and down.heldout_se == up.heldout_se
+    with pytest.raises(ValueError, match=r"^k_values: expected distinct .*\[1\] twice"):
+        select_intentions(make, s, a, k_values=(1, 2, 1), **opts)
+
+
+def test_select_intentions_fits_on_the_training_trajectories_alone():
+    """The protocol: the held-out trajectories are scored, never fitted. Other actions on
+    them change their score and nothing the fits found (models, responsibilities,
+    likelihoods), and every result covers the training trajectories alone."""
+    grid, s, a, make, opts = _one_intention_demos()
+    want = select_intentions(make, s, a, k_values=(1, 2), **opts)
+    held = want.heldout
+    assert 0 < int(held.sum()) < len(held)
+    other = a.clone()
+    other[held] = (other[held] + 1) % grid.mdp.n_actions  # every held-out action changed
+    got = select_intentions(make, s, other, k_values=(1, 2), **opts)
+    assert torch.equal(got.heldout, held)
+    assert got.heldout_ll != want.heldout_ll  # the perturbation reached the scoring
+    for k in (1, 2):
+        assert want.results[k].responsibilities.shape == (len(held) - int(held.sum()), k)
+        assert got.results[k].log_likelihood == want.results[k].log_likelihood
+        assert torch.equal(got.results[k].responsibilities, want.results[k].responsibilities)
+        for m_got, m_want in zip(got.models[k], want.models[k], strict=True):
+            for name, p in m_want.state_dict().items():
+                assert torch.equal(m_got.state_dict()[name], p), name
+
+
+def test_a_resume_on_other_pair_weights_is_refused(tmp_path):
+    """The EM checkpoint did not fingerprint the pairs' own weights: a resume with other
+    weights was accepted and returned the first fit. It is refused, naming the weights,
+    as fit_irl's checkpoint refuses it."""
+    from vrirl.checkpoint import CheckpointError
+
+    grid, _, s, a, _ = _two_intentions(20)
+    pairs = as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions)
+
+    def weighted(w: torch.Tensor):
+        return type(pairs)(pairs.states, pairs.actions, pairs.group, w, pairs.n_groups)
+
+    ones = weighted(torch.ones(len(pairs)))
+    other = weighted((pairs.group % 2 == 0).float() * 3.0)
+
+    def models():
+        return [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=j) for j in range(2)]
+
+    opts = {"beta": 5.0, "iterations": 1, "first_steps": 5, "restarts": 1}
+    path = tmp_path / "em.pt"
+    first = fit_irl_mixture(models(), ones, None, checkpoint=path, **opts)
+    again = fit_irl_mixture(models(), ones, None, checkpoint=path, resume=True, **opts)
+    assert again.log_likelihood == first.log_likelihood
+    with pytest.raises(CheckpointError, match=r"weights\.hash: the values differ"):
+        fit_irl_mixture(models(), other, None, checkpoint=path, resume=True, **opts)
+
+
+def test_a_weight_0_trajectory_does_not_pull_the_start():
+    """trajectory_scores and linear_start read no pair weight: a weight-0 trajectory
+    pulled the start like any other. Its scores are now 0, its actions change nothing,
+    and its posterior is the prior (its likelihood is 1 under every intention)."""
+    grid = ObjectGrid(dims=2, size=5, n_objects=4, seed=0)
+    s, a, _ = intention_demos(grid, grid.intention_rewards(2), (0.5, 0.5), 40, 6, 5.0, 0)
+    pairs, n = _compact(as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions))
+    odd = pairs.group % 2 == 1
+    w = torch.where(odd, 0.0, 5.0)
+    weighted = type(pairs)(pairs.states, pairs.actions, pairs.group, w, n)
+    moved = torch.where(odd, (pairs.actions + 1) % grid.mdp.n_actions, pairs.actions)
+    other = type(pairs)(pairs.states, moved, pairs.group, w, n)
+    plain_scores = trajectory_scores(pairs, n, grid.mdp)
+    scores = trajectory_scores(weighted, n, grid.mdp)
+    per_traj = torch.tensor([0.0, 5.0], dtype=torch.float64)[(torch.arange(n) + 1) % 2]
+    torch.testing.assert_close(scores, plain_scores * per_traj[:, None])
+    assert torch.equal(trajectory_scores(other, n, grid.mdp), scores)
+    got = linear_start(weighted, n, grid.mdp, 2, restarts=2)
+    moved_start = linear_start(other, n, grid.mdp, 2, restarts=2)
+    torch.testing.assert_close(moved_start.responsibilities, got.responsibilities)
+    assert moved_start.log_likelihoods == pytest.approx(got.log_likelihoods, rel=1e-12)
+    prior = got.responsibilities[1::2]  # the weight-0 (odd) trajectories
+    torch.testing.assert_close(prior, prior[:1].expand_as(prior))
+
+
+def test_a_component_whose_mass_lies_on_weight_0_pairs_is_left_empty():
+    """The empty-component test read the responsibilities alone: a component whose mass
+    sat on weight-0 pairs went to fit_irl with all-zero weights, and EM raised mid-fit
+    ("every demonstrated pair has weight 0"). It is skipped, as one with no mass is."""
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(3, 4, beta=3.0, seed=0)
+    p = as_pairs(s, a, grid.mdp.n_states, grid.mdp.n_actions)
+    w = torch.tensor([1.0, 1.0, 0.0])[p.group]
+    weighted = type(p)(p.states, p.actions, p.group, w, p.n_groups)
+    init = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])  # intention 1: trajectory 2 alone
+    models = [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=j) for j in range(2)]
+    before = copy.deepcopy(models[1].state_dict())
+    res = fit_irl_mixture(
+        models, weighted, None, beta=3.0, init=init, iterations=1, first_steps=5, steps=5
+    )
+    assert res.history[0]["m_steps"] == [5, 0]  # intention 1 not fitted
+    for name, value in models[1].state_dict().items():
+        assert torch.equal(value, before[name]), name
+    assert bool(torch.isfinite(res.responsibilities).all())

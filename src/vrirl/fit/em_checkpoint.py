@@ -46,14 +46,18 @@ _FIT_FIELDS = ("history", "steps", "seconds", "stopped_early", "best_step", "opt
 
 def em_config(mdp: Any, pairs: DemoPairs, models: Any, settings: dict[str, Any]) -> dict[str, Any]:
     """What a mixture's EM state depends on: the MDP's and the trajectories' fingerprints
-    (pairs and their trajectory ids), the shapes of a component's parameters and
-    ``settings`` (the EM options, plain numbers and strings; an ``[n, K]`` init array by
-    its fingerprint)."""
+    (pairs and their trajectory ids, and the pairs' own weights where they carry them),
+    the shapes of a component's parameters and ``settings`` (the EM options, plain numbers
+    and strings; an ``[n, K]`` init array by its fingerprint)."""
     shapes = {name: list(p.shape) for name, p in models[0].state_dict().items()}
     return {
         "mdp": mdp_fingerprint(mdp),
         "pairs": pairs_fingerprint(pairs.states, pairs.actions),
         "trajectories": vector_fingerprint(pairs.group),
+        # The weights enter the E-step (eq. 11 weighted) and every M-step, so a resume on
+        # other weights would continue another fit; fingerprinted as fit_irl's checkpoint
+        # does, and absent for unweighted pairs (their files stay as they were).
+        **({} if pairs.weight is None else {"weights": vector_fingerprint(pairs.weight)}),
         "parameters": shapes,
         "settings": plain(settings),
     }

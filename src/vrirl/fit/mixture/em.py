@@ -282,13 +282,14 @@ class _EM:
                     callback(row)
             if saved_entry["done"]:
                 return result
+        traj_weight = _trajectory_weights(pairs, n)
         for it in range(result.iterations + 1, self.iterations + 1):
             # M-step: mixing weights exactly, each f_k by a warm-started weighted fit.
             weights = resp.mean(0)
             saved = [copy.deepcopy(m.state_dict()) for m in models]
             for j, model in enumerate(models):
                 mass = resp[:, j]
-                if float(mass.sum()) <= 1e-9 * n:  # an empty intention: nothing to fit
+                if _is_empty(mass, traj_weight, n):  # an empty intention: nothing to fit
                     continue
                 fits[j] = fit_irl(
                     model,
@@ -377,3 +378,29 @@ def _restored(
         start=start,
     )
     return result, entry["log_lik"]
+
+
+def _trajectory_weights(pairs: DemoPairs, n: int) -> torch.Tensor | None:
+    """Each trajectory's total pair weight, float64 ``[n]`` (``group`` numbering the
+    trajectories ``0..n-1``); None for unweighted pairs."""
+    if pairs.weight is None:
+        return None
+    total = torch.zeros(n, dtype=torch.float64)
+    return total.index_add_(0, pairs.group.cpu(), pairs.weight.cpu().double())
+
+
+def _is_empty(mass: torch.Tensor, traj_weight: torch.Tensor | None, n: int) -> bool:
+    """Whether a component with responsibilities ``mass [n]`` is empty: at most 1e-9 of
+    the ``n`` trajectories, or, for weighted pairs (``traj_weight [n]``, each trajectory's
+    total pair weight), at most 1e-9 of the total weight once each responsibility is
+    multiplied by its trajectory's weight.
+
+    The M-step's ``fit_irl`` sees that product (``DemoPairs.weighted``): mass lying on
+    weight-0 pairs is no data to fit (a weight-0 trajectory's posterior is the prior, so
+    every component holds some), and such a component is skipped like one with no mass.
+    """
+    if float(mass.sum()) <= 1e-9 * n:
+        return True
+    if traj_weight is None:
+        return False
+    return float(mass.double() @ traj_weight) <= 1e-9 * float(traj_weight.sum())

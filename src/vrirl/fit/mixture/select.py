@@ -37,7 +37,8 @@ class IntentionSelection:
     """What ``select_intentions`` found.
 
     Attributes:
-        k_values: the numbers of intentions tried.
+        k_values: the numbers of intentions tried, ascending (every per-K list below
+            follows this order).
         heldout_ll: the held-out trajectories' mean log-likelihood per K (nats per
             trajectory, under the mixture fitted on the other trajectories).
         heldout_se: the standard error of each K's paired difference from the best K.
@@ -82,7 +83,9 @@ def select_intentions(
     Args:
         make_models: ``make_models(K)`` -> K fresh tabular ``VRModel``s on one MDP.
         states, actions: trajectories, as ``fit_irl_mixture`` takes them.
-        k_values: the candidate numbers of intentions (default 1 to 5).
+        k_values: the candidate numbers of intentions (default 1 to 5), in any order
+            (fitted and reported in ascending order); a repeated value is refused
+            (``ValueError`` naming ``k_values``).
         heldout: the fraction of trajectories scored, never fitted (default 0.2; the one
             hold-out draw, ``vrirl.demos.holdout_mask``).
         beta, motion, seed: as in ``fit_irl_mixture``.
@@ -101,9 +104,17 @@ def select_intentions(
         one's (paired per-trajectory differences), since a larger mixture fits at least
         as well in expectation and only its significant gains count.
     """
-    k_values = [positive_int(v, "k_values") for v in k_values]
-    if not k_values:
+    given = [positive_int(v, "k_values") for v in k_values]
+    if not given:
         raise ValueError("k_values: expected at least one number of intentions")
+    repeated = sorted({kk for kk in given if given.count(kk) > 1})
+    if repeated:
+        # Each K has one result, one score and one checkpoint entry: a repeat would
+        # overwrite the other's and be scored twice.
+        raise ValueError(f"k_values: expected distinct numbers of intentions, got {repeated} twice")
+    # Ascending, so that "the smallest K within two SE" is the first qualifying one and
+    # the choice (and every per-K list reported) does not depend on the order given.
+    k_values = sorted(given)
     first = list(make_models(k_values[0]))
     mdp = first[0].mdp
     pairs, n = _trajectory_pairs(states, actions, mdp)
@@ -152,7 +163,9 @@ def select_intentions(
     for kk in k_values:
         diff = scores[k_values[best]] - scores[kk]
         ses.append(float(diff.std() / math.sqrt(n_held)) if n_held > 1 else 0.0)
-    chosen = next(
+    # min, not the first listed: the rule is the smallest qualifying K (k_values is
+    # sorted above; min keeps the rule true on its own).
+    chosen = min(
         kk
         for i, kk in enumerate(k_values)
         if distinct[i] and means[best] - means[i] <= 2.0 * ses[i]

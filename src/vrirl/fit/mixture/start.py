@@ -42,12 +42,16 @@ def trajectory_scores(
 
     This is, up to ``beta``, the gradient of ``log p(tau | theta)`` for a VR function
     linear in the features, ``f = theta . phi``, at ``theta = 0`` (the uniform policy;
-    eqs. 6, 9): the direction in feature space each trajectory pulls the reward. Computed
-    ``block`` visited states at a time.
+    eqs. 6, 9): the direction in feature space each trajectory pulls the reward. Each
+    term is weighted by its pair's ``weight`` where the pairs carry one (the gradient of
+    the weighted likelihood, eq. 11, that EM maximises). Computed ``block`` visited states
+    at a time.
     """
     rows, inv = torch.unique(pairs.states.cpu(), return_inverse=True)
     per_state = successor_features(rows, mdp, block)
     per_pair = per_state[inv, pairs.actions.cpu()]
+    if pairs.weight is not None:  # a weight-0 pair pulls nothing, as in the E-step
+        per_pair = per_pair * pairs.weight.cpu().double()[:, None]
     out = torch.zeros(n_trajectories, per_state.shape[2], dtype=torch.float64)
     return out.index_add_(0, pairs.group.cpu(), per_pair)
 
@@ -180,7 +184,10 @@ def linear_start(
     at most ``iterations`` EM iterations, stopping when the log-likelihood gains less than
     ``tol`` nats per trajectory. The restart with the highest training log-likelihood
     wins: the choice sees the demonstrations alone, never a label. The start's policy is
-    Boltzmann whatever the fit's motion model; it only chooses the responsibilities.
+    Boltzmann whatever the fit's motion model; it only chooses the responsibilities. Where
+    the pairs carry weights, each pair's count and log-likelihood term is weighted by its
+    ``weight``, as in the E- and M-steps (eq. 11 weighted), so the start climbs the
+    objective EM then maximises.
 
     Args:
         pairs: the demonstrated pairs, ``group`` numbering trajectories ``0..n-1``.
@@ -208,6 +215,13 @@ def linear_start(
     n_actions = x.shape[1]
     cell = inv * n_actions + pairs.actions.cpu()  # each pair's (visited state, action)
     group = pairs.group.cpu()
+    # The pairs' own weights, [P, 1] (ones where they carry none): they scale each pair's
+    # count and log-likelihood term, as the E- and M-steps do.
+    pair_weight = (
+        torch.ones(group.numel(), 1, dtype=torch.float64)
+        if pairs.weight is None
+        else pairs.weight.cpu().double()[:, None]
+    )
     n_cells = x.shape[0] * n_actions
     gen = torch.Generator().manual_seed(seed_number(seed))
     found: list[tuple[float, int, torch.Tensor]] = []
@@ -221,14 +235,18 @@ def linear_start(
         while done < iterations:
             done += 1
             weights = resp.mean(0)
-            counts = torch.zeros(n_cells, k, dtype=torch.float64).index_add_(0, cell, resp[group])
+            counts = torch.zeros(n_cells, k, dtype=torch.float64).index_add_(
+                0, cell, resp[group] * pair_weight
+            )
             counts = counts.T.reshape(k, -1, n_actions)  # each component's weighted counts
             for j in range(k):
                 mass = float(counts[j].sum())
                 if mass > 1e-9 * n:
                     theta[j] = _newton_logit(x, counts[j], theta[j], ridge * mass)
             logp = torch.log_softmax(x @ theta.T, 1).reshape(-1, k)  # [B * A, K]
-            log_lik = torch.zeros(n, k, dtype=torch.float64).index_add_(0, group, logp[cell])
+            log_lik = torch.zeros(n, k, dtype=torch.float64).index_add_(
+                0, group, logp[cell] * pair_weight
+            )
             resp, marginal = e_step(log_lik, weights)
             previous, ll = ll, float(marginal.sum())
             if ll - previous < tol * n:
