@@ -138,18 +138,6 @@ def load_pipeline(
     return saved, state["state_dict"]
 
 
-_KEYS = {
-    "config",
-    "action_mean",
-    "action_std",
-    "centroids",
-    "feature_mean",
-    "feature_std",
-    "baseline_counts",
-    "alarm_threshold",
-}
-
-
 _ARRAYS = (
     "action_mean",
     "action_std",
@@ -158,6 +146,8 @@ _ARRAYS = (
     "feature_std",
     "baseline_counts",
 )
+
+_KEYS = {"config", *_ARRAYS, "alarm_threshold"}
 
 
 def _number(value: Any, key: str, path: Path) -> float:
