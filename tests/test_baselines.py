@@ -481,3 +481,74 @@ def test_partial_model_is_rejected():
         MaxEntIRL(partial)
     with pytest.raises(ValueError, match="full model"):
         soft_backward_pass(partial, np.zeros(3), 2)
+
+
+def test_the_discounted_recursion_is_soft_value_iteration_with_the_likelihoods_gradient():
+    # Q_t = sum_k p (r(s'_k) + gamma V_{t+1}(s'_k)), V_t = logsumexp_a Q_t, V_L = 0: by
+    # hand in loops, against the passes' discounted recursion; its gradient (autograd
+    # through the passes) against central differences of the same likelihood.
+    from vrirl.baselines.maxent import _Tables
+
+    succ = torch.tensor([[[0, 1], [2, 2]], [[1, 2], [0, 0]], [[2, 0], [1, 2]]])
+    probs = torch.tensor(
+        [[[0.3, 0.7], [1.0, 0.0]], [[0.5, 0.5], [1.0, 0.0]], [[0.9, 0.1], [0.4, 0.6]]]
+    )
+    mdp = TabularMDP(succ, probs, torch.eye(3), gamma=0.8)
+    r0 = torch.tensor([0.4, -1.1, 0.7], dtype=torch.float64)
+    horizon, gamma = 3, 0.8
+    v = np.zeros(3)
+    expect = np.zeros((horizon, 3, 2))
+    for t in range(horizon - 1, -1, -1):
+        q = np.zeros((3, 2))
+        for s_, a_, k in itertools.product(range(3), range(2), range(2)):
+            nxt = int(succ[s_, a_, k])
+            q[s_, a_] += float(probs[s_, a_, k]) * (float(r0[nxt]) + gamma * v[nxt])
+        v = np.log(np.exp(q).sum(1))
+        expect[t] = q - v[:, None]
+    tables = _Tables(mdp)
+    got = tables.backward(r0, [1.0] * horizon, gamma)
+    np.testing.assert_allclose(got.numpy(), expect, rtol=0, atol=1e-12)
+
+    s_now, a_now = torch.tensor([0, 2, 1]), torch.tensor([1, 0, 1])
+
+    def loglik(r: torch.Tensor) -> torch.Tensor:
+        return tables.backward(r, [1.0] * horizon, gamma)[torch.arange(horizon), s_now, a_now].sum()
+
+    r = r0.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(loglik(r), r)
+    eps = 1e-6
+    fd = [
+        (loglik(r0 + eps * e) - loglik(r0 - eps * e)).item() / (2 * eps)
+        for e in torch.eye(3, dtype=torch.float64)
+    ]
+    np.testing.assert_allclose(grad.numpy(), fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_discounted_peer_fits_a_boltzmann_demonstrator_better_than_the_weighted_one():
+    # The demonstrations come from a stationary softmax(beta Q*) policy (gamma 0.9): the
+    # weighted recursion's gamma^t reward weights model an ever noisier demonstrator, so
+    # its best fit of them is worse, in likelihood and in the reward it recovers.
+    from vrirl.envs import ObjectGrid
+    from vrirl.metrics import pearson
+
+    grid = ObjectGrid(2, 10, 6, 0.0, 1.5, 0.9, seed=3)
+    s, a = grid.sample_demos(20000, 10, 5.0, seed=0)
+    out = {}
+    for recursion in ("weighted", "discounted"):
+        model = DeepMaxEntIRL(grid.mdp, seed=0, activation="relu")
+        res = fit_maxent(
+            model,
+            s,
+            a,
+            steps=150,
+            lr=3e-2,
+            recursion=recursion,
+            eval_fn=lambda m: {"p": pearson(m.reward(), grid.reward)},
+            eval_every=5,
+        )
+        out[recursion] = (res.history[-1]["loss"], max(r["p"] for r in res.history))
+    (loss_w, best_w), (loss_d, best_d) = out["weighted"], out["discounted"]
+    assert loss_d < loss_w - 0.02  # measured 1.713 against 1.751 per step
+    assert best_d > 0.955 and best_d > best_w + 0.01  # measured 0.964 against 0.944
+    with pytest.raises(ValueError, match="recursion: expected one of"):
+        fit_maxent(DeepMaxEntIRL(grid.mdp, seed=0), s, a, steps=1, recursion="stationary")

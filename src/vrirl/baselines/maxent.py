@@ -72,6 +72,7 @@ from vrirl.mdp import TabularMDP, as_tensor
 from vrirl.result import FitResult
 
 __all__ = [
+    "RECURSIONS",
     "DeepMaxEntIRL",
     "MaxEntIRL",
     "empirical_visitation",
@@ -84,6 +85,13 @@ __all__ = [
 ]
 
 Callback = Callable[[dict[str, Any]], None]
+
+RECURSIONS: tuple[str, ...] = ("weighted", "discounted")
+"""``fit_maxent``'s soft Bellman recursions: ``"weighted"``, ``Q_t = E[w_t r + V_{t+1}]``
+(the module docstring's; with ``w_t = gamma^t`` a demonstrator whose inverse temperature
+falls as ``gamma^t``), and ``"discounted"``, ``Q_t = E[r + gamma V_{t+1}]`` at unit
+temperature (soft value iteration over the horizon: a stationary Boltzmann demonstrator's
+finite-horizon policy)."""
 
 
 # ------------------------------------------------------------------------------ validation
@@ -175,16 +183,22 @@ class _Tables:
         """Eq. 6 with ``values [S]`` in place of f -> ``[S, A]``."""
         return expect(values, self.successors, self.probs)
 
-    def backward(self, reward: torch.Tensor, weights: Sequence[float]) -> torch.Tensor:
+    def backward(
+        self, reward: torch.Tensor, weights: Sequence[float], gamma: float = 1.0
+    ) -> torch.Tensor:
+        """``log pi_t [L, S, A]`` of ``Q_t = E[w_t r(s') + gamma V_{t+1}(s')]`` (``gamma``
+        1: the weighted recursion; ``w_t`` 1 and the MDP's gamma: the discounted one)."""
         horizon = len(weights)
-        log_pi = reward.new_empty(horizon, self.n_states, self.n_actions)
+        steps = []
         v = torch.zeros_like(reward)
         for t in range(horizon - 1, -1, -1):
-            q = self.expect(weights[t] * reward + continuation(v, self.terminal))
+            q = self.expect(weights[t] * reward + gamma * continuation(v, self.terminal))
             # The soft backup subtracts the row max first, so large rewards do not overflow.
             v = LogSumExp()(q, dim=-1)
-            log_pi[t] = q - v.unsqueeze(-1)
-        return log_pi
+            steps.append(q - v.unsqueeze(-1))
+        # Stacked, not written into a preallocated tensor: the discounted recursion
+        # differentiates through these steps.
+        return torch.stack(steps[::-1])
 
     def forward(
         self, log_pi: torch.Tensor, start: torch.Tensor, weights: Sequence[float]
@@ -508,6 +522,7 @@ def fit_maxent(
     optimizer: str = "adam",
     horizon: int | None = None,
     discount: bool = True,
+    recursion: str = "weighted",
     weight_decay: float = 0.0,
     eval_fn: Callable[[MaxEntIRL], dict[str, Any]] | None = None,
     eval_every: int = 10,
@@ -531,7 +546,14 @@ def fit_maxent(
         optimizer: ``"adam"`` (default) or ``"sgd"``.
         horizon: use the first ``H <= L`` steps of each demonstration (default: all ``L``).
         discount: weight step ``t`` by ``gamma^t`` (default) or 1, in both passes and in
-            ``mu_D`` (module docstring).
+            ``mu_D`` (module docstring); the ``"weighted"`` recursion only.
+        recursion: ``"weighted"`` (default): the module docstring's ``Q_t = E[w_t r +
+            V_{t+1}]``, ascended by the visitation difference. ``"discounted"``: soft value
+            iteration at unit temperature over the horizon, ``Q_t = E[r + gamma V_{t+1}]``
+            (``RECURSIONS``), the finite-horizon form of a stationary Boltzmann
+            demonstrator with discount gamma (Wulfmeier et al. 2016 iterate it to
+            convergence); its likelihood ``l(r)`` is not the visitation difference's, so
+            autograd differentiates it through the backward pass (no forward pass).
         weight_decay: the optimiser's L2 weight decay (default 0).
         eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
         eval_every: steps between history rows (default 10); step 0 and the last step
@@ -571,7 +593,9 @@ def fit_maxent(
         floor=None,
         eval_every=eval_every,
     )
-    objective = _MaxEntObjective(model, s, a, discount)
+    if recursion not in RECURSIONS:
+        raise ValueError(f"recursion: expected one of {RECURSIONS}, got {recursion!r}")
+    objective = _MaxEntObjective(model, s, a, discount, recursion)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed_number(seed))
         return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)
@@ -579,12 +603,23 @@ def fit_maxent(
 
 class _MaxEntObjective:
     """The MaxEnt likelihood for the loop: one soft backward pass and one forward
-    visitation pass per update; the row's loss is at the parameters the step started from."""
+    visitation pass per update (the discounted recursion: the backward pass alone, with
+    autograd); the row's loss is at the parameters the step started from."""
 
-    def __init__(self, model: MaxEntIRL, s: torch.Tensor, a: torch.Tensor, discount: bool):
+    def __init__(
+        self,
+        model: MaxEntIRL,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        discount: bool,
+        recursion: str = "weighted",
+    ):
         mdp, horizon = model.mdp, a.shape[1]
         self.model, self.discount, self.horizon = model, discount, horizon
-        self.weights = _weights(mdp.gamma, horizon, discount)
+        self.discounted = recursion == "discounted"
+        # The discounted recursion: unit weights, the MDP's gamma on the continuation.
+        self.weights = _weights(mdp.gamma, horizon, discount and not self.discounted)
+        self.gamma = mdp.gamma if self.discounted else 1.0
         self.mu_d = empirical_visitation(
             s, mdp.n_states, gamma=mdp.gamma if discount else 1.0, terminal=mdp.terminal
         )
@@ -594,19 +629,29 @@ class _MaxEntObjective:
         # The steps that count: all of them, or those before a terminal state was reached.
         self.live = None if mdp.terminal is None else _steps_in_episode(s, mdp.terminal)
 
-    def _update(self, log_pi: torch.Tensor) -> Update:
+    def _nll(self, log_pi: torch.Tensor) -> torch.Tensor:
+        """``-l(r)``: the demonstrations' negative log-likelihood per trajectory (float64)."""
         steps = log_pi[self.t_idx, self.s_now, self.a].double()
         if self.live is not None:
             steps = torch.where(self.live, steps, 0.0)
-        traj_nll = -float(steps.sum(-1).mean())
+        return -steps.sum(-1).mean()
+
+    def _update(self, log_pi: torch.Tensor) -> Update:
+        traj_nll = float(self._nll(log_pi.detach()))
         return Update(traj_nll / self.horizon, {"trajectory_nll": traj_nll})
 
     def start(self) -> Update:
-        return self._update(self.model.log_policy(self.horizon, discount=self.discount))
+        with torch.no_grad():
+            r = self.model.reward()
+            return self._update(self.model._tables.backward(r, self.weights, self.gamma))
 
     def backward(self, step: int) -> Update:
         tables = self.model._tables
         r = self.model.reward()
+        if self.discounted:
+            log_pi = tables.backward(r, self.weights, self.gamma)
+            self._nll(log_pi).backward()
+            return self._update(log_pi)
         with torch.no_grad():
             log_pi = tables.backward(r.detach(), self.weights)
             mu_pi = tables.forward(log_pi, self.d0, self.weights)

@@ -96,7 +96,9 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
         "choice, the same for every method) of the tuning table below. "
         f"VR-IRL's likelihood (eq. 9) is given the demonstrator's beta {g['beta']:g}; linear "
         "MaxEnt learns its reward's scale in w, and Deep MaxEnt's and MCE IRL's reward "
-        "temperature is a tuning dimension (the reward scale column below). Every method's "
+        "temperature is a tuning dimension (the reward scale column below). MaxEnt and Deep "
+        "MaxEnt fit soft value iteration at unit temperature over the demonstrations' length "
+        "with the grid's gamma (fit_maxent's recursion 'discounted'). Every method's "
         "reward reads the same standardised features.",
         "",
         f"| method | configuration | s / step | s to Pearson {target:g} (step) "

@@ -68,6 +68,13 @@ Fit = tuple[Row, torch.Tensor, Trace]
 DEFAULT_ACTIVATION: str = inspect.signature(VRModel).parameters["activation"].default
 """VRModel's default hidden nonlinearity: the default recipe's (and DeepMaxEntIRL's)."""
 
+PEER_RECURSION = "discounted"
+"""The MaxEnt peers' soft Bellman recursion (``fit_maxent``'s ``recursion``): soft value
+iteration at unit temperature with the grid's gamma, the model of the demonstrations'
+stationary Boltzmann policy. ``"weighted"`` (``fit_maxent``'s default) weighs step t's
+reward by gamma^t, a demonstrator ever noisier along the trajectory, whose best fit of
+these demonstrations is worse (``tests/test_baselines.py``)."""
+
 
 def _vr_model(cfg: BenchConfig, grid: ObjectGrid, activation: str = DEFAULT_ACTIVATION) -> VRModel:
     """VR-IRL's fresh network as the IRL experiments build it (output layer at
@@ -106,7 +113,15 @@ def _warm_up(
         )
     for activation in cfg.deep_activations:
         deep = _maxent_model(cfg, grid, True, cfg.beta, activation)
-        fit_maxent(deep, states, actions, steps=2, lr=cfg.deep_lrs[0], seed=cfg.seed)
+        fit_maxent(
+            deep,
+            states,
+            actions,
+            steps=2,
+            lr=cfg.deep_lrs[0],
+            seed=cfg.seed,
+            recursion=PEER_RECURSION,
+        )
 
 
 Extra = Callable[
@@ -215,6 +230,7 @@ def _fit_maxent(
             eval_every=1,
             callback=tracer.callback,
             seed=cfg.seed,
+            recursion=PEER_RECURSION,
         )
         call_seconds = time.perf_counter() - t0
     with torch.no_grad():
@@ -309,7 +325,15 @@ def _probe_costs(
                 scale = c["scale"] if deep else 1.0
                 activation = c["activation"] if deep else DEFAULT_ACTIVATION
                 model = _maxent_model(cfg, grid, deep, scale, activation)
-                res = fit_maxent(model, states, actions, steps=n_me, lr=c["lr"], eval_every=1)
+                res = fit_maxent(
+                    model,
+                    states,
+                    actions,
+                    steps=n_me,
+                    lr=c["lr"],
+                    eval_every=1,
+                    recursion=PEER_RECURSION,
+                )
             samples[key].append(step_seconds(res.history))
     return {k: float(np.median(v)) for k, v in samples.items()}
 
