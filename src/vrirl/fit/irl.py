@@ -457,18 +457,7 @@ def fit_irl(
         )
     if shard is not None and isinstance(mot, Reference):
         raise ValueError("motion: 'reference' is supported in single-process fits only")
-    n_states = model.mdp.n_states if shard is None else shard.n_states
-    # A final state's range: the global N (a partial model's unmodelled rows included),
-    # the same on every rank; a shard's is the sum of every rank's rows.
-    n_rows = model.mdp.n_rows if shard is None else shard.n_rows
-    pairs = as_pairs(states, actions, n_states, model.mdp.n_actions, n_rows)
-    if weights is not None:
-        pairs = pairs.weighted(weights)
-    if shard is not None and pairs.weight is not None:
-        # The sharded objective counts pairs by torch.unique, which has no weights: a
-        # weighted DemoPairs given as `states` would be fitted unweighted.
-        what = "weights" if weights is not None else "states: a weighted DemoPairs"
-        raise ValueError(f"{what}: supported in single-process fits only (no shard)")
+    pairs = _tabular_pairs(model, states, actions, weights, shard)
     with motion_backup(model, mot):
         gen = torch.Generator(device="cpu").manual_seed(seed_number(seed))
         objective, mot = _tabular_objective(
@@ -490,6 +479,26 @@ def fit_irl(
         )
     result.motion = mot
     return result
+
+
+def _tabular_pairs(
+    model: VRModel, states: Any, actions: Any, weights: Any, shard: TabularShard | None
+) -> DemoPairs:
+    """``fit_irl``'s demonstrations as checked pairs of a tabular model (``as_pairs``),
+    with ``weights`` multiplied in."""
+    n_states = model.mdp.n_states if shard is None else shard.n_states
+    # A final state's range: the global N (a partial model's unmodelled rows included),
+    # the same on every rank; a shard's is the sum of every rank's rows.
+    n_rows = model.mdp.n_rows if shard is None else shard.n_rows
+    pairs = as_pairs(states, actions, n_states, model.mdp.n_actions, n_rows)
+    if weights is not None:
+        pairs = pairs.weighted(weights)
+    if shard is not None and pairs.weight is not None:
+        # The sharded objective counts pairs by torch.unique, which has no weights: a
+        # weighted DemoPairs given as `states` would be fitted unweighted.
+        what = "weights" if weights is not None else "states: a weighted DemoPairs"
+        raise ValueError(f"{what}: supported in single-process fits only (no shard)")
+    return pairs
 
 
 def _tabular_objective(

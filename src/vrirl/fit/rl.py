@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -422,6 +423,73 @@ def fit_rl(
     require_max_backup(model, "fit_rl")
     chunk_rows = positive_int(chunk_rows, "chunk_rows", allow_none=True)
     shard = resolve_shard(model, shard, chunk_rows)
+    recipe = _recipe(model, shard, k=k, steps=steps, lr=lr, optimizer=optimizer, warmup=warmup,
+                     residual=residual, precondition=precondition, tol=tol,
+                     eval_every=eval_every)  # fmt: skip
+    cfg = recipe.cfg
+    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
+    r_obs = _observed_rewards(model, rewards, shard)
+    # Rewards far from the scale the defaults were chosen at are fitted in units that
+    # bring them there, exactly (vrirl.fit.reward_scale).
+    n_total = model.mdp.n_states if shard is None else shard.n_states
+    scale = RewardScale(r_obs, n_total, sharded=shard is not None)
+    # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
+    # global RNG is left alone (it was reseeded here, though nothing drew from it).
+    seed = seed_number(seed)
+    objective = RLObjective(
+        model, scale.rewards(r_obs), scale.schedule(recipe.schedule), cfg.steps,
+        recipe.residual, recipe.precondition, shard, chunk_rows,
+        gauss_newton=recipe.gauss_newton, tol=recipe.tol,
+    )  # fmt: skip
+    saver = None
+    if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
+        settings = {"k": _k_config(recipe.k), "residual": float(recipe.residual)}
+        settings |= {"precondition": int(recipe.precondition), "tol": recipe.tol}
+        settings["seed"] = int(seed)
+        settings["reward_scale"] = scale.sigma  # its checkpoints hold f in the fit's units
+        config = _checkpoint_config(cfg, model, shard, r_obs, **settings)
+        saver = Checkpoint(checkpoint, "fit_rl", config, every or cfg.eval_every, resume)
+    with scale.fitting(model):
+        result = train(
+            model,
+            objective,
+            cfg,
+            eval_fn=scale.eval_fn(eval_fn),
+            callback=scale.callback(callback),
+            checkpoint=saver,
+        )
+    return scale.result(result)
+
+
+@dataclass(frozen=True)
+class _Recipe:
+    """``fit_rl``'s settings, checked and with its defaults filled in."""
+
+    cfg: LoopConfig
+    k: Any
+    schedule: Schedule
+    residual: float
+    precondition: int
+    tol: float | None
+    gauss_newton: bool
+
+
+def _recipe(
+    model: VRModel,
+    shard: TabularShard | None,
+    *,
+    k: Any,
+    steps: int | None,
+    lr: float | None,
+    optimizer: str | None,
+    warmup: int,
+    residual: float,
+    precondition: int | str,
+    tol: float | None,
+    eval_every: int,
+) -> _Recipe:
+    """``fit_rl``'s arguments checked against each other, with the optimiser's defaults
+    (``RL_OPTIMIZER``, ``RL_LRS``, ``RL_STEPS`` / ``RL_GN_STEPS``, ``RL_TOL``) filled in."""
     optimizer = rl_optimizer(
         optimizer, sharded=shard is not None, gamma=model.gamma, residual=residual
     )
@@ -439,7 +507,6 @@ def fit_rl(
     if tol is not None:
         tol = positive_float(tol, "tol", "convergence test")
     eval_every = positive_int(eval_every, "eval_every")
-    every = positive_int(checkpoint_every, "checkpoint_every", allow_none=True)
     lr = positive_float(RL_LRS[optimizer] if lr is None else lr, "lr", "learning rate")
     warmup = nonnegative_int(warmup, "warmup")
     if not (0.0 <= residual <= 1.0):
@@ -459,19 +526,6 @@ def fit_rl(
         raise ValueError(
             "optimizer: gn runs in one process on the whole MDP, without chunk_rows (use adam)"
         )
-    r_obs = _observed_rewards(model, rewards, shard)
-    # Rewards far from the scale the defaults were chosen at are fitted in units that
-    # bring them there, exactly (vrirl.fit.reward_scale).
-    n_total = model.mdp.n_states if shard is None else shard.n_states
-    scale = RewardScale(r_obs, n_total, sharded=shard is not None)
-    # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
-    # global RNG is left alone (it was reseeded here, though nothing drew from it).
-    seed = seed_number(seed)
-    objective = RLObjective(
-        model, scale.rewards(r_obs), scale.schedule(schedule), steps, residual, precondition,
-        shard, chunk_rows, gauss_newton=gauss_newton, tol=tol,
-    )  # fmt: skip
-    saver = None
     cfg = LoopConfig(
         steps=steps,
         lr=lr,
@@ -481,22 +535,7 @@ def fit_rl(
         eval_every=eval_every,
         first_step_row=True,
     )
-    if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
-        settings = {"k": _k_config(k), "residual": float(residual)}
-        settings |= {"precondition": int(precondition), "tol": tol, "seed": int(seed)}
-        settings["reward_scale"] = scale.sigma  # its checkpoints hold f in the fit's units
-        config = _checkpoint_config(cfg, model, shard, r_obs, **settings)
-        saver = Checkpoint(checkpoint, "fit_rl", config, every or eval_every, resume)
-    with scale.fitting(model):
-        result = train(
-            model,
-            objective,
-            cfg,
-            eval_fn=scale.eval_fn(eval_fn),
-            callback=scale.callback(callback),
-            checkpoint=saver,
-        )
-    return scale.result(result)
+    return _Recipe(cfg, k, schedule, residual, precondition, tol, gauss_newton)
 
 
 def _observed_rewards(model: VRModel, rewards: Any, shard: TabularShard | None) -> torch.Tensor:

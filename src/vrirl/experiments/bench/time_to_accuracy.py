@@ -496,7 +496,51 @@ def compare(
     grid, states, actions = _demos(cfg)
     _ = grid.v  # value iteration once, outside every timed fit
     _warm_up(cfg, grid, states, actions)
-    info: Row = {
+    info = _grid_info(cfg, grid, time.perf_counter() - t0)
+    fits, tuning, deep_fits, vr_default = _tune_methods(cfg, grid, states, actions, stage, on_row)
+    stage("compare: seconds per step, interleaved")
+    chosen = {k: f[0] for k, f in fits.items()}
+    cost = _probe_costs(cfg, grid, states, actions, chosen)
+    for key, (fit, table) in (extra(grid, states, actions, stage, on_row) if extra else {}).items():
+        fits[key], tuning[key] = fit, table
+        diffs = np.diff(np.array(fit[2].seconds, float))
+        cost[key] = float(np.median(diffs)) if len(diffs) else math.nan
+    methods: dict[str, Row] = {}
+    for key, (row, r, trace) in fits.items():
+        row["seconds_per_step"] = cost[key]
+        row["trace"] = trace.as_dict()
+        if cfg.evd:
+            stage(f"compare: expected value difference ({row['method']})")
+            row["evd"] = _evd(grid, r)
+        methods[key] = row
+    speedup = _speedup(fits["vr"], fits["deep_maxent"], cost, deep_fits)
+    if vr_default is not None:
+        default = _speedup(vr_default, fits["deep_maxent"], cost, deep_fits)
+        speedup["vr_default_lr"] = {
+            k: default[k]
+            for k in (
+                "vr_seconds_to_best",
+                "vr_steps_to_best",
+                "ratio_to_best",
+                "ratio_to_99",
+                "modelled_ratio_to_best",
+                "modelled_ratio_to_99",
+            )
+        }
+    versus = _versus(fits)
+    return {
+        "grid": info,
+        "methods": methods,
+        "tuning": tuning,
+        "speedup": speedup,
+        "versus": versus,
+    }
+
+
+def _grid_info(cfg: BenchConfig, grid: ObjectGrid, setup: float) -> Row:
+    """The report's ``grid`` entry: the grid's sizes, the demonstrations' settings, the
+    setup's seconds and the least-squares ceiling of a linear reward."""
+    return {
         "dims": cfg.dims,
         "size": cfg.size,
         "n_objects": cfg.n_objects,
@@ -507,9 +551,22 @@ def compare(
         "trajectories": cfg.trajectories,
         "length": cfg.length,
         "beta": cfg.beta,
-        "setup_seconds": time.perf_counter() - t0,
+        "setup_seconds": setup,
         "least_squares_linear_pearson": least_squares_ceiling(grid),
     }
+
+
+def _tune_methods(
+    cfg: BenchConfig,
+    grid: ObjectGrid,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    stage: Stage,
+    on_row: Callable[[Row], None] | None,
+) -> tuple[dict[str, Fit], dict[str, list[Row]], list[Fit], Fit | None]:
+    """Every configuration of VR-IRL, Deep MaxEnt and MaxEnt fitted in turn (``tune``):
+    each method's chosen fit, every method's tuning table, every Deep MaxEnt fit, and
+    VR-IRL's fit at ``fit_irl``'s own recipe (None where it was the only one)."""
 
     def vr_run(lr: float | None, opt: str, act: str) -> Callable[[], Fit]:
         return lambda: _fit_vr(cfg, grid, states, actions, lr, on_row, opt, act)
@@ -557,37 +614,14 @@ def compare(
         stage,
         [f"compare: MaxEnt lr {lr:g}" for lr in cfg.linear_lrs],
     )
-    stage("compare: seconds per step, interleaved")
-    chosen = {k: f[0] for k, f in fits.items()}
-    cost = _probe_costs(cfg, grid, states, actions, chosen)
-    for key, (fit, table) in (extra(grid, states, actions, stage, on_row) if extra else {}).items():
-        fits[key], tuning[key] = fit, table
-        diffs = np.diff(np.array(fit[2].seconds, float))
-        cost[key] = float(np.median(diffs)) if len(diffs) else math.nan
-    methods: dict[str, Row] = {}
-    for key, (row, r, trace) in fits.items():
-        row["seconds_per_step"] = cost[key]
-        row["trace"] = trace.as_dict()
-        if cfg.evd:
-            stage(f"compare: expected value difference ({row['method']})")
-            row["evd"] = _evd(grid, r)
-        methods[key] = row
-    speedup = _speedup(fits["vr"], fits["deep_maxent"], cost, deep_fits)
-    if vr_default is not None:
-        default = _speedup(vr_default, fits["deep_maxent"], cost, deep_fits)
-        speedup["vr_default_lr"] = {
-            k: default[k]
-            for k in (
-                "vr_seconds_to_best",
-                "vr_steps_to_best",
-                "ratio_to_best",
-                "ratio_to_99",
-                "modelled_ratio_to_best",
-                "modelled_ratio_to_99",
-            )
-        }
+    return fits, tuning, deep_fits, vr_default
+
+
+def _versus(fits: dict[str, Fit]) -> dict[str, Row]:
+    """The report's ``versus`` entry: VR-IRL's chosen fit against every other method's
+    (``peer_ratio``, and ``dominance`` in wall and CPU seconds)."""
     vr_trace = fits["vr"][2]
-    versus = {
+    return {
         key: {
             "method": fit[0]["method"],
             **peer_ratio(
@@ -601,11 +635,4 @@ def compare(
         }
         for key, fit in fits.items()
         if key != "vr"
-    }
-    return {
-        "grid": info,
-        "methods": methods,
-        "tuning": tuning,
-        "speedup": speedup,
-        "versus": versus,
     }
