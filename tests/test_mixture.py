@@ -647,3 +647,55 @@ def test_a_component_whose_mass_lies_on_weight_0_pairs_is_left_empty():
     for name, value in models[1].state_dict().items():
         assert torch.equal(value, before[name]), name
     assert bool(torch.isfinite(res.responsibilities).all())
+
+
+def test_a_resume_into_models_of_another_activation_or_backup_is_refused(tmp_path):
+    """The EM checkpoint recorded a component's parameter shapes alone: a resume into
+    ReLU models (same shapes) continued a tanh fit with another network, and one into
+    a LogSumExp backup read other rewards (eq. 8) from the same f. Both are refused,
+    naming the setting, as fit_irl's checkpoint refuses them; other seeds still resume."""
+    from vrirl.checkpoint import CheckpointError
+
+    grid, _, s, a, _ = _two_intentions(20)
+
+    def models(seed=0, **kw):
+        return [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=seed + j, **kw) for j in (0, 1)]
+
+    opts = {"beta": 5.0, "iterations": 1, "first_steps": 5, "restarts": 1}
+    path = tmp_path / "em.pt"
+    first = fit_irl_mixture(models(), s, a, checkpoint=path, **opts)
+    again = fit_irl_mixture(models(seed=9), s, a, checkpoint=path, resume=True, **opts)
+    assert again.log_likelihood == first.log_likelihood
+    with pytest.raises(CheckpointError, match=r"component\.activation: saved 'tanh', now 'relu'"):
+        fit_irl_mixture(models(activation="relu"), s, a, checkpoint=path, resume=True, **opts)
+    with pytest.raises(CheckpointError, match=r"component\.backup: saved 'Max'"):
+        fit_irl_mixture(models(backup="logsumexp"), s, a, checkpoint=path, resume=True, **opts)
+
+
+@pytest.mark.parametrize("name", ["steps", "holdout", "beta", "seed", "weights", "motion"])
+def test_fit_options_the_m_step_sets_itself_are_refused_before_any_fit(name):
+    """fit_options={"steps": 50} raised fit_irl's bare TypeError ("multiple values for
+    keyword argument"), and only after the linear start had run."""
+    grid, _, s, a, _ = _two_intentions(10)
+    models = [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=j) for j in (0, 1)]
+    with pytest.raises(ValueError, match=rf"fit_options: '{name}' is set by the mixture fit"):
+        fit_irl_mixture(models, s, a, fit_options={name: 1})
+
+
+def test_a_constant_reward_does_not_make_the_duplicate_check_depend_on_order():
+    """A component with a constant reward (f = 0: never fitted) has no Pearson with the
+    others (NaN), and max over a list holding NaN depends on where the NaN stands: the K
+    counted as distinct in one order and as a duplicate in the other."""
+    from vrirl.fit.mixture.select import _largest_correlation
+
+    grid, *_ = _two_intentions(2)
+    a, b = (VRModel(grid.mdp, hidden=(8,), device="cpu", seed=j) for j in (1, 2))
+    flat = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=3, out_scale=0.0)
+    with torch.no_grad():
+        want = pearson(a.reward(), b.reward())
+    assert abs(want) < 0.9
+    for order in itertools.permutations([a, b, flat]):
+        assert _largest_correlation(list(order)) == want
+    assert _largest_correlation([a, flat]) is None  # a varying and a constant: no pair
+    flat2 = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=4, out_scale=0.0)
+    assert _largest_correlation([flat, a, flat2]) == 1.0  # two constants: one intention

@@ -47,9 +47,13 @@ _FIT_FIELDS = ("history", "steps", "seconds", "stopped_early", "best_step", "opt
 def em_config(mdp: Any, pairs: DemoPairs, models: Any, settings: dict[str, Any]) -> dict[str, Any]:
     """What a mixture's EM state depends on: the MDP's and the trajectories' fingerprints
     (pairs and their trajectory ids, and the pairs' own weights where they carry them),
-    the shapes of a component's parameters and ``settings`` (the EM options, plain numbers
-    and strings; an ``[n, K]`` init array by its fingerprint)."""
+    a component's configuration (its seed aside) and the shapes of its parameters, and
+    ``settings`` (the EM options, plain numbers and strings; an ``[n, K]`` init array by
+    its fingerprint)."""
     shapes = {name: list(p.shape) for name, p in models[0].state_dict().items()}
+    # Shapes alone let a resume continue with another activation or backup: another
+    # network from the same numbers, or other rewards read from the same f (eq. 8).
+    component = {k: v for k, v in models[0].config().items() if k != "seed"}
     return {
         "mdp": mdp_fingerprint(mdp),
         "pairs": pairs_fingerprint(pairs.states, pairs.actions),
@@ -58,6 +62,7 @@ def em_config(mdp: Any, pairs: DemoPairs, models: Any, settings: dict[str, Any])
         # other weights would continue another fit; fingerprinted as fit_irl's checkpoint
         # does, and absent for unweighted pairs (their files stay as they were).
         **({} if pairs.weight is None else {"weights": vector_fingerprint(pairs.weight)}),
+        "component": plain(component),
         "parameters": shapes,
         "settings": plain(settings),
     }

@@ -150,7 +150,9 @@ def fit_irl_mixture(
             (``fit_irl``'s, by trajectory; default 0.1).
         seed: seeds k-means, the hold-out draw and ``fit_irl``.
         fit_options: further ``fit_irl`` keywords for the M-steps (``lr``, ``patience``,
-            ``eval_every``, ``center``, ``batch_size``, ...).
+            ``eval_every``, ``center``, ``batch_size``, ...); those the M-step sets itself
+            (``beta``, ``motion``, ``steps``, ``holdout``, ``seed``, ``weights``) are
+            refused, naming the mixture's own argument.
         eval_fn: ``eval_fn(models, result) -> dict`` merged into each history row.
         callback: called with each history row (progress bars live here); a resumed fit
             passes its saved rows first.
@@ -212,6 +214,17 @@ def _motion_without_parameters(motion: str | MotionModel, beta: float) -> Any:
     return mot
 
 
+_M_STEP_OWN = {
+    "beta": "its own beta",
+    "motion": "its own motion",
+    "steps": "first_steps and steps",
+    "holdout": "its own holdout",
+    "seed": "its own seed",
+    "weights": "the responsibilities",
+}
+"""``fit_irl`` keywords every M-step sets itself, with the mixture's argument that sets each."""
+
+
 @dataclass
 class _EM:
     """``fit_irl_mixture``'s EM options (see there), and its loop."""
@@ -233,6 +246,11 @@ class _EM:
         self.first_steps = positive_int(self.first_steps, "first_steps")
         self.steps = positive_int(self.steps, "steps")
         self.fit_options = dict(self.fit_options or {})
+        # The keywords each M-step sets itself: given again, fit_irl would raise a bare
+        # TypeError, and only after the whole linear start had run.
+        for name, own in _M_STEP_OWN.items():
+            if name in self.fit_options:
+                raise ValueError(f"fit_options: {name!r} is set by the mixture fit ({own})")
 
     def settings(self) -> dict[str, Any]:
         """The options as a checkpoint's configuration records them (an init array by

@@ -177,10 +177,22 @@ def select_intentions(
 
 def _largest_correlation(models: Sequence[VRModel]) -> float | None:
     """The largest Pearson correlation between two of the models' rewards (eq. 8); None
-    for one model (no pair)."""
+    where no pair has one (one model, or every pair with one constant reward).
+
+    A constant reward has no Pearson with another (NaN): two constant rewards are one
+    intention twice (1, a duplicate), a constant and a varying one are not (no value).
+    NaN must not reach ``max``, whose answer would then depend on the models' order."""
     if len(models) < 2:
         return None
     with torch.no_grad():
         rewards = [m.reward() for m in models]
-    pairs = [(i, j) for i in range(len(models)) for j in range(i + 1, len(models))]
-    return max(pearson(rewards[i], rewards[j]) for i, j in pairs)
+    constant = [bool(r.max() == r.min()) for r in rewards]
+    found = []
+    for i in range(len(models)):
+        for j in range(i + 1, len(models)):
+            if constant[i] and constant[j]:
+                found.append(1.0)
+            elif not (constant[i] or constant[j]):
+                found.append(pearson(rewards[i], rewards[j]))
+    found = [c for c in found if not math.isnan(c)]
+    return max(found) if found else None
