@@ -69,3 +69,31 @@ def test_cap_for_deterministic_data():
 def test_undefined_without_information():
     assert math.isnan(rationality_mle(torch.zeros(0, 3), torch.zeros(0, dtype=torch.int64)))
     assert math.isnan(rationality_mle(torch.ones(4, 3), torch.tensor([0, 1, 2, 0])))
+
+
+def test_rationality_works_on_blocks_of_rows_and_gives_the_whole_arrays_answer(monkeypatch):
+    """A trial's Q at the paper's 10^4 actions is hundreds of MB, and the Newton steps
+    held about six float64 copies of the whole of it: scoring a 3 000-frame trial grew the
+    process by 1.7 GB with max_memory_mb=64. Blocks of rows give the same beta_hat, and no
+    working array is larger than a block."""
+    import vrirl.equations as eq
+
+    gen = torch.Generator().manual_seed(3)
+    q = torch.randn(1000, 37, generator=gen)  # float32, as a network computes it
+    actions = torch.distributions.Categorical(logits=2.0 * q).sample()
+    log_pi0 = torch.log_softmax(torch.randn(37, generator=gen, dtype=torch.float64), 0)
+    whole = [rationality_mle(q, actions), rationality_mle(q, actions, log_pi0=log_pi0)]
+    rows_seen: list[int] = []
+    real = eq.reference_log_prob
+
+    def spy(qb, beta, prior):
+        rows_seen.append(qb.shape[0])
+        return real(qb, beta, prior)
+
+    monkeypatch.setattr(eq, "_RATIONALITY_BLOCK_BYTES", 8 * 37 * 64)  # 64 rows a block
+    monkeypatch.setattr(eq, "reference_log_prob", spy)
+    blocked = [rationality_mle(q, actions), rationality_mle(q, actions, log_pi0=log_pi0)]
+    assert max(rows_seen) == 64 and min(rows_seen) == 1000 - 15 * 64
+    assert blocked == pytest.approx(whole, rel=1e-9)
+    assert whole[0] == pytest.approx(2.0, rel=0.15)
+    assert math.isnan(rationality_mle(torch.zeros(200, 5), torch.zeros(200, dtype=torch.int64)))

@@ -208,6 +208,10 @@ def _rationality_grad(q: torch.Tensor, actions: torch.Tensor, log_prob: torch.Te
     return float((log_prob.exp() * (q - q_taken)).sum())
 
 
+_RATIONALITY_BLOCK_BYTES = 8 << 20
+"""``rationality_mle`` works on blocks of Q's rows of at most this many float64 bytes."""
+
+
 def rationality_mle(
     q: torch.Tensor,
     actions: torch.Tensor,
@@ -232,23 +236,41 @@ def rationality_mle(
     With a reference measure ``log_pi0 [A]`` the policy is ``pi0(a) exp(beta Q) / Z``
     (``reference_log_prob``): the same convexity holds, and ``beta_hat = 0`` then says the
     trial is explained no better by Q than by ``pi0`` alone.
+
+    Memory: ``q`` itself (float32 as a network computes it is enough: float64 adds
+    nothing) and float64 working arrays of at most ``_RATIONALITY_BLOCK_BYTES`` per copy.
     """
     if len(actions) == 0:
-        return math.nan
-    q = q.double()
-    # Shifting each row by a constant changes no softmax; centring keeps exp() tame.
-    q = q - q.mean(1, keepdim=True)
-    if float(q.abs().max()) == 0.0:
         return math.nan
     actions = actions.to(q.device)
     n = len(actions)
     prior = None if log_pi0 is None else log_pi0.to(q.device, torch.float64)
+    # Blocks of rows, each centred and taken to float64 on its own: a trial's Q at the
+    # paper's 10^4 actions is hundreds of MB, and a whole-array pass held about six
+    # float64 copies of it at each Newton step.
+    rows = max(1, _RATIONALITY_BLOCK_BYTES // (8 * max(1, q.shape[1])))
+    blocks = [slice(i, min(i + rows, n)) for i in range(0, n, rows)]
+
+    def centred(sl: slice) -> torch.Tensor:
+        qb = q[sl].double()
+        # Shifting each row by a constant changes no softmax; centring keeps exp() tame.
+        return qb - qb.mean(1, keepdim=True)
+
+    if all(float(centred(sl).abs().max()) == 0.0 for sl in blocks):
+        return math.nan
+    # One block is held centred; several are centred again at each step.
+    held = centred(blocks[0]) if len(blocks) == 1 else None
 
     def grad_hess(beta: float) -> tuple[float, float]:
-        log_prob = reference_log_prob(q, beta, prior)
-        p = log_prob.exp()
-        mean = (p * q).sum(1, keepdim=True)
-        return _rationality_grad(q, actions, log_prob), float((p * (q - mean) ** 2).sum())
+        g = h = 0.0
+        for sl in blocks:
+            qb = held if held is not None else centred(sl)
+            log_prob = reference_log_prob(qb, beta, prior)
+            p = log_prob.exp()
+            mean = (p * qb).sum(1, keepdim=True)
+            g += _rationality_grad(qb, actions[sl], log_prob)
+            h += float((p * (qb - mean) ** 2).sum())
+        return g, h
 
     g0, _ = grad_hess(0.0)
     if g0 >= 0.0:

@@ -158,7 +158,7 @@ def score_by_gesture(
     n = len(actions)
     logp, err_mode, err_mean = torch.zeros(n), torch.zeros(n), torch.zeros(n)
     rank = torch.zeros(n, dtype=torch.int64)
-    q = torch.zeros(n, space.n_actions, dtype=torch.float64)
+    q = torch.zeros(n, space.n_actions)  # float32, as policy_frames keeps it
     for k, idx in _groups(keys):
         h, qs = heads[k], []
         lp, rk, em, en, _ = policy_frames(

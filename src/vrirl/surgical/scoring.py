@@ -93,7 +93,7 @@ def pooled_rationality(
     measure ``log_pi0 [A]`` where given. NaN without frames."""
     qs, acts = [], []
     for x, a in zip(states, actions, strict=True):
-        qs += [q.detach().double().cpu() for _, q in iter_q(vr, x, max_memory_mb=max_memory_mb)]
+        qs += [q.detach().float().cpu() for _, q in iter_q(vr, x, max_memory_mb=max_memory_mb)]
         acts.append(a.cpu())
     if not qs:
         return math.nan
@@ -128,7 +128,7 @@ def policy_frames(
     taken action), ``rank int64 [M]`` (0: the most probable action), and the distances from
     ``z_obs`` to the most probable centroid and to the policy's mean centroid, ``[M]`` each,
     and the trial's ``beta_hat`` (``rationality_mle`` on the same Q; NaN when ``M = 0``).
-    ``q_out`` (a list) receives that Q, float64 ``[M, A]`` on the CPU.
+    ``q_out`` (a list) receives that Q, float32 ``[M, A]`` on the CPU.
     """
     n = len(actions)
     logp = torch.zeros(n)
@@ -139,10 +139,11 @@ def policy_frames(
     dev = vr.device
     cent_d = centroids.to(dev)
     # The trial's Q [M, A] kept on the CPU for beta_hat: its Newton iterations need every
-    # frame at each step, and M * A float64 is small beside the chunks' working memory.
+    # frame at each step. Float32, as computed: float64 would double it and add nothing
+    # (rationality_mle takes blocks of it to float64).
     qs: list[torch.Tensor] = []
     for sl, q in iter_q(vr, states, max_memory_mb=max_memory_mb):
-        qs.append(q.detach().double().cpu())
+        qs.append(q.detach().float().cpu())
         lp = boltzmann_log_prob(q, beta) if motion is None else motion.log_prob(q)
         taken = lp.gather(1, actions[sl, None].to(dev))
         logp[sl] = taken.squeeze(1).cpu()
@@ -155,9 +156,11 @@ def policy_frames(
         err_mean[sl] = (lp.exp() @ cent_d - z).norm(dim=1).cpu()
     log_pi0 = getattr(motion, "log_pi0", None)
     log_pi0 = None if log_pi0 is None else log_pi0.cpu()
+    q_all = torch.cat(qs)
+    del qs
     if q_out is not None:
-        q_out.append(torch.cat(qs))
-    beta_hat = rationality_mle(torch.cat(qs), actions.cpu(), log_pi0=log_pi0)
+        q_out.append(q_all)
+    beta_hat = rationality_mle(q_all, actions.cpu(), log_pi0=log_pi0)
     return logp, rank, err_mode, err_mean, beta_hat
 
 
