@@ -191,7 +191,9 @@ def test_fit_score_and_round_trip(trials, tmp_path):
 def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeypatch):
     # With --holdout the held-out trials judge the fit (early stopping) and re-fit b: the
     # reference measure pi0 that fit and calibration use counts the kept trials alone,
-    # while scoring keeps pi0 over every training trial. The same for a gesture head.
+    # and the model is scored with the pi0 it was fitted against (scoring once read pi0
+    # from every training trial: another model than the one fitted). The same for a
+    # gesture head; the state-free baseline keeps every training trial's frequencies.
     from vrirl.demos import holdout_mask
     from vrirl.surgical import model as surgical_model
     from vrirl.surgical.scoring import baseline_log_prob
@@ -229,7 +231,7 @@ def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeyp
     np.testing.assert_allclose(shared_pi0.numpy(), own, rtol=1e-6)
     assert not np.allclose(own, model.baseline_logp)  # the held-out actions did count before
     np.testing.assert_allclose(seen["calibrate"][0].numpy(), own, rtol=1e-6)
-    np.testing.assert_allclose(model.motion().log_pi0.numpy(), model.baseline_logp, rtol=1e-6)
+    np.testing.assert_allclose(model.motion().log_pi0.numpy(), own, rtol=1e-6)
     # Each gesture head (in the vocabulary's order): pi0 over every training trial but the
     # head's own held-out ones, drawn among the trials that have the gesture.
     heads = seen["fit"][1:]
@@ -244,6 +246,8 @@ def test_a_hold_out_keeps_its_trials_actions_out_of_the_fits_pi0(trials, monkeyp
         rest = torch.cat([a for i, a in enumerate(actions) if i not in out])
         want = baseline_log_prob(np.bincount(rest.numpy(), minlength=16).astype(np.float64))
         np.testing.assert_allclose(head_pi0.numpy(), want, rtol=1e-6, err_msg=str(k))
+        scored = model.heads()[k].motion.log_pi0.numpy()
+        np.testing.assert_allclose(scored, want, rtol=1e-6, err_msg=str(k))
     assert held_any, "some head holds a trial out"
     assert [i for i, g in enumerate(gestures) if bool((g == 11).any())] == [2, 3, 4]
 

@@ -129,3 +129,57 @@ def test_with_a_holdout_b_is_the_held_out_trials_maximum_likelihood(trials):
     assert b > 0
     # A 1-D convex optimum: moving b either way raises the held-out trials' NLL.
     assert nll(b) < nll(0.8 * b) and nll(b) < nll(1.25 * b)
+
+
+def test_with_a_holdout_the_model_is_scored_with_the_pi0_it_was_fitted_against(trials, tmp_path):
+    """A fit that holds trajectories out reads pi0 from the kept ones and calibrates b on
+    the held-out ones against it; scoring, the alarm threshold and a saved model read pi0
+    from every training trial, so the model scored was not the one fitted (on 4 experts
+    with half held out: b 1.399 fitted, where the scored pi0's own optimum was 1.004)."""
+    from vrirl.equations import rationality_mle
+
+    model, experts = _experts_model(trials, epochs=2, holdout=0.5)
+    model.fit(experts)
+    mask = holdout_mask(torch.arange(len(experts)), 0.5, 0).tolist()
+    kept = [t for t, h in zip(experts, mask, strict=True) if not h]
+    held = [t for t, h in zip(experts, mask, strict=True) if h]
+    fitted = frequency_log_prob(_counts(model, kept)).float()
+    torch.testing.assert_close(model.motion().log_pi0.cpu(), fitted)
+    assert not torch.allclose(fitted, frequency_log_prob(_counts(model, experts)).float())
+    # b is the held-out trials' maximum likelihood under the very pi0 the model scores with.
+    pairs = [model.pairs(t) for t in held]
+    with torch.no_grad():
+        q = torch.cat([model.vr.q(x) for x, _ in pairs])
+    actions = torch.cat([a for _, a in pairs])
+    assert model.beta == pytest.approx(rationality_mle(q, actions, log_pi0=fitted), rel=1e-4)
+    novice = next(t for t in trials if t.skill == "N")
+    loaded = SurgicalModel.load(model.save(tmp_path / "m"), device="cpu")
+    torch.testing.assert_close(loaded.motion().log_pi0.cpu(), fitted)
+    np.testing.assert_array_equal(
+        loaded.score(novice, ks=(1,)).logp, model.score(novice, ks=(1,)).logp
+    )
+
+
+def test_every_gesture_head_is_scored_with_the_pi0_its_fit_used(trials, monkeypatch, tmp_path):
+    """Each gesture's head holds out a quarter of its trials by default and fits against
+    the pi0 of the rest; it was scored against every training trial's."""
+    seen: dict[int, torch.Tensor] = {}
+    fit_continuous = surgical_model.fit_irl_continuous
+
+    def fit_irl_continuous(vr: Any, *args: Any, motion: Any, **kw: Any) -> Any:
+        seen[id(vr)] = motion.log_pi0.detach().cpu().clone()
+        return fit_continuous(vr, *args, motion=motion, **kw)
+
+    monkeypatch.setattr(surgical_model, "fit_irl_continuous", fit_irl_continuous)
+    model, experts = _experts_model(trials, epochs=1, per_gesture=True, gesture_min_frames=20)
+    model.fit(experts)
+    heads = model.heads()
+    assert len(heads) > 2
+    differs = 0
+    for head in heads.values():
+        torch.testing.assert_close(head.motion.log_pi0.cpu(), seen[id(head.vr)])
+        differs += not torch.allclose(head.motion.log_pi0.cpu(), seen[id(model.vr)])
+    assert differs > 0  # the heads' hold-outs kept other trials' actions out
+    loaded = SurgicalModel.load(model.save(tmp_path / "m"), device="cpu")
+    for key, head in loaded.heads().items():
+        torch.testing.assert_close(head.motion.log_pi0.cpu(), heads[key].motion.log_pi0.cpu())

@@ -133,7 +133,8 @@ class SurgicalConfig:
         ),
     )
     """Fraction of training trials held out for early stopping (0: fixed epochs); with a
-    learned b, b is then re-fit on them with Q fixed (``SurgicalModel.fit``)."""
+    learned b, b is then re-fit on them with Q fixed (``SurgicalModel.fit``). The reference
+    measure ``pi0`` counts the other training trials alone, in the fit and in scoring."""
     max_memory_mb: float = field(
         default=1024.0,
         metadata=option("memory bound of one update in MiB", parse=positive_float),

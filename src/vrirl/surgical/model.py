@@ -108,6 +108,10 @@ class SurgicalModel:
         )
         self.gesture_vr: dict[int, VRModel] = {}
         self.gesture_beta: dict[int, float] = {}
+        # Per head key, the counts its pi0 was fitted against where a hold-out kept some
+        # trajectories' actions out of them: scored with the same pi0, the model scored is
+        # the one fitted (b was calibrated against it too).
+        self.reference_counts: dict[int, np.ndarray] = {}
 
     def _new_vr(self) -> VRModel:
         """A VR function on this model's physics with the config's network."""
@@ -176,18 +180,25 @@ class SurgicalModel:
         return baseline_log_prob(self.baseline_counts)
 
     def motion(
-        self, fit: bool = False, beta: float | None = None, counts: np.ndarray | None = None
+        self,
+        fit: bool = False,
+        beta: float | None = None,
+        counts: np.ndarray | None = None,
+        key: int = SHARED,
     ) -> MotionModel:
         """The motion model at this model's b (or ``beta``): eq. 9 (``"boltzmann"``), or
         eq. 9 against ``pi0`` = the training experts' action frequencies (``"reference"``;
         ``pi0`` is ``baseline_logp``, fit on the training trials only). ``fit``: the one to
         train with, which learns b when ``config.learn_beta``. ``counts [A]``: the action
         counts ``pi0`` is read from instead (a fit that holds trajectories out passes its
-        kept trajectories', ``_kept_counts``)."""
+        kept trajectories', ``_kept_counts``); None: head ``key``'s own (those its fit
+        used, ``reference_counts``, else ``baseline_counts``)."""
         learn = fit and self.config.learn_beta
         b = self.beta if beta is None else float(beta)
         if self.config.motion == "reference":
-            logp = self.baseline_logp if counts is None else baseline_log_prob(counts)
+            if counts is None:
+                counts = self.reference_counts.get(key, self.baseline_counts)
+            logp = baseline_log_prob(counts)
             log_pi0 = torch.as_tensor(logp, dtype=torch.float32)
             return Reference(b, learn_beta=learn, log_pi0=log_pi0).to(self.vr.device)
         if learn:  # uniform pi0: eq. 9 with a learned b
@@ -200,7 +211,7 @@ class SurgicalModel:
         out = {SHARED: Head(self.vr, self.beta, self.motion())}
         for k, vr in self.gesture_vr.items():
             b = self.gesture_beta[k]
-            out[k] = Head(vr, b, self.motion(beta=b))
+            out[k] = Head(vr, b, self.motion(beta=b, key=k))
         return out
 
     @property
@@ -244,7 +255,9 @@ class SurgicalModel:
         total = n_all + sum(n_heads.values())
         held = self._held_out(len(actions), cfg.holdout)
         batch, per_epoch = epoch_schedule(_kept_frames(actions, held), cfg.batch_size)
-        motion = self.motion(fit=True, counts=self._kept_counts(actions, held))
+        self.reference_counts = {}
+        counts = self._kept_counts(actions, held)
+        motion = self.motion(fit=True, counts=counts)
 
         def wrapped(_vr: VRModel) -> dict[str, Any]:
             # Evaluate at the b being fit now (self.beta is the starting one until the end).
@@ -269,6 +282,8 @@ class SurgicalModel:
             callback=_scaled(callback, 0.0, n_all / total),
             max_memory_mb=cfg.max_memory_mb,
         )
+        if counts is not None:
+            self.reference_counts[SHARED] = counts
         if cfg.learn_beta:
             self.beta = float(result.motion.beta)
             self._calibrate_beta(states, actions, held, getattr(motion, "log_pi0", None))
@@ -351,14 +366,17 @@ class SurgicalModel:
         held_acts = self._held_out(len(acts), holdout)
         batch, per_epoch = epoch_schedule(_kept_frames(acts, held_acts), cfg.batch_size)
         # pi0 over every gesture's frames of every training trial but this head's held-out
-        # ones (the frequencies the model scores with, less what judges this head).
+        # ones (what judges this head stays out of it); the head is scored with it too.
         with_k = [i for i, m in enumerate(sel) if bool(m.any())]
         held = [with_k[j] for j in held_acts]
+        counts = self._kept_counts(actions, held)
+        if counts is not None:
+            self.reference_counts[k] = counts
         result = fit_irl_continuous(
             head,
             xs,
             acts,
-            motion=self.motion(fit=True, counts=self._kept_counts(actions, held)),
+            motion=self.motion(fit=True, counts=counts),
             steps=cfg.epochs * per_epoch,
             lr=cfg.lr,
             batch_size=batch,
@@ -470,6 +488,7 @@ class SurgicalModel:
             self.meta,
             # A fitted b is saved; a fixed one is the config's (the v1 format unchanged).
             self.beta if self.config.learn_beta else None,
+            dict(self.reference_counts),
         )
         out = save_pipeline(directory, saved, self.vr)
         if self.config.per_gesture:
@@ -490,6 +509,7 @@ class SurgicalModel:
             saved.beta,
         )
         model.meta = saved.meta
+        model.reference_counts = dict(saved.reference_counts)
         try:
             model.vr.load_state_dict(f_state)
         except RuntimeError:  # torch's message runs over many lines

@@ -49,6 +49,10 @@ class SavedPipeline:
     meta: dict[str, Any] = field(default_factory=dict)
     beta: float | None = None
     """The motion model's b when fitted (``learn_beta``); None: the config's."""
+    reference_counts: dict[int, np.ndarray] = field(default_factory=dict)
+    """Per head key (0 the shared f, else a gesture), the action counts ``[A]`` its
+    ``pi0`` was fitted against, where they are not ``baseline_counts`` (a fit that held
+    trajectories out: ``SurgicalModel.reference_counts``)."""
 
 
 def save_pipeline(directory: str | Path, saved: SavedPipeline, vr: VRModel) -> Path:
@@ -71,6 +75,9 @@ def save_pipeline(directory: str | Path, saved: SavedPipeline, vr: VRModel) -> P
     }
     if saved.beta is not None:
         payload["beta"] = float(saved.beta)
+    if saved.reference_counts:  # absent otherwise: the files of earlier fits stay as they were
+        counts = saved.reference_counts.items()
+        payload["reference_counts"] = {str(k): torch.as_tensor(c) for k, c in counts}
     write_payload(payload, directory / "pipeline.pt")
     info = {
         "format": FORMAT,
@@ -131,6 +138,7 @@ def load_pipeline(
         alarm_threshold=alarm_threshold,
         meta=_meta(payload.get("meta"), path),
         beta=beta,
+        reference_counts=_reference_counts(payload.get("reference_counts"), arrays, path),
     )
     state = read_payload(directory / "model.pt")
     if not isinstance(state, dict) or not isinstance(state.get("state_dict"), dict):
@@ -189,6 +197,28 @@ def _check_shapes(arrays: dict[str, np.ndarray], config: SurgicalConfig, path: P
                 f"{path}: {key}: expected shape {shape} (centroids {tuple(centroids.shape)}, "
                 f"a state of {config.spec.dim}), got {arrays[key].shape}"
             )
+
+
+def _reference_counts(
+    value: Any, arrays: dict[str, np.ndarray], path: Path
+) -> dict[int, np.ndarray]:
+    """``payload["reference_counts"]`` checked: head keys to ``[A]`` counts (none saved:
+    an empty dict, every head's ``pi0`` the baseline's, as before they were saved)."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: reference_counts: expected a dict, got {type(value).__name__}")
+    out = {}
+    for key, counts in value.items():
+        if not (isinstance(key, str) and key.isdigit()):
+            raise ValueError(f"{path}: reference_counts: expected head numbers, got {key!r}")
+        name = f"reference_counts[{key}]"
+        counts = _array(counts, name, path)
+        if counts.shape != arrays["baseline_counts"].shape:
+            want = arrays["baseline_counts"].shape
+            raise ValueError(f"{path}: {name}: expected shape {want}, got {counts.shape}")
+        out[int(key)] = counts
+    return out
 
 
 # The meta keys ``vrirl jigsaws`` writes and reads (``score_trials``), with the kind each
