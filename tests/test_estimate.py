@@ -441,3 +441,21 @@ def test_model_cost_figure_draws_known_and_learned_rows():
     fig = model_cost_figure(rows)
     assert len(fig.axes[0].lines) == 2 and len(fig.axes[1].lines) == 2
     assert list(fig.axes[0].lines[1].get_ydata()) == [0.7, 0.88]
+
+
+def test_a_fold_with_one_training_group_takes_the_largest_ridge():
+    """With two groups each fold trains on one, so no inner fold can choose the ridge: it
+    took the smallest, which fits that group's own frames nearly unregularised (on two
+    supertrials: a held-out NLL 15 600 nats per frame worse than the physics alone)."""
+    from vrirl.surgical.residual import RIDGES
+
+    trials = make_synthetic_jigsaws(scale=0.05, seed=0, tasks="Suturing", subjects="DEB")
+    trials = [t for t in trials if t.trial in (1, 2)]
+    spec = StateSpec()
+    space = fit_action_space([trial_accelerations(t, spec) for t in trials], 16, seed=0)
+    model = SurgicalModel.build(
+        SurgicalConfig(n_actions=16, hidden=(8,), device="cpu"), trials, space
+    )
+    out = physics_residual(model, trials, [t.trial for t in trials])
+    assert [f["ridge"] for f in out["folds"]] == [max(RIDGES)] * 2
+    assert abs(out["nll_gain"]) < 1.0  # measured 0.22; -15 591 with the smallest ridge

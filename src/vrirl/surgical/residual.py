@@ -56,10 +56,13 @@ def _stack(parts: Parts) -> tuple[torch.Tensor, ...]:
 
 def _choose_ridge(model: SurgicalModel, parts: Parts, groups: list[Any]) -> float:
     """The ridge of ``RIDGES`` with the least pooled held-out NLL over the leave-one-group-out
-    folds of these (training) transitions: chosen without the outer fold's held-out group."""
+    folds of these (training) transitions: chosen without the outer fold's held-out group.
+    With one training group there is no fold to choose by: the largest, the correction the
+    least free to fit that group's own frames (the smallest gave a fold of two groups a
+    held-out NLL 15 600 nats per frame worse than the physics alone)."""
     ids = sorted(set(groups), key=str)
     if len(ids) < 2:
-        return RIDGES[0]
+        return max(RIDGES)
     total = dict.fromkeys(RIDGES, 0.0)
     for g in ids:
         fit = _stack([p for p, h in zip(parts, groups, strict=True) if h != g])
