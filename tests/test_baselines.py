@@ -552,3 +552,82 @@ def test_the_discounted_peer_fits_a_boltzmann_demonstrator_better_than_the_weigh
     assert best_d > 0.955 and best_d > best_w + 0.01  # measured 0.964 against 0.944
     with pytest.raises(ValueError, match="recursion: expected one of"):
         fit_maxent(DeepMaxEntIRL(grid.mdp, seed=0), s, a, steps=1, recursion="stationary")
+
+
+def _living_cost_chain() -> tuple[TabularMDP, torch.Tensor, np.ndarray, np.ndarray]:
+    """A 5-state chain (left, right) whose last state ends the episode, a living cost of 1
+    before it, and 4 000 soft-optimal demonstrations of 8 steps from the other states."""
+    n_states, length = 5, 8
+    succ = np.zeros((n_states, 2, 1), int)
+    for s in range(n_states):
+        succ[s, 0, 0], succ[s, 1, 0] = max(s - 1, 0), min(s + 1, n_states - 1)
+    succ[-1] = n_states - 1
+    terminal = np.arange(n_states) == n_states - 1
+    mdp = TabularMDP(succ, np.ones((n_states, 2, 1)), np.eye(n_states), 0.9, terminal=terminal)
+    r_true = torch.tensor([-1.0, -1.0, -1.0, -1.0, 0.0], dtype=torch.float64)
+    log_pi = soft_backward_pass(mdp, r_true, length)
+    rng = np.random.default_rng(0)
+    states = np.zeros((4000, length + 1), int)
+    actions = np.zeros((4000, length), int)
+    for i in range(len(states)):
+        s = states[i, 0] = rng.integers(0, n_states - 1)
+        for t in range(length):
+            a = 0 if terminal[s] else int(rng.random() < np.exp(log_pi[t, s, 1].item()))
+            actions[i, t] = a
+            s = states[i, t + 1] = s if terminal[s] else succ[s, a, 0]
+    return mdp, r_true, states, actions
+
+
+def test_linear_maxent_fits_a_living_cost_where_episodes_end():
+    """The features are standardised to mean 0, and the linear reward had no bias, on the
+    grounds that a constant moves every return alike. With terminal states episodes end at
+    different times: r* + 1 is 0.84 nats per trajectory less likely than r*, and the fit
+    stopped 0.036 nats short of the best reward there is. It now has a bias there (and
+    keeps none without terminal states, where a constant is unidentified)."""
+    mdp, r_true, states, actions = _living_cost_chain()
+
+    def nll(r: torch.Tensor) -> float:
+        log_pi = soft_backward_pass(mdp, r, states.shape[1] - 1)
+        return -float(trajectory_log_likelihood(log_pi, states, actions, mdp.terminal).mean())
+
+    assert nll(r_true + 1.0) > nll(r_true) + 0.5
+    model = MaxEntIRL(mdp)
+    assert set(dict(model.named_parameters())) == {"net.weight", "net.bias"}
+    fit_maxent(model, states, actions, steps=1500, lr=0.05)
+    r_fit = model.reward().detach().double()
+    # Any reward on 5 states: its maximum likelihood by autograd, from the fit.
+    r = r_fit.clone().requires_grad_(True)
+    opt = torch.optim.Adam([r], lr=0.05)
+    for _ in range(500):
+        opt.zero_grad()
+        log_pi = soft_backward_pass(mdp, r, states.shape[1] - 1)
+        (-trajectory_log_likelihood(log_pi, states, actions, mdp.terminal).mean()).backward()
+        opt.step()
+    assert nll(r_fit) == pytest.approx(nll(r.detach()), abs=1e-5)
+    assert nll(r_fit) < nll(r_true)  # the sample's own optimum
+    assert float(r_fit.mean()) == pytest.approx(-0.8, abs=0.05)  # the living cost
+    plain = TabularMDP(mdp.successors, mdp.probs, mdp.features, 0.9)
+    assert set(dict(MaxEntIRL(plain).named_parameters())) == {"net.weight"}
+
+
+def test_models_are_float32_whatever_torchs_default_dtype():
+    """With torch's default dtype float64 the layers came out float64 beside float32
+    features: MaxEntIRL(mdp).reward() and every fit raised a matmul dtype error."""
+    from vrirl import VRModel, fit_irl
+
+    mdp, _, states, actions = _living_cost_chain()
+    results = []
+    for dtype in (torch.float32, torch.float64):
+        previous = torch.get_default_dtype()
+        torch.set_default_dtype(dtype)
+        try:
+            models = [MaxEntIRL(mdp), DeepMaxEntIRL(mdp, hidden=(4,)), VRModel(mdp, hidden=(4,))]
+            fit_maxent(models[0], states[:50], actions[:50], steps=3)
+            fit_maxent(models[1], states[:50], actions[:50], steps=3)
+            fit_irl(models[2], states[:50], actions[:50], steps=3)
+            results.append([m.reward().detach() for m in models])
+        finally:
+            torch.set_default_dtype(previous)
+    for a, b in zip(*results, strict=True):
+        assert a.dtype == b.dtype == torch.float32
+        torch.testing.assert_close(a, b)

@@ -76,9 +76,10 @@ class VRFunction(nn.Module):
         layers: list[nn.Module] = []
         width = n_in
         for h in hidden:
-            layers += [nn.Linear(width, h), _ACTIVATIONS[activation]()]
+            # float32 whatever torch's default dtype: the features and kernels are float32.
+            layers += [nn.Linear(width, h, dtype=torch.float32), _ACTIVATIONS[activation]()]
             width = h
-        layers.append(nn.Linear(width, 1))
+        layers.append(nn.Linear(width, 1, dtype=torch.float32))
         self.layers = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -402,9 +402,12 @@ class MaxEntIRL(nn.Module):
 
     ``phi~`` are the MDP's features of the ``S`` modelled states standardised per column
     (zero mean, unit variance; constant columns become 0), so one learning rate suits any
-    feature scale. There is no bias: a constant added to ``r`` shifts every return from a
-    given start state equally and leaves the likelihood unchanged. ``w`` starts at 0 (the
-    uniform policy); the problem is concave in ``w``, so the start does not matter.
+    feature scale. Without terminal states there is no bias: a constant added to ``r``
+    shifts every return from a given start state equally and leaves the likelihood
+    unchanged. With them episodes end at different times, so a constant is a living cost
+    the likelihood sees, and ``r(s) = w . phi~(s) + c`` (``c`` also starts at 0); the
+    zero-mean features alone could not express it. ``w`` starts at 0 (the uniform
+    policy); the problem is concave in ``w`` (and ``c``), so the start does not matter.
 
     Args:
         mdp: a full model (MaxEnt's passes need transitions for every reachable state).
@@ -426,8 +429,11 @@ class MaxEntIRL(nn.Module):
             self.net = self._build(self.mdp.n_features).to(dev)
 
     def _build(self, n_features: int) -> nn.Module:
-        lin = nn.Linear(n_features, 1, bias=False)
+        episodic = self.mdp.terminal is not None and bool(self.mdp.terminal.any())
+        lin = nn.Linear(n_features, 1, bias=episodic, dtype=torch.float32)
         nn.init.zeros_(lin.weight)
+        if lin.bias is not None:
+            nn.init.zeros_(lin.bias)
         return lin
 
     @property
@@ -505,9 +511,9 @@ class DeepMaxEntIRL(MaxEntIRL):
         layers: list[nn.Module] = []
         width = n_features
         for h in self._hidden:
-            layers += [nn.Linear(width, h), _ACTIVATIONS[self._activation]()]
+            layers += [nn.Linear(width, h, dtype=torch.float32), _ACTIVATIONS[self._activation]()]
             width = h
-        layers.append(nn.Linear(width, 1))
+        layers.append(nn.Linear(width, 1, dtype=torch.float32))
         return nn.Sequential(*layers)
 
 
