@@ -18,7 +18,9 @@ it here too under ``-m slow`` where MkDocs is installed.
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
+import inspect
 import re
 import shlex
 import subprocess
@@ -266,3 +268,28 @@ def test_mkdocs_build_strict(tmp_path):
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert (tmp_path / "cli" / "index.html").is_file()
+
+
+def _documented_objects():
+    """Every public function, class and method of the API pages' modules, by name."""
+    for name in _public_modules():
+        module = importlib.import_module(name)
+        for attr in getattr(module, "__all__", []):
+            obj = getattr(module, attr, None)
+            if inspect.isfunction(obj) or inspect.isclass(obj):
+                yield f"{name}.{attr}", obj
+            if inspect.isclass(obj):
+                for meth, fn in vars(obj).items():
+                    if inspect.isfunction(fn) and not meth.startswith("_"):
+                        yield f"{name}.{attr}.{meth}", fn
+
+
+def test_every_docstrings_sections_start_a_line():
+    """A docstring whose body is indented unevenly keeps its 'Args:' indented once
+    dedented, and the site renders the arguments as one run-on paragraph with no table
+    (fit_rl's did: its body sat three columns right of one line's)."""
+    section = re.compile(r"^[ \t]+(Args|Returns|Raises|Yields|Attributes|Examples?):\s*$", re.M)
+    bad = sorted(
+        {n for n, obj in _documented_objects() if section.search(inspect.getdoc(obj) or "")}
+    )
+    assert not bad, f"docstring sections indented after dedenting: {bad}"

@@ -330,90 +330,90 @@ def fit_rl(
 ) -> FitResult:
     """Fit f to observed rewards (Algorithm 1): minimise ``mean_s (R(s) - r(s))^2``.
 
-       During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
-       differentiable backup, Q from eq. 6), k annealed to the hard max; the model's own
-       backup must be that max (``ValueError`` naming ``backup`` otherwise), so that its
-       ``reward()`` reads r as the fit did.
+    During the fit ``r = f - gamma GeneralizedSoftmax(k)(Q)`` (eq. 8 with a
+    differentiable backup, Q from eq. 6), k annealed to the hard max; the model's own
+    backup must be that max (``ValueError`` naming ``backup`` otherwise), so that its
+    ``reward()`` reads r as the fit did.
 
-       The plain gradient of this loss is badly conditioned: a constant error c in f moves
-       r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
-       state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
-       gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
-       direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
-       backup's own gradient weighted by ``residual``; along the one direction Adam handles
-       worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
-       output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
-       gradient, the exact gradient of the least-squares loss (no bias step).
+    The plain gradient of this loss is badly conditioned: a constant error c in f moves
+    r by only ``(1 - gamma) c``, and smooth errors barely more, so Adam leaves a large
+    state-dependent offset in Q. Writing ``e = r - R`` and ``J = df/dtheta``, the loss
+    gradient is ``J^T (I - gamma P_pi)^T e``; this fit instead follows the f-space Newton
+    direction ``J^T (I - gamma P_pi)^-1 e`` (``precondition`` Neumann terms) with the
+    backup's own gradient weighted by ``residual``; along the one direction Adam handles
+    worst, a constant in f, it takes the Newton step ``-mean(delta)`` exactly, on f's
+    output bias, after each update. ``residual=1, precondition=0`` is the seed's plain
+    gradient, the exact gradient of the least-squares loss (no bias step).
 
-       The default optimiser, Gauss-Newton (``"gn"``), uses that structure fully: the f-space
-       Newton step ``delta = (I - gamma P_pi)^-1 e`` at the hard max is policy iteration's
-       (``f - delta`` solves eq. 8 under the greedy policy), so each step fits f's rows to
-       ``f - lr delta`` by one Levenberg-Marquardt solve of the network's Gauss-Newton
-       system (``vrirl.fit.gauss_newton``; the output bias is one of its directions, so no
-       separate bias step), and stops once ``rms(delta) <= tol mean |f|``: the training
-       residual's own estimate of f's error, never the true Q. Half the Newton step
-       (``lr`` 0.5) is taken because a full one, through an approximate f, can switch the
-       greedy policy back and forth.
+    The default optimiser, Gauss-Newton (``"gn"``), uses that structure fully: the f-space
+    Newton step ``delta = (I - gamma P_pi)^-1 e`` at the hard max is policy iteration's
+    (``f - delta`` solves eq. 8 under the greedy policy), so each step fits f's rows to
+    ``f - lr delta`` by one Levenberg-Marquardt solve of the network's Gauss-Newton
+    system (``vrirl.fit.gauss_newton``; the output bias is one of its directions, so no
+    separate bias step), and stops once ``rms(delta) <= tol mean |f|``: the training
+    residual's own estimate of f's error, never the true Q. Half the Newton step
+    (``lr`` 0.5) is taken because a full one, through an approximate f, can switch the
+    greedy policy back and forth.
 
-       What the default optimises: both directions vanish where the residual does, so when
-       f can match R exactly (a rich enough network, as on the object grids) they reach the
-       same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
-       point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
-       ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
-       larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
-       mean squared error 0.755 by default against 0.693 by the plain gradient). For the
-       least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
+    What the default optimises: both directions vanish where the residual does, so when
+    f can match R exactly (a rich enough network, as on the object grids) they reach the
+    same least-squares solution, r = R. When it cannot, the Newton-like direction's fixed
+    point ``J^T (I - gamma P_pi)^-1 e = 0`` is *not* the least-squares minimum
+    ``J^T (I - gamma P_pi)^T e = 0``: it is a projection of R in another metric, with a
+    larger squared error (a random 40-state MDP, linear f on 3 random features, normal R:
+    mean squared error 0.755 by default against 0.693 by the plain gradient). For the
+    least-squares fit of a model that cannot match R, pass ``residual=1, precondition=0``.
 
-       Rewards far from the scale the defaults were chosen at (an RMS more than about 11
-       times from 0.25) are fitted in units of a power of two that brings them there and
-       f's output layer is scaled back (``vrirl.fit.reward_scale``): the same fit, exactly,
-       with its rows (``loss``, ``k``) and ``eval_fn`` in the rewards' own units. The model
-       starts from its own f in those units: for rewards far below a fresh network's output
-       (about 0.1), build it with ``out_scale=0``, or float32 cannot hold the small f next
-       to the large one it starts from.
+    Rewards far from the scale the defaults were chosen at (an RMS more than about 11
+    times from 0.25) are fitted in units of a power of two that brings them there and
+    f's output layer is scaled back (``vrirl.fit.reward_scale``): the same fit, exactly,
+    with its rows (``loss``, ``k``) and ``eval_fn`` in the rewards' own units. The model
+    starts from its own f in those units: for rewards far below a fresh network's output
+    (about 0.1), build it with ``out_scale=0``, or float32 cannot hold the small f next
+    to the large one it starts from.
 
-       Args:
-           model: updated in place from its current parameters (full-batch over all S).
-           rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
-               own states' ``[S_own]``).
-           k: generalized-softmax level: a number, ``"anneal"`` (10 to 1000, then the hard
-               max for the last 10% of steps), ``(k0, k1)``, or a callable of progress ``t``
-               in [0, 1] (see ``k_schedule``); None (default): the hard max for ``gn``,
-               ``"anneal"`` for the gradient optimisers.
-           steps: updates; None (default): at most ``RL_GN_STEPS`` = 100 for ``gn``, else
-               ``RL_STEPS`` = 8000 (the rate cosine-decayed to 1/100; ``gn``'s is constant).
-           lr: initial learning rate; None (default) takes the optimiser's own (``RL_LRS``:
-               0.5 of the Newton step for ``gn``, ``RL_LR`` = 3e-3 for Adam, 1 for
-               L-BFGS). Adam's defaults were chosen
-               on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
-               gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
-               Newton-like direction overshoots on some (Q error up to 20%), and fewer
-               steps leave the hard-max phase unconverged.
-           optimizer: None (default): ``"gn"`` where it runs (one process, no
-               ``chunk_rows``, ``residual=0``) and the discount is at most
-               ``RL_GN_GAMMA`` = 0.95, else ``"adam"``; ``"sgd"``; ``"lbfgs"`` only
-               with ``residual=1, precondition=0``, the one setting whose direction is a
-               loss's gradient. ``"kfac"`` is refused: preconditioning the f-space direction
-               by its Kronecker-factored Gauss-Newton matrix ``J_f^T J_f`` (with the exact
-               shift of f's constant) stalled at 30-60% Q error on a 64-state grid where
-               Adam reaches 1%; ``"gn"`` solves with the exact ``J_f^T J_f`` instead.
-           warmup: steps of linear warm-up of the rate (default 0).
-           residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
-               residual algorithm; default 0).
-           precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
-               enough for the series' tail ``gamma^terms`` to fall under 1%
-               (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
-               preconditioning. Each term is one sparse gather over the S x K successors
-               of the policy: no network evaluation.
-           tol: ``gn``'s convergence test (None: ``RL_TOL`` = 0.01): it stops, at the hard
-               max, once ``rms(delta) <= tol mean |f|`` (the rows' ``newton_step``).
-    eval_every, seed, callback: as in ``fit_irl``.
-           checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
-               several ranks each Neumann term also all-gathers the S-vector.
+    Args:
+        model: updated in place from its current parameters (full-batch over all S).
+        rewards: observed ``R(s)`` ``[S]`` (with a ``shard`` of a bigger MDP, also just the
+            own states' ``[S_own]``).
+        k: generalized-softmax level: a number, ``"anneal"`` (10 to 1000, then the hard
+            max for the last 10% of steps), ``(k0, k1)``, or a callable of progress ``t``
+            in [0, 1] (see ``k_schedule``); None (default): the hard max for ``gn``,
+            ``"anneal"`` for the gradient optimisers.
+        steps: updates; None (default): at most ``RL_GN_STEPS`` = 100 for ``gn``, else
+            ``RL_STEPS`` = 8000 (the rate cosine-decayed to 1/100; ``gn``'s is constant).
+        lr: initial learning rate; None (default) takes the optimiser's own (``RL_LRS``:
+            0.5 of the Newton step for ``gn``, ``RL_LR`` = 3e-3 for Adam, 1 for
+            L-BFGS). Adam's defaults were chosen
+            on 13 object grids no test or README example uses (dims 2-5, slip 0-0.2,
+            gamma 0.8-0.95; ``benchmarks/rl_defaults.py``): at lr 1e-2 the
+            Newton-like direction overshoots on some (Q error up to 20%), and fewer
+            steps leave the hard-max phase unconverged.
+        optimizer: None (default): ``"gn"`` where it runs (one process, no
+            ``chunk_rows``, ``residual=0``) and the discount is at most
+            ``RL_GN_GAMMA`` = 0.95, else ``"adam"``; ``"sgd"``; ``"lbfgs"`` only
+            with ``residual=1, precondition=0``, the one setting whose direction is a
+            loss's gradient. ``"kfac"`` is refused: preconditioning the f-space direction
+            by its Kronecker-factored Gauss-Newton matrix ``J_f^T J_f`` (with the exact
+            shift of f's constant) stalled at 30-60% Q error on a 64-state grid where
+            Adam reaches 1%; ``"gn"`` solves with the exact ``J_f^T J_f`` instead.
+        warmup: steps of linear warm-up of the rate (default 0).
+        residual: weight ``phi`` in [0, 1] of the gradient through the backup (Baird's
+            residual algorithm; default 0).
+        precondition: Neumann terms of ``(I - gamma P_pi)^-1``: ``"auto"`` (default) takes
+            enough for the series' tail ``gamma^terms`` to fall under 1%
+            (``neumann_terms``: 44 at gamma 0.9, 90 at 0.95); 0 or 1 is no
+            preconditioning. Each term is one sparse gather over the S x K successors
+            of the policy: no network evaluation.
+        tol: ``gn``'s convergence test (None: ``RL_TOL`` = 0.01): it stops, at the hard
+            max, once ``rms(delta) <= tol mean |f|`` (the rows' ``newton_step``).
+        eval_every, seed, callback: as in ``fit_irl``.
+        checkpoint, checkpoint_every, resume, chunk_rows, shard: as in ``fit_irl``; under
+            several ranks each Neumann term also all-gathers the S-vector.
 
-       Returns:
-           ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``
-           (with ``gn`` also ``newton_step``, ``rms(delta) / mean |f|``).
+    Returns:
+        ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``
+        (with ``gn`` also ``newton_step``, ``rms(delta) / mean |f|``).
     """
     if not model.is_tabular:
         raise ValueError(
