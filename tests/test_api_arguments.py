@@ -393,3 +393,58 @@ def test_a_bench_config_takes_a_numpy_integer_peer_size():
     BenchConfig(peer_size=np.int64(5)).validate()
     with pytest.raises(ValueError, match="peer_size: expected at least 2 cells"):
         BenchConfig(peer_size=np.int64(1)).validate()
+
+
+def test_plausible_mistakes_get_a_clear_error_naming_the_argument(grid):
+    """Each raised from deep inside (an AttributeError, torch's list of device types, an
+    unpacked property) or passed silently (probabilities read as log-probabilities gave a
+    negative NLL; [model] * 3 fitted one network as three intentions)."""
+    from vrirl import MaxEnt, fit_irl_mixture
+    from vrirl.fit import fit_irl_continuous, sgd_irl, sgd_rl
+
+    s, a = grid.sample_demos(4, 3, 2.0, seed=0)
+    for fit, args in ((fit_irl, (s, a)), (fit_rl, (grid.reward,)), (sgd_irl, (s, a))):
+        with pytest.raises(TypeError, match=r"model: \w+ fits a VRModel, got TabularMDP"):
+            fit(grid.mdp, *args, **({"beta": 1.0, "steps": 1} if fit is sgd_irl else {}))
+    with pytest.raises(TypeError, match="model: sgd_rl fits a VRModel"):
+        sgd_rl(grid.mdp, grid.reward, steps=1)
+    with pytest.raises(TypeError, match="model: fit_irl_continuous fits a VRModel"):
+        fit_irl_continuous(grid.mdp, s, a)
+    with pytest.raises(ValueError, match="device: expected 'auto', 'cpu', 'cuda' or 'cuda:N'"):
+        VRModel(grid.mdp, device="bogus")
+    model = VRModel(grid.mdp, hidden=(4,), device="cpu")
+    with pytest.raises(ValueError, match="motion: expected"):
+        fit_irl(model, s, a, motion=MaxEnt, steps=1)
+    policy = torch.softmax(torch.randn(grid.mdp.n_states, grid.mdp.n_actions), 1)
+    with pytest.raises(ValueError, match=r"log_policy: expected log-probabilities .*their log"):
+        M.nll_per_step(policy, s, a)
+    assert M.nll_per_step(policy.log(), s, a) > 0
+    with pytest.raises(ValueError, match=r"models\[1\] is models\[0\]: expected K distinct"):
+        fit_irl_mixture([model] * 2, s, a, iterations=1)
+    other = ObjectGrid(dims=2, size=4, n_objects=3, seed=1)  # the same sizes, other features
+    assert other.mdp.n_states == grid.mdp.n_states
+    with pytest.raises(ValueError, match=r"models\[1\]: its MDP differs"):
+        fit_irl_mixture([model, VRModel(other.mdp, hidden=(4,))], s, a, iterations=1)
+
+
+def test_estimating_dynamics_from_no_transitions_or_non_finite_ones_is_refused():
+    """No transitions gave a singular solve's LinAlgError (or, uncorrected, NaN noise), and
+    a NaN an all-NaN correction or an error naming an inner array."""
+    from vrirl import AffineModel
+    from vrirl.estimate import fit_linear_gaussian, fit_residual
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 2)).astype(np.float32)
+    acts, x_next = rng.integers(3, size=50), x + 0.1
+    base = AffineModel(lambda v: v, torch.eye(2), torch.tensor([[1.0, 0], [0, 1], [-1, 0]]), 0.9)
+    with pytest.raises(ValueError, match=r"states: no transitions to fit \(M = 0\)"):
+        fit_linear_gaussian(x[:0], acts[:0], x_next[:0], 3, 0.9)
+    for correct in (True, False):
+        with pytest.raises(ValueError, match="states: no transitions"):
+            fit_residual(base, x[:0], acts[:0], x_next[:0], correct=correct)
+    holed = np.where(np.arange(50)[:, None] == 3, np.nan, x)
+    with pytest.raises(ValueError, match="next_states"):
+        fit_residual(base, x, acts, holed)
+    with pytest.raises(ValueError, match=r"^states: contains"):
+        fit_linear_gaussian(holed, acts, x_next, 3, 0.9)
+    assert torch.isfinite(fit_residual(base, x, acts, x_next).W).all()

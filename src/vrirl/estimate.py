@@ -47,7 +47,7 @@ import torch
 from vrirl.checks import positive_float, positive_int
 from vrirl.demos import PAD, as_pairs, check_entries
 from vrirl.dynamics import AffineModel
-from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor, index_tensor
+from vrirl.mdp import AffineDynamics, TabularMDP, as_tensor, index_tensor, require_finite
 
 __all__ = [
     "ALPHA_GRID",
@@ -469,8 +469,11 @@ def _transitions(
             f"states {tuple(x.shape)}, actions {tuple(acts.shape)}, next_states "
             f"{tuple(x_next.shape)}: expected [M, d], [M] and [M, d]"
         )
+    if x.shape[0] == 0:  # a singular solve deep inside, or a model of NaN noise
+        raise ValueError("states: no transitions to fit (M = 0)")
     index_tensor(acts, n_actions, "actions")  # the range check
-    return x, acts, x_next
+    # A NaN would come out as an all-NaN correction, or as an error naming an inner array.
+    return require_finite(x, "states"), acts, require_finite(x_next, "next_states")
 
 
 def gaussian_nll(residuals: torch.Tensor, cov: torch.Tensor) -> float:

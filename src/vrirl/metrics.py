@@ -233,6 +233,10 @@ def _q_table(q: Any, name: str) -> torch.Tensor:
     return t
 
 
+_LOG_PROB_SLACK = 1e-5
+"""How far above 0 a log-probability may stand (a float32 log-softmax's round-off)."""
+
+
 def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
     """Mean negative log-likelihood per demonstrated step (eq. 11 divided by M).
 
@@ -241,6 +245,14 @@ def nll_per_step(log_policy: Any, states: Any, actions: Any) -> float:
     P(a_m|s_m) / sum_m w_m``, as the fit's likelihood takes them.
     """
     lp = as_tensor(log_policy, torch.float64, "log_policy")
+    if lp.ndim != 2:
+        raise ValueError(f"log_policy: expected shape [S, A], got {tuple(lp.shape)}")
+    # Probabilities given for log-probabilities gave a negative "NLL" without a word.
+    if lp.numel() and float(lp.max()) > _LOG_PROB_SLACK:
+        raise ValueError(
+            f"log_policy: expected log-probabilities (at most 0), got a largest entry of "
+            f"{float(lp.max()):.4g} (probabilities? pass their log)"
+        )
     pairs = as_pairs(states, actions, lp.shape[0], lp.shape[1])
     taken = lp.cpu()[pairs.states.cpu(), pairs.actions.cpu()]
     if pairs.weight is None:

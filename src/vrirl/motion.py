@@ -263,7 +263,8 @@ def get_motion(spec: str | MotionModel, beta: float = 1.0) -> MotionModel:
             return MaxEnt(beta)
         if name == "reference":
             return Reference(beta)
-    elif isinstance(spec, MotionModel):
+    elif isinstance(spec, MotionModel) and not isinstance(spec, type):
+        # A class passes the protocol's check (its members are there, unbound).
         return spec
     raise ValueError(
         "motion: expected 'boltzmann' or 'maxent' or 'reference' or a MotionModel "

@@ -31,7 +31,7 @@ from vrirl.mdp import ContinuousModel, TabularMDP
 from vrirl.report import atomic_torch_save
 from vrirl.transitions import Transitions, terminal_of, transitions_for
 
-__all__ = ["ACTIVATIONS", "VRFunction", "VRModel", "resolve_device"]
+__all__ = ["ACTIVATIONS", "VRFunction", "VRModel", "require_vr_model", "resolve_device"]
 
 _ACTIVATIONS = {"tanh": Tanh, "relu": nn.ReLU, "elu": nn.ELU, "gelu": nn.GELU, "silu": nn.SiLU}
 ACTIVATIONS: tuple[str, ...] = tuple(_ACTIVATIONS)
@@ -329,3 +329,10 @@ def _backup_from_config(cfg: dict[str, Any], path: Any) -> Backup:
             "LogSumExp, GeneralizedSoftmax); load it with VRModel(...) and load_state_dict"
         )
     return known[name]()
+
+
+def require_vr_model(model: Any, fit: str) -> None:
+    """``TypeError`` naming ``model`` where it is no ``VRModel`` (an MDP given in its
+    place failed deep inside with an ``AttributeError``)."""
+    if not isinstance(model, VRModel):
+        raise TypeError(f"model: {fit} fits a VRModel, got {type(model).__name__}")

@@ -42,6 +42,7 @@ from vrirl.parallel import (
     shard_bounds,
 )
 from vrirl.result import FitResult
+from vrirl.vr import require_vr_model
 
 __all__ = ["ContinuousNLL", "fit_irl_continuous", "nll_backward"]
 
@@ -352,6 +353,7 @@ def fit_irl_continuous(
         ``holdout_loss`` (with a hold-out), ``seconds`` and ``eval_fn``'s keys; the model
         ends with the parameters of the best held-out evaluation.
     """
+    require_vr_model(model, "fit_irl_continuous")
     cfg = LoopConfig(
         steps=positive_int(steps, "steps"),
         lr=positive_float(lr, "lr", "learning rate"),

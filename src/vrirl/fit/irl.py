@@ -30,7 +30,7 @@ from vrirl.fit.sharded import ShardedObjective
 from vrirl.motion import MotionModel, Reference, bind, counts_nll_of, get_motion, motion_backup
 from vrirl.parallel import TabularShard, broadcast_module, current
 from vrirl.result import FitResult
-from vrirl.vr import VRModel
+from vrirl.vr import VRModel, require_vr_model
 
 __all__ = [
     "ADAM_BETAS",
@@ -411,6 +411,7 @@ def fit_irl(
     Returns:
         ``FitResult``; the model ends with the parameters of the best held-out step.
     """
+    require_vr_model(model, "fit_irl")
     recipe = dict(steps=steps, lr=lr, optimizer=optimizer, warmup=warmup, betas=betas)
     cfg = _loop_config(model, **recipe, weight_decay=weight_decay, eval_every=eval_every,
                        tol=tol, patience=patience)  # fmt: skip

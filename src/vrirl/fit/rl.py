@@ -29,7 +29,7 @@ from vrirl.fit.sharded import ShardedObjective
 from vrirl.mdp import as_tensor, require_finite
 from vrirl.parallel import TabularShard, broadcast_module, refuse_together
 from vrirl.result import FitResult
-from vrirl.vr import VRModel
+from vrirl.vr import VRModel, require_vr_model
 
 __all__ = [
     "RL_GN_GAMMA",
@@ -415,6 +415,7 @@ def fit_rl(
         ``FitResult`` whose history rows carry ``loss`` (the least-squares loss) and ``k``
         (with ``gn`` also ``newton_step``, ``rms(delta) / mean |f|``).
     """
+    require_vr_model(model, "fit_rl")
     if not model.is_tabular:
         raise ValueError(
             "model: fit_rl needs a tabular model (observed rewards R(s) per enumerated "

@@ -18,7 +18,7 @@ from vrirl.equations import boltzmann_log_prob, reward_from_f, taken_log_prob
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.fit.rl import k_schedule, level_at, require_max_backup
 from vrirl.result import FitResult
-from vrirl.vr import VRModel
+from vrirl.vr import VRModel, require_vr_model
 
 __all__ = ["PAPER_BATCH", "SGDNLL", "SGD_LR", "SGDLeastSquares", "sgd_irl", "sgd_rl"]
 
@@ -141,6 +141,7 @@ def sgd_irl(
     Returns:
         ``FitResult`` with the last step's parameters in the model.
     """
+    require_vr_model(model, "sgd_irl")
     objective = SGDNLL(model, states, actions, beta, batch_size, seed)
     cfg = LoopConfig(steps=steps, lr=lr, optimizer="sgd", floor=None, eval_every=eval_every)
     return train(model, objective, cfg, eval_fn=eval_fn, callback=callback)
@@ -175,6 +176,7 @@ def sgd_rl(
     Returns:
         ``FitResult`` whose rows also carry ``k`` (inf for the hard max).
     """
+    require_vr_model(model, "sgd_rl")
     require_max_backup(model, "sgd_rl")
     objective = SGDLeastSquares(model, rewards, k, steps, batch_size, seed)
     cfg = LoopConfig(steps=steps, lr=lr, optimizer="sgd", floor=None, eval_every=eval_every)

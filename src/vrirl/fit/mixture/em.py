@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vrirl.checkpoint import plain, vector_fingerprint
+from vrirl.checkpoint import mdp_fingerprint, plain, vector_fingerprint
 from vrirl.checks import nonnegative_float, positive_int
 from vrirl.demos import DemoPairs
 from vrirl.fit.em_checkpoint import EMCheckpoint, em_config, fits_of
@@ -84,13 +84,18 @@ def _check_models(models: Sequence[VRModel]) -> list[VRModel]:
     models = list(models)
     if not models:
         raise ValueError("models: expected at least one VRModel")
+    first = None
     for i, m in enumerate(models):
         if not isinstance(m, VRModel) or not m.is_tabular:
             raise ValueError(f"models[{i}]: expected a tabular VRModel")
-        if m.mdp is not models[0].mdp and (
-            m.mdp.n_states != models[0].mdp.n_states or m.mdp.n_actions != models[0].mdp.n_actions
-        ):
-            raise ValueError(f"models[{i}]: its MDP differs from models[0]'s")
+        # [model] * K is one network K times: each M-step would overwrite the others'.
+        same = next(j for j, other in enumerate(models) if other is m)
+        if same != i:
+            raise ValueError(f"models[{i}] is models[{same}]: expected K distinct models")
+        if m.mdp is not models[0].mdp:
+            first = mdp_fingerprint(models[0].mdp) if first is None else first
+            if mdp_fingerprint(m.mdp) != first:
+                raise ValueError(f"models[{i}]: its MDP differs from models[0]'s")
     return models
 
 
