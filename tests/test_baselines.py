@@ -631,3 +631,39 @@ def test_models_are_float32_whatever_torchs_default_dtype():
     for a, b in zip(*results, strict=True):
         assert a.dtype == b.dtype == torch.float32
         torch.testing.assert_close(a, b)
+
+
+def test_maxent_takes_trajectories_of_different_lengths_that_end_in_terminal_states():
+    """fit_irl takes per-trajectory lists and -1 padding (from_imitation, from_minari give
+    such demonstrations); fit_maxent refused both, one with numpy's "inhomogeneous shape".
+    A trajectory that ends in a terminal state is the full-horizon one continued there,
+    exactly; one cut short elsewhere is refused, since its missing steps are no data."""
+    mdp, _, states, actions = _living_cost_chain()
+    states, actions = states[:300], actions[:300]
+    ends = [int(np.argmax(mdp.terminal.numpy()[row])) if mdp.terminal[row].any() else 8
+            for row in states]  # fmt: skip
+    assert len(set(ends)) > 3  # lengths 1 to 8
+    s_list = [row[: e + 1] for row, e in zip(states, ends, strict=True)]
+    a_list = [row[:e] for row, e in zip(actions, ends, strict=True)]
+    s_pad, a_pad = np.full_like(states, -1), np.full_like(actions, -1)
+    for i, e in enumerate(ends):
+        s_pad[i, : e + 1], a_pad[i, :e] = states[i, : e + 1], actions[i, :e]
+    log_pi = soft_backward_pass(mdp, torch.randn(5, dtype=torch.float64), 8)
+    want = trajectory_log_likelihood(log_pi, states, actions, mdp.terminal)
+    for s, a in ((s_list, a_list), (s_pad, a_pad)):
+        torch.testing.assert_close(trajectory_log_likelihood(log_pi, s, a, mdp.terminal), want)
+    fits = []
+    for s, a in ((states, actions), (s_list, a_list), (s_pad, a_pad)):
+        model = MaxEntIRL(mdp)
+        fit_maxent(model, s, a, steps=20, lr=0.05)
+        fits.append(model.reward().detach())
+    assert torch.equal(fits[0], fits[1]) and torch.equal(fits[0], fits[2])
+    cut = [*s_list[:5], states[5][:4]], [*a_list[:5], actions[5][:3]]
+    assert not mdp.terminal[states[5][3]]
+    with pytest.raises(ValueError, match=r"states\[5\]: 3 steps, fewer than the horizon 8"):
+        fit_maxent(MaxEntIRL(mdp), *cut, steps=1)
+    plain = TabularMDP(mdp.successors, mdp.probs, mdp.features, 0.9)
+    with pytest.raises(ValueError, match="which is not terminal"):
+        fit_maxent(MaxEntIRL(plain), s_list, a_list, steps=1)
+    with pytest.raises(ValueError, match=r"actions\[0, 2\] follows the padding"):
+        fit_maxent(MaxEntIRL(mdp), np.array([[0, 1, 2, 3]]), np.array([[1, -1, 1]]), steps=1)

@@ -18,6 +18,7 @@ __all__ = [
     "check_entries",
     "demo_moves",
     "holdout_mask",
+    "is_trajectory_list",
     "pair_counts",
     "split_holdout",
 ]
@@ -137,7 +138,7 @@ PAD = -1
 """The padding value after the end of a shorter trajectory in ``[n, L]`` arrays."""
 
 
-def _is_trajectory_list(x: Any) -> bool:
+def is_trajectory_list(x: Any) -> bool:
     """True for a list or tuple of per-trajectory 1-D arrays (not a flat list of indices)."""
     if not isinstance(x, list | tuple) or not x:
         return False
@@ -149,8 +150,8 @@ def _is_trajectory_list(x: Any) -> bool:
 def _per_trajectory(states: Any, actions: Any) -> bool:
     """Whether ``states`` is a list of per-trajectory arrays; but equal-length lists beside
     an array are an array written as lists (the same pairs either way)."""
-    rectangular = _is_trajectory_list(states) and len({len(t) for t in states}) == 1
-    return _is_trajectory_list(states) and not (
+    rectangular = is_trajectory_list(states) and len({len(t) for t in states}) == 1
+    return is_trajectory_list(states) and not (
         rectangular and not isinstance(actions, list | tuple)
     )
 
@@ -161,7 +162,7 @@ def _from_trajectory_list(
     """Flat pairs and their trajectory ids from per-trajectory arrays: ``states[i]`` of
     length ``L_i`` or ``L_i + 1`` with ``actions[i]`` of length ``L_i``, every entry in
     range (``check_entries``; a final state, the ``L_i + 1``-th, in ``[0, n_rows)``)."""
-    if not _is_trajectory_list(actions) or len(actions) != len(states):
+    if not is_trajectory_list(actions) or len(actions) != len(states):
         raise ValueError(
             f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
         )

@@ -65,7 +65,7 @@ from torch import nn
 from vrirl.activations import Tanh
 from vrirl.backups import LogSumExp
 from vrirl.checks import seed_number
-from vrirl.demos import check_entries
+from vrirl.demos import PAD, check_entries, is_trajectory_list
 from vrirl.equations import continuation, expect
 from vrirl.fit.loop import LoopConfig, Update, train
 from vrirl.mdp import TabularMDP, as_tensor
@@ -117,9 +117,24 @@ def _int_tensor(x: Any, name: str) -> torch.Tensor:
 
 
 def _trajectories(
-    states: Any, actions: Any, n_states: int, n_actions: int, device: torch.device
+    states: Any,
+    actions: Any,
+    n_states: int,
+    n_actions: int,
+    device: torch.device,
+    terminal: Any = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validated trajectories: states int64 ``[n, L+1]`` and actions int64 ``[n, L]``."""
+    """Validated trajectories: states int64 ``[n, L+1]`` and actions int64 ``[n, L]``.
+
+    Also as ``fit_irl`` takes demonstrations of different lengths: per-trajectory lists
+    (``L_i + 1`` states for ``L_i`` actions) or arrays padded with -1 after each end. The
+    finite-horizon model has one horizon ``L`` (the longest), so a shorter trajectory must
+    end in a terminal state (``terminal``): it is continued there, where the steps after
+    the end count for nothing (``_steps_in_episode``); one that was merely cut short is
+    refused, naming it, since its missing steps would read as the demonstrator's.
+    """
+    if is_trajectory_list(states):
+        states, actions = _padded(states, actions)
     s = _int_tensor(states, "states")
     a = _int_tensor(actions, "actions")
     if s.ndim != 2 or s.shape[1] < 2 or s.shape[0] < 1:
@@ -132,9 +147,72 @@ def _trajectories(
             f"actions: expected shape [n, L] = {[s.shape[0], s.shape[1] - 1]} to match "
             f"states {tuple(s.shape)}, got {tuple(a.shape)}"
         )
+    if bool((a == PAD).any()):
+        s, a = _continued_at_the_end(s, a, n_states, terminal)
     check_entries(s, n_states, "states")
     check_entries(a, n_actions, "actions")
     return s.to(device), a.to(device)
+
+
+def _padded(states: Any, actions: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-trajectory lists as -1-padded ``[n, L+1]`` and ``[n, L]`` arrays."""
+    if not is_trajectory_list(actions) or len(actions) != len(states):
+        raise ValueError(
+            f"actions: expected a list of {len(states)} per-trajectory arrays, like states"
+        )
+    s_rows = [_int_tensor(x, f"states[{i}]").reshape(-1) for i, x in enumerate(states)]
+    a_rows = [_int_tensor(x, f"actions[{i}]").reshape(-1) for i, x in enumerate(actions)]
+    for i, (s_i, a_i) in enumerate(zip(s_rows, a_rows, strict=True)):
+        if len(a_i) < 1 or len(s_i) != len(a_i) + 1:
+            raise ValueError(
+                f"states[{i}] has {len(s_i)} entries and actions[{i}] {len(a_i)}: expected "
+                "L + 1 states for L >= 1 actions"
+            )
+    horizon = max(len(a_i) for a_i in a_rows)
+    s = torch.full((len(s_rows), horizon + 1), PAD, dtype=torch.int64)
+    a = torch.full((len(a_rows), horizon), PAD, dtype=torch.int64)
+    for i, (s_i, a_i) in enumerate(zip(s_rows, a_rows, strict=True)):
+        s[i, : len(s_i)], a[i, : len(a_i)] = s_i, a_i
+    return s, a
+
+
+def _continued_at_the_end(
+    s: torch.Tensor, a: torch.Tensor, n_states: int, terminal: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """-1-padded trajectories continued in their terminal end state (action 0) to the
+    horizon; ``ValueError`` naming the first that is padded out of place or ends before the
+    horizon in a state that is not terminal."""
+    pad = a == PAD
+    late = pad[:, :-1] & ~pad[:, 1:]
+    if bool(late.any()):
+        i, t = (int(v) for v in torch.nonzero(late)[0])
+        raise ValueError(f"actions[{i}, {t + 1}] follows the padding -1: padding goes at the end")
+    lengths = (~pad).sum(1)
+    if bool((lengths == 0).any()):
+        i = int(torch.nonzero(lengths == 0)[0])
+        raise ValueError(f"actions[{i}]: a trajectory of no steps")
+    cols = torch.arange(s.shape[1])
+    if not torch.equal(s == PAD, cols > lengths[:, None]):
+        i = int(torch.nonzero(((s == PAD) != (cols > lengths[:, None])).any(1))[0])
+        raise ValueError(
+            f"states[{i}]: expected L_i + 1 states before the padding for its L_i = "
+            f"{int(lengths[i])} actions"
+        )
+    ends = s[torch.arange(len(s)), lengths]
+    check_entries(ends, n_states, "states")
+    mask = None if terminal is None else as_tensor(terminal, torch.bool, "terminal").reshape(-1)
+    short = lengths < a.shape[1]
+    cut = short & (True if mask is None else ~mask.to(ends.device)[ends])
+    if bool(cut.any()):
+        i = int(torch.nonzero(cut)[0])
+        raise ValueError(
+            f"states[{i}]: {int(lengths[i])} steps, fewer than the horizon {a.shape[1]}, "
+            f"ending in state {int(ends[i])}, which is not terminal: the finite-horizon "
+            "model needs every trajectory to run the horizon or end in a terminal state "
+            "(cut them to one length, or pass horizon=)"
+        )
+    s = torch.where(s == PAD, ends[:, None], s)
+    return s, torch.where(pad, 0, a)
 
 
 def _check_horizon(horizon: Any, name: str = "horizon") -> int:
@@ -366,7 +444,8 @@ def trajectory_log_likelihood(
 
     Args:
         log_policy: ``[H, S, A]`` with ``H >= L``.
-        states, actions: int ``[n, L+1]`` and ``[n, L]`` (only ``states[:, :L]`` are used).
+        states, actions: int ``[n, L+1]`` and ``[n, L]`` (only ``states[:, :L]`` are used),
+            or of different lengths as ``fit_maxent`` takes them.
         terminal: bool ``[S]`` or None: steps after a terminal state are not counted.
 
     Returns:
@@ -375,7 +454,7 @@ def trajectory_log_likelihood(
     lp = _as_log_policy(log_policy)
     if lp.ndim != 3:
         raise ValueError(f"log_policy: expected shape [L, S, A], got {tuple(lp.shape)}")
-    s, a = _trajectories(states, actions, lp.shape[1], lp.shape[2], lp.device)
+    s, a = _trajectories(states, actions, lp.shape[1], lp.shape[2], lp.device, terminal)
     horizon = a.shape[1]
     if horizon > lp.shape[0]:
         raise ValueError(f"actions: {horizon} steps exceed the policy's horizon {lp.shape[0]}")
@@ -541,12 +620,15 @@ def fit_maxent(
     demonstrations' horizon (Ziebart et al. 2008, Algorithm 1) and ascends
     ``dl/dr = mu_D - mu_pi`` through the reward model (Wulfmeier et al. 2016, eq. 11): the
     surrogate ``-(mu_D - mu_pi) . r`` has exactly that gradient, so autograd differentiates
-    only the reward network, never the passes. Calling convention as ``vrirl.fit_irl``.
+    only the reward network, never the passes. Calling convention as ``vrirl.fit_irl``'s,
+    for trajectories (not flat pairs: the passes need each trajectory's steps in order).
 
     Args:
         model: ``MaxEntIRL`` or ``DeepMaxEntIRL``, updated in place.
-        states: int ``[n, L+1]`` trajectories (numpy or torch).
-        actions: int ``[n, L]``.
+        states: int ``[n, L+1]`` trajectories (numpy or torch); or of different lengths,
+            as per-trajectory lists or padded with -1 after each end, where every one
+            shorter than the longest ends in a terminal state (``_trajectories``).
+        actions: int ``[n, L]`` (or lists, or padded, like ``states``).
         steps: optimiser updates (default 200).
         lr: learning rate (default 0.05, for Adam on the linear model; 1e-2 suits the MLP).
         optimizer: ``"adam"`` (default) or ``"sgd"``.
@@ -568,9 +650,10 @@ def fit_maxent(
         seed: for parity with ``fit_irl``; the full-batch fit is deterministic.
 
     Returns:
-        ``FitResult``. Rows carry ``step``, ``loss`` (negative log-likelihood per
-        demonstrated step, ``-l(r) / H``, at the parameters the step started from, as in
-        ``fit_irl``), ``trajectory_nll`` (``-l(r)``) and ``seconds``. The model ends
+        ``FitResult``. Rows carry ``step``, ``loss`` (negative log-likelihood per step
+        of the horizon, ``-l(r) / H``, at the parameters the step started from, as in
+        ``fit_irl``; with terminal states the steps after an episode's end count in ``H``
+        and add nothing to ``l``), ``trajectory_nll`` (``-l(r)``) and ``seconds``. The model ends
         with the last step's parameters.
     """
     if not isinstance(model, MaxEntIRL):
@@ -582,7 +665,7 @@ def fit_maxent(
     if not (math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
     mdp, dev = model.mdp, model.device
-    s, a = _trajectories(states, actions, mdp.n_states, mdp.n_actions, dev)
+    s, a = _trajectories(states, actions, mdp.n_states, mdp.n_actions, dev, mdp.terminal)
     if horizon is not None:
         horizon = _check_horizon(horizon)
         if horizon > a.shape[1]:
