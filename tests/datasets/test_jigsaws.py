@@ -454,8 +454,10 @@ def test_folds_prefer_balanced_gesture_classification_else_any_setup(tmp_path: P
     # UserOut/6_Out (user G has no trial there), is no fold: folds_from_names has none.
     _write_fold(preferred / "6_Out" / "itr_1", [], ["Knot_Tying_D001", "Knot_Tying_E001"])
     assert [f.name for f in folds(root, TASK, "UserOut")] == ["1_Out"]
-    # No SuperTrialOut files anywhere: derived from the (here absent) kinematics file names.
-    assert folds(root, TASK, "SuperTrialOut") == []
+    # No SuperTrialOut files anywhere: derived from the trials loading finds (here none:
+    # the meta file is empty, and loading says so).
+    with pytest.warns(JigsawsWarning, match="lists no Knot_Tying trial"):
+        assert folds(root, TASK, "SuperTrialOut") == []
     with pytest.raises(ValueError, match="scheme"):
         folds(root, TASK, "LeaveOneOut")
 
@@ -561,3 +563,31 @@ def test_an_unreadable_unlisted_recording_is_no_error_with_unrated(tmp_path: Pat
     for unrated in (False, True):
         data = load_jigsaws(tmp_path, tasks=TASK, strict=True, unrated=unrated)
         assert data.unlisted == [empty] and len(data.trials) == 2 and not data.skipped
+
+
+@pytest.mark.parametrize("scheme", ["SuperTrialOut", "UserOut"])
+def test_folds_hold_the_trials_loading_finds(tmp_path: Path, scheme: str) -> None:
+    """folds(dataset) read the setup files and never matched them against the loaded
+    trials: a truncated file the loader skipped was still a test trial (ds.trial raised
+    KeyError). folds(root) without setup files counted every kinematics file, a recording
+    the meta file does not list (no trial, says the loader) included."""
+    trials = _make_trials(TASK, subjects="BCD", n_trials=2)
+    write_jigsaws(tmp_path / "with", trials, experimental_setup=True)
+    write_jigsaws(tmp_path / "without", trials, experimental_setup=False)
+    for root in (tmp_path / "with", tmp_path / "without"):
+        kin = root / TASK / "kinematics" / "AllGestures"
+        lines = (kin / "Knot_Tying_C002.txt").read_text().splitlines()
+        (kin / "Knot_Tying_C002.txt").write_text("\n".join([*lines[:-1], "1.0 2.0"]) + "\n")
+        (kin / "Knot_Tying_H002.txt").write_text("")  # a dropped recording, in no meta line
+    for root in (tmp_path / "with", tmp_path / "without"):
+        with pytest.warns(JigsawsWarning, match="Knot_Tying_C002"):
+            dataset = load_jigsaws(root, tasks=TASK)
+        loaded = {t.name for t in dataset.trials}
+        assert "Knot_Tying_C002" not in loaded and "Knot_Tying_H002" not in loaded
+        got = folds(dataset, TASK, scheme)
+        assert got == folds_from_names(sorted(loaded), scheme)
+        for fold in got:
+            assert all(dataset.trial(n) for n in fold.test + fold.train)
+    with pytest.warns(JigsawsWarning, match="Knot_Tying_C002"):
+        bare = folds(tmp_path / "without", TASK, scheme)
+    assert bare == folds_from_names(sorted(loaded), scheme)

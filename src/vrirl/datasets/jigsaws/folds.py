@@ -19,11 +19,11 @@ from vrirl.datasets.jigsaws.format import (
     parse_trial_name,
 )
 from vrirl.datasets.jigsaws.read import (
-    _KINEMATICS_ROLE,
     _ROOT_ROLE,
     _read_lines,
     _require_folder,
     _shown,
+    load_jigsaws,
 )
 
 
@@ -119,9 +119,11 @@ def folds(
     the scheme) and each gesture-segment line is collapsed to its trial name. Those files
     list transcribed trials only, and in the release not every one of them
     (Needle_Passing_H002 is in no fold), so a trial can be in none; a fold with an empty
-    test set is left out, as ``folds_from_names`` leaves it. Otherwise folds come from
-    ``folds_from_names`` over the dataset's loaded trials of ``task``, or, for a bare
-    root, over the kinematics file names.
+    test set is left out, as ``folds_from_names`` leaves it. Given a loaded dataset, the
+    folds hold its trials alone (a file it skipped, say a truncated one, is in none).
+    Otherwise folds come from ``folds_from_names`` over the task's trials: the dataset's,
+    or, for a bare root, those ``load_jigsaws`` loads from it (a kinematics file the meta
+    file does not list, or one it skips, is no trial).
     """
     _check_task(task)
     _check_scheme(scheme)
@@ -129,15 +131,19 @@ def folds(
     _require_folder(root, _ROOT_ROLE)
     setup_dir = _find_setup_dir(root, task, scheme)
     if setup_dir is not None:
-        return _read_setup_folds(setup_dir)
-    if isinstance(source, JigsawsDataset):
-        names = [t.name for t in source.by_task(task)]
-    else:
-        kin_dir = root / task / "kinematics" / "AllGestures"
-        _require_folder(kin_dir, _KINEMATICS_ROLE)
-        names = [
-            p.stem
-            for p in kin_dir.glob("*.txt")
-            if (m := _TRIAL_RE.fullmatch(p.stem)) is not None and m["task"] == task
+        read = _read_setup_folds(setup_dir)
+        if not isinstance(source, JigsawsDataset):
+            return read
+        loaded = {t.name for t in source.by_task(task)}
+        kept = [
+            Fold(
+                f.name,
+                tuple(n for n in f.train if n in loaded),
+                tuple(n for n in f.test if n in loaded),
+            )
+            for f in read
         ]
-    return folds_from_names(names, scheme)
+        return [f for f in kept if f.test]
+    if not isinstance(source, JigsawsDataset):
+        source = load_jigsaws(root, task)
+    return folds_from_names([t.name for t in source.by_task(task)], scheme)
