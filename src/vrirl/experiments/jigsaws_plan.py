@@ -7,8 +7,9 @@ of each, with the models that score every row; ``task_plans`` does so for both s
 the all-experts model, and ``fit_specs`` / ``scored_by`` list the distinct models and the
 trials each scores. Labels choose only whose trials a model trains on (the experts outside
 the excluded groups); which models score a row depends on the groups the row and its fold
-exclude, never on the row's own label. Pure functions of the trials' names, groups and
-labels: no model is fit here.
+exclude, and so, under user-out, on the row's own label only through its own user being
+excluded (a held-out expert leaves one expert model fewer; README). Pure functions of the
+trials' names, groups and labels: no model is fit here.
 """
 
 from __future__ import annotations
