@@ -14,8 +14,12 @@ termination tests and logging, so that Pearson can be read after every step; the
 are the same calls. imitation's step plans with ``mce_partition_fh`` at its default
 discount 1 (``mce_occupancy_measures`` is not handed ``discount`` for the backward pass),
 so MCE IRL's soft policy is finite-horizon and undiscounted while both occupancy measures
-are discounted by ``discount``; that is imitation's algorithm as it ships, and it runs here
-unchanged.
+are discounted by ``discount``; and ``mce_occupancy_measures`` counts the state after the
+last action, whose reward ``mce_partition_fh`` never pays, so its step ``D_demo - D_pi``
+differs from the gradient of its own trajectory likelihood by exactly the last step's
+visitation difference (by up to 0.16 per state on a 4-step model, where vrirl's
+visitation difference equals autograd's gradient of that likelihood to 1e-16). That is
+imitation's algorithm as it ships, and it runs here unchanged.
 
 The demonstrations reach ``MCEIRL`` as the discounted state occupancy measure it would
 compute from imitation ``Trajectory`` objects (``demo_occupancy``, the same numbers): on the
