@@ -3,6 +3,7 @@ end to end on a small grid (the paper's grid is measured by the README's command
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -416,7 +417,7 @@ def test_normalised_returns_by_hand_and_the_start_change_skips_terminal_states()
     positive rewards) became the whole start set, every return was 0 and every normalised
     return nan. It starts among the non-terminal states: here state 0 (V* 2.5 < 3)."""
     mdp = _chain([False, False, True])
-    source = _Source(mdp, torch.tensor([1.0, 1.0, 3.0]), None, None, True)
+    source = _Source(mdp, torch.tensor([1.0, 1.0, 3.0]), None, None, None)
     rewards = {"vr_irl": torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)}
     bc = torch.tensor([[0.5, 0.5], [0.0, 1.0], [0.5, 0.5]], dtype=torch.float64)
     right = torch.tensor([[0.0, 1.0]] * 3, dtype=torch.float64)
@@ -457,3 +458,27 @@ def test_a_target_where_every_policy_is_as_good_is_warned_of(tmp_path, capsys, m
     assert "the optimal and the uniform policy have the same return (5" in err[0]
     norm = json.loads((tmp_path / "o" / "metrics.json").read_text())["changes"]["target"]
     assert all(v is None for v in norm["normalised"].values())
+
+
+def test_baselines_fit_episodes_that_end_in_terminal_states_and_skip_cut_ones(tmp_path):
+    """-1-padded episodes were skipped for the MaxEnt baselines as "not equal-length",
+    though each ends in a terminal state, which fit_maxent now continues there; demos with
+    one episode cut short elsewhere are still skipped, the reason naming it."""
+    mdp = _chain([False, False, True])
+    source = tmp_path / "chain.npz"
+    np.savez(source, **{k: np.asarray(v) for k, v in mdp.arrays().items()},
+             true_reward=np.array([1.0, 1.0, 3.0]))  # fmt: skip
+    ended = np.array([[0, 1, 2, -1], [1, 2, -1, -1], [0, 0, 1, 2]] * 4)
+    moves = np.array([[1, 1, -1], [1, -1, -1], [0, 1, 1]] * 4)
+    np.savez(tmp_path / "ended.npz", states=ended, actions=moves)
+    cut = ended.copy()
+    cut[1], moves_cut = [1, 1, -1, -1], moves.copy()
+    moves_cut[1] = [0, -1, -1]  # stays in 1 and stops there: cut short, not ended
+    np.savez(tmp_path / "cut.npz", states=cut, actions=moves_cut)
+    cfg = TransferConfig(source=source, changes=("slip",), steps=5, baseline_steps=3)
+    run = run_transfer(dataclasses.replace(cfg, demos=tmp_path / "ended.npz"))
+    assert run.metrics["skipped"] == {}
+    assert set(run.metrics["fits"]) == {"vr_irl", "maxent", "deep_maxent"}
+    run = run_transfer(dataclasses.replace(cfg, demos=tmp_path / "cut.npz"))
+    assert set(run.metrics["skipped"]) == {"maxent", "deep_maxent"}
+    assert "states[1]: 1 steps, fewer than the horizon 3" in run.metrics["skipped"]["maxent"]

@@ -5,6 +5,7 @@
 from vrirl.baselines.maxent import (
     DeepMaxEntIRL,
     MaxEntIRL,
+    as_trajectories,
     empirical_visitation,
     expected_visitation,
     fit_maxent,
@@ -16,6 +17,7 @@ from vrirl.baselines.maxent import (
 __all__ = [
     "DeepMaxEntIRL",
     "MaxEntIRL",
+    "as_trajectories",
     "empirical_visitation",
     "expected_visitation",
     "fit_maxent",

@@ -75,6 +75,7 @@ __all__ = [
     "RECURSIONS",
     "DeepMaxEntIRL",
     "MaxEntIRL",
+    "as_trajectories",
     "empirical_visitation",
     "expected_visitation",
     "fit_maxent",
@@ -152,6 +153,16 @@ def _trajectories(
     check_entries(s, n_states, "states")
     check_entries(a, n_actions, "actions")
     return s.to(device), a.to(device)
+
+
+def as_trajectories(
+    mdp: TabularMDP, states: Any, actions: Any
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Demonstrations as the MaxEnt passes take them: states int64 ``[n, L+1]`` and
+    actions ``[n, L]`` on the MDP's device, from any form ``fit_maxent`` accepts (lists or
+    -1 padding, each shorter trajectory ending in a terminal state of ``mdp``); a
+    ``ValueError`` saying why where they cannot be (``fit_maxent`` would refuse them)."""
+    return _trajectories(states, actions, mdp.n_states, mdp.n_actions, mdp.device, mdp.terminal)
 
 
 def _padded(states: Any, actions: Any) -> tuple[torch.Tensor, torch.Tensor]:

@@ -25,10 +25,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from vrirl.baselines import DeepMaxEntIRL, MaxEntIRL, fit_maxent
+from vrirl.baselines import DeepMaxEntIRL, MaxEntIRL, as_trajectories, fit_maxent
 from vrirl.config import open_fraction, refuse_repeats
 from vrirl.config import path as path_arg
 from vrirl.demos import as_pairs
@@ -211,7 +210,7 @@ class _Source:
     true_r: torch.Tensor
     states: Any
     actions: Any
-    trajectories: bool  # equal-length [n, L+1] trajectories (what MaxEnt fits)
+    maxent_refusal: str | None  # why fit_maxent cannot take the demonstrations, or None
 
 
 @dataclass
@@ -280,7 +279,9 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
         )
         stage("sampling demonstrations")
         states, actions = grid.sample_demos(cfg.trajectories, cfg.length, cfg.beta, seed=cfg.seed)
-        return _Source(grid.mdp, grid.reward, states, actions, True)
+        return _Source(
+            grid.mdp, grid.reward, states, actions, _maxent_refusal(grid.mdp, states, actions)
+        )
     mdp, true_r = load_mdp(cfg.source, "source")
     if true_r is None:
         raise InputError("source", cfg.source, "needs a true_reward [S] to measure returns")
@@ -300,10 +301,19 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
         as_pairs(states, actions, mdp.n_states, mdp.n_actions)
     except (ValueError, TypeError) as exc:
         raise InputError("demos", cfg.demos, str(exc).splitlines()[0]) from None
-    rect = isinstance(states, np.ndarray | torch.Tensor) and np.ndim(states) == 2
-    rect = rect and np.shape(actions) == (np.shape(states)[0], np.shape(states)[1] - 1)
-    rect = rect and bool((np.asarray(actions) >= 0).all())
-    return _Source(mdp, torch.as_tensor(true_r), states, actions, rect)
+    return _Source(
+        mdp, torch.as_tensor(true_r), states, actions, _maxent_refusal(mdp, states, actions)
+    )
+
+
+def _maxent_refusal(mdp: TabularMDP, states: Any, actions: Any) -> str | None:
+    """Why the MaxEnt baselines cannot fit these demonstrations (their finite-horizon
+    model needs every trajectory to run the horizon or end in a terminal state), or None."""
+    try:
+        as_trajectories(mdp, states, actions)
+    except ValueError as exc:
+        return f"MaxEnt fits trajectories of one horizon: {exc}"
+    return None
 
 
 def _removed_actions(cfg: TransferConfig, n_actions: int) -> list[int]:
@@ -626,8 +636,8 @@ def run_transfer(
     fits: dict[str, Any] = {"vr_irl": vr_info}
     skipped: dict[str, str] = {}
     for name in cfg.baselines:
-        if not source.trajectories:
-            skipped[name] = "MaxEnt fits equal-length trajectories [n, L+1]; these are not"
+        if source.maxent_refusal is not None:
+            skipped[name] = source.maxent_refusal
             continue
         stage(f"fitting {name}")
         rewards[name], fits[name] = _fit_baseline(
