@@ -315,7 +315,12 @@ def fit_irl(
         model: the model to fit, updated in place from its current parameters (the IRL
             experiments build it with ``VRModel(out_scale=IRL_OUT_SCALE)``: f nearly flat).
         states, actions: int ``[M]`` or ``[n, L]`` pairs, or trajectories ``[n, L+1]``
-            with actions ``[n, L]`` (pairs ``states[:, :-1]``).
+            with actions ``[n, L]`` (pairs ``states[:, :-1]``); of different lengths as
+            lists or padded with -1 after each end. Every pair given is fitted: an
+            episode of an MDP with terminal states ends on arriving in one, so pad after
+            it rather than repeat the terminal state (the MaxEnt baselines' convention,
+            whose steps after an end count for nothing; here they would be pairs).
+            ``vrirl fit`` counts and warns of pairs in terminal states.
         beta: the seed's b, the demonstrator's inverse temperature (default 1).
         motion: ``"boltzmann"`` (eq. 9, default) or ``"maxent"``, which also sets the
             model's backup to the soft one (LogSumExp at ``beta = 1``) so that
