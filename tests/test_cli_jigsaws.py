@@ -659,11 +659,11 @@ def test_two_skill_levels_are_ordered_between_themselves(evaluated):
 
 def test_the_ordering_line_reads_e_i_n_whatever_order_the_report_holds():
     """The report's dict holds N, I, E: the line read "N 0.900 < I 0.700 < E 0.500: True"."""
-    from vrirl.cli.jigsaws import _ordered
+    from vrirl.experiments.jigsaws_summary import ordered_text
 
     nll = {"N": 0.9, "I": 0.7, "E": 0.5}
-    assert _ordered(nll, True) == "E 0.500 < I 0.700 < N 0.900: True"
-    assert _ordered({"N": 0.9, "I": float("nan"), "E": 0.5}, True) == (
+    assert ordered_text(nll, True) == "E 0.500 < I 0.700 < N 0.900: True"
+    assert ordered_text({"N": 0.9, "I": float("nan"), "E": 0.5}, True) == (
         "E 0.500 < N 0.900 (I: no trials): True"
     )
 

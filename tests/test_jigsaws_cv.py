@@ -683,8 +683,8 @@ def test_the_learning_curves_end_at_the_tables_nll_with_unequal_folds(unequal):
 def test_the_report_and_summary_give_the_protocols_fallback_caveat(unequal):
     # User-out with two expert users: outer D, inner E leaves no expert outside both, so
     # E's rows are scored by models that saw E. The page must not claim otherwise.
-    from vrirl.cli.jigsaws import _summary_md
     from vrirl.experiments.jigsaws_html import render_report
+    from vrirl.experiments.jigsaws_summary import summary_markdown
 
     m = unequal.metrics
     c = m["classification"]["UserOut"]
@@ -695,7 +695,9 @@ def test_the_report_and_summary_give_the_protocols_fallback_caveat(unequal):
     html = render_report({"tasks": {"Suturing": m}, "skipped": []}, {"Suturing": {}})
     section = html[html.index("<h3>Protocol</h3>") : html.index("<h3>Scores by skill")]
     assert html_text.escape(caveat) in section and count in section
-    summary = _summary_md({"tasks": {"Suturing": m}, "published_skill_accuracy": [], "skipped": []})
+    summary = summary_markdown(
+        {"tasks": {"Suturing": m}, "published_skill_accuracy": [], "skipped": []}
+    )
     line = next(x for x in summary.splitlines() if x.startswith("- protocol UserOut:"))
     assert caveat in line and count in line
     # Supertrial-out has no fallback row: its count says so.
@@ -707,12 +709,14 @@ def test_the_summary_says_why_top1_is_missing_with_one_action(unequal):
     table says n/a and why, not nan."""
     import copy
 
-    from vrirl.cli.jigsaws import _summary_md
+    from vrirl.experiments.jigsaws_summary import summary_markdown
 
     m = copy.deepcopy(unequal.metrics)
     for e in m["by_skill"].values():
         e.pop("top1", None)
-    summary = _summary_md({"tasks": {"Suturing": m}, "published_skill_accuracy": [], "skipped": []})
+    summary = summary_markdown(
+        {"tasks": {"Suturing": m}, "published_skill_accuracy": [], "skipped": []}
+    )
     rows = [x for x in summary.splitlines() if x.startswith(("| E |", "| I |", "| N |"))]
     assert rows and all(x.split("|")[6].strip() == "n/a" for x in rows)
     assert "nan" not in summary and "top-1 n/a: a top-k hit rate is scored only for k" in summary
