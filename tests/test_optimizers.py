@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -393,3 +394,19 @@ def test_small_held_out_gains_that_add_up_to_tol_count():
     assert stopper.loss == losses[-1] and stopper.step == 11
     flat = EarlyStopping(model, tol=1e-2, patience=3)
     assert [flat.update(1.0 - 1e-4 * i, i, model) for i in range(4)] == [False] * 3 + [True]
+
+
+def test_lbfgs_steps_search_the_line_and_keep_descending(problem):
+    """torch sizes L-BFGS's line search by max_eval, 1 by default for one iteration a step:
+    the search tried lr alone and took no step where that failed, and as its memory did not
+    change the next step tried the same point (44 of the first 100 steps on a 10 x 10
+    grid stood still, and on a tiny MDP early stopping read the stall as convergence)."""
+    grid, s, a = problem
+    model = VRModel(grid.mdp, hidden=(16,), device="cpu", seed=0)
+    res = fit_irl(model, s, a, beta=3.0, steps=60, eval_every=1, optimizer="lbfgs", holdout=0.0)
+    losses = [r["loss"] for r in res.history if r["step"] >= 1]  # after 0, 1, ... updates
+    # A strong-Wolfe step decreases the loss whenever it moves; it stood still only at an
+    # optimum, which 60 steps from a random start on 36 states do not reach.
+    stalls = [i for i, (x, y) in enumerate(itertools.pairwise(losses)) if not y < x]
+    assert not stalls, stalls
+    assert res.history[-1]["evaluations"] > len(losses)  # some steps searched

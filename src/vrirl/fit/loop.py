@@ -44,6 +44,7 @@ from vrirl.parallel import all_reduce_max, current, same_on_every_rank
 from vrirl.result import FitResult
 
 __all__ = [
+    "LBFGS_MAX_EVAL",
     "LR_MAX",
     "OPTIMIZERS",
     "Checkpoint",
@@ -64,6 +65,10 @@ with a strong-Wolfe line search, driven by a closure; ``vrirl.fit.kfac.KFAC``, t
 Kronecker-factored natural gradient on the objective's own Fisher (``Objective.fisher``);
 and ``vrirl.fit.gauss_newton.GaussNewton``, matrix-free Levenberg-Marquardt on the
 objective's least-squares surrogate (``Objective.least_squares``)."""
+
+LBFGS_MAX_EVAL = 1 + 25
+"""Function evaluations of one L-BFGS step: its own, and at most 25 of its strong-Wolfe
+line search (torch's default search length)."""
 
 Row = dict[str, Any]
 Callback = Callable[[Row], None]
@@ -346,8 +351,12 @@ def _optimizer(model: Any, cfg: LoopConfig) -> torch.optim.Optimizer:
         if cfg.weight_decay:
             raise ValueError("weight_decay: not supported by the lbfgs optimizer")
         # One iteration per loop step, so that rows, early stopping and checkpoints see
-        # every iteration; the line search's evaluations are counted by the loop.
-        return torch.optim.LBFGS(params, lr=cfg.lr, max_iter=1, line_search_fn="strong_wolfe")
+        # every iteration; the line search's evaluations are counted by the loop. torch
+        # sizes the search by max_eval, whose default for max_iter=1 is 1: the search then
+        # had no evaluation to spend, tried lr alone and took no step where it failed.
+        return torch.optim.LBFGS(
+            params, lr=cfg.lr, max_iter=1, max_eval=LBFGS_MAX_EVAL, line_search_fn="strong_wolfe"
+        )
     if cfg.optimizer == "kfac":
         if not hasattr(model, "f_net"):  # K-FAC's factors are f's layers' alone
             raise ValueError("optimizer: kfac does not fit a learned b (use adam)")
@@ -680,6 +689,9 @@ def _restore(
     """Load what ``_capture`` saved; return the next step and the seconds already spent."""
     model.load_state_dict(state["model"])
     opt.load_state_dict(state["optimizer"])
+    if isinstance(opt, torch.optim.LBFGS):  # a file saved before max_eval was set
+        for group in opt.param_groups:
+            group["max_eval"] = LBFGS_MAX_EVAL
     if sched is not None:
         sched.load_state_dict(state["scheduler"])
     set_rng_states(state["rng"], gen)
