@@ -220,12 +220,12 @@ def main(argv: list[str] | None = None) -> int:
         "--optimizers",
         default="adam@0.01:3000~1,adam,kfac",
         help="comma-separated name[@lr][:steps][~out_scale][^beta2][/every][=kl_clip]"
-        "[%activation] "
+        "[%%activation] "
         "(adam@0.01:3000~1: the "
         "recipe before the default, from f's default initialisation; no @lr: the fit's "
         "default recipe; no ~: IRL starts at IRL_OUT_SCALE; ^0.95: Adam's second-moment "
         "decay, IRL only, else ADAM_BETAS; /10 and =0.003: K-FAC's factor refresh interval and "
-        "KL bound; %relu: f's activation, else tanh); the first is "
+        "KL bound; %%relu: f's activation, else tanh); the first is "
         "the baseline of the ratios",
     )
     p.add_argument("--target", type=float, default=None, help="IRL: Pearson; RL: relative Q error")

@@ -293,3 +293,17 @@ def test_every_docstrings_sections_start_a_line():
         {n for n, obj in _documented_objects() if section.search(inspect.getdoc(obj) or "")}
     )
     assert not bad, f"docstring sections indented after dedenting: {bad}"
+
+
+_BENCH_SCRIPTS = [p for p in sorted((ROOT / "benchmarks").glob("*.py")) if p.name != "workloads.py"]
+
+
+@pytest.mark.parametrize("script", _BENCH_SCRIPTS, ids=lambda p: p.name)  # workloads: a module
+def test_every_benchmarks_help_prints(script):
+    """``python benchmarks/optimizers.py --help`` raised argparse's format error: a bare
+    ``%`` in a help string."""
+    out = subprocess.run(
+        [sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-500:]
+    assert "usage:" in out.stdout
