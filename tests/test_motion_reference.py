@@ -241,3 +241,56 @@ def test_continuous_fit_with_a_learned_b_pins_fs_scale_from_any_start():
         fits.append((res.motion.beta, float((q - q.mean()).square().mean().sqrt())))
     (_, s1), (_, s2) = fits
     assert s1 == pytest.approx(1.0, rel=1e-2) and s2 == pytest.approx(1.0, rel=1e-2), fits
+
+
+def _weighted_problem():
+    grid = ObjectGrid(dims=2, size=4, n_objects=2, seed=0)
+    s, a = grid.sample_demos(30, 4, 3.0, seed=0)
+    a = a.clone()
+    a[15:] = 2  # the second half always takes action 2: its weight 0 must not count
+    return grid, s, a
+
+
+def test_pi0_counts_the_pairs_by_their_weights():
+    """The likelihood was weighted but pi0 was not: trajectories of weight 0 still shaped
+    it (pi0 of action 2: 0.667 with them, 0.344 without), so weighting them 0 was not
+    dropping them."""
+    grid, s, a = _weighted_problem()
+    weights = torch.cat([torch.ones(15), torch.zeros(15)])
+    fits = []
+    for states, actions, w in ((s, a, weights), (s[:15], a[:15], None)):
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)
+        res = fit_irl(model, states, actions, motion="reference", weights=w, steps=40,
+                      holdout=0.0)  # fmt: skip
+        fits.append((model.f().detach(), res.motion.log_pi0))
+    torch.testing.assert_close(fits[0][1], fits[1][1])
+    torch.testing.assert_close(fits[0][0], fits[1][0], rtol=1e-5, atol=1e-6)
+
+
+def test_a_resume_compares_a_motion_objects_settings_not_its_text(tmp_path):
+    """The checkpoint recorded str(motion): a motion object of the user's own held its
+    memory address, so it never resumed; a Reference printed its pi0's size alone, so one
+    with another pi0 resumed another fit."""
+    from vrirl.checkpoint import CheckpointError
+
+    grid, s, a = _weighted_problem()
+
+    class Plain:  # a MotionModel of the user's own: eq. 9 at b = 2
+        backup = None
+
+        def log_prob(self, q):
+            return torch.log_softmax(2.0 * q, dim=-1)
+
+    def fit(motion, path, resume=False):
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)
+        return fit_irl(model, s, a, motion=motion, steps=10, eval_every=5,
+                       checkpoint=path, resume=resume)  # fmt: skip
+
+    first = fit(Plain(), tmp_path / "plain.pt")
+    again = fit(Plain(), tmp_path / "plain.pt", resume=True)  # another object, same model
+    assert again.history == first.history
+    pi0 = torch.log(torch.tensor([0.6] + [0.4 / 8] * 8))
+    fit(Reference(1.0, log_pi0=pi0), tmp_path / "ref.pt")
+    other = torch.log(torch.tensor([0.1] + [0.9 / 8] * 8))
+    with pytest.raises(CheckpointError, match=r"motion\.log_pi0"):
+        fit(Reference(1.0, log_pi0=other), tmp_path / "ref.pt", resume=True)

@@ -178,12 +178,18 @@ class Reference(torch.nn.Module):
         """b, the inverse temperature now."""
         return float(self.log_beta.detach().exp())
 
-    def bind(self, actions: torch.Tensor, n_actions: int) -> Reference:
-        """This model with ``pi0`` from the taken ``actions int [M]`` when it has none yet
-        (a new model at this one's b), else itself: a given ``pi0`` is kept."""
+    def bind(
+        self, actions: torch.Tensor, n_actions: int, weights: torch.Tensor | None = None
+    ) -> Reference:
+        """This model with ``pi0`` from the taken ``actions int [M]`` (each counted by its
+        ``weights [M]`` where given, as the weighted likelihood counts it) when it has none
+        yet: a new model at this one's b, so this one stays as it is. Else itself: a given
+        ``pi0`` is kept, and the fit moves this object's b in place, as it moves the model's
+        parameters (a second fit continues from the first's b)."""
         if self.log_pi0 is not None:
             return self
-        counts = torch.bincount(actions.reshape(-1).cpu(), minlength=int(n_actions))
+        w = None if weights is None else weights.reshape(-1).cpu().double()
+        counts = torch.bincount(actions.reshape(-1).cpu(), weights=w, minlength=int(n_actions))
         return Reference.from_counts(counts, self.beta, self.learns_beta)
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
@@ -244,11 +250,22 @@ def counts_nll_of(
     return softmax_counts_nll(q, counts, n, beta, log_pi0)
 
 
-def bind(motion: MotionModel, actions: torch.Tensor, n_actions: int) -> MotionModel:
-    """The motion model a fit uses on its training fold's taken ``actions``: ``motion``'s
-    own ``bind`` where it has one (``Reference`` reads ``pi0`` there), else ``motion``."""
+def bind(
+    motion: MotionModel,
+    actions: torch.Tensor,
+    n_actions: int,
+    weights: torch.Tensor | None = None,
+) -> MotionModel:
+    """The motion model a fit uses on its training fold's taken ``actions`` (with the
+    pairs' ``weights``, where the fit has them): ``motion``'s own ``bind`` where it has one
+    (``Reference`` reads ``pi0`` there; another model's ``bind(actions, n_actions)`` is
+    given no weights), else ``motion``."""
     binder = getattr(motion, "bind", None)
-    return motion if binder is None else binder(actions, n_actions)
+    if binder is None:
+        return motion
+    if weights is not None and isinstance(motion, Reference):
+        return motion.bind(actions, n_actions, weights)
+    return binder(actions, n_actions)
 
 
 def get_motion(spec: str | MotionModel, beta: float = 1.0) -> MotionModel:

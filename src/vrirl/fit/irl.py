@@ -529,7 +529,7 @@ def _tabular_objective(
         # intention): nothing to fit on, so fit on every pair without early stopping.
         train_pairs, held = pairs, None
     # pi0 of a reference measure comes from the training pairs only (leak-free).
-    motion = bind(motion, train_pairs.actions, model.mdp.n_actions)
+    motion = bind(motion, train_pairs.actions, model.mdp.n_actions, train_pairs.weight)
     if isinstance(motion, torch.nn.Module):
         motion.to(model.device)
     train_pairs = train_pairs.to(model.device)
@@ -577,6 +577,23 @@ def _loop_config(
     )
 
 
+def motion_config(motion: Any) -> Any:
+    """``motion`` as a checkpoint records it: a name as it is; a motion object by its
+    class, b and, for a reference measure, ``learn_beta`` and its ``pi0``'s fingerprint
+    (its text held a memory address, or a ``pi0``'s size alone)."""
+    if isinstance(motion, str):
+        return motion.lower()
+    out: dict[str, Any] = {"class": f"{type(motion).__module__}.{type(motion).__qualname__}"}
+    beta = getattr(motion, "beta", None)
+    if isinstance(beta, int | float):
+        out["beta"] = float(beta)
+    if isinstance(motion, Reference):
+        out["learn_beta"] = motion.learns_beta
+        if motion.log_pi0 is not None:
+            out["log_pi0"] = vector_fingerprint(motion.log_pi0.detach().double().cpu())
+    return out
+
+
 def _betas(betas: Any) -> tuple[float, float]:
     """``betas`` checked: two decay rates in [0, 1)."""
     try:
@@ -602,7 +619,7 @@ def _checkpoint_config(
     """Everything a ``fit_irl`` result depends on: a resume checks it against the file."""
     return {
         "beta": float(beta),
-        "motion": str(motion).lower(),
+        "motion": motion_config(motion),
         "steps": cfg.steps,
         "lr": cfg.lr,
         **({} if cfg.optimizer == "adam" else {"optimizer": cfg.optimizer}),

@@ -20,7 +20,7 @@ from vrirl.checkpoint import mdp_fingerprint, plain, vector_fingerprint
 from vrirl.checks import nonnegative_float, positive_int
 from vrirl.demos import DemoPairs
 from vrirl.fit.em_checkpoint import EMCheckpoint, em_config, fits_of
-from vrirl.fit.irl import fit_irl
+from vrirl.fit.irl import fit_irl, motion_config
 from vrirl.fit.mixture.likelihood import _trajectory_pairs, e_step, trajectory_log_likelihoods
 from vrirl.fit.mixture.start import LinearStart, _initial_responsibilities
 from vrirl.motion import MotionModel, get_motion
@@ -181,10 +181,21 @@ def fit_irl_mixture(
     _check_resume(checkpoint, resume)
     store = None
     if checkpoint is not None:
-        settings = {**em.settings(), "k": len(models), "beta": float(beta), "motion": str(motion)}
+        settings = {
+            **em.settings(),
+            "k": len(models),
+            "beta": float(beta),
+            "motion": _motion_setting(motion),
+        }
         config = em_config(mdp, pairs, models, settings)
         store = EMCheckpoint(checkpoint, config, [len(models)], resume=resume)
     return em.fit(models, pairs, n, beta, motion, mot, eval_fn, callback, store)
+
+
+def _motion_setting(motion: Any) -> Any:
+    """``motion`` as the EM checkpoint records it: a name as given (the files before kept
+    its text), an object as ``fit_irl``'s checkpoint does (its text held an address)."""
+    return motion if isinstance(motion, str) else motion_config(motion)
 
 
 def _em_of(seed: int, mixture: dict[str, Any]) -> tuple[_EM, tuple[Any, Any]]:

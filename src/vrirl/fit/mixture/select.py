@@ -19,6 +19,7 @@ from vrirl.fit.mixture.em import (
     _check_models,
     _check_resume,
     _em_of,
+    _motion_setting,
     _motion_without_parameters,
 )
 from vrirl.fit.mixture.likelihood import (
@@ -135,7 +136,7 @@ def select_intentions(
             "k_values": k_values,
             "heldout": float(heldout),
             "beta": float(beta),
-            "motion": str(motion),
+            "motion": _motion_setting(motion),
         }
         config = em_config(mdp, train, first, settings)
         store = EMCheckpoint(checkpoint, config, k_values, resume=resume)
