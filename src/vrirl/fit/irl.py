@@ -379,7 +379,8 @@ def fit_irl(
             is this pin's, not the data's, and Pearson and Spearman against a true reward
             depend on it, where EPIC (``vrirl.metrics.epic``: a shaping by a constant
             potential) does not.
-        weight_decay: Adam's (L2) weight decay (default 0).
+        weight_decay: Adam's (L2) weight decay (default 0), on every fitted parameter,
+            a learned ``log b`` included (it then pulls b toward 1).
         eval_fn: ``eval_fn(model) -> dict`` merged into each history row.
         eval_every: steps between history rows (default 50).
         seed: seeds the hold-out split and minibatch sampling.
