@@ -678,6 +678,22 @@ def test_the_learning_curves_end_at_the_tables_nll_with_unequal_folds(unequal):
             # The last point is the final fold models' scores of the same trials.
             assert c[f"nll_{skill}"][-1] == pytest.approx(table[skill]["nll"], abs=1e-6), skill
             assert c[f"baseline_nll_{skill}"] == pytest.approx(table[skill]["baseline_nll"])
+            assert c[f"final_nll_{skill}"] == pytest.approx(table[skill]["nll"], abs=1e-12)
+
+
+def test_with_a_holdout_the_curves_final_marker_is_the_tables_nll(trials):
+    """With a hold-out the fit re-fits b and restores the best epoch after its last
+    evaluation, so the curve's last point is not the table's NLL (the README said it
+    was); the table's value is recorded as final_nll_<skill>, drawn as a diamond."""
+    cfg = _cfg(epochs=2, schemes=("SuperTrialOut",))
+    cfg = dataclasses.replace(cfg, surgical=dataclasses.replace(cfg.surgical, holdout=0.3))
+    run = jig.run_task("Suturing", trials, cfg)
+    m, c = run.metrics, run.curves
+    gaps = []
+    for skill in ("N", "I", "E"):
+        assert c[f"final_nll_{skill}"] == pytest.approx(m["by_skill"][skill]["nll"], abs=1e-12)
+        gaps.append(abs(c[f"nll_{skill}"][-1] - c[f"final_nll_{skill}"]))
+    assert max(gaps) > 1e-4
 
 
 def test_the_report_and_summary_give_the_protocols_fallback_caveat(unequal):

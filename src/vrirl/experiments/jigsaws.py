@@ -500,7 +500,9 @@ def _curves(
     point, the final models', is the table's value also when the folds hold unequal
     numbers of trials (a mean of per-fold means would weigh a small fold's trials more).
     ``baseline_nll_<skill>``: the mean over ``rows`` of the skill (the state-free
-    baseline, one number, the same trial mean).
+    baseline, one number, the same trial mean). ``final_nll_<skill>``: the rows' own NLL,
+    the table's, which is the last point's except where the fit changed the model after
+    its last evaluation (a hold-out: b re-fit, the best epoch restored; per-gesture heads).
     """
     out: dict[str, Any] = {"epoch": []}
     folds = [(h, ts) for h, ts in folds if h]
@@ -525,6 +527,7 @@ def _curves(
             out[f"baseline_nll_{skill}"] = mean_finite(
                 [r["baseline_nll"] for r in rows if r["skill"] == skill]
             )
+            out[f"final_nll_{skill}"] = mean_finite([r["nll"] for r in rows if r["skill"] == skill])
     return out
 
 

@@ -22,10 +22,12 @@ def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
     """NLL per frame by skill level vs training epoch (the seed paper's Figures 7-9).
 
     ``curves`` holds ``epoch [T]``, ``nll_<skill> [T]`` for the skills present and
-    ``baseline_nll_<skill>`` (a float, drawn dotted where finite): the leave-one-supertrial-
-    out models on their held-out supertrials. Where it also holds ``UserOut`` (the same
-    keys, leave-one-user-out models on their held-out operators) that is a second panel,
-    in which no operator is scored by a model that saw the operator's own trials.
+    ``baseline_nll_<skill>`` (a float, drawn dotted where finite) and ``final_nll_<skill>``
+    (the final models' NLL, the tables', a diamond after the last epoch where present):
+    the leave-one-supertrial-out models on their held-out supertrials. Where it also holds
+    ``UserOut`` (the same keys, leave-one-user-out models on their held-out operators) that
+    is a second panel, in which no operator is scored by a model that saw the operator's
+    own trials.
     """
     panels = [("leave one supertrial out", curves)]
     if curves.get("UserOut", {}).get("epoch"):
@@ -36,7 +38,8 @@ def curves_figure(task: str, curves: dict[str, Any]) -> Figure:
         _skill_curves(ax, c)
         ax.set_title(f"{task}: held-out NLL, {scheme}", fontsize=10)
     axes[0].set_ylabel("NLL per frame (nats)")
-    fig.suptitle("dotted: state-free baseline", fontsize=9)
+    fig.suptitle("dotted: state-free baseline; diamond: the final models' NLL (the tables')",
+                 fontsize=9)  # fmt: skip
     return fig
 
 
@@ -57,6 +60,12 @@ def _skill_curves(ax: Any, curves: dict[str, Any]) -> None:
         base = curves.get(f"baseline_{key}")
         if base is not None and math.isfinite(base):
             ax.axhline(base, color=SKILL_COLOURS[skill], ls=":", lw=1)
+        final = curves.get(f"final_{key}")
+        if final is not None and math.isfinite(final) and curves["epoch"]:
+            # The table's value: after the last evaluation the fit may still change the
+            # model (b re-fit on a hold-out, the best epoch restored, per-gesture heads).
+            ax.plot([curves["epoch"][-1]], [final], marker="D", ms=6, mfc="none",
+                    color=SKILL_COLOURS[skill], ls="none")  # fmt: skip
     ax.set_xlabel("training epoch")
     ax.legend()
 
