@@ -67,6 +67,11 @@ def test_evaluate_writes_the_report(evaluated):
     metrics = json.loads((evaluated / "metrics.json").read_text())
     keys = {"tasks", "summary", "published_skill_accuracy", "skipped", "config", "source"}
     assert keys <= set(metrics)
+    # The root is vrirl jigsaws synth's: the report says so (it read as real data).
+    source = metrics["source"]
+    assert source["synthetic"] is True and (source["scale"], source["seed"]) == (0.05, 1)
+    assert source["root"].endswith("data")
+    assert "Synthetic data from" in (evaluated / "report.html").read_text()
     task = metrics["tasks"]["Suturing"]
     assert set(task["by_skill"]) == {"N", "I", "E"}
     for key in ("nll", "baseline_nll", "nll_gain", "top1", "rank_pct", "accel_err_mode"):

@@ -351,8 +351,12 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
             source = {"synthetic": True, "scale": scale, "seed": args.seed}
             run = _evaluate(dataset, tasks, cfg, args, out, main)
     else:
+        from vrirl.datasets.synthetic import synthetic_mark
+
         dataset = _load(args.root, tasks, args.strict)
+        # A folder vrirl jigsaws synth wrote says so: its report must not read as real data.
         source = {"synthetic": False, "root": str(args.root)}
+        source |= synthetic_mark(args.root) or {}
         run = _evaluate(dataset, tasks, cfg, args, out, main)
     run.metrics["source"] = source
     run.metrics["tasks_missing"] = missing

@@ -90,6 +90,7 @@ __all__ = [
     "goal_index",
     "make_synthetic_jigsaws",
     "synthetic_goals",
+    "synthetic_mark",
     "synthetic_reward",
     "write_synthetic_jigsaws",
 ]
@@ -777,6 +778,20 @@ def make_synthetic_jigsaws(
 SYNTHETIC_MARK = "vrirl-synthetic.json"
 """The file ``write_synthetic_jigsaws`` leaves in a root it wrote: a later write may
 replace that data (and no real release holds it)."""
+
+
+def synthetic_mark(root: str | Path) -> dict[str, Any] | None:
+    """What ``write_synthetic_jigsaws`` recorded of the data in ``root`` (``synthetic``,
+    ``scale``, ``seed``), or None where it wrote none there (real data, or a mark that is
+    not its own)."""
+    path = Path(root) / SYNTHETIC_MARK
+    try:
+        mark = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(mark, dict) and mark.get("synthetic") is True):
+        return None
+    return {k: mark[k] for k in ("synthetic", "scale", "seed") if k in mark}
 
 
 def write_synthetic_jigsaws(

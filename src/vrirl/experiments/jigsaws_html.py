@@ -351,6 +351,9 @@ def render_report(metrics: Mapping[str, Any], images: Mapping[str, Mapping[str, 
     source = metrics.get("source", {})
     if source.get("synthetic"):
         what = f"Synthetic data (scale {source.get('scale')}, seed {source.get('seed')})."
+        if source.get("root"):
+            what = f"Synthetic data from {source['root']} (vrirl jigsaws synth: scale "
+            what += f"{source.get('scale')}, seed {source.get('seed')})."
     else:
         what = f"Data: {source.get('root', 'JIGSAWS')}."
     seconds = metrics.get("total_seconds", metrics.get("seconds"))
