@@ -294,3 +294,19 @@ def test_gestures_figure_marks_a_gesture_whose_own_reward_some_folds_lacked():
     assert bars[0].get_facecolor() != bars[2].get_facecolor() != bars[1].get_facecolor()
     labels = [t.get_text() for t in left.texts]
     assert labels == ["5/5 folds", "0/5 folds", "2/5 folds"]
+
+
+def test_learning_curve_marks_the_step_the_fit_returned():
+    """The report's metrics are the best held-out step's (step 80 of 200: Pearson 0.9966),
+    but nothing on the curve said so, and its Pearson ended at 0.9944."""
+    history = [
+        {"step": s, "loss": 1.0 / (1 + s), "pearson": 0.9 + s / 4000} for s in range(0, 201, 20)
+    ]
+    fig = learning_curve(history, right="pearson", best_step=80)
+    ax = fig.axes[0]
+    marks = [ln for ln in ax.get_lines() if ln.get_label().startswith("returned model")]
+    assert len(marks) == 1 and list(marks[0].get_xdata()) == [80, 80]
+    assert any("returned model (step 80)" == t.get_text() for t in fig.legends[0].get_texts())
+    for best in (None, 200):  # no mark where the model is the last row's
+        ax = learning_curve(history, right="pearson", best_step=best).axes[0]
+        assert not [ln for ln in ax.get_lines() if ln.get_label().startswith("returned")]

@@ -180,7 +180,9 @@ def _report(
     true_r = run_.arrays.get("true_r")
     figures = {
         "learning_curve": learning_curve(
-            run_.result.history, right="pearson" if true_r is not None else None
+            run_.result.history,
+            right="pearson" if true_r is not None else None,
+            best_step=run_.result.best_step,
         )
     }
     if true_r is not None:

@@ -154,7 +154,9 @@ def _report(
     metrics["resumed"] = args.resume is not None
     figures = {
         "reward_scatter": reward_scatter(run_.arrays["true_r"], run_.arrays["r"]),
-        "learning_curve": learning_curve(run_.result.history, right=metric, title=f"grid {mode}"),
+        "learning_curve": learning_curve(
+            run_.result.history, right=metric, title=f"grid {mode}", best_step=run_.result.best_step
+        ),
     }
     learned = metrics.get("learned_model")
     if learned is not None:

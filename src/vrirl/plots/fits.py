@@ -64,12 +64,16 @@ def learning_curve(
     keys: Sequence[str] = ("loss", "holdout_loss"),
     right: str | None = None,
     title: str = "",
+    best_step: int | None = None,
 ) -> Figure:
     """Loss columns of a fit's history vs step, and optionally a metric on a right axis.
 
     The legend sits below the axes, where no curve runs; the held-out loss is dashed, so
     that the training loss under it shows, and curves of few points carry markers. A
-    column without a number in any row is left out."""
+    column without a number in any row is left out. ``best_step``: the step whose
+    parameters the fit returned (``FitResult.best_step``), marked by a dotted vertical
+    line where it is not the last row's: the report's metrics are that step's, not the
+    curves' ends."""
     fig = Figure(figsize=(7, 4.4), layout="constrained")
     ax = fig.add_subplot()
     markers = itertools.cycle(_CURVE_MARKERS)
@@ -87,6 +91,11 @@ def learning_curve(
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(PlainLogFormatter())
         ax.yaxis.set_minor_formatter(PlainLogFormatter(labelOnlyBase=False))
+    last = max((h["step"] for h in history), default=None)
+    if best_step is not None and last is not None and best_step != last:
+        ax.axvline(
+            best_step, color="0.35", ls=":", lw=1.2, label=f"returned model (step {best_step})"
+        )
     lines, labels = ax.get_legend_handles_labels()
     if right is not None:
         s, v = _finite_rows(history, right)
@@ -98,7 +107,7 @@ def learning_curve(
             lines.append(line)
             labels.append(right)
     if lines:
-        fig.legend(lines, labels, loc="outside lower center", ncols=len(lines), frameon=False)
+        fig.legend(lines, labels, loc="outside lower center", ncols=min(len(lines), 3), frameon=False)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return fig
