@@ -185,7 +185,11 @@ def test_bench_cli_tiny(tmp_path: Path) -> None:
     assert "exponent_all" in res["scaling"]
     assert res["roofline"]["copy_bytes_per_second"] > 0
     assert all(p["roofline_seconds"] > 0 for p in res["roofline"]["points"])
-    assert "## Roofline" in (out / "bench.md").read_text()
+    text = (out / "bench.md").read_text()
+    assert "## Roofline" in text
+    # --tiny has no point at 10^4 states: said so, where bench.md printed "nan".
+    assert "states series from 10^4 states: n/a (fewer than two points" in text
+    assert "nan" not in text.lower().replace("nanosecond", "")
 
 
 def test_bench_cli_one_part(tmp_path: Path) -> None:

@@ -459,3 +459,25 @@ def test_a_fold_with_one_training_group_takes_the_largest_ridge():
     out = physics_residual(model, trials, [t.trial for t in trials])
     assert [f["ridge"] for f in out["folds"]] == [max(RIDGES)] * 2
     assert abs(out["nll_gain"]) < 1.0  # measured 0.22; -15 591 with the smallest ridge
+
+
+def test_model_cost_figure_draws_an_exact_learned_model_on_a_linear_axis():
+    """On a deterministic grid the learned model is exact (TV 0): the log panel was empty
+    ("Data has no positive values") under a legend of two lines, and the learned model's
+    Pearson line lay exactly over the known model's."""
+    rows = [
+        {"trajectories": n, "model": "known", "pearson": p}
+        for n, p in ((1000, 0.99), (3000, 0.993))
+    ] + [
+        {"trajectories": n, "model": "learned", "pearson": p, "tv_weighted": 0.0, "tv_mean": 0.0}
+        for n, p in ((1000, 0.99), (3000, 0.993))
+    ]
+    fig = model_cost_figure(rows)  # warnings are errors here: none is raised
+    left, right = fig.axes
+    assert right.get_yscale() == "linear"
+    assert any("exact" in t.get_text() for t in right.texts)
+    styles = {ln.get_label(): (ln.get_linewidth(), ln.get_linestyle()) for ln in left.get_lines()}
+    assert styles["known"] != styles["learned"]
+    for row in rows[2:]:
+        row["tv_weighted"] = row["tv_mean"] = 0.01
+    assert model_cost_figure(rows).axes[1].get_yscale() == "log"

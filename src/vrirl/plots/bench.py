@@ -63,6 +63,11 @@ def time_to_accuracy_figure(
         ax.axhline(ceiling, color="k", ls=":", lw=1, label="best linear reward (least squares)")
         ax.plot([], [], color="gray", ls="--", lw=0.8, label="dashed: best so far")
         ax.set_xscale("log")
+        # Minor labels where no decade shows, in plain numbers: "3x10^-4" and "4x10^-4"
+        # ran together over a narrow range (a --tiny run's), as on _step_cost_axes.
+        ax.xaxis.set_minor_formatter(
+            PlainLogFormatter(labelOnlyBase=False, minor_thresholds=(0, 0.4))
+        )
         ax.set_xlabel(label)
         ax.set_ylabel("Pearson (recovered vs true reward)")
         ax.set_title(title)

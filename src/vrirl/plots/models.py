@@ -51,22 +51,35 @@ def model_cost_figure(rows: Sequence[dict[str, Any]]) -> Figure:
     ``pearson`` and, for a learned model, ``tv_weighted``), with the learned models' TV."""
     fig = Figure(figsize=(11, 4))
     left, right = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    for name in dict.fromkeys(r["model"] for r in rows):
+    tvs: list[float] = []
+    names = list(dict.fromkeys(r["model"] for r in rows))
+    for i, name in enumerate(names):
         pts = sorted((r["trajectories"], r) for r in rows if r["model"] == name)
         xs = [p[0] for p in pts]
-        left.plot(xs, [p[1]["pearson"] for p in pts], marker="o", label=name)
+        # Later lines thinner and dashed: a learned model as good as the known one drew
+        # exactly over it and hid it.
+        style = {"lw": 2.2 - 0.6 * min(i, 2), "ls": "-" if i == 0 else (0, (4, 2 + i))}
+        left.plot(xs, [p[1]["pearson"] for p in pts], marker="o", label=name, **style)
         if all("tv_weighted" in p[1] for p in pts):
             right.plot(xs, [p[1]["tv_weighted"] for p in pts], marker="o", label=f"{name}, visits")
             right.plot(
                 xs, [p[1]["tv_mean"] for p in pts], marker="x", ls="--", label=f"{name}, all"
             )
+            tvs += [p[1][k] for p in pts for k in ("tv_weighted", "tv_mean")]
     left.set_xscale("log")
     left.set_xlabel("demonstrated trajectories")
     left.set_ylabel("reward Pearson")
     left.set_title("IRL with the known and with learned models")
     left.legend()
     right.set_xscale("log")
-    right.set_yscale("log")
+    # A log axis where every error is positive; an exact learned model (TV 0, a
+    # deterministic grid) would leave a log panel empty under a legend of its lines.
+    if tvs and min(tvs) > 0:
+        right.set_yscale("log")
+    elif tvs and max(tvs) == 0:
+        right.set_ylim(-0.05, 1.0)
+        right.text(0.5, 0.5, "every learned model is exact (TV 0)", ha="center",
+                   transform=right.transAxes)  # fmt: skip
     right.set_xlabel("demonstrated trajectories")
     right.set_ylabel("mean total variation to the true model")
     right.set_title("learned model's error (weighted by visits, and over all (s, a))")

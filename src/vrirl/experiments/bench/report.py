@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from vrirl.experiments.bench.config import Row
@@ -19,6 +20,14 @@ def _fmt(x: Any, digits: int = 3) -> str:
     if isinstance(x, float):
         return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.3e}"
     return str(x)
+
+
+def _exponent(x: Any) -> str:
+    """A fitted exponent, or why there is none (too few points at 10^4 states or more:
+    a NaN, or the JSON's null, printed "nan")."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a (fewer than two points at 10^4 states or more)"
+    return _fmt(x)
 
 
 def _unit(x: Any, unit: str) -> str:
@@ -222,7 +231,7 @@ def markdown_report(results: Row) -> str:
             f"Fitted exponent of s/step in S*A*K: states series "
             f"{sc['exponent_states']:.3f}, actions series {sc['exponent_actions']:.3f}, "
             f"all points {sc['exponent_all']:.3f}; states series from 10^4 states: "
-            f"{_fmt(sc['exponent_states_ge_1e4'])}. Slopes between neighbouring points: "
+            f"{_exponent(sc['exponent_states_ge_1e4'])}. Slopes between neighbouring points: "
             f"states {[round(x, 2) for x in sc['local_exponents_states']]}, actions "
             f"{[round(x, 2) for x in sc['local_exponents_actions']]}.",
             "",
