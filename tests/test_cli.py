@@ -599,3 +599,48 @@ def test_an_out_that_is_a_file_and_a_demos_folder_of_no_format_are_named(tmp_pat
     assert main([*argv, "--demos", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "neither an imitation dataset (dataset_info.json) nor" in err[0]
+
+
+def test_fit_reports_a_soft_models_own_evd(tmp_path):
+    """EVD plans the reward with the hard max; a --motion maxent model acts by its own soft
+    Q, whose EVD (0.0015 where the hard max's was 0.62 in one run) the report did not give.
+    With terminal states the scatter headlined the Pearson over all states, which the
+    fit's arbitrary constant moves, not pearson_nonterminal."""
+    import torch
+
+    from vrirl import VRModel
+    from vrirl.metrics import expected_value_difference
+
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    out = tmp_path / "soft"
+    argv = ["fit", "--mdp", str(mdp_file), "--demos", str(demo_file), "--motion", "maxent"]
+    assert main([*argv, "--steps", "30", "--quiet", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    model = VRModel.load(out / "model.pt")
+    with np.load(mdp_file) as raw:
+        true_r = raw["true_reward"]
+    with torch.no_grad():
+        own = expected_value_difference(
+            model.mdp, true_r, model.reward().double(), q_recovered=model.q().double()
+        )
+    assert metrics["evd_own_backup"] == pytest.approx(own, rel=1e-9)
+    plain = tmp_path / "plain"
+    assert main([*argv[:-2], "--steps", "5", "--quiet", "--out", str(plain)]) == 0
+    assert "evd_own_backup" not in json.loads((plain / "metrics.json").read_text())
+
+
+def test_reward_scatter_with_terminal_states_titles_the_other_states_pearson():
+    from vrirl.metrics import pearson
+    from vrirl.plots import reward_scatter
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=25)
+    y = 2 * x + 0.1 * rng.normal(size=25)
+    ends = np.zeros(25, bool)
+    ends[[3, 7]] = True
+    y[ends] += 5.0  # the gap the fit's constant sets
+    ax = reward_scatter(x, y, terminal=ends).axes[0]
+    inner = pearson(x[~ends], y[~ends])
+    assert ax.get_title().startswith(f"Pearson {inner:.3f} over 23 non-terminal states")
+    assert "terminal (2)" in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert reward_scatter(x, y).axes[0].get_title() == f"Pearson {pearson(x, y):.3f}, 25 states"

@@ -186,7 +186,10 @@ def _report(
         )
     }
     if true_r is not None:
-        figures["reward_scatter"] = reward_scatter(true_r, run_.arrays["r"])
+        terminal = run_.model.mdp.terminal
+        figures["reward_scatter"] = reward_scatter(
+            true_r, run_.arrays["r"], terminal=None if terminal is None else terminal.cpu()
+        )
     metrics["total_seconds"] = time.perf_counter() - t0
     # The model and the report, all new or all as they were.
     write_report(
@@ -195,7 +198,17 @@ def _report(
     print_table(
         [
             (k, metrics[k])
-            for k in ("nll", "nll_holdout", "pearson", "spearman", "evd", "steps", "fit_seconds")
+            for k in (
+                "nll",
+                "nll_holdout",
+                "pearson",
+                "pearson_nonterminal",
+                "spearman",
+                "evd",
+                "evd_own_backup",
+                "steps",
+                "fit_seconds",
+            )
             if k in metrics
         ]
         + [("report", str(out))],

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vrirl.backups import Max
 from vrirl.checkpoint import CheckpointError
 from vrirl.config import path as path_arg
 from vrirl.demos import DemoPairs, as_pairs, demo_moves, split_holdout
@@ -576,6 +577,12 @@ def run_fit(
             metrics["spearman_nonterminal"] = spearman(r_in, true_r[inner])
         if mdp.is_full:
             metrics["evd"] = expected_value_difference(mdp, true_r, r.double().cpu())
+            if not isinstance(model.backup, Max):
+                # EVD plans the reward as an optimal agent would (the hard max); a soft
+                # backup's model (--motion maxent) acts by its own Q, whose return is this.
+                metrics["evd_own_backup"] = expected_value_difference(
+                    mdp, true_r, r.double().cpu(), q_recovered=q.double().cpu()
+                )
             metrics["epic"] = epic(r.double().cpu(), true_r, mdp)
         arrays["true_r"] = true_r
     return FitRun(metrics, arrays, model, result)

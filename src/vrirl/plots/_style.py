@@ -4,6 +4,7 @@ reward aligned to the true one, Pearson in words, plain log-axis labels."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,16 +24,21 @@ def number_or_nan(x: float | None) -> float:
     return math.nan if x is None else float(x)
 
 
-def aligned(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``y [n]`` mapped onto ``x [n]`` by the least-squares line ``slope y + icpt`` over the
-    pairs finite in both: a recovered reward is only defined up to shift and scale (a
-    constant ``x`` or ``y``: ``x``'s mean, exactly; a non-finite ``y`` stays NaN, undrawn)."""
+def aligned_fit(x: np.ndarray, y: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The least-squares line ``slope y + icpt`` onto ``x [n]`` over the pairs finite in both,
+    as a map of recovered values: a recovered reward is only defined up to shift and scale
+    (a constant ``x`` or ``y``: ``x``'s mean, exactly; a non-finite value stays NaN)."""
     ok = np.isfinite(x) & np.isfinite(y)
     if ok.sum() < 2 or y[ok].min() == y[ok].max() or x[ok].min() == x[ok].max():
         centre = float(np.mean(x[ok])) if ok.any() else 0.0
-        return np.where(np.isfinite(y), centre, np.nan)
+        return lambda v: np.where(np.isfinite(v), centre, np.nan)
     slope, icpt = np.polyfit(y[ok], x[ok], 1)
-    return slope * y + icpt
+    return lambda v: slope * v + icpt
+
+
+def aligned(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``y [n]`` mapped onto ``x [n]`` by ``aligned_fit``."""
+    return aligned_fit(x, y)(y)
 
 
 def aligned_scatter(ax: Any, x: np.ndarray, y: np.ndarray) -> None:

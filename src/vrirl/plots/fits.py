@@ -14,18 +14,38 @@ from matplotlib.figure import Figure
 from vrirl.metrics import pearson
 from vrirl.plots._style import (
     PlainLogFormatter,
+    aligned_fit,
     aligned_scatter,
     as_numpy,
     pearson_text,
 )
 
 
-def reward_scatter(true_r: Any, recovered_r: Any, title: str = "") -> Figure:
+def reward_scatter(true_r: Any, recovered_r: Any, title: str = "", terminal: Any = None) -> Figure:
     """True vs recovered reward ``[S]``, the recovered one affinely aligned to the true one
-    (it is only defined up to shift and scale), with the identity line and Pearson r."""
+    (it is only defined up to shift and scale), with the identity line and Pearson r.
+
+    ``terminal`` (bool ``[S]``, ``TabularMDP.terminal``): with terminal states among
+    others, the gap between their rewards and the rest's is the fit's arbitrary constant
+    (``vrirl.metrics``), so the alignment and the title's Pearson are the other states'
+    (``pearson_nonterminal``), and the terminal states are drawn apart, aligned alike."""
     x, y = as_numpy(true_r).reshape(-1), as_numpy(recovered_r).reshape(-1)
     fig = Figure(figsize=(5, 5), layout="constrained")
     ax = fig.add_subplot()
+    ends = None if terminal is None else as_numpy(terminal).reshape(-1).astype(bool)
+    if ends is not None and 0 < ends.sum() < ends.size:
+        inner = ~ends
+        aligned_scatter(ax, x[inner], y[inner])
+        fit = aligned_fit(x[inner], y[inner])
+        ax.scatter(x[ends], fit(y[ends]), marker="x", color="tab:red", s=30,
+                   label=f"terminal ({int(ends.sum())})")  # fmt: skip
+        r_in = pearson(x[inner], y[inner])
+        what = f"{pearson_text(x[inner], y[inner], r_in)} over {int(inner.sum())} non-terminal"
+        what += f" states ({pearson(x, y):.3f} over all {x.size})"
+        ax.set_ylabel("recovered reward (aligned on the non-terminal states)")
+        ax.set_title(title or what, fontsize=9)
+        ax.legend(loc="upper left")
+        return fig
     aligned_scatter(ax, x, y)
     ax.set_ylabel("recovered reward (affinely aligned)")
     ax.set_title(title or f"{pearson_text(x, y, pearson(x, y))}, {x.size} states")
@@ -107,7 +127,9 @@ def learning_curve(
             lines.append(line)
             labels.append(right)
     if lines:
-        fig.legend(lines, labels, loc="outside lower center", ncols=min(len(lines), 3), frameon=False)
+        fig.legend(
+            lines, labels, loc="outside lower center", ncols=min(len(lines), 3), frameon=False
+        )
     ax.set_title(title)
     ax.grid(alpha=0.3)
     return fig
