@@ -236,7 +236,10 @@ def test_intention_selection_keeps_its_legend_off_the_error_bars():
     fig.draw_without_rendering()
     assert fig.axes[0].get_legend() is None and len(fig.legends) == 1
     assert _legend_covers_no_axes(fig, fig.legends[0])
-    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["chosen K = 2"]
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [
+        "chosen K = 2",
+        "2 SE of the difference from the best K",
+    ]
 
 
 def test_intention_selection_marks_the_ks_ruled_out_as_not_distinct():
@@ -246,7 +249,8 @@ def test_intention_selection_marks_the_ks_ruled_out_as_not_distinct():
     )  # fmt: skip
     ax = fig.axes[0]
     texts = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert texts == ["chosen K = 2", "not distinct (duplicate rewards)"]
+    bars = "2 SE of the difference from the best K"
+    assert texts == ["chosen K = 2", "not distinct (duplicate rewards)", bars]
     hollow = [c for c in ax.collections if c.get_label() == "not distinct (duplicate rewards)"]
     assert len(hollow) == 1
     np.testing.assert_array_equal(hollow[0].get_offsets(), [[3, -39.5], [4, -39.4]])
@@ -310,3 +314,27 @@ def test_learning_curve_marks_the_step_the_fit_returned():
     for best in (None, 200):  # no mark where the model is the last row's
         ax = learning_curve(history, right="pearson", best_step=best).axes[0]
         assert not [ln for ln in ax.get_lines() if ln.get_label().startswith("returned")]
+
+
+def test_mixture_figures_name_what_they_draw():
+    """An unmatched fitted intention (weight 0.29, Pearson 0.92 with a true one) was left
+    out of the scatter without a word; EM's dotted true weights and the selection's error
+    bars were in no legend."""
+    from vrirl.plots import em_figure
+
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(2, 30))
+    r = np.stack([t[0] + 0.1 * rng.normal(size=30), t[0] + 0.3 * rng.normal(size=30), t[1]])
+    fig = intention_scatter(t, r, [0, None, 1], [0.99, None, 1.0])
+    assert len(fig.axes) == 2
+    want = f"intention 1: unmatched (Pearson {pearson(t[0], r[1]):.3f} with true 0)"
+    assert fig.get_supxlabel() == want
+    rows = [
+        {"iteration": i, "log_likelihood": -10.0 + i, "weights": [0.5, 0.3, 0.2]} for i in (1, 2)
+    ]
+    legend = em_figure(rows, [0.6, 0.4]).axes[1].get_legend()
+    assert [t.get_text() for t in legend.get_texts()].count("true weights") == 1
+    sel = intention_selection_figure([1, 2, 3], [-10.0, -9.0, -9.1], [0.2, 0.1, 0.15], 2)
+    assert "2 SE of the difference from the best K" in [
+        t.get_text() for t in sel.legends[0].get_texts()
+    ]

@@ -3,6 +3,7 @@ choice of the number of intentions (``vrirl grid --fit-intentions``)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -10,6 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from vrirl.metrics import pearson
 from vrirl.plots._style import (
     aligned_scatter,
     as_numpy,
@@ -23,9 +25,12 @@ def intention_scatter(
 ) -> Figure:
     """One panel per fitted intention: its recovered reward (affinely aligned) against
     the matched true reward, ``true_r [K_true, S]``, ``recovered_r [K_fit, S]``;
-    ``match[i]`` the true intention of fitted ``i`` (None: unmatched, not drawn)."""
+    ``match[i]`` the true intention of fitted ``i`` (None: unmatched, not drawn, but named
+    under the panels with its best Pearson with a true reward: with more intentions fitted
+    than true, it is often a near-duplicate of a matched one)."""
     t, r = as_numpy(true_r), as_numpy(recovered_r)
     drawn = [i for i, j in enumerate(match) if j is not None]
+    unmatched = [i for i, j in enumerate(match) if j is None]
     fig = Figure(figsize=(4.2 * max(len(drawn), 1), 4.2), layout="constrained")
     axes = fig.subplots(1, max(len(drawn), 1), squeeze=False)[0]
     for ax, i in zip(axes, drawn, strict=False):
@@ -33,6 +38,13 @@ def intention_scatter(
         title_pearson = pearson_text(t[match[i]], r[i], number_or_nan(pearsons[i]))
         ax.set_title(f"intention {i} vs true {match[i]}: {title_pearson}")
     axes[0].set_ylabel("recovered reward (affinely aligned)")
+    if unmatched:
+        notes = []
+        for i in unmatched:
+            corr = [pearson(t[j], r[i]) for j in range(len(t))]
+            best = max(range(len(t)), key=lambda j: corr[j] if math.isfinite(corr[j]) else -2.0)
+            notes.append(f"intention {i}: unmatched (Pearson {corr[best]:.3f} with true {best})")
+        fig.supxlabel("; ".join(notes), fontsize=9)
     return fig
 
 
@@ -49,8 +61,9 @@ def em_figure(history: Sequence[dict[str, Any]], true_weights: Sequence[float] =
     weights = np.array([row["weights"] for row in history], float)
     for k in range(weights.shape[1] if weights.size else 0):
         ax_w.plot(it, weights[:, k], marker="o", label=f"intention {k}")
-    for w in true_weights:
-        ax_w.axhline(w, color="k", lw=0.8, ls=":")
+    for j, w in enumerate(true_weights):
+        label = "true weights" if j == 0 else None  # one legend entry for the dotted lines
+        ax_w.axhline(w, color="k", lw=0.8, ls=":", label=label)
     ax_w.set_xlabel("EM iteration")
     ax_w.set_ylabel("mixing weight")
     ax_w.set_ylim(0, 1)
@@ -78,7 +91,9 @@ def intention_selection_figure(
     fig = Figure(figsize=(5.5, 4.4), layout="constrained")
     ax = fig.add_subplot()
     k, ll = np.asarray(k_values, float), np.asarray(heldout_ll, float)
-    line = ax.errorbar(k, ll, yerr=2 * np.asarray(heldout_se, float), marker="o", ms=7)[0]
+    bars = ax.errorbar(k, ll, yerr=2 * np.asarray(heldout_se, float), marker="o", ms=7,
+                       label="2 SE of the difference from the best K")  # fmt: skip
+    line = bars[0]
     # Behind the error bars (zorder 1), which it would otherwise hide at the chosen K.
     ax.axvline(chosen, color="tab:red", ls="--", zorder=1, label=f"chosen K = {chosen}")
     ruled_out = ~np.asarray(distinct if distinct is not None else [True] * k.size, bool)
