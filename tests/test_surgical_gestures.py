@@ -301,7 +301,7 @@ def sparse_gestures() -> tuple[jig.TaskRun, list[Trial], SurgicalConfig]:
 def test_own_reward_is_the_fold_models_not_the_all_experts_model(sparse_gestures):
     # The held-out frames are scored by each fold's model; where that model has no head
     # for a gesture the shared f scores its frames, whatever the all-experts model has.
-    from vrirl.cli.jigsaws import _summary_md
+    from vrirl.experiments.jigsaws_summary import summary_markdown
     from vrirl.surgical.gestures import gesture_vocabulary, pair_gestures
 
     run, trials, surgical = sparse_gestures
@@ -336,7 +336,7 @@ def test_own_reward_is_the_fold_models_not_the_all_experts_model(sparse_gestures
     text = "partly (2 of 5 folds)"
     html = render_report({"tasks": {"Suturing": run.metrics}, "skipped": []}, {"Suturing": {}})
     assert text in html
-    summary = _summary_md(
+    summary = summary_markdown(
         {"tasks": {"Suturing": run.metrics}, "published_skill_accuracy": [], "skipped": []}
     )
     assert f"| G11 | {text} |" in summary
@@ -345,7 +345,7 @@ def test_own_reward_is_the_fold_models_not_the_all_experts_model(sparse_gestures
 def test_the_gesture_classifier_is_not_run_where_no_fold_has_a_gesture_column(sparse_gestures):
     # No inner model has a head, so no fold's classifier reads a per-gesture column: what
     # it would report is the usual classifier again, not one with per-gesture scores.
-    from vrirl.cli.jigsaws import _summary_md
+    from vrirl.experiments.jigsaws_summary import summary_markdown
 
     run, _, _ = sparse_gestures
     c = run.metrics["classification"]["SuperTrialOut"]
@@ -355,7 +355,7 @@ def test_the_gesture_classifier_is_not_run_where_no_fold_has_a_gesture_column(sp
     assert gf["not_run"] and gf["folds_with_gesture_columns"] == 0 and gf["folds"] == 5
     html = render_report({"tasks": {"Suturing": run.metrics}, "skipped": []}, {"Suturing": {}})
     assert html_text.escape(f"not run: {gf['not_run']}") in html
-    summary = _summary_md(
+    summary = summary_markdown(
         {"tasks": {"Suturing": run.metrics}, "published_skill_accuracy": [], "skipped": []}
     )
     assert (
