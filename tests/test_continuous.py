@@ -536,3 +536,85 @@ def test_a_step_or_drift_of_the_wrong_kind_is_named():
     ref, model = _model(base), _model(double)
     model.load_state_dict(ref.state_dict())
     torch.testing.assert_close(model.q(x), ref.q(x))
+
+
+class _OwnModel:
+    """A ContinuousModel of a user's own (no StepModel): a 1-D walk, actions -1, 0, +1."""
+
+    n_actions, state_dim, gamma = 3, 1, 0.9
+
+    def __init__(self, step) -> None:
+        self._step = step
+
+    def step(self, x):
+        return self._step(x)
+
+
+def _walk(x):
+    succ = x[:, None, None, :] + torch.tensor([-1.0, 0.0, 1.0])[None, :, None, None]
+    return succ, torch.ones(succ.shape[:3])
+
+
+def test_a_users_own_continuous_model_is_checked_as_step_model_checks_its_step():
+    """Only StepModel checked a step: a model implementing the protocol directly gave Q
+    [B] and V the batch's max without the K axis, a doubled Q from probabilities summing
+    to 2, NaN rewards from NaN successors, and an IndexError deep in a fit from offsets of
+    2 of 3 actions."""
+    x = torch.linspace(-1.0, 1.0, 5)[:, None]
+    good = VRModel(_OwnModel(_walk), hidden=(4,), device="cpu", seed=0)
+    with torch.no_grad():
+        q = good.q(x)
+        assert q.shape == (5, 3)
+        torch.testing.assert_close(q[:, 2], good.f(x + 1.0))
+    cases = {
+        "no K axis": (lambda x: (_walk(x)[0][:, :, 0], _walk(x)[1][:, :, 0]), r"successors \[B=5"),
+        "sums to 2": (lambda x: (_walk(x)[0].expand(-1, -1, 2, -1), torch.ones(5, 3, 2)), "sum"),
+        "NaN": (lambda x: (_walk(x)[0] * torch.nan, _walk(x)[1]), "step's successors"),
+        "8 actions": (lambda x: (_walk(x)[0][:, :2], _walk(x)[1][:, :2]), r"A=3"),
+    }
+    for name, (step, message) in cases.items():
+        bad = VRModel(_OwnModel(step), hidden=(4,), device="cpu", seed=0)
+        with pytest.raises(ValueError, match=message), torch.no_grad():
+            bad.q(x)
+        assert name
+
+
+class _Affine(_OwnModel):
+    """The walk as AffineDynamics by its members alone: drift and offsets (and its step)."""
+
+    def drift(self, x):
+        return self._drift(x)
+
+    def offsets(self):
+        return self._offsets
+
+
+def test_affine_members_are_checked_and_a_noisy_step_is_not_planned_on_its_mean():
+    """An object with drift and offsets took the factored path whatever its step gave: a
+    noisy one's Q was f of the mean successor (30% off the model's own eq. 6); a NaN drift
+    came out of the fit as a divergence blaming the learning rate."""
+    x = torch.linspace(-1.0, 1.0, 5)[:, None]
+    s, a = x[:4], torch.tensor([0, 1, 2, 1])
+
+    def model(drift=lambda v: v, offsets=None, step=_walk):
+        m = _Affine(step)
+        m._drift = drift
+        m._offsets = torch.tensor([[-1.0], [0.0], [1.0]]) if offsets is None else offsets
+        return VRModel(m, hidden=(4,), device="cpu", seed=0)
+
+    with torch.no_grad():
+        vr = model()
+        want = torch.stack([vr.f(x - 1.0), vr.f(x), vr.f(x + 1.0)], 1)
+        torch.testing.assert_close(vr.q(x), want)
+    with pytest.raises(ValueError, match="drift: contains"):
+        fit_irl(model(drift=lambda v: v * torch.nan), s, a, steps=1)
+    with pytest.raises(ValueError, match=r"offsets: expected G u_a \[A=3, d=1\], got \(2, 1\)"):
+        fit_irl(model(offsets=torch.tensor([[-1.0], [1.0]])), s, a, steps=1)
+
+    def noisy(v):
+        succ = _walk(v)[0].expand(-1, -1, 3, -1) + torch.tensor([-0.3, 0.0, 0.3])[:, None]
+        return succ, torch.full(succ.shape[:3], 1.0 / 3)
+
+    with pytest.raises(ValueError, match=r"its step gives K = 3"):
+        fit_irl(model(step=noisy), s, a, steps=1)
+    assert fit_irl(model(), s, a, steps=2).steps == 2

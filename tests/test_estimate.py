@@ -481,3 +481,20 @@ def test_model_cost_figure_draws_an_exact_learned_model_on_a_linear_axis():
     for row in rows[2:]:
         row["tv_weighted"] = row["tv_mean"] = 0.01
     assert model_cost_figure(rows).axes[1].get_yscale() == "log"
+
+
+def test_one_hot_linear_gaussian_refuses_actions_it_never_saw():
+    """An action absent from the transitions got the others' frequency-weighted mean
+    offset (-0.04 where the truth was +0.3), without a word."""
+    from vrirl.estimate import fit_linear_gaussian
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 2)).astype(np.float32)
+    a = rng.integers(0, 3, size=200)  # action 3 of 4 never taken
+    offsets = np.array([[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0], [0.3, 0.3]], np.float32)
+    x_next = x * 0.9 + offsets[a]
+    with pytest.raises(ValueError, match=r"actions: 1 of the 4 actions never occur \(3\)"):
+        fit_linear_gaussian(x, a, x_next, 4, 0.9)
+    u = torch.as_tensor(offsets)  # with vectors the offset of action 3 is read off B
+    model = fit_linear_gaussian(x, a, x_next, 4, 0.9, action_vectors=u)
+    torch.testing.assert_close(model.offsets()[3], u[3], atol=1e-3, rtol=0)

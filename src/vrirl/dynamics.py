@@ -45,6 +45,8 @@ __all__ = [
     "StepModel",
     "as_state_tensor",
     "checked_drift",
+    "checked_offsets",
+    "checked_step",
     "continuous_q",
     "drifts",
     "factored_nll",
@@ -97,6 +99,42 @@ def _move(obj: Any, device: torch.device) -> Any:
 
 
 # ---------------------------------------------------------------------------- models
+def checked_step(mdp: Any, x: torch.Tensor, out: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A continuous model's step on states ``x [B, d]`` (``out``: its output where the
+    caller has it, else ``mdp.step(x)``), checked as ``StepModel.step`` documents: the pair
+    of tensors ``[B, A, K, d]`` and ``[B, A, K]`` for the model's ``n_actions`` and
+    ``state_dim`` (and ``n_successors`` where declared), finite float successors (read at
+    ``x``'s precision) and a distribution in every row. A model of the user's own that
+    implements ``ContinuousModel`` directly is checked here too: a step without the K axis
+    gave Q ``[B]`` and V the batch's max, probabilities summing to 2 a doubled Q."""
+    out = mdp.step(x) if out is None else out
+    if not (isinstance(out, tuple | list) and len(out) == 2):
+        raise TypeError("step: expected a pair (successors, probabilities) of tensors")
+    succ, probs = out
+    if not (isinstance(succ, torch.Tensor) and isinstance(probs, torch.Tensor)):
+        raise TypeError(
+            f"step: expected tensors, got {type(succ).__name__} and {type(probs).__name__}"
+        )
+    b, a, d = x.shape[0], int(mdp.n_actions), int(mdp.state_dim)
+    if succ.ndim != 4 or succ.shape[:2] != (b, a) or succ.shape[3] != d:
+        raise ValueError(
+            f"step: expected successors [B={b}, A={a}, K, d={d}], got {tuple(succ.shape)}"
+        )
+    k = getattr(mdp, "n_successors", None)
+    if k is not None and succ.shape[2] != k:
+        raise ValueError(f"step: expected K={k} successors (n_successors), got {succ.shape[2]}")
+    if not succ.dtype.is_floating_point:
+        raise ValueError(f"step: expected float successors, got dtype {succ.dtype}")
+    succ = require_finite(succ.to(x.dtype), "step's successors")
+    if probs.shape != succ.shape[:3]:
+        raise ValueError(
+            f"step: expected probabilities {tuple(succ.shape[:3])} (successors' [B, A, K]), "
+            f"got {tuple(probs.shape)}"
+        )
+    check_distributions(probs.detach(), "step's probabilities")
+    return succ, probs
+
+
 class StepModel:
     """A continuous model from any step function (the general, materialised case).
 
@@ -142,34 +180,7 @@ class StepModel:
         successors, or a row ``[b, a]`` that is not a distribution (which would scale Q,
         eq. 6, silently), raises ``ValueError``. Float successors of another precision
         are read as ``x``'s."""
-        out = self._step(x)
-        if not (isinstance(out, tuple | list) and len(out) == 2):
-            raise TypeError("step: expected a pair (successors, probabilities) of tensors")
-        succ, probs = out
-        if not (isinstance(succ, torch.Tensor) and isinstance(probs, torch.Tensor)):
-            raise TypeError(
-                f"step: expected tensors, got {type(succ).__name__} and {type(probs).__name__}"
-            )
-        b, a, d = x.shape[0], self.n_actions, self.state_dim
-        if succ.ndim != 4 or succ.shape[:2] != (b, a) or succ.shape[3] != d:
-            raise ValueError(
-                f"step: expected successors [B={b}, A={a}, K, d={d}], got {tuple(succ.shape)}"
-            )
-        if self.n_successors is not None and succ.shape[2] != self.n_successors:
-            raise ValueError(
-                f"step: expected K={self.n_successors} successors (n_successors), "
-                f"got {succ.shape[2]}"
-            )
-        if not succ.dtype.is_floating_point:
-            raise ValueError(f"step: expected float successors, got dtype {succ.dtype}")
-        succ = require_finite(succ.to(x.dtype), "step's successors")
-        if probs.shape != succ.shape[:3]:
-            raise ValueError(
-                f"step: expected probabilities {tuple(succ.shape[:3])} (successors' [B, A, K]), "
-                f"got {tuple(probs.shape)}"
-            )
-        check_distributions(probs.detach(), "step's probabilities")
-        return succ, probs
+        return checked_step(self, x, self._step(x))
 
     def to(self, device: torch.device | str) -> StepModel:
         """A copy with its tensors on ``device``."""
@@ -231,7 +242,7 @@ class AffineModel:
 
     def step(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Materialised successors ``[B, A, 1, d]`` and probabilities (all 1) ``[B, A, 1]``."""
-        succ = checked_drift(self, x)[:, None, :] + self.offsets()[None]
+        succ = checked_drift(self, x)[:, None, :] + checked_offsets(self)[None]
         return succ[:, :, None, :], torch.ones((*succ.shape[:2], 1), device=succ.device)
 
     def to(self, device: torch.device | str) -> AffineModel:
@@ -250,7 +261,22 @@ def checked_drift(mdp: Any, x: torch.Tensor) -> torch.Tensor:
     if not isinstance(g, torch.Tensor) or g.shape != x.shape:
         shape = tuple(g.shape) if isinstance(g, torch.Tensor) else type(g).__name__
         raise ValueError(f"drift: expected g(x) [B={x.shape[0]}, d={x.shape[1]}], got {shape}")
-    return g
+    if not g.dtype.is_floating_point:
+        raise ValueError(f"drift: expected float g(x), got dtype {g.dtype}")
+    # At x's precision (float64 from a user's g met float32 weights); a NaN would come
+    # out of the fit as a divergence that blamed the learning rate.
+    return require_finite(g.to(x.dtype), "drift")
+
+
+def checked_offsets(mdp: Any) -> torch.Tensor:
+    """An affine model's ``G u_a`` for every action, checked to be finite ``[A, d]``
+    (offsets of 2 of 3 actions gave Q ``[B, 2]``, and a fit an IndexError deep inside)."""
+    c = mdp.offsets()
+    want = (int(mdp.n_actions), int(mdp.state_dim))
+    if not isinstance(c, torch.Tensor) or tuple(c.shape) != want:
+        shape = tuple(c.shape) if isinstance(c, torch.Tensor) else type(c).__name__
+        raise ValueError(f"offsets: expected G u_a [A={want[0]}, d={want[1]}], got {shape}")
+    return require_finite(c, "offsets")
 
 
 def _successors(mdp: Any, states: torch.Tensor | None) -> int:
@@ -333,6 +359,17 @@ def memory_plan(
     budget = int(max_memory_mb * 2**20)
     widths = _widths(model)
     factored = _is_affine(mdp) and not materialise
+    if factored and not isinstance(mdp, AffineModel):
+        # AffineDynamics by its members alone: one whose step gives several successors (a
+        # noisy model with helpers named drift and offsets) would lose its noise here.
+        k = _successors(mdp, states)
+        if k != 1:
+            raise ValueError(
+                f"mdp: has drift and offsets (AffineDynamics: x' = g(x) + G u_a, one "
+                f"successor), but its step gives K = {k}; the factored first layer would "
+                "plan on the mean successor alone (pass materialise=True, or subclass "
+                "AffineModel for affine dynamics)"
+            )
     n_actions = int(mdp.n_actions)
     if tile_rows is None:
         # Cache-sized tiles on CPU (a share of them for each intra-op thread), large ones
@@ -375,7 +412,7 @@ def _offset_factors(mdp: Any, std: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     own = type(mdp).offsets is AffineModel.offsets and isinstance(mdp, AffineModel)
     if own and mdp.u.shape[1] < mdp.G.shape[0]:
         return mdp.u, mdp.G.T / std
-    return mdp.offsets() / std, None
+    return checked_offsets(mdp) / std, None
 
 
 def _split_net(model: Any) -> tuple[nn.Linear, Callable[[torch.Tensor], torch.Tensor], list]:
@@ -401,7 +438,7 @@ def factored_q(
     first, act, rest = _split_net(model)
     g = checked_drift(mdp, x) if drift is None else drift
     a = first((g - net.mean) / net.std)  # [B, H1], bias included
-    c = (mdp.offsets() / net.std) @ first.weight.T  # [A, H1]: the offset carries no bias
+    c = (checked_offsets(mdp) / net.std) @ first.weight.T  # [A, H1]: the offset has no bias
     if act is None:  # linear f: Q is the sum of the two parts
         return a + c.T
     is_tanh = isinstance(act, nn.Tanh)
@@ -447,7 +484,7 @@ def factored_nll(
         if q_sq is not None:
             q_sq.append(float(q2_sum))
         return loss, q_sum
-    c = (mdp.offsets() / net.std) @ first.weight.T
+    c = (checked_offsets(mdp) / net.std) @ first.weight.T
     if act is None:
         q = a + c.T
         logp = taken_log_prob(reference_log_prob(q, b, pi0), actions)
@@ -466,7 +503,10 @@ def factored_nll(
 
 def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
     """Eq. 6 from the model's ``step``: ``sum_k p[b, a, k] f(x'[b, a, k])`` -> ``[B, A]``."""
-    succ, probs = model.mdp.step(x)
+    mdp = model.mdp
+    # The package's own models check their steps; any other is checked here.
+    own = isinstance(mdp, StepModel | AffineModel)
+    succ, probs = mdp.step(x) if own else checked_step(mdp, x)
     return expectation(model.f_net(succ), probs)  # f on [B, A, K] successors
 
 

@@ -532,7 +532,10 @@ def fit_linear_gaussian(
         n_actions: A.
         gamma: the discount of the returned model.
         action_vectors: ``u [A, m]``; None: one-hot, ``B u_a`` a free offset per action
-            (``c`` is then folded into it and 0).
+            (``c`` is then folded into it and 0), so every action must occur in the
+            transitions (``ValueError`` naming those that do not: the offset of an
+            action never taken would be the others' frequency-weighted mean, made up);
+            with vectors an unseen action's offset is read off ``B``.
         ridge: the least squares' penalty (relative to the standardised inputs' scale).
         noise_floor: added to Sigma's diagonal, relative to its mean variance.
         feature_mean, feature_std: f's input standardisation for the returned model.
@@ -548,6 +551,15 @@ def fit_linear_gaussian(
     if u.ndim != 2 or u.shape[0] != n_actions:
         raise ValueError(f"action_vectors: expected [A={n_actions}, m], got {tuple(u.shape)}")
     x, acts, x_next = _transitions(states, actions, next_states, n_actions)
+    if action_vectors is None:
+        unseen = sorted(set(range(n_actions)) - set(acts.unique().tolist()))
+        if unseen:
+            shown = ", ".join(map(str, unseen[:10])) + (" ..." if len(unseen) > 10 else "")
+            raise ValueError(
+                f"actions: {len(unseen)} of the {n_actions} actions never occur ({shown}), "
+                "so their one-hot offsets are not identified; give action_vectors (u [A, m]) "
+                "or leave those actions out of the model"
+            )
     d, m = x.shape[1], u.shape[1]
     inputs = torch.cat([x, u[acts]], 1)
     w = _least_squares(inputs, x_next, ridge)  # [(d + m) + 1, d]
