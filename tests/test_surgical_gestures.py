@@ -340,6 +340,8 @@ def test_own_reward_is_the_fold_models_not_the_all_experts_model(sparse_gestures
         {"tasks": {"Suturing": run.metrics}, "published_skill_accuracy": [], "skipped": []}
     )
     assert f"| G11 | {text} |" in summary
+    # Every skill's gain, as report.html gives them (summary.md left out the intermediates').
+    assert "| gain E | gain I | gain N |" in summary
 
 
 def test_the_gesture_classifier_is_not_run_where_no_fold_has_a_gesture_column(sparse_gestures):

@@ -127,16 +127,16 @@ def _gestures_markdown(tm: dict[str, Any]) -> list[str]:
         f"{_num(experts.get('nll'))} vs {_num(experts.get('nll_single'))} for the single "
         f"reward; every held-out trial {_num(held['nll'])} vs {_num(held['nll_single'])}",
         "",
-        "| gesture | own reward | frames | NLL/frame | single-reward NLL | gain E | gain N |",
-        "|---|---|---|---|---|---|---|",
+        "| gesture | own reward | frames | NLL/frame | single-reward NLL | gain E | gain I "
+        "| gain N |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, e in g["by_gesture"].items():
         per = e["by_skill"]
+        gains = " | ".join(_num(per.get(skill, {}).get("nll_gain")) for skill in "EIN")
         lines.append(
             f"| {name} | {own_reward_text(e)} | {int(e['frames'])} "
-            f"| {_num(e['nll'])} | {_num(e['nll_single'])} "
-            f"| {_num(per.get('E', {}).get('nll_gain'))} "
-            f"| {_num(per.get('N', {}).get('nll_gain'))} |"
+            f"| {_num(e['nll'])} | {_num(e['nll_single'])} | {gains} |"
         )
     lines.append("")
     for scheme, c in tm["classification"].items():
