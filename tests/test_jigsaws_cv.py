@@ -652,11 +652,12 @@ def test_a_learning_curve_point_is_the_mean_over_the_held_out_trials_not_over_fo
         {"epoch": 0.0, **{f"nll:b{i}": 4.0 for i in range(3)}},
         {"epoch": 1.0, **{f"nll:b{i}": 2.0 for i in range(3)}},
     ]
-    rows = [{"skill": "I", "baseline_nll": v} for v in (1.0, 2.0, 2.0, 2.0)]
+    rows = [{"skill": "I", "baseline_nll": v, "nll": v - 0.5} for v in (1.0, 2.0, 2.0, 2.0)]
     out = jig._curves([(history_a, a), (history_b, b)], rows)
     assert out["epoch"] == [0.0, 1.0]
     assert out["nll_I"] == pytest.approx([3.75, 1.75])
     assert out["baseline_nll_I"] == pytest.approx(1.75)
+    assert out["final_nll_I"] == pytest.approx(1.25)  # the rows' own (the tables') mean
     assert "nll_E" not in out and "nll_N" not in out
 
 
