@@ -663,7 +663,33 @@ def test_maxent_takes_trajectories_of_different_lengths_that_end_in_terminal_sta
     with pytest.raises(ValueError, match=r"states\[5\]: 3 steps, fewer than the horizon 8"):
         fit_maxent(MaxEntIRL(mdp), *cut, steps=1)
     plain = TabularMDP(mdp.successors, mdp.probs, mdp.features, 0.9)
-    with pytest.raises(ValueError, match="which is not terminal"):
+    with pytest.raises(ValueError, match="no terminal states were given"):
         fit_maxent(MaxEntIRL(plain), s_list, a_list, steps=1)
     with pytest.raises(ValueError, match=r"actions\[0, 2\] follows the padding"):
         fit_maxent(MaxEntIRL(mdp), np.array([[0, 1, 2, 3]]), np.array([[1, -1, 1]]), steps=1)
+
+
+def test_maxent_reads_lists_beside_an_array_and_cuts_to_the_horizon_first():
+    """Equal-length lists of states beside an array of actions are an array written as
+    lists (fit_irl reads them so); fit_maxent refused them once it took lists. And a
+    trajectory padded after 2 steps was refused even with horizon=2, which the message
+    itself suggested: the horizon cut came after the check."""
+    mdp, _, states, actions = _living_cost_chain()
+    full = [row for row in states[:20] if not mdp.terminal[row].any()][:2]
+    assert len(full) == 2
+    log_pi = soft_backward_pass(mdp, torch.randn(5, dtype=torch.float64), 8)
+    rows = np.stack(full)
+    acts = np.stack([actions[i] for i in range(20) if not mdp.terminal[states[i]].any()][:2])
+    want = trajectory_log_likelihood(log_pi, rows, acts, mdp.terminal)
+    got = trajectory_log_likelihood(log_pi, [r for r in rows], acts, mdp.terminal)
+    torch.testing.assert_close(got, want)
+    cut_s, cut_a = rows.copy(), acts.copy()
+    cut_s[1, 3:], cut_a[1, 2:] = -1, -1  # 2 steps, ending in a state that is not terminal
+    assert not mdp.terminal[cut_s[1, 2]]
+    with pytest.raises(ValueError, match="pass a horizon= they all reach"):
+        fit_maxent(MaxEntIRL(mdp), cut_s, cut_a, steps=1)
+    a = MaxEntIRL(mdp)
+    fit_maxent(a, cut_s, cut_a, steps=3, horizon=2)
+    b = MaxEntIRL(mdp)
+    fit_maxent(b, rows[:, :3], acts[:, :2], steps=3)
+    assert torch.equal(a.reward(), b.reward())

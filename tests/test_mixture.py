@@ -699,3 +699,25 @@ def test_a_constant_reward_does_not_make_the_duplicate_check_depend_on_order():
     assert _largest_correlation([a, flat]) is None  # a varying and a constant: no pair
     flat2 = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=4, out_scale=0.0)
     assert _largest_correlation([flat, a, flat2]) == 1.0  # two constants: one intention
+
+
+def test_an_em_file_from_before_the_component_was_recorded_still_resumes(tmp_path, monkeypatch):
+    import vrirl.fit.mixture.em as em_module
+
+    grid, _, s, a, _ = _two_intentions(20)
+
+    def models():
+        return [VRModel(grid.mdp, hidden=(4,), device="cpu", seed=j) for j in range(2)]
+
+    opts = {"beta": 5.0, "iterations": 1, "first_steps": 5, "restarts": 1}
+    path = tmp_path / "em.pt"
+    real = em_module.em_config
+
+    def older(*args):  # the configuration the version before wrote
+        return {k: v for k, v in real(*args).items() if k != "component"}
+
+    monkeypatch.setattr(em_module, "em_config", older)
+    first = fit_irl_mixture(models(), s, a, checkpoint=path, **opts)
+    monkeypatch.setattr(em_module, "em_config", real)
+    again = fit_irl_mixture(models(), s, a, checkpoint=path, resume=True, **opts)
+    assert again.log_likelihood == first.log_likelihood

@@ -294,3 +294,28 @@ def test_a_resume_compares_a_motion_objects_settings_not_its_text(tmp_path):
     other = torch.log(torch.tensor([0.1] + [0.9 / 8] * 8))
     with pytest.raises(CheckpointError, match=r"motion\.log_pi0"):
         fit(Reference(1.0, log_pi0=other), tmp_path / "ref.pt", resume=True)
+
+
+def test_scaling_every_weight_leaves_pi0_and_the_fit_as_they_are():
+    """pi0 from weighted counts took weights of 0.01 as a hundredth of a pair each, so the
+    add-one smoothing pulled it toward uniform (action 0: 0.475 against 0.696)."""
+    grid, s, a = _weighted_problem()
+    fits = []
+    for scale in (None, 0.01, 100.0):
+        w = None if scale is None else torch.full((30,), scale)
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=0)
+        res = fit_irl(model, s, a, motion="reference", weights=w, steps=20, holdout=0.0)
+        fits.append(res.motion.log_pi0)
+    torch.testing.assert_close(fits[1], fits[0])
+    torch.testing.assert_close(fits[2], fits[0])
+
+
+def test_eq9_and_maxent_motion_objects_keep_the_text_their_files_recorded():
+    """A checkpoint of Boltzmann(2.0) recorded 'boltzmann(beta=2.0)': it still resumes."""
+    from vrirl.fit.irl import motion_config
+    from vrirl.motion import MaxEnt
+
+    assert motion_config(Boltzmann(2.0)) == "boltzmann(beta=2.0)"
+    assert motion_config(MaxEnt(1.0)) == "maxent(beta=1.0)"
+    assert motion_config("Reference") == "reference"
+    assert motion_config(Reference(1.0))["class"].endswith("Reference")

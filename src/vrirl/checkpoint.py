@@ -413,6 +413,7 @@ def load_checkpoint(
     path: str | os.PathLike[str],
     config: dict[str, Any] | None = None,
     kind: str | None = None,
+    added: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Read a checkpoint and check it belongs to this fit.
 
@@ -421,6 +422,8 @@ def load_checkpoint(
         config: when given, the saved ``config`` must equal it (fingerprints to a relative
             1e-6).
         kind: when given, the saved ``kind`` (``"fit_irl"``, ``"fit_rl"``) must equal it.
+        added: keys of ``config`` that a later version added: a file saved without one,
+            before it existed, is compared without it (so an older run still resumes).
 
     Raises ``CheckpointError`` naming the file: missing, truncated or corrupt, not a vrirl
     checkpoint, or saved for a different fit (with the first differences).
@@ -446,7 +449,10 @@ def load_checkpoint(
             f"checkpoint {path}: saved by {state.get('kind')!r}, cannot continue {kind!r}"
         )
     if config is not None:
-        diffs = config_differences(state.get("config"), config)
+        saved = state.get("config")
+        if added and isinstance(saved, dict):
+            config = {k: v for k, v in config.items() if k in saved or k not in added}
+        diffs = config_differences(saved, config)
         if diffs:
             more = f" (and {len(diffs) - 3} more)" if len(diffs) > 3 else ""
             raise CheckpointError(

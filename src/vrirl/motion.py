@@ -189,6 +189,10 @@ class Reference(torch.nn.Module):
         if self.log_pi0 is not None:
             return self
         w = None if weights is None else weights.reshape(-1).cpu().double()
+        if w is not None and float(w.sum()) > 0:
+            # In units of pairs (the weighted pairs' count): the add-one smoothing then
+            # weighs as it does unweighted, and scaling every weight changes nothing.
+            w = w * (int((w > 0).sum()) / float(w.sum()))
         counts = torch.bincount(actions.reshape(-1).cpu(), weights=w, minlength=int(n_actions))
         return Reference.from_counts(counts, self.beta, self.learns_beta)
 

@@ -124,8 +124,10 @@ def _trajectories(
     n_actions: int,
     device: torch.device,
     terminal: Any = None,
+    horizon: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validated trajectories: states int64 ``[n, L+1]`` and actions int64 ``[n, L]``.
+    """Validated trajectories: states int64 ``[n, L+1]`` and actions int64 ``[n, L]``;
+    with ``horizon``, their first ``horizon`` steps (cut before any length is checked).
 
     Also as ``fit_irl`` takes demonstrations of different lengths: per-trajectory lists
     (``L_i + 1`` states for ``L_i`` actions) or arrays padded with -1 after each end. The
@@ -134,7 +136,11 @@ def _trajectories(
     the end count for nothing (``_steps_in_episode``); one that was merely cut short is
     refused, naming it, since its missing steps would read as the demonstrator's.
     """
-    if is_trajectory_list(states):
+    # As fit_irl reads them (vrirl.demos): equal-length lists beside an array of actions
+    # are an array written as lists.
+    if is_trajectory_list(states) and (
+        is_trajectory_list(actions) or len({len(x) for x in states}) > 1
+    ):
         states, actions = _padded(states, actions)
     s = _int_tensor(states, "states")
     a = _int_tensor(actions, "actions")
@@ -148,6 +154,13 @@ def _trajectories(
             f"actions: expected shape [n, L] = {[s.shape[0], s.shape[1] - 1]} to match "
             f"states {tuple(s.shape)}, got {tuple(a.shape)}"
         )
+    if horizon is not None:
+        horizon = _check_horizon(horizon)
+        if horizon > a.shape[1]:
+            raise ValueError(
+                f"horizon: expected at most the demonstrations' L = {a.shape[1]}, got {horizon}"
+            )
+        s, a = s[:, : horizon + 1], a[:, :horizon]
     if bool((a == PAD).any()):
         s, a = _continued_at_the_end(s, a, n_states, terminal)
     check_entries(s, n_states, "states")
@@ -202,25 +215,26 @@ def _continued_at_the_end(
     if bool((lengths == 0).any()):
         i = int(torch.nonzero(lengths == 0)[0])
         raise ValueError(f"actions[{i}]: a trajectory of no steps")
-    cols = torch.arange(s.shape[1])
+    cols = torch.arange(s.shape[1], device=s.device)
     if not torch.equal(s == PAD, cols > lengths[:, None]):
         i = int(torch.nonzero(((s == PAD) != (cols > lengths[:, None])).any(1))[0])
         raise ValueError(
             f"states[{i}]: expected L_i + 1 states before the padding for its L_i = "
             f"{int(lengths[i])} actions"
         )
-    ends = s[torch.arange(len(s)), lengths]
+    ends = s[torch.arange(len(s), device=s.device), lengths]
     check_entries(ends, n_states, "states")
     mask = None if terminal is None else as_tensor(terminal, torch.bool, "terminal").reshape(-1)
     short = lengths < a.shape[1]
     cut = short & (True if mask is None else ~mask.to(ends.device)[ends])
     if bool(cut.any()):
         i = int(torch.nonzero(cut)[0])
+        why = "no terminal states were given (terminal)" if mask is None else "not terminal"
         raise ValueError(
             f"states[{i}]: {int(lengths[i])} steps, fewer than the horizon {a.shape[1]}, "
-            f"ending in state {int(ends[i])}, which is not terminal: the finite-horizon "
-            "model needs every trajectory to run the horizon or end in a terminal state "
-            "(cut them to one length, or pass horizon=)"
+            f"ending in state {int(ends[i])}, {why}: the finite-horizon model needs every "
+            "trajectory to run the horizon or end in a terminal state (cut them to one "
+            "length, or pass a horizon= they all reach)"
         )
     s = torch.where(s == PAD, ends[:, None], s)
     return s, torch.where(pad, 0, a)
@@ -676,14 +690,9 @@ def fit_maxent(
     if not (math.isfinite(lr) and lr > 0):
         raise ValueError(f"lr: expected a finite positive learning rate, got {lr!r}")
     mdp, dev = model.mdp, model.device
-    s, a = _trajectories(states, actions, mdp.n_states, mdp.n_actions, dev, mdp.terminal)
-    if horizon is not None:
-        horizon = _check_horizon(horizon)
-        if horizon > a.shape[1]:
-            raise ValueError(
-                f"horizon: expected at most the demonstrations' L = {a.shape[1]}, got {horizon}"
-            )
-        s, a = s[:, : horizon + 1], a[:, :horizon]
+    s, a = _trajectories(
+        states, actions, mdp.n_states, mdp.n_actions, dev, mdp.terminal, horizon=horizon
+    )
     horizon = a.shape[1]
     cfg = LoopConfig(
         steps=steps,

@@ -87,7 +87,8 @@ class EMCheckpoint:
         self.path, self.config, self.keys = Path(path), config, list(keys)
         self.entries: dict[str, dict[str, Any]] = {}
         if resume:
-            state = load_checkpoint(self.path, config, kind=KIND)
+            # A file from before the component's configuration was recorded still resumes.
+            state = load_checkpoint(self.path, config, kind=KIND, added=("component",))
             self.entries = dict(state.get("entries", {}))
 
     def entry(self, k: int) -> dict[str, Any] | None:

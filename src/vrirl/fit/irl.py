@@ -27,7 +27,16 @@ from vrirl.demos import DemoPairs, as_pairs, pair_counts, split_holdout
 from vrirl.fit.continuous import fit_irl_continuous
 from vrirl.fit.loop import Checkpoint, LoopConfig, Update, checkpoint_agreed, train
 from vrirl.fit.sharded import ShardedObjective
-from vrirl.motion import MotionModel, Reference, bind, counts_nll_of, get_motion, motion_backup
+from vrirl.motion import (
+    Boltzmann,
+    MaxEnt,
+    MotionModel,
+    Reference,
+    bind,
+    counts_nll_of,
+    get_motion,
+    motion_backup,
+)
 from vrirl.parallel import TabularShard, broadcast_module, current
 from vrirl.result import FitResult
 from vrirl.vr import VRModel, require_vr_model
@@ -579,11 +588,15 @@ def _loop_config(
 
 
 def motion_config(motion: Any) -> Any:
-    """``motion`` as a checkpoint records it: a name as it is; a motion object by its
-    class, b and, for a reference measure, ``learn_beta`` and its ``pi0``'s fingerprint
-    (its text held a memory address, or a ``pi0``'s size alone)."""
+    """``motion`` as a checkpoint records it: a name, or eq. 9's and MaxEnt's models, by
+    their text, as before; any other motion object by its class, b and, for a reference
+    measure, ``learn_beta`` and its ``pi0``'s fingerprint (a user's object's text held a
+    memory address, a ``Reference``'s its ``pi0``'s size alone)."""
     if isinstance(motion, str):
         return motion.lower()
+    if isinstance(motion, Boltzmann | MaxEnt):
+        # Their text says all they are ("boltzmann(beta=2.0)"), as the files before kept it.
+        return str(motion).lower()
     out: dict[str, Any] = {"class": f"{type(motion).__module__}.{type(motion).__qualname__}"}
     beta = getattr(motion, "beta", None)
     if isinstance(beta, int | float):
