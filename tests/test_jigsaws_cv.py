@@ -779,3 +779,15 @@ def test_every_tasks_fits_go_to_one_pool_longest_first(monkeypatch, tmp_path):
         assert a.keys() == b.keys()
         for k, v in a.items():
             assert v == b[k] or (isinstance(v, float) and np.isnan(v) and np.isnan(b[k])), k
+
+
+def test_folds_that_hold_trajectories_out_are_fingerprinted_by_their_pi0(trials):
+    """Folds saved before a hold-out's pi0 was the fit's own were scored with every
+    training trial's; a resume mixed them with new ones. Such runs' fingerprints now say
+    which pi0 they score with, and runs without a hold-out keep theirs."""
+    from vrirl.experiments.fold_cache import fingerprint
+
+    plain = _cfg()
+    held = dataclasses.replace(plain, surgical=dataclasses.replace(plain.surgical, holdout=0.2))
+    assert "pi0" not in fingerprint(trials, ["Suturing"], plain)
+    assert fingerprint(trials, ["Suturing"], held)["pi0"] == "the fit's own"

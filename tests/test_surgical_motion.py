@@ -9,6 +9,7 @@ would fail). The learned b survives saving and loading.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -171,9 +172,22 @@ def test_every_gesture_head_is_scored_with_the_pi0_its_fit_used(trials, monkeypa
         return fit_continuous(vr, *args, motion=motion, **kw)
 
     monkeypatch.setattr(surgical_model, "fit_irl_continuous", fit_irl_continuous)
-    model, experts = _experts_model(trials, epochs=1, per_gesture=True, gesture_min_frames=20)
+    model, experts = _experts_model(
+        trials, epochs=1, per_gesture=True, gesture_min_frames=20, holdout=0.3
+    )
+    # Gesture 11 in the first expert trial alone: its head holds nothing out, and must
+    # read every training trial's counts, not the shared head's kept ones.
+    first = experts[0]
+    experts = [first] + [
+        dataclasses.replace(t, gestures=np.where(t.gestures == 11, 1, t.gestures))
+        for t in experts[1:]
+    ]
+    assert (first.gestures == 11).any()
     model.fit(experts)
     heads = model.heads()
+    assert 11 in heads
+    torch.testing.assert_close(seen[id(heads[11].vr)], frequency_log_prob(
+        _counts(model, experts)).float())  # fmt: skip
     assert len(heads) > 2
     differs = 0
     for head in heads.values():
@@ -183,3 +197,43 @@ def test_every_gesture_head_is_scored_with_the_pi0_its_fit_used(trials, monkeypa
     loaded = SurgicalModel.load(model.save(tmp_path / "m"), device="cpu")
     for key, head in loaded.heads().items():
         torch.testing.assert_close(head.motion.log_pi0.cpu(), heads[key].motion.log_pi0.cpu())
+
+
+def test_the_learning_curve_scores_with_the_pi0_the_fit_uses(trials):
+    """With a hold-out the fit's pi0 was set only after it: every curve point was scored
+    with every training trial's counts, the table with the kept ones (a novice's last
+    point 2.7931 against the final model's 2.8044 with nothing restored)."""
+    model, experts = _experts_model(trials, epochs=2, holdout=0.5, fixed_beta=True)
+    mask = holdout_mask(torch.arange(len(experts)), 0.5, 0).tolist()
+    kept = [t for t, h in zip(experts, mask, strict=True) if not h]
+    fitted = frequency_log_prob(_counts(model, kept)).float()
+    result = model.fit(
+        experts,
+        eval_fn=lambda m: {"pi0_gap": float((m.motion().log_pi0.cpu() - fitted).abs().max())},
+    )
+    assert result.history and all(row["pi0_gap"] < 1e-6 for row in result.history)
+
+
+def test_a_gestures_beta_hat_reads_its_own_heads_pi0(trials):
+    """beta_hat_G<k> was measured against the shared head's pi0 while the pairs were
+    scored under their own head's (the heads hold other trials out)."""
+    from vrirl.equations import rationality_mle
+    from vrirl.surgical.gestures import gesture_name
+
+    model, experts = _experts_model(trials, epochs=1, per_gesture=True, gesture_min_frames=20)
+    model.fit(experts)
+    novice = next(t for t in trials if t.skill == "N")
+    summary = model.score(novice, ks=(1,)).summary
+    x, a = model.pairs(novice)
+    g = model.trial_gestures(novice)
+    heads, checked = model.heads(), 0
+    for k in model.gesture_vocabulary:
+        sel = torch.as_tensor(g == k)
+        if not bool(sel.any()):
+            continue
+        with torch.no_grad():
+            q = heads[k].vr.q(x[sel])
+        want = rationality_mle(q, a[sel], log_pi0=heads[k].motion.log_pi0.cpu())
+        assert summary[f"beta_hat_{gesture_name(k)}"] == pytest.approx(want, rel=1e-6)
+        checked += 1
+    assert checked >= 2

@@ -233,9 +233,9 @@ def rationality_mle(
     method safeguarded by a bisection bracket. Computed in float64. An empty trial, or one
     whose Q is constant over actions (no information about ``beta``), gives NaN.
 
-    With a reference measure ``log_pi0 [A]`` the policy is ``pi0(a) exp(beta Q) / Z``
-    (``reference_log_prob``): the same convexity holds, and ``beta_hat = 0`` then says the
-    trial is explained no better by Q than by ``pi0`` alone.
+    With a reference measure ``log_pi0 [A]`` (or ``[B, A]``, one per pair) the policy is
+    ``pi0(a) exp(beta Q) / Z`` (``reference_log_prob``): the same convexity holds, and
+    ``beta_hat = 0`` then says the trial is explained no better by Q than by ``pi0`` alone.
 
     Memory: ``q`` itself (float32 as a network computes it is enough: float64 adds
     nothing) and float64 working arrays of at most ``_RATIONALITY_BLOCK_BYTES`` per copy.
@@ -265,7 +265,8 @@ def rationality_mle(
         g = h = 0.0
         for sl in blocks:
             qb = held if held is not None else centred(sl)
-            log_prob = reference_log_prob(qb, beta, prior)
+            pb = prior if prior is None or prior.ndim == 1 else prior[sl]  # [A] or [M, A]
+            log_prob = reference_log_prob(qb, beta, pb)
             p = log_prob.exp()
             mean = (p * qb).sum(1, keepdim=True)
             g += _rationality_grad(qb, actions[sl], log_prob)

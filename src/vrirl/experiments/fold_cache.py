@@ -96,11 +96,17 @@ def fingerprint(trials: Sequence[Trial], tasks: Sequence[str], config: Any) -> d
     settings.get("surgical", {}).pop("device", None)
     settings.pop("device", None)
     settings.pop("workers", None)  # how many processes fit the folds changes none of them
+    surgical = getattr(config, "surgical", None)
+    held = bool(getattr(surgical, "holdout", 0.0)) or per_gesture
     return {
         "settings": json.loads(json.dumps(settings, default=str)),
         "tasks": list(tasks),
         "trials": len(trials),
         "data_sha256": h.hexdigest(),
+        # Folds that hold trajectories out are scored with the pi0 their fits used; those
+        # saved before were scored with every training trial's, so they must not mix (the
+        # key is absent otherwise: those folds are as they were).
+        **({"pi0": "the fit's own"} if held else {}),
     }
 
 

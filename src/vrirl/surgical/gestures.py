@@ -165,13 +165,27 @@ def score_by_gesture(
             h.vr, states[idx], actions[idx], z_obs[idx], cent, h.beta, max_memory_mb, h.motion, qs
         )
         logp[idx], rank[idx], err_mode[idx], err_mean[idx], q[idx] = lp, rk, em, en, qs[0]
-    log_pi0 = _log_pi0(heads[SHARED])
+    log_pi0 = _pair_log_pi0(heads, keys, n, space.n_actions)
     beta_hat = rationality_mle(q, actions, log_pi0=log_pi0) if n else math.nan
     frames = (logp, rank, err_mode, err_mean)
     s = trial_score(name, frames, actions, z_obs, cent, baseline_logp, threshold, beta_hat, ks)
     if n:
         s.summary |= gesture_summary(s, gestures, q, actions, log_pi0, single_logp.numpy())
     return s
+
+
+def _pair_log_pi0(
+    heads: Mapping[int, Head], keys: np.ndarray, n: int, n_actions: int
+) -> torch.Tensor | None:
+    """Each pair's reference measure ``[M, A]``: its own head's ``pi0`` (a head that held
+    trajectories out reads its kept ones', ``SurgicalModel.reference_counts``); None for
+    eq. 9 without one."""
+    if _log_pi0(heads[SHARED]) is None:
+        return None
+    out = torch.empty(n, n_actions)
+    for k, idx in _groups(keys):
+        out[idx] = _log_pi0(heads[k])
+    return out
 
 
 def _log_pi0(head: Head) -> torch.Tensor | None:
@@ -193,7 +207,8 @@ def gesture_summary(
     ``nll_gain_single = nll_single - nll`` (what the gestures' rewards add, nats/frame); per
     labelled gesture k present, suffixed ``_G<k>``: ``frames``, ``nll``, ``baseline_nll``
     (the state-free expert frequencies), ``nll_gain`` (``baseline_nll - nll``),
-    ``nll_single`` and ``beta_hat`` (the rationality on those pairs' Q, ``q [M, A]``).
+    ``nll_single`` and ``beta_hat`` (the rationality on those pairs' Q, ``q [M, A]``,
+    against ``log_pi0``: ``[A]``, or ``[M, A]``, each pair's head's).
     """
     nll_single = float(-single_logp.mean())
     out = {"nll_single": nll_single, "nll_gain_single": nll_single - float(-s.logp.mean())}
@@ -208,7 +223,8 @@ def gesture_summary(
         out[f"baseline_nll_{suffix}"] = b_nll
         out[f"nll_gain_{suffix}"] = b_nll - nll
         out[f"nll_single_{suffix}"] = float(-single_logp[sel].mean())
-        out[f"beta_hat_{suffix}"] = rationality_mle(q[idx], actions[idx], log_pi0=log_pi0)
+        prior = log_pi0 if log_pi0 is None or log_pi0.ndim == 1 else log_pi0[idx]
+        out[f"beta_hat_{suffix}"] = rationality_mle(q[idx], actions[idx], log_pi0=prior)
     return out
 
 

@@ -257,6 +257,9 @@ class SurgicalModel:
         batch, per_epoch = epoch_schedule(_kept_frames(actions, held), cfg.batch_size)
         self.reference_counts = {}
         counts = self._kept_counts(actions, held)
+        if counts is not None:
+            # Before the fit: its learning-curve points (eval_fn) score with this pi0 too.
+            self.reference_counts[SHARED] = counts
         motion = self.motion(fit=True, counts=counts)
 
         def wrapped(_vr: VRModel) -> dict[str, Any]:
@@ -282,8 +285,6 @@ class SurgicalModel:
             callback=_scaled(callback, 0.0, n_all / total),
             max_memory_mb=cfg.max_memory_mb,
         )
-        if counts is not None:
-            self.reference_counts[SHARED] = counts
         if cfg.learn_beta:
             self.beta = float(result.motion.beta)
             self._calibrate_beta(states, actions, held, getattr(motion, "log_pi0", None))
@@ -376,7 +377,9 @@ class SurgicalModel:
             head,
             xs,
             acts,
-            motion=self.motion(fit=True, counts=counts),
+            # key=k: without a hold-out of its own, every training trial's counts (not the
+            # shared head's kept ones), as its scoring reads them.
+            motion=self.motion(fit=True, counts=counts, key=k),
             steps=cfg.epochs * per_epoch,
             lr=cfg.lr,
             batch_size=batch,
