@@ -367,11 +367,6 @@ def _measure(
         ),
         "policy_agreement": policy_agreement(q.cpu() if own_q is None else own_q, true_q),
     }
-    if not cfg.learn_model and not known_max:
-        # As vrirl fit's: a soft backup's model acts by its own Q (eq. 6 under it).
-        metrics["evd_own_backup"] = expected_value_difference(
-            grid.mdp, true_r, r.double().cpu(), v_opt=grid.v, q_recovered=q.double().cpu()
-        )
     if pairs is not None:
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
         true_log_policy = boltzmann_log_prob(true_q, cfg.beta)

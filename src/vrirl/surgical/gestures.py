@@ -14,8 +14,9 @@ which the heads start from). The heads share no parameters, so the likelihood (e
 all frames is a sum of one term per head, and its maximum over the heads is each head's own
 maximum-likelihood fit on its gesture's frames (``fit_irl_continuous``, warm-started from
 the shared f and b): the same estimator, not an approximation of it. The reference measure
-``pi0`` stays the training experts' action frequencies over all frames, so what a head gains
-over the shared f is its reward's, not a per-gesture histogram of actions.
+``pi0`` stays the training experts' action frequencies over all frames (less the head's
+held-out trials', in its fit and its scoring alike), so what a head gains over the shared
+f is its reward's, not a per-gesture histogram of actions.
 
 The gesture of pair t (the action that takes frame t to t+1) is frame t's label. A trial
 scored by a per-gesture model needs its transcription (``require_transcription``). The
