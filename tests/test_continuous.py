@@ -618,3 +618,23 @@ def test_affine_members_are_checked_and_a_noisy_step_is_not_planned_on_its_mean(
     with pytest.raises(ValueError, match=r"its step gives K = 3"):
         fit_irl(model(step=noisy), s, a, steps=1)
     assert fit_irl(model(), s, a, steps=2).steps == 2
+
+
+def test_an_affine_model_subclass_with_a_noisy_step_of_its_own_is_refused():
+    """An AffineModel subclass was taken at its word: one whose own step gave two
+    successors was planned on its mean (Q [0.316, 0.038] against eq. 6's [0.359, 0.111])."""
+
+    class Noisy(AffineModel):
+        def step(self, x):
+            mean = super().step(x)[0]
+            succ = torch.cat([mean - 0.3, mean + 0.3], dim=2)
+            return succ, torch.full(succ.shape[:3], 0.5)
+
+    base = _affine()
+    noisy = Noisy(base.drift, base.G, base.u, gamma=0.9)
+    model = VRModel(noisy, hidden=(4,), device="cpu", seed=0)
+    x = torch.randn(6, D, generator=torch.Generator().manual_seed(1))
+    with pytest.raises(ValueError, match=r"its step gives K = 2"):
+        fit_irl(model, x, torch.zeros(6, dtype=torch.int64), steps=1)
+    plain = VRModel(AffineModel(base.drift, base.G, base.u, gamma=0.9), hidden=(4,), device="cpu")
+    assert fit_irl(plain, x, torch.zeros(6, dtype=torch.int64), steps=2).steps == 2

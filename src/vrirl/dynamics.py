@@ -250,6 +250,13 @@ class AffineModel:
         return _move(self, torch.device(device))
 
 
+def _own_affine_step(mdp: Any) -> bool:
+    """Whether ``mdp`` steps by ``AffineModel``'s own step (the drift plus the offsets, one
+    successor); a subclass that overrides it may give several, which the factored first
+    layer would plan on the mean of."""
+    return isinstance(mdp, AffineModel) and type(mdp).step is AffineModel.step
+
+
 def _is_affine(mdp: Any) -> bool:
     return isinstance(mdp, AffineDynamics)
 
@@ -359,7 +366,7 @@ def memory_plan(
     budget = int(max_memory_mb * 2**20)
     widths = _widths(model)
     factored = _is_affine(mdp) and not materialise
-    if factored and not isinstance(mdp, AffineModel):
+    if factored and not _own_affine_step(mdp):
         # AffineDynamics by its members alone: one whose step gives several successors (a
         # noisy model with helpers named drift and offsets) would lose its noise here.
         k = _successors(mdp, states)
@@ -367,8 +374,8 @@ def memory_plan(
             raise ValueError(
                 f"mdp: has drift and offsets (AffineDynamics: x' = g(x) + G u_a, one "
                 f"successor), but its step gives K = {k}; the factored first layer would "
-                "plan on the mean successor alone (pass materialise=True, or subclass "
-                "AffineModel for affine dynamics)"
+                "plan on the mean successor alone (pass materialise=True, or leave "
+                "AffineModel's own step for affine dynamics)"
             )
     n_actions = int(mdp.n_actions)
     if tile_rows is None:
@@ -504,8 +511,8 @@ def factored_nll(
 def materialised_q(model: Any, x: torch.Tensor) -> torch.Tensor:
     """Eq. 6 from the model's ``step``: ``sum_k p[b, a, k] f(x'[b, a, k])`` -> ``[B, A]``."""
     mdp = model.mdp
-    # The package's own models check their steps; any other is checked here.
-    own = isinstance(mdp, StepModel | AffineModel)
+    # The package's own steps check themselves; any other (a subclass's own) is checked here.
+    own = isinstance(mdp, StepModel) or _own_affine_step(mdp)
     succ, probs = mdp.step(x) if own else checked_step(mdp, x)
     return expectation(model.f_net(succ), probs)  # f on [B, A, K] successors
 
