@@ -273,7 +273,10 @@ def test_mkdocs_build_strict(tmp_path):
 def _documented_objects():
     """Every public function, class and method of the API pages' modules, by name."""
     for name in _public_modules():
-        module = importlib.import_module(name)
+        try:
+            module = importlib.import_module(name)
+        except ImportError:  # a module of an optional extra not installed (mce_peer: peers)
+            continue
         for attr in getattr(module, "__all__", []):
             obj = getattr(module, attr, None)
             if inspect.isfunction(obj) or inspect.isclass(obj):
