@@ -22,7 +22,7 @@ from vrirl.baselines import (
     trajectory_log_likelihood,
 )
 from vrirl.equations import neumann_series
-from vrirl.metrics import epic, expected_value_difference, shaped
+from vrirl.metrics import epic, expected_value_difference, policy_agreement, shaped
 from vrirl.solvers import greedy_policy, soft_value_iteration
 
 GAMMA = 0.5
@@ -243,6 +243,32 @@ def test_the_vr_model_with_a_mask_equals_value_iteration_with_it(backup):
         assert torch.allclose(model.value().double(), v, atol=1e-5)
         assert torch.allclose(model.reward().double(), r, atol=1e-5)
     assert expected_value_difference(mdp, r, r) == pytest.approx(0.0, abs=1e-8)
+
+
+def test_evd_averages_over_the_states_where_an_episode_can_start():
+    # The chain's V* = [0.7, 1, 0] by hand. r' = [0, 1, 0] plans "go to state 1 and stay":
+    # under the true reward that is worth V = [0.4, 0.4, 0] (0.2 forever from state 1,
+    # 0.2 + 0.4 / 2 from state 0). A start in state 2, terminal, has already ended and
+    # is worth 0 to every policy, so it is no start: EVD = (0.3 + 0.6) / 2, not / 3.
+    mdp = _chain()
+    assert expected_value_difference(mdp, REWARD, [0.0, 1.0, 0.0]) == pytest.approx(0.45, abs=1e-9)
+    v_opt, _ = value_iteration(mdp, torch.tensor(REWARD, dtype=torch.float64))
+    got = expected_value_difference(mdp, REWARD, [0.0, 1.0, 0.0], v_opt=v_opt)
+    assert got == pytest.approx(0.45, abs=1e-9)
+    # Every state terminal: nothing can start, nothing is lost.
+    assert expected_value_difference(_chain((True, True, True)), REWARD, [0.0, 1.0, 0.0]) == 0.0
+
+
+def test_policy_agreement_counts_only_the_states_where_an_agent_acts():
+    q = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.0, 1.0]])
+    q_ref = torch.tensor([[0.0, 1.0], [1.0, 0.0], [1.0, 0.0]])  # differs on state 2 alone
+    ends = _chain().terminal
+    assert policy_agreement(q, q_ref) == pytest.approx(2 / 3)
+    assert policy_agreement(q, q_ref, terminal=ends) == 1.0
+    assert policy_agreement(q, q_ref, terminal=[False, False, False]) == pytest.approx(2 / 3)
+    assert math.isnan(policy_agreement(q, q_ref, terminal=[True, True, True]))
+    with pytest.raises(ValueError, match="terminal"):
+        policy_agreement(q, q_ref, terminal=[True, False])
 
 
 def test_the_mask_travels_with_the_model(tmp_path):

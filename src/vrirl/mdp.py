@@ -283,7 +283,7 @@ class TabularMDP:
             idx = _first_index(bad)
             raise ValueError(f"features{list(idx)} = {float(feats[idx])} is not finite")
         gamma = _discount(self.gamma)
-        terminal = _terminal(self.terminal, n_states, succ.device)
+        terminal = terminal_mask(self.terminal, n_states, succ.device)
 
         # Zero-probability padding may point at any row; it is redirected to row 0 once,
         # here, so that every gather over the S modelled states of a full model stays in
@@ -486,8 +486,11 @@ class TabularMDP:
         np.savez(path, **arrays, gamma=np.float64(self.gamma))
 
 
-def _terminal(value: Any, n_states: int, device: torch.device) -> torch.Tensor | None:
-    """The ``terminal`` mask as a contiguous bool ``[S]`` tensor on ``device`` (or None)."""
+def terminal_mask(value: Any, n_states: int, device: torch.device) -> torch.Tensor | None:
+    """The ``terminal`` mask as a contiguous bool ``[S]`` tensor on ``device`` (or None).
+
+    ``ValueError`` names ``terminal`` where its shape is not ``[S]``.
+    """
     if value is None:
         return None
     mask = as_tensor(value, torch.bool, "terminal")

@@ -20,7 +20,7 @@ import torch
 
 from vrirl.demos import as_pairs
 from vrirl.equations import continuation, expect, gather
-from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor, require_finite
+from vrirl.mdp import PROB_TOL, TabularMDP, as_tensor, require_finite, terminal_mask
 from vrirl.parallel import all_reduce_max, all_reduce_sum
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 
@@ -155,7 +155,11 @@ def expected_value_difference(
     """EVD: value of the optimal policy minus that of the recovered reward's greedy policy.
 
     Both values are returns under the true reward (no entropy bonus), averaged over a
-    uniform start distribution; 0 means the recovered reward induces optimal behaviour.
+    uniform start distribution on the states where an episode can start: every state
+    without terminal states, the non-terminal ones with them (an episode that starts in a
+    terminal state has already ended, and every policy's value there is 0, so counting
+    them would only dilute the difference); 0 means the recovered reward induces optimal
+    behaviour.
     Needs a full model. The greedy policy takes the first of tied actions: where the
     recovered Q ties (a constant recovered reward, a state with one action) EVD is
     defined but rests on that order, which round-off in Q can decide.
@@ -209,16 +213,37 @@ def expected_value_difference(
                 f"got {tuple(q_recovered.shape)}"
             )
     v_pi = policy_evaluation(mdp, r_true, greedy_policy(q_recovered))
-    return float((v_opt - v_pi).mean())
+    starts = _acting_states(mdp.terminal, mdp.n_states)
+    if starts is None:
+        return float((v_opt - v_pi).mean())
+    if not bool(starts.any()):  # every episode has ended before it starts
+        return 0.0
+    return float((v_opt - v_pi)[starts.to(v_pi.device)].mean())
 
 
-def policy_agreement(q: Any, q_ref: Any) -> float:
-    """Fraction of states where the greedy actions of ``q`` and ``q_ref [S, A]`` agree."""
+def policy_agreement(q: Any, q_ref: Any, terminal: Any = None) -> float:
+    """Fraction of states where the greedy actions of ``q`` and ``q_ref [S, A]`` agree.
+
+    ``terminal``: bool ``[S]`` (``TabularMDP.terminal``) or None. No action is taken in a
+    terminal state (arriving there ends the episode), so its greedy action means nothing
+    and only the other states are counted; with every state terminal the fraction is nan.
+    """
     a = _q_table(q, "q")
     b = _q_table(q_ref, "q_ref")
     if a.shape != b.shape:
         raise ValueError(f"policy_agreement: shapes differ, {tuple(a.shape)} vs {tuple(b.shape)}")
-    return float((a.argmax(-1) == b.argmax(-1)).double().mean())
+    same = (a.argmax(-1) == b.argmax(-1)).double()
+    acting = _acting_states(terminal, a.shape[0])
+    if acting is None:
+        return float(same.mean())
+    return float(same[acting.to(same.device)].mean()) if bool(acting.any()) else float("nan")
+
+
+def _acting_states(terminal: Any, n_states: int) -> torch.Tensor | None:
+    """The states where an agent acts, bool ``[S]``: the non-terminal ones; None where
+    there is no terminal state (every state)."""
+    ends = terminal_mask(terminal, n_states, torch.device("cpu"))
+    return None if ends is None or not bool(ends.any()) else ~ends
 
 
 def _q_table(q: Any, name: str) -> torch.Tensor:

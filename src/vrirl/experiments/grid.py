@@ -365,7 +365,9 @@ def _measure(
         "evd": expected_value_difference(
             grid.mdp, true_r, r.double().cpu(), v_opt=grid.v, q_recovered=own_q
         ),
-        "policy_agreement": policy_agreement(q.cpu() if own_q is None else own_q, true_q),
+        "policy_agreement": policy_agreement(
+            q.cpu() if own_q is None else own_q, true_q, grid.mdp.terminal
+        ),
     }
     if pairs is not None:
         metrics["epic"] = epic(r.double().cpu(), true_r, grid.mdp)
