@@ -285,3 +285,55 @@ def test_chunked_single_process_fit_equals_the_default_path():
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def _rank_settings_worker(rank: int, world: int, port: int, folder: str) -> None:
+    """Each rank gives the fit its own seed (a common data-parallel idiom) or its own
+    demonstrations: each drew its own hold-out, and the fit equalled no one-process fit."""
+    import torch.distributed as dist
+
+    from test_distributed_continuous import _problem as continuous_problem
+    from vrirl.continuous import fit_irl_continuous
+
+    join_gloo(rank, world, port)
+    try:
+        grid, s, a = _problem()
+        said = []
+        for kw in ({"seed": rank}, {"holdout": 0.2 + 0.1 * rank}, {"batch_size": 64 + rank}):
+            model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
+            try:
+                fit_irl(model, s, a, **{**IRL, "steps": 3, **kw})
+                said.append("ran")
+            except ValueError as exc:
+                said.append(str(exc))
+        mine = a.clone()
+        mine[0, 0] = (mine[0, 0] + rank) % grid.mdp.n_actions
+        model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
+        try:
+            fit_irl(model, s, mine, **dict(IRL, steps=3))
+            said.append("ran")
+        except ValueError as exc:
+            said.append(str(exc))
+        mdp, xs, acts = continuous_problem()
+        model = VRModel(mdp, hidden=(8,), device="cpu", seed=1)
+        try:
+            fit_irl_continuous(model, xs, acts, beta=2.0, steps=3, holdout=0.25, seed=rank)
+            said.append("ran")
+        except ValueError as exc:
+            said.append(str(exc))
+        with open(f"{folder}/said{rank}.txt", "w") as fh:
+            fh.write(json.dumps(said))
+        dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+def test_a_fit_given_other_settings_or_demonstrations_by_rank_is_refused_on_every_rank(tmp_path):
+    mp.spawn(_rank_settings_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
+    for rank in range(2):
+        said = json.loads((tmp_path / f"said{rank}.txt").read_text())
+        names = ("seed", "holdout", "batch_size", "demos", "seed")
+        assert len(said) == len(names)
+        for text, name in zip(said, names, strict=True):
+            assert text.startswith(f"{name}: the ranks were given different values"), text
+            assert "every rank of a sharded fit must pass the same" in text

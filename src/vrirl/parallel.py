@@ -10,7 +10,9 @@ rank's contiguous part of a tabular problem. The maths of a sharded fit lives in
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 import os
 import warnings
 from collections.abc import Iterator, Sequence
@@ -46,6 +48,7 @@ __all__ = [
     "launched",
     "refuse_together",
     "same_on_every_rank",
+    "same_settings_on_every_rank",
     "shard_bounds",
 ]
 
@@ -215,6 +218,37 @@ def same_on_every_rank(values: dict[str, int], device: torch.device | str = "cpu
             f"{dist.get_rank()}: {given}); every rank must pass the same (only rank 0 writes "
             "a checkpoint, every rank reads it)"
         )
+
+
+def same_settings_on_every_rank(
+    settings: dict[str, Any], device: torch.device | str = "cpu"
+) -> None:
+    """Raise ``ValueError`` on every rank, naming the keys, where the ranks hold different
+    ``settings`` (a fit's arguments and data fingerprints, any JSON-able values); a no-op
+    on one rank. Each value is compared by a 48-bit hash of its JSON text (exact in the
+    float64 all-reduce), in one collective for all of them.
+
+    For the arguments of one sharded fit: each rank holds its own states' rows of it, so
+    a seed, a hold-out or demonstrations that differ by rank make no error of their own,
+    just a fit that equals no single-process one (each rank draws its own hold-out).
+    """
+    if _world() == 1:
+        return
+    hashes = [_setting_hash(v) for v in settings.values()]
+    both = all_reduce_max([*hashes, *(-h for h in hashes)], device)
+    n = len(hashes)
+    differ = [name for name, hi, lo in zip(settings, both[:n], both[n:], strict=True) if hi != -lo]
+    if differ:
+        raise ValueError(
+            f"{', '.join(differ)}: the ranks were given different values; every rank of a "
+            "sharded fit must pass the same arguments and demonstrations (each holds its "
+            "own states' rows of one fit)"
+        )
+
+
+def _setting_hash(value: Any) -> float:
+    text = json.dumps(value, sort_keys=True, default=repr).encode()
+    return float(int.from_bytes(hashlib.blake2b(text, digest_size=6).digest(), "big"))
 
 
 def refuse_together(

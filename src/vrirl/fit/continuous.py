@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 
+from vrirl.checkpoint import vector_fingerprint
 from vrirl.checks import (
     nonnegative_float,
     positive_float,
@@ -39,6 +40,7 @@ from vrirl.parallel import (
     all_reduce_sum,
     broadcast_module,
     current,
+    same_settings_on_every_rank,
     shard_bounds,
 )
 from vrirl.result import FitResult
@@ -346,7 +348,9 @@ def fit_irl_continuous(
     update's *global* frame count as divisor, the gradients and losses are summed over
     ranks (one all-reduce), and every rank takes the same Adam step. The held-out loss is
     summed the same way, so every rank stops together; the fit equals the single-process
-    one to float32 round-off.
+    one to float32 round-off. Ranks given other arguments (``seed``, ``holdout``, ...) or
+    other demonstrations are refused on every rank (``ValueError`` naming them): each
+    would draw its own split and batches, and the fit would equal no single-process one.
 
     Returns:
         ``FitResult`` whose rows carry ``step``, ``epoch``, ``loss`` (the update's batch),
@@ -369,6 +373,12 @@ def fit_irl_continuous(
     x, a, group = _flatten_demos(model, states, actions)
     if x.shape[0] == 0:
         raise ValueError("states: no demonstrated frames")
+    if current().world_size > 1:  # one fit: every rank draws the same split and batches
+        settings = {"seed": int(seed), "holdout": float(holdout), "batch_size": batch_size}
+        settings |= {"steps": cfg.steps, "lr": cfg.lr, "beta": float(beta), "center": center}
+        settings["motion"] = motion if isinstance(motion, str) else type(motion).__name__
+        settings["demos"] = [vector_fingerprint(x.reshape(-1)), vector_fingerprint(a)]
+        same_settings_on_every_rank(settings, model.device)
     with motion_backup(model, mot):
         train_idx, held_idx = _split(group, holdout, seed)
         # pi0 of a reference measure comes from the training frames only (leak-free).

@@ -37,7 +37,7 @@ from vrirl.motion import (
     get_motion,
     motion_backup,
 )
-from vrirl.parallel import TabularShard, broadcast_module, current
+from vrirl.parallel import TabularShard, broadcast_module, current, same_settings_on_every_rank
 from vrirl.result import FitResult
 from vrirl.vr import VRModel, require_vr_model
 
@@ -414,6 +414,9 @@ def fit_irl(
             way ``states``/``actions`` are the global demonstrations, the same on every
             rank; each rank uses the pairs of its own states, gradients are summed over
             ranks, and the fit equals the single-process one (to float32 round-off).
+            Ranks given other arguments (``seed``, ``holdout``, ``batch_size``, ...) or
+            other demonstrations are refused on every rank (``ValueError`` naming them):
+            each would draw its own hold-out, and the fit would equal no one-process fit.
         weights: float ``[n]``, one non-negative weight per trajectory (row or list entry;
             per pair for flat input), or None (default) for all ones: the fit then
             maximises the weighted likelihood ``sum_i w_i sum_t log P(a_it | s_it)`` per
@@ -479,9 +482,16 @@ def fit_irl(
         objective, mot = _tabular_objective(
             model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
         )
+        settings = (
+            None if shard is None and checkpoint is None else _settings(cfg, model, pairs, **shared)
+        )
+        if shard is not None:  # one fit, each rank its own states' rows of it
+            # (the model's seed aside: every rank starts from rank 0's parameters)
+            mine = settings | {"model": {**settings["model"], "seed": None}}
+            same_settings_on_every_rank(mine, model.device)
         saver = None
         if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
-            config = _checkpoint_config(cfg, model, shard, pairs, **shared)
+            config = settings | {"mdp": mdp_fingerprint(model.mdp, shard)}
             saver = Checkpoint(checkpoint, "fit_irl", config, every or cfg.eval_every, resume)
         result = train(
             model,
@@ -617,10 +627,9 @@ def _betas(betas: Any) -> tuple[float, float]:
     return fraction(b1, "betas[0]", "decay rate"), fraction(b2, "betas[1]", "decay rate")
 
 
-def _checkpoint_config(
+def _settings(
     cfg: LoopConfig,
     model: VRModel,
-    shard: TabularShard | None,
     pairs: DemoPairs,
     *,
     beta: float,
@@ -630,7 +639,9 @@ def _checkpoint_config(
     center: float,
     seed: int,
 ) -> dict[str, Any]:
-    """Everything a ``fit_irl`` result depends on: a resume checks it against the file."""
+    """Everything a ``fit_irl`` result depends on but the MDP (whose fingerprint a
+    checkpoint adds): a resume checks it against the file, and the ranks of a sharded fit
+    against each other."""
     return {
         "beta": float(beta),
         "motion": motion_config(motion),
@@ -648,7 +659,6 @@ def _checkpoint_config(
         "eval_every": cfg.eval_every,
         "seed": int(seed),
         "model": model.config(),
-        "mdp": mdp_fingerprint(model.mdp, shard),
         "demos": pairs_fingerprint(pairs.states, pairs.actions),
         **({} if pairs.weight is None else {"weights": vector_fingerprint(pairs.weight)}),
     }
