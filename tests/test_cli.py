@@ -110,6 +110,23 @@ def test_grid_rl_reports_q_error(tmp_path, capsys):
     assert "q_error (vs max VI)" in capsys.readouterr().out
 
 
+def test_grid_rl_says_when_a_sharded_run_fits_with_another_optimiser(tmp_path, capsys):
+    # Gauss-Newton, the default, runs in one process without --chunk-rows; a chunked or
+    # torchrun run falls back to Adam, another fit, and says so in one line.
+    argv = ["grid", "--mode", "rl", "--dims", "2", "--size", "4", "--objects", "2"]
+    argv += ["--steps", "5", "--device", "cpu", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "a"), "--chunk-rows", "7"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "vrirl grid: warning: --mode rl with --chunk-rows fits with adam, not gn (which runs "
+        "in one process without --chunk-rows): another optimiser, with its own step count, "
+        "so another fit than one process's"
+    ]
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["optimizer"] == "adam"
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.parametrize(
     ("args", "fragment"),
     [

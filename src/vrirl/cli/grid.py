@@ -22,6 +22,7 @@ from vrirl.cli.common import (
     refuse_other_mode,
     refuse_unused,
     set_threads,
+    warn,
     warn_if_untrained,
 )
 from vrirl.cli.errors import CliError
@@ -92,6 +93,15 @@ def run(args: argparse.Namespace) -> int:
             # a different fit" whose settings the user never gave.
             sharded = runs_sharded(args.chunk_rows)
             args.optimizer = rl_optimizer(None, sharded=sharded, gamma=args.gamma)
+            alone = rl_optimizer(None, sharded=False, gamma=args.gamma)
+            if args.optimizer != alone and session.main:  # another fit, not the same one
+                where = "under torchrun" if session.info.world_size > 1 else "with --chunk-rows"
+                warn(
+                    args,
+                    f"--mode rl {where} fits with {args.optimizer}, not {alone} (which runs "
+                    f"in one process without --chunk-rows): another optimiser, with its own "
+                    "step count, so another fit than one process's",
+                )
         cfg = from_args(
             GridConfig, args, device=session.device, extra=checkpoint_options(args, out)
         )
