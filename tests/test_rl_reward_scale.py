@@ -86,6 +86,25 @@ def test_a_softmax_level_is_in_the_rewards_units(grid) -> None:
     assert {row["k"] for row in result.history} == {5.0}
 
 
+def test_anneal_levels_are_the_defaults_in_the_fits_units(grid) -> None:
+    """The levels of "anneal" (10 to 1000) were chosen at the reference scale like the
+    other defaults, so a gradient fit of 2^-10 R runs them on R / sigma = R: the very fit
+    of R, f divided by 2^10 exactly. They had been multiplied by sigma too (0.01 to 1 on Q
+    at the reference scale): at 1 500 steps Adam ended 11.0% off Q*, the fit of R 0.50%."""
+    fits = {}
+    for octaves in (0, -10):
+        model = VRModel(grid.mdp, hidden=(16, 16), device="cpu", seed=0, out_scale=0.0)
+        rewards = grid.reward.double() * 2.0**octaves
+        fits[octaves] = (model, fit_rl(model, rewards, optimizer="adam", steps=300))
+    (m0, r0), (m10, r10) = fits[0], fits[-10]
+    with torch.no_grad():
+        assert torch.equal(m10.f() * 2.0**10, m0.f())
+    # (to the reference value iteration's absolute tolerance at the smaller scale)
+    assert _q_error(m10, grid, 2.0**-10) == pytest.approx(_q_error(m0, grid, 1.0), rel=1e-5)
+    # The rows say the level on Q in the rewards' own units: 10 on R, 10 * 2^10 on 2^-10 R.
+    assert r0.history[0]["k"] == 10.0 and r10.history[0]["k"] == 10.0 * 2.0**10
+
+
 def test_a_rescaled_fit_resumes_bitwise(grid, tmp_path) -> None:
     kwargs = dict(rewards=grid.reward * 2.0**30, steps=30, eval_every=5, k="anneal")
     kwargs |= dict(optimizer="adam")

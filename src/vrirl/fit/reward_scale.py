@@ -9,7 +9,12 @@ change of units the same fit of ``1e6 R`` ended at a Q error of 36% and of ``1e-
 with the hard max, and the generalized softmax at level ``k`` of ``Q / sigma`` is that of
 ``Q`` at level ``k / sigma``), and f's output layer is linear, so fitting ``R / sigma``
 with the levels ``k sigma`` and multiplying the output layer by ``sigma`` afterwards is the
-same fit in other units.
+same fit in other units. That holds for levels the caller gives, in the rewards' units.
+``"anneal"``'s levels (10 to 1000) are defaults chosen at the reference scale like the
+rest, so they stay as they are in the fit's units: multiplied by ``sigma`` too, the fit of
+``1e-3 R`` by Adam softened its backup a thousandfold (levels 0.01 to 1 on Q at the
+reference scale) and ended 3.2% off Q* on a random 12-state MDP, against 0.0000% for
+``R``; the hard-max phase could not undo the soft phase's offset.
 
 ``sigma`` is a power of two, so the change of units and its undoing are exact in floating
 point, and it is 1 (no change) for rewards whose RMS is within a factor 2^3.5 (about 11)
@@ -64,10 +69,13 @@ class RewardScale:
         return r / self.sigma if self.changed else r
 
     def schedule(
-        self, schedule: Callable[[float], float | None]
+        self, schedule: Callable[[float], float | None], *, defaults: bool = False
     ) -> Callable[[float], float | None]:
-        """The softmax levels for ``Q / sigma``: ``k sigma`` (None, the hard max, stays)."""
-        if not self.changed:
+        """The softmax levels for ``Q / sigma``: ``k sigma`` (None, the hard max, stays)
+        for levels given in the rewards' units; ``defaults``: the schedule is the
+        library's own ``"anneal"``, chosen at the reference scale, so it is kept as it is
+        in the fit's units."""
+        if not self.changed or defaults:
             return schedule
         sigma = self.sigma
 

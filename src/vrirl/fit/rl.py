@@ -379,7 +379,9 @@ def fit_rl(
         k: generalized-softmax level: a number, ``"anneal"`` (10 to 1000, then the hard
             max for the last 10% of steps), ``(k0, k1)``, or a callable of progress ``t``
             in [0, 1] (see ``k_schedule``); None (default): the hard max for ``gn``,
-            ``"anneal"`` for the gradient optimisers.
+            ``"anneal"`` for the gradient optimisers. Levels given are in the rewards'
+            units; where the rewards are fitted in other units, ``"anneal"``'s are in
+            those (chosen at the reference scale, like the other defaults).
         steps: updates; None (default): at most ``RL_GN_STEPS`` = 100 for ``gn``, else
             ``RL_STEPS`` = 8000 (the rate cosine-decayed to 1/100; ``gn``'s is constant).
         lr: initial learning rate; None (default) takes the optimiser's own (``RL_LRS``:
@@ -437,14 +439,19 @@ def fit_rl(
     # Full-batch and deterministic: the seed is recorded (and checked), and the caller's
     # global RNG is left alone (it was reseeded here, though nothing drew from it).
     seed = seed_number(seed)
+    # "anneal"'s levels were chosen at the reference scale: they stay in the fit's units.
+    anneal = isinstance(recipe.k, str)
     objective = RLObjective(
-        model, scale.rewards(r_obs), scale.schedule(recipe.schedule), cfg.steps,
+        model, scale.rewards(r_obs), scale.schedule(recipe.schedule, defaults=anneal), cfg.steps,
         recipe.residual, recipe.precondition, shard, chunk_rows,
         gauss_newton=recipe.gauss_newton, tol=recipe.tol,
     )  # fmt: skip
     saver = None
     if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
-        settings = {"k": _k_config(recipe.k), "residual": float(recipe.residual)}
+        k_saved = _k_config(recipe.k)
+        if anneal and scale.changed:  # its levels are in the fit's units (before: scaled)
+            k_saved = f"{k_saved} in the fit's units"
+        settings = {"k": k_saved, "residual": float(recipe.residual)}
         settings |= {"precondition": int(recipe.precondition), "tol": recipe.tol}
         settings["seed"] = int(seed)
         settings["reward_scale"] = scale.sigma  # its checkpoints hold f in the fit's units
