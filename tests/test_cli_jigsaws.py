@@ -419,6 +419,25 @@ def test_a_report_folder_reused_holds_one_run_alone(root, tmp_path):
     assert saved["task"] == "Knot_Tying"
 
 
+def test_files_of_the_users_under_models_are_refused_not_removed(root, tmp_path, capsys):
+    # An evaluation replaces models/<task> and removes the folders of the tasks it does not
+    # run: a note of the user's in one of them was deleted without a word.
+    args = "evaluate --root {} --task Suturing --schemes SuperTrialOut --out {} "
+    for where in ("models/Knot_Tying/notes.txt", "models/Suturing/notes.txt", "models/x"):
+        out = tmp_path / where.replace("/", "_")
+        (out / where).parent.mkdir(parents=True)
+        (out / where).write_text("mine")
+        assert run(args + TINY, root, out) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [
+            f"vrirl jigsaws evaluate: error: --out {out}: {where} is not a vrirl evaluation's "
+            "saved model (models/<task>/ holding model.pt, pipeline.pt, pipeline.json), and "
+            "this run replaces that folder; move it, or write to another folder"
+        ]
+        assert (out / where).read_text() == "mine"
+        assert sorted(p.name for p in out.iterdir()) == ["models"]
+
+
 def _tree(folder) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 

@@ -15,10 +15,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import os
-import shutil
 import tempfile
 import time
 import warnings
@@ -318,6 +318,7 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
     main = session.main
     out = default_out(args)
     session.check_writable(out, resuming=args.resume is not None)
+    _refuse_foreign_models(out)  # on every rank: they read the same folder
     cpus = os.cpu_count() or 1
     if args.workers > _WORKERS_PER_CPU * cpus:
         # Each is a process: tens of thousands would only queue (and spawn for minutes).
@@ -517,13 +518,54 @@ def _write_evaluation(out: Path, run: Any) -> None:
     _remove_stale_models(out, run.tasks)
 
 
+_MODEL_FILES = ("model.pt", "pipeline.pt", "pipeline.json")
+"""What ``SurgicalModel.save`` writes into an evaluation's ``models/<task>``."""
+
+
+def _model_file(path: Path) -> bool:
+    """A file of a saved model's, or the temporary of one (``vrirl.report``'s names)."""
+    name = path.name
+    temporary = name.endswith(".tmp") and any(name.startswith(f".{f}.") for f in _MODEL_FILES)
+    return path.is_file() and (name in _MODEL_FILES or temporary)
+
+
+def _refuse_foreign_models(out: Path) -> None:
+    """``CliError`` where ``out/models`` holds anything but an evaluation's saved models
+    (``models/<task>/`` with a model's files): the run replaces a task's folder and removes
+    those of the tasks it does not run, so a file of the user's there would be lost."""
+    models = out / "models"
+    if not models.exists():
+        return
+    foreign = None if models.is_dir() else models
+    for entry in sorted(models.iterdir()) if foreign is None else ():
+        if not (entry.is_dir() and entry.name in TASKS):
+            foreign = entry
+        else:
+            foreign = next((p for p in sorted(entry.iterdir()) if not _model_file(p)), None)
+        if foreign is not None:
+            break
+    if foreign is not None:
+        raise CliError(
+            f"--out {out}: {foreign.relative_to(out)} is not a vrirl evaluation's saved model "
+            f"(models/<task>/ holding {', '.join(_MODEL_FILES)}), and this run replaces "
+            "that folder; move it, or write to another folder"
+        )
+
+
 def _remove_stale_models(out: Path, tasks: Any) -> None:
     """Remove the saved models of the tasks an earlier evaluation in ``out`` ran and this
     one did not, once this report is complete: ``vrirl jigsaws score --model out`` then
-    reads no other run's model."""
+    reads no other run's model. Only a model's own files go (``_refuse_foreign_models``
+    refused any other before the run), and the folder once it is empty."""
     for task in TASKS:
-        if task not in tasks:
-            shutil.rmtree(out / "models" / task, ignore_errors=True)
+        folder = out / "models" / task
+        if task in tasks or not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if _model_file(path):
+                path.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # not empty: a file that came since stays
+            folder.rmdir()
 
 
 def _model_dirs(path: Path) -> list[Path]:
