@@ -6,6 +6,7 @@ Each is one line on stderr and exit status 2, and what was on disk before stays 
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import subprocess
@@ -218,6 +219,68 @@ def test_a_ctrl_c_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypa
     assert len(renames) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]
     assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
+
+
+def test_a_sigterm_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypatch):
+    """SIGTERM (what kill, timeout and schedulers send) was not held: between two renames
+    it ended the process with one run's metrics beside another's arrays. The console
+    script answers it as Ctrl-C (``Terminated``), after the group's last rename."""
+    import signal
+
+    from vrirl.interrupts import Terminated, terminate_as_interrupt
+
+    for name in ("a", "b", "c"):
+        atomic_write_text(tmp_path / f"{name}.txt", f"old {name}\n")
+    real = os.replace
+    renames = []
+
+    def replace(src, dst):
+        real(src, dst)
+        renames.append(dst)
+        if len(renames) == 1:
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(os, "replace", replace)
+    inherited = signal.getsignal(signal.SIGTERM)
+    terminate_as_interrupt()
+    try:
+        with pytest.raises(Terminated), atomic_group():
+            for name in ("a", "b", "c"):
+                atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
+    finally:
+        signal.signal(signal.SIGTERM, inherited)
+    monkeypatch.undo()
+    assert len(renames) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]
+    assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
+
+
+def test_a_sigterm_during_training_ends_it_as_ctrl_c_does_and_it_resumes(tmp_path):
+    """Status 143 and one line, no temporaries and no lock left; --resume continues."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "vrirl", "grid", "--dims", "2", "--size", "5"]
+    argv += ["--objects", "2", "--trajectories", "200", "--steps", "1500", "--holdout", "0"]
+    argv += ["--threads", "1", "--eval-every", "10", "--checkpoint-every", "10", "--quiet"]
+    argv += ["--out", str(out)]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (out / "checkpoint.pt").is_file():
+        time.sleep(0.05)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["vrirl grid: terminated"]
+    left = sorted(p.name for p in out.iterdir())
+    assert not [n for n in left if n.endswith(".tmp") or n == ".vrirl.lock"], left
+    assert "checkpoint.pt" in left and "config.json" in left and "metrics.json" not in left
+    resumed = [sys.executable, "-m", "vrirl", "grid", f"--resume={out}", "--quiet"]
+    done = subprocess.run(resumed, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / "metrics.json").read_text())["steps"] == 1500
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")

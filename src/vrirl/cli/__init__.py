@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from vrirl.cli.common import Parser, run_command
+from vrirl.interrupts import Terminated, terminate_as_interrupt
 
 __all__ = ["console", "main"]
 
@@ -71,10 +72,14 @@ def console() -> None:
     command). Reference counting frees
     everything as before; frozen objects are only never searched for cycles.
     """
+    terminate_as_interrupt()  # a SIGTERM cleans up as Ctrl-C does (status 143)
     try:
         parser = build_parser()
         gc.freeze()
         args = parser.parse_args()
+    except Terminated:
+        sys.stderr.write("vrirl: terminated\n")
+        sys.exit(128 + 15)
     except KeyboardInterrupt:
         sys.exit(_interrupted())
     status = run_command(args)

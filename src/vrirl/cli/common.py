@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -603,7 +604,8 @@ def run_command(args: argparse.Namespace) -> int:
     A user error (``CliError``), a fit that diverged (``vrirl.fit.loop.DivergenceError``:
     the step and what went non-finite) or a file that cannot be written (``OSError``
     naming its file, e.g. ``vrirl.report.WriteError`` on a full disk) is one line on stderr,
-    ``vrirl <cmd>: error: <message>``, and exit status 2; an interrupt is status 130.
+    ``vrirl <cmd>: error: <message>``, and exit status 2; an interrupt is status 130 (a
+    SIGTERM answered as one, ``vrirl.interrupts.Terminated``: 143).
     Report directories claimed by the command are released however it ends.
     """
     token = COMMAND.set(command_name(args))
@@ -631,7 +633,12 @@ def run_command(args: argparse.Namespace) -> int:
         if not _is_out_of_memory(exc):
             raise
         return _fail(args, f"out of memory: {_first_line(exc)}")
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        from vrirl.interrupts import Terminated
+
+        if isinstance(exc, Terminated):  # SIGTERM, answered as Ctrl-C: 128 + 15
+            sys.stderr.write(f"{command_name(args)}: terminated\n")
+            return 128 + signal.SIGTERM
         sys.stderr.write(f"{command_name(args)}: interrupted\n")
         return 130
     finally:
