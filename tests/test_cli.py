@@ -497,6 +497,43 @@ def test_fit_refuses_an_mdp_whose_gamma_its_evd_cannot_solve_before_fitting(tmp_
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.parametrize("which", ["source", "target"])
+def test_transfer_refuses_a_gamma_its_returns_cannot_solve_before_fitting(tmp_path, which):
+    # The returns are solved after every fit: a source or target gamma too near 1 for that
+    # was told after all of them, without naming the file (it read as transfer's --gamma).
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    arrays = dict(np.load(mdp_file))
+    arrays["gamma"] = np.array(1 - 1e-7)
+    slow = tmp_path / "slow.npz"
+    np.savez(slow, **arrays)
+    source = slow if which == "source" else mdp_file
+    argv = ["transfer", "--source", str(source), "--demos", str(demo_file), "--quiet"]
+    argv += ["--steps", "3", "--baseline-steps", "2", "--out", str(tmp_path / "out")]
+    if which == "target":
+        argv += ["--target", str(slow), "--changes", "target"]
+    code, err = run_cli(main, argv)
+    assert code == 2
+    assert_one_line(
+        err,
+        f"--{which} {slow}: gamma: 0.9999999 is too close to 1: the returns' value iteration "
+        "would need",
+    )
+    assert not (tmp_path / "out").exists()
+
+
+def test_transfer_names_the_source_file_of_a_partial_model(tmp_path):
+    mdp_file, demo_file = _write_user_files(tmp_path)
+    arrays = dict(np.load(mdp_file))
+    arrays["features"] = np.concatenate([arrays["features"], arrays["features"][:1]])
+    arrays["successors"][0, 0, 0] = arrays["features"].shape[0] - 1  # an unmodelled row
+    partial = tmp_path / "partial.npz"
+    np.savez(partial, **arrays)
+    argv = ["transfer", "--source", str(partial), "--demos", str(demo_file), "--quiet"]
+    code, err = run_cli(main, [*argv, "--steps", "3", "--out", str(tmp_path / "out")])
+    assert code == 2
+    assert_one_line(err, f"--source {partial}: the source needs a full model")
+
+
 def test_a_constant_true_reward_is_said_beside_the_null_metrics(tmp_path):
     """A constant true_reward is a legal file, but Pearson and the normalised returns are
     then undefined: they were null in metrics.json and nan in the table, unexplained."""

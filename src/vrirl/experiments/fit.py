@@ -115,6 +115,19 @@ class InputError(ValueError):
         self.field = field_name
 
 
+def require_solvable(
+    mdp: TabularMDP, reward: Any, field_name: str, path: Path | None, what: str
+) -> None:
+    """``InputError`` (``field_name``, ``path``) where value iteration on ``mdp`` with
+    ``reward [S]`` could not reach its tolerance (a gamma too near 1: ``max_sweeps``): for
+    a command to tell before its fits, whose work a solve after them would throw away."""
+    r_max = float(np.abs(np.asarray(reward, dtype=np.float64)).max(initial=0.0))
+    try:
+        max_sweeps(mdp.gamma, r_max, mdp.n_actions, what=what)
+    except ValueError as exc:
+        raise InputError(field_name, path, str(exc)) from None
+
+
 @dataclass
 class FitProblem:
     """The loaded inputs: the MDP, the demonstrations (arrays, or lists of per-trajectory
@@ -351,12 +364,12 @@ def load_problem(cfg: FitConfig) -> FitProblem:
     if true_r is not None and mdp.is_full:
         # The EVD solves the MDP once the fit is done: a gamma too near 1 for that is
         # refused now, not after the fit.
-        try:
-            max_sweeps(mdp.gamma, float(np.abs(true_r).max()), mdp.n_actions, what="the EVD")
-        except ValueError as exc:
-            if cfg.gym is not None:
+        if cfg.gym is not None:
+            try:
+                require_solvable(mdp, true_r, "gym", None, "the EVD")
+            except InputError as exc:
                 raise InputError("gym", None, f"{cfg.gym}: {exc}") from None
-            raise InputError("mdp", cfg.mdp, str(exc)) from None
+        require_solvable(mdp, true_r, "mdp", cfg.mdp, "the EVD")
     states, actions = load_demos(cfg.demos)
     try:
         pairs = as_pairs(states, actions, mdp.n_states, mdp.n_actions, mdp.n_rows)

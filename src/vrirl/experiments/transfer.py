@@ -42,7 +42,7 @@ from vrirl.experiments.config import (
     option,
     positive_int,
 )
-from vrirl.experiments.fit import InputError, load_demos, load_mdp
+from vrirl.experiments.fit import InputError, load_demos, load_mdp, require_solvable
 from vrirl.fit import IRL_OUT_SCALE, fit_irl
 from vrirl.mdp import TabularMDP
 from vrirl.metrics import epic, pearson
@@ -285,6 +285,12 @@ def _load_source(cfg: TransferConfig, stage: Callable[[str], None]) -> _Source:
     mdp, true_r = load_mdp(cfg.source, "source")
     if true_r is None:
         raise InputError("source", cfg.source, "needs a true_reward [S] to measure returns")
+    try:
+        mdp.require_full("the source")
+    except ValueError as exc:
+        raise InputError("source", cfg.source, str(exc)) from None
+    # The returns are solved after the fits: a gamma too near 1 for that is told now.
+    require_solvable(mdp, true_r, "source", cfg.source, "the returns' value iteration")
     if mdp.n_actions < 2:
         # Every policy is then the one action: eq. 9's likelihood is constant (nothing to
         # learn) and every return on a target is the same (no normalised return).
@@ -388,9 +394,13 @@ def _blocked_moves(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, to
     return changed, blocked
 
 
-def _load_target(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, torch.Tensor | None]:
+def _load_target(
+    cfg: TransferConfig, mdp: TabularMDP, source_r: torch.Tensor
+) -> tuple[TabularMDP, torch.Tensor | None]:
     """The MDP of ``cfg.target`` and its true reward (float64 ``[S]``, or None where the
-    file has none), checked against the source ``mdp``: the same S x A, a full model.
+    file has none: ``source_r``, the source's, is then the one its returns are solved
+    with), checked against the source ``mdp``: the same S x A, a full model, and a gamma
+    its value iteration converges at.
 
     Raises:
         InputError: (field ``target``) for a file missing, unreadable or invalid, or not on
@@ -409,6 +419,8 @@ def _load_target(cfg: TransferConfig, mdp: TabularMDP) -> tuple[TabularMDP, torc
     except ValueError as exc:
         raise InputError("target", cfg.target, str(exc)) from None
     true_r = None if other_r is None else torch.as_tensor(other_r, dtype=torch.float64)
+    reward = true_r if true_r is not None else source_r
+    require_solvable(other, reward, "target", cfg.target, "the returns' value iteration")
     return other, true_r
 
 
@@ -442,7 +454,7 @@ def _target(
     parts = change.split("+")
     said = []
     if "target" in parts:
-        other_mdp, other_r = other if other is not None else _load_target(cfg, mdp)
+        other_mdp, other_r = other if other is not None else _load_target(cfg, mdp, source.true_r)
         mdp = other_mdp
         if other_r is not None:
             true_r = other_r
@@ -607,14 +619,13 @@ def run_transfer(
         raise InputError("target", None, "the change 'target' needs a second MDP (--target)")
     source = _load_source(cfg, stage)
     mdp = source.mdp
-    mdp.require_full("vrirl transfer's source")
     # Every input and amount is refused before the fits, not after them: a bad --target,
     # or an amount that rounds to no change or to one where every policy is the same,
     # would otherwise throw the fits' work away. The target is read once, here.
     parts = [set(c.split("+")) for c in cfg.changes]
     other = None
     if any("target" in p for p in parts):
-        other = _load_target(cfg, mdp)
+        other = _load_target(cfg, mdp, source.true_r)
     if any("removed" in p for p in parts):
         _removed_actions(cfg, mdp.n_actions)  # the target has the source's actions
     # 'blocked' and 'start' are told on the MDP they change: the target's where the change
