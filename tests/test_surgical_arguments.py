@@ -73,3 +73,20 @@ def test_build_refuses_training_trials_without_a_pair(trials, acc2):
     two = replace(trials[0], kinematics=trials[0].kinematics[:2], gestures=trials[0].gestures[:2])
     model = SurgicalModel.build(cfg, [one, two], space)
     assert model.baseline_counts.sum() == 1
+
+
+def test_one_acceleration_cluster_is_refused_by_the_config_and_the_flag(capsys):
+    # With one cluster every frame's action is certain: the evaluation ran to the end with
+    # loss 0, equal NLLs for every skill and accuracies printed as results.
+    from vrirl.cli import main
+    from vrirl.surgical.config import SurgicalConfig
+
+    with pytest.raises(ValueError, match=r"^n_actions: expected at least 2 .*, got 1$"):
+        SurgicalConfig(n_actions=1)
+    assert SurgicalConfig(n_actions=2).n_actions == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["jigsaws", "evaluate", "--synthetic", "--n-actions", "1", "--quiet"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("nothing to learn), got '1'")
+    assert "argument --n-actions: expected at least 2" in err[0]

@@ -110,6 +110,18 @@ def positive_int(text: str) -> int:
     return value
 
 
+def at_least_two_actions(text: str) -> int:
+    """A count of actions (clusters) > 1: with one, every policy takes it with probability
+    1, so eq. 9's likelihood is constant and there is nothing to learn."""
+    value = _integer(text, "expected an integer of at least 2")
+    if value < 2:
+        raise ValueError(
+            "expected at least 2 (with one action every frame's is certain: the likelihood "
+            "is constant and there is nothing to learn)"
+        )
+    return value
+
+
 def nonnegative_int(text: str) -> int:
     """An integer >= 0."""
     value = _integer(text, "expected a non-negative integer")

@@ -12,6 +12,7 @@ from typing import Any
 
 import vrirl.checks as checks
 from vrirl.config import (
+    at_least_two_actions,
     fraction,
     int_tuple,
     open_fraction,
@@ -69,7 +70,9 @@ class SurgicalConfig:
     models saved before this setting existed assumed."""
     n_actions: int = field(
         default=256,
-        metadata=option("acceleration clusters (the paper: 10000)", parse=positive_int),
+        metadata=option(
+            "acceleration clusters, at least 2 (the paper: 10000)", parse=at_least_two_actions
+        ),
     )
     """Acceleration clusters (the paper: 10 000)."""
     gamma: float = field(
@@ -177,6 +180,10 @@ class SurgicalConfig:
         self.hidden = tuple(int(h) for h in self.hidden)
         for name in ("n_actions", "epochs", "batch_size", "kmeans_batch", "gesture_min_frames"):
             setattr(self, name, checks.positive_int(getattr(self, name), name))
+        try:
+            at_least_two_actions(str(self.n_actions))
+        except ValueError as exc:
+            raise ValueError(f"n_actions: {exc}, got {self.n_actions}") from None
         if self.motion not in SURGICAL_MOTIONS:
             raise ValueError(f"motion: expected one of {SURGICAL_MOTIONS}, got {self.motion!r}")
         self.fixed_beta = bool(self.fixed_beta)
