@@ -195,6 +195,10 @@ def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1
     assert "--resume" in err and "--size 5 conflicts with the saved run's --size 4" in err
+    assert main(["grid", f"--resume={out}", "--lr=0.01"]) == 2  # the run took lr's default
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "--lr 0.01 conflicts with the saved run's default (it gave no --lr)" in err
     assert main(["grid", f"--resume={out}", "--size=4", "--threads=1", "--quiet"]) == 0
     # The same folder spelled another way (absolute against relative) is no conflict.
     rel = os.path.relpath(out)

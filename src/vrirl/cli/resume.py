@@ -209,9 +209,10 @@ def restore_run_config(
             continue  # an allowed change, or a repetition of the saved value
         if dest in given:
             flag = "--" + dest.replace("_", "-")
+            # None: the run gave no value, so the option's default ran (it printed "None").
+            theirs = f"default (it gave no {flag})" if value is None else f"{flag} {_show(value)}"
             raise CliError(
-                f"--resume {out}: {flag} {_show(current)} conflicts with the saved run's "
-                f"{flag} {_show(value)}"
+                f"--resume {out}: {flag} {_show(current)} conflicts with the saved run's {theirs}"
             )
         if dest in saved.get("tuples", ()) and isinstance(value, list):
             value = tuple(value)
