@@ -123,12 +123,15 @@ def _policy_value_ref(p, r, gamma, ends, actions) -> np.ndarray:
 
 
 def _evd_ref(p, r_true, r_rec, gamma, ends) -> float:
-    """EVD: mean over states of ``V*`` minus the value (under the true reward) of the
-    recovered reward's greedy policy (first of tied actions, as ``argmax``)."""
+    """EVD: mean over the states where an episode can start (the non-terminal ones; all
+    without terminal states) of ``V*`` minus the value (under the true reward) of the
+    recovered reward's greedy policy (first of tied actions, as ``argmax``); 0 where every
+    state is terminal."""
     v_opt, _ = _vi_ref(p, r_true, gamma, ends)
     _, q_rec = _vi_ref(p, r_rec, gamma, ends)
     v_pi = _policy_value_ref(p, r_true, gamma, ends, q_rec.argmax(-1))
-    return float((v_opt - v_pi).mean())
+    starts = ~np.asarray(ends, dtype=bool)
+    return float((v_opt - v_pi)[starts].mean()) if starts.any() else 0.0
 
 
 def _canonical_ref(dense: np.ndarray, gamma: float, ends: np.ndarray) -> np.ndarray:
@@ -378,7 +381,7 @@ def evd_cases(draw: st.DrawFn, terminal: str = "maybe") -> tuple[Case, np.ndarra
 
 @SCALES
 def test_evd_is_nonnegative_and_matches_the_reference(scale: int) -> None:
-    """EVD, ``mean_s V*(s) - V^pi(s)`` with ``V*`` of eq. 7 under the true reward and
+    """EVD, ``V*(s) - V^pi(s)`` averaged over the non-terminal states, with ``V*`` of eq. 7 under the true reward and
     ``pi`` greedy in the recovered reward's Q* (eq. 6), is ``>= 0`` (to 1e-9) and equals
     the dense float64 reference (value iteration and a linear solve of ``V^pi``)."""
 
