@@ -381,8 +381,9 @@ def evd_cases(draw: st.DrawFn, terminal: str = "maybe") -> tuple[Case, np.ndarra
 
 @SCALES
 def test_evd_is_nonnegative_and_matches_the_reference(scale: int) -> None:
-    """EVD, ``V*(s) - V^pi(s)`` averaged over the non-terminal states, with ``V*`` of eq. 7 under the true reward and
-    ``pi`` greedy in the recovered reward's Q* (eq. 6), is ``>= 0`` (to 1e-9) and equals
+    """EVD, ``V*(s) - V^pi(s)`` averaged over the non-terminal states, with ``V*`` of
+    eq. 7 under the true reward and ``pi`` greedy in the recovered reward's Q* (eq. 6),
+    is ``>= 0`` (to 1e-9) and equals
     the dense float64 reference (value iteration and a linear solve of ``V^pi``)."""
 
     @fuzz(25, scale, deadline=None)
