@@ -527,13 +527,18 @@ def test_fit_refuses_a_true_reward_of_another_shape_than_s(tmp_path):
     mdp_file, demo_file = _write_user_files(tmp_path)
     arrays = dict(np.load(mdp_file))
     n = arrays["true_reward"].size
-    arrays["true_reward"] = arrays["true_reward"].reshape(1, n)
+    assert n % 5 == 0
+    arrays["true_reward"] = arrays["true_reward"].reshape(5, n // 5)
     bad = tmp_path / "bad.npz"
     np.savez(bad, **arrays)
     argv = ["fit", "--mdp", str(bad), "--demos", str(demo_file), "--quiet"]
     code, err = run_cli(main, [*argv, "--out", str(tmp_path / "out")])
     assert code == 2
-    assert_one_line(err, f"--mdp {bad}: true_reward: expected shape [S={n}], got (1, {n})")
+    assert_one_line(
+        err,
+        f"--mdp {bad}: true_reward: expected shape [S={n}] (or a row or column of it), got "
+        f"(5, {n // 5})",
+    )
 
 
 def test_transfer_names_the_source_file_of_a_partial_model(tmp_path):

@@ -63,8 +63,8 @@ def test_build_refuses_training_trials_without_a_pair(trials, acc2):
     # A trial of T frames gives T - 1 (state, action) pairs: one frame (or none) gives none.
     one = replace(trials[0], kinematics=trials[0].kinematics[:1], gestures=trials[0].gestures[:1])
     empty = replace(trials[1], kinematics=trials[1].kinematics[:0], gestures=trials[1].gestures[:0])
-    cfg = SurgicalConfig(n_actions=1, hidden=(8,), device="cpu")
-    space = fit_action_space(acc2, n_actions=1)
+    cfg = SurgicalConfig(n_actions=2, hidden=(8,), device="cpu")
+    space = fit_action_space(acc2, n_actions=2)
     with pytest.raises(ValueError, match=r"^train_trials: no trial has two frames.*Suturing_B001"):
         SurgicalModel.build(cfg, [one], space)
     with pytest.raises(ValueError, match=r"^train_trials: no trial has two frames"):

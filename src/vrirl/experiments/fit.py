@@ -242,13 +242,17 @@ def _true_reward(
     """The optional ``true_reward`` as finite float64 ``[S]``."""
     if value.dtype.kind not in "iuf":
         raise InputError(name, path, f"true_reward: expected numbers, got dtype {value.dtype}")
-    if value.ndim != 1:  # flattened, another axis order would pair rewards with other states
+    if sum(n > 1 for n in value.shape) > 1:  # flattened, another axis order would pair
+        # rewards with other states (a row or column of S values is one order alone)
         raise InputError(
-            name, path, f"true_reward: expected shape [S={n_states}], got {tuple(value.shape)}"
+            name,
+            path,
+            f"true_reward: expected shape [S={n_states}] (or a row or column of it), got "
+            f"{tuple(value.shape)}",
         )
     if value.size != n_states:
         raise InputError(name, path, f"true_reward has {value.size} values, S={n_states}")
-    r = value.astype(np.float64)
+    r = value.astype(np.float64).reshape(-1)
     bad = np.flatnonzero(~np.isfinite(r))
     if bad.size:
         raise InputError(name, path, f"true_reward[{int(bad[0])}] = {r[bad[0]]} is not finite")
