@@ -260,3 +260,35 @@ def test_a_list_of_integers_that_is_not_one_is_named_in_the_flags_words(
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert said in err and "int()" not in err, err
+
+
+def test_a_diverging_configuration_is_a_row_of_the_tuning_table_not_the_end() -> None:
+    # One rate too high (MCE IRL's, say) raised out of the whole benchmark: every part
+    # measured so far was lost, and no report was written.
+    import math
+
+    import torch
+
+    from vrirl.experiments.bench.time_to_accuracy import tune
+    from vrirl.experiments.bench.tracing import Trace
+    from vrirl.fit.loop import DivergenceError
+
+    def diverges():
+        raise DivergenceError(1, "loss", math.inf)
+
+    def fits(best: float):
+        trace = Trace(steps=[0, 1], seconds=[0.0, 0.5], pearson=[0.1, best], cpu_seconds=[0, 1])
+        return lambda: ({"method": "m", "config": {"lr": best}}, torch.zeros(2), trace)
+
+    labels = ["a", "b", "c"]
+    best, table, every = tune([fits(0.5), diverges, fits(0.7)], 0.6, lambda _: None, labels)
+    assert best[0]["config"] == {"lr": 0.7} and best[0]["best_pearson"] == 0.7
+    assert every[1] is None and every[0][0]["best_pearson"] == 0.5
+    assert table[1] == {
+        "method": "b",
+        "config": {},
+        "diverged": str(DivergenceError(1, "loss", math.inf)),
+    }
+    assert [row.get("seconds_to_target") for row in table] == [None, None, 0.5]
+    with pytest.raises(DivergenceError):  # every one: nothing to choose
+        tune([diverges, diverges], 0.6, lambda _: None, ["a", "b"])

@@ -167,6 +167,9 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
     ]
     for key in cmp_["tuning"]:
         for row in cmp_["tuning"][key]:
+            if "diverged" in row:  # no figures: the fit stopped at a non-finite loss
+                lines.append(f"| {row['method']} | diverged: {row['diverged']} |||||||||")
+                continue
             c = row["config"]
             lr = c["lr"] if isinstance(c["lr"], str) else f"{c['lr']:g}"
             optimizer = c.get("optimizer", "adam")

@@ -30,6 +30,7 @@ from vrirl.experiments.bench.probes import PeakMemory
 from vrirl.experiments.bench.tracing import Trace, Tracer, step_seconds
 from vrirl.fit import IRL_OUT_SCALE, fit_irl
 from vrirl.fit.irl import IRL_LR, IRL_OPTIMIZER
+from vrirl.fit.loop import DivergenceError
 from vrirl.metrics import pearson
 from vrirl.solvers import greedy_policy, policy_evaluation, value_iteration
 from vrirl.vr import VRModel
@@ -269,19 +270,37 @@ def _summarise(row: Row, trace: Trace, target: float) -> Row:
 
 def tune(
     runs: Sequence[Callable[[], Fit]], target: float, stage: Stage, labels: Sequence[str]
-) -> tuple[Fit, list[Row], list[Fit]]:
+) -> tuple[Fit, list[Row], list[Fit | None]]:
     """Run every configuration; keep the one with the highest Pearson ever reached.
 
-    Returns ``(best fit, table of every configuration, every fit)``.
+    A configuration whose fit diverges (``DivergenceError``: a rate too high for it) is a
+    row of the table (``"diverged"``: where and what) and no candidate; only where every
+    one diverges is the last divergence raised. One had ended the whole benchmark, with
+    the parts already measured, and written no report.
+
+    Returns ``(best fit, table of every configuration, every fit: None where it
+    diverged)``, the fits in the order of ``runs``.
     """
-    fits: list[Fit] = []
+    fits: list[Fit | None] = []
+    table: list[Row] = []
+    error: DivergenceError | None = None
     for run, label in zip(runs, labels, strict=True):
         stage(label)
-        row, r, trace = run()
+        try:
+            row, r, trace = run()
+        except DivergenceError as exc:
+            error = exc
+            fits.append(None)
+            table.append({"method": label, "config": {}, "diverged": str(exc)})
+            continue
         _summarise(row, trace, target)
         fits.append((row, r, trace))
-    table = [{k: v for k, v in f[0].items() if k != "trace"} for f in fits]
-    best = max(fits, key=lambda f: f[0]["best_pearson"])
+        table.append({k: v for k, v in row.items() if k != "trace"})
+    ran = [f for f in fits if f is not None]
+    if not ran:
+        assert error is not None
+        raise error
+    best = max(ran, key=lambda f: f[0]["best_pearson"])
     return best, table, fits
 
 
@@ -346,7 +365,9 @@ def _first_to(fits: Sequence[Fit], level: float) -> Fit | None:
     return fits[min(reached)[1]] if reached else None
 
 
-def _speedup(vr: Fit, deep: Fit, cost: dict[str, float], deep_fits: Sequence[Fit] = ()) -> Row:
+def _speedup(
+    vr: Fit, deep: Fit, cost: dict[str, float], deep_fits: Sequence[Fit | None] = ()
+) -> Row:
     """VR's time to Deep MaxEnt's best Pearson against Deep MaxEnt's own, measured on the
     traces and modelled as steps x (probed seconds per step).
 
@@ -363,7 +384,8 @@ def _speedup(vr: Fit, deep: Fit, cost: dict[str, float], deep_fits: Sequence[Fit
         "step_cost_ratio": cost["deep_maxent"] / cost["vr"],
     }
     for name, level in (("best", deep_best), ("99", 0.99 * deep_best)):
-        first = deep if name == "best" else _first_to(list(deep_fits) or [deep], level)
+        ran = [f for f in deep_fits if f is not None]
+        first = deep if name == "best" else _first_to(ran or [deep], level)
         deep_tr = (first or deep)[2]
         d_t, v_t = deep_tr.first_time(level), vr_tr.first_time(level)
         d_s, v_s = deep_tr.first_step(level), vr_tr.first_step(level)
