@@ -736,3 +736,28 @@ def test_a_folds_folder_of_the_users_own_is_not_replaced(root, tmp_path, capsys)
     (out / "folds" / "split_0.txt").unlink()
     (out / "folds" / "manifest.json").write_text('{"format": "vrirl.jigs')
     assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, out) == 0
+
+
+def test_the_table_says_which_schemes_did_not_run_and_over_which_levels(root, tmp_path, capsys):
+    # One expert trial (D001) is left: no other expert user, so user-out cannot run, and
+    # it is held out by no supertrial-out fold, so those rows hold N and I alone. The
+    # console printed no user-out row and read the two-level accuracies as three-way ones.
+    thin = tmp_path / "thin"
+    shutil.copytree(root / "Suturing", thin / "Suturing")
+    for path in (thin / "Suturing" / "kinematics" / "AllGestures").glob("Suturing_[DE]*.txt"):
+        if path.name != "Suturing_D001.txt":
+            path.unlink()
+    args = "evaluate --root {} --task Suturing --schemes SuperTrialOut,UserOut --out {} "
+    assert run(args + TINY.replace(" --quiet", ""), thin, tmp_path / "out") == 0
+    out = capsys.readouterr().out
+    lines = {line.split("  ")[0]: line for line in out.splitlines()}
+    assert (
+        "n/a (not run: UserOut needs experts in at least two users"
+        in lines["Suturing skill accuracy UserOut"]
+    )
+    row = lines["Suturing skill accuracy SuperTrialOut (micro/macro)"]
+    assert row.endswith("(over N, I alone: chance macro 0.500)") or row.endswith(
+        "(over I, N alone: chance macro 0.500)"
+    ), row
+    summary = (tmp_path / "out" / "summary.md").read_text()
+    assert "alone: chance macro 0.500" in summary

@@ -386,12 +386,17 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
                     ordered_text(s["nll_user_out"], s["ordering_ok_user_out"]),
                 )
             )
+        task_metrics = run.metrics["tasks"][task]
         for scheme in cfg.schemes:
+            not_run = task_metrics.get("schemes_not_run", {}).get(scheme)
+            if not_run:  # said here too, not in the report files alone
+                rows.append((f"{task} skill accuracy {scheme}", f"n/a (not run: {not_run})"))
             if f"{scheme}_micro" in s:
+                levels = task_metrics["classification"].get(scheme, {}).get("skill_levels")
                 rows.append(
                     (
                         f"{task} skill accuracy {scheme} (micro/macro)",
-                        accuracy_text(s[f"{scheme}_micro"], s[f"{scheme}_macro"]),
+                        accuracy_text(s[f"{scheme}_micro"], s[f"{scheme}_macro"], levels),
                     )
                 )
             if f"{scheme}_gesture_micro" in s:
@@ -410,7 +415,7 @@ def _run_evaluate(args: argparse.Namespace, session: Session, t0: float, device:
                         ),
                     )
                 )
-        experts = run.metrics["tasks"][task].get("gestures", {}).get("by_skill", {}).get("E")
+        experts = task_metrics.get("gestures", {}).get("by_skill", {}).get("E")
         if experts is not None:
             rows.append(
                 (

@@ -137,6 +137,7 @@ def _classification_table(classification: Mapping[str, Mapping[str, Any]]) -> st
                 free.get("micro_accuracy", math.nan),
                 free.get("macro_accuracy", math.nan),
                 c.get("test_rows", math.nan),
+                ", ".join(c.get("skill_levels") or ()),  # chance macro is 1 / their number
                 c.get("fits", math.nan),
             ]
         )
@@ -147,6 +148,7 @@ def _classification_table(classification: Mapping[str, Mapping[str, Any]]) -> st
         "state-free micro",
         "state-free macro",
         "test trials",
+        "skill levels",
         "fits",
     ]
     return _table(header, rows)

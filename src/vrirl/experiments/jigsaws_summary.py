@@ -4,12 +4,19 @@ ordering and accuracy cells (``ordered_text``, ``accuracy_text``)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from vrirl.checks import is_finite_number
 from vrirl.experiments.jigsaws_html import own_reward_text, row_counts
 
-__all__ = ["accuracy_text", "gesture_folds_text", "ordered_text", "summary_markdown"]
+__all__ = [
+    "accuracy_text",
+    "gesture_folds_text",
+    "levels_text",
+    "ordered_text",
+    "summary_markdown",
+]
 
 
 def ordered_text(nll: dict[str, float | None], ok: bool | None) -> str:
@@ -24,11 +31,24 @@ def ordered_text(nll: dict[str, float | None], ok: bool | None) -> str:
     return f"{text}: {'n/a' if ok is None else ok}"
 
 
-def accuracy_text(micro: float | None, macro: float | None) -> str:
-    """Micro / macro accuracy; ``n/a`` where the rows held one skill level."""
+def accuracy_text(
+    micro: float | None, macro: float | None, levels: Sequence[str] | None = None
+) -> str:
+    """Micro / macro accuracy; ``n/a`` where the rows held one skill level. ``levels``:
+    the skill levels the test rows held (``skill_levels``); fewer than the three are said,
+    with the macro accuracy of chance over them (0.500 over two, not 0.333)."""
     if micro is None or macro is None:
         return "n/a (one skill level: nothing to tell apart)"
-    return f"{micro:.3f} / {macro:.3f}"
+    text = f"{micro:.3f} / {macro:.3f}"
+    return text + levels_text(levels)
+
+
+def levels_text(levels: Sequence[str] | None) -> str:
+    """`` (over N, I alone: chance macro 0.500)`` where the rows held fewer than three
+    skill levels; empty otherwise."""
+    if not levels or len(levels) >= 3:
+        return ""
+    return f" (over {', '.join(levels)} alone: chance macro {1 / len(levels):.3f})"
 
 
 def summary_markdown(m: dict[str, Any]) -> str:
@@ -79,7 +99,7 @@ def summary_markdown(m: dict[str, Any]) -> str:
         for scheme, c in tm["classification"].items():
             lines.append(
                 f"- skill classification {scheme}: micro {_num(c['micro_accuracy'])}, "
-                f"macro {_num(c['macro_accuracy'])}"
+                f"macro {_num(c['macro_accuracy'])}{levels_text(c.get('skill_levels'))}"
             )
         for scheme, c in tm["classification"].items():
             # The whole protocol, its fallback caveat included, and the rows it covers: the
