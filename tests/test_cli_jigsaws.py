@@ -194,6 +194,15 @@ def test_score_with_the_saved_model(evaluated, root, tmp_path):
     assert set(task["by_skill"]) == {"N", "I"}
     assert task["by_skill"]["N"]["trials"] + task["by_skill"]["I"]["trials"] == 40 - len(experts)
     assert "beta_hat" in task["by_skill"]["I"]
+    # The scale the rows read on: the saved model's own scores of the evaluation's trials
+    # it was not fit on (each model's NLL is in units of its own action vocabulary, so the
+    # evaluation's fold tables, read as this one, put novices near experts). Scoring the
+    # evaluation's own files again gives exactly those.
+    reference = task["reference_by_skill"]
+    assert set(reference) == {"N", "I"}
+    for skill in ("N", "I"):
+        for key in ("trials", "nll", "baseline_nll", "nll_gain"):
+            assert task["by_skill"][skill][key] == pytest.approx(reference[skill][key], rel=1e-6)
     # A task's model folder works as well as the report folder.
     model = evaluated / "models" / "Suturing"
     assert run("score --model {} --root {} --out {} --quiet", model, root, tmp_path / "s2") == 0

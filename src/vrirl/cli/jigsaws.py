@@ -666,6 +666,15 @@ def _run_score(args: argparse.Namespace, session: Session, t0: float, device: st
             table.append(
                 (f"{task} {skill} NLL/frame (gain)", f"{e['nll']:.3f} ({e['nll_gain']:+.3f})")
             )
+        # The scale these read on: the same model's scores of the evaluation's trials it
+        # was not fit on (a model's NLL is in units of its own action vocabulary).
+        for skill, e in (s.get("reference_by_skill") or {}).items():
+            table.append(
+                (
+                    f"{task} {skill} NLL/frame (gain), the model's evaluation trials",
+                    f"{e['nll']:.3f} ({e['nll_gain']:+.3f})",
+                )
+            )
     in_training = sum(len(s["in_training"]) for s in metrics["tasks"].values())
     unrated = [r for r in rows if r["skill"] is None]
     for r in unrated[:UNRATED_SHOWN]:

@@ -428,6 +428,17 @@ def _evaluate_task(prepared: _PreparedTask, cfg: JigsawsConfig, vocabulary: str)
             scores[t.name] = fits.score(final_spec, t.name, f"{task}: all experts")
             row = _row(t, "all_experts", scores[t.name])
             rows.append({**row, "held_out": t.name not in fit_on})
+    # NLL per frame is in units of a model's own action vocabulary (its k-means clusters),
+    # which differ from model to model: the saved model's scores of new trials compare with
+    # its own scores of the trials it was not fit on (the intermediates and novices), not
+    # with the folds' tables (on synthetic Suturing, its novices' 2.13 against the folds'
+    # 2.33, below the folds' held-out experts' 2.00 for its intermediates' 1.96).
+    unseen = [
+        _row(t, "all_experts", fits.score(final_spec, t.name, f"{task}: all experts"))
+        for t in trials
+        if t.name not in fit_on
+    ]
+    final.meta["reference_by_skill"] = _skill_means(unseen)
     louo = cvs.get("UserOut")
     if louo is not None:
         for row in rows:
@@ -554,6 +565,23 @@ def _alarm_trace(
     }
 
 
+def _skill_means(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per skill level, the trial count and the mean (of the finite values) of each score
+    of ``rows`` (``_row``'s)."""
+    by_skill = {}
+    # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
+    single = ("nll_single", "nll_gain_single") if any("nll_single" in r for r in rows) else ()
+    keys = ("nll", "baseline_nll", "nll_gain", "alarms_per_min", "rank_pct", "beta_hat")
+    for skill in SKILLS:
+        group = [r for r in rows if r["skill"] == skill]
+        if group:
+            by_skill[skill] = {
+                "trials": len(group),
+                **{k: mean_finite([r[k] for r in group]) for k in (*keys, *single)},
+            }
+    return by_skill
+
+
 def score_trials(
     model: SurgicalModel, trials: Sequence[Trial], ks: Sequence[int] = (1, 10, 100)
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -598,27 +626,7 @@ def score_trials(
     trials, skipped = _with_actions(trials)
     every = [{**_row(t, "scored", model.score(t, ks)), "in_training": trained(t)} for t in trials]
     rows = [r for r in every if not r["in_training"]]
-    by_skill = {}
-    # A per-gesture model's rows also carry the shared f's NLL on the same pairs.
-    single = ("nll_single", "nll_gain_single") if any("nll_single" in r for r in rows) else ()
-    for skill in SKILLS:
-        group = [r for r in rows if r["skill"] == skill]
-        if group:
-            by_skill[skill] = {
-                "trials": len(group),
-                **{
-                    k: mean_finite([r[k] for r in group])
-                    for k in (
-                        "nll",
-                        "baseline_nll",
-                        "nll_gain",
-                        "alarms_per_min",
-                        "rank_pct",
-                        "beta_hat",
-                        *single,
-                    )
-                },
-            }
+    by_skill = _skill_means(rows)
     grs = np.array([r["grs"] for r in rows], dtype=float)
     nll = np.array([r["nll"] for r in rows], dtype=float)
     # An unrated trial (skill None, GRS NaN: a new recording) has its row and no part in
@@ -640,6 +648,10 @@ def score_trials(
             if recordings is not None and r["trial"] in recordings and not r["in_training"]
         ],
         "by_skill": by_skill,
+        # The same model's scores of the evaluation's trials it was not fit on: the scale
+        # these rows read on (each model's NLL is in units of its own action vocabulary,
+        # so the evaluation's fold tables, other models', are not).
+        "reference_by_skill": model.meta.get("reference_by_skill"),
         "spearman_neg_nll": {
             "grs": safe_spearman(-nll, grs),
             "skill": safe_spearman(-nll, level),
