@@ -292,3 +292,26 @@ def test_a_diverging_configuration_is_a_row_of_the_tuning_table_not_the_end() ->
     assert [row.get("seconds_to_target") for row in table] == [None, None, 0.5]
     with pytest.raises(DivergenceError):  # every one: nothing to choose
         tune([diverges, diverges], 0.6, lambda _: None, ["a", "b"])
+
+
+def test_dominance_is_also_judged_with_each_fits_set_up_on_its_clock() -> None:
+    # The ratios count set-ups (ratio_with_setup); the verdict "at least as accurate at
+    # every budget" did not: VR-IRL's pair counting (0.12 s) could hide its first steps.
+    from vrirl.experiments.bench.time_to_accuracy import _versus
+    from vrirl.experiments.bench.tracing import Trace
+
+    vr = Trace(steps=[0, 1, 2], seconds=[0.0, 0.1, 0.2], pearson=[0.0, 0.9, 0.95])
+    vr.cpu_seconds = list(vr.seconds)
+    peer = Trace(steps=[0, 1, 2], seconds=[0.0, 0.3, 0.6], pearson=[0.0, 0.5, 0.6])
+    peer.cpu_seconds = list(peer.seconds)
+    fits = {
+        "vr": ({"method": "VR-IRL", "fit_call_seconds": 0.7}, None, vr),  # 0.5 s set-up
+        "p": ({"method": "P", "fit_call_seconds": 0.6}, None, peer),  # none
+    }
+    v = _versus(fits)["p"]
+    assert v["dominance"]["current"]["holds"] and v["dominance"]["best"]["holds"]
+    late = v["dominance_with_setup"]["current"]
+    # From 0.5 s, when VR-IRL's loop starts, the peer's 0.5 of 0.3 s stands against its 0.
+    assert not late["holds"] and late["worst_margin"] == pytest.approx(-0.5)
+    assert late["worst_at_seconds"] == pytest.approx(0.5) and late["violations"] == 1
+    assert v["vr_setup_seconds"] == pytest.approx(0.5)

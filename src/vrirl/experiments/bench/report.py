@@ -70,8 +70,9 @@ def _versus_md(cmp_: Row) -> list[str]:
     lines = [
         "| peer | its best Pearson (step) | peer s to it (CPU s) | VR-IRL s to it (CPU s, "
         "step) | ratio wall | ratio CPU | ratio wall, set-ups counted (s: VR, peer) "
-        "| VR >= peer at every budget: plotted / best so far |",
-        "|---|---:|---:|---:|---:|---:|---:|---|",
+        "| VR >= peer at every budget: plotted / best so far "
+        "| the same, set-ups counted |",
+        "|---|---:|---:|---:|---:|---:|---:|---|---|",
     ]
     for v in cmp_["versus"].values():
         dom = v["dominance"]
@@ -90,6 +91,9 @@ def _versus_md(cmp_: Row) -> list[str]:
             until = _fmt(d.get("last_violation_seconds"))
             return f"no ({d['violations']}, worst {worst} at {at} s, last at {until} s)"
 
+        def with_setup(d: Row | None) -> str:  # reports from before it have none
+            return "n/a" if d is None else f"{holds(d['current'])} / {holds(d['best'])}"
+
         lines.append(
             f"| {v['method']} | {v['level_best']:.4f} ({v['peer_step_of_best']}) "
             f"| {_fmt(v['peer_seconds_to_best'])} ({_fmt(v['peer_cpu_seconds_to_best'])}) "
@@ -97,7 +101,8 @@ def _versus_md(cmp_: Row) -> list[str]:
             f"{_fmt(v['vr_steps_to_best'])}) | **{times(v['ratio_to_best'])}** "
             f"| {times(v['cpu_ratio_to_best'])} | {times(v.get('ratio_with_setup'))} "
             f"({_fmt(v.get('vr_setup_seconds'))}, {_fmt(v.get('peer_setup_seconds'))}) "
-            f"| {holds(dom['current'])} / {holds(dom['best'])} |"
+            f"| {holds(dom['current'])} / {holds(dom['best'])} "
+            f"| {with_setup(v.get('dominance_with_setup'))} |"
         )
     return lines
 
@@ -157,9 +162,18 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
     if "versus" in cmp_:
         lines += ["", "VR-IRL against each other method, times in fit seconds:", ""]
         lines += _versus_md(cmp_)
+    # How much each method was tuned: the presets give them grids of unequal sizes.
+    effort = []
+    for key in cmp_["tuning"]:
+        table = cmp_["tuning"][key]
+        steps = sorted({str(r["config"].get("steps", "?")) for r in table if "config" in r})
+        name = next((r["method"] for r in table if "diverged" not in r), key)
+        effort.append(f"{name} {len(table)} of {'/'.join(steps) or '?'} steps")
     lines += [
         "",
         "### Tuning (every configuration tried)",
+        "",
+        f"Configurations per method: {'; '.join(effort)}.",
         "",
         "| method | optimizer | activation | lr | reward scale | best Pearson | at s (step) "
         f"| final Pearson | s to {target:g} | traced s / step |",

@@ -449,6 +449,17 @@ def peer_ratio(vr: Trace, peer: Trace, vr_setup: float = 0.0, peer_setup: float 
     }
 
 
+def delayed(trace: Trace, seconds: float) -> Trace:
+    """``trace`` with its wall clock started ``seconds`` earlier (its fit's set-up, which
+    the traced loop does not count: ``setup_seconds``); its CPU clock as it is."""
+    return Trace(
+        steps=list(trace.steps),
+        seconds=[t + seconds for t in trace.seconds],
+        pearson=list(trace.pearson),
+        cpu_seconds=list(trace.cpu_seconds),
+    )
+
+
 def dominance(vr: Trace, peer: Trace, cpu: bool = False) -> Row:
     """Is VR at least as accurate as the peer at every time budget?
 
@@ -498,8 +509,9 @@ def compare(
     Every configuration of every method (``vr_activations`` x (``vr_lrs`` and
     ``vr_optimizers``); ``deep_activations`` x ``scales()`` x ``deep_lrs``; ``linear_lrs``)
     is fitted in turn and traced at every step; each method is represented
-    by its configuration with the highest Pearson ever reached (an oracle choice that
-    favours the baselines, whose Pearson peaks and then falls).
+    by its configuration with the highest Pearson ever reached (an oracle choice: it
+    reads the true reward, and for a baseline whose Pearson is noisy it sets the level at
+    a late peak, which lengthens its time to it; ``ratio_to_99`` is the steadier reading).
 
     Returns a dict with ``grid`` (sizes, the least-squares ceiling of a linear reward),
     ``methods`` (per chosen configuration: probed seconds per step, fit seconds to the
@@ -654,6 +666,11 @@ def _versus(fits: dict[str, Fit]) -> dict[str, Row]:
             ),
             "dominance": dominance(vr_trace, fit[2]),
             "dominance_cpu": dominance(vr_trace, fit[2], cpu=True),
+            # Each clock started at its fit's call, as ratio_with_setup counts it.
+            "dominance_with_setup": dominance(
+                delayed(vr_trace, setup_seconds(fits["vr"][0], vr_trace)),
+                delayed(fit[2], setup_seconds(fit[0], fit[2])),
+            ),
         }
         for key, fit in fits.items()
         if key != "vr"
