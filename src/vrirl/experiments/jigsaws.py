@@ -431,8 +431,8 @@ def _evaluate_task(prepared: _PreparedTask, cfg: JigsawsConfig, vocabulary: str)
     # NLL per frame is in units of a model's own action vocabulary (its k-means clusters),
     # which differ from model to model: the saved model's scores of new trials compare with
     # its own scores of the trials it was not fit on (the intermediates and novices), not
-    # with the folds' tables (on synthetic Suturing, its novices' 2.13 against the folds'
-    # 2.33, below the folds' held-out experts' 2.00 for its intermediates' 1.96).
+    # with the folds' tables (on synthetic Suturing, its novices' 2.14 against the folds'
+    # 2.33, and its intermediates' 1.96 below the folds' held-out experts' 2.00).
     unseen = [
         _row(t, "all_experts", fits.score(final_spec, t.name, f"{task}: all experts"))
         for t in trials
