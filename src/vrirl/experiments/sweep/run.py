@@ -111,7 +111,8 @@ def summarise(
     final: np.ndarray | None = None,
     iterations: Sequence[int] | None = None,
 ) -> Row:
-    """One table row: final and best metric (mean and std over seeds), iterations to the
+    """One table row: final and best metric (mean and population std, ddof 0, over
+    seeds; the sample std is sqrt(n / (n - 1)) times it, 1.22 at 3 seeds), iterations to the
     threshold (Pearson 0.9 / Q error 0.1; median over seeds that reach it), seconds per
     iteration (fit wall time over iterations, the curve's evaluations included).
 

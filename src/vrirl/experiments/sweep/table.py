@@ -32,7 +32,11 @@ def markdown_table(result: SweepResult, cfg: SweepConfig, title: str | None = No
             else ""
         )
         + f". Seeds {result.seeds}; {iters}; "
-        + ("one seed, no spread." if len(result.seeds) == 1 else "mean +- std over seeds."),
+        + (
+            "one seed, no spread."
+            if len(result.seeds) == 1
+            else "mean +- population std (ddof 0) over seeds."
+        ),
         "",
         f"| configuration | hidden | parameters | final {name} | best {name} "
         f"| iterations to {name} {op} {thr:g} | ms / iteration |"
