@@ -144,6 +144,24 @@ def test_ranks_that_would_resume_from_different_points_refuse_alike(tmp_path):
         assert "filesystem they share" in text
 
 
+def _outcome(call) -> str:
+    """``"ran"``, or the message of the ``ValueError`` the call raised."""
+    try:
+        call()
+    except ValueError as exc:
+        return str(exc)
+    return "ran"
+
+
+def _save_said(folder: str, rank: int, said: list[str]) -> None:
+    """This rank's outcomes, for the test to read once every rank wrote its own."""
+    import torch.distributed as dist
+
+    with open(f"{folder}/said{rank}.txt", "w") as fh:
+        fh.write(json.dumps(said))
+    dist.barrier()
+
+
 def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) -> None:
     """A checkpoint (or a resume) given to rank 0 alone: rank 0 entered the fingerprints'
     all-reduce, rank 1 the first step's, and both waited until gloo's timeout."""
@@ -161,14 +179,8 @@ def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) 
                 {"resume": rank == 0},  # without a checkpoint: refused on rank 0 alone
             ):
                 model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
-                try:
-                    fit(model, *data, **kw, **given)
-                    said.append("ran")
-                except ValueError as exc:
-                    said.append(str(exc))
-        with open(f"{folder}/said{rank}.txt", "w") as fh:
-            fh.write(json.dumps(said))
-        dist.barrier()
+                said.append(_outcome(lambda: fit(model, *data, **kw, **given)))  # noqa: B023
+        _save_said(folder, rank, said)
     finally:
         dist.destroy_process_group()
 
@@ -301,29 +313,16 @@ def _rank_settings_worker(rank: int, world: int, port: int, folder: str) -> None
         said = []
         for kw in ({"seed": rank}, {"holdout": 0.2 + 0.1 * rank}, {"batch_size": 64 + rank}):
             model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
-            try:
-                fit_irl(model, s, a, **{**IRL, "steps": 3, **kw})
-                said.append("ran")
-            except ValueError as exc:
-                said.append(str(exc))
+            said.append(_outcome(lambda: fit_irl(model, s, a, **{**IRL, "steps": 3, **kw})))  # noqa: B023
         mine = a.clone()
         mine[0, 0] = (mine[0, 0] + rank) % grid.mdp.n_actions
         model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
-        try:
-            fit_irl(model, s, mine, **dict(IRL, steps=3))
-            said.append("ran")
-        except ValueError as exc:
-            said.append(str(exc))
+        said.append(_outcome(lambda: fit_irl(model, s, mine, **dict(IRL, steps=3))))
         mdp, xs, acts = continuous_problem()
         model = VRModel(mdp, hidden=(8,), device="cpu", seed=1)
-        try:
-            fit_irl_continuous(model, xs, acts, beta=2.0, steps=3, holdout=0.25, seed=rank)
-            said.append("ran")
-        except ValueError as exc:
-            said.append(str(exc))
-        with open(f"{folder}/said{rank}.txt", "w") as fh:
-            fh.write(json.dumps(said))
-        dist.barrier()
+        kw = dict(beta=2.0, steps=3, holdout=0.25, seed=rank)
+        said.append(_outcome(lambda: fit_irl_continuous(model, xs, acts, **kw)))
+        _save_said(folder, rank, said)
     finally:
         dist.destroy_process_group()
 
