@@ -198,7 +198,10 @@ def test_resume_refuses_conflicting_options_with_one_line(tmp_path, capsys):
     assert main(["grid", f"--resume={out}", "--lr=0.01"]) == 2  # the run took lr's default
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert "--lr 0.01 conflicts with the saved run's default (it gave no --lr)" in err
+    assert (
+        "--lr 0.01 conflicts with the saved run's default (it gave no --lr: resume without it)"
+        in err
+    )
     assert main(["grid", f"--resume={out}", "--size=4", "--threads=1", "--quiet"]) == 0
     # The same folder spelled another way (absolute against relative) is no conflict.
     rel = os.path.relpath(out)

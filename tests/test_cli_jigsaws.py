@@ -440,8 +440,9 @@ def test_files_of_the_users_under_models_are_refused_not_removed(root, tmp_path,
         err = capsys.readouterr().err.strip().splitlines()
         assert err == [
             f"vrirl jigsaws evaluate: error: --out {out}: {where} is not a vrirl evaluation's "
-            "saved model (models/<task>/ holding model.pt, pipeline.pt, pipeline.json), and "
-            "this run replaces that folder; move it, or write to another folder"
+            "saved model (models/<task>/ holding model.pt, pipeline.pt, pipeline.json, "
+            "gestures.pt), and this run replaces that folder; move it, or write to another "
+            "folder"
         ]
         assert (out / where).read_text() == "mine"
         assert sorted(p.name for p in out.iterdir()) == ["models"]
@@ -745,6 +746,18 @@ def test_a_folds_folder_of_the_users_own_is_not_replaced(root, tmp_path, capsys)
     (out / "folds" / "split_0.txt").unlink()
     (out / "folds" / "manifest.json").write_text('{"format": "vrirl.jigs')
     assert run("evaluate --root {} --task Suturing --out {} " + TINY, root, out) == 0
+
+
+def test_a_per_gesture_evaluation_can_be_run_again_into_its_folder(root, tmp_path):
+    # Its models/<task> also holds gestures.pt, which the check of the user's files there
+    # first did not know: the second run was refused, and no other task's run could follow.
+    out = tmp_path / "out"
+    args = "evaluate --root {} --task {} --schemes SuperTrialOut --per-gesture --out {} "
+    for task in ("Suturing", "Suturing", "Knot_Tying"):
+        assert run(args + TINY, root, task, out) == 0
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["Knot_Tying"]
+    saved = sorted(p.name for p in (out / "models" / "Knot_Tying").iterdir())
+    assert saved == ["gestures.pt", "model.pt", "pipeline.json", "pipeline.pt"]
 
 
 def test_the_table_says_which_schemes_did_not_run_and_over_which_levels(root, tmp_path, capsys):

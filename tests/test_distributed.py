@@ -311,7 +311,10 @@ def _rank_settings_worker(rank: int, world: int, port: int, folder: str) -> None
     try:
         grid, s, a = _problem()
         said = []
-        for kw in ({"seed": rank}, {"holdout": 0.2 + 0.1 * rank}, {"batch_size": 64 + rank}):
+        # A hold-out on one rank alone also changes the objective's collectives: checked
+        # before them (it ended in gloo's abort).
+        given = ({"seed": rank}, {"holdout": 0.2 + 0.1 * rank}, {"holdout": 0.2 * rank})
+        for kw in (*given, {"batch_size": 64 + rank}):
             model = VRModel(grid.mdp, hidden=(8,), device="cpu", seed=1)
             said.append(_outcome(lambda: fit_irl(model, s, a, **{**IRL, "steps": 3, **kw})))  # noqa: B023
         mine = a.clone()
@@ -331,7 +334,7 @@ def test_a_fit_given_other_settings_or_demonstrations_by_rank_is_refused_on_ever
     mp.spawn(_rank_settings_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
     for rank in range(2):
         said = json.loads((tmp_path / f"said{rank}.txt").read_text())
-        names = ("seed", "holdout", "batch_size", "demos", "seed")
+        names = ("seed", "holdout", "holdout", "batch_size", "demos", "seed")
         assert len(said) == len(names)
         for text, name in zip(said, names, strict=True):
             assert text.startswith(f"{name}: the ranks were given different values"), text

@@ -523,15 +523,14 @@ def _write_evaluation(out: Path, run: Any) -> None:
     _remove_stale_models(out, run.tasks)
 
 
-_MODEL_FILES = ("model.pt", "pipeline.pt", "pipeline.json")
-"""What ``SurgicalModel.save`` writes into an evaluation's ``models/<task>``."""
-
-
 def _model_file(path: Path) -> bool:
-    """A file of a saved model's, or the temporary of one (``vrirl.report``'s names)."""
-    name = path.name
-    temporary = name.endswith(".tmp") and any(name.startswith(f".{f}.") for f in _MODEL_FILES)
-    return path.is_file() and (name in _MODEL_FILES or temporary)
+    """A file of a saved model's (``SurgicalModel.SAVED_FILES``: what ``save`` writes into
+    an evaluation's ``models/<task>``), or the temporary of one (``vrirl.report``'s names)."""
+    from vrirl.surgical import SurgicalModel
+
+    name, ours = path.name, SurgicalModel.SAVED_FILES
+    temporary = name.endswith(".tmp") and any(name.startswith(f".{f}.") for f in ours)
+    return path.is_file() and (name in ours or temporary)
 
 
 def _refuse_foreign_models(out: Path) -> None:
@@ -550,10 +549,12 @@ def _refuse_foreign_models(out: Path) -> None:
         if foreign is not None:
             break
     if foreign is not None:
+        from vrirl.surgical import SurgicalModel
+
         raise CliError(
             f"--out {out}: {foreign.relative_to(out)} is not a vrirl evaluation's saved model "
-            f"(models/<task>/ holding {', '.join(_MODEL_FILES)}), and this run replaces "
-            "that folder; move it, or write to another folder"
+            f"(models/<task>/ holding {', '.join(SurgicalModel.SAVED_FILES)}), and this run "
+            "replaces that folder; move it, or write to another folder"
         )
 
 

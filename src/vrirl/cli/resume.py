@@ -210,7 +210,11 @@ def restore_run_config(
         if dest in given:
             flag = "--" + dest.replace("_", "-")
             # None: the run gave no value, so the option's default ran (it printed "None").
-            theirs = f"default (it gave no {flag})" if value is None else f"{flag} {_show(value)}"
+            theirs = (
+                f"default (it gave no {flag}: resume without it)"
+                if value is None
+                else f"{flag} {_show(value)}"
+            )
             raise CliError(
                 f"--resume {out}: {flag} {_show(current)} conflicts with the saved run's {theirs}"
             )

@@ -477,18 +477,19 @@ def fit_irl(
     if shard is not None and isinstance(mot, Reference):
         raise ValueError("motion: 'reference' is supported in single-process fits only")
     pairs = _tabular_pairs(model, states, actions, weights, shard)
-    with motion_backup(model, mot):
+    with motion_backup(model, mot):  # (the model's config read with the fit's backup)
+        settings = (
+            None if shard is None and checkpoint is None else _settings(cfg, model, pairs, **shared)
+        )
+        if shard is not None:  # one fit, each rank its own states' rows of it: checked
+            # before the objective's collectives, which differ in number with a hold-out on
+            # some ranks only (the model's seed aside: every rank starts from rank 0's)
+            mine = settings | {"model": {**settings["model"], "seed": None}}
+            same_settings_on_every_rank(mine, model.device)
         gen = torch.Generator(device="cpu").manual_seed(seed_number(seed))
         objective, mot = _tabular_objective(
             model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
         )
-        settings = (
-            None if shard is None and checkpoint is None else _settings(cfg, model, pairs, **shared)
-        )
-        if shard is not None:  # one fit, each rank its own states' rows of it
-            # (the model's seed aside: every rank starts from rank 0's parameters)
-            mine = settings | {"model": {**settings["model"], "seed": None}}
-            same_settings_on_every_rank(mine, model.device)
         saver = None
         if checkpoint_agreed(checkpoint, every, resume, shard, model.device):
             config = settings | {"mdp": mdp_fingerprint(model.mdp, shard)}

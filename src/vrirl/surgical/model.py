@@ -25,6 +25,7 @@ from vrirl.motion import Boltzmann, MotionModel, Reference
 from vrirl.result import FitResult
 from vrirl.surgical.actions import ActionSpace
 from vrirl.surgical.config import SurgicalConfig
+from vrirl.surgical.gestures import FILE as GESTURES_FILE
 from vrirl.surgical.gestures import (
     SHARED,
     Head,
@@ -475,6 +476,10 @@ class SurgicalModel:
         )
 
     # ---------------------------------------------------------------- persistence
+    SAVED_FILES = ("model.pt", "pipeline.pt", "pipeline.json", GESTURES_FILE)
+    """Every file ``save`` may write into its directory (``gestures.pt`` only with
+    ``per_gesture``)."""
+
     def save(self, directory: str | Path) -> Path:
         """Write ``model.pt`` (the VR function), ``pipeline.pt`` and ``pipeline.json``, and
         with ``per_gesture`` ``gestures.pt`` (each gesture's VR function and b).

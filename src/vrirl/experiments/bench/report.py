@@ -166,7 +166,7 @@ def _compare_md(cmp_: Row, title: str = "Time to accuracy") -> list[str]:
     effort = []
     for key in cmp_["tuning"]:
         table = cmp_["tuning"][key]
-        steps = sorted({str(r["config"].get("steps", "?")) for r in table if "config" in r})
+        steps = sorted({str(r["config"].get("steps", "?")) for r in table if "diverged" not in r})
         name = next((r["method"] for r in table if "diverged" not in r), key)
         effort.append(f"{name} {len(table)} of {'/'.join(steps) or '?'} steps")
     lines += [
