@@ -323,8 +323,14 @@ def _rank_settings_worker(rank: int, world: int, port: int, folder: str) -> None
         said.append(_outcome(lambda: fit_irl(model, s, mine, **dict(IRL, steps=3))))
         mdp, xs, acts = continuous_problem()
         model = VRModel(mdp, hidden=(8,), device="cpu", seed=1)
-        kw = dict(beta=2.0, steps=3, holdout=0.25, seed=rank)
-        said.append(_outcome(lambda: fit_irl_continuous(model, xs, acts, **kw)))
+        for kw in ({"seed": rank}, {"weight_decay": 0.1 * rank}, {"patience": 1 + rank}):
+            kw = dict(beta=2.0, steps=3, holdout=0.25, **kw)
+            said.append(_outcome(lambda: fit_irl_continuous(model, xs, acts, **kw)))  # noqa: B023
+        # The same frames, two trajectories made one on rank 1: another hold-out draw.
+        merged = [torch.cat(xs[:2]), *xs[2:]] if rank else xs
+        merged_a = [torch.cat(acts[:2]), *acts[2:]] if rank else acts
+        kw = dict(beta=2.0, steps=3, holdout=0.25)
+        said.append(_outcome(lambda: fit_irl_continuous(model, merged, merged_a, **kw)))
         _save_said(folder, rank, said)
     finally:
         dist.destroy_process_group()
@@ -334,7 +340,8 @@ def test_a_fit_given_other_settings_or_demonstrations_by_rank_is_refused_on_ever
     mp.spawn(_rank_settings_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
     for rank in range(2):
         said = json.loads((tmp_path / f"said{rank}.txt").read_text())
-        names = ("seed", "holdout", "holdout", "batch_size", "demos", "seed")
+        names = ("seed", "holdout", "holdout", "batch_size", "demos")
+        names += ("seed", "weight_decay", "patience", "demos")
         assert len(said) == len(names)
         for text, name in zip(said, names, strict=True):
             assert text.startswith(f"{name}: the ranks were given different values"), text

@@ -255,6 +255,24 @@ def test_a_sigterm_between_a_groups_renames_waits_for_the_last(tmp_path, monkeyp
     assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
 
 
+def test_a_second_sigterm_does_not_cut_the_first_ones_clean_up_short() -> None:
+    # Schedulers send several: the handler, left in place, raised again inside the clean-up
+    # (a finally, an exit handler), with a traceback and status 1.
+    import signal
+
+    from vrirl.interrupts import Terminated, terminate_as_interrupt
+
+    inherited = signal.getsignal(signal.SIGTERM)
+    terminate_as_interrupt()
+    try:
+        with pytest.raises(Terminated):
+            signal.raise_signal(signal.SIGTERM)
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+        signal.raise_signal(signal.SIGTERM)  # ignored: the first one's clean-up goes on
+    finally:
+        signal.signal(signal.SIGTERM, inherited)
+
+
 def test_a_sigterm_during_training_ends_it_as_ctrl_c_does_and_it_resumes(tmp_path):
     """Status 143 and one line, no temporaries and no lock left; --resume continues."""
     import signal

@@ -29,6 +29,9 @@ def terminate_as_interrupt() -> None:
 
 
 def _raise_terminated(signum: int, _frame: object) -> None:
+    # One is answered: a second (schedulers send several) would cut the clean-up short,
+    # in a ``finally`` or an exit handler, with a traceback.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise Terminated
 
 

@@ -376,8 +376,13 @@ def fit_irl_continuous(
     if current().world_size > 1:  # one fit: every rank draws the same split and batches
         settings = {"seed": int(seed), "holdout": float(holdout), "batch_size": batch_size}
         settings |= {"steps": cfg.steps, "lr": cfg.lr, "beta": float(beta), "center": center}
+        settings |= {"weight_decay": cfg.weight_decay, "tol": cfg.tol}
+        settings |= {"patience": cfg.patience, "eval_every": cfg.eval_every}
         settings["motion"] = motion if isinstance(motion, str) else type(motion).__name__
-        settings["demos"] = [vector_fingerprint(x.reshape(-1)), vector_fingerprint(a)]
+        # The frames, their actions, and which trajectory each belongs to (the hold-out
+        # draws whole trajectories).
+        fingerprints = (x.reshape(-1), a, group)
+        settings["demos"] = [vector_fingerprint(t) for t in fingerprints]
         same_settings_on_every_rank(settings, model.device)
     with motion_backup(model, mot):
         train_idx, held_idx = _split(group, holdout, seed)
