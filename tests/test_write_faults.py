@@ -187,50 +187,19 @@ def test_a_rename_that_fails_puts_the_group_back(tmp_path):
     assert (tmp_path / "a.txt").read_text() == "new a\n"
 
 
-def test_a_ctrl_c_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypatch):
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_signal_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypatch, name):
     """A SIGINT after the first rename stopped the group there: the folder held the new
-    a.txt beside the old b.txt and c.txt, two runs' files. The group now completes, then
-    the interrupt is raised."""
-    import signal
-
-    for name in ("a", "b", "c"):
-        atomic_write_text(tmp_path / f"{name}.txt", f"old {name}\n")
-    real = os.replace
-    renames = []
-
-    def replace(src, dst):
-        real(src, dst)
-        renames.append(dst)
-        if len(renames) == 1:
-            signal.raise_signal(signal.SIGINT)  # Ctrl-C, between two renames
-
-    monkeypatch.setattr(os, "replace", replace)
-    # Python's own Ctrl-C handler, whatever this process was started with (a job started
-    # in the background of a script starts with SIGINT ignored).
-    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        with pytest.raises(KeyboardInterrupt), atomic_group():
-            for name in ("a", "b", "c"):
-                atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    finally:
-        signal.signal(signal.SIGINT, inherited)
-    monkeypatch.undo()
-    assert len(renames) == 3
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]
-    assert {(tmp_path / f"{n}.txt").read_text() for n in "abc"} == {f"new {n}\n" for n in "abc"}
-
-
-def test_a_sigterm_between_a_groups_renames_waits_for_the_last(tmp_path, monkeypatch):
-    """SIGTERM (what kill, timeout and schedulers send) was not held: between two renames
-    it ended the process with one run's metrics beside another's arrays. The console
-    script answers it as Ctrl-C (``Terminated``), after the group's last rename."""
+    a.txt beside the old b.txt and c.txt, two runs' files. SIGTERM (what kill, timeout and
+    schedulers send) was not held at all. The group now completes, then the signal is
+    answered: Ctrl-C's ``KeyboardInterrupt``, or the console script's ``Terminated``."""
     import signal
 
     from vrirl.interrupts import Terminated, terminate_as_interrupt
 
-    for name in ("a", "b", "c"):
-        atomic_write_text(tmp_path / f"{name}.txt", f"old {name}\n")
+    sig = getattr(signal, name)
+    for stem in ("a", "b", "c"):
+        atomic_write_text(tmp_path / f"{stem}.txt", f"old {stem}\n")
     real = os.replace
     renames = []
 
@@ -238,17 +207,25 @@ def test_a_sigterm_between_a_groups_renames_waits_for_the_last(tmp_path, monkeyp
         real(src, dst)
         renames.append(dst)
         if len(renames) == 1:
-            signal.raise_signal(signal.SIGTERM)
+            signal.raise_signal(sig)  # between two renames
 
     monkeypatch.setattr(os, "replace", replace)
-    inherited = signal.getsignal(signal.SIGTERM)
-    terminate_as_interrupt()
+    inherited = signal.getsignal(sig)
+    # Python's own Ctrl-C handler, whatever this process was started with (a job started
+    # in the background of a script starts with SIGINT ignored); the console's SIGTERM's.
+    if sig == signal.SIGINT:
+        signal.signal(sig, signal.default_int_handler)
+    else:
+        terminate_as_interrupt()
     try:
-        with pytest.raises(Terminated), atomic_group():
-            for name in ("a", "b", "c"):
-                atomic_write_text(tmp_path / f"{name}.txt", f"new {name}\n")
+        expected = KeyboardInterrupt if sig == signal.SIGINT else Terminated
+        with pytest.raises(expected), atomic_group():
+            for stem in ("a", "b", "c"):
+                atomic_write_text(tmp_path / f"{stem}.txt", f"new {stem}\n")
+        if sig == signal.SIGINT:
+            assert signal.getsignal(sig) is signal.default_int_handler
     finally:
-        signal.signal(signal.SIGTERM, inherited)
+        signal.signal(sig, inherited)
     monkeypatch.undo()
     assert len(renames) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt", "c.txt"]

@@ -478,14 +478,7 @@ def fit_irl(
         raise ValueError("motion: 'reference' is supported in single-process fits only")
     pairs = _tabular_pairs(model, states, actions, weights, shard)
     with motion_backup(model, mot):  # (the model's config read with the fit's backup)
-        settings = (
-            None if shard is None and checkpoint is None else _settings(cfg, model, pairs, **shared)
-        )
-        if shard is not None:  # one fit, each rank its own states' rows of it: checked
-            # before the objective's collectives, which differ in number with a hold-out on
-            # some ranks only (the model's seed aside: every rank starts from rank 0's)
-            mine = settings | {"model": {**settings["model"], "seed": None}}
-            same_settings_on_every_rank(mine, model.device)
+        settings = _agreed_settings(cfg, model, pairs, shard, checkpoint is not None, shared)
         gen = torch.Generator(device="cpu").manual_seed(seed_number(seed))
         objective, mot = _tabular_objective(
             model, pairs, mot, shard, chunk_rows, holdout, seed, center, batch_size, gen
@@ -626,6 +619,28 @@ def _betas(betas: Any) -> tuple[float, float]:
     except (TypeError, ValueError):
         raise ValueError(f"betas: expected two numbers (beta1, beta2), got {betas!r}") from None
     return fraction(b1, "betas[0]", "decay rate"), fraction(b2, "betas[1]", "decay rate")
+
+
+def _agreed_settings(
+    cfg: LoopConfig,
+    model: VRModel,
+    pairs: DemoPairs,
+    shard: TabularShard | None,
+    checkpointed: bool,
+    shared: dict[str, Any],
+) -> dict[str, Any] | None:
+    """``_settings`` where a checkpoint records them or the ranks of a sharded fit compare
+    them (``same_settings_on_every_rank``: one fit, each rank its own states' rows of it);
+    None otherwise. Compared before the objective's collectives, which differ in number
+    with a hold-out on some ranks only; the model's seed aside, since every rank starts
+    from rank 0's parameters."""
+    if shard is None and not checkpointed:
+        return None
+    settings = _settings(cfg, model, pairs, **shared)
+    if shard is not None:
+        mine = settings | {"model": {**settings["model"], "seed": None}}
+        same_settings_on_every_rank(mine, model.device)
+    return settings
 
 
 def _settings(
