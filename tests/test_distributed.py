@@ -162,6 +162,12 @@ def _save_said(folder: str, rank: int, said: list[str]) -> None:
     dist.barrier()
 
 
+def _said_by_rank(worker, tmp_path) -> list[list[str]]:
+    """Run ``worker`` on 2 gloo ranks; each rank's outcomes (``_save_said``)."""
+    mp.spawn(worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
+    return [json.loads((tmp_path / f"said{rank}.txt").read_text()) for rank in range(2)]
+
+
 def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) -> None:
     """A checkpoint (or a resume) given to rank 0 alone: rank 0 entered the fingerprints'
     all-reduce, rank 1 the first step's, and both waited until gloo's timeout."""
@@ -186,9 +192,7 @@ def _one_rank_checkpoints_worker(rank: int, world: int, port: int, folder: str) 
 
 
 def test_a_checkpoint_given_to_some_ranks_only_is_refused_on_every_rank(tmp_path):
-    mp.spawn(_one_rank_checkpoints_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
-    for rank in range(2):
-        said = json.loads((tmp_path / f"said{rank}.txt").read_text())
+    for rank, said in enumerate(_said_by_rank(_one_rank_checkpoints_worker, tmp_path)):
         assert len(said) == 6
         for text, name in zip(said, ("checkpoint", "resume", "resume") * 2, strict=True):
             assert text.startswith(f"{name}: the ranks were given different values (rank {rank}:")
@@ -337,9 +341,7 @@ def _rank_settings_worker(rank: int, world: int, port: int, folder: str) -> None
 
 
 def test_a_fit_given_other_settings_or_demonstrations_by_rank_is_refused_on_every_rank(tmp_path):
-    mp.spawn(_rank_settings_worker, args=(2, free_port(), str(tmp_path)), nprocs=2)
-    for rank in range(2):
-        said = json.loads((tmp_path / f"said{rank}.txt").read_text())
+    for said in _said_by_rank(_rank_settings_worker, tmp_path):
         names = ("seed", "holdout", "holdout", "batch_size", "demos")
         names += ("seed", "weight_decay", "patience", "demos")
         assert len(said) == len(names)
